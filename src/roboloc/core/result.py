@@ -1,0 +1,161 @@
+"""Results of a filter run as typed containers of time-stacked arrays that save and load.
+
+A :class:`FilterResult` has one row per epoch (distinct timestamp) of the stream:
+``t (T,)``, the filtered ``mean (T, n)`` / ``cov (T, n, n)``, the predicted ones, the cross
+covariance the smoother needs, and per sensor a :class:`SensorTrace` of every update. Saving
+writes one ``.npz`` file atomically (a temporary file renamed into place), so a result file is
+complete or absent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.errors import DataError
+
+__all__ = ["FilterResult", "SensorTrace"]
+
+Array = NDArray[np.float64]
+
+_FORMAT = "roboloc.FilterResult/1"
+
+
+@dataclass(frozen=True, eq=False)
+class SensorTrace:
+    """Every update of one sensor during a run.
+
+    Attributes
+    ----------
+    t : (K,) update times, s
+    row : (K,) int, the result row (epoch) each update belongs to
+    innovation : (K, m)
+    S : (K, m, m) innovation covariances
+    nis : (K,) normalised innovation squared
+    loglik : (K,) log p(z_k | D_{k-1})
+    accepted : (K,) bool, False where the chi-square gate rejected the measurement
+    """
+
+    t: Array
+    row: NDArray[np.int64]
+    innovation: Array
+    S: Array
+    nis: Array
+    loglik: Array
+    accepted: NDArray[np.bool_]
+
+    @property
+    def n_gated(self) -> int:
+        """Number of measurements rejected by the gate."""
+        return int(np.count_nonzero(~self.accepted))
+
+
+@dataclass(frozen=True, eq=False)
+class FilterResult:
+    """Time-stacked output of :func:`roboloc.filters.run.run_filter`.
+
+    Attributes
+    ----------
+    t : (T,) epoch times, s
+    mean, cov : (T, n), (T, n, n) filtered (posterior) moments at each epoch
+    mean_pred, cov_pred : (T, n), (T, n, n) predicted (prior) moments at each epoch
+    cross : (T, n, n) Cov(x_{k-1}, x_k | D_{k-1}); NaN where the filter does not provide it
+    traces : dict sensor -> SensorTrace
+    ess : (T,) effective sample size after the epoch's updates, before resampling (NaN for
+        non-particle filters)
+    resampled : (T,) bool, whether the particle filter resampled at that epoch
+    n_skipped : dict sensor -> number of measurements skipped (NaN values with on_nan="skip")
+    filter_name : str
+    runtime_s : float, wall time of the run loop
+    """
+
+    t: Array
+    mean: Array
+    cov: Array
+    mean_pred: Array
+    cov_pred: Array
+    cross: Array
+    traces: dict[str, SensorTrace] = field(default_factory=dict)
+    ess: Array | None = None
+    resampled: NDArray[np.bool_] | None = None
+    n_skipped: dict[str, int] = field(default_factory=dict)
+    filter_name: str = ""
+    runtime_s: float = float("nan")
+
+    @property
+    def n_gated(self) -> dict[str, int]:
+        """Gated-out measurements per sensor."""
+        return {k: v.n_gated for k, v in self.traces.items()}
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the result to ``path`` (``.npz``), atomically."""
+        path = Path(path)
+        arrays: dict[str, np.ndarray] = {}
+        for name in ("t", "mean", "cov", "mean_pred", "cov_pred", "cross"):
+            arrays[name] = getattr(self, name)
+        if self.ess is not None:
+            arrays["ess"] = self.ess
+        if self.resampled is not None:
+            arrays["resampled"] = self.resampled
+        sensors = list(self.traces)
+        for i, s in enumerate(sensors):
+            for f in fields(SensorTrace):
+                arrays[f"trace{i}.{f.name}"] = getattr(self.traces[s], f.name)
+        meta = {
+            "format": _FORMAT,
+            "sensors": sensors,
+            "n_skipped": self.n_skipped,
+            "filter_name": self.filter_name,
+            "runtime_s": self.runtime_s,
+        }
+        arrays["meta"] = np.array(json.dumps(meta))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> FilterResult:
+        """Read a result written by :meth:`save`."""
+        path = Path(path)
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise DataError(f"{path}: not a readable roboloc result file ({exc})") from exc
+        with data:
+            if "meta" not in data:
+                raise DataError(f"{path}: missing key 'meta'; not a roboloc result file")
+            meta = json.loads(str(data["meta"]))
+            if meta.get("format") != _FORMAT:
+                raise DataError(f"{path}: format {meta.get('format')!r}, expected {_FORMAT!r}")
+            traces = {}
+            for i, s in enumerate(meta["sensors"]):
+                traces[s] = SensorTrace(
+                    **{f.name: data[f"trace{i}.{f.name}"] for f in fields(SensorTrace)}
+                )
+            return cls(
+                t=data["t"],
+                mean=data["mean"],
+                cov=data["cov"],
+                mean_pred=data["mean_pred"],
+                cov_pred=data["cov_pred"],
+                cross=data["cross"],
+                traces=traces,
+                ess=data["ess"] if "ess" in data else None,
+                resampled=data["resampled"] if "resampled" in data else None,
+                n_skipped={k: int(v) for k, v in meta["n_skipped"].items()},
+                filter_name=meta["filter_name"],
+                runtime_s=float(meta["runtime_s"]),
+            )

@@ -1,0 +1,1 @@
+"""Estimation techniques of the paper, all behind one contract and one run loop."""

@@ -1,0 +1,223 @@
+"""The one run loop: every filter over a time-ordered, multi-rate measurement stream.
+
+For each epoch (distinct timestamp) of the stream the loop predicts from the previous epoch to
+this one with the control input held since the last control measurement, then updates with each
+of the epoch's measurements through its sensor model, in stream order. Control measurements
+(names in ``model.controls``) take effect *after* the prediction to their own timestamp, i.e. a
+control acts on the interval that follows it (zero-order hold).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from roboloc.core.model import StateSpaceModel
+from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
+from roboloc.filters.base import BayesFilter, UpdateInfo
+from roboloc.rng import SeedLike, as_generator
+
+__all__ = ["gate_thresholds", "run_filter"]
+
+log = logging.getLogger(__name__)
+
+
+def gate_thresholds(
+    gate_prob: Mapping[str, float] | None, model: StateSpaceModel
+) -> dict[str, float]:
+    """Chi-square NIS thresholds from per-sensor gate probabilities.
+
+    ``gate_prob[name] = 0.997`` rejects a measurement of ``name`` whose NIS exceeds the 99.7 %
+    quantile of chi-square with ``sensor.dim`` degrees of freedom.
+    """
+    out: dict[str, float] = {}
+    for name, p in (gate_prob or {}).items():
+        if name not in model.sensors:
+            raise UnknownSensorError(
+                f"gate_prob: sensor {name!r} is not in the model (sensors: {sorted(model.sensors)})"
+            )
+        if not 0.0 < float(p) < 1.0:
+            raise ConfigError(f"gate_prob[{name!r}]: expected a probability in (0, 1), got {p}")
+        out[name] = float(chi2.ppf(float(p), int(model.sensors[name].dim)))
+    return out
+
+
+def run_filter(
+    filt: BayesFilter,
+    model: StateSpaceModel,
+    prior: Any,
+    stream: Stream,
+    *,
+    rng: SeedLike | None = None,
+    t0: float | None = None,
+    u0: Any = None,
+    on_nan: str = "raise",
+    gate_prob: Mapping[str, float] | None = None,
+) -> FilterResult:
+    """Run ``filt`` over ``stream`` and return the time-stacked result.
+
+    Parameters
+    ----------
+    filt : BayesFilter
+        Any roboloc filter (KF, EKF, UKF, grid, particle).
+    model : StateSpaceModel
+        Motion model, sensor models by name, control-input names.
+    prior : Gaussian, ParticleSet or filter-specific belief
+        Belief at time ``t0``.
+    stream : Stream
+        Time-ordered measurements; every name must be a sensor or a control of ``model``.
+    rng : int or numpy Generator, optional
+        Required for stochastic filters (particle filters); the same seed gives the same result.
+    t0 : float, optional
+        Time of the prior; defaults to the first measurement time. Must not be later.
+    u0 : array_like, optional
+        Control input held until the first control measurement.
+    on_nan : {"raise", "skip"}
+        A measurement containing NaN raises :class:`DataError`, or is skipped and counted in
+        ``result.n_skipped``.
+    gate_prob : mapping sensor -> probability, optional
+        Chi-square gate per sensor (see :func:`gate_thresholds`); rejections are counted.
+
+    Returns
+    -------
+    FilterResult
+    """
+    if on_nan not in ("raise", "skip"):
+        raise ConfigError(f"on_nan: expected 'raise' or 'skip', got {on_nan!r}")
+    if getattr(filt, "stochastic", False) and rng is None:
+        raise ConfigError(
+            f"rng: {type(filt).__name__} is stochastic; pass an integer seed or a numpy Generator"
+        )
+    gen = as_generator(rng if rng is not None else 0, name="rng")
+    gates = gate_thresholds(gate_prob, model)
+    sensors = model.sensors
+    n = model.dim
+
+    epochs = list(stream.epochs())
+    if not epochs:
+        raise DataError("stream: no measurements to run the filter on")
+    t_prev = epochs[0][0] if t0 is None else float(t0)
+    if epochs[0][0] < t_prev:
+        raise TimeOrderError(
+            f"t0: the prior is at t0={t_prev:.6f} s but the stream starts earlier, at "
+            f"t={epochs[0][0]:.6f} s"
+        )
+    u = None if u0 is None else np.asarray(u0, dtype=np.float64)
+
+    T = len(epochs)
+    t_out = np.empty(T)
+    mean = np.empty((T, n))
+    cov = np.empty((T, n, n))
+    mean_p = np.empty((T, n))
+    cov_p = np.empty((T, n, n))
+    cross = np.full((T, n, n), np.nan)
+    stochastic = bool(getattr(filt, "stochastic", False))
+    ess = np.full(T, np.nan) if stochastic else None
+    resampled = np.zeros(T, dtype=bool) if stochastic else None
+    rec: dict[str, dict[str, list[Any]]] = {}
+    skipped: dict[str, int] = {}
+
+    belief = filt.initialize(prior, gen)
+    if belief is None:
+        raise ConfigError(f"prior: {type(filt).__name__} could not use {type(prior).__name__}")
+    start = time.perf_counter()
+    pos = 0
+    for k, (t, items) in enumerate(epochs):
+        updates: list[tuple[str, Any, NDArray[np.float64]]] = []
+        new_u = None
+        for m in items:
+            if m.sensor in model.controls:
+                if not np.all(np.isfinite(m.z)):
+                    raise DataError(
+                        f"stream position {pos} (control {m.sensor!r}, t={t:.6f} s): "
+                        f"control input must be finite, got {m.z.tolist()}"
+                    )
+                new_u = m.z
+            elif m.sensor in sensors:
+                s = sensors[m.sensor]
+                if m.z.shape != (int(s.dim),):
+                    raise ShapeError(
+                        f"stream position {pos} (sensor {m.sensor!r}, t={t:.6f} s): expected a "
+                        f"measurement of shape ({s.dim},), got {m.z.shape}"
+                    )
+                if not np.all(np.isfinite(m.z)):
+                    if on_nan == "skip":
+                        skipped[m.sensor] = skipped.get(m.sensor, 0) + 1
+                    else:
+                        raise DataError(
+                            f"stream position {pos} (sensor {m.sensor!r}, t={t:.6f} s): "
+                            f"measurement is not finite, got {m.z.tolist()}; pass on_nan='skip' "
+                            "to skip such measurements"
+                        )
+                else:
+                    updates.append((m.sensor, s, m.z))
+            else:
+                raise UnknownSensorError(
+                    f"stream position {pos} (t={t:.6f} s): unknown sensor {m.sensor!r}; the model "
+                    f"has sensors {sorted(sensors)} and controls {sorted(model.controls)}"
+                )
+            pos += 1
+        dt = t - t_prev
+        predicted, cr, belief, infos = filt.step(belief, model.motion, u, dt, updates, gen, gates)
+        if new_u is not None:
+            u = new_u
+        t_out[k] = t
+        mean_p[k], cov_p[k] = filt.summary(predicted)
+        mean[k], cov[k] = filt.summary(belief)
+        if cr is not None:
+            cross[k] = cr
+        if stochastic:
+            pre = float(getattr(belief, "ess_pre", np.nan))
+            ess[k] = pre if np.isfinite(pre) else float(belief.ess())  # type: ignore[index]
+            resampled[k] = bool(getattr(belief, "resampled", False))  # type: ignore[index]
+        for (name, _, _), info in zip(updates, infos, strict=True):
+            _record(rec, name, t, k, info)
+        t_prev = t
+    runtime = time.perf_counter() - start
+    traces = {name: _stack(r) for name, r in rec.items()}
+    log.debug("%s: %d epochs in %.3f s", type(filt).__name__, T, runtime)
+    return FilterResult(
+        t=t_out,
+        mean=mean,
+        cov=cov,
+        mean_pred=mean_p,
+        cov_pred=cov_p,
+        cross=cross,
+        traces=traces,
+        ess=ess,
+        resampled=resampled,
+        n_skipped=skipped,
+        filter_name=type(filt).__name__,
+        runtime_s=runtime,
+    )
+
+
+def _record(rec: dict[str, dict[str, list[Any]]], name: str, t: float, k: int, info: UpdateInfo) -> None:
+    r = rec.setdefault(name, {f: [] for f in ("t", "row", "innovation", "S", "nis", "loglik", "accepted")})
+    r["t"].append(t)
+    r["row"].append(k)
+    r["innovation"].append(info.innovation)
+    r["S"].append(info.S)
+    r["nis"].append(info.nis)
+    r["loglik"].append(info.loglik)
+    r["accepted"].append(info.accepted)
+
+
+def _stack(r: dict[str, list[Any]]) -> SensorTrace:
+    return SensorTrace(
+        t=np.asarray(r["t"], dtype=np.float64),
+        row=np.asarray(r["row"], dtype=np.int64),
+        innovation=np.asarray(r["innovation"], dtype=np.float64),
+        S=np.asarray(r["S"], dtype=np.float64),
+        nis=np.asarray(r["nis"], dtype=np.float64),
+        loglik=np.asarray(r["loglik"], dtype=np.float64),
+        accepted=np.asarray(r["accepted"], dtype=bool),
+    )
