@@ -1,0 +1,92 @@
+"""The ``roboloc`` command: thin adapters over library functions.
+
+Each command parses its arguments, calls one library function, writes files and returns an
+exit code: 0 on success, 1 on a :class:`~roboloc.errors.RobolocError` (printed as one line),
+2 on a usage error. Library modules are imported inside the commands so that ``roboloc --help``
+starts fast.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="roboloc",
+    help="Indoor localization of mobile robots with recursive Bayesian estimation.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("roboloc-demo"),
+    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+) -> None:
+    """Run the paper's examples end to end and write a summary, tables and figures to OUT."""
+    from roboloc.experiments.demo import run_demo
+
+    summary = run_demo(out, seed=seed, overwrite=overwrite)
+    _echo_summary(summary, out)
+
+
+@app.command()
+def simulate(
+    scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
+    out: Annotated[Path, typer.Option("--out", help="Output log folder.")],
+    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing log folder.")] = False,
+) -> None:
+    """Simulate SCENARIO into a log folder OUT (the documented roboloc log format)."""
+    from roboloc.sim import simulate_to_dir
+
+    path = simulate_to_dir(scenario, out, seed, overwrite=overwrite)
+    typer.echo(f"wrote log {path}")
+
+
+def _echo_summary(summary: dict[str, object], out: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"roboloc demo -> {out}")
+    table.add_column("result")
+    table.add_column("value", justify="right")
+    for key, value in summary.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    Console().print(table)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    from roboloc.errors import RobolocError
+
+    try:
+        app(args=argv, standalone_mode=False)
+    except RobolocError as exc:
+        typer.echo(f"roboloc: error: {exc}", err=True)
+        return 1
+    except typer.Exit as exc:
+        return int(exc.exit_code)
+    except typer.Abort:
+        typer.echo("roboloc: aborted", err=True)
+        return 1
+    except Exception as exc:
+        # typer vendors its own click; recognise its exceptions by their interface
+        show, code = getattr(exc, "show", None), getattr(exc, "exit_code", None)
+        if callable(show) and isinstance(code, int):
+            show()
+            return code  # 2 for usage errors
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
