@@ -14,5 +14,7 @@ DATASETS = (REPO.parent / "shared" / "datasets").resolve()
 def datasets_dir() -> Path:
     """``../shared/datasets`` beside the repository, or skip."""
     if not DATASETS.is_dir():
-        pytest.skip(f"recorded datasets not found at {DATASETS}; place ../shared/datasets beside the repo")
+        pytest.skip(
+            f"recorded datasets not found at {DATASETS}; place ../shared/datasets beside the repo"
+        )
     return DATASETS

@@ -184,8 +184,8 @@ def test_result_save_load_round_trip(tmp_path):
 def test_result_load_rejects_foreign_file(tmp_path):
     p = tmp_path / "x.npz"
     np.savez(p, a=np.zeros(3))
-    with pytest.raises(DataError, match="x.npz.*meta"):
+    with pytest.raises(DataError, match=r"x\.npz.*meta"):
         FilterResult.load(p)
     (tmp_path / "y.npz").write_text("not a zip")
-    with pytest.raises(DataError, match="y.npz"):
+    with pytest.raises(DataError, match=r"y\.npz"):
         FilterResult.load(tmp_path / "y.npz")

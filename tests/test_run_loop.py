@@ -44,7 +44,10 @@ class Recorder(BayesFilter):
 def _model():
     return StateSpaceModel(
         motion=LinearMotion(np.eye(1), np.eye(1) * 0.1, B_mat=np.eye(1)),
-        sensors={"pos": LinearSensor(np.eye(1), np.eye(1)), "pos2": LinearSensor(np.eye(1), 2 * np.eye(1))},
+        sensors={
+            "pos": LinearSensor(np.eye(1), np.eye(1)),
+            "pos2": LinearSensor(np.eye(1), 2 * np.eye(1)),
+        },
         controls={"odo"},
     )
 
@@ -96,7 +99,13 @@ def test_unknown_sensor_names_it_and_lists_known():
 
 
 def test_nan_measurement_raises_or_is_skipped_and_counted():
-    s = Stream([Measurement(0.0, "pos", [1.0]), Measurement(1.0, "pos", [np.nan]), Measurement(2.0, "pos", [2.0])])
+    s = Stream(
+        [
+            Measurement(0.0, "pos", [1.0]),
+            Measurement(1.0, "pos", [np.nan]),
+            Measurement(2.0, "pos", [2.0]),
+        ]
+    )
     with pytest.raises(DataError, match=r"position 1 .*'pos'.*not finite.*on_nan='skip'"):
         run_filter(Recorder(), _model(), PRIOR, s)
     f = Recorder()
@@ -139,4 +148,8 @@ def test_stochastic_filter_requires_explicit_seed():
 
 def test_control_and_sensor_names_must_be_disjoint():
     with pytest.raises(ConfigError, match="controls"):
-        StateSpaceModel(motion=LinearMotion(np.eye(1), np.eye(1)), sensors={"a": LinearSensor(np.eye(1), np.eye(1))}, controls={"a"})
+        StateSpaceModel(
+            motion=LinearMotion(np.eye(1), np.eye(1)),
+            sensors={"a": LinearSensor(np.eye(1), np.eye(1))},
+            controls={"a"},
+        )

@@ -47,7 +47,8 @@ class StateSpaceModel:
             sd = getattr(s, "state_dim", None)
             if sd is not None and int(sd) != n:
                 raise ModelError(
-                    f"sensors[{name!r}]: expects a state of dimension {sd}, the motion model has {n}"
+                    f"sensors[{name!r}]: expects a state of dimension {sd}, "
+                    f"the motion model has {n}"
                 )
         object.__setattr__(self, "sensors", MappingProxyType(sensors))
         object.__setattr__(self, "controls", controls)

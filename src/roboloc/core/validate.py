@@ -75,7 +75,8 @@ def as_covariance(
         lo = float(np.linalg.eigvalsh(a)[0]) if a.size else 0.0
         if lo < -1e-10 * scale:
             raise ModelError(
-                f"{name}: expected a positive semi-definite matrix, got smallest eigenvalue {lo:.3g}"
+                f"{name}: expected a positive semi-definite matrix, "
+                f"got smallest eigenvalue {lo:.3g}"
             )
     else:
         try:

@@ -200,8 +200,12 @@ def run_filter(
     )
 
 
-def _record(rec: dict[str, dict[str, list[Any]]], name: str, t: float, k: int, info: UpdateInfo) -> None:
-    r = rec.setdefault(name, {f: [] for f in ("t", "row", "innovation", "S", "nis", "loglik", "accepted")})
+def _record(
+    rec: dict[str, dict[str, list[Any]]], name: str, t: float, k: int, info: UpdateInfo
+) -> None:
+    r = rec.setdefault(
+        name, {f: [] for f in ("t", "row", "innovation", "S", "nis", "loglik", "accepted")}
+    )
     r["t"].append(t)
     r["row"].append(k)
     r["innovation"].append(info.innovation)

@@ -114,7 +114,9 @@ class SensorModel(Protocol):
         ...
 
 
-def numerical_jacobian(fun: Callable[[Array], Array], x: ArrayLike, *, rel_step: float = 1e-6) -> Array:
+def numerical_jacobian(
+    fun: Callable[[Array], Array], x: ArrayLike, *, rel_step: float = 1e-6
+) -> Array:
     """Central-difference Jacobian of ``fun`` at ``x``.
 
     Parameters
@@ -157,7 +159,7 @@ def _sample_gaussian(mean: Array, cov: Array, rng: np.random.Generator) -> Array
 
 def _cov_or_callable(value: Any, name: str, n: int) -> Array | Callable[[float], Array]:
     if callable(value):
-        return value  # type: ignore[no-any-return]
+        return value
     return as_covariance(value, name, n)
 
 
