@@ -1,0 +1,155 @@
+"""The extended Kalman filter: the Kalman equations on a first-order linearisation.
+
+The EKF propagates the mean through the nonlinear motion model, m' = f(m, u, dt), and the
+covariance through its Jacobian F = df/dx at the filtered mean, P' = F P F^T + Q (eq. 27
+generalised); the update uses the expected measurement h(m) and the Jacobian H = dh/dx at the
+predicted mean in the Joseph-form Kalman update (eq. 18, 23, 24 generalised). Jacobians come
+from the models (``jacobian="analytic"``, falling back to central differences when a model
+raises ``NotImplementedError``) or always from central differences (``"numeric"``). Angle
+states (motion ``angle_indices``) are wrapped to [-pi, pi) after the prediction, and sensor
+``residual`` functions (e.g. bearing wrap) define the innovation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.validate import as_vector
+from roboloc.errors import ConfigError
+from roboloc.filters.base import UpdateInfo
+from roboloc.filters.kalman import (
+    _angle_indices,
+    _GaussianFilter,
+    _linearized_update,
+    _residual_fn,
+    _shaped,
+    _sym,
+    _wrap_entries,
+)
+from roboloc.models.base import numerical_jacobian
+
+__all__ = ["ExtendedKalmanFilter"]
+
+Array = NDArray[np.float64]
+
+_JACOBIANS = ("analytic", "numeric")
+
+
+@dataclass(frozen=True)
+class ExtendedKalmanFilter(_GaussianFilter):
+    """Extended Kalman filter for nonlinear motion and sensor models.
+
+    Parameters
+    ----------
+    jacobian : {"analytic", "numeric"}
+        ``"analytic"`` uses the models' ``F(x, u, dt)`` / ``H(x)`` (central differences of
+        ``f`` / ``h`` when a model raises ``NotImplementedError``); ``"numeric"`` always uses
+        central differences (:func:`~roboloc.models.base.numerical_jacobian`), with wrapped
+        differences for angle states and the sensor's ``residual``.
+
+    Notes
+    -----
+    On a linear model the EKF is exactly the Kalman filter. ``predict`` returns the predicted
+    cross covariance Cov(x_k, x_{k+1} | D_k) = P F^T used by the RTS smoother.
+    """
+
+    jacobian: str = "analytic"
+
+    smoothable = True
+
+    def __post_init__(self) -> None:
+        if self.jacobian not in _JACOBIANS:
+            raise ConfigError(
+                f"jacobian: expected one of {list(_JACOBIANS)}, got {self.jacobian!r}"
+            )
+
+    # ---------------------------------------------------------------- Jacobians
+    def _motion_jacobian(
+        self, motion: Any, x: Array, u: Array | None, dt: float, idx: tuple[int, ...]
+    ) -> Array:
+        n = x.shape[0]
+        if self.jacobian == "analytic":
+            try:
+                return _shaped(motion.F(x, u, dt), "motion.F(x, u, dt)", (n, n))
+            except NotImplementedError:
+                pass
+        f0 = np.asarray(motion.f(x, u, dt), dtype=np.float64)
+
+        def fun(xx: Array) -> Array:
+            fx = np.asarray(motion.f(xx, u, dt), dtype=np.float64)
+            if idx:  # differences across the +-pi cut would otherwise jump by 2 pi
+                fx = f0 + _wrap_entries(fx - f0, idx)
+            return fx
+
+        return _shaped(numerical_jacobian(fun, x), "numerical Jacobian of motion.f", (n, n))
+
+    def _sensor_jacobian(self, sensor: Any, x: Array, m: int, zhat: Array) -> Array:
+        n = x.shape[0]
+        if self.jacobian == "analytic":
+            try:
+                return _shaped(sensor.H(x), "sensor.H(x)", (m, n))
+            except NotImplementedError:
+                pass
+        res = _residual_fn(sensor)
+
+        def fun(xx: Array) -> Array:
+            hx = np.asarray(sensor.h(xx), dtype=np.float64)
+            return zhat + res(hx, zhat) if res else hx
+
+        return _shaped(numerical_jacobian(fun, x), "numerical Jacobian of sensor.h", (m, n))
+
+    # ---------------------------------------------------------------- steps
+    def predict(
+        self,
+        belief: Gaussian,
+        motion: Any,
+        u: Array | None,
+        dt: float,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[Gaussian, Array]:
+        """Time update over ``dt`` s.
+
+        m' = f(m, u, dt), P' = F P F^T + Q with F = df/dx at m (eq. 27 generalised).
+
+        Returns
+        -------
+        predicted : Gaussian
+        cross : ndarray (n, n)
+            Cov(x_k, x_{k+1} | D_k) = P F^T.
+        """
+        n = belief.dim
+        idx = _angle_indices(motion)
+        mean_pred = _shaped(motion.f(belief.mean, u, dt), "motion.f(x, u, dt)", (n,))
+        F = self._motion_jacobian(motion, belief.mean, u, dt, idx)
+        Q = _shaped(motion.Q(belief.mean, u, dt), "motion.Q(x, u, dt)", (n, n))
+        cross = belief.cov @ F.T
+        cov_pred = _sym(F @ cross + Q)
+        return Gaussian.trusted(_wrap_entries(mean_pred, idx), cov_pred), cross
+
+    def update(
+        self,
+        belief: Gaussian,
+        sensor: Any,
+        z: Array,
+        rng: np.random.Generator | None = None,
+        gate: float | None = None,
+    ) -> tuple[Gaussian, UpdateInfo]:
+        """Measurement update with ``z (m,)``.
+
+        y = residual(z, h(m)), H = dh/dx at m, then the Joseph-form Kalman update (eq. 23, 24
+        generalised). With ``gate``, NIS > gate returns the belief unchanged (accepted=False).
+        """
+        m = int(sensor.dim)
+        z_ = as_vector(z, "z", m)
+        zhat = _shaped(sensor.h(belief.mean), "sensor.h(x)", (m,))
+        H = self._sensor_jacobian(sensor, belief.mean, m, zhat)
+        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
+        res = _residual_fn(sensor)
+        y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
+        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z")
+        return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

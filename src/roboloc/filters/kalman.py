@@ -1,0 +1,363 @@
+"""The linear Kalman filter as pure predict / update functions and a :class:`BayesFilter`.
+
+The paper derives the scalar filter: the gain K = P / (P + R) (eq. 23), the posterior variance
+C = (1 - K) P (eq. 24) and the propagation P(t+1) = Phi^2 C + Q (eq. 27). This module
+implements their matrix generalisation, K = P H^T S^-1 with S = H P H^T + R, the Joseph-form
+posterior (I - K H) P (I - K H)^T + K R K^T (equal to eq. 24 for the optimal gain, and PSD for
+any gain), and P' = F P F^T + Q. :func:`kf_predict` and :func:`kf_update` validate their
+inputs and never modify them; :class:`KalmanFilter` applies them to the linear models of a
+:class:`~roboloc.core.model.StateSpaceModel` inside :func:`~roboloc.filters.run.run_filter`.
+The private helpers here (Gaussian update from an innovation, Cholesky with a clear error,
+angle wrapping) are shared by the EKF and the UKF.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from numpy.typing import ArrayLike, NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.validate import as_covariance, as_matrix, as_vector
+from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
+from roboloc.filters.base import BayesFilter, UpdateInfo
+
+__all__ = ["KalmanFilter", "kf_predict", "kf_update"]
+
+Array = NDArray[np.float64]
+Residual = Callable[[Array, Array], Array]
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+# --------------------------------------------------------------------------------------------
+# shared helpers (also used by ekf.py / ukf.py)
+# --------------------------------------------------------------------------------------------
+
+
+def _sym(a: Array) -> Array:
+    """Symmetric part of a square matrix."""
+    return np.asarray(0.5 * (a + a.T))
+
+
+def _as_gaussian(prior: Any, name: str = "prior") -> Gaussian:
+    """A validated :class:`Gaussian` from a Gaussian or a ``(mean, cov)`` pair."""
+    if isinstance(prior, Gaussian):
+        return prior
+    if isinstance(prior, tuple) and len(prior) == 2:
+        mean = as_vector(prior[0], f"{name} mean")
+        return Gaussian(mean, as_covariance(prior[1], f"{name} cov", mean.shape[0]))
+    raise ConfigError(
+        f"{name}: expected a Gaussian or a (mean (n,), cov (n, n)) tuple, "
+        f"got {type(prior).__name__}"
+    )
+
+
+def _shaped(a: Any, name: str, shape: tuple[int, ...]) -> Array:
+    """``a`` as float64 with exactly ``shape`` (cheap per-step check of model outputs).
+
+    Missing leading axes of length 1 are added (a scalar R for m = 1, an H row of shape (n,)).
+    """
+    out = np.asarray(a, dtype=np.float64)
+    if out.shape == shape:
+        return out
+    k = len(shape) - out.ndim
+    if k > 0 and all(d == 1 for d in shape[:k]) and out.shape == shape[k:]:
+        return out.reshape(shape)
+    raise ShapeError(f"{name}: expected shape {shape}, got {out.shape}")
+
+
+def _require_linear(model: Any, role: str) -> None:
+    if getattr(model, "is_linear", False) is not True:
+        raise ModelError(
+            f"{role}: KalmanFilter needs a linear model (is_linear=True), got "
+            f"{type(model).__name__} with is_linear={getattr(model, 'is_linear', None)!r}; "
+            "use ExtendedKalmanFilter or UnscentedKalmanFilter for nonlinear models"
+        )
+
+
+def _angle_indices(motion: Any) -> tuple[int, ...]:
+    return tuple(int(i) for i in getattr(motion, "angle_indices", ()) or ())
+
+
+def _wrap(a: Array) -> Array:
+    """Wrap angles (rad) to [-pi, pi)."""
+    return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def _wrap_entries(x: Array, idx: tuple[int, ...]) -> Array:
+    """Copy of ``x (..., n)`` with the entries ``idx`` wrapped to [-pi, pi)."""
+    if not idx:
+        return x
+    out = np.array(x, dtype=np.float64, copy=True)
+    out[..., list(idx)] = _wrap(out[..., list(idx)])
+    return out
+
+
+def _residual_fn(sensor: Any) -> Residual | None:
+    r = getattr(sensor, "residual", None)
+    return r if callable(r) else None
+
+
+def _cho(S: Array, name: str) -> tuple[Array, bool]:
+    """Cholesky factor of the innovation covariance; NumericalError if not PD."""
+    try:
+        return sla.cho_factor(S, lower=True, check_finite=False)
+    except (np.linalg.LinAlgError, sla.LinAlgError):
+        lo = float(np.linalg.eigvalsh(S)[0]) if np.all(np.isfinite(S)) else float("nan")
+        raise NumericalError(
+            f"{name}: innovation covariance S is not positive definite (smallest eigenvalue "
+            f"{lo:.3g}); check R and the predicted covariance"
+        ) from None
+
+
+def _innovation_stats(y: Array, S: Array, name: str) -> tuple[tuple[Array, bool], float, float]:
+    """Cholesky of S, NIS y' S^-1 y and log N(y; 0, S)."""
+    cho = _cho(S, name)
+    nis = float(y @ sla.cho_solve(cho, y, check_finite=False))
+    logdet = 2.0 * float(np.sum(np.log(np.diag(cho[0]))))
+    loglik = -0.5 * (nis + logdet + y.shape[0] * _LOG_2PI)
+    return cho, nis, loglik
+
+
+def _check_posterior(mean: Array, cov: Array, name: str) -> None:
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise NumericalError(f"{name}: the update produced a non-finite mean or covariance")
+
+
+def _linearized_update(
+    mean: Array,
+    cov: Array,
+    H: Array,
+    R: Array,
+    y: Array,
+    gate: float | None,
+    name: str = "update",
+) -> tuple[Array, Array, UpdateInfo]:
+    """Kalman update from the innovation ``y`` with a (linearised) ``H``, Joseph form.
+
+    eq. 18 / 23 generalised: S = H P H^T + R, K = P H^T S^-1, m' = m + K y;
+    eq. 24 in Joseph form: P' = (I - K H) P (I - K H)^T + K R K^T.
+    """
+    PHt = cov @ H.T
+    S = _sym(H @ PHt + R)
+    cho, nis, loglik = _innovation_stats(y, S, name)
+    if gate is not None and nis > gate:
+        return mean, cov, UpdateInfo(y, S, nis, loglik, False)
+    K = sla.cho_solve(cho, PHt.T, check_finite=False).T  # (n, m)
+    new_mean = mean + K @ y
+    IKH = np.eye(mean.shape[0]) - K @ H
+    new_cov = _sym(IKH @ cov @ IKH.T + K @ R @ K.T)
+    _check_posterior(new_mean, new_cov, name)
+    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True)
+
+
+def _gain_update(
+    mean: Array,
+    cov: Array,
+    Pxz: Array,
+    S: Array,
+    y: Array,
+    gate: float | None,
+    name: str = "update",
+) -> tuple[Array, Array, UpdateInfo]:
+    """Kalman update from the cross covariance ``Pxz (n, m)`` and ``S`` (sigma-point form).
+
+    K = Pxz S^-1, m' = m + K y, P' = P - K S K^T.
+    """
+    S = _sym(S)
+    cho, nis, loglik = _innovation_stats(y, S, name)
+    if gate is not None and nis > gate:
+        return mean, cov, UpdateInfo(y, S, nis, loglik, False)
+    K = sla.cho_solve(cho, Pxz.T, check_finite=False).T
+    new_mean = mean + K @ y
+    new_cov = _sym(cov - K @ S @ K.T)
+    _check_posterior(new_mean, new_cov, name)
+    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True)
+
+
+def _predict_linear(
+    mean: Array, cov: Array, F: Array, Q: Array, Bu: Array | None
+) -> tuple[Array, Array, Array]:
+    """m' = F m + B u (eq. 25), P' = F P F^T + Q (eq. 27); returns (m', P', P F^T)."""
+    m = F @ mean
+    if Bu is not None:
+        m = m + Bu
+    PFt = cov @ F.T
+    P = _sym(F @ PFt + Q)
+    return m, P, PFt
+
+
+class _GaussianFilter(BayesFilter):
+    """``initialize`` / ``summary`` shared by the Gaussian (Kalman-type) filters."""
+
+    def initialize(self, prior: Any, rng: np.random.Generator | None = None) -> Gaussian:
+        """Belief at t0 from a :class:`Gaussian` or a ``(mean (n,), cov (n, n))`` tuple."""
+        return _as_gaussian(prior, "prior")
+
+    def summary(self, belief: Gaussian) -> tuple[Array, Array]:
+        """The belief's ``(mean (n,), cov (n, n))``."""
+        return belief.mean, belief.cov
+
+
+# --------------------------------------------------------------------------------------------
+# public pure functions
+# --------------------------------------------------------------------------------------------
+
+
+def kf_predict(g: Gaussian, F: ArrayLike, Q: ArrayLike, Bu: ArrayLike | None = None) -> Gaussian:
+    """Kalman time update of a Gaussian belief.
+
+    Generalises eq. 25 (x_p(t+1) = Phi x(t)) and eq. 27 (P(t+1) = Phi^2 C(t) + Q) to
+    m' = F m + B u and P' = F P F^T + Q.
+
+    Parameters
+    ----------
+    g : Gaussian
+        Filtered belief at time k, mean (n,), cov (n, n) (or a ``(mean, cov)`` tuple).
+    F : array_like, shape (n, n)
+        State transition matrix over the step.
+    Q : array_like, shape (n, n)
+        Process-noise covariance added over the step (symmetric PSD).
+    Bu : array_like, shape (n,), optional
+        Control contribution B u (state units).
+
+    Returns
+    -------
+    Gaussian
+        Predicted belief at time k+1. ``g`` is not modified.
+
+    Raises
+    ------
+    ShapeError, ModelError, DataError
+        Wrong shapes, a non-symmetric / non-PSD ``Q``, non-finite values (the message names
+        the argument).
+    """
+    g = _as_gaussian(g, "g")
+    n = g.dim
+    F_ = as_matrix(F, "F", (n, n))
+    Q_ = as_covariance(Q, "Q", n)
+    Bu_ = None if Bu is None else as_vector(Bu, "Bu", n)
+    m, P, _ = _predict_linear(g.mean, g.cov, F_, Q_, Bu_)
+    return Gaussian.trusted(m, P)
+
+
+def kf_update(
+    g: Gaussian,
+    H: ArrayLike,
+    R: ArrayLike,
+    z: ArrayLike,
+    *,
+    residual: Residual | None = None,
+    gate: float | None = None,
+) -> tuple[Gaussian, UpdateInfo]:
+    """Kalman measurement update of a Gaussian belief (Joseph form).
+
+    Generalises eq. 18 (estimate = prediction + K (measurement - prediction)), eq. 23
+    (K = P / (P + R)) and eq. 24 (C = (1 - K) P) to y = z - H m, S = H P H^T + R,
+    K = P H^T S^-1, m' = m + K y and P' = (I - K H) P (I - K H)^T + K R K^T.
+
+    Parameters
+    ----------
+    g : Gaussian
+        Predicted belief, mean (n,), cov (n, n).
+    H : array_like, shape (m, n)
+        Measurement matrix.
+    R : array_like, shape (m, m)
+        Measurement-noise covariance (symmetric PSD; S must be positive definite).
+    z : array_like, shape (m,)
+        Measurement, finite.
+    residual : callable (z, zhat) -> (m,), optional
+        Innovation function (e.g. wrapping angles); default ``z - zhat``.
+    gate : float, optional
+        Chi-square threshold on the NIS; a measurement with NIS > gate is rejected and ``g``
+        returned unchanged with ``accepted=False``.
+
+    Returns
+    -------
+    posterior : Gaussian
+    info : UpdateInfo
+        Innovation (m,), S (m, m), NIS, log p(z | D_{k-1}) = log N(y; 0, S), accepted.
+
+    Raises
+    ------
+    ShapeError, ModelError, DataError
+        Wrong shapes, a bad ``R``, a non-finite ``z``.
+    NumericalError
+        S not positive definite.
+    """
+    g = _as_gaussian(g, "g")
+    n = g.dim
+    H_ = as_matrix(np.atleast_2d(np.asarray(H, dtype=np.float64)), "H", (None, n))
+    m = H_.shape[0]
+    R_ = as_covariance(R, "R", m)
+    z_ = as_vector(z, "z", m)
+    zhat = H_ @ g.mean
+    y = _shaped(residual(z_, zhat), "residual(z, zhat)", (m,)) if residual else z_ - zhat
+    mean, cov, info = _linearized_update(g.mean, g.cov, H_, R_, y, gate, "kf_update")
+    return (g if not info.accepted else Gaussian.trusted(mean, cov)), info
+
+
+# --------------------------------------------------------------------------------------------
+# the filter
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KalmanFilter(_GaussianFilter):
+    """Linear Kalman filter (paper eq. 18-27) for linear-Gaussian models.
+
+    Motion and sensor models must have ``is_linear = True``. The transition matrix and process
+    noise are the motion model's ``F(x, u, dt)`` / ``Q(x, u, dt)`` (so they may vary with
+    ``dt``); the control contribution is ``f(0, u, dt)`` (B u, or any affine offset). The
+    sensor's ``residual`` is honoured. ``predict`` returns the cross covariance
+    Cov(x_k, x_{k+1} | D_k) = P F^T for :func:`~roboloc.filters.smoother.rts_smooth`.
+
+    Examples
+    --------
+    >>> res = run_filter(KalmanFilter(), model, Gaussian(m0, P0), stream)  # doctest: +SKIP
+    """
+
+    smoothable = True
+
+    def predict(
+        self,
+        belief: Gaussian,
+        motion: Any,
+        u: Array | None,
+        dt: float,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[Gaussian, Array]:
+        """Time update over ``dt`` s: (predicted Gaussian, cross covariance P F^T (n, n))."""
+        _require_linear(motion, "motion")
+        n = belief.dim
+        F = _shaped(motion.F(belief.mean, u, dt), "motion.F(x, u, dt)", (n, n))
+        Q = _shaped(motion.Q(belief.mean, u, dt), "motion.Q(x, u, dt)", (n, n))
+        Bu = _shaped(motion.f(np.zeros(n), u, dt), "motion.f(0, u, dt)", (n,))
+        m, P, cross = _predict_linear(belief.mean, belief.cov, F, Q, Bu)
+        return Gaussian.trusted(m, P), cross
+
+    def update(
+        self,
+        belief: Gaussian,
+        sensor: Any,
+        z: Array,
+        rng: np.random.Generator | None = None,
+        gate: float | None = None,
+    ) -> tuple[Gaussian, UpdateInfo]:
+        """Measurement update with ``z (m,)``; gated out (belief unchanged) if NIS > gate."""
+        _require_linear(sensor, "sensor")
+        n = belief.dim
+        m = int(sensor.dim)
+        z_ = as_vector(z, "z", m)
+        H = _shaped(sensor.H(belief.mean), "sensor.H(x)", (m, n))
+        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
+        zhat = H @ belief.mean
+        res = _residual_fn(sensor)
+        y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
+        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z")
+        return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

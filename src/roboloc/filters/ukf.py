@@ -1,0 +1,203 @@
+"""The unscented Kalman filter with scaled (Van der Merwe) sigma points.
+
+Instead of linearising, the UKF pushes 2n + 1 deterministic sigma points through the motion
+and sensor models and recovers the moments from weighted sums, then applies the Kalman update
+(eq. 18, 23, 24 generalised, K = P_xz S^-1, P' = P - K S K^T); the prediction is the
+sigma-point form of eq. 27 (P' = sum_i Wc_i (X_i - m')(X_i - m')^T + Q).
+
+Sigma points and weights (Van der Merwe's scaled unscented transform), for state dimension n::
+
+    lambda = alpha^2 (n + kappa) - n
+    X_0 = m,  X_i = m + L[:, i-1],  X_{n+i} = m - L[:, i-1],  L = chol_lower((n + lambda) P)
+    Wm_0 = lambda / (n + lambda),  Wc_0 = Wm_0 + 1 - alpha^2 + beta,
+    Wm_i = Wc_i = 1 / (2 (n + lambda)),  i = 1 .. 2n
+
+The columns of the lower Cholesky factor are the rows of the upper factor, which is what
+FilterPy's ``MerweScaledSigmaPoints`` uses, so the points are identical and in the same order.
+
+Angles: state entries listed in the motion model's ``angle_indices`` get a circular weighted
+mean (atan2 of the weighted sines and cosines) and wrapped residuals; a sensor ``residual``
+defines measurement differences, and its mean is taken as ``Z_0 + sum_i Wm_i r(Z_i, Z_0)``.
+
+Difference from FilterPy: roboloc redraws the sigma points from the current (mean, cov) before
+*every* update (textbook / Särkkä form), so consecutive updates at one epoch see the
+already-updated belief. FilterPy's ``UnscentedKalmanFilter.update`` uses its stored
+``sigmas_f`` (drawn at the end of ``predict`` in FilterPy 1.4+, the propagated points in older
+versions) and does not refresh them between updates. For a step-by-step comparison set
+``ukf.sigmas_f = ukf.points_fn.sigma_points(ukf.x, ukf.P)`` before each FilterPy update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.validate import as_vector
+from roboloc.errors import ConfigError, ShapeError
+from roboloc.filters.base import UpdateInfo
+from roboloc.filters.kalman import (
+    _angle_indices,
+    _gain_update,
+    _GaussianFilter,
+    _residual_fn,
+    _shaped,
+    _sym,
+    _wrap_entries,
+)
+
+__all__ = ["UnscentedKalmanFilter"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class UnscentedKalmanFilter(_GaussianFilter):
+    """Unscented Kalman filter with scaled sigma points.
+
+    Parameters
+    ----------
+    alpha : float
+        Spread of the sigma points around the mean, > 0 (default 1.0; 1e-3 is the classic
+        Van der Merwe choice, which makes Wm_0 large and negative).
+    beta : float
+        Prior-knowledge term in Wc_0 (2 is optimal for Gaussian priors).
+    kappa : float
+        Secondary scaling; ``n + kappa`` must be > 0.
+
+    Notes
+    -----
+    On a linear model the UKF equals the Kalman filter. ``predict`` returns the sigma-point
+    cross covariance Cov(x_k, x_{k+1} | D_k) = sum_i Wc_i (X_i - m)(Y_i - m')^T for the RTS
+    smoother.
+    """
+
+    alpha: float = 1.0
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    smoothable = True
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "beta", "kappa"):
+            v = getattr(self, name)
+            if not np.isfinite(float(v)):
+                raise ConfigError(f"{name}: expected a finite number, got {v!r}")
+        if not float(self.alpha) > 0.0:
+            raise ConfigError(f"alpha: expected a value > 0, got {self.alpha!r}")
+
+    # ---------------------------------------------------------------- sigma points
+    def weights(self, n: int) -> tuple[Array, Array, float]:
+        """Mean and covariance weights ``Wm (2n+1,)``, ``Wc (2n+1,)`` and ``n + lambda``."""
+        c = float(self.alpha) ** 2 * (n + float(self.kappa))
+        if not c > 0.0:
+            raise ConfigError(
+                f"kappa: n + kappa must be > 0 for state dimension n={n}, got kappa={self.kappa}"
+            )
+        lam = c - n
+        Wm = np.full(2 * n + 1, 0.5 / c)
+        Wc = Wm.copy()
+        Wm[0] = lam / c
+        Wc[0] = lam / c + 1.0 - float(self.alpha) ** 2 + float(self.beta)
+        return Wm, Wc, c
+
+    def sigma_points(self, mean: Array, cov: Array) -> Array:
+        """Sigma points ``(2n+1, n)``: m, m + columns of L, m - columns of L.
+
+        L is the lower Cholesky factor of (n + lambda) P; for a singular PSD P a symmetric
+        square root (eigen-decomposition, negative round-off eigenvalues clipped) is used.
+        """
+        n = mean.shape[0]
+        _, _, c = self.weights(n)
+        A = c * cov
+        try:
+            L = np.linalg.cholesky(A)
+        except np.linalg.LinAlgError:
+            w, V = np.linalg.eigh(_sym(A))
+            L = V * np.sqrt(np.clip(w, 0.0, None))
+        return np.vstack([mean[None, :], mean + L.T, mean - L.T])
+
+    # ---------------------------------------------------------------- steps
+    def predict(
+        self,
+        belief: Gaussian,
+        motion: Any,
+        u: Array | None,
+        dt: float,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[Gaussian, Array]:
+        """Time update over ``dt`` s by the unscented transform of ``motion.f``.
+
+        Returns
+        -------
+        predicted : Gaussian
+            m' = sum Wm_i Y_i (circular for angle states), P' = sum Wc_i dY_i dY_i^T + Q
+            (sigma-point eq. 27), Y_i = f(X_i, u, dt).
+        cross : ndarray (n, n)
+            Cov(x_k, x_{k+1} | D_k) = sum_i Wc_i (X_i - m)(Y_i - m')^T.
+        """
+        n = belief.dim
+        idx = _angle_indices(motion)
+        Wm, Wc, _ = self.weights(n)
+        X = self.sigma_points(belief.mean, belief.cov)
+        Y = np.asarray(motion.f(X, u, dt), dtype=np.float64)
+        if Y.shape != X.shape:
+            raise ShapeError(
+                f"motion.f(x, u, dt): expected shape {X.shape} for {X.shape[0]} sigma points, "
+                f"got {Y.shape}; the motion model must broadcast over leading axes"
+            )
+        m = Wm @ Y
+        if idx:
+            ii = list(idx)
+            m[ii] = np.arctan2(Wm @ np.sin(Y[:, ii]), Wm @ np.cos(Y[:, ii]))
+            m = _wrap_entries(m, idx)
+        dY = _wrap_entries(Y - m, idx)
+        dX = X - belief.mean
+        Q = _shaped(motion.Q(belief.mean, u, dt), "motion.Q(x, u, dt)", (n, n))
+        P = _sym(dY.T @ (Wc[:, None] * dY) + Q)
+        cross = dX.T @ (Wc[:, None] * dY)
+        return Gaussian.trusted(m, P), cross
+
+    def update(
+        self,
+        belief: Gaussian,
+        sensor: Any,
+        z: Array,
+        rng: np.random.Generator | None = None,
+        gate: float | None = None,
+    ) -> tuple[Gaussian, UpdateInfo]:
+        """Measurement update with ``z (m,)`` from sigma points redrawn from ``belief``.
+
+        zhat = sum Wm_i Z_i, S = sum Wc_i dZ_i dZ_i^T + R, P_xz = sum Wc_i dX_i dZ_i^T,
+        K = P_xz S^-1, m' = m + K y, P' = P - K S K^T. With ``gate``, NIS > gate returns the
+        belief unchanged (accepted=False).
+        """
+        n = belief.dim
+        m = int(sensor.dim)
+        z_ = as_vector(z, "z", m)
+        Wm, Wc, _ = self.weights(n)
+        X = self.sigma_points(belief.mean, belief.cov)
+        Z = np.asarray(sensor.h(X), dtype=np.float64)
+        if Z.shape != (X.shape[0], m):
+            raise ShapeError(
+                f"sensor.h(x): expected shape {(X.shape[0], m)} for {X.shape[0]} sigma points, "
+                f"got {Z.shape}; the sensor model must broadcast over leading axes"
+            )
+        res = _residual_fn(sensor)
+        if res is None:
+            zhat = Wm @ Z
+            dZ = Z - zhat
+            y = z_ - zhat
+        else:
+            zhat = Z[0] + Wm @ np.asarray(res(Z, Z[0]), dtype=np.float64)
+            dZ = np.asarray(res(Z, zhat), dtype=np.float64)
+            y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,))
+        dX = X - belief.mean
+        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
+        S = dZ.T @ (Wc[:, None] * dZ) + R
+        Pxz = dX.T @ (Wc[:, None] * dZ)
+        mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, S, y, gate, "z")
+        return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info
