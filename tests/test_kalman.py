@@ -415,3 +415,21 @@ def test_pure_functions_do_not_mutate_inputs():
     kf_update(kf_predict(g, F, Q), H, R, z)
     for a, c in zip((g.mean, g.cov, F, Q, H, R, z), copies, strict=True):
         np.testing.assert_array_equal(a, c)
+
+
+def test_kf_keeps_the_offset_of_an_affine_sensor():
+    """A biased linear sensor (h = H x + b) equals the unbiased one on z - b (oracle)."""
+    from roboloc.models.noise import Gaussian1D
+    from roboloc.models.sensors import Barometer
+
+    motion = LinearMotion(np.eye(3), 0.01 * np.eye(3))
+    biased = Barometer(state_dim=3, z_index=2, noise=Gaussian1D(0.1, bias=0.7))
+    plain = LinearSensor([[0.0, 0.0, 1.0]], [[0.01]])
+    z = np.array([1.3, 1.1, 1.25])
+    prior = Gaussian(np.zeros(3), np.eye(3))
+    s_b = Stream([Measurement(float(i), "baro", [zi]) for i, zi in enumerate(z)])
+    s_p = Stream([Measurement(float(i), "baro", [zi - 0.7]) for i, zi in enumerate(z)])
+    r_b = run_filter(KalmanFilter(), StateSpaceModel(motion, {"baro": biased}), prior, s_b)
+    r_p = run_filter(KalmanFilter(), StateSpaceModel(motion, {"baro": plain}), prior, s_p)
+    np.testing.assert_allclose(r_b.mean, r_p.mean, atol=1e-12)
+    np.testing.assert_allclose(r_b.cov, r_p.cov, atol=1e-12)

@@ -30,11 +30,12 @@ def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("roboloc-demo"),
     seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    quick: Annotated[bool, typer.Option(help="Smaller Monte Carlo sizes (seconds).")] = False,
 ) -> None:
     """Run the paper's examples end to end and write a summary, tables and figures to OUT."""
     from roboloc.experiments.demo import run_demo
 
-    summary = run_demo(out, seed=seed, overwrite=overwrite)
+    summary = run_demo(out, seed=seed, overwrite=overwrite, quick=quick)
     _echo_summary(summary, out)
 
 

@@ -356,7 +356,8 @@ class KalmanFilter(_GaussianFilter):
         z_ = as_vector(z, "z", m)
         H = _shaped(sensor.H(belief.mean), "sensor.H(x)", (m, n))
         R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
-        zhat = H @ belief.mean
+        # h(x) = H x + c for a linear (affine) sensor: the offset c (a known bias) is kept
+        zhat = _shaped(np.atleast_1d(sensor.h(belief.mean)), "sensor.h(x)", (m,))
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
         mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z")
