@@ -1,1 +1,65 @@
-"""roboloc.sim."""
+"""Simulation: worlds, trajectories, scenario files and the simulator that writes logs."""
+
+from roboloc.sim.scenario import (
+    DEFAULT_REFERENCE_SIGMA,
+    SENSOR_KINDS,
+    TRAJECTORY_KINDS,
+    ReferenceSpec,
+    Scenario,
+    SensorSpec,
+    TrajectorySpec,
+    load_scenario,
+    parse_scenario,
+)
+from roboloc.sim.simulate import STREAMS, simulate, simulate_to_dir
+from roboloc.sim.trajectory import (
+    GRAVITY,
+    SpeedProfile,
+    Trajectory,
+    polar_pattern,
+    smooth_random,
+    straight_line,
+    waypoints,
+)
+from roboloc.sim.world import (
+    PAPER_LAB_ANCHOR_HEIGHT,
+    PAPER_LAB_SIZE,
+    Anchor,
+    Obstacle,
+    QrMarker,
+    Room,
+    World,
+    segment_hits_box,
+    segment_hits_wall,
+)
+
+__all__ = [
+    "DEFAULT_REFERENCE_SIGMA",
+    "GRAVITY",
+    "PAPER_LAB_ANCHOR_HEIGHT",
+    "PAPER_LAB_SIZE",
+    "SENSOR_KINDS",
+    "STREAMS",
+    "TRAJECTORY_KINDS",
+    "Anchor",
+    "Obstacle",
+    "QrMarker",
+    "ReferenceSpec",
+    "Room",
+    "Scenario",
+    "SensorSpec",
+    "SpeedProfile",
+    "Trajectory",
+    "TrajectorySpec",
+    "World",
+    "load_scenario",
+    "parse_scenario",
+    "polar_pattern",
+    "segment_hits_box",
+    "segment_hits_wall",
+    "simulate",
+    "simulate_to_dir",
+    "smooth_random",
+    "straight_line",
+    "waypoints",
+]
