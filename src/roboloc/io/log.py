@@ -18,9 +18,6 @@ from __future__ import annotations
 import csv
 import io
 import logging
-import os
-import shutil
-import tempfile
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -31,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from roboloc.errors import ConfigError, DataError, TimeOrderError
+from roboloc.io.atomic import atomic_directory
 from roboloc.io.toml_write import dumps as toml_dumps
 
 __all__ = [
@@ -548,40 +546,12 @@ def write_log(
         raise ConfigError(f"{target}: already exists; pass overwrite=True to replace it")
     prepared = {name: _table_for_write(name, df) for name, df in log.all_tables().items()}
     meta_text = toml_dumps(_default_meta(log.meta))
-    parent = target.parent if str(target.parent) else Path(".")
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=parent))
-    try:
+    with atomic_directory(target, overwrite=overwrite) as tmp:
         (tmp / "meta.toml").write_text(meta_text, encoding="utf-8", newline="\n")
         for name, df in prepared.items():
             if fmt == "csv":
                 _write_csv(df, tmp / f"{name}.csv", TABLES[name].ids)
             else:
                 _write_parquet(df, tmp / f"{name}.parquet")
-        os.chmod(tmp, 0o755)
-        _replace_dir(tmp, target, overwrite)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     logger.debug("wrote log %s (%s, %d tables)", target, fmt, len(prepared))
     return target
-
-
-def _replace_dir(tmp: Path, target: Path, overwrite: bool) -> None:
-    if not target.exists():
-        os.rename(tmp, target)
-        return
-    if not overwrite:
-        raise ConfigError(f"{target}: already exists; pass overwrite=True to replace it")
-    old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-    os.rmdir(old)
-    os.rename(target, old)
-    try:
-        os.rename(tmp, target)
-    except BaseException:
-        os.rename(old, target)
-        raise
-    if old.is_dir() and not old.is_symlink():
-        shutil.rmtree(old)
-    else:
-        old.unlink()
