@@ -7,12 +7,16 @@ public step functions); hot kernels skip them.
 
 from __future__ import annotations
 
+import math
+import numbers
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from roboloc.errors import DataError, ModelError, ShapeError
+from roboloc.errors import DataError, ModelError, RobolocError, ShapeError
 
-__all__ = ["as_covariance", "as_finite", "as_matrix", "as_vector"]
+__all__ = ["as_covariance", "as_finite", "as_matrix", "as_real", "as_vector", "wrap_angle"]
 
 _SYM_RTOL = 1e-9
 
@@ -96,3 +100,31 @@ def as_finite(x: ArrayLike, name: str) -> NDArray[np.float64]:
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
         raise DataError(f"{name}: expected finite values, got {a[idx]} at index {idx}")
     return a
+
+
+def as_real(
+    value: Any,
+    name: str,
+    *,
+    nonneg: bool = False,
+    positive: bool = False,
+    error: type[RobolocError] = ModelError,
+) -> float:
+    """Return ``value`` as a finite float, raising ``error`` (default :class:`ModelError`)
+    naming ``name`` when it is not a real number, not finite, or violates ``nonneg`` /
+    ``positive``. Booleans are refused."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise error(f"{name}: expected a real number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise error(f"{name}: expected a finite number, got {v}")
+    if nonneg and v < 0.0:
+        raise error(f"{name}: expected a value >= 0, got {v}")
+    if positive and v <= 0.0:
+        raise error(f"{name}: expected a value > 0, got {v}")
+    return v
+
+
+def wrap_angle(a: ArrayLike) -> NDArray[np.float64]:
+    """Wrap angles (rad) to [-pi, pi)."""
+    return np.asarray((np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi)

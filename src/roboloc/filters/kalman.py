@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.validate import as_covariance, as_matrix, as_vector
+from roboloc.core.validate import wrap_angle as _wrap
 from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 
@@ -82,11 +83,6 @@ def _require_linear(model: Any, role: str) -> None:
 
 def _angle_indices(motion: Any) -> tuple[int, ...]:
     return tuple(int(i) for i in getattr(motion, "angle_indices", ()) or ())
-
-
-def _wrap(a: Array) -> Array:
-    """Wrap angles (rad) to [-pi, pi)."""
-    return np.asarray((a + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 def _wrap_entries(x: Array, idx: tuple[int, ...]) -> Array:

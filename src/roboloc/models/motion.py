@@ -33,6 +33,8 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roboloc.core.validate import as_real as _real
+from roboloc.core.validate import wrap_angle
 from roboloc.errors import ModelError, ShapeError
 
 __all__ = [
@@ -55,24 +57,6 @@ Array = NDArray[np.float64]
 LOGPDF_JITTER = 1e-10
 
 _SMALL_ARC = 1e-2
-
-
-def wrap_angle(a: ArrayLike) -> Array:
-    """Wrap angles (rad) to [-pi, pi)."""
-    return np.asarray((np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi)
-
-
-def _real(value: Any, name: str, *, nonneg: bool = False, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ModelError(f"{name}: expected a real number, got {type(value).__name__} {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ModelError(f"{name}: expected a finite number, got {v}")
-    if nonneg and v < 0.0:
-        raise ModelError(f"{name}: expected a value >= 0, got {v}")
-    if positive and v <= 0.0:
-        raise ModelError(f"{name}: expected a value > 0, got {v}")
-    return v
 
 
 def _dims(value: Any, name: str, allowed: tuple[int, ...]) -> int:

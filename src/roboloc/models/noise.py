@@ -13,7 +13,6 @@ but not centred at zero, hence a biased :class:`Gaussian1D`. :func:`noise_from_d
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -22,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
 
+from roboloc.core.validate import as_real as _real
 from roboloc.errors import ConfigError, ModelError
 
 __all__ = [
@@ -37,20 +37,6 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
-
-
-def _real(value: Any, name: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    """Return ``value`` as a finite float, raising :class:`ModelError` naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ModelError(f"{name}: expected a real number, got {type(value).__name__} {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ModelError(f"{name}: expected a finite number, got {v}")
-    if positive and v <= 0.0:
-        raise ModelError(f"{name}: expected a value > 0, got {v}")
-    if nonneg and v < 0.0:
-        raise ModelError(f"{name}: expected a value >= 0, got {v}")
-    return v
 
 
 def _shape(shape: int | tuple[int, ...]) -> tuple[int, ...]:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roboloc.core.validate import as_real as _real
 from roboloc.errors import ModelError, ObservabilityError, ShapeError
 from roboloc.models.motion import batched_gaussian_logpdf
 from roboloc.models.noise import Dropout, Gaussian1D
@@ -41,19 +42,6 @@ Array = NDArray[np.float64]
 #: Below this distance (m) the direction to an anchor is undefined; range Jacobians use
 #: (p - a) / max(d, RANGE_EPS), which tends to zero (no direction information) at d = 0.
 RANGE_EPS = 1e-9
-
-
-def _real(value: Any, name: str, *, nonneg: bool = False, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ModelError(f"{name}: expected a real number, got {type(value).__name__} {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise ModelError(f"{name}: expected a finite number, got {v}")
-    if nonneg and v < 0.0:
-        raise ModelError(f"{name}: expected a value >= 0, got {v}")
-    if positive and v <= 0.0:
-        raise ModelError(f"{name}: expected a value > 0, got {v}")
-    return v
 
 
 def _int(value: Any, name: str) -> int:

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import cumulative_simpson
 
+from roboloc.core.validate import wrap_angle as _wrap
 from roboloc.errors import ConfigError, ShapeError
 
 __all__ = [
@@ -236,10 +237,6 @@ class Trajectory:
             kind=self.kind,
             rate=self.rate,
         )
-
-
-def _wrap(a: Array) -> Array:
-    return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 def _finish(
