@@ -17,7 +17,7 @@ from filterpy.kalman import ExtendedKalmanFilter as FpEKF
 from filterpy.kalman import MerweScaledSigmaPoints
 from filterpy.kalman import UnscentedKalmanFilter as FpUKF
 
-from roboloc.core import Gaussian, StateSpaceModel, Stream
+from roboloc.core import Gaussian, Measurement, StateSpaceModel, Stream
 from roboloc.errors import ConfigError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter
@@ -408,3 +408,34 @@ def test_model_output_shape_errors_name_the_model_function():
         ExtendedKalmanFilter().update(g, rs, np.zeros(3))
     with pytest.raises(ShapeError, match="z"):
         UnscentedKalmanFilter().update(g, rs, np.zeros(5))
+
+
+@pytest.mark.parametrize("make", [lambda: ExtendedKalmanFilter(), lambda: UnscentedKalmanFilter()])
+def test_heading_is_wrapped_after_an_update_across_the_cut(make):
+    """A heading fix just across +-pi leaves the posterior yaw in [-pi, pi) (oracle: the same
+    problem solved away from the cut, then wrapped)."""
+    from roboloc.core.validate import wrap_angle
+    from roboloc.models.motion import Unicycle
+
+    def wrapped_residual(z, zhat):
+        return wrap_angle(np.asarray(z) - np.asarray(zhat))
+
+    yaw_sensor = FunctionSensor(
+        lambda x: x[..., 2:3], 1, [[0.05**2]], jac=lambda x: np.array([[0, 0, 1.0]])
+    )
+    object.__setattr__(yaw_sensor, "residual", wrapped_residual)
+    motion = Unicycle(sigma_v=0.01, sigma_omega=0.01)
+    model = StateSpaceModel(motion, {"yaw": yaw_sensor}, controls={"odo"})
+    stream = Stream([Measurement(0.0, "odo", [0.0, 0.0]), Measurement(1.0, "yaw", [-3.10])])
+    res = run_filter(make(), model, Gaussian([0.0, 0.0, 3.10], np.diag([0.1, 0.1, 0.2**2])), stream)
+    yaw = res.mean[-1, 2]
+    assert -np.pi <= yaw < np.pi
+    # the same problem rotated by -pi/2 (no cut crossing), rotated back
+    shift = -np.pi / 2
+    s2 = Stream(
+        [Measurement(0.0, "odo", [0.0, 0.0]), Measurement(1.0, "yaw", [-3.10 + shift + 2 * np.pi])]
+    )
+    r2 = run_filter(
+        make(), model, Gaussian([0.0, 0.0, 3.10 + shift], np.diag([0.1, 0.1, 0.2**2])), s2
+    )
+    assert wrap_angle(r2.mean[-1, 2] - shift) == pytest.approx(yaw, abs=1e-9)

@@ -13,7 +13,7 @@ angle wrapping) are shared by the EKF and the UKF.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -198,6 +198,24 @@ class _GaussianFilter(BayesFilter):
     def summary(self, belief: Gaussian) -> tuple[Array, Array]:
         """The belief's ``(mean (n,), cov (n, n))``."""
         return belief.mean, belief.cov
+
+    def step(
+        self,
+        belief: Any,
+        motion: Any,
+        u: Array | None,
+        dt: float,
+        updates: Sequence[tuple[str, Any, Array]],
+        rng: np.random.Generator,
+        gates: Mapping[str, float] | None = None,
+    ) -> tuple[Any, Array | None, Any, list[UpdateInfo]]:
+        """:meth:`BayesFilter.step`, then the motion model's angle states are wrapped to
+        [-pi, pi) in the posterior mean (an update can push a heading across the cut)."""
+        predicted, cross, post, infos = super().step(belief, motion, u, dt, updates, rng, gates)
+        idx = tuple(getattr(motion, "angle_indices", ()))
+        if idx and updates:
+            post = Gaussian.trusted(_wrap_entries(post.mean, idx), post.cov)
+        return predicted, cross, post, infos
 
 
 # --------------------------------------------------------------------------------------------
