@@ -21,6 +21,7 @@ from roboloc.filters.fusion import (
 from roboloc.filters.grid import Grid, GridBelief, GridFilter
 from roboloc.filters.importance import ImportanceResult, importance_sample
 from roboloc.filters.kalman import KalmanFilter, kf_predict, kf_update
+from roboloc.filters.online import OnlineFilter
 from roboloc.filters.particle import LinearGaussianProposal, ParticleFilter, Proposal
 from roboloc.filters.resampling import (
     RESAMPLERS,
@@ -51,6 +52,7 @@ __all__ = [
     "ImportanceResult",
     "KalmanFilter",
     "LinearGaussianProposal",
+    "OnlineFilter",
     "ParticleFilter",
     "Proposal",
     "Resampler",
