@@ -1,0 +1,145 @@
+"""roboloc.io.estimate: the estimate folder round trip, atomicity, validation, TUM rows."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from roboloc.errors import ConfigError, DataError
+from roboloc.io.estimate import (
+    innovation_filename,
+    read_estimate,
+    read_tum,
+    tum_rows,
+    write_estimate,
+)
+from roboloc.io.log import Log
+from roboloc.localize import RunConfig, localize
+
+ANCHORS = {
+    "A1": (0.0, 0.0, 2.0),
+    "A2": (8.0, 0.0, 2.0),
+    "A3": (8.0, 6.0, 2.0),
+    "A4": (0.0, 6.0, 2.0),
+}
+
+
+def small_log(seed: int = 0, T: float = 3.0) -> Log:
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(T * 10) + 1) * 0.1
+    x, y = 3.0 + 0.2 * t, 2.0 + 0.1 * t
+    rows = []
+    for k in range(t.size):
+        for a, p in ANCHORS.items():
+            d = math.sqrt((x[k] - p[0]) ** 2 + (y[k] - p[1]) ** 2 + (0.3 - p[2]) ** 2)
+            rows.append((t[k], a, d + 0.1 * rng.standard_normal()))
+    anchors = pd.DataFrame(
+        {
+            "anchor_id": list(ANCHORS),
+            **{c: [a[i] for a in ANCHORS.values()] for i, c in enumerate("xyz")},
+        }
+    )
+    return Log(
+        {"tag_height": 0.3},
+        anchors,
+        pd.DataFrame({"t": t, "x": x, "y": y}),
+        {"uwb_range": pd.DataFrame(rows, columns=["t", "anchor_id", "range_m"])},
+    )
+
+
+def _same(a, b) -> None:
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
+    assert a.state_names == b.state_names and a.position_columns == b.position_columns
+    assert a.yaw_column == b.yaw_column
+    assert set(a.traces) == set(b.traces)
+    for k in a.traces:
+        np.testing.assert_array_equal(a.traces[k].innovation, b.traces[k].innovation)
+        np.testing.assert_array_equal(a.traces[k].nis, b.traces[k].nis)
+        np.testing.assert_array_equal(a.traces[k].accepted, b.traces[k].accepted)
+    assert a.n_gated == b.n_gated and a.n_skipped == b.n_skipped
+    assert a.runtime_s == b.runtime_s and a.config == b.config
+
+
+@pytest.mark.parametrize("filt", ["ekf", "pf"])
+def test_write_read_round_trip_is_exact(tmp_path, filt: str) -> None:
+    cfg = RunConfig.from_dict(
+        {
+            "filter": filt,
+            "particles": {"n_particles": 200},
+            "sensor": {"uwb_range": {"gate_prob": 0.99}},
+        }
+    )
+    est = localize(small_log(), cfg)
+    out = write_estimate(est, tmp_path / "est")
+    files = sorted(p.name for p in out.iterdir())
+    expected = {"estimate.csv", "result.npz", "run.toml", "trajectory.tum"}
+    expected |= {innovation_filename(f"uwb_range/{a}") for a in ANCHORS}
+    if filt == "pf":
+        expected.add("ess.csv")
+    assert set(files) == expected
+    back = read_estimate(out)
+    _same(est, back)
+    if filt == "pf":
+        np.testing.assert_array_equal(back.ess, est.ess)
+    # header: t, position, other states, upper-triangle covariance
+    header = (out / "estimate.csv").read_text().splitlines()[0].split(",")
+    assert header[:5] == ["t", "x", "y", "vx", "vy"] and header[5] == "P_0_0"
+    assert len(header) == 5 + 10
+    # TUM rows: z = 0 and the identity quaternion for a state without yaw
+    rows = read_tum(out / "trajectory.tum")
+    np.testing.assert_array_equal(rows, tum_rows(est))
+    np.testing.assert_array_equal(rows[:, 3:7], np.tile([0.0, 0, 0, 0], (rows.shape[0], 1)))
+    np.testing.assert_array_equal(rows[:, 7], 1.0)
+    with pytest.raises(ConfigError, match="already exists"):
+        write_estimate(est, out)
+    write_estimate(est, out, overwrite=True)
+
+
+def test_interrupted_write_leaves_no_folder(tmp_path, monkeypatch) -> None:
+    import roboloc.io.estimate as mod
+
+    est = localize(small_log(), RunConfig.load())
+
+    def boom(*args, **kwargs):
+        raise KeyboardInterrupt("interrupted")
+
+    monkeypatch.setattr(mod, "write_tum", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_estimate(est, tmp_path / "est")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_corrupt_folder_raises_data_error_naming_file_and_row(tmp_path) -> None:
+    est = localize(small_log(), RunConfig.load())
+    out = write_estimate(est, tmp_path / "est")
+    p = out / "estimate.csv"
+    lines = p.read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[2] = "abc"
+    lines[3] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"estimate.csv row 4 column 'y': expected a number"):
+        read_estimate(out)
+    lines = lines[:3] + lines[4:]  # a missing row: times disagree with result.npz
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"estimate\.csv"):
+        read_estimate(out)
+    f = out / innovation_filename("uwb_range/A1")
+    f.write_text("t,innov,nis,accepted\n")
+    write_estimate(est, tmp_path / "est2")
+    f2 = tmp_path / "est2" / innovation_filename("uwb_range/A1")
+    text = f2.read_text().splitlines()
+    text[2] = text[2].rsplit(",", 1)[0] + ",maybe"
+    f2.write_text("\n".join(text) + "\n")
+    with pytest.raises(DataError, match=r"row 3 column 'accepted'"):
+        read_estimate(tmp_path / "est2")
+    (tmp_path / "est2" / "run.toml").write_text('format = "other/1"\n')
+    with pytest.raises(DataError, match="format"):
+        read_estimate(tmp_path / "est2")
+    with pytest.raises(DataError, match="not found"):
+        read_estimate(tmp_path / "nope")

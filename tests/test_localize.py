@@ -1,0 +1,470 @@
+"""roboloc.localize: strict config, build_run, localize with every filter, oracles.
+
+Independent answers: a hand-built ``run_filter(KalmanFilter(), ...)`` (the KF path), the true
+trajectory of a log simulated here with the filter's own models (NEES against chi-square
+bounds), closed-form geometry for the multilateration prior, a known simulated range bias.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+from roboloc.core import Gaussian, StateSpaceModel, Stream
+from roboloc.errors import ConfigError, DataError, ObservabilityError
+from roboloc.eval.consistency import chi2_bounds, nees
+from roboloc.filters import KalmanFilter, run_filter
+from roboloc.io.log import Log, write_log
+from roboloc.localize import (
+    RunConfig,
+    build_run,
+    localize,
+    multilaterate,
+    multilaterate_tdoa,
+    plan_run,
+    run_from_cli,
+)
+from roboloc.models.motion import ConstantVelocity
+from roboloc.models.sensors import PositionFix
+from roboloc.sim import simulate_to_dir
+
+ANCHORS = {
+    "A1": (0.0, 0.0, 2.0),
+    "A2": (8.0, 0.0, 2.0),
+    "A3": (8.0, 6.0, 2.0),
+    "A4": (0.0, 6.0, 2.0),
+}
+TAG = 0.3
+Q = 0.01  # m^2/s^3, white-acceleration PSD of the simulated truth (and of the filters)
+
+
+def _cv_truth(seed: int, T: float = 30.0, rate: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Positions sampled exactly from the constant-velocity model the filters use."""
+    rng = np.random.default_rng(seed)
+    cv = ConstantVelocity(2, Q)
+    dt = 1.0 / rate
+    n = round(T * rate) + 1
+    x = np.array([3.0, 2.5, 0.15, 0.1])
+    L = np.linalg.cholesky(cv.Q(None, None, dt))
+    out = np.empty((n, 4))
+    for k in range(n):
+        out[k] = x
+        x = cv.f(x, None, dt) + L @ rng.standard_normal(4)
+    return np.arange(n) * dt, out
+
+
+def _anchors_df() -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "anchor_id": list(ANCHORS),
+            "x": [a[0] for a in ANCHORS.values()],
+            "y": [a[1] for a in ANCHORS.values()],
+            "z": [a[2] for a in ANCHORS.values()],
+        }
+    )
+
+
+def range_log(
+    seed: int, *, sigma: float = 0.1, bias: dict[str, float] | None = None, T: float = 30.0
+) -> Log:
+    """A 2-D log: CV truth at 10 Hz, ranges to all four anchors every epoch."""
+    t, X = _cv_truth(seed, T)
+    rng = np.random.default_rng(seed + 1000)
+    rows_t, rows_a, rows_r = [], [], []
+    for k in range(t.size):
+        for a, p in ANCHORS.items():
+            d = math.sqrt((X[k, 0] - p[0]) ** 2 + (X[k, 1] - p[1]) ** 2 + (TAG - p[2]) ** 2)
+            rows_t.append(t[k])
+            rows_a.append(a)
+            rows_r.append(d + (bias or {}).get(a, 0.0) + sigma * rng.standard_normal())
+    uwb = pd.DataFrame({"t": rows_t, "anchor_id": rows_a, "range_m": rows_r})
+    truth = pd.DataFrame({"t": t, "x": X[:, 0], "y": X[:, 1]})
+    return Log(
+        meta={"scenario": "test", "tag_height": TAG, "dims": 2},
+        anchors=_anchors_df(),
+        truth=truth,
+        tables={"uwb_range": uwb},
+    )
+
+
+def _pos_nees(est, log: Log, every: int = 1) -> np.ndarray:
+    tr = log.truth
+    truth = np.column_stack([np.interp(est.t, tr["t"], tr[c]) for c in ("x", "y")])
+    e = est.position - truth
+    return nees(e[::every], est.position_cov[::every])
+
+
+def _rmse(est, log: Log) -> float:
+    tr = log.truth
+    truth = np.column_stack([np.interp(est.t, tr["t"], tr[c]) for c in ("x", "y")])
+    return float(np.sqrt(np.mean(np.sum((est.position - truth) ** 2, axis=1))))
+
+
+# --------------------------------------------------------------------------------------------
+# filters on simulated ranges
+
+
+@pytest.mark.parametrize("filt", ["ekf", "ukf"])
+def test_gaussian_filters_consistent_on_ranges(filt: str) -> None:
+    # Monte Carlo NEES: 6 logs, every 3 s (the filter forgets within ~1 s at 10 Hz, so
+    # subsampled epochs are close to independent); the mean of K chi2(2) values must lie in
+    # the two-sided 99 % bounds.
+    vals, rmses = [], []
+    for seed in range(6):
+        log = range_log(seed)
+        cfg = RunConfig.from_dict(
+            {"filter": filt, "motion": {"accel_psd": Q}, "prior": {"velocity_sigma": 0.3}}
+        )
+        est = localize(log, cfg)
+        vals.append(_pos_nees(est, log)[10::30])
+        rmses.append(_rmse(est, log))
+    v = np.concatenate(vals)
+    lo, hi = chi2_bounds(2, v.size, 0.99)
+    assert lo <= v.mean() <= hi, (v.mean(), lo, hi)
+    assert max(rmses) < 0.7 * 0.1  # below the range sigma (single-epoch GDOP ~ sigma / sqrt 2)
+
+
+def test_particle_filter_consistent_on_ranges() -> None:
+    log = range_log(3)
+    cfg = RunConfig.from_dict(
+        {
+            "filter": "pf",
+            "seed": 7,
+            "motion": {"accel_psd": Q},
+            "prior": {"velocity_sigma": 0.3},
+            "particles": {"n_particles": 2000},
+        }
+    )
+    est = localize(log, cfg)
+    v = _pos_nees(est, log)[10::30]
+    lo, hi = chi2_bounds(2, v.size, 0.999)
+    assert lo <= v.mean() <= hi, (v.mean(), lo, hi)
+    assert _rmse(est, log) < 0.8 * 0.1
+    assert est.ess is not None and np.all(est.ess > 0)
+    # same seed -> same bytes
+    again = localize(log, cfg)
+    np.testing.assert_array_equal(again.mean, est.mean)
+
+
+def test_grid_filter_runs_random_walk_on_ranges() -> None:
+    log = range_log(4, T=10.0)
+    cfg = RunConfig.from_dict({"filter": "grid", "grid": {"resolution": 0.1}})
+    plan = plan_run(log, cfg)
+    assert plan.resolved["motion"] == "random_walk" and plan.state_names == ("x", "y")
+    est = localize(log, cfg)
+    assert _rmse(est, log) < 0.15
+
+
+def test_kf_path_equals_hand_built_run_filter() -> None:
+    # QR position fixes + constant velocity: linear, so the KF; oracle = the direct call
+    t, X = _cv_truth(5, 20.0, rate=2.0)
+    rng = np.random.default_rng(9)
+    z = X[:, :2] + 0.02 * rng.standard_normal((t.size, 2))
+    qr = pd.DataFrame({"t": t, "marker_id": "Q", "x": z[:, 0], "y": z[:, 1]})
+    log = Log({}, _anchors_df(), pd.DataFrame({"t": t, "x": X[:, 0], "y": X[:, 1]}), {"qr": qr})
+    cfg = RunConfig.from_dict(
+        {
+            "filter": "kf",
+            "sensors": ["qr"],
+            "motion": {"accel_psd": 0.05},
+            "sensor": {"qr": {"sigma": 0.02}},
+            "prior": {"kind": "given", "position": [3.0, 2.5], "position_sigma": 0.5},
+        }
+    )
+    est = localize(log, cfg)
+    model = StateSpaceModel(ConstantVelocity(2, 0.05), {"qr": PositionFix(state_dim=4, sigma=0.02)})
+    prior = Gaussian(np.array([3.0, 2.5, 0.0, 0.0]), np.diag([0.25, 0.25, 0.25, 0.25]))
+    stream = Stream.merge({"qr": (t, z)})
+    ref = run_filter(KalmanFilter(), model, prior, stream)
+    np.testing.assert_allclose(est.mean, ref.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.cov, ref.cov, rtol=0, atol=1e-12)
+    # kf refuses the non-linear range model
+    with pytest.raises(ConfigError, match="ekf"):
+        plan_run(range_log(0, T=2.0), RunConfig.from_dict({"filter": "kf"}))
+
+
+def test_paper_lab_simulated_log_ekf(tmp_path) -> None:
+    # the shipped scenario through simulate_to_dir; A2 is behind a metal cabinet (NLOS), so
+    # bias estimation must find its extra path (0.25 m + NLOS mean ~0.3 m), the others ~0.05
+    scenario = Path(__file__).resolve().parents[1] / "examples" / "paper_lab.toml"
+    out = simulate_to_dir(scenario, tmp_path / "log", seed=1)
+    cfg = RunConfig.from_dict({"sensors": ["uwb_range"], "bias": {"uwb_range": True}})
+    est = localize(out, cfg)
+    b = dict(zip(est.state_names, est.mean[-1], strict=True))
+    assert b["b_A2"] > 0.35 and all(abs(b[k]) < 0.2 for k in ("b_A1", "b_A3", "b_A4"))
+    assert est.resolved["prior"] == "multilateration"
+
+
+# --------------------------------------------------------------------------------------------
+# bias augmentation
+
+
+def test_range_bias_augmentation_recovers_bias_and_restores_consistency() -> None:
+    true_bias = {"A1": 0.3, "A2": -0.2, "A3": 0.0, "A4": 0.15}
+    log = range_log(11, sigma=0.05, bias=true_bias, T=60.0)
+    x0 = [float(log.truth["x"].iloc[0]), float(log.truth["y"].iloc[0])]
+    base = {
+        "motion": {"accel_psd": Q},
+        "prior": {"kind": "given", "position": x0, "position_sigma": 0.05, "velocity_sigma": 0.3},
+        "sensor": {"uwb_range": {"sigma": 0.05}},
+    }
+    aug = RunConfig.from_dict({**base, "bias": {"uwb_range": True, "range_sigma0": 0.5}})
+    est = localize(log, aug)
+    names = list(est.state_names)
+    for a, b in true_bias.items():
+        i = names.index(f"b_{a}")
+        sd = math.sqrt(est.cov[-1, i, i])
+        assert abs(est.mean[-1, i] - b) < 3.0 * sd, (a, est.mean[-1, i], b, sd)
+        assert sd < 0.05
+    v_aug = _pos_nees(est, log)[100::30]
+    lo, hi = chi2_bounds(2, v_aug.size, 0.99)
+    assert lo <= v_aug.mean() <= hi, v_aug.mean()
+    # ignoring the bias (assumed 0) or assuming a wrong one: the NEES is far too large
+    for wrong in (0.0, -0.15):
+        cfg = RunConfig.from_dict({**base, "sensor": {"uwb_range": {"sigma": 0.05, "bias": wrong}}})
+        v = _pos_nees(localize(log, cfg), log)[100::30]
+        assert v.mean() > 3.0 * hi, (wrong, v.mean())
+
+
+# --------------------------------------------------------------------------------------------
+# gating
+
+
+def test_gate_rejects_outlier_and_matches_deleted_row() -> None:
+    log = range_log(2, T=10.0)
+    uwb = log.tables["uwb_range"].copy()
+    i = 4 * 50 + 1  # epoch 50, anchor A2 (three other ranges in the same epoch)
+    bad = uwb.copy()
+    bad.loc[i, "range_m"] += 5.0
+    cfg = RunConfig.from_dict({"sensor": {"uwb_range": {"gate_prob": 0.99999}}})
+    est = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": bad}), cfg)
+    assert est.n_gated == {
+        "uwb_range/A1": 0,
+        "uwb_range/A2": 1,
+        "uwb_range/A3": 0,
+        "uwb_range/A4": 0,
+    }
+    tr = est.traces["uwb_range/A2"]
+    assert not tr.accepted[50] and tr.nis[50] > 1000
+    dropped = uwb.drop(index=i).reset_index(drop=True)
+    ref = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": dropped}), cfg)
+    np.testing.assert_allclose(est.mean, ref.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.cov, ref.cov, rtol=0, atol=1e-12)
+    # without the gate the outlier pulls the estimate away
+    free = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": bad}), RunConfig.load())
+    assert np.max(np.abs(free.mean[50, :2] - ref.mean[50, :2])) > 0.05
+
+
+# --------------------------------------------------------------------------------------------
+# multilateration prior
+
+
+def test_multilateration_exact_on_noise_free_ranges() -> None:
+    A = np.array(list(ANCHORS.values()))
+    for p in ([3.1, 2.2], [0.5, 5.0], [7.2, 1.0]):
+        d = np.sqrt(np.sum((np.array(p) - A[:, :2]) ** 2, axis=1) + (TAG - A[:, 2]) ** 2)
+        g = multilaterate(A, d + 0.07, 0.1, dims=2, tag_height=TAG, bias=0.07)
+        np.testing.assert_allclose(g.mean, p, rtol=0, atol=1e-9)
+        # TDOA with A1 as reference: z = |p - b| - |p - a|
+        g2 = multilaterate_tdoa(
+            A[[0, 0, 0]], A[[1, 2, 3]], d[1:] - d[0], 0.1, dims=2, tag_height=TAG, x0=[4.0, 3.0]
+        )
+        np.testing.assert_allclose(g2.mean, p, rtol=0, atol=1e-9)
+    # 3-D with 5 anchors
+    A3 = np.array([[0, 0, 0], [8, 0, 2.5], [8, 6, 0.2], [0, 6, 2.8], [4, 3, 3.0]], float)
+    p3 = np.array([2.0, 4.0, 1.1])
+    d3 = np.linalg.norm(p3 - A3, axis=1)
+    np.testing.assert_allclose(multilaterate(A3, d3, dims=3).mean, p3, rtol=0, atol=1e-9)
+    with pytest.raises(ObservabilityError):
+        multilaterate(A[:2], d[:2], dims=2, tag_height=TAG)
+
+
+def test_multilateration_noisy_within_covariance() -> None:
+    A = np.array(list(ANCHORS.values()))
+    rng = np.random.default_rng(0)
+    p = np.array([2.5, 4.0])
+    d = np.sqrt(np.sum((p - A[:, :2]) ** 2, axis=1) + (TAG - A[:, 2]) ** 2)
+    vals = []
+    for _ in range(400):
+        g = multilaterate(A, d + 0.1 * rng.standard_normal(4), 0.1, dims=2, tag_height=TAG)
+        e = g.mean - p
+        vals.append(e @ np.linalg.solve(g.cov, e))
+    lo, hi = chi2_bounds(2, len(vals), 0.99)
+    assert lo <= np.mean(vals) <= hi
+
+
+def test_prior_from_multilateration_in_build_run() -> None:
+    log = range_log(1, sigma=0.1)
+    model, prior, stream, filt = build_run(log, RunConfig.load())
+    assert isinstance(filt, type(filt)) and prior.dim == 4
+    assert set(model.sensors) == {f"uwb_range/{a}" for a in ANCHORS}
+    x0 = log.truth[["x", "y"]].iloc[0].to_numpy()
+    e = prior.mean[:2] - x0
+    assert e @ np.linalg.solve(prior.cov[:2, :2], e) < 13.8  # chi2(2) 99.9 %
+    assert len(stream) == len(log.tables["uwb_range"])
+
+
+# --------------------------------------------------------------------------------------------
+# unicycle with odometry as control, TUM via evo
+
+
+def unicycle_log(seed: int, T: float = 20.0) -> Log:
+    rng = np.random.default_rng(seed)
+    dt = 0.02
+    t = np.arange(int(T / dt) + 1) * dt
+    v = 0.4 + 0.1 * np.sin(0.3 * t)
+    w = 0.3 * np.sin(0.2 * t)
+    yaw = np.concatenate([[0.5], 0.5 + np.cumsum(w[:-1] * dt)])
+    x = np.concatenate([[2.0], 2.0 + np.cumsum(v[:-1] * np.cos(yaw[:-1]) * dt)])
+    y = np.concatenate([[2.0], 2.0 + np.cumsum(v[:-1] * np.sin(yaw[:-1]) * dt)])
+    odo = pd.DataFrame(
+        {
+            "t": t,
+            "v": v + 0.01 * rng.standard_normal(t.size),
+            "omega": w + 0.01 * rng.standard_normal(t.size),
+        }
+    )
+    rows = []
+    for k in range(0, t.size, 5):
+        for a, p in ANCHORS.items():
+            d = math.sqrt((x[k] - p[0]) ** 2 + (y[k] - p[1]) ** 2 + (TAG - p[2]) ** 2)
+            rows.append((t[k], a, d + 0.1 * rng.standard_normal()))
+    uwb = pd.DataFrame(rows, columns=["t", "anchor_id", "range_m"])
+    truth = pd.DataFrame({"t": t, "x": x, "y": y, "yaw": yaw})
+    return Log({"tag_height": TAG}, _anchors_df(), truth, {"uwb_range": uwb, "odometry": odo})
+
+
+def test_unicycle_auto_motion_and_tum_matches_evo(tmp_path) -> None:
+    from evo.tools.file_interface import read_tum_trajectory_file
+
+    from roboloc.io.estimate import write_estimate
+
+    log = unicycle_log(0)
+    cfg = RunConfig.from_dict({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
+    est = localize(log, cfg)
+    assert est.resolved["motion"] == "unicycle" and est.state_names == ("x", "y", "yaw")
+    assert _rmse(est, log) < 0.1
+    out = write_estimate(est, tmp_path / "est")
+    traj = read_tum_trajectory_file(out / "trajectory.tum")
+    np.testing.assert_allclose(traj.timestamps, est.t, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj.positions_xyz[:, :2], est.position, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj.positions_xyz[:, 2], 0.0, atol=0)
+    q = traj.orientations_quat_wxyz  # w x y z
+    yaw = 2.0 * np.arctan2(q[:, 3], q[:, 0])
+    d = (yaw - est.yaw + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# strict configuration and layout errors
+
+
+def test_config_unknown_key_wrong_type_unknown_filter(tmp_path) -> None:
+    f = tmp_path / "run.toml"
+    f.write_text('filter = "ekf"\n[motion]\naccel_psdd = 0.1\n')
+    with pytest.raises(ConfigError, match=r"run\.toml.*'motion\.accel_psdd': unknown key"):
+        RunConfig.load(f)
+    f.write_text('[particles]\nn_particles = "many"\n')
+    with pytest.raises(ConfigError, match=r"run\.toml.*'particles\.n_particles'.*integer"):
+        RunConfig.load(f)
+    f.write_text('filter = "kalman"\n')
+    with pytest.raises(ConfigError, match=r"'filter'.*\['kf', 'ekf', 'ukf', 'grid', 'pf'\]"):
+        RunConfig.load(f)
+    f.write_text("[sensor.uwb_range]\ngate_prob = 1.5\n")
+    with pytest.raises(ConfigError, match=r"sensor\.uwb_range\.gate_prob"):
+        RunConfig.load(f)
+    with pytest.raises(ConfigError, match=r"overrides: key 'sensors'.*'lidar'"):
+        RunConfig.load(overrides={"sensors": ["lidar"]})
+    # flags override the file
+    f.write_text('filter = "ukf"\nseed = 3\n')
+    cfg = RunConfig.load(f, overrides={"filter": "pf", "seed": None})
+    assert cfg.filter == "pf" and cfg.seed == 3
+
+
+def test_requested_sensor_missing_from_log() -> None:
+    log = range_log(0, T=2.0)
+    with pytest.raises(DataError, match=r"'imu' requested.*it has \['uwb_range'\]"):
+        plan_run(log, RunConfig.load(overrides={"sensors": ["uwb_range", "imu"]}))
+
+
+def test_noise_model_for_a_different_layout(tmp_path) -> None:
+    log = range_log(0, T=2.0)
+    nm = NoiseModel(
+        sensors={
+            "uwb_range": SensorNoise(sigma=0.12, bias=0.05),
+            "uwb_range.A9": SensorNoise(bias=0.2),
+        }
+    )
+    p = nm.save(tmp_path / "noise.toml")
+    with pytest.raises(ConfigError, match=r"'uwb_range\.A9'.*anchor 'A9' is not in this log"):
+        plan_run(log, RunConfig.load(overrides={"noise_file": str(p)}))
+    plain = tmp_path / "plain.toml"
+    plain.write_text("[uwb_tdoa]\nsigma = 0.1\n")
+    with pytest.raises(ConfigError, match=r"no 'uwb_tdoa' table"):
+        plan_run(log, RunConfig.load(overrides={"noise_file": str(plain)}))
+    # a matching noise model is applied: per-anchor bias on top of the parent family
+    good = NoiseModel(
+        sensors={
+            "uwb_range": SensorNoise(sigma=0.12, bias=0.05),
+            "uwb_range.A2": SensorNoise(bias=0.2),
+        }
+    )
+    pg = good.save(tmp_path / "good.toml")
+    plan = plan_run(log, RunConfig.load(overrides={"noise_file": str(pg)}))
+    a1, a2 = plan.model.sensors["uwb_range/A1"], plan.model.sensors["uwb_range/A2"]
+    assert (a1.noise.sigma, a1.noise.bias) == (0.12, 0.05)
+    assert (a2.noise.sigma, a2.noise.bias) == (0.12, 0.2)
+    plain.write_text("[uwb_range]\nsigma = 0.2\nbias = 0.01\n[uwb_range.A3]\nbias = -0.1\n")
+    plan = plan_run(log, RunConfig.load(overrides={"noise_file": str(plain)}))
+    a3 = plan.model.sensors["uwb_range/A3"]
+    assert (a3.noise.sigma, a3.noise.bias) == (0.2, -0.1)
+
+
+def test_run_from_cli_writes_folder(tmp_path) -> None:
+    from roboloc.io.estimate import read_estimate
+
+    logdir = write_log(range_log(0, T=3.0), tmp_path / "log")
+    out = run_from_cli(logdir, filter="ukf", sensors="uwb_range", out=tmp_path / "est", seed=1)
+    est = read_estimate(out)
+    assert est.result.filter_name == "UnscentedKalmanFilter"
+    assert est.config["filter"] == "ukf" and est.config["seed"] == 1
+    with pytest.raises(ConfigError, match="already exists"):
+        run_from_cli(logdir, out=out)
+
+
+def test_wheels_differential_drive_takes_wheel_base_from_meta() -> None:
+    log = unicycle_log(1, T=10.0)
+    odo, b = log.tables["odometry"], 0.3
+    wheels = pd.DataFrame(
+        {
+            "t": odo["t"],
+            "v_left": odo["v"] - 0.5 * b * odo["omega"],
+            "v_right": odo["v"] + 0.5 * b * odo["omega"],
+        }
+    )
+    tables = {"uwb_range": log.tables["uwb_range"], "wheels": wheels}
+    cfg = RunConfig.from_dict({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
+    with pytest.raises(ConfigError, match=r"motion\.wheel_base: required"):
+        plan_run(Log({"tag_height": TAG}, log.anchors, log.truth, tables), cfg)
+    meta = {"tag_height": TAG, "wheel_base": b}
+    est = localize(Log(meta, log.anchors, log.truth, tables), cfg)
+    assert est.resolved["motion"] == "differential_drive"
+    assert est.resolved["controls"] == ["wheels"]
+    assert _rmse(est, log) < 0.1
+
+
+def test_bias_augmentation_with_other_sensors_reads_full_state() -> None:
+    log = range_log(0, T=5.0)
+    tr = log.truth.iloc[::10]
+    qr = pd.DataFrame({"t": tr["t"], "marker_id": "Q", "x": tr["x"], "y": tr["y"]})
+    log = Log(log.meta, log.anchors, log.truth, {**log.tables, "qr": qr})
+    plan = plan_run(log, RunConfig.from_dict({"bias": {"uwb_range": True}}))
+    assert plan.model.dim == 4 + 4
+    assert plan.model.sensors["qr"].state_dim == 8
+    H = plan.model.sensors["uwb_range/A3"].H(plan.prior.mean)
+    assert H.shape == (1, 8) and H[0, 6] == 1.0 and np.all(H[0, [4, 5, 7]] == 0.0)
