@@ -3,20 +3,37 @@
 A consistent filter's normalised estimation error squared (NEES) is chi-square distributed with
 ``d`` degrees of freedom (the state dimension compared); averaged over ``M`` Monte Carlo runs,
 ``M * mean NEES`` is chi-square with ``M d`` degrees of freedom. The same holds for the
-normalised innovation squared (NIS) with the measurement dimension.
+normalised innovation squared (NIS) with the measurement dimension. The innovations of an
+optimal filter are also white: :func:`innovation_whiteness` checks the normalised
+autocorrelation against its +-1.96/sqrt(N) band and with the Ljung-Box portmanteau test.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
-from roboloc.errors import ConfigError, ShapeError
+from roboloc.errors import ConfigError, DataError, ShapeError
 
-__all__ = ["ConsistencySummary", "chi2_bounds", "consistency_summary", "nees"]
+__all__ = [
+    "ConsistencySummary",
+    "NisSummary",
+    "Whiteness",
+    "chi2_bounds",
+    "consistency_summary",
+    "innovation_whiteness",
+    "ljung_box",
+    "nees",
+    "nis_summaries",
+    "nis_summary",
+    "normalised_innovations",
+    "sample_autocorrelation",
+]
 
 Array = NDArray[np.float64]
 
@@ -82,3 +99,227 @@ def consistency_summary(values: ArrayLike, dof: int, prob: float = 0.95) -> Cons
     avg = v.mean(axis=0)
     inside = float(np.mean((avg >= lo) & (avg <= hi)))
     return ConsistencySummary(float(v.mean()), float(dof), lo, hi, inside)
+
+
+@dataclass(frozen=True)
+class NisSummary:
+    """NIS of one sensor's accepted updates against chi-square(dof) bounds.
+
+    Attributes
+    ----------
+    n : int
+        Number of accepted updates.
+    dof : int
+        Measurement dimension m.
+    mean : float
+        Average NIS (expected ``dof``); NaN when ``n == 0``.
+    lower, upper : float
+        Two-sided ``prob`` bounds on the average of ``n`` chi-square(dof) values (white
+        innovations assumed).
+    in_bounds_frac : float
+        Fraction of single NIS values within the single-sample ``prob`` interval (about
+        ``prob`` for a consistent filter).
+    """
+
+    n: int
+    dof: int
+    mean: float
+    lower: float
+    upper: float
+    in_bounds_frac: float
+
+    @property
+    def mean_in_bounds(self) -> bool:
+        """True if ``lower <= mean <= upper``."""
+        return bool(self.lower <= self.mean <= self.upper)
+
+
+def nis_summary(
+    nis: ArrayLike, dof: int, accepted: ArrayLike | None = None, prob: float = 0.95
+) -> NisSummary:
+    """Summarise NIS values (K,) of one sensor, using only accepted updates.
+
+    Parameters
+    ----------
+    nis : array_like, shape (K,)
+    dof : int
+        Measurement dimension m.
+    accepted : array_like of bool, shape (K,), optional
+        Gate decisions; rejected updates are left out (a gate truncates the distribution).
+    prob : float
+        Two-sided probability of the bounds.
+    """
+    v = np.asarray(nis, dtype=np.float64).ravel()
+    if accepted is not None:
+        acc = np.asarray(accepted, dtype=bool).ravel()
+        if acc.shape != v.shape:
+            raise ShapeError(f"accepted: expected shape {v.shape} like nis, got {acc.shape}")
+        v = v[acc]
+    if v.size == 0:
+        nan = float("nan")
+        return NisSummary(0, int(dof), nan, nan, nan, nan)
+    lo, hi = chi2_bounds(int(dof), int(v.size), prob)
+    lo1, hi1 = chi2_bounds(int(dof), 1, prob)
+    inside = float(np.mean((v >= lo1) & (v <= hi1)))
+    return NisSummary(int(v.size), int(dof), float(v.mean()), lo, hi, inside)
+
+
+def _trace_dof(trace: Any) -> int:
+    inn = np.asarray(trace.innovation)
+    return int(inn.shape[1]) if inn.ndim == 2 else 1
+
+
+def nis_summaries(traces: Mapping[str, Any] | Any, prob: float = 0.95) -> dict[str, NisSummary]:
+    """Per-sensor :class:`NisSummary` of a ``FilterResult`` (or its ``traces`` mapping).
+
+    Only accepted updates count; ``dof`` is the innovation dimension of each sensor. A
+    sequence of results (Monte Carlo runs) is pooled per sensor.
+    """
+    if isinstance(traces, (list, tuple)):
+        pooled: dict[str, list[Any]] = {}
+        for r in traces:
+            tmap: Mapping[str, Any] = r.traces if hasattr(r, "traces") else r
+            for k, tr in tmap.items():
+                pooled.setdefault(k, []).append(tr)
+        out = {}
+        for k, trs in pooled.items():
+            nis = np.concatenate([np.asarray(t.nis) for t in trs])
+            acc = np.concatenate([np.asarray(t.accepted) for t in trs])
+            out[k] = nis_summary(nis, _trace_dof(trs[0]), acc, prob)
+        return out
+    tr_map = getattr(traces, "traces", traces)
+    return {k: nis_summary(t.nis, _trace_dof(t), t.accepted, prob) for k, t in tr_map.items()}
+
+
+def normalised_innovations(innovation: ArrayLike, S: ArrayLike) -> Array:
+    """Whitened innovations L_k^-1 y_k with L_k L_k' = S_k (standard normal if consistent).
+
+    Parameters
+    ----------
+    innovation : array_like, shape (K, m)
+    S : array_like, shape (K, m, m)
+
+    Returns
+    -------
+    ndarray, shape (K, m)
+    """
+    y = np.asarray(innovation, dtype=np.float64)
+    if y.ndim == 1:
+        y = y[:, None]
+    S_ = np.asarray(S, dtype=np.float64)
+    if S_.shape != (*y.shape, y.shape[1]):
+        raise ShapeError(
+            f"normalised_innovations: expected innovation (K, m) and S (K, m, m), got "
+            f"{y.shape} and {S_.shape}"
+        )
+    L = np.linalg.cholesky(S_)
+    return np.asarray(np.linalg.solve(L, y[..., None])[..., 0])
+
+
+def sample_autocorrelation(x: ArrayLike, max_lag: int) -> Array:
+    """Sample autocorrelation r(l) = c(l) / c(0), l = 1..max_lag, of a series (N,).
+
+    ``c(l) = (1/N) sum_{k} (x_k - xbar)(x_{k+l} - xbar)`` (the estimator of Box-Jenkins and of
+    the Ljung-Box test).
+    """
+    v = np.asarray(x, dtype=np.float64).ravel()
+    n = v.size
+    if max_lag < 1 or max_lag >= n:
+        raise ConfigError(f"max_lag: expected 1 <= max_lag < N = {n}, got {max_lag}")
+    d = v - v.mean()
+    c0 = float(d @ d)
+    if c0 == 0.0:
+        return np.zeros(max_lag)
+    return np.array([float(d[:-l] @ d[l:]) / c0 for l in range(1, max_lag + 1)])
+
+
+def ljung_box(x: ArrayLike, max_lag: int) -> tuple[float, float]:
+    """Ljung-Box statistic Q = N (N + 2) sum_{l=1}^{h} r(l)^2 / (N - l) and its p-value.
+
+    Under whiteness Q is approximately chi-square with h = ``max_lag`` degrees of freedom; the
+    p-value is ``chi2.sf(Q, h)`` (small values reject whiteness).
+    """
+    v = np.asarray(x, dtype=np.float64).ravel()
+    n = v.size
+    r = sample_autocorrelation(v, max_lag)
+    lags = np.arange(1, max_lag + 1)
+    q = float(n * (n + 2) * np.sum(r**2 / (n - lags)))
+    return q, float(chi2.sf(q, max_lag))
+
+
+@dataclass(frozen=True, eq=False)
+class Whiteness:
+    """Whiteness of one sensor's normalised innovations.
+
+    Attributes
+    ----------
+    n : int
+        Number of (accepted) innovations used.
+    acf : (L, m)
+        Normalised autocorrelation at lags 1..L per whitened component.
+    bound : float
+        1.96 / sqrt(n), the 95 % band of a white sequence's autocorrelation.
+    frac_outside : float
+        Fraction of |acf| values above ``bound`` (about 5 % if white).
+    lb_stat, lb_pvalue : (m,)
+        Ljung-Box statistic and p-value per component.
+    """
+
+    n: int
+    acf: Array
+    bound: float
+    frac_outside: float
+    lb_stat: Array
+    lb_pvalue: Array
+
+    @property
+    def min_pvalue(self) -> float:
+        """Smallest Ljung-Box p-value over the components."""
+        return float(np.min(self.lb_pvalue)) if self.lb_pvalue.size else float("nan")
+
+
+def innovation_whiteness(
+    innovation: ArrayLike,
+    S: ArrayLike,
+    *,
+    accepted: ArrayLike | None = None,
+    max_lag: int | None = None,
+) -> Whiteness:
+    """Autocorrelation and Ljung-Box test of the normalised innovations of one sensor.
+
+    Parameters
+    ----------
+    innovation : array_like, shape (K, m)
+    S : array_like, shape (K, m, m)
+    accepted : array_like of bool, shape (K,), optional
+        Only accepted updates are used.
+    max_lag : int, optional
+        Number of lags; default ``min(20, K // 5)`` (at least 1).
+
+    Returns
+    -------
+    Whiteness
+    """
+    y = np.asarray(innovation, dtype=np.float64)
+    if y.ndim == 1:
+        y = y[:, None]
+    S_ = np.asarray(S, dtype=np.float64)
+    if accepted is not None:
+        acc = np.asarray(accepted, dtype=bool).ravel()
+        y, S_ = y[acc], S_[acc]
+    nu = normalised_innovations(y, S_)
+    n, m = nu.shape
+    if n < 3:
+        raise DataError(f"innovation_whiteness: need at least 3 innovations, got {n}")
+    h = max(1, min(20, n // 5)) if max_lag is None else int(max_lag)
+    acf = np.stack([sample_autocorrelation(nu[:, j], h) for j in range(m)], axis=1)
+    lb = [ljung_box(nu[:, j], h) for j in range(m)]
+    bound = 1.96 / np.sqrt(n)
+    return Whiteness(
+        n=n,
+        acf=acf,
+        bound=float(bound),
+        frac_outside=float(np.mean(np.abs(acf) > bound)),
+        lb_stat=np.array([q for q, _ in lb]),
+        lb_pvalue=np.array([p for _, p in lb]),
+    )

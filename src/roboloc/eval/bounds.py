@@ -1,0 +1,437 @@
+"""Performance bounds: the posterior Cramer-Rao lower bound (PCRLB) and anchor-geometry DOP.
+
+The PCRLB (Tichavsky, Muravchik and Nehorai, 1998) bounds the mean-square error matrix of any
+estimator of the state of a nonlinear filtering problem, E[(x_hat - x)(x_hat - x)'] >= J^-1.
+For additive Gaussian motion noise Q and measurement noise R the Fisher information obeys
+
+    J_{k+1} = D22 - D21 (J_k + D11)^-1 D12,
+    D11 = F' Q^-1 F,  D12 = D21' = -F' Q^-1,  D22 = Q^-1 + E[H' R^-1 H],
+
+with F and H the Jacobians of the motion and measurement functions. Here the expectations over
+the state are replaced by evaluation along the TRUE trajectory (the standard approximation for
+a single simulated truth; exact for linear models, where F and H are constant). By the matrix
+inversion lemma the same recursion is J_{k+1} = (F J_k^-1 F' + Q)^-1 + sum H' R^-1 H, the
+information-filter form, which also holds for a singular Q (e.g. a ``dt = 0`` step or a motion
+model that cannot slide sideways): the predicted bound is propagated as a covariance. For a
+linear-Gaussian model the bound equals the Kalman filter's covariance exactly.
+
+The dilution of precision (DOP) maps an anchor layout to the factor by which it amplifies the
+range (or range-difference) noise into position error: GDOP = sqrt(trace((G' G)^-1)) with G the
+matrix of unit vectors from the anchors to the tag (TDOA: differences w.r.t. a reference
+anchor).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, DataError, ModelError, ShapeError, UnknownSensorError
+from roboloc.eval.association import interpolate_states
+
+__all__ = [
+    "Dop",
+    "Epoch",
+    "dop",
+    "epoch_schedule",
+    "gdop_map",
+    "pcrlb",
+    "pcrlb_for_run",
+    "pcrlb_position_rmse",
+]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class Epoch:
+    """One epoch of a run as :func:`~roboloc.filters.run.run_filter` processes it.
+
+    Attributes
+    ----------
+    t : float
+        Epoch time, s.
+    dt : float
+        Time since the previous epoch (or ``t0``), s; no prediction when 0.
+    u : ndarray or None
+        Control input held over the interval ending at ``t``.
+    updates : list of (name, sensor model, z (m,))
+        The epoch's finite measurements, in stream order.
+    """
+
+    t: float
+    dt: float
+    u: Array | None
+    updates: list[tuple[str, Any, Array]]
+
+
+def epoch_schedule(
+    model: Any, stream: Stream, *, t0: float | None = None, u0: ArrayLike | None = None
+) -> list[Epoch]:
+    """The run loop's schedule: a predict per epoch, then the epoch's updates.
+
+    Mirrors :func:`~roboloc.filters.run.run_filter`: controls (``model.controls``) take effect
+    after the prediction to their own timestamp (zero-order hold); non-finite measurements are
+    left out (as with ``on_nan="skip"``).
+    """
+    epochs = list(stream.epochs())
+    if not epochs:
+        raise DataError("stream: no measurements")
+    t_prev = epochs[0][0] if t0 is None else float(t0)
+    if epochs[0][0] < t_prev:
+        raise DataError(f"t0={t_prev:.6f} s is after the first epoch t={epochs[0][0]:.6f} s")
+    u = None if u0 is None else np.asarray(u0, dtype=np.float64)
+    out: list[Epoch] = []
+    for t, items in epochs:
+        ups: list[tuple[str, Any, Array]] = []
+        new_u = None
+        for m in items:
+            if m.sensor in model.controls:
+                new_u = m.z
+            elif m.sensor in model.sensors:
+                if np.all(np.isfinite(m.z)):
+                    ups.append((m.sensor, model.sensors[m.sensor], m.z))
+            else:
+                raise UnknownSensorError(
+                    f"stream (t={t:.6f} s): unknown sensor {m.sensor!r}; the model has sensors "
+                    f"{sorted(model.sensors)} and controls {sorted(model.controls)}"
+                )
+        out.append(Epoch(float(t), float(t - t_prev), u, ups))
+        if new_u is not None:
+            u = new_u
+        t_prev = t
+    return out
+
+
+def _inv_spd(A: Array, what: str) -> Array:
+    try:
+        L = np.linalg.cholesky(0.5 * (A + A.T))
+    except np.linalg.LinAlgError:
+        raise ModelError(
+            f"pcrlb: {what} is not positive definite (smallest eigenvalue "
+            f"{float(np.linalg.eigvalsh(0.5 * (A + A.T))[0]):.3g}); the state is not observable "
+            "from the prior, the motion noise and the measurements"
+        ) from None
+    Li = np.linalg.inv(L)
+    return np.asarray(Li.T @ Li)
+
+
+def pcrlb(
+    motion: Any,
+    schedule: Sequence[Any],
+    truth_states: ArrayLike,
+    J0: ArrayLike,
+    *,
+    x0: ArrayLike | None = None,
+    form: str = "auto",
+) -> Array:
+    """Recursive posterior Cramer-Rao lower bound on the filtered covariance at each epoch.
+
+    Parameters
+    ----------
+    motion : MotionModel
+        ``F(x, u, dt)`` and ``Q(x, u, dt)`` are evaluated at the true state of the previous
+        epoch.
+    schedule : sequence of (dt, u, [sensor models]) or :class:`Epoch`
+        Per epoch: the time since the previous epoch (no prediction when 0, as in the run
+        loop), the control held over it, and the sensor models updated at that epoch.
+    truth_states : array_like, shape (T, n)
+        True state at each epoch (sensor Jacobians H(x) are evaluated there).
+    J0 : array_like, shape (n, n)
+        Prior Fisher information (the inverse of the prior covariance).
+    x0 : array_like, shape (n,), optional
+        True state at the prior time, for the first prediction's Jacobian; default
+        ``truth_states[0]``.
+    form : {"auto", "information", "covariance"}
+        ``"information"``: the Tichavsky recursion J_{k+1} = D22 - D21 (J_k + D11)^-1 D12 (needs
+        Q invertible); ``"covariance"``: J_{k+1}^-1 = F J_k^-1 F' + Q, then + H' R^-1 H (valid
+        for singular Q); ``"auto"`` uses the information form when Q is well conditioned.
+
+    Returns
+    -------
+    ndarray, shape (T, n, n)
+        The bound J_k^-1 on the filtered (posterior) covariance after each epoch's updates.
+    """
+    if form not in ("auto", "information", "covariance"):
+        raise ConfigError(f"form: expected 'auto', 'information' or 'covariance', got {form!r}")
+    X = np.asarray(truth_states, dtype=np.float64)
+    n = int(motion.dim)
+    if X.ndim != 2 or X.shape != (len(schedule), n):
+        raise ShapeError(
+            f"truth_states: expected shape ({len(schedule)}, {n}) (one true state per epoch), "
+            f"got {X.shape}"
+        )
+    if not np.all(np.isfinite(X)):
+        raise DataError("truth_states: contains non-finite values")
+    J = np.asarray(J0, dtype=np.float64)
+    if J.shape != (n, n):
+        raise ShapeError(f"J0: expected shape ({n}, {n}), got {J.shape}")
+    x_prev = X[0] if x0 is None else np.asarray(x0, dtype=np.float64)
+    out = np.empty((len(schedule), n, n))
+    for k, ep in enumerate(schedule):
+        if isinstance(ep, Epoch):
+            dt, u, sensors = ep.dt, ep.u, [s for _, s, _ in ep.updates]
+        else:
+            dt, u, sensors = ep
+        if dt > 0.0:
+            F = np.asarray(motion.F(x_prev, u, dt), dtype=np.float64)
+            Q = np.asarray(motion.Q(x_prev, u, dt), dtype=np.float64)
+            use_info = form == "information"
+            if form == "auto":
+                c = np.linalg.cond(Q)
+                use_info = bool(np.isfinite(c) and c < 1e8)
+            if use_info:
+                Qi = _inv_spd(Q, "Q")
+                D11 = F.T @ Qi @ F
+                D12 = -F.T @ Qi
+                A = J + D11
+                J = Qi - D12.T @ np.linalg.solve(A, D12)
+            else:
+                P = _inv_spd(J, "the information J")
+                J = _inv_spd(F @ P @ F.T + Q, "the predicted bound F J^-1 F' + Q")
+        x = X[k]
+        for s in sensors:
+            H = np.atleast_2d(np.asarray(s.H(x), dtype=np.float64))
+            R = np.atleast_2d(np.asarray(s.R(x), dtype=np.float64))
+            J = J + H.T @ np.linalg.solve(R, H)
+        J = 0.5 * (J + J.T)
+        out[k] = _inv_spd(J, "the information J")
+        x_prev = x
+    return out
+
+
+def pcrlb_for_run(
+    model: Any,
+    stream: Stream,
+    truth_t: ArrayLike,
+    truth_states: ArrayLike,
+    prior_cov: ArrayLike,
+    *,
+    t0: float | None = None,
+    u0: ArrayLike | None = None,
+    form: str = "auto",
+) -> Array:
+    """PCRLB for the schedule ``run_filter(filt, model, prior, stream, t0=t0, u0=u0)`` follows.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+    stream : Stream
+    truth_t : array_like, shape (K,)
+        Times of the true states, s (strictly increasing; covering every epoch).
+    truth_states : array_like, shape (K, n)
+        True states, linearly interpolated to the epoch times (angles of
+        ``model.motion.angle_indices`` on the circle).
+    prior_cov : array_like, shape (n, n)
+        Covariance of the prior at ``t0`` (J0 = prior_cov^-1).
+
+    Returns
+    -------
+    ndarray, shape (T, n, n)
+        One bound per result row of the run.
+    """
+    sched = epoch_schedule(model, stream, t0=t0, u0=u0)
+    tt = np.asarray(truth_t, dtype=np.float64)
+    X = np.asarray(truth_states, dtype=np.float64)
+    if X.ndim != 2 or X.shape[0] != tt.shape[0] or X.shape[1] != model.dim:
+        raise ShapeError(
+            f"truth_states: expected shape ({tt.shape[0]}, {model.dim}) to match truth_t and "
+            f"the model, got {X.shape}"
+        )
+    te = np.array([e.t for e in sched])
+    t_first = te[0] if t0 is None else float(t0)
+    if tt[0] > t_first or tt[-1] < te[-1]:
+        raise DataError(
+            f"truth_t spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the run spans "
+            f"[{t_first:.6f}, {te[-1]:.6f}] s; the truth must cover every epoch"
+        )
+    ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
+    Xe = interpolate_states(te, tt, X, ang)
+    x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
+    J0 = _inv_spd(np.asarray(prior_cov, dtype=np.float64), "prior_cov")
+    return pcrlb(model.motion, sched, Xe, J0, x0=x0, form=form)
+
+
+def pcrlb_position_rmse(bound: ArrayLike, pos_idx: ArrayLike | slice = slice(0, 2)) -> float:
+    """Lower bound on the position RMSE: sqrt(mean_k trace(bound_k[pos, pos])), m.
+
+    Parameters
+    ----------
+    bound : array_like, shape (T, n, n)
+    pos_idx : slice or index array
+        Position entries of the state (default the first two).
+    """
+    B = np.asarray(bound, dtype=np.float64)
+    if B.ndim != 3 or B.shape[1] != B.shape[2]:
+        raise ShapeError(f"bound: expected shape (T, n, n), got {B.shape}")
+    idx = np.atleast_1d(np.arange(B.shape[1])[pos_idx])  # type: ignore[index]
+    d = np.diagonal(B[:, idx][:, :, idx], axis1=1, axis2=2)
+    return float(np.sqrt(np.mean(np.sum(d, axis=1))))
+
+
+# --------------------------------------------------------------------------------------------
+# dilution of precision
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Dop:
+    """Dilution of precision at one point (inf where the geometry is singular).
+
+    gdop = sqrt(trace (G'G)^-1); hdop = sqrt of its horizontal (x, y) part; vdop = sqrt of its
+    vertical part (NaN for a 2-D position).
+    """
+
+    gdop: float
+    hdop: float
+    vdop: float
+
+
+def _anchors(anchors: ArrayLike, dims: int) -> Array:
+    a = np.asarray(anchors, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] not in (2, 3) or a.shape[1] < dims or a.shape[0] < 1:
+        raise ShapeError(
+            f"anchors: expected shape (K, 2) or (K, 3) with >= {dims} columns, got {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise DataError("anchors: expected finite coordinates")
+    return a
+
+
+def _geometry(
+    anchors: Array, points: Array, kind: str, tag_height: float, dims: int, ref: int
+) -> Array:
+    """G for points (P, dims): (P, K or K-1, dims)."""
+    if anchors.shape[1] == 3 and dims == 2:
+        p3 = np.concatenate([points, np.full((points.shape[0], 1), tag_height)], axis=1)
+        diff = p3[:, None, :] - anchors[None, :, :]
+    elif anchors.shape[1] == 2 and dims == 2:
+        diff = points[:, None, :] - anchors[None, :, :]
+    else:
+        diff = points[:, None, :] - anchors[None, :, :3]
+    dist = np.linalg.norm(diff, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        U = diff[..., :dims] / dist
+    U = np.where(dist > 0, U, np.nan)
+    if kind == "range":
+        return np.asarray(U)
+    if kind == "tdoa":
+        if not 0 <= ref < anchors.shape[0]:
+            raise ConfigError(
+                f"ref: expected an anchor index in [0, {anchors.shape[0]}), got {ref}"
+            )
+        others = [i for i in range(anchors.shape[0]) if i != ref]
+        return np.asarray(U[:, others] - U[:, [ref]])
+    raise ConfigError(f"kind: expected 'range' or 'tdoa', got {kind!r}")
+
+
+def _dop_from_G(G: Array, dims: int, cond_max: float = 1e12) -> tuple[Array, Array, Array]:
+    P = G.shape[0]
+    g = np.full(P, np.inf)
+    h = np.full(P, np.inf)
+    v = np.full(P, np.inf if dims == 3 else np.nan)
+    ok = np.all(np.isfinite(G), axis=(1, 2)) & (G.shape[1] >= dims)
+    if not np.any(ok):
+        return g, h, v
+    A = np.einsum("pki,pkj->pij", G[ok], G[ok])
+    w = np.linalg.eigvalsh(A)
+    good = w[:, 0] > w[:, -1] / cond_max
+    idx = np.flatnonzero(ok)[good]
+    if idx.size:
+        Ai = np.linalg.inv(A[good])
+        dg = np.diagonal(Ai, axis1=1, axis2=2)
+        g[idx] = np.sqrt(dg.sum(axis=1))
+        h[idx] = np.sqrt(dg[:, :2].sum(axis=1))
+        if dims == 3:
+            v[idx] = np.sqrt(dg[:, 2])
+    return g, h, v
+
+
+def dop(
+    anchors: ArrayLike,
+    point: ArrayLike,
+    *,
+    kind: str = "range",
+    tag_height: float = 0.0,
+    ref: int = 0,
+) -> Dop:
+    """GDOP / HDOP / VDOP of an anchor layout at one tag position.
+
+    Parameters
+    ----------
+    anchors : array_like, shape (K, 2) or (K, 3)
+        Anchor positions, m.
+    point : array_like, shape (2,) or (3,)
+        Tag position; with 2 coordinates and 3-D anchors the tag is at ``tag_height``.
+    kind : {"range", "tdoa"}
+        Two-way ranging (rows u_i, the unit vectors anchor -> tag) or TDOA (rows u_i - u_ref).
+    ref : int
+        Reference anchor for TDOA.
+    """
+    p = np.asarray(point, dtype=np.float64).ravel()
+    dims = p.shape[0]
+    if dims not in (2, 3):
+        raise ShapeError(f"point: expected shape (2,) or (3,), got {p.shape}")
+    a = _anchors(anchors, dims)
+    G = _geometry(a, p[None, :], kind, float(tag_height), dims, ref)
+    g, h, v = _dop_from_G(G, dims)
+    return Dop(float(g[0]), float(h[0]), float(v[0]))
+
+
+def gdop_map(
+    anchors: ArrayLike,
+    grid_x: ArrayLike,
+    grid_y: ArrayLike,
+    kind: str = "range",
+    tag_height: float = 0.0,
+    *,
+    ref: int = 0,
+    which: str = "gdop",
+    dims: int = 2,
+) -> Array:
+    """DOP of an anchor layout over a horizontal grid.
+
+    Parameters
+    ----------
+    anchors : array_like, shape (K, 2) or (K, 3)
+        Anchor positions, m.
+    grid_x, grid_y : array_like, shapes (Nx,), (Ny,)
+        Grid coordinates, m.
+    kind : {"range", "tdoa"}
+    tag_height : float
+        Tag height z (m) for 3-D anchors.
+    ref : int
+        TDOA reference anchor.
+    which : {"gdop", "hdop", "vdop"}
+    dims : int
+        2: solve for (x, y) with the tag at ``tag_height``; 3: solve for (x, y, z) at
+        ``z = tag_height`` (needs 3-D anchors); ``"vdop"`` requires 3.
+
+    Returns
+    -------
+    ndarray, shape (Ny, Nx)
+        ``out[i, j]`` at ``(grid_x[j], grid_y[i])``; ``inf`` where G'G is singular (collinear /
+        coplanar geometry, too few anchors, a tag on an anchor).
+    """
+    if which not in ("gdop", "hdop", "vdop"):
+        raise ConfigError(f"which: expected 'gdop', 'hdop' or 'vdop', got {which!r}")
+    if dims not in (2, 3):
+        raise ConfigError(f"dims: expected 2 or 3, got {dims!r}")
+    if which == "vdop" and dims != 3:
+        raise ConfigError("which='vdop' needs dims=3 (a vertical position to solve for)")
+    a = _anchors(anchors, dims)
+    gx = np.asarray(grid_x, dtype=np.float64).ravel()
+    gy = np.asarray(grid_y, dtype=np.float64).ravel()
+    X, Y = np.meshgrid(gx, gy)
+    pts = np.stack([X.ravel(), Y.ravel()], axis=1)
+    if dims == 3:
+        pts = np.concatenate([pts, np.full((pts.shape[0], 1), float(tag_height))], axis=1)
+    G = _geometry(a, pts, kind, float(tag_height), dims, ref)
+    g, h, v = _dop_from_G(G, dims)
+    out = {"gdop": g, "hdop": h, "vdop": v}[which]
+    return np.asarray(out.reshape(Y.shape))
