@@ -53,6 +53,45 @@ def simulate(
     typer.echo(f"wrote log {path}")
 
 
+@app.command()
+def run(
+    log_dir: Annotated[Path, typer.Argument(help="Log folder (roboloc log format).")],
+    out: Annotated[Path, typer.Option("--out", help="Output estimate folder.")],
+    filter: Annotated[
+        str | None, typer.Option("--filter", help="kf, ekf, ukf, grid or pf.")
+    ] = None,
+    sensors: Annotated[
+        str | None, typer.Option("--sensors", help="Comma-separated tables, e.g. uwb_range,qr.")
+    ] = None,
+    noise: Annotated[Path | None, typer.Option("--noise", help="Noise-model TOML.")] = None,
+    config: Annotated[Path | None, typer.Option("--config", help="Run config TOML.")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Random seed.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
+) -> None:
+    """Run a filter over LOG_DIR and write the estimate folder OUT (docs/run.md)."""
+    from roboloc.localize import run_from_cli
+
+    path = run_from_cli(log_dir, filter, sensors, noise, config, out, seed, overwrite)
+    typer.echo(f"wrote estimate {path}")
+
+
+@app.command()
+def evaluate(
+    est_dir: Annotated[Path, typer.Argument(help="Estimate folder written by roboloc run.")],
+    truth: Annotated[Path, typer.Option("--truth", help="Log folder holding truth.csv.")],
+    out: Annotated[Path, typer.Option("--out", help="metrics.json to write.")] = Path(
+        "metrics.json"
+    ),
+    align: Annotated[str, typer.Option(help="ATE alignment: none, translation, se, sim.")] = "none",
+    bound: Annotated[bool, typer.Option(help="Compute the PCRLB for the run.")] = True,
+) -> None:
+    """Evaluate EST_DIR against the truth of a log: accuracy, NEES/NIS, PCRLB (docs/metrics.md)."""
+    from roboloc.eval.run import evaluate_from_cli
+
+    path = evaluate_from_cli(est_dir, truth, out, align=align, bound=bound)
+    typer.echo(f"wrote {path}")
+
+
 def _echo_summary(summary: dict[str, object], out: Path) -> None:
     from rich.console import Console
     from rich.table import Table

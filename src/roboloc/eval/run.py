@@ -1,0 +1,114 @@
+"""``roboloc evaluate``: an estimate folder against the truth of a log.
+
+The estimate folder (``roboloc run``) records the configuration it was made with, so the
+evaluation rebuilds the very model and measurement schedule of the run and computes the
+posterior Cramer-Rao bound for it along the true trajectory.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roboloc.errors import DataError
+from roboloc.eval.bounds import pcrlb_for_run
+from roboloc.eval.metrics import Evaluation, evaluate
+from roboloc.eval.report import write_evaluation
+from roboloc.io import read_log
+from roboloc.io.estimate import read_estimate
+
+__all__ = ["evaluate_estimate", "evaluate_from_cli"]
+
+log = logging.getLogger(__name__)
+
+
+def _truth_states(
+    truth: Any, est_t: np.ndarray, est_mean: np.ndarray, names: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """True states at the truth times: x, y, z, yaw from the truth table, every other state
+    (velocities, biases) from the estimate interpolated to those times (the PCRLB's
+    linearisation point; documented approximation)."""
+    tt = np.asarray(truth["t"], dtype=np.float64)
+    lo, hi = max(tt[0], est_t[0]), min(tt[-1], est_t[-1])
+    keep = (tt >= lo) & (tt <= hi)
+    tt = tt[keep]
+    states = np.empty((tt.size, len(names)))
+    for j, name in enumerate(names):
+        if name in truth.columns and name in ("x", "y", "z", "yaw"):
+            states[:, j] = np.asarray(truth[name], dtype=np.float64)[keep]
+        elif name == "yaw":
+            states[:, j] = np.interp(tt, est_t, np.unwrap(est_mean[:, j]))
+        else:
+            states[:, j] = np.interp(tt, est_t, est_mean[:, j])
+    return tt, states
+
+
+def evaluate_estimate(
+    est_dir: str | os.PathLike[str],
+    log_dir: str | os.PathLike[str],
+    *,
+    align: str = "none",
+    bound: bool = True,
+) -> Evaluation:
+    """Evaluate the estimate folder ``est_dir`` against the truth in the log ``log_dir``.
+
+    Parameters
+    ----------
+    align : {"none", "translation", "se", "sim"}
+        Alignment for the ATE.
+    bound : bool
+        Compute the PCRLB (``pcrlb_rmse_m``, ``rmse_over_pcrlb``).
+
+    Raises
+    ------
+    DataError
+        The log has no truth, or the truth does not overlap the estimate in time.
+    """
+    from roboloc.localize import RunConfig, plan_run
+
+    est = read_estimate(est_dir)
+    lg = read_log(log_dir)
+    truth = lg.truth
+    if truth is None or len(truth) == 0:
+        raise DataError(f"{log_dir}: the log has no truth.csv rows; nothing to evaluate against")
+    cols = [c for c in ("x", "y", "z") if c in truth.columns]
+    pos_cols = list(est.position_columns)
+    d = len(pos_cols)
+    tt = np.asarray(truth["t"], dtype=np.float64)
+    tpos = np.asarray(truth[cols[:d]], dtype=np.float64)
+    tyaw = np.asarray(truth["yaw"], dtype=np.float64) if "yaw" in truth.columns else None
+    pcrlb = None
+    if bound:
+        plan = plan_run(lg, RunConfig.from_dict(est.config))
+        t_s, states = _truth_states(truth, est.t, est.mean, est.state_names)
+        if t_s.size >= 2:
+            pcrlb = pcrlb_for_run(plan.model, plan.stream, t_s, states, plan.prior.cov)
+    angle = () if est.yaw_column is None else (est.yaw_column,)
+    return evaluate(
+        est.result,
+        tt,
+        tpos,
+        truth_yaw=tyaw if est.yaw_column is not None else None,
+        pos_idx=np.asarray(pos_cols),
+        angle_indices=angle,
+        align=align,
+        pcrlb=pcrlb,
+    )
+
+
+def evaluate_from_cli(
+    est_dir: str | os.PathLike[str],
+    truth: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    align: str = "none",
+    bound: bool = True,
+) -> Path:
+    """``roboloc evaluate EST_DIR --truth LOG_DIR --out metrics.json``: write ``metrics.json``
+    atomically (stable keys, docs/metrics.md)."""
+    ev = evaluate_estimate(est_dir, truth, align=align, bound=bound)
+    return write_evaluation(ev, out)

@@ -1,0 +1,88 @@
+"""CLI adapters: simulate -> run, exit codes and one-line errors (the library is tested
+elsewhere; here the oracle is the library call the command must equal)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from roboloc.cli.main import main
+from roboloc.io import read_log
+from roboloc.io.estimate import read_estimate
+from roboloc.localize import RunConfig, localize
+from roboloc.sim import load_scenario, simulate
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "log"
+    assert (
+        main(
+            [
+                "simulate",
+                str(REPO / "examples" / "paper_lab.toml"),
+                "--out",
+                str(out),
+                "--seed",
+                "4",
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_simulate_equals_library(sim_log):
+    lib = simulate(load_scenario(REPO / "examples" / "paper_lab.toml"), 4)
+    got = read_log(sim_log)
+    # write_log adds format_version and units to meta; the tables must be identical
+    assert {k: v for k, v in got.meta.items() if k not in ("format_version", "units")} == {
+        k: v for k, v in lib.meta.items() if k not in ("format_version", "units")
+    }
+    a, b = got.all_tables(), lib.all_tables()
+    assert set(a) == set(b)
+    for name in a:
+        assert a[name].astype(str).equals(b[name].astype(str)), name
+
+
+def test_run_equals_library_and_writes_estimate(sim_log, tmp_path):
+    out = tmp_path / "est"
+    argv = ["run", str(sim_log), "--filter", "ekf", "--sensors", "uwb_range,qr", "--out", str(out)]
+    assert main(argv) == 0
+    est = read_estimate(out)
+    cfg = RunConfig.from_dict({}).with_overrides({"filter": "ekf", "sensors": ["uwb_range", "qr"]})
+    lib = localize(read_log(sim_log), cfg)
+    np.testing.assert_allclose(est.mean, lib.mean, atol=1e-12)
+
+
+def test_run_errors_are_one_line_with_exit_1(sim_log, tmp_path, capsys):
+    assert main(["run", str(sim_log), "--sensors", "rssi", "--out", str(tmp_path / "e")]) == 1
+    err = capsys.readouterr().err
+    assert "rssi" in err and err.count("\n") == 1
+    assert not (tmp_path / "e").exists()
+    assert main(["run", str(tmp_path / "missing"), "--out", str(tmp_path / "e")]) == 1
+    assert main(["run", str(sim_log), "--filter", "kf9", "--out", str(tmp_path / "e")]) == 1
+    assert main(["simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "l")]) == 1
+
+
+def test_evaluate_writes_stable_keys_equal_to_library(sim_log, tmp_path):
+    import json
+
+    from roboloc.eval.metrics import METRIC_KEYS
+    from roboloc.eval.run import evaluate_estimate
+
+    est = tmp_path / "est"
+    assert (
+        main(["run", str(sim_log), "--filter", "ukf", "--sensors", "uwb_range", "--out", str(est)])
+        == 0
+    )
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", str(est), "--truth", str(sim_log), "--out", str(out)]) == 0
+    m = json.loads(out.read_text())["metrics"]
+    assert set(METRIC_KEYS) <= set(m)
+    lib = evaluate_estimate(est, sim_log).to_json_dict()["metrics"]
+    assert m["rmse_m"] == pytest.approx(lib["rmse_m"], rel=1e-12)
+    # no estimator beats the posterior Cramer-Rao bound (margin for the approximation)
+    assert m["rmse_over_pcrlb"] > 0.9
+    assert main(["evaluate", str(est), "--truth", str(tmp_path / "nolog"), "--out", str(out)]) == 1
