@@ -14,10 +14,7 @@ an unknown key raises :class:`~roboloc.errors.ConfigError` naming its key path.
 
 from __future__ import annotations
 
-import math
-import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -30,6 +27,8 @@ from roboloc.calibrate.fit import FitReport
 from roboloc.calibrate.stats import ErrorStatistics, ErrorStatisticsND
 from roboloc.core.belief import Gaussian
 from roboloc.errors import ConfigError, ModelError, UnknownSensorError
+from roboloc.io.atomic import atomic_write_text
+from roboloc.io.toml_write import dumps as toml_dumps
 from roboloc.models.noise import NoiseFamily, noise_from_dict
 
 __all__ = ["SCHEMA_VERSION", "NoiseModel", "SensorNoise", "dumps_toml"]
@@ -45,82 +44,22 @@ _TEST_KEYS = {"statistic": float, "p_value": float, "reject": bool, "alpha": flo
 # --------------------------------------------------------------------------------------------
 
 
-def _tkey(k: str, path: str) -> str:
-    if not isinstance(k, str) or not k:
-        raise ConfigError(f"{path}: TOML keys must be non-empty strings, got {k!r}")
-    if _BARE.match(k):
-        return k
-    return _tstr(k)
-
-
-def _tstr(s: str) -> str:
-    out = []
-    for ch in s:
-        if ch == "\\":
-            out.append("\\\\")
-        elif ch == '"':
-            out.append('\\"')
-        elif ch == "\n":
-            out.append("\\n")
-        elif ch == "\t":
-            out.append("\\t")
-        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
-            out.append(f"\\u{ord(ch):04x}")
-        else:
-            out.append(ch)
-    return '"' + "".join(out) + '"'
-
-
-def _tval(v: Any, path: str) -> str:
-    if isinstance(v, bool | np.bool_):
-        return "true" if v else "false"
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        if math.isnan(f):
-            return "nan"
-        if math.isinf(f):
-            return "inf" if f > 0 else "-inf"
-        return repr(f)
-    if isinstance(v, str):
-        return _tstr(v)
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_tval(e, f"{path}[{i}]") for i, e in enumerate(v)) + "]"
-    raise ConfigError(f"{path}: cannot write {type(v).__name__} {v!r} to TOML")
+def _drop_none(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {k: _drop_none(e) for k, e in v.items() if e is not None}
+    return v
 
 
 def dumps_toml(data: Mapping[str, Any]) -> str:
-    """Serialise nested mappings to TOML (``None`` values are omitted).
+    """Serialise nested mappings to TOML (``None`` values are omitted) with roboloc's one TOML
+    writer, :func:`roboloc.io.toml_write.dumps`.
 
     Raises
     ------
     ConfigError
         A value TOML cannot hold, naming its key path.
     """
-    lines: list[str] = []
-
-    def emit(table: Mapping[str, Any], prefix: list[str], path: str) -> None:
-        subs = []
-        for k, v in table.items():
-            p = f"{path}.{k}" if path else str(k)
-            if v is None:
-                continue
-            if isinstance(v, Mapping):
-                subs.append((k, v, p))
-            else:
-                lines.append(f"{_tkey(k, p)} = {_tval(v, p)}")
-        for k, v, p in subs:
-            name = [*prefix, _tkey(k, p)]
-            if any(e is not None and not isinstance(e, Mapping) for e in v.values()) or not v:
-                lines.append("")  # a header only where the table has values of its own
-                lines.append("[" + ".".join(name) + "]")
-            emit(v, name, p)
-
-    emit(data, [], "")
-    return "\n".join(lines).lstrip("\n") + "\n"
+    return toml_dumps(_drop_none(data))
 
 
 # --------------------------------------------------------------------------------------------
@@ -495,19 +434,8 @@ class NoiseModel:
         that cannot be written raises :class:`ConfigError` and leaves no (partial) file; an
         existing file is replaced only by a complete one.
         """
-        p = Path(path)
         text = self.dumps()
-        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        return atomic_write_text(path, text)
 
     @classmethod
     def load(cls, path: str | Path) -> NoiseModel:
