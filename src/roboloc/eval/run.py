@@ -70,8 +70,8 @@ def evaluate_estimate(
     """
     from roboloc.localize import RunConfig, plan_run
 
-    est = read_estimate(est_dir)
-    lg = read_log(log_dir)
+    est = read_estimate(Path(est_dir))
+    lg = read_log(Path(log_dir))
     truth = lg.truth
     if truth is None or len(truth) == 0:
         raise DataError(f"{log_dir}: the log has no truth.csv rows; nothing to evaluate against")

@@ -110,7 +110,7 @@ def rts_smooth(result: FilterResult, *, angle_indices: Sequence[int] = ()) -> Sm
         if not 0 <= i < n:
             raise ShapeError(f"angle_indices: index {i} out of range for state dimension {n}")
 
-    no_cross = np.isnan(cross).any(axis=(1, 2))
+    no_cross: NDArray[np.bool_] = np.asarray(np.isnan(cross).any(axis=(1, 2)))
     same_time = np.r_[False, np.diff(t) == 0.0]
     bad = np.flatnonzero(no_cross & ~same_time)
     bad = bad[bad > 0]  # cross[0] (prior -> first epoch) is never used
