@@ -106,7 +106,8 @@ def lab_uwb_study(
         per[name] = (t[sel], z.reshape(-1, 1))
     stream = Stream.merge(per)
     prior = Gaussian(
-        np.array([p[0, 0] + 0.2, p[0, 1] - 0.2, 0.0, 0.0]), np.diag([0.3**2, 0.3**2, 0.5**2, 0.5**2])
+        np.array([p[0, 0] + 0.2, p[0, 1] - 0.2, 0.0, 0.0]),
+        np.diag([0.3**2, 0.3**2, 0.5**2, 0.5**2]),
     )
     model = StateSpaceModel(cv, sensors4)
     study = LabUwbStudy(t=t, truth=p)
