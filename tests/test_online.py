@@ -78,3 +78,41 @@ def test_online_rejects_out_of_order_and_unknown():
         of.process(2.0, "lidar", [0.3])
     g = of.predict_to(3.0)
     assert of.t == 3.0 and g.cov[0, 0] > 0
+
+
+def test_late_measurements_within_the_window_equal_the_sorted_batch():
+    """QR-like fixes arriving up to 0.35 s late are inserted where they belong: the result is
+    exactly run_filter on the time-sorted stream (oracle)."""
+    rng = np.random.default_rng(3)
+    model, stream = _linear_case(rng)
+    prior = Gaussian([0.0, 0.0], np.eye(2))
+    batch = run_filter(KalmanFilter(), model, prior, stream)
+    # arrival order: each 'pos' measurement is delivered up to 0.35 s after its time
+    arrival = np.array([m.t + (rng.uniform(0, 0.35) if m.sensor == "pos" else 0.0) for m in stream])
+    order = np.argsort(arrival, kind="stable")
+    of = OnlineFilter(KalmanFilter(), model, prior, t0=float(stream.times[0]), window_s=0.5)
+    for i in order:
+        m = stream[int(i)]
+        of.process(m.t, m.sensor, m.z)
+    np.testing.assert_allclose(of.mean, batch.mean[-1], atol=1e-12)
+    np.testing.assert_allclose(of.cov, batch.cov[-1], atol=1e-12)
+    # a prediction to 5.5 s, then a fix that refers to 5.2 s, replays exactly too
+    of.predict_to(5.5)
+    of.process(5.2, "pos", [0.1])
+    ref = run_filter(
+        KalmanFilter(), model, prior, Stream([*stream, *Stream.merge({"pos": ([5.2], [[0.1]])})])
+    )
+    u_last = [m for m in stream if m.sensor == "acc"][-1].z
+    pred, _ = KalmanFilter().predict(Gaussian(ref.mean[-1], ref.cov[-1]), model.motion, u_last, 0.3)
+    assert of.t == pytest.approx(5.5)
+    np.testing.assert_allclose(of.mean, pred.mean, atol=1e-12)
+    np.testing.assert_allclose(of.cov, pred.cov, atol=1e-12)
+
+
+def test_too_late_is_refused_with_the_window_in_the_message():
+    model, _ = _linear_case(np.random.default_rng(4))
+    of = OnlineFilter(KalmanFilter(), model, Gaussian([0.0, 0.0], np.eye(2)), t0=0.0, window_s=0.2)
+    for k in range(10):
+        of.process(0.1 * k, "pos", [0.0])
+    with pytest.raises(TimeOrderError, match=r"window_s=0\.2"):
+        of.process(0.3, "pos", [0.0])

@@ -22,6 +22,9 @@ from roboloc.rng import SeedLike, as_generator
 
 __all__ = ["OnlineFilter"]
 
+#: Event name of a prediction without a measurement (not a valid sensor name).
+_PREDICT = ""
+
 Array = NDArray[np.float64]
 
 
@@ -41,12 +44,19 @@ class OnlineFilter:
         Control input held until the first control measurement.
     gate_prob : mapping sensor -> probability, optional
         Chi-square gates, as in :func:`~roboloc.filters.run.run_filter`.
+    window_s : float
+        Reordering window, s. A measurement up to ``window_s`` older than the newest one
+        processed (a QR fix that arrives late, stamped with the time it refers to) is inserted
+        where it belongs: the filter rolls back to the state before the first later event,
+        applies it, and replays the later events. With a deterministic filter the result is
+        exactly :func:`~roboloc.filters.run.run_filter` on the time-sorted stream (a
+        stochastic filter draws new random numbers for the replayed steps). 0 disables it.
 
     Notes
     -----
     Measurements with the same timestamp are applied as one epoch: the prediction to a new
-    time happens when the first measurement with that time arrives. Measurements must arrive
-    in time order (a reordering buffer for late data is a separate component). Because the
+    time happens when the first measurement with that time arrives. Measurements older than
+    the current belief are accepted within ``window_s`` (see above), else refused. Because the
     prediction is made before the measurement is seen, a particle filter with a
     measurement-aware proposal (eq. 49) predicts with its motion model here (bootstrap); use
     :func:`~roboloc.filters.run.run_filter` for the proposal.
@@ -62,6 +72,7 @@ class OnlineFilter:
         rng: SeedLike | None = None,
         u0: ArrayLike | None = None,
         gate_prob: dict[str, float] | None = None,
+        window_s: float = 0.0,
     ) -> None:
         self._filt = filt
         self._model = model
@@ -73,6 +84,12 @@ class OnlineFilter:
         self._t = float(t0)
         self._u = None if u0 is None else np.asarray(u0, dtype=np.float64)
         self._pending_u: Array | None = None
+        if not (np.isfinite(window_s) and window_s >= 0.0):
+            raise ConfigError(f"window_s: expected a time >= 0 s, got {window_s}")
+        self._window = float(window_s)
+        # processed events (in processing order) and the state just before each of them
+        self._events: list[Measurement] = []
+        self._before: list[tuple[float, Any, Array | None, Array | None]] = []
 
     # ------------------------------------------------------------------ state
     @property
@@ -97,50 +114,93 @@ class OnlineFilter:
 
     # ------------------------------------------------------------------ processing
     def process(self, t: float, sensor: str, z: ArrayLike) -> UpdateInfo | None:
-        """Apply one measurement (or control input) at time ``t``.
+        """Apply one measurement (or control input) that refers to time ``t``.
 
-        Returns the update's :class:`UpdateInfo`, or ``None`` for a control input.
+        Returns the update's :class:`UpdateInfo`, or ``None`` for a control input. A
+        measurement older than the current belief is inserted within the reordering window.
         """
         m = Measurement(t, sensor, np.asarray(z, dtype=np.float64))
+        self._check(m)
         if m.t < self._t:
-            raise TimeOrderError(
-                f"t: measurement of {sensor!r} at t={m.t:.6f} s precedes the current belief at "
-                f"t={self._t:.6f} s; measurements must arrive in time order"
-            )
-        if m.t > self._t:
-            self._advance(m.t)
-        if sensor in self._model.controls:
+            return self._insert_late(m)
+        info = self._apply(m, record=True)
+        self._prune()
+        return info
+
+    def _check(self, m: Measurement) -> None:
+        if m.sensor in self._model.controls:
             if not np.all(np.isfinite(m.z)):
-                raise DataError(f"control {sensor!r} at t={m.t:.6f} s: expected finite values")
-            self._pending_u = m.z
-            return None
-        if sensor not in self._model.sensors:
+                raise DataError(f"control {m.sensor!r} at t={m.t:.6f} s: expected finite values")
+            return
+        if m.sensor not in self._model.sensors:
             raise UnknownSensorError(
-                f"sensor: unknown sensor {sensor!r}; the model has sensors "
+                f"sensor: unknown sensor {m.sensor!r}; the model has sensors "
                 f"{sorted(self._model.sensors)} and controls {sorted(self._model.controls)}"
             )
-        s = self._model.sensors[sensor]
+        s = self._model.sensors[m.sensor]
         if m.z.shape != (int(s.dim),):
-            raise ShapeError(f"z for {sensor!r}: expected shape ({s.dim},), got {m.z.shape}")
+            raise ShapeError(f"z for {m.sensor!r}: expected shape ({s.dim},), got {m.z.shape}")
         if not np.all(np.isfinite(m.z)):
-            raise DataError(f"z for {sensor!r} at t={m.t:.6f} s: measurement is not finite")
+            raise DataError(f"z for {m.sensor!r} at t={m.t:.6f} s: measurement is not finite")
+
+    def _apply(self, m: Measurement, *, record: bool) -> UpdateInfo | None:
+        if record and self._window > 0.0:
+            self._events.append(m)
+            self._before.append((self._t, self._belief, self._u, self._pending_u))
+        if m.t > self._t:
+            self._advance(m.t)
+        if m.sensor == _PREDICT:
+            return None
+        if m.sensor in self._model.controls:
+            self._pending_u = m.z
+            return None
+        s = self._model.sensors[m.sensor]
         _, _, self._belief, infos = self._filt.step(
             self._belief,
             self._model.motion,
             self._u,
             0.0,
-            [(sensor, s, m.z)],
+            [(m.sensor, s, m.z)],
             self._rng,
             self._gates,
         )
         return infos[0]
+
+    def _insert_late(self, m: Measurement) -> UpdateInfo | None:
+        oldest = self._before[0][0] if self._before else self._t
+        if self._window <= 0.0 or m.t < oldest or m.t < self._t - self._window:
+            raise TimeOrderError(
+                f"t: measurement of {m.sensor!r} at t={m.t:.6f} s precedes the current belief at "
+                f"t={self._t:.6f} s by {self._t - m.t:.6f} s, more than the reordering window "
+                f"window_s={self._window} s"
+            )
+        i = next(k for k, e in enumerate(self._events) if e.t > m.t)
+        later = self._events[i:]
+        self._t, self._belief, self._u, self._pending_u = self._before[i]
+        del self._events[i:], self._before[i:]
+        info = self._apply(m, record=True)
+        for e in later:
+            self._apply(e, record=True)
+        return info
+
+    def _prune(self) -> None:
+        if self._window <= 0.0:
+            return
+        horizon = self._t - self._window
+        k = 0
+        # keep every event newer than the horizon and the state before the oldest of them
+        while k < len(self._events) - 1 and self._events[k + 1].t < horizon:
+            k += 1
+        if k:
+            del self._events[:k], self._before[:k]
 
     def predict_to(self, t: float) -> Any:
         """Predict the belief to time ``t`` (no measurement) and return it."""
         if t < self._t:
             raise TimeOrderError(f"t: {t:.6f} s precedes the current belief at {self._t:.6f} s")
         if t > self._t:
-            self._advance(float(t))
+            # recorded as an event without a measurement, so a late measurement can roll back
+            self._apply(Measurement(float(t), _PREDICT, np.zeros(1)), record=True)
         return self._belief
 
     def _advance(self, t: float) -> None:
