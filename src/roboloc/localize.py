@@ -1345,7 +1345,9 @@ def _build_streams(
             lat = 0.0 if sc is None else sc.latency
             models["qr"] = PositionFix(state_dim=n, dims=d, sigma=sig, latency=lat)
             z = np.column_stack([df[c].to_numpy(np.float64) for c in cols])
-            parts.append((t, ["qr"] * len(t), z))
+            # a fix stamped at its arrival time t refers to t - latency: the merged stream is
+            # sorted by measurement time, so offline it is applied exactly where it belongs
+            parts.append((t - lat, ["qr"] * len(t), z))
         elif tab == "rssi":
             ids = df["beacon_id"].astype(str).tolist()
             for bcn in dict.fromkeys(ids):
