@@ -50,19 +50,22 @@ from roboloc.io.log import Log, read_log
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.motion import (
     LOGPDF_JITTER,
+    ConstantTurnRate,
     ConstantVelocity,
     DifferentialDrive,
     RandomWalk,
     Unicycle,
     batched_gaussian_logpdf,
 )
-from roboloc.models.noise import noise_from_dict
+from roboloc.models.noise import Gaussian1D, noise_from_dict
 from roboloc.models.sensors import (
     Barometer,
+    Gyro,
     PositionFix,
     Rssi,
     UwbRange,
     UwbTdoa,
+    WheelOdometry,
     anchors_layout_check,
 )
 
@@ -98,7 +101,17 @@ CONTROL_TABLES = ("imu", "odometry", "wheels")
 """Log tables used as control inputs of the motion model."""
 SENSOR_TABLES = ("uwb_range", "uwb_tdoa", "imu", "odometry", "wheels", "qr", "rssi", "baro")
 """Every log table ``sensors`` may name."""
-MOTIONS = ("auto", "constant_velocity", "random_walk", "unicycle", "differential_drive", "inertial")
+MOTIONS = (
+    "auto",
+    "constant_velocity",
+    "random_walk",
+    "unicycle",
+    "differential_drive",
+    "inertial",
+    "ctrv",
+)
+#: Tables that are measurements (not controls) of the constant-turn-rate state (v, omega).
+_CTRV_MEASURED = ("imu", "odometry")
 """Motion kinds of ``[motion] kind``."""
 PRIORS = ("auto", "given", "qr", "multilateration")
 """Prior kinds of ``[prior] kind``."""
@@ -145,6 +158,9 @@ _SCHEMA: dict[str, Any] = {
     "motion": {
         "kind": ("str", MOTIONS),
         "accel_psd": ("float", _NONNEG),
+        "yaw_accel_psd": ("float", _NONNEG),
+        "odometry_sigma_v": ("float", _POS),
+        "odometry_sigma_omega": ("float", _POS),
         "sigma_rate": ("float", _NONNEG),
         "sigma_v": ("float", _NONNEG),
         "sigma_omega": ("float", _NONNEG),
@@ -333,6 +349,9 @@ class MotionConfig:
 
     kind: str
     accel_psd: float
+    yaw_accel_psd: float
+    odometry_sigma_v: float
+    odometry_sigma_omega: float
     sigma_rate: float
     sigma_v: float
     sigma_omega: float
@@ -1214,6 +1233,16 @@ def _resolve_motion(cfg: RunConfig, sensors: list[str]) -> str:
             kind = "inertial"
         else:
             kind = "constant_velocity"
+    if kind == "ctrv":
+        wrong = [c for c in controls if c not in _CTRV_MEASURED]
+        if wrong:
+            raise ConfigError(
+                f"sensors: motion 'ctrv' measures (v, omega) with {list(_CTRV_MEASURED)}; "
+                f"{wrong} cannot be used with it (use motion.kind = 'differential_drive')"
+            )
+        if cfg.dims != 2:
+            raise ConfigError(f"dims: motion 'ctrv' is planar; expected dims = 2, got {cfg.dims}")
+        return kind
     needed = _CONTROL_OF.get(kind)
     if needed is not None and needed not in sensors:
         raise ConfigError(
@@ -1245,6 +1274,9 @@ def _base_motion(kind: str, cfg: RunConfig, noise: _Noise, log: Log) -> tuple[An
         return ConstantVelocity(d, m["accel_psd"]), pos + ["vx", "vy", "vz"][:d]
     if kind == "random_walk":
         return RandomWalk(d, m["sigma_rate"]), pos
+    if kind == "ctrv":
+        ctrv = ConstantTurnRate(m["accel_psd"], m["yaw_accel_psd"], m["sigma_pos"])
+        return ctrv, ["x", "y", "yaw", "v", "omega"]
     if kind == "unicycle":
         return Unicycle(m["sigma_v"], m["sigma_omega"], m["sigma_pos"]), ["x", "y", "yaw"]
     if kind == "differential_drive":
@@ -1376,6 +1408,14 @@ def _build_streams(
             parts.append((t, ["baro"] * len(t), df["height_m"].to_numpy(np.float64)[:, None]))
         elif tab == "odometry":
             z = np.column_stack([df["v"].to_numpy(np.float64), df["omega"].to_numpy(np.float64)])
+            if kind == "ctrv":  # a measurement of the (v, omega) states
+                models["odometry"] = WheelOdometry(
+                    state_dim=n,
+                    v_index=3,
+                    omega_index=4,
+                    noise_v=Gaussian1D(cfg.motion.odometry_sigma_v),
+                    noise_omega=Gaussian1D(cfg.motion.odometry_sigma_omega),
+                )
             parts.append((t, ["odometry"] * len(t), z))
         elif tab == "wheels":
             z = np.column_stack(
@@ -1388,6 +1428,13 @@ def _build_streams(
                 **noise.motion,
             }
             ab, gb = m["accel_bias"], m["gyro_bias"]
+            if kind == "ctrv":  # the z gyro as a measurement of the turn rate state
+                models["gyro"] = Gyro(
+                    state_dim=n, omega_index=4, noise=Gaussian1D(m["gyro_sigma"], bias=gb)
+                )
+                gz = df["gz"].to_numpy(np.float64)[:, None]
+                parts.append((t, ["gyro"] * len(t), gz))
+                continue
             z = np.column_stack(
                 [
                     df["ax"].to_numpy(np.float64) - ab[0],
@@ -1528,8 +1575,10 @@ def _full_prior(
     for i, nm in enumerate(names):
         if i < d:
             continue
-        if nm in ("vx", "vy", "vz"):
+        if nm in ("vx", "vy", "vz", "v"):
             var[i] = p.velocity_sigma**2
+        elif nm == "omega":
+            var[i] = p.heading_sigma**2  # rad/s: as unknown as the heading (rad) by default
         elif nm == "yaw":
             mean[i] = p.heading
             var[i] = p.heading_sigma**2
@@ -1607,7 +1656,9 @@ def plan_run(log: Log, config: RunConfig) -> RunPlan:
     if bias_ids:
         motion = RangeBiasMotion(base, len(bias_ids), cfg.bias.range_walk)
         names = names + [f"b_{a}" for a in bias_ids]
-    controls = frozenset(s for s in sensors if s in CONTROL_TABLES)
+    controls = frozenset(
+        s for s in sensors if s in CONTROL_TABLES and not (kind == "ctrv" and s in _CTRV_MEASURED)
+    )
     model = StateSpaceModel(motion, models, controls)
     stream = _merge_stream(parts)
     pos, prior_kind, prior_t = _position_prior(
@@ -1639,7 +1690,8 @@ def plan_run(log: Log, config: RunConfig) -> RunPlan:
         filt = GridFilter(_grid_for(cfg, log, sensors, prior))
     gate: dict[str, float] = {}
     for name in models:
-        gp = cfg.sensor[name.split("/")[0]].gate_prob
+        sc = cfg.sensor.get(name.split("/")[0])  # ctrv's gyro / odometry have no [sensor.*]
+        gp = 1.0 if sc is None else sc.gate_prob
         if gp < 1.0:
             gate[name] = gp
     pos_cols = tuple(range(cfg.dims))

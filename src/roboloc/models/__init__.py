@@ -12,6 +12,7 @@ from roboloc.models.base import (
 )
 from roboloc.models.imu import Imu, ImuTrack, InertialPlanar, InertialPlanarBias, integrate_imu
 from roboloc.models.motion import (
+    ConstantTurnRate,
     ConstantVelocity,
     DifferentialDrive,
     PaperScalar,
@@ -31,6 +32,7 @@ from roboloc.models.noise import (
 )
 from roboloc.models.sensors import (
     Barometer,
+    Gyro,
     PositionFix,
     Rssi,
     UwbRange,
@@ -41,6 +43,7 @@ from roboloc.models.sensors import (
 
 __all__ = [
     "Barometer",
+    "ConstantTurnRate",
     "ConstantVelocity",
     "DifferentialDrive",
     "Dropout",
@@ -48,6 +51,7 @@ __all__ = [
     "FunctionSensor",
     "Gaussian1D",
     "GaussianMixture2",
+    "Gyro",
     "Imu",
     "ImuTrack",
     "InertialPlanar",

@@ -39,6 +39,7 @@ from roboloc.errors import ModelError, ShapeError
 
 __all__ = [
     "LOGPDF_JITTER",
+    "ConstantTurnRate",
     "ConstantVelocity",
     "DifferentialDrive",
     "PaperScalar",
@@ -648,3 +649,124 @@ class Unicycle3D(_PlanarKinematics):
     @property
     def _sig_u(self) -> Array:
         return np.array([self.sigma_v, self.sigma_omega, self.sigma_vz])
+
+
+@dataclass(frozen=True)
+class ConstantTurnRate:
+    """Constant turn rate and velocity (CTRV): state ``[x, y, yaw, v, omega]``.
+
+    The speed v (m/s) and turn rate omega (rad/s) are states, so wheel odometry
+    (:class:`~roboloc.models.sensors.WheelOdometry`) and the IMU's gyroscope
+    (:class:`~roboloc.models.sensors.Gyro`) enter as *measurements* rather than control
+    inputs. Over dt the robot follows the exact arc of constant (v, omega) (as
+    :class:`Unicycle`); v and omega are driven by white longitudinal acceleration a and
+    white yaw acceleration alpha.
+
+    Parameters
+    ----------
+    accel_psd : float
+        Power spectral density q_a of the longitudinal acceleration (m^2/s^3), >= 0.
+    yaw_accel_psd : float
+        Power spectral density q_alpha of the yaw acceleration (rad^2/s^3), >= 0.
+    sigma_pos : float
+        Extra isotropic position diffusion (m / sqrt(s)), >= 0.
+
+    Notes
+    -----
+    Q(dt) is the linearised discretisation: along the heading (c, s) = (cos yaw, sin yaw),
+    ``Cov[p, p] = q_a dt^3/3 (c, s)(c, s)^T``, ``Cov[p, v] = q_a dt^2/2 (c, s)``,
+    ``Var[v] = q_a dt``, and ``[[dt^3/3, dt^2/2], [dt^2/2, dt]] q_alpha`` for (yaw, omega);
+    exact for straight motion, first order in omega dt otherwise.
+    """
+
+    accel_psd: float = 0.5
+    yaw_accel_psd: float = 0.5
+    sigma_pos: float = 0.0
+    angle_indices: ClassVar[tuple[int, ...]] = (2,)
+
+    def __post_init__(self) -> None:
+        for name in ("accel_psd", "yaw_accel_psd", "sigma_pos"):
+            object.__setattr__(self, name, _real(getattr(self, name), name, nonneg=True))
+
+    @property
+    def dim(self) -> int:
+        """n = 5."""
+        return 5
+
+    @property
+    def is_linear(self) -> bool:
+        """False."""
+        return False
+
+    def f(self, x: Array, u: Array | None, dt: float) -> Array:
+        """Exact arc for constant (v, omega), x (..., 5) -> (..., 5); ``u`` is ignored."""
+        dt = _dt(dt)
+        xs = _state(x, 5)
+        out = np.array(xs, dtype=np.float64, copy=True)
+        th, v, w = xs[..., 2], xs[..., 3], xs[..., 4]
+        S, C, _, _ = arc_terms(w * dt)
+        ct, st = np.cos(th), np.sin(th)
+        out[..., 0] += v * dt * (ct * S - st * C)
+        out[..., 1] += v * dt * (st * S + ct * C)
+        out[..., 2] = wrap_angle(th + w * dt)
+        return out
+
+    def F(self, x: Array, u: Array | None, dt: float) -> Array:
+        """Analytic Jacobian df/dx at x (5,), shape (5, 5)."""
+        dt = _dt(dt)
+        xs = _state(x, 5)
+        th, v, w = float(xs[2]), float(xs[3]), float(xs[4])
+        S, C, dS, dC = arc_terms(w * dt)
+        ct, st = math.cos(th), math.sin(th)
+        out = np.eye(5)
+        out[0, 2] = -v * dt * (st * S + ct * C)
+        out[1, 2] = v * dt * (ct * S - st * C)
+        out[0, 3] = dt * (ct * S - st * C)
+        out[1, 3] = dt * (st * S + ct * C)
+        # d/d omega of v dt (c S(a) - s C(a)) with a = omega dt
+        out[0, 4] = v * dt * dt * (ct * dS - st * dC)
+        out[1, 4] = v * dt * dt * (st * dS + ct * dC)
+        out[2, 4] = dt
+        return out
+
+    def _Q_batch(self, x: Array, dt: float) -> Array:
+        dt = _dt(dt)
+        th = x[..., 2]
+        ct, st = np.cos(th), np.sin(th)
+        Q = np.zeros((*th.shape, 5, 5))
+        qa, qw = self.accel_psd, self.yaw_accel_psd
+        d3, d2 = dt**3 / 3.0, dt**2 / 2.0
+        Q[..., 0, 0] = qa * d3 * ct * ct
+        Q[..., 0, 1] = Q[..., 1, 0] = qa * d3 * ct * st
+        Q[..., 1, 1] = qa * d3 * st * st
+        Q[..., 0, 3] = Q[..., 3, 0] = qa * d2 * ct
+        Q[..., 1, 3] = Q[..., 3, 1] = qa * d2 * st
+        Q[..., 3, 3] = qa * dt
+        Q[..., 2, 2] = qw * d3
+        Q[..., 2, 4] = Q[..., 4, 2] = qw * d2
+        Q[..., 4, 4] = qw * dt
+        Q[..., 0, 0] += self.sigma_pos**2 * dt
+        Q[..., 1, 1] += self.sigma_pos**2 * dt
+        return Q
+
+    def Q(self, x: Array, u: Array | None, dt: float) -> Array:
+        """Process noise at x (5,), shape (5, 5) (see Notes)."""
+        return np.asarray(self._Q_batch(_state(x, 5), dt))
+
+    def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
+        """Propagate each state by ``f`` and add N(0, Q(x, dt)) (first-order sampling)."""
+        xs = _state(x, 5)
+        mean = self.f(xs, u, dt)
+        Q = self._Q_batch(xs, dt) + LOGPDF_JITTER * np.eye(5)
+        L = np.linalg.cholesky(Q)
+        eps = rng.standard_normal(mean.shape)
+        out = mean + np.einsum("...ij,...j->...i", L, eps)
+        out[..., 2] = wrap_angle(out[..., 2])
+        return np.asarray(out)
+
+    def logpdf(self, x_new: Array, x_old: Array, u: Array | None, dt: float) -> Array:
+        """log N(x_new; f(x_old), Q(x_old) + LOGPDF_JITTER I), yaw residual wrapped."""
+        xo = _state(x_old, 5)
+        r = np.asarray(x_new, dtype=np.float64) - self.f(xo, u, dt)
+        r[..., 2] = wrap_angle(r[..., 2])
+        return batched_gaussian_logpdf(r, self._Q_batch(xo, dt) + LOGPDF_JITTER * np.eye(5))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +29,7 @@ from roboloc.models.noise import Dropout, Gaussian1D
 
 __all__ = [
     "Barometer",
+    "Gyro",
     "PositionFix",
     "Rssi",
     "UwbRange",
@@ -426,8 +427,42 @@ class Rssi(_ScalarNoiseSensor):
         return out
 
 
+class _StateEntry(_ScalarNoiseSensor):
+    """A biased, noisy reading of one state entry: z = x[index] + e; linear (bias in ``h``).
+    Subclasses name the index field (``_index_field``)."""
+
+    _index_field: ClassVar[str]
+
+    @property
+    def _index(self) -> int:
+        return int(getattr(self, self._index_field))
+
+    def __post_init__(self) -> None:
+        n = _int(getattr(self, "state_dim"), "state_dim")  # noqa: B009 (dataclass field of subclass)
+        name = self._index_field
+        i = _int(getattr(self, name), name)
+        if not 0 <= i < n:
+            raise ModelError(f"{name}: expected 0 <= {name} < state_dim={n}, got {i}")
+        object.__setattr__(self, "_n", n)
+        _check_noise(getattr(self, "noise"))  # noqa: B009
+
+    @property
+    def is_linear(self) -> bool:
+        """True (h = H x + noise.mean)."""
+        return True
+
+    def _g(self, x: Array) -> Array:
+        return np.asarray(x[..., self._index])
+
+    def H(self, x: Array | None = None) -> Array:
+        """(1, n) selector of the entry."""
+        out = np.zeros((1, self._n))
+        out[0, self._index] = 1.0
+        return out
+
+
 @dataclass(frozen=True)
-class Barometer(_ScalarNoiseSensor):
+class Barometer(_StateEntry):
     """Barometric height: z = x[z_index] + e (m); linear (with the bias in ``h``).
 
     Parameters
@@ -444,28 +479,32 @@ class Barometer(_ScalarNoiseSensor):
     z_index: int = 2
     noise: Any = field(default_factory=lambda: Gaussian1D(0.1))
     _n: int = field(init=False, repr=False, compare=False)
+    _index_field: ClassVar[str] = "z_index"
 
-    def __post_init__(self) -> None:
-        n = _int(self.state_dim, "state_dim")
-        zi = _int(self.z_index, "z_index")
-        if not 0 <= zi < n:
-            raise ModelError(f"z_index: expected 0 <= z_index < state_dim={n}, got {zi}")
-        object.__setattr__(self, "_n", n)
-        _check_noise(self.noise)
 
-    @property
-    def is_linear(self) -> bool:
-        """True (h = H x + noise.mean)."""
-        return True
+@dataclass(frozen=True)
+class Gyro(_StateEntry):
+    """The IMU's z gyroscope as a *measurement* of the turn rate: z = omega + e (rad/s).
 
-    def _g(self, x: Array) -> Array:
-        return np.asarray(x[..., self.z_index])
+    For states that hold the turn rate, e.g. :class:`~roboloc.models.motion.ConstantTurnRate`
+    (``omega_index = 4``); with a unicycle or inertial model the IMU is a control input instead.
+    A known gyro bias goes into ``noise.bias``.
 
-    def H(self, x: Array | None = None) -> Array:
-        """(1, n) selector of z_index."""
-        out = np.zeros((1, self._n))
-        out[0, self.z_index] = 1.0
-        return out
+    Parameters
+    ----------
+    state_dim : int
+        State dimension n, > omega_index.
+    omega_index : int
+        Index of the turn rate in the state.
+    noise : noise family
+        Rate error (rad/s); default ``Gaussian1D(0.005)``.
+    """
+
+    state_dim: int = 5
+    omega_index: int = 4
+    noise: Any = field(default_factory=lambda: Gaussian1D(0.005))
+    _n: int = field(init=False, repr=False, compare=False)
+    _index_field: ClassVar[str] = "omega_index"
 
 
 @dataclass(frozen=True)
