@@ -86,3 +86,13 @@ def test_evaluate_writes_stable_keys_equal_to_library(sim_log, tmp_path):
     # no estimator beats the posterior Cramer-Rao bound (margin for the approximation)
     assert m["rmse_over_pcrlb"] > 0.9
     assert main(["evaluate", str(est), "--truth", str(tmp_path / "nolog"), "--out", str(out)]) == 1
+
+
+def test_bench_smoke_writes_report(tmp_path, capsys):
+    import json
+
+    assert main(["bench", "--smoke", "--out", str(tmp_path), "--cases", "kf,ekf"]) == 0
+    rep = json.loads((tmp_path / "bench.json").read_text())
+    assert set(rep["cases"]) == {"kf", "ekf"} and rep["agreement_ok"] is True
+    assert "agreement checks: all passed" in capsys.readouterr().out
+    assert main(["bench", "--smoke", "--out", str(tmp_path), "--cases", "nope"]) == 1

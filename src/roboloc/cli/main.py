@@ -92,6 +92,26 @@ def evaluate(
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def bench(
+    out: Annotated[Path, typer.Option("--out", help="Folder for bench.json.")] = Path("bench-out"),
+    smoke: Annotated[bool, typer.Option(help="Tiny sizes (seconds); figures meaningless.")] = False,
+    cases: Annotated[
+        str | None, typer.Option("--cases", help="Comma-separated subset: kf,kf_batch,ekf,...")
+    ] = None,
+) -> None:
+    """Benchmark roboloc against FilterPy, pykalman, simdkalman, particles (docs/performance.md)."""
+    from roboloc.bench import format_table, run_benchmarks
+
+    names = None if cases is None else [c.strip() for c in cases.split(",") if c.strip()]
+    report = run_benchmarks(out, smoke=smoke, cases=names)
+    typer.echo(format_table(report))
+    typer.echo(f"wrote {out / 'bench.json'}")
+    if not report["agreement_ok"]:
+        typer.echo("roboloc: error: a benchmark's agreement check failed (see the table)", err=True)
+        raise typer.Exit(1)
+
+
 def _echo_summary(summary: dict[str, object], out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
