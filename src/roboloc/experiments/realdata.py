@@ -1,0 +1,772 @@
+"""Real-data benchmarks: TUC labyrinth (2-D, UWB + wheels), UTIL flight (3-D, TDOA + IMU).
+
+Both benchmarks calibrate the sensor errors with :mod:`roboloc.calibrate` on a *calibration
+subset* of the run against the dataset's own truth (the reference system), write a
+:class:`~roboloc.calibrate.noisefile.NoiseModel`, run the filters on the whole run with that
+noise model, and report the accuracy on the whole run and on the held-out rest separately.
+
+* :func:`tuc_labyrinth_benchmark` goes through :func:`roboloc.localize.localize` (EKF, UKF,
+  PF; unicycle motion driven by the wheel odometry; chi-square-gated per-anchor ranges).
+* :func:`util_flight_benchmark` builds the 3-D inertial model of
+  :mod:`roboloc.models.inertial3d` (IMU as control input, averaged to ``imu_rate_hz``
+  increments), one :class:`~roboloc.models.inertial3d.Tdoa3D` per anchor pair with the
+  antenna lever arm, and calls :func:`~roboloc.filters.run.run_filter` directly (``localize``
+  has no 3-D inertial motion yet), with the EKF (rotation-vector attitude) or the
+  error-state EKF (:class:`~roboloc.models.inertial3d.ErrorStateEKF`).
+
+See ``docs/realdata.md`` for the figures and the command that regenerates them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from roboloc.calibrate import NoiseModel, SensorNoise, describe_errors, fit_families
+from roboloc.core.belief import Gaussian
+from roboloc.core.model import StateSpaceModel
+from roboloc.core.result import FilterResult
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, DataError
+from roboloc.eval.consistency import nees
+from roboloc.filters.ekf import ExtendedKalmanFilter
+from roboloc.filters.run import run_filter
+from roboloc.io.datasets import load_tuc_labyrinth, load_util_flight
+from roboloc.io.datasets.util_flight import UTIL_TAG_LEVER_ARM
+from roboloc.io.log import Log
+from roboloc.localize import RunConfig, localize, multilaterate_tdoa
+from roboloc.models.inertial3d import (
+    ErrorStateEKF,
+    Inertial3D,
+    Tdoa3D,
+    imu_controls,
+    right_jacobian,
+    skew,
+    so3_exp,
+    so3_log,
+)
+from roboloc.models.noise import Gaussian1D
+
+__all__ = [
+    "TUC_REFERENCE",
+    "UTIL_REFERENCE",
+    "UtilFlightRun",
+    "antenna_track",
+    "build_util_flight_run",
+    "calibrate_tuc_ranges",
+    "calibrate_util",
+    "tuc_initial_heading",
+    "tuc_labyrinth_benchmark",
+    "util_flight_benchmark",
+]
+
+Array = NDArray[np.float64]
+
+TUC_REFERENCE = {
+    "filterpy_ekf_rmse_2d": 0.137,
+    "dead_reckoning_rmse_2d": 1.63,
+    "least_squares_last4_rmse_2d": 0.19,
+}
+"""Reference 2-D RMSE (m) of the TUC labyrinth run (whole run), from the dataset README / brief."""
+
+UTIL_REFERENCE = {
+    "authors_eskf_rmse_3d": 0.255,
+    "authors_eskf_rmse_3d_downsampled": 0.27,
+    "authors_eskf_rmse_horizontal": 0.13,
+    "authors_eskf_rmse_vertical": 0.23,
+    "window_s": (6.4, 60.0),
+}
+"""The UTIL authors' ESKF on this flight (m, Vicon antenna position, t = 6.4-60 s)."""
+
+
+# ============================================================================== TUC labyrinth
+def _range_errors(log: Log) -> tuple[pd.DataFrame, Array]:
+    tr = log.truth
+    uw = log.tables["uwb_range"]
+    an = log.anchors.set_index("anchor_id")
+    gx = np.interp(uw["t"], tr["t"], tr["x"])
+    gy = np.interp(uw["t"], tr["t"], tr["y"])
+    ax = an.loc[uw["anchor_id"], "x"].to_numpy()
+    ay = an.loc[uw["anchor_id"], "y"].to_numpy()
+    return uw, uw["range_m"].to_numpy() - np.hypot(gx - ax, gy - ay)
+
+
+def calibrate_tuc_ranges(
+    log: Log, calib_fraction: float = 0.2, *, seed: int = 0
+) -> tuple[NoiseModel, float, dict[str, Any]]:
+    """Calibrate the UWB range errors of the TUC run on its first ``calib_fraction`` of time.
+
+    Errors are measured minus the distance from the truth (interpolated to the range times)
+    to the anchor. Per anchor: :func:`~roboloc.calibrate.describe_errors` (mean = bias, std =
+    sigma, BCa intervals, normality tests) and :func:`~roboloc.calibrate.fit_families`
+    (BIC-selected family, reported). The noise-model entry ``uwb_range.<anchor>`` is the
+    biased Gaussian (mean, std) of that anchor (the EKF / UKF use the first two moments; the
+    PF the same Gaussian for a like-for-like comparison); ``uwb_range`` holds the pooled
+    sample with its BIC family.
+
+    Parameters
+    ----------
+    log : Log
+        :func:`~roboloc.io.datasets.load_tuc_labyrinth`.
+    calib_fraction : float
+        Fraction (0, 1) of the run's duration, from its start, used for calibration.
+    seed : int
+        Bootstrap seed of :func:`describe_errors`.
+
+    Returns
+    -------
+    noise_model : NoiseModel
+    t_cal : float
+        End of the calibration subset (s, the log's clock); later data are held out.
+    summary : dict
+        Per anchor ``{n, bias, sigma, bias_ci, family_bic, verdict}`` and the pooled entry.
+    """
+    if not 0.0 < float(calib_fraction) < 1.0:
+        raise ConfigError(f"calib_fraction: expected a value in (0, 1), got {calib_fraction!r}")
+    uw, err = _range_errors(log)
+    t = uw["t"].to_numpy()
+    t_cal = float(t[0] + calib_fraction * (t[-1] - t[0]))
+    cal = t <= t_cal
+    proto = (
+        f"TUC labyrinth, first {calib_fraction:.0%} of the run (t <= {t_cal:.2f} s): range minus "
+        "the distance from the ground truth (linear interpolation) to the anchor"
+    )
+    sensors: dict[str, SensorNoise] = {}
+    summary: dict[str, Any] = {"t_cal": t_cal, "calib_fraction": float(calib_fraction)}
+    st = describe_errors(err[cal], rng=seed, name="uwb_range", unit="m")
+    fr = fit_families(err[cal], name="uwb_range")
+    sensors["uwb_range"] = SensorNoise.from_statistics(st, fr, protocol=proto)
+    summary["pooled"] = {
+        "n": st.n,
+        "bias": st.mean,
+        "sigma": st.std,
+        "family_bic": fr.selected_bic,
+        "verdict": st.verdict,
+    }
+    for a in sorted(set(uw["anchor_id"].tolist())):
+        m = cal & (uw["anchor_id"].to_numpy() == a)
+        st = describe_errors(err[m], rng=seed, name=f"uwb_range.{a}", unit="m")
+        fr = fit_families(err[m], name=f"uwb_range.{a}")
+        sensors[f"uwb_range.{a}"] = SensorNoise.from_statistics(st, protocol=proto)
+        summary[str(a)] = {
+            "n": st.n,
+            "bias": st.mean,
+            "sigma": st.std,
+            "bias_ci": st.mean_ci_t.as_tuple(),
+            "family_bic": fr.selected_bic,
+            "verdict": st.verdict,
+        }
+    nm = NoiseModel(
+        sensors,
+        protocol=proto,
+        data_source="TUC-ProAut/libRSF Data_Indoor_UWB.txt (472342e)",
+        reference="the dataset's 2-D ground truth (gt2 lines)",
+        notes="written by roboloc.experiments.realdata.calibrate_tuc_ranges",
+    )
+    return nm, t_cal, summary
+
+
+def tuc_initial_heading(log: Log, distance: float = 0.05) -> float:
+    """Initial heading (rad) from the first ``distance`` m of ground-truth motion.
+
+    The data have no heading; the README suggests this (the robot stands still for 1.4 s,
+    so the ranges alone cannot give it). Used for the prior of every filter and reference.
+    """
+    tr = log.truth
+    x, y = tr["x"].to_numpy(), tr["y"].to_numpy()
+    d = np.hypot(x - x[0], y - y[0])
+    far = np.flatnonzero(d > distance)
+    if far.size == 0:
+        raise DataError(f"truth: the robot never moves {distance} m from its start")
+    i = int(far[0])
+    return float(math.atan2(y[i] - y[0], x[i] - x[0]))
+
+
+def _rmse(e: Array) -> float:
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=-1)))) if e.size else float("nan")
+
+
+def tuc_labyrinth_benchmark(
+    root: str | os.PathLike[str] | None = None,
+    *,
+    filters: tuple[str, ...] = ("ekf", "ukf", "pf"),
+    calib_fraction: float = 0.2,
+    gate_prob: float = 0.99,
+    heading_sigma: float = 0.1,
+    n_particles: int = 1000,
+    seed: int = 0,
+    noise_path: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
+    """Calibrate on the first part of the TUC run, then localize the whole run with ``localize``.
+
+    Configuration: ``sensors = ["uwb_range", "odometry"]`` (motion ``auto`` -> ``Unicycle``
+    driven by ``(v, omega)``, its noise the packaged defaults ``sigma_v = sigma_omega = 0.05``,
+    ``sigma_pos = 0.01``), the calibrated noise-model file (per-anchor bias and sigma),
+    ``sensor.uwb_range.gate_prob = gate_prob``, prior ``multilateration`` for the position and
+    :func:`tuc_initial_heading` +- ``heading_sigma`` for the heading.
+
+    Parameters
+    ----------
+    root : path, optional
+        Datasets root (see :func:`roboloc.io.datasets.find_dataset`).
+    filters : tuple of {"ekf", "ukf", "pf"}
+        Filters to run.
+    calib_fraction : float
+        Calibration subset: this fraction of the run from its start.
+    gate_prob : float
+        Chi-square gate probability of every range (1 = no gate).
+    heading_sigma : float
+        Prior standard deviation of the heading (rad).
+    n_particles : int
+        Particle filter size.
+    seed : int
+        Seed of the particle filter and of the calibration bootstrap.
+    noise_path : path, optional
+        Where to write the noise-model TOML; default a temporary file (its text is returned).
+
+    Returns
+    -------
+    dict
+        ``{"dataset", "calibration", "noise_model_toml", "config", "t_cal", "heading0",
+        "reference", "filters": {name: {"rmse_2d", "rmse_2d_heldout", "rmse_2d_calib",
+        "nees_2d", "n_updates", "n_gated", "runtime_s"}}}`` (m, s).
+    """
+    log = load_tuc_labyrinth(root)
+    nm, t_cal, summary = calibrate_tuc_ranges(log, calib_fraction, seed=seed)
+    heading = tuc_initial_heading(log)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(noise_path) if noise_path is not None else Path(tmp) / "tuc_noise.toml"
+        nm.save(path)
+        toml_text = path.read_text()
+        out: dict[str, Any] = {}
+        config: dict[str, Any] = {}
+        for name in filters:
+            overrides = {
+                "filter": name,
+                "sensors": ["uwb_range", "odometry"],
+                "noise_file": str(path),
+                "seed": int(seed),
+                "prior.heading": heading,
+                "prior.heading_sigma": float(heading_sigma),
+                "sensor.uwb_range.gate_prob": float(gate_prob),
+                "particles.n_particles": int(n_particles),
+            }
+            cfg = RunConfig.load(overrides=overrides)
+            config = {k: v for k, v in overrides.items() if k != "filter"}
+            est = localize(log, cfg)
+            out[name] = _tuc_figures(log, est, t_cal)
+    return {
+        "dataset": "tuc_labyrinth",
+        "calibration": summary,
+        "noise_model_toml": toml_text,
+        "config": config,
+        "t_cal": t_cal,
+        "heading0": heading,
+        "reference": dict(TUC_REFERENCE),
+        "filters": out,
+    }
+
+
+def _tuc_figures(log: Log, est: Any, t_cal: float) -> dict[str, Any]:
+    tr = log.truth
+    t = np.asarray(est.t)
+    pos = np.asarray(est.mean)[:, :2]
+    truth = np.c_[np.interp(t, tr["t"], tr["x"]), np.interp(t, tr["t"], tr["y"])]
+    e = pos - truth
+    held = t > t_cal
+    nz = nees(e, np.asarray(est.cov)[:, :2, :2])
+    n_up = sum(int(tr_.accepted.size) for tr_ in est.traces.values())
+    n_gated = sum(int((~tr_.accepted).sum()) for tr_ in est.traces.values())
+    return {
+        "rmse_2d": _rmse(e),
+        "rmse_2d_heldout": _rmse(e[held]),
+        "rmse_2d_calib": _rmse(e[~held]),
+        "nees_2d": float(np.mean(nz)),
+        "n_updates": n_up,
+        "n_gated": n_gated,
+        "runtime_s": float(est.runtime_s),
+        "state_names": list(est.state_names),
+    }
+
+
+# ============================================================================== UTIL flight
+def _pair_key(log: Log) -> Array:
+    td = log.tables["uwb_tdoa"]
+    return (td["anchor_a"].astype(str) + "-" + td["anchor_b"].astype(str)).to_numpy()
+
+
+def _anchor_xyz(log: Log) -> dict[str, Array]:
+    an = log.anchors
+    return {
+        str(a): np.array([x, y, z], dtype=np.float64)
+        for a, x, y, z in zip(an["anchor_id"], an["x"], an["y"], an["z"], strict=True)
+    }
+
+
+def calibrate_util(
+    log: Log,
+    *,
+    tdoa_window: tuple[float, float] = (6.4, 16.0),
+    imu_window: tuple[float, float] = (4.5, 6.2),
+    min_samples: int = 50,
+    families: tuple[str, ...] = ("normal", "student_t"),
+    seed: int = 0,
+) -> tuple[NoiseModel, dict[str, Any]]:
+    """Calibrate the UTIL flight's TDOA and IMU errors on calibration windows.
+
+    TDOA (per anchor pair ``a-b``): error = tdoa_m minus |q - b| - |q - a| with q the Vicon
+    antenna position (``truth``, interpolated) over ``tdoa_window`` (default: the first 9.6 s
+    of the flight, 6.4-16 s). :func:`describe_errors` gives the moments;
+    :func:`fit_families` over ``families`` selects the family by BIC (Student t for the heavy
+    NLOS tails, normal for clean pairs). Pairs with fewer than ``min_samples`` errors in the
+    window (the 3 stray rows) get no entry and are not used.
+
+    IMU: per-sample standard deviation of the readings about their mean, pooled over the three
+    axes, over ``imu_window`` (default 4.5-6.2 s: on the ground with the motors spinning, so
+    the vibration is included); entries ``imu.accel`` (m/s^2) / ``imu.gyro`` (rad/s) per
+    sample at the IMU rate, bias 0 (the stationary mean mixes bias and tilt; the filter
+    estimates the biases).
+
+    Returns
+    -------
+    noise_model : NoiseModel
+    summary : dict
+        Per pair ``{n, mean, std, median, family, loc, scale}``; IMU rate and sigmas.
+    """
+    tr = log.truth
+    td = log.tables["uwb_tdoa"]
+    t = td["t"].to_numpy()
+    q = np.c_[[np.interp(t, tr["t"], tr[c]) for c in ("x", "y", "z")]].T
+    anc = _anchor_xyz(log)
+    A = np.array([anc[a] for a in td["anchor_a"].astype(str)])
+    B = np.array([anc[b] for b in td["anchor_b"].astype(str)])
+    err = td["tdoa_m"].to_numpy() - (np.linalg.norm(B - q, axis=1) - np.linalg.norm(A - q, axis=1))
+    key = _pair_key(log)
+    cal = (t >= tdoa_window[0]) & (t < tdoa_window[1])
+    proto = (
+        f"UTIL const3-tdoa2-obs-log1, TDOA error against the Vicon antenna position over "
+        f"t = {tdoa_window[0]}-{tdoa_window[1]} s; IMU spread over t = {imu_window[0]}-"
+        f"{imu_window[1]} s (on the ground, motors on)"
+    )
+    sensors: dict[str, SensorNoise] = {}
+    summary: dict[str, Any] = {"tdoa_window": tdoa_window, "imu_window": imu_window}
+    for k in sorted(set(key.tolist())):
+        m = cal & (key == k)
+        if int(m.sum()) < min_samples:
+            continue
+        st = describe_errors(err[m], rng=seed, name=f"uwb_tdoa.{k}", unit="m")
+        fr = fit_families(err[m], families=families, name=f"uwb_tdoa.{k}")
+        sensors[f"uwb_tdoa.{k}"] = SensorNoise.from_statistics(st, fr, protocol=proto)
+        p = fr.fits[fr.selected_bic].params
+        summary[k] = {
+            "n": st.n,
+            "mean": st.mean,
+            "std": st.std,
+            "median": st.quantiles["p50"],
+            "family": fr.selected_bic,
+            "loc": p["loc"],
+            "scale": p["scale"],
+            **({"nu": p["nu"]} if "nu" in p else {}),
+        }
+    if not sensors:
+        raise DataError(f"uwb_tdoa: no pair has {min_samples} errors in {tdoa_window}")
+    imu = log.tables["imu"]
+    ti = imu["t"].to_numpy()
+    w = (ti >= imu_window[0]) & (ti < imu_window[1])
+    rate = 1.0 / float(np.median(np.diff(ti)))
+    summary["imu_rate_hz"] = rate
+    for name, cols, unit in (
+        ("imu.accel", ["ax", "ay", "az"], "m/s^2"),
+        ("imu.gyro", ["gx", "gy", "gz"], "rad/s"),
+    ):
+        X = imu.loc[w, cols].to_numpy()
+        dev = (X - X.mean(axis=0)).reshape(-1)
+        st = describe_errors(dev, rng=seed, name=name, unit=unit, n_boot=200)
+        sensors[name] = SensorNoise(
+            unit=unit,
+            n=st.n,
+            bias=0.0,
+            sigma=st.std,
+            sigma_ci=st.std_ci_chi2.as_tuple(),
+            noise={"family": "gaussian", "sigma": st.std, "bias": 0.0},
+            selected_by="manual",
+            verdict=st.verdict,
+            protocol=proto + f"; per sample at {rate:.1f} Hz, pooled over the 3 axes",
+        )
+        summary[name] = {"sigma_per_sample": st.std, "density": st.std / math.sqrt(rate)}
+    nm = NoiseModel(
+        sensors,
+        protocol=proto,
+        data_source="utiasDSL/util-uwb-dataset const3-tdoa2-obs-log1 (1a0ab4b)",
+        reference="Vicon pose streamed to the drone (estPose), UWB antenna = p + R t_uv",
+        notes="written by roboloc.experiments.realdata.calibrate_util",
+    )
+    return nm, summary
+
+
+def _tdoa_gaussian(entry: SensorNoise) -> Gaussian1D:
+    """The filter's Gaussian for a TDOA entry: the core of its family (location, scale).
+
+    Student t (heavy NLOS tails): N(loc, scale^2), the tails being left to the chi-square
+    gate; normal: N(mean, sigma^2).
+    """
+    fam = dict(entry.noise or {})
+    kind = fam.get("family", "gaussian")
+    if kind == "student_t":
+        return Gaussian1D(sigma=float(fam["scale"]), bias=float(fam.get("bias", 0.0)))
+    if kind == "gaussian":
+        return Gaussian1D(sigma=float(fam["sigma"]), bias=float(fam.get("bias", 0.0)))
+    raise ConfigError(f"noise family {kind!r}: expected 'student_t' or 'gaussian' for uwb_tdoa")
+
+
+@dataclass(frozen=True, eq=False)
+class UtilFlightRun:
+    """The pieces of a UTIL flight run for :func:`~roboloc.filters.run.run_filter`.
+
+    Attributes
+    ----------
+    model : StateSpaceModel
+        :class:`Inertial3D` motion, sensors ``uwb_tdoa/<a>-<b>`` (:class:`Tdoa3D`), control
+        ``imu``.
+    prior : Gaussian
+        Belief (15,) at ``t0``.
+    stream : Stream
+        IMU increments and TDOA, merged in time order.
+    filt : ExtendedKalmanFilter or ErrorStateEKF
+    gate_prob : dict
+        Chi-square gate probability per sensor.
+    t0 : float
+        Prior time (s).
+    u0 : ndarray (6,)
+        First IMU increment (held before the first control epoch).
+    lever_arm : ndarray (3,)
+        Antenna in the body frame (m).
+    config : dict
+        The options used.
+    """
+
+    model: StateSpaceModel
+    prior: Gaussian
+    stream: Stream
+    filt: Any
+    gate_prob: dict[str, float]
+    t0: float
+    u0: Array
+    lever_arm: Array
+    config: dict[str, Any]
+
+    def run(self) -> FilterResult:
+        """``run_filter`` with this run's options."""
+        return run_filter(
+            self.filt,
+            self.model,
+            self.prior,
+            self.stream,
+            t0=self.t0,
+            u0=self.u0,
+            gate_prob=self.gate_prob or None,
+        )
+
+
+def build_util_flight_run(
+    log: Log,
+    noise_model: NoiseModel,
+    *,
+    error_state: bool = False,
+    imu_rate_hz: float = 100.0,
+    gate_prob: float = 0.99,
+    prior_window: float = 1.0,
+    yaw0: float = 0.0,
+    yaw_sigma: float = 0.2,
+    accel_bias_sigma0: float = 0.1,
+    gyro_bias_sigma0: float = 0.01,
+    accel_bias_walk: float = 1e-3,
+    gyro_bias_walk: float = 1e-4,
+) -> UtilFlightRun:
+    """Build the 3-D IMU + TDOA run of the UTIL flight from a calibrated noise model.
+
+    * Motion: :class:`Inertial3D` (15 states) with ``accel_noise`` / ``gyro_noise`` the
+      densities of the noise model's ``imu.accel`` / ``imu.gyro`` per-sample sigmas
+      (sigma / sqrt(f_imu)); bias walks ``accel_bias_walk`` (m/s^3/sqrt(Hz)),
+      ``gyro_bias_walk`` (rad/s^2/sqrt(Hz)).
+    * Controls: the 1 kHz IMU averaged to ``imu_rate_hz`` (:func:`imu_controls`); each
+      increment acts on the interval that follows its first sample.
+    * Sensors: :class:`Tdoa3D` per calibrated pair with the antenna lever arm
+      :data:`~roboloc.io.datasets.util_flight.UTIL_TAG_LEVER_ARM`, noise N(loc, scale^2) of
+      the pair's calibrated family (:func:`_tdoa_gaussian`), chi-square gate ``gate_prob``.
+    * Prior at the first stream time: antenna position from :func:`multilaterate_tdoa` on the
+      per-pair medians of the first ``prior_window`` s (the drone sits on the ground), the
+      covariance inflated by 0.05 m per axis; velocity 0 +- 0.05 m/s; roll / pitch from the
+      mean accelerometer of that window (+- 0.05 rad); yaw ``yaw0`` +- ``yaw_sigma`` (the
+      Crazyflie is placed facing +x, as the upstream estimator assumes with its identity
+      initial attitude); biases 0 +- the given sigmas.
+
+    Parameters
+    ----------
+    log : Log
+        :func:`~roboloc.io.datasets.load_util_flight` (``truth`` is not used here).
+    noise_model : NoiseModel
+        From :func:`calibrate_util`.
+    error_state : bool
+        :class:`ErrorStateEKF` with local attitude errors, or the plain EKF.
+
+    Returns
+    -------
+    UtilFlightRun
+    """
+    nm = noise_model
+    for k in ("imu.accel", "imu.gyro"):
+        if k not in nm.sensors or nm.sensors[k].sigma is None:
+            raise ConfigError(f"noise_model: needs a {k!r} entry with a sigma (calibrate_util)")
+    imu = log.tables["imu"]
+    ti = imu["t"].to_numpy()
+    f_imu = 1.0 / float(np.median(np.diff(ti)))
+    sa = float(nm.sensors["imu.accel"].sigma) / math.sqrt(f_imu)  # type: ignore[arg-type]
+    sg = float(nm.sensors["imu.gyro"].sigma) / math.sqrt(f_imu)  # type: ignore[arg-type]
+    motion = Inertial3D(
+        accel_noise=sa,
+        gyro_noise=sg,
+        accel_bias_walk=accel_bias_walk,
+        gyro_bias_walk=gyro_bias_walk,
+        bias=True,
+        error_state=error_state,
+    )
+    lever = np.asarray(UTIL_TAG_LEVER_ARM, dtype=np.float64)
+    anc = _anchor_xyz(log)
+    td = log.tables["uwb_tdoa"]
+    key = _pair_key(log)
+    t = td["t"].to_numpy()
+    z = td["tdoa_m"].to_numpy()
+    pairs = sorted(k.split(".", 1)[1] for k in nm.sensors if k.startswith("uwb_tdoa."))
+    if not pairs:
+        raise ConfigError("noise_model: no 'uwb_tdoa.<a>-<b>' entries (calibrate_util)")
+    sensors: dict[str, Tdoa3D] = {}
+    noises: dict[str, Gaussian1D] = {}
+    for k in pairs:
+        a, b = k.split("-")
+        if a not in anc or b not in anc:
+            raise ConfigError(f"noise_model: pair {k!r} names an anchor the log does not have")
+        noises[k] = _tdoa_gaussian(nm.sensors[f"uwb_tdoa.{k}"])
+        sensors[f"uwb_tdoa/{k}"] = Tdoa3D(
+            anc[a], anc[b], lever, noises[k], motion.dim, error_state=error_state
+        )
+    tu, u = imu_controls(
+        ti, imu[["ax", "ay", "az"]].to_numpy(), imu[["gx", "gy", "gz"]].to_numpy(), imu_rate_hz
+    )
+    per: dict[str, tuple[Array, Array]] = {"imu": (tu, u)}
+    for k in pairs:
+        m = key == k
+        per[f"uwb_tdoa/{k}"] = (t[m], z[m])
+    stream = Stream.merge(per)
+    t0 = float(stream.times[0])
+
+    # ---- prior (data of the first prior_window s only)
+    w0 = t < t0 + prior_window
+    ks = [k for k in pairs if np.any(w0 & (key == k))]
+    med = np.array([np.median(z[w0 & (key == k)]) for k in ks])
+    A = np.array([anc[k.split("-")[0]] for k in ks])
+    B = np.array([anc[k.split("-")[1]] for k in ks])
+    g0 = multilaterate_tdoa(
+        A,
+        B,
+        med,
+        [noises[k].sigma for k in ks],
+        dims=3,
+        bias=[noises[k].mean for k in ks],
+    )
+    wi = ti < t0 + prior_window
+    f0 = imu.loc[wi, ["ax", "ay", "az"]].to_numpy().mean(axis=0)
+    roll = math.atan2(f0[1], f0[2])
+    pitch = math.atan2(-f0[0], math.hypot(f0[1], f0[2]))
+    Rz = so3_exp(np.array([0.0, 0.0, yaw0]))
+    Ry = so3_exp(np.array([0.0, pitch, 0.0]))
+    Rx = so3_exp(np.array([roll, 0.0, 0.0]))
+    phi0 = so3_log(Rz @ Ry @ Rx)
+    p0 = g0.mean - so3_exp(phi0) @ lever
+    mean0 = np.r_[p0, np.zeros(3), phi0, np.zeros(6)]
+    sd = np.r_[
+        np.sqrt(np.diag(g0.cov)) + 0.05,
+        [0.05] * 3,
+        [0.05, 0.05, yaw_sigma],
+        [accel_bias_sigma0] * 3,
+        [gyro_bias_sigma0] * 3,
+    ]
+    prior = Gaussian(mean0, np.diag(sd**2))
+    filt: Any = ErrorStateEKF() if error_state else ExtendedKalmanFilter()
+    gates = {name: float(gate_prob) for name in sensors} if gate_prob < 1.0 else {}
+    config = {
+        "filter": "eskf" if error_state else "ekf",
+        "imu_rate_hz": float(imu_rate_hz),
+        "gate_prob": float(gate_prob),
+        "accel_noise_density": sa,
+        "gyro_noise_density": sg,
+        "accel_bias_walk": accel_bias_walk,
+        "gyro_bias_walk": gyro_bias_walk,
+        "accel_bias_sigma0": accel_bias_sigma0,
+        "gyro_bias_sigma0": gyro_bias_sigma0,
+        "prior_window": prior_window,
+        "yaw0": yaw0,
+        "yaw_sigma": yaw_sigma,
+        "prior_mean": mean0.tolist(),
+        "prior_std": sd.tolist(),
+        "lever_arm": lever.tolist(),
+        "tdoa_noise": {k: {"bias": v.mean, "sigma": v.sigma} for k, v in noises.items()},
+        "state_names": list(motion.state_names),
+    }
+    return UtilFlightRun(
+        StateSpaceModel(motion, sensors, frozenset({"imu"})),
+        prior,
+        stream,
+        filt,
+        gates,
+        t0,
+        u[0].copy(),
+        lever,
+        config,
+    )
+
+
+def antenna_track(
+    result: FilterResult, lever_arm: Array, error_state: bool = False
+) -> tuple[Array, Array]:
+    """Antenna positions q = p + R(phi) l (T, 3) and their covariances J P J^T (T, 3, 3).
+
+    ``J = [I, 0, -R [l]x J_r(phi), 0]`` (``J_r`` dropped for local attitude errors).
+    """
+    T = result.mean.shape[0]
+    q = np.empty((T, 3))
+    P = np.empty((T, 3, 3))
+    L = skew(np.asarray(lever_arm, dtype=np.float64))
+    n = result.mean.shape[1]
+    for k in range(T):
+        x = result.mean[k]
+        R = so3_exp(x[6:9])
+        q[k] = x[0:3] + R @ lever_arm
+        J = np.zeros((3, n))
+        J[:, 0:3] = np.eye(3)
+        dq = -R @ L
+        J[:, 6:9] = dq if error_state else dq @ right_jacobian(x[6:9])
+        P[k] = J @ result.cov[k] @ J.T
+    return q, P
+
+
+def util_flight_benchmark(
+    root: str | os.PathLike[str] | None = None,
+    *,
+    variants: tuple[str, ...] = ("ekf", "eskf"),
+    tdoa_window: tuple[float, float] = (6.4, 16.0),
+    imu_window: tuple[float, float] = (4.5, 6.2),
+    eval_window: tuple[float, float] = (6.4, 60.0),
+    imu_rate_hz: float = 100.0,
+    gate_prob: float = 0.99,
+    seed: int = 0,
+    noise_path: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
+    """Calibrate on the early flight, run the 3-D IMU + TDOA filter(s), score against Vicon.
+
+    The accuracy is the RMSE of the estimated antenna position against the Vicon antenna
+    position (``truth``, interpolated to the filter epochs) over ``eval_window`` (the
+    authors' 6.4-60 s), also on its held-out part after ``tdoa_window``; horizontal and
+    vertical RMSE; mean 3-D NEES of the antenna position.
+
+    Parameters
+    ----------
+    variants : tuple of {"ekf", "eskf"}
+        Plain EKF on the rotation-vector state and / or the error-state EKF.
+    tdoa_window, imu_window : (float, float)
+        Calibration windows (s), see :func:`calibrate_util`.
+    eval_window : (float, float)
+        Scoring window (s).
+    imu_rate_hz : float
+        Control rate after averaging the 1 kHz IMU.
+    gate_prob : float
+        Chi-square gate probability of every TDOA (1 = none).
+    seed : int
+        Calibration bootstrap seed.
+    noise_path : path, optional
+        Where to write the noise-model TOML (default: a temporary file; text returned).
+
+    Returns
+    -------
+    dict
+        ``{"dataset", "calibration", "noise_model_toml", "reference", "variants": {name:
+        {"rmse_3d", "rmse_3d_heldout", "rmse_horizontal", "rmse_vertical", "nees_3d",
+        "n_updates", "n_gated", "runtime_s", "n_epochs", "config"}}}``.
+    """
+    log = load_util_flight(root, truth_point="antenna")
+    nm, summary = calibrate_util(log, tdoa_window=tdoa_window, imu_window=imu_window, seed=seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(noise_path) if noise_path is not None else Path(tmp) / "util_noise.toml"
+        nm.save(path)
+        toml_text = path.read_text()
+        nm = NoiseModel.load(path)  # the run uses what the file says
+    tr = log.truth
+    out: dict[str, Any] = {}
+    for v in variants:
+        if v not in ("ekf", "eskf"):
+            raise ConfigError(f"variants: expected 'ekf' or 'eskf', got {v!r}")
+        run = build_util_flight_run(
+            log, nm, error_state=(v == "eskf"), imu_rate_hz=imu_rate_hz, gate_prob=gate_prob
+        )
+        start = time.perf_counter()
+        res = run.run()
+        wall = time.perf_counter() - start
+        q, P = antenna_track(res, run.lever_arm, error_state=(v == "eskf"))
+        ev = (res.t >= eval_window[0]) & (res.t <= eval_window[1])
+        truth = np.c_[[np.interp(res.t[ev], tr["t"], tr[c]) for c in ("x", "y", "z")]].T
+        e = q[ev] - truth
+        held = res.t[ev] >= tdoa_window[1]
+        n_up = sum(int(s.accepted.size) for s in res.traces.values())
+        n_gated = sum(int((~s.accepted).sum()) for s in res.traces.values())
+        out[v] = {
+            "rmse_3d": _rmse(e),
+            "rmse_3d_heldout": _rmse(e[held]),
+            "rmse_horizontal": _rmse(e[:, :2]),
+            "rmse_vertical": _rmse(e[:, 2:]),
+            "nees_3d": float(np.mean(nees(e, P[ev]))),
+            "n_updates": n_up,
+            "n_gated": n_gated,
+            "runtime_s": float(res.runtime_s),
+            "wall_s": wall,
+            "n_epochs": int(res.t.size),
+            "final_bias": res.mean[-1, 9:15].tolist(),
+            "config": run.config,
+        }
+    return {
+        "dataset": "util_flight_const3",
+        "calibration": summary,
+        "noise_model_toml": toml_text,
+        "eval_window": eval_window,
+        "reference": dict(UTIL_REFERENCE),
+        "variants": out,
+    }
+
+
+def _main() -> None:  # pragma: no cover - the docs' regeneration command
+    import json
+    import sys
+
+    which = sys.argv[1:] or ["tuc", "util"]
+    res: dict[str, Any] = {}
+    if "tuc" in which:
+        r = tuc_labyrinth_benchmark()
+        r.pop("noise_model_toml")
+        res["tuc"] = r
+    if "util" in which:
+        r = util_flight_benchmark()
+        r.pop("noise_model_toml")
+        res["util"] = r
+    print(json.dumps(res, indent=1, default=str))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _main()

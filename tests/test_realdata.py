@@ -1,0 +1,251 @@
+"""Real-data benchmarks (``roboloc.experiments.realdata``) against independent references.
+
+TUC labyrinth: roboloc's EKF / UKF / PF through ``localize`` (calibrated on the first 20 % of
+the run) must beat a FilterPy EKF built here from scratch (unicycle from the wheel speeds,
+sigma 0.05 m/s per wheel, range sigma 0.15 m, 99 % chi-square gate), which is also checked to
+be better than dead reckoning and least squares on the last four ranges (the README's
+0.137 / 1.63 / 0.19 m). UTIL flight: the 3-D IMU + TDOA EKF / ESKF must beat the dataset
+authors' ESKF (0.255 m 3-D RMSE over t = 6.4-60 s against the Vicon antenna position).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from roboloc.calibrate import NoiseModel
+from roboloc.experiments.realdata import (
+    TUC_REFERENCE,
+    UTIL_REFERENCE,
+    tuc_initial_heading,
+    tuc_labyrinth_benchmark,
+    util_flight_benchmark,
+)
+from roboloc.io.datasets import load_tuc_labyrinth
+
+pytestmark = pytest.mark.dataset
+
+TUC_FOLDER = "tuc_labyrinth_uwb_wheel_odometry"
+UTIL_FOLDER = "util_flight_const3_tdoa2_obstacles"
+
+
+def _need(datasets_dir: Path, folder: str) -> Path:
+    if not (datasets_dir / folder).is_dir():
+        pytest.skip(f"dataset folder {folder} not found in {datasets_dir}")
+    return datasets_dir
+
+
+# ------------------------------------------------------------------ independent TUC references
+def _tuc_arrays(root: Path) -> dict[str, np.ndarray]:
+    """Parse the raw file directly (not through roboloc's loader), README's recipe."""
+    with open(root / TUC_FOLDER / "Data_Indoor_UWB.txt") as fh:
+        rows = [ln.split() for ln in fh]
+    R = np.array([r[1:7] for r in rows if r and r[0] == "range2"], float)
+    O = np.array([r[1:9] for r in rows if r and r[0] == "odom2diff"], float)
+    G = np.array([r[1:4] for r in rows if r and r[0] == "gt2"], float)
+    return {"R": R, "O": O, "G": G}
+
+
+def _filterpy_ekf(d: dict[str, np.ndarray], heading0: float) -> np.ndarray:
+    """FilterPy EKF: x = (x, y, heading), wheel speeds as input, gated ranges. -> (T, 2)."""
+    from filterpy.kalman import ExtendedKalmanFilter as FPEKF
+
+    R, O = d["R"], d["O"]
+    b = O[0, 4]
+    vl, vr = O[:, 1], O[:, 2]  # c3, c4; w = (c4 - c3) / (2 b) (README wheel model)
+    t = R[:, 0]
+    ekf = FPEKF(dim_x=3, dim_z=1)
+    # prior: least squares on the ranges of the first 1.3 s (the robot stands still)
+    still = t < 1.3
+    p0 = _ls_position(R[still, 3:5], R[still, 1], np.array([1.0, 1.0]))
+    ekf.x = np.array([p0[0], p0[1], heading0])
+    ekf.P = np.diag([0.1**2, 0.1**2, 0.1**2])
+    ekf.R = np.array([[0.15**2]])
+    gate = 6.634896601021214  # chi2.ppf(0.99, 1)
+    M = np.diag([0.05**2, 0.05**2])
+    out = np.empty((t.size, 2))
+    for k in range(t.size):
+        if k > 0:
+            dt = t[k] - t[k - 1]
+            v = 0.5 * (vl[k - 1] + vr[k - 1])
+            w = (vr[k - 1] - vl[k - 1]) / (2.0 * b)
+            th = ekf.x[2]
+            F = np.array([[1, 0, -v * dt * math.sin(th)], [0, 1, v * dt * math.cos(th)], [0, 0, 1]])
+            V = np.array(
+                [
+                    [0.5 * dt * math.cos(th), 0.5 * dt * math.cos(th)],
+                    [0.5 * dt * math.sin(th), 0.5 * dt * math.sin(th)],
+                    [-dt / (2 * b), dt / (2 * b)],
+                ]
+            )
+            ekf.x = ekf.x + np.array([v * dt * math.cos(th), v * dt * math.sin(th), w * dt])
+            ekf.P = F @ ekf.P @ F.T + V @ M @ V.T
+        a = R[k, 3:5]
+
+        def hx(x: np.ndarray, a: np.ndarray = a) -> np.ndarray:
+            return np.array([math.hypot(x[0] - a[0], x[1] - a[1])])
+
+        def HJ(x: np.ndarray, a: np.ndarray = a) -> np.ndarray:
+            r = max(math.hypot(x[0] - a[0], x[1] - a[1]), 1e-9)
+            return np.array([[(x[0] - a[0]) / r, (x[1] - a[1]) / r, 0.0]])
+
+        H = HJ(ekf.x)
+        y = R[k, 1] - hx(ekf.x)[0]
+        S = float((H @ ekf.P @ H.T)[0, 0]) + 0.15**2
+        if y * y / S <= gate:
+            ekf.update(np.array([R[k, 1]]), HJ, hx)
+        out[k] = ekf.x[:2]
+    return out
+
+
+def _ls_position(anchors: np.ndarray, ranges: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """Gauss-Newton least squares of one 2-D position from ranges (independent code)."""
+    p = np.array(x0, float)
+    for _ in range(50):
+        d = p - anchors
+        r = np.linalg.norm(d, axis=1)
+        J = d / r[:, None]
+        step = np.linalg.lstsq(J, ranges - r, rcond=None)[0]
+        p = p + step
+        if np.linalg.norm(step) < 1e-10:
+            break
+    return p
+
+
+def _ls_last4(d: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on the last four ranges (one per anchor), batched Gauss-Newton."""
+    R = d["R"]
+    T = R.shape[0]
+    idx = np.arange(3, T)
+    sel = idx[:, None] - np.arange(4)[None, :]  # (T-3, 4)
+    A = R[sel][..., 3:5]
+    z = R[sel][..., 1]
+    p = A.mean(axis=1)
+    for _ in range(30):
+        dd = p[:, None, :] - A
+        r = np.linalg.norm(dd, axis=-1)
+        J = dd / r[..., None]
+        JtJ = np.einsum("tki,tkj->tij", J, J)
+        Jtr = np.einsum("tki,tk->ti", J, z - r)
+        p = p + np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+    return R[idx, 0], p
+
+
+def _dead_reckoning(d: dict[str, np.ndarray], heading0: float) -> np.ndarray:
+    O, G = d["O"], d["G"]
+    b = O[0, 4]
+    v = 0.5 * (O[:, 1] + O[:, 2])
+    w = (O[:, 2] - O[:, 1]) / (2.0 * b)
+    x, y, th = G[0, 1], G[0, 2], heading0
+    out = np.empty((O.shape[0], 2))
+    out[0] = (x, y)
+    for k in range(1, O.shape[0]):
+        dt = O[k, 0] - O[k - 1, 0]
+        x += v[k - 1] * dt * math.cos(th)
+        y += v[k - 1] * dt * math.sin(th)
+        th += w[k - 1] * dt
+        out[k] = (x, y)
+    return out
+
+
+def _rmse_vs_truth(t: np.ndarray, p: np.ndarray, G: np.ndarray) -> float:
+    tx = np.interp(t, G[:, 0], G[:, 1])
+    ty = np.interp(t, G[:, 0], G[:, 2])
+    return float(np.sqrt(np.mean((p[:, 0] - tx) ** 2 + (p[:, 1] - ty) ** 2)))
+
+
+@pytest.fixture(scope="module")
+def tuc_refs(datasets_dir: Path) -> dict[str, float]:
+    root = _need(datasets_dir, TUC_FOLDER)
+    d = _tuc_arrays(root)
+    heading0 = tuc_initial_heading(load_tuc_labyrinth(root))
+    t = d["R"][:, 0]
+    ekf = _rmse_vs_truth(t, _filterpy_ekf(d, heading0), d["G"])
+    dr = _rmse_vs_truth(d["O"][:, 0], _dead_reckoning(d, heading0), d["G"])
+    tl, pl = _ls_last4(d)
+    ls = _rmse_vs_truth(tl, pl, d["G"])
+    return {"filterpy_ekf": ekf, "dead_reckoning": dr, "least_squares": ls}
+
+
+@pytest.fixture(scope="module")
+def tuc_bench(datasets_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    root = _need(datasets_dir, TUC_FOLDER)
+    noise = tmp_path_factory.mktemp("tuc") / "noise.toml"
+    return tuc_labyrinth_benchmark(root, noise_path=noise, seed=0) | {"noise_path": noise}
+
+
+def test_tuc_references_reproduced(tuc_refs: dict[str, float]) -> None:
+    """The independent references land near the README's figures (0.137 / 1.63 / 0.19 m)."""
+    assert tuc_refs["filterpy_ekf"] < 0.2
+    assert tuc_refs["filterpy_ekf"] < tuc_refs["least_squares"] < tuc_refs["dead_reckoning"]
+    assert tuc_refs["dead_reckoning"] > 1.0
+    assert abs(tuc_refs["least_squares"] - TUC_REFERENCE["least_squares_last4_rmse_2d"]) < 0.05
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf", "pf"])
+def test_tuc_roboloc_beats_filterpy_ekf(
+    name: str, tuc_bench: dict[str, Any], tuc_refs: dict[str, float]
+) -> None:
+    r = tuc_bench["filters"][name]
+    assert r["rmse_2d"] < tuc_refs["filterpy_ekf"]
+    assert r["rmse_2d"] < TUC_REFERENCE["filterpy_ekf_rmse_2d"]
+    # held out (after the calibration subset): still better than the reference on the whole run
+    assert r["rmse_2d_heldout"] < tuc_refs["filterpy_ekf"]
+    assert r["n_gated"] > 0
+
+
+def test_tuc_noise_model_from_calibration(tuc_bench: dict[str, Any]) -> None:
+    """The run used the noise file written by the calibration (per-anchor bias and sigma)."""
+    nm = NoiseModel.load(tuc_bench["noise_path"])
+    cal = tuc_bench["calibration"]
+    for a in ("105", "107", "108", "109"):
+        e = nm.sensors[f"uwb_range.{a}"]
+        assert e.bias == pytest.approx(cal[a]["bias"])
+        assert 0.0 < e.bias < 0.3 and 0.05 < e.sigma < 0.4  # positive range bias (README)
+        assert e.n < 0.25 * 1827  # calibration subset only
+    assert tuc_bench["t_cal"] < 0.25 * 930.0
+
+
+# ------------------------------------------------------------------ UTIL flight
+@pytest.fixture(scope="module")
+def util_bench(datasets_dir: Path) -> dict[str, Any]:
+    root = _need(datasets_dir, UTIL_FOLDER)
+    return util_flight_benchmark(root, variants=("eskf",))
+
+
+def _check_util(r: dict[str, Any]) -> None:
+    assert r["rmse_3d"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
+    assert r["rmse_3d_heldout"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
+    assert r["rmse_horizontal"] < UTIL_REFERENCE["authors_eskf_rmse_horizontal"]
+    assert r["rmse_vertical"] < UTIL_REFERENCE["authors_eskf_rmse_vertical"]
+    assert 0 < r["n_gated"] < 0.2 * r["n_updates"]
+
+
+def test_util_flight_eskf_beats_authors_eskf(util_bench: dict[str, Any]) -> None:
+    _check_util(util_bench["variants"]["eskf"])
+
+
+@pytest.mark.slow
+def test_util_flight_ekf_beats_authors_eskf(datasets_dir: Path, util_bench: dict[str, Any]) -> None:
+    """The plain EKF on the rotation-vector state (slower: ~20 s) gives the same figures."""
+    r = util_flight_benchmark(_need(datasets_dir, UTIL_FOLDER), variants=("ekf",))["variants"]
+    _check_util(r["ekf"])
+    assert r["ekf"]["rmse_3d"] == pytest.approx(util_bench["variants"]["eskf"]["rmse_3d"], abs=0.01)
+
+
+def test_util_flight_calibration_window(util_bench: dict[str, Any]) -> None:
+    cal = util_bench["calibration"]
+    assert tuple(cal["tdoa_window"]) == (6.4, 16.0)
+    pairs = [k for k in cal if "-" in k]
+    assert len(pairs) == 8  # the 3 stray rows get no entry
+    assert {cal[k]["family"] for k in pairs} <= {"normal", "student_t"}
+    assert all(cal[k]["n"] < 700 for k in pairs)  # calibration window only
+    cfg = util_bench["variants"]["eskf"]["config"]
+    for k in pairs:  # the filter's TDOA noise is the calibrated family's core
+        assert cfg["tdoa_noise"][k]["bias"] == pytest.approx(cal[k]["loc"])
+        assert cfg["tdoa_noise"][k]["sigma"] == pytest.approx(cal[k]["scale"])
+    assert cfg["accel_noise_density"] == pytest.approx(cal["imu.accel"]["density"])
