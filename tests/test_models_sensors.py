@@ -272,3 +272,20 @@ def test_wrong_state_shape():
         s.h(np.zeros(2))
     with pytest.raises(ShapeError, match="z"):
         s.logpdf(np.zeros(2), np.zeros(3))
+
+
+def test_logpdf_from_h_equals_logpdf_for_scalar_noise_sensors():
+    """logpdf_h(z, h(x)) is the particle filter's shortcut; it must equal logpdf(z, x)."""
+    from roboloc.models.noise import Gaussian1D, StudentT
+    from roboloc.models.sensors import Barometer, Rssi, UwbRange, UwbTdoa
+
+    rng = np.random.default_rng(9)
+    x = rng.normal([2.0, 1.0, 1.5], 0.5, size=(200, 3))
+    for s in (
+        UwbRange(anchor=(0.0, 0.0, 2.0), state_dim=3, dims=3, noise=StudentT(0.1, 4.0, 0.05)),
+        UwbTdoa(anchor_a=(0, 0, 2), anchor_b=(5, 0, 2), state_dim=3, dims=3),
+        Rssi(beacon=(1.0, 1.0, 2.0), state_dim=3, dims=3),
+        Barometer(state_dim=3, noise=Gaussian1D(0.2, bias=0.3)),
+    ):
+        z = s.sample(x[0], rng)
+        np.testing.assert_allclose(s.logpdf_h(z, s.h(x)), s.logpdf(z, x), rtol=1e-12, atol=1e-12)

@@ -111,6 +111,24 @@ class ParticleSet:
         object.__setattr__(self, "_lw_norm", lw - total)
 
     @classmethod
+    def trusted(
+        cls,
+        x: Array,
+        log_w_normalised: Array,
+        ess_pre: float = float("nan"),
+        resampled: bool = False,
+    ) -> ParticleSet:
+        """Build without validation from log weights that already sum to one in the linear
+        domain (particle filters use this for their own outputs)."""
+        ps = object.__new__(cls)
+        object.__setattr__(ps, "x", x)
+        object.__setattr__(ps, "log_w", log_w_normalised)
+        object.__setattr__(ps, "ess_pre", ess_pre)
+        object.__setattr__(ps, "resampled", resampled)
+        object.__setattr__(ps, "_lw_norm", log_w_normalised)
+        return ps
+
+    @classmethod
     def uniform(cls, x: ArrayLike) -> ParticleSet:
         """Equally weighted particles."""
         x = np.asarray(x, dtype=np.float64)

@@ -148,6 +148,14 @@ class LinearGaussianProposal:
         return gaussian_logpdf(np.asarray(x_new) - mean, cov)
 
 
+def _logsumexp(a: Array) -> float:
+    """log(sum(exp(a))) for a 1-D array, stable; -inf if every entry is -inf."""
+    m = float(np.max(a))
+    if not np.isfinite(m):
+        return m
+    return m + float(np.log(np.sum(np.exp(a - m))))
+
+
 def _check_ll(ll: Any, n: int, what: str) -> Array:
     a = np.asarray(ll, dtype=np.float64)
     if a.shape != (n,):
@@ -330,9 +338,13 @@ class ParticleFilter(BayesFilter):
         S = (dz * w_prev[:, None]).T @ dz + R
         S = 0.5 * (S + S.T)
         nis = float(innov @ np.linalg.solve(S, innov))
-        ll = _check_ll(sensor.logpdf(z, x), N, "sensor.logpdf")
+        # additive-noise sensors give log p(z | x) from the h(x) just computed (no second
+        # geometry pass); others evaluate logpdf(z, x)
+        from_h = getattr(sensor, "logpdf_h", None)
+        ll_raw = from_h(z, zhat) if from_h is not None else sensor.logpdf(z, x)
+        ll = _check_ll(ll_raw, N, "sensor.logpdf")
         lw = lw_prev + ll
-        loglik = float(logsumexp(lw))
+        loglik = _logsumexp(lw)
         if gate is not None and not nis <= gate:
             return belief, UpdateInfo(innov, S, nis, loglik, accepted=False)
         if not np.isfinite(loglik):
@@ -342,13 +354,14 @@ class ParticleFilter(BayesFilter):
                 "measurement noise R, or a gate (gate_prob) to reject outliers"
             )
         lw = lw - loglik
-        ess = float(np.exp(-logsumexp(2.0 * lw)))
+        w = np.exp(lw)
+        ess = float(1.0 / np.dot(w, w))
         info = UpdateInfo(innov, S, nis, loglik, accepted=True)
         if self.ess_threshold >= 1.0 or ess < self.ess_threshold * N:
-            idx = RESAMPLERS[self.resampler](np.exp(lw), rng)
-            post = ParticleSet(x[idx], np.full(N, -np.log(N)), ess_pre=ess, resampled=True)
+            idx = RESAMPLERS[self.resampler](w, rng)
+            post = ParticleSet.trusted(x[idx], np.full(N, -np.log(N)), ess, True)
         else:
-            post = ParticleSet(x, lw, ess_pre=ess, resampled=False)
+            post = ParticleSet.trusted(x, lw, ess, False)
         return post, info
 
     def step(

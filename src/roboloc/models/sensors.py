@@ -155,6 +155,12 @@ class _ScalarNoiseSensor:
         zz = _meas(z, 1)[..., 0]
         return np.asarray(self.noise.logpdf(zz - self._g(_state(x, self._n))))
 
+    def logpdf_h(self, z: Array, zhat: Array) -> Array:
+        """log p(z | x) from zhat = h(x) (..., 1): the noise is additive, so this equals
+        :meth:`logpdf` without a second evaluation of the geometry."""
+        zz = _meas(z, 1)[..., 0]
+        return np.asarray(self.noise.logpdf(zz - (np.asarray(zhat)[..., 0] - self.noise.mean)))
+
     def sample(self, x: Array, rng: np.random.Generator) -> Array:
         """g(x) + noise.sample, x (..., n) -> (..., 1)."""
         g = self._g(_state(x, self._n))
