@@ -96,3 +96,36 @@ def test_bench_smoke_writes_report(tmp_path, capsys):
     assert set(rep["cases"]) == {"kf", "ekf"} and rep["agreement_ok"] is True
     assert "agreement checks: all passed" in capsys.readouterr().out
     assert main(["bench", "--smoke", "--out", str(tmp_path), "--cases", "nope"]) == 1
+
+
+def test_evaluate_reports_the_table_one_split_on_simulated_logs(sim_log, tmp_path):
+    """e (overall error) of the split equals the error against the noise-free truth computed
+    here by hand; e_m of a range sensor equals its residuals against the noise-free geometry."""
+    import json
+
+    from roboloc.io import read_log
+    from roboloc.io.estimate import read_estimate
+
+    est = tmp_path / "est"
+    assert (
+        main(["run", str(sim_log), "--filter", "ekf", "--sensors", "uwb_range", "--out", str(est)])
+        == 0
+    )
+    out = tmp_path / "m.json"
+    assert main(["evaluate", str(est), "--truth", str(sim_log), "--out", str(out)]) == 0
+    split = json.loads(out.read_text())["details"]["error_split"]
+    e_hat = read_estimate(est)
+    lg = read_log(sim_log)
+    clean = lg.tables["truth_clean"]
+    tc = clean["t"].to_numpy()
+    truth = np.column_stack([np.interp(e_hat.t, tc, clean[c].to_numpy()) for c in ("x", "y")])
+    e = truth - e_hat.mean[:, :2]
+    np.testing.assert_allclose(split["e"]["mean_square"], np.mean(e**2, axis=0), rtol=1e-9)
+    rng = lg.tables["uwb_range"]
+    a1 = rng[rng["anchor_id"] == "A1"]
+    anc = lg.anchors.set_index("anchor_id").loc["A1"]
+    p = np.column_stack([np.interp(a1["t"], tc, clean[c].to_numpy()) for c in ("x", "y")])
+    z_tag = float(lg.meta.get("tag_height", 0.0))
+    geo = np.sqrt((p[:, 0] - anc["x"]) ** 2 + (p[:, 1] - anc["y"]) ** 2 + (z_tag - anc["z"]) ** 2)
+    em = a1["range_m"].to_numpy() - geo
+    assert split["e_m"]["uwb_range/A1"]["mean"][0] == pytest.approx(em.mean(), abs=1e-9)

@@ -27,13 +27,19 @@ log = logging.getLogger(__name__)
 
 
 def _truth_states(
-    truth: Any, est_t: np.ndarray, est_mean: np.ndarray, names: tuple[str, ...]
+    truth: Any,
+    est_t: np.ndarray,
+    est_mean: np.ndarray,
+    names: tuple[str, ...],
+    *,
+    clip: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """True states at the truth times: x, y, z, yaw from the truth table, every other state
     (velocities, biases) from the estimate interpolated to those times (the PCRLB's
-    linearisation point; documented approximation)."""
+    linearisation point; documented approximation). ``clip`` keeps only the truth rows inside
+    the estimate's time span."""
     tt = np.asarray(truth["t"], dtype=np.float64)
-    lo, hi = max(tt[0], est_t[0]), min(tt[-1], est_t[-1])
+    lo, hi = (max(tt[0], est_t[0]), min(tt[-1], est_t[-1])) if clip else (tt[0], tt[-1])
     keep = (tt >= lo) & (tt <= hi)
     tt = tt[keep]
     states = np.empty((tt.size, len(names)))
@@ -88,7 +94,7 @@ def evaluate_estimate(
         if t_s.size >= 2:
             pcrlb = pcrlb_for_run(plan.model, plan.stream, t_s, states, plan.prior.cov)
     angle = () if est.yaw_column is None else (est.yaw_column,)
-    return evaluate(
+    ev = evaluate(
         est.result,
         tt,
         tpos,
@@ -98,6 +104,43 @@ def evaluate_estimate(
         align=align,
         pcrlb=pcrlb,
     )
+    if "truth_clean" in lg.tables and len(lg.tables["truth_clean"]):
+        ev.details["error_split"] = _table_one(est, lg, pos_cols)
+    return ev
+
+
+def _table_one(est: Any, lg: Any, pos_cols: list[int]) -> dict[str, Any]:
+    """The error split of Table I on the position (simulated logs hold the noise-free truth):
+    e_r per step, e_m per sensor, e_p and e per epoch, and the variance reduction achieved
+    by the fusion (E[e^2] / E[e_p^2]) next to the filter's own prediction (C / P)."""
+    from roboloc.eval.errorsplit import error_split_from_run
+    from roboloc.localize import RunConfig, plan_run
+
+    plan = plan_run(lg, RunConfig.from_dict(est.config))
+    clean = lg.tables["truth_clean"]
+    t_c, states = _truth_states(clean, est.t, est.mean, est.state_names, clip=False)
+    if t_c[0] > est.t[0] or t_c[-1] < est.t[-1]:
+        return {"skipped": "truth_clean does not cover every epoch of the run"}
+    split = error_split_from_run(
+        est.result, plan.model, plan.stream, t_c, states, state_slice=np.asarray(pos_cols)
+    )
+    st = split.statistics()
+
+    def one(e: Any) -> dict[str, Any] | None:
+        if e is None:
+            return None
+        return {"n": e.n, "mean": e.mean, "var": e.var, "mean_square": e.mean_square}
+
+    return {
+        "convention": split.convention,
+        "components": [est.state_names[i] for i in pos_cols],
+        "e_r": one(st.e_r),
+        "e_m": {k: one(v) for k, v in st.e_m.items()},
+        "e_p": one(st.e_p),
+        "e": one(st.e),
+        "variance_reduction": st.reduction,
+        "predicted_variance_reduction": st.predicted_reduction,
+    }
 
 
 def evaluate_from_cli(
