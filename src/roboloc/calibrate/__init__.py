@@ -4,12 +4,22 @@ Statistics of errors against a reference system (:mod:`~roboloc.calibrate.stats`
 fits and outlier / NLOS flags (:mod:`~roboloc.calibrate.fit`), Allan deviation of static IMU
 records (:mod:`~roboloc.calibrate.allan`), the noise-model file
 (:mod:`~roboloc.calibrate.noisefile`), the technique advisor
-(:mod:`~roboloc.calibrate.advisor`) and EM estimation of Q and R without a reference
-(:mod:`~roboloc.calibrate.em`).
+(:mod:`~roboloc.calibrate.advisor`), EM estimation of Q and R without a reference
+(:mod:`~roboloc.calibrate.em`), the three protocols of Section V as simulated campaigns and
+their analyses (:mod:`~roboloc.calibrate.protocols`), figures
+(:mod:`~roboloc.calibrate.figures`), recorded-data calibrations
+(:mod:`~roboloc.calibrate.recorded`) and ``roboloc calibrate`` (:mod:`~roboloc.calibrate.cli`).
 """
 
 from roboloc.calibrate.advisor import Advice, ModelDescription, SensorFinding, advise, assess
 from roboloc.calibrate.allan import NoiseParameters, allan_deviation, noise_parameters
+from roboloc.calibrate.cli import (
+    calibrate_from_cli,
+    read_calibration_csv,
+    read_campaign,
+    simulate_campaign_to_dir,
+    write_campaign,
+)
 from roboloc.calibrate.em import (
     EMResult,
     LinearGaussianSSM,
@@ -30,6 +40,31 @@ from roboloc.calibrate.fit import (
     flag_outliers,
 )
 from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+from roboloc.calibrate.protocols import (
+    ImuCalibration,
+    ImuTruth,
+    ProcessCalibration,
+    ProcessTruth,
+    RelationFit,
+    UwbCalibration,
+    UwbTruth,
+    analyse_imu,
+    analyse_process,
+    analyse_static_imu,
+    analyse_uwb,
+    fit_variance_relation,
+    simulate_imu_campaign,
+    simulate_process_campaign,
+    simulate_static_imu,
+    simulate_uwb_campaign,
+    simulate_uwb_log,
+)
+from roboloc.calibrate.recorded import (
+    LiasLinkCalibration,
+    UtilStaticCalibration,
+    lias_link_calibration,
+    util_static_calibration,
+)
 from roboloc.calibrate.stats import (
     ErrorStatistics,
     ErrorStatisticsND,
@@ -51,19 +86,33 @@ __all__ = [
     "ErrorStatisticsND",
     "FamilyFit",
     "FitReport",
+    "ImuCalibration",
+    "ImuTruth",
     "Interval",
+    "LiasLinkCalibration",
     "LinearGaussianSSM",
     "ModelDescription",
     "NoiseModel",
     "NoiseParameters",
     "NormalityTest",
     "OutlierResult",
+    "ProcessCalibration",
+    "ProcessTruth",
+    "RelationFit",
     "SensorFinding",
     "SensorNoise",
+    "UtilStaticCalibration",
+    "UwbCalibration",
+    "UwbTruth",
     "advise",
     "allan_deviation",
+    "analyse_imu",
+    "analyse_process",
+    "analyse_static_imu",
+    "analyse_uwb",
     "anderson_darling",
     "assess",
+    "calibrate_from_cli",
     "dagostino_k2",
     "describe_errors",
     "describe_errors_nd",
@@ -74,11 +123,23 @@ __all__ = [
     "fit_normal",
     "fit_skew_normal",
     "fit_student_t",
+    "fit_variance_relation",
     "flag_outliers",
     "kalman_loglik",
     "kalman_smooth",
+    "lias_link_calibration",
     "mardia",
     "noise_parameters",
     "qr_standard_errors",
+    "read_calibration_csv",
+    "read_campaign",
     "shapiro_wilk",
+    "simulate_campaign_to_dir",
+    "simulate_imu_campaign",
+    "simulate_process_campaign",
+    "simulate_static_imu",
+    "simulate_uwb_campaign",
+    "simulate_uwb_log",
+    "util_static_calibration",
+    "write_campaign",
 ]
