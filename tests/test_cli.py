@@ -129,3 +129,24 @@ def test_evaluate_reports_the_table_one_split_on_simulated_logs(sim_log, tmp_pat
     geo = np.sqrt((p[:, 0] - anc["x"]) ** 2 + (p[:, 1] - anc["y"]) ** 2 + (z_tag - anc["z"]) ** 2)
     em = a1["range_m"].to_numpy() - geo
     assert split["e_m"]["uwb_range/A1"]["mean"][0] == pytest.approx(em.mean(), abs=1e-9)
+
+
+def test_calibrate_cli_equals_library(tmp_path, capsys):
+    import json
+
+    from roboloc.calibrate.cli import calibrate_from_cli
+    from roboloc.calibrate.noisefile import NoiseModel
+
+    camp = tmp_path / "camp"
+    assert main(["simulate-campaign", "uwb", "--out", str(camp), "--seed", "5"]) == 0
+    out = tmp_path / "a" / "noise.toml"
+    out.parent.mkdir()
+    assert main(["calibrate", "uwb", str(camp), "--out", str(out), "--seed", "1"]) == 0
+    lib = tmp_path / "b" / "noise.toml"
+    lib.parent.mkdir()
+    calibrate_from_cli("uwb", camp, lib, None, 1)
+    a, b = NoiseModel.load(out), NoiseModel.load(lib)
+    assert a.sensors["uwb_range"].bias == b.sensors["uwb_range"].bias
+    assert json.loads((out.parent / "calibration.json").read_text())
+    assert main(["calibrate", "gps", str(camp), "--out", str(out)]) == 1
+    assert "gps" in capsys.readouterr().err

@@ -93,6 +93,37 @@ def evaluate(
 
 
 @app.command()
+def calibrate(
+    kind: Annotated[str, typer.Argument(help="process, imu or uwb (paper Section V).")],
+    input: Annotated[
+        Path, typer.Argument(help="Campaign folder (simulate-campaign) or calibration CSV.")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="noise.toml to write.")] = Path("noise.toml"),
+    figures: Annotated[Path | None, typer.Option("--figures", help="Folder for figures.")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap.")] = 0,
+) -> None:
+    """Calibrate model parameters: noise.toml plus calibration.json (docs/calibration.md)."""
+    from roboloc.calibrate.cli import calibrate_from_cli
+
+    path = calibrate_from_cli(kind, input, out, figures, seed)
+    typer.echo(f"wrote {path} and {path.parent / 'calibration.json'}")
+
+
+@app.command("simulate-campaign")
+def simulate_campaign(
+    kind: Annotated[str, typer.Argument(help="process, imu or uwb.")],
+    out: Annotated[Path, typer.Option("--out", help="Campaign folder to create.")],
+    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
+) -> None:
+    """Simulate a Section V calibration campaign (the paper's protocols) into a folder."""
+    from roboloc.calibrate.cli import simulate_campaign_to_dir
+
+    path = simulate_campaign_to_dir(kind, out, seed, overwrite=overwrite)
+    typer.echo(f"wrote campaign {path}")
+
+
+@app.command()
 def bench(
     out: Annotated[Path, typer.Option("--out", help="Folder for bench.json.")] = Path("bench-out"),
     smoke: Annotated[bool, typer.Option(help="Tiny sizes (seconds); figures meaningless.")] = False,
