@@ -444,3 +444,39 @@ def test_simulate_to_dir_refuses_existing(tmp_path: Path) -> None:
     simulate_to_dir(EXAMPLES / "corridor.toml", out, seed=1, overwrite=True)
     assert read_log(out).meta["seed"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+
+
+def test_scenario_reads_a_calibrated_noise_model_file(tmp_path):
+    """`noise_model = "noise.toml"` in a scenario: sensors without an explicit `noise` are
+    simulated with the calibrated family (oracle: the file's own numbers)."""
+    from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+    from roboloc.models.noise import StudentT
+
+    nm = NoiseModel(
+        sensors={
+            "uwb_range": SensorNoise(
+                unit="m",
+                n=500,
+                bias=0.12,
+                sigma=0.08,
+                noise={"family": "student_t", "scale": 0.06, "nu": 5.0, "bias": 0.12},
+            )
+        }
+    )
+    nm.save(tmp_path / "noise.toml")
+    text = (EXAMPLES / "paper_lab.toml").read_text()
+    text = 'noise_model = "noise.toml"\n' + text
+    # drop the example's explicit range noise so the file's family applies
+    import re
+
+    text = re.sub(
+        r"(\[sensors\.uwb_range\][^\[]*?)\nnoise = \{[^}]*\}[^\n]*", r"\1", text, flags=re.S
+    )
+    (tmp_path / "sc.toml").write_text(text)
+    sc = load_scenario(tmp_path / "sc.toml")
+    fam = sc.sensors["uwb_range"].noise["noise"]
+    assert isinstance(fam, StudentT) and fam.bias == pytest.approx(0.12) and fam.nu == 5.0
+    bad = tmp_path / "bad.toml"
+    bad.write_text('noise_model = "missing.toml"\n' + text.split("\n", 1)[1])
+    with pytest.raises(ConfigError, match="noise_model"):
+        load_scenario(bad)

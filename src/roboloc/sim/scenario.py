@@ -635,7 +635,17 @@ def _layout(s: _Table, key: str, world: World, ids: list[str], dims: int, kind: 
         raise ObservabilityError(f"{s.file}: {s.key(key)} {ids}: {exc}") from exc
 
 
-def _sensor(kind: str, s: _Table, world: World, dims: int, traj_rate: float) -> SensorSpec:
+def _sensor(
+    kind: str,
+    s: _Table,
+    world: World,
+    dims: int,
+    traj_rate: float,
+    calibrated: Mapping[str, NoiseFamily] | None = None,
+) -> SensorSpec:
+    """One sensor; ``calibrated`` holds noise families from a noise-model file, used where the
+    sensor table gives no ``noise`` of its own (an explicit ``noise`` wins)."""
+    cal = dict(calibrated or {})
     noise: dict[str, NoiseFamily] = {}
     nlos = None
     opts: dict[str, Any] = {}
@@ -658,7 +668,7 @@ def _sensor(kind: str, s: _Table, world: World, dims: int, traj_rate: float) -> 
         for k in ("accel_bias_walk", "gyro_bias_walk"):
             opts[k] = s.number(k, 0.0, ge=0.0)
     elif kind in ("uwb_range", "uwb_tdoa"):
-        noise["noise"] = _noise(s, "noise", Gaussian1D(0.1))  # type: ignore[assignment]
+        noise["noise"] = _noise(s, "noise", cal.get(kind, Gaussian1D(0.1)))  # type: ignore[assignment]
         n = _noise(s, "nlos", None)
         if n is not None and not isinstance(n, Nlos):
             raise s.error("nlos", f"expected family = 'nlos', got {n.family!r}")
@@ -674,7 +684,7 @@ def _sensor(kind: str, s: _Table, world: World, dims: int, traj_rate: float) -> 
             opts["reference_anchor"] = ref
         opts["anchors"] = ids
     elif kind == "rssi":
-        noise["noise"] = _noise(s, "noise", Gaussian1D(4.0))  # type: ignore[assignment]
+        noise["noise"] = _noise(s, "noise", cal.get(kind, Gaussian1D(4.0)))  # type: ignore[assignment]
         ids = _anchor_ids(s, "beacons", world.beacons, "beacon")
         if not ids:
             raise s.error("beacons", "no beacons: add [[world.beacons]] tables")
@@ -684,7 +694,7 @@ def _sensor(kind: str, s: _Table, world: World, dims: int, traj_rate: float) -> 
         opts["d0"] = s.number("d0", 1.0, gt=0.0)
         opts["d_min"] = s.number("d_min", 0.1, gt=0.0)
     elif kind == "baro":
-        noise["noise"] = _noise(s, "noise", Gaussian1D(0.1))  # type: ignore[assignment]
+        noise["noise"] = _noise(s, "noise", cal.get(kind, Gaussian1D(0.1)))  # type: ignore[assignment]
     elif kind == "odometry":
         noise["noise_v"] = _noise(s, "noise_v", Gaussian1D(0.02))  # type: ignore[assignment]
         noise["noise_omega"] = _noise(s, "noise_omega", Gaussian1D(0.01))  # type: ignore[assignment]
@@ -709,7 +719,33 @@ def _sensor(kind: str, s: _Table, world: World, dims: int, traj_rate: float) -> 
 # entry points
 
 
-def parse_scenario(data: Mapping[str, Any], *, file: str = "<scenario>") -> Scenario:
+def _calibrated_noise(top: _Table, base_dir: Path | None) -> dict[str, NoiseFamily]:
+    """Noise families of the file named by the top-level ``noise_model`` key (a noise-model
+    file written by ``roboloc calibrate``), for the sensor kinds the simulator draws with one
+    family (``uwb_range``, ``uwb_tdoa``, ``rssi``, ``baro``)."""
+    path = top.string("noise_model", None)
+    if path is None:
+        return {}
+    from roboloc.calibrate.noisefile import NoiseModel
+
+    p = Path(path)
+    if not p.is_absolute() and base_dir is not None:
+        p = base_dir / p
+    if not p.is_file():
+        raise top.error("noise_model", f"noise-model file not found: {p}")
+    nm = NoiseModel.load(p)
+    out: dict[str, NoiseFamily] = {}
+    for kind in ("uwb_range", "uwb_tdoa", "rssi", "baro"):
+        if kind in nm.sensors:
+            fam = nm.noise_for(kind)
+            if isinstance(fam, NoiseFamily):
+                out[kind] = fam
+    return out
+
+
+def parse_scenario(
+    data: Mapping[str, Any], *, file: str = "<scenario>", base_dir: Path | None = None
+) -> Scenario:
     """Build a :class:`Scenario` from an already-parsed TOML mapping.
 
     Parameters
@@ -718,6 +754,9 @@ def parse_scenario(data: Mapping[str, Any], *, file: str = "<scenario>") -> Scen
         The document (as from :func:`tomllib.load`).
     file : str
         Name used in error messages.
+    base_dir : Path, optional
+        Folder against which a relative ``noise_model`` path is resolved (the scenario file's
+        folder when loaded with :func:`load_scenario`).
 
     Raises
     ------
@@ -732,6 +771,7 @@ def parse_scenario(data: Mapping[str, Any], *, file: str = "<scenario>") -> Scen
     dims = top.integer("dims", 2, choices=(2, 3))
     duration = top.number("duration", None, gt=0.0)
     tag_height = top.number("tag_height", 0.0)
+    calibrated = _calibrated_noise(top, base_dir)
     world = _world(top.table("world"))
     tt = top.table("trajectory", required=True)
     if tt is None:  # pragma: no cover - required=True raises first
@@ -754,7 +794,7 @@ def parse_scenario(data: Mapping[str, Any], *, file: str = "<scenario>") -> Scen
             sub = st.table(kind)
             if sub is None:  # pragma: no cover - the key exists
                 raise st.error(kind, "missing table")
-            sensors[kind] = _sensor(kind, sub, world, dims, trajectory.rate_hz)
+            sensors[kind] = _sensor(kind, sub, world, dims, trajectory.rate_hz, calibrated)
         st.done()
     top.done()
     return Scenario(
@@ -797,5 +837,5 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
-    sc = parse_scenario(data, file=str(p))
+    sc = parse_scenario(data, file=str(p), base_dir=p.parent)
     return Scenario(**{**sc.__dict__, "path": p})
