@@ -24,6 +24,7 @@ from roboloc.eval import (
 from roboloc.filters import (
     ExtendedKalmanFilter,
     KalmanFilter,
+    ParticleFilter,
     UnscentedKalmanFilter,
     run_filter,
 )
@@ -119,13 +120,18 @@ def _uwb_mc(filt, M, T, seed):
         x0 = np.array([5.0, 4.0, 0.3, -0.2])
         x = _truth(motion, t, x0 + np.linalg.cholesky(P0) @ rng.standard_normal(4), rng)
         stream = Stream.merge({k: (t, s.sample(x, rng)) for k, s in sensors.items()})
-        res = run_filter(filt, model, Gaussian(x0, P0), stream)
+        pf_rng = rng if getattr(filt, "stochastic", False) else None
+        res = run_filter(filt, model, Gaussian(x0, P0), stream, rng=pf_rng)
         B = pcrlb_for_run(model, stream, t, x, P0)
         evs.append(evaluate(res, t, x[:, :2], truth_state=x, pcrlb=B))
     return monte_carlo_summary(evs)
 
 
-@pytest.mark.parametrize("filt", [ExtendedKalmanFilter(), UnscentedKalmanFilter()])
+@pytest.mark.parametrize(
+    "filt",
+    [ExtendedKalmanFilter(), UnscentedKalmanFilter(), ParticleFilter(n_particles=2000)],
+    ids=["ekf", "ukf", "pf"],
+)
 def test_uwb_filters_do_not_beat_pcrlb_and_are_consistent(filt):
     M, T = 20, 100
     mc = _uwb_mc(filt, M, T, seed=7)
