@@ -31,6 +31,16 @@ def test_demo_writes_every_file(demo_dir):
             "lab_uwb.csv",
             "lab_uwb.png",
             "pf_ess.png",
+            "noise.toml",
+            "calibration_uwb.csv",
+            "advice.txt",
+            "uwb_hist.png",
+            "uwb_qq.png",
+            "uwb_map_bias.png",
+            "uwb_map_bias_corrected.png",
+            "uwb_map_spread.png",
+            "self_nav_trajectories.png",
+            "self_nav_error_vs_speed.png",
         ]
     )
     for png in demo_dir.glob("*.png"):
@@ -79,3 +89,24 @@ def test_help_is_fast_to_import():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_demo_calibration_recovers_the_simulated_anchor_biases(demo_dir):
+    """The demo's Section V-D campaign simulates the UwbTruth default biases; the calibrated
+    per-anchor biases must lie within 4 standard errors of them, and the noise file must carry
+    them to the run pipeline."""
+    from roboloc.calibrate.noisefile import NoiseModel
+    from roboloc.calibrate.protocols import UwbTruth
+
+    truth = UwbTruth().anchor_bias
+    with (demo_dir / "calibration_uwb.csv").open(encoding="utf-8") as fh:
+        rows = {r["anchor_id"]: r for r in csv.DictReader(fh)}
+    assert set(rows) == set(truth)
+    for a, b in truth.items():
+        lo, hi = float(rows[a]["bias_ci_low_m"]), float(rows[a]["bias_ci_high_m"])
+        se = (hi - lo) / (2 * 1.96)
+        assert abs(float(rows[a]["bias_m"]) - b) < 4 * se + 1e-4, a
+    nm = NoiseModel.load(demo_dir / "noise.toml")
+    assert nm.noise_for("uwb_range.A2").mean == pytest.approx(float(rows["A2"]["bias_m"]), abs=1e-5)
+    advice = (demo_dir / "advice.txt").read_text()
+    assert advice.splitlines()[0] in ("recommended technique: ekf", "recommended technique: ukf")

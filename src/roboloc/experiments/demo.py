@@ -2,9 +2,12 @@
 
 The folder (written atomically: complete or not at all) holds ``summary.json``, one CSV table
 per study, PNG figures and a ``README.md`` index. The demo grows with the project; today it
-runs the fusion study (eq. 6, 13-15), the scalar Kalman filter study (eq. 18-27 and the error
-split of Table I) and 2-D UWB localisation in the paper's lab with EKF, UKF, particle filters
-(SIR and pure SIS) and the grid filter.
+follows the paper's workflow: the fusion study (eq. 6, 13-15) and the scalar Kalman filter
+study (eq. 18-27 and the error split of Table I); the UWB calibration protocol of Section V-D
+(5 x 5 grid, per-anchor bias estimated and removed, a noise-model file and the technique
+advisor's recommendation); 2-D UWB localisation in the paper's lab with EKF, UKF, particle
+filters (SIR and pure SIS) and the grid filter; and the self-navigation experiment of
+Section VI (IMU between QR decision points at 1.0 and 0.5 m/s, Fig. 8).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from roboloc.experiments.paper import (
     fusion_study,
     scalar_kalman_study,
 )
+from roboloc.experiments.self_navigation import plot_self_navigation
 from roboloc.io.atomic import atomic_directory
 from roboloc.rng import spawn
 
@@ -56,12 +60,23 @@ def run_demo(
     import matplotlib
 
     matplotlib.use("Agg")
-    s_fusion, s_scalar, s_lab = spawn(seed, 3)
+    from roboloc.calibrate.advisor import ModelDescription, advise
+    from roboloc.calibrate.protocols import analyse_uwb, simulate_uwb_campaign
+    from roboloc.experiments.self_navigation import self_navigation_study
+
+    s_fusion, s_scalar, s_lab, s_cal = spawn(seed, 4)
     n_runs = 300 if quick else 2000
     fusion = fusion_study(n_draws=4000 if quick else 20000, seed=s_fusion)
     scalar = scalar_kalman_study(n_runs=n_runs, seed=s_scalar)
+    campaign = simulate_uwb_campaign(n_per_point=40 if quick else 100, seed=s_cal)
+    uwb_cal = analyse_uwb(campaign, n_boot=200 if quick else 1000, seed=s_cal)
+    noise_model = uwb_cal.noise_model()
+    advice = advise(noise_model, ModelDescription(linear=False, state_dim=4))
     lab = lab_uwb_study(
         duration=30.0 if quick else 60.0, n_particles=500 if quick else 2000, seed=s_lab
+    )
+    selfnav = self_navigation_study(
+        n_seeds=30, seed=seed, n_boot=500 if quick else 2000, n_perm=2000 if quick else 10000
     )
 
     summary: dict[str, Any] = {"roboloc_version": __version__, "seed": seed}
@@ -71,15 +86,24 @@ def run_demo(
     summary["scalar_K_steady"] = ss.K
     summary["scalar_C_final_m2"] = float(scalar.C[-1])
     summary["scalar_mse_e_final_m2"] = float(scalar.mse_e[-1])
+    for a, st in uwb_cal.per_anchor.items():
+        summary[f"uwb_bias_m[{a}]"] = float(st.mean)
+    summary["uwb_residual_mean_m"] = float(uwb_cal.residual.mean)
+    summary["advisor_technique"] = advice.technique
     for name, r in lab.runs.items():
         summary[f"lab_rmse_m[{name}]"] = r.rmse_m
         summary[f"lab_nees_mean[{name}]"] = r.nees_mean
+    for v, m in zip(selfnav.speeds, selfnav.mean, strict=True):
+        summary[f"selfnav_decision_error_m[{v:g} m/s]"] = float(m)
+    summary["selfnav_welch_p"] = float(selfnav.comparisons[0].welch_p)
 
     with atomic_directory(out, overwrite=overwrite) as tmp:
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         _write_fusion(tmp, fusion)
         _write_scalar(tmp, scalar)
+        _write_calibration(tmp, uwb_cal, campaign, noise_model, advice)
         _write_lab(tmp, lab)
+        plot_self_navigation(selfnav, tmp)
         (tmp / "README.md").write_text(_index(summary), encoding="utf-8")
     log.info("demo written to %s", out)
     return summary
@@ -135,6 +159,26 @@ def _write_scalar(out: Path, s: ScalarKalmanStudy) -> None:
     fig.tight_layout()
     fig.savefig(out / "scalar_kalman.png", dpi=120)
     plt.close(fig)
+
+
+def _write_calibration(out: Path, cal: Any, table: Any, noise_model: Any, advice: Any) -> None:
+    from roboloc.calibrate.figures import save_calibration_figures
+
+    noise_model.save(out / "noise.toml")
+    with (out / "calibration_uwb.csv").open("w", encoding="utf-8", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["anchor_id", "bias_m", "bias_ci_low_m", "bias_ci_high_m", "sigma_m", "n"])
+        for a, st in cal.per_anchor.items():
+            ci = st.mean_ci_t
+            w.writerow(
+                [a, f"{st.mean:.6g}", f"{ci.low:.6g}", f"{ci.high:.6g}", f"{st.std:.6g}", st.n]
+            )
+    lines = [f"recommended technique: {advice.technique}", "", "reasons:"]
+    lines += [f"- {r}" for r in advice.reasons]
+    lines += ["", "actions:"] + [f"- {a}" for a in advice.actions]
+    (out / "advice.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    # histogram with fitted pdf, QQ plot, spatial bias / spread maps (uwb_*.png)
+    save_calibration_figures("uwb", cal, table, out)
 
 
 def _write_lab(out: Path, s: LabUwbStudy) -> None:
@@ -194,6 +238,11 @@ def _index(summary: dict[str, Any]) -> str:
         " K(t), P(t), C(t) vs Monte Carlo E[e_p^2], E[e^2] |",
         "| `lab_uwb.csv`, `lab_uwb.png` | EKF / UKF / PF / grid on UWB ranges in the paper's lab |",
         "| `pf_ess.png` | effective sample size: SIR vs pure SIS |",
+        "| `noise.toml`, `calibration_uwb.csv`, `uwb_*.png` |"
+        " UWB calibration (Section V-D): per-anchor bias, noise model |",
+        "| `advice.txt` | the technique advisor's recommendation and its reasons |",
+        "| `self_nav_trajectories.png`, `self_nav_error_vs_speed.png` |"
+        " self-navigation (Section VI, Fig. 8) at 1.0 and 0.5 m/s |",
         "",
         "| result | value |",
         "|---|---|",
