@@ -255,7 +255,8 @@ def _case_kf(sz: dict[str, Any]) -> dict[str, Any]:
     }
     fp = _peer("filterpy")
     if fp is not None:
-        t, m = _best(lambda: _filterpy_kf(fp, p, z), 1)
+        # best of 3 for the peer too: both sides get their fastest run
+        t, m = _best(lambda: _filterpy_kf(fp, p, z), 3)
         res["peers"]["filterpy"] = _peer_entry(1e6 * t / T, res["roboloc_fast"], mean, m, 1e-9)
     pk = _peer("pykalman")
     if pk is not None:

@@ -176,6 +176,61 @@ def _joseph_update(m, P, H, R, y, PHt, S, L, K, IKH, A, wm, wk, n, mm):
     return nis, loglik, True
 
 
+@njit(cache=True, inline="always")
+def _short_update(m, P, H, R, y, PHt, S, L, K, wm, wk, n, mm):
+    """Kalman update in the short form P <- sym(P - K (P H^T)^T), in place.
+
+    Algebraically equal to the Joseph form for the optimal gain (the difference is round-off,
+    far below 1e-9 for well-conditioned S) at about a quarter of the flops; the reference
+    filters keep the Joseph form. Returns (nis, loglik, ok).
+    """
+    for i in range(n):
+        for j in range(mm):
+            s = 0.0
+            for p in range(n):
+                s += P[i, p] * H[j, p]
+            PHt[i, j] = s
+    for i in range(mm):
+        for j in range(mm):
+            s = R[i, j]
+            for p in range(n):
+                s += H[i, p] * PHt[p, j]
+            S[i, j] = s
+    for i in range(mm):
+        for j in range(i + 1, mm):
+            a = 0.5 * (S[i, j] + S[j, i])
+            S[i, j] = a
+            S[j, i] = a
+    if not _chol_inplace(S, L, mm):
+        return math.nan, math.nan, False
+    _cho_solve_vec(L, y, wm, mm)
+    nis = 0.0
+    logdet = 0.0
+    for i in range(mm):
+        nis += y[i] * wm[i]
+        logdet += 2.0 * math.log(L[i, i])
+    loglik = -0.5 * (nis + logdet + mm * _LOG_2PI)
+    for i in range(n):
+        for j in range(mm):
+            wk[j] = PHt[i, j]
+        _cho_solve_vec(L, wk, wm, mm)
+        s = 0.0
+        for j in range(mm):
+            K[i, j] = wm[j]
+            s += wm[j] * y[j]
+        m[i] += s
+    for i in range(n):
+        for j in range(i, n):
+            s = P[i, j]
+            for p in range(mm):
+                s -= K[i, p] * PHt[j, p]
+            P[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
+    return nis, loglik, True
+
+
 # --------------------------------------------------------------------------------------------
 # linear Kalman filter
 # --------------------------------------------------------------------------------------------
@@ -195,8 +250,6 @@ def _kf_series_impl(
     S = np.empty((mm, mm))
     L = np.empty((mm, mm))
     K = np.empty((n, mm))
-    IKH = np.empty((n, n))
-    A = np.empty((n, n))
     y = np.empty(mm)
     wm = np.empty(mm)
     wk = np.empty(mm)
@@ -216,7 +269,7 @@ def _kf_series_impl(
                 for p in range(n):
                     s -= H[j, p] * m[p]
                 y[j] = s
-            nis, ll, ok = _joseph_update(m, P, H, R, y, PHt, S, L, K, IKH, A, wm, wk, n, mm)
+            nis, ll, ok = _short_update(m, P, H, R, y, PHt, S, L, K, wm, wk, n, mm)
             if not ok:
                 return total, -(k + 1)
             nis_out[k] = nis
