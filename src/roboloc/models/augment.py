@@ -1,0 +1,190 @@
+"""State augmentations: per-anchor range-bias states appended to a motion model.
+
+:class:`RangeBiasMotion` appends K bias states (constants or random walks) to any motion model,
+and :class:`BiasedRange` is a UWB range whose additive bias is one of those states. Both are
+ordinary motion / sensor models, so every filter and backend treats them like any other.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.errors import ModelError
+from roboloc.models.motion import LOGPDF_JITTER, batched_gaussian_logpdf
+from roboloc.models.sensors import UwbRange
+
+__all__ = ["BiasedRange", "RangeBiasMotion"]
+
+Array = NDArray[np.float64]
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+@dataclass(frozen=True, eq=False)
+class RangeBiasMotion:
+    """A motion model with K range-bias states appended: x = [base state (n0), b_1..b_K].
+
+    f(x) = [base.f(x[:n0]), b]; F = blockdiag(base.F, I_K); Q = blockdiag(base.Q,
+    walk^2 dt I_K): each bias is a random walk of intensity ``walk`` (m / sqrt(s)); with
+    ``walk = 0`` the biases are constants estimated from the data.
+
+    Parameters
+    ----------
+    base : MotionModel
+        The motion of the robot state (n0 states).
+    n_bias : int
+        Number K of bias states (one per anchor), >= 1.
+    walk : float
+        Bias random-walk intensity (m / sqrt(s)), >= 0.
+    """
+
+    base: Any
+    n_bias: int
+    walk: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_bias, bool) or not isinstance(self.n_bias, int) or self.n_bias < 1:
+            raise ModelError(f"n_bias: expected an int >= 1, got {self.n_bias!r}")
+        if not _is_real(self.walk) or not math.isfinite(self.walk) or self.walk < 0:
+            raise ModelError(f"walk: expected a number >= 0 (m/sqrt(s)), got {self.walk!r}")
+
+    @property
+    def n_base(self) -> int:
+        """n0, the base state dimension."""
+        return int(self.base.dim)
+
+    @property
+    def dim(self) -> int:
+        """n = n0 + K."""
+        return self.n_base + int(self.n_bias)
+
+    @property
+    def is_linear(self) -> bool:
+        """The base model's linearity (the bias block is linear)."""
+        return bool(self.base.is_linear)
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        """The base model's angle states."""
+        return tuple(getattr(self.base, "angle_indices", ()))
+
+    def f(self, x: Array, u: Array | None, dt: float) -> Array:
+        """[base.f(x[..., :n0], u, dt), x[..., n0:]], x (..., n) -> (..., n)."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.f(xs[..., : self.n_base], u, dt)
+        tail = np.broadcast_to(xs[..., self.n_base :], (*head.shape[:-1], self.n_bias))
+        return np.concatenate([head, tail], axis=-1)
+
+    def F(self, x: Array, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.F(x[:n0]), I_K), shape (n, n)."""
+        out = np.eye(self.dim)
+        out[: self.n_base, : self.n_base] = self.base.F(np.asarray(x)[: self.n_base], u, dt)
+        return out
+
+    def Q(self, x: Array, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.Q(x[:n0]), walk^2 dt I_K), shape (n, n)."""
+        out = np.zeros((self.dim, self.dim))
+        out[: self.n_base, : self.n_base] = self.base.Q(np.asarray(x)[: self.n_base], u, dt)
+        i = np.arange(self.n_base, self.dim)
+        out[i, i] = self.walk**2 * float(dt)
+        return out
+
+    def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
+        """Base sample for the robot state, random-walk steps for the biases, x (N, n)."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.sample(xs[..., : self.n_base], u, dt, rng)
+        tail = np.array(xs[..., self.n_base :])
+        if self.walk > 0.0 and dt > 0.0:
+            tail = tail + self.walk * math.sqrt(dt) * rng.standard_normal(tail.shape)
+        return np.concatenate([head, tail], axis=-1)
+
+    def logpdf(self, x_new: Array, x_old: Array, u: Array | None, dt: float) -> Array:
+        """Base transition density plus the bias increments' N(0, walk^2 dt + jitter)."""
+        xn = np.asarray(x_new, dtype=np.float64)
+        xo = np.asarray(x_old, dtype=np.float64)
+        lp = self.base.logpdf(xn[..., : self.n_base], xo[..., : self.n_base], u, dt)
+        r = xn[..., self.n_base :] - xo[..., self.n_base :]
+        var = self.walk**2 * float(dt) + LOGPDF_JITTER
+        return np.asarray(lp + batched_gaussian_logpdf(r, var * np.eye(self.n_bias)))
+
+
+@dataclass(frozen=True, eq=False)
+class BiasedRange:
+    """UWB range with its bias as a state: h = |p - a_k| + b_k, b_k = x[bias_index] (m).
+
+    Parameters
+    ----------
+    base : UwbRange
+        The range model on the base state (``state_dim = n0``) with a zero-mean error (its
+        location is carried by the state).
+    bias_index : int
+        State index of b_k (>= n0).
+    state_dim : int
+        Full state dimension n = n0 + K.
+    """
+
+    base: UwbRange
+    bias_index: int
+    state_dim: int
+
+    def __post_init__(self) -> None:
+        n0 = int(self.base.state_dim or self.base.dims)
+        if not n0 <= int(self.bias_index) < int(self.state_dim):
+            raise ModelError(
+                f"bias_index: expected {n0} <= bias_index < state_dim={self.state_dim}, "
+                f"got {self.bias_index}"
+            )
+
+    @property
+    def dim(self) -> int:
+        """m = 1."""
+        return 1
+
+    @property
+    def is_linear(self) -> bool:
+        """False."""
+        return False
+
+    def _n0(self) -> int:
+        return int(self.base.state_dim or self.base.dims)
+
+    def h(self, x: Array) -> Array:
+        """|p - a| + noise.mean + b_k, x (..., n) -> (..., 1)."""
+        xs = np.asarray(x, dtype=np.float64)
+        return np.asarray(
+            self.base.h(xs[..., : self._n0()]) + xs[..., self.bias_index : self.bias_index + 1]
+        )
+
+    def H(self, x: Array) -> Array:
+        """[base.H(x[:n0]), e_k], shape (1, n)."""
+        out = np.zeros((1, int(self.state_dim)))
+        out[:, : self._n0()] = self.base.H(np.asarray(x)[: self._n0()])
+        out[0, self.bias_index] = 1.0
+        return out
+
+    def R(self, x: Array | None = None) -> Array:
+        """The base model's R (m^2)."""
+        return self.base.R()
+
+    def logpdf(self, z: Array, x: Array) -> Array:
+        """noise.logpdf(z - |p - a| - b_k), x (..., n) -> (...)."""
+        xs = np.asarray(x, dtype=np.float64)
+        zz = np.asarray(z, dtype=np.float64).reshape(-1)[0]
+        e = zz - self.base.distance(xs[..., : self._n0()]) - xs[..., self.bias_index]
+        return np.asarray(self.base.noise.logpdf(e))
+
+    def sample(self, x: Array, rng: np.random.Generator) -> Array:
+        """base.sample + b_k, (..., 1)."""
+        xs = np.asarray(x, dtype=np.float64)
+        return np.asarray(
+            self.base.sample(xs[..., : self._n0()], rng)
+            + xs[..., self.bias_index : self.bias_index + 1]
+        )
