@@ -42,7 +42,7 @@ from roboloc.errors import (
 )
 from roboloc.filters.base import BayesFilter, UpdateInfo
 
-__all__ = ["Grid", "GridBelief", "GridFilter"]
+__all__ = ["DEFAULT_MAX_BYTES", "Grid", "GridBelief", "GridFilter", "grid_bytes_per_cell"]
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +193,53 @@ class Grid:
         return np.asarray(np.all((x >= lo) & (x < hi), axis=-1))
 
 
+Box = tuple[tuple[int, int], ...]
+
+#: Probabilities below this fraction of the peak after an FFT convolution are FFT round-off,
+#: not probabilities, and are set to zero (as ``scipy.signal.fftconvolve`` gives ~1e-16 noise).
+_FFT_FLOOR = 1e-13
+#: Kernels longer than this (taps per axis) are applied by FFT along the axis.
+_DIRECT_TAPS = 64
+#: Default memory limit of a grid filter (bytes): see :attr:`GridFilter.max_bytes`.
+DEFAULT_MAX_BYTES = 4 * 1024**3
+
+
+def _slices(box: Box) -> tuple[slice, ...]:
+    return tuple(slice(lo, hi) for lo, hi in box)
+
+
+def _support_box(mask: NDArray[np.bool_]) -> Box | None:
+    """Smallest box (lo, hi) per axis holding every True entry of ``mask``; None if none."""
+    d = mask.ndim
+    box: list[tuple[int, int]] = []
+    for a in range(d):
+        other = tuple(b for b in range(d) if b != a)
+        line = mask.any(axis=other) if other else mask
+        idx = np.flatnonzero(line)
+        if idx.size == 0:
+            return None
+        box.append((int(idx[0]), int(idx[-1]) + 1))
+    return tuple(box)
+
+
+def _logsumexp(x: Array) -> float:
+    """log(sum(exp(x))) of a flat array, -inf if every entry is -inf."""
+    mx = float(x.max()) if x.size else -math.inf
+    if not math.isfinite(mx):
+        return mx
+    return mx + math.log(float(np.exp(x - mx).sum()))
+
+
+def grid_bytes_per_cell(ndim: int) -> int:
+    """Working memory of :class:`GridFilter` per grid cell (bytes), used by its memory check.
+
+    A run holds, per cell, float64 log probabilities of the predicted and the posterior
+    belief, the probabilities, the likelihood and the joint, the cell centres (ndim values)
+    and the sensor's expected measurement (up to ndim values): 8 (6 + 2 ndim) bytes.
+    """
+    return 8 * (6 + 2 * int(ndim))
+
+
 @dataclass(frozen=True, eq=False)
 class GridBelief:
     """A belief on a :class:`Grid`: the log probability of each cell.
@@ -207,6 +254,15 @@ class GridBelief:
     mass_lost : float
         Diagnostic set by :meth:`GridFilter.predict`: the fraction of the probability mass
         that the last prediction carried outside the grid (then renormalised away).
+
+    Notes
+    -----
+    Internally the belief also knows its *support box*: the smallest box of cells outside
+    which every ``log_p`` is ``-inf``. The filter works on that box only (a concentrated
+    belief on a large 3-D grid touches a few thousand of its cells), which gives the same
+    numbers as working on the whole grid, because cells of probability zero contribute
+    exactly zero to every sum. Beliefs made by the filter hold only the box; the full
+    ``log_p`` array is built on first access.
     """
 
     grid: Grid
@@ -228,6 +284,16 @@ class GridBelief:
             raise DataError("log_p: every cell has probability zero (all log_p are -inf)")
         object.__setattr__(self, "log_p", lp - total)
         object.__setattr__(self, "mass_lost", float(self.mass_lost))
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for attributes not set on the instance: the full log_p of a belief
+        # held as a support box is materialised here on first access.
+        if name == "log_p" and "_sub" in self.__dict__:
+            full = np.full(self.grid.shape, -np.inf)
+            full[_slices(self.__dict__["_box"])] = self.__dict__["_sub"]
+            object.__setattr__(self, "log_p", full)
+            return full
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @classmethod
     def from_probabilities(cls, grid: Grid, p: ArrayLike) -> GridBelief:
@@ -282,6 +348,33 @@ class GridBelief:
         object.__setattr__(b, "mass_lost", mass_lost)
         return b
 
+    @classmethod
+    def _from_box(cls, grid: Grid, box: Box, sub: Array, mass_lost: float = 0.0) -> GridBelief:
+        """A normalised belief that is -inf outside ``box``; ``sub`` = log_p[box]."""
+        b = object.__new__(cls)
+        object.__setattr__(b, "grid", grid)
+        object.__setattr__(b, "mass_lost", mass_lost)
+        object.__setattr__(b, "_box", box)
+        object.__setattr__(b, "_sub", sub)
+        return b
+
+    def _boxed(self) -> tuple[Box, Array]:
+        """(support box, log_p inside it); computed once from log_p if not known."""
+        d = self.__dict__
+        if "_sub" not in d:
+            lp = d["log_p"]
+            box = _support_box(lp > -np.inf)
+            if box is None:  # unreachable for a normalised belief; keep the whole grid
+                box = tuple((0, n) for n in self.grid.shape)
+            object.__setattr__(self, "_box", box)
+            object.__setattr__(self, "_sub", lp[_slices(box)])
+        return d["_box"], d["_sub"]
+
+    @property
+    def support(self) -> tuple[slice, ...]:
+        """Slices of the smallest box of cells outside which every probability is zero."""
+        return _slices(self._boxed()[0])
+
     @property
     def dim(self) -> int:
         """State dimension d."""
@@ -297,23 +390,59 @@ class GridBelief:
         """Density estimate p / cell_volume at the cell centres (1 / m^d), shape grid.shape."""
         return self.p / self.grid.cell_volume
 
+    def _moments(self) -> tuple[Array, Array]:
+        d = self.__dict__
+        if "_mom" not in d:
+            box, sub = self._boxed()
+            object.__setattr__(self, "_mom", _box_moments(self.grid, box, np.exp(sub)))
+        return d["_mom"]
+
     @property
     def mean(self) -> Array:
         """Mean of the cell distribution (paper eq. 40 as a sum), shape (d,)."""
-        return np.asarray(self.p.ravel() @ self.grid.centres)
+        return self._moments()[0].copy()
 
     @property
     def cov(self) -> Array:
         """Covariance of the cell distribution (point masses at the centres), shape (d, d)."""
-        w = self.p.ravel()
-        c = self.grid.centres
-        dlt = c - w @ c
-        out = (dlt * w[:, None]).T @ dlt
-        return np.asarray(0.5 * (out + out.T))
+        return self._moments()[1].copy()
 
     def map_estimate(self) -> Array:
         """Centre of the most probable cell, shape (d,)."""
-        return np.asarray(self.grid.centres[int(np.argmax(self.log_p))].copy())
+        box, sub = self._boxed()
+        idx = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        return np.array(
+            [self.grid.axes[a][box[a][0] + int(i)] for a, i in enumerate(idx)], dtype=np.float64
+        )
+
+
+def _box_moments(grid: Grid, box: Box, w: Array) -> tuple[Array, Array]:
+    """Mean (d,) and covariance (d, d) of point masses ``w`` at the centres of ``box``.
+
+    Sums over marginals: the 1-D marginals give the mean and the variances, the 2-D
+    marginals the covariances; w is not renormalised (it sums to one up to round-off).
+    """
+    d = grid.ndim
+    x = [grid.axes[a][lo:hi] for a, (lo, hi) in enumerate(box)]
+    pair: dict[tuple[int, int], Array] = {}
+    if d == 1:
+        marg = [w]
+    elif d == 2:
+        pair[(0, 1)] = w
+        marg = [w.sum(axis=1), w.sum(axis=0)]
+    else:
+        pair[(0, 1)] = w.sum(axis=2)
+        pair[(0, 2)] = w.sum(axis=1)
+        pair[(1, 2)] = w.sum(axis=0)
+        marg = [pair[(0, 1)].sum(axis=1), pair[(0, 1)].sum(axis=0), pair[(0, 2)].sum(axis=0)]
+    mean = np.array([float(marg[a] @ x[a]) for a in range(d)])
+    dx = [x[a] - mean[a] for a in range(d)]
+    cov = np.empty((d, d))
+    for a in range(d):
+        cov[a, a] = float(marg[a] @ (dx[a] * dx[a]))
+        for b in range(a + 1, d):
+            cov[a, b] = cov[b, a] = float(dx[a] @ pair[(a, b)] @ dx[b])
+    return mean, cov
 
 
 def _is_translation(motion: Any, d: int, u: Array | None, dt: float) -> bool:
@@ -327,6 +456,64 @@ def _is_translation(motion: Any, d: int, u: Array | None, dt: float) -> bool:
 
 
 @dataclass(frozen=True, eq=False)
+class _Kernel:
+    """A prediction kernel on integer cell offsets (see :meth:`GridFilter._kernel`).
+
+    ``axes`` holds one 1-D kernel per axis when the kernel is their outer product (diagonal
+    noise covariance), else None and ``full`` the d-D kernel; ``lo`` (d,) is the offset of
+    the first element; ``fft_floor`` whether the whole-grid FFT convolution (the method
+    ``scipy.signal.choose_conv_method`` picks for this grid and kernel) would be used, whose
+    round-off floor is then applied.
+    """
+
+    axes: tuple[Array, ...] | None
+    full: Array
+    lo: NDArray[np.int64]
+    fft_floor: bool
+
+
+def _conv_axis(arr: Array, axis: int, k: Array, g0: int, n_grid: int) -> tuple[Array, int] | None:
+    """Full convolution of ``arr`` with ``k`` along ``axis``, clipped to the grid.
+
+    Full-output index i sits at grid index g0 + i; the result covers grid indices
+    [out_lo, out_lo + length) within [0, n_grid). Returns (result, out_lo), or None when
+    nothing of it lies on the grid.
+    """
+    n = arr.shape[axis]
+    L = k.shape[0]
+    out_lo = max(0, g0)
+    out_hi = min(n_grid, g0 + n + L - 1)
+    if out_hi <= out_lo:
+        return None
+    m = out_hi - out_lo
+    if L > _DIRECT_TAPS:
+        shp = [1] * arr.ndim
+        shp[axis] = L
+        full = signal.fftconvolve(arr, k.reshape(shp), mode="full", axes=axis)
+        sl = [slice(None)] * arr.ndim
+        sl[axis] = slice(out_lo - g0, out_hi - g0)
+        return np.ascontiguousarray(full[tuple(sl)]), out_lo
+    shape = list(arr.shape)
+    shape[axis] = m
+    out = np.zeros(shape)
+    tmp = np.empty_like(arr)
+    src = [slice(None)] * arr.ndim
+    dst = [slice(None)] * arr.ndim
+    for j in range(L):
+        # input i lands on grid index g0 + i + j, i.e. local output index g0 + i + j - out_lo
+        i0 = max(0, out_lo - g0 - j)
+        i1 = min(n, m + out_lo - g0 - j)
+        if i1 <= i0:
+            continue
+        src[axis] = slice(i0, i1)
+        dst[axis] = slice(i0 + g0 + j - out_lo, i1 + g0 + j - out_lo)
+        t = tmp[tuple(src)]
+        np.multiply(arr[tuple(src)], k[j], out=t)
+        out[tuple(dst)] += t
+    return out, out_lo
+
+
+@dataclass(frozen=True, eq=False)
 class GridFilter(BayesFilter):
     """Grid (histogram) Bayes filter, eq. 38 (prediction) and eq. 39 (update).
 
@@ -337,21 +524,36 @@ class GridFilter(BayesFilter):
     mode : {"auto", "convolution", "dense"}
         Transition kernel for eq. 38. ``"convolution"``: the motion must be linear with
         ``F = I`` (x' = x + d(u, dt) + w, w ~ N(0, Q)); the belief is shifted by d with sub-cell
-        accuracy and convolved with the Gaussian kernel of Q (full covariance) by FFT or direct
-        convolution, O(N log N). ``"dense"``: an explicit N x N transition matrix from
-        ``motion.logpdf(x_new_cells, x_old_cells, u, dt)``, for any motion model on a small
-        grid, O(N^2). ``"auto"`` uses convolution when the motion is a translation and dense
-        otherwise.
+        accuracy and convolved with the Gaussian kernel of Q (full covariance). ``"dense"``: an
+        explicit N x N transition matrix from ``motion.logpdf(x_new_cells, x_old_cells, u,
+        dt)``, for any motion model on a small grid, O(N^2). ``"auto"`` uses convolution when
+        the motion is a translation and dense otherwise.
     max_dense_cells : int
         Largest grid (number of cells) for which the dense mode is allowed.
     truncate : float
         Half-width of the convolution kernel in standard deviations.
+    max_bytes : float
+        Memory limit (bytes): a grid whose working memory, ``n_cells`` x
+        :func:`grid_bytes_per_cell` (``ndim``), exceeds it is refused with a
+        :class:`~roboloc.errors.ConfigError` stating the estimate. Default 4 GiB.
+
+    Notes
+    -----
+    Cost. Both steps work on the belief's support box (the smallest box of cells with
+    non-zero probability, see :class:`GridBelief`), so a concentrated belief on a large 3-D
+    grid costs in proportion to the cells it occupies, not to the grid. The convolution with a
+    diagonal noise covariance is applied as one 1-D convolution per axis (the Gaussian kernel
+    is their outer product), O(N_box sum_a L_a) for L_a taps; kernels are cached per (shift,
+    covariance). A kernel whose whole-grid convolution would be done by FFT (the method
+    ``scipy.signal.choose_conv_method`` picks) keeps that path's round-off floor: cells below
+    1e-13 of the peak are set to zero, which is what bounds the support box.
     """
 
     grid: Grid
     mode: str = "auto"
     max_dense_cells: int = 2500
     truncate: float = 6.0
+    max_bytes: float = DEFAULT_MAX_BYTES
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, Grid):
@@ -364,6 +566,20 @@ class GridFilter(BayesFilter):
             raise ConfigError(
                 f"truncate: expected a positive number of sigmas, got {self.truncate}"
             )
+        if not (math.isfinite(float(self.max_bytes)) and float(self.max_bytes) > 0):
+            raise ConfigError(f"max_bytes: expected a positive number, got {self.max_bytes}")
+        per = grid_bytes_per_cell(self.grid.ndim)
+        need = self.grid.n_cells * per
+        if need > float(self.max_bytes):
+            raise ConfigError(
+                f"grid: {self.grid.n_cells:,} cells ({' x '.join(map(str, self.grid.shape))} at "
+                f"{', '.join(f'{r:g}' for r in self.grid.resolution)} m) x {per} bytes = "
+                f"{need / 1024**3:.3g} GiB exceeds the grid filter's memory limit max_bytes = "
+                f"{float(self.max_bytes) / 1024**3:.3g} GiB; use a coarser resolution or "
+                "smaller bounds"
+            )
+        object.__setattr__(self, "_kernels", {})
+        object.__setattr__(self, "_centres", {})
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator | None = None) -> GridBelief:
@@ -458,27 +674,39 @@ class GridFilter(BayesFilter):
         self._check_belief(belief)
         mode = self.transition_mode(motion, u, dt)
         if mode == "convolution":
-            p_new = self._predict_convolution(belief, motion, u, dt)
-            total = float(p_new.sum())
+            conv = self._predict_convolution(belief, motion, u, dt)
+            if conv is None:
+                raise NumericalError(
+                    "predict: all probability mass left the grid; enlarge the grid"
+                )
+            box, p_sub = conv
+            total = float(p_sub.sum())
             if not total > 0.0:
                 raise NumericalError(
                     "predict: all probability mass left the grid; enlarge the grid"
                 )
-            with np.errstate(divide="ignore"):
-                lp = np.log(p_new) - math.log(total)
-            lost = max(0.0, 1.0 - total)
-        else:
-            lp_un = self._predict_dense(belief, motion, u, dt)
-            total_log = float(logsumexp(lp_un))
-            if not np.isfinite(total_log):
-                raise NumericalError(
-                    "predict: all probability mass left the grid; enlarge the grid"
+            inner = _support_box(p_sub > 0.0)
+            assert inner is not None  # total > 0
+            if any(lo > 0 or hi < n for (lo, hi), n in zip(inner, p_sub.shape, strict=True)):
+                p_sub = np.ascontiguousarray(p_sub[_slices(inner)])
+                box = tuple(
+                    (b0 + lo, b0 + hi) for (b0, _), (lo, hi) in zip(box, inner, strict=True)
                 )
-            lp = lp_un - total_log
-            lost = max(0.0, 1.0 - math.exp(total_log))
+            with np.errstate(divide="ignore"):
+                lp = np.log(p_sub)
+            lp -= math.log(total)
+            lost = max(0.0, 1.0 - total)
+            if lost > 1e-3:
+                log.debug("predict: %.3g of the probability mass left the grid", lost)
+            return GridBelief._from_box(self.grid, box, lp, lost), None
+        lp_un = self._predict_dense(belief, motion, u, dt)
+        total_log = float(logsumexp(lp_un))
+        if not np.isfinite(total_log):
+            raise NumericalError("predict: all probability mass left the grid; enlarge the grid")
+        lost = max(0.0, 1.0 - math.exp(total_log))
         if lost > 1e-3:
             log.debug("predict: %.3g of the probability mass left the grid", lost)
-        return GridBelief._trusted(self.grid, lp, lost), None
+        return GridBelief._trusted(self.grid, lp_un - total_log, lost), None
 
     def update(
         self,
@@ -496,7 +724,8 @@ class GridFilter(BayesFilter):
             Predicted belief.
         sensor : SensorModel
             ``logpdf(z, x (N, d))`` gives the likelihood at the cell centres; ``h`` and ``R``
-            give the innovation statistics.
+            give the innovation statistics. Both are evaluated on the cells of the belief's
+            support box only (every other cell has probability zero).
         z : ndarray (m,)
         rng : ignored
         gate : float, optional
@@ -517,7 +746,8 @@ class GridFilter(BayesFilter):
         ModelError
             If the sensor expects another state dimension.
         NumericalError
-            If the measurement has zero likelihood wherever the belief has mass.
+            If the measurement has zero likelihood wherever the belief has mass, or the
+            sensor's logpdf is NaN or +inf on a cell of the support box.
         """
         self._check_belief(belief)
         sd = getattr(sensor, "state_dim", None)
@@ -527,7 +757,8 @@ class GridFilter(BayesFilter):
             )
         m = int(sensor.dim)
         zv = as_vector(z, "z", m)
-        c = self.grid.centres
+        box, sub = belief._boxed()
+        c = self._box_centres(box)
         try:
             ll = np.asarray(sensor.logpdf(zv, c), dtype=np.float64)
             hx = np.asarray(sensor.h(c), dtype=np.float64).reshape(c.shape[0], m)
@@ -545,7 +776,7 @@ class GridFilter(BayesFilter):
             )
         if np.any(np.isnan(ll)) or np.any(ll == np.inf):
             raise NumericalError("update: sensor.logpdf returned NaN or +inf on the grid")
-        lp = belief.log_p.ravel()
+        lp = sub.reshape(-1)
         w = np.exp(lp)
         zhat = w @ hx
         dh = hx - zhat
@@ -560,7 +791,7 @@ class GridFilter(BayesFilter):
                 f"update: innovation covariance S is singular: {S.tolist()}"
             ) from None
         joint = lp + ll
-        loglik = float(logsumexp(joint))
+        loglik = _logsumexp(joint)
         if gate is not None and nis > gate:
             return belief, UpdateInfo(innov, S, nis, loglik, accepted=False)
         if not np.isfinite(loglik):
@@ -568,7 +799,8 @@ class GridFilter(BayesFilter):
                 f"update: measurement z={zv.tolist()} has zero likelihood on every cell with "
                 "probability; the grid cannot represent this posterior"
             )
-        post = GridBelief._trusted(self.grid, (joint - loglik).reshape(self.grid.shape))
+        joint -= loglik
+        post = GridBelief._from_box(self.grid, box, joint.reshape(sub.shape))
         return post, UpdateInfo(innov, S, nis, loglik, accepted=True)
 
     def summary(self, belief: GridBelief) -> tuple[Array, Array]:
@@ -587,21 +819,47 @@ class GridFilter(BayesFilter):
     def _check_belief(self, belief: Any) -> None:
         if not isinstance(belief, GridBelief):
             raise ConfigError(f"belief: expected a GridBelief, got {type(belief).__name__}")
-        if belief.grid != self.grid:
+        if belief.grid is not self.grid and belief.grid != self.grid:
             raise ConfigError(
                 f"belief: lives on grid {belief.grid}, the filter's grid is {self.grid}"
             )
 
-    def _kernel(self, d_cells: Array, Q_cells: Array) -> tuple[Array, NDArray[np.int64]]:
-        """Transition kernel on integer cell offsets and the offset of its first element.
+    def _box_centres(self, box: Box) -> Array:
+        """Cell centres of ``box``, shape (n_box, d), C order; the last few are cached."""
+        cache: dict[Box, Array] = self.__dict__["_centres"]
+        c = cache.get(box)
+        if c is None:
+            ax = [self.grid.axes[a][lo:hi] for a, (lo, hi) in enumerate(box)]
+            mesh = np.meshgrid(*ax, indexing="ij")
+            c = np.stack([g.ravel() for g in mesh], axis=-1)
+            c.setflags(write=False)
+            if len(cache) >= 4:
+                cache.clear()
+            cache[box] = c
+        return c
+
+    def _kernel(self, d_cells: Array, Q_cells: Array) -> _Kernel:
+        """Transition kernel on integer cell offsets (cached per shift and covariance).
 
         ``d_cells`` (d,) is the displacement and ``Q_cells`` (d, d) the noise covariance in cell
         units. When the noise is resolved (every standard deviation >= 1/2 cell) the Gaussian
         N(delta - d, Q) is sampled at the offsets and normalised, which keeps the mean and
         covariance to the accuracy of the midpoint rule. Otherwise the Gaussian is sampled
         around the integer part of d and the fractional part is applied by (multi)linear
-        interpolation, which preserves the mean exactly.
+        interpolation, which preserves the mean exactly. With a diagonal Q the kernel is the
+        outer product of one normalised 1-D kernel per axis.
         """
+        key = (d_cells.tobytes(), Q_cells.tobytes())
+        cache: dict[tuple[bytes, bytes], _Kernel] = self.__dict__["_kernels"]
+        kern = cache.get(key)
+        if kern is None:
+            kern = self._make_kernel(d_cells, Q_cells)
+            if len(cache) >= 64:
+                cache.clear()
+            cache[key] = kern
+        return kern
+
+    def _make_kernel(self, d_cells: Array, Q_cells: Array) -> _Kernel:
         nd = d_cells.shape[0]
         sig = np.sqrt(np.maximum(np.diag(Q_cells), 0.0))
         lam_min = float(np.linalg.eigvalsh(Q_cells)[0]) if np.any(Q_cells) else 0.0
@@ -611,7 +869,9 @@ class GridFilter(BayesFilter):
             centre = d_cells
             lo = np.floor(centre - half).astype(np.int64)
             hi = np.ceil(centre + half).astype(np.int64)
-            Qi = np.linalg.inv(Q_cells)
+            Qr = Q_cells
+            base = np.zeros(nd)
+            frac = np.zeros(nd)
         else:
             base = np.floor(d_cells)
             frac = d_cells - base
@@ -619,53 +879,87 @@ class GridFilter(BayesFilter):
             lo = -half
             hi = half.copy()
             Qr = Q_cells + 1e-12 * np.eye(nd)
-            Qi = np.linalg.inv(Qr)
-        grids = np.meshgrid(
-            *[np.arange(a, b + 1, dtype=np.float64) for a, b in zip(lo, hi, strict=True)],
-            indexing="ij",
+        separable = bool(np.all(Qr[~np.eye(nd, dtype=bool)] == 0.0))
+        axes: tuple[Array, ...] | None = None
+        if separable:
+            ks = []
+            for a in range(nd):
+                off = np.arange(lo[a], hi[a] + 1, dtype=np.float64) - centre[a]
+                e = -0.5 * off * off / Qr[a, a]
+                k = np.exp(e - e.max())
+                k /= k.sum()
+                if not resolved:
+                    k = np.convolve(k, np.array([1.0 - frac[a], frac[a]]))
+                ks.append(k)
+            axes = tuple(ks)
+            full = axes[0]
+            for k in axes[1:]:
+                full = np.multiply.outer(full, k)
+        else:
+            grids = np.meshgrid(
+                *[np.arange(a, b + 1, dtype=np.float64) for a, b in zip(lo, hi, strict=True)],
+                indexing="ij",
+            )
+            off = np.stack(grids, axis=-1) - centre
+            expo = -0.5 * np.einsum("...i,ij,...j->...", off, np.linalg.inv(Qr), off)
+            full = np.exp(expo - expo.max())
+            full /= full.sum()
+            if not resolved:
+                tent = np.ones((2,) * nd)
+                for a in range(nd):
+                    shp = [1] * nd
+                    shp[a] = 2
+                    tent = tent * np.array([1.0 - frac[a], frac[a]]).reshape(shp)
+                full = np.asarray(signal.convolve(full, tent, mode="full", method="direct"))
+        zero = np.float64(0.0)
+        method = signal.choose_conv_method(
+            np.broadcast_to(zero, self.grid.shape),
+            np.broadcast_to(zero, full.shape),
+            mode="full",
         )
-        off = np.stack(grids, axis=-1) - centre
-        expo = -0.5 * np.einsum("...i,ij,...j->...", off, Qi, off)
-        K = np.exp(expo - expo.max())
-        K /= K.sum()
-        if resolved:
-            return K, lo
-        tent = np.ones((2,) * nd)
-        for a in range(nd):
-            shp = [1] * nd
-            shp[a] = 2
-            tent = tent * np.array([1.0 - frac[a], frac[a]]).reshape(shp)
-        K = signal.convolve(K, tent, mode="full", method="direct")
-        return np.asarray(K), (lo + base.astype(np.int64))
+        off_lo = lo + base.astype(np.int64)
+        return _Kernel(axes, np.asarray(full), off_lo, method == "fft")
 
     def _predict_convolution(
         self, belief: GridBelief, motion: Any, u: Array | None, dt: float
-    ) -> Array:
+    ) -> tuple[Box, Array] | None:
+        """Predicted probabilities on their box (unnormalised), or None if all left the grid."""
         nd = self.grid.ndim
         res = np.asarray(self.grid.resolution)
         disp = np.asarray(motion.f(np.zeros(nd), u, dt), dtype=np.float64).reshape(nd)
         Q = np.asarray(motion.Q(np.zeros(nd), u, dt), dtype=np.float64).reshape(nd, nd)
-        K, off_lo = self._kernel(disp / res, Q / np.outer(res, res))
-        p = belief.p
-        method = signal.choose_conv_method(p, K, mode="full")
-        full = signal.convolve(p, K, mode="full", method=method)
-        out = np.zeros(self.grid.shape)
-        src: list[slice] = []
-        dst: list[slice] = []
-        for a, n in enumerate(self.grid.shape):
-            # predicted cell j receives full[j - off_lo]
-            j0 = max(0, int(off_lo[a]))
-            j1 = min(n, int(off_lo[a]) + full.shape[a])
-            if j1 <= j0:
-                return out
-            src.append(slice(j0 - int(off_lo[a]), j1 - int(off_lo[a])))
-            dst.append(slice(j0, j1))
-        out[tuple(dst)] = full[tuple(src)]
+        kern = self._kernel(disp / res, Q / np.outer(res, res))
+        box, sub = belief._boxed()
+        p = np.exp(sub)
+        new_box: list[tuple[int, int]] = []
+        if kern.axes is not None:
+            out = p
+            for a in range(nd):
+                g0 = box[a][0] + int(kern.lo[a])
+                r = _conv_axis(out, a, kern.axes[a], g0, self.grid.shape[a])
+                if r is None:
+                    return None
+                out, o_lo = r
+                new_box.append((o_lo, o_lo + out.shape[a]))
+        else:
+            method = signal.choose_conv_method(p, kern.full, mode="full")
+            full = signal.convolve(p, kern.full, mode="full", method=method)
+            src: list[slice] = []
+            for a, n in enumerate(self.grid.shape):
+                g0 = box[a][0] + int(kern.lo[a])  # full index i sits at grid index g0 + i
+                j0 = max(0, g0)
+                j1 = min(n, g0 + full.shape[a])
+                if j1 <= j0:
+                    return None
+                src.append(slice(j0 - g0, j1 - g0))
+                new_box.append((j0, j1))
+            out = np.ascontiguousarray(full[tuple(src)])
         np.maximum(out, 0.0, out=out)
-        if method == "fft":
-            # FFT round-off is ~1e-16 of the peak; values below that are not probabilities.
-            out[out < 1e-13 * out.max()] = 0.0
-        return out
+        if kern.fft_floor:
+            # the whole-grid FFT path's round-off is ~1e-16 of the peak; values below this
+            # floor are not probabilities
+            out[out < _FFT_FLOOR * out.max()] = 0.0
+        return tuple(new_box), out
 
     def _predict_dense(self, belief: GridBelief, motion: Any, u: Array | None, dt: float) -> Array:
         c = self.grid.centres
