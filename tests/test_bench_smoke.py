@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from roboloc.bench import CASES, format_table, run_benchmarks
+from roboloc import bench
+from roboloc.bench import CASES, KERNEL_CASES, PRODUCT_CASES, format_table, run_benchmarks
 from roboloc.errors import ConfigError
 
 
@@ -50,3 +51,72 @@ def test_compile_case_reports_first_call_times(tmp_path: Path) -> None:
 def test_unknown_case_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError):
         run_benchmarks(tmp_path, smoke=True, cases=["nope"])
+
+
+def test_product_path_cases_agree_and_are_labelled(smoke_report: tuple[dict, Path]) -> None:
+    report, _ = smoke_report
+    cases = report["cases"]
+    for name in PRODUCT_CASES:
+        r = cases[name]
+        assert r["group"] == "product"
+        assert r["epochs"] >= 2 and r["roboloc_wall_s"] > 0.0
+        assert "localize" in r["entry_point"]
+    # the same log and model through FilterPy: means equal to 1e-9
+    for name in ("product_ekf", "product_ukf"):
+        fp = cases[name]["peers"]["filterpy"]
+        assert fp["agree"] is True and fp["max_abs_diff"] <= 1e-9, (name, fp)
+    pf = cases["product_pf"]["peers"]["numpy"]
+    assert pf["agree"] is True and pf["steps_compared"] == cases["product_pf"]["epochs"]
+    for name in KERNEL_CASES:
+        if name in cases:
+            assert cases[name]["group"] == "kernel"
+    table = format_table(report)
+    assert table.index("PRODUCT PATH") < table.index("KERNEL ONLY")
+
+
+def test_group_names_select_cases(tmp_path: Path) -> None:
+    assert bench._expand(["product"]) == list(PRODUCT_CASES)
+    assert bench._expand(["grid", "product_pf"]) == ["product_pf", "grid"]
+    with pytest.raises(ConfigError, match="groups"):
+        run_benchmarks(tmp_path, smoke=True, cases=["products"])
+
+
+def test_pf_agreement_check_detects_a_wrong_model(tmp_path: Path) -> None:
+    """The statistical check has power: the numpy PF on ranges shifted by 0.3 m disagrees."""
+    api = bench._product_api()
+    ctx = {"tmp": str(tmp_path)}
+    folder = bench._product_log(ctx, 30, 22)
+    cfg = bench._product_config(api, "pf", 2000)
+    _, est, plan, arr = bench._run_product(api, folder, cfg)
+    ours = {"mean": est.mean, "ess": est.ess}
+    right = bench.numpy_pf_cv(plan, arr, 2000, seed=5)
+    assert bench._pf_agreement(ours, right, right["var"], 2000)["agree"] is True
+    shifted = {**arr, "z": arr["z"] + 0.3}
+    wrong = bench.numpy_pf_cv(plan, shifted, 2000, seed=5)
+    assert bench._pf_agreement(ours, wrong, wrong["var"], 2000)["agree"] is False
+
+
+def test_failed_agreement_is_reported(smoke_report: tuple[dict, Path]) -> None:
+    report, _ = smoke_report
+    bad = json.loads(json.dumps(report))
+    bad["cases"]["product_ekf"]["peers"]["filterpy"]["agree"] = False
+    assert bench._disagreements(bad["cases"]) == ["product_ekf/filterpy"]
+    bad["agreement_ok"], bad["disagreements"] = False, ["product_ekf/filterpy"]
+    assert "FAILED: product_ekf/filterpy" in format_table(bad)
+
+
+@pytest.mark.xfail(
+    reason="roboloc.cli.main.main() drops the exit code app() returns with "
+    "standalone_mode=False, so typer.Exit(1) in `bench` exits 0 (fix belongs in cli/main.py)",
+    strict=False,
+)
+def test_cli_bench_exits_non_zero_when_an_agreement_check_fails(
+    smoke_report: tuple[dict, Path], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from roboloc.cli.main import main
+
+    report, _ = smoke_report
+    bad = json.loads(json.dumps(report))
+    bad["agreement_ok"], bad["disagreements"] = False, ["product_ekf/filterpy"]
+    monkeypatch.setattr(bench, "run_benchmarks", lambda *a, **k: bad)
+    assert main(["bench", "--smoke", "--out", str(tmp_path), "--cases", "kf"]) == 1

@@ -31,14 +31,29 @@ from numpy.typing import NDArray
 
 from roboloc.errors import ConfigError
 
-__all__ = ["CASES", "format_table", "run_benchmarks"]
+__all__ = [
+    "CASES",
+    "GROUPS",
+    "KERNEL_CASES",
+    "PRODUCT_CASES",
+    "format_table",
+    "numpy_pf_cv",
+    "run_benchmarks",
+]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: Benchmark cases in run order.
-CASES = ("kf", "kf_batch", "ekf", "ukf", "pf", "grid", "memory", "compile")
+#: Product-path cases: what a user runs (read the log, plan the run, filter), timed end to end.
+PRODUCT_CASES = ("product_ekf", "product_ukf", "product_pf")
+#: Kernel-only cases: roboloc.filters.fast called directly on arrays, not what `roboloc run` does.
+KERNEL_CASES = ("kf", "kf_batch", "ekf", "ukf", "pf", "grid", "memory", "compile")
+#: Benchmark cases in run order: the product path first, then the kernels alone.
+CASES = PRODUCT_CASES + KERNEL_CASES
+#: Names that select a group of cases in ``run_benchmarks(cases=...)`` / ``--cases``.
+GROUPS = {"product": PRODUCT_CASES, "kernel": KERNEL_CASES}
+
 
 #: Lab of the paper (m) and its 4 UWB anchors at the corners, 2.5 m high; tag at 0.3 m.
 ROOM = (8.692, 5.866)
@@ -65,6 +80,10 @@ _SIZES = {
         "mem_N": 1_000_000,
         "mem_T": 20,
         "repeat": 5,
+        "product_T": 100_000,
+        "product_pf_N": 100_000,
+        "product_pf_T": 200,
+        "product_cli": True,
     },
     True: {
         "kf_T": 300,
@@ -82,6 +101,10 @@ _SIZES = {
         "mem_N": 20_000,
         "mem_T": 3,
         "repeat": 2,
+        "product_T": 200,
+        "product_pf_N": 2000,
+        "product_pf_T": 30,
+        "product_cli": False,  # a subprocess start-up costs seconds; the full run times it
     },
 }
 
@@ -756,14 +779,314 @@ def _case_compile(smoke: bool) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------
+# product path: the same log through roboloc's run entry point and through the peers
+# --------------------------------------------------------------------------------------------
+
+#: The product-path log: the paper's lab and its 4 UWB anchors, a smooth random drive and all
+#: four ranges at 10 Hz (one epoch = 4 ranges), 2-D constant velocity (scenario format:
+#: docs/scenario_format.md). ``duration`` is set per size.
+PRODUCT_SCENARIO: dict[str, Any] = {
+    "name": "product_ranges",
+    "description": "benchmark log: 4 UWB anchors at 10 Hz along a smooth random drive",
+    "dims": 2,
+    "tag_height": 0.3,
+    "world": {"preset": "paper_lab", "anchor_height": 2.0},
+    "trajectory": {
+        "kind": "smooth_random",
+        "speed": 0.8,
+        "rate_hz": 10.0,
+        "accel": 2.0,
+        "margin": 0.5,
+    },
+    "reference": {"sigma": 0.0005, "decision_fixes": False},
+    "sensors": {
+        "uwb_range": {
+            "rate_hz": 10.0,
+            "dropout": 0.0,
+            "noise": {"family": "gaussian", "sigma": 0.1},
+        }
+    },
+}
+PRODUCT_RATE_HZ = 10.0
+
+
+def _product_api() -> Any:
+    """The run entry point: ``roboloc.pipeline`` when present, else ``roboloc.localize``."""
+    import importlib
+
+    for name in ("roboloc.pipeline", "roboloc.localize"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        if all(hasattr(mod, a) for a in ("RunConfig", "localize", "plan_run")):
+            return mod
+    raise ConfigError("product benchmark: neither roboloc.pipeline nor roboloc.localize is usable")
+
+
+def _product_log(ctx: dict[str, Any], epochs: int, seed: int) -> Path:
+    """Simulate (once per run) and write the product-path log of ``epochs`` epochs; its folder."""
+    from roboloc.sim.scenario import parse_scenario
+    from roboloc.sim.simulate import simulate_to_dir
+
+    key = f"log_{epochs}_{seed}"
+    if key not in ctx:
+        data = {**PRODUCT_SCENARIO, "duration": (epochs - 1) / PRODUCT_RATE_HZ}
+        scen = parse_scenario(data, file="<bench product scenario>")
+        folder = Path(ctx["tmp"]) / f"log_{epochs}_{seed}"
+        t = time.perf_counter()
+        simulate_to_dir(scen, folder, seed)
+        ctx.setdefault("simulate_s", {})[str(epochs)] = time.perf_counter() - t
+        ctx[key] = folder
+    return Path(ctx[key])
+
+
+def _product_config(api: Any, filt: str, n_particles: int | None = None) -> dict[str, Any]:
+    """Run-config mapping: ``filt`` over the UWB ranges, 2-D constant velocity, default rest."""
+    d: dict[str, Any] = {
+        "filter": filt,
+        "sensors": ["uwb_range"],
+        "seed": 11,
+        "motion": {"kind": "constant_velocity"},
+    }
+    if n_particles is not None:
+        d["particles"] = {"n_particles": int(n_particles)}
+    defaults = api.default_config_dict() if hasattr(api, "default_config_dict") else {}
+    if "backend" in defaults:
+        d["backend"] = "auto"  # the default: what a user gets
+    return d
+
+
+def _toml_config(d: dict[str, Any]) -> str:
+    """The flat run-config mapping of :func:`_product_config` as TOML text."""
+
+    def val(v: Any) -> str:
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return str(v)
+
+    top = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    subs = [
+        f"[{k}]\n" + "\n".join(f"{kk} = {val(vv)}" for kk, vv in v.items())
+        for k, v in d.items()
+        if isinstance(v, dict)
+    ]
+    return "\n".join(top) + "\n\n" + "\n\n".join(subs) + "\n"
+
+
+def _run_product(
+    api: Any, folder: Path, cfg_dict: dict[str, Any]
+) -> tuple[float, Any, Any, dict[str, Any]]:
+    """Time ``localize(folder, config)`` (read + plan + filter); also the plan for the peers.
+
+    Returns ``(wall_s, estimate, plan, arrays)``; ``arrays`` holds the log's ranges as
+    ``z`` (T, 4) in the model's sensor order and the epoch times ``t`` (T,).
+    """
+    from roboloc.io.log import read_log
+
+    cfg = api.RunConfig.from_dict(cfg_dict)
+    t0 = time.perf_counter()
+    est = api.localize(folder, cfg)
+    wall = time.perf_counter() - t0
+    log_ = read_log(folder)
+    plan = api.plan_run(log_, cfg)
+    df = log_.tables["uwb_range"]
+    names = [str(n) for n in plan.model.sensors]
+    ids = [n.split("/", 1)[1] for n in names]
+    t_all = df["t"].to_numpy(dtype=np.float64)
+    t = np.unique(t_all)
+    z = np.full((t.size, len(ids)), np.nan)
+    for j, a in enumerate(ids):
+        sel = (df["anchor_id"].astype(str) == a).to_numpy()
+        z[np.searchsorted(t, t_all[sel]), j] = df["range_m"].to_numpy(dtype=np.float64)[sel]
+    if np.isnan(z).any():
+        raise ConfigError(f"{folder}: product benchmark log must hold every range at every epoch")
+    return wall, est, plan, {"z": z, "t": t, "names": names}
+
+
+def _cli_run(folder: Path, cfg_dict: dict[str, Any], work: Path) -> float:
+    """Wall time (s) of ``roboloc run`` in a subprocess on ``folder`` (start-up and writing too)."""
+    cfg = work / f"run_{cfg_dict['filter']}.toml"
+    cfg.write_text(_toml_config(cfg_dict), encoding="utf-8")
+    est = work / f"est_{cfg_dict['filter']}"
+    cmd = [sys.executable, "-m", "roboloc.cli.main", "run", str(folder), "--out", str(est)]
+    cmd += ["--config", str(cfg), "--overwrite"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=7200)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"roboloc run failed: {proc.stderr.strip()[-2000:]}")
+    return wall
+
+
+def _filterpy_ekf_loop(fp: Any, plan: Any, arr: dict[str, Any]) -> Array:
+    """FilterPy EKF: predict + one scalar update per range, on the plan's model and prior."""
+    model, z, t = plan.model, arr["z"], arr["t"]
+    sens = [model.sensors[n] for n in arr["names"]]
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
+    ekf = fp.ExtendedKalmanFilter(dim_x=plan.prior.mean.size, dim_z=1)
+    ekf.x, ekf.P = plan.prior.mean.copy(), plan.prior.cov.copy()
+    ekf.F, ekf.Q = model.motion.F(None, None, dt), model.motion.Q(None, None, dt)
+    R = [s.R() for s in sens]
+    out = np.empty((z.shape[0], ekf.x.size))
+    for k in range(z.shape[0]):
+        if k > 0:
+            ekf.predict()
+        for j, s in enumerate(sens):
+            ekf.R = R[j]
+            ekf.update(z[k, j : j + 1], HJacobian=s.H, Hx=s.h)
+        out[k] = ekf.x
+    return out
+
+
+def _filterpy_ukf_loop(fp: Any, plan: Any, arr: dict[str, Any]) -> Array:
+    """FilterPy UKF (Merwe points with the run's alpha, beta, kappa) on the same model."""
+    model, z, t = plan.model, arr["z"], arr["t"]
+    sens = [model.sensors[n] for n in arr["names"]]
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
+    n = plan.prior.mean.size
+    F = model.motion.F(None, None, dt)
+    f = plan.filt
+    pts = fp.MerweScaledSigmaPoints(n, alpha=f.alpha, beta=f.beta, kappa=f.kappa)
+    ukf = fp.UnscentedKalmanFilter(
+        dim_x=n, dim_z=1, dt=dt, hx=sens[0].h, fx=lambda x, dt: F @ x, points=pts
+    )
+    ukf.x, ukf.P = plan.prior.mean.copy(), plan.prior.cov.copy()
+    ukf.Q = model.motion.Q(None, None, dt)
+    R = [s.R() for s in sens]
+    out = np.empty((z.shape[0], n))
+    for k in range(z.shape[0]):
+        if k > 0:
+            ukf.predict()
+        for j, s in enumerate(sens):
+            # roboloc redraws the sigma points before every update (see roboloc.filters.ukf)
+            ukf.sigmas_f = ukf.points_fn.sigma_points(ukf.x, ukf.P)
+            ukf.update(z[k, j : j + 1], R=R[j], hx=s.h)
+        out[k] = ukf.x
+    return out
+
+
+def numpy_pf_cv(
+    plan: Any, arr: dict[str, Any], N: int, seed: int, thr: float = 0.5
+) -> dict[str, Array]:
+    """A plain vectorised numpy bootstrap PF on the plan's linear-Gaussian motion and ranges.
+
+    x_k = F x_{k-1} + L e (L L^T = Q, e ~ N(0, I)); weights multiplied by
+    prod_j N(z_j; sqrt(|p - a_j|^2 + (a_zj - h_tag)^2) + b_j, sigma_j^2); systematic
+    resampling after an epoch's updates when ESS < thr N (eq. 46-51 with the prior as
+    proposal).
+    """
+    model, z, t = plan.model, arr["z"], arr["t"]
+    sens = [model.sensors[n] for n in arr["names"]]
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
+    F, Q = model.motion.F(None, None, dt), model.motion.Q(None, None, dt)
+    L = np.linalg.cholesky(Q)
+    anchors = np.array([np.asarray(s.anchor, float)[:2] for s in sens])
+    dz2 = np.array([(np.asarray(s.anchor, float)[2] - s.tag_height) ** 2 for s in sens])
+    bias = np.array([float(s.noise.bias) for s in sens])
+    var = np.array([float(s.noise.sigma) ** 2 for s in sens])
+    rng = np.random.default_rng(seed)
+    x = plan.prior.sample(N, rng)
+    n = x.shape[1]
+    lw = np.zeros(N)
+    T = z.shape[0]
+    mean, pvar, ess = np.empty((T, n)), np.empty((T, n)), np.empty(T)
+    for k in range(T):
+        if k > 0:
+            x = x @ F.T + rng.standard_normal((N, n)) @ L.T
+        dx = x[:, None, 0] - anchors[None, :, 0]
+        dy = x[:, None, 1] - anchors[None, :, 1]
+        r = (z[k] - np.sqrt(dx * dx + dy * dy + dz2) - bias) / np.sqrt(var)
+        lw = lw - 0.5 * np.sum(r * r, axis=1)
+        w = np.exp(lw - lw.max())
+        w /= w.sum()
+        ess[k] = 1.0 / np.sum(w * w)
+        mean[k] = w @ x
+        pvar[k] = w @ (x - mean[k]) ** 2
+        if ess[k] < thr * N:
+            c = np.cumsum(w)
+            c /= c[-1]
+            u = (np.arange(N) + rng.random()) / N
+            x = x[np.minimum(np.searchsorted(c, u, "right"), N - 1)]
+            lw = np.zeros(N)
+    return {"mean": mean, "var": pvar, "ess": ess}
+
+
+def _product_common(api: Any, est: Any, wall: float, T: int) -> dict[str, Any]:
+    resolved = dict(getattr(est, "resolved", {}) or {})
+    return {
+        "group": "product",
+        "entry_point": f"{api.__name__}.localize (read log + plan + filter)",
+        "epochs": T,
+        "ranges": 4 * T,
+        "roboloc_wall_s": wall,
+        "roboloc_filter_s": float(getattr(est, "runtime_s", float("nan"))),
+        "backend": resolved.get("backend", "reference (no backend choice in this version)"),
+        "backend_reason": resolved.get("backend_reason"),
+        "peers": {},
+    }
+
+
+def _case_product_gaussian(sz: dict[str, Any], ctx: dict[str, Any], which: str) -> dict[str, Any]:
+    api = _product_api()
+    T = sz["product_T"]
+    folder = _product_log(ctx, T, 21)
+    cfg = _product_config(api, which)
+    wall, est, plan, arr = _run_product(api, folder, cfg)
+    res = _product_common(api, est, wall, T)
+    res["unit"] = "us/epoch"
+    res["roboloc_fast"] = 1e6 * wall / T
+    res["simulate_s"] = ctx.get("simulate_s", {}).get(str(T))
+    if which == "ekf" and sz["product_cli"]:
+        cli = _cli_run(folder, cfg, Path(ctx["tmp"]))
+        res["cli_wall_s"] = cli
+        res["cli_us_per_epoch"] = 1e6 * cli / T
+    fp = _peer("filterpy")
+    if fp is not None:
+        loop = _filterpy_ekf_loop if which == "ekf" else _filterpy_ukf_loop
+        t, m = _best(lambda: loop(fp, plan, arr), 1)
+        e = _peer_entry(1e6 * t / T, res["roboloc_fast"], est.mean, m, 1e-9)
+        e["what"] = "loop over in-memory arrays (no log reading), same model, prior and data"
+        res["peers"]["filterpy"] = e
+    res["target"] = {"peer": "filterpy", "min_ratio": 30.0 if which == "ekf" else 100.0}
+    return res
+
+
+def _case_product_pf(sz: dict[str, Any], ctx: dict[str, Any]) -> dict[str, Any]:
+    api = _product_api()
+    N, T = sz["product_pf_N"], sz["product_pf_T"]
+    folder = _product_log(ctx, T, 22)
+    wall, est, plan, arr = _run_product(api, folder, _product_config(api, "pf", N))
+    res = _product_common(api, est, wall, T)
+    mups = N * T / wall / 1e6
+    res.update({"N": N, "unit": "M particle-updates/s", "roboloc_fast": mups})
+    res["roboloc_us_per_epoch"] = 1e6 * wall / T
+    t, ref = _best(lambda: numpy_pf_cv(plan, arr, N, seed=23), 1)
+    e: dict[str, Any] = {"cost": N * T / t / 1e6, "steps": T, "us_per_epoch": 1e6 * t / T}
+    e["ratio"] = mups / e["cost"]
+    ours = {"mean": np.asarray(est.mean), "ess": np.asarray(est.ess)}
+    e.update(_pf_agreement(ours, ref, ref["var"], N))
+    e["what"] = "vectorised numpy bootstrap PF on in-memory arrays, same model, prior and data"
+    res["peers"]["numpy"] = e
+    res["targets"] = {"min_mups": 10.0, "numpy": 3.0}
+    return res
+
+
+# --------------------------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------------------------
 
 
 def _met(name: str, r: dict[str, Any]) -> bool | None:
-    if name in ("kf", "kf_batch", "ekf", "ukf"):
+    if name in ("kf", "kf_batch", "ekf", "ukf", "product_ekf", "product_ukf"):
         peer = r["peers"].get(r["target"]["peer"])
         return None if peer is None else bool(peer["ratio"] >= r["target"]["min_ratio"])
+    if name == "product_pf":
+        ok = [r["roboloc_fast"] >= r["targets"]["min_mups"]]
+        ok += [r["peers"][k]["ratio"] >= v for k, v in r["targets"].items() if k in r["peers"]]
+        return bool(all(ok))
     if name == "pf":
         ok = [r["peers"][k]["ratio"] >= v for k, v in r["targets"].items() if k in r["peers"]]
         return bool(all(ok)) if ok else None
@@ -772,6 +1095,52 @@ def _met(name: str, r: dict[str, Any]) -> bool | None:
     if name == "memory":
         return bool(r["peak_mb"] <= r["target"]["max_peak_mb"])
     return None
+
+
+def _expand(cases: Sequence[str] | None) -> list[str]:
+    """Case names with group names (:data:`GROUPS`) expanded, in :data:`CASES` order."""
+    if cases is None:
+        return list(CASES)
+    want: list[str] = []
+    for c in cases:
+        want.extend(GROUPS.get(c, (c,)))
+    bad = [c for c in want if c not in CASES]
+    if bad:
+        raise ConfigError(
+            f"cases: unknown {bad}; expected names from {list(CASES)} or groups {list(GROUPS)}"
+        )
+    return [c for c in CASES if c in want]
+
+
+def _run_case(name: str, sz: dict[str, Any], ctx: dict[str, Any], smoke: bool) -> dict[str, Any]:
+    if name in ("product_ekf", "product_ukf"):
+        return _case_product_gaussian(sz, ctx, name.split("_", 1)[1])
+    if name == "product_pf":
+        return _case_product_pf(sz, ctx)
+    if name == "compile":
+        return _case_compile(smoke)
+    simple: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+        "kf": _case_kf,
+        "kf_batch": _case_kf_batch,
+        "ekf": lambda s: _case_ekf_ukf(s, "ekf"),
+        "ukf": lambda s: _case_ekf_ukf(s, "ukf"),
+        "pf": _case_pf,
+        "grid": _case_grid,
+        "memory": _case_memory,
+    }
+    r = simple[name](sz)
+    r["group"] = "kernel"
+    return r
+
+
+def _disagreements(results: dict[str, Any]) -> list[str]:
+    """``case/peer`` of every failed agreement check."""
+    return [
+        f"{name}/{peer}"
+        for name, r in results.items()
+        for peer, p in r.get("peers", {}).items()
+        if not p.get("agree", True)
+    ]
 
 
 def run_benchmarks(
@@ -786,79 +1155,127 @@ def run_benchmarks(
     smoke : bool
         Tiny sizes (seconds), for tests; the figures are then meaningless.
     cases : sequence of str, optional
-        Subset of :data:`CASES` (default all).
+        Subset of :data:`CASES`, or group names of :data:`GROUPS` (``"product"``: the
+        product path, what ``roboloc run`` executes; ``"kernel"``: the compiled kernels
+        alone). Default all.
 
     Returns
     -------
     dict
-        ``{"machine": ..., "smoke": ..., "sizes": ..., "cases": {name: result},
-        "agreement_ok": bool}``; each result has the roboloc cost, per-peer cost, ratio and
-        agreement, and ``target_met`` (True / False / None when not measurable).
+        ``{"machine": ..., "load": ..., "smoke": ..., "sizes": ..., "cases": {name: result},
+        "agreement_ok": bool, "disagreements": [...]}``; each result has its ``group``
+        (``"product"`` or ``"kernel"``), the roboloc cost, per-peer cost, ratio and agreement,
+        and ``target_met`` (True / False / None when not measurable).
 
     Raises
     ------
     ConfigError
         If a case name is unknown.
     """
-    names = list(CASES if cases is None else cases)
-    bad = [c for c in names if c not in CASES]
-    if bad:
-        raise ConfigError(f"cases: unknown {bad}; expected names from {list(CASES)}")
+    names = _expand(cases)
     sz = _SIZES[bool(smoke)]
     results: dict[str, Any] = {}
-    for name in names:
-        t0 = time.perf_counter()
-        log.info("benchmark %s ...", name)
-        if name == "kf":
-            r = _case_kf(sz)
-        elif name == "kf_batch":
-            r = _case_kf_batch(sz)
-        elif name in ("ekf", "ukf"):
-            r = _case_ekf_ukf(sz, name)
-        elif name == "pf":
-            r = _case_pf(sz)
-        elif name == "grid":
-            r = _case_grid(sz)
-        elif name == "memory":
-            r = _case_memory(sz)
-        else:
-            r = _case_compile(smoke)
-        r["target_met"] = _met(name, r)
-        r["wall_s"] = time.perf_counter() - t0
-        results[name] = r
-    agree = all(p.get("agree", True) for r in results.values() for p in r.get("peers", {}).values())
+    load_before = _loadavg()
+    with tempfile.TemporaryDirectory(prefix="roboloc-bench-") as tmp:
+        ctx: dict[str, Any] = {"tmp": tmp}
+        for name in names:
+            t0 = time.perf_counter()
+            log.info("benchmark %s ...", name)
+            r = _run_case(name, sz, ctx, smoke)
+            r["target_met"] = _met(name, r)
+            r["wall_s"] = time.perf_counter() - t0
+            results[name] = r
+    bad = _disagreements(results)
     report = {
         "machine": machine_info(),
+        "load": {"before": load_before, "after": _loadavg()},
         "smoke": bool(smoke),
         "sizes": sz,
         "cases": results,
-        "agreement_ok": bool(agree),
+        "agreement_ok": not bad,
+        "disagreements": bad,
     }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / ".bench.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2, default=float), encoding="utf-8")
-    os.replace(tmp, out / "bench.json")
+    tmpf = out / ".bench.json.tmp"
+    tmpf.write_text(json.dumps(report, indent=2, default=float), encoding="utf-8")
+    os.replace(tmpf, out / "bench.json")
+    if bad:
+        log.error("benchmark agreement check failed: %s", ", ".join(bad))
     return report
 
 
+def _loadavg() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (None where the platform has none)."""
+    try:
+        return [float(v) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _fmt_product(name: str, r: dict[str, Any]) -> list[str]:
+    lines = []
+    cost = f"{r['roboloc_fast']:.4g}"
+    first = True
+    for pn, p in r["peers"].items():
+        lines.append(
+            f"{name if first else '':<12} {cost if first else '':>12} {pn:<18} "
+            f"{p['cost']:>12.4g} {p['ratio']:>8.2f} {p.get('agree')!s:>6}  "
+            f"{r['target_met'] if first else ''}"
+        )
+        first = False
+    if first:
+        lines.append(f"{name:<12} {cost:>12}  (peer not installed)  target met: {r['target_met']}")
+    extra = f"    {r['epochs']} epochs x 4 ranges, backend: {r['backend']}"
+    if "N" in r:
+        extra += f", N = {r['N']}, {r['roboloc_us_per_epoch']:.4g} us/epoch"
+    if "cli_us_per_epoch" in r:
+        extra += f"; `roboloc run` subprocess {r['cli_us_per_epoch']:.4g} us/epoch"
+    lines.append(extra)
+    return lines
+
+
 def format_table(report: dict[str, Any]) -> str:
-    """A plain-text table of a :func:`run_benchmarks` report."""
+    """A plain-text table of a :func:`run_benchmarks` report (product path first)."""
     m = report["machine"]
+    load = report.get("load", {}).get("before")
     lines = [
         f"machine: {m['cpu']}, {m['cores']} cores, numba threads {m['numba_threads']}, "
         f"numpy {m['versions']['numpy']}, numba {m['versions']['numba']}"
+        + (f", load average {load[0]:.2f} at start" if load else "")
     ]
     if m["env"]:
         lines.append("env: " + ", ".join(f"{k}={v}" for k, v in m["env"].items()))
-    lines.append(
-        f"{'case':<10} {'roboloc':>14} {'peer':<18} {'peer cost':>12} {'ratio':>8} "
+    head = (
+        f"{'case':<12} {'roboloc':>12} {'peer':<18} {'peer cost':>12} {'ratio':>8} "
         f"{'agree':>6}  target met"
     )
-    for name, r in report["cases"].items():
+    cases = report["cases"]
+    prod = [n for n in cases if cases[n].get("group") == "product"]
+    kern = [n for n in cases if n not in prod]
+    if prod:
+        lines.append(
+            "PRODUCT PATH: the same log through localize (read + plan + filter, what "
+            "`roboloc run` executes) and through the peer on identical data and model"
+        )
+        lines.append(head)
+        for name in prod:
+            lines.extend(_fmt_product(name, cases[name]))
+        lines.append(
+            "units: product_ekf/product_ukf us/epoch (ratio = peer / roboloc), product_pf "
+            "M particle-updates/s (ratio = roboloc / peer)"
+        )
+    if kern:
+        lines.append(
+            "KERNEL ONLY: roboloc.filters.fast called directly on arrays (not what "
+            "`roboloc run` executes)"
+        )
+        lines.append(head)
+    for name in kern:
+        r = cases[name]
         if name == "memory":
             lines.append(
-                f"{name:<10} {r['peak_mb']:>11.1f} MB  (baseline {r['baseline_mb']:.1f}"
+                f"{name:<12} {r['peak_mb']:>9.1f} MB  (baseline {r['baseline_mb']:.1f}"
                 f" MB, N={r['N']})  target met: {r['target_met']}"
             )
             continue
@@ -866,22 +1283,27 @@ def format_table(report: dict[str, Any]) -> str:
             w = r["warm_cache"]["total_s"]
             c = r.get("cold_compile", {}).get("total_s")
             cs = f", cold compile {c:.1f} s" if c is not None else ""
-            lines.append(f"{name:<10} first call with warm cache {w:.2f} s{cs}")
+            lines.append(f"{name:<12} first call with warm cache {w:.2f} s{cs}")
             continue
         cost = f"{r['roboloc_fast']:.3g} {r['unit'].split('/')[0] if 'M ' in r['unit'] else ''}"
         first = True
         for pn, p in r["peers"].items():
             lines.append(
-                f"{name if first else '':<10} {cost if first else '':>14} {pn:<18} "
+                f"{name if first else '':<12} {cost if first else '':>12} {pn:<18} "
                 f"{p['cost']:>12.4g} {p['ratio']:>8.1f} {p.get('agree')!s:>6}  "
                 f"{r['target_met'] if first else ''}"
             )
             first = False
         if first:
-            lines.append(f"{name:<10} {cost:>14}  target met: {r['target_met']}")
+            lines.append(f"{name:<12} {cost:>12}  target met: {r['target_met']}")
+    if kern:
+        lines.append(
+            "units: kf/ekf/ukf us/step, kf_batch us/series-step, pf M particle-updates/s "
+            "(ratio = roboloc / peer), grid ms/step"
+        )
+    ok = report["agreement_ok"]
     lines.append(
-        "units: kf/ekf/ukf us/step, kf_batch us/series-step, pf M particle-updates/s "
-        "(ratio = roboloc / peer), grid ms/step"
+        "agreement checks: "
+        + ("all passed" if ok else "FAILED: " + ", ".join(report.get("disagreements", [])))
     )
-    lines.append(f"agreement checks: {'all passed' if report['agreement_ok'] else 'FAILED'}")
     return "\n".join(lines)
