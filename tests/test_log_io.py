@@ -357,3 +357,54 @@ def test_toml_writer_round_trips_through_tomllib() -> None:
 def test_toml_writer_refuses_none() -> None:
     with pytest.raises(ConfigError, match="null"):
         toml_dumps({"a": {"b": None}})
+
+
+# ---------------------------------------------------------------------------------- fast path
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_fast_reader_equals_cell_by_cell_reader(tmp_path: Path, fmt: str) -> None:
+    """The typed pyarrow read gives exactly the tables (values and dtypes) of the checked
+    cell-by-cell path it falls back to."""
+    d = _written(tmp_path, fmt)
+    for p in sorted(d.iterdir()):
+        if p.suffix not in (".csv", ".parquet"):
+            continue
+        fast = logmod._fast_table(p.stem, p)
+        assert fast is not None, p.name
+        slow = logmod._validate_table(p.stem, logmod._read_raw(p), p)
+        assert list(fast.columns) == list(slow.columns)
+        assert list(fast.dtypes) == list(slow.dtypes), p.name
+        assert fast.equals(slow), p.name
+
+
+def test_fast_reader_steps_aside_for_bad_cells(tmp_path: Path) -> None:
+    d = _written(tmp_path)
+    _edit(d / "baro.csv", 4, "height_m", "nan")
+    _edit(d / "qr.csv", 2, "marker_id", "  ")
+    _edit(d / "imu.csv", 3, "ax", "abc")
+    for name in ("baro", "qr", "imu"):
+        assert logmod._fast_table(name, d / f"{name}.csv") is None
+
+
+def test_repeated_key_matches_pandas_duplicated() -> None:
+    """The run-counting duplicate search against DataFrame.duplicated (brute force)."""
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        n = int(rng.integers(1, 40))
+        t = np.sort(rng.integers(0, 6, size=n)).astype(float)
+        codes = rng.integers(0, 4, size=n)
+        dup = pd.DataFrame({"t": t, "c": codes}).duplicated(keep="first").to_numpy()
+        want = int(np.flatnonzero(dup)[0]) if dup.any() else None
+        assert logmod._first_repeated_key(t, codes, 4) == want, trial
+
+
+def test_repeated_pair_far_apart_in_tdoa(tmp_path: Path) -> None:
+    """A pair repeated within one epoch but not on adjacent rows is still found."""
+    d = _written(tmp_path)
+    df = pd.read_csv(d / "uwb_tdoa.csv", dtype=str, keep_default_na=False)
+    extra = df.iloc[[0]].copy()  # t=0.0 A1-A2 again, after A1-A3
+    df = pd.concat([df.iloc[:2], extra, df.iloc[2:]], ignore_index=True)
+    df.to_csv(d / "uwb_tdoa.csv", index=False)
+    with pytest.raises(TimeOrderError, match=r"uwb_tdoa\.csv row 4 column 't'.*same anchor_a"):
+        read_log(d)

@@ -215,6 +215,103 @@ def _read_raw(path: Path) -> pd.DataFrame:
     return table.to_pandas()
 
 
+def _csv_header(path: Path) -> list[str] | None:
+    """The header row of a CSV file (first non-blank line), or None if there is none."""
+    with open(path, encoding="utf-8-sig", newline="") as fh:
+        for row in csv.reader(fh):
+            if any(cell != "" for cell in row):
+                return row
+    return None
+
+
+def _header_ok(cols: list[str], spec: TableSpec) -> bool:
+    """True when the columns are a valid layout (so only cell checks remain)."""
+    return (
+        len(set(cols)) == len(cols)
+        and all(c in cols for c in spec.required)
+        and all(c in spec.columns for c in cols)
+    )
+
+
+def _arrow_ids(col: Any) -> pd.Series | None:
+    """An Arrow id column as the pandas ``str`` column the checked path builds, or None if
+    some id is missing (null or blank), which the checked path then reports."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
+        return None
+    if col.null_count:
+        return None
+    if len(col) and pc.any(pc.equal(pc.utf8_trim_whitespace(col), "")).as_py():
+        return None
+    return pd.Series(pd.array(col.combine_chunks(), dtype=pd.StringDtype(na_value=np.nan)))
+
+
+def _arrow_floats(col: Any) -> np.ndarray | None:
+    """An Arrow numeric column as float64, or None when a cell is missing or not finite (the
+    checked path then names it)."""
+    import pyarrow as pa
+
+    if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type)):
+        return None
+    if col.null_count:
+        return None
+    out = np.asarray(col.to_numpy(), dtype=np.float64)
+    if not np.all(np.isfinite(out)):
+        return None
+    return out
+
+
+def _fast_table(name: str, path: Path) -> pd.DataFrame | None:
+    """Typed, multi-threaded read of a well-formed table with pyarrow.
+
+    Returns None whenever the table is not plainly valid (bad header, a cell that is not a
+    finite number, a missing id, a parse error ...): :func:`_read_raw` and
+    :func:`_validate_table` then read it cell by cell and report the first problem with its
+    file, row and column. Floats are parsed with correct rounding, so the values equal those
+    of the checked path bit for bit.
+    """
+    import pyarrow as pa
+
+    spec = TABLES[name]
+    try:
+        if path.suffix == ".csv":
+            import pyarrow.csv as pacsv
+
+            header = _csv_header(path)
+            if header is None or not _header_ok(header, spec):
+                return None
+            types = {c: (pa.string() if c in spec.ids else pa.float64()) for c in header}
+            table = pacsv.read_csv(
+                path,
+                convert_options=pacsv.ConvertOptions(
+                    column_types=types,
+                    strings_can_be_null=False,
+                    quoted_strings_can_be_null=False,
+                ),
+            )
+        else:
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(path)
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError):
+        return None
+    cols = [str(c) for c in table.column_names]
+    if not _header_ok(cols, spec):
+        return None
+    out: dict[str, Any] = {}
+    for c in spec.columns:
+        if c not in cols:
+            continue
+        col = table.column(c)
+        v = _arrow_ids(col) if c in spec.ids else _arrow_floats(col)
+        if v is None:
+            return None
+        out[c] = v
+    return pd.DataFrame(out)
+
+
 def _to_float(values: pd.Series, path: Path, col: str) -> np.ndarray:
     """Convert one numeric column, naming the first bad cell."""
     if values.dtype == object or pd.api.types.is_string_dtype(values.dtype):
@@ -259,11 +356,13 @@ def _to_ids(values: pd.Series, path: Path, col: str) -> np.ndarray:
             f"{path.name} row {_row(0)} column {col!r}: expected text or integer ids, got "
             f"dtype {values.dtype} (file {path})"
         )
-    text = np.asarray([str(v) if v is not None else "" for v in values.to_numpy()], dtype=object)
-    for i, s in enumerate(text):
-        if s.strip() == "" or values.iloc[i] is None:
-            raise DataError(f"{path.name} row {_row(i)} column {col!r}: missing id (file {path})")
-    return text
+    null = np.asarray(values.isna().to_numpy(), dtype=bool)
+    text = values.astype(object).where(~null, "").astype(str)
+    missing = null | np.asarray((text.str.strip() == "").to_numpy(), dtype=bool)
+    if missing.any():
+        i = int(np.flatnonzero(missing)[0])
+        raise DataError(f"{path.name} row {_row(i)} column {col!r}: missing id (file {path})")
+    return np.asarray(text.to_numpy(dtype=object), dtype=object)
 
 
 def _validate_table(name: str, raw: pd.DataFrame, path: Path) -> pd.DataFrame:
@@ -292,7 +391,13 @@ def _validate_table(name: str, raw: pd.DataFrame, path: Path) -> pd.DataFrame:
         if c not in cols:
             continue
         out[c] = _to_ids(raw[c], path, c) if c in spec.ids else _to_float(raw[c], path, c)
-    df = pd.DataFrame(out)
+    return _check_table(name, pd.DataFrame(out), path)
+
+
+def _check_table(name: str, df: pd.DataFrame, path: Path) -> pd.DataFrame:
+    """Table-level checks of a table whose cells are valid: time order, unique keys and
+    (anchors) unique ids."""
+    spec = TABLES[name]
     if spec.timed and len(df):
         _check_time(df, spec, path)
     if name == "anchors":
@@ -305,6 +410,26 @@ def _validate_table(name: str, raw: pd.DataFrame, path: Path) -> pd.DataFrame:
                 f"{ids[dup]!r} (file {path})"
             )
     return df
+
+
+def _first_repeated_key(t: np.ndarray, codes: np.ndarray, n_codes: int) -> int | None:
+    """Index of the first row (in file order) whose ``(t, code)`` occurred on an earlier row,
+    as ``DataFrame.duplicated(keep="first")`` finds it; None if every pair is unique.
+
+    ``t`` is non-decreasing, so equal times form runs; ``codes`` lie in ``[0, n_codes)``.
+    """
+    group = np.concatenate(([0], np.cumsum(t[1:] != t[:-1])))
+    n_groups = int(group[-1]) + 1 if group.size else 0
+    if n_groups * n_codes <= 8 * t.size + 1024:  # one counter per (run, code): no sort
+        counts = np.bincount(group * n_codes + codes, minlength=n_groups * n_codes)
+        if counts.max(initial=0) <= 1:
+            return None
+    order = np.lexsort((codes, t))  # stable: equal pairs keep their file order
+    ts, cs = t[order], codes[order]
+    rep = (ts[1:] == ts[:-1]) & (cs[1:] == cs[:-1])
+    if not rep.any():
+        return None
+    return int(order[1:][rep].min())
 
 
 def _check_time(df: pd.DataFrame, spec: TableSpec, path: Path) -> None:
@@ -327,11 +452,16 @@ def _check_time(df: pd.DataFrame, spec: TableSpec, path: Path) -> None:
             f"(also row {_row(i - 1)}); {path.stem} timestamps must be strictly increasing "
             f"(file {path})"
         )
-    keys = pd.DataFrame({"t": t, **{k: df[k].to_numpy() for k in spec.key}})
-    dup = keys.duplicated(keep="first").to_numpy()
-    if dup.any():
-        i = int(np.flatnonzero(dup)[0])
-        what = ", ".join(f"{k}={keys[k].iloc[i]!r}" for k in spec.key)
+    codes = np.zeros(t.size, dtype=np.int64)
+    n_codes = 1
+    for k in spec.key:
+        c, uniq = pd.factorize(df[k], sort=False)
+        codes = codes * max(len(uniq), 1) + c.astype(np.int64)
+        n_codes *= max(len(uniq), 1)
+    first = _first_repeated_key(t, codes, n_codes)
+    if first is not None:
+        i = first
+        what = ", ".join(f"{k}={str(df[k].iloc[i])!r}" for k in spec.key)
         raise TimeOrderError(
             f"{path.name} row {_row(i)} column 't': duplicate timestamp t={t[i]!r} s for the "
             f"same {what}; a repeated t is allowed only for different {list(spec.key)} "
@@ -386,8 +516,11 @@ def read_log(path: str | Path) -> Log:
     files = _find_tables(folder)
     frames: dict[str, pd.DataFrame] = {}
     for name, p in files.items():
-        raw = _read_raw(p)
-        frames[name] = _validate_table(name, raw, p)
+        fast = _fast_table(name, p)
+        if fast is not None:
+            frames[name] = _check_table(name, fast, p)
+        else:
+            frames[name] = _validate_table(name, _read_raw(p), p)
     for name in ("anchors", "truth"):
         if name not in frames:
             spec = TABLES[name]
@@ -402,9 +535,9 @@ def read_log(path: str | Path) -> Log:
             continue
         df = frames[name]
         for c in cols:
-            ids = df[c].to_numpy()
-            unknown = ~np.isin(ids, np.asarray(sorted(known), dtype=object))
+            unknown = ~df[c].isin(sorted(known)).to_numpy()
             if unknown.any():
+                ids = df[c].to_numpy()
                 i = int(np.flatnonzero(unknown)[0])
                 src = files.get("anchors")
                 raise DataError(

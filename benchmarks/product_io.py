@@ -1,0 +1,170 @@
+"""Time the product path's I/O and evaluation on the 10^6-range log (issue 9, Performance).
+
+Usage::
+
+    python benchmarks/product_io.py [--work DIR] [--filter ekf] [--skip run,evaluate]
+                                    [--repeat 3] [--json out.json]
+
+Steps, each in a fresh Python process so peak memory is that step's own:
+
+1. ``roboloc simulate benchmarks/long_ranges.toml`` into ``WORK/log`` (once; reused when present),
+2. ``read``: :func:`roboloc.io.read_log` on it, wall time inside the process (best of
+   ``--repeat``) and the process's peak RSS,
+3. ``run``: ``roboloc run WORK/log --filter F --out WORK/est`` wall time and peak RSS,
+4. ``evaluate``: ``roboloc evaluate WORK/est --truth WORK/log`` wall time and peak RSS.
+
+Peak RSS comes from :func:`os.wait4` on the child (``ru_maxrss``, KiB on Linux). The targets
+are those of issue 9: read <= 2 s, run <= 600 MB, evaluate <= 15 s and <= 1 GB. Times are on
+a shared machine: read the load average printed with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "measure"]
+
+logger = logging.getLogger("product_io")
+
+HERE = Path(__file__).resolve().parent
+SCENARIO = HERE / "long_ranges.toml"
+TARGETS = {
+    "read_s": 2.0,
+    "run_peak_mb": 600.0,
+    "evaluate_s": 15.0,
+    "evaluate_peak_mb": 1000.0,
+}
+
+_READ_SNIPPET = """
+import json, sys, time
+from roboloc.io import read_log
+best = float("inf")
+for _ in range({repeat}):
+    t0 = time.perf_counter()
+    lg = read_log(sys.argv[1])
+    best = min(best, time.perf_counter() - t0)
+    n = sum(len(v) for v in lg.tables.values()) + len(lg.truth)
+    del lg
+print(json.dumps({{"seconds": best, "rows": n}}))
+"""
+
+
+def measure(cmd: list[str]) -> dict[str, Any]:
+    """Run ``cmd`` in a child process; return wall seconds, stdout and stderr.
+
+    Raises
+    ------
+    RuntimeError
+        The command failed (its stderr tail is in the message).
+    """
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = proc.communicate()
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}): {err[-2000:]}")
+    return {"seconds": wall, "stdout": out, "stderr": err}
+
+
+def _measure_isolated(cmd: list[str]) -> dict[str, Any]:
+    """Run ``cmd`` through a wrapper that reports the child's own ``ru_maxrss``."""
+    wrapper = (
+        "import json, os, subprocess, sys, time\n"
+        "t0 = time.perf_counter()\n"
+        "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.PIPE)\n"
+        "out = p.stdout.read()\n"
+        "_, status, ru = os.wait4(p.pid, 0)\n"
+        "wall = time.perf_counter() - t0\n"
+        "rc = os.waitstatus_to_exitcode(status)\n"
+        "print(json.dumps({'seconds': wall, 'maxrss_kb': ru.ru_maxrss, 'rc': rc,"
+        " 'stdout': out.decode()}))\n"
+        "sys.exit(rc)\n"
+    )
+    res = measure([sys.executable, "-c", wrapper, *cmd])
+    info = json.loads(res["stdout"].strip().splitlines()[-1])
+    info["peak_mb"] = info.pop("maxrss_kb") / 1024.0
+    info["stderr"] = res["stderr"]
+    return info
+
+
+def _roboloc() -> list[str]:
+    return [sys.executable, "-m", "roboloc.cli.main"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, default=Path("bench-out/product_io"))
+    ap.add_argument("--filter", default="ekf", help="filter for roboloc run (default ekf)")
+    ap.add_argument("--skip", default="", help="comma-separated steps to skip: run,evaluate")
+    ap.add_argument("--repeat", type=int, default=3, help="read_log repetitions (best of)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    skip = {s for s in args.skip.split(",") if s}
+    work: Path = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    log_dir, est_dir, metrics = work / "log", work / "est", work / "metrics.json"
+    report: dict[str, Any] = {"load_avg": os.getloadavg(), "cpus": os.cpu_count()}
+
+    if not (log_dir / "meta.toml").is_file():
+        cmd = [*_roboloc(), "simulate", str(SCENARIO), "--out", str(log_dir)]
+        res = _measure_isolated([*cmd, "--seed", str(args.seed)])
+        logger.info("simulate: %.1f s, peak %.0f MB", res["seconds"], res["peak_mb"])
+        report["simulate_s"] = res["seconds"]
+
+    res = _measure_isolated(
+        [sys.executable, "-c", _READ_SNIPPET.format(repeat=args.repeat), str(log_dir)]
+    )
+    inner = json.loads(res["stdout"].strip().splitlines()[-1])
+    report["read_s"] = inner["seconds"]
+    report["read_rows"] = inner["rows"]
+    report["read_peak_mb"] = res["peak_mb"]
+    logger.info(
+        "read_log: %.2f s (best of %d, %d rows), peak %.0f MB",
+        inner["seconds"],
+        args.repeat,
+        inner["rows"],
+        res["peak_mb"],
+    )
+
+    if "run" not in skip:
+        cmd = [*_roboloc(), "run", str(log_dir), "--filter", args.filter]
+        res = _measure_isolated([*cmd, "--out", str(est_dir), "--overwrite"])
+        report["run_s"], report["run_peak_mb"] = res["seconds"], res["peak_mb"]
+        logger.info("roboloc run (%s): %.1f s, peak %.0f MB", args.filter, *res_pair(res))
+
+    if "evaluate" not in skip:
+        cmd = [*_roboloc(), "evaluate", str(est_dir), "--truth", str(log_dir)]
+        res = _measure_isolated([*cmd, "--out", str(metrics)])
+        report["evaluate_s"], report["evaluate_peak_mb"] = res["seconds"], res["peak_mb"]
+        logger.info("roboloc evaluate: %.1f s, peak %.0f MB", *res_pair(res))
+
+    report["load_avg_after"] = os.getloadavg()
+    report["targets"] = TARGETS
+    report["met"] = {k: report[k] <= v for k, v in TARGETS.items() if k in report}
+    logger.info("load average before %s, after %s", report["load_avg"], report["load_avg_after"])
+    for k, ok in report["met"].items():
+        logger.info(
+            "  %-18s %8.2f  target <= %-7g %s", k, report[k], TARGETS[k], "met" if ok else "NOT met"
+        )
+    if args.json is not None:
+        args.json.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return 0
+
+
+def res_pair(res: dict[str, Any]) -> tuple[float, float]:
+    """``(seconds, peak_mb)`` of a measurement."""
+    return float(res["seconds"]), float(res["peak_mb"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
