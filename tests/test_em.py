@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy import optimize
 
 from roboloc.calibrate.em import (
     LinearGaussianSSM,
@@ -85,25 +84,42 @@ def test_returns_new_model_and_respects_constraints(cv):
         em_qr(z, m0, fix_q=True, fix_r=True)
 
 
+def _dense_loglik(z, q, r, p0):
+    """Brute-force log-likelihood of the local-level model x_t = x_{t-1} + w_t, z_t = x_t + v_t,
+    x_0 ~ N(0, p0): z ~ N(0, p0 + q min(i, j) + r delta_ij), by a dense Cholesky (no filter)."""
+    i = np.arange(z.shape[0])
+    C = p0 + q * np.minimum.outer(i, i) + r * np.eye(i.size)
+    L = np.linalg.cholesky(C)
+    a = np.linalg.solve(L, z[:, 0])
+    return -0.5 * (a @ a) - np.log(np.diag(L)).sum() - 0.5 * i.size * math.log(2 * math.pi)
+
+
 def test_recovers_known_q_r_within_asymptotic_ci():
     q, r, T = 0.05, 0.2, 800
     z = _simulate(np.eye(1), np.eye(1), q * np.eye(1), r * np.eye(1), [0.0], T, seed=7)
     m0 = LinearGaussianSSM(np.eye(1), np.eye(1), [[0.5]], [[0.5]], [0.0], [[10.0]])
+    # the engine's likelihood (run_filter's prediction-error decomposition) equals the dense one
+    ll = kalman_loglik(z, m0.with_(Q=[[q]], R=[[r]]))
+    assert ll == pytest.approx(_dense_loglik(z, q, r, 10.0), rel=1e-10)
     res = em_qr(z, m0, n_iter=300, tol=1e-7)
     assert res.converged
     q_hat, r_hat = float(res.model.Q[0, 0]), float(res.model.R[0, 0])
 
-    # independent answer: direct maximisation of the exact likelihood
-    def nll(th):
-        mod = m0.with_(Q=[[math.exp(th[0])]], R=[[math.exp(th[1])]])
-        return -kalman_loglik(z, mod)
-
-    opt = optimize.minimize(nll, [math.log(0.1), math.log(0.1)], method="Nelder-Mead",
-                            options={"xatol": 1e-7, "fatol": 1e-9})  # fmt: skip
+    # independent answer: the dense likelihood (no Kalman filter) is maximal at the EM estimate.
+    # Its score g and expected information I (0.5 tr(C^-1 dC_a C^-1 dC_b)) at (q_hat, r_hat)
+    # give the Newton step to its maximum, I^-1 g; it must be a small fraction of the SE.
+    i = np.arange(T)
+    dC = (np.minimum.outer(i, i).astype(float), np.eye(T))
+    Ci = np.linalg.inv(10.0 + q_hat * dC[0] + r_hat * dC[1])
+    a = Ci @ z[:, 0]
+    g = np.array([0.5 * (a @ d @ a - np.sum(Ci * d)) for d in dC])
+    CiD = [Ci @ d for d in dC]
+    info = np.array([[0.5 * np.sum(x * y.T) for y in CiD] for x in CiD])
+    step = np.linalg.solve(info, g)
     se = qr_standard_errors(z, res.model)
     sq, sr = float(se["Q"][0]), float(se["R"][0])
-    assert q_hat == pytest.approx(math.exp(opt.x[0]), abs=0.05 * sq)
-    assert r_hat == pytest.approx(math.exp(opt.x[1]), abs=0.05 * sr)
+    assert abs(step[0]) < 0.05 * sq
+    assert abs(step[1]) < 0.05 * sr
     assert abs(q_hat - q) < 3.3 * sq
     assert abs(r_hat - r) < 3.3 * sr
 
@@ -120,7 +136,7 @@ def test_bad_measurements(cv):
         em_qr(z[:1], m0)
 
 
-def test_scalar_fast_path_agrees_with_pykalman():
+def test_scalar_model_agrees_with_pykalman():
     z = _simulate(np.eye(1), np.eye(1), 0.05 * np.eye(1), 0.2 * np.eye(1), [0.0], 150, seed=9)
     m0 = LinearGaussianSSM([[0.9]], [[2.0]], [[0.5]], [[0.5]], [0.0], [[10.0]])
     res = em_qr(z, m0, n_iter=10)

@@ -7,7 +7,12 @@ measurements themselves, for a linear-Gaussian model
 ``x_{t+1} = F x_t + w_t, w_t ~ N(0, Q)``, ``z_t = H x_t + v_t, v_t ~ N(0, R)``
 (eq. 7 and 8 in matrix form), with the expectation-maximisation algorithm of Shumway & Stoffer
 (1982): the E-step is a Kalman filter and Rauch-Tung-Striebel smoother, the M-step the closed
-form update of Q and R from the smoothed moments. This is what :meth:`pykalman.KalmanFilter.em`
+form update of Q and R from the smoothed moments. The E-step runs on the library's engine: the
+model becomes a :class:`~roboloc.core.StateSpaceModel` (``LinearMotion(F, Q)``, one
+``LinearSensor(H, R)``), :func:`~roboloc.filters.run_filter` runs the
+:class:`~roboloc.filters.KalmanFilter` over the measurements and
+:func:`~roboloc.filters.rts_smooth` smooths its result (the lag-one covariances come from the
+smoother gains); there is no private filter here. This is what :meth:`pykalman.KalmanFilter.em`
 does, but :func:`em_qr` returns a **new** model and the log-likelihood history instead of
 overwriting the filter in place; optional constraints keep Q or R fixed or diagonal.
 Asymptotic standard errors of the diagonal entries come from the observed information
@@ -19,15 +24,18 @@ Conventions follow pykalman: ``x0, P0`` are the mean and covariance of the *firs
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roboloc.core import Gaussian, StateSpaceModel, Stream
+from roboloc.core.result import FilterResult
 from roboloc.core.validate import as_covariance, as_matrix, as_vector
-from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
+from roboloc.errors import ConfigError, DataError, ShapeError
+from roboloc.filters import KalmanFilter, rts_smooth, run_filter
+from roboloc.models.base import LinearMotion, LinearSensor
 
 __all__ = [
     "EMResult",
@@ -39,7 +47,9 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-_LOG_2PI = math.log(2.0 * math.pi)
+
+#: Name of the measurement stream in the engine model.
+_SENSOR = "z"
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,77 +151,37 @@ def _as_obs(z: ArrayLike, m: int) -> Array:
     return a
 
 
-def _filter(z: Array, mod: LinearGaussianSSM) -> tuple[Array, Array, Array, Array, float]:
-    """Kalman filter (pykalman convention). Returns predicted / filtered means, covs, loglik.
+def _stream(z: Array) -> Stream:
+    """The measurements as a stream of sensor ``"z"`` at t = 0, 1, ..., T - 1 s.
 
-    Uses the standard-form posterior ``P - K H P`` (as pykalman does) and a scalar fast path
-    for n = m = 1 (the paper's scalar model, eq. 18-27).
+    F and Q are per step and do not depend on the time step, so unit spacing is only a label.
     """
-    T, n, m = z.shape[0], mod.n, mod.m
-    if n == 1 and m == 1:
-        return _filter_scalar(z, mod)
-    F, H, Q, R = mod.F, mod.H, mod.Q, mod.R
-    xp = np.empty((T, n))
-    Pp = np.empty((T, n, n))
-    xf = np.empty((T, n))
-    Pf = np.empty((T, n, n))
-    x, P = mod.x0, mod.P0
-    ll = 0.0
-    for t in range(T):
-        if t > 0:
-            x = F @ xf[t - 1]
-            P = F @ Pf[t - 1] @ F.T + Q
-        xp[t], Pp[t] = x, P
-        y = z[t] - H @ x
-        PHt = P @ H.T
-        S = H @ PHt + R
-        sign, logdet = np.linalg.slogdet(S)
-        if sign <= 0.0:
-            raise NumericalError(
-                f"innovation covariance at t={t} is not positive definite; check Q and R"
-            )
-        Sinv = np.linalg.inv(S)
-        ll += -0.5 * (float(y @ Sinv @ y) + logdet + m * _LOG_2PI)
-        K = PHt @ Sinv
-        xf[t] = x + K @ y
-        Pn = P - K @ PHt.T
-        Pf[t] = 0.5 * (Pn + Pn.T)
-    return xp, Pp, xf, Pf, ll
+    return Stream.merge({_SENSOR: (np.arange(z.shape[0], dtype=np.float64), z)})
 
 
-def _filter_scalar(z: Array, mod: LinearGaussianSSM) -> tuple[Array, Array, Array, Array, float]:
-    T = z.shape[0]
-    f, h = float(mod.F[0, 0]), float(mod.H[0, 0])
-    q, r = float(mod.Q[0, 0]), float(mod.R[0, 0])
-    zs = z[:, 0].tolist()
-    xp, Pp, xf, Pf = [0.0] * T, [0.0] * T, [0.0] * T, [0.0] * T
-    x, P = float(mod.x0[0]), float(mod.P0[0, 0])
-    ll = 0.0
-    for t in range(T):
-        if t > 0:
-            x = f * xf[t - 1]
-            P = f * f * Pf[t - 1] + q
-        xp[t], Pp[t] = x, P
-        y = zs[t] - h * x
-        S = h * h * P + r
-        if not S > 0.0:
-            raise NumericalError(f"innovation variance at t={t} is {S}; check Q and R")
-        ll += -0.5 * (y * y / S + math.log(S) + _LOG_2PI)
-        K = P * h / S  # eq. 23 with H = h
-        xf[t] = x + K * y
-        Pf[t] = (1.0 - K * h) * P  # eq. 24
+def _run(stream: Stream, mod: LinearGaussianSSM) -> FilterResult:
+    """The linear Kalman filter of ``mod`` over ``stream``, through the one run loop.
 
-    def col(v: list[float]) -> Array:
-        return np.asarray(v, dtype=np.float64).reshape(T, 1)
+    The prior ``(x0, P0)`` sits at the first measurement time (t0 = 0), so the first epoch is
+    an update without a prediction (pykalman's convention). Each later epoch predicts with
+    ``F, Q`` (eq. 25, 27) and updates with ``H, R`` (eq. 18, 23, 24).
+    """
+    model = StateSpaceModel(
+        LinearMotion(mod.F, mod.Q), sensors={_SENSOR: LinearSensor(mod.H, mod.R)}
+    )
+    return run_filter(KalmanFilter(), model, Gaussian(mod.x0, mod.P0), stream, t0=0.0)
 
-    def cov(v: list[float]) -> Array:
-        return np.asarray(v, dtype=np.float64).reshape(T, 1, 1)
 
-    return col(xp), cov(Pp), col(xf), cov(Pf), ll
+def _loglik(res: FilterResult) -> float:
+    """``sum_t log N(y_t; 0, S_t)`` from the run's per-update records."""
+    return float(np.sum(res.traces[_SENSOR].loglik))
 
 
 def kalman_loglik(z: ArrayLike, model: LinearGaussianSSM) -> float:
     """Exact log-likelihood ``sum_t log N(z_t; H x_t|t-1, H P_t|t-1 H^T + R)``.
+
+    Computed by :func:`~roboloc.filters.run_filter` with a
+    :class:`~roboloc.filters.KalmanFilter` (the prediction-error decomposition).
 
     Parameters
     ----------
@@ -219,11 +189,19 @@ def kalman_loglik(z: ArrayLike, model: LinearGaussianSSM) -> float:
         Measurements (a 1-D array when m = 1).
     model : LinearGaussianSSM
     """
-    return _filter(_as_obs(z, model.m), model)[4]
+    return _loglik(_run(_stream(_as_obs(z, model.m)), model))
+
+
+def _smooth(stream: Stream, mod: LinearGaussianSSM) -> tuple[Array, Array, Array, float]:
+    res = _run(stream, mod)
+    sm = rts_smooth(res)
+    # Cov(x_{t+1}, x_t | all) = P^s_{t+1} G_t^T (the RTS smoother's lag-one covariance)
+    Pc = np.einsum("tij,tkj->tik", sm.cov[1:], sm.gain)
+    return sm.mean, sm.cov, Pc, _loglik(res)
 
 
 def kalman_smooth(z: ArrayLike, model: LinearGaussianSSM) -> tuple[Array, Array, Array, float]:
-    """RTS smoother.
+    """RTS smoother: :func:`~roboloc.filters.run_filter` then :func:`~roboloc.filters.rts_smooth`.
 
     Returns
     -------
@@ -236,40 +214,7 @@ def kalman_smooth(z: ArrayLike, model: LinearGaussianSSM) -> tuple[Array, Array,
     loglik : float
         Log-likelihood of ``z``.
     """
-    zz = _as_obs(z, model.m)
-    xp, Pp, xf, Pf, ll = _filter(zz, model)
-    T, n = xf.shape
-    if n == 1:
-        return (*_smooth_scalar(xp, Pp, xf, Pf, float(model.F[0, 0])), ll)
-    xs, Ps = xf.copy(), Pf.copy()
-    Pc = np.empty((max(T - 1, 0), n, n))
-    F = model.F
-    for t in range(T - 2, -1, -1):
-        G = Pf[t] @ F.T @ np.linalg.inv(Pp[t + 1])
-        xs[t] = xf[t] + G @ (xs[t + 1] - xp[t + 1])
-        Ps[t] = Pf[t] + G @ (Ps[t + 1] - Pp[t + 1]) @ G.T
-        Pc[t] = Ps[t + 1] @ G.T
-    return xs, Ps, Pc, ll
-
-
-def _smooth_scalar(
-    xp: Array, Pp: Array, xf: Array, Pf: Array, f: float
-) -> tuple[Array, Array, Array]:
-    """RTS recursion for a scalar state with Python floats."""
-    T = xf.shape[0]
-    a_xp, a_Pp = xp.ravel().tolist(), Pp.ravel().tolist()
-    xs, Ps = xf.ravel().tolist(), Pf.ravel().tolist()
-    Pc = [0.0] * max(T - 1, 0)
-    for t in range(T - 2, -1, -1):
-        G = Ps[t] * f / a_Pp[t + 1]
-        xs[t] = xs[t] + G * (xs[t + 1] - a_xp[t + 1])
-        Ps[t] = Ps[t] + G * G * (Ps[t + 1] - a_Pp[t + 1])
-        Pc[t] = Ps[t + 1] * G
-    return (
-        np.asarray(xs).reshape(T, 1),
-        np.asarray(Ps).reshape(T, 1, 1),
-        np.asarray(Pc).reshape(-1, 1, 1),
-    )
+    return _smooth(_stream(_as_obs(z, model.m)), model)
 
 
 def _m_step_q(F: Array, xs: Array, Ps: Array, Pc: Array) -> Array:
@@ -337,12 +282,13 @@ def em_qr(
     if fix_q and fix_r:
         raise ConfigError("fix_q, fix_r: both fixed leaves nothing to estimate")
     zz = _as_obs(z, model.m)
+    stream = _stream(zz)
     mod = model
     hist: list[float] = []
     converged = False
     it = 0
     for it in range(1, int(n_iter) + 1):  # noqa: B007 - `it` is reported
-        xs, Ps, Pc, ll = kalman_smooth(zz, mod)
+        xs, Ps, Pc, ll = _smooth(stream, mod)
         hist.append(ll)
         Q, R = mod.Q, mod.R
         if not fix_q:
@@ -357,7 +303,7 @@ def em_qr(
         if tol is not None and len(hist) >= 2 and hist[-1] - hist[-2] < tol:
             converged = True
             break
-    hist.append(kalman_loglik(zz, mod))
+    hist.append(_loglik(_run(stream, mod)))
     return EMResult(mod, np.asarray(hist), it, converged)
 
 
@@ -375,7 +321,7 @@ def qr_standard_errors(
     dict
         ``{"Q": (n,), "R": (m,)}`` standard errors, in variance units.
     """
-    zz = _as_obs(z, model.m)
+    stream = _stream(_as_obs(z, model.m))
     n, m = model.n, model.m
     theta = np.concatenate([np.diag(model.Q), np.diag(model.R)])
     free = np.flatnonzero(theta > 0.0)
@@ -387,7 +333,7 @@ def qr_standard_errors(
         R[np.diag_indices(m)] = th[n:]
         if np.any(th[free] <= 0.0):
             return -np.inf
-        return _filter(zz, replace(model, Q=Q, R=R))[4]
+        return _loglik(_run(stream, replace(model, Q=Q, R=R)))
 
     k = free.size
     h = rel_step * theta[free]
