@@ -294,3 +294,191 @@ def test_bad_inputs_name_the_argument() -> None:
         GridFilter(big, mode="fft")
     with pytest.raises(ConfigError, match="prior"):
         GridFilter(big).initialize(GridBelief(g1, np.zeros(g1.shape)), None)
+
+
+# ---------------------------------------------------------------------------------------------
+# The support-box implementation against a whole-grid implementation of eq. 38-39
+# ---------------------------------------------------------------------------------------------
+
+
+def _whole_grid_predict(grid, p, disp, Q, truncate=6.0):
+    """Eq. 38 on every cell: the d-D kernel of N(disp, Q) (sub-cell shift, bilinear for an
+    unresolved Q), whole-grid scipy convolution, clipping and the FFT round-off floor."""
+    from scipy import signal
+
+    res = np.asarray(grid.resolution)
+    dc, Qc = disp / res, Q / np.outer(res, res)
+    nd = dc.shape[0]
+    sig = np.sqrt(np.diag(Qc))
+    resolved = np.linalg.eigvalsh(Qc)[0] >= 0.25
+    half = np.ceil(truncate * sig).astype(int) + 1
+    if resolved:
+        centre, lo, hi, Qi = dc, np.floor(dc - half).astype(int), np.ceil(dc + half).astype(int), Qc
+    else:
+        base = np.floor(dc)
+        centre, lo, hi, Qi = np.zeros(nd), -half, half, Qc + 1e-12 * np.eye(nd)
+    mesh = np.meshgrid(*[np.arange(a, b + 1.0) for a, b in zip(lo, hi, strict=True)], indexing="ij")
+    off = np.stack(mesh, axis=-1) - centre
+    K = np.exp(-0.5 * np.einsum("...i,ij,...j->...", off, np.linalg.inv(Qi), off))
+    K /= K.sum()
+    if not resolved:
+        f = dc - base
+        tent = np.ones((2,) * nd)
+        for a in range(nd):
+            tent = tent * np.array([1 - f[a], f[a]]).reshape(
+                [2 if b == a else 1 for b in range(nd)]
+            )
+        K = signal.convolve(K, tent, method="direct")
+        lo = lo + base.astype(int)
+    method = signal.choose_conv_method(p, K, mode="full")
+    full = signal.convolve(p, K, mode="full", method=method)
+    out = np.zeros(grid.shape)
+    src, dst = [], []
+    for a, n in enumerate(grid.shape):
+        j0, j1 = max(0, lo[a]), min(n, lo[a] + full.shape[a])
+        src.append(slice(j0 - lo[a], j1 - lo[a]))
+        dst.append(slice(j0, j1))
+    out[tuple(dst)] = full[tuple(src)]
+    out = np.maximum(out, 0.0)
+    if method == "fft":
+        out[out < 1e-13 * out.max()] = 0.0
+    return out
+
+
+def _whole_grid_update(grid, lp, sensor, z):
+    """Eq. 39 on every cell with scipy's logsumexp; returns (log posterior, zhat, S, loglik)."""
+    c = grid.centres
+    ll = sensor.logpdf(z, c)
+    hx = sensor.h(c).reshape(c.shape[0], -1)
+    w = np.exp(lp.ravel())
+    zhat = w @ hx
+    S = ((hx - zhat) * w[:, None]).T @ (hx - zhat) + sensor.R(None)
+    joint = lp.ravel() + ll
+    L = logsumexp(joint)
+    return (joint - L).reshape(grid.shape), zhat, S, L
+
+
+def _moments_whole(grid, lp):
+    w = np.exp(lp.ravel())
+    m = w @ grid.centres
+    d = grid.centres - m
+    return m, (d * w[:, None]).T @ d
+
+
+def _compare_runs(grid, sensors, prior, epochs):
+    """GridFilter vs the whole-grid recursion; max |mean error| in cells and worst loglik."""
+    filt = GridFilter(grid)
+    b = filt.initialize(prior, None)
+    lp = b.log_p.copy()
+    h = min(grid.resolution)
+    worst_m = worst_c = worst_l = 0.0
+    for k, (motion, u, dt, ups) in enumerate(epochs):
+        if k > 0:
+            b, _ = filt.predict(b, motion, u, dt, None)
+            disp = motion.f(np.zeros(grid.ndim), u, dt)
+            p = _whole_grid_predict(grid, np.exp(lp), disp, motion.Q(None, u, dt), filt.truncate)
+            with np.errstate(divide="ignore"):
+                lp = np.log(p) - np.log(p.sum())
+            assert b.mass_lost == pytest.approx(max(0.0, 1 - p.sum()), abs=1e-12)
+        for name, z in ups:
+            b, info = filt.update(b, sensors[name], z, None)
+            lp, zhat, S, L = _whole_grid_update(grid, lp, sensors[name], z)
+            np.testing.assert_allclose(info.innovation, z - zhat, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(info.S, S, rtol=1e-9, atol=1e-12)
+            worst_l = max(worst_l, abs(info.loglik - L))
+        m, C = filt.summary(b)
+        mr, Cr = _moments_whole(grid, lp)
+        worst_m = max(worst_m, float(np.max(np.abs(m - mr))) / h)
+        worst_c = max(worst_c, float(np.max(np.abs(C - Cr))) / h**2)
+        # the support box holds all the mass: cells outside it are exactly impossible
+        inside = np.zeros(grid.shape, dtype=bool)
+        inside[b.support] = True
+        assert np.all(np.exp(lp[~inside]) == 0.0)
+        # probabilities equal to the whole-grid FFT's round-off (1e-16 of the peak)
+        np.testing.assert_allclose(b.p, np.exp(lp), rtol=0, atol=1e-13 * np.exp(lp.max()))
+        big = lp > lp.max() - 10.0
+        np.testing.assert_allclose(b.log_p[big], lp[big], rtol=0, atol=1e-9)
+    return worst_m, worst_c, worst_l
+
+
+def test_3d_box_filter_equals_whole_grid_recursion() -> None:
+    """3-D random walk with UWB ranges, barometer and a position fix on a 40x30x20 grid (the
+    FFT path of the whole-grid convolution, so its 1e-13 floor bounds the support)."""
+    from roboloc.models.motion import RandomWalk
+    from roboloc.models.noise import StudentT
+    from roboloc.models.sensors import Barometer, PositionFix, UwbRange
+
+    grid = Grid.regular([0.0, 0.0, 0.0], [4.0, 3.0, 2.0], 0.1)
+    anchors = {"a0": (0, 0, 2.5), "a1": (4, 0, 1.0), "a2": (4, 3, 2.5), "a3": (0, 3, 1.0)}
+    sensors = {k: UwbRange(a, dims=3) for k, a in anchors.items()}
+    sensors["t"] = UwbRange((2.0, -1.0, 1.0), dims=3, noise=StudentT(0.1, 4.0))
+    sensors["baro"] = Barometer(state_dim=3, z_index=2)
+    sensors["fix"] = PositionFix(dims=3, sigma=0.15)
+    rng = np.random.default_rng(3)
+    x = np.array([1.5, 1.2, 0.8])
+    walk = RandomWalk(dims=3, sigma_rate=0.3)
+    epochs = []
+    for k in range(12):
+        x = x + np.array([0.08, 0.05, 0.02]) + rng.normal(0, 0.02, 3)
+        ups = [(n, s.sample(x, rng)) for n, s in sensors.items() if n != "fix" or k % 5 == 0]
+        epochs.append((walk, None, 0.1 + 0.01 * (k % 3), ups))
+    prior = Gaussian([1.4, 1.3, 0.9], np.diag([0.3, 0.3, 0.2]))
+    wm, wc, wl = _compare_runs(grid, sensors, prior, epochs)
+    assert wm < 1e-9 and wc < 1e-9 and wl < 1e-9
+
+
+def test_2d_box_filter_equals_whole_grid_shift_unresolved_and_full_covariance() -> None:
+    """Velocity controls (sub-cell shifts), an unresolved kernel (sigma < 1/2 cell, bilinear)
+    and a correlated Q (the d-D kernel, not a product of 1-D ones)."""
+    from roboloc.models.motion import RandomWalk
+    from roboloc.models.sensors import UwbRange
+
+    grid = Grid.regular([-2.0, -1.5], [2.0, 1.5], 0.05)
+    sensors = {"r0": UwbRange((-2.0, 0.0)), "r1": UwbRange((2.0, 1.0)), "r2": UwbRange((0.0, -2.0))}
+    rng = np.random.default_rng(11)
+    fine = RandomWalk(dims=2, sigma_rate=0.05)  # sigma = 0.016 m = 0.3 cell at dt = 0.1
+    corr = LinearMotion(np.eye(2), np.array([[0.004, 0.002], [0.002, 0.003]]), np.eye(2))
+    x = np.array([-0.5, 0.2])
+    epochs = []
+    for k in range(10):
+        u = np.array([0.37, -0.21])
+        x = x + 0.1 * u
+        ups = [(n, s.sample(x, rng)) for n, s in sensors.items()]
+        motion = corr if k % 2 else fine
+        uu = 0.1 * u if motion is corr else u  # LinearMotion: B u with B = I
+        epochs.append((motion, uu, 0.1, ups))
+    prior = Gaussian([-0.4, 0.1], np.diag([0.2, 0.2]))
+    wm, wc, wl = _compare_runs(grid, sensors, prior, epochs)
+    assert wm < 1e-9 and wc < 1e-9 and wl < 1e-9
+
+
+def test_grid_over_the_memory_limit_is_refused_with_the_estimate() -> None:
+    lab = Grid.regular([-1.0, -1.0], [9.692, 6.866], 1e-4)  # the paper's lab at 0.1 mm
+    with pytest.raises(ConfigError) as exc:
+        GridFilter(lab)
+    msg = str(exc.value)
+    assert f"{lab.n_cells:,} cells" in msg and "x 80 bytes" in msg and "GiB" in msg
+    assert "max_bytes" in msg
+    small = Grid.regular([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1)
+    GridFilter(small, max_bytes=small.n_cells * 8 * 12)
+    with pytest.raises(ConfigError, match="1,000 cells"):
+        GridFilter(small, max_bytes=small.n_cells * 8 * 12 - 1)
+    with pytest.raises(ConfigError, match="max_bytes"):
+        GridFilter(small, max_bytes=0.0)
+
+
+def test_belief_from_the_box_materialises_the_full_grid() -> None:
+    grid = Grid.regular([0.0, 0.0], [3.0, 2.0], 0.05)
+    filt = GridFilter(grid)
+    b = filt.initialize(Gaussian([1.0, 1.0], np.eye(2) * 0.01), None)
+    walk = LinearMotion(np.eye(2), np.eye(2) * 0.001)
+    pred, _ = filt.predict(b, walk, None, 1.0, None)
+    box = pred.support
+    assert all(s.stop - s.start < n for s, n in zip(box, grid.shape, strict=True))
+    lp = pred.log_p
+    assert lp.shape == grid.shape and logsumexp(lp) == pytest.approx(0.0, abs=1e-12)
+    outside = np.ones(grid.shape, dtype=bool)
+    outside[box] = False
+    assert np.all(lp[outside] == -np.inf)
+    np.testing.assert_allclose(pred.mean, pred.p.ravel() @ grid.centres, atol=1e-12)
+    np.testing.assert_allclose(pred.map_estimate(), grid.centres[np.argmax(lp)], atol=0)
