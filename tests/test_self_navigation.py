@@ -1,6 +1,6 @@
 """Self-navigation on the polar pattern (paper Sec. VI, Fig. 7-8): the IMU-only EKF between QR
-decision points, checked against a noise-free plan, closed forms, chi-square bounds and the
-library's reference EKF."""
+decision points, checked against a noise-free plan, closed forms, chi-square bounds and a plain
+run_filter (reference backend) over each seed's simulated log."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from roboloc.core import Gaussian, StateSpaceModel, Stream
 from roboloc.errors import ConfigError
 from roboloc.experiments import self_navigation as sn
 from roboloc.experiments.self_navigation import (
@@ -21,7 +22,12 @@ from roboloc.experiments.self_navigation import (
     self_navigation_scenario,
     self_navigation_study,
 )
+from roboloc.filters import ExtendedKalmanFilter, run_filter
+from roboloc.models.base import LinearSensor
 from roboloc.models.imu import InertialPlanar
+from roboloc.models.motion import wrap_angle
+from roboloc.models.sensors import PositionFix
+from roboloc.rng import as_generator
 from roboloc.sim import SpeedProfile, load_scenario, simulate
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "self_navigation.toml"
@@ -133,24 +139,110 @@ def test_permutation_test_matches_scipy() -> None:
     assert mine == pytest.approx(ref, abs=0.01)
 
 
-def test_batched_ekf_equals_library_ekf_and_run_loop() -> None:
+def _plain_estimates(sc, seed: int, reset: str, hs: float = 0.005, qs: float = 0.002,
+                     zs: float = 1e-4):  # fmt: skip
+    """Predicted state and covariance at every arrival after DP0, by a plain run_filter (the
+    reference backend) over the seed's simulated log: per segment from the departure reset
+    (``decision_points``), or once over the whole log with the QR fixes, zero-velocity and
+    QR heading readings as measurements (``ekf_updates``)."""
+    plan = sn._plan(sc)  # the navigator's schedule: arrival / departure sample of each DP
+    log = simulate(sc, seed)
+    imu, qr = log.tables["imu"], log.tables["qr"][["x", "y"]].to_numpy()
+    t = imu["t"].to_numpy()
+    imu_stream = {"imu": (t, imu[["ax", "ay", "gz"]].to_numpy())}
+    D = plan.arrive.size
+    # the QR heading reading at each departure: true yaw + N(0, hs^2), from the seed's stream
+    g = np.random.SeedSequence(seed, spawn_key=(sn._EXTRA_STREAM,)).spawn(2)[1]
+    heading = wrap_angle(log.tables["truth_clean"]["yaw"].to_numpy()[plan.depart] +
+                         hs * as_generator(g).standard_normal(D))  # fmt: skip
+    motion = InertialPlanar(TIME_DRIFT.accel_sigma, TIME_DRIFT.gyro_sigma, 100.0)
+    ekf = ExtendedKalmanFilter()
+    if reset == "decision_points":
+        model = StateSpaceModel(motion, controls=frozenset({"imu"}))
+        stream = Stream.merge(imu_stream)
+        out = []
+        for d in range(D - 1):
+            a, b = int(plan.depart[d]), int(plan.arrive[d + 1])
+            prior = Gaussian(np.r_[qr[d], 0.0, 0.0, heading[d]],
+                             np.diag([qs**2, qs**2, zs**2, zs**2, hs**2]))  # fmt: skip
+            res = run_filter(ekf, model, prior, stream[a : b + 1], t0=float(t[a]),
+                             backend="reference")  # fmt: skip
+            out.append((res.mean_pred[-1], res.cov_pred[-1]))
+        return plan, log, out
+    sensors = {
+        "qr": PositionFix(state_dim=5, dims=2, sigma=qs),
+        "zupt": LinearSensor(np.eye(2, 5, k=2), zs**2 * np.eye(2)),
+        "qr_heading": sn.QrHeading(hs),
+    }
+    model = StateSpaceModel(motion, sensors=sensors, controls=frozenset({"imu"}))
+    kz = np.concatenate(
+        [np.arange(a, b + 1) for a, b in zip(plan.arrive, plan.depart, strict=True)]
+    )
+    stream = Stream.merge({
+        "qr": (log.tables["qr"]["t"].to_numpy(), qr),
+        "zupt": (t[kz], np.zeros((kz.size, 2))),
+        "qr_heading": (t[plan.depart[:-1]], heading[:-1, None]),
+        **imu_stream,
+    })  # fmt: skip
+    tc = log.tables["truth_clean"]
+    x0 = np.array([tc["x"].iloc[0], tc["y"].iloc[0], 0.0, 0.0, tc["yaw"].iloc[0]])
+    prior = Gaussian(x0, np.diag([0.05**2, 0.05**2, 0.01**2, 0.01**2, 0.05**2]))
+    res = run_filter(ekf, model, prior, stream, t0=float(t[0]), backend="reference")
+    return plan, log, [(res.mean_pred[k], res.cov_pred[k]) for k in plan.arrive[1:]]
+
+
+@pytest.mark.parametrize("reset", ["decision_points", "ekf_updates"])
+def test_study_equals_a_plain_run_filter_over_each_seeds_log(reset: str) -> None:
+    speed = 0.5
+    sc = self_navigation_scenario(speed, n_rays=1, imu=TIME_DRIFT)
+    s = self_navigation_study((speed,), n_seeds=2, seed=2, scenario=sc, reset=reset,
+                              n_boot=10, n_perm=10)  # fmt: skip
+    for n, seed in enumerate(s.run_seeds[0].tolist()):
+        plan, log, pred = _plain_estimates(sc, seed, reset)
+        truth = log.tables["truth_clean"][["x", "y"]].to_numpy()  # the noise-free trajectory
+        yaw = log.tables["truth_clean"]["yaw"].to_numpy()
+        u = plan.direction
+        assert len(pred) == s.error.shape[2] == 2
+        for j, (m, P) in enumerate(pred):
+            k = plan.arrive[j + 1]
+            e = m[:2] - truth[k]
+            assert s.error[0, n, j] == pytest.approx(np.linalg.norm(e), abs=1e-9)
+            assert s.along[0, n, j] == pytest.approx(e @ u[j], abs=1e-9)
+            assert s.cross[0, n, j] == pytest.approx(u[j, 0] * e[1] - u[j, 1] * e[0], abs=1e-9)
+            assert s.heading[0, n, j] == pytest.approx(wrap_angle(m[4] - yaw[k]), abs=1e-9)
+            assert s.pred_var_along[0, n, j] == pytest.approx(u[j] @ P[:2, :2] @ u[j], rel=1e-9)
+            assert s.nees[0, n, j] == pytest.approx(e @ np.linalg.solve(P[:2, :2], e), rel=1e-9)
+
+
+def test_engine_backends_agree_on_the_whole_trajectory() -> None:
     sc = self_navigation_scenario(n_rays=1, imu=TIME_DRIFT)
-    a = self_navigation_run(0.5, 5, scenario=sc, filter="ekf")
-    b = self_navigation_run(0.5, 5, scenario=sc, filter="reference")
-    np.testing.assert_allclose(a.estimated, b.estimated, atol=1e-10)
-    np.testing.assert_allclose(a.estimated_std, b.estimated_std, atol=1e-10)
-    np.testing.assert_allclose(a.pred_cov, b.pred_cov, atol=1e-12)
-    np.testing.assert_allclose(a.dp_error, b.dp_error, atol=1e-10)
+    for reset in ("decision_points", "none"):
+        a = self_navigation_run(0.5, 5, scenario=sc, filter="ekf", reset=reset)
+        b = self_navigation_run(0.5, 5, scenario=sc, filter="reference", reset=reset)
+        np.testing.assert_allclose(a.estimated, b.estimated, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.estimated_yaw, b.estimated_yaw, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.estimated_std, b.estimated_std, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.pred_cov, b.pred_cov, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.dp_error, b.dp_error, rtol=0, atol=1e-9)
 
 
-def test_batched_jacobian_matches_inertial_planar() -> None:
-    g = np.random.default_rng(0)
-    x = g.normal(size=(6, 5))
-    u = g.normal(size=(6, 3))
-    m = InertialPlanar(0.05, 0.005)
-    F = sn._jacobian(x, u, 0.01)
-    for i in range(6):
-        np.testing.assert_allclose(F[i], m.F(x[i], u[i], 0.01), atol=1e-14)
+def test_standing_samples_hold_the_reset_and_integrate_the_gyro() -> None:
+    # While standing, p = QR fix and v = 0 with the reset's variances at every sample; the
+    # heading integrates the gyro (zero-order hold) from the arrival's prediction.
+    sc = self_navigation_scenario(n_rays=1, imu=TIME_DRIFT)
+    r = self_navigation_run(1.0, 4, scenario=sc)
+    plan = sn._plan(sc)
+    log = simulate(sc, int(r.seed))
+    qr = log.tables["qr"][["x", "y"]].to_numpy()
+    gz = log.tables["imu"]["gz"].to_numpy()
+    for d in range(1, plan.arrive.size):
+        a, b = int(plan.arrive[d]), int(plan.depart[d])
+        last = b if d == plan.arrive.size - 1 else b - 1  # the departure resets the heading
+        np.testing.assert_allclose(r.estimated[a : b + 1], np.tile(qr[d], (b - a + 1, 1)))
+        np.testing.assert_allclose(r.estimated_std[a : b + 1], 0.002)
+        yaw = wrap_angle(r.estimated_yaw[a] + np.r_[0.0, np.cumsum(gz[a:last]) * 0.01])
+        np.testing.assert_allclose(wrap_angle(r.estimated_yaw[a : last + 1] - yaw), 0.0,
+                                   atol=1e-12)  # fmt: skip
 
 
 def test_acceleration_dependent_terms() -> None:

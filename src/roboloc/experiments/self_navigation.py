@@ -4,12 +4,14 @@ The paper's Section VI (Fig. 7-8): the robot navigates the polar pattern of Fig.
 and back along radial lines between the centre and the 0.5 m outer circle, a QR code at each
 end) while a Kalman filter estimates its trajectory from the IMU, "the IMU was reset between
 any two decision (sampling) points", at 1 m/s (Fig. 8 left) and 0.5 m/s (right). This module
-simulates that experiment with :func:`roboloc.sim.simulate`, runs an EKF over
-:class:`~roboloc.models.imu.InertialPlanar` (IMU readings as the control input, vectorised over
-Monte Carlo seeds), measures the accumulated dead-reckoning error of every segment just before
-the next decision-point fix, and compares speeds under two IMU error models (time-drift
-dominated and acceleration dependent) to ask which model property makes "fast movements
-better for estimation than slow movements". ``docs/self_navigation.md`` reports the results.
+simulates that experiment with :func:`roboloc.sim.simulate`, runs the library's
+:class:`~roboloc.filters.ExtendedKalmanFilter` over :class:`~roboloc.models.imu.InertialPlanar`
+(IMU readings as the control input) through :func:`~roboloc.filters.run_filter`, the one run
+loop, on each seed's log (compiled backend when the engine has one for the model), measures
+the accumulated dead-reckoning error of every segment just before the next decision-point
+fix, and compares speeds under two IMU error models (time-drift dominated and acceleration
+dependent) to ask which model property makes "fast movements better for estimation than slow
+movements". ``docs/self_navigation.md`` reports the results.
 """
 
 from __future__ import annotations
@@ -65,9 +67,11 @@ logger = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 FILTERS = ("ekf", "reference")
-"""``"ekf"``: the EKF equations vectorised over seeds (this module); ``"reference"``: the
-library's :class:`~roboloc.filters.ExtendedKalmanFilter` through :func:`run_filter`, one seed
-at a time (slow; the two agree to round-off, see the tests)."""
+"""Both run the library's :class:`~roboloc.filters.ExtendedKalmanFilter` through
+:func:`run_filter`, one seed at a time: ``"ekf"`` with ``backend="auto"`` (the compiled
+Gaussian backend when it supports the model, e.g. the IMU-only legs of the decision-point
+reset), ``"reference"`` with ``backend="reference"`` (the Python filter step by step; slow).
+The two agree to round-off (see the tests)."""
 
 RESETS = ("decision_points", "ekf_updates", "none")
 """``"decision_points"``: the paper's reset at every decision point (the dead reckoning restarts
@@ -503,48 +507,10 @@ class QrHeading:
         return np.asarray(wrap_angle(y + self.sigma * rng.standard_normal(y.shape)))
 
 
-_H_POS = np.eye(2, 5)
 _H_VEL = np.eye(2, 5, k=2)
-_H_YAW = np.eye(1, 5, k=4)
 
-
-def _jacobian(x: Array, u: Array, dt: float) -> Array:
-    """df/dx of :class:`InertialPlanar` for states x (N, 5) and controls u (N, 3): (N, 5, 5).
-
-    The same expressions as ``InertialPlanar.F`` (tested against it), batched.
-    """
-    psi, ax, ay, gz = x[:, 4], u[:, 0], u[:, 1], u[:, 2]
-    pw = psi + 0.5 * gz * dt
-    pp = psi + gz * dt / 3.0
-    awx, awy = np.cos(pw) * ax - np.sin(pw) * ay, np.sin(pw) * ax + np.cos(pw) * ay
-    apx, apy = np.cos(pp) * ax - np.sin(pp) * ay, np.sin(pp) * ax + np.cos(pp) * ay
-    F = np.broadcast_to(np.eye(5), (x.shape[0], 5, 5)).copy()
-    F[:, 0, 2] = F[:, 1, 3] = dt
-    F[:, 0, 4] = -0.5 * dt**2 * apy
-    F[:, 1, 4] = 0.5 * dt**2 * apx
-    F[:, 2, 4] = -dt * awy
-    F[:, 3, 4] = dt * awx
-    return F
-
-
-def _update(
-    x: Array, P: Array, H: Array, R: Array, z: Array, wrap: bool = False
-) -> tuple[Array, Array]:
-    """Joseph-form linear Kalman update for N beliefs at once: x (N, n), P (N, n, n),
-    H (m, n), R (m, m), z (N, m)."""
-    y = z - x @ H.T
-    if wrap:
-        y = wrap_angle(y)
-    PHt = P @ H.T
-    S = H @ PHt + R
-    K = np.linalg.solve(S, np.swapaxes(PHt, -1, -2))
-    K = np.swapaxes(K, -1, -2)
-    x = x + np.einsum("nij,nj->ni", K, y)
-    A = np.eye(x.shape[1]) - K @ H
-    P = A @ P @ np.swapaxes(A, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
-    P = 0.5 * (P + np.swapaxes(P, -1, -2))
-    x[:, 4] = wrap_angle(x[:, 4])
-    return x, P
+#: ``filter`` option -> ``backend`` of :func:`run_filter` (the estimate is the same).
+_BACKENDS = {"ekf": "auto", "reference": "reference"}
 
 
 @dataclass(frozen=True)
@@ -557,12 +523,11 @@ class _Settings:
     filter_sigma: tuple[float, float] | None = None  # (accel, gyro) per sample
 
 
-def _prior(plan: _Plan, st: _Settings, N: int) -> tuple[Array, Array]:
+def _prior(plan: _Plan, st: _Settings) -> tuple[Array, Array]:
     tr = plan.tr
     x0 = np.array([tr.position[0, 0], tr.position[0, 1], 0.0, 0.0, tr.yaw[0]])
     sp, sv, sy = st.prior_sigma
-    P0 = np.diag([sp**2, sp**2, sv**2, sv**2, sy**2])
-    return np.tile(x0, (N, 1)), np.tile(P0, (N, 1, 1))
+    return x0, np.diag([sp**2, sp**2, sv**2, sv**2, sy**2])
 
 
 def _schedule(
@@ -584,168 +549,150 @@ def _schedule(
     return standing, qr, head
 
 
-def _reset_translation(x: Array, P: Array, qr: Array, st: _Settings) -> None:
-    """In place: p := QR fix, v := 0 with covariance diag(qr^2, qr^2, zupt^2, zupt^2), no
-    correlation with the heading (the robot stands on the code)."""
-    x[:, :2] = qr
-    x[:, 2:4] = 0.0
-    P[:, :4, :] = 0.0
-    P[:, :, :4] = 0.0
-    P[:, 0, 0] = P[:, 1, 1] = st.qr_sigma**2
-    P[:, 2, 2] = P[:, 3, 3] = st.zupt_sigma**2
+def _reset_translation(x: Array, P: Array, qr: Array, st: _Settings) -> tuple[Array, Array]:
+    """The belief with p := QR fix, v := 0, covariance diag(qr^2, qr^2, zupt^2, zupt^2) and no
+    correlation with the heading (the robot stands on the code); the heading is kept."""
+    x, P = x.copy(), P.copy()
+    x[:2] = qr
+    x[2:4] = 0.0
+    P[:4, :] = 0.0
+    P[:, :4] = 0.0
+    P[0, 0] = P[1, 1] = st.qr_sigma**2
+    P[2, 2] = P[3, 3] = st.zupt_sigma**2
+    return x, P
 
 
-def _reset_heading(x: Array, P: Array, yaw: Array, st: _Settings) -> None:
-    """In place: yaw := the QR heading reading, variance heading_sigma^2, uncorrelated."""
-    x[:, 4] = yaw
-    P[:, 4, :] = 0.0
-    P[:, :, 4] = 0.0
-    P[:, 4, 4] = st.heading_sigma**2
+def _reset_heading(x: Array, P: Array, yaw: float, st: _Settings) -> tuple[Array, Array]:
+    """The belief with yaw := the QR heading reading, variance heading_sigma^2, uncorrelated."""
+    x, P = x.copy(), P.copy()
+    x[4] = yaw
+    P[4, :] = 0.0
+    P[:, 4] = 0.0
+    P[4, 4] = st.heading_sigma**2
+    return x, P
 
 
-def _ekf_batch(
-    plan: _Plan, data: _Data, motion: InertialPlanar, st: _Settings
-) -> tuple[Array, Array, Array, Array]:
-    """Vectorised EKF. Returns filtered means (N, K, 5), filtered variances (N, K, 5), and the
-    predicted means (N, D, 5) and covariances (N, D, 5, 5) at every arrival (before the fix)."""
-    N, K, _ = data.u.shape
-    D = plan.arrive.size
-    x, P = _prior(plan, st, N)
+@dataclass(frozen=True, eq=False)
+class _Estimate:
+    """One seed's estimate: filtered means (K, 5) and variances (K, 5), and the predicted
+    means (D, 5) and covariances (D, 5, 5) at every arrival (before the fix)."""
+
+    mean: Array
+    var: Array
+    xp: Array
+    Pp: Array
+
+
+def _with_updates(
+    plan: _Plan, data: _Data, i: int, motion: InertialPlanar, st: _Settings, backend: str
+) -> _Estimate:
+    """``reset="ekf_updates"``: one :func:`run_filter` over the seed's whole log (IMU as the
+    control input; QR position at the arrivals, zero velocity while standing and QR heading at
+    the departures as sensors)."""
     standing, qr, head = _schedule(plan, st)
-    arrive_of = {int(a): d for d, a in enumerate(plan.arrive)}
-    updates = st.reset == "ekf_updates"
-    Rq = st.qr_sigma**2 * np.eye(2)
-    Rz = st.zupt_sigma**2 * np.eye(2)
-    Rh = np.array([[st.heading_sigma**2]])
-    zero2 = np.zeros((N, 2))
-    mean = np.empty((N, K, 5))
-    var = np.empty((N, K, 5))
-    xp = np.empty((N, D, 5))
-    Pp = np.empty((N, D, 5, 5))
-    dts = np.diff(data.t)
-    for k in range(K):
-        if k > 0:
-            uk = data.u[:, k - 1]
-            dt = float(dts[k - 1])
-            F = _jacobian(x, uk, dt)
-            Q = motion.Q(x, uk, dt)
-            x = motion.f(x, uk, dt)
-            P = F @ P @ np.swapaxes(F, -1, -2) + Q
-            P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        d = arrive_of.get(k)
-        if d is not None:
-            xp[:, d], Pp[:, d] = x, P
-        if updates:
-            if k in qr:
-                x, P = _update(x, P, _H_POS, Rq, data.qr[:, qr[k]])
-            if standing[k] >= 0:
-                x, P = _update(x, P, _H_VEL, Rz, zero2)
-            if k in head:
-                x, P = _update(x, P, _H_YAW, Rh, data.heading[:, head[k], None], wrap=True)
-        else:
-            if standing[k] >= 0:
-                _reset_translation(x, P, data.qr[:, standing[k]], st)
-            if k in head:
-                _reset_heading(x, P, data.heading[:, head[k]], st)
-        mean[:, k] = x
-        var[:, k] = np.diagonal(P, axis1=-2, axis2=-1)
-    return mean, var, xp, Pp
-
-
-def _ekf_reference(
-    plan: _Plan, data: _Data, motion: InertialPlanar, st: _Settings
-) -> tuple[Array, Array, Array, Array]:
-    """The same estimate through the library's EKF, one seed at a time.
-
-    ``reset="ekf_updates"``: one :func:`run_filter` over the whole stream (IMU as control, QR,
-    ZUPT and heading as sensors). Hard resets: every IMU-only piece (departure to the next used
-    arrival) through :func:`run_filter` from the reset state; standing samples by
-    ``ExtendedKalmanFilter.predict`` followed by the reset.
-    """
-    N, K, _ = data.u.shape
-    D = plan.arrive.size
-    standing, qr, head = _schedule(plan, st)
-    ekf = ExtendedKalmanFilter()
     t = data.t
-    x0, P0 = _prior(plan, st, 1)
-    mean = np.empty((N, K, 5))
-    var = np.empty((N, K, 5))
-    xp = np.empty((N, D, 5))
-    Pp = np.empty((N, D, 5, 5))
-    arrive_of = {int(a): d for d, a in enumerate(plan.arrive)}
-    if st.reset == "ekf_updates":
-        model = StateSpaceModel(
-            motion,
-            sensors={
-                "qr": PositionFix(state_dim=5, dims=2, sigma=st.qr_sigma),
-                "zupt": LinearSensor(_H_VEL, st.zupt_sigma**2 * np.eye(2)),
-                "qr_heading": QrHeading(st.heading_sigma),
-            },
-            controls=frozenset({"imu"}),
-        )
-        kq = np.array(sorted(qr), dtype=np.int64)
-        kh = np.array(sorted(head), dtype=np.int64)
-        kz = np.flatnonzero(standing >= 0)
-        for i in range(N):
-            stream = Stream.merge(
-                {
-                    "qr": (t[kq], data.qr[i, [qr[int(k)] for k in kq]]),
-                    "zupt": (t[kz], np.zeros((kz.size, 2))),
-                    "qr_heading": (t[kh], data.heading[i, [head[int(k)] for k in kh], None]),
-                    "imu": (t, data.u[i]),
-                }
-            )
-            res = run_filter(ekf, model, Gaussian(x0[0], P0[0]), stream, t0=float(t[0]))
-            mean[i] = res.mean
-            var[i] = np.diagonal(res.cov, axis1=-2, axis2=-1)
-            xp[i] = res.mean_pred[plan.arrive]
-            Pp[i] = res.cov_pred[plan.arrive]
-        return mean, var, xp, Pp
+    x0, P0 = _prior(plan, st)
+    model = StateSpaceModel(
+        motion,
+        sensors={
+            "qr": PositionFix(state_dim=5, dims=2, sigma=st.qr_sigma),
+            "zupt": LinearSensor(_H_VEL, st.zupt_sigma**2 * np.eye(2)),
+            "qr_heading": QrHeading(st.heading_sigma),
+        },
+        controls=frozenset({"imu"}),
+    )
+    kq = np.array(sorted(qr), dtype=np.int64)
+    kh = np.array(sorted(head), dtype=np.int64)
+    kz = np.flatnonzero(standing >= 0)
+    stream = Stream.merge(
+        {
+            "qr": (t[kq], data.qr[i, [qr[int(k)] for k in kq]]),
+            "zupt": (t[kz], np.zeros((kz.size, 2))),
+            "qr_heading": (t[kh], data.heading[i, [head[int(k)] for k in kh], None]),
+            "imu": (t, data.u[i]),
+        }
+    )
+    res = run_filter(
+        ExtendedKalmanFilter(), model, Gaussian(x0, P0), stream, t0=float(t[0]), backend=backend
+    )
+    return _Estimate(
+        res.mean,
+        np.diagonal(res.cov, axis1=-2, axis2=-1),
+        res.mean_pred[plan.arrive],
+        res.cov_pred[plan.arrive],
+    )
 
+
+def _with_resets(
+    plan: _Plan, data: _Data, i: int, motion: InertialPlanar, st: _Settings, backend: str
+) -> _Estimate:
+    """The hard reset (``"decision_points"``, or ``"none"``: DP0 only) through the engine.
+
+    The log is cut at the departures (where the heading is reset, so the belief is known
+    entirely) and every leg runs through one :func:`run_filter`: the EKF over the IMU readings
+    as control input, no measurements, from the departure belief, i.e. IMU-only dead reckoning
+    to the next used arrival, whose prediction is the segment's error, and on through the
+    standing time to the next departure (the first leg starts from the prior at DP0). While
+    the robot stands on a decision point the translation reset holds at every sample: p = the
+    QR fix, v = 0, with fixed, uncorrelated covariance (:func:`_reset_translation`); those
+    entries of the estimate are the reset's. The heading keeps integrating the gyro, and its
+    prediction does not depend on p or v (f_yaw = yaw + gz dt, F_yaw = e_yaw^T,
+    Q_yaw,yaw = var_gz dt), so the leg's heading is the reset filter's heading.
+    """
+    K, D = data.t.size, plan.arrive.size
+    used = 1 if st.reset == "none" else D
+    # leg d ends at the departure from DP d (standing on it from its arrival); without resets
+    # after DP0 ("none") one more leg runs from there to the end of the log
+    legs: list[tuple[int, int | None]] = [(int(plan.depart[d]), d) for d in range(used)]
+    if used < D:
+        legs.append((K - 1, None))
+    stream = Stream.merge({"imu": (data.t, data.u[i])})  # one IMU row per sample
     model = StateSpaceModel(motion, sensors={}, controls=frozenset({"imu"}))
-    used_arrivals = np.array(sorted(qr), dtype=np.int64)
-    for i in range(N):
-        xb, Pb = x0.copy(), P0.copy()
+    ekf = ExtendedKalmanFilter()
+    mean = np.empty((K, 5))
+    var = np.empty((K, 5))
+    xp = np.full((D, 5), np.nan)
+    Pp = np.full((D, 5, 5), np.nan)
+    x, P = _prior(plan, st)  # the belief at sample 0, the arrival at DP0
+    xp[0], Pp[0] = x, P
+    a = 0
+    for b, d in legs:
+        res = run_filter(
+            ekf, model, Gaussian(x, P), stream[a : b + 1], t0=float(data.t[a]), backend=backend
+        )
+        mean[a : b + 1] = res.mean
+        var[a : b + 1] = np.diagonal(res.cov, axis1=-2, axis2=-1)
+        for dd in range(1, D):  # the predictions at the arrivals on this leg
+            k = int(plan.arrive[dd])
+            if a < k <= b:
+                xp[dd], Pp[dd] = res.mean_pred[k - a], res.cov_pred[k - a]
+        if d is None:
+            break
+        lo = int(plan.arrive[d])  # standing on DP d, lo .. b: the translation reset holds
+        x, P = _reset_translation(res.mean[-1], res.cov[-1], data.qr[i, d], st)
+        mean[lo : b + 1, :4] = x[:4]
+        var[lo : b + 1, :4] = np.diag(P)[:4]
+        if d < D - 1:  # departure: the heading is reset too; the next leg starts here
+            x, P = _reset_heading(x, P, float(data.heading[i, d]), st)
+            mean[b], var[b] = x, np.diag(P)
+        a = b
+    return _Estimate(mean, var, xp, Pp)
 
-        def reset(k: int, xb: Array, Pb: Array, i: int = i) -> None:
-            if standing[k] >= 0:
-                _reset_translation(xb, Pb, data.qr[i : i + 1, standing[k]], st)
-            if k in head:
-                _reset_heading(xb, Pb, data.heading[i : i + 1, head[k]], st)
 
-        def record(k: int, xb: Array, Pb: Array, i: int = i) -> None:
-            mean[i, k] = xb[0]
-            var[i, k] = np.diagonal(Pb[0])
-
-        reset(0, xb, Pb)
-        record(0, xb, Pb)
-        k = 0
-        while k < K - 1:
-            if k in head:  # IMU-only piece: departure -> next used arrival (or the end)
-                later = used_arrivals[used_arrivals > k]
-                end = int(later[0]) if later.size else K - 1
-                sl = slice(k, end + 1)
-                stream = Stream.merge({"imu": (t[sl], data.u[i, sl])})
-                res = run_filter(ekf, model, Gaussian(xb[0], Pb[0]), stream, t0=float(t[k]))
-                for j, kk in enumerate(range(k, end + 1)):
-                    if kk in arrive_of and kk > k:
-                        xp[i, arrive_of[kk]] = res.mean_pred[j]
-                        Pp[i, arrive_of[kk]] = res.cov_pred[j]
-                    mean[i, kk] = res.mean[j]
-                    var[i, kk] = np.diagonal(res.cov[j])
-                xb, Pb = res.mean[-1][None].copy(), res.cov[-1][None].copy()
-                k = end
-                reset(k, xb, Pb)
-                record(k, xb, Pb)
-                continue
-            g, _ = ekf.predict(Gaussian(xb[0], Pb[0]), motion, data.u[i, k], float(t[k + 1] - t[k]))
-            k += 1
-            xb, Pb = g.mean[None].copy(), g.cov[None].copy()
-            if k in arrive_of:
-                xp[i, arrive_of[k]], Pp[i, arrive_of[k]] = xb[0], Pb[0]
-            reset(k, xb, Pb)
-            record(k, xb, Pb)
-    return mean, var, xp, Pp
+def _estimate(
+    plan: _Plan, data: _Data, motion: InertialPlanar, st: _Settings, backend: str
+) -> tuple[Array, Array, Array, Array]:
+    """Every seed through the engine. Returns filtered means (N, K, 5), filtered variances
+    (N, K, 5), and the predicted means (N, D, 5) and covariances (N, D, 5, 5) at every arrival
+    (before the fix)."""
+    one = _with_updates if st.reset == "ekf_updates" else _with_resets
+    runs = [one(plan, data, i, motion, st, backend) for i in range(data.u.shape[0])]
+    return (
+        np.stack([r.mean for r in runs]),
+        np.stack([r.var for r in runs]),
+        np.stack([r.xp for r in runs]),
+        np.stack([r.Pp for r in runs]),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -882,8 +829,7 @@ def _run_batch(
             "for a noise-free IMU pass the noise the filter should assume, e.g. (0.05, 0.005)"
         )
     motion = InertialPlanar(sa, sg, sc.sensors["imu"].rate_hz)
-    run = _ekf_batch if filt == "ekf" else _ekf_reference
-    mean, var, xp, Pp = run(plan, data, motion, st)
+    mean, var, xp, Pp = _estimate(plan, data, motion, st, _BACKENDS[filt])
     tr = plan.tr
     a = plan.arrive[1:]
     truth = tr.position[a, :2]
@@ -961,9 +907,9 @@ def self_navigation_run(
     line, stopping at a QR code at each end) at ``speed``; the simulator
     (:func:`roboloc.sim.simulate`) produces the IMU readings (with the error model's bias,
     scale and white noise; the acceleration-dependent terms of :class:`ImuErrorModel` are
-    applied here) and one QR position fix per decision point. An EKF over
+    applied here) and one QR position fix per decision point. The library's EKF over
     :class:`~roboloc.models.imu.InertialPlanar` (state [x, y, vx, vy, yaw], the IMU reading
-    as control input, zero-order hold as in :func:`run_filter`) estimates the trajectory.
+    as control input, zero-order hold), run by :func:`run_filter`, estimates the trajectory.
 
     The reset ("the IMU was reset between any two decision points"), as implemented: the
     robot stands on a decision point from its arrival to the last sample before it sets off
@@ -976,12 +922,15 @@ def self_navigation_run(
     (``heading_sigma``; the simulator's QR table has no heading, so this reading is drawn
     here from a stream derived from ``seed``). Each segment's dead reckoning therefore restarts
     from the decision point's known state and, between decision points, only the IMU is used:
-    the EKF only predicts. The segment error is the prediction at the next arrival, just
-    before the reset: the accumulated IMU-only error of one segment over its IMU-only time
+    the EKF only predicts. The log is therefore run as legs, one :func:`run_filter` from
+    each departure's known belief to the next departure (see :func:`_with_resets`). The
+    segment error is the prediction at the next arrival, just before the reset: the
+    accumulated IMU-only error of one segment over its IMU-only time
     T = t_arrival - t_departure (the driving time of one 0.5 m ray).
 
     ``reset="ekf_updates"`` feeds the same information as Kalman updates instead (QR position
-    at the arrival, zero-velocity updates while standing, QR heading at the departure). With
+    at the arrival, zero-velocity updates while standing, QR heading at the departure), in one
+    :func:`run_filter` over the seed's whole log. With
     an unmodelled accelerometer bias the zero-velocity updates then pull the heading through
     the EKF's velocity-heading cross covariance (mean heading error at the arrivals about
     11 mrad with :data:`TIME_DRIFT`, against 4 mrad with the hard reset): the filter explains
@@ -1007,7 +956,7 @@ def self_navigation_run(
         acceleration (``trajectory.accel``, 4 m/s^2).
     filter : {"ekf", "reference"}
         See :data:`FILTERS`.
-    reset : {"decision_points", "none"}
+    reset : {"decision_points", "ekf_updates", "none"}
         See :data:`RESETS`.
     qr_sigma : float, optional
         Filter's QR position sigma (m); default the scenario's ``sensors.qr.sigma``.
