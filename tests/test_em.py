@@ -69,6 +69,21 @@ def test_agrees_with_pykalman_em(cv):
     np.testing.assert_allclose(Ps, ref_P, rtol=1e-9, atol=1e-12)
 
 
+def test_position_only_measurements_agree_with_pykalman_em(cv):
+    # a 2-D state seen through one row of H (velocity unobserved), full Q and R estimated
+    z, m0 = cv
+    m1 = LinearGaussianSSM(m0.F, [[1.0, 0.0]], m0.Q, [[0.2]], m0.x0, m0.P0)
+    res = em_qr(z[:, :1], m1, n_iter=6)
+    kf = pykalman.KalmanFilter(
+        transition_matrices=m1.F, observation_matrices=m1.H, transition_covariance=m1.Q,
+        observation_covariance=m1.R, initial_state_mean=m1.x0, initial_state_covariance=m1.P0,
+        em_vars=["transition_covariance", "observation_covariance"],
+    ).em(z[:, :1], n_iter=6)  # fmt: skip
+    np.testing.assert_allclose(res.model.Q, kf.transition_covariance, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(res.model.R, kf.observation_covariance, rtol=1e-8, atol=1e-12)
+    assert res.loglik[-1] == pytest.approx(kf.loglikelihood(z[:, :1]), rel=1e-10)
+
+
 def test_returns_new_model_and_respects_constraints(cv):
     z, m0 = cv
     Q0, R0 = m0.Q.copy(), m0.R.copy()
