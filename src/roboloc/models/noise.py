@@ -25,11 +25,19 @@ from roboloc.core.validate import as_real as _real
 from roboloc.errors import ConfigError, ModelError
 
 __all__ = [
+    "NOISE_DROPOUT",
+    "NOISE_GAUSSIAN",
+    "NOISE_KINDS",
+    "NOISE_MIXTURE2",
+    "NOISE_NLOS",
+    "NOISE_PARAMS",
+    "NOISE_STUDENT_T",
     "Dropout",
     "Gaussian1D",
     "GaussianMixture2",
     "Nlos",
     "NoiseFamily",
+    "NoiseSpec",
     "StudentT",
     "noise_from_dict",
 ]
@@ -37,6 +45,67 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+# Compiled forms (``compiled_spec()``): a kind code and NOISE_PARAMS float64 parameters with the
+# log-density constants precomputed, read by roboloc.filters.backends._noise:
+#   NOISE_GAUSSIAN  1  [bias, 1/sigma, -log(sigma) - log(sqrt(2 pi))]
+#   NOISE_STUDENT_T 2  [bias, 1/scale, nu, log normaliser, -(nu + 1) / 2]
+#   NOISE_NLOS      3  [k - 1, 1/theta, -gammaln(k) - k log(theta)]
+#   NOISE_MIXTURE2  4  [has1, log w1, bias1, 1/sigma1, c1, has2, log w2, bias2, 1/sigma2, c2]
+#                      (c = -log(sigma) - log(sqrt(2 pi)); has = 1 if the weight is > 0)
+#   NOISE_DROPOUT   5  [log p, log(1 - p)]
+NOISE_GAUSSIAN = 1
+NOISE_STUDENT_T = 2
+NOISE_NLOS = 3
+NOISE_MIXTURE2 = 4
+NOISE_DROPOUT = 5
+
+#: Length of every compiled parameter vector (unused entries are 0).
+NOISE_PARAMS = 10
+
+#: kind code -> family name.
+NOISE_KINDS: dict[int, str] = {
+    NOISE_GAUSSIAN: "gaussian",
+    NOISE_STUDENT_T: "student_t",
+    NOISE_NLOS: "nlos",
+    NOISE_MIXTURE2: "gaussian_mixture",
+    NOISE_DROPOUT: "dropout",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class NoiseSpec:
+    """Compiled form of a noise family: a kind code and a flat parameter vector.
+
+    Attributes
+    ----------
+    kind : int
+        One of the ``NOISE_*`` codes.
+    params : ndarray, shape (NOISE_PARAMS,)
+        The family's parameters with the log-density constants precomputed (layout in the
+        module source); read-only.
+    mean : float
+        ``noise.mean``, the bias a sensor folds into ``h``: the error is ``e = z - h + mean``.
+    """
+
+    kind: int
+    params: Array
+    mean: float
+
+    def __post_init__(self) -> None:
+        p = np.zeros(NOISE_PARAMS)
+        v = np.asarray(self.params, dtype=np.float64).ravel()
+        if v.shape[0] > NOISE_PARAMS:
+            raise ModelError(f"params: expected at most {NOISE_PARAMS} values, got {v.shape[0]}")
+        p[: v.shape[0]] = v
+        p.setflags(write=False)
+        object.__setattr__(self, "params", p)
+        object.__setattr__(self, "kind", int(self.kind))
+        object.__setattr__(self, "mean", float(self.mean))
+
+
+def _gauss_const(sigma: float) -> float:
+    return -math.log(sigma) - _LOG_SQRT_2PI
 
 
 def _shape(shape: int | tuple[int, ...]) -> tuple[int, ...]:
@@ -85,6 +154,11 @@ class Gaussian1D:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> Array:
         """Draw errors of the given shape from ``rng``."""
         return self.bias + self.sigma * rng.standard_normal(_shape(shape))
+
+    def compiled_spec(self) -> NoiseSpec:
+        """Compiled form for the particle and grid backends (kind ``NOISE_GAUSSIAN``)."""
+        p = [self.bias, 1.0 / self.sigma, _gauss_const(self.sigma)]
+        return NoiseSpec(NOISE_GAUSSIAN, np.array(p), self.mean)
 
     def to_dict(self) -> dict[str, Any]:
         """TOML-ready ``{"family": "gaussian", "sigma": ..., "bias": ...}``."""
@@ -151,6 +225,18 @@ class StudentT:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> Array:
         """Draw errors of the given shape from ``rng``."""
         return self.bias + self.scale * rng.standard_t(self.nu, _shape(shape))
+
+    def compiled_spec(self) -> NoiseSpec:
+        """Compiled form (kind ``NOISE_STUDENT_T``), the log normaliser precomputed."""
+        nu = self.nu
+        const = (
+            special.gammaln(0.5 * (nu + 1.0))
+            - special.gammaln(0.5 * nu)
+            - 0.5 * math.log(nu * math.pi)
+            - math.log(self.scale)
+        )
+        p = [self.bias, 1.0 / self.scale, nu, float(const), -0.5 * (nu + 1.0)]
+        return NoiseSpec(NOISE_STUDENT_T, np.array(p), self.mean)
 
     def to_dict(self) -> dict[str, Any]:
         """TOML-ready ``{"family": "student_t", "scale": ..., "nu": ..., "bias": ...}``."""
@@ -226,6 +312,12 @@ class Nlos:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> Array:
         """Draw positive biases (m) of the given shape from ``rng``."""
         return rng.gamma(self.shape_k, self.scale_theta, _shape(shape))
+
+    def compiled_spec(self) -> NoiseSpec:
+        """Compiled form (kind ``NOISE_NLOS``): Gamma(k, theta) with its normaliser."""
+        k, th = self.shape_k, self.scale_theta
+        p = [k - 1.0, 1.0 / th, float(-special.gammaln(k) - k * math.log(th))]
+        return NoiseSpec(NOISE_NLOS, np.array(p), self.mean)
 
     def to_dict(self) -> dict[str, Any]:
         """TOML-ready ``{"family": "nlos", "bias_mean": ..., "bias_sigma": ...}``."""
@@ -305,6 +397,20 @@ class GaussianMixture2:
         z = rng.standard_normal(shp)
         return np.where(second, self.bias2 + self.sigma2 * z, self.bias1 + self.sigma1 * z)
 
+    def compiled_spec(self) -> NoiseSpec:
+        """Compiled form (kind ``NOISE_MIXTURE2``); a component of weight 0 is left out."""
+        p: list[float] = []
+        comps = (
+            (1.0 - self.weight2, self.sigma1, self.bias1),
+            (self.weight2, self.sigma2, self.bias2),
+        )
+        for w, s, b in comps:
+            if w > 0.0:
+                p += [1.0, math.log(w), b, 1.0 / s, _gauss_const(s)]
+            else:
+                p += [0.0, 0.0, b, 1.0 / s, _gauss_const(s)]
+        return NoiseSpec(NOISE_MIXTURE2, np.array(p), self.mean)
+
     def to_dict(self) -> dict[str, Any]:
         """TOML-ready dict with keys family, sigma1, sigma2, weight2, bias1, bias2."""
         return {
@@ -365,6 +471,12 @@ class Dropout:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> NDArray[np.bool_]:
         """Boolean mask of the given shape, True where the measurement is missing."""
         return rng.random(_shape(shape)) < self.p
+
+    def compiled_spec(self) -> NoiseSpec:
+        """Compiled form (kind ``NOISE_DROPOUT``): log P(d = 1), log P(d = 0)."""
+        lp1 = math.log(self.p) if self.p > 0.0 else -math.inf
+        lp0 = math.log1p(-self.p) if self.p < 1.0 else -math.inf
+        return NoiseSpec(NOISE_DROPOUT, np.array([lp1, lp0]), self.mean)
 
     def to_dict(self) -> dict[str, Any]:
         """TOML-ready ``{"family": "dropout", "p": ...}``."""
