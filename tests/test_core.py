@@ -189,3 +189,83 @@ def test_result_load_rejects_foreign_file(tmp_path):
     (tmp_path / "y.npz").write_text("not a zip")
     with pytest.raises(DataError, match=r"y\.npz"):
         FilterResult.load(tmp_path / "y.npz")
+
+
+# ---------------------------------------------------------------- Stream, columnar storage
+def _random_measurements(seed: int) -> list[Measurement]:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(0, 60))
+    t = np.sort(rng.integers(0, 12, size=n)) / 4.0
+    names = ["imu", "uwb/A1", "uwb/A2", "qr"]
+    dims = {"imu": 3, "uwb/A1": 1, "uwb/A2": 1, "qr": 2}
+    out = []
+    for ti in t:
+        nm = names[int(rng.integers(0, 4))]
+        z = rng.normal(size=dims[nm])
+        if rng.random() < 0.1:
+            z[0] = np.nan
+        out.append(Measurement(float(ti), nm, z))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_columnar_stream_behaves_like_the_list_it_was_built_from(seed):
+    """Iteration, indexing, slicing, epochs and sensors against the plain list (brute force)."""
+    ms = _random_measurements(seed)
+    s = Stream(ms)
+
+    def same(a, b):
+        return a.t == b.t and a.sensor == b.sensor and np.array_equal(a.z, b.z, equal_nan=True)
+
+    assert len(s) == len(ms)
+    assert all(same(a, b) for a, b in zip(s, ms, strict=True))
+    assert all(same(s[i], ms[i]) for i in range(-len(ms), len(ms)))
+    assert s.sensors == tuple(dict.fromkeys(m.sensor for m in ms))
+    want_epochs = {}
+    for m in ms:
+        want_epochs.setdefault(m.t, []).append(m)
+    got = list(s.epochs())
+    assert [t for t, _ in got] == list(want_epochs)
+    for (_, a), b in zip(got, want_epochs.values(), strict=True):
+        assert len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    for sl in (slice(2, 9), slice(None, None, 3), slice(5, 2)):
+        sub = s[sl]
+        assert isinstance(sub, Stream)
+        assert all(same(a, b) for a, b in zip(sub, ms[sl], strict=True))
+    # columns round trip through from_arrays, and through the names
+    r = Stream.from_arrays(s.times, s.codes, s.values, names=s.names, width=s.widths)
+    assert all(same(a, b) for a, b in zip(r, ms, strict=True))
+    r2 = Stream.from_arrays(s.times, [m.sensor for m in ms], s.values, width=s.widths)
+    assert all(same(a, b) for a, b in zip(r2, ms, strict=True))
+    assert Stream(s).sensors == s.sensors
+
+
+def test_stream_merge_equals_measurement_by_measurement():
+    rng = np.random.default_rng(9)
+    ta, tb = np.sort(rng.integers(0, 20, 30)) / 10.0, np.sort(rng.integers(0, 20, 15)) / 10.0
+    za, zb = rng.normal(size=30), rng.normal(size=(15, 2))
+    s = Stream.merge({"a": (ta, za), "b": (tb, zb)})
+    ms = [Measurement(t, "a", [z]) for t, z in zip(ta, za, strict=True)]
+    ms += [Measurement(t, "b", z) for t, z in zip(tb, zb, strict=True)]
+    ms = [ms[i] for i in np.argsort([m.t for m in ms], kind="stable")]
+    assert [(m.t, m.sensor, m.z.tolist()) for m in s] == [(m.t, m.sensor, m.z.tolist()) for m in ms]
+
+
+def test_stream_columns_are_read_only_and_bad_columns_name_the_argument():
+    s = Stream.merge({"a": ([0.0, 1.0], [1.0, 2.0])})
+    with pytest.raises(ValueError):
+        s[0].z[0] = 5.0
+    with pytest.raises(ValueError):
+        s.times[0] = 3.0
+    with pytest.raises(ShapeError, match="from_arrays z"):
+        Stream.from_arrays([0.0, 1.0], ["a", "a"], np.zeros((3, 1)))
+    with pytest.raises(DataError, match="from_arrays sensor: position 1 has code 2"):
+        Stream.from_arrays([0.0, 1.0], [0, 2], np.zeros(2), names=["a", "b"])
+    with pytest.raises(DataError, match="from_arrays width: position 0"):
+        Stream.from_arrays([0.0], ["a"], np.zeros((1, 1)), width=[2])
+    with pytest.raises(DataError, match="from_arrays t: position 1"):
+        Stream.from_arrays([0.0, np.inf], ["a", "a"], np.zeros(2))
+    with pytest.raises(TimeOrderError, match=r"stream position 1 \(sensor 'b'\)"):
+        Stream.from_arrays([1.0, 0.5], ["a", "b"], np.zeros(2))
+    with pytest.raises(DataError, match="finite time"):
+        Stream.merge({"a": ([0.0, np.nan], [1.0, 2.0])})

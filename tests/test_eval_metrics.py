@@ -75,6 +75,33 @@ def test_gaussian_cep_closed_forms():
         assert gaussian_cep(A, p) == pytest.approx(np.quantile(r, p), rel=5e-3)
 
 
+def _cep_by_brentq(cov: np.ndarray, prob: float, n_angles: int = 256) -> float:
+    """Brute force: the mixture's radial CDF on every quadrature angle, solved with brentq."""
+    from scipy.optimize import brentq
+
+    w = np.clip(np.linalg.eigvalsh(0.5 * (cov + cov.transpose(0, 2, 1))), 0.0, None)
+    th = 2.0 * np.pi * np.arange(n_angles) / n_angles
+    g = np.maximum(w[:, :1] * np.cos(th) ** 2 + w[:, 1:] * np.sin(th) ** 2, 1e-300)
+
+    def cdf(r: float) -> float:
+        return float(np.mean(-np.expm1(-(r * r) / (2.0 * g))))
+
+    hi = float(np.sqrt(w.max()) * 10.0)
+    return float(brentq(lambda r: cdf(r) - prob, 0.0, hi, xtol=1e-300, rtol=1e-15))
+
+
+@pytest.mark.parametrize("n", [1, 7, 5000])
+@pytest.mark.parametrize("n_angles", [256, 90])
+def test_gaussian_cep_of_a_mixture_equals_brute_force(n: int, n_angles: int) -> None:
+    """Many covariances (the pilot-started solve for n > 4096) against brentq over all angles."""
+    rng = np.random.default_rng(n)
+    A = rng.normal(size=(n, 2, 2)) * rng.uniform(0.01, 2.0, size=(n, 1, 1))
+    P = A @ A.transpose(0, 2, 1) + 1e-6 * np.eye(2)
+    for p in (0.01, 0.5, 0.95, 0.999):
+        want = _cep_by_brentq(P, p, n_angles)
+        assert gaussian_cep(P, p, n_angles) == pytest.approx(want, rel=1e-11), p
+
+
 def test_empirical_cep_matches_gaussian_cep_for_consistent_errors():
     rng = np.random.default_rng(4)
     N = 20_000

@@ -4,13 +4,21 @@ A :class:`Measurement` names its sensor; the filter looks the sensor model up by
 the state-space model. A :class:`Stream` is an immutable, validated, time-ordered sequence of
 measurements from any number of sensors at any rates. Measurements with equal timestamps keep
 the order they were given in.
+
+A stream is stored by columns (times, sensor codes, values padded to the widest measurement),
+about 30 bytes per scalar measurement, so a log of millions of ranges costs tens of megabytes;
+the :class:`Measurement` objects it yields are made on the fly. Code that walks millions of
+measurements reads the columns (:attr:`Stream.times`, :attr:`Stream.codes`,
+:attr:`Stream.names`, :attr:`Stream.values`, :attr:`Stream.widths`) instead, and
+:meth:`Stream.from_arrays` builds a stream from such columns without any per-row object.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import overload
+from itertools import islice
+from typing import Any, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,6 +61,32 @@ class Measurement:
         object.__setattr__(self, "z", z)
 
 
+_CHUNK = 65536  # measurements per block when converting between objects and columns
+
+
+_NEW = object.__new__
+
+
+def _measurement(t: float, sensor: str, z: NDArray[np.float64]) -> Measurement:
+    """A Measurement from already validated parts (no checks, no copy)."""
+    m: Measurement = _NEW(Measurement)
+    m.__dict__.update(t=t, sensor=sensor, z=z)  # frozen: bypass __setattr__, as __init__ does
+    return m
+
+
+def _readonly(a: NDArray[Any]) -> NDArray[Any]:
+    a.setflags(write=False)
+    return a
+
+
+def _first_back(t: NDArray[np.float64]) -> int:
+    """Position of the first time that precedes its predecessor, or -1."""
+    if t.size < 2:
+        return -1
+    back = np.flatnonzero(t[1:] < t[:-1])
+    return int(back[0]) + 1 if back.size else -1
+
+
 class Stream(Sequence[Measurement]):
     """A time-ordered sequence of measurements.
 
@@ -60,24 +94,195 @@ class Stream(Sequence[Measurement]):
     ----------
     measurements : iterable of Measurement
         Must be in non-decreasing time order; :class:`TimeOrderError` names the first
-        offending position otherwise. Use :meth:`merge` to combine per-sensor arrays.
+        offending position otherwise. Use :meth:`merge` to combine per-sensor arrays and
+        :meth:`from_arrays` to build a stream from columns.
+
+    Notes
+    -----
+    The stream keeps columns, not the measurement objects: ``stream[i]`` and iteration return
+    new :class:`Measurement` objects whose ``z`` is a read-only view of the stream's values.
     """
 
-    __slots__ = ("_items", "_t")
+    __slots__ = ("_code", "_names", "_sensors", "_t", "_width", "_z")
+
+    _t: NDArray[np.float64]
+    _code: NDArray[np.int64]
+    _names: tuple[str, ...]
+    _z: NDArray[np.float64]
+    _width: NDArray[np.int64]
+    _sensors: tuple[str, ...] | None
 
     def __init__(self, measurements: Iterable[Measurement]):
-        items = tuple(measurements)
-        t = np.fromiter((m.t for m in items), dtype=np.float64, count=len(items))
-        if t.size > 1:
-            back = np.flatnonzero(np.diff(t) < 0)
-            if back.size:
-                i = int(back[0]) + 1
-                raise TimeOrderError(
-                    f"stream position {i} (sensor {items[i].sensor!r}): t={t[i]:.6f} s precedes "
-                    f"t={t[i - 1]:.6f} s of position {i - 1}; measurements must be time-ordered"
+        if isinstance(measurements, Stream):
+            src = measurements
+            self._set(src._t, src._code, src._names, src._z, src._width)
+            return
+        lookup: dict[str, int] = {}
+        parts: list[tuple[NDArray[np.float64], NDArray[np.int64], list[NDArray[np.float64]]]]
+        parts = []
+        it = iter(measurements)
+        while True:  # in chunks, so a generator's objects need not all exist at once
+            chunk = list(islice(it, _CHUNK))
+            if not chunk:
+                break
+            t = np.fromiter((m.t for m in chunk), dtype=np.float64, count=len(chunk))
+            code = np.fromiter(
+                (lookup.setdefault(m.sensor, len(lookup)) for m in chunk),
+                dtype=np.int64,
+                count=len(chunk),
+            )
+            parts.append((t, code, [m.z for m in chunk]))
+            del chunk
+        names = tuple(lookup)
+        t_all = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
+        code_all = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+        i = _first_back(t_all)
+        if i >= 0:
+            raise TimeOrderError(
+                f"stream position {i} (sensor {names[int(code_all[i])]!r}): t={t_all[i]:.6f} s "
+                f"precedes t={t_all[i - 1]:.6f} s of position {i - 1}; measurements must be "
+                "time-ordered"
+            )
+        K = t_all.shape[0]
+        width = np.fromiter((z.shape[0] for p in parts for z in p[2]), dtype=np.int64, count=K)
+        w = int(width.max()) if K else 0
+        z_all = np.full((K, w), np.nan)
+        row = 0
+        for _, _, zs in parts:
+            n = len(zs)
+            wp = width[row : row + n]
+            if n and w and bool(np.all(wp == w)):
+                z_all[row : row + n] = np.concatenate(zs).reshape(n, w)
+            else:
+                for j, z in enumerate(zs):
+                    z_all[row + j, : z.shape[0]] = z
+            row += n
+        self._set(t_all, code_all, names, z_all, width)
+
+    def _set(
+        self,
+        t: NDArray[np.float64],
+        code: NDArray[np.int64],
+        names: tuple[str, ...],
+        z: NDArray[np.float64],
+        width: NDArray[np.int64],
+    ) -> None:
+        self._t = _readonly(t)
+        self._code = _readonly(code)
+        self._names = names
+        self._z = _readonly(z)
+        self._width = _readonly(width)
+        self._sensors = None
+
+    @classmethod
+    def _from_columns(
+        cls,
+        t: NDArray[np.float64],
+        code: NDArray[np.int64],
+        names: tuple[str, ...],
+        z: NDArray[np.float64],
+        width: NDArray[np.int64],
+    ) -> Stream:
+        out = cls.__new__(cls)
+        out._set(t, code, names, z, width)
+        return out
+
+    @classmethod
+    def from_arrays(
+        cls,
+        t: ArrayLike,
+        sensor: ArrayLike,
+        z: ArrayLike,
+        *,
+        names: Sequence[str] | None = None,
+        width: ArrayLike | None = None,
+    ) -> Stream:
+        """A stream from columns, without a Python object per measurement.
+
+        Parameters
+        ----------
+        t : array_like, shape (K,)
+            Times, s; finite and non-decreasing (:class:`TimeOrderError` names the first
+            position that goes back).
+        sensor : array_like, shape (K,)
+            Sensor names (str), or integer codes into ``names``.
+        z : array_like, shape (K, m) or (K,)
+            Values; row i holds measurement i in its first ``width[i]`` entries (the rest is
+            ignored). NaN marks a missing value, as in :class:`Measurement`.
+        names : sequence of str, optional
+            The names the integer codes index (required with codes).
+        width : array_like of int, shape (K,), optional
+            Length of each measurement, ``0 <= width[i] <= m``; default ``m`` for every row.
+
+        Raises
+        ------
+        ShapeError, DataError, TimeOrderError
+            Mismatched lengths, codes outside ``names``, widths outside ``[0, m]``,
+            non-finite times, time going backwards.
+        """
+        tt = np.array(t, dtype=np.float64)
+        if tt.ndim != 1:
+            raise ShapeError(f"Stream.from_arrays t: expected shape (K,), got {tt.shape}")
+        K = tt.shape[0]
+        bad = np.flatnonzero(~np.isfinite(tt))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"Stream.from_arrays t: position {i} is not a finite time in seconds ({tt[i]!r})"
+            )
+        sens = np.asarray(sensor)
+        if sens.shape != (K,):
+            raise ShapeError(
+                f"Stream.from_arrays sensor: expected shape ({K},) like t, got {sens.shape}"
+            )
+        if sens.dtype.kind in "iu":
+            if names is None:
+                raise ShapeError("Stream.from_arrays: integer sensor codes need names")
+            nm = tuple(str(n) for n in names)
+            code = sens.astype(np.int64)
+            if K and (code.min() < 0 or code.max() >= len(nm)):
+                i = int(np.flatnonzero((code < 0) | (code >= len(nm)))[0])
+                raise DataError(
+                    f"Stream.from_arrays sensor: position {i} has code {int(code[i])}, outside "
+                    f"the {len(nm)} names {list(nm)}"
                 )
-        self._items = items
-        self._t = t
+        else:
+            uniq, first, inv = np.unique(sens.astype(str), return_index=True, return_inverse=True)
+            order = np.argsort(first, kind="stable")
+            rank = np.empty(order.size, dtype=np.int64)
+            rank[order] = np.arange(order.size)
+            code = rank[inv.ravel()]
+            nm = tuple(str(uniq[j]) for j in order)
+        zz = np.array(z, dtype=np.float64)
+        if zz.ndim == 1:
+            zz = zz[:, None]
+        if zz.ndim != 2 or zz.shape[0] != K:
+            raise ShapeError(
+                f"Stream.from_arrays z: expected shape ({K}, m) or ({K},) like t, got {zz.shape}"
+            )
+        m = zz.shape[1]
+        if width is None:
+            wd = np.full(K, m, dtype=np.int64)
+        else:
+            wd = np.array(width, dtype=np.int64)
+            if wd.shape != (K,):
+                raise ShapeError(
+                    f"Stream.from_arrays width: expected shape ({K},) like t, got {wd.shape}"
+                )
+            out = np.flatnonzero((wd < 0) | (wd > m))
+            if out.size:
+                i = int(out[0])
+                raise DataError(
+                    f"Stream.from_arrays width: position {i} has width {int(wd[i])}, expected "
+                    f"0..{m} (the columns of z)"
+                )
+        i = _first_back(tt)
+        if i >= 0:
+            raise TimeOrderError(
+                f"stream position {i} (sensor {nm[int(code[i])]!r}): t={tt[i]:.6f} s precedes "
+                f"t={tt[i - 1]:.6f} s of position {i - 1}; measurements must be time-ordered"
+            )
+        return cls._from_columns(tt, code, nm, zz, wd)
 
     @classmethod
     def merge(
@@ -92,7 +297,9 @@ class Stream(Sequence[Measurement]):
         sort : bool
             Stable-sort the merged stream by time (ties keep the mapping's order).
         """
-        out: list[Measurement] = []
+        ts: list[NDArray[np.float64]] = []
+        zs: list[NDArray[np.float64]] = []
+        names = tuple(per_sensor)
         for name, (t, z) in per_sensor.items():
             t = np.asarray(t, dtype=np.float64)
             z = np.asarray(z, dtype=np.float64)
@@ -105,41 +312,121 @@ class Stream(Sequence[Measurement]):
                     f"{name}: expected {t.shape[0]} measurement rows to match the times, "
                     f"got z of shape {z.shape}"
                 )
-            back = np.flatnonzero(np.diff(t) < 0)
-            if back.size:
-                i = int(back[0]) + 1
+            if z.ndim != 2:
+                raise ShapeError(
+                    f"Measurement z for sensor {name!r}: expected shape (m,), got {z.shape[1:]}"
+                )
+            bad = np.flatnonzero(~np.isfinite(t))
+            if bad.size:
+                raise DataError(
+                    f"Measurement t: expected a finite time in seconds, got {t[int(bad[0])]!r}"
+                )
+            i = _first_back(t)
+            if i >= 0:
                 raise TimeOrderError(
                     f"{name} row {i}: t={t[i]:.6f} s precedes t={t[i - 1]:.6f} s; "
                     "a sensor's measurements must be time-ordered"
                 )
-            out.extend(Measurement(float(ti), name, zi) for ti, zi in zip(t, z, strict=True))
-        if sort:
-            order = np.argsort(np.array([m.t for m in out]), kind="stable")
-            out = [out[i] for i in order]
-        return cls(out)
+            ts.append(t)
+            zs.append(z)
+        K = sum(t.shape[0] for t in ts)
+        w = max((z.shape[1] for z in zs), default=0)
+        t_all = np.concatenate(ts) if ts else np.zeros(0)
+        code = np.repeat(np.arange(len(names), dtype=np.int64), [t.shape[0] for t in ts])
+        width = np.repeat(
+            np.array([z.shape[1] for z in zs], dtype=np.int64), [t.shape[0] for t in ts]
+        )
+        z_all = np.full((K, w), np.nan)
+        row = 0
+        for z in zs:
+            z_all[row : row + z.shape[0], : z.shape[1]] = z
+            row += z.shape[0]
+        if sort and K:
+            order = np.argsort(t_all, kind="stable")
+            t_all, code, width, z_all = t_all[order], code[order], width[order], z_all[order]
+        i = _first_back(t_all)
+        if i >= 0:
+            raise TimeOrderError(
+                f"stream position {i} (sensor {names[int(code[i])]!r}): t={t_all[i]:.6f} s "
+                f"precedes t={t_all[i - 1]:.6f} s of position {i - 1}; measurements must be "
+                "time-ordered"
+            )
+        return cls._from_columns(t_all, code, names, z_all, width.astype(np.int64))
 
     @property
     def times(self) -> NDArray[np.float64]:
-        """Times of all measurements, shape (K,)."""
+        """Times of all measurements, shape (K,) (read-only)."""
         return self._t
+
+    @property
+    def codes(self) -> NDArray[np.int64]:
+        """Sensor of each measurement as an index into :attr:`names`, shape (K,) (read-only)."""
+        return self._code
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The names :attr:`codes` index (may include names with no measurement)."""
+        return self._names
+
+    @property
+    def values(self) -> NDArray[np.float64]:
+        """Measured values, shape (K, m_max) (read-only): row i holds measurement i in its first
+        ``widths[i]`` entries, NaN beyond."""
+        return self._z
+
+    @property
+    def widths(self) -> NDArray[np.int64]:
+        """Length of each measurement, shape (K,) (read-only)."""
+        return self._width
 
     @property
     def sensors(self) -> tuple[str, ...]:
         """Distinct sensor names in order of first appearance."""
-        return tuple(dict.fromkeys(m.sensor for m in self._items))
+        if self._sensors is None:
+            if self._code.size:
+                used, first = np.unique(self._code, return_index=True)
+                order = used[np.argsort(first, kind="stable")]
+                self._sensors = tuple(self._names[int(c)] for c in order)
+            else:
+                self._sensors = ()
+        return self._sensors
+
+    def _make(self, i: int) -> Measurement:
+        return _measurement(
+            float(self._t[i]), self._names[self._code[i]], self._z[i, : self._width[i]]
+        )
+
+    def _range(self, lo: int, hi: int) -> list[Measurement]:
+        names, mk = self._names, _measurement
+        ts = self._t[lo:hi].tolist()
+        cs = self._code[lo:hi].tolist()
+        wd = self._width[lo:hi]
+        block = self._z[lo:hi]
+        if wd.size and bool(np.all(wd == block.shape[1])):
+            rows = list(block)  # every row at full width: plain row views
+        else:
+            rows = [r[:w] for r, w in zip(block, wd.tolist(), strict=True)]
+        return [mk(ts[j], names[cs[j]], rows[j]) for j in range(hi - lo)]
+
+    def epoch_starts(self) -> NDArray[np.int64]:
+        """Stream position of the first measurement of each distinct timestamp, shape (T,)."""
+        t = self._t
+        if t.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        new = np.empty(t.size, dtype=bool)
+        new[0] = True
+        np.not_equal(t[1:], t[:-1], out=new[1:])
+        return np.flatnonzero(new).astype(np.int64)
 
     def epochs(self) -> Iterator[tuple[float, list[Measurement]]]:
         """Yield ``(t, measurements at t)`` for each distinct timestamp in order."""
-        i, n = 0, len(self._items)
-        while i < n:
-            j = i + 1
-            while j < n and self._t[j] == self._t[i]:
-                j += 1
-            yield float(self._t[i]), list(self._items[i:j])
-            i = j
+        starts = self.epoch_starts().tolist()
+        ends = [*starts[1:], len(self)]
+        for lo, hi in zip(starts, ends, strict=True):
+            yield float(self._t[lo]), self._range(lo, hi)
 
     def __len__(self) -> int:
-        return len(self._items)
+        return int(self._t.shape[0])
 
     @overload
     def __getitem__(self, i: int) -> Measurement: ...
@@ -147,11 +434,31 @@ class Stream(Sequence[Measurement]):
     def __getitem__(self, i: slice) -> Stream: ...
     def __getitem__(self, i: int | slice) -> Measurement | Stream:
         if isinstance(i, slice):
-            return Stream(self._items[i])
-        return self._items[i]
+            lo, hi, step = i.indices(len(self))
+            idx = np.arange(lo, hi, step)
+            t = self._t[idx]
+            if step < 0 and _first_back(t) >= 0:
+                j = _first_back(t)
+                raise TimeOrderError(
+                    f"stream position {j} (sensor {self._names[int(self._code[idx[j]])]!r}): "
+                    f"t={t[j]:.6f} s precedes t={t[j - 1]:.6f} s of position {j - 1}; "
+                    "measurements must be time-ordered"
+                )
+            return Stream._from_columns(
+                t, self._code[idx], self._names, self._z[idx], self._width[idx]
+            )
+        k = len(self)
+        j = int(i)
+        if j < 0:
+            j += k
+        if not 0 <= j < k:
+            raise IndexError(f"stream index {i} out of range for {k} measurements")
+        return self._make(j)
 
     def __iter__(self) -> Iterator[Measurement]:
-        return iter(self._items)
+        step = _CHUNK
+        for lo in range(0, len(self), step):
+            yield from self._range(lo, min(lo + step, len(self)))
 
     def __repr__(self) -> str:
         span = f"{self._t[0]:.3f}..{self._t[-1]:.3f} s" if len(self) else "empty"

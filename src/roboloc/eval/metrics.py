@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import brentq
 
 from roboloc.errors import ConfigError, DataError, ShapeError
 from roboloc.eval.association import Alignment, TruthAtEstimate, align_positions, associate
@@ -99,11 +99,111 @@ def position_errors(est_pos: ArrayLike, truth_pos: ArrayLike) -> Array:
     return np.asarray(e - g)
 
 
-def _gauss_radial_cdf(r: float, g: Array) -> float:
-    # P(|e| <= r) for e ~ N(0, P_k) averaged over k; g (N, M) = quadratic form of the
-    # standardised direction: with z = rho (cos th, sin th), |L z|^2 = rho^2 g(th) and
-    # rho^2 / 2 ~ Exp(1) independent of th ~ U(0, 2 pi).
-    return float(np.mean(-np.expm1(-(r * r) / (2.0 * g))))
+_CEP_PILOT = 2048  # covariances of the pilot solve that brackets the root
+
+
+def _cep_directions(n_angles: int) -> tuple[Array, Array, Array]:
+    """cos^2, sin^2 and weights of the trapezoid rule over the direction th in [0, 2 pi).
+
+    The integrand depends on th through cos^2 th only, which has period pi and is even, so for
+    ``n_angles`` divisible by 4 the nodes j, n/2 - j, n/2 + j, n - j coincide and the rule
+    reduces to the n/4 + 1 distinct nodes in [0, pi/2] with weights (2, 4, ..., 4, 2) / n.
+    """
+    if n_angles % 4 == 0:
+        q = n_angles // 4
+        th = 2.0 * np.pi * np.arange(q + 1) / n_angles
+        wt = np.full(q + 1, 4.0 / n_angles)
+        wt[0] = wt[-1] = 2.0 / n_angles
+    else:
+        th = 2.0 * np.pi * np.arange(n_angles) / n_angles
+        wt = np.full(n_angles, 1.0 / n_angles)
+    return np.cos(th) ** 2, np.sin(th) ** 2, wt
+
+
+@njit(cache=True)
+def _radial_cdf_kernel(
+    r: float, w: Array, c2: Array, s2: Array, wt: Array
+) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """Sums over k of P(|e_k| <= r) and of its first and second derivatives in r."""
+    h = 0.5 * r * r
+    r2 = r * r
+    tot = 0.0
+    comp = 0.0  # Neumaier compensation of the CDF sum (its root is what is solved for)
+    d1 = 0.0
+    d2 = 0.0
+    for k in range(w.shape[0]):
+        w1 = w[k, 0]
+        w2 = w[k, 1]
+        row = 0.0
+        for j in range(c2.shape[0]):
+            g = max(w1 * c2[j] + w2 * s2[j], 1e-300)
+            em = math.expm1(-h / g)
+            e = (em + 1.0) * wt[j] / g
+            row -= em * wt[j]
+            d1 += e
+            d2 += e * (1.0 - r2 / g)
+        t = tot + row
+        if abs(tot) >= abs(row):
+            comp += (tot - t) + row
+        else:
+            comp += (row - t) + tot
+        tot = t
+    tot += comp
+    return tot, d1 * r, d2
+
+
+def _radial_cdf(r: float, w: Array, c2: Array, s2: Array, wt: Array) -> tuple[float, float, float]:
+    """P(|e| <= r) for e ~ N(0, P_k) averaged over k, with its first two derivatives in r.
+
+    With z = rho (cos th, sin th) standard normal, |L z|^2 = rho^2 g(th), g = w1 cos^2 th +
+    w2 sin^2 th (w the eigenvalues of P_k), and rho^2 / 2 ~ Exp(1) independent of
+    th ~ U(0, 2 pi): P(|e| <= r | th) = 1 - exp(-r^2 / (2 g)).
+    """
+    n = w.shape[0]
+    tot, d1, d2 = _radial_cdf_kernel(float(r), w, c2, s2, wt)
+    return tot / n, d1 / n, d2 / n
+
+
+def _cep_root(w: Array, prob: float, c2: Array, s2: Array, wt: Array) -> float:
+    """Radius r with mean_k P(|e_k| <= r) = prob: safeguarded Halley iteration on a bracket,
+    started from the root of an even subsample of the covariances when there are many."""
+    lo, hi = 0.0, float("inf")
+    if w.shape[0] > 2 * _CEP_PILOT:
+        r = _cep_root(w[:: w.shape[0] // _CEP_PILOT], prob, c2, s2, wt)
+    else:
+        hi = float(np.sqrt(np.max(w)) * np.sqrt(-2.0 * np.log1p(-prob)) * 1.01 + 1e-300)
+        while _radial_cdf(hi, w, c2, s2, wt)[0] < prob:
+            lo, hi = hi, 2.0 * hi
+        r = 0.5 * (lo + hi)
+    for _ in range(200):
+        cdf, d1, d2 = _radial_cdf(r, w, c2, s2, wt)
+        f = cdf - prob
+        if f < 0.0:
+            lo = max(lo, r)
+        else:
+            hi = min(hi, r)
+        den = d1 - 0.5 * f * d2 / d1 if d1 > 0.0 else 0.0
+        r_new = r - f / den if den > 0.0 else float("nan")
+        if not lo < r_new < hi:  # outside the bracket: bisect (or grow an open bracket)
+            r_new = 0.5 * (lo + hi) if np.isfinite(hi) else 2.0 * max(r, lo, 1e-300)
+        narrow = np.isfinite(hi) and hi - lo <= 1e-14 + 1e-13 * hi
+        if abs(r_new - r) <= 1e-14 + 1e-13 * abs(r_new) or narrow:
+            return float(r_new)
+        r = r_new
+    return float(r)  # pragma: no cover - Halley on a bracket converges long before
+
+
+def _cep_eigen(cov: ArrayLike) -> Array:
+    P = np.asarray(cov, dtype=np.float64)
+    if P.ndim == 2:
+        P = P[None]
+    if P.ndim != 3 or P.shape[1:] != (2, 2):
+        raise ShapeError(f"gaussian_cep: expected cov (2, 2) or (N, 2, 2), got {P.shape}")
+    # eigenvalues of the symmetric part in closed form (2 x 2), ascending
+    a, d = P[:, 0, 0], P[:, 1, 1]
+    b = 0.5 * (P[:, 0, 1] + P[:, 1, 0])
+    m, r = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    return np.clip(np.stack([m - r, m + r], axis=1), 0.0, None)
 
 
 def gaussian_cep(cov: ArrayLike, prob: float = 0.5, n_angles: int = 256) -> float:
@@ -118,28 +218,19 @@ def gaussian_cep(cov: ArrayLike, prob: float = 0.5, n_angles: int = 256) -> floa
         0.5 for CEP50, 0.95 for CEP95.
     n_angles : int
         Quadrature points over the direction (trapezoid on a periodic integrand, spectrally
-        accurate).
+        accurate; the symmetric nodes are evaluated once).
 
     Returns
     -------
     float
-        Radius, m. For P = sigma^2 I: sigma sqrt(-2 ln(1 - prob)).
+        Radius, m, to a relative 1e-13. For P = sigma^2 I: sigma sqrt(-2 ln(1 - prob)).
+        Memory is bounded (blocks of covariances), so N may be in the millions.
     """
-    P = np.asarray(cov, dtype=np.float64)
-    if P.ndim == 2:
-        P = P[None]
-    if P.ndim != 3 or P.shape[1:] != (2, 2):
-        raise ShapeError(f"gaussian_cep: expected cov (2, 2) or (N, 2, 2), got {P.shape}")
     if not 0.0 < prob < 1.0:
         raise ConfigError(f"prob: expected a probability in (0, 1), got {prob}")
-    w = np.clip(np.linalg.eigvalsh(0.5 * (P + P.transpose(0, 2, 1))), 0.0, None)  # (N, 2)
-    th = 2.0 * np.pi * np.arange(n_angles) / n_angles
-    g = w[:, :1] * np.cos(th) ** 2 + w[:, 1:] * np.sin(th) ** 2  # (N, M)
-    g = np.maximum(g, 1e-300)
-    hi = float(np.sqrt(np.max(w)) * np.sqrt(-2.0 * np.log1p(-prob)) * 1.01 + 1e-300)
-    while _gauss_radial_cdf(hi, g) < prob:
-        hi *= 2.0
-    return float(brentq(lambda r: _gauss_radial_cdf(r, g) - prob, 0.0, hi, xtol=1e-14, rtol=1e-12))
+    w = _cep_eigen(cov)
+    c2, s2, wt = _cep_directions(int(n_angles))
+    return _cep_root(w, float(prob), c2, s2, wt)
 
 
 @dataclass(frozen=True, eq=False)
