@@ -29,7 +29,7 @@ from roboloc.calibrate.protocols import UwbTruth, simulate_uwb_log
 from roboloc.errors import ConfigError, DataError
 from roboloc.eval.consistency import nees
 from roboloc.io.log import write_log
-from roboloc.localize import RunConfig, build_run, localize
+from roboloc.pipeline import RunConfig, build_run, localize
 from roboloc.sim import load_scenario, simulate
 
 BIASES = {"A1": 0.10, "A2": 0.18, "A3": 0.05, "A4": 0.14}
@@ -221,7 +221,8 @@ def test_csv_input_and_warnings(tmp_path: Path) -> None:
             r"'measured' must be numeric; line 5 has 'abc'",
         ),
         (
-            lambda d: d.assign(reference=d["reference"].where(d.index != 6, np.nan)),
+            # a file whose bulk is NaN (a few NaN rows are excluded: test_calib_robust.py)
+            lambda d: d.assign(reference=d["reference"].where(d.index < 6, np.nan)),
             DataError,
             r"'reference' has a NaN / empty value at line 8",
         ),

@@ -19,7 +19,9 @@ statistics (n < 20 per group, disagreeing tests) are listed under ``warnings`` i
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import math
 import re
 import tomllib
@@ -30,12 +32,14 @@ from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
+from numpy.typing import NDArray
 
 from roboloc import __version__
 from roboloc.calibrate.advisor import ModelDescription, advise
 from roboloc.calibrate.fit import FitReport
 from roboloc.calibrate.noisefile import NoiseModel, dumps_toml
 from roboloc.calibrate.protocols import (
+    REFERENCE_TEXT,
     ImuCalibration,
     ImuTruth,
     ProcessCalibration,
@@ -50,6 +54,13 @@ from roboloc.calibrate.protocols import (
     simulate_static_imu,
     simulate_uwb_campaign,
     to_jsonable,
+)
+from roboloc.calibrate.rangemodel import (
+    MAX_RANGE_M,
+    RangeErrorFit,
+    describe_reasons,
+    reason_counts,
+    screen_range_rows,
 )
 from roboloc.errors import ConfigError, DataError
 from roboloc.io.atomic import atomic_directory, atomic_write_text
@@ -71,6 +82,8 @@ __all__ = [
     "write_campaign",
 ]
 
+_log = logging.getLogger(__name__)
+
 Kind = Literal["process", "imu", "uwb"]
 KINDS = ("process", "imu", "uwb")
 CAMPAIGN_FORMAT = "roboloc.calibration_campaign/1"
@@ -79,7 +92,7 @@ JSON_FORMAT = "roboloc.calibration/1"
 REQUIRED_COLUMNS: dict[str, tuple[str, ...]] = {
     "process": ("reference", "measured", "speed", "axis"),
     "imu": ("sensor", "reference", "measured", "duration", "rate_hz"),
-    "uwb": ("reference", "measured", "point_id", "anchor_id"),
+    "uwb": ("reference", "measured", "anchor_id"),
 }
 """Columns each kind needs (see ``docs/calibration.md``)."""
 
@@ -87,7 +100,7 @@ _NUMERIC = (
     "reference", "measured", "speed", "distance", "duration", "rate_hz", "x", "y",
     "anchor_x", "anchor_y", "anchor_z", "reference_sigma", "repetition", "ray", "sample",
 )  # fmt: skip
-_LABELS = ("axis", "sensor", "anchor_id", "point_id")
+_LABELS = ("axis", "sensor", "anchor_id", "point_id", "reference_system")
 _NON_SI = re.compile(r"_(mm|cm|km|deg|degree|degrees|mrad|ms|us|ns|mm_s|cm_s|kmh|km_h)$", re.I)
 _MAX_METRES = 100.0
 _MAX_RAD = 2.0 * math.pi
@@ -152,7 +165,8 @@ def validate_table(
             raise DataError(
                 f"{source}: column {c!r} must be numeric; line {i + 2} has {raw.iloc[i]!r}"
             )
-        if num.isna().any() and (c in need or c in ("distance", "x", "y")):
+        tolerated = kind == "uwb" and c in ("reference", "measured")  # screened as outliers
+        if num.isna().any() and not tolerated and (c in need or c in ("distance", "x", "y")):
             i = int(np.flatnonzero(num.isna().to_numpy())[0])
             raise DataError(
                 f"{source}: column {c!r} has a NaN / empty value at line {i + 2} (data row "
@@ -166,20 +180,23 @@ def validate_table(
                 raise DataError(f"{source}: column {c!r} is empty at line {i + 2}")
             if c != "point_id":
                 out[c] = out[c].astype(str).str.strip()
+    usable = np.ones(len(out), dtype=bool)
+    if kind == "uwb":
+        usable = _uwb_rows(out, source, warns)
     for c in ("reference", "measured"):
         v = out[c].to_numpy(float)
-        if not np.all(np.isfinite(v)):
+        if kind != "uwb" and not np.all(np.isfinite(v)):
             i = int(np.flatnonzero(~np.isfinite(v))[0])
             raise DataError(f"{source}: column {c!r} is not finite at line {i + 2}")
-    err = out["measured"].to_numpy(float) - out["reference"].to_numpy(float)
-    scale = max(float(np.max(np.abs(out["reference"].to_numpy(float)))), 1.0)
+    err = (out["measured"].to_numpy(float) - out["reference"].to_numpy(float))[usable]
+    scale = max(float(np.max(np.abs(out["reference"].to_numpy(float)[usable]))), 1.0)
     if float(np.ptp(err)) <= 1e-12 * scale:
         raise DataError(
             f"{source}: all {err.size} errors measured - reference equal {float(err[0]):.6g} "
             "(up to rounding): constant data has no spread, so sigma and the normality tests "
             "are undefined (a copied column or a quantised sensor?)"
         )
-    lengths = np.ones(len(out), dtype=bool)
+    lengths = np.ones(len(out), dtype=bool) if kind != "uwb" else np.zeros(len(out), dtype=bool)
     if kind == "imu":
         lengths = (out["sensor"] == "accel").to_numpy()
         bad_s = sorted(set(out["sensor"]) - {"accel", "gyro"})
@@ -213,10 +230,54 @@ def validate_table(
             )
         if (out["speed"] <= 0).any():
             raise DataError(f"{source}: column 'speed' must be > 0 m/s")
-    if kind == "uwb" and (out["reference"] <= 0).any():
-        i = int(np.argmax((out["reference"] <= 0).to_numpy()))
-        raise DataError(f"{source}: a range reference must be > 0 m; line {i + 2}")
     return out, warns
+
+
+def _uwb_rows(out: pd.DataFrame, source: str, warns: list[str]) -> NDArray[np.bool_]:
+    """UWB rows that can be ranges; refuse the table when its bulk cannot (mixed units).
+
+    Rows with a NaN, a value <= 0 m or above 100 m are kept in the table: ``analyse_uwb``
+    excludes them with a reason each (and gross errors too). Only when more than half the rows
+    are unusable is the file refused, naming the first offending line.
+    """
+    ref = out["reference"].to_numpy(float)
+    mea = out["measured"].to_numpy(float)
+    reasons = screen_range_rows(ref, mea)
+    bad = reasons != ""
+    n = reasons.size
+    if bad.mean() > 0.5:
+        counts = reason_counts(reasons)
+        top = max(counts, key=lambda k: counts[k])
+        i = int(np.flatnonzero(reasons == top)[0])
+        col = "reference"
+        more = f"{int(bad.sum())} of {n} rows are unusable ({describe_reasons(counts)})"
+        if top == "nan":
+            col = "reference" if not math.isfinite(ref[i]) else "measured"
+            raise DataError(
+                f"{source}: column {col!r} has a NaN / empty value at line {i + 2} (data row "
+                f"{i + 1}); {more}: the file's bulk is not usable"
+            )
+        if top == "above_max":
+            col = "reference" if ref[i] > MAX_RANGE_M else "measured"
+            v = ref[i] if col == "reference" else mea[i]
+            raise DataError(
+                f"{source}: column {col!r} has {float(v):.6g} at line {i + 2}; {more}: above "
+                f"{_MAX_METRES:g} m for an indoor calibration: mixed units (millimetres?); the "
+                "format expects metres"
+            )
+        col = "reference" if ref[i] <= 0 else "measured"
+        raise DataError(
+            f"{source}: a range {col!r} must be > 0 m; line {i + 2} has "
+            f"{float(ref[i] if col == 'reference' else mea[i]):.6g} and {more}"
+        )
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        warns.append(
+            f"{source}: {int(bad.sum())} of {n} rows are not plausible ranges and are excluded "
+            f"({describe_reasons(reason_counts(reasons))}; first at line {i + 2}); see "
+            "calibration.json: outliers"
+        )
+    return ~bad
 
 
 def read_calibration_csv(path: str | Path, kind: str) -> tuple[pd.DataFrame, list[str]]:
@@ -249,6 +310,8 @@ def _truth_dict(kind: str, truth: Any) -> dict[str, Any]:
     return to_jsonable(
         {
             "anchor_bias": dict(truth.anchor_bias),
+            "anchor_scale": dict(truth.anchor_scale),
+            "anchor_sigma": dict(truth.anchor_sigma),
             "sigma": truth.sigma,
             "tag_height": truth.tag_height,
             "nlos_extra_mean": truth.nlos_extra_mean,
@@ -372,6 +435,17 @@ def read_campaign(
         raise ConfigError(f"{ct}: format: expected {CAMPAIGN_FORMAT!r}, got {meta.get('format')!r}")
     kind = _check_kind(str(meta.get("kind")))
     table, _ = read_calibration_csv(p / meta.get("files", {}).get("data", "data.csv"), kind)
+    if meta.get("simulated") is True:
+        camp = meta.get("campaign")
+        if not isinstance(camp, Mapping) and kind == "uwb":  # folders written before 0.x
+            prm = meta.get("params", {})
+            camp = {
+                "simulated": True,
+                "protocol": "uwb_grid",
+                **{k: prm[k] for k in ("nx", "ny", "n_per_point") if k in prm},
+            }
+        if isinstance(camp, Mapping):
+            table.attrs["roboloc_campaign"] = dict(camp)
     static = None
     sname = meta.get("files", {}).get("static")
     if sname:
@@ -426,6 +500,7 @@ def simulate_campaign_to_dir(
         "reference_sigma": float(truth.reference_sigma),
         "params": p,
         "truth": _truth_dict(kind, truth),
+        "campaign": to_jsonable(table.attrs.get("roboloc_campaign", {})) or None,
     }
     return write_campaign(out, kind, table, meta=meta, static=static, overwrite=overwrite)
 
@@ -524,18 +599,69 @@ def _report(kind: str, calib: Any) -> dict[str, Any]:
             "per_anchor": to_jsonable(u.per_anchor),
             "residual": to_jsonable(res),
             "residual_mean_zero": bool(res.mean_ci_t.contains(0.0)),
+            "residual_range_model": to_jsonable(u.residual_range),
             "spatial": to_jsonable(u.spatial.to_dict(orient="records")),
             "per_point_anchor": to_jsonable(u.per_point_anchor.to_dict(orient="records")),
+            "per_distance_bin": to_jsonable(u.per_bin.to_dict(orient="records")),
         },
+        "outliers": to_jsonable(u.outliers),
         "nlos": to_jsonable(u.nlos),
+        "range_models": {a: _range_json(f) for a, f in u.range_fits.items()},
         "fits": {"pooled": _fit_json(u.pooled_fit), "residual": _fit_json(u.residual_fit)},
         "parameters": {
             "anchor_bias": {a: s.mean for a, s in u.per_anchor.items()},
             "anchor_bias_ci": {a: list(s.mean_ci_t.as_tuple()) for a, s in u.per_anchor.items()},
+            "anchor_sigma": {a: s.std for a, s in u.per_anchor.items()},
+            "anchor_sigma_ci": {a: list(s.std_ci_chi2.as_tuple()) for a, s in u.per_anchor.items()},
+            "range_model": {
+                a: to_jsonable(
+                    {
+                        "selected": f.selected,
+                        "offset": f.best.offset,
+                        "scale": f.best.scale,
+                        "sigma": f.best.sigma,
+                    }
+                )
+                for a, f in u.range_fits.items()
+            },
             "sigma": res.std,
             "sigma_ci": list(res.std_ci_chi2.as_tuple()),
         },
     }
+
+
+def _range_json(f: RangeErrorFit) -> dict[str, Any]:
+    out: dict[str, Any] = to_jsonable(
+        {
+            "selected": f.selected,
+            "criterion": f.criterion,
+            "n": f.n,
+            "n_eff": f.n_eff,
+            "rho1": f.rho1,
+            "d_min": f.d_min,
+            "d_max": f.d_max,
+            "confidence": f.confidence,
+            "aic": f.criteria("aic"),
+            "bic": f.criteria("bic"),
+            "notes": list(f.notes),
+            "fits": {
+                m: {
+                    "offset": x.offset,
+                    "offset_ci": x.offset_ci,
+                    "scale": x.scale,
+                    "scale_ci": x.scale_ci,
+                    "sigma": x.sigma,
+                    "sigma_ci": x.sigma_ci,
+                    "loglik": x.loglik,
+                    "k": x.k,
+                    "aic": x.aic,
+                    "bic": x.bic,
+                }
+                for m, x in f.fits.items()
+            },
+        }
+    )
+    return out
 
 
 _MODEL_DESC = {
@@ -557,9 +683,18 @@ def calibrate_table(
     seed: int = 0,
     n_boot: int = 500,
     data_source: str = "",
+    reference: str | None = None,
+    data_sha256: str = "",
 ) -> tuple[Any, NoiseModel, dict[str, Any]]:
-    """Analyse a validated campaign table: ``(calibration, noise model, report dict)``."""
+    """Analyse a validated campaign table: ``(calibration, noise model, report dict)``.
+
+    ``data_source``, ``reference`` (the reference system; default: the paper's laser meter for
+    a simulated campaign, i.e. a table whose ``attrs["roboloc_campaign"]["simulated"]`` is
+    true, else ``"unspecified"``) and ``data_sha256`` are the provenance the noise model
+    states.
+    """
     _check_kind(kind)
+    simulated = bool(table.attrs.get("roboloc_campaign", {}).get("simulated"))
     if kind == "process":
         calib: Any = analyse_process(
             table, reference_sigma=reference_sigma, seed=seed, n_boot=n_boot
@@ -570,7 +705,12 @@ def calibrate_table(
         )
     else:
         calib = analyse_uwb(table, seed=seed, n_boot=n_boot)
-    nm = calib.noise_model(data_source=data_source)
+    if kind == "uwb":
+        nm = calib.noise_model(data_source, reference=reference, data_sha256=data_sha256)
+    else:
+        nm = calib.noise_model(data_source=data_source)
+        ref = reference or (f"simulated {REFERENCE_TEXT}" if simulated else "unspecified")
+        nm = replace(nm, reference=ref, data_sha256=data_sha256)
     rep = _report(kind, calib)
     adv = advise(nm, _MODEL_DESC[kind])
     rep["advice"] = {
@@ -632,14 +772,21 @@ def calibrate_from_cli(
         raise ConfigError(f"out: folder {target.parent} does not exist")
     static = None
     ref_sigma = DEFAULT_REFERENCE_SIGMA
-    ref_source = "default: the paper's laser meter, +-1.5 mm read as 3 sigma"
+    ref_source = (
+        "default (not given in the input): the paper's laser meter, +-1.5 mm read as 3 sigma"
+    )
     meta: dict[str, Any] = {}
+    ref_system: str | None = None
+    ref_system_source = "not given in the input"
     if src.is_dir():
         ckind, table, meta, static = read_campaign(src)
         if ckind != kind:
             raise ConfigError(f"{src}: the campaign is a {ckind!r} campaign, not {kind!r}")
         if "reference_sigma" in meta:
             ref_sigma, ref_source = float(meta["reference_sigma"]), "campaign.toml"
+        if isinstance(meta.get("reference_system"), str):
+            ref_system, ref_system_source = meta["reference_system"], "campaign.toml"
+        hashed = src / meta.get("files", {}).get("data", "data.csv")
         warns: list[str] = []
     elif src.is_file():
         table, warns = read_calibration_csv(src, kind)
@@ -650,12 +797,49 @@ def calibrate_from_cli(
                     f"{src}: column 'reference_sigma' must hold one value, got {vals.tolist()}"
                 )
             ref_sigma, ref_source = float(vals[0]), "CSV column reference_sigma"
+        hashed = src
     else:
         raise DataError(f"{src}: input not found (expected a campaign folder or a calibration CSV)")
+    if "reference_system" in table.columns:
+        vals = table["reference_system"].dropna().astype(str).unique()
+        if vals.size != 1:
+            raise DataError(
+                f"{src}: column 'reference_system' must hold one value, got {vals.tolist()}"
+            )
+        ref_system, ref_system_source = str(vals[0]), "column reference_system"
+    simulated = bool(table.attrs.get("roboloc_campaign", {}).get("simulated"))
+    if ref_system is None:
+        ref_system = f"simulated {REFERENCE_TEXT}" if simulated else "unspecified"
+        ref_system_source = "simulated campaign" if simulated else ref_system_source
+    sha = hashlib.sha256(hashed.read_bytes()).hexdigest()
     calib, nm, rep = calibrate_table(
         kind, table, static=static, reference_sigma=ref_sigma, seed=seed, n_boot=n_boot,
-        data_source=str(src),
+        data_source=str(src), reference=ref_system, data_sha256=sha,
     )  # fmt: skip
+    provenance = {
+        "input": str(src),
+        "input_name": src.name,
+        "sha256": sha,
+        "sha256_of": str(hashed),
+        "simulated": simulated,
+        "reference_system": ref_system,
+        "reference_system_source": ref_system_source,
+        "protocol": nm.protocol,
+    }
+    if kind == "uwb":
+        u: UwbCalibration = calib
+        out_ = u.outliers
+        if out_.get("n_excluded"):
+            _log.warning(
+                "%s: excluded %d of %d rows as outliers (%s); see calibration.json: outliers",
+                src, out_["n_excluded"], out_["n_rows"], describe_reasons(out_["by_reason"]),
+            )  # fmt: skip
+        for a, info in u.nlos.items():
+            if info.get("n_flagged"):
+                _log.warning(
+                    "%s: anchor %s: %d of %d samples flagged NLOS and excluded from its model",
+                    src, a, info["n_flagged"], info["n"],
+                )  # fmt: skip
     figs: list[str] = []
     if figures is not None:
         from roboloc.calibrate.figures import save_calibration_figures
@@ -680,6 +864,7 @@ def calibrate_from_cli(
         "noise_file": str(target),
         "reference_sigma": ref_sigma,
         "reference_sigma_source": ref_source,
+        "provenance": provenance,
         "campaign": to_jsonable(meta),
         **rep,
         "figures": figs,

@@ -296,6 +296,8 @@ def save_calibration_figures(
             )
     elif kind == "uwb":
         uc: Any = calib
+        drop = table.index.isin(list(getattr(uc, "excluded", ())))
+        err = err[~drop]  # outlier rows (NaN, a 216 m glitch) are not part of the picture
         paths.append(
             save_figure(
                 error_histogram(err, uc.pooled_fit, title="UWB range error, pooled"),

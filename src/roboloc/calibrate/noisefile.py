@@ -14,6 +14,7 @@ an unknown key raises :class:`~roboloc.errors.ConfigError` naming its key path.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections.abc import Mapping
@@ -31,7 +32,14 @@ from roboloc.io.atomic import atomic_write_text
 from roboloc.io.toml_write import dumps as toml_dumps
 from roboloc.models.noise import NoiseFamily, noise_from_dict
 
-__all__ = ["SCHEMA_VERSION", "NoiseModel", "SensorNoise", "dumps_toml"]
+__all__ = [
+    "RANGE_MODEL_KEYS",
+    "SCHEMA_VERSION",
+    "NoiseModel",
+    "RangeModel",
+    "SensorNoise",
+    "dumps_toml",
+]
 
 SCHEMA_VERSION = 1
 _SENSOR_KEY = re.compile(r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*$")
@@ -143,6 +151,133 @@ def _test_dicts(tests: Any) -> dict[str, dict[str, Any]]:
     }
 
 
+RANGE_MODEL_KEYS = {
+    "selected", "criterion", "offset", "offset_ci", "scale", "scale_ci", "sigma", "sigma_ci",
+    "n", "n_eff", "rho1", "d_min", "d_max", "confidence", "aic", "bic",
+}  # fmt: skip
+"""Keys of a ``[sensors."uwb_range.<anchor>".range_model]`` table."""
+
+_RANGE_SELECTED = ("none", "constant", "linear")
+
+
+@dataclass(frozen=True)
+class RangeModel:
+    """Range-dependent error of one anchor: ``e = offset + scale d + N(0, sigma^2)``.
+
+    ``e = measured - reference`` (m) at the reference (true) distance ``d`` (m), so a range
+    reads ``(1 + scale) d + offset`` plus noise. Fitted by
+    :func:`roboloc.calibrate.rangemodel.fit_range_error` and selected against a constant bias
+    and no bias by AIC / BIC.
+
+    Attributes
+    ----------
+    selected : {"none", "constant", "linear"}
+        The model chosen: ``none`` (offset = scale = 0), ``constant`` (scale = 0) or ``linear``.
+    criterion : {"bic", "aic"}
+        How it was chosen.
+    offset : float
+        m.
+    scale : float
+        Dimensionless (m of error per m of distance).
+    sigma : float
+        Residual standard deviation of the selected model (m), ``sqrt(RSS / (n - p))``.
+    offset_ci, scale_ci, sigma_ci : (low, high) or None
+        Intervals at ``confidence`` (t for offset and scale, chi-square for sigma; None where
+        the selected model has no such term).
+    n : int
+        Samples (after outlier and NLOS screening).
+    n_eff : float
+        Effective sample size the intervals and criteria use (serial correlation).
+    rho1 : float
+        Lag-1 autocorrelation of the residuals.
+    d_min, d_max : float
+        Distance range of the calibration data (m): outside it the model is extrapolated.
+    confidence : float
+    aic, bic : dict of str to float
+        Criterion of every model fitted (``none``, ``constant``, ``linear``).
+    """
+
+    selected: str = "constant"
+    criterion: str = "bic"
+    offset: float = 0.0
+    scale: float = 0.0
+    sigma: float = 0.0
+    offset_ci: tuple[float, float] | None = None
+    scale_ci: tuple[float, float] | None = None
+    sigma_ci: tuple[float, float] | None = None
+    n: int = 0
+    n_eff: float = 0.0
+    rho1: float = 0.0
+    d_min: float = 0.0
+    d_max: float = 0.0
+    confidence: float = 0.95
+    aic: dict[str, float] = field(default_factory=dict)
+    bic: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.selected not in _RANGE_SELECTED:
+            raise ConfigError(
+                f"range_model.selected: expected one of {list(_RANGE_SELECTED)}, got "
+                f"{self.selected!r}"
+            )
+        if not (self.sigma > 0.0 and math.isfinite(self.sigma)):
+            raise ConfigError(f"range_model.sigma: expected a number > 0 (m), got {self.sigma!r}")
+
+    def mean(self, d: Any) -> Any:
+        """Expected error ``offset + scale d`` (m) at distances ``d`` (m), shape of ``d``."""
+        return self.offset + self.scale * np.asarray(d, dtype=np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        """TOML-ready table (None fields omitted)."""
+        return {
+            "selected": self.selected,
+            "criterion": self.criterion,
+            "offset": self.offset,
+            "offset_ci": list(self.offset_ci) if self.offset_ci else None,
+            "scale": self.scale,
+            "scale_ci": list(self.scale_ci) if self.scale_ci else None,
+            "sigma": self.sigma,
+            "sigma_ci": list(self.sigma_ci) if self.sigma_ci else None,
+            "n": self.n,
+            "n_eff": self.n_eff,
+            "rho1": self.rho1,
+            "d_min": self.d_min,
+            "d_max": self.d_max,
+            "confidence": self.confidence,
+            "aic": dict(self.aic) if self.aic else None,
+            "bic": dict(self.bic) if self.bic else None,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str) -> RangeModel:
+        """Strict parse of a table written by :meth:`to_dict`."""
+        d = _table(d, where)
+        _check_keys(d, RANGE_MODEL_KEYS, where)
+        kw: dict[str, Any] = {}
+        for k in ("selected", "criterion"):
+            if k in d:
+                kw[k] = _str(d[k], f"{where}.{k}")
+        for k in ("offset", "scale", "sigma", "n_eff", "rho1", "d_min", "d_max", "confidence"):
+            if k in d:
+                kw[k] = _num(d[k], f"{where}.{k}")
+        if "n" in d:
+            kw["n"] = _int(d["n"], f"{where}.n")
+        for k in ("offset_ci", "scale_ci", "sigma_ci"):
+            if k in d:
+                kw[k] = _pair(d[k], f"{where}.{k}")
+        for k in ("aic", "bic"):
+            if k in d:
+                t = _table(d[k], f"{where}.{k}")
+                _check_keys(t, set(_RANGE_SELECTED), f"{where}.{k}")
+                kw[k] = {str(m): _num(v, f"{where}.{k}.{m}") for m, v in t.items()}
+        if "sigma" not in kw:
+            raise ConfigError(f"{where}.sigma: missing (the residual sigma of the range model, m)")
+        try:
+            return cls(**kw)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class SensorNoise:
     """Calibrated error statistics of one sensor key.
@@ -176,6 +311,10 @@ class SensorNoise:
     protocol, data_source : str
         How and from what the statistics were established (e.g. "25 points x 100 ranges,
         laser reference +-1.5 mm", "logs/uwb_2024-05-02.parquet").
+    range_model : RangeModel or None
+        Range-dependent error ``offset + scale d`` with its own sigma (per-anchor UWB entries).
+        ``bias`` / ``sigma`` / ``noise`` stay the constant-bias description of the same
+        samples, for consumers without a range-proportional term.
     """
 
     unit: str = ""
@@ -193,6 +332,7 @@ class SensorNoise:
     warnings: tuple[str, ...] = ()
     protocol: str = ""
     data_source: str = ""
+    range_model: RangeModel | None = None
 
     @classmethod
     def from_statistics(
@@ -273,6 +413,7 @@ class SensorNoise:
             "data_source": self.data_source,
             "noise": dict(self.noise) if self.noise else None,
             "tests": {k: dict(v) for k, v in self.tests.items()} if self.tests else None,
+            "range_model": self.range_model.to_dict() if self.range_model else None,
         }
         return d
 
@@ -283,6 +424,7 @@ class SensorNoise:
         fields = {
             "unit", "n", "bias", "sigma", "covariance", "bias_ci", "sigma_ci", "confidence",
             "selected_by", "verdict", "warnings", "protocol", "data_source", "noise", "tests",
+            "range_model",
         }  # fmt: skip
         _check_keys(d, fields, where)
         kw: dict[str, Any] = {}
@@ -328,6 +470,8 @@ class SensorNoise:
                             rec[k] = _num(tv[k], f"{tw}.{k}")
                 tests[str(name)] = rec
             kw["tests"] = tests
+        if "range_model" in d:
+            kw["range_model"] = RangeModel.from_dict(d["range_model"], f"{where}.range_model")
         entry = cls(**kw)
         if entry.covariance is not None:
             dim = len(entry.covariance)
@@ -372,6 +516,9 @@ class NoiseModel:
         ISO timestamp or date (free text).
     notes : str
         Free text.
+    data_sha256 : str
+        SHA-256 (hex) of the calibration input file the statistics were computed from
+        (``""``: not recorded).
     """
 
     sensors: dict[str, SensorNoise] = field(default_factory=dict)
@@ -380,6 +527,7 @@ class NoiseModel:
     reference: str = ""
     created: str = ""
     notes: str = ""
+    data_sha256: str = ""
 
     def __post_init__(self) -> None:
         for k, v in self.sensors.items():
@@ -405,6 +553,7 @@ class NoiseModel:
             "reference": self.reference,
             "created": self.created,
             "notes": self.notes,
+            "data_sha256": self.data_sha256 or None,
             "sensors": {k: v.to_dict() for k, v in self.sensors.items()},
         }
 
@@ -415,7 +564,10 @@ class NoiseModel:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], where: str = "noise_model") -> NoiseModel:
         """Strict parse (unknown keys -> :class:`ConfigError` with the key path)."""
-        allowed = {"version", "protocol", "data_source", "reference", "created", "notes", "sensors"}
+        allowed = {
+            "version", "protocol", "data_source", "reference", "created", "notes", "sensors",
+            "data_sha256",
+        }  # fmt: skip
         _check_keys(d, allowed, where)
         ver = d.get("version")
         if ver != SCHEMA_VERSION:
@@ -511,3 +663,18 @@ class NoiseModel:
                 f"{where}: a per-anchor bias cannot be applied to the {d['family']!r} family"
             )
         return noise_from_dict(d, where=where)
+
+    def range_model_for(self, sensor_key: str) -> RangeModel | None:
+        """The range-dependent error model of ``sensor_key`` (None if the entry has none).
+
+        Raises
+        ------
+        UnknownSensorError
+            No entry for ``sensor_key``.
+        """
+        if sensor_key not in self.sensors:
+            raise UnknownSensorError(
+                f"sensor_key: {sensor_key!r} is not in the noise model; available keys are "
+                f"{sorted(self.sensors)}"
+            )
+        return self.sensors[sensor_key].range_model

@@ -38,8 +38,18 @@ from numpy.typing import NDArray
 from scipy import stats as sps
 
 from roboloc.calibrate.allan import NoiseParameters, allan_deviation, noise_parameters
-from roboloc.calibrate.fit import FAMILIES, FitReport, fit_families, flag_outliers
-from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+from roboloc.calibrate.fit import FAMILIES, FitReport, fit_families
+from roboloc.calibrate.noisefile import NoiseModel, RangeModel, SensorNoise
+from roboloc.calibrate.rangemodel import (
+    REASONS,
+    RangeErrorFit,
+    describe_reasons,
+    fit_range_error,
+    reason_counts,
+    screen_anchor_nlos,
+    screen_gross,
+    screen_range_rows,
+)
 from roboloc.calibrate.stats import (
     MIN_RELIABLE,
     MIN_SAMPLES,
@@ -1361,7 +1371,7 @@ class UwbTruth:
     world : World
         Lab geometry, anchors and obstacles (default :meth:`World.paper_lab`).
     anchor_bias : dict of str to float
-        True per-anchor range bias (m); default A1 0.10, A2 0.18, A3 0.05, A4 0.14.
+        True per-anchor range offset (m); default A1 0.10, A2 0.18, A3 0.05, A4 0.14.
     sigma : float
         Range noise sigma (m).
     tag_height : float
@@ -1371,6 +1381,11 @@ class UwbTruth:
         obstacles' ``nlos_bias``; 0 disables it.
     reference_sigma : float
         Laser survey sigma of each grid point (m, per axis).
+    anchor_scale : dict of str to float
+        True range-proportional error per anchor (dimensionless; error ``scale * d``); absent
+        anchors have 0.
+    anchor_sigma : dict of str to float
+        Per-anchor noise sigma (m) overriding ``sigma``.
     """
 
     world: World = field(default_factory=World.paper_lab)
@@ -1381,6 +1396,14 @@ class UwbTruth:
     tag_height: float = 0.3
     nlos_extra_mean: float = 0.2
     reference_sigma: float = DEFAULT_REFERENCE_SIGMA
+    anchor_scale: dict[str, float] = field(default_factory=dict)
+    anchor_sigma: dict[str, float] = field(default_factory=dict)
+
+
+def _room_size(world: World) -> tuple[float, float]:
+    if world.name == "paper_lab":
+        return PAPER_LAB_SIZE
+    return (float(world.rooms[0].size[0]), float(world.rooms[0].size[1]))
 
 
 def simulate_uwb_campaign(
@@ -1396,22 +1419,22 @@ def simulate_uwb_campaign(
     At each of ``nx x ny`` grid points the tag ranges ``n_per_point`` times to every anchor;
     the reference distance is computed from the laser-surveyed point (true position plus
     ``reference_sigma`` per axis) and the surveyed anchor position. Range errors: per-anchor
-    bias + N(0, sigma^2); links blocked by an obstacle add its ``nlos_bias`` plus an
-    exponential extra path.
+    offset + scale x true distance + N(0, sigma^2); links blocked by an obstacle add its
+    ``nlos_bias`` plus an exponential extra path.
 
     Returns
     -------
     pandas.DataFrame
         Calibration CSV format: ``point_id``, ``x``, ``y`` (surveyed point, m), ``anchor_id``,
         ``anchor_x``, ``anchor_y``, ``anchor_z`` (surveyed anchor, m), ``sample``, ``los`` (the
-        simulator's truth, for checks), ``reference`` (m),
-        ``measured`` (m).
+        simulator's truth, for checks), ``reference`` (m), ``measured`` (m).
+        ``attrs["roboloc_campaign"]`` records that it is the simulated grid protocol (the
+        provenance :meth:`UwbCalibration.noise_model` states).
     """
     tr = truth or UwbTruth()
     g = as_generator(seed)
-    pts = grid_points(
-        nx, ny, PAPER_LAB_SIZE if tr.world.name == "paper_lab" else tuple(tr.world.rooms[0].size)
-    )
+    size = _room_size(tr.world)
+    pts = grid_points(nx, ny, size)
     rows = []
     for pid, (px, py) in enumerate(pts):
         p3 = np.array([px, py, tr.tag_height])
@@ -1423,7 +1446,12 @@ def simulate_uwb_campaign(
             d_ref = float(np.linalg.norm(survey - a.position))
             los = bool(tr.world.line_of_sight(p3, a))
             extra = 0.0 if los else float(tr.world.nlos_bias(p3, a))
-            e = tr.anchor_bias[a.id] + tr.sigma * g.standard_normal(n_per_point)
+            sig = float(tr.anchor_sigma.get(a.id, tr.sigma))
+            e = (
+                tr.anchor_bias[a.id]
+                + float(tr.anchor_scale.get(a.id, 0.0)) * d_true
+                + sig * g.standard_normal(n_per_point)
+            )
             if not los and tr.nlos_extra_mean > 0:
                 e = e + extra + g.exponential(tr.nlos_extra_mean, n_per_point)
             for i in range(n_per_point):
@@ -1442,7 +1470,19 @@ def simulate_uwb_campaign(
                         "measured": d_true + float(e[i]),
                     }
                 )
-    return pd.DataFrame(rows)
+    out = pd.DataFrame(rows)
+    out.attrs["roboloc_campaign"] = {
+        "simulated": True,
+        "protocol": "uwb_grid",
+        "nx": int(nx),
+        "ny": int(ny),
+        "n_per_point": int(n_per_point),
+        "room": [float(size[0]), float(size[1])],
+        "world": tr.world.name,
+        "reference_sigma": float(tr.reference_sigma),
+    }
+    return out
+
 
 
 @dataclass(frozen=True)
@@ -1452,23 +1492,46 @@ class UwbCalibration:
     Attributes
     ----------
     pooled : ErrorStatistics
-        All range errors (Fig. 6: normal, not centred at zero).
+        All usable range errors (outlier rows excluded; Fig. 6: normal, not centred at zero).
     pooled_fit : FitReport
         Family fits of the pooled errors.
     per_anchor : dict of str to ErrorStatistics
-        Per anchor, the LOS errors (NLOS-flagged removed): the per-anchor bias.
+        Per anchor, the LOS errors (outliers and NLOS-flagged removed): the constant bias and
+        its sigma.
     nlos : dict of str to dict
         Per anchor: number flagged, the rule used.
     spatial : pandas.DataFrame
-        Per point: ``point_id``, ``x``, ``y``, ``n``, ``bias`` (mean error, m), ``spread``
-        (std, m), ``bias_corrected`` (mean after removing the per-anchor biases), ``nlos_frac``.
+        Per point (empty without ``point_id``): ``point_id``, ``x``, ``y``, ``n``, ``bias``
+        (mean error, m), ``spread`` (std, m), ``bias_corrected`` (mean after removing the
+        per-anchor biases), ``nlos_frac``.
     per_point_anchor : pandas.DataFrame
-        Per point and anchor: n, mean, std, flagged.
+        Per point and anchor (empty without ``point_id``): n, mean, std, flagged.
     residual : ErrorStatistics
-        LOS errors after removing the per-anchor biases: mean ~ 0 within its CI.
+        LOS errors after removing the per-anchor constant biases: mean ~ 0 within its CI.
     residual_fit : FitReport
         Family fits of the residuals (used for the noise family of ``uwb_range``).
     warnings : tuple of str
+    grid_shape, n_per_point : the grid (with ``point_id``)
+    range_fits : dict of str to RangeErrorFit
+        Per anchor, the range-dependent error models ``none`` / ``constant`` / ``linear`` and
+        the one selected (:func:`roboloc.calibrate.rangemodel.fit_range_error`).
+    residual_range : ErrorStatistics or None
+        LOS errors after removing each anchor's *selected* range model.
+    per_bin : pandas.DataFrame
+        Per anchor and distance bin (quantile bins of the reference distance): ``anchor_id``,
+        ``bin``, ``d_low``, ``d_high``, ``d_mean`` (m), ``n``, ``n_nlos``, ``mean``, ``std``
+        (of the LOS errors, m), ``predicted`` (selected model at ``d_mean``, m).
+    outliers : dict
+        Rows excluded before the analysis: ``n_rows``, ``n_excluded``, ``by_reason``,
+        ``by_anchor``, ``rules``, ``rows`` (the first 50: index, anchor, reference, measured,
+        reason).
+    source : dict
+        Provenance the table carried (``attrs["roboloc_campaign"]`` of a simulated campaign).
+    criterion : str
+        Range-model selection criterion.
+    nlos_method : str
+    excluded : tuple
+        Index labels of the input table's rows excluded as outliers.
     """
 
     pooled: ErrorStatistics
@@ -1482,15 +1545,88 @@ class UwbCalibration:
     warnings: tuple[str, ...]
     grid_shape: tuple[int, int] = (5, 5)
     n_per_point: int = 100
+    range_fits: dict[str, RangeErrorFit] = field(default_factory=dict)
+    residual_range: ErrorStatistics | None = None
+    per_bin: pd.DataFrame = field(default_factory=pd.DataFrame)
+    outliers: dict[str, Any] = field(default_factory=dict)
+    source: dict[str, Any] = field(default_factory=dict)
+    criterion: str = "bic"
+    nlos_method: str = "mixture"
+    excluded: tuple[Any, ...] = ()
 
-    def noise_model(self, data_source: str = "") -> NoiseModel:
-        """``uwb_range`` (gaussian, sigma of the residuals, bias = the mean per-anchor bias)
-        and one ``uwb_range.<anchor>`` entry per anchor with its bias (read by ``roboloc run``:
-        the parent's family moved to the anchor's bias)."""
-        prot = _UWB_PROTOCOL.format(
-            nx=self.grid_shape[0], ny=self.grid_shape[1], lx=PAPER_LAB_SIZE[0],
-            ly=PAPER_LAB_SIZE[1], m=self.n_per_point,
-        )  # fmt: skip
+    @property
+    def simulated_grid(self) -> bool:
+        """True if the table is the simulated Section V-D grid protocol."""
+        return bool(self.source.get("simulated")) and self.source.get("protocol") == "uwb_grid"
+
+    def describe_protocol(self) -> str:
+        """What was calibrated, from the data (the paper's grid only for a simulated one)."""
+        n_out = int(self.outliers.get("n_excluded", 0))
+        tail = (
+            f"; {n_out} of {self.outliers.get('n_rows', 0)} rows excluded as outliers"
+            if n_out
+            else ""
+        )
+        if self.simulated_grid:
+            lx, ly = self.source.get("room", PAPER_LAB_SIZE)
+            return (
+                _UWB_PROTOCOL.format(
+                    nx=self.source.get("nx", self.grid_shape[0]),
+                    ny=self.source.get("ny", self.grid_shape[1]),
+                    lx=lx,
+                    ly=ly,
+                    m=self.source.get("n_per_point", self.n_per_point),
+                )
+                + " (simulated campaign)"
+                + tail
+            )
+        n = sum(f.n for f in self.range_fits.values()) if self.range_fits else self.residual.n
+        dmin = min((f.d_min for f in self.range_fits.values()), default=math.nan)
+        dmax = max((f.d_max for f in self.range_fits.values()), default=math.nan)
+        where = (
+            f"{len(self.spatial)} points (point_id)"
+            if len(self.spatial)
+            else "no point_id: grouped by anchor and distance bins"
+        )
+        return (
+            f"UWB ranges against a reference distance: {n} LOS samples of "
+            f"{len(self.per_anchor)} anchors, {where}, d {dmin:.3g}-{dmax:.3g} m; per-anchor "
+            f"range model (none / constant / linear) by {self.criterion.upper()}; NLOS screening "
+            f"{self.nlos_method}{tail}"
+        )
+
+    def noise_model(
+        self,
+        data_source: str = "",
+        *,
+        reference: str | None = None,
+        protocol: str | None = None,
+        data_sha256: str = "",
+    ) -> NoiseModel:
+        """``uwb_range`` and one ``uwb_range.<anchor>`` entry per anchor.
+
+        ``uwb_range``: gaussian, sigma of the residuals after the per-anchor constant biases,
+        bias = the mean per-anchor bias. ``uwb_range.<anchor>``: the anchor's constant bias
+        and sigma (with intervals) and a gaussian ``noise`` family with them (what a consumer
+        without a range-proportional term uses), plus ``range_model``: the selected
+        ``offset + scale d`` model with its own sigma, intervals and AIC / BIC of every model.
+
+        Parameters
+        ----------
+        data_source : str
+            The input (file path).
+        reference : str, optional
+            The reference system; default: the paper's laser meter for the simulated grid
+            protocol, else ``"unspecified"``.
+        protocol : str, optional
+            Default :meth:`describe_protocol`.
+        data_sha256 : str
+            SHA-256 of the input file.
+        """
+        prot = protocol if protocol is not None else self.describe_protocol()
+        ref = reference
+        if ref is None:
+            ref = f"simulated {REFERENCE_TEXT}" if self.simulated_grid else "unspecified"
         res = self.residual
         biases = [s.mean for s in self.per_anchor.values()]
         mean_b = float(np.mean(biases))
@@ -1515,23 +1651,99 @@ class UwbCalibration:
         )
         sensors: dict[str, SensorNoise] = {"uwb_range": parent}
         for a, s in self.per_anchor.items():
+            rf = self.range_fits.get(a)
+            rm = None
+            sel = "constant bias (no range model fitted)"
+            if rf is not None:
+                b = rf.best
+                rm = RangeModel(
+                    selected=rf.selected,
+                    criterion=rf.criterion,
+                    offset=b.offset,
+                    scale=b.scale,
+                    sigma=b.sigma,
+                    offset_ci=b.offset_ci,
+                    scale_ci=b.scale_ci,
+                    sigma_ci=b.sigma_ci,
+                    n=rf.n,
+                    n_eff=rf.n_eff,
+                    rho1=rf.rho1,
+                    d_min=rf.d_min,
+                    d_max=rf.d_max,
+                    confidence=rf.confidence,
+                    aic=rf.criteria("aic"),
+                    bic=rf.criteria("bic"),
+                )
+                sel = f"range model {rf.selected!r} by {rf.criterion.upper()}"
+            sig_ml = float(s.std * math.sqrt((s.n - 1) / s.n))
             sensors[f"uwb_range.{a}"] = SensorNoise(
                 unit="m",
                 n=s.n,
                 bias=s.mean,
+                sigma=s.std,
                 bias_ci=s.mean_ci_t.as_tuple(),
+                sigma_ci=s.std_ci_chi2.as_tuple(),
                 confidence=s.confidence,
+                noise={"family": "gaussian", "sigma": sig_ml, "bias": s.mean},
+                selected_by=sel,
+                tests={
+                    t.name: {
+                        "statistic": float(t.statistic),
+                        "p_value": float(t.p_value),
+                        "reject": bool(t.reject),
+                        "alpha": float(t.alpha),
+                        "n_used": int(t.n_used),
+                    }
+                    for t in s.tests
+                },
                 verdict=s.verdict,
+                warnings=tuple(w for w in self.warnings if w.startswith(f"uwb_range.{a}:")),
                 protocol=prot,
                 data_source=data_source,
+                range_model=rm,
             )
         return NoiseModel(
-            sensors=sensors, protocol=prot, data_source=data_source, reference=REFERENCE_TEXT
+            sensors=sensors,
+            protocol=prot,
+            data_source=data_source,
+            reference=ref,
+            data_sha256=data_sha256,
         )
 
 
 _MIN_SCREEN = 50
 """Samples per anchor below which the NLOS screening is skipped (the mixture is unstable)."""
+
+_MAX_ROWS_LISTED = 50
+
+
+def _bulk_check(reasons: NDArray[np.object_], ref: Array, meas: Array, what: str) -> None:
+    """Refuse a table whose bulk cannot be ranges (mixed units, a wrong column)."""
+    n = reasons.size
+    bad = reasons != ""
+    if n and bad.mean() > 0.5:
+        counts = reason_counts(reasons)
+        top = max(counts, key=lambda k: counts[k])
+        i = int(np.flatnonzero(reasons == top)[0])
+        hint = {
+            "above_max": "mixed units (millimetres?); the format expects metres",
+            "non_positive": "ranges must be > 0 m (a signed or offset column?)",
+            "nan": "an empty or non-numeric column?",
+        }.get(top, "")
+        raise DataError(
+            f"{what}: {int(bad.sum())} of {n} rows are not plausible ranges "
+            f"({describe_reasons(counts)}; first at data row {i + 1}: reference {ref[i]!r}, "
+            f"measured {meas[i]!r}): {hint}"
+        )
+
+
+def _bins(d: Array, n_bins: int) -> Array:
+    k = max(1, min(n_bins, d.size // 20))
+    edges = np.quantile(d, np.linspace(0.0, 1.0, k + 1))
+    edges = np.unique(edges)
+    if edges.size < 2:
+        return np.zeros(d.size, dtype=np.int64)
+    return np.clip(np.searchsorted(edges, d, side="right") - 1, 0, edges.size - 2)
 
 
 def analyse_uwb(
@@ -1542,93 +1754,200 @@ def analyse_uwb(
     n_boot: int = 500,
     seed: SeedLike = 0,
     families: bool = True,
+    criterion: str = "bic",
+    gross_z: float = 10.0,
+    gross_floor: float = 2.0,
+    min_separation: float = 2.0,
+    n_bins: int = 8,
 ) -> UwbCalibration:
-    """Per-point, per-anchor and pooled UWB range-error statistics (Section V-D, Fig. 6).
+    """Per-anchor range-error models, NLOS screening and pooled statistics (Section V-D, Fig. 6).
 
-    NLOS links are flagged per anchor with :func:`roboloc.calibrate.fit.flag_outliers`
-    (``"mixture"``: the larger-mean component of a two-component mixture when BIC prefers it;
-    ``"mad"``: robust z > 3.5; ``"none"``). The per-anchor bias is the mean of its unflagged
-    errors; the residual is the unflagged errors minus their anchor's bias. Anchors with fewer
-    than 50 samples are not screened (a warning says so).
+    Steps (module :mod:`roboloc.calibrate.rangemodel`):
+
+    1. rows that cannot be ranges (NaN, <= 0 m, above 100 m) and gross errors per anchor are
+       excluded with a reason each (``outliers``); a table whose bulk is implausible is refused;
+    2. per anchor, a robust (Huber) line ``e = offset + scale d`` is fitted and the NLOS
+       screen runs on its residuals (a positive delay excess; a range-dependent trend is not
+       NLOS), refitting on the kept samples until the flags settle;
+    3. per anchor, ``none`` / ``constant`` / ``linear`` are fitted by least squares on the LOS
+       samples and one is selected by ``criterion``; the constant bias (mean of the LOS errors,
+       t interval) and sigma are described with :func:`describe_errors`;
+    4. residuals after the per-anchor biases, the spatial map per ``point_id`` (if present) and
+       per distance bin.
 
     Parameters
     ----------
     table : pandas.DataFrame
-        Calibration CSV format with ``reference``, ``measured`` (m), ``point_id``,
-        ``anchor_id`` and optionally ``x``, ``y`` (grid point position, m).
+        Calibration CSV format with ``reference``, ``measured`` (m), ``anchor_id`` and
+        optionally ``point_id``, ``x``, ``y`` (grid point position, m). Without ``point_id``
+        (a moving platform against motion capture) the samples are grouped by anchor and
+        distance bin; rows should then be in recording order (serial correlation).
     nlos_method : {"mixture", "mad", "none"}
-        NLOS screening per anchor.
+        NLOS screening per anchor (:func:`roboloc.calibrate.rangemodel.screen_nlos`).
     confidence, n_boot, seed
         For :func:`describe_errors`.
     families : bool
         Fit every noise family (False: only the normal; Monte Carlo checks).
+    criterion : {"bic", "aic"}
+        Range-model selection.
+    gross_z, gross_floor : float
+        Gross-error rule ``|e - median| > max(gross_z 1.4826 MAD, gross_floor)`` per anchor.
+    min_separation : float
+        Minimum distance (LOS sigmas) of an NLOS mixture component above the LOS one.
+    n_bins : int
+        Distance bins per anchor (at least 20 samples each).
 
     Raises
     ------
     DataError
-        Missing columns (named), an anchor with fewer than 8 samples, constant errors.
+        Missing columns (named), a table whose bulk is implausible, an anchor with fewer than
+        8 usable samples (with how many were removed and why), constant errors.
     """
-    res: Any = None
-    _require(table, ["reference", "measured", "point_id", "anchor_id"], "UWB table")
+    _require(table, ["reference", "measured", "anchor_id"], "UWB table")
     if nlos_method not in ("mixture", "mad", "none"):
         raise ConfigError(f"nlos_method: expected 'mixture', 'mad' or 'none', got {nlos_method!r}")
+    if criterion not in ("bic", "aic"):
+        raise ConfigError(f"criterion: expected 'bic' or 'aic', got {criterion!r}")
+    source = dict(table.attrs.get("roboloc_campaign", {}))
     df = table.copy()
     df["anchor_id"] = df["anchor_id"].astype(str)
-    df["error"] = df["measured"].astype(float) - df["reference"].astype(float)
-    _check_groups(df, ["anchor_id"], "UWB table")
-    seeds = spawn(seed, 4 + df["anchor_id"].nunique())
+    ref = pd.to_numeric(df["reference"], errors="coerce").to_numpy(float)
+    meas = pd.to_numeric(df["measured"], errors="coerce").to_numpy(float)
+    df["reference"] = ref
+    df["measured"] = meas
+    reasons = screen_range_rows(ref, meas)
+    _bulk_check(reasons, ref, meas, "UWB table")
+    df["error"] = meas - ref
+    rules = {k: v for k, v in REASONS.items() if k != "gross"}
+    for a, g in df[reasons == ""].groupby("anchor_id", sort=True):
+        if len(g) < 3:
+            continue
+        m, rule = screen_gross(g["error"].to_numpy(float), z=gross_z, floor=gross_floor)
+        pos = df.index.get_indexer(g.index[m])
+        reasons[pos] = "gross"
+        rules[f"gross.{a}"] = rule
+    df["outlier"] = reasons
+    by_anchor = {
+        str(a): reason_counts(g["outlier"].to_numpy(object))
+        for a, g in df.groupby("anchor_id", sort=True)
+    }
+    listed = df[df["outlier"] != ""].head(_MAX_ROWS_LISTED)
+    outliers: dict[str, Any] = {
+        "n_rows": len(df),
+        "n_excluded": int((reasons != "").sum()),
+        "by_reason": reason_counts(reasons),
+        "by_anchor": {a: c for a, c in by_anchor.items() if c},
+        "rules": rules,
+        "rows": [
+            {
+                "index": int(i) if isinstance(i, int | np.integer) else str(i),
+                "anchor_id": r["anchor_id"],
+                "reference": r["reference"],
+                "measured": r["measured"],
+                "reason": r["outlier"],
+            }
+            for i, r in listed.iterrows()
+        ],
+    }
     warns: list[str] = []
+    if outliers["n_excluded"]:
+        warns.append(
+            f"uwb_range: {outliers['n_excluded']} of {len(df)} rows excluded as outliers "
+            f"({describe_reasons(outliers['by_reason'])})"
+        )
+    use = df[df["outlier"] == ""].copy()
+    need = MIN_SAMPLES["describe"]
+    for a in sorted(df["anchor_id"].unique()):
+        n_use = int((use["anchor_id"] == a).sum())
+        if n_use < need:
+            rem = by_anchor.get(str(a), {})
+            raise DataError(
+                f"UWB table: anchor {a!r} has {n_use} usable samples after removing "
+                f"{sum(rem.values())} outliers ({describe_reasons(rem)}); at least {need} are "
+                "needed"
+            )
+    if float(np.ptp(use["error"].to_numpy(float))) <= 1e-12 * max(
+        float(use["reference"].abs().max()), 1.0
+    ):
+        raise DataError(
+            "UWB table: every usable error measured - reference is equal: constant data has "
+            "no spread"
+        )
+    seeds = spawn(seed, 5 + use["anchor_id"].nunique())
     pooled, pfit = _describe(
-        df["error"].to_numpy(float), "uwb_range", "m", seeds[0], n_boot, families
+        use["error"].to_numpy(float), "uwb_range", "m", seeds[0], n_boot, families
     )
     if pfit is None:
-        pfit = fit_families(df["error"].to_numpy(float), families=("normal",), name="uwb_range")
+        pfit = fit_families(use["error"].to_numpy(float), families=("normal",), name="uwb_range")
     warns.extend(pooled.warnings)
-    df["flag"] = False
+    use["flag"] = False
     nlos: dict[str, dict[str, Any]] = {}
     per_anchor: dict[str, ErrorStatistics] = {}
-    for i, (a, g) in enumerate(df.groupby("anchor_id", sort=True)):
+    range_fits: dict[str, RangeErrorFit] = {}
+    pred_map: dict[str, tuple[float, float]] = {}
+    for i, (a, g) in enumerate(use.groupby("anchor_id", sort=True)):
+        key = f"uwb_range.{a}"
+        d = g["reference"].to_numpy(float)
         e = g["error"].to_numpy(float)
+        mask = np.zeros(e.size, dtype=bool)
+        info: dict[str, Any]
         if nlos_method == "none" or e.size < _MIN_SCREEN:
-            mask = np.zeros(e.size, dtype=bool)
             rule = "no NLOS screening"
             if nlos_method != "none":
                 rule = f"not screened: {e.size} samples < {_MIN_SCREEN} needed for NLOS screening"
-                warns.append(f"uwb_range.{a}: {rule}; NLOS links (if any) stay in the bias")
+                warns.append(f"{key}: {rule}; NLOS links (if any) stay in the bias")
+            info = {"rule": rule}
         else:
-            res = flag_outliers(e, method=nlos_method, name=f"uwb_range.{a}")  # type: ignore[arg-type]
-            mask, rule = res.mask, res.rule
-        df.loc[g.index, "flag"] = mask
-        nlos[str(a)] = {"n_flagged": int(mask.sum()), "n": int(e.size), "rule": rule}
-        if nlos_method == "mixture" and mask.any() and res.fit is not None:
-            nlos[str(a)]["los_component_mean"] = float(res.fit.params["loc1"])
-            if mask.mean() > 0.2:
-                warns.append(
-                    f"uwb_range.{a}: {100 * mask.mean():.0f} % of the samples flagged NLOS; the "
-                    "bias of the kept samples is truncated (the upper LOS tail is flagged too): "
-                    f"compare with the mixture's LOS mean {res.fit.params['loc1']:.4g} m, and "
-                    "re-survey that anchor's blocked points"
-                )
-        keep = e[~mask]
-        if keep.size < MIN_SAMPLES["describe"]:
+            scr, _line, info = screen_anchor_nlos(
+                d, e, nlos_method,  # type: ignore[arg-type]
+                min_separation=min_separation, name=key,
+            )  # fmt: skip
+            mask = scr.mask
+            info = {"rule": scr.rule, **info}
+            if scr.fit is not None and mask.any():
+                info["los_component_mean"] = float(scr.fit.params["loc1"])
+                info["separation"] = float(scr.separation)
+        nlos[str(a)] = {"n_flagged": int(mask.sum()), "n": int(e.size), **info}
+        if mask.mean() > 0.2:
+            warns.append(
+                f"{key}: {100 * mask.mean():.0f} % of the samples flagged NLOS; check that "
+                "anchor's blocked links (re-survey them) before trusting its bias"
+            )
+        use.loc[g.index, "flag"] = mask
+        keep = ~mask
+        if keep.sum() < need:
             raise DataError(
-                f"UWB table: anchor {a!r} keeps {keep.size} samples after NLOS screening; "
-                f"at least {MIN_SAMPLES['describe']} are needed"
+                f"UWB table: anchor {a!r} keeps {int(keep.sum())} samples after NLOS "
+                f"screening ({int(mask.sum())} flagged); at least {need} are needed"
             )
         s = describe_errors(
-            keep, rng=seeds[1 + i], n_boot=n_boot, confidence=confidence,
-            name=f"uwb_range.{a}", unit="m",
+            e[keep], rng=seeds[1 + i], n_boot=n_boot, confidence=confidence,
+            name=key, unit="m",
         )  # fmt: skip
         per_anchor[str(a)] = s
         warns.extend(s.warnings)
         if not s.biased:
-            warns.append(f"uwb_range.{a}: bias CI includes 0 (no significant per-anchor bias)")
+            warns.append(f"{key}: bias CI includes 0 (no significant per-anchor bias)")
+        rf = fit_range_error(
+            d[keep], e[keep], criterion=criterion, confidence=confidence,  # type: ignore[arg-type]
+            name=key,
+        )  # fmt: skip
+        range_fits[str(a)] = rf
+        warns.extend(rf.notes)
+        pred_map[str(a)] = (rf.best.offset, rf.best.scale)
     bias_map = {a: s.mean for a, s in per_anchor.items()}
-    df["corrected"] = df["error"] - df["anchor_id"].map(bias_map)
-    los = df[~df["flag"]]
+    use["corrected"] = use["error"] - use["anchor_id"].map(bias_map)
+    off_v = use["anchor_id"].map({a: v[0] for a, v in pred_map.items()}).to_numpy(float)
+    sc_v = use["anchor_id"].map({a: v[1] for a, v in pred_map.items()}).to_numpy(float)
+    use["corrected_range"] = use["error"].to_numpy(float) - off_v - sc_v * use["reference"]
+    los = use[~use["flag"].astype(bool)]
     residual = describe_errors(
         los["corrected"].to_numpy(float), rng=seeds[-1], n_boot=n_boot, confidence=confidence,
         name="uwb_range.residual", unit="m",
+    )  # fmt: skip
+    residual_range = describe_errors(
+        los["corrected_range"].to_numpy(float), rng=seeds[-2], n_boot=n_boot,
+        confidence=confidence, name="uwb_range.residual_range_model", unit="m",
     )  # fmt: skip
     rfit = fit_families(
         los["corrected"].to_numpy(float),
@@ -1636,34 +1955,66 @@ def analyse_uwb(
         families=FAMILIES if families else ("normal",),
     )
     warns.extend(residual.warnings)
-    pos_cols = [c for c in ("x", "y") if c in df.columns]
-    agg = df.groupby("point_id", sort=True)
-    spatial = pd.DataFrame(
-        {
-            "n": agg["error"].size(),
-            "bias": agg["error"].mean(),
-            "spread": agg["error"].std(ddof=1),
-            "bias_corrected": agg["corrected"].mean(),
-            "nlos_frac": agg["flag"].mean(),
-        }
-    )
-    for c in pos_cols:
-        spatial[c] = agg[c].mean()
-    spatial = spatial.reset_index()
-    ppa = (
-        df.groupby(["point_id", "anchor_id"], sort=True)
-        .agg(
-            n=("error", "size"),
-            mean=("error", "mean"),
-            std=("error", "std"),
-            flagged=("flag", "sum"),
+    # distance bins per anchor
+    bins = []
+    for a, g in use.groupby("anchor_id", sort=True):
+        b = _bins(g["reference"].to_numpy(float), n_bins)
+        gg = g.assign(bin=b)
+        off, sc = pred_map[str(a)]
+        for j, h in gg.groupby("bin", sort=True):
+            hl = h[~h["flag"].astype(bool)]
+            dm = float(h["reference"].mean())
+            bins.append(
+                {
+                    "anchor_id": str(a),
+                    "bin": int(j),
+                    "d_low": float(h["reference"].min()),
+                    "d_high": float(h["reference"].max()),
+                    "d_mean": dm,
+                    "n": len(h),
+                    "n_nlos": int(h["flag"].sum()),
+                    "mean": float(hl["error"].mean()) if len(hl) else math.nan,
+                    "std": float(hl["error"].std(ddof=1)) if len(hl) > 1 else math.nan,
+                    "predicted": off + sc * dm,
+                }
+            )
+    per_bin = pd.DataFrame(bins)
+    if "point_id" in use.columns:
+        pos_cols = [c for c in ("x", "y") if c in use.columns]
+        agg = use.groupby("point_id", sort=True)
+        spatial = pd.DataFrame(
+            {
+                "n": agg["error"].size(),
+                "bias": agg["error"].mean(),
+                "spread": agg["error"].std(ddof=1),
+                "bias_corrected": agg["corrected"].mean(),
+                "nlos_frac": agg["flag"].mean(),
+            }
         )
-        .reset_index()
-    )
-    npts = df["point_id"].nunique()
-    side = round(math.sqrt(npts))
-    shape = (side, side) if side * side == npts else (npts, 1)
-    n_pp = int(df.groupby(["point_id", "anchor_id"]).size().median())
+        for c in pos_cols:
+            spatial[c] = agg[c].mean()
+        spatial = spatial.reset_index()
+        ppa = (
+            use.groupby(["point_id", "anchor_id"], sort=True)
+            .agg(
+                n=("error", "size"),
+                mean=("error", "mean"),
+                std=("error", "std"),
+                flagged=("flag", "sum"),
+            )
+            .reset_index()
+        )
+        npts = use["point_id"].nunique()
+        side = round(math.sqrt(npts))
+        shape = (side, side) if side * side == npts else (npts, 1)
+        n_pp = int(use.groupby(["point_id", "anchor_id"]).size().median())
+    else:
+        spatial = pd.DataFrame(
+            columns=["point_id", "n", "bias", "spread", "bias_corrected", "nlos_frac"]
+        )
+        ppa = pd.DataFrame(columns=["point_id", "anchor_id", "n", "mean", "std", "flagged"])
+        shape = (0, 0)
+        n_pp = 0
     return UwbCalibration(
         pooled=pooled,
         pooled_fit=pfit,
@@ -1676,6 +2027,14 @@ def analyse_uwb(
         warnings=tuple(dict.fromkeys(warns)),
         grid_shape=shape,
         n_per_point=n_pp,
+        range_fits=range_fits,
+        residual_range=residual_range,
+        per_bin=per_bin,
+        outliers=outliers,
+        source=source,
+        criterion=criterion,
+        nlos_method=nlos_method,
+        excluded=tuple(df.index[df["outlier"] != ""].tolist()),
     )
 
 
