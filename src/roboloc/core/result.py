@@ -73,6 +73,11 @@ class FilterResult:
     n_skipped : dict sensor -> number of measurements skipped (NaN values with on_nan="skip")
     filter_name : str
     runtime_s : float, wall time of the run loop
+    backend : str
+        The engine that ran the loop: ``"reference"`` or a compiled backend's name
+        (``"gaussian"``, ``"particle"``, ``"grid"``)
+    backend_reason : str
+        Why the reference path ran when a compiled backend was possible (empty otherwise)
     """
 
     t: Array
@@ -87,6 +92,8 @@ class FilterResult:
     n_skipped: dict[str, int] = field(default_factory=dict)
     filter_name: str = ""
     runtime_s: float = float("nan")
+    backend: str = "reference"
+    backend_reason: str = ""
 
     @property
     def n_gated(self) -> dict[str, int]:
@@ -113,6 +120,8 @@ class FilterResult:
             "n_skipped": self.n_skipped,
             "filter_name": self.filter_name,
             "runtime_s": self.runtime_s,
+            "backend": self.backend,
+            "backend_reason": self.backend_reason,
         }
         arrays["meta"] = np.array(json.dumps(meta))
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -158,4 +167,6 @@ class FilterResult:
                 n_skipped={k: int(v) for k, v in meta["n_skipped"].items()},
                 filter_name=meta["filter_name"],
                 runtime_s=float(meta["runtime_s"]),
+                backend=str(meta.get("backend", "reference")),
+                backend_reason=str(meta.get("backend_reason", "")),
             )

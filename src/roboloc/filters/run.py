@@ -5,23 +5,32 @@ this one with the control input held since the last control measurement, then up
 of the epoch's measurements through its sensor model, in stream order. Control measurements
 (names in ``model.controls``) take effect *after* the prediction to their own timestamp, i.e. a
 control acts on the interval that follows it (zero-order hold).
+
+:func:`run_filter` is the only entry: it validates the run, compiles the stream into the one
+epoch schedule (:func:`~roboloc.filters.backends._schedule.compile_stream`), and hands the run
+to a compiled backend when one supports the filter and model
+(:func:`~roboloc.filters.backends.select_backend`), else walks the schedule with the reference
+filters step by step. Both paths return the same :class:`~roboloc.core.result.FilterResult`,
+which records the backend that ran and why.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.result import FilterResult, SensorTrace
 from roboloc.core.stream import Stream
-from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
+from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownSensorError
+from roboloc.filters.backends import select_backend
+from roboloc.filters.backends._schedule import Schedule, compile_stream, numerical_error_at
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.rng import SeedLike, as_generator
 
@@ -61,6 +70,7 @@ def run_filter(
     u0: Any = None,
     on_nan: str = "raise",
     gate_prob: Mapping[str, float] | None = None,
+    backend: str = "auto",
 ) -> FilterResult:
     """Run ``filt`` over ``stream`` and return the time-stacked result.
 
@@ -85,10 +95,23 @@ def run_filter(
         ``result.n_skipped``.
     gate_prob : mapping sensor -> probability, optional
         Chi-square gate per sensor (see :func:`gate_thresholds`); rejections are counted.
+    backend : {"auto", "reference", "compiled"}
+        Engine (see :mod:`roboloc.filters.backends`): ``"auto"`` runs a compiled backend when
+        one supports the filter and model, else the reference filters; ``"compiled"`` raises
+        :class:`ConfigError` naming the unsupported piece instead of falling back.
 
     Returns
     -------
     FilterResult
+        With ``backend`` (the engine that ran) and ``backend_reason`` (why not compiled).
+
+    Raises
+    ------
+    DataError, ShapeError, UnknownSensorError, TimeOrderError
+        Bad input, naming the stream position (found before any filtering).
+    NumericalError
+        A non-positive-definite innovation covariance or a non-finite update, naming the
+        stream position of the measurement.
     """
     if on_nan not in ("raise", "skip"):
         raise ConfigError(f"on_nan: expected 'raise' or 'skip', got {on_nan!r}")
@@ -98,22 +121,64 @@ def run_filter(
         )
     gen = as_generator(rng if rng is not None else 0, name="rng")
     gates = gate_thresholds(gate_prob, model)
-    sensors = model.sensors
-    n = model.dim
-
-    epochs = list(stream.epochs())
-    if not epochs:
-        raise DataError("stream: no measurements to run the filter on")
-    t_prev = epochs[0][0] if t0 is None else float(t0)
-    if epochs[0][0] < t_prev:
+    choice = select_backend(filt, model, prior, backend)
+    belief = None
+    if choice.runner is None:
+        belief = filt.initialize(prior, gen)
+        if belief is None:
+            raise ConfigError(f"prior: {type(filt).__name__} could not use {type(prior).__name__}")
+    sched = compile_stream(stream, model, on_nan)
+    t_first = float(sched.t[0])
+    t_prev = t_first if t0 is None else float(t0)
+    if t_first < t_prev:
         raise TimeOrderError(
             f"t0: the prior is at t0={t_prev:.6f} s but the stream starts earlier, at "
-            f"t={epochs[0][0]:.6f} s"
+            f"t={t_first:.6f} s"
         )
     u = None if u0 is None else np.asarray(u0, dtype=np.float64)
+    if choice.runner is None:
+        res = _run_reference(filt, model, belief, sched, gen, gates, t_prev, u)
+    else:
+        res = choice.runner(filt, model, prior, sched, rng=gen, gates=gates, t0=t_prev, u0=u)
+    log.debug(
+        "%s: %d epochs on backend %s in %.3f s%s",
+        type(filt).__name__,
+        sched.n_epochs,
+        choice.name,
+        res.runtime_s,
+        f" ({choice.reason})" if choice.reason else "",
+    )
+    return dataclasses.replace(res, backend=choice.name, backend_reason=choice.reason)
 
-    T = len(epochs)
-    t_out = np.empty(T)
+
+class _Tracked(list[Any]):
+    """The epoch's update list; remembers which entry the filter is processing."""
+
+    current = -1
+
+    def __iter__(self) -> Iterator[Any]:
+        for i, item in enumerate(list.__iter__(self)):
+            self.current = i
+            yield item
+
+
+def _run_reference(
+    filt: BayesFilter,
+    model: StateSpaceModel,
+    belief: Any,
+    sched: Schedule,
+    gen: np.random.Generator,
+    gates: dict[str, float],
+    t_prev: float,
+    u: Any,
+) -> FilterResult:
+    """The reference loop: the filter's own Python steps over the schedule."""
+    sensors = model.sensors
+    names = sched.sensor_names
+    dims = sched.sensor_dims
+    n = model.dim
+    T = sched.n_epochs
+    t_out = sched.t.copy()
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
     mean_p = np.empty((T, n))
@@ -123,53 +188,27 @@ def run_filter(
     ess = np.full(T, np.nan) if stochastic else None
     resampled = np.zeros(T, dtype=bool) if stochastic else None
     rec: dict[str, dict[str, list[Any]]] = {}
-    skipped: dict[str, int] = {}
 
-    belief = filt.initialize(prior, gen)
-    if belief is None:
-        raise ConfigError(f"prior: {type(filt).__name__} could not use {type(prior).__name__}")
     start = time.perf_counter()
-    pos = 0
-    for k, (t, items) in enumerate(epochs):
-        updates: list[tuple[str, Any, NDArray[np.float64]]] = []
-        new_u = None
-        for m in items:
-            if m.sensor in model.controls:
-                if not np.all(np.isfinite(m.z)):
-                    raise DataError(
-                        f"stream position {pos} (control {m.sensor!r}, t={t:.6f} s): "
-                        f"control input must be finite, got {m.z.tolist()}"
-                    )
-                new_u = m.z
-            elif m.sensor in sensors:
-                s = sensors[m.sensor]
-                if m.z.shape != (int(s.dim),):
-                    raise ShapeError(
-                        f"stream position {pos} (sensor {m.sensor!r}, t={t:.6f} s): expected a "
-                        f"measurement of shape ({s.dim},), got {m.z.shape}"
-                    )
-                if not np.all(np.isfinite(m.z)):
-                    if on_nan == "skip":
-                        skipped[m.sensor] = skipped.get(m.sensor, 0) + 1
-                    else:
-                        raise DataError(
-                            f"stream position {pos} (sensor {m.sensor!r}, t={t:.6f} s): "
-                            f"measurement is not finite, got {m.z.tolist()}; pass on_nan='skip' "
-                            "to skip such measurements"
-                        )
-                else:
-                    updates.append((m.sensor, s, m.z))
-            else:
-                raise UnknownSensorError(
-                    f"stream position {pos} (t={t:.6f} s): unknown sensor {m.sensor!r}; the model "
-                    f"has sensors {sorted(sensors)} and controls {sorted(model.controls)}"
-                )
-            pos += 1
+    ptr, usens, uz = sched.upd_ptr, sched.upd_sensor, sched.upd_z
+    for k in range(T):
+        t = float(t_out[k])
+        lo, hi = int(ptr[k]), int(ptr[k + 1])
+        updates = _Tracked(
+            (names[s], sensors[names[s]], uz[j, : dims[s]].copy())
+            for j, s in zip(range(lo, hi), usens[lo:hi].tolist(), strict=True)
+        )
         dt = t - t_prev
-        predicted, cr, belief, infos = filt.step(belief, model.motion, u, dt, updates, gen, gates)
-        if new_u is not None:
-            u = new_u
-        t_out[k] = t
+        try:
+            predicted, cr, belief, infos = filt.step(
+                belief, model.motion, u, dt, updates, gen, gates
+            )
+        except NumericalError as exc:
+            j = None if updates.current < 0 else lo + updates.current
+            raise numerical_error_at(sched, k, j, exc) from exc
+        row = int(sched.ctrl_row[k])
+        if row >= 0:
+            u = sched.control(row).copy()
         mean_p[k], cov_p[k] = filt.summary(predicted)
         mean[k], cov[k] = filt.summary(belief)
         if cr is not None:
@@ -183,7 +222,6 @@ def run_filter(
         t_prev = t
     runtime = time.perf_counter() - start
     traces = {name: _stack(r) for name, r in rec.items()}
-    log.debug("%s: %d epochs in %.3f s", type(filt).__name__, T, runtime)
     return FilterResult(
         t=t_out,
         mean=mean,
@@ -194,7 +232,7 @@ def run_filter(
         traces=traces,
         ess=ess,
         resampled=resampled,
-        n_skipped=skipped,
+        n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
     )

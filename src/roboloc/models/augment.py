@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roboloc.errors import ModelError
+from roboloc.models import _spec
 from roboloc.models.motion import LOGPDF_JITTER, batched_gaussian_logpdf
 from roboloc.models.sensors import UwbRange
 
@@ -75,6 +76,15 @@ class RangeBiasMotion:
     def angle_indices(self) -> tuple[int, ...]:
         """The base model's angle states."""
         return tuple(getattr(self.base, "angle_indices", ()))
+
+    def compiled_spec(self) -> _spec.MotionSpec | None:
+        """The base model's compiled form with K appended random-walk states of variance
+        rate walk^2; ``None`` if the base has no compiled form."""
+        fn = getattr(self.base, "compiled_spec", None)
+        base = fn() if callable(fn) else None
+        if base is None:
+            return None
+        return base.augmented(int(self.n_bias), float(self.walk) ** 2)
 
     def f(self, x: Array, u: Array | None, dt: float) -> Array:
         """[base.f(x[..., :n0], u, dt), x[..., n0:]], x (..., n) -> (..., n)."""
@@ -169,6 +179,10 @@ class BiasedRange:
         out[:, : self._n0()] = self.base.H(np.asarray(x)[: self._n0()])
         out[0, self.bias_index] = 1.0
         return out
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """The base range's compiled form with ``bias_index`` set (kind ``SENSOR_RANGE``)."""
+        return self.base.compiled_spec(bias_index=int(self.bias_index))
 
     def R(self, x: Array | None = None) -> Array:
         """The base model's R (m^2)."""

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from roboloc.errors import DataError, ModelError, ShapeError, TimeOrderError
+from roboloc.models import _spec
 from roboloc.models.motion import (
     LOGPDF_JITTER,
     _control,
@@ -484,6 +485,11 @@ class InertialPlanar:
         uu = _control(u, 3)
         return uu[..., 0], uu[..., 1], uu[..., 2]
 
+    def compiled_spec(self) -> _spec.MotionSpec:
+        """Compiled form (kind ``MOTION_INERTIAL``, params ``sigma^2 / rate_hz`` for
+        (ax, ay, gz))."""
+        return _spec.motion_spec(_spec.MOTION_INERTIAL, self._sig_d, 5, 3, (4,), False)
+
     def f(self, x: Array, u: Array | None, dt: float) -> Array:
         """Noise-free transition, x (..., n) -> (..., n); ``u = None`` means zero readings."""
         xs = _state(x, self.dim)
@@ -575,6 +581,12 @@ class InertialPlanarBias(InertialPlanar):
     def _controls(self, x: Array, u: Array | None) -> tuple[Array, Array, Array]:
         uu = _control(u, 3)
         return uu[..., 0] - x[..., 5], uu[..., 1] - x[..., 6], uu[..., 2] - x[..., 7]
+
+    def compiled_spec(self) -> _spec.MotionSpec:
+        """Compiled form (kind ``MOTION_INERTIAL_BIAS``, params ``[sigma^2 / rate_hz (3),
+        walk^2 (3)]``)."""
+        own = [*self._sig_d, *self._walk]
+        return _spec.motion_spec(_spec.MOTION_INERTIAL_BIAS, own, 8, 3, (4,), False)
 
     def F(self, x: Array, u: Array | None, dt: float) -> Array:
         """Analytic df/dx at x (8,), shape (8, 8)."""

@@ -36,6 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from roboloc.core.validate import as_real as _real
 from roboloc.core.validate import wrap_angle
 from roboloc.errors import ModelError, ShapeError
+from roboloc.models import _spec
 
 __all__ = [
     "LOGPDF_JITTER",
@@ -290,6 +291,11 @@ class ConstantVelocity:
         out[d + i, d + i] = self._q * dt
         return out
 
+    def compiled_spec(self) -> _spec.MotionSpec:
+        """Compiled form (kind ``MOTION_CONSTANT_VELOCITY``, params ``[dims, q_1..q_dims]``)."""
+        d = int(self.dims)
+        return _spec.motion_spec(_spec.MOTION_CONSTANT_VELOCITY, [d, *self._q], 2 * d, d, (), True)
+
     def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
         """f(x, u, dt) + N(0, Q(dt)), x (N, n) -> (N, n)."""
         return _sample_additive(self.f(x, u, dt), self.Q(None, u, dt), rng)
@@ -351,6 +357,13 @@ class RandomWalk:
     def Q(self, x: Array | None, u: Array | None, dt: float) -> Array:
         """sigma_rate^2 dt I (m^2)."""
         return self.sigma_rate**2 * _dt(dt) * np.eye(self.dim)
+
+    def compiled_spec(self) -> _spec.MotionSpec:
+        """Compiled form (kind ``MOTION_RANDOM_WALK``, params ``[dims, sigma_rate]``)."""
+        d = int(self.dims)
+        return _spec.motion_spec(
+            _spec.MOTION_RANDOM_WALK, [d, float(self.sigma_rate)], d, d, (), True
+        )
 
     def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
         """f(x, u, dt) + N(0, Q(dt))."""
@@ -427,6 +440,14 @@ class _PlanarKinematics:
 
     def _c(self, u: Array | None) -> Array:
         return np.asarray(_control(u, self._k) @ self._M.T)
+
+    def compiled_spec(self) -> _spec.MotionSpec | None:
+        """Compiled form (kind ``MOTION_UNICYCLE``, params ``[M (2x2 row-major), sigma_u (2),
+        sigma_pos]``); ``None`` for the 3-D variant."""
+        if self._has_z:
+            return None
+        own = [*np.asarray(self._M, dtype=np.float64).ravel(), *self._sig_u, self.sigma_pos]
+        return _spec.motion_spec(_spec.MOTION_UNICYCLE, own, 3, 2, (2,), False)
 
     def f(self, x: Array, u: Array | None, dt: float) -> Array:
         """Exact arc integration for constant controls over dt, x (..., n) -> (..., n).
@@ -697,6 +718,12 @@ class ConstantTurnRate:
     def is_linear(self) -> bool:
         """False."""
         return False
+
+    def compiled_spec(self) -> _spec.MotionSpec:
+        """Compiled form (kind ``MOTION_CONSTANT_TURN_RATE``, params ``[q_a, q_alpha,
+        sigma_pos]``; the control is ignored)."""
+        own = [self.accel_psd, self.yaw_accel_psd, self.sigma_pos]
+        return _spec.motion_spec(_spec.MOTION_CONSTANT_TURN_RATE, own, 5, 0, (2,), False)
 
     def f(self, x: Array, u: Array | None, dt: float) -> Array:
         """Exact arc for constant (v, omega), x (..., 5) -> (..., 5); ``u`` is ignored."""

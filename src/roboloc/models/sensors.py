@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.validate import as_real as _real
 from roboloc.errors import ModelError, ObservabilityError, ShapeError
+from roboloc.models import _spec
 from roboloc.models.motion import batched_gaussian_logpdf
 from roboloc.models.noise import Dropout, Gaussian1D
 
@@ -84,6 +85,12 @@ def _R_from(noise: Any, name: str = "noise") -> float:
             "particle or grid filter (they use logpdf), or nu > 2"
         )
     return var
+
+
+def _var_or_none(noise: Any) -> float | None:
+    """noise.var if finite (a Gaussian filter's R), else None (no compiled Gaussian form)."""
+    var = float(noise.var)
+    return var if math.isfinite(var) else None
 
 
 def _anchor(value: Any, name: str, dims: int) -> Array:
@@ -219,6 +226,10 @@ class PositionFix:
         """sigma^2 I (m^2)."""
         return self.sigma**2 * np.eye(int(self.dims))
 
+    def compiled_spec(self) -> _spec.SensorSpec:
+        """Compiled form (kind ``SENSOR_POSITION``, params ``[dims]``)."""
+        return _spec.sensor_spec(_spec.SENSOR_POSITION, [int(self.dims)], self.dim, self.R(), True)
+
     def logpdf(self, z: Array, x: Array) -> Array:
         """log N(z; x[:dims], sigma^2 I)."""
         r = _meas(z, self.dim) - self.h(x)
@@ -274,6 +285,24 @@ class UwbRange(_ScalarNoiseSensor):
     def is_linear(self) -> bool:
         """False."""
         return False
+
+    def compiled_spec(self, bias_index: int = -1) -> _spec.SensorSpec | None:
+        """Compiled form (kind ``SENSOR_RANGE``); ``None`` for an infinite-variance noise.
+
+        ``bias_index >= 0`` adds the state ``x[bias_index]`` to h (see
+        :class:`~roboloc.models.augment.BiasedRange`).
+        """
+        var = _var_or_none(self.noise)
+        if var is None:
+            return None
+        params = [
+            *_spec.anchor3(self.anchor),
+            int(self.dims),
+            self.tag_height,
+            float(self.noise.mean),
+            int(bias_index),
+        ]
+        return _spec.sensor_spec(_spec.SENSOR_RANGE, params, 1, [[var]], False)
 
     def distance(self, x: ArrayLike) -> Array:
         """Geometric range |p - a| (m), x (..., n) -> (...)."""
@@ -339,6 +368,16 @@ class UwbTdoa(_ScalarNoiseSensor):
     def is_linear(self) -> bool:
         """False."""
         return False
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """Compiled form (kind ``SENSOR_TDOA``); ``None`` for an infinite-variance noise."""
+        var = _var_or_none(self.noise)
+        if var is None:
+            return None
+        a = _spec.anchor3(self.anchor_a)
+        b = _spec.anchor3(self.anchor_b)
+        params = [*a[:3], *b[:3], a[3], int(self.dims), self.tag_height, float(self.noise.mean)]
+        return _spec.sensor_spec(_spec.SENSOR_TDOA, params, 1, [[var]], False)
 
     def _g(self, x: Array) -> Array:
         d = int(self.dims)
@@ -415,6 +454,23 @@ class Rssi(_ScalarNoiseSensor):
         """False."""
         return False
 
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """Compiled form (kind ``SENSOR_RSSI``); ``None`` for an infinite-variance noise."""
+        var = _var_or_none(self.noise)
+        if var is None:
+            return None
+        params = [
+            *_spec.anchor3(self.beacon),
+            int(self.dims),
+            self.tag_height,
+            self.p0_dbm,
+            self.path_loss_exponent,
+            self.d0,
+            self.d_min,
+            float(self.noise.mean),
+        ]
+        return _spec.sensor_spec(_spec.SENSOR_RSSI, params, 1, [[var]], False)
+
     def _g(self, x: Array) -> Array:
         d = np.linalg.norm(_diff(x, self._a, int(self.dims), self.tag_height), axis=-1)
         dd = np.maximum(d, self.d_min)
@@ -456,6 +512,14 @@ class _StateEntry(_ScalarNoiseSensor):
     def is_linear(self) -> bool:
         """True (h = H x + noise.mean)."""
         return True
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """Compiled form (kind ``SENSOR_STATE_ENTRY``, params ``[index, noise.mean]``)."""
+        var = _var_or_none(self.noise)
+        if var is None:
+            return None
+        params = [self._index, float(self.noise.mean)]
+        return _spec.sensor_spec(_spec.SENSOR_STATE_ENTRY, params, 1, [[var]], True)
 
     def _g(self, x: Array) -> Array:
         return np.asarray(x[..., self._index])
@@ -557,6 +621,20 @@ class WheelOdometry:
     def is_linear(self) -> bool:
         """True (h = H x + bias)."""
         return True
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """Compiled form (kind ``SENSOR_WHEEL``, params ``[v_index, omega_index, mean_v,
+        mean_omega]``)."""
+        vv, vw = _var_or_none(self.noise_v), _var_or_none(self.noise_omega)
+        if vv is None or vw is None:
+            return None
+        params = [
+            int(self.v_index),
+            int(self.omega_index),
+            float(self.noise_v.mean),
+            float(self.noise_omega.mean),
+        ]
+        return _spec.sensor_spec(_spec.SENSOR_WHEEL, params, 2, np.diag([vv, vw]), True)
 
     def _g(self, x: Array) -> Array:
         xs = _state(x, int(self.state_dim))
