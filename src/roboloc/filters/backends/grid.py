@@ -1,0 +1,838 @@
+"""Compiled grid (histogram) filter over the one schedule (eq. 38-39), 1-D to 3-D.
+
+The backend runs :class:`~roboloc.filters.grid.GridFilter` in its convolution mode, i.e. for
+the position-only random walk (``x' = x + u dt + w``, ``w ~ N(0, sigma_rate^2 dt I)``, the
+only motion the grid filter offers through ``roboloc run``), with every sensor that has a
+compiled form (:mod:`._blocks` for ``h``, :mod:`._noise` for the noise family's exact log
+density, heavy tails included). It reproduces the reference filter's numbers to round-off,
+step by step:
+
+* the belief is held on its *support box*, the smallest box of cells with non-zero
+  probability (every other cell is exactly zero and contributes nothing to any sum);
+* prediction (eq. 38): the Gaussian kernel of ``Q`` in cell units is the outer product of one
+  normalised 1-D kernel per axis (sub-cell shift for a resolved noise, bilinear interpolation
+  of the fractional shift otherwise, ``truncate`` standard deviations wide), applied as one
+  direct 1-D convolution per axis on the box, clipped to the grid; when the reference's
+  whole-grid convolution would use the FFT (``scipy.signal.choose_conv_method``'s rule,
+  reproduced here), its round-off floor (cells below 1e-13 of the peak set to zero) is
+  applied; the mass carried off the grid is renormalised away;
+* update (eq. 39): one pass over the box evaluates ``h`` and ``log p(z | x)`` at each cell
+  centre and the innovation moments ``E[h]``, ``S = Cov[h] + R`` under the predicted belief,
+  a chi-square gate rejects on the NIS, the posterior is normalised by log-sum-exp;
+* the summary per epoch is the mean and covariance of the cell masses (point masses at the
+  centres), before (predicted) and after the epoch's updates.
+
+Work per epoch is proportional to the cells in the support box, without Python in the loop.
+The kernel is single-threaded: the box is usually a few thousand cells, too small to share.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.errors import ConfigError, NumericalError, ShapeError
+from roboloc.filters.backends._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
+from roboloc.filters.backends._noise import noise_logpdf
+from roboloc.filters.grid import GridBelief, GridFilter
+from roboloc.models import _spec
+from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
+
+__all__ = ["handles", "run", "supports"]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+_OK = 0
+_ERR_LEFT_GRID = 1
+_ERR_BAD_LL = 2
+_ERR_ZERO_LIK = 3
+_ERR_S_NOT_PD = 4
+
+_FFT_FLOOR = 1e-13  # roboloc.filters.grid._FFT_FLOOR
+
+
+# --------------------------------------------------------------------------------------------
+# prediction
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _fft_would_be_used(shape, klen, nd):
+    """scipy.signal.choose_conv_method(grid, kernel, mode="full") == "fft" for float input
+    (the operation-count rule of scipy's ``_fftconv_faster``)."""
+    prod_x = 1.0
+    prod_h = 1.0
+    n_out = 1.0
+    for a in range(nd):
+        prod_x *= shape[a]
+        prod_h *= klen[a]
+        n_out *= shape[a] + klen[a] - 1
+    fft_ops = 3.0 * n_out * math.log(n_out)
+    if nd == 1:
+        direct_ops = prod_x * prod_h
+        return 1.7649070e-9 * fft_ops < 2.1414831e-10 * direct_ops - 1e-3
+    direct_ops = min(prod_x, prod_h) * n_out
+    return 1.99817e-9 * fft_ops < 1.66174e-8 * direct_ops - 1e-4
+
+
+@njit(cache=True)
+def _axis_kernel(dc, q, resolved, truncate, out):
+    """One axis of GridFilter._make_kernel (separable case): taps into ``out``; returns
+    (number of taps, offset of the first tap in cells)."""
+    sig = math.sqrt(max(q, 0.0))
+    half = math.ceil(truncate * sig) + 1
+    if resolved:
+        centre = dc
+        lo = math.floor(centre - half)
+        hi = math.ceil(centre + half)
+        base = 0.0
+        frac = 0.0
+        qr = q
+    else:
+        base = math.floor(dc)
+        frac = dc - base
+        centre = 0.0
+        lo = -half
+        hi = half
+        qr = q + 1e-12
+    L = int(hi - lo) + 1
+    emax = -math.inf
+    for i in range(L):
+        off = (lo + i) - centre
+        e = -0.5 * off * off / qr
+        out[i] = e
+        if e > emax:
+            emax = e
+    s = 0.0
+    for i in range(L):
+        out[i] = math.exp(out[i] - emax)
+        s += out[i]
+    for i in range(L):
+        out[i] /= s
+    if not resolved:
+        # convolve with the tent [1 - frac, frac]: L + 1 taps
+        out[L] = out[L - 1] * frac
+        for i in range(L - 1, 0, -1):
+            out[i] = out[i] * (1.0 - frac) + out[i - 1] * frac
+        out[0] = out[0] * (1.0 - frac)
+        L += 1
+    return L, int(lo + base)
+
+
+@njit(cache=True)
+def _conv_axis(src, dst, axis, lo, hi, k, L, g0, n_grid):
+    """dst = full convolution of src[box] with k along ``axis``, clipped to [0, n_grid).
+
+    The box is ``lo``/``hi`` (3,); full-output index i sits at grid index g0 + i. On return
+    lo/hi hold the output box; returns False if none of it is on the grid. Taps are summed in
+    ascending order, like the reference's per-tap accumulation.
+    """
+    n = hi[axis] - lo[axis]
+    out_lo = max(0, g0)
+    out_hi = min(n_grid, g0 + n + L - 1)
+    if out_hi <= out_lo:
+        return False
+    b0 = lo[axis]
+    olo = [lo[0], lo[1], lo[2]]
+    ohi = [hi[0], hi[1], hi[2]]
+    olo[axis] = out_lo
+    ohi[axis] = out_hi
+    for i0 in range(olo[0], ohi[0]):
+        for i1 in range(olo[1], ohi[1]):
+            for i2 in range(olo[2], ohi[2]):
+                dst[i0, i1, i2] = 0.0
+    for g in range(out_lo, out_hi):
+        # output grid index g receives src[b0 + i] k[j] with g = g0 + i + j
+        for j in range(L):
+            i = g - g0 - j
+            if i < 0 or i >= n:
+                continue
+            kj = k[j]
+            s_ = b0 + i
+            if axis == 0:
+                for i1 in range(olo[1], ohi[1]):
+                    for i2 in range(olo[2], ohi[2]):
+                        dst[g, i1, i2] += kj * src[s_, i1, i2]
+            elif axis == 1:
+                for i0 in range(olo[0], ohi[0]):
+                    for i2 in range(olo[2], ohi[2]):
+                        dst[i0, g, i2] += kj * src[i0, s_, i2]
+            else:
+                for i0 in range(olo[0], ohi[0]):
+                    for i1 in range(olo[1], ohi[1]):
+                        dst[i0, i1, g] += kj * src[i0, i1, s_]
+    lo[axis] = out_lo
+    hi[axis] = out_hi
+    return True
+
+
+@njit(cache=True)
+def _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf):
+    """Eq. 38 on the box, in place on lp/lo/hi; returns the retained mass (0: all left)."""
+    x0 = np.zeros(nd)
+    disp = np.empty(nd)
+    Q = np.empty((nd, nd))
+    motion_f(mkind, mp, x0, u, dt, disp)
+    motion_Q(mkind, mp, x0, u, dt, Q)
+    qmin = math.inf
+    anyq = False
+    for a in range(nd):
+        qa = Q[a, a] / (res[a] * res[a])
+        if qa != 0.0:
+            anyq = True
+        if qa < qmin:
+            qmin = qa
+    resolved = anyq and qmin >= 0.25
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                A[i0, i1, i2] = math.exp(lp[i0, i1, i2])
+    klen = np.ones(3, dtype=np.int64)
+    src = A
+    dst = B
+    for a in range(nd):
+        L, off = _axis_kernel(
+            disp[a] / res[a], Q[a, a] / (res[a] * res[a]), resolved, truncate, kbuf
+        )
+        klen[a] = L
+        if not _conv_axis(src, dst, a, lo, hi, kbuf, L, lo[a] + off, shape[a]):
+            return 0.0
+        src, dst = dst, src
+    out = src
+    floor = _fft_would_be_used(shape, klen, nd)
+    peak = 0.0
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = out[i0, i1, i2]
+                if v < 0.0:
+                    v = 0.0
+                    out[i0, i1, i2] = 0.0
+                if v > peak:
+                    peak = v
+    cut = _FFT_FLOOR * peak if floor else 0.0
+    total = 0.0
+    nlo = [hi[0], hi[1], hi[2]]
+    nhi = [lo[0], lo[1], lo[2]]
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = out[i0, i1, i2]
+                if v < cut:
+                    v = 0.0
+                    out[i0, i1, i2] = 0.0
+                if v > 0.0:
+                    total += v
+                    nlo[0] = min(nlo[0], i0)
+                    nhi[0] = max(nhi[0], i0 + 1)
+                    nlo[1] = min(nlo[1], i1)
+                    nhi[1] = max(nhi[1], i1 + 1)
+                    nlo[2] = min(nlo[2], i2)
+                    nhi[2] = max(nhi[2], i2 + 1)
+    if not total > 0.0:
+        return 0.0
+    lt = math.log(total)
+    for a in range(3):
+        lo[a] = nlo[a]
+        hi[a] = nhi[a]
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = out[i0, i1, i2]
+                lp[i0, i1, i2] = (math.log(v) if v > 0.0 else -math.inf) - lt
+    return total
+
+
+# --------------------------------------------------------------------------------------------
+# update and summary
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _update(
+    lp,
+    lo,
+    hi,
+    nd,
+    ax0,
+    ax1,
+    ax2,
+    skind,
+    spar,
+    m,
+    R,
+    nkind,
+    npar,
+    nmean,
+    z,
+    gate,
+    hbuf,
+    llbuf,
+    innov,
+    S,
+    status,
+):
+    """Eq. 39 on the box, in place on lp; returns (nis, loglik, accepted)."""
+    x = np.zeros(nd)
+    h = np.zeros(max(m, 1))
+    zhat = np.zeros(m)
+    c = 0
+    for i0 in range(lo[0], hi[0]):
+        x[0] = ax0[i0]
+        for i1 in range(lo[1], hi[1]):
+            if nd > 1:
+                x[1] = ax1[i1]
+            for i2 in range(lo[2], hi[2]):
+                if nd > 2:
+                    x[2] = ax2[i2]
+                sensor_h(skind, spar, x, h)
+                ll = 0.0
+                for r in range(m):
+                    hbuf[c, r] = h[r]
+                    ll += noise_logpdf(nkind[r], npar[r], z[r] - h[r] + nmean[r])
+                if math.isnan(ll) or ll == math.inf:
+                    status[0] = _ERR_BAD_LL
+                    return 0.0, 0.0, False
+                llbuf[c] = ll
+                w = math.exp(lp[i0, i1, i2])
+                for r in range(m):
+                    zhat[r] += w * h[r]
+                c += 1
+    for r in range(m):
+        for q in range(m):
+            S[r, q] = 0.0
+    jmax = -math.inf
+    c = 0
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = lp[i0, i1, i2]
+                w = math.exp(v)
+                for r in range(m):
+                    dr = hbuf[c, r] - zhat[r]
+                    for q in range(r + 1):
+                        S[r, q] += w * dr * (hbuf[c, q] - zhat[q])
+                jt = v + llbuf[c]
+                llbuf[c] = jt
+                if jt > jmax:
+                    jmax = jt
+                c += 1
+    for r in range(m):
+        for q in range(r + 1):
+            S[r, q] += R[r, q]
+            S[q, r] = S[r, q]
+        innov[r] = z[r] - zhat[r]
+    Lc = np.zeros((m, m))
+    sol = np.zeros(m)
+    if not chol(S, Lc, m):
+        status[0] = _ERR_S_NOT_PD
+        return 0.0, 0.0, False
+    cho_solve_vec(Lc, innov, sol, m)
+    nis = 0.0
+    for r in range(m):
+        nis += innov[r] * sol[r]
+    if jmax == -math.inf:
+        loglik = -math.inf
+    else:
+        acc = 0.0
+        for q in range(c):
+            acc += math.exp(llbuf[q] - jmax)
+        loglik = jmax + math.log(acc)
+    if nis > gate:
+        return nis, loglik, False
+    if not math.isfinite(loglik):
+        status[0] = _ERR_ZERO_LIK
+        return nis, loglik, True
+    c = 0
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                lp[i0, i1, i2] = llbuf[c] - loglik
+                c += 1
+    return nis, loglik, True
+
+
+@njit(cache=True)
+def _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean, cov):
+    """Mean (nd,) and covariance (nd, nd) of the cell masses exp(lp) on the box."""
+    x = np.zeros(3)
+    for a in range(nd):
+        mean[a] = 0.0
+    for i0 in range(lo[0], hi[0]):
+        x[0] = ax0[i0]
+        for i1 in range(lo[1], hi[1]):
+            x[1] = ax1[i1]
+            for i2 in range(lo[2], hi[2]):
+                x[2] = ax2[i2]
+                w = math.exp(lp[i0, i1, i2])
+                for a in range(nd):
+                    mean[a] += w * x[a]
+    for a in range(nd):
+        for b in range(nd):
+            cov[a, b] = 0.0
+    for i0 in range(lo[0], hi[0]):
+        x[0] = ax0[i0] - mean[0]
+        for i1 in range(lo[1], hi[1]):
+            x[1] = ax1[i1] - (mean[1] if nd > 1 else 0.0)
+            for i2 in range(lo[2], hi[2]):
+                x[2] = ax2[i2] - (mean[2] if nd > 2 else 0.0)
+                w = math.exp(lp[i0, i1, i2])
+                for a in range(nd):
+                    for b in range(a + 1):
+                        cov[a, b] += w * x[a] * x[b]
+    for a in range(nd):
+        for b in range(a):
+            cov[b, a] = cov[a, b]
+
+
+@njit(cache=True)
+def _run(
+    lp,
+    A,
+    B,
+    lo,
+    hi,
+    nd,
+    shape,
+    ax0,
+    ax1,
+    ax2,
+    res,
+    truncate,
+    mkind,
+    mp,
+    u_init,
+    ctrl_row,
+    ctrl_u,
+    t,
+    t_start,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    s_kind,
+    s_par,
+    s_dim,
+    s_R,
+    s_gate,
+    n_kind,
+    n_par,
+    n_mean,
+    hbuf,
+    llbuf,
+    kbuf,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    tr_innov,
+    tr_S,
+    tr_nis,
+    tr_ll,
+    tr_acc,
+    status,
+):
+    u = u_init.copy()
+    t_prev = t_start
+    for k in range(t.shape[0]):
+        dt = t[k] - t_prev
+        if dt > 0.0:
+            kept = _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf)
+            if not kept > 0.0:
+                status[0] = _ERR_LEFT_GRID
+                status[1] = k
+                status[2] = -1
+                return
+        _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean_p[k], cov_p[k])
+        for j in range(upd_ptr[k], upd_ptr[k + 1]):
+            s = upd_sensor[j]
+            m = s_dim[s]
+            nis, ll, acc = _update(
+                lp,
+                lo,
+                hi,
+                nd,
+                ax0,
+                ax1,
+                ax2,
+                s_kind[s],
+                s_par[s],
+                m,
+                s_R[s],
+                n_kind[s],
+                n_par[s],
+                n_mean[s],
+                upd_z[j],
+                s_gate[s],
+                hbuf,
+                llbuf,
+                tr_innov[j],
+                tr_S[j],
+                status,
+            )
+            if status[0] != _OK:
+                status[1] = k
+                status[2] = j
+                return
+            tr_nis[j] = nis
+            tr_ll[j] = ll
+            tr_acc[j] = acc
+        _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean[k], cov[k])
+        r = ctrl_row[k]
+        if r >= 0:
+            for i in range(u.shape[0]):
+                u[i] = ctrl_u[r, i]
+        t_prev = t[k]
+
+
+# --------------------------------------------------------------------------------------------
+# the backend contract
+# --------------------------------------------------------------------------------------------
+
+
+def handles(filt: Any) -> bool:
+    """True for :class:`~roboloc.filters.grid.GridFilter`."""
+    return isinstance(filt, GridFilter)
+
+
+def _noise_families(sensor: Any, spec: Any) -> list[Any] | None:
+    """The noise family of each measurement component, or None if unknown."""
+    if spec.kind == _spec.SENSOR_POSITION:
+        return [Gaussian1D(float(sensor.sigma))] * int(spec.dim)
+    noise = getattr(sensor, "noise", None)
+    if noise is None or int(spec.dim) != 1:
+        return None
+    return [noise]
+
+
+def _motion(filt: GridFilter, model: Any) -> tuple[Any, str | None]:
+    name = type(model.motion).__name__
+    fn = getattr(model.motion, "compiled_spec", None)
+    spec = fn() if callable(fn) else None
+    if spec is None:
+        return None, f"motion {name} has no compiled form"
+    if spec.kind != _spec.MOTION_RANDOM_WALK or int(spec.params[0]) != int(spec.dim):
+        return None, (
+            f"motion {name} (kind {_spec.MOTION_KINDS.get(spec.kind, spec.kind)}): the compiled "
+            "grid filter runs the position-only random walk (convolution mode)"
+        )
+    if int(spec.dim) != filt.grid.ndim:
+        return None, f"motion {name} has dimension {spec.dim}, the grid {filt.grid.ndim} axes"
+    return spec, None
+
+
+def _sensor_tables(
+    model: Any, names: tuple[str, ...], nd: int
+) -> tuple[dict[str, Any] | None, str | None]:
+    """Flat sensor and noise tables in ``names`` order, or the reason they cannot be built."""
+    specs, noises = [], []
+    for nm in names:
+        s = model.sensors[nm]
+        cls = type(s).__name__
+        if getattr(s, "residual", None) is not None:
+            return None, f"sensor {nm!r} ({cls}) has a circular residual, not compiled"
+        sd = getattr(s, "state_dim", None)
+        if sd is not None and int(sd) != nd:
+            return None, f"sensor {nm!r} ({cls}) reads a state of dimension {sd}, the grid has {nd}"
+        fn = getattr(s, "compiled_spec", None)
+        spec = fn() if callable(fn) else None
+        if spec is None:
+            return None, f"sensor {nm!r} ({cls}) has no compiled form"
+        fam = _noise_families(s, spec)
+        if fam is None:
+            return None, f"sensor {nm!r} ({cls}) has no compiled noise family"
+        ns = []
+        for f in fam:
+            g = getattr(f, "compiled_spec", None)
+            nsp = g() if callable(g) else None
+            if nsp is None:
+                return None, f"sensor {nm!r} ({cls}): noise {type(f).__name__} has no compiled form"
+            ns.append(nsp)
+        if not np.all(np.isfinite(spec.R)):
+            return None, f"sensor {nm!r} ({cls}) has a non-finite R"
+        specs.append(spec)
+        noises.append(ns)
+    S = len(names)
+    mm = max([int(sp.dim) for sp in specs] + [1])
+    P = max([sp.params.shape[0] for sp in specs] + [1])
+    tab: dict[str, Any] = {
+        "s_kind": np.array([sp.kind for sp in specs], dtype=np.int64).reshape(S),
+        "s_par": np.zeros((S, P)),
+        "s_dim": np.array([int(sp.dim) for sp in specs], dtype=np.int64).reshape(S),
+        "s_R": np.zeros((S, mm, mm)),
+        "n_kind": np.zeros((S, mm), dtype=np.int64),
+        "n_par": np.zeros((S, mm, NOISE_PARAMS)),
+        "n_mean": np.zeros((S, mm)),
+        "mm": mm,
+    }
+    for i, (sp, ns) in enumerate(zip(specs, noises, strict=True)):
+        tab["s_par"][i, : sp.params.shape[0]] = sp.params
+        m = int(sp.dim)
+        tab["s_R"][i, :m, :m] = sp.R
+        for c, nsc in enumerate(ns):
+            tab["n_kind"][i, c] = nsc.kind
+            tab["n_par"][i, c] = nsc.params
+            tab["n_mean"][i, c] = nsc.mean
+    return tab, None
+
+
+def supports(filt: Any, model: Any, prior: Any) -> str | None:
+    """None if this backend can run ``filt`` on ``model`` from ``prior``, else the reason."""
+    if not isinstance(filt, GridFilter):
+        return f"filter {type(filt).__name__} is not a GridFilter"
+    if filt.mode == "dense":
+        return "mode='dense': the compiled grid filter runs the convolution mode only"
+    _, why = _motion(filt, model)
+    if why is not None:
+        return why
+    _, why = _sensor_tables(model, tuple(model.sensors), filt.grid.ndim)
+    if why is not None:
+        return why
+    if not isinstance(prior, (Gaussian, GridBelief)):
+        return f"prior {type(prior).__name__} is neither a Gaussian nor a GridBelief"
+    return None
+
+
+def run(
+    filt: GridFilter,
+    model: Any,
+    prior: Any,
+    schedule: Any,
+    *,
+    rng: np.random.Generator | None = None,
+    gates: dict[str, float] | None = None,
+    t0: float | None = None,
+    u0: Any = None,
+) -> FilterResult:
+    """Run the compiled grid filter over ``schedule`` (see the module docstring).
+
+    Parameters
+    ----------
+    filt : GridFilter
+        Its grid and ``truncate`` are used.
+    model : StateSpaceModel
+        Random-walk motion of the grid's dimension; sensors with compiled forms.
+    prior : Gaussian or GridBelief
+        Belief at ``t0`` (``filt.initialize`` evaluates a Gaussian at the cells).
+    schedule : Schedule
+        The run's epochs and updates (:func:`~roboloc.filters.backends._schedule.compile_stream`).
+    rng : ignored (the grid filter is deterministic)
+    gates : mapping sensor -> NIS threshold, optional
+    t0 : float, optional
+        Prior time (s); the first epoch's time by default.
+    u0 : array_like, optional
+        Velocity held until the first control measurement (zeros if None).
+
+    Returns
+    -------
+    FilterResult
+        ``cross`` is NaN (the grid filter is not smoothable).
+
+    Raises
+    ------
+    ConfigError
+        The combination is not supported (the message names the piece).
+    NumericalError
+        All the mass left the grid, a log density is NaN or +inf, a measurement has zero
+        likelihood wherever the belief has mass, or S is not positive definite (naming the
+        stream position).
+    """
+    why = supports(filt, model, prior)
+    if why is not None:
+        raise ConfigError(f"backend 'grid': {why}")
+    spec, _ = _motion(filt, model)
+    names = tuple(schedule.sensor_names)
+    grid = filt.grid
+    nd = grid.ndim
+    tab, why = _sensor_tables(model, names, nd)
+    if tab is None:
+        raise ConfigError(f"backend 'grid': {why}")
+    belief = filt.initialize(prior)
+    box, sub = belief._boxed()
+    shape3 = np.ones(3, dtype=np.int64)
+    shape3[:nd] = grid.shape
+    lp = np.full(tuple(int(v) for v in shape3), -np.inf)
+    lo = np.zeros(3, dtype=np.int64)
+    hi = np.ones(3, dtype=np.int64)
+    for a, (b0, b1) in enumerate(box):
+        lo[a], hi[a] = b0, b1
+    lp[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = sub.reshape(tuple(hi - lo))
+    A = np.empty_like(lp)
+    B = np.empty_like(lp)
+    axes = [np.asarray(grid.axes[a], dtype=np.float64) if a < nd else np.zeros(1) for a in range(3)]
+    res = np.asarray(grid.resolution, dtype=np.float64)
+
+    k_u = max(int(spec.n_control), 1)
+    u_init = np.zeros(k_u)
+    if u0 is not None:
+        a0 = np.asarray(u0, dtype=np.float64).reshape(-1)
+        if a0.shape[0] != int(spec.n_control):
+            raise ShapeError(f"u0: expected a control of shape ({spec.n_control},), got {a0.shape}")
+        u_init[:] = a0
+    ctrl_u = np.zeros((max(schedule.ctrl_u.shape[0], 1), k_u))
+    if schedule.ctrl_u.shape[0]:
+        bad = np.flatnonzero(schedule.ctrl_dim != int(spec.n_control))
+        if bad.size:
+            row = int(bad[0])
+            raise ShapeError(
+                f"control row {row}: expected a control of shape ({spec.n_control},), got "
+                f"({int(schedule.ctrl_dim[row])},)"
+            )
+        ctrl_u[: schedule.ctrl_u.shape[0]] = schedule.ctrl_u[:, :k_u]
+    gates = gates or {}
+    s_gate = np.array([float(gates.get(nm, math.inf)) for nm in names]).reshape(len(names))
+
+    T = schedule.n_epochs
+    U = int(schedule.upd_sensor.shape[0])
+    mm = int(tab["mm"])
+    upd_z = np.zeros((U, mm))
+    zc = min(mm, schedule.upd_z.shape[1])
+    upd_z[:, :zc] = schedule.upd_z[:, :zc]
+    t_sched = np.asarray(schedule.t, dtype=np.float64)
+    t_start = float(t_sched[0]) if t0 is None else float(t0)
+    n_cells = grid.n_cells
+    hbuf = np.empty((n_cells, mm))
+    llbuf = np.empty(n_cells)
+    # taps per axis: 2 ceil(truncate sigma) + 4 at most; sigma from the largest dt
+    dts = np.diff(np.concatenate([[t_start], t_sched]))
+    q = np.empty((nd, nd))
+    motion_Q(int(spec.kind), np.asarray(spec.params), np.zeros(nd), u_init, float(dts.max()), q)
+    s_max = float(np.sqrt(np.max(np.diag(q) / res**2)))
+    kbuf = np.empty(2 * math.ceil(filt.truncate * s_max) + 8)
+
+    mean = np.empty((T, nd))
+    cov = np.empty((T, nd, nd))
+    mean_p = np.empty((T, nd))
+    cov_p = np.empty((T, nd, nd))
+    tr_innov = np.zeros((U, mm))
+    tr_S = np.zeros((U, mm, mm))
+    tr_nis = np.zeros(U)
+    tr_ll = np.zeros(U)
+    tr_acc = np.zeros(U, dtype=np.bool_)
+    status = np.zeros(3, dtype=np.int64)
+    start = time.perf_counter()
+    _run(
+        lp,
+        A,
+        B,
+        lo,
+        hi,
+        nd,
+        shape3,
+        axes[0],
+        axes[1],
+        axes[2],
+        res,
+        float(filt.truncate),
+        int(spec.kind),
+        np.array(spec.params, dtype=np.float64),
+        u_init,
+        np.asarray(schedule.ctrl_row, dtype=np.int64),
+        ctrl_u,
+        t_sched,
+        t_start,
+        np.asarray(schedule.upd_ptr, dtype=np.int64),
+        np.asarray(schedule.upd_sensor, dtype=np.int64),
+        upd_z,
+        tab["s_kind"],
+        tab["s_par"],
+        tab["s_dim"],
+        tab["s_R"],
+        s_gate,
+        tab["n_kind"],
+        tab["n_par"],
+        tab["n_mean"],
+        hbuf,
+        llbuf,
+        kbuf,
+        mean,
+        cov,
+        mean_p,
+        cov_p,
+        tr_innov,
+        tr_S,
+        tr_nis,
+        tr_ll,
+        tr_acc,
+        status,
+    )
+    runtime = time.perf_counter() - start
+    if status[0] != _OK:
+        _raise(status, schedule, names)
+    traces = _traces(schedule, names, t_sched, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
+    log.debug("grid backend: %d cells, %d epochs in %.3f s", n_cells, T, runtime)
+    return FilterResult(
+        t=t_sched.copy(),
+        mean=mean,
+        cov=cov,
+        mean_pred=mean_p,
+        cov_pred=cov_p,
+        cross=np.full((T, nd, nd), np.nan),
+        traces=traces,
+        n_skipped=dict(schedule.n_skipped),
+        filter_name=type(filt).__name__,
+        runtime_s=runtime,
+    )
+
+
+def _raise(status: NDArray[np.int64], schedule: Any, names: tuple[str, ...]) -> None:
+    code, k, j = (int(v) for v in status)
+    t = float(schedule.t[k])
+    if j < 0:
+        pos = int(schedule.epoch_pos[k])
+        raise NumericalError(
+            f"stream position {pos} (prediction to t={t:.6f} s): all probability mass left "
+            "the grid; enlarge the grid"
+        )
+    pos = int(schedule.upd_pos[j])
+    s = int(schedule.upd_sensor[j])
+    z = schedule.upd_z[j, : int(schedule.sensor_dims[s])]
+    where = f"stream position {pos} (sensor {names[s]!r}, t={t:.6f} s)"
+    if code == _ERR_BAD_LL:
+        raise NumericalError(f"{where}: sensor logpdf is NaN or +inf on the grid")
+    if code == _ERR_S_NOT_PD:
+        raise NumericalError(f"{where}: innovation covariance S is not positive definite")
+    raise NumericalError(
+        f"{where}: measurement z={z.tolist()} has zero likelihood on every cell with "
+        "probability; the grid cannot represent this posterior"
+    )
+
+
+def _traces(
+    schedule: Any,
+    names: tuple[str, ...],
+    t: Array,
+    innov: Array,
+    S: Array,
+    nis: Array,
+    ll: Array,
+    acc: NDArray[np.bool_],
+) -> dict[str, SensorTrace]:
+    sens = np.asarray(schedule.upd_sensor, dtype=np.int64)
+    if sens.size == 0:
+        return {}
+    epoch = schedule.upd_epoch
+    codes, first = np.unique(sens, return_index=True)
+    out: dict[str, SensorTrace] = {}
+    for c in codes[np.argsort(first)]:
+        sel = np.flatnonzero(sens == c)
+        m = int(schedule.sensor_dims[c])
+        out[names[int(c)]] = SensorTrace(
+            t=t[epoch[sel]],
+            row=epoch[sel].astype(np.int64),
+            innovation=innov[sel, :m].copy(),
+            S=S[sel, :m, :m].copy(),
+            nis=nis[sel].copy(),
+            loglik=ll[sel].copy(),
+            accepted=acc[sel].copy(),
+        )
+    return out
