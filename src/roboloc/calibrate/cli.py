@@ -437,15 +437,11 @@ def read_campaign(
     table, _ = read_calibration_csv(p / meta.get("files", {}).get("data", "data.csv"), kind)
     if meta.get("simulated") is True:
         camp = meta.get("campaign")
-        if not isinstance(camp, Mapping) and kind == "uwb":  # folders written before 0.x
+        if not isinstance(camp, Mapping):  # not recorded: the simulated protocol of its kind
             prm = meta.get("params", {})
-            camp = {
-                "simulated": True,
-                "protocol": "uwb_grid",
-                **{k: prm[k] for k in ("nx", "ny", "n_per_point") if k in prm},
-            }
-        if isinstance(camp, Mapping):
-            table.attrs["roboloc_campaign"] = dict(camp)
+            camp = {"simulated": True, "protocol": f"{kind}_grid" if kind == "uwb" else kind}
+            camp.update({k: prm[k] for k in ("nx", "ny", "n_per_point") if k in prm})
+        table.attrs["roboloc_campaign"] = dict(camp)
     static = None
     sname = meta.get("files", {}).get("static")
     if sname:

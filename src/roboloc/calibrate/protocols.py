@@ -1484,7 +1484,6 @@ def simulate_uwb_campaign(
     return out
 
 
-
 @dataclass(frozen=True)
 class UwbCalibration:
     """Result of :func:`analyse_uwb`.
@@ -1532,6 +1531,8 @@ class UwbCalibration:
     nlos_method : str
     excluded : tuple
         Index labels of the input table's rows excluded as outliers.
+    nlos_flagged : tuple
+        Index labels of the rows flagged NLOS.
     """
 
     pooled: ErrorStatistics
@@ -1553,6 +1554,7 @@ class UwbCalibration:
     criterion: str = "bic"
     nlos_method: str = "mixture"
     excluded: tuple[Any, ...] = ()
+    nlos_flagged: tuple[Any, ...] = ()
 
     @property
     def simulated_grid(self) -> bool:
@@ -2035,6 +2037,7 @@ def analyse_uwb(
         criterion=criterion,
         nlos_method=nlos_method,
         excluded=tuple(df.index[df["outlier"] != ""].tolist()),
+        nlos_flagged=tuple(use.index[use["flag"].astype(bool)].tolist()),
     )
 
 
