@@ -10,7 +10,7 @@ from conftest import REPO
 from roboloc.cli.main import main
 from roboloc.io import read_log
 from roboloc.io.estimate import read_estimate
-from roboloc.localize import RunConfig, localize
+from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import load_scenario, simulate
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import tomllib
 
 import numpy as np
 import pandas as pd
@@ -17,7 +18,7 @@ from roboloc.io.estimate import (
     write_estimate,
 )
 from roboloc.io.log import Log
-from roboloc.localize import RunConfig, localize
+from roboloc.pipeline import RunConfig, localize
 
 ANCHORS = {
     "A1": (0.0, 0.0, 2.0),
@@ -78,12 +79,22 @@ def test_write_read_round_trip_is_exact(tmp_path, filt: str) -> None:
     out = write_estimate(est, tmp_path / "est")
     files = sorted(p.name for p in out.iterdir())
     expected = {"estimate.csv", "result.npz", "run.toml", "trajectory.tum"}
+    expected |= {"model.json", "stream.npz"}  # what evaluation needs (no config re-planning)
     expected |= {innovation_filename(f"uwb_range/{a}") for a in ANCHORS}
     if filt == "pf":
         expected.add("ess.csv")
     assert set(files) == expected
     back = read_estimate(out)
     _same(est, back)
+    # the resolved model and the stream come back exactly
+    assert back.model == est.model
+    assert est.stream is not None and back.stream is not None
+    assert [(m.t, m.sensor) for m in back.stream] == [(m.t, m.sensor) for m in est.stream]
+    for m1, m2 in zip(back.stream, est.stream, strict=True):
+        np.testing.assert_array_equal(m1.z, m2.z)
+    run = tomllib.loads((out / "run.toml").read_text())
+    assert run["backend"] == getattr(est.result, "backend", "reference")
+    assert run["resolved"]["backend"] == run["backend"]
     if filt == "pf":
         np.testing.assert_array_equal(back.ess, est.ess)
     # header: t, position, other states, upper-triangle covariance

@@ -17,11 +17,11 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, ModelError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
+from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.run import run_filter
 from roboloc.models.base import numerical_jacobian
 from roboloc.models.inertial3d import (
     GRAVITY,
-    ErrorStateEKF,
     Inertial3D,
     Tdoa3D,
     imu_controls,

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from conftest import REPO
-from roboloc.localize import RunConfig, localize
+from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import load_scenario, simulate
 
 

@@ -117,7 +117,7 @@ def test_run_pipeline_uses_imu_and_odometry_as_measurements_with_ctrv():
     import tomllib
 
     from conftest import REPO
-    from roboloc.localize import RunConfig, localize, plan_run
+    from roboloc.pipeline import RunConfig, localize, plan_run
     from roboloc.sim import parse_scenario, simulate
 
     data = tomllib.loads((REPO / "examples" / "corridor.toml").read_text())

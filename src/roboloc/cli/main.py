@@ -66,12 +66,22 @@ def run(
     noise: Annotated[Path | None, typer.Option("--noise", help="Noise-model TOML.")] = None,
     config: Annotated[Path | None, typer.Option("--config", help="Run config TOML.")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Random seed.")] = None,
+    backend: Annotated[
+        str | None,
+        typer.Option("--backend", help="auto (default), reference or compiled."),
+    ] = None,
+    dims: Annotated[
+        int | None,
+        typer.Option("--dims", help="Position dimension 2 or 3 (default: the log's meta.toml)."),
+    ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Run a filter over LOG_DIR and write the estimate folder OUT (docs/run.md)."""
-    from roboloc.localize import run_from_cli
+    from roboloc.pipeline import run_from_cli
 
-    path = run_from_cli(log_dir, filter, sensors, noise, config, out, seed, overwrite)
+    path = run_from_cli(
+        log_dir, filter, sensors, noise, config, out, seed, overwrite, backend=backend, dims=dims
+    )
     typer.echo(f"wrote estimate {path}")
 
 
@@ -86,7 +96,7 @@ def evaluate(
     bound: Annotated[bool, typer.Option(help="Compute the PCRLB for the run.")] = True,
 ) -> None:
     """Evaluate EST_DIR against the truth of a log: accuracy, NEES/NIS, PCRLB (docs/metrics.md)."""
-    from roboloc.eval.run import evaluate_from_cli
+    from roboloc.pipeline.evaluate import evaluate_from_cli
 
     path = evaluate_from_cli(est_dir, truth, out, align=align, bound=bound)
     typer.echo(f"wrote {path}")

@@ -1,8 +1,10 @@
 """``roboloc evaluate``: an estimate folder against the truth of a log.
 
-The estimate folder (``roboloc run``) records the configuration it was made with, so the
-evaluation rebuilds the very model and measurement schedule of the run and computes the
-posterior Cramer-Rao bound for it along the true trajectory.
+The estimate folder (``roboloc run``) stores the resolved model of the run as data (motion,
+sensor models with their noise families, prior; ``model.json``) and the measurements it
+processed (``stream.npz``), so the evaluation rebuilds the very model and measurement schedule
+of the run from the folder alone -- without the config, the noise file or any filter -- and
+computes the posterior Cramer-Rao bound for it along the true trajectory.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from roboloc.eval.metrics import Evaluation, evaluate
 from roboloc.eval.report import write_evaluation
 from roboloc.io import read_log
 from roboloc.io.estimate import read_estimate
+from roboloc.io.modelspec import StoredModel, model_from_dict
 
 __all__ = ["evaluate_estimate", "evaluate_from_cli"]
 
@@ -72,10 +75,9 @@ def evaluate_estimate(
     Raises
     ------
     DataError
-        The log has no truth, or the truth does not overlap the estimate in time.
+        The log has no truth, or the truth does not overlap the estimate in time; the estimate
+        folder lacks the stored model / stream the bound and the error split need.
     """
-    from roboloc.localize import RunConfig, plan_run
-
     est = read_estimate(Path(est_dir))
     lg = read_log(Path(log_dir))
     truth = lg.truth
@@ -89,10 +91,19 @@ def evaluate_estimate(
     tyaw = np.asarray(truth["yaw"], dtype=np.float64) if "yaw" in truth.columns else None
     pcrlb = None
     if bound:
-        plan = plan_run(lg, RunConfig.from_dict(est.config))
+        stored = _stored(est, est_dir)
         t_s, states = _truth_states(truth, est.t, est.mean, est.state_names)
         if t_s.size >= 2:
-            pcrlb = pcrlb_for_run(plan.model, plan.stream, t_s, states, plan.prior.cov)
+            assert est.stream is not None  # checked by _stored
+            pcrlb = pcrlb_for_run(
+                stored.model,
+                est.stream,
+                t_s,
+                states,
+                stored.prior.cov,
+                t0=stored.t0,
+                u0=stored.u0,
+            )
     angle = () if est.yaw_column is None else (est.yaw_column,)
     ev = evaluate(
         est.result,
@@ -105,24 +116,39 @@ def evaluate_estimate(
         pcrlb=pcrlb,
     )
     if "truth_clean" in lg.tables and len(lg.tables["truth_clean"]):
-        ev.details["error_split"] = _table_one(est, lg, pos_cols)
+        ev.details["error_split"] = _table_one(est, lg, pos_cols, _stored(est, est_dir))
     return ev
 
 
-def _table_one(est: Any, lg: Any, pos_cols: list[int]) -> dict[str, Any]:
+def _stored(est: Any, est_dir: Any) -> StoredModel:
+    """The run's model rebuilt from the folder's ``model.json`` (never from the config)."""
+    if est.model is None or est.stream is None:
+        raise DataError(
+            f"{est_dir}: the estimate folder has no model.json / stream.npz (written by an "
+            "older roboloc run); re-run roboloc run, or evaluate with --no-bound"
+        )
+    return model_from_dict(est.model, where=f"{est_dir}/model.json")
+
+
+def _table_one(est: Any, lg: Any, pos_cols: list[int], stored: StoredModel) -> dict[str, Any]:
     """The error split of Table I on the position (simulated logs hold the noise-free truth):
     e_r per step, e_m per sensor, e_p and e per epoch, and the variance reduction achieved
     by the fusion (E[e^2] / E[e_p^2]) next to the filter's own prediction (C / P)."""
     from roboloc.eval.errorsplit import error_split_from_run
-    from roboloc.localize import RunConfig, plan_run
 
-    plan = plan_run(lg, RunConfig.from_dict(est.config))
     clean = lg.tables["truth_clean"]
     t_c, states = _truth_states(clean, est.t, est.mean, est.state_names, clip=False)
     if t_c[0] > est.t[0] or t_c[-1] < est.t[-1]:
         return {"skipped": "truth_clean does not cover every epoch of the run"}
     split = error_split_from_run(
-        est.result, plan.model, plan.stream, t_c, states, state_slice=np.asarray(pos_cols)
+        est.result,
+        stored.model,
+        est.stream,
+        t_c,
+        states,
+        state_slice=np.asarray(pos_cols),
+        t0=stored.t0,
+        u0=stored.u0,
     )
     st = split.statistics()
 

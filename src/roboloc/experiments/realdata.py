@@ -5,14 +5,14 @@ subset* of the run against the dataset's own truth (the reference system), write
 :class:`~roboloc.calibrate.noisefile.NoiseModel`, run the filters on the whole run with that
 noise model, and report the accuracy on the whole run and on the held-out rest separately.
 
-* :func:`tuc_labyrinth_benchmark` goes through :func:`roboloc.localize.localize` (EKF, UKF,
+* :func:`tuc_labyrinth_benchmark` goes through :func:`roboloc.pipeline.localize` (EKF, UKF,
   PF; unicycle motion driven by the wheel odometry; chi-square-gated per-anchor ranges).
-* :func:`util_flight_benchmark` builds the 3-D inertial model of
-  :mod:`roboloc.models.inertial3d` (IMU as control input, averaged to ``imu_rate_hz``
-  increments), one :class:`~roboloc.models.inertial3d.Tdoa3D` per anchor pair with the
-  antenna lever arm, and calls :func:`~roboloc.filters.run.run_filter` directly (``localize``
-  has no 3-D inertial motion yet), with the EKF (rotation-vector attitude) or the
-  error-state EKF (:class:`~roboloc.models.inertial3d.ErrorStateEKF`).
+* :func:`util_flight_benchmark` goes through :func:`roboloc.pipeline.localize` as well, with
+  :func:`util_flight_config`: ``dims = 3``, ``motion.kind = "inertial3d"`` (the 15-state
+  model of :mod:`roboloc.models.inertial3d`, IMU as control input averaged to
+  ``imu_rate_hz`` increments), one :class:`~roboloc.models.inertial3d.Tdoa3D` per anchor pair
+  with the antenna lever arm, and the error-state EKF
+  (:class:`~roboloc.filters.eskf.ErrorStateEKF`) or the plain EKF (rotation-vector attitude).
 
 See ``docs/realdata.md`` for the figures and the command that regenerates them.
 """
@@ -23,7 +23,6 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,41 +31,30 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from roboloc.calibrate import NoiseModel, SensorNoise, describe_errors, fit_families
-from roboloc.core.belief import Gaussian
-from roboloc.core.model import StateSpaceModel
 from roboloc.core.result import FilterResult
-from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError
 from roboloc.eval.consistency import nees
-from roboloc.filters.ekf import ExtendedKalmanFilter
-from roboloc.filters.run import run_filter
 from roboloc.io.datasets import load_tuc_labyrinth, load_util_flight
-from roboloc.io.datasets.util_flight import UTIL_TAG_LEVER_ARM
 from roboloc.io.log import Log
-from roboloc.localize import RunConfig, localize, multilaterate_tdoa
 from roboloc.models.inertial3d import (
-    ErrorStateEKF,
-    Inertial3D,
-    Tdoa3D,
-    imu_controls,
     right_jacobian,
     skew,
     so3_exp,
-    so3_log,
 )
 from roboloc.models.noise import Gaussian1D
+from roboloc.pipeline import RunConfig, localize
 
 __all__ = [
     "TUC_REFERENCE",
     "UTIL_REFERENCE",
-    "UtilFlightRun",
     "antenna_track",
-    "build_util_flight_run",
     "calibrate_tuc_ranges",
     "calibrate_util",
     "tuc_initial_heading",
     "tuc_labyrinth_benchmark",
     "util_flight_benchmark",
+    "util_flight_config",
+    "util_noise_model",
 ]
 
 Array = NDArray[np.float64]
@@ -428,60 +416,37 @@ def _tdoa_gaussian(entry: SensorNoise) -> Gaussian1D:
     raise ConfigError(f"noise family {kind!r}: expected 'student_t' or 'gaussian' for uwb_tdoa")
 
 
-@dataclass(frozen=True, eq=False)
-class UtilFlightRun:
-    """The pieces of a UTIL flight run for :func:`~roboloc.filters.run.run_filter`.
-
-    Attributes
-    ----------
-    model : StateSpaceModel
-        :class:`Inertial3D` motion, sensors ``uwb_tdoa/<a>-<b>`` (:class:`Tdoa3D`), control
-        ``imu``.
-    prior : Gaussian
-        Belief (15,) at ``t0``.
-    stream : Stream
-        IMU increments and TDOA, merged in time order.
-    filt : ExtendedKalmanFilter or ErrorStateEKF
-    gate_prob : dict
-        Chi-square gate probability per sensor.
-    t0 : float
-        Prior time (s).
-    u0 : ndarray (6,)
-        First IMU increment (held before the first control epoch).
-    lever_arm : ndarray (3,)
-        Antenna in the body frame (m).
-    config : dict
-        The options used.
-    """
-
-    model: StateSpaceModel
-    prior: Gaussian
-    stream: Stream
-    filt: Any
-    gate_prob: dict[str, float]
-    t0: float
-    u0: Array
-    lever_arm: Array
-    config: dict[str, Any]
-
-    def run(self) -> FilterResult:
-        """``run_filter`` with this run's options."""
-        return run_filter(
-            self.filt,
-            self.model,
-            self.prior,
-            self.stream,
-            t0=self.t0,
-            u0=self.u0,
-            gate_prob=self.gate_prob or None,
-        )
+def util_noise_model(noise_model: NoiseModel) -> NoiseModel:
+    """The filter's noise model: every TDOA entry replaced by the core Gaussian of its
+    calibrated family (:func:`_tdoa_gaussian`; the heavy NLOS tails are left to the
+    chi-square gate), the IMU entries unchanged."""
+    out: dict[str, SensorNoise] = {}
+    for k, e in noise_model.sensors.items():
+        if k.startswith("uwb_tdoa."):
+            g = _tdoa_gaussian(e)
+            e = SensorNoise(
+                unit=e.unit,
+                n=e.n,
+                bias=g.bias,
+                sigma=g.sigma,
+                noise=g.to_dict(),
+                selected_by="manual",
+                verdict=e.verdict,
+                protocol=e.protocol + "; the filter uses the family's core N(loc, scale^2)",
+            )
+        out[k] = e
+    return NoiseModel(
+        out,
+        protocol=noise_model.protocol,
+        data_source=noise_model.data_source,
+        reference=noise_model.reference,
+        notes=noise_model.notes,
+    )
 
 
-def build_util_flight_run(
-    log: Log,
-    noise_model: NoiseModel,
+def util_flight_config(
     *,
-    error_state: bool = False,
+    error_state: bool = True,
     imu_rate_hz: float = 100.0,
     gate_prob: float = 0.99,
     prior_window: float = 1.0,
@@ -491,148 +456,46 @@ def build_util_flight_run(
     gyro_bias_sigma0: float = 0.01,
     accel_bias_walk: float = 1e-3,
     gyro_bias_walk: float = 1e-4,
-) -> UtilFlightRun:
-    """Build the 3-D IMU + TDOA run of the UTIL flight from a calibrated noise model.
+    noise_file: str | None = None,
+) -> RunConfig:
+    """The ``roboloc run`` configuration of the UTIL flight (3-D IMU + TDOA).
 
-    * Motion: :class:`Inertial3D` (15 states) with ``accel_noise`` / ``gyro_noise`` the
-      densities of the noise model's ``imu.accel`` / ``imu.gyro`` per-sample sigmas
-      (sigma / sqrt(f_imu)); bias walks ``accel_bias_walk`` (m/s^3/sqrt(Hz)),
-      ``gyro_bias_walk`` (rad/s^2/sqrt(Hz)).
-    * Controls: the 1 kHz IMU averaged to ``imu_rate_hz`` (:func:`imu_controls`); each
-      increment acts on the interval that follows its first sample.
-    * Sensors: :class:`Tdoa3D` per calibrated pair with the antenna lever arm
-      :data:`~roboloc.io.datasets.util_flight.UTIL_TAG_LEVER_ARM`, noise N(loc, scale^2) of
-      the pair's calibrated family (:func:`_tdoa_gaussian`), chi-square gate ``gate_prob``.
-    * Prior at the first stream time: antenna position from :func:`multilaterate_tdoa` on the
-      per-pair medians of the first ``prior_window`` s (the drone sits on the ground), the
-      covariance inflated by 0.05 m per axis; velocity 0 +- 0.05 m/s; roll / pitch from the
-      mean accelerometer of that window (+- 0.05 rad); yaw ``yaw0`` +- ``yaw_sigma`` (the
-      Crazyflie is placed facing +x, as the upstream estimator assumes with its identity
-      initial attitude); biases 0 +- the given sigmas.
-
-    Parameters
-    ----------
-    log : Log
-        :func:`~roboloc.io.datasets.load_util_flight` (``truth`` is not used here).
-    noise_model : NoiseModel
-        From :func:`calibrate_util`.
-    error_state : bool
-        :class:`ErrorStateEKF` with local attitude errors, or the plain EKF.
-
-    Returns
-    -------
-    UtilFlightRun
+    * ``dims = 3``, ``sensors = ["imu", "uwb_tdoa"]``, ``motion.kind = "inertial3d"``:
+      :class:`~roboloc.models.inertial3d.Inertial3D` (15 states), its noise densities the
+      noise model's ``imu.accel`` / ``imu.gyro`` per-sample sigmas over sqrt(f_imu); bias walks
+      ``accel_bias_walk`` (m/s^3/sqrt(Hz)), ``gyro_bias_walk`` (rad/s^2/sqrt(Hz)).
+    * Controls: the 1 kHz IMU averaged to ``imu_rate_hz`` (``motion.control_rate_hz``).
+    * Sensors: :class:`~roboloc.models.inertial3d.Tdoa3D` per pair with the antenna lever arm
+      of meta.toml (``tag_lever_arm``), chi-square gate ``gate_prob``.
+    * Prior: the antenna multilaterated from the per-pair medians of the first
+      ``prior_window`` s (the drone sits on the ground), velocity 0 +- 0.05 m/s, roll / pitch
+      from the mean accelerometer (+- 0.05 rad), yaw ``yaw0`` +- ``yaw_sigma`` (the Crazyflie
+      is placed facing +x), biases 0 +- the given sigmas.
+    * ``filter = "ekf"``: the error-state EKF (``error_state``) or the plain EKF on the
+      rotation vector.
     """
-    nm = noise_model
-    for k in ("imu.accel", "imu.gyro"):
-        if k not in nm.sensors or nm.sensors[k].sigma is None:
-            raise ConfigError(f"noise_model: needs a {k!r} entry with a sigma (calibrate_util)")
-    imu = log.tables["imu"]
-    ti = imu["t"].to_numpy()
-    f_imu = 1.0 / float(np.median(np.diff(ti)))
-    sa = float(nm.sensors["imu.accel"].sigma) / math.sqrt(f_imu)  # type: ignore[arg-type]
-    sg = float(nm.sensors["imu.gyro"].sigma) / math.sqrt(f_imu)  # type: ignore[arg-type]
-    motion = Inertial3D(
-        accel_noise=sa,
-        gyro_noise=sg,
-        accel_bias_walk=accel_bias_walk,
-        gyro_bias_walk=gyro_bias_walk,
-        bias=True,
-        error_state=error_state,
-    )
-    lever = np.asarray(UTIL_TAG_LEVER_ARM, dtype=np.float64)
-    anc = _anchor_xyz(log)
-    td = log.tables["uwb_tdoa"]
-    key = _pair_key(log)
-    t = td["t"].to_numpy()
-    z = td["tdoa_m"].to_numpy()
-    pairs = sorted(k.split(".", 1)[1] for k in nm.sensors if k.startswith("uwb_tdoa."))
-    if not pairs:
-        raise ConfigError("noise_model: no 'uwb_tdoa.<a>-<b>' entries (calibrate_util)")
-    sensors: dict[str, Tdoa3D] = {}
-    noises: dict[str, Gaussian1D] = {}
-    for k in pairs:
-        a, b = k.split("-")
-        if a not in anc or b not in anc:
-            raise ConfigError(f"noise_model: pair {k!r} names an anchor the log does not have")
-        noises[k] = _tdoa_gaussian(nm.sensors[f"uwb_tdoa.{k}"])
-        sensors[f"uwb_tdoa/{k}"] = Tdoa3D(
-            anc[a], anc[b], lever, noises[k], motion.dim, error_state=error_state
-        )
-    tu, u = imu_controls(
-        ti, imu[["ax", "ay", "az"]].to_numpy(), imu[["gx", "gy", "gz"]].to_numpy(), imu_rate_hz
-    )
-    per: dict[str, tuple[Array, Array]] = {"imu": (tu, u)}
-    for k in pairs:
-        m = key == k
-        per[f"uwb_tdoa/{k}"] = (t[m], z[m])
-    stream = Stream.merge(per)
-    t0 = float(stream.times[0])
-
-    # ---- prior (data of the first prior_window s only)
-    w0 = t < t0 + prior_window
-    ks = [k for k in pairs if np.any(w0 & (key == k))]
-    med = np.array([np.median(z[w0 & (key == k)]) for k in ks])
-    A = np.array([anc[k.split("-")[0]] for k in ks])
-    B = np.array([anc[k.split("-")[1]] for k in ks])
-    g0 = multilaterate_tdoa(
-        A,
-        B,
-        med,
-        [noises[k].sigma for k in ks],
-        dims=3,
-        bias=[noises[k].mean for k in ks],
-    )
-    wi = ti < t0 + prior_window
-    f0 = imu.loc[wi, ["ax", "ay", "az"]].to_numpy().mean(axis=0)
-    roll = math.atan2(f0[1], f0[2])
-    pitch = math.atan2(-f0[0], math.hypot(f0[1], f0[2]))
-    Rz = so3_exp(np.array([0.0, 0.0, yaw0]))
-    Ry = so3_exp(np.array([0.0, pitch, 0.0]))
-    Rx = so3_exp(np.array([roll, 0.0, 0.0]))
-    phi0 = so3_log(Rz @ Ry @ Rx)
-    p0 = g0.mean - so3_exp(phi0) @ lever
-    mean0 = np.r_[p0, np.zeros(3), phi0, np.zeros(6)]
-    sd = np.r_[
-        np.sqrt(np.diag(g0.cov)) + 0.05,
-        [0.05] * 3,
-        [0.05, 0.05, yaw_sigma],
-        [accel_bias_sigma0] * 3,
-        [gyro_bias_sigma0] * 3,
-    ]
-    prior = Gaussian(mean0, np.diag(sd**2))
-    filt: Any = ErrorStateEKF() if error_state else ExtendedKalmanFilter()
-    gates = {name: float(gate_prob) for name in sensors} if gate_prob < 1.0 else {}
-    config = {
-        "filter": "eskf" if error_state else "ekf",
-        "imu_rate_hz": float(imu_rate_hz),
-        "gate_prob": float(gate_prob),
-        "accel_noise_density": sa,
-        "gyro_noise_density": sg,
-        "accel_bias_walk": accel_bias_walk,
-        "gyro_bias_walk": gyro_bias_walk,
-        "accel_bias_sigma0": accel_bias_sigma0,
-        "gyro_bias_sigma0": gyro_bias_sigma0,
-        "prior_window": prior_window,
-        "yaw0": yaw0,
-        "yaw_sigma": yaw_sigma,
-        "prior_mean": mean0.tolist(),
-        "prior_std": sd.tolist(),
-        "lever_arm": lever.tolist(),
-        "tdoa_noise": {k: {"bias": v.mean, "sigma": v.sigma} for k, v in noises.items()},
-        "state_names": list(motion.state_names),
+    overrides: dict[str, Any] = {
+        "filter": "ekf",
+        "dims": 3,
+        "sensors": ["imu", "uwb_tdoa"],
+        "noise_file": noise_file,
+        "motion.kind": "inertial3d",
+        "motion.error_state": bool(error_state),
+        "motion.control_rate_hz": float(imu_rate_hz),
+        "sensor.uwb_tdoa.gate_prob": float(gate_prob),
+        "prior.window": float(prior_window),
+        "prior.reduce": "median",
+        "prior.heading": float(yaw0),
+        "prior.heading_sigma": float(yaw_sigma),
+        "prior.velocity_sigma": 0.05,
+        "prior.attitude_sigma": 0.05,
+        "bias.imu": True,
+        "bias.accel_sigma0": float(accel_bias_sigma0),
+        "bias.gyro_sigma0": float(gyro_bias_sigma0),
+        "bias.accel_bias_walk": float(accel_bias_walk),
+        "bias.gyro_bias_walk": float(gyro_bias_walk),
     }
-    return UtilFlightRun(
-        StateSpaceModel(motion, sensors, frozenset({"imu"})),
-        prior,
-        stream,
-        filt,
-        gates,
-        t0,
-        u[0].copy(),
-        lever,
-        config,
-    )
+    return RunConfig.load(overrides=overrides)
 
 
 def antenna_track(
@@ -706,7 +569,7 @@ def util_flight_benchmark(
     nm, summary = calibrate_util(log, tdoa_window=tdoa_window, imu_window=imu_window, seed=seed)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(noise_path) if noise_path is not None else Path(tmp) / "util_noise.toml"
-        nm.save(path)
+        util_noise_model(nm).save(path)
         toml_text = path.read_text()
         nm = NoiseModel.load(path)  # the run uses what the file says
     tr = log.truth
@@ -714,19 +577,31 @@ def util_flight_benchmark(
     for v in variants:
         if v not in ("ekf", "eskf"):
             raise ConfigError(f"variants: expected 'ekf' or 'eskf', got {v!r}")
-        run = build_util_flight_run(
-            log, nm, error_state=(v == "eskf"), imu_rate_hz=imu_rate_hz, gate_prob=gate_prob
+        cfg = util_flight_config(
+            error_state=(v == "eskf"), imu_rate_hz=imu_rate_hz, gate_prob=gate_prob
         )
         start = time.perf_counter()
-        res = run.run()
+        est = localize(log, cfg, noise_model=nm)
         wall = time.perf_counter() - start
-        q, P = antenna_track(res, run.lever_arm, error_state=(v == "eskf"))
+        res = est.result
+        lever = np.asarray(est.resolved["motion_details"]["lever_arm"], dtype=np.float64)
+        q, P = antenna_track(res, lever, error_state=(v == "eskf"))
         ev = (res.t >= eval_window[0]) & (res.t <= eval_window[1])
         truth = np.c_[[np.interp(res.t[ev], tr["t"], tr[c]) for c in ("x", "y", "z")]].T
         e = q[ev] - truth
         held = res.t[ev] >= tdoa_window[1]
         n_up = sum(int(s.accepted.size) for s in res.traces.values())
         n_gated = sum(int((~s.accepted).sum()) for s in res.traces.values())
+        details = dict(est.resolved["motion_details"])
+        assert est.model is not None
+        tdoa_noise = {
+            k.split("/", 1)[1]: {
+                "bias": float(s["noise"]["bias"]),
+                "sigma": float(s["noise"]["sigma"]),
+            }
+            for k, s in est.model["sensors"].items()
+            if k.startswith("uwb_tdoa/")
+        }
         out[v] = {
             "rmse_3d": _rmse(e),
             "rmse_3d_heldout": _rmse(e[held]),
@@ -739,7 +614,20 @@ def util_flight_benchmark(
             "wall_s": wall,
             "n_epochs": int(res.t.size),
             "final_bias": res.mean[-1, 9:15].tolist(),
-            "config": run.config,
+            "backend": str(est.resolved.get("backend", "reference")),
+            "config": {
+                "filter": v,
+                "imu_rate_hz": float(imu_rate_hz),
+                "gate_prob": float(gate_prob),
+                "accel_noise_density": float(details["accel_noise_density"]),
+                "gyro_noise_density": float(details["gyro_noise_density"]),
+                "prior_mean": list(est.resolved["prior_mean"]),
+                "prior_std": list(est.resolved["prior_std"]),
+                "lever_arm": lever.tolist(),
+                "tdoa_noise": tdoa_noise,
+                "state_names": list(est.state_names),
+                "run_config": cfg.to_dict(),
+            },
         }
     return {
         "dataset": "util_flight_const3",

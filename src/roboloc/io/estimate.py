@@ -1,11 +1,13 @@
 """The estimate folder: what ``roboloc run`` writes, and the TUM trajectory export.
 
-An :class:`Estimate` is the outcome of :func:`roboloc.localize.localize`: the filtered state
+An :class:`Estimate` is the outcome of :func:`roboloc.pipeline.localize`: the filtered state
 per epoch with its covariance, the state names and which of them are the position / heading,
 every sensor's innovations, NIS and gating decisions, the particle filter's ESS, the run time,
-the configuration used and the :class:`~roboloc.core.result.FilterResult` itself.
-:func:`write_estimate` stores it as a folder (``estimate.csv``, ``innovations_*.csv``,
-``ess.csv``, ``result.npz``, ``run.toml``, ``trajectory.tum``; format in ``docs/run.md``)
+the configuration used, the resolved model as data (motion, sensor models with their noise
+families, prior; :mod:`roboloc.io.modelspec`), the measurement stream and the
+:class:`~roboloc.core.result.FilterResult` itself. :func:`write_estimate` stores it as a folder
+(``estimate.csv``, ``innovations_*.csv``, ``ess.csv``, ``result.npz``, ``model.json``,
+``stream.npz``, ``run.toml``, ``trajectory.tum``; format in ``docs/run.md``)
 atomically through :func:`~roboloc.io.atomic.atomic_directory`; :func:`read_estimate` reads it
 back and validates it (:class:`~roboloc.errors.DataError` naming the file and row).
 Floats are written with Python's shortest round-trip ``repr``, so a read-back is bit-exact.
@@ -28,8 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.stream import Stream
 from roboloc.errors import DataError
 from roboloc.io.atomic import atomic_directory
+from roboloc.io.modelspec import load_stream, read_model, save_stream, write_model
 from roboloc.io.toml_write import dumps as toml_dumps
 
 __all__ = [
@@ -81,11 +85,17 @@ class Estimate:
     runtime_s : float
         Wall time of the filter loop (s).
     config : dict
-        The configuration used (:meth:`roboloc.localize.RunConfig.to_dict`).
+        The configuration used (:meth:`roboloc.pipeline.RunConfig.to_dict`).
     resolved : dict
-        What ``auto`` settings resolved to (motion model, sensors, prior, noise-model keys).
+        What ``auto`` settings resolved to (motion model, sensors, prior, noise-model keys,
+        backend and why).
     result : FilterResult
         The run loop's full output (predicted moments, cross covariances ...).
+    model : dict or None
+        The resolved model as data (:func:`roboloc.io.modelspec.model_to_dict`): what
+        evaluation rebuilds the model from, without the config or the noise file.
+    stream : Stream or None
+        The measurements the filter processed.
     """
 
     t: Array
@@ -101,6 +111,8 @@ class Estimate:
     config: dict[str, Any]
     resolved: dict[str, Any]
     result: FilterResult = field(repr=False)
+    model: dict[str, Any] | None = field(default=None, repr=False)
+    stream: Stream | None = field(default=None, repr=False)
 
     @property
     def position(self) -> Array:
@@ -279,8 +291,10 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
     Files (``docs/run.md``): ``estimate.csv`` (t, position, yaw, other states, upper-triangle
     covariance ``P_i_j`` with i <= j state indices), ``innovations_<sensor>.csv`` (t,
     ``innovation_0..``, nis, accepted), ``ess.csv`` (particle filter), ``result.npz``
-    (:meth:`FilterResult.save`), ``run.toml`` (format, roboloc version, state layout, counts,
-    runtime, files, resolved settings, config) and ``trajectory.tum``. Everything is written
+    (:meth:`FilterResult.save`), ``model.json`` and ``stream.npz`` (the resolved model and the
+    measurements, when the estimate has them), ``run.toml`` (format, roboloc version, backend
+    and why, state layout, counts, runtime, files, resolved settings, config) and
+    ``trajectory.tum``. Everything is written
     into a temporary sibling folder renamed into place when complete: an interrupted write
     leaves no folder.
 
@@ -331,6 +345,10 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
         "format": ESTIMATE_FORMAT,
         "roboloc_version": __version__,
         "filter": estimate.result.filter_name,
+        "backend": str(getattr(estimate.result, "backend", "reference")),
+        "backend_reason": str(getattr(estimate.result, "backend_reason", "") or ""),
+        "has_model": estimate.model is not None,
+        "has_stream": estimate.stream is not None,
         "n_epochs": int(estimate.t.shape[0]),
         "runtime_s": float(estimate.runtime_s),
         "state_names": list(estimate.state_names),
@@ -354,6 +372,10 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
                 _csv_text(["t", "ess"], [estimate.t, estimate.ess]), encoding="utf-8", newline=""
             )
         estimate.result.save(tmp / "result.npz")
+        if estimate.model is not None:
+            write_model(estimate.model, tmp / "model.json")
+        if estimate.stream is not None:
+            save_stream(estimate.stream, tmp / "stream.npz")
         write_tum(estimate, tmp / "trajectory.tum")
         (tmp / "run.toml").write_text(run_text, encoding="utf-8", newline="\n")
     logger.debug("wrote estimate %s (%d epochs)", target, estimate.t.shape[0])
@@ -530,6 +552,8 @@ def read_estimate(path: str | Path) -> Estimate:
             raise DataError(f"ess.csv: times disagree with estimate.csv (file {folder})")
         ess = d["ess"]
     n_skipped = {str(k): int(v) for k, v in dict(run.get("n_skipped", {})).items()}
+    model = read_model(folder / "model.json") if bool(run.get("has_model", False)) else None
+    stream = load_stream(folder / "stream.npz") if bool(run.get("has_stream", False)) else None
     return Estimate(
         t=t,
         mean=mean,
@@ -544,4 +568,6 @@ def read_estimate(path: str | Path) -> Estimate:
         config=dict(run.get("config", {})),
         resolved=dict(run.get("resolved", {})),
         result=result,
+        model=model,
+        stream=stream,
     )

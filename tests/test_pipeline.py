@@ -1,4 +1,4 @@
-"""roboloc.localize: strict config, build_run, localize with every filter, oracles.
+"""roboloc.pipeline: strict config, build_run, localize with every filter, oracles.
 
 Independent answers: a hand-built ``run_filter(KalmanFilter(), ...)`` (the KF path), the true
 trajectory of a log simulated here with the filter's own models (NEES against chi-square
@@ -20,7 +20,9 @@ from roboloc.errors import ConfigError, DataError, ObservabilityError
 from roboloc.eval.consistency import chi2_bounds, nees
 from roboloc.filters import KalmanFilter, run_filter
 from roboloc.io.log import Log, write_log
-from roboloc.localize import (
+from roboloc.models.motion import ConstantVelocity
+from roboloc.models.sensors import PositionFix
+from roboloc.pipeline import (
     RunConfig,
     build_run,
     localize,
@@ -29,8 +31,6 @@ from roboloc.localize import (
     plan_run,
     run_from_cli,
 )
-from roboloc.models.motion import ConstantVelocity
-from roboloc.models.sensors import PositionFix
 from roboloc.sim import simulate_to_dir
 
 ANCHORS = {
@@ -468,3 +468,193 @@ def test_bias_augmentation_with_other_sensors_reads_full_state() -> None:
     assert plan.model.sensors["qr"].state_dim == 8
     H = plan.model.sensors["uwb_range/A3"].H(plan.prior.mean)
     assert H.shape == (1, 8) and H[0, 6] == 1.0 and np.all(H[0, [4, 5, 7]] == 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# backend, dims, stored model, 3-D inertial kind
+
+
+def qr3d_log(meta: dict, T: float = 10.0) -> Log:
+    """QR fixes (x, y, z) of a CV truth at 2 Hz (z = 1 + 0.1 t)."""
+    t, X = _cv_truth(5, T, rate=2.0)
+    rng = np.random.default_rng(9)
+    zc = 1.0 + 0.1 * t
+    z = np.column_stack([X[:, :2], zc]) + 0.02 * rng.standard_normal((t.size, 3))
+    qr = pd.DataFrame({"t": t, "marker_id": "Q", "x": z[:, 0], "y": z[:, 1], "z": z[:, 2]})
+    truth = pd.DataFrame({"t": t, "x": X[:, 0], "y": X[:, 1], "z": zc})
+    return Log(meta, _anchors_df(), truth, {"qr": qr})
+
+
+def test_backend_key_validated_passed_and_recorded(tmp_path, monkeypatch) -> None:
+    import importlib
+    import tomllib
+
+    from roboloc.io.estimate import write_estimate
+
+    # the module (roboloc.pipeline.localize is also the name of the function it exports)
+    plmod = importlib.import_module("roboloc.pipeline.localize")
+
+    with pytest.raises(ConfigError, match=r"overrides: key 'backend'.*'reference'"):
+        RunConfig.load(overrides={"backend": "fast"})
+    f = tmp_path / "run.toml"
+    f.write_text("backend = 3\n")
+    with pytest.raises(ConfigError, match=r"run\.toml: key 'backend'"):
+        RunConfig.load(f)
+    seen: list[str] = []
+    real = plmod.run_filter
+
+    def spy(*args, backend="auto", **kw):
+        seen.append(backend)
+        return real(*args, backend=backend, **kw) if _has_backend(real) else real(*args, **kw)
+
+    monkeypatch.setattr(plmod, "run_filter", spy)
+    log = range_log(0, T=3.0)
+    ref = localize(log, RunConfig.from_dict({"backend": "reference"}))
+    auto = localize(log, RunConfig.from_dict({}))
+    assert seen == ["reference", "auto"]
+    # whichever engine ran, the Gaussian result is the reference's (1e-9)
+    np.testing.assert_allclose(auto.mean, ref.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(auto.cov, ref.cov, rtol=0, atol=1e-9)
+    out = write_estimate(ref, tmp_path / "est")
+    run = tomllib.loads((out / "run.toml").read_text())
+    assert run["backend"] == getattr(ref.result, "backend", "reference") == "reference"
+    assert run["config"]["backend"] == "reference"
+
+
+def _has_backend(fn) -> bool:
+    import inspect
+
+    return "backend" in inspect.signature(fn).parameters
+
+
+def test_dims_from_meta_config_and_flag(tmp_path) -> None:
+    from roboloc.cli.main import main
+    from roboloc.io.estimate import read_estimate
+    from roboloc.pipeline import resolve_dims
+
+    cfg = RunConfig.from_dict({"filter": "kf", "sensors": ["qr"]})
+    assert cfg.dims is None and "dims" not in cfg.to_dict()
+    log3 = qr3d_log({"dims": 3})
+    plan = plan_run(log3, cfg)
+    assert plan.state_names == ("x", "y", "z", "vx", "vy", "vz")
+    assert plan.resolved["dims"] == 3 and plan.resolved["dims_from"] == "log"
+    # the config (or --dims) wins over meta.toml
+    plan2 = plan_run(log3, cfg.with_overrides({"dims": 2}))
+    assert plan2.state_names == ("x", "y", "vx", "vy") and plan2.resolved["dims_from"] == "config"
+    assert resolve_dims(cfg, qr3d_log({})) == 2  # no dims in meta.toml: 2
+    with pytest.raises(ConfigError, match=r"meta\.toml: key 'dims'.*5"):
+        resolve_dims(cfg, qr3d_log({"dims": 5}))
+    # 3-D KF on the z fixes tracks the height (the 2-D run cannot)
+    est = localize(log3, cfg)
+    z_true = np.interp(est.t, log3.truth["t"], log3.truth["z"])
+    assert np.sqrt(np.mean((est.mean[:, 2] - z_true) ** 2)) < 0.05
+    # the CLI flag
+    logdir = write_log(log3, tmp_path / "log")
+    args = ["run", str(logdir), "--filter", "kf", "--sensors", "qr"]
+    assert main([*args, "--out", str(tmp_path / "e3")]) == 0
+    assert (
+        main([*args, "--dims", "2", "--backend", "reference", "--out", str(tmp_path / "e2")]) == 0
+    )
+    e3, e2 = read_estimate(tmp_path / "e3"), read_estimate(tmp_path / "e2")
+    assert e3.state_names[:3] == ("x", "y", "z") and e2.state_names == ("x", "y", "vx", "vy")
+    assert e2.config["dims"] == 2 and e2.config["backend"] == "reference"
+    assert main([*args, "--dims", "4", "--out", str(tmp_path / "e4")]) == 1
+
+
+def test_stored_model_round_trip_equals_planned_model() -> None:
+    import json
+
+    from roboloc.io.modelspec import model_from_dict, model_to_dict
+    from roboloc.models.base import FunctionMotion
+
+    log = range_log(0, T=3.0)
+    tr = log.truth.iloc[::10]
+    qr = pd.DataFrame({"t": tr["t"], "marker_id": "Q", "x": tr["x"], "y": tr["y"]})
+    log = Log(log.meta, log.anchors, log.truth, {**log.tables, "qr": qr})
+    cfg = RunConfig.from_dict(
+        {
+            "bias": {"uwb_range": True, "range_walk": 0.01},
+            "sensor": {"uwb_range": {"noise": {"family": "student_t", "scale": 0.1, "nu": 5}}},
+        }
+    )
+    plans = [plan_run(log, cfg), plan_run(unicycle_log(1, T=3.0), RunConfig.from_dict({}))]
+    rng = np.random.default_rng(3)
+    for plan in plans:
+        spec = json.loads(json.dumps(model_to_dict(plan.model, plan.prior)))
+        back = model_from_dict(spec)
+        assert set(back.model.sensors) == set(plan.model.sensors)
+        assert back.model.controls == plan.model.controls
+        np.testing.assert_array_equal(back.prior.cov, plan.prior.cov)
+        x = plan.prior.mean + 0.1 * rng.standard_normal(plan.model.dim)
+        u = np.array([0.3, 0.1]) if plan.model.controls else None
+        m0, m1 = plan.model.motion, back.model.motion
+        for fn in ("f", "F", "Q"):
+            np.testing.assert_array_equal(getattr(m1, fn)(x, u, 0.1), getattr(m0, fn)(x, u, 0.1))
+        for k, s0 in plan.model.sensors.items():
+            s1 = back.model.sensors[k]
+            assert type(s1) is type(s0)
+            np.testing.assert_array_equal(s1.h(x), s0.h(x))
+            np.testing.assert_array_equal(s1.H(x), s0.H(x))
+            np.testing.assert_array_equal(s1.R(x), s0.R(x))
+            z = s0.h(x)
+            np.testing.assert_array_equal(s1.logpdf(z, x), s0.logpdf(z, x))
+    fm = FunctionMotion(lambda x, u, dt: x, 2, np.eye(2))
+    with pytest.raises(DataError, match=r"motion: a FunctionMotion cannot be stored"):
+        model_to_dict(StateSpaceModel(fm, {}), Gaussian(np.zeros(2), np.eye(2)))
+
+
+def test_evaluate_reads_stored_model_not_the_noise_file(tmp_path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from roboloc.eval.bounds import pcrlb_for_run, pcrlb_position_rmse
+    from roboloc.eval.run import evaluate_from_cli
+
+    log = range_log(2, T=6.0)
+    logdir = write_log(log, tmp_path / "log")
+    noise = tmp_path / "noise.toml"
+    noise.write_text("[uwb_range]\nsigma = 0.12\nbias = 0.0\n[uwb_range.A2]\nsigma = 0.3\n")
+    est_dir = run_from_cli(logdir, sensors="uwb_range", noise=noise, out=tmp_path / "est")
+    m1 = json.loads(evaluate_from_cli(est_dir, logdir, tmp_path / "m1.json").read_text())
+    # independent answer: the PCRLB of a freshly planned run with the noise file
+    cfg = RunConfig.from_dict({"sensors": ["uwb_range"], "noise_file": str(noise)})
+    plan = plan_run(log, cfg)
+    tr = log.truth
+    X = np.column_stack(
+        [tr["x"], tr["y"], np.gradient(tr["x"], tr["t"]), np.gradient(tr["y"], tr["t"])]
+    )
+    est = localize(log, cfg)
+    X[:, 2] = np.interp(tr["t"], est.t, est.mean[:, 2])  # as evaluation: velocities from the
+    X[:, 3] = np.interp(tr["t"], est.t, est.mean[:, 3])  # estimate (linearisation point)
+    keep = (tr["t"] >= est.t[0]).to_numpy()
+    b = pcrlb_for_run(plan.model, plan.stream, tr["t"][keep], X[keep], plan.prior.cov)
+    assert m1["metrics"]["pcrlb_rmse_m"] == pytest.approx(pcrlb_position_rmse(b), rel=1e-9)
+    # the A2 override is in the stored model (sigma 0.3), so it is not the config's default
+    spec = json.loads((est_dir / "model.json").read_text())
+    assert spec["sensors"]["uwb_range/A2"]["noise"]["sigma"] == 0.3
+    # move the noise file away: evaluation gives the same metrics
+    noise.rename(tmp_path / "moved.toml")
+    m2 = json.loads(evaluate_from_cli(est_dir, logdir, tmp_path / "m2.json").read_text())
+    assert m2["metrics"] == m1["metrics"]
+    # evaluation imports neither the pipeline nor the filters
+    code = (
+        "import sys, roboloc.eval.run, roboloc.eval; "
+        "bad = [m for m in sys.modules if m.startswith(('roboloc.pipeline', 'roboloc.filters'))]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_models_do_not_import_filters() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, roboloc.models, roboloc.models.inertial3d, roboloc.models.augment; "
+        "bad = [m for m in sys.modules if m.startswith('roboloc.filters')]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

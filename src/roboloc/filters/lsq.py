@@ -1,0 +1,187 @@
+"""Weighted least-squares positions from ranges and range differences (Gauss-Newton).
+
+:func:`multilaterate` fixes a position from UWB ranges, :func:`multilaterate_tdoa` from
+range differences (TDOA). Both start from a closed-form or centroid guess, minimise the
+weighted squared residuals by Gauss-Newton with step halving and return the Cramer-Rao
+covariance (J^T W J)^-1 at the solution. :mod:`roboloc.pipeline.prior` uses them for the
+prior of a run.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.errors import ModelError, ObservabilityError
+from roboloc.models.sensors import anchors_layout_check
+
+__all__ = ["multilaterate", "multilaterate_tdoa"]
+
+Array = NDArray[np.float64]
+
+
+def _geometry(anchors: ArrayLike, dims: int, tag_height: float) -> tuple[Array, Array]:
+    a = np.asarray(anchors, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] not in (2, 3) or a.shape[1] < dims:
+        raise ModelError(f"anchors: expected shape (K, {dims}) or (K, 3), got {a.shape}")
+    dz = np.zeros(a.shape[0]) if a.shape[1] == dims else tag_height - a[:, 2]
+    return a[:, :dims], dz
+
+
+def _gauss_newton(
+    resid_jac: Any, x0: Array, w: Array, max_iter: int, tol: float
+) -> tuple[Array, Array]:
+    """Minimise sum w_i r_i(x)^2 by Gauss-Newton with step halving; returns (x, J at x)."""
+    x = np.asarray(x0, dtype=np.float64).copy()
+    r, J = resid_jac(x)
+    cost = float(np.sum(w * r * r))
+    for _ in range(max_iter):
+        A = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        try:
+            step = -np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(x.size), g)
+        except np.linalg.LinAlgError:
+            raise ObservabilityError(
+                "multilateration: singular normal equations; the anchors seen do not fix "
+                "the position (add anchors or a longer prior.window)"
+            ) from None
+        lam = 1.0
+        while True:
+            xn = x + lam * step
+            rn, Jn = resid_jac(xn)
+            cn = float(np.sum(w * rn * rn))
+            if cn <= cost or lam < 1e-6:
+                break
+            lam *= 0.5
+        done = float(np.linalg.norm(lam * step)) <= tol * (1.0 + float(np.linalg.norm(x)))
+        x, r, J, cost = xn, rn, Jn, cn
+        if done:
+            break
+    return x, J
+
+
+def multilaterate(
+    anchors: ArrayLike,
+    ranges: ArrayLike,
+    sigma: ArrayLike = 0.1,
+    *,
+    dims: int = 2,
+    tag_height: float = 0.0,
+    bias: ArrayLike = 0.0,
+    x0: ArrayLike | None = None,
+    max_iter: int = 50,
+    tol: float = 1e-13,
+) -> Gaussian:
+    """Weighted least-squares position from ranges, by Gauss-Newton.
+
+    Minimises sum_i ((|p - a_i| + bias_i - r_i) / sigma_i)^2 over the position p (dims,);
+    with 2-D p and 3-D anchors the tag is at height ``tag_height``. The start is the linear
+    least-squares solution of the differenced squared ranges (|p - a_i|^2 - |p - a_0|^2 is
+    linear in p) and the covariance is the Gauss-Newton (Cramer-Rao) one, (J^T W J)^-1 at the
+    solution, W = diag(sigma^-2).
+
+    Parameters
+    ----------
+    anchors : array_like (K, 2) or (K, 3)
+        Anchor of each range (m); repeated anchors (several ranges of a still robot) are fine.
+    ranges : array_like (K,)
+        Measured ranges (m).
+    sigma, bias : float or array_like (K,)
+        Range error standard deviation and known bias (m).
+    dims : {2, 3}
+    tag_height : float
+        m, for 2-D positions with 3-D anchors.
+    x0 : array_like (dims,), optional
+        Starting point instead of the linear solution.
+
+    Returns
+    -------
+    Gaussian
+        Position estimate (dims,) and covariance (dims, dims) (m^2).
+
+    Raises
+    ------
+    ObservabilityError
+        Fewer than dims + 1 distinct anchors, or all on a line (2-D) / plane (3-D).
+    """
+    A, dz = _geometry(anchors, dims, tag_height)
+    r = np.asarray(ranges, dtype=np.float64).reshape(-1)
+    K = A.shape[0]
+    if r.shape[0] != K:
+        raise ModelError(f"ranges: expected {K} values (one per anchor row), got {r.shape[0]}")
+    s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (K,))
+    b = np.broadcast_to(np.asarray(bias, dtype=np.float64), (K,))
+    uniq = np.unique(A, axis=0)
+    anchors_layout_check(uniq, dims, "range")
+    rg = r - b
+    if x0 is None:
+        # |p|^2 - 2 a_i.p + |a_i|^2 + dz_i^2 = rg_i^2; difference against the mean equation
+        c = rg**2 - dz**2 - np.sum(A**2, axis=1)
+        M = -2.0 * (A - A.mean(axis=0))
+        start = np.linalg.lstsq(M, c - c.mean(), rcond=None)[0]
+    else:
+        start = np.asarray(x0, dtype=np.float64).reshape(dims)
+
+    def rj(p: Array) -> tuple[Array, Array]:
+        d = p - A
+        rng_ = np.sqrt(np.sum(d * d, axis=1) + dz**2)
+        J = d / np.maximum(rng_, 1e-12)[:, None]
+        return rng_ - rg, J
+
+    w = 1.0 / s**2
+    p, J = _gauss_newton(rj, start, w, max_iter, tol)
+    cov = np.linalg.inv(J.T @ (w[:, None] * J))
+    return Gaussian(p, 0.5 * (cov + cov.T))
+
+
+def multilaterate_tdoa(
+    anchors_a: ArrayLike,
+    anchors_b: ArrayLike,
+    tdoa: ArrayLike,
+    sigma: ArrayLike = 0.1,
+    *,
+    dims: int = 2,
+    tag_height: float = 0.0,
+    bias: ArrayLike = 0.0,
+    x0: ArrayLike | None = None,
+    max_iter: int = 100,
+    tol: float = 1e-13,
+) -> Gaussian:
+    """Weighted least-squares position from range differences (TDOA), by Gauss-Newton.
+
+    Minimises sum_i ((|p - b_i| - |p - a_i| + bias_i - z_i) / sigma_i)^2 (the log's
+    ``tdoa_m = |p - b| - |p - a|``), starting at the centroid of the anchors (or ``x0``);
+    covariance (J^T W J)^-1 with J_i = u_b - u_a.
+
+    Raises
+    ------
+    ObservabilityError
+        Fewer than dims + 2 distinct anchors or a degenerate layout.
+    """
+    A, dza = _geometry(anchors_a, dims, tag_height)
+    B, dzb = _geometry(anchors_b, dims, tag_height)
+    z = np.asarray(tdoa, dtype=np.float64).reshape(-1)
+    K = A.shape[0]
+    if B.shape[0] != K or z.shape[0] != K:
+        raise ModelError(f"anchors_b, tdoa: expected {K} rows like anchors_a")
+    s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (K,))
+    b = np.broadcast_to(np.asarray(bias, dtype=np.float64), (K,))
+    uniq = np.unique(np.vstack([A, B]), axis=0)
+    anchors_layout_check(uniq, dims, "tdoa")
+    zg = z - b
+    start = uniq.mean(axis=0) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(dims)
+
+    def rj(p: Array) -> tuple[Array, Array]:
+        da, db = p - A, p - B
+        ra = np.sqrt(np.sum(da * da, axis=1) + dza**2)
+        rb = np.sqrt(np.sum(db * db, axis=1) + dzb**2)
+        J = db / np.maximum(rb, 1e-12)[:, None] - da / np.maximum(ra, 1e-12)[:, None]
+        return rb - ra - zg, J
+
+    w = 1.0 / s**2
+    p, J = _gauss_newton(rj, start, w, max_iter, tol)
+    cov = np.linalg.inv(J.T @ (w[:, None] * J))
+    return Gaussian(p, 0.5 * (cov + cov.T))

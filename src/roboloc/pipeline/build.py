@@ -1,0 +1,705 @@
+"""Turning a log and a config into a state-space model and a measurement stream.
+
+Two registries replace if-chains:
+
+* :data:`MOTION_KINDS` maps ``motion.kind`` to a :class:`MotionKind`: which control table
+  drives it, which control tables it uses as measurements instead, the dimensions and filters
+  it supports, the function that builds the motion model and its state names, and optional
+  per-table sensor builders of its own (the 3-D inertial kind's lever-arm TDOA and averaged
+  IMU controls, the constant-turn-rate kind's gyro / odometry measurements).
+* :data:`TABLE_BUILDERS` maps a log table to the function that builds its sensor models and
+  its ``(t, names, z)`` stream part.
+
+:data:`FILTER_KINDS` maps ``filter`` to the function that builds the filter.
+:func:`roboloc.pipeline.localize.plan_run` strings them together.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, DataError
+from roboloc.filters import (
+    ExtendedKalmanFilter,
+    Grid,
+    GridFilter,
+    KalmanFilter,
+    ParticleFilter,
+    UnscentedKalmanFilter,
+)
+from roboloc.filters.eskf import ErrorStateEKF
+from roboloc.io.log import Log
+from roboloc.models.augment import BiasedRange
+from roboloc.models.imu import InertialPlanar, InertialPlanarBias
+from roboloc.models.inertial3d import Inertial3D, Tdoa3D, imu_controls
+from roboloc.models.motion import (
+    ConstantTurnRate,
+    ConstantVelocity,
+    DifferentialDrive,
+    RandomWalk,
+    Unicycle,
+)
+from roboloc.models.noise import Gaussian1D
+from roboloc.models.sensors import (
+    Barometer,
+    Gyro,
+    PositionFix,
+    Rssi,
+    UwbRange,
+    UwbTdoa,
+    WheelOdometry,
+)
+from roboloc.pipeline.config import (
+    CONTROL_TABLES,
+    MEASUREMENT_TABLES,
+    MOTIONS,
+    SENSOR_TABLES,
+    RunConfig,
+)
+from roboloc.pipeline.noise import ResolvedNoise, median_rate, relocate
+
+__all__ = [
+    "FILTER_KINDS",
+    "MOTION_KINDS",
+    "TABLE_BUILDERS",
+    "BuildContext",
+    "MotionKind",
+    "StreamPart",
+    "anchor_xyz",
+    "build_filter",
+    "build_sensors",
+    "grid_for",
+    "merge_stream",
+    "resolve_motion",
+    "select_sensors",
+]
+
+logger = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+StreamPart = tuple[Array, list[str], Array]
+"""One table's contribution to the stream: times (K,), sensor names (K,), values (K, m)."""
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def anchor_xyz(log: Log) -> dict[str, Array]:
+    """Anchor / beacon id -> (3,) position (m) from ``anchors.csv``."""
+    df = log.anchors
+    xyz = np.column_stack([df[c].to_numpy(dtype=np.float64) for c in ("x", "y", "z")])
+    return {str(a): xyz[i] for i, a in enumerate(df["anchor_id"].tolist())}
+
+
+@dataclass(frozen=True, eq=False)
+class BuildContext:
+    """What the builders of one run share.
+
+    Attributes
+    ----------
+    cfg : RunConfig
+    log : Log
+    dims : int
+        Resolved position dimension (config, else meta.toml, else 2).
+    kind : str
+        Resolved motion kind.
+    sensors : tuple of str
+        Selected log tables.
+    noise : ResolvedNoise
+    motion_params : mapping
+        ``[motion]`` values with the noise file's motion entries on top.
+    tag_height : float
+        m, for 2-D states with 3-D anchors.
+    n : int
+        Full state dimension (base motion plus appended range-bias states).
+    base_dim : int
+        Dimension of the base motion state.
+    bias_ids : tuple of str
+        Anchors with a range-bias state (in state order).
+    extra : dict
+        Kind-specific values (lever arm, IMU rate ...), also written to ``run.toml``.
+    """
+
+    cfg: RunConfig
+    log: Log
+    dims: int
+    kind: str
+    sensors: tuple[str, ...]
+    noise: ResolvedNoise
+    motion_params: Mapping[str, Any]
+    tag_height: float
+    n: int = 0
+    base_dim: int = 0
+    bias_ids: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def anchors(self) -> dict[str, Array]:
+        """Anchor positions by id."""
+        return anchor_xyz(self.log)
+
+
+TableBuilder = Callable[[BuildContext, Any, dict[str, Any]], list[StreamPart]]
+"""``(ctx, table DataFrame, models out) -> stream parts``; adds sensor models to ``models``."""
+
+
+@dataclass(frozen=True)
+class MotionKind:
+    """One ``motion.kind``.
+
+    Attributes
+    ----------
+    name : str
+    build : callable (BuildContext) -> (motion model, state names)
+    control : str or None
+        The log table that drives the motion as control input.
+    measured : tuple of str
+        Control tables this kind uses as measurements of its state instead.
+    dims : tuple of int
+        Position dimensions it supports.
+    filters : tuple of str
+        Filters it runs with.
+    tables : mapping table -> TableBuilder
+        Table builders that replace :data:`TABLE_BUILDERS` for this kind.
+    needs_u0 : bool
+        The motion cannot predict without a control: the run starts at the first control
+        and passes it as ``u0``.
+    """
+
+    name: str
+    build: Callable[[BuildContext], tuple[Any, list[str]]]
+    control: str | None = None
+    measured: tuple[str, ...] = ()
+    dims: tuple[int, ...] = (2, 3)
+    filters: tuple[str, ...] = ("kf", "ekf", "ukf", "pf")
+    tables: Mapping[str, TableBuilder] = field(default_factory=dict)
+    needs_u0: bool = False
+
+
+# --------------------------------------------------------------------------------------------
+# motion builders
+# --------------------------------------------------------------------------------------------
+
+
+def _pos_names(d: int) -> list[str]:
+    return ["x", "y", "z"][:d]
+
+
+def _cv(ctx: BuildContext) -> tuple[Any, list[str]]:
+    d = ctx.dims
+    return ConstantVelocity(d, ctx.motion_params["accel_psd"]), _pos_names(d) + [
+        "vx",
+        "vy",
+        "vz",
+    ][:d]
+
+
+def _rw(ctx: BuildContext) -> tuple[Any, list[str]]:
+    return RandomWalk(ctx.dims, ctx.motion_params["sigma_rate"]), _pos_names(ctx.dims)
+
+
+def _ctrv(ctx: BuildContext) -> tuple[Any, list[str]]:
+    m = ctx.motion_params
+    mot = ConstantTurnRate(m["accel_psd"], m["yaw_accel_psd"], m["sigma_pos"])
+    return mot, ["x", "y", "yaw", "v", "omega"]
+
+
+def _unicycle(ctx: BuildContext) -> tuple[Any, list[str]]:
+    m = ctx.motion_params
+    return Unicycle(m["sigma_v"], m["sigma_omega"], m["sigma_pos"]), ["x", "y", "yaw"]
+
+
+def _diff_drive(ctx: BuildContext) -> tuple[Any, list[str]]:
+    m = ctx.motion_params
+    wb: Any = m["wheel_base"] if m["wheel_base"] is not None else ctx.log.meta.get("wheel_base")
+    if not _is_real(wb) or not float(wb) > 0.0:
+        raise ConfigError(
+            f"motion.wheel_base: required by differential_drive (the distance between the "
+            f"wheels, m); the log's meta.toml has no usable wheel_base (got {wb!r})"
+        )
+    return DifferentialDrive(float(wb), m["sigma_wheel"], m["sigma_pos"]), ["x", "y", "yaw"]
+
+
+def _inertial(ctx: BuildContext) -> tuple[Any, list[str]]:
+    m = ctx.motion_params
+    rate = m["imu_rate_hz"] or median_rate(ctx.log.tables["imu"])
+    names = ["x", "y", "vx", "vy", "yaw"]
+    if ctx.cfg.bias.imu:
+        b = ctx.cfg.bias
+        mot = InertialPlanarBias(
+            m["accel_sigma"], m["gyro_sigma"], rate, b.accel_bias_walk, b.gyro_bias_walk
+        )
+        return mot, [*names, "bax", "bay", "bgz"]
+    return InertialPlanar(m["accel_sigma"], m["gyro_sigma"], rate), names
+
+
+def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
+    """15-state (9 without ``bias.imu``) strapdown model; per-sample IMU sigmas at the IMU
+    rate become white-noise densities sigma / sqrt(f_imu)."""
+    m = ctx.motion_params
+    f_imu = m["imu_rate_hz"] or median_rate(ctx.log.tables["imu"])
+    b = ctx.cfg.bias
+    mot = Inertial3D(
+        accel_noise=float(m["accel_sigma"]) / math.sqrt(f_imu),
+        gyro_noise=float(m["gyro_sigma"]) / math.sqrt(f_imu),
+        accel_bias_walk=b.accel_bias_walk,
+        gyro_bias_walk=b.gyro_bias_walk,
+        bias=b.imu,
+        error_state=ctx.cfg.filter == "ekf" and ctx.cfg.motion.error_state,
+    )
+    ctx.extra.update(
+        imu_rate_hz=f_imu,
+        accel_noise_density=mot.accel_noise,
+        gyro_noise_density=mot.gyro_noise,
+        error_state=mot.error_state,
+    )
+    return mot, list(mot.state_names)
+
+
+# --------------------------------------------------------------------------------------------
+# table builders (sensor models + stream parts)
+# --------------------------------------------------------------------------------------------
+
+
+def _t(df: Any) -> Array:
+    return np.asarray(df["t"].to_numpy(dtype=np.float64))
+
+
+def _col(df: Any, c: str) -> Array:
+    return np.asarray(df[c].to_numpy(np.float64))
+
+
+def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    d, th, anchors = ctx.dims, ctx.tag_height, ctx.anchors
+    ids = df["anchor_id"].astype(str).tolist()
+    for a in dict.fromkeys(ids):
+        nz = ctx.noise.of("uwb_range", a)
+        name = f"uwb_range/{a}"
+        if ctx.bias_ids:
+            base = UwbRange(
+                anchors[a], state_dim=ctx.base_dim, dims=d, tag_height=th, noise=relocate(nz, 0.0)
+            )
+            models[name] = BiasedRange(base, ctx.base_dim + ctx.bias_ids.index(a), ctx.n)
+        else:
+            models[name] = UwbRange(anchors[a], state_dim=ctx.n, dims=d, tag_height=th, noise=nz)
+    return [(_t(df), [f"uwb_range/{a}" for a in ids], _col(df, "range_m")[:, None])]
+
+
+def _pair_keys(df: Any) -> tuple[list[str], list[str], list[str]]:
+    pa = df["anchor_a"].astype(str).tolist()
+    pb = df["anchor_b"].astype(str).tolist()
+    return [f"{a}-{b}" for a, b in zip(pa, pb, strict=True)], pa, pb
+
+
+def _uwb_tdoa(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    keys, pa, pb = _pair_keys(df)
+    anchors = ctx.anchors
+    for key, a, b in dict.fromkeys(zip(keys, pa, pb, strict=True)):
+        models[f"uwb_tdoa/{key}"] = UwbTdoa(
+            anchors[a],
+            anchors[b],
+            state_dim=ctx.n,
+            dims=ctx.dims,
+            tag_height=ctx.tag_height,
+            noise=ctx.noise.of("uwb_tdoa", key),
+        )
+    return [(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None])]
+
+
+def _qr(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    d = ctx.dims
+    if d == 3 and "z" not in df.columns:
+        raise DataError("qr: dims = 3 needs the optional 'z' column in the qr table")
+    sig = math.sqrt(float(ctx.noise.family["qr"].var))
+    lat = ctx.cfg.sensor["qr"].latency
+    models["qr"] = PositionFix(state_dim=ctx.n, dims=d, sigma=sig, latency=lat)
+    z = np.column_stack([_col(df, c) for c in _pos_names(d)])
+    t = _t(df)
+    # a fix stamped at its arrival time t refers to t - latency: the merged stream is sorted
+    # by measurement time, so offline it is applied exactly where it belongs
+    return [(t - lat, ["qr"] * len(t), z)]
+
+
+def _rssi(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    anchors = ctx.anchors
+    sc = ctx.cfg.sensor["rssi"]
+    ids = df["beacon_id"].astype(str).tolist()
+    for bcn in dict.fromkeys(ids):
+        if bcn not in anchors:
+            raise DataError(
+                f"rssi: beacon {bcn!r} has no position; anchors.csv lists {sorted(anchors)}"
+            )
+        models[f"rssi/{bcn}"] = Rssi(
+            anchors[bcn],
+            state_dim=ctx.n,
+            dims=ctx.dims,
+            tag_height=ctx.tag_height,
+            noise=ctx.noise.of("rssi", bcn),
+            **dict(sc.options),
+        )
+    return [(_t(df), [f"rssi/{b}" for b in ids], _col(df, "rssi_dbm")[:, None])]
+
+
+def _baro(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    if ctx.dims != 3:
+        raise ConfigError("sensors: 'baro' measures height; it needs dims = 3")
+    models["baro"] = Barometer(state_dim=ctx.n, z_index=2, noise=ctx.noise.family["baro"])
+    t = _t(df)
+    return [(t, ["baro"] * len(t), _col(df, "height_m")[:, None])]
+
+
+def _odometry(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    t = _t(df)
+    return [(t, ["odometry"] * len(t), np.column_stack([_col(df, "v"), _col(df, "omega")]))]
+
+
+def _wheels(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    t = _t(df)
+    z = np.column_stack([_col(df, "v_left"), _col(df, "v_right")])
+    return [(t, ["wheels"] * len(t), z)]
+
+
+def _imu_bias(ctx: BuildContext) -> tuple[tuple[float, float], float]:
+    m = ctx.motion_params
+    return m["accel_bias"], m["gyro_bias"]
+
+
+def _imu(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    ab, gb = _imu_bias(ctx)
+    z = np.column_stack([_col(df, "ax") - ab[0], _col(df, "ay") - ab[1], _col(df, "gz") - gb])
+    t = _t(df)
+    return [(t, ["imu"] * len(t), z)]
+
+
+TABLE_BUILDERS: dict[str, TableBuilder] = {
+    "uwb_range": _uwb_range,
+    "uwb_tdoa": _uwb_tdoa,
+    "qr": _qr,
+    "rssi": _rssi,
+    "baro": _baro,
+    "odometry": _odometry,
+    "wheels": _wheels,
+    "imu": _imu,
+}
+"""Log table -> builder of its sensor models and stream part."""
+
+
+# ---- kind-specific tables
+
+
+def _ctrv_odometry(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    """Odometry as a measurement of the (v, omega) states."""
+    models["odometry"] = WheelOdometry(
+        state_dim=ctx.n,
+        v_index=3,
+        omega_index=4,
+        noise_v=Gaussian1D(ctx.cfg.motion.odometry_sigma_v),
+        noise_omega=Gaussian1D(ctx.cfg.motion.odometry_sigma_omega),
+    )
+    return _odometry(ctx, df, models)
+
+
+def _ctrv_gyro(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    """The z gyro as a measurement of the turn-rate state."""
+    _, gb = _imu_bias(ctx)
+    sig = ctx.motion_params["gyro_sigma"]
+    models["gyro"] = Gyro(state_dim=ctx.n, omega_index=4, noise=Gaussian1D(sig, bias=gb))
+    t = _t(df)
+    return [(t, ["gyro"] * len(t), _col(df, "gz")[:, None])]
+
+
+def lever_arm(ctx: BuildContext) -> Array:
+    """Antenna in the body frame (m): ``motion.lever_arm``, else meta.toml's
+    ``tag_lever_arm``, else zero."""
+    if ctx.cfg.motion.lever_arm is not None:
+        return np.asarray(ctx.cfg.motion.lever_arm, dtype=np.float64)
+    meta = ctx.log.meta.get("tag_lever_arm")
+    if isinstance(meta, list) and len(meta) == 3 and all(_is_real(v) for v in meta):
+        return np.asarray([float(v) for v in meta], dtype=np.float64)
+    return np.zeros(3)
+
+
+def _tdoa3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    """TDOA of the antenna at the lever arm, on the inertial 3-D state."""
+    keys, pa, pb = _pair_keys(df)
+    anchors = ctx.anchors
+    lever = lever_arm(ctx)
+    ctx.extra["lever_arm"] = lever.tolist()
+    es = bool(ctx.extra.get("error_state", False))
+    for key, a, b in dict.fromkeys(zip(keys, pa, pb, strict=True)):
+        models[f"uwb_tdoa/{key}"] = Tdoa3D(
+            anchors[a], anchors[b], lever, ctx.noise.of("uwb_tdoa", key), ctx.n, error_state=es
+        )
+    return [(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None])]
+
+
+def _imu3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
+    """The 6-axis IMU as control ``[f_b, omega_b]``, averaged to ``motion.control_rate_hz``."""
+    need = ["ax", "ay", "az", "gx", "gy", "gz"]
+    miss = [c for c in need if c not in df.columns]
+    if miss:
+        raise DataError(
+            f"imu: motion 'inertial3d' needs the 6-axis IMU columns {need}; the imu table "
+            f"lacks {miss}"
+        )
+    t = _t(df)
+    acc = np.column_stack([_col(df, c) for c in need[:3]])
+    gyr = np.column_stack([_col(df, c) for c in need[3:]])
+    rate = float(ctx.cfg.motion.control_rate_hz) or float(ctx.extra["imu_rate_hz"])
+    tu, u = imu_controls(t, acc, gyr, rate)
+    ctx.extra["control_rate_hz"] = rate
+    return [(tu, ["imu"] * len(tu), u)]
+
+
+MOTION_KINDS: dict[str, MotionKind] = {
+    k.name: k
+    for k in (
+        MotionKind("constant_velocity", _cv),
+        MotionKind("random_walk", _rw, filters=("kf", "ekf", "ukf", "pf", "grid")),
+        MotionKind("unicycle", _unicycle, control="odometry", dims=(2,)),
+        MotionKind("differential_drive", _diff_drive, control="wheels", dims=(2,)),
+        MotionKind("inertial", _inertial, control="imu", dims=(2,)),
+        MotionKind(
+            "ctrv",
+            _ctrv,
+            measured=("imu", "odometry"),
+            dims=(2,),
+            tables={"odometry": _ctrv_odometry, "imu": _ctrv_gyro},
+        ),
+        MotionKind(
+            "inertial3d",
+            _inertial3d,
+            control="imu",
+            dims=(3,),
+            filters=("ekf", "ukf", "pf"),
+            tables={"uwb_tdoa": _tdoa3d, "imu": _imu3d},
+            needs_u0=True,
+        ),
+    )
+}
+"""``motion.kind`` -> :class:`MotionKind`."""
+
+if set(MOTION_KINDS) | {"auto"} != set(MOTIONS):  # pragma: no cover - registry / schema drift
+    raise AssertionError(f"motion kinds {sorted(MOTION_KINDS)} differ from the schema {MOTIONS}")
+
+
+# --------------------------------------------------------------------------------------------
+# sensors, motion, stream
+# --------------------------------------------------------------------------------------------
+
+
+def select_sensors(cfg: RunConfig, log: Log) -> list[str]:
+    """The log tables a run uses (``sensors``, else every sensor table; grid: no controls).
+
+    Raises
+    ------
+    DataError
+        A requested table the log lacks; an empty table.
+    ConfigError
+        Only control tables.
+    """
+    present = [k for k in SENSOR_TABLES if k in log.tables]
+    if cfg.sensors:
+        for s in cfg.sensors:
+            if s not in log.tables:
+                raise DataError(
+                    f"sensors: {s!r} requested but the log has no {s!r} table; it has "
+                    f"{sorted(set(log.tables))} (sensor tables {present})"
+                )
+        chosen = list(cfg.sensors)
+    else:
+        chosen = present
+        if cfg.filter == "grid":
+            chosen = [k for k in chosen if k in MEASUREMENT_TABLES]
+    if not chosen:
+        raise DataError(f"sensors: the log has no sensor table; it has {sorted(log.tables)}")
+    if not any(k in MEASUREMENT_TABLES for k in chosen):
+        raise ConfigError(
+            f"sensors: {chosen} are control inputs only; add a measurement "
+            f"({list(MEASUREMENT_TABLES)}) to correct the dead reckoning"
+        )
+    for k in chosen:
+        if log.tables[k].shape[0] == 0:
+            raise DataError(f"sensors: table {k!r} of the log is empty")
+    return chosen
+
+
+def _auto_kind(cfg: RunConfig, controls: list[str], dims: int) -> str:
+    if cfg.filter == "grid":
+        return "random_walk"
+    for kind in MOTION_KINDS.values():  # the first kind driven by a selected control
+        if kind.control is not None and kind.control in controls and dims in kind.dims:
+            return kind.name
+    return "constant_velocity"
+
+
+def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
+    """The motion kind of a run (``auto``: grid -> random walk; else the kind driven by the
+    selected control table -- odometry -> unicycle, wheels -> differential drive, imu ->
+    inertial (2-D) / inertial3d (3-D); no control -> constant velocity).
+
+    Raises
+    ------
+    ConfigError
+        A control table without its motion, a motion without its control, a planar motion
+        with ``dims = 3``, a motion the filter cannot run.
+    """
+    controls = [s for s in sensors if s in CONTROL_TABLES]
+    name = cfg.motion.kind
+    if name == "auto":
+        name = _auto_kind(cfg, controls, dims)
+    kind = MOTION_KINDS[name]
+    if dims not in kind.dims:
+        what = "planar" if kind.dims == (2,) else "3-D"
+        raise ConfigError(
+            f"dims: motion {name!r} is {what}; expected dims = "
+            f"{' or '.join(map(str, kind.dims))}, got {dims}"
+        )
+    if kind.measured:
+        wrong = [c for c in controls if c not in kind.measured]
+        if wrong:
+            raise ConfigError(
+                f"sensors: motion {name!r} measures (v, omega) with {list(kind.measured)}; "
+                f"{wrong} cannot be used with it (use motion.kind = 'differential_drive')"
+            )
+    else:
+        needed = kind.control
+        if needed is not None and needed not in sensors:
+            raise ConfigError(
+                f"motion.kind: {name!r} is driven by the {needed!r} table as control input; "
+                f"add {needed!r} to sensors (selected: {sensors})"
+            )
+        unused = [c for c in controls if c != needed]
+        if unused:
+            alt = [k.name for k in MOTION_KINDS.values() if k.control in unused]
+            raise ConfigError(
+                f"sensors: {unused} are control inputs, but motion {name!r} takes "
+                f"{'no control' if needed is None else repr(needed)}; remove them or choose "
+                f"motion.kind = {', '.join(repr(k) for k in alt)}"
+            )
+    if cfg.filter == "grid" and "grid" not in kind.filters:
+        raise ConfigError(
+            f"motion.kind: the grid filter needs the position-only random walk (its cells span "
+            f"the whole state, so the state must be low-dimensional), got {name!r}"
+        )
+    if cfg.filter not in kind.filters and cfg.filter != "kf":
+        raise ConfigError(
+            f"filter: motion {name!r} runs with {list(kind.filters)}, got {cfg.filter!r}"
+        )
+    return kind
+
+
+def build_sensors(ctx: BuildContext, kind: MotionKind) -> tuple[dict[str, Any], list[StreamPart]]:
+    """Sensor models by name and the stream parts of every selected table."""
+    models: dict[str, Any] = {}
+    parts: list[StreamPart] = []
+    for tab in ctx.sensors:
+        builder = kind.tables.get(tab, TABLE_BUILDERS[tab])
+        parts.extend(builder(ctx, ctx.log.tables[tab], models))
+    return models, parts
+
+
+def merge_stream(parts: list[StreamPart]) -> Stream:
+    """One time-ordered stream; ties keep table order, then row order (built by columns)."""
+    t_all = np.concatenate([p[0] for p in parts])
+    order = np.argsort(t_all, kind="stable")
+    names: list[str] = []
+    for _, nm, _ in parts:
+        names.extend(nm)
+    uniq = list(dict.fromkeys(names))
+    code_of = {n: i for i, n in enumerate(uniq)}
+    codes = np.fromiter((code_of[n] for n in names), dtype=np.int64, count=len(names))
+    m = max(int(p[2].shape[1]) for p in parts)
+    z = np.full((t_all.shape[0], m), np.nan)
+    width = np.empty(t_all.shape[0], dtype=np.int64)
+    row = 0
+    for _, _, zz in parts:
+        k, w = zz.shape
+        z[row : row + k, :w] = zz
+        width[row : row + k] = w
+        row += k
+    return Stream.from_arrays(t_all[order], codes[order], z[order], names=uniq, width=width[order])
+
+
+def grid_for(ctx: BuildContext, prior: Gaussian) -> Grid:
+    """Grid cells: ``grid.bounds``, else the bounding box of the anchors / beacons / QR fixes
+    used and the prior mean, grown by ``grid.margin``."""
+    cfg, log, d = ctx.cfg, ctx.log, ctx.dims
+    if cfg.grid.bounds is not None:
+        lo = np.array([b[0] for b in cfg.grid.bounds])
+        hi = np.array([b[1] for b in cfg.grid.bounds])
+    else:
+        used: set[str] = set()
+        for tab, cols in (
+            ("uwb_range", ("anchor_id",)),
+            ("uwb_tdoa", ("anchor_a", "anchor_b")),
+            ("rssi", ("beacon_id",)),
+        ):
+            if tab in ctx.sensors:
+                for c in cols:
+                    used |= set(log.tables[tab][c].astype(str))
+        anchors = ctx.anchors
+        pts: list[Any] = [anchors[a][:d] for a in sorted(used) if a in anchors]
+        if "qr" in ctx.sensors:
+            q = log.tables["qr"]
+            pts.extend(np.column_stack([_col(q, c) for c in _pos_names(d)]))
+        pts.append(prior.mean[:d])
+        P = np.asarray(pts)
+        lo = P.min(axis=0) - cfg.grid.margin
+        hi = P.max(axis=0) + cfg.grid.margin
+        hi = np.where(hi - lo < cfg.grid.resolution, lo + cfg.grid.resolution, hi)
+    return Grid.regular(lo, hi, cfg.grid.resolution)
+
+
+def _kf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
+    bad = [k for k, s in models.items() if not getattr(s, "is_linear", False)]
+    if not motion.is_linear or bad:
+        what = f"motion {ctx.kind!r}" if not motion.is_linear else f"sensors {bad[:3]}"
+        raise ConfigError(
+            f"filter: 'kf' needs linear models, but {what} "
+            f"{'is' if not motion.is_linear else 'are'} non-linear; use 'ekf' or 'ukf'"
+        )
+    return KalmanFilter()
+
+
+def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
+    if getattr(motion, "error_state", False):
+        return ErrorStateEKF()
+    return ExtendedKalmanFilter()
+
+
+def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
+    pc = ctx.cfg.particles
+    return ParticleFilter(
+        pc.n_particles,
+        pc.resampler,
+        pc.ess_threshold,
+        angle_indices=tuple(getattr(motion, "angle_indices", ())),
+    )
+
+
+FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian], Any]] = {
+    "kf": _kf,
+    "ekf": _ekf,
+    "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(),
+    "pf": _pf,
+    "grid": lambda ctx, motion, models, prior: GridFilter(grid_for(ctx, prior)),
+}
+"""``filter`` -> builder ``(ctx, motion, sensor models, prior) -> filter``."""
+
+
+def build_filter(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
+    """The configured filter for a built model (see :data:`FILTER_KINDS`)."""
+    return FILTER_KINDS[ctx.cfg.filter](ctx, motion, models, prior)

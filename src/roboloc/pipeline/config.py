@@ -1,0 +1,586 @@
+"""The strict run configuration: schema, loading order and the frozen config classes.
+
+:class:`RunConfig` holds every choice of a run (filter, backend, sensors, dimension, motion
+model and its noise, per-sensor noise and gates, prior, particle and grid options, online bias
+estimation). It is loaded from the packaged defaults (``roboloc/data/run_defaults.toml``), a
+user TOML file and CLI-style dotted overrides, in that order; every key is checked against
+:data:`_SCHEMA` (unknown keys and wrong types raise :class:`~roboloc.errors.ConfigError`
+naming the key path and the file). The behaviour is documented in ``docs/run.md``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import numbers
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from roboloc.errors import ConfigError
+from roboloc.models.noise import Gaussian1D, NoiseFamily, noise_from_dict
+
+__all__ = [
+    "BACKENDS",
+    "CONTROL_TABLES",
+    "FILTERS",
+    "ID_TABLE",
+    "MEASUREMENT_TABLES",
+    "MOTIONS",
+    "PRIORS",
+    "SENSOR_TABLES",
+    "BiasConfig",
+    "GridConfig",
+    "MotionConfig",
+    "ParticleConfig",
+    "PriorConfig",
+    "RunConfig",
+    "SensorConfig",
+    "default_config_dict",
+]
+
+FILTERS = ("kf", "ekf", "ukf", "grid", "pf")
+"""Filter kinds of :class:`RunConfig` ``filter``."""
+MEASUREMENT_TABLES = ("uwb_range", "uwb_tdoa", "qr", "rssi", "baro")
+"""Log tables used as measurements (sensor models)."""
+CONTROL_TABLES = ("imu", "odometry", "wheels")
+"""Log tables used as control inputs of the motion model."""
+SENSOR_TABLES = ("uwb_range", "uwb_tdoa", "imu", "odometry", "wheels", "qr", "rssi", "baro")
+"""Every log table ``sensors`` may name."""
+MOTIONS = (
+    "auto",
+    "constant_velocity",
+    "random_walk",
+    "unicycle",
+    "differential_drive",
+    "inertial",
+    "ctrv",
+    "inertial3d",
+)
+"""Motion kinds of ``[motion] kind`` (``auto`` plus :data:`roboloc.pipeline.build.MOTION_KINDS`)."""
+BACKENDS = ("auto", "reference", "compiled")
+"""``backend``: ``auto`` = a compiled backend when one supports the run, else the reference."""
+PRIORS = ("auto", "given", "qr", "multilateration")
+"""Prior kinds of ``[prior] kind``."""
+
+ID_TABLE = {"uwb_range": "anchors", "uwb_tdoa": "pairs", "rssi": "beacons"}
+
+# --------------------------------------------------------------------------------------------
+# strict configuration schema
+# --------------------------------------------------------------------------------------------
+
+# leaf spec: (type, constraint); constraint: None, a tuple of choices, or one of the tags below
+_POS, _NONNEG, _GATE, _FRAC, _INT1 = ">0", ">=0", "(0,1]", "[0,1]", ">=1"
+_ID_ENTRY = {"bias": ("float", None), "sigma": ("float", _POS)}
+
+
+def _sensor_schema(kind: str) -> dict[str, Any]:
+    s: dict[str, Any] = {"sigma": ("float", _POS), "gate_prob": ("float", _GATE)}
+    if kind != "qr":
+        s["bias"] = ("float", None)
+        s["noise"] = ("noise", None)
+    if kind == "qr":
+        s["latency"] = ("float", _NONNEG)
+    if kind == "rssi":
+        s.update(
+            p0_dbm=("float", None),
+            path_loss_exponent=("float", _POS),
+            d0=("float", _POS),
+            d_min=("float", _POS),
+        )
+    if kind in ID_TABLE:
+        s[ID_TABLE[kind]] = ("ids", _ID_ENTRY)
+    return s
+
+
+_SCHEMA: dict[str, Any] = {
+    "filter": ("str", FILTERS),
+    "backend": ("str", BACKENDS),
+    "sensors": ("strlist", SENSOR_TABLES),
+    "seed": ("int", None),
+    "on_nan": ("str", ("raise", "skip")),
+    "dims": ("int", (2, 3)),
+    "tag_height": ("float", None),
+    "noise_file": ("str", None),
+    "motion": {
+        "kind": ("str", MOTIONS),
+        "accel_psd": ("float", _NONNEG),
+        "yaw_accel_psd": ("float", _NONNEG),
+        "odometry_sigma_v": ("float", _POS),
+        "odometry_sigma_omega": ("float", _POS),
+        "sigma_rate": ("float", _NONNEG),
+        "sigma_v": ("float", _NONNEG),
+        "sigma_omega": ("float", _NONNEG),
+        "sigma_pos": ("float", _NONNEG),
+        "wheel_base": ("float", _POS),
+        "sigma_wheel": ("float", _NONNEG),
+        "accel_sigma": ("float", _NONNEG),
+        "gyro_sigma": ("float", _NONNEG),
+        "imu_rate_hz": ("float", _NONNEG),
+        "accel_bias": ("floatlist", 2),
+        "gyro_bias": ("float", None),
+        "control_rate_hz": ("float", _NONNEG),
+        "lever_arm": ("floatlist", 3),
+        "error_state": ("bool", None),
+    },
+    "prior": {
+        "kind": ("str", PRIORS),
+        "position": ("floatlist", (2, 3)),
+        "position_sigma": ("float", _POS),
+        "heading": ("float", None),
+        "heading_sigma": ("float", _POS),
+        "velocity_sigma": ("float", _POS),
+        "window": ("float", _NONNEG),
+        "inflate": ("float", _POS),
+        "attitude_sigma": ("float", _POS),
+        "reduce": ("str", ("none", "median")),
+    },
+    "particles": {
+        "n_particles": ("int", _INT1),
+        "resampler": ("str", ("systematic", "stratified", "residual", "multinomial")),
+        "ess_threshold": ("float", _FRAC),
+    },
+    "grid": {
+        "resolution": ("float", _POS),
+        "margin": ("float", _NONNEG),
+        "bounds": ("bounds", None),
+    },
+    "bias": {
+        "uwb_range": ("bool", None),
+        "range_sigma0": ("float", _POS),
+        "range_walk": ("float", _NONNEG),
+        "imu": ("bool", None),
+        "accel_sigma0": ("float", _POS),
+        "gyro_sigma0": ("float", _POS),
+        "accel_bias_walk": ("float", _NONNEG),
+        "gyro_bias_walk": ("float", _NONNEG),
+    },
+    "sensor": {k: _sensor_schema(k) for k in MEASUREMENT_TABLES},
+}
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
+    """Validate one value; return it normalised (ints to float for float keys)."""
+    typ, con = spec
+
+    def bad(msg: str) -> ConfigError:
+        return ConfigError(f"{where}: key {path!r}: {msg}, got {type(v).__name__} {v!r}")
+
+    if typ == "str":
+        if not isinstance(v, str):
+            raise bad("expected a string")
+        if con is not None and v not in con:
+            raise ConfigError(f"{where}: key {path!r}: expected one of {list(con)}, got {v!r}")
+        return v
+    if typ == "bool":
+        if not isinstance(v, bool):
+            raise bad("expected true or false")
+        return v
+    if typ == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise bad("expected an integer")
+        if isinstance(con, tuple) and v not in con:
+            raise ConfigError(f"{where}: key {path!r}: expected one of {list(con)}, got {v!r}")
+        if con == _INT1 and v < 1:
+            raise bad("expected an integer >= 1")
+        return v
+    if typ == "float":
+        if not _is_real(v) or not math.isfinite(float(v)):
+            raise bad("expected a finite number")
+        f = float(v)
+        if con == _POS and f <= 0.0:
+            raise bad("expected a number > 0")
+        if con == _NONNEG and f < 0.0:
+            raise bad("expected a number >= 0")
+        if con == _GATE and not 0.0 < f <= 1.0:
+            raise bad("expected a probability in (0, 1] (1 = no gate)")
+        if con == _FRAC and not 0.0 <= f <= 1.0:
+            raise bad("expected a fraction in [0, 1]")
+        return f
+    if typ == "strlist":
+        if not isinstance(v, list) or not all(isinstance(e, str) for e in v):
+            raise bad("expected an array of strings")
+        for e in v:
+            if e not in con:
+                raise ConfigError(
+                    f"{where}: key {path!r}: unknown sensor {e!r}; expected a subset of {list(con)}"
+                )
+        return list(dict.fromkeys(v))
+    if typ == "floatlist":
+        lens = (con,) if isinstance(con, int) else con
+        if not isinstance(v, list) or not all(_is_real(e) for e in v) or len(v) not in lens:
+            raise bad(f"expected an array of {' or '.join(map(str, lens))} numbers")
+        return [float(e) for e in v]
+    if typ == "bounds":
+        ok = (
+            isinstance(v, list)
+            and len(v) in (2, 3)
+            and all(isinstance(r, list) and len(r) == 2 and all(map(_is_real, r)) for r in v)
+        )
+        if not ok or any(float(r[0]) >= float(r[1]) for r in v):
+            raise bad("expected [[lo, hi], ...] per axis with lo < hi")
+        return [[float(r[0]), float(r[1])] for r in v]
+    if typ == "noise":
+        if not isinstance(v, Mapping):
+            raise bad("expected a noise table like { family = 'gaussian', sigma = 0.1 }")
+        noise_from_dict(v, where=f"{where}: key {path!r}")
+        return dict(v)
+    if typ == "ids":
+        if not isinstance(v, Mapping):
+            raise bad("expected a table of ids")
+        out = {}
+        for k, e in v.items():
+            p = f"{path}.{k}"
+            if not isinstance(e, Mapping):
+                raise ConfigError(f"{where}: key {p!r}: expected a table with bias / sigma")
+            out[str(k)] = _check(e, con, p, where)
+        return out
+    raise AssertionError(typ)  # pragma: no cover - schema typo
+
+
+def _check(d: Any, schema: Mapping[str, Any], prefix: str, where: str) -> dict[str, Any]:
+    """Strict check of a (partial) config table against ``schema``; returns a normalised copy."""
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where}: key {prefix!r}: expected a table, got {type(d).__name__}")
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        path = f"{prefix}.{k}" if prefix else str(k)
+        if k not in schema:
+            raise ConfigError(
+                f"{where}: key {path!r}: unknown key; allowed keys are {sorted(schema)}"
+            )
+        spec = schema[k]
+        out[k] = (
+            _check(v, spec, path, where) if isinstance(spec, dict) else _leaf(v, spec, path, where)
+        )
+    return out
+
+
+def _merge(base: dict[str, Any], upd: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in upd.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), dict) and k not in ("noise",):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _nest(overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"motion.kind": "unicycle"}`` -> ``{"motion": {"kind": "unicycle"}}``."""
+    out: dict[str, Any] = {}
+    for key, v in overrides.items():
+        parts = str(key).split(".")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ConfigError(f"override {key!r}: {p!r} is not a table")
+        d[parts[-1]] = v
+    return out
+
+
+#: Defaults of keys the packaged file does not (yet) list.
+_CODE_DEFAULTS: dict[str, Any] = {
+    "backend": "auto",
+    "motion": {"control_rate_hz": 0.0, "error_state": True},
+    "prior": {"attitude_sigma": 0.05, "reduce": "none"},
+}
+#: Keys whose absence means "from the log" (the packaged file's value is not used for them).
+_FROM_LOG = ("dims",)
+
+
+def default_config_dict() -> dict[str, Any]:
+    """The packaged defaults (``roboloc/data/run_defaults.toml``) as a dict.
+
+    ``dims`` is left out: without a ``dims`` key in the config file or a ``--dims`` flag a
+    run takes its dimension from the log's ``meta.toml`` (2 when it has none).
+    """
+    text = resources.files("roboloc").joinpath("data/run_defaults.toml").read_text("utf-8")
+    d = _merge(_CODE_DEFAULTS, _check(tomllib.loads(text), _SCHEMA, "", "run_defaults.toml"))
+    for k in _FROM_LOG:
+        d.pop(k, None)
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# RunConfig
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """``[motion]``: the motion model and its noise (units in ``run_defaults.toml``).
+
+    ``control_rate_hz`` (inertial3d): the IMU is averaged to increments at this rate
+    (0 = every sample is a control); ``lever_arm`` (inertial3d): the UWB antenna in the body
+    frame (m), None = meta.toml's ``tag_lever_arm`` or zero; ``error_state`` (inertial3d with
+    ``filter = "ekf"``): the error-state EKF on local attitude errors (else the plain EKF on
+    the rotation vector).
+    """
+
+    kind: str
+    accel_psd: float
+    yaw_accel_psd: float
+    odometry_sigma_v: float
+    odometry_sigma_omega: float
+    sigma_rate: float
+    sigma_v: float
+    sigma_omega: float
+    sigma_pos: float
+    wheel_base: float | None
+    sigma_wheel: float
+    accel_sigma: float
+    gyro_sigma: float
+    imu_rate_hz: float
+    accel_bias: tuple[float, float]
+    gyro_bias: float
+    control_rate_hz: float = 0.0
+    lever_arm: tuple[float, float, float] | None = None
+    error_state: bool = True
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    """``[prior]``: where the run starts.
+
+    ``attitude_sigma`` (rad): roll / pitch standard deviation of a 3-D attitude prior
+    (inertial3d, levelled on the accelerometer); ``reduce``: ``median`` multilaterates the
+    per-anchor (pair) medians of the prior window instead of every measurement.
+    """
+
+    kind: str
+    position: tuple[float, ...] | None
+    position_sigma: float
+    heading: float
+    heading_sigma: float
+    velocity_sigma: float
+    window: float
+    inflate: float
+    attitude_sigma: float = 0.05
+    reduce: str = "none"
+
+
+@dataclass(frozen=True)
+class ParticleConfig:
+    """``[particles]``: particle-filter options."""
+
+    n_particles: int
+    resampler: str
+    ess_threshold: float
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """``[grid]``: grid-filter cells; ``bounds`` None = anchors' bounding box + ``margin``."""
+
+    resolution: float
+    margin: float
+    bounds: tuple[tuple[float, float], ...] | None
+
+
+@dataclass(frozen=True)
+class BiasConfig:
+    """``[bias]``: online bias estimation (augmented state)."""
+
+    uwb_range: bool
+    range_sigma0: float
+    range_walk: float
+    imu: bool
+    accel_sigma0: float
+    gyro_sigma0: float
+    accel_bias_walk: float
+    gyro_bias_walk: float
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """``[sensor.<kind>]``: one measurement kind's noise, gate and options.
+
+    ``noise`` is the noise-family object (:mod:`roboloc.models.noise`) built once from the
+    ``noise`` table or from ``sigma`` / ``bias``; ``ids`` holds per-anchor / pair / beacon
+    overrides ``{id: {"bias": .., "sigma": ..}}``.
+    """
+
+    kind: str
+    noise: NoiseFamily
+    gate_prob: float
+    ids: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    latency: float = 0.0
+    options: Mapping[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs, validated; built by :meth:`load` / :meth:`from_dict`.
+
+    Attributes
+    ----------
+    filter : {"kf", "ekf", "ukf", "grid", "pf"}
+    backend : {"auto", "reference", "compiled"}
+        Passed to :func:`~roboloc.filters.run.run_filter`.
+    sensors : tuple of str
+        Log tables to use (empty: all of the log's sensor tables; the grid filter then skips
+        control tables).
+    seed : int
+    on_nan : {"raise", "skip"}
+    dims : {2, 3} or None
+        Position dimension of the state; None = the log's ``meta.toml`` ``dims`` (else 2).
+    tag_height : float or None
+        Tag height (m) for 2-D states with 3-D anchors; None = meta.toml's ``tag_height``
+        or 0.
+    noise_file : str or None
+        Noise-model TOML applied on top of ``sensor`` (see ``docs/run.md``).
+    motion, prior, particles, grid, bias : section configs
+    sensor : mapping kind -> SensorConfig
+    """
+
+    filter: str
+    sensors: tuple[str, ...]
+    seed: int
+    on_nan: str
+    dims: int | None
+    tag_height: float | None
+    noise_file: str | None
+    motion: MotionConfig
+    prior: PriorConfig
+    particles: ParticleConfig
+    grid: GridConfig
+    bias: BiasConfig
+    sensor: Mapping[str, SensorConfig]
+    backend: str = "auto"
+    _raw: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+
+    # ---- construction ---------------------------------------------------------------------
+
+    @classmethod
+    def from_dict(
+        cls,
+        data: Mapping[str, Any] | None = None,
+        *,
+        overrides: Mapping[str, Any] | None = None,
+        where: str = "config",
+    ) -> RunConfig:
+        """Defaults, then ``data`` (a parsed config file), then dotted ``overrides``.
+
+        Raises
+        ------
+        ConfigError
+            Unknown key or wrong type / value, naming the key path and ``where`` (the file)
+            or ``"overrides"``.
+        """
+        merged = default_config_dict()
+        if data is not None:
+            merged = _merge(merged, _check(data, _SCHEMA, "", where))
+        if overrides:
+            ov = {k: v for k, v in overrides.items() if v is not None}
+            merged = _merge(merged, _check(_nest(ov), _SCHEMA, "", "overrides"))
+        return cls._build(merged, where)
+
+    @classmethod
+    def load(
+        cls, path: str | Path | None = None, *, overrides: Mapping[str, Any] | None = None
+    ) -> RunConfig:
+        """Read a TOML config file (optional) and apply ``overrides`` (flags win).
+
+        ``overrides`` maps dotted keys to values, e.g. ``{"filter": "pf", "seed": 3,
+        "sensors": ["uwb_range"], "motion.kind": "unicycle", "dims": 3}``; None values are
+        ignored.
+        """
+        data = None
+        where = "config"
+        if path is not None:
+            p = Path(path)
+            where = str(p)
+            try:
+                data = tomllib.loads(p.read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise ConfigError(f"{p}: config file not found") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+        return cls.from_dict(data, overrides=overrides, where=where)
+
+    @classmethod
+    def _build(cls, d: dict[str, Any], where: str) -> RunConfig:
+        m, p, pa, g, b = d["motion"], d["prior"], d["particles"], d["grid"], d["bias"]
+        dims = d.get("dims")
+        pos = p.get("position")
+        if pos is not None and dims is not None and len(pos) != dims:
+            raise ConfigError(
+                f"{where}: key 'prior.position': expected {dims} values for dims = "
+                f"{dims}, got {pos}"
+            )
+        bounds = g.get("bounds")
+        if bounds is not None and dims is not None and len(bounds) != dims:
+            raise ConfigError(
+                f"{where}: key 'grid.bounds': expected {dims} [lo, hi] pairs for dims = "
+                f"{dims}, got {bounds}"
+            )
+        if p["kind"] == "given" and pos is None:
+            raise ConfigError(f"{where}: key 'prior.position': required by prior.kind = 'given'")
+        sensors: dict[str, SensorConfig] = {}
+        for kind, s in d["sensor"].items():
+            w = f"{where}: key 'sensor.{kind}"
+            noise: NoiseFamily
+            if kind == "qr":
+                noise = Gaussian1D(s["sigma"])
+            elif "noise" in s:
+                noise = noise_from_dict(s["noise"], where=f"{w}.noise'")
+            else:
+                noise = Gaussian1D(s["sigma"], bias=s.get("bias", 0.0))
+            opts = {k: s[k] for k in ("p0_dbm", "path_loss_exponent", "d0", "d_min") if k in s}
+            sensors[kind] = SensorConfig(
+                kind=kind,
+                noise=noise,
+                gate_prob=s["gate_prob"],
+                ids=MappingProxyType(dict(s.get(ID_TABLE.get(kind, ""), {}))),
+                latency=s.get("latency", 0.0),
+                options=MappingProxyType(opts),
+            )
+        lever = m.get("lever_arm")
+        return cls(
+            filter=d["filter"],
+            backend=d["backend"],
+            sensors=tuple(d["sensors"]),
+            seed=d["seed"],
+            on_nan=d["on_nan"],
+            dims=dims,
+            tag_height=d.get("tag_height"),
+            noise_file=d.get("noise_file"),
+            motion=MotionConfig(
+                **{
+                    "wheel_base": None,
+                    **m,
+                    "accel_bias": (float(m["accel_bias"][0]), float(m["accel_bias"][1])),
+                    "lever_arm": None if lever is None else tuple(float(v) for v in lever),
+                }
+            ),
+            prior=PriorConfig(**{**p, "position": None if pos is None else tuple(pos)}),
+            particles=ParticleConfig(**pa),
+            grid=GridConfig(
+                g["resolution"],
+                g["margin"],
+                None if bounds is None else tuple((lo, hi) for lo, hi in bounds),
+            ),
+            bias=BiasConfig(**b),
+            sensor=MappingProxyType(sensors),
+            _raw=MappingProxyType(copy.deepcopy(d)),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The full configuration as a TOML-ready dict (the file format; no None values)."""
+        return copy.deepcopy(dict(self._raw))
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> RunConfig:
+        """A new config with dotted ``overrides`` applied (validated as CLI flags)."""
+        ov = {k: v for k, v in overrides.items() if v is not None}
+        merged = _merge(self.to_dict(), _check(_nest(ov), _SCHEMA, "", "overrides"))
+        return RunConfig._build(merged, "overrides")

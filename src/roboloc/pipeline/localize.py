@@ -1,0 +1,405 @@
+"""The door: plan a run from a log and a config, run it through the one engine, return it.
+
+:func:`plan_run` resolves the dimension (config, else the log's ``meta.toml``), the sensors,
+the motion kind (:data:`~roboloc.pipeline.build.MOTION_KINDS`), the noise
+(:func:`~roboloc.pipeline.noise.resolve_noise`), the model, stream, prior and filter;
+:func:`localize` runs the plan through :func:`~roboloc.filters.run.run_filter` with the
+configured backend and returns an :class:`~roboloc.io.estimate.Estimate` that carries the
+resolved model and noise as data; :func:`run_from_cli` is the whole ``roboloc run`` command.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import numbers
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.calibrate.noisefile import NoiseModel
+from roboloc.core.belief import Gaussian
+from roboloc.core.model import StateSpaceModel
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError
+from roboloc.filters import run_filter
+from roboloc.io.estimate import Estimate, write_estimate
+from roboloc.io.log import Log, read_log
+from roboloc.io.modelspec import model_to_dict
+from roboloc.models.augment import RangeBiasMotion
+from roboloc.pipeline.build import (
+    BuildContext,
+    build_filter,
+    build_sensors,
+    merge_stream,
+    resolve_motion,
+    select_sensors,
+)
+from roboloc.pipeline.config import CONTROL_TABLES, RunConfig
+from roboloc.pipeline.noise import resolve_noise, table_ids
+from roboloc.pipeline.prior import full_prior, position_prior
+
+__all__ = [
+    "RunPlan",
+    "build_run",
+    "localize",
+    "plan_run",
+    "resolve_dims",
+    "run_from_cli",
+    "run_plan",
+]
+
+logger = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class RunPlan:
+    """Everything :func:`localize` runs, as built by :func:`plan_run`.
+
+    Attributes
+    ----------
+    model : StateSpaceModel
+    prior : Gaussian
+        Belief at the first measurement time (``t0``).
+    stream : Stream
+    filt : BayesFilter
+    gate_prob : dict sensor -> probability
+    state_names : tuple of str
+    position_columns : tuple of int
+    yaw_column : int or None
+    resolved : dict
+        What ``auto`` choices resolved to, for ``run.toml``.
+    config : RunConfig
+    t0 : float or None
+        Prior time passed to ``run_filter`` (None = the first stream time).
+    u0 : ndarray or None
+        Control held before the first control measurement (3-D inertial runs).
+    """
+
+    model: StateSpaceModel
+    prior: Gaussian
+    stream: Stream
+    filt: Any
+    gate_prob: dict[str, float]
+    state_names: tuple[str, ...]
+    position_columns: tuple[int, ...]
+    yaw_column: int | None
+    resolved: dict[str, Any]
+    config: RunConfig
+    t0: float | None = None
+    u0: Array | None = field(default=None, repr=False)
+
+
+def resolve_dims(cfg: RunConfig, log: Log) -> int:
+    """A run's position dimension: ``dims`` of the config, else meta.toml's ``dims``, else 2.
+
+    Raises
+    ------
+    ConfigError
+        meta.toml's ``dims`` is not 2 or 3.
+    """
+    if cfg.dims is not None:
+        return int(cfg.dims)
+    d = log.meta.get("dims", 2)
+    if isinstance(d, bool) or not isinstance(d, numbers.Integral) or int(d) not in (2, 3):
+        raise ConfigError(f"meta.toml: key 'dims': expected 2 or 3, got {d!r}")
+    return int(d)
+
+
+def _tag_height(cfg: RunConfig, log: Log) -> float:
+    if cfg.tag_height is not None:
+        return float(cfg.tag_height)
+    th = log.meta.get("tag_height", 0.0)
+    ok = isinstance(th, numbers.Real) and not isinstance(th, bool)
+    return float(th) if ok else 0.0
+
+
+def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = None) -> RunPlan:
+    """Build the model, prior, stream and filter of a run, plus its layout (see ``docs/run.md``).
+
+    Parameters
+    ----------
+    log : Log
+    config : RunConfig
+    noise_model : NoiseModel, optional
+        Used instead of reading ``config.noise_file``.
+
+    Raises
+    ------
+    DataError
+        A requested sensor the log lacks (naming it and the log's tables); empty tables.
+    ConfigError
+        Inconsistent choices (a control without its motion, a non-linear model for ``kf``,
+        a grid with a high-dimensional state, a noise model for another sensor layout ...).
+    """
+    cfg = config
+    dims = resolve_dims(cfg, log)
+    if cfg.grid.bounds is not None and len(cfg.grid.bounds) != dims:
+        raise ConfigError(
+            f"grid.bounds: expected {dims} [lo, hi] pairs for dims = {dims}, got "
+            f"{[list(b) for b in cfg.grid.bounds]}"
+        )
+    sensors = select_sensors(cfg, log)
+    kind = resolve_motion(cfg, sensors, dims)
+    noise = resolve_noise(cfg, log, noise_model)
+    m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
+    ctx = BuildContext(
+        cfg=cfg,
+        log=log,
+        dims=dims,
+        kind=kind.name,
+        sensors=tuple(sensors),
+        noise=noise,
+        motion_params=MappingProxyType({**m, **noise.motion}),
+        tag_height=_tag_height(cfg, log),
+    )
+    base, names = kind.build(ctx)
+    n0 = int(base.dim)
+    bias_ids: list[str] = []
+    if cfg.bias.uwb_range:
+        if "uwb_range" not in sensors:
+            raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
+        if cfg.filter == "grid":
+            raise ConfigError(
+                "bias.uwb_range: the grid filter's state must be the position only; use ekf, "
+                "ukf or pf for bias estimation"
+            )
+        bias_ids = table_ids(log, "uwb_range")
+    if cfg.bias.imu and kind.name not in ("inertial", "inertial3d"):
+        raise ConfigError(
+            f"bias.imu: needs motion 'inertial' or 'inertial3d' (resolved motion: {kind.name!r})"
+        )
+    ctx = BuildContext(
+        **{
+            **{f: getattr(ctx, f) for f in ctx.__dataclass_fields__},
+            "n": n0 + len(bias_ids),
+            "base_dim": n0,
+            "bias_ids": tuple(bias_ids),
+        }
+    )
+    models, parts = build_sensors(ctx, kind)
+    motion: Any = base
+    if bias_ids:
+        motion = RangeBiasMotion(base, len(bias_ids), cfg.bias.range_walk)
+        names = names + [f"b_{a}" for a in bias_ids]
+    controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
+    model = StateSpaceModel(motion, models, controls)
+    stream = merge_stream(parts)
+    t_first = float(stream.times[0])
+    pos, prior_kind, prior_t = position_prior(cfg.prior.kind, ctx, models)
+    prior = full_prior(pos, names, ctx, t_first)
+    filt = build_filter(ctx, motion, models, prior)
+    gate: dict[str, float] = {}
+    for name in models:
+        sc = cfg.sensor.get(name.split("/")[0])  # ctrv's gyro / odometry have no [sensor.*]
+        gp = 1.0 if sc is None else sc.gate_prob
+        if gp < 1.0:
+            gate[name] = gp
+    t0: float | None = None
+    u0: Array | None = None
+    if kind.needs_u0:
+        first = next(mm for mm in stream if mm.sensor in controls)
+        t0, u0 = t_first, np.array(first.z, dtype=np.float64)
+    yaw = names.index("yaw") if "yaw" in names else None
+    resolved: dict[str, Any] = {
+        "filter": cfg.filter,
+        "dims": dims,
+        "dims_from": "config" if cfg.dims is not None else "log",
+        "motion": kind.name,
+        "sensors": sensors,
+        "controls": sorted(controls),
+        "prior": prior_kind,
+        "prior_mean": prior.mean.tolist(),
+        "prior_std": np.sqrt(np.diag(prior.cov)).tolist(),
+        "tag_height": ctx.tag_height,
+        "range_bias_anchors": bias_ids,
+        "noise_keys_applied": list(noise.applied),
+        "qr_latency": cfg.sensor["qr"].latency if "qr" in sensors else 0.0,
+        **({"motion_details": dict(ctx.extra)} if ctx.extra else {}),
+    }
+    if math.isfinite(prior_t):
+        resolved["prior_data_t"] = prior_t
+    logger.debug("planned run: %s", resolved)
+    return RunPlan(
+        model,
+        prior,
+        stream,
+        filt,
+        gate,
+        tuple(names),
+        tuple(range(dims)),
+        yaw,
+        resolved,
+        cfg,
+        t0,
+        u0,
+    )
+
+
+def build_run(log: Log, config: RunConfig) -> tuple[StateSpaceModel, Gaussian, Stream, Any]:
+    """``(model, prior, stream, filter)`` for :func:`~roboloc.filters.run.run_filter`.
+
+    Sensor models are named ``uwb_range/<anchor>``, ``uwb_tdoa/<a>-<b>``, ``qr``,
+    ``rssi/<beacon>``, ``baro``; controls ``odometry``, ``wheels``, ``imu``. The stream is all
+    selected tables merged in time order (ties: table order, then row order). See
+    :func:`plan_run` for the layout (state names, gates) as well.
+    """
+    p = plan_run(log, config)
+    return p.model, p.prior, p.stream, p.filt
+
+
+def _accepts_backend() -> bool:
+    try:
+        return "backend" in inspect.signature(run_filter).parameters
+    except (TypeError, ValueError):  # pragma: no cover - builtins
+        return False
+
+
+def run_plan(plan: RunPlan) -> Any:
+    """``run_filter`` over a plan with its seed, NaN policy, gates, t0 / u0 and backend."""
+    cfg = plan.config
+    kw: dict[str, Any] = {}
+    if _accepts_backend():
+        kw["backend"] = cfg.backend
+    elif cfg.backend == "compiled":
+        raise ConfigError(
+            "backend: 'compiled' requested, but this roboloc's run_filter has no compiled "
+            "backends; use backend = 'auto' or 'reference'"
+        )
+    return run_filter(
+        plan.filt,
+        plan.model,
+        plan.prior,
+        plan.stream,
+        rng=cfg.seed,
+        t0=plan.t0,
+        u0=plan.u0,
+        on_nan=cfg.on_nan,
+        gate_prob=plan.gate_prob or None,
+        **kw,
+    )
+
+
+def localize(
+    log_or_path: Log | str | Path,
+    config: RunConfig | None = None,
+    *,
+    noise_model: NoiseModel | None = None,
+) -> Estimate:
+    """Run the configured filter over a log.
+
+    Parameters
+    ----------
+    log_or_path : Log, str or Path
+        A :class:`~roboloc.io.log.Log` or its folder.
+    config : RunConfig, optional
+        Defaults to :meth:`RunConfig.load` () (the packaged defaults: EKF over every sensor).
+    noise_model : NoiseModel, optional
+        A noise model object used instead of ``config.noise_file``.
+
+    Returns
+    -------
+    Estimate
+        Filtered states per epoch, covariances, per-sensor innovations / NIS / gate decisions,
+        ESS (particle filter), runtime, the configuration, the resolved model (``model``:
+        motion, sensors, noise families, prior, as data) and the :class:`FilterResult`.
+    """
+    cfg = RunConfig.load() if config is None else config
+    log = log_or_path if isinstance(log_or_path, Log) else read_log(log_or_path)
+    start = time.perf_counter()
+    plan = plan_run(log, cfg, noise_model=noise_model)
+    build_s = time.perf_counter() - start
+    res = run_plan(plan)
+    backend = str(getattr(res, "backend", "reference"))
+    reason = str(getattr(res, "backend_reason", "") or "")
+    resolved = {**plan.resolved, "build_s": build_s, "backend": backend}
+    if reason:
+        resolved["backend_reason"] = reason
+    spec = model_to_dict(plan.model, plan.prior, t0=plan.t0, u0=plan.u0)
+    return Estimate(
+        t=res.t,
+        mean=res.mean,
+        cov=res.cov,
+        state_names=plan.state_names,
+        position_columns=plan.position_columns,
+        yaw_column=plan.yaw_column,
+        traces=MappingProxyType(dict(res.traces)),
+        n_skipped=dict(res.n_skipped),
+        ess=res.ess,
+        runtime_s=float(res.runtime_s),
+        config=cfg.to_dict(),
+        resolved=resolved,
+        result=res,
+        model=spec,
+        stream=plan.stream,
+    )
+
+
+def run_from_cli(
+    log_dir: str | Path,
+    filter: str | None = None,
+    sensors: str | Sequence[str] | None = None,
+    noise: str | Path | None = None,
+    config: str | Path | None = None,
+    out: str | Path = "estimate",
+    seed: int | None = None,
+    overwrite: bool = False,
+    *,
+    backend: str | None = None,
+    dims: int | None = None,
+) -> Path:
+    """``roboloc run``: load the config (flags override the file), localize, write the folder.
+
+    Parameters
+    ----------
+    log_dir : str or Path
+        The log folder.
+    filter : {"kf", "ekf", "ukf", "grid", "pf"}, optional
+        ``--filter``.
+    sensors : str or sequence of str, optional
+        ``--sensors imu,uwb_range,qr`` (comma separated) or a list.
+    noise : str or Path, optional
+        ``--noise noise.toml``: a noise-model file.
+    config : str or Path, optional
+        ``--config FILE``.
+    out : str or Path
+        ``--out EST_DIR``.
+    seed : int, optional
+        ``--seed``.
+    overwrite : bool
+        Replace an existing ``out``.
+    backend : {"auto", "reference", "compiled"}, optional
+        ``--backend``.
+    dims : {2, 3}, optional
+        ``--dims``; default: the config's ``dims``, else the log's meta.toml.
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    if isinstance(sensors, str):
+        sensors = [s.strip() for s in sensors.split(",") if s.strip()]
+    overrides: dict[str, Any] = {
+        "filter": filter,
+        "sensors": list(sensors) if sensors is not None else None,
+        "noise_file": None if noise is None else str(noise),
+        "seed": seed,
+        "backend": backend,
+        "dims": dims,
+    }
+    cfg = RunConfig.load(config, overrides=overrides)
+    target = Path(out)
+    if target.exists() and not overwrite:
+        raise ConfigError(f"{target}: already exists; pass overwrite=True (--overwrite) to replace")
+    est = localize(log_dir, cfg)
+    return write_estimate(est, target, overwrite=overwrite)

@@ -1,0 +1,325 @@
+"""The noise a run uses: config values, then a noise-model file on top, as noise-family objects.
+
+:func:`load_noise_model` reads either form of noise file into a
+:class:`~roboloc.calibrate.noisefile.NoiseModel`; :func:`resolve_noise` combines it with the
+config's ``[sensor.*]`` tables into a :class:`ResolvedNoise`: one
+:mod:`roboloc.models.noise` family per measurement kind and per anchor / pair / beacon, plus
+the motion-noise values the file sets. Families stay objects throughout (a bias or sigma
+override is :func:`dataclasses.replace` on the family), never tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+from roboloc.core.belief import Gaussian
+from roboloc.errors import ConfigError, DataError
+from roboloc.io.log import Log
+from roboloc.models.noise import (
+    Gaussian1D,
+    GaussianMixture2,
+    NoiseFamily,
+    StudentT,
+    noise_from_dict,
+)
+from roboloc.pipeline.config import (
+    _POS,
+    ID_TABLE,
+    MEASUREMENT_TABLES,
+    SENSOR_TABLES,
+    RunConfig,
+    _leaf,
+)
+
+__all__ = [
+    "ResolvedNoise",
+    "load_noise_model",
+    "median_rate",
+    "relocate",
+    "resolve_noise",
+    "shift_family",
+    "table_ids",
+]
+
+
+@dataclass(frozen=True)
+class ResolvedNoise:
+    """Effective per-sensor noise of a run.
+
+    Attributes
+    ----------
+    family : mapping kind -> noise family
+        Default family of each measurement kind (``uwb_range``, ``qr`` ...).
+    per_id : mapping kind -> {id: noise family}
+        Overrides per anchor / anchor pair (``"A1-A2"``) / beacon.
+    motion : mapping
+        Motion-noise values set by the noise file (``sigma_rate``, ``accel_sigma``,
+        ``accel_bias`` ...), overriding ``[motion]``.
+    applied : tuple of str
+        The noise-file keys used.
+    """
+
+    family: Mapping[str, NoiseFamily]
+    per_id: Mapping[str, Mapping[str, NoiseFamily]]
+    motion: Mapping[str, Any] = field(default_factory=dict)
+    applied: tuple[str, ...] = ()
+
+    def of(self, kind: str, ident: str | None = None) -> NoiseFamily:
+        """The family of ``kind`` for anchor / pair / beacon ``ident`` (or the kind's own)."""
+        if ident is not None and ident in self.per_id.get(kind, {}):
+            return self.per_id[kind][ident]
+        return self.family[kind]
+
+
+def load_noise_model(path: str | Path) -> NoiseModel:
+    """A :class:`~roboloc.calibrate.noisefile.NoiseModel` from either form of noise file.
+
+    The calibration form (``version = 1`` and ``[sensors."uwb_range.A1"]`` tables) is read by
+    ``NoiseModel.load``; the plain form (``[uwb_range] family/sigma/bias``,
+    ``[uwb_range.A1] bias``, ``[imu.accel] sigma``, ``[process] sigma``) is converted.
+
+    Raises
+    ------
+    ConfigError
+        Missing file, invalid TOML, an unknown key or a bad value (naming the file and key).
+    """
+    p = Path(path)
+    try:
+        d = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: noise-model file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    if "version" in d or "sensors" in d:
+        return NoiseModel.load(p)
+    entries: dict[str, SensorNoise] = {}
+
+    def walk(t: Mapping[str, Any], key: str) -> None:
+        fam = {k: v for k, v in t.items() if not isinstance(v, Mapping)}
+        subs = {k: v for k, v in t.items() if isinstance(v, Mapping)}
+        if fam:
+            w = f"{p}: [{key}]"
+            kw: dict[str, Any] = {}
+            if "family" in fam:
+                noise_from_dict(fam, where=w)  # validate here, naming the file
+                kw["noise"] = dict(fam)
+            else:
+                bad = set(fam) - {"sigma", "bias"}
+                if bad:
+                    raise ConfigError(
+                        f"{w}: unknown keys {sorted(bad)}; expected family / sigma / bias"
+                    )
+                if "sigma" in fam:
+                    kw["sigma"] = _leaf(fam["sigma"], ("float", _POS), f"{key}.sigma", str(p))
+                if "bias" in fam:
+                    b = fam["bias"]
+                    kw["bias"] = (
+                        tuple(float(x) for x in b)
+                        if isinstance(b, list)
+                        else _leaf(b, ("float", None), f"{key}.bias", str(p))
+                    )
+            entries[key] = SensorNoise(**kw)
+        for k, v in subs.items():
+            walk(v, f"{key}.{k}" if key else k)
+
+    walk(d, "")
+    return NoiseModel(sensors=entries)
+
+
+def _scalar_family(nm: NoiseModel, key: str, where: str) -> NoiseFamily:
+    noise = nm.noise_for(key)
+    if isinstance(noise, Gaussian):
+        raise ConfigError(f"{where}: {key!r} is a vector entry; expected a scalar noise family")
+    return noise
+
+
+def _scalar_sigma_bias(nm: NoiseModel, key: str, where: str) -> tuple[float | None, Any]:
+    entry = nm.sensors[key]
+    sigma = entry.sigma
+    if sigma is None and entry.noise is not None:
+        sigma = math.sqrt(float(_scalar_family(nm, key, where).var))
+    return sigma, entry.bias
+
+
+def relocate(fam: NoiseFamily, mean: float, where: str = "bias") -> NoiseFamily:
+    """``fam`` with its mean moved to ``mean`` (Gaussian / Student t: the bias; mixture: both
+    component means shifted).
+
+    Raises
+    ------
+    ConfigError
+        The family has no location parameter.
+    """
+    if isinstance(fam, Gaussian1D | StudentT):
+        return dataclasses.replace(fam, bias=float(mean))
+    if isinstance(fam, GaussianMixture2):
+        s = float(mean) - float(fam.mean)
+        return dataclasses.replace(fam, bias1=fam.bias1 + s, bias2=fam.bias2 + s)
+    raise ConfigError(
+        f"{where}: the {fam.family!r} family has no location parameter to set a bias on"
+    )
+
+
+def shift_family(
+    base: NoiseFamily, bias: float | None, sigma: float | None, where: str = "sensor"
+) -> NoiseFamily:
+    """``base`` with its location moved to ``bias`` and (Gaussian) scale set to ``sigma``."""
+    out = base
+    if sigma is not None:
+        if not isinstance(out, Gaussian1D):
+            raise ConfigError(
+                f"{where}: a sigma override needs the gaussian family; the sensor uses "
+                f"{out.family!r} (set its noise table instead)"
+            )
+        out = dataclasses.replace(out, sigma=float(sigma))
+    if bias is not None:
+        out = relocate(out, float(bias), where)
+    return out
+
+
+def median_rate(df: pd.DataFrame) -> float:
+    """1 / median positive interval of a table's ``t`` column (Hz)."""
+    t = df["t"].to_numpy(dtype=np.float64)
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    if dt.size == 0:
+        raise DataError("control table: fewer than two distinct times; cannot infer its rate")
+    return float(1.0 / np.median(dt))
+
+
+def table_ids(log: Log, kind: str) -> list[str]:
+    """Anchor ids (uwb_range), pair keys ``a-b`` (uwb_tdoa) or beacon ids (rssi), in order."""
+    df = log.tables[kind]
+    if kind == "uwb_range":
+        return list(dict.fromkeys(df["anchor_id"].astype(str).tolist()))
+    if kind == "uwb_tdoa":
+        return list(
+            dict.fromkeys(
+                f"{a}-{b}"
+                for a, b in zip(df["anchor_a"].astype(str), df["anchor_b"].astype(str), strict=True)
+            )
+        )
+    if kind == "rssi":
+        return list(dict.fromkeys(df["beacon_id"].astype(str).tolist()))
+    return []
+
+
+def _per_id(cfg: RunConfig, kind: str, base: NoiseFamily) -> dict[str, NoiseFamily]:
+    return {
+        i: shift_family(
+            base,
+            over.get("bias"),
+            over.get("sigma"),
+            f"config: key 'sensor.{kind}.{ID_TABLE[kind]}.{i}'",
+        )
+        for i, over in cfg.sensor[kind].ids.items()
+    }
+
+
+def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = None) -> ResolvedNoise:
+    """Per-sensor noise families: config values, then ``noise_model`` on top.
+
+    ``noise_model`` defaults to :func:`load_noise_model` (``cfg.noise_file``) when the config
+    names one. Keys are applied in sorted order, so a per-anchor entry (``uwb_range.A1``)
+    refines its kind's entry (``uwb_range``).
+
+    Raises
+    ------
+    ConfigError
+        A key for a sensor the log does not have, an anchor / pair / beacon not in the log, a
+        vector entry where a scalar family is needed, a control key roboloc run does not use.
+    """
+    family: dict[str, NoiseFamily] = {k: s.noise for k, s in cfg.sensor.items()}
+    per_id: dict[str, dict[str, NoiseFamily]] = {
+        k: (_per_id(cfg, k, s.noise) if k in ID_TABLE else {}) for k, s in cfg.sensor.items()
+    }
+    motion: dict[str, Any] = {}
+    applied: list[str] = []
+    nm = noise_model
+    where = "noise model"
+    if nm is None and cfg.noise_file is not None:
+        nm = load_noise_model(cfg.noise_file)
+        where = str(cfg.noise_file)
+    elif cfg.noise_file is not None:
+        where = str(cfg.noise_file)
+    if nm is None:
+        return ResolvedNoise(family, per_id)
+    tables = set(log.tables)
+    anchors = set(log.anchors["anchor_id"].astype(str).tolist())
+    for key in sorted(nm.sensors):
+        head, _, sub = key.partition(".")
+        entry = nm.sensors[key]
+        sig: float | None
+        if head == "process":
+            if entry.covariance is not None:
+                sig = math.sqrt(float(np.mean(np.diag(np.asarray(entry.covariance)))))
+            else:
+                sig, _ = _scalar_sigma_bias(nm, key, where)
+            if sig is not None:
+                motion["sigma_rate"] = float(sig)
+            applied.append(key)
+            continue
+        if head not in SENSOR_TABLES:
+            raise ConfigError(
+                f"{where}: sensor key {key!r}: unknown sensor {head!r}; this log's sensor "
+                f"tables are {sorted(tables & set(SENSOR_TABLES))}"
+            )
+        if head not in tables:
+            raise ConfigError(
+                f"{where}: sensor key {key!r}: the noise model is for a different sensor "
+                f"layout; the log has no {head!r} table (it has "
+                f"{sorted(tables & set(SENSOR_TABLES))})"
+            )
+        if head in MEASUREMENT_TABLES:
+            if sub:
+                ids = table_ids(log, head)
+                if sub not in ids:
+                    what = {"uwb_range": "anchor", "uwb_tdoa": "anchor pair"}.get(head, "beacon")
+                    raise ConfigError(
+                        f"{where}: sensor key {key!r}: the noise model is for a different "
+                        f"layout; {what} {sub!r} is not in this log (it has {sorted(ids)}; "
+                        f"anchors.csv lists {sorted(anchors)})"
+                    )
+                per_id[head][sub] = _scalar_family(nm, key, where)
+            elif head == "qr":
+                sig, _ = _scalar_sigma_bias(nm, key, where)
+                if sig is not None:
+                    family["qr"] = Gaussian1D(float(sig))
+            else:
+                family[head] = _scalar_family(nm, key, where)
+                # keys are sorted, so per-id entries (head.<id>) are applied after this
+                per_id[head] = _per_id(cfg, head, family[head])
+        else:
+            sig, bias = _scalar_sigma_bias(nm, key, where)
+            b = np.atleast_1d(np.asarray(bias, dtype=np.float64))
+            rate = median_rate(log.tables[head])
+            if key == "imu.accel":
+                if sig is not None:
+                    motion["accel_sigma"] = float(sig)
+                motion["accel_bias"] = (float(b[0]), float(b[1] if b.size > 1 else b[0]))
+            elif key == "imu.gyro":
+                if sig is not None:
+                    motion["gyro_sigma"] = float(sig)
+                motion["gyro_bias"] = float(b[-1])
+            elif key in ("odometry.v", "odometry.omega") and sig is not None:
+                name = "sigma_v" if key.endswith(".v") else "sigma_omega"
+                motion[name] = float(sig) / math.sqrt(rate)  # per sample -> intensity
+            elif key == "wheels" and sig is not None:
+                motion["sigma_wheel"] = float(sig) / math.sqrt(rate)
+            else:
+                raise ConfigError(
+                    f"{where}: sensor key {key!r}: not used by roboloc run; control noise keys "
+                    "are imu.accel, imu.gyro, odometry.v, odometry.omega, wheels"
+                )
+        applied.append(key)
+    return ResolvedNoise(family, per_id, motion, tuple(applied))
