@@ -100,14 +100,19 @@ def filterpy_ukf(p: dict[str, Any], T: int) -> np.ndarray:
     return out
 
 
-def best(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
-    """Best wall time of ``repeat`` calls and the last result."""
-    t_best, out = math.inf, None
+def best(fn: Callable[[], Any], repeat: int) -> tuple[float, float, Any]:
+    """Best wall time and best process CPU time of ``repeat`` calls, and the last result.
+
+    On a shared machine the CPU time is the steadier figure (other processes inflate the
+    wall time of every contender alike, but not evenly); both are reported.
+    """
+    t_best, c_best, out = math.inf, math.inf, None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         t_best = min(t_best, time.perf_counter() - t0)
-    return t_best, out
+        c_best = min(c_best, time.process_time() - c0)
+    return t_best, c_best, out
 
 
 def measure(T: int, T_slow: int, repeat: int = 3) -> dict[str, Any]:
@@ -122,11 +127,11 @@ def measure(T: int, T_slow: int, repeat: int = 3) -> dict[str, Any]:
         t_c0 = time.perf_counter()
         run_filter(filt, model_s, prior, stream_s)  # first call: compile or load the cache
         first_s = time.perf_counter() - t_c0
-        t_c, res = best(lambda f=filt: run_filter(f, model, prior, stream), repeat)
-        t_r, ref = best(
+        t_c, c_c, res = best(lambda f=filt: run_filter(f, model, prior, stream), repeat)
+        t_r, c_r, ref = best(
             lambda f=filt: run_filter(f, model_s, prior, stream_s, backend="reference"), 1
         )
-        t_p, mp = best(lambda pf=peer: pf(p, T_slow), 1)
+        t_p, c_p, mp = best(lambda pf=peer: pf(p, T_slow), repeat)
         us_c = 1e6 * t_c / T
         us_r = 1e6 * t_r / T_slow
         us_p = 1e6 * t_p / T_slow
@@ -138,6 +143,10 @@ def measure(T: int, T_slow: int, repeat: int = 3) -> dict[str, Any]:
             "filterpy_us_per_epoch": us_p,
             "ratio_vs_filterpy": us_p / us_c,
             "ratio_vs_reference": us_r / us_c,
+            "cpu_compiled_us_per_epoch": 1e6 * c_c / T,
+            "cpu_reference_us_per_epoch": 1e6 * c_r / T_slow,
+            "cpu_filterpy_us_per_epoch": 1e6 * c_p / T_slow,
+            "cpu_ratio_vs_filterpy": (c_p / T_slow) / (c_c / T),
             "first_call_s": first_s,
             "max_abs_diff_vs_reference": float(np.max(np.abs(res.mean[:T_slow] - ref.mean))),
             "max_abs_diff_vs_filterpy": float(np.max(np.abs(res.mean[:T_slow] - mp))),

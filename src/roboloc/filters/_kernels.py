@@ -19,6 +19,10 @@ import math
 import numpy as np
 from numba import njit, prange
 
+# the shared building blocks of the compiled backends (one Cholesky, one solve for all kernels)
+from roboloc.filters.backends._blocks import cho_solve_vec as _cho_solve_vec
+from roboloc.filters.backends._blocks import chol as _chol_inplace
+
 __all__: list[str] = []
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -29,40 +33,6 @@ _RANGE_EPS = 1e-9
 # --------------------------------------------------------------------------------------------
 # small dense linear algebra (n, m <= ~8) without temporaries
 # --------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def _chol_inplace(A: np.ndarray, L: np.ndarray, k: int) -> bool:
-    """Lower Cholesky factor of A (k, k) into L; False if A is not positive definite."""
-    for i in range(k):
-        for j in range(i + 1):
-            s = A[i, j]
-            for p in range(j):
-                s -= L[i, p] * L[j, p]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                L[i, i] = math.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-        for j in range(i + 1, k):
-            L[i, j] = 0.0
-    return True
-
-
-@njit(cache=True, inline="always")
-def _cho_solve_vec(L: np.ndarray, b: np.ndarray, out: np.ndarray, k: int) -> None:
-    """Solve (L L^T) out = b."""
-    for i in range(k):
-        s = b[i]
-        for p in range(i):
-            s -= L[i, p] * out[p]
-        out[i] = s / L[i, i]
-    for i in range(k - 1, -1, -1):
-        s = out[i]
-        for p in range(i + 1, k):
-            s -= L[p, i] * out[p]
-        out[i] = s / L[i, i]
 
 
 @njit(cache=True, inline="always")
@@ -349,8 +319,6 @@ def _kf_gains_impl(n, mm, F, Q, H, R, P0, T, predict_first, covs, Ks, Ls, logdet
     S = np.empty((mm, mm))
     L = np.empty((mm, mm))
     K = np.empty((n, mm))
-    IKH = np.empty((n, n))
-    A = np.empty((n, n))
     y = np.zeros(mm)
     wm = np.empty(mm)
     wk = np.empty(mm)
@@ -359,7 +327,7 @@ def _kf_gains_impl(n, mm, F, Q, H, R, P0, T, predict_first, covs, Ks, Ls, logdet
             _predict_lin(F, Q, m, P, tmp_n, tmp_nn, n)
         for j in range(mm):
             y[j] = 0.0
-        _, _, ok = _joseph_update(m, P, H, R, y, PHt, S, L, K, IKH, A, wm, wk, n, mm)
+        _, _, ok = _short_update(m, P, H, R, y, PHt, S, L, K, wm, wk, n, mm)
         if not ok:
             return -(k + 1)
         ld = 0.0

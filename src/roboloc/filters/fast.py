@@ -6,7 +6,8 @@ are general and run one Python step per epoch. The functions here fuse a whole r
 common, fixed-structure problem into one compiled kernel and reproduce the reference equations:
 
 - :func:`kf_filter_arrays` / :func:`kf_filter_batch`: a time-invariant linear Kalman filter
-  (eq. 18-27 generalised, Joseph-form update) over a uniformly sampled series, one series or
+  (eq. 18-27 generalised, short-form covariance update P - K (P H^T)^T, equal to the
+  reference's Joseph form to round-off) over a uniformly sampled series, one series or
   many independent series in parallel. Same results as
   ``run_filter(KalmanFilter(), ...)`` to round-off (tested to 1e-9).
 - :func:`ekf_ranges_arrays` / :func:`ukf_ranges_arrays`: a linear motion model (e.g.
@@ -111,9 +112,11 @@ def kf_filter_arrays(
     """Linear Kalman filter over a uniformly sampled series, in one compiled loop.
 
     For each epoch k: predict m = F m, P = F P F^T + Q (eq. 25, 27; skipped at k = 0 unless
-    ``predict_first``), then, if ``mask[k]`` and ``z[k]`` is finite, the Joseph-form update
-    S = H P H^T + R, K = P H^T S^-1, m += K (z - H m), P = (I-KH) P (I-KH)^T + K R K^T
-    (eq. 18, 23, 24). These are the equations of :class:`~roboloc.filters.kalman.KalmanFilter`.
+    ``predict_first``), then, if ``mask[k]`` and ``z[k]`` is finite, the update
+    S = H P H^T + R, K = P H^T S^-1, m += K (z - H m), P = P - K (P H^T)^T (eq. 18, 23, 24):
+    the short form, which for the optimal gain equals the Joseph form
+    (I-KH) P (I-KH)^T + K R K^T of :class:`~roboloc.filters.kalman.KalmanFilter` up to
+    round-off (tested to 1e-9) at a quarter of the flops.
 
     Parameters
     ----------
