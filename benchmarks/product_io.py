@@ -138,15 +138,25 @@ def main(argv: list[str] | None = None) -> int:
 
     if "run" not in skip:
         cmd = [*_roboloc(), "run", str(log_dir), "--filter", args.filter]
-        res = _measure_isolated([*cmd, "--out", str(est_dir), "--overwrite"])
-        report["run_s"], report["run_peak_mb"] = res["seconds"], res["peak_mb"]
-        logger.info("roboloc run (%s): %.1f s, peak %.0f MB", args.filter, *res_pair(res))
+        try:
+            res = _measure_isolated([*cmd, "--out", str(est_dir), "--overwrite"])
+        except RuntimeError as exc:
+            logger.error("roboloc run failed: %s", str(exc)[-600:])
+            report["run_error"] = str(exc)[-600:]
+        else:
+            report["run_s"], report["run_peak_mb"] = res["seconds"], res["peak_mb"]
+            logger.info("roboloc run (%s): %.1f s, peak %.0f MB", args.filter, *res_pair(res))
 
     if "evaluate" not in skip:
         cmd = [*_roboloc(), "evaluate", str(est_dir), "--truth", str(log_dir)]
-        res = _measure_isolated([*cmd, "--out", str(metrics)])
-        report["evaluate_s"], report["evaluate_peak_mb"] = res["seconds"], res["peak_mb"]
-        logger.info("roboloc evaluate: %.1f s, peak %.0f MB", *res_pair(res))
+        try:
+            res = _measure_isolated([*cmd, "--out", str(metrics)])
+        except RuntimeError as exc:
+            logger.error("roboloc evaluate failed: %s", str(exc)[-600:])
+            report["evaluate_error"] = str(exc)[-600:]
+        else:
+            report["evaluate_s"], report["evaluate_peak_mb"] = res["seconds"], res["peak_mb"]
+            logger.info("roboloc evaluate: %.1f s, peak %.0f MB", *res_pair(res))
 
     report["load_avg_after"] = os.getloadavg()
     report["targets"] = TARGETS

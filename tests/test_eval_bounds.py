@@ -250,3 +250,95 @@ def test_hdop_vdop_3d():
     v = gdop_map(anchors, [p[0]], [p[1]], tag_height=p[2], dims=3, which="vdop")
     assert v[0, 0] == pytest.approx(d.vdop, rel=1e-12)
     del rng
+
+
+# --------------------------------------------------------------------------------------------
+# the compiled recursion over the engine's schedule equals the reference recursion
+# --------------------------------------------------------------------------------------------
+
+
+def _cv_uwb_case(seed: int):
+    from roboloc.models import UwbTdoa
+
+    motion = ConstantVelocity(dims=2, accel_psd=0.05)
+    sensors = {
+        f"uwb{i}": UwbRange(anchor=tuple(a), state_dim=4, dims=2, noise=Gaussian1D(0.1 + 0.05 * i))
+        for i, a in enumerate(ANCHORS)
+    }
+    sensors["tdoa"] = UwbTdoa(
+        anchor_a=(0.0, 0.0, 2.0),
+        anchor_b=(10.0, 8.0, 2.5),
+        state_dim=4,
+        dims=2,
+        tag_height=0.3,
+        noise=Gaussian1D(0.2),
+    )
+    sensors["pos"] = PositionFix(state_dim=4, dims=2, sigma=0.3)
+    model = StateSpaceModel(motion, sensors)
+    rng = np.random.default_rng(seed)
+    t = 0.1 * np.arange(80)
+    x = _truth(motion, t, np.array([5.0, 4.0, 0.3, -0.2]), rng)
+    per = {k: (t[1:], s.sample(x[1:], rng)) for k, s in sensors.items() if k.startswith("uwb")}
+    per["tdoa"] = (t[::3], sensors["tdoa"].sample(x[::3], rng))  # multi-rate
+    per["pos"] = (t[5::20], sensors["pos"].sample(x[5::20], rng))
+    z = np.array(per["uwb2"][1], dtype=float)
+    z[7] = np.nan  # skipped, as run_filter(on_nan="skip") does
+    per["uwb2"] = (t[1:], z)
+    return model, Stream.merge(per), t, x
+
+
+def _unicycle_case(seed: int):
+    from roboloc.models import Unicycle
+
+    motion = Unicycle(sigma_v=0.05, sigma_omega=0.02, sigma_pos=0.01)
+    sensors = {
+        f"uwb{i}": UwbRange(anchor=tuple(a), state_dim=3, dims=2, noise=Gaussian1D(0.1))
+        for i, a in enumerate(ANCHORS[:3])
+    }
+    model = StateSpaceModel(motion, sensors, controls={"odometry"})
+    rng = np.random.default_rng(seed)
+    t = 0.05 * np.arange(120)
+    u = np.column_stack([0.5 + 0.1 * np.sin(t), 0.3 * np.cos(0.5 * t)])
+    x = np.empty((t.size, 3))
+    x[0] = [2.0, 3.0, 0.4]
+    for k in range(1, t.size):
+        x[k] = motion.f(x[k - 1], u[k - 1], t[k] - t[k - 1])
+    per = {k: (t[1::2], s.sample(x[1::2], rng)) for k, s in sensors.items()}
+    per["odometry"] = (t, u)
+    return model, Stream.merge(per), t, x
+
+
+@pytest.mark.parametrize("case", [_cv_uwb_case, _unicycle_case], ids=["cv_uwb", "unicycle"])
+@pytest.mark.parametrize("form", ["auto", "information", "covariance"])
+def test_compiled_pcrlb_equals_reference_recursion(case, form):
+    model, stream, t, x = case(3)
+    if form == "information" and case is _unicycle_case:
+        form = "auto"  # the unicycle's Q is singular in the heading-speed direction at rest
+    n = model.dim
+    P0 = np.eye(n) * 0.2
+    kw = {"t0": float(t[0]), "form": form}
+    if "odometry" in model.controls:
+        kw["u0"] = np.array([0.5, 0.0])
+    ref = pcrlb_for_run(model, stream, t, x, P0, backend="reference", **kw)
+    got = pcrlb_for_run(model, stream, t, x, P0, backend="compiled", **kw)
+    assert got.shape == ref.shape == (len(np.unique(stream.times)), n, n)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-14)
+    # the reference recursion fed by epoch_schedule gives the same bound
+    sched = [
+        (e.dt, e.u, [s for _, s, _ in e.updates])
+        for e in epoch_schedule(model, stream, t0=kw["t0"], u0=kw.get("u0"))
+    ]
+    te = np.unique(stream.times)
+    B2 = pcrlb(model.motion, sched, x[np.searchsorted(t, te)], np.linalg.inv(P0), form=form)
+    np.testing.assert_allclose(B2, ref, rtol=1e-12, atol=1e-15)
+
+
+def test_compiled_pcrlb_reports_what_is_not_positive_definite():
+    motion = ConstantVelocity(dims=2, accel_psd=0.0)
+    sens = {"pos": PositionFix(state_dim=4, dims=2, sigma=0.5)}
+    model = StateSpaceModel(motion, sens)
+    t = np.arange(5) * 0.1
+    x = np.zeros((5, 4))
+    stream = Stream.merge({"pos": (t, np.zeros((5, 2)))})
+    with pytest.raises(ModelError, match="Q is not positive definite"):
+        pcrlb_for_run(model, stream, t, x, np.eye(4), form="information", backend="compiled")

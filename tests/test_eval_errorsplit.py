@@ -167,3 +167,46 @@ def test_split_bad_inputs():
     nan[3, 0] = np.nan
     with pytest.raises(DataError, match="truth: row 3"):
         error_split(nan, x, x)
+
+
+def test_split_from_run_nonlinear_equals_model_methods(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Unicycle driven by odometry, UWB ranges at half rate with one NaN: the compiled e_r and
+    e_m equal the models' own f and h applied epoch by epoch (the Python path)."""
+    import roboloc.eval.errorsplit as es
+    from roboloc.filters import ExtendedKalmanFilter
+    from roboloc.models import Gaussian1D, Unicycle, UwbRange
+
+    motion = Unicycle(sigma_v=0.05, sigma_omega=0.02, sigma_pos=0.01)
+    anchors = [(0.0, 0.0), (10.0, 0.0), (10.0, 8.0)]
+    sensors = {
+        f"uwb{i}": UwbRange(anchor=a, state_dim=3, dims=2, noise=Gaussian1D(0.1, bias=0.02))
+        for i, a in enumerate(anchors)
+    }
+    model = StateSpaceModel(motion, sensors, controls={"odometry"})
+    rng = np.random.default_rng(4)
+    t = 0.05 * np.arange(60)
+    u = np.column_stack([0.5 + 0.1 * np.sin(t), 0.3 * np.cos(0.5 * t)])
+    x = np.empty((t.size, 3))
+    x[0] = [2.0, 3.0, 0.4]
+    for k in range(1, t.size):
+        x[k] = motion.sample(x[k - 1][None], u[k - 1], t[k] - t[k - 1], rng)[0]
+    per = {k: (t[1::2], s.sample(x[1::2], rng)) for k, s in sensors.items()}
+    z = np.array(per["uwb1"][1], dtype=float)
+    z[4] = np.nan
+    per["uwb1"] = (t[1::2], z)
+    per["odometry"] = (t, u)
+    stream = Stream.merge(per)
+    res = run_filter(
+        ExtendedKalmanFilter(), model, Gaussian(x[0], np.eye(3) * 0.1), stream, on_nan="skip"
+    )
+    fast = error_split_from_run(res, model, stream, t, x)
+    monkeypatch.setattr(es, "_compiled", lambda name: None)
+    slow = error_split_from_run(res, model, stream, t, x)
+    np.testing.assert_allclose(fast.e_r, slow.e_r, rtol=1e-12, atol=1e-14)
+    assert list(fast.e_m) == list(slow.e_m) == ["uwb0", "uwb1", "uwb2"]
+    for k in fast.e_m:
+        np.testing.assert_allclose(fast.e_m[k], slow.e_m[k], rtol=1e-12, atol=1e-14)
+    assert fast.e_m["uwb1"].shape == (t[1::2].size - 1, 1)  # the NaN is left out
+    # and e_m is z - (|p - a| + bias) at the truth, by hand
+    want = per["uwb0"][1][:, 0] - (np.linalg.norm(x[1::2, :2] - anchors[0], axis=1) + 0.02)
+    np.testing.assert_allclose(fast.e_m["uwb0"][:, 0], want, atol=1e-12)

@@ -15,6 +15,14 @@ information-filter form, which also holds for a singular Q (e.g. a ``dt = 0`` st
 model that cannot slide sideways): the predicted bound is propagated as a covariance. For a
 linear-Gaussian model the bound equals the Kalman filter's covariance exactly.
 
+:func:`pcrlb_for_run` walks the run's epochs on the engine's one schedule
+(:func:`roboloc.filters.backends._schedule.compile_stream`, the schedule every filter backend
+follows). When the motion and every sensor have a compiled form (``compiled_spec()``), the
+whole recursion runs in one compiled loop over that schedule, evaluating F, Q and H with the
+engine's own model building blocks (:mod:`roboloc.filters.backends._blocks`); otherwise the
+reference recursion :func:`pcrlb` calls the models' Python methods epoch by epoch. Both give
+the same bound to round-off.
+
 The dilution of precision (DOP) maps an anchor layout to the factor by which it amplifies the
 range (or range-difference) noise into position error: GDOP = sqrt(trace((G' G)^-1)) with G the
 matrix of unit vectors from the anchors to the tag (TDOA: differences w.r.t. a reference
@@ -43,6 +51,7 @@ __all__ = [
     "pcrlb",
     "pcrlb_for_run",
     "pcrlb_position_rmse",
+    "run_schedule",
 ]
 
 Array = NDArray[np.float64]
@@ -70,15 +79,75 @@ class Epoch:
     updates: list[tuple[str, Any, Array]]
 
 
+def _compile_stream() -> Any:
+    """The engine's schedule builder, or None when this installation has none."""
+    try:
+        from roboloc.filters.backends._schedule import compile_stream
+    except ImportError:  # pragma: no cover - the engine ships it
+        return None
+    return compile_stream
+
+
+def run_schedule(model: Any, stream: Stream) -> Any:
+    """The run's :class:`~roboloc.filters.backends._schedule.Schedule` (non-finite measurements
+    left out, as with ``on_nan="skip"``), or None when the engine's schedule is unavailable."""
+    cs = _compile_stream()
+    if cs is None:  # pragma: no cover
+        return None
+    if len(stream) == 0:
+        raise DataError("stream: no measurements")
+    return cs(stream, model, on_nan="skip")
+
+
+def _held_controls(sched: Any, u0: ArrayLike | None) -> list[Array | None]:
+    """Per epoch, the control held over the interval ending at it (zero-order hold)."""
+    u: Array | None = None if u0 is None else np.asarray(u0, dtype=np.float64)
+    out: list[Array | None] = []
+    rows = sched.ctrl_row.tolist()
+    for r in rows:
+        out.append(u)
+        if r >= 0:
+            u = sched.control(int(r))
+    return out
+
+
 def epoch_schedule(
     model: Any, stream: Stream, *, t0: float | None = None, u0: ArrayLike | None = None
 ) -> list[Epoch]:
     """The run loop's schedule: a predict per epoch, then the epoch's updates.
 
-    Mirrors :func:`~roboloc.filters.run.run_filter`: controls (``model.controls``) take effect
-    after the prediction to their own timestamp (zero-order hold); non-finite measurements are
-    left out (as with ``on_nan="skip"``).
+    The engine's schedule (:func:`~roboloc.filters.backends._schedule.compile_stream`) as a
+    list of :class:`Epoch`: controls (``model.controls``) take effect after the prediction to
+    their own timestamp (zero-order hold); non-finite measurements are left out (as with
+    ``on_nan="skip"``). One object per epoch: long runs use :func:`run_schedule`.
     """
+    sched = run_schedule(model, stream)
+    if sched is None:  # pragma: no cover
+        return _epoch_schedule_python(model, stream, t0=t0, u0=u0)
+    te = sched.t
+    t_prev = float(te[0]) if t0 is None else float(t0)
+    if te[0] < t_prev:
+        raise DataError(f"t0={t_prev:.6f} s is after the first epoch t={te[0]:.6f} s")
+    held = _held_controls(sched, u0)
+    names = sched.sensor_names
+    sensors = [model.sensors[nm] for nm in names]
+    dims = sched.sensor_dims.tolist()
+    us = sched.upd_sensor.tolist()
+    ptr = sched.upd_ptr.tolist()
+    out: list[Epoch] = []
+    for k, t in enumerate(te.tolist()):
+        ups = [
+            (names[us[j]], sensors[us[j]], sched.upd_z[j, : dims[us[j]]].copy())
+            for j in range(ptr[k], ptr[k + 1])
+        ]
+        out.append(Epoch(t, float(t - t_prev), held[k], ups))
+        t_prev = t
+    return out
+
+
+def _epoch_schedule_python(
+    model: Any, stream: Stream, *, t0: float | None = None, u0: ArrayLike | None = None
+) -> list[Epoch]:  # pragma: no cover - used only without the engine's schedule
     epochs = list(stream.epochs())
     if not epochs:
         raise DataError("stream: no measurements")
@@ -205,6 +274,120 @@ def pcrlb(
     return out
 
 
+def _specs(model: Any) -> tuple[Any, dict[str, Any]] | None:
+    """Compiled forms of the motion and of every sensor of ``model``, or None if one lacks it."""
+    fn = getattr(model.motion, "compiled_spec", None)
+    ms = fn() if callable(fn) else None
+    if ms is None or int(ms.dim) != int(model.dim):
+        return None
+    out: dict[str, Any] = {}
+    for name, sensor in model.sensors.items():
+        fs = getattr(sensor, "compiled_spec", None)
+        sp = fs() if callable(fs) else None
+        if sp is None or int(sp.dim) != int(sensor.dim):
+            return None
+        out[name] = sp
+    return ms, out
+
+
+_FORMS = {"auto": 0, "information": 1, "covariance": 2}
+_FAIL_WHAT = {
+    1: "Q",
+    2: "the information J",
+    3: "the predicted bound F J^-1 F' + Q",
+    4: "the information J",
+}
+
+
+def _kernel() -> Any:
+    """The compiled recursion (:mod:`roboloc.eval._compiled`), or None without the engine's
+    compiled model blocks."""
+    try:
+        from roboloc.eval._compiled import pcrlb_schedule
+    except ImportError:  # pragma: no cover - the engine ships the blocks
+        return None
+    return pcrlb_schedule
+
+
+def _pcrlb_compiled(
+    model: Any,
+    specs: tuple[Any, dict[str, Any]],
+    sched: Any,
+    Xe: Array,
+    x0: Array,
+    J0: Array,
+    t0: float,
+    u0: ArrayLike | None,
+    form: str,
+) -> Array | None:
+    """The recursion of :func:`pcrlb` over ``sched`` in one compiled loop (None: unavailable)."""
+    kernel = _kernel()
+    if kernel is None:  # pragma: no cover
+        return None
+    ms, sspecs = specs
+    names = sched.sensor_names
+    S = max(len(names), 1)
+    mm = max([int(sspecs[nm].dim) for nm in names] + [1])
+    plen = max([int(sspecs[nm].params.shape[0]) for nm in names] + [1])
+    skind = np.zeros(S, dtype=np.int64)
+    sp = np.zeros((S, plen))
+    sdim = np.ones(S, dtype=np.int64)
+    Rinv = np.zeros((S, mm, mm))
+    for i, nm in enumerate(names):
+        spec = sspecs[nm]
+        skind[i] = int(spec.kind)
+        sp[i, : spec.params.shape[0]] = spec.params
+        sdim[i] = int(spec.dim)
+        Rinv[i, : spec.dim, : spec.dim] = np.linalg.inv(np.asarray(spec.R, dtype=np.float64))
+    nu = int(ms.n_control)
+    width = max(nu, 1)
+    ctrl_u = np.zeros((max(sched.ctrl_u.shape[0], 1), width))
+    if nu and sched.ctrl_u.shape[0]:
+        bad = np.flatnonzero(sched.ctrl_dim != nu)
+        if bad.size:
+            return None
+        ctrl_u[: sched.ctrl_u.shape[0], :nu] = sched.ctrl_u[:, :nu]
+    u0a = np.zeros(0) if u0 is None else np.ascontiguousarray(u0, dtype=np.float64).ravel()
+    if nu == 0:
+        u0a = np.zeros(0)
+    elif u0a.shape[0] not in (0, nu):
+        return None
+    T, n = Xe.shape
+    out = np.empty((T, n, n))
+    status = np.zeros(2, dtype=np.int64)
+    fail = np.zeros((n, n))
+    kernel(
+        int(ms.kind),
+        np.ascontiguousarray(ms.params),
+        nu,
+        sched.t,
+        float(t0),
+        np.ascontiguousarray(x0),
+        np.ascontiguousarray(Xe),
+        sched.ctrl_row,
+        ctrl_u,
+        u0a,
+        sched.upd_ptr,
+        sched.upd_sensor,
+        skind,
+        sp,
+        sdim,
+        Rinv,
+        np.ascontiguousarray(J0),
+        _FORMS[form],
+        out,
+        status,
+        fail,
+    )
+    if status[0]:
+        _inv_spd(fail, _FAIL_WHAT[int(status[0])])  # raises the reference's ModelError
+        raise ModelError(  # pragma: no cover - _inv_spd raised
+            f"pcrlb: {_FAIL_WHAT[int(status[0])]} is not positive definite at epoch "
+            f"{int(status[1])}"
+        )
+    return out
+
+
 def pcrlb_for_run(
     model: Any,
     stream: Stream,
@@ -215,6 +398,7 @@ def pcrlb_for_run(
     t0: float | None = None,
     u0: ArrayLike | None = None,
     form: str = "auto",
+    backend: str = "auto",
 ) -> Array:
     """PCRLB for the schedule ``run_filter(filt, model, prior, stream, t0=t0, u0=u0)`` follows.
 
@@ -229,13 +413,30 @@ def pcrlb_for_run(
         ``model.motion.angle_indices`` on the circle).
     prior_cov : array_like, shape (n, n)
         Covariance of the prior at ``t0`` (J0 = prior_cov^-1).
+    form : {"auto", "information", "covariance"}
+        As :func:`pcrlb`.
+    backend : {"auto", "reference", "compiled"}
+        ``"auto"``: the compiled recursion over the engine's schedule when the motion and every
+        sensor have a compiled form, else the reference :func:`pcrlb`; ``"reference"``: always
+        :func:`pcrlb`; ``"compiled"``: a :class:`ConfigError` when it cannot be compiled.
 
     Returns
     -------
     ndarray, shape (T, n, n)
         One bound per result row of the run.
     """
-    sched = epoch_schedule(model, stream, t0=t0, u0=u0)
+    if form not in _FORMS:
+        raise ConfigError(f"form: expected 'auto', 'information' or 'covariance', got {form!r}")
+    if backend not in ("auto", "reference", "compiled"):
+        raise ConfigError(f"backend: expected 'auto', 'reference' or 'compiled', got {backend!r}")
+    sched = run_schedule(model, stream)
+    if sched is None:  # pragma: no cover - only without the engine's schedule
+        eps = epoch_schedule(model, stream, t0=t0, u0=u0)
+        te = np.array([e.t for e in eps])
+        steps: Sequence[Any] = eps
+    else:
+        te = sched.t
+        steps = []
     tt = np.asarray(truth_t, dtype=np.float64)
     X = np.asarray(truth_states, dtype=np.float64)
     if X.ndim != 2 or X.shape[0] != tt.shape[0] or X.shape[1] != model.dim:
@@ -243,8 +444,9 @@ def pcrlb_for_run(
             f"truth_states: expected shape ({tt.shape[0]}, {model.dim}) to match truth_t and "
             f"the model, got {X.shape}"
         )
-    te = np.array([e.t for e in sched])
-    t_first = te[0] if t0 is None else float(t0)
+    t_first = float(te[0]) if t0 is None else float(t0)
+    if te[0] < t_first:
+        raise DataError(f"t0={t_first:.6f} s is after the first epoch t={te[0]:.6f} s")
     if tt[0] > t_first or tt[-1] < te[-1]:
         raise DataError(
             f"truth_t spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the run spans "
@@ -254,7 +456,34 @@ def pcrlb_for_run(
     Xe = interpolate_states(te, tt, X, ang)
     x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
     J0 = _inv_spd(np.asarray(prior_cov, dtype=np.float64), "prior_cov")
-    return pcrlb(model.motion, sched, Xe, J0, x0=x0, form=form)
+    if sched is not None and backend != "reference":
+        specs = _specs(model)
+        if specs is not None:
+            if not np.all(np.isfinite(Xe)):
+                raise DataError("truth_states: contains non-finite values")
+            B = _pcrlb_compiled(model, specs, sched, Xe, x0, J0, t_first, u0, form)
+            if B is not None:
+                return B
+        if backend == "compiled":
+            raise ConfigError(
+                "backend='compiled': the PCRLB needs a compiled form (compiled_spec()) of the "
+                f"motion {type(model.motion).__name__} and of every sensor of the model"
+            )
+    if sched is not None:
+        held = _held_controls(sched, u0)
+        sensors = [model.sensors[nm] for nm in sched.sensor_names]
+        us = sched.upd_sensor.tolist()
+        ptr = sched.upd_ptr.tolist()
+        prev = [t_first, *te[:-1].tolist()]
+        steps = [
+            (
+                float(te[k] - prev[k]),
+                held[k],
+                [sensors[us[j]] for j in range(ptr[k], ptr[k + 1])],
+            )
+            for k in range(te.shape[0])
+        ]
+    return pcrlb(model.motion, steps, Xe, J0, x0=x0, form=form)
 
 
 def pcrlb_position_rmse(bound: ArrayLike, pos_idx: ArrayLike | slice = slice(0, 2)) -> float:

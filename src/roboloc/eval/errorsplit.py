@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError, ShapeError
 from roboloc.eval.association import interpolate_states
-from roboloc.eval.bounds import epoch_schedule
+from roboloc.eval.bounds import _held_controls, _specs, epoch_schedule, run_schedule
 from roboloc.eval.consistency import nees
 
 __all__ = [
@@ -388,6 +388,173 @@ def error_split_from_run(
     convention : str
         Sign of e_p and e.
     """
+    s = _conv(convention)
+    sched = run_schedule(model, stream)
+    if sched is None:  # pragma: no cover - only without the engine's schedule
+        return _error_split_epochs(
+            result,
+            model,
+            stream,
+            truth_t,
+            truth_states,
+            commanded=commanded,
+            state_slice=state_slice,
+            t0=t0,
+            u0=u0,
+            convention=convention,
+        )
+    te = sched.t
+    T = te.shape[0]
+    rt = np.asarray(result.t, dtype=np.float64)
+    if rt.shape != te.shape or not np.array_equal(rt, te):
+        raise DataError(
+            f"result: its {rt.shape[0]} epochs do not match the stream's {te.shape[0]} epochs; "
+            "pass the stream the filter ran on"
+        )
+    tt = np.asarray(truth_t, dtype=np.float64)
+    X = np.asarray(truth_states, dtype=np.float64)
+    n = model.dim
+    if X.ndim != 2 or X.shape != (tt.shape[0], n):
+        raise ShapeError(f"truth_states: expected shape ({tt.shape[0]}, {n}), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise DataError("truth_states: contains non-finite values")
+    if tt[0] > te[0] or tt[-1] < te[-1]:
+        raise DataError(
+            f"truth_t spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the run spans "
+            f"[{te[0]:.6f}, {te[-1]:.6f}] s; the truth must cover every epoch"
+        )
+    ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
+    Xe = interpolate_states(te, tt, X, ang)
+    idx = np.atleast_1d(np.arange(n)[slice(None) if state_slice is None else state_slice])
+
+    def diff(a: Array, b: Array) -> Array:
+        dd = a - b
+        if ang:
+            dd[:, list(ang)] = (dd[:, list(ang)] + np.pi) % (2 * np.pi) - np.pi
+        return dd
+
+    if commanded is not None:
+        c = _arr2(commanded, "commanded", T)
+        if c.shape[1] != idx.size:
+            raise ShapeError(f"commanded: expected {idx.size} columns, got {c.shape[1]}")
+        e_r = np.diff(Xe[:, idx], axis=0) - np.diff(c, axis=0)
+    else:
+        pred = _motion_predictions(model, sched, Xe, u0)
+        e_r = diff(Xe[1:], pred)[:, idx].reshape(-1, idx.size)
+    e_m = _measurement_errors(model, sched, Xe)
+    e_p = s * diff(Xe, np.asarray(result.mean_pred))[:, idx]
+    e = s * diff(Xe, np.asarray(result.mean))[:, idx]
+    return ErrorSplit(
+        convention=convention,
+        t=te.copy(),
+        e_r=e_r,
+        e_m=e_m,
+        e_p=e_p,
+        e=e,
+        P=np.asarray(result.cov_pred)[:, idx][:, :, idx],
+        C=np.asarray(result.cov)[:, idx][:, :, idx],
+    )
+
+
+def _compiled(name: str) -> Any:
+    """A loop of :mod:`roboloc.eval._compiled`, or None without the engine's model blocks."""
+    try:
+        from roboloc.eval import _compiled as mod
+    except ImportError:  # pragma: no cover - the engine ships the blocks
+        return None
+    return getattr(mod, name)
+
+
+def _motion_predictions(model: Any, sched: Any, Xe: Array, u0: ArrayLike | None) -> Array:
+    """f(x_{k-1}, u_k, dt_k) at the true states for k = 1..T-1, (T - 1, n): compiled when the
+    motion has a compiled form, else the model's ``f`` epoch by epoch."""
+    T, n = Xe.shape
+    te = sched.t
+    specs = _specs(model)
+    if specs is not None and T > 1:
+        motion_predictions = _compiled("motion_predictions")
+        ms = specs[0]
+        nu = int(ms.n_control)
+        u_first = np.zeros(0) if u0 is None or nu == 0 else np.asarray(u0, dtype=np.float64)
+        ok = motion_predictions is not None and u_first.shape[0] in (0, nu)
+        if ok and nu and sched.ctrl_u.shape[0]:
+            ok = bool(np.all(sched.ctrl_dim == nu))
+        if ok:
+            cu = np.zeros((max(sched.ctrl_u.shape[0], 1), max(nu, 1)))
+            if nu and sched.ctrl_u.shape[0]:
+                cu[: sched.ctrl_u.shape[0], :nu] = sched.ctrl_u[:, :nu]
+            out = np.empty((T - 1, n))
+            motion_predictions(
+                int(ms.kind),
+                np.ascontiguousarray(ms.params),
+                nu,
+                te,
+                np.ascontiguousarray(Xe),
+                sched.ctrl_row,
+                cu,
+                np.ascontiguousarray(u_first),
+                out,
+            )
+            return out
+    held = _held_controls(sched, u0)
+    rows = [
+        np.asarray(model.motion.f(Xe[k - 1], held[k], float(te[k] - te[k - 1])), dtype=np.float64)
+        for k in range(1, T)
+    ]
+    return np.asarray(rows, dtype=np.float64).reshape(T - 1, n)
+
+
+def _measurement_errors(model: Any, sched: Any, Xe: Array) -> dict[str, Array]:
+    """e_m = z - h(x) (or the sensor's ``residual``) at the true state of each update, per
+    sensor in order of first update: compiled for sensors with a compiled form and no residual
+    function, else the model's ``h`` update by update."""
+    us = sched.upd_sensor
+    if us.size == 0:
+        return {}
+    specs = _specs(model)
+    sspecs = specs[1] if specs is not None else {}
+    measurement_predictions = _compiled("measurement_predictions")
+    ep = sched.upd_epoch
+    codes, first = np.unique(us, return_index=True)
+    out: dict[str, Array] = {}
+    for c in codes[np.argsort(first, kind="stable")].tolist():
+        name = sched.sensor_names[c]
+        sensor = model.sensors[name]
+        m = int(sched.sensor_dims[c])
+        sel = np.flatnonzero(us == c)
+        z = sched.upd_z[sel, :m]
+        rows = ep[sel]
+        res = getattr(sensor, "residual", None)
+        spec = sspecs.get(name)
+        if spec is not None and not callable(res) and measurement_predictions is not None:
+            zhat = np.empty((sel.size, m))
+            measurement_predictions(
+                int(spec.kind), np.ascontiguousarray(spec.params), Xe, rows, zhat
+            )
+            out[name] = z - zhat
+            continue
+        errs = []
+        for i, k in enumerate(rows.tolist()):
+            zh = np.atleast_1d(np.asarray(sensor.h(Xe[k]), dtype=np.float64))
+            errs.append(np.asarray(res(z[i], zh)) if callable(res) else z[i] - zh)
+        out[name] = np.asarray(errs, dtype=np.float64).reshape(sel.size, -1)
+    return out
+
+
+def _error_split_epochs(
+    result: Any,
+    model: Any,
+    stream: Stream,
+    truth_t: ArrayLike,
+    truth_states: ArrayLike,
+    *,
+    commanded: ArrayLike | None = None,
+    state_slice: Any = None,
+    t0: float | None = None,
+    u0: ArrayLike | None = None,
+    convention: str = "truth_minus_estimate",
+) -> ErrorSplit:  # pragma: no cover - used only without the engine's schedule
+    """:func:`error_split_from_run` on a list of :class:`~roboloc.eval.bounds.Epoch`."""
     s = _conv(convention)
     sched = epoch_schedule(model, stream, t0=t0, u0=u0)
     te = np.array([e.t for e in sched])
