@@ -278,6 +278,7 @@ def _update(
     gate,
     hbuf,
     llbuf,
+    wbuf,
     innov,
     S,
     status,
@@ -286,6 +287,7 @@ def _update(
     x = np.zeros(nd)
     h = np.zeros(max(m, 1))
     zhat = np.zeros(m)
+    jmax = -math.inf
     c = 0
     for i0 in range(lo[0], hi[0]):
         x[0] = ax0[i0]
@@ -293,6 +295,12 @@ def _update(
             if nd > 1:
                 x[1] = ax1[i1]
             for i2 in range(lo[2], hi[2]):
+                v = lp[i0, i1, i2]
+                if v == -math.inf:  # a cell of probability zero contributes nothing
+                    wbuf[c] = 0.0
+                    llbuf[c] = -math.inf
+                    c += 1
+                    continue
                 if nd > 2:
                     x[2] = ax2[i2]
                 sensor_h(skind, spar, x, h)
@@ -303,30 +311,26 @@ def _update(
                 if math.isnan(ll) or ll == math.inf:
                     status[0] = _ERR_BAD_LL
                     return 0.0, 0.0, False
-                llbuf[c] = ll
-                w = math.exp(lp[i0, i1, i2])
+                w = math.exp(v)
+                wbuf[c] = w
                 for r in range(m):
                     zhat[r] += w * h[r]
-                c += 1
-    for r in range(m):
-        for q in range(m):
-            S[r, q] = 0.0
-    jmax = -math.inf
-    c = 0
-    for i0 in range(lo[0], hi[0]):
-        for i1 in range(lo[1], hi[1]):
-            for i2 in range(lo[2], hi[2]):
-                v = lp[i0, i1, i2]
-                w = math.exp(v)
-                for r in range(m):
-                    dr = hbuf[c, r] - zhat[r]
-                    for q in range(r + 1):
-                        S[r, q] += w * dr * (hbuf[c, q] - zhat[q])
-                jt = v + llbuf[c]
+                jt = v + ll
                 llbuf[c] = jt
                 if jt > jmax:
                     jmax = jt
                 c += 1
+    for r in range(m):
+        for q in range(m):
+            S[r, q] = 0.0
+    for q in range(c):
+        w = wbuf[q]
+        if w == 0.0:
+            continue
+        for r in range(m):
+            dr = hbuf[q, r] - zhat[r]
+            for r2 in range(r + 1):
+                S[r, r2] += w * dr * (hbuf[q, r2] - zhat[r2])
     for r in range(m):
         for q in range(r + 1):
             S[r, q] += R[r, q]
@@ -346,7 +350,8 @@ def _update(
     else:
         acc = 0.0
         for q in range(c):
-            acc += math.exp(llbuf[q] - jmax)
+            if llbuf[q] > -math.inf:
+                acc += math.exp(llbuf[q] - jmax)
         loglik = jmax + math.log(acc)
     if nis > gate:
         return nis, loglik, False
@@ -429,6 +434,7 @@ def _run(
     n_mean,
     hbuf,
     llbuf,
+    wbuf,
     kbuf,
     mean,
     cov,
@@ -475,6 +481,7 @@ def _run(
                 s_gate[s],
                 hbuf,
                 llbuf,
+                wbuf,
                 tr_innov[j],
                 tr_S[j],
                 status,
@@ -753,6 +760,7 @@ def run(
         tab["n_mean"],
         hbuf,
         llbuf,
+        np.empty(n_cells),
         kbuf,
         mean,
         cov,
