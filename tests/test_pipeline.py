@@ -19,7 +19,7 @@ from roboloc.core import Gaussian, StateSpaceModel, Stream
 from roboloc.errors import ConfigError, DataError, ObservabilityError
 from roboloc.eval.consistency import chi2_bounds, nees
 from roboloc.filters import KalmanFilter, run_filter
-from roboloc.io.log import Log, write_log
+from roboloc.io.log import Log, read_log, write_log
 from roboloc.models.motion import ConstantVelocity
 from roboloc.models.sensors import PositionFix
 from roboloc.pipeline import (
@@ -658,3 +658,177 @@ def test_models_do_not_import_filters() -> None:
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+LEVER = (0.05, 0.0, 0.1)
+ANCHORS3D = {
+    "B0": (0.0, 0.0, 0.2),
+    "B1": (6.0, 0.0, 2.8),
+    "B2": (6.0, 5.0, 0.3),
+    "B3": (0.0, 5.0, 2.7),
+    "B4": (3.0, -1.0, 1.5),
+    "B5": (3.0, 6.0, 0.5),
+}
+
+
+def inertial3d_log(seed: int = 0, T: float = 6.0) -> Log:
+    """A 3-D flight sampled from the noise-free Inertial3D model at 100 Hz (level, turning at
+    0.2 rad/s, accelerating forward at 0.2 m/s^2), noisy 6-axis IMU readings, TDOA of the
+    antenna at LEVER every 0.04 s cycling through the pairs (B0, Bk)."""
+    from roboloc.models.inertial3d import GRAVITY, Inertial3D, so3_exp
+
+    rng = np.random.default_rng(seed)
+    mot = Inertial3D(bias=False)
+    dt = 0.01
+    n = round(T / dt) + 1
+    t = np.arange(n) * dt
+    u = np.array([0.2, 0.0, GRAVITY, 0.0, 0.0, 0.2])
+    X = np.empty((n, 9))
+    X[0] = [2.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3]
+    for k in range(1, n):
+        X[k] = mot.f(X[k - 1], u, dt)
+    imu = pd.DataFrame(
+        {
+            "t": t,
+            **{c: u[i] + 0.05 * rng.standard_normal(n) for i, c in enumerate(["ax", "ay", "az"])},
+            **{
+                c: u[3 + i] + 0.005 * rng.standard_normal(n)
+                for i, c in enumerate(["gx", "gy", "gz"])
+            },
+        }
+    )
+    q = X[:, :3] + np.einsum("kij,j->ki", so3_exp(X[:, 6:9]), np.asarray(LEVER))
+    A = {k: np.asarray(v) for k, v in ANCHORS3D.items()}
+    rows = []
+    for j, k in enumerate(range(2, n, 4)):
+        b = f"B{1 + j % 5}"
+        d = np.linalg.norm(q[k] - A[b]) - np.linalg.norm(q[k] - A["B0"])
+        rows.append((t[k], "B0", b, d + 0.05 * rng.standard_normal()))
+    tdoa = pd.DataFrame(rows, columns=["t", "anchor_a", "anchor_b", "tdoa_m"])
+    anchors = pd.DataFrame(
+        {
+            "anchor_id": list(ANCHORS3D),
+            **{c: [a[i] for a in ANCHORS3D.values()] for i, c in enumerate("xyz")},
+        }
+    )
+    truth = pd.DataFrame({"t": t, "x": q[:, 0], "y": q[:, 1], "z": q[:, 2]})  # the antenna
+    meta = {"dims": 3, "tag_lever_arm": list(LEVER)}
+    return Log(meta, anchors, truth, {"imu": imu, "uwb_tdoa": tdoa})
+
+
+INERTIAL3D_CFG = {
+    "sensors": ["imu", "uwb_tdoa"],
+    "motion": {"accel_sigma": 0.05, "gyro_sigma": 0.005, "control_rate_hz": 50.0},
+    "sensor": {"uwb_tdoa": {"sigma": 0.05}},
+    "prior": {"heading": 0.3, "heading_sigma": 0.1, "velocity_sigma": 0.1, "reduce": "median"},
+    "bias": {"imu": True, "accel_bias_walk": 1e-3, "gyro_bias_walk": 1e-4},
+}
+
+
+def test_inertial3d_kind_equals_hand_built_eskf_run() -> None:
+    from roboloc.filters.eskf import ErrorStateEKF
+    from roboloc.models.inertial3d import Inertial3D, Tdoa3D, imu_controls, so3_exp
+    from roboloc.models.noise import Gaussian1D
+
+    log = inertial3d_log()
+    cfg = RunConfig.from_dict(INERTIAL3D_CFG)
+    plan = plan_run(log, cfg)  # dims = 3 from meta.toml, motion auto -> inertial3d
+    assert plan.resolved["motion"] == "inertial3d" and plan.resolved["dims"] == 3
+    assert isinstance(plan.filt, ErrorStateEKF) and plan.model.controls == {"imu"}
+    # hand-built from the model definitions: densities sigma / sqrt(100 Hz), lever arm from
+    # meta.toml, IMU averaged to 50 Hz increments, one Tdoa3D per pair
+    mot = Inertial3D(0.005, 0.0005, 1e-3, 1e-4, bias=True, error_state=True)
+    imu = log.tables["imu"]
+    tu, u = imu_controls(
+        imu["t"], imu[["ax", "ay", "az"]].to_numpy(), imu[["gx", "gy", "gz"]].to_numpy(), 50.0
+    )
+    td = log.tables["uwb_tdoa"]
+    anc = {k: np.asarray(v) for k, v in ANCHORS3D.items()}
+    per: dict = {"imu": (tu, u)}
+    sensors = {}
+    for b in sorted(set(td["anchor_b"])):
+        m = (td["anchor_b"] == b).to_numpy()
+        per[f"uwb_tdoa/B0-{b}"] = (td["t"][m].to_numpy(), td["tdoa_m"][m].to_numpy())
+        sensors[f"uwb_tdoa/B0-{b}"] = Tdoa3D(
+            anc["B0"], anc[b], LEVER, Gaussian1D(0.05), 15, error_state=True
+        )
+    model = StateSpaceModel(mot, sensors, frozenset({"imu"}))
+    ref = run_filter(
+        ErrorStateEKF(), model, plan.prior, Stream.merge(per), t0=float(tu[0]), u0=u[0]
+    )
+    est = localize(log, cfg)
+    np.testing.assert_allclose(est.mean, ref.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(est.cov, ref.cov, rtol=0, atol=1e-9)
+    # the prior: attitude levelled on the mean accelerometer (the body accelerates forward at
+    # 0.2 m/s^2, which the levelling reads as pitch -atan(0.2 / g)), yaw = prior.heading, body
+    # origin = antenna - R l within its covariance of the truth
+    from roboloc.models.inertial3d import GRAVITY
+
+    x0 = plan.prior.mean
+    R0 = so3_exp(x0[6:9])  # R = Rz(yaw) Ry(pitch) Rx(roll)
+    assert math.atan2(R0[2, 1], R0[2, 2]) == pytest.approx(0.0, abs=0.003)  # roll
+    assert -math.asin(R0[2, 0]) == pytest.approx(-math.atan2(0.2, GRAVITY), abs=0.003)
+    assert math.atan2(R0[1, 0], R0[0, 0]) == pytest.approx(0.3, abs=1e-9)  # yaw
+    p_true = np.array([2.0, 2.0, 1.0])
+    e = x0[:3] - p_true
+    assert e @ np.linalg.solve(plan.prior.cov[:3, :3], e) < 16.27  # chi2(3) 99.9 %
+    # and the run tracks the antenna
+    q = est.mean[:, :3] + np.einsum("kij,j->ki", so3_exp(est.mean[:, 6:9]), np.asarray(LEVER))
+    tr = log.truth
+    truth = np.column_stack([np.interp(est.t, tr["t"], tr[c]) for c in "xyz"])
+    assert np.sqrt(np.mean(np.sum((q - truth) ** 2, axis=1))) < 0.1
+
+
+def test_inertial3d_kind_choices_and_refusals() -> None:
+    log = inertial3d_log(T=1.0)
+    with pytest.raises(ConfigError, match=r"dims: motion 'inertial' is planar"):
+        plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "motion": {"kind": "inertial"}}))
+    with pytest.raises(ConfigError, match=r"dims: motion 'inertial3d' is 3-D"):
+        plan_run(
+            log,
+            RunConfig.from_dict({**INERTIAL3D_CFG, "dims": 2, "motion": {"kind": "inertial3d"}}),
+        )
+    with pytest.raises(ConfigError, match=r"'kf' needs linear models"):
+        plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "filter": "kf"}))
+    with pytest.raises(ConfigError, match=r"grid filter needs the position-only random walk"):
+        plan_run(
+            log,
+            RunConfig.from_dict(
+                {**INERTIAL3D_CFG, "filter": "grid", "motion": {"kind": "inertial3d"}}
+            ),
+        )
+    # the plain EKF on the rotation vector, and the UKF
+    from roboloc.filters import ExtendedKalmanFilter, UnscentedKalmanFilter
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    cfg = {**INERTIAL3D_CFG, "motion": {**INERTIAL3D_CFG["motion"], "error_state": False}}
+    p = plan_run(log, RunConfig.from_dict(cfg))
+    assert type(p.filt) is ExtendedKalmanFilter and not p.model.motion.error_state
+    assert not isinstance(p.filt, ErrorStateEKF)
+    p = plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "filter": "ukf"}))
+    assert isinstance(p.filt, UnscentedKalmanFilter) and not p.model.motion.error_state
+    # without bias.imu: 9 states
+    p = plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "bias": {"imu": False}}))
+    assert p.model.dim == 9 and p.state_names[-1] == "phiz"
+
+
+def test_shipped_examples_plan_with_no_flags(tmp_path) -> None:
+    # corridor has odometry AND wheels: the unicycle runs on the odometry, wheels left out
+    # (naming them explicitly is refused); two_floor (dims = 3 in meta.toml) runs in 3-D
+    root = Path(__file__).resolve().parents[1] / "examples"
+    expect = {
+        "corridor": ("unicycle", 2),
+        "self_navigation": ("inertial", 2),
+        "two_floor": ("inertial3d", 3),
+    }
+    for name, (motion, dims) in expect.items():
+        logdir = simulate_to_dir(root / f"{name}.toml", tmp_path / name, seed=0)
+        plan = plan_run(read_log(logdir), RunConfig.load())
+        assert (plan.resolved["motion"], plan.resolved["dims"]) == (motion, dims)
+        if name == "corridor":
+            assert plan.resolved["sensors_unused"] == ["wheels"]
+            with pytest.raises(ConfigError, match=r"\['wheels'\] are control inputs"):
+                plan_run(
+                    read_log(logdir),
+                    RunConfig.load(overrides={"sensors": ["uwb_range", "odometry", "wheels"]}),
+                )

@@ -78,6 +78,7 @@ __all__ = [
     "anchor_xyz",
     "build_filter",
     "build_sensors",
+    "drop_unused_controls",
     "grid_for",
     "merge_stream",
     "resolve_motion",
@@ -550,6 +551,9 @@ def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
     selected control table -- odometry -> unicycle, wheels -> differential drive, imu ->
     inertial (2-D) / inertial3d (3-D); no control -> constant velocity).
 
+    With ``sensors = []`` (every table of the log) control tables the kind does not use are
+    left out by :func:`drop_unused_controls` instead of refused.
+
     Raises
     ------
     ConfigError
@@ -582,7 +586,7 @@ def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
                 f"add {needed!r} to sensors (selected: {sensors})"
             )
         unused = [c for c in controls if c != needed]
-        if unused:
+        if unused and cfg.sensors:
             alt = [k.name for k in MOTION_KINDS.values() if k.control in unused]
             raise ConfigError(
                 f"sensors: {unused} are control inputs, but motion {name!r} takes "
@@ -599,6 +603,23 @@ def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
             f"filter: motion {name!r} runs with {list(kind.filters)}, got {cfg.filter!r}"
         )
     return kind
+
+
+def drop_unused_controls(cfg: RunConfig, sensors: list[str], kind: MotionKind) -> list[str]:
+    """``sensors`` without the control tables ``kind`` neither is driven by nor measures,
+    when the config selected every table of the log (``sensors = []``); logged."""
+    if cfg.sensors:
+        return sensors
+    keep = [
+        s for s in sensors if s not in CONTROL_TABLES or s == kind.control or s in kind.measured
+    ]
+    if len(keep) != len(sensors):
+        logger.info(
+            "sensors: motion %r does not use the control tables %s; left out",
+            kind.name,
+            [s for s in sensors if s not in keep],
+        )
+    return keep
 
 
 def build_sensors(ctx: BuildContext, kind: MotionKind) -> tuple[dict[str, Any], list[StreamPart]]:

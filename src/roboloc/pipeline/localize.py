@@ -38,6 +38,7 @@ from roboloc.pipeline.build import (
     BuildContext,
     build_filter,
     build_sensors,
+    drop_unused_controls,
     merge_stream,
     resolve_motion,
     select_sensors,
@@ -150,6 +151,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         )
     sensors = select_sensors(cfg, log)
     kind = resolve_motion(cfg, sensors, dims)
+    present = list(sensors)
+    sensors = drop_unused_controls(cfg, sensors, kind)
     noise = resolve_noise(cfg, log, noise_model)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
     ctx = BuildContext(
@@ -216,6 +219,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "dims_from": "config" if cfg.dims is not None else "log",
         "motion": kind.name,
         "sensors": sensors,
+        "sensors_unused": [s for s in present if s not in sensors],
         "controls": sorted(controls),
         "prior": prior_kind,
         "prior_mean": prior.mean.tolist(),
