@@ -56,7 +56,7 @@ def test_unknown_case_is_a_config_error(tmp_path: Path) -> None:
 def test_product_path_cases_agree_and_are_labelled(smoke_report: tuple[dict, Path]) -> None:
     report, _ = smoke_report
     cases = report["cases"]
-    for name in PRODUCT_CASES:
+    for name in ("product_ekf", "product_ukf", "product_pf"):
         r = cases[name]
         assert r["group"] == "product"
         assert r["epochs"] >= 2 and r["roboloc_wall_s"] > 0.0
@@ -70,6 +70,10 @@ def test_product_path_cases_agree_and_are_labelled(smoke_report: tuple[dict, Pat
     for name in KERNEL_CASES:
         if name in cases:
             assert cases[name]["group"] == "kernel"
+    scripts = cases["product_scripts"]
+    assert scripts["group"] == "product" and "skipped" in scripts  # minutes each: full runs only
+    on_disk = {p.name for p in bench._scripts_dir().glob("product_*.py")}
+    assert set(scripts["found"]) == on_disk & set(bench.PRODUCT_SCRIPTS)
     table = format_table(report)
     assert table.index("PRODUCT PATH") < table.index("KERNEL ONLY")
 

@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 #: Product-path cases: what a user runs (read the log, plan the run, filter), timed end to end.
-PRODUCT_CASES = ("product_ekf", "product_ukf", "product_pf")
+PRODUCT_CASES = ("product_ekf", "product_ukf", "product_pf", "product_scripts")
 #: Kernel-only cases: roboloc.filters.fast called directly on arrays, not what `roboloc run` does.
 KERNEL_CASES = ("kf", "kf_batch", "ekf", "ukf", "pf", "grid", "memory", "compile")
 #: Benchmark cases in run order: the product path first, then the kernels alone.
@@ -83,6 +83,7 @@ _SIZES = {
         "product_T": 100_000,
         "product_pf_N": 100_000,
         "product_pf_T": 200,
+        "product_peer_T": {"ukf": 20_000},
         "product_cli": True,
     },
     True: {
@@ -104,6 +105,7 @@ _SIZES = {
         "product_T": 200,
         "product_pf_N": 2000,
         "product_pf_T": 30,
+        "product_peer_T": {},
         "product_cli": False,  # a subprocess start-up costs seconds; the full run times it
     },
 }
@@ -808,6 +810,8 @@ PRODUCT_SCENARIO: dict[str, Any] = {
     },
 }
 PRODUCT_RATE_HZ = 10.0
+#: A product run shorter than this (s) is timed twice and the faster run kept.
+_PRODUCT_REPEAT_BELOW_S = 30.0
 
 
 def _product_api() -> Any:
@@ -881,15 +885,21 @@ def _run_product(
 ) -> tuple[float, Any, Any, dict[str, Any]]:
     """Time ``localize(folder, config)`` (read + plan + filter); also the plan for the peers.
 
+    A run shorter than ``_PRODUCT_REPEAT_BELOW_S`` is repeated and the faster one kept.
+
     Returns ``(wall_s, estimate, plan, arrays)``; ``arrays`` holds the log's ranges as
     ``z`` (T, 4) in the model's sensor order and the epoch times ``t`` (T,).
     """
     from roboloc.io.log import read_log
 
     cfg = api.RunConfig.from_dict(cfg_dict)
-    t0 = time.perf_counter()
-    est = api.localize(folder, cfg)
-    wall = time.perf_counter() - t0
+    wall = math.inf
+    for _ in range(2):  # best of 2 when a run is short, as the kernel cases take their best
+        t0 = time.perf_counter()
+        est = api.localize(folder, cfg)
+        wall = min(wall, time.perf_counter() - t0)
+        if wall > _PRODUCT_REPEAT_BELOW_S:
+            break
     log_ = read_log(folder)
     plan = api.plan_run(log_, cfg)
     df = log_.tables["uwb_range"]
@@ -1014,6 +1024,78 @@ def numpy_pf_cv(
     return {"mean": mean, "var": pvar, "ess": ess}
 
 
+def _warm_product(api: Any, ctx: dict[str, Any], cfg: dict[str, Any]) -> float:
+    """Wall time (s) of a first run on a 20-epoch log: JIT compile or cache load, imports.
+
+    Timed separately so the product figures are steady-state, as a user's second run is.
+    """
+    folder = _product_log(ctx, 20, 99)
+    t0 = time.perf_counter()
+    api.localize(folder, api.RunConfig.from_dict(cfg))
+    return time.perf_counter() - t0
+
+
+#: Standalone product-path scripts in ``benchmarks/`` and the arguments the full run passes
+#: (``{work}`` is a temporary folder); each writes its figures with ``--json``.
+PRODUCT_SCRIPTS: dict[str, tuple[str, ...]] = {
+    "product_gaussian.py": ("--repeat", "1"),
+    "product_particle.py": (),
+    "product_grid.py": ("--work", "{work}", "--backends", "compiled", "--repeat", "1"),
+    "product_io.py": ("--work", "{work}", "--repeat", "1"),
+}
+
+
+def _scripts_dir() -> Path:
+    """``benchmarks/`` of the source tree (absent in an installed, non-editable package)."""
+    return Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _case_product_scripts(smoke: bool, ctx: dict[str, Any]) -> dict[str, Any]:
+    """Run the standalone product scripts (full runs only) and collect their JSON figures.
+
+    A script that exits non-zero counts as a failed check (``agree`` False).
+    """
+    where = _scripts_dir()
+    found = [n for n in PRODUCT_SCRIPTS if (where / n).is_file()]
+    res: dict[str, Any] = {
+        "group": "product",
+        "unit": "s (wall of each script)",
+        "dir": str(where),
+        "found": found,
+        "missing": [n for n in PRODUCT_SCRIPTS if n not in found],
+        "peers": {},
+        "scripts": {},
+    }
+    if smoke:
+        res["skipped"] = "smoke run: the scripts take minutes each; run without --smoke"
+        return res
+    for name in found:
+        work = Path(ctx["tmp"]) / name.removesuffix(".py")
+        work.mkdir(parents=True, exist_ok=True)
+        out = work / "figures.json"
+        args = [a.replace("{work}", str(work)) for a in PRODUCT_SCRIPTS[name]]
+        cmd = [sys.executable, str(where / name), *args, "--json", str(out)]
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=7200)
+        entry: dict[str, Any] = {
+            "cmd": " ".join(cmd[1:]),
+            "wall_s": time.perf_counter() - t0,
+            "exit_code": proc.returncode,
+            "stdout_tail": proc.stdout.strip()[-3000:],
+        }
+        if proc.returncode != 0:
+            entry["stderr_tail"] = proc.stderr.strip()[-2000:]
+        if out.is_file():
+            entry["figures"] = json.loads(out.read_text(encoding="utf-8"))
+        res["scripts"][name] = entry
+        res["peers"][name] = {
+            "cost": entry["wall_s"],
+            "ratio": math.nan,
+            "agree": proc.returncode == 0,
+        }
+    return res
+
+
 def _product_common(api: Any, est: Any, wall: float, T: int) -> dict[str, Any]:
     resolved = dict(getattr(est, "resolved", {}) or {})
     return {
@@ -1034,8 +1116,10 @@ def _case_product_gaussian(sz: dict[str, Any], ctx: dict[str, Any], which: str) 
     T = sz["product_T"]
     folder = _product_log(ctx, T, 21)
     cfg = _product_config(api, which)
+    warm = _warm_product(api, ctx, cfg)
     wall, est, plan, arr = _run_product(api, folder, cfg)
     res = _product_common(api, est, wall, T)
+    res["first_call_s"] = warm
     res["unit"] = "us/epoch"
     res["roboloc_fast"] = 1e6 * wall / T
     res["simulate_s"] = ctx.get("simulate_s", {}).get(str(T))
@@ -1046,8 +1130,12 @@ def _case_product_gaussian(sz: dict[str, Any], ctx: dict[str, Any], which: str) 
     fp = _peer("filterpy")
     if fp is not None:
         loop = _filterpy_ekf_loop if which == "ekf" else _filterpy_ukf_loop
-        t, m = _best(lambda: loop(fp, plan, arr), 1)
-        e = _peer_entry(1e6 * t / T, res["roboloc_fast"], est.mean, m, 1e-9)
+        # the peer's cost per epoch is constant: a long log may time it on its first epochs
+        Tp = min(T, sz["product_peer_T"].get(which, T))
+        part = {**arr, "z": arr["z"][:Tp], "t": arr["t"][:Tp]}
+        t, m = _best(lambda: loop(fp, plan, part), 1)
+        e = _peer_entry(1e6 * t / Tp, res["roboloc_fast"], est.mean[:Tp], m, 1e-9)
+        e["epochs"] = Tp
         e["what"] = "loop over in-memory arrays (no log reading), same model, prior and data"
         res["peers"]["filterpy"] = e
     res["target"] = {"peer": "filterpy", "min_ratio": 30.0 if which == "ekf" else 100.0}
@@ -1058,8 +1146,11 @@ def _case_product_pf(sz: dict[str, Any], ctx: dict[str, Any]) -> dict[str, Any]:
     api = _product_api()
     N, T = sz["product_pf_N"], sz["product_pf_T"]
     folder = _product_log(ctx, T, 22)
-    wall, est, plan, arr = _run_product(api, folder, _product_config(api, "pf", N))
+    cfg = _product_config(api, "pf", N)
+    warm = _warm_product(api, ctx, cfg)
+    wall, est, plan, arr = _run_product(api, folder, cfg)
     res = _product_common(api, est, wall, T)
+    res["first_call_s"] = warm
     mups = N * T / wall / 1e6
     res.update({"N": N, "unit": "M particle-updates/s", "roboloc_fast": mups})
     res["roboloc_us_per_epoch"] = 1e6 * wall / T
@@ -1117,6 +1208,8 @@ def _run_case(name: str, sz: dict[str, Any], ctx: dict[str, Any], smoke: bool) -
         return _case_product_gaussian(sz, ctx, name.split("_", 1)[1])
     if name == "product_pf":
         return _case_product_pf(sz, ctx)
+    if name == "product_scripts":
+        return _case_product_scripts(smoke, ctx)
     if name == "compile":
         return _case_compile(smoke)
     simple: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
@@ -1213,6 +1306,18 @@ def _loadavg() -> list[float] | None:
         return None
 
 
+def _fmt_scripts(r: dict[str, Any]) -> list[str]:
+    if "skipped" in r:
+        return [f"{'product_scripts':<12} {', '.join(r['found']) or 'none found'}: {r['skipped']}"]
+    lines = []
+    for name, e in r["scripts"].items():
+        lines.append(f"{'product_scripts':<12} {name}: exit {e['exit_code']}, {e['wall_s']:.1f} s")
+        lines.extend("    " + ln for ln in e["stdout_tail"].splitlines()[-12:])
+    if r["missing"]:
+        lines.append(f"{'':<12} not present: {', '.join(r['missing'])}")
+    return lines
+
+
 def _fmt_product(name: str, r: dict[str, Any]) -> list[str]:
     lines = []
     cost = f"{r['roboloc_fast']:.4g}"
@@ -1231,6 +1336,15 @@ def _fmt_product(name: str, r: dict[str, Any]) -> list[str]:
         extra += f", N = {r['N']}, {r['roboloc_us_per_epoch']:.4g} us/epoch"
     if "cli_us_per_epoch" in r:
         extra += f"; `roboloc run` subprocess {r['cli_us_per_epoch']:.4g} us/epoch"
+    if "first_call_s" in r:
+        extra += f"; first run on a 20-epoch log {r['first_call_s']:.2f} s (JIT compile or load)"
+    short = [
+        f"{pn} timed on its first {p['epochs']}"
+        for pn, p in r["peers"].items()
+        if p.get("epochs", r["epochs"]) < r["epochs"]
+    ]
+    if short:
+        extra += "; " + ", ".join(short) + " epochs"
     lines.append(extra)
     return lines
 
@@ -1260,7 +1374,10 @@ def format_table(report: dict[str, Any]) -> str:
         )
         lines.append(head)
         for name in prod:
-            lines.extend(_fmt_product(name, cases[name]))
+            if name == "product_scripts":
+                lines.extend(_fmt_scripts(cases[name]))
+            else:
+                lines.extend(_fmt_product(name, cases[name]))
         lines.append(
             "units: product_ekf/product_ukf us/epoch (ratio = peer / roboloc), product_pf "
             "M particle-updates/s (ratio = roboloc / peer)"
