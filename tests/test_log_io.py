@@ -408,3 +408,32 @@ def test_repeated_pair_far_apart_in_tdoa(tmp_path: Path) -> None:
     df.to_csv(d / "uwb_tdoa.csv", index=False)
     with pytest.raises(TimeOrderError, match=r"uwb_tdoa\.csv row 4 column 't'.*same anchor_a"):
         read_log(d)
+
+
+def test_read_numeric_csv_equals_python_float_per_cell(tmp_path: Path) -> None:
+    rng = np.random.default_rng(11)
+    vals = np.concatenate([rng.normal(size=200) * 10.0 ** rng.integers(-300, 300, 200), [0.1]])
+    vals = [float(v) for v in vals]
+    lines = ["t,x,ok,nis"] + [
+        f"{i / 10!r},{v!r},{'true' if i % 3 else 'false'},{'nan' if i == 5 else repr(v * 2)}"
+        for i, v in enumerate(vals)
+    ]
+    p = tmp_path / "est.csv"
+    p.write_text("\n".join(lines) + "\n")
+    got = logmod.read_numeric_csv(
+        p, ["t", "x", "ok", "nis"], bool_cols=["ok"], nonfinite_ok=["nis"]
+    )
+    assert got is not None
+    rows = [ln.split(",") for ln in lines[1:]]
+    assert got["x"].tolist() == [float(r[1]) for r in rows]  # bit-exact
+    assert got["t"].tolist() == [float(r[0]) for r in rows]
+    assert got["ok"].tolist() == [r[2] == "true" for r in rows]
+    assert np.isnan(got["nis"][5]) and got["nis"][6] == float(rows[6][3])
+    assert logmod.read_numeric_csv(p, ["t", "x", "ok"]) is None  # header differs
+    assert logmod.read_numeric_csv(p, ["t", "x", "ok", "nis"], bool_cols=["ok"]) is None  # nan
+    lines[3] = lines[3].replace("true", "yes").replace("false", "yes")
+    p.write_text("\n".join(lines) + "\n")
+    assert (
+        logmod.read_numeric_csv(p, ["t", "x", "ok", "nis"], bool_cols=["ok"], nonfinite_ok=["nis"])
+        is None
+    )

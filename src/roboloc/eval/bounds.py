@@ -88,6 +88,9 @@ def _compile_stream() -> Any:
     return compile_stream
 
 
+_LAST_SCHEDULE: list[Any] = []
+
+
 def run_schedule(model: Any, stream: Stream) -> Any:
     """The run's :class:`~roboloc.filters.backends._schedule.Schedule` (non-finite measurements
     left out, as with ``on_nan="skip"``), or None when the engine's schedule is unavailable."""
@@ -96,7 +99,12 @@ def run_schedule(model: Any, stream: Stream) -> Any:
         return None
     if len(stream) == 0:
         raise DataError("stream: no measurements")
-    return cs(stream, model, on_nan="skip")
+    last = _LAST_SCHEDULE
+    if last and last[0] is stream and last[1] is model:
+        return last[2]  # the bound and the error split of one evaluation share it
+    sched = cs(stream, model, on_nan="skip")
+    _LAST_SCHEDULE[:] = [stream, model, sched]  # both immutable: identity is a safe key
+    return sched
 
 
 def _held_controls(sched: Any, u0: ArrayLike | None) -> list[Array | None]:

@@ -227,10 +227,11 @@ def sample_autocorrelation(x: ArrayLike, max_lag: int) -> Array:
     if max_lag < 1 or max_lag >= n:
         raise ConfigError(f"max_lag: expected 1 <= max_lag < N = {n}, got {max_lag}")
     d = v - v.mean()
-    c0 = float(d @ d)
+    # einsum, not BLAS dot: a threaded BLAS on a loaded machine is 100x slower for these
+    c0 = float(np.einsum("i,i->", d, d))
     if c0 == 0.0:
         return np.zeros(max_lag)
-    return np.array([float(d[:-l] @ d[l:]) / c0 for l in range(1, max_lag + 1)])
+    return np.array([float(np.einsum("i,i->", d[:-l], d[l:])) / c0 for l in range(1, max_lag + 1)])
 
 
 def ljung_box(x: ArrayLike, max_lag: int) -> tuple[float, float]:

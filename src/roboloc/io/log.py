@@ -19,7 +19,7 @@ import csv
 import io
 import logging
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -37,6 +37,7 @@ __all__ = [
     "Log",
     "TableSpec",
     "read_log",
+    "read_numeric_csv",
     "write_log",
 ]
 
@@ -310,6 +311,72 @@ def _fast_table(name: str, path: Path) -> pd.DataFrame | None:
             return None
         out[c] = v
     return pd.DataFrame(out)
+
+
+def read_numeric_csv(
+    path: str | Path,
+    header: Sequence[str],
+    *,
+    bool_cols: Sequence[str] = (),
+    nonfinite_ok: Sequence[str] = (),
+) -> dict[str, np.ndarray] | None:
+    """Fast typed read of a plain numeric CSV table (pyarrow, multi-threaded).
+
+    For readers that also have a cell-by-cell checked path with exact messages (as
+    :func:`read_log` does): returns the columns only when the file is plainly valid, else
+    None, and the caller then runs its checked path to name the bad file / row / column.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file; its header row must be exactly ``header``.
+    header : sequence of str
+        Expected columns, in order.
+    bool_cols : sequence of str
+        Columns holding ``true`` / ``false`` (returned as bool).
+    nonfinite_ok : sequence of str
+        Numeric columns that may hold ``nan`` / ``inf`` (all others must be finite).
+
+    Returns
+    -------
+    dict of str to ndarray, or None
+        float64 (bool for ``bool_cols``) columns, values equal to Python's ``float`` of each
+        cell (correctly rounded parsing).
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    p = Path(path)
+    try:
+        got = _csv_header(p)
+        if got != list(header):
+            return None
+        types = {c: (pa.bool_() if c in bool_cols else pa.float64()) for c in header}
+        table = pacsv.read_csv(
+            p,
+            convert_options=pacsv.ConvertOptions(
+                column_types=types,
+                true_values=["true"],
+                false_values=["false"],
+                null_values=[] if not nonfinite_ok else ["nan", "NaN"],
+                strings_can_be_null=False,
+            ),
+        )
+    except (pa.ArrowException, OSError, ValueError, UnicodeDecodeError):
+        return None
+    out: dict[str, np.ndarray] = {}
+    for c in header:
+        col = table.column(c)
+        if c in bool_cols:
+            if col.null_count:
+                return None
+            out[c] = np.asarray(col.to_numpy(), dtype=bool)
+            continue
+        v = np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64)
+        if c not in nonfinite_ok and (col.null_count or not np.all(np.isfinite(v))):
+            return None
+        out[c] = v
+    return out
 
 
 def _to_float(values: pd.Series, path: Path, col: str) -> np.ndarray:
