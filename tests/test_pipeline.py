@@ -807,6 +807,13 @@ def test_inertial3d_kind_choices_and_refusals() -> None:
     assert not isinstance(p.filt, ErrorStateEKF)
     p = plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "filter": "ukf"}))
     assert isinstance(p.filt, UnscentedKalmanFilter) and not p.model.motion.error_state
+    # an unknown heading: refused for inertial3d (the ESKF cannot start from it) ...
+    unknown = {**INERTIAL3D_CFG, "prior": {**INERTIAL3D_CFG["prior"], "heading_sigma": 3.14}}
+    with pytest.raises(ConfigError, match=r"prior\.heading_sigma: motion 'inertial3d' needs"):
+        plan_run(log, RunConfig.from_dict(unknown))
+    # ... and auto over every table then runs constant velocity without the imu
+    p = plan_run(log, RunConfig.from_dict({**unknown, "sensors": [], "bias": {"imu": False}}))
+    assert p.resolved["motion"] == "constant_velocity" and p.resolved["sensors_unused"] == ["imu"]
     # without bias.imu: 9 states
     p = plan_run(log, RunConfig.from_dict({**INERTIAL3D_CFG, "bias": {"imu": False}}))
     assert p.model.dim == 9 and p.state_names[-1] == "phiz"
@@ -814,12 +821,13 @@ def test_inertial3d_kind_choices_and_refusals() -> None:
 
 def test_shipped_examples_plan_with_no_flags(tmp_path) -> None:
     # corridor has odometry AND wheels: the unicycle runs on the odometry, wheels left out
-    # (naming them explicitly is refused); two_floor (dims = 3 in meta.toml) runs in 3-D
+    # (naming them explicitly is refused); two_floor (dims = 3 in meta.toml) runs in 3-D, with
+    # constant velocity as the default heading is unknown
     root = Path(__file__).resolve().parents[1] / "examples"
     expect = {
         "corridor": ("unicycle", 2),
         "self_navigation": ("inertial", 2),
-        "two_floor": ("inertial3d", 3),
+        "two_floor": ("constant_velocity", 3),  # heading unknown by default: no inertial3d
     }
     for name, (motion, dims) in expect.items():
         logdir = simulate_to_dir(root / f"{name}.toml", tmp_path / name, seed=0)

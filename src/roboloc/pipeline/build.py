@@ -70,6 +70,7 @@ from roboloc.pipeline.noise import ResolvedNoise, median_rate, relocate
 
 __all__ = [
     "FILTER_KINDS",
+    "HEADING_KNOWN",
     "MOTION_KINDS",
     "TABLE_BUILDERS",
     "BuildContext",
@@ -177,6 +178,9 @@ class MotionKind:
     needs_u0 : bool
         The motion cannot predict without a control: the run starts at the first control
         and passes it as ``u0``.
+    needs_heading : bool
+        The Gaussian filters need the start heading to within :data:`HEADING_KNOWN`
+        (``prior.heading_sigma``); ``auto`` does not pick the kind without it.
     """
 
     name: str
@@ -187,6 +191,12 @@ class MotionKind:
     filters: tuple[str, ...] = ("kf", "ekf", "ukf", "pf")
     tables: Mapping[str, TableBuilder] = field(default_factory=dict)
     needs_u0: bool = False
+    needs_heading: bool = False
+
+
+HEADING_KNOWN = math.pi / 4
+"""rad: largest ``prior.heading_sigma`` a :attr:`MotionKind.needs_heading` kind accepts (the
+error-state linearisation of a 3-D attitude does not hold for a heading unknown beyond this)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -487,6 +497,7 @@ MOTION_KINDS: dict[str, MotionKind] = {
             filters=("ekf", "ukf", "pf"),
             tables={"uwb_tdoa": _tdoa3d, "imu": _imu3d},
             needs_u0=True,
+            needs_heading=True,
         ),
     )
 }
@@ -540,8 +551,19 @@ def select_sensors(cfg: RunConfig, log: Log) -> list[str]:
 def _auto_kind(cfg: RunConfig, controls: list[str], dims: int) -> str:
     if cfg.filter == "grid":
         return "random_walk"
+    unknown_heading = cfg.prior.heading_sigma > HEADING_KNOWN
     for kind in MOTION_KINDS.values():  # the first kind driven by a selected control
         if kind.control is not None and kind.control in controls and dims in kind.dims:
+            if kind.needs_heading and unknown_heading and not cfg.sensors:
+                logger.info(
+                    "motion auto: %r needs a known heading (prior.heading_sigma <= %.3g rad, "
+                    "got %.3g); using constant_velocity without the %r table",
+                    kind.name,
+                    HEADING_KNOWN,
+                    cfg.prior.heading_sigma,
+                    kind.control,
+                )
+                continue
             return kind.name
     return "constant_velocity"
 
@@ -565,6 +587,13 @@ def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
     if name == "auto":
         name = _auto_kind(cfg, controls, dims)
     kind = MOTION_KINDS[name]
+    if kind.needs_heading and cfg.prior.heading_sigma > HEADING_KNOWN:
+        raise ConfigError(
+            f"prior.heading_sigma: motion {name!r} needs the start heading to within "
+            f"{HEADING_KNOWN:.3g} rad (the 3-D attitude filter cannot start from an unknown "
+            f"heading), got {cfg.prior.heading_sigma!r}; set prior.heading and "
+            "prior.heading_sigma, or choose motion.kind = 'constant_velocity'"
+        )
     if dims not in kind.dims:
         what = "planar" if kind.dims == (2,) else "3-D"
         raise ConfigError(
