@@ -442,3 +442,53 @@ def test_point_id_grid_still_mapped() -> None:
     cal = analyse_uwb(tab, n_boot=100, families=False)
     assert len(cal.spatial) == 9 and len(cal.per_point_anchor) == 36
     assert cal.simulated_grid and "3 x 3 grid" in cal.describe_protocol()
+
+
+_SCENARIO = """
+name = "calib_loop"
+dims = 2
+duration = 10.0
+tag_height = 0.4
+[world]
+preset = "paper_lab"
+anchor_height = 2.2
+[trajectory]
+kind = "smooth_random"
+speed = 0.5
+rate_hz = 50.0
+[reference]
+sigma = 0.001
+[sensors.uwb_range]
+rate_hz = 10.0
+noise = { family = "gaussian", sigma = 0.08, bias = 0.07 }
+"""
+
+
+def test_scenario_campaign_uses_the_scenario_setup(tmp_path: Path) -> None:
+    """simulate_campaign_to_dir('uwb', scenario=FILE): the grid protocol with the scenario's
+    anchors, tag height, reference sigma and noise; calibrating it recovers that noise."""
+    from roboloc.sim.scenario import load_scenario
+
+    sp = tmp_path / "s.toml"
+    sp.write_text(_SCENARIO)
+    sc = load_scenario(sp)
+    simulate_campaign_to_dir("uwb", tmp_path / "c", seed=3, scenario=sp, n_per_point=40)
+    tab = pd.read_csv(tmp_path / "c" / "data.csv")
+    for a in sc.world.anchors:
+        pos = tab.loc[tab["anchor_id"] == a.id, ["anchor_x", "anchor_y", "anchor_z"]].iloc[0]
+        np.testing.assert_allclose(pos.to_numpy(float), a.position)
+        # reference = distance from the surveyed point at the scenario's tag height
+        g = tab[tab["anchor_id"] == a.id]
+        dz = sc.tag_height - a.position[2]
+        d = np.sqrt((g["x"] - a.position[0]) ** 2 + (g["y"] - a.position[1]) ** 2 + dz**2)
+        np.testing.assert_allclose(g["reference"], d, rtol=1e-12)
+    p = calibrate_from_cli("uwb", tmp_path / "c", tmp_path / "noise.toml", n_boot=100)
+    nm = NoiseModel.load(p)
+    for a in sc.world.anchors:
+        e = nm.sensors[f"uwb_range.{a.id}"]
+        assert e.bias_ci[0] <= 0.07 <= e.bias_ci[1], (a.id, e.bias_ci)
+        assert e.sigma_ci[0] <= 0.08 <= e.sigma_ci[1], (a.id, e.sigma_ci)
+        assert e.range_model is not None and e.range_model.selected == "constant"
+    assert "simulated" in nm.reference
+    with pytest.raises(ConfigError, match="scenario"):
+        simulate_campaign_to_dir("imu", tmp_path / "i", seed=1, scenario=sp)

@@ -51,6 +51,7 @@ from roboloc.calibrate.protocols import (
     analyse_uwb,
     simulate_imu_campaign,
     simulate_process_campaign,
+    simulate_scenario_uwb_campaign,
     simulate_static_imu,
     simulate_uwb_campaign,
     to_jsonable,
@@ -472,12 +473,20 @@ def simulate_campaign_to_dir(
         ``truth`` (:class:`ImuTruth` or a dict; ``imu`` as a dict of :class:`Imu` fields),
         ``static_duration`` (s, 0 = no static record; default 600). ``uwb``: ``nx``, ``ny``,
         ``n_per_point``, ``truth`` (:class:`UwbTruth` or a dict; ``obstacles`` as a list of
-        ``{kind, a, b, nlos_bias, material}``).
+        ``{kind, a, b, nlos_bias, material}``) or ``scenario`` (a scenario TOML file or
+        :class:`~roboloc.sim.scenario.Scenario`: the grid protocol with that scenario's
+        anchors, room, tag height, reference sigma and UWB noise / NLOS, so that
+        calibrate -> run uses the same set-up; :func:`simulate_scenario_uwb_campaign`).
     """
     _check_kind(kind)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
     p = dict(params)
+    scenario = p.pop("scenario", None)
+    if scenario is not None and kind != "uwb":
+        raise ConfigError(f"scenario: only the uwb campaign has a scenario set-up, not {kind!r}")
+    if scenario is not None and "truth" in p:
+        raise ConfigError("scenario: give either a scenario or a truth, not both")
     truth = _truth_from(kind, p.pop("truth", None))
     static = None
     if kind == "process":
@@ -488,14 +497,24 @@ def simulate_campaign_to_dir(
         table = simulate_imu_campaign(truth=truth, seed=g_runs, **p)
         if sdur > 0:
             static = simulate_static_imu(sdur, imu=truth.imu, seed=g_static)
+    elif scenario is not None:
+        table = simulate_scenario_uwb_campaign(scenario, seed=int(seed), **p)
     else:
         table = simulate_uwb_campaign(truth=truth, seed=int(seed), **p)
     meta = {
         "seed": int(seed),
         "simulated": True,
-        "reference_sigma": float(truth.reference_sigma),
+        "reference_sigma": float(
+            table.attrs.get("roboloc_campaign", {}).get("reference_sigma", truth.reference_sigma)
+        ),
         "params": p,
-        "truth": _truth_dict(kind, truth),
+        "truth": _truth_dict(kind, truth) if scenario is None else None,
+        "scenario": (
+            table.attrs["roboloc_campaign"].get("scenario_file")
+            or table.attrs["roboloc_campaign"].get("scenario")
+            if scenario is not None
+            else None
+        ),
         "campaign": to_jsonable(table.attrs.get("roboloc_campaign", {})) or None,
     }
     return write_campaign(out, kind, table, meta=meta, static=static, overwrite=overwrite)

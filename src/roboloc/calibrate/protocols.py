@@ -83,6 +83,7 @@ __all__ = [
     "grid_points",
     "simulate_imu_campaign",
     "simulate_process_campaign",
+    "simulate_scenario_uwb_campaign",
     "simulate_static_imu",
     "simulate_uwb_campaign",
     "simulate_uwb_log",
@@ -2039,6 +2040,118 @@ def analyse_uwb(
         excluded=tuple(df.index[df["outlier"] != ""].tolist()),
         nlos_flagged=tuple(use.index[use["flag"].astype(bool)].tolist()),
     )
+
+
+def simulate_scenario_uwb_campaign(
+    scenario: Any,
+    nx: int = 5,
+    ny: int = 5,
+    n_per_point: int = 100,
+    *,
+    seed: SeedLike,
+    margin: float = 0.5,
+) -> pd.DataFrame:
+    """The Section V-D grid protocol for a scenario's own set-up (calibrate -> run loop).
+
+    An ``nx x ny`` grid over the floor-plan bounding box of ``scenario.world`` (``margin`` m
+    inside it; points outside every room are dropped), the tag at ``scenario.tag_height``,
+    ``n_per_point`` ranges per point to every anchor of the scenario's ``uwb_range`` sensor,
+    drawn exactly as :func:`roboloc.sim.simulate.simulate` draws them: the geometric 3-D range
+    plus the sensor's noise family, plus on blocked links the obstacles' ``nlos_bias`` and the
+    sensor's ``nlos`` extra path. The reference is the point surveyed with
+    ``scenario.reference.sigma`` per axis.
+
+    Parameters
+    ----------
+    scenario : roboloc.sim.scenario.Scenario or str or Path
+        A parsed scenario or a scenario TOML file.
+    nx, ny, n_per_point : int
+    seed : int or numpy.random.Generator
+    margin : float
+        Distance (m) of the outer grid lines to the bounding box.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The calibration CSV format of :func:`simulate_uwb_campaign` (with ``los``), and
+        ``attrs["roboloc_campaign"]`` naming the scenario.
+
+    Raises
+    ------
+    ConfigError
+        The scenario has no ``uwb_range`` sensor, a grid smaller than 1 x 1.
+    """
+    from pathlib import Path
+
+    from roboloc.sim.scenario import Scenario, load_scenario
+
+    sc: Scenario = scenario if isinstance(scenario, Scenario) else load_scenario(Path(scenario))
+    if "uwb_range" not in sc.sensors:
+        raise ConfigError(
+            f"scenario {sc.name!r}: no [sensors.uwb_range] to calibrate (it has "
+            f"{sorted(sc.sensors)})"
+        )
+    if nx < 1 or ny < 1 or n_per_point < 1:
+        raise ConfigError(f"grid: expected nx, ny, n_per_point >= 1, got {nx}, {ny}, {n_per_point}")
+    spec = sc.sensors["uwb_range"]
+    noise = spec.noise["noise"]
+    world = sc.world
+    (x0, y0), (x1, y1) = np.asarray(world.bounds, dtype=np.float64)
+    xs = np.linspace(x0 + margin, x1 - margin, nx) if nx > 1 else np.array([(x0 + x1) / 2])
+    ys = np.linspace(y0 + margin, y1 - margin, ny) if ny > 1 else np.array([(y0 + y1) / 2])
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.column_stack([X.ravel(), Y.ravel()])
+    inside = np.any([r.contains(pts) for r in world.rooms], axis=0)
+    pts = pts[inside]
+    g = as_generator(seed)
+    g_survey, g_noise, g_nlos = spawn(g, 3)
+    ids = list(spec.options["anchors"])
+    frames = []
+    for pid, (px, py) in enumerate(pts):
+        p3 = np.array([px, py, sc.tag_height])
+        survey = p3 + np.array([*(sc.reference.sigma * g_survey.standard_normal(2)), 0.0])
+        for aid in ids:
+            a = world.anchor(aid)
+            d_true = float(np.linalg.norm(p3 - a.position))
+            d_ref = float(np.linalg.norm(survey - a.position))
+            los = bool(world.line_of_sight(p3, a))
+            e = np.asarray(noise.sample(n_per_point, g_noise), dtype=np.float64)
+            if not los:
+                e = e + float(world.nlos_bias(p3, a))
+                if spec.nlos is not None:
+                    e = e + spec.nlos.sample(n_per_point, g_nlos)
+            frames.append(
+                pd.DataFrame(
+                    {
+                        "point_id": pid,
+                        "x": float(survey[0]),
+                        "y": float(survey[1]),
+                        "anchor_id": aid,
+                        "anchor_x": float(a.position[0]),
+                        "anchor_y": float(a.position[1]),
+                        "anchor_z": float(a.position[2]),
+                        "sample": np.arange(n_per_point),
+                        "los": los,
+                        "reference": d_ref,
+                        "measured": d_true + e,
+                    }
+                )
+            )
+    out = pd.concat(frames, ignore_index=True)
+    out.attrs["roboloc_campaign"] = {
+        "simulated": True,
+        "protocol": "uwb_grid",
+        "scenario": sc.name,
+        "scenario_file": str(sc.path) if sc.path is not None else "",
+        "nx": int(nx),
+        "ny": int(ny),
+        "n_points": len(pts),
+        "n_per_point": int(n_per_point),
+        "room": [float(x1 - x0), float(y1 - y0)],
+        "world": world.name,
+        "reference_sigma": float(sc.reference.sigma),
+    }
+    return out
 
 
 def simulate_uwb_log(
