@@ -457,12 +457,12 @@ def test_grid_over_the_memory_limit_is_refused_with_the_estimate() -> None:
     with pytest.raises(ConfigError) as exc:
         GridFilter(lab)
     msg = str(exc.value)
-    assert f"{lab.n_cells:,} cells" in msg and "x 80 bytes" in msg and "GiB" in msg
+    assert f"{lab.n_cells:,} cells" in msg and "x 128 bytes" in msg and "GiB" in msg
     assert "max_bytes" in msg
     small = Grid.regular([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1)
-    GridFilter(small, max_bytes=small.n_cells * 8 * 12)
+    GridFilter(small, max_bytes=small.n_cells * 8 * 20)
     with pytest.raises(ConfigError, match="1,000 cells"):
-        GridFilter(small, max_bytes=small.n_cells * 8 * 12 - 1)
+        GridFilter(small, max_bytes=small.n_cells * 8 * 20 - 1)
     with pytest.raises(ConfigError, match="max_bytes"):
         GridFilter(small, max_bytes=0.0)
 

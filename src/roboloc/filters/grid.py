@@ -233,11 +233,16 @@ def _logsumexp(x: Array) -> float:
 def grid_bytes_per_cell(ndim: int) -> int:
     """Working memory of :class:`GridFilter` per grid cell (bytes), used by its memory check.
 
-    A run holds, per cell, float64 log probabilities of the predicted and the posterior
-    belief, the probabilities, the likelihood and the joint, the cell centres (ndim values)
-    and the sensor's expected measurement (up to ndim values): 8 (6 + 2 ndim) bytes.
+    At its peak (the prior and the first updates, before any prediction has narrowed the
+    belief's support box to the cells it occupies) a run holds, per cell, float64 log
+    probabilities of the predicted and the posterior belief, the probabilities (or weights),
+    the likelihood, the joint and two convolution work arrays, and up to four arrays of ndim
+    values (the grid's and the box's cell centres, the prior's deviations from its mean, the
+    sensor's expected measurement): 8 (8 + 4 ndim) bytes, 160 bytes in 3-D. (Measured: the
+    3-D two_floor run at 0.1 m, 835,200 cells, peaks about 190 bytes per cell above the
+    interpreter's baseline, the log and stream included.)
     """
-    return 8 * (6 + 2 * int(ndim))
+    return 8 * (8 + 4 * int(ndim))
 
 
 @dataclass(frozen=True, eq=False)
