@@ -264,6 +264,13 @@ def _arrow_floats(col: Any) -> np.ndarray | None:
     return out
 
 
+def _release_arrow_memory() -> None:
+    """Hand the memory pyarrow's pool kept from the parsed tables back to the system."""
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()
+
+
 def _fast_table(name: str, path: Path) -> pd.DataFrame | None:
     """Typed, multi-threaded read of a well-formed table with pyarrow.
 
@@ -310,7 +317,8 @@ def _fast_table(name: str, path: Path) -> pd.DataFrame | None:
         if v is None:
             return None
         out[c] = v
-    return pd.DataFrame(out)
+    del table
+    return pd.DataFrame(out, copy=False)  # no consolidation copy of the float columns
 
 
 def read_numeric_csv(
@@ -612,6 +620,7 @@ def read_log(path: str | Path) -> Log:
                     f"{ids[i]!r}; {src.name if src else 'anchors.csv (absent)'} lists "
                     f"{sorted(known)} (file {files[name]})"
                 )
+    _release_arrow_memory()
     anchors = frames.pop("anchors")
     truth = frames.pop("truth")
     return Log(meta=meta, anchors=anchors, truth=truth, tables=dict(sorted(frames.items())))
