@@ -249,3 +249,40 @@ def test_util_flight_calibration_window(util_bench: dict[str, Any]) -> None:
         assert cfg["tdoa_noise"][k]["bias"] == pytest.approx(cal[k]["loc"])
         assert cfg["tdoa_noise"][k]["sigma"] == pytest.approx(cal[k]["scale"])
     assert cfg["accel_noise_density"] == pytest.approx(cal["imu.accel"]["density"])
+
+
+def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_path: Path) -> None:
+    """``roboloc run LOG --dims 3 --sensors imu,uwb_tdoa --noise N --config C`` builds the
+    15-state inertial model with the error-state EKF and lever-arm TDOA (refused before)."""
+    from roboloc.calibrate import SensorNoise
+    from roboloc.experiments.realdata import util_flight_config
+    from roboloc.filters.eskf import ErrorStateEKF
+    from roboloc.io.datasets import load_util_flight
+    from roboloc.io.toml_write import dumps
+    from roboloc.models.inertial3d import Inertial3D, Tdoa3D
+    from roboloc.pipeline import RunConfig, plan_run
+
+    log = load_util_flight(_need(datasets_dir, UTIL_FOLDER), truth_point="antenna")
+    d = util_flight_config().to_dict()
+    for k in ("sensors", "dims", "noise_file"):
+        d.pop(k, None)
+    (tmp_path / "util.toml").write_text(dumps(d))
+    nm = NoiseModel(
+        {
+            "imu.accel": SensorNoise(sigma=0.3),
+            "imu.gyro": SensorNoise(sigma=0.05),
+            "uwb_tdoa": SensorNoise(sigma=0.1),
+        }
+    )
+    nm.save(tmp_path / "noise.toml")
+    flags = {"dims": 3, "sensors": ["imu", "uwb_tdoa"], "noise_file": str(tmp_path / "noise.toml")}
+    plan = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
+    mot = plan.model.motion
+    assert isinstance(mot, Inertial3D) and mot.dim == 15 and mot.error_state
+    f_imu = 1.0 / float(np.median(np.diff(log.tables["imu"]["t"])))
+    assert mot.accel_noise == pytest.approx(0.3 / math.sqrt(f_imu), rel=1e-12)
+    assert isinstance(plan.filt, ErrorStateEKF) and plan.model.controls == {"imu"}
+    tdoa = [s for k, s in plan.model.sensors.items() if k.startswith("uwb_tdoa/")]
+    assert tdoa and all(isinstance(s, Tdoa3D) for s in tdoa)
+    np.testing.assert_array_equal(tdoa[0].lever_arm, log.meta["tag_lever_arm"])
+    assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
