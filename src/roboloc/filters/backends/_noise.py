@@ -38,7 +38,7 @@ def _gauss(p: NDArray[np.float64], row: int, o: int, e: float) -> float:
     return -0.5 * r * r + p[row, o + 2]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def noise_logpdf_row(kind: int, p: NDArray[np.float64], row: int, e: float) -> float:
     """``log p(e)`` of the family ``kind`` with parameters ``p[row]`` of a table
     (rows, NOISE_PARAMS) (kernels index the table instead of slicing it, so no array view is

@@ -1,0 +1,1122 @@
+"""Compiled bootstrap particle filter over the one schedule (eq. 46-51).
+
+The backend runs :class:`~roboloc.filters.particle.ParticleFilter` (bootstrap proposal,
+``proposal=None``) for every motion and sensor with a compiled form, with the reference
+filter's semantics:
+
+* prediction (eq. 50) draws ``x_k ~ p(x_k | x_{k-1}, u, dt)`` exactly as the motion model's
+  ``sample`` does: ``f + L eps`` with ``L L^T = Q`` for the additive-noise kinds (constant
+  velocity, random walk: one Cholesky factor per epoch; constant turn rate: ``Q(x) + 1e-10 I``
+  per particle), perturbed controls ``u + N(0, Sigma_u / dt)`` propagated through ``f`` for the
+  unicycle / differential drive and the planar inertial kinds (plus ``sigma_pos`` position
+  diffusion and bias random walks), appended random-walk states ``N(0, q dt)``; skipped at
+  ``dt = 0``;
+* each update (eq. 51) adds ``log p(z | x_i) = sum_c noise_c.logpdf(z_c - h_c(x_i) +
+  noise_c.mean)`` (the sensor's ``h`` from :mod:`._blocks`, the family's density from
+  :mod:`._noise`: heavy-tailed Student-t, Gamma NLOS and two-component mixtures included) to
+  the log weights; before it, the innovation ``z - E_w[h]``, ``S = Cov_w[h] + R`` and the NIS
+  are formed with the previous weights, and a gated sensor whose NIS exceeds its threshold is
+  rejected (the weights stay);
+* after every accepted update the ESS ``1 / sum w^2`` is tested and, when ``ESS <
+  ess_threshold N`` (always for ``ess_threshold = 1``), the set is resampled with the filter's
+  resampler (:mod:`._random`); ``ess`` and ``resampled`` of the result follow the reference;
+* the summary per epoch is the weighted mean and covariance, with a circular mean and wrapped
+  deviations for the filter's ``angle_indices``.
+
+Work is fused: one parallel pass per epoch moves every particle, evaluates all of the epoch's
+updates and accumulates, per weight level, the sums that the decisions need (online
+max-rescaled exponentials, so nothing underflows). Only a gate rejection or a resampling
+between two updates of an epoch costs extra passes. The particles are cut into fixed blocks
+with their own random streams keyed by (seed, block), and every reduction adds block partial
+sums in block order, so a run is bit-identical for a seed whatever the thread count. Random
+numbers are not numpy's: results agree with the reference filter statistically, not bit for
+bit.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian, ParticleSet
+from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.errors import ConfigError, NumericalError, ShapeError
+from roboloc.filters.backends import _blocks, _random
+from roboloc.filters.backends._blocks import wrap_angle
+from roboloc.filters.backends._noise import noise_logpdf_row
+from roboloc.filters.backends._schedule import numerical_error_at
+from roboloc.filters.particle import ParticleFilter
+from roboloc.models import _spec
+from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
+
+__all__ = ["handles", "run", "supports"]
+
+log = logging.getLogger(__name__)
+
+Array = NDArray[np.float64]
+
+#: Motion kinds the sampler implements.
+_SAMPLED_KINDS = (
+    _spec.MOTION_CONSTANT_VELOCITY,
+    _spec.MOTION_RANDOM_WALK,
+    _spec.MOTION_UNICYCLE,
+    _spec.MOTION_CONSTANT_TURN_RATE,
+    _spec.MOTION_INERTIAL,
+    _spec.MOTION_INERTIAL_BIAS,
+)
+
+_K_CV = _spec.MOTION_CONSTANT_VELOCITY
+_K_RW = _spec.MOTION_RANDOM_WALK
+_K_UNI = _spec.MOTION_UNICYCLE
+_K_CTRV = _spec.MOTION_CONSTANT_TURN_RATE
+_K_INS = _spec.MOTION_INERTIAL
+_K_INSB = _spec.MOTION_INERTIAL_BIAS
+
+# The shared building blocks, inlined into the particle loops at the numba IR level: an
+# out-of-line call per particle with array arguments costs more than the work itself. These are
+# the very functions of _blocks (same Python source, one definition), compiled inline here.
+sensor_h = njit(inline="always")(_blocks.sensor_h.py_func)
+motion_f = njit(inline="always")(_blocks.motion_f.py_func)
+motion_Q = _blocks.motion_Q
+
+#: roboloc.models.motion.LOGPDF_JITTER, added to the CTRV Q before its Cholesky (as sample).
+_JITTER = 1e-10
+
+# kernel status codes
+_OK = 0
+_ERR_ZERO_LIK = 1
+_ERR_BAD_LL = 2
+_ERR_BAD_X = 3
+
+
+# --------------------------------------------------------------------------------------------
+# numerical helpers
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _psd_chol(A, L, k):
+    """Lower factor L with L L^T = A[:k, :k] for a positive semi-definite A: columns whose
+    pivot is not positive (relative to the diagonal scale) are set to zero."""
+    scale = 0.0
+    for i in range(k):
+        if A[i, i] > scale:
+            scale = A[i, i]
+    tol = 1e-14 * scale
+    for j in range(k):
+        s = A[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if s > tol:
+            d = math.sqrt(s)
+            L[j, j] = d
+            for i in range(j + 1, k):
+                t = A[i, j]
+                for p in range(j):
+                    t -= L[i, p] * L[j, p]
+                L[i, j] = t / d
+        else:
+            for i in range(j, k):
+                L[i, j] = 0.0
+        for i in range(j):
+            L[i, j] = 0.0
+
+
+@njit(cache=True)
+def _solve_spd(S, b, out, tmpL, m):
+    """out = S^-1 b for a small SPD S (m, m) by Cholesky; returns False if S is not PD."""
+    for i in range(m):
+        for j in range(i + 1):
+            s = S[i, j]
+            for p in range(j):
+                s -= tmpL[i, p] * tmpL[j, p]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                tmpL[i, i] = math.sqrt(s)
+            else:
+                tmpL[i, j] = s / tmpL[j, j]
+    for i in range(m):
+        s = b[i]
+        for p in range(i):
+            s -= tmpL[i, p] * out[p]
+        out[i] = s / tmpL[i, i]
+    for i in range(m - 1, -1, -1):
+        s = out[i]
+        for p in range(i + 1, m):
+            s -= tmpL[p, i] * out[p]
+        out[i] = s / tmpL[i, i]
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# the per-particle pieces
+# --------------------------------------------------------------------------------------------
+
+
+def _n_draws(kind: int, params: Array, n: int) -> int:
+    """Number of standard normals one particle's motion draw uses."""
+    nb = int(params[0])
+    aug = n - nb if params[1] > 0.0 else 0
+    if kind in (_K_CV, _K_RW, _K_CTRV):
+        return n
+    if kind == _K_UNI:
+        return 2 + (2 if params[8] > 0.0 else 0) + aug
+    return 3 + (3 if kind == _K_INSB else 0) + aug
+
+
+@njit(cache=True, inline="always")
+def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, eps, nd, out, st, b, zx, zr):
+    """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0.
+
+    ``sq`` = sqrt(dt); ``Lq`` the per-epoch factor of Q for the constant-Q kinds; ``nd``
+    standard normals are drawn into ``eps`` first; ``uu``, ``Qb``, ``Lb`` are scratch.
+    """
+    n = xin.shape[0]
+    nb = int(mp[0])
+    for i in range(nd):
+        eps[i] = _random.normal(st, b, zx, zr)
+    if mkind in (_K_CV, _K_RW, _K_CTRV):
+        motion_f(mkind, mp, xin, u, dt, out)
+        L = Lq
+        if mkind == _K_CTRV:
+            motion_Q(mkind, mp, xin, u, dt, Qb)
+            for i in range(nb):
+                Qb[i, i] += _JITTER
+            _psd_chol(Qb, Lb, n)
+            L = Lb
+        for i in range(n):
+            acc = 0.0
+            for j in range(i + 1):
+                acc += L[i, j] * eps[j]
+            out[i] += acc
+        if mkind == _K_CTRV:
+            out[2] = wrap_angle(out[2])
+        return
+    # control-perturbing kinds: u + N(0, Sigma_u / dt) held over the step, through f
+    k = u.shape[0]
+    for i in range(k):
+        uu[i] = u[i]
+    e = 0
+    if mkind == _K_UNI:
+        uu[0] += mp[6] / sq * eps[0]
+        uu[1] += mp[7] / sq * eps[1]
+        e = 2
+        motion_f(mkind, mp, xin, uu, dt, out)
+        if mp[8] > 0.0:
+            sp = mp[8] * sq
+            out[0] += sp * eps[2]
+            out[1] += sp * eps[3]
+            e = 4
+    else:  # inertial kinds: sd = sigma^2 / rate per control
+        for a in range(3):
+            uu[a] += math.sqrt(mp[2 + a] / dt) * eps[a]
+        e = 3
+        motion_f(mkind, mp, xin, uu, dt, out)
+        if mkind == _K_INSB:
+            for a in range(3):
+                out[5 + a] += math.sqrt(mp[5 + a] * dt) * eps[3 + a]
+            e = 6
+    if mp[1] > 0.0:
+        sw = math.sqrt(mp[1] * dt)
+        for i in range(nb, n):
+            out[i] += sw * eps[e]
+            e += 1
+
+
+@njit(cache=True)
+def _loglik(s, xi, z, j, s_kind, sp, s_dim, n_kind, n_par, n_mean, mm, hb):
+    """h(xi) into hb and log p(z | xi) = sum_c logpdf_c(z_c - h_c + mean_c) of sensor s for
+    update j (``sp`` a block-local copy of the sensor parameter table; ``n_par`` the noise
+    table flattened to rows s * mm + c)."""
+    sensor_h(s_kind[s], sp[s], xi, hb)
+    ll = 0.0
+    for c in range(s_dim[s]):
+        ll += noise_logpdf_row(n_kind[s, c], n_par, s * mm + c, z[j, c] - hb[c] + n_mean[s, c])
+    return ll
+
+
+# --------------------------------------------------------------------------------------------
+# the fused pass
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _accumulate(acc, c, W):
+    """Add log weight c to the level sums acc = [mx, sum e, sum e^2, ...] with online
+    rescaling; returns e = exp(c - mx) (0 for c = -inf)."""
+    if c == -math.inf:
+        return 0.0
+    mx = acc[0]
+    if c > mx:
+        f = math.exp(mx - c)
+        acc[0] = c
+        acc[1] *= f
+        acc[2] *= f * f
+        for w in range(3, W):
+            acc[w] *= f
+        e = 1.0
+    elif c == mx:
+        e = 1.0
+    else:
+        e = math.exp(c - mx)
+    acc[1] += e
+    acc[2] += e * e
+    return e
+
+
+@njit(cache=True, inline="always")
+def _add_summary(acc, e, xi, is_ang, shift, d, n, ox1):
+    """e-weighted moments of d = x - shift (wrapped for angles) and of sin / cos of angles."""
+    if e == 0.0:
+        return
+    ox2 = ox1 + n
+    osn = ox2 + n * n
+    ocs = osn + n
+    for r in range(n):
+        if is_ang[r]:
+            d[r] = wrap_angle(xi[r] - shift[r])
+            acc[osn + r] += e * math.sin(xi[r])
+            acc[ocs + r] += e * math.cos(xi[r])
+        else:
+            d[r] = xi[r] - shift[r]
+    for r in range(n):
+        ed = e * d[r]
+        acc[ox1 + r] += ed
+        for q in range(r + 1):
+            acc[ox2 + r * n + q] += ed * d[q]
+
+
+@njit(cache=True, parallel=True)
+def _pass(
+    x,
+    lw_in,
+    lw_out,
+    uniform,
+    predict,
+    mkind,
+    mp_g,
+    nd,
+    u_g,
+    dt,
+    Lq,
+    U,
+    nU,
+    r0,
+    want0,
+    upd_sensor,
+    upd_z,
+    s_kind,
+    s_par,
+    s_dim,
+    n_kind,
+    n_par,
+    n_mean,
+    is_ang,
+    shift,
+    mm,
+    st,
+    zx,
+    zr,
+    bounds,
+    blk,
+    err,
+):
+    """One parallel pass over the particles (see the module docstring).
+
+    Optionally moves every particle (``predict``), then applies the updates ``U[:nU]`` (global
+    update indices) to the log weights ``lw_in`` (ignored, taken as 0, when ``uniform``) and
+    writes the result to ``lw_out``. For every weight level L = r0 .. nU (L = after the first
+    L updates) block b accumulates into ``blk[b, L]``: the running maximum ``mx`` of the log
+    weights, ``sum e``, ``sum e^2`` with ``e = exp(lw - mx)``, the e-weighted first and second
+    moments of ``h`` of update ``U[L]`` (L < nU), and at L = r0 (if ``want0``) and L = nU the
+    e-weighted moments of ``d = x - shift`` (wrapped for angles) and of sin / cos of the angles.
+    ``err[b] = (code, particle, update)`` flags a non-finite particle or log density.
+
+    Within a block the updates are the outer loop and the block's particles (L1/L2 resident)
+    the inner one, so each update's parameters are looked up once per block.
+    """
+    nB = bounds.shape[0] - 1
+    n = x.shape[1]
+    W = blk.shape[2]
+    oh1 = 3
+    oh2 = oh1 + mm
+    ox1 = oh2 + mm * mm
+    sq = math.sqrt(dt) if dt > 0.0 else 0.0
+    for b in prange(nB):
+        # block-local copies: slicing shared arrays per particle would contend on their
+        # reference counts across threads
+        mp = mp_g.copy()
+        u = u_g.copy()
+        sp = s_par.copy()
+        i0 = bounds[b]
+        i1 = bounds[b + 1]
+        cb = np.empty(i1 - i0)
+        xin = np.empty(n)
+        xi = np.empty(n)
+        uu = np.empty(u.shape[0])
+        Qb = np.zeros((n, n))
+        Lb = np.zeros((n, n))
+        eps = np.empty(n + 8)
+        hb = np.empty(mm)
+        d = np.empty(n)
+        acc = np.empty(W)
+        err[b, 0] = 0
+        if predict:
+            for i in range(i0, i1):
+                for r in range(n):
+                    xin[r] = x[i, r]
+                _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, eps, nd, xi, st, b, zx, zr)
+                ok = True
+                for r in range(n):
+                    v = xi[r]
+                    if v - v != 0.0:  # NaN or inf
+                        ok = False
+                    x[i, r] = v
+                if not ok and err[b, 0] == 0:
+                    err[b, 0] = _ERR_BAD_X
+                    err[b, 1] = i
+                    err[b, 2] = -1
+        for i in range(i0, i1):
+            cb[i - i0] = 0.0 if uniform else lw_in[i]
+        for L in range(nU + 1):
+            rec = r0 <= L
+            summ = nU == L or (want0 and r0 == L)
+            if rec:
+                acc[0] = -math.inf
+                for w in range(1, W):
+                    acc[w] = 0.0
+            if nU == L:
+                if rec:
+                    for i in range(i0, i1):
+                        e = _accumulate(acc, cb[i - i0], W)
+                        if summ:
+                            for r in range(n):
+                                xi[r] = x[i, r]
+                            _add_summary(acc, e, xi, is_ang, shift, d, n, ox1)
+            else:
+                j = U[L]
+                s = upd_sensor[j]
+                kind = s_kind[s]
+                pS = sp[s]
+                mj = s_dim[s]
+                for i in range(i0, i1):
+                    for r in range(n):
+                        xi[r] = x[i, r]
+                    sensor_h(kind, pS, xi, hb)
+                    ll = 0.0
+                    for q in range(mj):
+                        ll += noise_logpdf_row(
+                            n_kind[s, q], n_par, s * mm + q, upd_z[j, q] - hb[q] + n_mean[s, q]
+                        )
+                    if (ll != ll or ll == math.inf) and err[b, 0] == 0:
+                        err[b, 0] = _ERR_BAD_LL
+                        err[b, 1] = i
+                        err[b, 2] = j
+                    c = cb[i - i0]
+                    if rec:
+                        e = _accumulate(acc, c, W)
+                        if e != 0.0:
+                            for p in range(mj):
+                                eh = e * hb[p]
+                                acc[oh1 + p] += eh
+                                for q in range(mj):
+                                    acc[oh2 + p * mm + q] += eh * hb[q]
+                        if summ:
+                            _add_summary(acc, e, xi, is_ang, shift, d, n, ox1)
+                    cb[i - i0] = c + ll
+            if rec:
+                for w in range(W):
+                    blk[b, L, w] = acc[w]
+        for i in range(i0, i1):
+            lw_out[i] = cb[i - i0]
+
+
+# --------------------------------------------------------------------------------------------
+# the run driver (serial over epochs)
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _combine(blk, L, out):
+    """Block partial sums of level L added in block order, rescaled to the global maximum."""
+    nB = blk.shape[0]
+    W = blk.shape[2]
+    gm = -math.inf
+    for b in range(nB):
+        if blk[b, L, 0] > gm:
+            gm = blk[b, L, 0]
+    out[0] = gm
+    for w in range(1, W):
+        out[w] = 0.0
+    if gm == -math.inf:
+        return
+    for b in range(nB):
+        mb = blk[b, L, 0]
+        if mb == -math.inf:
+            continue
+        f = math.exp(mb - gm)
+        out[1] += f * blk[b, L, 1]
+        out[2] += f * f * blk[b, L, 2]
+        for w in range(3, W):
+            out[w] += f * blk[b, L, w]
+
+
+@njit(cache=True)
+def _summary(tot, n, mm, is_ang, shift, mean, cov):
+    """Weighted mean and covariance from combined level sums (circular for angles)."""
+    ox1 = 3 + mm + mm * mm
+    ox2 = ox1 + n
+    osn = ox2 + n * n
+    ocs = osn + n
+    s1 = tot[1]
+    md = np.empty(n)
+    cc = np.empty(n)
+    for r in range(n):
+        md[r] = tot[ox1 + r] / s1
+        if is_ang[r]:
+            mc = math.atan2(tot[osn + r] / s1, tot[ocs + r] / s1)
+            mean[r] = mc
+            cc[r] = wrap_angle(mc - shift[r])
+        else:
+            mean[r] = shift[r] + md[r]
+            cc[r] = md[r]
+    for r in range(n):
+        for q in range(r + 1):
+            v = tot[ox2 + r * n + q] / s1 - cc[r] * md[q] - md[r] * cc[q] + cc[r] * cc[q]
+            cov[r, q] = v
+            cov[q, r] = v
+
+
+@njit(cache=True)
+def _run(
+    x,
+    xr,
+    lw_a,
+    lw_b,
+    uniform,
+    t,
+    t0,
+    mkind,
+    mp,
+    nd,
+    u0,
+    ctrl_row,
+    ctrl_u,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    s_kind,
+    s_par,
+    s_dim,
+    s_R,
+    s_gate,
+    n_kind,
+    n_par,
+    n_mean,
+    is_ang,
+    shift,
+    mm,
+    thr,
+    rcode,
+    st,
+    zx,
+    zr,
+    bounds,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    ess,
+    resampled,
+    tr_innov,
+    tr_S,
+    tr_nis,
+    tr_ll,
+    tr_acc,
+    status,
+):
+    """Filter every epoch of the schedule; outputs are written in place.
+
+    ``status = (code, epoch, update, particle)``; code 0 on success. Returns the final particle
+    buffer index (0: ``x``, 1: ``xr``) and whether the final weights are uniform.
+    """
+    N = x.shape[0]
+    n = x.shape[1]
+    T = t.shape[0]
+    nB = bounds.shape[0] - 1
+    W = 3 + mm + mm * mm + n + n * n + 2 * n
+    Jmax = 0
+    for k in range(T):
+        if upd_ptr[k + 1] - upd_ptr[k] > Jmax:
+            Jmax = upd_ptr[k + 1] - upd_ptr[k]
+    blk = np.empty((nB, Jmax + 1, W))
+    tot = np.empty((Jmax + 1, W))
+    err = np.zeros((nB, 3), dtype=np.int64)
+    P = np.empty(Jmax, dtype=np.int64)
+    P2 = np.empty(Jmax, dtype=np.int64)
+    k_u = u0.shape[0]
+    u = u0.copy()
+    Q = np.zeros((n, n))
+    Lq = np.zeros((n, n))
+    zero = np.zeros(n)
+    anc = np.empty(N, dtype=np.int64)
+    cw = np.empty(N)
+    off = np.empty(nB + 1)
+    innov = np.empty(mm)
+    Sm = np.empty((mm, mm))
+    sol = np.empty(mm)
+    tmpL = np.zeros((mm, mm))
+    t_prev = t0
+    cur = 0
+    for k in range(T):
+        dt = t[k] - t_prev
+        predict = dt > 0.0
+        if predict and (mkind in (_K_CV, _K_RW)):
+            motion_Q(mkind, mp, zero, u, dt, Q)
+            _psd_chol(Q, Lq, n)
+        j0 = upd_ptr[k]
+        nP = upd_ptr[k + 1] - j0
+        for q in range(nP):
+            P[q] = j0 + q
+        r0 = 0
+        want0 = True
+        any_acc = False
+        any_res = False
+        ess_last = math.nan
+        while True:
+            xs = x if cur == 0 else xr
+            _pass(
+                xs,
+                lw_a,
+                lw_b,
+                uniform,
+                predict,
+                mkind,
+                mp,
+                nd,
+                u,
+                dt,
+                Lq,
+                P,
+                nP,
+                r0,
+                want0,
+                upd_sensor,
+                upd_z,
+                s_kind,
+                s_par,
+                s_dim,
+                n_kind,
+                n_par,
+                n_mean,
+                is_ang,
+                shift,
+                mm,
+                st,
+                zx,
+                zr,
+                bounds,
+                blk,
+                err,
+            )
+            for b in range(nB):
+                if err[b, 0] != 0:
+                    status[0] = err[b, 0]
+                    status[1] = k
+                    status[2] = err[b, 2]
+                    status[3] = err[b, 1]
+                    return cur, uniform
+            for L in range(r0, nP + 1):
+                _combine(blk, L, tot[L])
+            if want0:
+                _summary(tot[r0], n, mm, is_ang, shift, mean_p[k], cov_p[k])
+                want0 = False
+            predict = False
+            event = 0  # 0 none, 1 rejected, 2 resample
+            qe = nP
+            for q in range(r0, nP):
+                j = P[q]
+                s = upd_sensor[j]
+                m = s_dim[s]
+                lo = tot[q]
+                hi = tot[q + 1]
+                s1 = lo[1]
+                for p in range(m):
+                    hbar = lo[3 + p] / s1
+                    innov[p] = upd_z[j, p] - hbar
+                    tr_innov[j, p] = innov[p]
+                for p in range(m):
+                    for r in range(m):
+                        hp = lo[3 + p] / s1
+                        hr = lo[3 + r] / s1
+                        Sm[p, r] = lo[3 + mm + p * mm + r] / s1 - hp * hr + s_R[s, p, r]
+                for p in range(m):
+                    for r in range(p):
+                        v = 0.5 * (Sm[p, r] + Sm[r, p])
+                        Sm[p, r] = v
+                        Sm[r, p] = v
+                for p in range(m):
+                    for r in range(m):
+                        tr_S[j, p, r] = Sm[p, r]
+                if _solve_spd(Sm, innov, sol, tmpL, m):
+                    nis = 0.0
+                    for p in range(m):
+                        nis += innov[p] * sol[p]
+                else:
+                    nis = math.inf
+                tr_nis[j] = nis
+                if hi[0] == -math.inf:
+                    ll = -math.inf
+                else:
+                    ll = (hi[0] + math.log(hi[1])) - (lo[0] + math.log(lo[1]))
+                tr_ll[j] = ll
+                if s_gate[s] < math.inf and not nis <= s_gate[s]:
+                    tr_acc[j] = False
+                    event = 1
+                    qe = q
+                    break
+                tr_acc[j] = True
+                if not ll > -math.inf:
+                    status[0] = _ERR_ZERO_LIK
+                    status[1] = k
+                    status[2] = j
+                    status[3] = -1
+                    return cur, uniform
+                any_acc = True
+                e_q = hi[1] * hi[1] / hi[2]
+                ess_last = e_q
+                if thr >= 1.0 or e_q < thr * N:
+                    event = 2
+                    qe = q
+                    break
+            if event == 0:
+                lw_a, lw_b = lw_b, lw_a
+                uniform = False
+                _summary(tot[nP], n, mm, is_ang, shift, mean[k], cov[k])
+                break
+            if event == 1:
+                # drop the rejected update; re-evaluate from the level before it
+                for q in range(qe, nP - 1):
+                    P[q] = P[q + 1]
+                nP -= 1
+                r0 = qe
+                continue
+            # resampling after update qe
+            any_res = True
+            if qe < nP - 1:
+                _pass(
+                    xs,
+                    lw_a,
+                    lw_b,
+                    uniform,
+                    False,
+                    mkind,
+                    mp,
+                    nd,
+                    u,
+                    dt,
+                    Lq,
+                    P,
+                    qe + 1,
+                    qe + 1,
+                    False,
+                    upd_sensor,
+                    upd_z,
+                    s_kind,
+                    s_par,
+                    s_dim,
+                    n_kind,
+                    n_par,
+                    n_mean,
+                    is_ang,
+                    shift,
+                    mm,
+                    st,
+                    zx,
+                    zr,
+                    bounds,
+                    blk,
+                    err,
+                )
+                _combine(blk, qe + 1, tot[qe + 1])
+            gmax = tot[qe + 1][0]
+            xd = xr if cur == 0 else x
+            _random.resample(rcode, xs, lw_b, gmax, xd, anc, st, zx, bounds, cw, off)
+            cur = 1 - cur
+            uniform = True
+            rest = nP - (qe + 1)
+            for q in range(rest):
+                P2[q] = P[qe + 1 + q]
+            for q in range(rest):
+                P[q] = P2[q]
+            nP = rest
+            r0 = 0
+        ess[k] = ess_last if any_acc else tot[nP][1] * tot[nP][1] / tot[nP][2]
+        resampled[k] = any_res
+        for r in range(n):
+            shift[r] = mean[k, r]
+        if ctrl_row[k] >= 0:
+            for r in range(k_u):
+                u[r] = ctrl_u[ctrl_row[k], r]
+        t_prev = t[k]
+    return cur, uniform
+
+
+# --------------------------------------------------------------------------------------------
+# the backend contract
+# --------------------------------------------------------------------------------------------
+
+
+def handles(filt: Any) -> bool:
+    """True for :class:`~roboloc.filters.particle.ParticleFilter`."""
+    return isinstance(filt, ParticleFilter)
+
+
+def _sensor_noises(sensor: Any, spec: Any) -> list[Any] | None:
+    """The noise family of each measurement component, or None if unknown."""
+    if spec.kind == _spec.SENSOR_POSITION:
+        return [Gaussian1D(float(sensor.sigma))] * int(spec.dim)
+    if spec.kind == _spec.SENSOR_WHEEL:
+        return [sensor.noise_v, sensor.noise_omega]
+    noise = getattr(sensor, "noise", None)
+    if noise is None:
+        noise = getattr(getattr(sensor, "base", None), "noise", None)
+    if noise is None or int(spec.dim) != 1:
+        return None
+    return [noise]
+
+
+def _motion_spec(model: Any) -> tuple[Any, str | None]:
+    fn = getattr(model.motion, "compiled_spec", None)
+    name = type(model.motion).__name__
+    if not callable(fn):
+        return None, f"motion {name} has no compiled form"
+    spec = fn()
+    if spec is None:
+        return None, f"motion {name} has no compiled form"
+    if spec.kind not in _SAMPLED_KINDS:
+        return None, f"motion {name} (kind {spec.kind}) has no compiled particle sampler"
+    return spec, None
+
+
+def _sensor_tables(model: Any, names: tuple[str, ...]) -> tuple[dict[str, Any] | None, str | None]:
+    """Flat sensor and noise tables in ``names`` order, or the reason they cannot be built."""
+    S = len(names)
+    specs = []
+    noises = []
+    for nm in names:
+        s = model.sensors[nm]
+        cls = type(s).__name__
+        if getattr(s, "residual", None) is not None:
+            return None, f"sensor {nm!r} ({cls}) has a circular residual, not compiled"
+        fn = getattr(s, "compiled_spec", None)
+        spec = fn() if callable(fn) else None
+        if spec is None:
+            return None, f"sensor {nm!r} ({cls}) has no compiled form"
+        fam = _sensor_noises(s, spec)
+        if fam is None:
+            return None, f"sensor {nm!r} ({cls}) has no compiled noise family"
+        nspecs = []
+        for f in fam:
+            g = getattr(f, "compiled_spec", None)
+            ns = g() if callable(g) else None
+            if ns is None:
+                return None, f"sensor {nm!r} ({cls}): noise {type(f).__name__} has no compiled form"
+            nspecs.append(ns)
+        R = np.asarray(spec.R, dtype=np.float64)
+        if not np.all(np.isfinite(R)):
+            return None, f"sensor {nm!r} ({cls}) has a non-finite R"
+        specs.append(spec)
+        noises.append(nspecs)
+    mm = max([int(sp.dim) for sp in specs] + [1])
+    P = max([sp.params.shape[0] for sp in specs] + [1])
+    s_par = np.zeros((S, P))
+    s_R = np.zeros((S, mm, mm))
+    n_kind = np.zeros((S, mm), dtype=np.int64)
+    n_par = np.zeros((S, mm, NOISE_PARAMS))
+    n_mean = np.zeros((S, mm))
+    for i, (sp, ns) in enumerate(zip(specs, noises, strict=True)):
+        s_par[i, : sp.params.shape[0]] = sp.params
+        m = int(sp.dim)
+        s_R[i, :m, :m] = sp.R
+        for c, nsc in enumerate(ns):
+            n_kind[i, c] = nsc.kind
+            n_par[i, c] = nsc.params
+            n_mean[i, c] = nsc.mean
+    tab = {
+        "s_kind": np.array([sp.kind for sp in specs], dtype=np.int64).reshape(S),
+        "s_par": s_par,
+        "s_dim": np.array([int(sp.dim) for sp in specs], dtype=np.int64).reshape(S),
+        "s_R": s_R,
+        "n_kind": n_kind,
+        "n_par": n_par,
+        "n_mean": n_mean,
+        "mm": mm,
+    }
+    return tab, None
+
+
+def supports(filt: Any, model: Any, prior: Any) -> str | None:
+    """None if this backend can run ``filt`` on ``model`` from ``prior``, else the reason."""
+    if not isinstance(filt, ParticleFilter):
+        return f"filter {type(filt).__name__} is not a ParticleFilter"
+    if filt.proposal is not None:
+        return f"proposal {type(filt.proposal).__name__}: only the bootstrap proposal is compiled"
+    if filt.resampler not in _random.RESAMPLER_CODES:
+        return f"resampler {filt.resampler!r} has no compiled form"
+    spec, why = _motion_spec(model)
+    if why is not None:
+        return why
+    if int(spec.dim) != int(model.dim):
+        return f"motion spec dimension {spec.dim} differs from the model's {model.dim}"
+    _, why = _sensor_tables(model, tuple(model.sensors))
+    if why is not None:
+        return why
+    if not isinstance(prior, (Gaussian, ParticleSet)):
+        return f"prior {type(prior).__name__} is neither a Gaussian nor a ParticleSet"
+    return None
+
+
+def _seed_from(rng: Any) -> int:
+    return int(rng.integers(0, 2**63 - 1))
+
+
+def run(
+    filt: ParticleFilter,
+    model: Any,
+    prior: Any,
+    schedule: Any,
+    *,
+    rng: np.random.Generator,
+    gates: dict[str, float] | None = None,
+    t0: float | None = None,
+    u0: Any = None,
+) -> FilterResult:
+    """Run the compiled particle filter over ``schedule`` (see the module docstring).
+
+    Parameters
+    ----------
+    filt : ParticleFilter
+        Bootstrap filter: N, resampler, ess_threshold and angle_indices are used.
+    model : StateSpaceModel
+    prior : Gaussian or ParticleSet
+        Belief at ``t0`` (``filt.initialize`` draws the particles with ``rng``).
+    schedule : Schedule
+        The run's epochs and updates (:func:`~roboloc.filters.backends._schedule.compile_stream`).
+    rng : numpy.random.Generator
+        Draws the prior particles and the seed of the per-block streams.
+    gates : mapping sensor -> NIS threshold, optional
+    t0 : float, optional
+        Prior time (s); the first epoch's time by default.
+    u0 : array_like, optional
+        Control held until the first control measurement (zeros if None).
+
+    Returns
+    -------
+    FilterResult
+        With ``ess`` and ``resampled``; ``cross`` is NaN (particle filters give none).
+
+    Raises
+    ------
+    ConfigError
+        The combination is not supported (the message names the piece).
+    NumericalError
+        Every particle has zero likelihood for an accepted measurement, a log density is NaN
+        or +inf, or a moved particle is not finite (naming the stream position).
+    """
+    why = supports(filt, model, prior)
+    if why is not None:
+        raise ConfigError(f"backend 'particle': {why}")
+    spec, _ = _motion_spec(model)
+    names = tuple(schedule.sensor_names)
+    tab, why = _sensor_tables(model, names)
+    if tab is None:
+        raise ConfigError(f"backend 'particle': {why}")
+    n = int(model.dim)
+    gen = rng
+    ps = filt.initialize(prior, gen)
+    if ps.x.shape[1] != n:
+        raise ShapeError(f"prior: expected particles of dimension {n}, got {ps.x.shape[1]}")
+    N = int(ps.x.shape[0])
+    x = np.ascontiguousarray(ps.x, dtype=np.float64).copy()
+    lw = np.ascontiguousarray(ps.log_weights, dtype=np.float64).copy()
+    uniform = bool(isinstance(prior, Gaussian))
+    seed = _seed_from(gen)
+    bounds = _random.block_bounds(N)
+    nB = bounds.shape[0] - 1
+    st = _random.stream_states(seed, nB + 1)
+    zx, zr = _random.zig_tables()
+
+    k_u = max(int(spec.n_control), 1)
+    u_init = np.zeros(k_u)
+    if u0 is not None and int(spec.n_control) > 0:
+        a = np.asarray(u0, dtype=np.float64).reshape(-1)
+        if a.shape[0] != int(spec.n_control):
+            raise ShapeError(f"u0: expected a control of shape ({spec.n_control},), got {a.shape}")
+        u_init[:] = a
+    ctrl_u = np.zeros((max(schedule.ctrl_u.shape[0], 1), k_u))
+    if int(spec.n_control) > 0 and schedule.ctrl_u.shape[0]:
+        bad = np.flatnonzero(schedule.ctrl_dim != int(spec.n_control))
+        if bad.size:
+            row = int(bad[0])
+            raise ShapeError(
+                f"control row {row}: expected a control of shape ({spec.n_control},), got "
+                f"({int(schedule.ctrl_dim[row])},)"
+            )
+        ctrl_u[: schedule.ctrl_u.shape[0]] = schedule.ctrl_u[:, :k_u]
+    gates = gates or {}
+    s_gate = np.array([float(gates.get(nm, math.inf)) for nm in names]).reshape(len(names))
+
+    T = schedule.n_epochs
+    U = int(schedule.upd_sensor.shape[0])
+    mm = int(tab["mm"])
+    upd_z = np.zeros((U, mm))
+    zc = min(mm, schedule.upd_z.shape[1])
+    upd_z[:, :zc] = schedule.upd_z[:, :zc]
+    is_ang = np.zeros(n, dtype=np.bool_)
+    for i in filt.angle_indices:
+        if -n <= i < n:
+            is_ang[i] = True
+    shift = np.asarray(ps.x[0], dtype=np.float64).copy()
+    t_sched = np.array(schedule.t, dtype=np.float64)
+    t_start = float(t_sched[0]) if t0 is None else float(t0)
+
+    mean = np.empty((T, n))
+    cov = np.empty((T, n, n))
+    mean_p = np.empty((T, n))
+    cov_p = np.empty((T, n, n))
+    ess = np.full(T, np.nan)
+    resampled = np.zeros(T, dtype=np.bool_)
+    tr_innov = np.zeros((U, mm))
+    tr_S = np.zeros((U, mm, mm))
+    tr_nis = np.zeros(U)
+    tr_ll = np.zeros(U)
+    tr_acc = np.zeros(U, dtype=np.bool_)
+    status = np.zeros(4, dtype=np.int64)
+    xr = np.empty_like(x)
+    lw_b = np.empty_like(lw)
+    mp = np.array(spec.params, dtype=np.float64)
+    nd = _n_draws(int(spec.kind), mp, n)
+    n_par = np.ascontiguousarray(tab["n_par"].reshape(-1, NOISE_PARAMS))
+    start = time.perf_counter()
+    _run(
+        x,
+        xr,
+        lw,
+        lw_b,
+        uniform,
+        t_sched,
+        t_start,
+        int(spec.kind),
+        mp,
+        nd,
+        u_init,
+        np.array(schedule.ctrl_row, dtype=np.int64),
+        ctrl_u,
+        np.array(schedule.upd_ptr, dtype=np.int64),
+        np.array(schedule.upd_sensor, dtype=np.int64),
+        upd_z,
+        tab["s_kind"],
+        tab["s_par"],
+        tab["s_dim"],
+        tab["s_R"],
+        s_gate,
+        tab["n_kind"],
+        n_par,
+        tab["n_mean"],
+        is_ang,
+        shift,
+        mm,
+        float(filt.ess_threshold),
+        _random.RESAMPLER_CODES[filt.resampler],
+        st,
+        zx,
+        zr,
+        bounds,
+        mean,
+        cov,
+        mean_p,
+        cov_p,
+        ess,
+        resampled,
+        tr_innov,
+        tr_S,
+        tr_nis,
+        tr_ll,
+        tr_acc,
+        status,
+    )
+    runtime = time.perf_counter() - start
+    if status[0] != _OK:
+        _raise(status, schedule, N)
+    traces = _traces(schedule, names, t_sched, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
+    log.debug("particle backend: N=%d, %d epochs in %.3f s", N, T, runtime)
+    return FilterResult(
+        t=t_sched.copy(),
+        mean=mean,
+        cov=cov,
+        mean_pred=mean_p,
+        cov_pred=cov_p,
+        cross=np.full((T, n, n), np.nan),
+        traces=traces,
+        ess=ess,
+        resampled=resampled,
+        n_skipped=dict(schedule.n_skipped),
+        filter_name=type(filt).__name__,
+        runtime_s=runtime,
+    )
+
+
+def _raise(status: NDArray[np.int64], schedule: Any, N: int) -> None:
+    code, k, j, i = (int(v) for v in status)
+    jj = j if j >= 0 else None
+    if code == _ERR_ZERO_LIK:
+        z = schedule.upd_z[j, : int(schedule.sensor_dims[int(schedule.upd_sensor[j])])]
+        msg = (
+            f"ParticleFilter.update: every one of the {N} particles has zero likelihood for "
+            f"z={z.tolist()}; use more particles, a larger measurement noise R, or a gate "
+            "(gate_prob) to reject outliers"
+        )
+    elif code == _ERR_BAD_LL:
+        msg = f"sensor.logpdf: got NaN or +inf for particle {i}; expected a log density"
+    else:
+        msg = f"motion.sample: particle {i} is not finite"
+    raise numerical_error_at(schedule, k, jj, NumericalError(msg))
+
+
+def _traces(
+    schedule: Any,
+    names: tuple[str, ...],
+    t: Array,
+    innov: Array,
+    S: Array,
+    nis: Array,
+    ll: Array,
+    acc: NDArray[np.bool_],
+) -> dict[str, SensorTrace]:
+    sens = np.asarray(schedule.upd_sensor, dtype=np.int64)
+    if sens.size == 0:
+        return {}
+    epoch = schedule.upd_epoch
+    codes, first = np.unique(sens, return_index=True)
+    out: dict[str, SensorTrace] = {}
+    for c in codes[np.argsort(first)]:
+        sel = np.flatnonzero(sens == c)
+        m = int(schedule.sensor_dims[c])
+        out[names[int(c)]] = SensorTrace(
+            t=t[epoch[sel]],
+            row=epoch[sel].astype(np.int64),
+            innovation=innov[sel, :m].copy(),
+            S=S[sel, :m, :m].copy(),
+            nis=nis[sel].copy(),
+            loglik=ll[sel].copy(),
+            accepted=acc[sel].copy(),
+        )
+    return out
