@@ -15,6 +15,12 @@ Kalman filter to the accuracy of the midpoint rule when the densities are resolv
 across the grid boundary is lost; the remaining mass is renormalised and the lost fraction is
 reported in :attr:`GridBelief.mass_lost`. Make the grid cover the whole region the state can
 reach (e.g. the room) so that this stays negligible.
+
+Both steps work on the belief's support box (the cells with non-zero probability), so the cost
+follows the cells the belief occupies, not the grid: the 3-D ``two_floor`` example at 0.1 m
+(835,200 cells) runs in about 4 s of CPU here, 2.3 s through the compiled backend
+(:mod:`roboloc.filters.backends.grid`, which ``run_filter`` picks by default and which equals
+this reference to round-off), against about 480 s when every step touched every cell.
 """
 
 from __future__ import annotations
