@@ -172,6 +172,12 @@ def main() -> None:
             f"max |diff| vs reference {r['max_abs_diff_vs_reference']:.1e}, vs FilterPy "
             f"{r['max_abs_diff_vs_filterpy']:.1e}; first call {r['first_call_s']:.1f} s"
         )
+        print(
+            f"     CPU time: compiled {r['cpu_compiled_us_per_epoch']:.2f}, reference "
+            f"{r['cpu_reference_us_per_epoch']:.1f}, FilterPy "
+            f"{r['cpu_filterpy_us_per_epoch']:.1f} us/epoch -> "
+            f"{r['cpu_ratio_vs_filterpy']:.1f}x FilterPy"
+        )
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(res, fh, indent=2)
