@@ -81,6 +81,7 @@ __all__ = [
     "build_sensors",
     "drop_unused_controls",
     "grid_for",
+    "lever_arm",
     "merge_stream",
     "resolve_motion",
     "select_sensors",
