@@ -439,6 +439,13 @@ class Evaluation:
         return target
 
 
+def _block(A: Array, rows: NDArray[np.int64], idx: Any) -> Array:
+    """``A[rows][:, idx][:, :, idx]`` for (T, n, n) stacks, gathered in one step (no copy of
+    the whole stack)."""
+    ii = np.atleast_1d(np.asarray(idx, dtype=np.int64))
+    return np.asarray(A[rows[:, None, None], ii[None, :, None], ii[None, None, :]])
+
+
 def _pos_index(pos_idx: Any, n: int, d: int) -> NDArray[np.int64]:
     idx = np.arange(n)[slice(0, d) if pos_idx is None else pos_idx]
     idx = np.atleast_1d(idx).astype(np.int64)
@@ -532,7 +539,7 @@ def evaluate(
     )
     rows = assoc.index
     est = mean[rows][:, pidx]
-    Ppos = cov[rows][:, pidx][:, :, pidx]
+    Ppos = _block(cov, rows, pidx)
     acc = accuracy_metrics(est, assoc.position, cov=Ppos, align=align)
     nees_pos = nees(acc.error, Ppos)
     nees_state = None
@@ -542,7 +549,7 @@ def evaluate(
         if ang:
             e_all[:, list(ang)] = (e_all[:, list(ang)] + np.pi) % (2.0 * np.pi) - np.pi
         e_full = e_all[:, sidx]
-        nees_state = nees(e_full, cov[rows][:, sidx][:, :, sidx])
+        nees_state = nees(e_full, _block(cov, rows, sidx))
         summ = consistency_summary(nees_state, int(sidx.size), prob)
         dof = int(sidx.size)
     else:
@@ -562,7 +569,7 @@ def evaluate(
         B = np.asarray(pcrlb, dtype=np.float64)
         if B.shape != cov.shape:
             raise ShapeError(f"pcrlb: expected shape {cov.shape} like result.cov, got {B.shape}")
-        Bp = B[rows][:, pidx][:, :, pidx]
+        Bp = _block(B, rows, pidx)
         pcrlb_rmse = pcrlb_position_rmse(Bp, slice(None))
         pcrlb_sd = np.sqrt(np.trace(Bp, axis1=1, axis2=2))
     metrics: dict[str, Any] = {
