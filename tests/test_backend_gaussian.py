@@ -331,11 +331,11 @@ def test_ukf_sigma_point_options_and_heading_wrap() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 10_000),
     T=st.integers(1, 25),
-    which=st.sampled_from(["cv2_ranges_qr", "biased_ranges_cv", "unicycle_odometry_ranges"]),
+    which=st.sampled_from(sorted(CASES)),
     use_ukf=st.booleans(),
     gate=st.booleans(),
 )
