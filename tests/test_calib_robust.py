@@ -213,6 +213,23 @@ def test_los_trend_is_not_nlos(trend_cal) -> None:  # type: ignore[no-untyped-de
     assert np.abs(b["mean"] - b["predicted"]).max() < 4 * SIGMA["A1"] / math.sqrt(b["n"].min())
 
 
+@pytest.mark.parametrize("family", ["student_t4", "skew_normal4", "laplace"])
+def test_heavy_tailed_or_skewed_los_is_not_nlos(family: str) -> None:
+    """LOS errors that are not normal (heavy tails, skew: real UWB) plus a range trend: the
+    mixture may beat the normal, but without a separated positive excess nothing is NLOS."""
+    g = np.random.default_rng(12)
+    n = 3000
+    d = g.uniform(1.0, 10.0, n)
+    noise = {
+        "student_t4": 0.04 * stats.t.rvs(4, size=n, random_state=g),
+        "skew_normal4": stats.skewnorm.rvs(4, scale=0.06, size=n, random_state=g),
+        "laplace": g.laplace(0.0, 0.04, n),
+    }[family]
+    df = pd.DataFrame({"anchor_id": "A1", "reference": d, "measured": d + 0.1 + 0.01 * d + noise})
+    cal = analyse_uwb(df, n_boot=100, families=False)
+    assert cal.nlos["A1"]["n_flagged"] / n <= 0.05, cal.nlos["A1"]["rule"]
+
+
 def test_nlos_subset_still_flagged() -> None:
     """The same trend with 20 % NLOS samples (+0.3 m + Exp(0.2 m)): >= 95 % of them flagged,
     <= 2 % of the LOS samples, and the LOS model recovered."""

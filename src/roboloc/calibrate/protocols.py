@@ -1760,7 +1760,7 @@ def analyse_uwb(
     criterion: str = "bic",
     gross_z: float = 10.0,
     gross_floor: float = 2.0,
-    min_separation: float = 2.0,
+    min_separation: float = 3.0,
     n_bins: int = 8,
 ) -> UwbCalibration:
     """Per-anchor range-error models, NLOS screening and pooled statistics (Section V-D, Fig. 6).

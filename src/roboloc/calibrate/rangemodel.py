@@ -449,7 +449,7 @@ def screen_nlos(
     residuals: ArrayLike,
     method: Literal["mixture", "mad", "none"] = "mixture",
     *,
-    min_separation: float = 2.0,
+    min_separation: float = 3.0,
     threshold: float = 3.5,
     name: str = "residuals",
 ) -> NlosScreen:
@@ -565,7 +565,7 @@ def screen_anchor_nlos(
     e: ArrayLike,
     method: Literal["mixture", "mad", "none"] = "mixture",
     *,
-    min_separation: float = 2.0,
+    min_separation: float = 3.0,
     max_iter: int = 6,
     name: str = "range error",
 ) -> tuple[NlosScreen, tuple[float, float], dict[str, Any]]:
