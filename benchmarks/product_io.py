@@ -11,7 +11,11 @@ Steps, each in a fresh Python process so peak memory is that step's own:
 2. ``read``: :func:`roboloc.io.read_log` on it, wall time inside the process (best of
    ``--repeat``) and the process's peak RSS,
 3. ``run``: ``roboloc run WORK/log --filter F --out WORK/est`` wall time and peak RSS,
-4. ``evaluate``: ``roboloc evaluate WORK/est --truth WORK/log`` wall time and peak RSS.
+4. ``evaluate``: ``roboloc evaluate WORK/est --truth WORK/log`` wall time and peak RSS, then
+   in one process the share of ``read_estimate`` and ``read_log`` in ``evaluate_estimate``.
+
+CPU seconds (user + system of the child) are printed next to wall times: on a loaded machine
+they are the steadier figure.
 
 Peak RSS comes from :func:`os.wait4` on the child (``ru_maxrss``, KiB on Linux). The targets
 are those of issue 9: read <= 2 s, run <= 600 MB, evaluate <= 15 s and <= 1 GB. Times are on
@@ -42,6 +46,26 @@ TARGETS = {
     "evaluate_s": 15.0,
     "evaluate_peak_mb": 1000.0,
 }
+
+_BREAKDOWN_SNIPPET = """
+import json, sys, time
+from roboloc.io import read_log
+from roboloc.io.estimate import read_estimate
+from roboloc.eval.run import evaluate_estimate
+out = {}
+t0 = time.perf_counter(); c0 = time.process_time()
+read_estimate(sys.argv[1])
+out["read_estimate_s"] = time.perf_counter() - t0
+out["read_estimate_cpu_s"] = time.process_time() - c0
+t0 = time.perf_counter(); c0 = time.process_time()
+read_log(sys.argv[2])
+out["read_log_s"] = time.perf_counter() - t0
+t0 = time.perf_counter(); c0 = time.process_time()
+evaluate_estimate(sys.argv[1], sys.argv[2])
+out["evaluate_estimate_s"] = time.perf_counter() - t0
+out["evaluate_estimate_cpu_s"] = time.process_time() - c0
+print(json.dumps(out))
+"""
 
 _READ_SNIPPET = """
 import json, sys, time
@@ -85,7 +109,7 @@ def _measure_isolated(cmd: list[str]) -> dict[str, Any]:
         "wall = time.perf_counter() - t0\n"
         "rc = os.waitstatus_to_exitcode(status)\n"
         "print(json.dumps({'seconds': wall, 'maxrss_kb': ru.ru_maxrss, 'rc': rc,"
-        " 'stdout': out.decode()}))\n"
+        " 'cpu_s': ru.ru_utime + ru.ru_stime, 'stdout': out.decode()}))\n"
         "sys.exit(rc)\n"
     )
     res = measure([sys.executable, "-c", wrapper, *cmd])
@@ -128,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     report["read_s"] = inner["seconds"]
     report["read_rows"] = inner["rows"]
     report["read_peak_mb"] = res["peak_mb"]
+    report["read_cpu_s"] = res["cpu_s"]
     logger.info(
         "read_log: %.2f s (best of %d, %d rows), peak %.0f MB",
         inner["seconds"],
@@ -145,7 +170,14 @@ def main(argv: list[str] | None = None) -> int:
             report["run_error"] = str(exc)[-600:]
         else:
             report["run_s"], report["run_peak_mb"] = res["seconds"], res["peak_mb"]
-            logger.info("roboloc run (%s): %.1f s, peak %.0f MB", args.filter, *res_pair(res))
+            report["run_cpu_s"] = res["cpu_s"]
+            logger.info(
+                "roboloc run (%s): %.1f s (cpu %.1f s), peak %.0f MB",
+                args.filter,
+                res["seconds"],
+                res["cpu_s"],
+                res["peak_mb"],
+            )
 
     if "evaluate" not in skip:
         cmd = [*_roboloc(), "evaluate", str(est_dir), "--truth", str(log_dir)]
@@ -156,7 +188,25 @@ def main(argv: list[str] | None = None) -> int:
             report["evaluate_error"] = str(exc)[-600:]
         else:
             report["evaluate_s"], report["evaluate_peak_mb"] = res["seconds"], res["peak_mb"]
-            logger.info("roboloc evaluate: %.1f s, peak %.0f MB", *res_pair(res))
+            report["evaluate_cpu_s"] = res["cpu_s"]
+            logger.info(
+                "roboloc evaluate: %.1f s (cpu %.1f s), peak %.0f MB",
+                res["seconds"],
+                res["cpu_s"],
+                res["peak_mb"],
+            )
+            snippet = [sys.executable, "-c", _BREAKDOWN_SNIPPET, str(est_dir), str(log_dir)]
+            part = json.loads(_measure_isolated(snippet)["stdout"].strip().splitlines()[-1])
+            report["evaluate_parts"] = part
+            logger.info(
+                "  of which read_estimate %.1f s (cpu %.1f s), read_log %.1f s; the whole "
+                "evaluate_estimate in-process %.1f s (cpu %.1f s)",
+                part["read_estimate_s"],
+                part["read_estimate_cpu_s"],
+                part["read_log_s"],
+                part["evaluate_estimate_s"],
+                part["evaluate_estimate_cpu_s"],
+            )
 
     report["load_avg_after"] = os.getloadavg()
     report["targets"] = TARGETS

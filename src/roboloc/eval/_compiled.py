@@ -87,6 +87,12 @@ def pcrlb_schedule(
     Rinv,
     J0,
     form,
+    lin,
+    dt_idx,
+    Fs,
+    Qs,
+    Qis,
+    infos,
     out,
     status,
     fail,
@@ -98,7 +104,9 @@ def pcrlb_schedule(
     the epochs; ``ctrl_row``, ``ctrl_u``, ``u0``: the schedule's control changes and the initial
     control; ``upd_ptr``, ``upd_sensor``: the schedule's updates; ``skind``, ``sp``, ``sdim``:
     kind, params and dimension per sensor; ``Rinv`` (S, m, m) the inverse noise covariances;
-    ``J0`` (n, n) the prior information.
+    ``J0`` (n, n) the prior information. ``lin``: the motion is linear and ``Fs``, ``Qs``,
+    ``Qis`` (D, n, n) and ``infos`` (D,) hold F, Q, Q^-1 and the form choice per distinct
+    epoch interval, ``dt_idx`` (T,) the interval of each epoch (computed once, by the model).
     """
     T, n = X.shape
     J = J0.copy()
@@ -119,13 +127,24 @@ def pcrlb_schedule(
     for k in range(T):
         dt = t[k] - t_prev
         if dt > 0.0:
-            motion_F(mk, mp, x_prev, u, dt, F)
-            motion_Q(mk, mp, x_prev, u, dt, Q)
-            use_info = form == 1
-            if form == 0:
-                sv = np.linalg.svd(Q)[1]
-                use_info = sv[n - 1] > 0.0 and sv[0] / sv[n - 1] < 1e8
-            if use_info:
+            if lin:
+                i_dt = dt_idx[k]
+                F[:, :] = Fs[i_dt]
+                Q[:, :] = Qs[i_dt]
+                use_info = infos[i_dt]
+            else:
+                motion_F(mk, mp, x_prev, u, dt, F)
+                motion_Q(mk, mp, x_prev, u, dt, Q)
+                use_info = form == 1
+                if form == 0:
+                    sv = np.linalg.svd(Q)[1]
+                    use_info = sv[n - 1] > 0.0 and sv[0] / sv[n - 1] < 1e8
+            if use_info and lin:
+                Qi[:, :] = Qis[dt_idx[k]]
+                D12 = -(F.T @ Qi)
+                A = J + F.T @ Qi @ F
+                J = Qi - D12.T @ np.linalg.solve(A, D12)
+            elif use_info:
                 if not inv_spd(Q, Qi, L, Li):
                     status[0] = 1
                     status[1] = k

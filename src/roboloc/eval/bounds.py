@@ -317,6 +317,43 @@ def _kernel() -> Any:
     return pcrlb_schedule
 
 
+def _linear_steps(
+    motion: Any, ms: Any, te: Array, t0: float, n: int, form: str
+) -> tuple[bool, NDArray[np.int64], Array, Array, Array, NDArray[np.bool_]]:
+    """For a linear motion (F, Q depend on dt only): F, Q, Q^-1 and the form choice of
+    :func:`pcrlb` once per distinct epoch interval, from the model's own ``F`` and ``Q``."""
+    none = (
+        False,
+        np.zeros(1, dtype=np.int64),
+        np.zeros((1, n, n)),
+        np.zeros((1, n, n)),
+        np.zeros((1, n, n)),
+        np.zeros(1, dtype=np.bool_),
+    )
+    if not (getattr(motion, "is_linear", False) is True and bool(ms.is_linear)):
+        return none
+    dts = np.diff(np.concatenate([[float(t0)], te]))
+    udt, inv = np.unique(dts, return_inverse=True)
+    n_dt = udt.shape[0]
+    if n_dt > max(64, te.shape[0] // 8):  # irregular times: computing per epoch is as cheap
+        return none
+    Fs, Qs, Qis = np.zeros((n_dt, n, n)), np.zeros((n_dt, n, n)), np.zeros((n_dt, n, n))
+    infos = np.zeros(n_dt, dtype=np.bool_)
+    for i, dt in enumerate(udt.tolist()):
+        if not dt > 0.0:
+            continue
+        F = np.asarray(motion.F(None, None, dt), dtype=np.float64)
+        Q = np.asarray(motion.Q(None, None, dt), dtype=np.float64)
+        use_info = form == "information"
+        if form == "auto":
+            c = np.linalg.cond(Q)
+            use_info = bool(np.isfinite(c) and c < 1e8)
+        Fs[i], Qs[i], infos[i] = F, Q, use_info
+        if use_info:
+            Qis[i] = _inv_spd(Q, "Q")
+    return True, inv.astype(np.int64).ravel(), Fs, Qs, Qis, infos
+
+
 def _pcrlb_compiled(
     model: Any,
     specs: tuple[Any, dict[str, Any]],
@@ -361,6 +398,7 @@ def _pcrlb_compiled(
     elif u0a.shape[0] not in (0, nu):
         return None
     T, n = Xe.shape
+    lin, dt_idx, Fs, Qs, Qis, infos = _linear_steps(model.motion, ms, sched.t, t0, n, form)
     out = np.empty((T, n, n))
     status = np.zeros(2, dtype=np.int64)
     fail = np.zeros((n, n))
@@ -383,6 +421,12 @@ def _pcrlb_compiled(
         Rinv,
         np.ascontiguousarray(J0),
         _FORMS[form],
+        lin,
+        dt_idx,
+        Fs,
+        Qs,
+        Qis,
+        infos,
         out,
         status,
         fail,
