@@ -8,7 +8,8 @@ every update, circular means for angle states, as :mod:`roboloc.filters.ukf`). B
 models through the shared blocks of :mod:`roboloc.filters.backends._blocks` and report a
 numerical failure through ``status = (code, update index, epoch)``: code 1 = the innovation
 covariance is not positive definite (S copied to ``fail_S``), code 2 = an update produced a
-non-finite mean or covariance.
+non-finite mean or covariance. The kernels release the GIL (``nogil``), so independent runs
+(Monte Carlo campaigns) can share a process's threads.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def _gain(L, Pxz, K, wk, w, n, ms):
             K[i, j] = w[j]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run_linearized(
     is_kf,
     mkind,
@@ -316,7 +317,7 @@ def _sigma_points(m, P, c, X, A, L, n):
     _fill_sigma(m, L, X, n)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run_unscented(
     mkind,
     mp,
