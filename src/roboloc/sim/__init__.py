@@ -11,7 +11,7 @@ from roboloc.sim.scenario import (
     load_scenario,
     parse_scenario,
 )
-from roboloc.sim.simulate import STREAMS, simulate, simulate_to_dir
+from roboloc.sim.simulate import STREAMS, simulate, simulate_to_dir, simulate_with_truth
 from roboloc.sim.trajectory import (
     GRAVITY,
     SpeedProfile,
@@ -21,6 +21,7 @@ from roboloc.sim.trajectory import (
     straight_line,
     waypoints,
 )
+from roboloc.sim.truthmodel import TRUTH_FILE, TRUTH_FORMAT, truth_model_dict
 from roboloc.sim.world import (
     PAPER_LAB_ANCHOR_HEIGHT,
     PAPER_LAB_SIZE,
@@ -41,6 +42,8 @@ __all__ = [
     "SENSOR_KINDS",
     "STREAMS",
     "TRAJECTORY_KINDS",
+    "TRUTH_FILE",
+    "TRUTH_FORMAT",
     "Anchor",
     "Obstacle",
     "QrMarker",
@@ -59,7 +62,9 @@ __all__ = [
     "segment_hits_wall",
     "simulate",
     "simulate_to_dir",
+    "simulate_with_truth",
     "smooth_random",
     "straight_line",
+    "truth_model_dict",
     "waypoints",
 ]

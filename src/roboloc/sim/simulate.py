@@ -26,16 +26,19 @@ import pandas as pd
 
 from roboloc import __version__
 from roboloc.errors import ConfigError
+from roboloc.io.atomic import atomic_directory
 from roboloc.io.log import Log, write_log
+from roboloc.io.modelspec import write_model
 from roboloc.models.imu import Imu
 from roboloc.models.noise import Dropout
 from roboloc.models.sensors import Barometer, PositionFix, Rssi, UwbRange, UwbTdoa
 from roboloc.rng import spawn
 from roboloc.sim.scenario import SENSOR_KINDS, Scenario, SensorSpec, load_scenario
 from roboloc.sim.trajectory import Trajectory
+from roboloc.sim.truthmodel import TRUTH_FILE, truth_model_dict
 from roboloc.sim.world import World
 
-__all__ = ["STREAMS", "simulate", "simulate_to_dir"]
+__all__ = ["STREAMS", "simulate", "simulate_to_dir", "simulate_with_truth"]
 
 logger = logging.getLogger(__name__)
 
@@ -297,7 +300,8 @@ def _meta(sc: Scenario, seed: int, tr: Trajectory) -> dict[str, Any]:
 
 
 def simulate(scenario: Scenario, seed: int) -> Log:
-    """Simulate ``scenario`` with random seed ``seed``.
+    """Simulate ``scenario`` with random seed ``seed`` (the log only; see
+    :func:`simulate_with_truth` for its true generative model).
 
     Parameters
     ----------
@@ -313,6 +317,20 @@ def simulate(scenario: Scenario, seed: int) -> Log:
         (the same with the reference system's N(0, sigma^2) error on x, y, z; yaw unchanged),
         ``reference`` (the truth rows at the decision points, if enabled), ``anchors`` (UWB
         anchors and RSSI beacons, with ``kind``) and one table per configured sensor.
+    """
+    return simulate_with_truth(scenario, seed)[0]
+
+
+def simulate_with_truth(scenario: Scenario, seed: int) -> tuple[Log, dict[str, Any]]:
+    """Simulate ``scenario`` and describe the true generative model of the log.
+
+    Returns
+    -------
+    Log
+        As :func:`simulate`.
+    dict
+        The true model (:func:`roboloc.sim.truthmodel.truth_model_dict`), written by
+        :func:`simulate_to_dir` as ``truth_model.json``.
     """
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ConfigError(f"seed: expected an int >= 0, got {type(seed).__name__} {seed!r}")
@@ -346,7 +364,10 @@ def simulate(scenario: Scenario, seed: int) -> Log:
             "kind": np.array([a.kind for a in nodes], dtype=object),
         }
     )
-    return Log(meta=_meta(scenario, int(seed), tr), anchors=anchors, truth=truth, tables=tables)
+    meta = _meta(scenario, int(seed), tr)
+    meta["truth_model"] = TRUTH_FILE
+    log = Log(meta=meta, anchors=anchors, truth=truth, tables=tables)
+    return log, truth_model_dict(scenario, int(seed), tr, tag)
 
 
 def simulate_to_dir(
@@ -357,7 +378,8 @@ def simulate_to_dir(
     *,
     fmt: Literal["csv", "parquet"] = "csv",
 ) -> Path:
-    """Load a scenario, simulate it and write the log folder ``out`` atomically.
+    """Load a scenario, simulate it and write the log folder ``out`` atomically, with the log's
+    true generative model in ``out/truth_model.json`` (written inside the same atomic folder).
 
     Parameters
     ----------
@@ -381,5 +403,8 @@ def simulate_to_dir(
     if target.exists() and not overwrite:
         raise ConfigError(f"{target}: already exists; pass overwrite=True (--overwrite) to replace")
     sc = scenario_path if isinstance(scenario_path, Scenario) else load_scenario(scenario_path)
-    log = simulate(sc, seed)
-    return write_log(log, target, fmt=fmt, overwrite=overwrite)
+    log, truth = simulate_with_truth(sc, seed)
+    with atomic_directory(target, overwrite=overwrite) as tmp:
+        write_log(log, tmp, fmt=fmt, overwrite=True)  # replaces the empty temporary folder
+        write_model(truth, tmp / TRUTH_FILE)
+    return target

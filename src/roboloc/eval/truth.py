@@ -1,0 +1,455 @@
+"""Honest yardsticks: the performance bound of a log from its TRUE generative model.
+
+A simulated log folder holds ``truth_model.json`` (written by ``roboloc simulate``; format in
+docs/log_format.md): the sensors with their true noise families, per-anchor biases, which
+anchor-epochs were NLOS, the motion model a bound should use and the prior. The PCRLB computed
+from it does not move when an estimator's configured noise changes (issue 10).
+
+:func:`true_model` reads the stored model; :func:`bound_model_for` picks the model the bound is
+computed under and says which bound it is:
+
+- every selected sensor Gaussian and unbiased: the PCRLB of the true model (:data:`LABEL_TRUE`);
+- a Gaussian with a known bias: the same bound, the bias treated as known (:data:`Q_BIAS`);
+- Student-t, mixture or Gamma noise: for additive noise independent of the state the
+  measurement term of the PCRLB is E[H' I_e H] with I_e the location Fisher information of the
+  noise density, so the noise is replaced by the Gaussian of equal Fisher information
+  (:data:`Q_FISHER`; Student-t: I = (nu + 1) / ((nu + 3) s^2); mixture: by quadrature);
+- NLOS epochs: the blocked links keep their line-of-sight information (:data:`Q_NLOS`); more
+  information than they have, so the result is a (looser) lower bound;
+- the trajectory is a planned path: the motion is a constant-velocity model with the PSD
+  fitted to the path (:data:`Q_MOTION`);
+- log sensors the bound's state cannot hold (IMU, odometry): :data:`Q_WITHOUT`.
+
+On a recorded log (no ``truth_model.json``) the bound is computed only under an explicitly given
+noise model (:data:`LABEL_GIVEN`) or left out with :data:`REASON_NO_TRUTH`.
+
+:func:`pcrlb_for_estimate` is the one call ``roboloc evaluate`` makes: the bound at the run's
+result times, embedded in the estimate's state (position block; NaN elsewhere), and its label.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from roboloc.core.model import StateSpaceModel
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, DataError
+from roboloc.eval.bounds import pcrlb_for_run
+from roboloc.io.log import Log, read_log
+from roboloc.io.modelspec import StoredModel, model_from_dict, read_model
+from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT
+
+__all__ = [
+    "LABEL_GIVEN",
+    "LABEL_TRUE",
+    "Q_BIAS",
+    "Q_FISHER",
+    "Q_MOTION",
+    "Q_NLOS",
+    "Q_WITHOUT",
+    "REASON_NO_TRUTH",
+    "TRUTH_FILE",
+    "TRUTH_FORMAT",
+    "TrueBound",
+    "bound_model_for",
+    "fisher_equivalent",
+    "fisher_information",
+    "pcrlb_for_estimate",
+    "read_truth",
+    "true_bound",
+    "true_model",
+]
+
+Array = NDArray[np.float64]
+
+TRUTH_FILE = "truth_model.json"
+TRUTH_FORMAT = "roboloc.truth/1"
+
+LABEL_TRUE = "PCRLB of the log's true model"
+LABEL_GIVEN = "PCRLB under the given noise model (not the log's true model)"
+Q_BIAS = "sensor biases treated as known"
+Q_FISHER = "non-Gaussian noise as the Gaussian of equal Fisher information"
+Q_NLOS = "NLOS links at line-of-sight information (a looser bound)"
+Q_MOTION = "motion: constant velocity fitted to the planned path"
+Q_WITHOUT = "without {kinds} (an estimator using them may go below it)"
+REASON_NO_TRUTH = (
+    "no bound: the log has no truth_model.json (recorded data) and no noise model was given"
+)
+
+_MODEL_ONLY_KINDS = ("uwb_range", "uwb_tdoa", "qr", "rssi", "baro")
+
+
+def _folder(source: str | os.PathLike[str] | Log) -> Path | None:
+    if isinstance(source, Log):
+        d = source.meta.get("log_dir")
+        return None if d is None else Path(str(d))
+    return Path(source)
+
+
+def read_truth(source: str | os.PathLike[str] | Log | Mapping[str, Any]) -> dict[str, Any] | None:
+    """The ``truth_model.json`` dict of a log folder (or a dict already read), None if absent.
+
+    A :class:`~roboloc.io.log.Log` object carries no folder unless ``meta["log_dir"]`` names
+    it; pass the folder.
+
+    Raises
+    ------
+    DataError
+        The file exists but is not a truth model (wrong ``format``).
+    """
+    if isinstance(source, Mapping):
+        d: dict[str, Any] | None = dict(source)
+        where = "truth model"
+    else:
+        folder = _folder(source)
+        if folder is None:
+            return None
+        p = folder / TRUTH_FILE
+        if not p.is_file():
+            return None
+        d = read_model(p)
+        where = str(p)
+    assert d is not None
+    if d.get("format") != TRUTH_FORMAT:
+        raise DataError(
+            f"{where}: key 'format': expected {TRUTH_FORMAT!r}, got {d.get('format')!r}"
+        )
+    if "model" not in d:
+        raise DataError(f"{where}: missing key 'model'")
+    return d
+
+
+def true_model(source: str | os.PathLike[str] | Log | Mapping[str, Any]) -> StoredModel | None:
+    """The log's true generative model (sensors with their true noise, motion, prior), or None
+    when the log has none (recorded data)."""
+    d = read_truth(source)
+    if d is None:
+        return None
+    return model_from_dict(d["model"], where=f"{TRUTH_FILE}: model")
+
+
+# --------------------------------------------------------------------------------------------
+# Fisher information of a scalar noise family
+
+
+def _mixture_fisher(n: GaussianMixture2) -> float:
+    comps = [
+        (1.0 - n.weight2, n.sigma1, n.bias1),
+        (n.weight2, n.sigma2, n.bias2),
+    ]
+    comps = [c for c in comps if c[0] > 0.0]
+    lo = min(b - 12.0 * s for _, s, b in comps)
+    hi = max(b + 12.0 * s for _, s, b in comps)
+    smin = min(s for _, s, _ in comps)
+    m = int(min(max(20001, 40.0 * (hi - lo) / smin), 400001))
+    e = np.linspace(lo, hi, m)
+    p = np.zeros_like(e)
+    dp = np.zeros_like(e)
+    for w, s, b in comps:
+        g = w * np.exp(-0.5 * ((e - b) / s) ** 2) / (s * math.sqrt(2.0 * math.pi))
+        p += g
+        dp += -g * (e - b) / s**2
+    ok = p > 1e-300
+    f = np.where(ok, dp**2 / np.where(ok, p, 1.0), 0.0)
+    return float(np.trapezoid(f, e))
+
+
+def fisher_information(noise: Any) -> float:
+    """Location Fisher information I = E[(d/de log p(e))^2] of a scalar noise family (1/unit^2).
+
+    Gaussian: 1/sigma^2; Student-t: (nu + 1) / ((nu + 3) scale^2); Gamma (``Nlos``, shape k):
+    1 / (theta^2 (k - 2)) for k > 2, else ``inf`` (the density does not vanish smoothly at 0:
+    no regular bound); two-component mixture: by quadrature.
+
+    Raises
+    ------
+    ConfigError
+        A family without a location Fisher information (e.g. ``Dropout``).
+    """
+    if isinstance(noise, Gaussian1D):
+        return 1.0 / noise.sigma**2
+    if isinstance(noise, StudentT):
+        return (noise.nu + 1.0) / ((noise.nu + 3.0) * noise.scale**2)
+    if isinstance(noise, Nlos):
+        k, th = noise.shape_k, noise.scale_theta
+        return 1.0 / (th**2 * (k - 2.0)) if k > 2.0 else math.inf
+    if isinstance(noise, GaussianMixture2):
+        return _mixture_fisher(noise)
+    raise ConfigError(
+        f"noise: a {type(noise).__name__} has no location Fisher information; expected a "
+        "gaussian, student_t, nlos or gaussian_mixture family"
+    )
+
+
+def fisher_equivalent(noise: Any) -> Gaussian1D:
+    """The Gaussian with the same mean and the same Fisher information as ``noise``.
+
+    Raises
+    ------
+    ConfigError
+        Infinite Fisher information (no regular bound), naming the family.
+    """
+    info = fisher_information(noise)
+    if not math.isfinite(info) or info <= 0.0:
+        raise ConfigError(
+            f"noise: the {noise.family} family {noise.to_dict()} has Fisher information {info}; "
+            "the PCRLB is not defined for it"
+        )
+    return Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(noise.mean))
+
+
+# --------------------------------------------------------------------------------------------
+# choosing the bound
+
+
+def _kind(name: str) -> str:
+    return name.split("/", 1)[0]
+
+
+def _select(names: Iterable[str], used: Iterable[str] | None) -> list[str]:
+    names = list(names)
+    if used is None:
+        return names
+    want = {str(u) for u in used}
+    return [n for n in names if n in want or _kind(n) in want]
+
+
+def bound_model_for(
+    log: str | os.PathLike[str] | Log | Mapping[str, Any],
+    sensors_used: Iterable[str] | None = None,
+    *,
+    noise_model: StoredModel | None = None,
+) -> tuple[StateSpaceModel | None, str]:
+    """The model the PCRLB of ``log`` is computed under, and which bound it is.
+
+    Parameters
+    ----------
+    log : log folder, Log or truth-model dict
+    sensors_used : iterable of str, optional
+        Sensor kinds (``"uwb_range"``) or names (``"uwb_range/A1"``) the estimator used;
+        default every sensor of the true model.
+    noise_model : StoredModel, optional
+        Used only when the log has no true model (recorded data): the bound is then computed
+        under this model and labelled :data:`LABEL_GIVEN`.
+
+    Returns
+    -------
+    model : StateSpaceModel or None
+        None when there is no bound; the label is then the one-line reason.
+    label : str
+        :data:`LABEL_TRUE` with its qualifiers in parentheses, e.g.
+        ``"PCRLB of the log's true model (sensor biases treated as known; ...)"``.
+    """
+    truth = read_truth(log)
+    if truth is None:
+        if noise_model is None:
+            return None, REASON_NO_TRUTH
+        names = _select(noise_model.model.sensors, sensors_used)
+        m = noise_model.model
+        return StateSpaceModel(m.motion, {k: m.sensors[k] for k in names}, m.controls), LABEL_GIVEN
+    stored = model_from_dict(truth["model"], where=f"{TRUTH_FILE}: model")
+    names = _select(stored.model.sensors, sensors_used)
+    if not names:
+        used = sorted(sensors_used) if sensors_used is not None else []
+        return None, (
+            f"no bound: none of the sensors {used} is a position sensor of the true model "
+            f"(it has {sorted(stored.model.sensors)})"
+        )
+    quals: list[str] = []
+    sensors: dict[str, Any] = {}
+    biased = fisher = False
+    for nm in names:
+        s = stored.model.sensors[nm]
+        fam = getattr(s, "noise", None)
+        if fam is None:  # PositionFix: Gaussian, unbiased by construction
+            sensors[nm] = s
+            continue
+        if not isinstance(fam, Gaussian1D):
+            try:
+                eq = fisher_equivalent(fam)
+            except ConfigError as exc:
+                return None, f"no bound: sensor {nm}: {exc}"
+            sensors[nm] = dataclasses.replace(s, noise=eq)
+            fisher = True
+        else:
+            sensors[nm] = s
+        if float(fam.mean) != 0.0:
+            biased = True
+    if fisher:
+        quals.append(Q_FISHER)
+    if biased:
+        quals.append(Q_BIAS)
+    kinds_used = {_kind(n) for n in names}
+    sens_info = truth.get("sensors", {})
+    nlos = any(
+        int(a.get("nlos_epochs", 0)) > 0
+        for k, e in sens_info.items()
+        if k in kinds_used
+        for a in dict(e.get("per_anchor", {})).values()
+    )
+    if nlos:
+        quals.append(Q_NLOS)
+    if truth.get("motion", {}).get("bound_motion") == "fitted":
+        quals.append(Q_MOTION)
+    want = None if sensors_used is None else {_kind(str(u)) for u in sensors_used}
+    left = sorted(
+        k
+        for k, e in sens_info.items()
+        if not e.get("in_bound_model", k in _MODEL_ONLY_KINDS) and (want is None or k in want)
+    )
+    if left:
+        quals.append(Q_WITHOUT.format(kinds=", ".join(left)))
+    label = LABEL_TRUE + (f" ({'; '.join(quals)})" if quals else "")
+    return StateSpaceModel(stored.model.motion, sensors, frozenset()), label
+
+
+# --------------------------------------------------------------------------------------------
+# the bound along the true trajectory
+
+
+@dataclass(frozen=True, eq=False)
+class TrueBound:
+    """The true-model PCRLB of a run.
+
+    Attributes
+    ----------
+    t : ndarray, shape (T,)
+        Epoch times of the bound (the run's epochs with a bound sensor), s.
+    bound : ndarray, shape (T, n, n)
+        Bound on the filtered covariance of the bound's state (``state_names``).
+    state_names : tuple of str
+    label : str
+        Which bound it is (:func:`bound_model_for`).
+    prior_cov : ndarray, shape (n, n)
+        The true model's prior covariance (the bound before the first epoch).
+    """
+
+    t: Array
+    bound: Array
+    state_names: tuple[str, ...]
+    label: str
+    prior_cov: Array
+
+    @property
+    def dims(self) -> int:
+        """Position dimension."""
+        return len(self.state_names) // 2
+
+    def position_at(self, times: ArrayLike) -> Array:
+        """Position block of the bound at ``times``, shape (N, d, d): the bound of the last
+        epoch at or before each time (no lower value than the true one after a prediction is
+        possible, so this stays a lower bound); the prior before the first epoch."""
+        tq = np.asarray(times, dtype=np.float64)
+        d = self.dims
+        k = np.searchsorted(self.t, tq + 1e-9 * np.maximum(1.0, np.abs(tq)), side="right") - 1
+        out = np.empty((tq.size, d, d))
+        ok = k >= 0
+        out[ok] = self.bound[k[ok], :d, :d]
+        out[~ok] = self.prior_cov[:d, :d]
+        return out
+
+
+def _true_states(lg: Log, dims: int) -> tuple[Array, Array]:
+    """(t, [position, velocity]) from ``truth_clean`` (else ``truth``); velocity by central
+    differences of the position."""
+    tab = lg.tables.get("truth_clean")
+    if tab is None or len(tab) == 0:
+        tab = lg.truth
+    t = np.asarray(tab["t"], dtype=np.float64)
+    cols = ("x", "y", "z")[:dims]
+    p = np.column_stack([np.asarray(tab[c], dtype=np.float64) for c in cols])
+    v = np.gradient(p, t, axis=0) if t.size >= 2 else np.zeros_like(p)
+    return t, np.hstack([p, v])
+
+
+def true_bound(
+    log_dir: str | os.PathLike[str],
+    stream: Stream,
+    *,
+    sensors_used: Iterable[str] | None = None,
+) -> TrueBound | str:
+    """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
+
+    Only the stream's rows of the bound model's sensors are kept (controls and sensors the
+    bound's state cannot hold are left out, see the label). ``sensors_used`` defaults to the
+    sensors of ``stream``.
+
+    Returns
+    -------
+    TrueBound, or str
+        The one-line reason when there is no bound.
+    """
+    lg = read_log(Path(log_dir))
+    truth = read_truth(log_dir)
+    if truth is None:
+        return REASON_NO_TRUTH
+    used = list(stream.sensors) if sensors_used is None else list(sensors_used)
+    model, label = bound_model_for(truth, used)
+    if model is None:
+        return label
+    stored = true_model(truth)
+    assert stored is not None
+    names = list(stream.names)
+    keep_code = np.array([n in model.sensors for n in names], dtype=bool)
+    rows = keep_code[stream.codes] if len(names) else np.zeros(0, dtype=bool)
+    if not np.any(rows):
+        return "no bound: the run has no measurements of the true model's sensors"
+    sub = Stream.from_arrays(
+        stream.times[rows],
+        stream.codes[rows],
+        stream.values[rows],
+        names=names,
+        width=stream.widths[rows],
+    )
+    dims = int(truth["dims"])
+    tt, X = _true_states(lg, dims)
+    B = pcrlb_for_run(model, sub, tt, X, stored.prior.cov, t0=stored.t0)
+    te = np.unique(sub.times)
+    return TrueBound(te, B, tuple(truth.get("state_names", ())), label, stored.prior.cov)
+
+
+def pcrlb_for_estimate(
+    log_dir: str | os.PathLike[str],
+    stream: Stream,
+    est_t: ArrayLike,
+    n: int,
+    pos_idx: ArrayLike,
+) -> tuple[Array | None, str]:
+    """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
+    result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
+    elsewhere; or ``(None, reason)``.
+
+    Parameters
+    ----------
+    log_dir : log folder
+    stream : Stream
+        The measurements the run processed (``est.stream``).
+    est_t : array_like, shape (T,)
+        The estimate's result times, s.
+    n : int
+        The estimate's state dimension.
+    pos_idx : array_like of int, shape (d,)
+        The estimate's position entries.
+    """
+    tb = true_bound(log_dir, stream)
+    if isinstance(tb, str):
+        return None, tb
+    idx = np.asarray(pos_idx, dtype=np.int64)
+    if idx.size != tb.dims:
+        return None, (
+            f"no bound: the estimate has {idx.size} position entries, the true model {tb.dims}"
+        )
+    t = np.asarray(est_t, dtype=np.float64)
+    P = tb.position_at(t)
+    out = np.full((t.size, int(n), int(n)), np.nan)
+    out[np.ix_(np.arange(t.size), idx, idx)] = P
+    return out, tb.label

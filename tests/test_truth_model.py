@@ -1,0 +1,290 @@
+"""The log's true generative model (truth_model.json) and the bound computed from it.
+
+Independent answers: the scenario's own noise objects, chi-square / normal bounds on the
+simulated errors, the closed-form Fisher information of a Gaussian (mixture with equal
+components), the estimator's own PCRLB (which does move with R) as the contrast.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from roboloc.eval.bounds import pcrlb_for_run, pcrlb_position_rmse
+from roboloc.eval.metrics import evaluate
+from roboloc.eval.truth import (
+    LABEL_GIVEN,
+    LABEL_TRUE,
+    Q_BIAS,
+    Q_FISHER,
+    Q_MOTION,
+    Q_NLOS,
+    REASON_NO_TRUTH,
+    bound_model_for,
+    fisher_equivalent,
+    fisher_information,
+    pcrlb_for_estimate,
+    read_truth,
+    true_bound,
+    true_model,
+)
+from roboloc.io import read_log
+from roboloc.io.modelspec import model_from_dict, model_to_dict
+from roboloc.models.noise import Gaussian1D, GaussianMixture2, StudentT
+from roboloc.pipeline import RunConfig, localize
+from roboloc.sim import TRUTH_FILE, load_scenario, parse_scenario, simulate_to_dir
+
+LAB = """
+name = "lab_short"
+dims = 2
+tag_height = 0.3
+duration = 20.0
+[world]
+preset = "paper_lab"
+anchor_height = 2.0
+[[world.obstacles]]
+kind = "box"
+name = "cabinet"
+min = [7.6, 2.3, 0.0]
+max = [8.0, 3.6, 2.2]
+nlos_bias = 0.25
+[trajectory]
+kind = "polar_pattern"
+speed = 1.0
+rate_hz = 100.0
+outer_radius = 0.5
+n_rays = 8
+accel = 4.0
+dwell = 0.5
+[sensors.uwb_range]
+rate_hz = 10.0
+dropout = 0.02
+noise = { family = "gaussian", sigma = 0.1, bias = 0.05 }
+nlos = { family = "nlos", bias_mean = 0.3 }
+"""
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory):
+    d = tmp_path_factory.mktemp("truth")
+    (d / "lab.toml").write_text(LAB, encoding="utf-8")
+    out = simulate_to_dir(d / "lab.toml", d / "log", seed=3)
+    return d / "lab.toml", out
+
+
+def test_file_written_and_round_trips(lab) -> None:
+    _, out = lab
+    p = out / TRUTH_FILE
+    assert p.is_file()
+    d = read_truth(out)
+    assert d is not None and d["seed"] == 3 and d["dims"] == 2
+    stored = true_model(out)
+    assert stored is not None
+    again = model_from_dict(
+        json.loads(json.dumps(model_to_dict(stored.model, stored.prior, t0=stored.t0)))
+    )
+    assert again.model.sensors.keys() == stored.model.sensors.keys()
+    for k, s in stored.model.sensors.items():
+        assert again.model.sensors[k] == s
+    assert again.model.motion == stored.model.motion
+    np.testing.assert_array_equal(again.prior.cov, stored.prior.cov)
+    # the log itself still reads (the JSON file is not a table)
+    assert len(read_log(out).tables["uwb_range"]) > 0
+
+
+def test_stored_noise_equals_scenario(lab) -> None:
+    path, out = lab
+    sc = load_scenario(path)
+    spec = sc.sensors["uwb_range"]
+    stored = true_model(out)
+    assert stored is not None
+    names = sorted(k for k in stored.model.sensors if k.startswith("uwb_range/"))
+    assert names == [f"uwb_range/{a}" for a in sorted(spec.options["anchors"])]
+    for nm in names:
+        assert stored.model.sensors[nm].noise == spec.noise["noise"]
+        a = sc.world.anchor(nm.split("/")[1]).position
+        np.testing.assert_array_equal(stored.model.sensors[nm].anchor, a)
+    d = read_truth(out)
+    assert d is not None
+    entry = d["sensors"]["uwb_range"]
+    assert entry["nlos"] == spec.nlos.to_dict()
+    assert entry["dropout"] == spec.dropout
+    assert entry["per_anchor"]["A2"]["nlos_epochs"] > 0  # the cabinet blocks A2
+
+
+def _range_errors(out, anchor: str) -> tuple[np.ndarray, np.ndarray]:
+    lg = read_log(out)
+    r = lg.tables["uwb_range"]
+    r = r[r["anchor_id"] == anchor]
+    clean = lg.tables["truth_clean"]
+    t = r["t"].to_numpy()
+    k = np.searchsorted(clean["t"].to_numpy(), t - 1e-9)
+    p = clean[["x", "y", "z"]].to_numpy()[k]
+    a = lg.anchors.set_index("anchor_id").loc[anchor, ["x", "y", "z"]].to_numpy(float)
+    return t, r["range_m"].to_numpy() - np.linalg.norm(p - a, axis=1)
+
+
+def _blocked(d: dict, anchor: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    iv = d["sensors"]["uwb_range"]["per_anchor"][anchor]["nlos_intervals_s"]
+    m = np.zeros(t.size, dtype=bool)
+    extra = np.zeros(t.size)
+    for t0, t1, b in iv:
+        s = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
+        m |= s
+        extra[s] = b
+    return m, extra
+
+
+def test_simulated_errors_match_true_noise(lab) -> None:
+    _, out = lab
+    d = read_truth(out)
+    stored = true_model(out)
+    assert d is not None and stored is not None
+    los: list[np.ndarray] = []
+    nlos: list[np.ndarray] = []
+    for a in ("A1", "A2", "A3", "A4"):
+        t, e = _range_errors(out, a)
+        m, extra = _blocked(d, a, t)
+        los.append(e[~m])
+        nlos.append(e[m] - extra[m])
+    fam = stored.model.sensors["uwb_range/A1"].noise
+    e = np.concatenate(los)
+    n = e.size
+    assert n > 300
+    s2 = np.var(e, ddof=1)
+    lo, hi = stats.chi2.ppf([0.0005, 0.9995], n - 1) / (n - 1)
+    assert lo * fam.var <= s2 <= hi * fam.var
+    assert abs(e.mean() - fam.mean) <= 3.5 * math.sqrt(fam.var / n)
+    # NLOS epochs: noise + Gamma(mean 0.3, sd 0.3) on top of the obstacle's 0.25 m
+    g = np.concatenate(nlos)
+    nl = d["sensors"]["uwb_range"]["nlos"]
+    mean = fam.mean + nl["bias_mean"]
+    var = fam.var + nl["bias_sigma"] ** 2
+    assert g.size > 100
+    assert abs(g.mean() - mean) <= 3.5 * math.sqrt(var / g.size)
+
+
+def _est(out, sigma: float):
+    cfg = RunConfig.from_dict(
+        {
+            "filter": "ekf",
+            "sensors": ["uwb_range"],
+            "sensor": {"uwb_range": {"sigma": sigma}},
+            "prior": {"velocity_sigma": 0.5},
+        }
+    )
+    return localize(out, cfg)
+
+
+def test_true_bound_does_not_move_with_the_filters_R(lab) -> None:
+    _, out = lab
+    e1, e2 = _est(out, 0.1), _est(out, 1.0)
+    # contrast: the estimator's own model gives a bound that moves with R (the old behaviour)
+    lg = read_log(out)
+    own = []
+    for est in (e1, e2):
+        st = model_from_dict(est.model)
+        clean = lg.tables["truth_clean"]
+        tt = clean["t"].to_numpy()
+        X = np.column_stack(
+            [
+                clean["x"].to_numpy(),
+                clean["y"].to_numpy(),
+                np.interp(tt, est.t, est.mean[:, 2]),
+                np.interp(tt, est.t, est.mean[:, 3]),
+            ]
+        )
+        B = pcrlb_for_run(st.model, est.stream, tt, X, st.prior.cov, t0=st.t0, u0=st.u0)
+        own.append(pcrlb_position_rmse(B))
+    assert own[1] > 3.0 * own[0]
+    got = []
+    for est in (e1, e2):
+        B, label = pcrlb_for_estimate(
+            out, est.stream, est.t, len(est.state_names), est.position_columns
+        )
+        assert B is not None
+        assert label.startswith(LABEL_TRUE)
+        got.append(B)
+    np.testing.assert_array_equal(got[0], got[1])
+    ev = evaluate(
+        e1.result,
+        lg.truth["t"].to_numpy(),
+        lg.truth[["x", "y"]].to_numpy(),
+        pos_idx=np.asarray(e1.position_columns),
+        pcrlb=got[0],
+    )
+    b = ev.metrics["pcrlb_rmse_m"]
+    assert np.isfinite(b) and 0.0 < b < 0.1  # below the true range sigma
+
+
+def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
+    """The bound is the PCRLB of the stored true sensors (Gaussian: no substitution)."""
+    _, out = lab
+    est = _est(out, 0.3)
+    tb = true_bound(out, est.stream)
+    assert not isinstance(tb, str)
+    stored = true_model(out)
+    assert stored is not None
+    lg = read_log(out)
+    clean = lg.tables["truth_clean"]
+    tt = clean["t"].to_numpy()
+    p = clean[["x", "y"]].to_numpy()
+    X = np.hstack([p, np.gradient(p, tt, axis=0)])
+    sens = {k: v for k, v in stored.model.sensors.items() if k.startswith("uwb_range/")}
+    from roboloc.core.model import StateSpaceModel
+
+    m = StateSpaceModel(stored.model.motion, sens)
+    B = pcrlb_for_run(m, est.stream, tt, X, stored.prior.cov, t0=stored.t0, backend="reference")
+    np.testing.assert_allclose(tb.bound, B, rtol=1e-9, atol=1e-15)
+    assert Q_BIAS in tb.label and Q_NLOS in tb.label and Q_MOTION in tb.label
+
+
+def test_labels_and_fisher() -> None:
+    assert fisher_information(Gaussian1D(0.2)) == pytest.approx(25.0)
+    # equal components: the mixture is that Gaussian
+    assert fisher_information(GaussianMixture2(0.2, 0.2, 0.3)) == pytest.approx(25.0, rel=1e-6)
+    # Student-t closed form vs quadrature of the score
+    t = StudentT(scale=0.1, nu=4.0)
+    e = np.linspace(-40, 40, 400001)
+    r = e / t.scale
+    score = -(t.nu + 1) * r / (t.scale * (t.nu + r**2))
+    quad = np.trapezoid(score**2 * np.exp(t.logpdf(e)), e)
+    assert fisher_information(t) == pytest.approx(quad, rel=1e-6)
+    assert fisher_equivalent(t).sigma == pytest.approx(1 / math.sqrt(quad), rel=1e-6)
+    sc = parse_scenario(
+        {
+            "name": "t",
+            "world": {"preset": "paper_lab"},
+            "trajectory": {"kind": "polar_pattern", "speed": 1.0, "rate_hz": 100.0},
+            "duration": 5.0,
+            "sensors": {"uwb_range": {"noise": {"family": "student_t", "scale": 0.1, "nu": 4}}},
+        }
+    )
+    from roboloc.sim import simulate_with_truth
+
+    _, truth = simulate_with_truth(sc, 0)
+    m, label = bound_model_for(truth, ["uwb_range"])
+    assert m is not None and Q_FISHER in label and Q_BIAS not in label
+    assert m.sensors["uwb_range/A1"].noise.sigma == pytest.approx(fisher_equivalent(t).sigma)
+
+
+def test_recorded_log_without_truth(tmp_path, lab) -> None:
+    _, out = lab
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(out, rec)
+    (rec / TRUTH_FILE).unlink()
+    assert true_model(rec) is None
+    m, reason = bound_model_for(rec, ["uwb_range"])
+    assert m is None and reason == REASON_NO_TRUTH
+    est = _est(rec, 0.1)
+    B, why = pcrlb_for_estimate(rec, est.stream, est.t, 4, (0, 1))
+    assert B is None and why == REASON_NO_TRUTH
+    given = model_from_dict(est.model)
+    m, label = bound_model_for(rec, ["uwb_range"], noise_model=given)
+    assert m is not None and label == LABEL_GIVEN
