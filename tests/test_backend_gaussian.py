@@ -590,3 +590,72 @@ def test_schedule_of_a_long_stream_is_columnar() -> None:
     np.testing.assert_array_equal(s.upd_ptr, 4 * np.arange(T + 1))
     np.testing.assert_array_equal(s.upd_z[:8, 0], zr[:2].ravel())
     assert np.all(s.ctrl_row == -1)
+
+
+# --------------------------------------------------------------------------------------------
+# the generic linear kinds (for LinearMotion / LinearSensor once they carry compiled_spec)
+# --------------------------------------------------------------------------------------------
+
+
+def _linear_motion_spec(lm: Any) -> Any:
+    from roboloc.models import _spec
+
+    n = lm.dim
+    B = lm.B_mat
+    k = 0 if B is None else int(B.shape[1])
+    own = [k, *np.ravel(lm.F_mat), *np.ravel(lm.Q_mat), *([] if B is None else np.ravel(B))]
+    return _spec.motion_spec(_spec.MOTION_LINEAR, own, n, k, (), True)
+
+
+def _linear_sensor_spec(ls: Any) -> Any:
+    from roboloc.models import _spec
+
+    m, n = ls.H_mat.shape
+    return _spec.sensor_spec(_spec.SENSOR_LINEAR, [m, n, *np.ravel(ls.H_mat)], m, ls.R_mat, True)
+
+
+def test_linear_kinds_equal_linear_models() -> None:
+    from roboloc.filters.backends import _blocks as b
+    from roboloc.models import LinearMotion, LinearSensor
+
+    rng = np.random.default_rng(3)
+    F = np.eye(3) + 0.1 * rng.standard_normal((3, 3))
+    Q = np.diag([0.1, 0.2, 0.3])
+    lm = LinearMotion(F, Q, B_mat=rng.standard_normal((3, 2)))
+    ls = LinearSensor(rng.standard_normal((2, 3)), np.diag([0.5, 0.4]))
+    ms, ss = _linear_motion_spec(lm), _linear_sensor_spec(ls)
+    x, u = rng.standard_normal(3), rng.standard_normal(2)
+    out, Fo, Qo = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
+    b.motion_f(ms.kind, ms.params, x, u, 0.2, out)
+    b.motion_F(ms.kind, ms.params, x, u, 0.2, Fo)
+    b.motion_Q(ms.kind, ms.params, x, u, 0.2, Qo)
+    np.testing.assert_allclose(out, lm.f(x, u, 0.2), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Fo, lm.F(x, u, 0.2), rtol=0, atol=0)
+    np.testing.assert_allclose(Qo, lm.Q(x, u, 0.2), rtol=0, atol=0)
+    h, H = np.empty(2), np.empty((2, 3))
+    b.sensor_h(ss.kind, ss.params, x, h)
+    b.sensor_H(ss.kind, ss.params, x, H)
+    np.testing.assert_allclose(h, ls.h(x), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(H, ls.H(x), rtol=0, atol=0)
+
+    class SpecMotion(LinearMotion):
+        def compiled_spec(self) -> Any:
+            return _linear_motion_spec(self)
+
+    class SpecSensor(LinearSensor):
+        def compiled_spec(self) -> Any:
+            return _linear_sensor_spec(self)
+
+    model = StateSpaceModel(
+        SpecMotion(F, Q, B_mat=lm.B_mat), {"z": SpecSensor(ls.H_mat, ls.R_mat)}, controls={"u"}
+    )
+    ms_: list[Measurement] = []
+    for k in range(30):
+        ms_.append(Measurement(0.1 * k, "z", rng.standard_normal(2)))
+        if k % 3 == 0:
+            ms_.append(Measurement(0.1 * k, "u", rng.standard_normal(2)))
+    stream = Stream(ms_)
+    prior = Gaussian(np.zeros(3), np.eye(3))
+    for filt in (KF, EKF, UKF):
+        ref, fast = both(filt, model, prior, stream, gate_prob={"z": 0.9})
+        assert_same(ref, fast)

@@ -23,6 +23,8 @@ so any motion can carry appended random-walk states, see :class:`RangeBiasMotion
     MOTION_CONSTANT_TURN_RATE 4  [q_a, q_alpha, sigma_pos]       u ignored
     MOTION_INERTIAL           5  [sd_ax, sd_ay, sd_gz]           u = (ax, ay, gz); sd = sigma^2/rate
     MOTION_INERTIAL_BIAS      6  [sd_ax, sd_ay, sd_gz, w_ax, w_ay, w_gz]  (w = walk^2)
+    MOTION_LINEAR             7  [k, F (n_base^2, row-major), Q (n_base^2), B (n_base k)]
+                                 f = F x + B u, constant F and Q (a LinearMotion with matrices)
 
 Sensor kinds and their ``params``::
 
@@ -35,6 +37,7 @@ Sensor kinds and their ``params``::
     SENSOR_WHEEL        5  [v_index, omega_index, mean_v, mean_omega]
     SENSOR_RSSI         6  [b_x, b_y, b_z, len(beacon), dims, tag_height, p0_dbm, n, d0,
                             d_min, mean]   h = p0 - 10 n log10(max(d, d_min) / d0) + mean
+    SENSOR_LINEAR       7  [m, n, H (m n, row-major)]             h = H x (a LinearSensor)
 
 Unused anchor coordinates (a 2-D anchor) are 0. This module imports nothing from
 :mod:`roboloc.filters` (models never import filters).
@@ -54,9 +57,11 @@ __all__ = [
     "MOTION_INERTIAL",
     "MOTION_INERTIAL_BIAS",
     "MOTION_KINDS",
+    "MOTION_LINEAR",
     "MOTION_RANDOM_WALK",
     "MOTION_UNICYCLE",
     "SENSOR_KINDS",
+    "SENSOR_LINEAR",
     "SENSOR_POSITION",
     "SENSOR_RANGE",
     "SENSOR_RSSI",
@@ -78,6 +83,7 @@ MOTION_UNICYCLE = 3
 MOTION_CONSTANT_TURN_RATE = 4
 MOTION_INERTIAL = 5
 MOTION_INERTIAL_BIAS = 6
+MOTION_LINEAR = 7
 
 #: kind code -> name, for messages and docs.
 MOTION_KINDS: dict[int, str] = {
@@ -87,6 +93,7 @@ MOTION_KINDS: dict[int, str] = {
     MOTION_CONSTANT_TURN_RATE: "constant_turn_rate",
     MOTION_INERTIAL: "inertial",
     MOTION_INERTIAL_BIAS: "inertial_bias",
+    MOTION_LINEAR: "linear",
 }
 
 SENSOR_RANGE = 1
@@ -95,6 +102,7 @@ SENSOR_POSITION = 3
 SENSOR_STATE_ENTRY = 4
 SENSOR_WHEEL = 5
 SENSOR_RSSI = 6
+SENSOR_LINEAR = 7
 
 #: kind code -> name, for messages and docs.
 SENSOR_KINDS: dict[int, str] = {
@@ -104,6 +112,7 @@ SENSOR_KINDS: dict[int, str] = {
     SENSOR_STATE_ENTRY: "state_entry",
     SENSOR_WHEEL: "wheel",
     SENSOR_RSSI: "rssi",
+    SENSOR_LINEAR: "linear",
 }
 
 

@@ -21,6 +21,10 @@ Signatures (all arrays float64, C-contiguous; nothing is allocated, nothing is v
 random-walk states, which every motion kind handles the same way: copied by ``f``, identity in
 ``F``, variance ``p[1] dt`` in ``Q``). ``u`` is the held control, zeros when there is none
 (the models treat ``u = None`` as zeros); its length is the spec's ``n_control`` (at least 1).
+
+numba's on-disk cache keys a kernel on its own source file only: after editing this module,
+delete the cache files of the kernels that call it (``__pycache__/<module>.*.nbi`` and
+``.nbc`` beside them), otherwise a cached kernel keeps its old copy of these functions.
 """
 
 from __future__ import annotations
@@ -37,8 +41,10 @@ from roboloc.models._spec import (
     MOTION_CONSTANT_VELOCITY,
     MOTION_INERTIAL,
     MOTION_INERTIAL_BIAS,
+    MOTION_LINEAR,
     MOTION_RANDOM_WALK,
     MOTION_UNICYCLE,
+    SENSOR_LINEAR,
     SENSOR_POSITION,
     SENSOR_RANGE,
     SENSOR_RSSI,
@@ -204,6 +210,20 @@ def motion_f(
         out[2] = x[2] + awx * dt
         out[3] = x[3] + awy * dt
         out[4] = wrap_angle(psi + gz * dt)
+    elif kind == MOTION_LINEAR:
+        nb = int(p[0])
+        k = int(p[2])
+        b0 = 3 + 2 * nb * nb
+        for i in range(nb):
+            s = 0.0
+            for j in range(nb):
+                s += p[3 + i * nb + j] * x[j]
+            if k > 0:
+                bu = 0.0
+                for j in range(k):
+                    bu += p[b0 + i * k + j] * u[j]
+                s += bu
+            out[i] = s
 
 
 @_nonrt
@@ -262,6 +282,11 @@ def motion_F(
             for i in range(5):
                 for j in range(3):
                     out[i, 5 + j] = -dt * g[i][j]
+    elif kind == MOTION_LINEAR:
+        nb = int(p[0])
+        for i in range(nb):
+            for j in range(nb):
+                out[i, j] = p[3 + i * nb + j]
 
 
 @_nonrt
@@ -354,6 +379,12 @@ def motion_Q(
         if kind == MOTION_INERTIAL_BIAS:
             for a in range(3):
                 out[5 + a, 5 + a] = p[5 + a] * dt
+    elif kind == MOTION_LINEAR:
+        nb = int(p[0])
+        q0 = 3 + nb * nb
+        for i in range(nb):
+            for j in range(nb):
+                out[i, j] = p[q0 + i * nb + j]
 
 
 # --------------------------------------------------------------------------------------------
@@ -404,6 +435,13 @@ def sensor_h(kind: int, p: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
         d = _anchor_diff(x, p[0], p[1], p[2], int(p[3]), int(p[4]), p[5])[3]
         dd = max(d, p[9])
         out[0] = (p[6] - 10.0 * p[7] * math.log10(dd / p[8])) + p[10]
+    elif kind == SENSOR_LINEAR:
+        m, nn = int(p[0]), int(p[1])
+        for i in range(m):
+            s = 0.0
+            for j in range(nn):
+                s += p[2 + i * nn + j] * x[j]
+            out[i] = s
 
 
 @_nonrt
@@ -451,3 +489,8 @@ def sensor_H(kind: int, p: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
             out[0, 1] = c * dy
             if dims == 3:
                 out[0, 2] = c * dz
+    elif kind == SENSOR_LINEAR:
+        m, nn = int(p[0]), int(p[1])
+        for i in range(m):
+            for j in range(nn):
+                out[i, j] = p[2 + i * nn + j]
