@@ -509,3 +509,28 @@ def test_scenario_campaign_uses_the_scenario_setup(tmp_path: Path) -> None:
     assert "simulated" in nm.reference
     with pytest.raises(ConfigError, match="scenario"):
         simulate_campaign_to_dir("imu", tmp_path / "i", seed=1, scenario=sp)
+
+
+def test_fresh_log_carries_the_scale_term() -> None:
+    """simulate_uwb_log adds offset + scale x true distance per anchor: regressing its range
+    errors (against the log's own truth and anchors) on the distance recovers both."""
+    from roboloc.calibrate.protocols import simulate_uwb_log
+
+    tr = UwbTruth(anchor_scale={"A1": 0.02, "A3": -0.01})
+    log = simulate_uwb_log(tr, seed=4, duration=60.0)
+    rng = log.tables["uwb_range"]
+    tc = log.tables["truth_clean"]
+    px = np.interp(rng["t"], tc["t"], tc["x"])
+    py = np.interp(rng["t"], tc["t"], tc["y"])
+    anc = log.anchors.set_index("anchor_id").loc[rng["anchor_id"], ["x", "y", "z"]].to_numpy()
+    d = np.sqrt((px - anc[:, 0]) ** 2 + (py - anc[:, 1]) ** 2 + (tr.tag_height - anc[:, 2]) ** 2)
+    e = rng["range_m"].to_numpy() - d
+    for a in ("A1", "A2", "A3", "A4"):
+        m = (rng["anchor_id"] == a).to_numpy()
+        f = fit_range_error(d[m], e[m], correlated=False).fits["linear"]
+        sc = tr.anchor_scale.get(a, 0.0)
+        assert f.scale_ci[0] <= sc <= f.scale_ci[1], (a, f.scale_ci)
+        assert f.offset_ci[0] <= tr.anchor_bias[a] <= f.offset_ci[1], (a, f.offset_ci)
+    assert log.meta["anchor_scale"] == {"A1": 0.02, "A3": -0.01}
+    with pytest.raises(ConfigError, match="anchor_sigma"):
+        simulate_uwb_log(UwbTruth(anchor_sigma={"A1": 0.1}), seed=1, duration=2.0)

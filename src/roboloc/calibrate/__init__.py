@@ -3,7 +3,8 @@
 Statistics of errors against a reference system (:mod:`~roboloc.calibrate.stats`), family
 fits and outlier / NLOS flags (:mod:`~roboloc.calibrate.fit`), Allan deviation of static IMU
 records (:mod:`~roboloc.calibrate.allan`), the noise-model file
-(:mod:`~roboloc.calibrate.noisefile`), the technique advisor
+(:mod:`~roboloc.calibrate.noisefile`), range-dependent UWB error models with outlier and NLOS
+screening for uncleaned data (:mod:`~roboloc.calibrate.rangemodel`), the technique advisor
 (:mod:`~roboloc.calibrate.advisor`), EM estimation of Q and R without a reference
 (:mod:`~roboloc.calibrate.em`), the three protocols of Section V as simulated campaigns and
 their analyses (:mod:`~roboloc.calibrate.protocols`), figures
@@ -39,7 +40,7 @@ from roboloc.calibrate.fit import (
     fit_student_t,
     flag_outliers,
 )
-from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
+from roboloc.calibrate.noisefile import NoiseModel, RangeModel, SensorNoise
 from roboloc.calibrate.protocols import (
     ImuCalibration,
     ImuTruth,
@@ -55,9 +56,19 @@ from roboloc.calibrate.protocols import (
     fit_variance_relation,
     simulate_imu_campaign,
     simulate_process_campaign,
+    simulate_scenario_uwb_campaign,
     simulate_static_imu,
     simulate_uwb_campaign,
     simulate_uwb_log,
+)
+from roboloc.calibrate.rangemodel import (
+    NlosScreen,
+    RangeErrorFit,
+    RangeModelFit,
+    fit_range_error,
+    screen_anchor_nlos,
+    screen_nlos,
+    screen_range_rows,
 )
 from roboloc.calibrate.recorded import (
     LiasLinkCalibration,
@@ -92,12 +103,16 @@ __all__ = [
     "LiasLinkCalibration",
     "LinearGaussianSSM",
     "ModelDescription",
+    "NlosScreen",
     "NoiseModel",
     "NoiseParameters",
     "NormalityTest",
     "OutlierResult",
     "ProcessCalibration",
     "ProcessTruth",
+    "RangeErrorFit",
+    "RangeModel",
+    "RangeModelFit",
     "RelationFit",
     "SensorFinding",
     "SensorNoise",
@@ -121,6 +136,7 @@ __all__ = [
     "fit_families",
     "fit_mixture2",
     "fit_normal",
+    "fit_range_error",
     "fit_skew_normal",
     "fit_student_t",
     "fit_variance_relation",
@@ -133,10 +149,14 @@ __all__ = [
     "qr_standard_errors",
     "read_calibration_csv",
     "read_campaign",
+    "screen_anchor_nlos",
+    "screen_nlos",
+    "screen_range_rows",
     "shapiro_wilk",
     "simulate_campaign_to_dir",
     "simulate_imu_campaign",
     "simulate_process_campaign",
+    "simulate_scenario_uwb_campaign",
     "simulate_static_imu",
     "simulate_uwb_campaign",
     "simulate_uwb_log",

@@ -8,6 +8,8 @@ global backend change) and returns it; :func:`save_figure` writes it as PNG.
 * :func:`qq_plot` -- normal QQ plot;
 * :func:`spatial_map` -- per-point bias or spread over the UWB grid with the anchors;
 * :func:`process_vs_speed` -- per-configuration sigma vs speed with CIs and the fitted relation;
+* :func:`range_error_plot` -- UWB LOS error per distance bin and anchor with the selected
+  range-error model ``offset + scale d``;
 * :func:`allan_plot` -- Allan deviation with the white-noise line and the bias-instability floor;
 * :func:`save_calibration_figures` -- all figures of one calibration into a folder.
 """
@@ -35,6 +37,7 @@ __all__ = [
     "error_histogram",
     "process_vs_speed",
     "qq_plot",
+    "range_error_plot",
     "save_calibration_figures",
     "save_figure",
     "spatial_map",
@@ -198,6 +201,35 @@ def process_vs_speed(calib: ProcessCalibration, axis: str = "x") -> Figure:
     return fig
 
 
+def range_error_plot(calib: UwbCalibration) -> Figure:
+    """LOS range error against the reference distance, per anchor: the distance-bin means with
+    their 95 % t intervals (``UwbCalibration.per_bin``) and the selected model's line over the
+    fitted distance span (m)."""
+    fig = _figure(7.0, 4.5)
+    ax = fig.add_subplot(1, 1, 1)
+    pb = calib.per_bin
+    for i, (a, rf) in enumerate(sorted(calib.range_fits.items())):
+        col = f"C{i % 10}"
+        b = pb[pb["anchor_id"] == a] if len(pb) else pb
+        if len(b):
+            n = b["n"].to_numpy(float) - b["n_nlos"].to_numpy(float)
+            half = (
+                sps.t.ppf(0.975, np.maximum(n - 1, 1))
+                * b["std"].to_numpy(float)
+                / np.sqrt(np.maximum(n, 1))
+            )
+            ax.errorbar(b["d_mean"], b["mean"], yerr=half, fmt="o", color=col, ms=4, capsize=2)
+        dd = np.linspace(rf.d_min, rf.d_max, 50)
+        f = rf.best
+        ax.plot(dd, f.mean(dd), color=col, label=f"{a}: {rf.selected} (sigma {f.sigma:.3g} m)")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_xlabel("reference distance d (m)")
+    ax.set_ylabel("LOS error measured - reference (m)")
+    ax.set_title(f"UWB range error per anchor, model chosen by {calib.criterion.upper()}")
+    ax.legend(fontsize=8)
+    return fig
+
+
 def allan_plot(
     taus: ArrayLike, adev: ArrayLike, params: NoiseParameters | None = None, *, title: str = ""
 ) -> Figure:
@@ -305,6 +337,8 @@ def save_calibration_figures(
             )
         )
         paths.append(save_figure(qq_plot(err, title="UWB range error, pooled"), out / "uwb_qq.png"))
+        if getattr(uc, "range_fits", None):
+            paths.append(save_figure(range_error_plot(uc), out / "uwb_range_vs_distance.png"))
         if {"x", "y"} <= set(uc.spatial.columns):
             for value in ("bias", "spread", "bias_corrected"):
                 paths.append(

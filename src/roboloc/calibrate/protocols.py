@@ -2167,14 +2167,16 @@ def simulate_uwb_log(
     The robot drives a smooth random closed curve through the lab
     (:func:`roboloc.sim.simulate.simulate`, trajectory ``smooth_random``); ranges to every anchor
     of ``truth.world`` at ``rate_hz`` with N(0, sigma^2) noise, then each anchor's true bias
-    ``truth.anchor_bias`` is added to its ranges (the simulator has one family for all anchors).
+    ``truth.anchor_bias`` is added to its ranges, and ``truth.anchor_scale`` times the true
+    3-D tag-anchor distance (the simulator has one family for all anchors, so
+    ``anchor_sigma`` is refused).
     Obstacles of the world act as in the campaign (``nlos_bias`` plus an exponential extra path
     of mean ``nlos_extra_mean``).
 
     Returns
     -------
     roboloc.io.log.Log
-        ``meta["anchor_bias"]`` records the biases added.
+        ``meta["anchor_bias"]`` (and ``meta["anchor_scale"]``) record the errors added.
     """
     from roboloc.sim.scenario import parse_scenario
     from roboloc.sim.simulate import simulate
@@ -2215,12 +2217,31 @@ def simulate_uwb_log(
     }
     if tr.world.name != "paper_lab" or heights:
         raise ConfigError("simulate_uwb_log: supports the paper lab with one anchor height only")
+    if tr.anchor_sigma:
+        raise ConfigError(
+            "simulate_uwb_log: per-anchor sigma (anchor_sigma) is not supported; the log "
+            "simulator has one noise family for all anchors"
+        )
     log = simulate(parse_scenario(doc), int(seed))
     rng = log.tables["uwb_range"].copy()
     rng["range_m"] = rng["range_m"] + rng["anchor_id"].map(
         {k: float(v) for k, v in tr.anchor_bias.items()}
     ).astype(float)
+    if any(float(v) != 0.0 for v in tr.anchor_scale.values()):
+        tc = log.tables["truth_clean"]
+        tt = tc["t"].to_numpy(float)
+        tu = rng["t"].to_numpy(float)
+        p = np.column_stack(
+            [np.interp(tu, tt, tc[c].to_numpy(float)) for c in ("x", "y")]
+            + [np.full(tu.size, float(tr.tag_height))]
+        )
+        anc = np.array([tr.world.anchor(str(a)).position for a in rng["anchor_id"]])
+        d_true = np.linalg.norm(p - anc, axis=1)
+        sc = rng["anchor_id"].map({k: float(v) for k, v in tr.anchor_scale.items()})
+        rng["range_m"] = rng["range_m"] + sc.fillna(0.0).to_numpy(float) * d_true
     tables = dict(log.tables)
     tables["uwb_range"] = rng
     meta = {**log.meta, "anchor_bias": {k: float(v) for k, v in tr.anchor_bias.items()}}
+    if tr.anchor_scale:
+        meta["anchor_scale"] = {k: float(v) for k, v in tr.anchor_scale.items()}
     return replace(log, tables=tables, meta=meta)
