@@ -362,8 +362,12 @@ def test_glitch_rows_are_excluded_not_refused(
     path = tmp_path / "glitch.csv"
     df.to_csv(path, index=False)
     with caplog.at_level(logging.WARNING, logger="roboloc.calibrate.cli"):
-        out = calibrate_from_cli("uwb", path, tmp_path / "noise.toml", n_boot=100)
+        out = calibrate_from_cli(
+            "uwb", path, tmp_path / "noise.toml", figures=tmp_path / "figs", n_boot=100
+        )
     doc = json.loads((tmp_path / "calibration.json").read_text())
+    names = {Path(f).name for f in doc["figures"]}
+    assert {"uwb_hist.png", "uwb_qq.png", "uwb_range_vs_distance.png"} <= names
     o = doc["outliers"]
     assert o["n_rows"] == 240 and o["n_excluded"] == 4
     assert o["by_reason"] == {"above_max": 1, "gross": 1, "nan": 1, "non_positive": 1}

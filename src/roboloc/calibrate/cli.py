@@ -866,7 +866,10 @@ def calibrate_from_cli(
                 .rename(columns={"anchor_x": "x", "anchor_y": "y"}).reset_index()
             )  # fmt: skip
         figs = [
-            str(p) for p in save_calibration_figures(kind, calib, table, figures, anchors=anchors)
+            str(p)
+            for p in save_calibration_figures(
+                kind, calib, table, figures, anchors=anchors, range_model=True
+            )
         ]
     doc = {
         "format": JSON_FORMAT,

@@ -260,6 +260,7 @@ def save_calibration_figures(
     out_dir: str | Path,
     *,
     anchors: Any = None,
+    range_model: bool = False,
 ) -> list[Path]:
     """All figures of one calibration as PNGs in ``out_dir``; returns the paths written.
 
@@ -273,6 +274,8 @@ def save_calibration_figures(
         Folder (created).
     anchors : optional
         Anchor positions for the UWB map (see :func:`spatial_map`).
+    range_model : bool
+        UWB: also ``uwb_range_vs_distance.png`` (:func:`range_error_plot`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -337,7 +340,7 @@ def save_calibration_figures(
             )
         )
         paths.append(save_figure(qq_plot(err, title="UWB range error, pooled"), out / "uwb_qq.png"))
-        if getattr(uc, "range_fits", None):
+        if range_model and getattr(uc, "range_fits", None):
             paths.append(save_figure(range_error_plot(uc), out / "uwb_range_vs_distance.png"))
         if {"x", "y"} <= set(uc.spatial.columns):
             for value in ("bias", "spread", "bias_corrected"):
