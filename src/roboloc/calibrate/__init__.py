@@ -73,6 +73,7 @@ from roboloc.calibrate.rangemodel import (
 from roboloc.calibrate.recorded import (
     LiasLinkCalibration,
     UtilStaticCalibration,
+    lias_calibration_table,
     lias_link_calibration,
     util_static_calibration,
 )
@@ -143,6 +144,7 @@ __all__ = [
     "flag_outliers",
     "kalman_loglik",
     "kalman_smooth",
+    "lias_calibration_table",
     "lias_link_calibration",
     "mardia",
     "noise_parameters",

@@ -37,6 +37,7 @@ from roboloc.rng import spawn
 __all__ = [
     "LiasLinkCalibration",
     "UtilStaticCalibration",
+    "lias_calibration_table",
     "lias_link_calibration",
     "lias_link_errors",
     "util_static_calibration",
@@ -244,6 +245,29 @@ def lias_link_errors(
     out["true_m"] = np.linalg.norm(P - anc, axis=1)
     out["tag"] = tag
     return out
+
+
+def lias_calibration_table(
+    tag: int, *, session: str = "dynamic_fast", root: str | os.PathLike[str] | None = None
+) -> pd.DataFrame:
+    """One LIAS tag's ranges in the calibration CSV format, for ``roboloc calibrate uwb``.
+
+    A moving platform against motion capture: no ``point_id``; ``t`` (s), ``anchor_id``,
+    ``reference`` (the 3-D mocap distance of :func:`lias_link_errors`, m), ``measured`` (the
+    UWB range, m), ``reference_system``; rows in recording order (the serial correlation is
+    estimated along them).
+    """
+    e = lias_link_errors(tag, session=session, root=root)
+    out = pd.DataFrame(
+        {
+            "t": e["t"].to_numpy(float),
+            "anchor_id": e["anchor_id"].astype(str).to_numpy(),
+            "reference": e["true_m"].to_numpy(float),
+            "measured": e["range_m"].to_numpy(float),
+        }
+    )
+    out["reference_system"] = "LIAS motion capture (tag pose interpolated to the range stamps)"
+    return out.sort_values(["anchor_id", "t"], kind="stable").reset_index(drop=True)
 
 
 @dataclass(frozen=True)
