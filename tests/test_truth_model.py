@@ -23,10 +23,12 @@ from roboloc.eval.truth import (
     Q_FISHER,
     Q_MOTION,
     Q_NLOS,
+    Q_NLOS_FISHER,
     REASON_NO_TRUTH,
     bound_model_for,
     fisher_equivalent,
     fisher_information,
+    fisher_of_sum,
     pcrlb_for_estimate,
     read_truth,
     true_bound,
@@ -34,7 +36,7 @@ from roboloc.eval.truth import (
 )
 from roboloc.io import read_log
 from roboloc.io.modelspec import model_from_dict, model_to_dict
-from roboloc.models.noise import Gaussian1D, GaussianMixture2, StudentT
+from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT
 from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import TRUTH_FILE, load_scenario, parse_scenario, simulate_to_dir
 
@@ -225,7 +227,7 @@ def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
     """The bound is the PCRLB of the stored true sensors (Gaussian: no substitution)."""
     _, out = lab
     est = _est(out, 0.3)
-    tb = true_bound(out, est.stream)
+    tb = true_bound(out, est.stream, nlos="los")
     assert not isinstance(tb, str)
     stored = true_model(out)
     assert stored is not None
@@ -241,6 +243,39 @@ def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
     B = pcrlb_for_run(m, est.stream, tt, X, stored.prior.cov, t0=stored.t0, backend="reference")
     np.testing.assert_allclose(tb.bound, B, rtol=1e-9, atol=1e-15)
     assert Q_BIAS in tb.label and Q_NLOS in tb.label and Q_MOTION in tb.label
+    # the exact NLOS treatment: less information on the blocked A2 epochs, never more
+    ex = true_bound(out, est.stream)
+    assert not isinstance(ex, str) and Q_NLOS_FISHER in ex.label and Q_NLOS not in ex.label
+    np.testing.assert_array_equal(ex.t, tb.t)
+    tr_los = np.trace(tb.bound[:, :2, :2], axis1=1, axis2=2)
+    tr_ex = np.trace(ex.bound[:, :2, :2], axis1=1, axis2=2)
+    assert np.all(tr_ex >= tr_los * (1 - 1e-12))
+    assert np.mean(tr_ex) > 1.05 * np.mean(tr_los)
+    # at the epochs the bound is read off; between them it is predicted and only grows
+    np.testing.assert_array_equal(ex.position_at(ex.t), ex.bound[:, :2, :2])
+    mid = 0.5 * (ex.t[:-1] + ex.t[1:])
+    tr_mid = np.trace(ex.position_at(mid), axis1=1, axis2=2)
+    assert np.all(tr_mid >= tr_ex[:-1])
+
+
+def test_fisher_of_gaussian_plus_exponential_delay() -> None:
+    """Noise N(0, s^2) + an exponential NLOS delay: the exponentially modified Gaussian of
+    scipy, its score by finite differences of scipy's logpdf, integrated independently."""
+    s, mean = 0.1, 0.3
+    got = fisher_of_sum([(1.0, Gaussian1D(s)), (1.0, Nlos(mean))])
+    dist = stats.exponnorm(K=mean / s, loc=0.0, scale=s)
+    e = np.linspace(-1.5, 6.0, 300001)
+    h = 1e-6
+    score = (dist.logpdf(e + h) - dist.logpdf(e - h)) / (2 * h)
+    ref = np.trapezoid(score**2 * dist.pdf(e), e)
+    assert got == pytest.approx(ref, rel=1e-4)
+    # Stam: 1/J(X+Y) >= 1/J(X) + 1/J(Y); with J(Gamma k=100) finite
+    j = fisher_of_sum([(1.0, Gaussian1D(s)), (1.0, Nlos(1.0, 0.1))])
+    assert j <= 1.0 / (s**2 + 1.0 / fisher_information(Nlos(1.0, 0.1)))
+    # Gaussian + Gaussian is Gaussian with the summed variance; the sign does not matter
+    assert fisher_of_sum([(1.0, Gaussian1D(s)), (-1.0, Gaussian1D(0.2, 1.0))]) == pytest.approx(
+        1.0 / (s**2 + 0.04), rel=1e-7
+    )
 
 
 def test_labels_and_fisher() -> None:

@@ -14,8 +14,12 @@ computed under and says which bound it is:
   measurement term of the PCRLB is E[H' I_e H] with I_e the location Fisher information of the
   noise density, so the noise is replaced by the Gaussian of equal Fisher information
   (:data:`Q_FISHER`; Student-t: I = (nu + 1) / ((nu + 3) s^2); mixture: by quadrature);
-- NLOS epochs: the blocked links keep their line-of-sight information (:data:`Q_NLOS`); more
-  information than they have, so the result is a (looser) lower bound;
+- NLOS epochs: by default (:func:`true_bound` with ``nlos="fisher"``) each blocked
+  anchor-epoch gets the Fisher information of its actual error, noise + constant obstacle
+  delay + Gamma extra path (TDOA: +- the two links' extras), by quadrature of the convolved
+  density (:func:`fisher_of_sum`; :data:`Q_NLOS_FISHER`); with ``nlos="los"`` the blocked links
+  keep their line-of-sight information (:data:`Q_NLOS`): more information than they have, so a
+  looser lower bound (but the one fixed model :func:`bound_model_for` returns);
 - the trajectory is a planned path: the motion is a constant-velocity model with the PSD
   fitted to the path (:data:`Q_MOTION`);
 - log sensors the bound's state cannot hold (IMU, odometry): :data:`Q_WITHOUT`.
@@ -43,10 +47,11 @@ from numpy.typing import ArrayLike, NDArray
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError
-from roboloc.eval.bounds import pcrlb_for_run
+from roboloc.eval.association import interpolate_states
+from roboloc.eval.bounds import Epoch, epoch_schedule, pcrlb, pcrlb_for_run
 from roboloc.io.log import Log, read_log
 from roboloc.io.modelspec import StoredModel, model_from_dict, read_model
-from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT
+from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT, noise_from_dict
 
 __all__ = [
     "LABEL_GIVEN",
@@ -55,6 +60,7 @@ __all__ = [
     "Q_FISHER",
     "Q_MOTION",
     "Q_NLOS",
+    "Q_NLOS_FISHER",
     "Q_WITHOUT",
     "REASON_NO_TRUTH",
     "TRUTH_FILE",
@@ -63,6 +69,7 @@ __all__ = [
     "bound_model_for",
     "fisher_equivalent",
     "fisher_information",
+    "fisher_of_sum",
     "pcrlb_for_estimate",
     "read_truth",
     "true_bound",
@@ -79,6 +86,9 @@ LABEL_GIVEN = "PCRLB under the given noise model (not the log's true model)"
 Q_BIAS = "sensor biases treated as known"
 Q_FISHER = "non-Gaussian noise as the Gaussian of equal Fisher information"
 Q_NLOS = "NLOS links at line-of-sight information (a looser bound)"
+Q_NLOS_FISHER = (
+    "NLOS anchor-epochs with the Fisher information of their noise plus the random NLOS delay"
+)
 Q_MOTION = "motion: constant velocity fitted to the planned path"
 Q_WITHOUT = "without {kinds} (an estimator using them may go below it)"
 REASON_NO_TRUTH = (
@@ -207,6 +217,50 @@ def fisher_equivalent(noise: Any) -> Gaussian1D:
     return Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(noise.mean))
 
 
+def _grid_pdf(fam: Any, e: Array) -> Array:
+    return np.exp(np.asarray(fam.logpdf(e), dtype=np.float64))
+
+
+def fisher_of_sum(terms: Iterable[tuple[float, Any]]) -> float:
+    """Location Fisher information of ``sum_i sign_i * e_i``, e_i independent noise families.
+
+    The density of the sum is the convolution of the (reflected, for sign -1) densities on a
+    common grid (step = smallest scale / 60, span +-14 sd about each mean); I = int p'^2 / p by
+    finite differences and the trapezoid rule. Used for an NLOS link: Gaussian noise + a
+    Gamma extra path (``Nlos``); a Gaussian term makes the sum smooth, so I is finite.
+
+    Parameters
+    ----------
+    terms : iterable of (sign, family)
+        sign +1 or -1 and a family with ``logpdf``, ``mean`` and ``var``.
+    """
+    ts = [(float(sg), f) for sg, f in terms]
+    if len(ts) == 1 and ts[0][1].family != "nlos":
+        return fisher_information(ts[0][1])
+    sds = [math.sqrt(f.var) for _, f in ts]
+    h = min(sds) / 60.0
+    dens: list[Array] = []
+    for (sg, f), sd in zip(ts, sds, strict=True):
+        lo = f.mean - 14.0 * sd
+        if f.family == "nlos":
+            lo = 0.0
+        hi = f.mean + 14.0 * sd
+        m = int(np.ceil((hi - lo) / h)) + 1
+        e = lo + h * np.arange(m)
+        p = _grid_pdf(f, e)
+        if f.family == "nlos" and f.shape_k <= 1.0:
+            p[0] = _grid_pdf(f, np.array([0.5 * h]))[0]  # integrable spike at 0
+        p = p / (np.sum(p) * h)
+        dens.append(p if sg > 0 else p[::-1])
+    p = dens[0]
+    for q in dens[1:]:
+        p = np.convolve(p, q) * h
+    dp = np.gradient(p, h)
+    ok = p > 1e-300 * max(float(np.max(p)), 1e-300)
+    f = np.where(ok, dp**2 / np.where(ok, p, 1.0), 0.0)
+    return float(np.trapezoid(f, dx=h))
+
+
 # --------------------------------------------------------------------------------------------
 # choosing the bound
 
@@ -330,7 +384,11 @@ class TrueBound:
     label : str
         Which bound it is (:func:`bound_model_for`).
     prior_cov : ndarray, shape (n, n)
-        The true model's prior covariance (the bound before the first epoch).
+        The true model's prior covariance (at ``t0``).
+    motion : MotionModel or None
+        The bound's motion model, to predict the bound to times between epochs.
+    t0 : float or None
+        Time of the prior, s.
     """
 
     t: Array
@@ -338,6 +396,8 @@ class TrueBound:
     state_names: tuple[str, ...]
     label: str
     prior_cov: Array
+    motion: Any = None
+    t0: float | None = None
 
     @property
     def dims(self) -> int:
@@ -345,17 +405,35 @@ class TrueBound:
         return len(self.state_names) // 2
 
     def position_at(self, times: ArrayLike) -> Array:
-        """Position block of the bound at ``times``, shape (N, d, d): the bound of the last
-        epoch at or before each time (no lower value than the true one after a prediction is
-        possible, so this stays a lower bound); the prior before the first epoch."""
+        """Position block of the bound at ``times``, shape (N, d, d).
+
+        The bound of the last epoch at or before each time, predicted to it through the
+        motion model (B(t) = F B_k F' + Q(t - t_k): the PCRLB at t given the measurements up
+        to t_k, exact for the linear constant-velocity bound motion); before the first epoch
+        the prior predicted from ``t0``. Without a motion model the epoch's bound is held
+        (a lower value, so still a lower bound).
+        """
         tq = np.asarray(times, dtype=np.float64)
         d = self.dims
-        k = np.searchsorted(self.t, tq + 1e-9 * np.maximum(1.0, np.abs(tq)), side="right") - 1
-        out = np.empty((tq.size, d, d))
+        tol = 1e-9 * max(1.0, float(np.max(np.abs(tq)))) if tq.size else 0.0
+        k = np.searchsorted(self.t, tq + tol, side="right") - 1
+        n = self.bound.shape[1]
+        base = np.empty((tq.size, n, n))
         ok = k >= 0
-        out[ok] = self.bound[k[ok], :d, :d]
-        out[~ok] = self.prior_cov[:d, :d]
-        return out
+        base[ok] = self.bound[k[ok]]
+        base[~ok] = self.prior_cov
+        t_from = np.where(ok, self.t[np.maximum(k, 0)], self.t[0] if self.t0 is None else self.t0)
+        dt = np.maximum(tq - t_from, 0.0)
+        if self.motion is not None:
+            dtr = np.round(dt, 9)
+            for v in np.unique(dtr):
+                if v <= 0.0:
+                    continue
+                sel = dtr == v
+                F = np.asarray(self.motion.F(None, None, float(v)), dtype=np.float64)
+                Q = np.asarray(self.motion.Q(None, None, float(v)), dtype=np.float64)
+                base[sel] = np.einsum("ij,kjl,ml->kim", F, base[sel], F) + Q
+        return np.ascontiguousarray(base[:, :d, :d])
 
 
 def _true_states(lg: Log, dims: int) -> tuple[Array, Array]:
@@ -371,11 +449,74 @@ def _true_states(lg: Log, dims: int) -> tuple[Array, Array]:
     return t, np.hstack([p, v])
 
 
+def _nlos_masks(truth: Mapping[str, Any], kind: str, te: Array) -> dict[str, Array]:
+    """anchor -> whether its link is NLOS at each epoch time ``te`` (from the stored intervals)."""
+    out: dict[str, Array] = {}
+    per = dict(dict(truth.get("sensors", {})).get(kind, {}).get("per_anchor", {}))
+    tol = 1e-9 * max(1.0, float(np.max(np.abs(te)))) if te.size else 0.0
+    for a, e in per.items():
+        m = np.zeros(te.size, dtype=bool)
+        for t0, t1, *_ in e.get("nlos_intervals_s", []):
+            m |= (te >= float(t0) - tol) & (te <= float(t1) + tol)
+        out[str(a)] = m
+    return out
+
+
+def _nlos_schedule(
+    truth: Mapping[str, Any], true_sensors: Mapping[str, Any], eps: list[Epoch]
+) -> tuple[list[Epoch], int]:
+    """The schedule with every NLOS anchor-epoch's sensor given its Fisher-equivalent noise;
+    and the number of updates so changed."""
+    te = np.array([e.t for e in eps])
+    masks = {k: _nlos_masks(truth, k, te) for k in ("uwb_range", "uwb_tdoa")}
+    fams: dict[str, Any] = {}
+    for k in ("uwb_range", "uwb_tdoa"):
+        nl = dict(truth.get("sensors", {})).get(k, {}).get("nlos")
+        fams[k] = None if nl is None else noise_from_dict(nl, where=f"{TRUTH_FILE}: {k}.nlos")
+    cache: dict[tuple[str, bool, bool], Any] = {}
+    changed = 0
+    out: list[Epoch] = []
+    for i, ep in enumerate(eps):
+        ups = []
+        for name, sensor, z in ep.updates:
+            kind = _kind(name)
+            if kind not in masks or fams[kind] is None:
+                ups.append((name, sensor, z))
+                continue
+            ids = name.split("/", 1)[1].split("-")
+            if kind == "uwb_range":
+                blk_b, blk_r = bool(masks[kind].get(ids[0], np.zeros(te.size, bool))[i]), False
+            else:
+                ref, b = ids[0], ids[-1]
+                mk = masks[kind]
+                blk_b = bool(mk[b][i]) if b in mk else False
+                blk_r = bool(mk[ref][i]) if ref in mk else False
+            if not (blk_b or blk_r):
+                ups.append((name, sensor, z))
+                continue
+            key = (name, blk_b, blk_r)
+            if key not in cache:
+                true_fam = true_sensors[name].noise
+                terms: list[tuple[float, Any]] = [(1.0, true_fam)]
+                if blk_b:
+                    terms.append((1.0, fams[kind]))
+                if blk_r:
+                    terms.append((-1.0, fams[kind]))
+                info = fisher_of_sum(terms)
+                eq = Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(sensor.noise.mean))
+                cache[key] = dataclasses.replace(sensor, noise=eq)
+            ups.append((name, cache[key], z))
+            changed += 1
+        out.append(Epoch(ep.t, ep.dt, ep.u, ups))
+    return out, changed
+
+
 def true_bound(
     log_dir: str | os.PathLike[str],
     stream: Stream,
     *,
     sensors_used: Iterable[str] | None = None,
+    nlos: str = "fisher",
 ) -> TrueBound | str:
     """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
 
@@ -383,11 +524,20 @@ def true_bound(
     bound's state cannot hold are left out, see the label). ``sensors_used`` defaults to the
     sensors of ``stream``.
 
+    Parameters
+    ----------
+    nlos : {"fisher", "los"}
+        NLOS anchor-epochs: ``"fisher"`` gives each the Fisher information of its true error
+        (module docstring; reference recursion over the schedule); ``"los"`` keeps the
+        line-of-sight information (the fixed model of :func:`bound_model_for`; compiled).
+
     Returns
     -------
     TrueBound, or str
         The one-line reason when there is no bound.
     """
+    if nlos not in ("fisher", "los"):
+        raise ConfigError(f"nlos: expected 'fisher' or 'los', got {nlos!r}")
     lg = read_log(Path(log_dir))
     truth = read_truth(log_dir)
     if truth is None:
@@ -412,9 +562,26 @@ def true_bound(
     )
     dims = int(truth["dims"])
     tt, X = _true_states(lg, dims)
-    B = pcrlb_for_run(model, sub, tt, X, stored.prior.cov, t0=stored.t0)
     te = np.unique(sub.times)
-    return TrueBound(te, B, tuple(truth.get("state_names", ())), label, stored.prior.cov)
+    names_state = tuple(truth.get("state_names", ()))
+    if nlos == "fisher" and Q_NLOS in label:
+        eps = epoch_schedule(model, sub, t0=stored.t0)
+        eps, _ = _nlos_schedule(truth, stored.model.sensors, eps)
+        label = label.replace(Q_NLOS, Q_NLOS_FISHER)
+        t_first = float(eps[0].t) if stored.t0 is None else float(stored.t0)
+        if tt[0] > t_first or tt[-1] < eps[-1].t:
+            raise DataError(
+                f"{log_dir}: the true trajectory spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the "
+                f"run spans [{t_first:.6f}, {eps[-1].t:.6f}] s"
+            )
+        te = np.array([e.t for e in eps])
+        Xe = interpolate_states(te, tt, X)
+        x0 = interpolate_states(np.array([t_first]), tt, X)[0]
+        J0 = np.linalg.inv(stored.prior.cov)
+        B = pcrlb(model.motion, eps, Xe, 0.5 * (J0 + J0.T), x0=x0)
+        return TrueBound(te, B, names_state, label, stored.prior.cov, model.motion, stored.t0)
+    B = pcrlb_for_run(model, sub, tt, X, stored.prior.cov, t0=stored.t0)
+    return TrueBound(te, B, names_state, label, stored.prior.cov, model.motion, stored.t0)
 
 
 def pcrlb_for_estimate(
@@ -423,6 +590,8 @@ def pcrlb_for_estimate(
     est_t: ArrayLike,
     n: int,
     pos_idx: ArrayLike,
+    *,
+    nlos: str = "fisher",
 ) -> tuple[Array | None, str]:
     """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
     result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
@@ -439,8 +608,10 @@ def pcrlb_for_estimate(
         The estimate's state dimension.
     pos_idx : array_like of int, shape (d,)
         The estimate's position entries.
+    nlos : {"fisher", "los"}
+        As :func:`true_bound`.
     """
-    tb = true_bound(log_dir, stream)
+    tb = true_bound(log_dir, stream, nlos=nlos)
     if isinstance(tb, str):
         return None, tb
     idx = np.asarray(pos_idx, dtype=np.int64)
