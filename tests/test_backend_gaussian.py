@@ -593,25 +593,8 @@ def test_schedule_of_a_long_stream_is_columnar() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# the generic linear kinds (for LinearMotion / LinearSensor once they carry compiled_spec)
+# the generic linear kinds: LinearMotion / LinearSensor
 # --------------------------------------------------------------------------------------------
-
-
-def _linear_motion_spec(lm: Any) -> Any:
-    from roboloc.models import _spec
-
-    n = lm.dim
-    B = lm.B_mat
-    k = 0 if B is None else int(B.shape[1])
-    own = [k, *np.ravel(lm.F_mat), *np.ravel(lm.Q_mat), *([] if B is None else np.ravel(B))]
-    return _spec.motion_spec(_spec.MOTION_LINEAR, own, n, k, (), True)
-
-
-def _linear_sensor_spec(ls: Any) -> Any:
-    from roboloc.models import _spec
-
-    m, n = ls.H_mat.shape
-    return _spec.sensor_spec(_spec.SENSOR_LINEAR, [m, n, *np.ravel(ls.H_mat)], m, ls.R_mat, True)
 
 
 def test_linear_kinds_equal_linear_models() -> None:
@@ -623,7 +606,8 @@ def test_linear_kinds_equal_linear_models() -> None:
     Q = np.diag([0.1, 0.2, 0.3])
     lm = LinearMotion(F, Q, B_mat=rng.standard_normal((3, 2)))
     ls = LinearSensor(rng.standard_normal((2, 3)), np.diag([0.5, 0.4]))
-    ms, ss = _linear_motion_spec(lm), _linear_sensor_spec(ls)
+    ms, ss = lm.compiled_spec(), ls.compiled_spec()
+    assert ms is not None
     x, u = rng.standard_normal(3), rng.standard_normal(2)
     out, Fo, Qo = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
     b.motion_f(ms.kind, ms.params, x, u, 0.2, out)
@@ -638,17 +622,7 @@ def test_linear_kinds_equal_linear_models() -> None:
     np.testing.assert_allclose(h, ls.h(x), rtol=0, atol=1e-12)
     np.testing.assert_allclose(H, ls.H(x), rtol=0, atol=0)
 
-    class SpecMotion(LinearMotion):
-        def compiled_spec(self) -> Any:
-            return _linear_motion_spec(self)
-
-    class SpecSensor(LinearSensor):
-        def compiled_spec(self) -> Any:
-            return _linear_sensor_spec(self)
-
-    model = StateSpaceModel(
-        SpecMotion(F, Q, B_mat=lm.B_mat), {"z": SpecSensor(ls.H_mat, ls.R_mat)}, controls={"u"}
-    )
+    model = StateSpaceModel(lm, {"z": ls}, controls={"u"})
     ms_: list[Measurement] = []
     for k in range(30):
         ms_.append(Measurement(0.1 * k, "z", rng.standard_normal(2)))

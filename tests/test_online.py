@@ -61,7 +61,7 @@ def test_online_particle_filter_is_bit_identical_to_batch():
     stream = Stream.merge(per)
     prior = Gaussian([2.5, 2.5, 0.0], np.diag([0.1, 0.1, 0.05]))
     pf = ParticleFilter(n_particles=300)
-    batch = run_filter(pf, model, prior, stream, rng=np.random.default_rng(5))
+    batch = run_filter(pf, model, prior, stream, rng=np.random.default_rng(5), backend="reference")
     online = OnlineFilter(pf, model, prior, t0=0.0, rng=np.random.default_rng(5))
     for m in stream:
         online.process(m.t, m.sensor, m.z)

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.validate import as_covariance, as_matrix
 from roboloc.errors import ModelError, ShapeError
+from roboloc.models import _spec
 
 __all__ = [
     "FunctionMotion",
@@ -218,6 +219,18 @@ class LinearMotion:
     def Q(self, x: Array, u: Array | None, dt: float) -> Array:
         return np.asarray(self.Q_mat(dt) if callable(self.Q_mat) else self.Q_mat)
 
+    def compiled_spec(self) -> _spec.MotionSpec | None:
+        """Compiled form (kind ``MOTION_LINEAR``, params ``[k, F, Q, B]`` row-major); None for a
+        time-varying (callable) F or Q, which has no fixed parameter vector."""
+        if callable(self.F_mat) or callable(self.Q_mat):
+            return None
+        B = self.B_mat
+        k = 0 if B is None else int(B.shape[1])
+        own = [k, *np.ravel(self.F_mat), *np.ravel(self.Q_mat)]
+        if B is not None:
+            own.extend(np.ravel(B))
+        return _spec.motion_spec(_spec.MOTION_LINEAR, own, self._n, k, (), True)
+
     def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
         return _sample_gaussian(self.f(x, u, dt), self.Q(x, u, dt), rng)
 
@@ -261,6 +274,13 @@ class LinearSensor:
 
     def R(self, x: Array | None = None) -> Array:
         return np.asarray(self.R_mat)
+
+    def compiled_spec(self) -> _spec.SensorSpec:
+        """Compiled form (kind ``SENSOR_LINEAR``, params ``[m, n, H]`` row-major)."""
+        m, n = self.H_mat.shape
+        return _spec.sensor_spec(
+            _spec.SENSOR_LINEAR, [m, n, *np.ravel(self.H_mat)], m, self.R_mat, True
+        )
 
     def logpdf(self, z: Array, x: Array) -> Array:
         return gaussian_logpdf(np.asarray(z) - self.h(x), self.R_mat)
