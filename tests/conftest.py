@@ -1,8 +1,33 @@
-"""Shared test fixtures: paths to the recorded datasets (skipped with a message when absent)."""
+"""Shared test fixtures and the set-up that lets the suite run in parallel (pytest-xdist).
+
+- ``datasets_dir``: paths to the recorded datasets (skipped with a message when absent).
+- Every test runs with its own empty ``tmp_path`` as the working directory, so a test that
+  writes to a relative or default path (``bench-out``, ``metrics.json`` ...) cannot leave files
+  in the repository or collide with a test running at the same time in another worker.
+- numba's on-disk cache (``cache=True``) is shared by the xdist workers. numba writes a cache
+  entry as "read the index, add a numbered entry, write the index, write the data file" without
+  a lock between processes, so two workers compiling *different signatures of one function*
+  at the same time can both take data file ``.1.nbc`` and leave an index entry that points at
+  the other signature's code (and a reader can see the new index before its data file exists,
+  loading a stale one). :func:`_serialise_numba_compiles` takes a per-function file lock
+  around each compile-or-load, so each kernel is compiled once per cache and the other worker
+  loads it instead of compiling it again (a lock is held only while that function is being
+  compiled or loaded; workers never wait for kernels they do not use).
+- Distribution (``--dist loadgroup`` in ``pyproject.toml``): tests are spread over the workers
+  one by one, except that :func:`pytest_collection_modifyitems` puts the tests that share a
+  module- or class-scoped fixture instance (a simulated log, a benchmark report, a fitted
+  model) into one ``xdist_group``, so that fixture is built once, on one worker. Tests marked
+  ``slow`` that share no fixture are collected first, so that the longest single tests start
+  early instead of leaving one worker running alone at the end.
+"""
 
 from __future__ import annotations
 
+import hashlib
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -18,3 +43,99 @@ def datasets_dir() -> Path:
             f"recorded datasets not found at {DATASETS}; place ../shared/datasets beside the repo"
         )
     return DATASETS
+
+
+@pytest.fixture(autouse=True)
+def _cwd_in_tmp_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Run each test in its own empty working directory (tests use absolute paths)."""
+    monkeypatch.chdir(tmp_path)
+
+
+def _serialise_numba_compiles() -> None:
+    """Wrap numba's ``Dispatcher.compile`` in a per-function inter-process file lock.
+
+    Only dispatchers with an on-disk cache are locked; the lock file is keyed by the cache's
+    index path, so the workers of one run (and concurrent runs in the same tree) share it.
+    Re-entrant within a process (a kernel that compiles another signature of itself).
+    """
+    try:
+        import fcntl
+
+        from numba.core.dispatcher import Dispatcher
+    except ImportError:  # pragma: no cover - non-POSIX or no numba
+        return
+    original: Callable[..., Any] = Dispatcher.compile
+    if getattr(original, "_roboloc_locked", False):
+        return
+    lock_dir = Path(tempfile.gettempdir()) / "roboloc-numba-locks"
+    held: set[str] = set()
+
+    def compile(self: Any, sig: Any) -> Any:
+        cache_file = getattr(getattr(self, "_cache", None), "_cache_file", None)
+        index = getattr(cache_file, "_index_path", None)
+        if not isinstance(index, str) or index in held:
+            return original(self, sig)
+        lock_dir.mkdir(parents=True, exist_ok=True)
+        name = hashlib.sha1(index.encode("utf-8")).hexdigest()[:24] + ".lock"
+        with open(lock_dir / name, "a", encoding="utf-8") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            held.add(index)
+            try:
+                return original(self, sig)
+            finally:
+                held.discard(index)
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+    compile._roboloc_locked = True  # type: ignore[attr-defined]
+    Dispatcher.compile = compile  # type: ignore[method-assign]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    _serialise_numba_compiles()
+
+
+_SHARED_SCOPES = ("module", "class", "package")
+
+
+def _shared_fixtures(item: pytest.Item) -> list[str]:
+    """``file::fixture[param]`` of each module/class-scoped fixture instance ``item`` uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return []
+    callspec = getattr(item, "callspec", None)
+    used = []
+    for name in item.fixturenames:  # type: ignore[attr-defined]
+        defs = info.name2fixturedefs.get(name)
+        if not defs or defs[-1].scope not in _SHARED_SCOPES:
+            continue
+        index = callspec.indices.get(name) if callspec is not None else None
+        used.append(f"{item.path.name}::{name}" + ("" if index is None else f"[{index}]"))
+    return used
+
+
+def _find(parent: dict[str, str], key: str) -> str:
+    while parent.setdefault(key, key) != key:
+        parent[key] = parent[parent[key]]
+        key = parent[key]
+    return key
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the xdist_group marks
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    # tests linked by any shared fixture instance form one group (union-find over instances)
+    parent: dict[str, str] = {}
+    uses = {item.nodeid: _shared_fixtures(item) for item in items}
+    for keys in uses.values():
+        for k in keys[1:]:
+            parent[_find(parent, k)] = _find(parent, keys[0])
+    early = set()
+    for item in items:
+        keys = uses[item.nodeid]
+        if keys and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(_find(parent, keys[0])))
+        # a test that shares a fixture stays beside its module's other tests (moving it
+        # would tear the fixture down and build it again in a serial run)
+        if not keys and item.get_closest_marker("slow") is not None:
+            early.add(item.nodeid)
+    # stable: file order is kept among the early tests and among the others
+    items.sort(key=lambda it: it.nodeid not in early)

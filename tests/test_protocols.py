@@ -7,6 +7,7 @@ flags.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -53,33 +54,42 @@ TRUTH = ProcessTruth(
 DIST = (1.0, 2.0, 3.0)
 
 
-def _process_coverage(n_seeds: int) -> dict[str, tuple[int, int]]:
+@functools.cache
+def _process_seed(seed: int) -> dict[str, tuple[int, int]]:
+    """CI hits and trials of one simulated process campaign (cached: the nominal-rate test's
+    seeds are the first ones of the many-seeds test, which then reuses them)."""
     hits: dict[str, list[int]] = {"bias": [0, 0], "sigma": [0, 0], "coef": [0, 0]}
-    for seed in range(n_seeds):
-        tab = simulate_process_campaign(
-            repetitions=20, distances=DIST, truth=TRUTH, seed=10_000 + seed
-        )
-        cal = analyse_process(tab, n_boot=100, seed=seed, families=False)
-        g = cal.groups[cal.groups["axis"] == "x"]
-        for _, r in g.iterrows():
-            b = TRUTH.bias_x_per_m * r["distance"]
-            s = math.sqrt(float(TRUTH.var_x(r["speed"], r["distance"])))
-            hits["bias"][0] += int(r["mean_low"] <= b <= r["mean_high"])
-            hits["bias"][1] += 1
-            hits["sigma"][0] += int(r["std_low"] <= s <= r["std_high"])
-            hits["sigma"][1] += 1
-        full = cal.relations["x"]["distance_and_speed_distance"]
-        true = {
-            "1": TRUTH.var0_x + TRUTH.reference_sigma**2,
-            "d": TRUTH.var_x_per_m,
-            "v*d": TRUTH.var_x_per_m_speed,
-        }
-        for t, v in true.items():
-            hits["coef"][0] += int(full.ci[t].contains(v))
-            hits["coef"][1] += 1
+    tab = simulate_process_campaign(repetitions=20, distances=DIST, truth=TRUTH, seed=10_000 + seed)
+    cal = analyse_process(tab, n_boot=100, seed=seed, families=False)
+    g = cal.groups[cal.groups["axis"] == "x"]
+    for _, r in g.iterrows():
+        b = TRUTH.bias_x_per_m * r["distance"]
+        s = math.sqrt(float(TRUTH.var_x(r["speed"], r["distance"])))
+        hits["bias"][0] += int(r["mean_low"] <= b <= r["mean_high"])
+        hits["bias"][1] += 1
+        hits["sigma"][0] += int(r["std_low"] <= s <= r["std_high"])
+        hits["sigma"][1] += 1
+    full = cal.relations["x"]["distance_and_speed_distance"]
+    true = {
+        "1": TRUTH.var0_x + TRUTH.reference_sigma**2,
+        "d": TRUTH.var_x_per_m,
+        "v*d": TRUTH.var_x_per_m_speed,
+    }
+    for t, v in true.items():
+        hits["coef"][0] += int(full.ci[t].contains(v))
+        hits["coef"][1] += 1
     return {k: (v[0], v[1]) for k, v in hits.items()}
 
 
+def _process_coverage(n_seeds: int) -> dict[str, tuple[int, int]]:
+    per_seed = [_process_seed(seed) for seed in range(n_seeds)]
+    return {
+        k: (sum(d[k][0] for d in per_seed), sum(d[k][1] for d in per_seed))
+        for k in ("bias", "sigma", "coef")
+    }
+
+
+@pytest.mark.xdist_group("protocols_process_seeds")
 def test_process_cis_cover_truth_at_nominal_rate() -> None:
     cov = _process_coverage(60)
     for key in ("bias", "sigma"):
@@ -91,6 +101,7 @@ def test_process_cis_cover_truth_at_nominal_rate() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("protocols_process_seeds")
 def test_process_cis_cover_truth_many_seeds() -> None:
     cov = _process_coverage(300)
     for key in ("bias", "sigma"):
@@ -216,25 +227,35 @@ def test_static_imu_validation() -> None:
         analyse_static_imu(rec[["t"]])
 
 
-def _uwb_coverage(n_seeds: int) -> tuple[int, int, int, int]:
+@functools.cache
+def _uwb_seed(seed: int) -> tuple[int, int, int]:
+    """Per-anchor CI hits, anchors and residual-mean hit of one UWB campaign (cached, as
+    :func:`_process_seed`)."""
     tr = UwbTruth()
-    hit = tot = zero_hit = 0
-    for seed in range(n_seeds):
-        tab = simulate_uwb_campaign(3, 3, 30, truth=tr, seed=30_000 + seed)
-        cal = analyse_uwb(tab, nlos_method="none", n_boot=100, seed=seed, families=False)
-        for a, s in cal.per_anchor.items():
-            hit += int(s.mean_ci_t.contains(tr.anchor_bias[a]))
-            tot += 1
-        zero_hit += int(cal.residual.mean_ci_t.contains(0.0))
-    return hit, tot, zero_hit, n_seeds
+    tab = simulate_uwb_campaign(3, 3, 30, truth=tr, seed=30_000 + seed)
+    cal = analyse_uwb(tab, nlos_method="none", n_boot=100, seed=seed, families=False)
+    hit = tot = 0
+    for a, s in cal.per_anchor.items():
+        hit += int(s.mean_ci_t.contains(tr.anchor_bias[a]))
+        tot += 1
+    return hit, tot, int(cal.residual.mean_ci_t.contains(0.0))
 
 
+def _uwb_coverage(n_seeds: int) -> tuple[int, int, int, int]:
+    per_seed = [_uwb_seed(seed) for seed in range(n_seeds)]
+    hit = sum(h for h, _, _ in per_seed)
+    tot = sum(n for _, n, _ in per_seed)
+    return hit, tot, sum(z for _, _, z in per_seed), n_seeds
+
+
+@pytest.mark.xdist_group("protocols_uwb_seeds")
 def test_uwb_anchor_bias_cis_cover_truth() -> None:
     hit, tot, _, _ = _uwb_coverage(80)
     assert _binom_ok(hit, tot), hit / tot
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("protocols_uwb_seeds")
 def test_uwb_anchor_bias_cis_cover_truth_many_seeds() -> None:
     hit, tot, _, _ = _uwb_coverage(500)
     assert _binom_ok(hit, tot), hit / tot
