@@ -21,9 +21,9 @@ from hypothesis import strategies as st
 
 from roboloc.core import Gaussian, Measurement, StateSpaceModel, Stream
 from roboloc.core.result import FilterResult
+from roboloc.core.schedule import compile_stream
 from roboloc.errors import ConfigError, NumericalError
 from roboloc.filters.backends import BACKENDS, select_backend
-from roboloc.filters.backends._schedule import compile_stream
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter
 from roboloc.filters.run import run_filter
@@ -403,7 +403,7 @@ def _motion_cases() -> list[tuple[Any, np.ndarray, Any]]:
 
 @pytest.mark.parametrize("i", range(12))
 def test_motion_blocks_equal_models(i: int) -> None:
-    from roboloc.filters.backends import _blocks as b
+    from roboloc.models import _blocks as b
 
     motion, x, u = _motion_cases()[i]
     spec = motion.compiled_spec()
@@ -442,7 +442,7 @@ def _sensor_cases() -> list[tuple[Any, np.ndarray]]:
 
 @pytest.mark.parametrize("i", range(14))
 def test_sensor_blocks_equal_models(i: int) -> None:
-    from roboloc.filters.backends import _blocks as b
+    from roboloc.models import _blocks as b
 
     sensor, x = _sensor_cases()[i]
     spec = sensor.compiled_spec()
@@ -598,8 +598,8 @@ def test_schedule_of_a_long_stream_is_columnar() -> None:
 
 
 def test_linear_kinds_equal_linear_models() -> None:
-    from roboloc.filters.backends import _blocks as b
     from roboloc.models import LinearMotion, LinearSensor
+    from roboloc.models import _blocks as b
 
     rng = np.random.default_rng(3)
     F = np.eye(3) + 0.1 * rng.standard_normal((3, 3))

@@ -20,8 +20,8 @@ import numpy as np
 from numba import njit, prange
 
 # the shared building blocks of the compiled backends (one Cholesky, one solve for all kernels)
-from roboloc.filters.backends._blocks import cho_solve_vec as _cho_solve_vec
-from roboloc.filters.backends._blocks import chol as _chol_inplace
+from roboloc.models._blocks import cho_solve_vec as _cho_solve_vec
+from roboloc.models._blocks import chol as _chol_inplace
 
 __all__: list[str] = []
 

@@ -7,7 +7,7 @@ of the epoch's measurements through its sensor model, in stream order. Control m
 control acts on the interval that follows it (zero-order hold).
 
 :func:`run_filter` is the only entry: it validates the run, compiles the stream into the one
-epoch schedule (:func:`~roboloc.filters.backends._schedule.compile_stream`), and hands the run
+epoch schedule (:func:`~roboloc.core.schedule.compile_stream`), and hands the run
 to a compiled backend when one supports the filter and model
 (:func:`~roboloc.filters.backends.select_backend`), else walks the schedule with the reference
 filters step by step. Both paths return the same :class:`~roboloc.core.result.FilterResult`,
@@ -27,10 +27,10 @@ from scipy.stats import chi2
 
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.schedule import Schedule, compile_stream, numerical_error_at
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownSensorError
 from roboloc.filters.backends import select_backend
-from roboloc.filters.backends._schedule import Schedule, compile_stream, numerical_error_at
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.rng import SeedLike, as_generator
 

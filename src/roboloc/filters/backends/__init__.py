@@ -1,7 +1,7 @@
 """The backend registry: which engine runs a filter over the one schedule.
 
 :func:`~roboloc.filters.run.run_filter` is the only loop entry. It builds the run's
-:class:`~roboloc.filters.backends._schedule.Schedule` and asks :func:`select_backend` which
+:class:`~roboloc.core.schedule.Schedule` and asks :func:`select_backend` which
 engine takes the run: ``"reference"`` (the Python filters of :mod:`roboloc.filters`, step by
 step) or one of the compiled backends registered in :data:`COMPILED_BACKENDS`, tried in order.
 

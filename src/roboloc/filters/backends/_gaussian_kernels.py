@@ -1,11 +1,11 @@
 """Compiled loops of the Gaussian backend (private; see :mod:`roboloc.filters.backends.gaussian`).
 
-Two kernels walk the whole :class:`~roboloc.filters.backends._schedule.Schedule` in one call:
+Two kernels walk the whole :class:`~roboloc.core.schedule.Schedule` in one call:
 :func:`run_linearized` (the linear KF and the EKF: the Kalman equations on the models'
 analytic Jacobians, Joseph-form covariance update, as :mod:`roboloc.filters.kalman` and
 :mod:`roboloc.filters.ekf`) and :func:`run_unscented` (the UKF with sigma points redrawn before
 every update, circular means for angle states, as :mod:`roboloc.filters.ukf`). Both read the
-models through the shared blocks of :mod:`roboloc.filters.backends._blocks` and report a
+models through the shared blocks of :mod:`roboloc.models._blocks` and report a
 numerical failure through ``status = (code, update index, epoch)``: code 1 = the innovation
 covariance is not positive definite (S copied to ``fail_S``), code 2 = an update produced a
 non-finite mean or covariance. The kernels release the GIL (``nogil``), so independent runs
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from roboloc.filters.backends._blocks import (
+from roboloc.models._blocks import (
     LOG_2PI,
     cho_solve_vec,
     chol,

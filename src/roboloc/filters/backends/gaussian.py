@@ -5,7 +5,7 @@
 :class:`~roboloc.filters.ukf.UnscentedKalmanFilter` whose motion model and every sensor model
 have a compiled form (``compiled_spec()``, :mod:`roboloc.models._spec`), with a Gaussian prior
 of the model's dimension. :func:`run` then walks the whole
-:class:`~roboloc.filters.backends._schedule.Schedule` in one compiled loop
+:class:`~roboloc.core.schedule.Schedule` in one compiled loop
 (:mod:`roboloc.filters.backends._gaussian_kernels`) and returns the same
 :class:`~roboloc.core.result.FilterResult` as the reference path, to round-off: the same
 predictions (eq. 25/27 generalised; sigma-point form for the UKF), the Joseph-form update of
@@ -25,8 +25,8 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.schedule import Schedule, numerical_error_at
 from roboloc.errors import RobolocError, ShapeError
-from roboloc.filters.backends._schedule import Schedule, numerical_error_at
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.ukf import UnscentedKalmanFilter

@@ -40,10 +40,10 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult, SensorTrace
 from roboloc.errors import ConfigError, NumericalError, ShapeError
-from roboloc.filters.backends._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
 from roboloc.filters.backends._noise import noise_logpdf
 from roboloc.filters.grid import GridBelief, GridFilter
 from roboloc.models import _spec
+from roboloc.models._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
 
 __all__ = ["handles", "run", "supports"]
@@ -631,7 +631,7 @@ def run(
     prior : Gaussian or GridBelief
         Belief at ``t0`` (``filt.initialize`` evaluates a Gaussian at the cells).
     schedule : Schedule
-        The run's epochs and updates (:func:`~roboloc.filters.backends._schedule.compile_stream`).
+        The run's epochs and updates (:func:`~roboloc.core.schedule.compile_stream`).
     rng : ignored (the grid filter is deterministic)
     gates : mapping sensor -> NIS threshold, optional
     t0 : float, optional
