@@ -3,9 +3,9 @@ noise-free motion and measurement predictions of the Table I error split.
 
 :func:`pcrlb_schedule` is the recursion of :func:`roboloc.eval.bounds.pcrlb`.
 
-One loop over the :class:`~roboloc.filters.backends._schedule.Schedule` of a run (the schedule
+One loop over the :class:`~roboloc.core.schedule.Schedule` of a run (the schedule
 every filter backend follows), with F, Q and H evaluated at the true states by the engine's own
-model building blocks (:mod:`roboloc.filters.backends._blocks`, dispatched on the models'
+model building blocks (:mod:`roboloc.models._blocks`, dispatched on the models'
 ``compiled_spec()``), so the bound is computed for exactly the models the filters run. Per
 epoch k (Tichavsky, Muravchik and Nehorai 1998; see :mod:`roboloc.eval.bounds`)::
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from roboloc.filters.backends._blocks import motion_F, motion_f, motion_Q, sensor_H, sensor_h
+from roboloc.models._blocks import motion_F, motion_f, motion_Q, sensor_H, sensor_h
 
 __all__ = ["inv_spd", "measurement_predictions", "motion_predictions", "pcrlb_schedule"]
 

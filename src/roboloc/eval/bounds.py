@@ -16,10 +16,10 @@ model that cannot slide sideways): the predicted bound is propagated as a covari
 linear-Gaussian model the bound equals the Kalman filter's covariance exactly.
 
 :func:`pcrlb_for_run` walks the run's epochs on the engine's one schedule
-(:func:`roboloc.filters.backends._schedule.compile_stream`, the schedule every filter backend
+(:func:`roboloc.core.schedule.compile_stream`, the schedule every filter backend
 follows). When the motion and every sensor have a compiled form (``compiled_spec()``), the
 whole recursion runs in one compiled loop over that schedule, evaluating F, Q and H with the
-engine's own model building blocks (:mod:`roboloc.filters.backends._blocks`); otherwise the
+engine's own model building blocks (:mod:`roboloc.models._blocks`); otherwise the
 reference recursion :func:`pcrlb` calls the models' Python methods epoch by epoch. Both give
 the same bound to round-off.
 
@@ -38,8 +38,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from roboloc.core.schedule import Schedule, compile_stream
 from roboloc.core.stream import Stream
-from roboloc.errors import ConfigError, DataError, ModelError, ShapeError, UnknownSensorError
+from roboloc.errors import ConfigError, DataError, ModelError, ShapeError
 from roboloc.eval.association import interpolate_states
 
 __all__ = [
@@ -79,30 +80,18 @@ class Epoch:
     updates: list[tuple[str, Any, Array]]
 
 
-def _compile_stream() -> Any:
-    """The engine's schedule builder, or None when this installation has none."""
-    try:
-        from roboloc.filters.backends._schedule import compile_stream
-    except ImportError:  # pragma: no cover - the engine ships it
-        return None
-    return compile_stream
-
-
 _LAST_SCHEDULE: list[Any] = []
 
 
-def run_schedule(model: Any, stream: Stream) -> Any:
-    """The run's :class:`~roboloc.filters.backends._schedule.Schedule` (non-finite measurements
-    left out, as with ``on_nan="skip"``), or None when the engine's schedule is unavailable."""
-    cs = _compile_stream()
-    if cs is None:  # pragma: no cover
-        return None
+def run_schedule(model: Any, stream: Stream) -> Schedule:
+    """The run's :class:`~roboloc.core.schedule.Schedule` (non-finite measurements left out,
+    as with ``on_nan="skip"``): the schedule every filter backend follows."""
     if len(stream) == 0:
         raise DataError("stream: no measurements")
     last = _LAST_SCHEDULE
     if last and last[0] is stream and last[1] is model:
         return last[2]  # the bound and the error split of one evaluation share it
-    sched = cs(stream, model, on_nan="skip")
+    sched = compile_stream(stream, model, on_nan="skip")
     _LAST_SCHEDULE[:] = [stream, model, sched]  # both immutable: identity is a safe key
     return sched
 
@@ -124,14 +113,12 @@ def epoch_schedule(
 ) -> list[Epoch]:
     """The run loop's schedule: a predict per epoch, then the epoch's updates.
 
-    The engine's schedule (:func:`~roboloc.filters.backends._schedule.compile_stream`) as a
+    The engine's schedule (:func:`~roboloc.core.schedule.compile_stream`) as a
     list of :class:`Epoch`: controls (``model.controls``) take effect after the prediction to
     their own timestamp (zero-order hold); non-finite measurements are left out (as with
     ``on_nan="skip"``). One object per epoch: long runs use :func:`run_schedule`.
     """
     sched = run_schedule(model, stream)
-    if sched is None:  # pragma: no cover
-        return _epoch_schedule_python(model, stream, t0=t0, u0=u0)
     te = sched.t
     t_prev = float(te[0]) if t0 is None else float(t0)
     if te[0] < t_prev:
@@ -149,38 +136,6 @@ def epoch_schedule(
             for j in range(ptr[k], ptr[k + 1])
         ]
         out.append(Epoch(t, float(t - t_prev), held[k], ups))
-        t_prev = t
-    return out
-
-
-def _epoch_schedule_python(
-    model: Any, stream: Stream, *, t0: float | None = None, u0: ArrayLike | None = None
-) -> list[Epoch]:  # pragma: no cover - used only without the engine's schedule
-    epochs = list(stream.epochs())
-    if not epochs:
-        raise DataError("stream: no measurements")
-    t_prev = epochs[0][0] if t0 is None else float(t0)
-    if epochs[0][0] < t_prev:
-        raise DataError(f"t0={t_prev:.6f} s is after the first epoch t={epochs[0][0]:.6f} s")
-    u = None if u0 is None else np.asarray(u0, dtype=np.float64)
-    out: list[Epoch] = []
-    for t, items in epochs:
-        ups: list[tuple[str, Any, Array]] = []
-        new_u = None
-        for m in items:
-            if m.sensor in model.controls:
-                new_u = m.z
-            elif m.sensor in model.sensors:
-                if np.all(np.isfinite(m.z)):
-                    ups.append((m.sensor, model.sensors[m.sensor], m.z))
-            else:
-                raise UnknownSensorError(
-                    f"stream (t={t:.6f} s): unknown sensor {m.sensor!r}; the model has sensors "
-                    f"{sorted(model.sensors)} and controls {sorted(model.controls)}"
-                )
-        out.append(Epoch(float(t), float(t - t_prev), u, ups))
-        if new_u is not None:
-            u = new_u
         t_prev = t
     return out
 
@@ -308,12 +263,9 @@ _FAIL_WHAT = {
 
 
 def _kernel() -> Any:
-    """The compiled recursion (:mod:`roboloc.eval._compiled`), or None without the engine's
-    compiled model blocks."""
-    try:
-        from roboloc.eval._compiled import pcrlb_schedule
-    except ImportError:  # pragma: no cover - the engine ships the blocks
-        return None
+    """The compiled recursion (:mod:`roboloc.eval._compiled`, imported on first use)."""
+    from roboloc.eval._compiled import pcrlb_schedule
+
     return pcrlb_schedule
 
 
@@ -482,13 +434,7 @@ def pcrlb_for_run(
     if backend not in ("auto", "reference", "compiled"):
         raise ConfigError(f"backend: expected 'auto', 'reference' or 'compiled', got {backend!r}")
     sched = run_schedule(model, stream)
-    if sched is None:  # pragma: no cover - only without the engine's schedule
-        eps = epoch_schedule(model, stream, t0=t0, u0=u0)
-        te = np.array([e.t for e in eps])
-        steps: Sequence[Any] = eps
-    else:
-        te = sched.t
-        steps = []
+    te = sched.t
     tt = np.asarray(truth_t, dtype=np.float64)
     X = np.asarray(truth_states, dtype=np.float64)
     if X.ndim != 2 or X.shape[0] != tt.shape[0] or X.shape[1] != model.dim:
@@ -508,7 +454,7 @@ def pcrlb_for_run(
     Xe = interpolate_states(te, tt, X, ang)
     x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
     J0 = _inv_spd(np.asarray(prior_cov, dtype=np.float64), "prior_cov")
-    if sched is not None and backend != "reference":
+    if backend != "reference":
         specs = _specs(model)
         if specs is not None:
             if not np.all(np.isfinite(Xe)):
@@ -521,20 +467,15 @@ def pcrlb_for_run(
                 "backend='compiled': the PCRLB needs a compiled form (compiled_spec()) of the "
                 f"motion {type(model.motion).__name__} and of every sensor of the model"
             )
-    if sched is not None:
-        held = _held_controls(sched, u0)
-        sensors = [model.sensors[nm] for nm in sched.sensor_names]
-        us = sched.upd_sensor.tolist()
-        ptr = sched.upd_ptr.tolist()
-        prev = [t_first, *te[:-1].tolist()]
-        steps = [
-            (
-                float(te[k] - prev[k]),
-                held[k],
-                [sensors[us[j]] for j in range(ptr[k], ptr[k + 1])],
-            )
-            for k in range(te.shape[0])
-        ]
+    held = _held_controls(sched, u0)
+    sensors = [model.sensors[nm] for nm in sched.sensor_names]
+    us = sched.upd_sensor.tolist()
+    ptr = sched.upd_ptr.tolist()
+    prev = [t_first, *te[:-1].tolist()]
+    steps = [
+        (float(te[k] - prev[k]), held[k], [sensors[us[j]] for j in range(ptr[k], ptr[k + 1])])
+        for k in range(te.shape[0])
+    ]
     return pcrlb(model.motion, steps, Xe, J0, x0=x0, form=form)
 
 

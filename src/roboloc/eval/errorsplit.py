@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError, ShapeError
 from roboloc.eval.association import interpolate_states
-from roboloc.eval.bounds import _held_controls, _specs, epoch_schedule, run_schedule
+from roboloc.eval.bounds import _held_controls, _specs, run_schedule
 from roboloc.eval.consistency import nees
 
 __all__ = [
@@ -390,19 +390,6 @@ def error_split_from_run(
     """
     s = _conv(convention)
     sched = run_schedule(model, stream)
-    if sched is None:  # pragma: no cover - only without the engine's schedule
-        return _error_split_epochs(
-            result,
-            model,
-            stream,
-            truth_t,
-            truth_states,
-            commanded=commanded,
-            state_slice=state_slice,
-            t0=t0,
-            u0=u0,
-            convention=convention,
-        )
     te = sched.t
     T = te.shape[0]
     rt = np.asarray(result.t, dtype=np.float64)
@@ -457,11 +444,9 @@ def error_split_from_run(
 
 
 def _compiled(name: str) -> Any:
-    """A loop of :mod:`roboloc.eval._compiled`, or None without the engine's model blocks."""
-    try:
-        from roboloc.eval import _compiled as mod
-    except ImportError:  # pragma: no cover - the engine ships the blocks
-        return None
+    """A loop of :mod:`roboloc.eval._compiled` (imported on first use)."""
+    from roboloc.eval import _compiled as mod
+
     return getattr(mod, name)
 
 
@@ -539,83 +524,3 @@ def _measurement_errors(model: Any, sched: Any, Xe: Array) -> dict[str, Array]:
             errs.append(np.asarray(res(z[i], zh)) if callable(res) else z[i] - zh)
         out[name] = np.asarray(errs, dtype=np.float64).reshape(sel.size, -1)
     return out
-
-
-def _error_split_epochs(
-    result: Any,
-    model: Any,
-    stream: Stream,
-    truth_t: ArrayLike,
-    truth_states: ArrayLike,
-    *,
-    commanded: ArrayLike | None = None,
-    state_slice: Any = None,
-    t0: float | None = None,
-    u0: ArrayLike | None = None,
-    convention: str = "truth_minus_estimate",
-) -> ErrorSplit:  # pragma: no cover - used only without the engine's schedule
-    """:func:`error_split_from_run` on a list of :class:`~roboloc.eval.bounds.Epoch`."""
-    s = _conv(convention)
-    sched = epoch_schedule(model, stream, t0=t0, u0=u0)
-    te = np.array([e.t for e in sched])
-    rt = np.asarray(result.t, dtype=np.float64)
-    if rt.shape != te.shape or not np.array_equal(rt, te):
-        raise DataError(
-            f"result: its {rt.shape[0]} epochs do not match the stream's {te.shape[0]} epochs; "
-            "pass the stream the filter ran on"
-        )
-    tt = np.asarray(truth_t, dtype=np.float64)
-    X = np.asarray(truth_states, dtype=np.float64)
-    n = model.dim
-    if X.ndim != 2 or X.shape != (tt.shape[0], n):
-        raise ShapeError(f"truth_states: expected shape ({tt.shape[0]}, {n}), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise DataError("truth_states: contains non-finite values")
-    if tt[0] > te[0] or tt[-1] < te[-1]:
-        raise DataError(
-            f"truth_t spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the run spans "
-            f"[{te[0]:.6f}, {te[-1]:.6f}] s; the truth must cover every epoch"
-        )
-    ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
-    Xe = interpolate_states(te, tt, X, ang)
-    idx = np.atleast_1d(np.arange(n)[slice(None) if state_slice is None else state_slice])
-    ix = np.ix_(np.arange(len(sched)), idx, idx)
-
-    def diff(a: Array, b: Array) -> Array:
-        dd = a - b
-        if ang:
-            dd[:, list(ang)] = (dd[:, list(ang)] + np.pi) % (2 * np.pi) - np.pi
-        return dd
-
-    if commanded is not None:
-        c = _arr2(commanded, "commanded", len(sched))
-        if c.shape[1] != idx.size:
-            raise ShapeError(f"commanded: expected {idx.size} columns, got {c.shape[1]}")
-        e_r = np.diff(Xe[:, idx], axis=0) - np.diff(c, axis=0)
-    else:
-        rows = []
-        for k in range(1, len(sched)):
-            ep = sched[k]
-            pred = np.asarray(model.motion.f(Xe[k - 1], ep.u, ep.dt), dtype=np.float64)
-            rows.append(diff(Xe[k : k + 1], pred[None])[0, idx])
-        e_r = np.asarray(rows).reshape(-1, idx.size)
-    zs: dict[str, list[Array]] = {}
-    for k, ep in enumerate(sched):
-        for name, sensor, z in ep.updates:
-            zhat = np.atleast_1d(np.asarray(sensor.h(Xe[k]), dtype=np.float64))
-            res = getattr(sensor, "residual", None)
-            r = np.asarray(res(z, zhat)) if callable(res) else z - zhat
-            zs.setdefault(name, []).append(r)
-    e_m = {k: np.asarray(v, dtype=np.float64) for k, v in zs.items()}
-    e_p = s * diff(Xe, np.asarray(result.mean_pred))[:, idx]
-    e = s * diff(Xe, np.asarray(result.mean))[:, idx]
-    return ErrorSplit(
-        convention=convention,
-        t=te,
-        e_r=e_r,
-        e_m=e_m,
-        e_p=e_p,
-        e=e,
-        P=np.asarray(result.cov_pred)[ix],
-        C=np.asarray(result.cov)[ix],
-    )
