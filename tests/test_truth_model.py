@@ -194,13 +194,13 @@ def test_true_bound_does_not_move_with_the_filters_R(lab) -> None:
         tt = clean["t"].to_numpy()
         X = np.column_stack(
             [
-                clean["x"].to_numpy(),
-                clean["y"].to_numpy(),
-                np.interp(tt, est.t, est.mean[:, 2]),
-                np.interp(tt, est.t, est.mean[:, 3]),
+                clean[nm].to_numpy() if nm in ("x", "y") else np.interp(tt, est.t, est.mean[:, j])
+                for j, nm in enumerate(est.state_names)
             ]
         )
-        B = pcrlb_for_run(st.model, est.stream, tt, X, st.prior.cov, t0=st.t0, u0=st.u0)
+        B = pcrlb_for_run(
+            st.model, est.stream, tt, X, st.prior.cov, t0=st.t0, u0=st.u0, backend="reference"
+        )
         own.append(pcrlb_position_rmse(B))
     assert own[1] > 3.0 * own[0]
     got = []
