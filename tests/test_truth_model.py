@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from roboloc.errors import DataError
 from roboloc.eval.bounds import pcrlb_for_run, pcrlb_position_rmse
 from roboloc.eval.metrics import evaluate
 from roboloc.eval.truth import (
@@ -95,7 +96,13 @@ def test_file_written_and_round_trips(lab) -> None:
     assert again.model.motion == stored.model.motion
     np.testing.assert_array_equal(again.prior.cov, stored.prior.cov)
     # the log itself still reads (the JSON file is not a table)
-    assert len(read_log(out).tables["uwb_range"]) > 0
+    lg = read_log(out)
+    assert len(lg.tables["uwb_range"]) > 0 and lg.meta["truth_model"] == TRUTH_FILE
+    with pytest.raises(DataError, match="pass the log folder"):
+        true_model(lg)
+    bad = dict(d, format="roboloc.truth/0")
+    with pytest.raises(DataError, match="format"):
+        true_model(bad)
 
 
 def test_stored_noise_equals_scenario(lab) -> None:

@@ -114,7 +114,8 @@ def read_truth(source: str | os.PathLike[str] | Log | Mapping[str, Any]) -> dict
     Raises
     ------
     DataError
-        The file exists but is not a truth model (wrong ``format``).
+        The file exists but is not a truth model (wrong ``format``); a Log whose meta names a
+        truth model but carries no folder.
     """
     if isinstance(source, Mapping):
         d: dict[str, Any] | None = dict(source)
@@ -122,6 +123,13 @@ def read_truth(source: str | os.PathLike[str] | Log | Mapping[str, Any]) -> dict
     else:
         folder = _folder(source)
         if folder is None:
+            assert isinstance(source, Log)
+            if "truth_model" in source.meta:
+                raise DataError(
+                    f"log (scenario {source.meta.get('scenario')!r}): meta names "
+                    f"{source.meta['truth_model']!r} but a Log object carries no folder; pass the "
+                    "log folder (or the dict from roboloc.sim.simulate_with_truth)"
+                )
             return None
         p = folder / TRUTH_FILE
         if not p.is_file():
