@@ -126,7 +126,7 @@ def uniform(s, c):
     return float(np.int64(next_u64(s, c) >> np.uint64(11))) * _INV53
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def normal(s, c, zx, zr):
     """One N(0, 1) deviate from stream c (ziggurat; one loop with a tail flag, which numba
     compiles much better than a nested slow path)."""

@@ -78,11 +78,10 @@ _K_CTRV = _spec.MOTION_CONSTANT_TURN_RATE
 _K_INS = _spec.MOTION_INERTIAL
 _K_INSB = _spec.MOTION_INERTIAL_BIAS
 
-# The shared building blocks, inlined into the particle loops at the numba IR level: an
-# out-of-line call per particle with array arguments costs more than the work itself. These are
-# the very functions of _blocks (same Python source, one definition), compiled inline here.
-sensor_h = njit(inline="always")(_blocks.sensor_h.py_func)
-motion_f = njit(inline="always")(_blocks.motion_f.py_func)
+# The shared building blocks (compiled without reference counting in _blocks, so a call per
+# particle with array arguments is cheap).
+sensor_h = _blocks.sensor_h
+motion_f = _blocks.motion_f
 motion_Q = _blocks.motion_Q
 
 #: roboloc.models.motion.LOGPDF_JITTER, added to the CTRV Q before its Cholesky (as sample).
