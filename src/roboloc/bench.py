@@ -1039,7 +1039,7 @@ def _warm_product(api: Any, ctx: dict[str, Any], cfg: dict[str, Any]) -> float:
 #: (``{work}`` is a temporary folder); each writes its figures with ``--json``.
 PRODUCT_SCRIPTS: dict[str, tuple[str, ...]] = {
     "product_gaussian.py": ("--repeat", "1"),
-    "product_particle.py": (),
+    "product_particle.py": ("--repeat", "1"),
     "product_grid.py": ("--work", "{work}", "--backends", "compiled", "--repeat", "1"),
     "product_io.py": ("--work", "{work}", "--repeat", "1"),
 }
