@@ -23,6 +23,7 @@ from roboloc.eval.truth import (
     Q_BIAS,
     Q_FISHER,
     Q_MOTION,
+    Q_MOTION_IMU,
     Q_NLOS,
     Q_NLOS_FISHER,
     REASON_NO_TRUTH,
@@ -68,6 +69,12 @@ rate_hz = 10.0
 dropout = 0.02
 noise = { family = "gaussian", sigma = 0.1, bias = 0.05 }
 nlos = { family = "nlos", bias_mean = 0.3 }
+[sensors.imu]
+rate_hz = 100.0
+accel_sigma = 0.05
+gyro_sigma = 0.005
+accel_bias = [0.02, -0.01, 0.0]
+gyro_bias = [0.0, 0.0, 0.001]
 """
 
 
@@ -263,6 +270,29 @@ def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
     mid = 0.5 * (ex.t[:-1] + ex.t[1:])
     tr_mid = np.trace(ex.position_at(mid), axis1=1, axis2=2)
     assert np.all(tr_mid >= tr_ex[:-1])
+
+
+def test_imu_run_gets_the_imu_driven_bound(lab) -> None:
+    """A run that uses the IMU: the bound's motion is the planar inertial model driven by the
+    log's IMU readings with the true IMU noise; it covers every result row and, with 100 Hz
+    inertial information added, lies below the UWB-only bound on average."""
+    _, out = lab
+    cfg = RunConfig.from_dict({"filter": "ekf", "sensors": ["imu", "uwb_range"]})
+    est = localize(out, cfg)
+    B, label = pcrlb_for_estimate(
+        out, est.stream, est.t, len(est.state_names), est.position_columns
+    )
+    assert B is not None and Q_MOTION_IMU in label and Q_MOTION not in label
+    assert "without imu" not in label
+    pos = list(est.position_columns)
+    P = B[:, pos][:, :, pos]
+    assert np.all(np.isfinite(P))
+    tb = true_bound(out, est.stream)
+    assert not isinstance(tb, str)
+    assert np.isin(est.t, tb.t).all()
+    uwb = true_bound(out, est.stream, sensors_used=["uwb_range"])
+    assert not isinstance(uwb, str) and Q_MOTION in uwb.label
+    assert pcrlb_position_rmse(P) < pcrlb_position_rmse(uwb.bound[:, :2, :2])
 
 
 def test_fisher_of_gaussian_plus_exponential_delay() -> None:

@@ -21,7 +21,11 @@ computed under and says which bound it is:
   keep their line-of-sight information (:data:`Q_NLOS`): more information than they have, so a
   looser lower bound (but the one fixed model :func:`bound_model_for` returns);
 - the trajectory is a planned path: the motion is a constant-velocity model with the PSD
-  fitted to the path (:data:`Q_MOTION`);
+  fitted to the path (:data:`Q_MOTION`); when the run used the IMU of a 2-D log, the bound's
+  motion is instead the planar inertial model driven by the log's IMU readings (true biases
+  and scale factors removed) with the true IMU noise as its process noise -- the actual
+  generative process of an IMU-propagated state (:data:`Q_MOTION_IMU`; a bias random walk is
+  left out, :data:`Q_IMU_WALK`);
 - log sensors the bound's state cannot hold (IMU, odometry): :data:`Q_WITHOUT`.
 
 On a recorded log (no ``truth_model.json``) the bound is computed only under an explicitly given
@@ -51,6 +55,7 @@ from roboloc.eval.association import interpolate_states
 from roboloc.eval.bounds import Epoch, epoch_schedule, pcrlb, pcrlb_for_run
 from roboloc.io.log import Log, read_log
 from roboloc.io.modelspec import StoredModel, model_from_dict, read_model
+from roboloc.models.imu import InertialPlanar
 from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT, noise_from_dict
 
 __all__ = [
@@ -58,7 +63,9 @@ __all__ = [
     "LABEL_TRUE",
     "Q_BIAS",
     "Q_FISHER",
+    "Q_IMU_WALK",
     "Q_MOTION",
+    "Q_MOTION_IMU",
     "Q_NLOS",
     "Q_NLOS_FISHER",
     "Q_WITHOUT",
@@ -90,6 +97,11 @@ Q_NLOS_FISHER = (
     "NLOS anchor-epochs with the Fisher information of their noise plus the random NLOS delay"
 )
 Q_MOTION = "motion: constant velocity fitted to the planned path"
+Q_MOTION_IMU = (
+    "motion: planar inertial driven by the log's IMU readings with the true IMU noise "
+    "(biases and scale factors known)"
+)
+Q_IMU_WALK = "IMU bias random walk ignored (a looser bound)"
 Q_WITHOUT = "without {kinds} (an estimator using them may go below it)"
 REASON_NO_TRUTH = (
     "no bound: the log has no truth_model.json (recorded data) and no noise model was given"
@@ -519,6 +531,59 @@ def _nlos_schedule(
     return out, changed
 
 
+def _imu_parts(
+    truth: Mapping[str, Any], lg: Log, model: StateSpaceModel, prior_cov: Array
+) -> tuple[StateSpaceModel, Array, tuple[Array, Array], bool]:
+    """The IMU-driven bound model (state [x, y, vx, vy, yaw]), its prior, the IMU controls
+    (t (K,), u (K, 3): true biases and scales removed) and whether a bias walk was ignored."""
+    e = dict(truth["sensors"]["imu"])
+    o = dict(e.get("options", {}))
+    mot = InertialPlanar(float(o["accel_sigma"]), float(o["gyro_sigma"]), float(e["rate_hz"]))
+    ab = list(o.get("accel_bias", (0.0, 0.0, 0.0)))
+    gb = list(o.get("gyro_bias", (0.0, 0.0, 0.0)))
+    asc = list(o.get("accel_scale", (1.0, 1.0, 1.0)))
+    gsc = list(o.get("gyro_scale", (1.0, 1.0, 1.0)))
+    tab = lg.tables["imu"]
+    u = np.column_stack(
+        [
+            (np.asarray(tab["ax"], dtype=np.float64) - ab[0]) / asc[0],
+            (np.asarray(tab["ay"], dtype=np.float64) - ab[1]) / asc[1],
+            (np.asarray(tab["gz"], dtype=np.float64) - gb[2]) / gsc[2],
+        ]
+    )
+    sens = {k: dataclasses.replace(v, state_dim=5) for k, v in model.sensors.items()}
+    P0 = np.zeros((5, 5))
+    P0[:4, :4] = prior_cov
+    P0[4, 4] = math.pi**2 / 3.0  # heading uniform on the circle
+    walk = float(o.get("accel_bias_walk", 0.0)) > 0.0 or float(o.get("gyro_bias_walk", 0.0)) > 0.0
+    t = np.asarray(tab["t"], dtype=np.float64)
+    return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk
+
+
+def _with_controls(sub: Stream, t_u: Array, u: Array, name: str) -> Stream:
+    """``sub`` merged with control rows ``name`` (time-sorted; controls first at a tie)."""
+    names = [*sub.names, name]
+    code_u = len(names) - 1
+    m = max(int(sub.values.shape[1]) if sub.values.ndim == 2 else 1, u.shape[1])
+    z = np.full((len(sub) + t_u.size, m), np.nan)
+    z[: len(sub), : sub.values.shape[1]] = sub.values
+    z[len(sub) :, : u.shape[1]] = u
+    t = np.concatenate([sub.times, t_u])
+    code = np.concatenate([sub.codes, np.full(t_u.size, code_u, dtype=np.int64)])
+    width = np.concatenate([sub.widths, np.full(t_u.size, u.shape[1], dtype=np.int64)])
+    order = np.lexsort((code != code_u, t))
+    return Stream.from_arrays(t[order], code[order], z[order], names=names, width=width[order])
+
+
+def _imu_states(lg: Log) -> tuple[Array, Array]:
+    tab = lg.tables.get("truth_clean")
+    if tab is None or len(tab) == 0:
+        tab = lg.truth
+    t, X = _true_states(lg, 2)
+    yaw = np.asarray(tab["yaw"], dtype=np.float64)
+    return t, np.column_stack([X, yaw])
+
+
 def true_bound(
     log_dir: str | os.PathLike[str],
     stream: Stream,
@@ -551,7 +616,13 @@ def true_bound(
     if truth is None:
         return REASON_NO_TRUTH
     used = list(stream.sensors) if sensors_used is None else list(sensors_used)
-    model, label = bound_model_for(truth, used)
+    use_imu = (
+        any(_kind(u) == "imu" for u in used)
+        and "imu" in dict(truth.get("sensors", {}))
+        and int(truth["dims"]) == 2
+        and "imu" in lg.tables
+    )
+    model, label = bound_model_for(truth, [u for u in used if _kind(u) != "imu"])
     if model is None:
         return label
     stored = true_model(truth)
@@ -570,8 +641,17 @@ def true_bound(
     )
     dims = int(truth["dims"])
     tt, X = _true_states(lg, dims)
-    te = np.unique(sub.times)
     names_state = tuple(truth.get("state_names", ()))
+    prior_cov = stored.prior.cov
+    motion_for_gaps: Any = model.motion
+    if use_imu:
+        model, prior_cov, (t_u, u), walk = _imu_parts(truth, lg, model, prior_cov)
+        sub = _with_controls(sub, t_u, u, "imu")
+        tt, X = _imu_states(lg)
+        names_state = ("x", "y", "vx", "vy", "yaw")
+        label = label.replace(Q_MOTION, Q_MOTION_IMU + (f"; {Q_IMU_WALK}" if walk else ""))
+        motion_for_gaps = None  # the IMU epochs are the run's epochs: hold between them
+    te = np.unique(sub.times)
     if nlos == "fisher" and Q_NLOS in label:
         eps = epoch_schedule(model, sub, t0=stored.t0)
         eps, _ = _nlos_schedule(truth, stored.model.sensors, eps)
@@ -583,13 +663,14 @@ def true_bound(
                 f"run spans [{t_first:.6f}, {eps[-1].t:.6f}] s"
             )
         te = np.array([e.t for e in eps])
-        Xe = interpolate_states(te, tt, X)
-        x0 = interpolate_states(np.array([t_first]), tt, X)[0]
-        J0 = np.linalg.inv(stored.prior.cov)
+        ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
+        Xe = interpolate_states(te, tt, X, ang)
+        x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
+        J0 = np.linalg.inv(prior_cov)
         B = pcrlb(model.motion, eps, Xe, 0.5 * (J0 + J0.T), x0=x0)
-        return TrueBound(te, B, names_state, label, stored.prior.cov, model.motion, stored.t0)
-    B = pcrlb_for_run(model, sub, tt, X, stored.prior.cov, t0=stored.t0)
-    return TrueBound(te, B, names_state, label, stored.prior.cov, model.motion, stored.t0)
+        return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
+    B = pcrlb_for_run(model, sub, tt, X, prior_cov, t0=stored.t0)
+    return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
 
 
 def pcrlb_for_estimate(

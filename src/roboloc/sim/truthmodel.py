@@ -14,7 +14,8 @@ can be computed from the log's own generative model and never from an estimator'
     the maximum-likelihood fit to the true path at the fastest position-sensor interval
     (labelled ``"fitted"`` in ``motion``). The prior is the simulator's ignorance of the start:
     a Gaussian with the variance of a uniform distribution over the floor plan (and, in 3-D,
-    from the floor to the highest anchor), velocity standard deviation = the cruise speed.
+    from the floor to the highest anchor); velocity mean 0 with standard deviation 0.01 m/s
+    when the path starts at rest (every planned path does), else the cruise speed.
 ``motion``
     The trajectory generator, that the path is deterministic, the fitted PSD and its interval.
 ``sensors``
@@ -66,6 +67,11 @@ controls; they are described in ``sensors`` but left out of ``model``)."""
 
 _PSD_FLOOR = 1e-9
 """Smallest fitted acceleration PSD (m^2/s^3): keeps Q positive definite on a straight line."""
+
+_REST_SIGMA = 0.01
+"""Prior velocity standard deviation (m/s) when the path starts from standstill (all planned
+paths do; the estimators' prior mean 0 is then right, and a bound that ignored it would be
+beaten)."""
 
 Array = np.ndarray
 
@@ -197,7 +203,8 @@ def _bound_sensors(sc: Scenario, n: int) -> dict[str, Any]:
 
 
 def _prior(sc: Scenario, tr: Trajectory) -> Gaussian:
-    """Room-uniform prior (moment-matched Gaussian), velocity sd = cruise speed."""
+    """Room-uniform position prior (moment-matched Gaussian); velocity: mean 0, sd
+    :data:`_REST_SIGMA` when the path starts at rest, else the cruise speed."""
     d = sc.dims
     lo, hi = sc.world.bounds
     mean = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])]
@@ -207,9 +214,14 @@ def _prior(sc: Scenario, tr: Trajectory) -> Gaussian:
         top = max(top, 1.0)
         mean.append(0.5 * top)
         var.append(top**2 / 12.0)
-    speed = max(float(tr.speed), 0.1)
-    mean += [0.0] * d
-    var += [speed**2] * d
+    v0 = tr.velocity[0, :d]
+    if float(np.linalg.norm(v0)) <= 1e-9:  # every generator starts from standstill
+        mean += [0.0] * d
+        var += [_REST_SIGMA**2] * d
+    else:
+        speed = max(float(tr.speed), 0.1)
+        mean += [0.0] * d
+        var += [speed**2] * d
     return Gaussian(np.asarray(mean, dtype=np.float64), np.diag(var))
 
 
@@ -266,7 +278,9 @@ def truth_model_dict(sc: Scenario, seed: int, tr: Trajectory, tag: Array) -> dic
         },
         "prior": {
             "kind": "room_uniform",
-            "note": "moment-matched uniform over the floor plan; velocity sd = cruise speed",
+            "note": "position: moment-matched uniform over the floor plan; velocity: mean 0, "
+            f"sd {_REST_SIGMA} m/s when the path starts at rest (else the cruise speed); "
+            "heading (IMU bound): uniform on the circle",
         },
         "sensors": {k: _sensor_entry(sc, tr, tag, s) for k, s in sc.sensors.items()},
         "nlos": {
