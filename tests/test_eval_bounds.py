@@ -308,7 +308,32 @@ def _unicycle_case(seed: int):
     return model, Stream.merge(per), t, x
 
 
-@pytest.mark.parametrize("case", [_cv_uwb_case, _unicycle_case], ids=["cv_uwb", "unicycle"])
+def _bias_states_case(seed: int):
+    """Constant velocity with one random-walk range-bias state per anchor (as roboloc run)."""
+    from roboloc.models.augment import BiasedRange, RangeBiasMotion
+
+    base = ConstantVelocity(dims=2, accel_psd=0.05)
+    motion = RangeBiasMotion(base, 4, walk=0.01)
+    sensors = {
+        f"uwb{i}": BiasedRange(
+            UwbRange(anchor=tuple(a), state_dim=4, dims=2, noise=Gaussian1D(0.1)), 4 + i, 8
+        )
+        for i, a in enumerate(ANCHORS)
+    }
+    model = StateSpaceModel(motion, sensors)
+    rng = np.random.default_rng(seed)
+    t = 0.1 * np.arange(60)
+    x = np.zeros((t.size, 8))
+    x[:, :4] = _truth(base, t, np.array([5.0, 4.0, 0.3, -0.2]), rng)
+    x[:, 4:] = [0.05, -0.02, 0.0, 0.1]
+    return model, Stream.merge({k: (t, s.sample(x, rng)) for k, s in sensors.items()}), t, x
+
+
+@pytest.mark.parametrize(
+    "case",
+    [_cv_uwb_case, _unicycle_case, _bias_states_case],
+    ids=["cv_uwb", "unicycle", "bias_states"],
+)
 @pytest.mark.parametrize("form", ["auto", "information", "covariance"])
 def test_compiled_pcrlb_equals_reference_recursion(case, form):
     model, stream, t, x = case(3)

@@ -270,10 +270,11 @@ def _kernel() -> Any:
 
 
 def _linear_steps(
-    motion: Any, ms: Any, te: Array, t0: float, n: int, form: str
+    motion: Any, ms: Any, te: Array, t0: float, x0: Array, form: str
 ) -> tuple[bool, NDArray[np.int64], Array, Array, Array, NDArray[np.bool_]]:
     """For a linear motion (F, Q depend on dt only): F, Q, Q^-1 and the form choice of
     :func:`pcrlb` once per distinct epoch interval, from the model's own ``F`` and ``Q``."""
+    n = int(x0.shape[0])
     none = (
         False,
         np.zeros(1, dtype=np.int64),
@@ -294,8 +295,8 @@ def _linear_steps(
     for i, dt in enumerate(udt.tolist()):
         if not dt > 0.0:
             continue
-        F = np.asarray(motion.F(None, None, dt), dtype=np.float64)
-        Q = np.asarray(motion.Q(None, None, dt), dtype=np.float64)
+        F = np.asarray(motion.F(x0, None, dt), dtype=np.float64)  # linear: x is not used
+        Q = np.asarray(motion.Q(x0, None, dt), dtype=np.float64)
         use_info = form == "information"
         if form == "auto":
             c = np.linalg.cond(Q)
@@ -350,7 +351,7 @@ def _pcrlb_compiled(
     elif u0a.shape[0] not in (0, nu):
         return None
     T, n = Xe.shape
-    lin, dt_idx, Fs, Qs, Qis, infos = _linear_steps(model.motion, ms, sched.t, t0, n, form)
+    lin, dt_idx, Fs, Qs, Qis, infos = _linear_steps(model.motion, ms, sched.t, t0, x0, form)
     out = np.empty((T, n, n))
     status = np.zeros(2, dtype=np.int64)
     fail = np.zeros((n, n))
