@@ -203,8 +203,8 @@ def process_vs_speed(calib: ProcessCalibration, axis: str = "x") -> Figure:
 
 def range_error_plot(calib: UwbCalibration) -> Figure:
     """LOS range error against the reference distance, per anchor: the distance-bin means with
-    their 95 % t intervals (``UwbCalibration.per_bin``) and the selected model's line over the
-    fitted distance span (m)."""
+    their 95 % t intervals (``UwbCalibration.per_bin``; sample sizes scaled by the anchor's
+    ``n_eff / n``) and the selected model's line over the fitted distance span (m)."""
     fig = _figure(7.0, 4.5)
     ax = fig.add_subplot(1, 1, 1)
     pb = calib.per_bin
@@ -213,11 +213,8 @@ def range_error_plot(calib: UwbCalibration) -> Figure:
         b = pb[pb["anchor_id"] == a] if len(pb) else pb
         if len(b):
             n = b["n"].to_numpy(float) - b["n_nlos"].to_numpy(float)
-            half = (
-                sps.t.ppf(0.975, np.maximum(n - 1, 1))
-                * b["std"].to_numpy(float)
-                / np.sqrt(np.maximum(n, 1))
-            )
+            n = np.maximum(n * rf.n_eff / rf.n, 2.0)  # the anchor's serial correlation
+            half = sps.t.ppf(0.975, n - 1) * b["std"].to_numpy(float) / np.sqrt(n)
             ax.errorbar(b["d_mean"], b["mean"], yerr=half, fmt="o", color=col, ms=4, capsize=2)
         dd = np.linspace(rf.d_min, rf.d_max, 50)
         f = rf.best
