@@ -3,8 +3,11 @@
 The estimate folder (``roboloc run``) stores the resolved model of the run as data (motion,
 sensor models with their noise families, prior; ``model.json``) and the measurements it
 processed (``stream.npz``), so the evaluation rebuilds the very model and measurement schedule
-of the run from the folder alone -- without the config, the noise file or any filter -- and
-computes the posterior Cramer-Rao bound for it along the true trajectory.
+of the run from the folder alone -- without the config, the noise file or any filter. The
+posterior Cramer-Rao bound comes from the log's true generative model (``truth_model.json``,
+written by the simulator; :mod:`roboloc.eval.truth`), never from the estimator's settings, and
+``details["bound"]`` says which bound it is; a recorded log has no true model, so its bound is
+left out with the reason.
 """
 
 from __future__ import annotations
@@ -17,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from roboloc.errors import DataError
-from roboloc.eval.bounds import pcrlb_for_run
 from roboloc.eval.metrics import Evaluation, evaluate
 from roboloc.eval.report import write_evaluation
+from roboloc.eval.truth import pcrlb_for_estimate
 from roboloc.io import read_log
 from roboloc.io.estimate import read_estimate
 from roboloc.io.modelspec import StoredModel, model_from_dict
@@ -89,21 +92,17 @@ def evaluate_estimate(
     tt = np.asarray(truth["t"], dtype=np.float64)
     tpos = np.asarray(truth[cols[:d]], dtype=np.float64)
     tyaw = np.asarray(truth["yaw"], dtype=np.float64) if "yaw" in truth.columns else None
+    # The bound comes from the log's true generative model (truth_model.json, written by the
+    # simulator), never from the estimator's configuration; a recorded log has none, so its
+    # bound is left out with the reason.
     pcrlb = None
+    bound_label = "not computed (--no-bound)"
     if bound:
-        stored = _stored(est, est_dir)
-        t_s, states = _truth_states(truth, est.t, est.mean, est.state_names)
-        if t_s.size >= 2:
-            assert est.stream is not None  # checked by _stored
-            pcrlb = pcrlb_for_run(
-                stored.model,
-                est.stream,
-                t_s,
-                states,
-                stored.prior.cov,
-                t0=stored.t0,
-                u0=stored.u0,
-            )
+        _stored(est, est_dir)  # the folder must hold the run's stream
+        assert est.stream is not None  # checked by _stored
+        pcrlb, bound_label = pcrlb_for_estimate(
+            Path(log_dir), est.stream, est.t, len(est.state_names), list(pos_cols)
+        )
     angle = () if est.yaw_column is None else (est.yaw_column,)
     ev = evaluate(
         est.result,
@@ -115,6 +114,7 @@ def evaluate_estimate(
         align=align,
         pcrlb=pcrlb,
     )
+    ev.details["bound"] = bound_label
     if "truth_clean" in lg.tables and len(lg.tables["truth_clean"]):
         ev.details["error_split"] = _table_one(est, lg, pos_cols, _stored(est, est_dir))
     return ev
