@@ -858,26 +858,20 @@ def _product_config(api: Any, filt: str, n_particles: int | None = None) -> dict
     defaults = api.default_config_dict() if hasattr(api, "default_config_dict") else {}
     if "backend" in defaults:
         d["backend"] = "auto"  # the default: what a user gets
+    # the benchmark model is plain 2-D CV + 4 ranges, the peers' model: no per-anchor bias
+    # states and no innovation gate (both on by default in roboloc.pipeline)
+    if "uwb_range" in defaults.get("bias", {}):
+        d["bias"] = {"uwb_range": False}
+    if "gate_prob" in defaults.get("sensor", {}).get("uwb_range", {}):
+        d["sensor"] = {"uwb_range": {"gate_prob": 1.0}}
     return d
 
 
 def _toml_config(d: dict[str, Any]) -> str:
-    """The flat run-config mapping of :func:`_product_config` as TOML text."""
+    """The run-config mapping of :func:`_product_config` as TOML text."""
+    from roboloc.io.toml_write import dumps
 
-    def val(v: Any) -> str:
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return str(v)
-
-    top = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    subs = [
-        f"[{k}]\n" + "\n".join(f"{kk} = {val(vv)}" for kk, vv in v.items())
-        for k, v in d.items()
-        if isinstance(v, dict)
-    ]
-    return "\n".join(top) + "\n\n" + "\n\n".join(subs) + "\n"
+    return dumps(d)
 
 
 def _run_product(
@@ -938,7 +932,8 @@ def _filterpy_ekf_loop(fp: Any, plan: Any, arr: dict[str, Any]) -> Array:
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
     ekf = fp.ExtendedKalmanFilter(dim_x=plan.prior.mean.size, dim_z=1)
     ekf.x, ekf.P = plan.prior.mean.copy(), plan.prior.cov.copy()
-    ekf.F, ekf.Q = model.motion.F(None, None, dt), model.motion.Q(None, None, dt)
+    m0 = plan.prior.mean
+    ekf.F, ekf.Q = model.motion.F(m0, None, dt), model.motion.Q(m0, None, dt)
     R = [s.R() for s in sens]
     out = np.empty((z.shape[0], ekf.x.size))
     for k in range(z.shape[0]):
@@ -957,14 +952,14 @@ def _filterpy_ukf_loop(fp: Any, plan: Any, arr: dict[str, Any]) -> Array:
     sens = [model.sensors[n] for n in arr["names"]]
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
     n = plan.prior.mean.size
-    F = model.motion.F(None, None, dt)
+    F = model.motion.F(plan.prior.mean, None, dt)
     f = plan.filt
     pts = fp.MerweScaledSigmaPoints(n, alpha=f.alpha, beta=f.beta, kappa=f.kappa)
     ukf = fp.UnscentedKalmanFilter(
         dim_x=n, dim_z=1, dt=dt, hx=sens[0].h, fx=lambda x, dt: F @ x, points=pts
     )
     ukf.x, ukf.P = plan.prior.mean.copy(), plan.prior.cov.copy()
-    ukf.Q = model.motion.Q(None, None, dt)
+    ukf.Q = model.motion.Q(plan.prior.mean, None, dt)
     R = [s.R() for s in sens]
     out = np.empty((z.shape[0], n))
     for k in range(z.shape[0]):
@@ -991,7 +986,7 @@ def numpy_pf_cv(
     model, z, t = plan.model, arr["z"], arr["t"]
     sens = [model.sensors[n] for n in arr["names"]]
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.1
-    F, Q = model.motion.F(None, None, dt), model.motion.Q(None, None, dt)
+    F, Q = model.motion.F(plan.prior.mean, None, dt), model.motion.Q(plan.prior.mean, None, dt)
     L = np.linalg.cholesky(Q)
     anchors = np.array([np.asarray(s.anchor, float)[:2] for s in sens])
     dz2 = np.array([(np.asarray(s.anchor, float)[2] - s.tag_height) ** 2 for s in sens])
