@@ -51,6 +51,7 @@ COMPILED_BACKENDS: dict[str, str] = {
     "gaussian": "roboloc.filters.backends.gaussian",
     "particle": "roboloc.filters.backends.particle",
     "grid": "roboloc.filters.backends.grid",
+    "eskf": "roboloc.filters.backends.eskf",
 }
 
 

@@ -1,0 +1,516 @@
+"""Compiled loop of the error-state EKF backend (private; see :mod:`roboloc.filters.backends.eskf`).
+
+:func:`run_eskf` walks the whole :class:`~roboloc.core.schedule.Schedule` of an
+:class:`~roboloc.filters.eskf.ErrorStateEKF` run on
+:class:`~roboloc.models.inertial3d.Inertial3D` (``error_state=True``, n = 15 or 9) with
+:class:`~roboloc.models.inertial3d.Tdoa3D` sensors in one call. It repeats the reference
+equations (module docstring of :mod:`roboloc.models.inertial3d`): the strapdown mean
+propagation with the mid-interval attitude, the local-error Jacobian F and process noise Q,
+P' = F P F^T + Q, then per TDOA the Joseph-form update of the error state, the multiplicative
+attitude injection ``R <- R Exp(dtheta)`` and the reset ``P <- G P G^T`` with
+``G = blockdiag(I, I - [dtheta / 2]x, I)`` (Sola 2017, eqs. 282-287), with the same SO(3)
+branches (small-angle series, the quaternion route of ``Log`` near a half turn).
+
+``status = (code, index, epoch)``: 1 = innovation covariance not positive definite (S in
+``fail_S``, index = update), 2 = non-finite update (index = update), 3 = a prediction without a
+control (index unused), 4 = a control of the wrong length (index = its length).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from roboloc.models._blocks import LOG_2PI
+
+__all__: list[str] = []
+
+S_NOT_PD = 1
+NOT_FINITE = 2
+NO_CONTROL = 3
+BAD_CONTROL = 4
+
+_PI = math.pi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _skew(v0: float, v1: float, v2: float, K: np.ndarray) -> None:
+    K[0, 0] = 0.0
+    K[0, 1] = -v2
+    K[0, 2] = v1
+    K[1, 0] = v2
+    K[1, 1] = 0.0
+    K[1, 2] = -v0
+    K[2, 0] = -v1
+    K[2, 1] = v0
+    K[2, 2] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def _mm3(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
+    """out = A @ B for 3x3 (out must not alias A or B)."""
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for p in range(3):
+                s += A[i, p] * B[p, j]
+            out[i, j] = s
+
+
+@njit(cache=True, nogil=True)
+def _exp(v0: float, v1: float, v2: float, out: np.ndarray) -> None:
+    """Exp(phi) (Rodrigues) with the reference's small-angle series below 1e-4 rad."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    K = np.empty((3, 3))
+    K2 = np.empty((3, 3))
+    _skew(v0, v1, v2, K)
+    _mm3(K, K, K2)
+    if t < 1e-4:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+    else:
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (1.0 if i == j else 0.0) + a * K[i, j] + b * K2[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _jr(v0: float, v1: float, v2: float, out: np.ndarray) -> None:
+    """Right Jacobian J_r(phi) of SO(3)."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    K = np.empty((3, 3))
+    K2 = np.empty((3, 3))
+    _skew(v0, v1, v2, K)
+    _mm3(K, K, K2)
+    if t < 1e-4:
+        a = 0.5 - t2 / 24.0
+        b = 1.0 / 6.0 - t2 / 120.0
+    else:
+        a = (1.0 - math.cos(t)) / t2
+        b = (t - math.sin(t)) / (t2 * t)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (1.0 if i == j else 0.0) - a * K[i, j] + b * K2[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _log_near_pi(R: np.ndarray, out: np.ndarray) -> None:
+    """Log(R) through the unit quaternion (the reference's route near a half turn)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    m = np.empty(4)
+    m[0] = 1.0 + 2.0 * R[0, 0] - tr
+    m[1] = 1.0 + 2.0 * R[1, 1] - tr
+    m[2] = 1.0 + 2.0 * R[2, 2] - tr
+    m[3] = 1.0 + tr
+    ii = 0
+    for j in range(1, 4):
+        if m[j] > m[ii]:
+            ii = j
+    d = math.sqrt(max(m[ii], 1e-300))
+    q = np.empty(4)
+    if ii == 3:
+        q[0] = (R[2, 1] - R[1, 2]) / d
+        q[1] = (R[0, 2] - R[2, 0]) / d
+        q[2] = (R[1, 0] - R[0, 1]) / d
+        q[3] = d
+    elif ii == 0:
+        q[0] = d
+        q[1] = (R[0, 1] + R[1, 0]) / d
+        q[2] = (R[0, 2] + R[2, 0]) / d
+        q[3] = (R[2, 1] - R[1, 2]) / d
+    elif ii == 1:
+        q[0] = (R[0, 1] + R[1, 0]) / d
+        q[1] = d
+        q[2] = (R[1, 2] + R[2, 1]) / d
+        q[3] = (R[0, 2] - R[2, 0]) / d
+    else:
+        q[0] = (R[0, 2] + R[2, 0]) / d
+        q[1] = (R[1, 2] + R[2, 1]) / d
+        q[2] = d
+        q[3] = (R[1, 0] - R[0, 1]) / d
+    for _rep in range(2):  # rotmat_to_quat normalises, quat_to_rotvec again
+        nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        sg = -1.0 if q[3] / nq < 0.0 else 1.0
+        for j in range(4):
+            q[j] = sg * (q[j] / nq)
+    sv = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    th = 2.0 * math.atan2(sv, q[3])
+    k = 2.0 if sv < 1e-12 else th / sv
+    for j in range(3):
+        out[j] = k * q[j]
+
+
+@njit(cache=True, nogil=True)
+def _log(R: np.ndarray, out: np.ndarray) -> None:
+    """Log(R), |phi| <= pi, with the reference's branches."""
+    w0 = R[2, 1] - R[1, 2]
+    w1 = R[0, 2] - R[2, 0]
+    w2 = R[1, 0] - R[0, 1]
+    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
+    t = math.acos(c)
+    if t > _PI - 1e-3:
+        _log_near_pi(R, out)
+        return
+    k = 0.5 + t * t / 12.0 if t < 1e-4 else t / (2.0 * math.sin(t))
+    out[0] = k * w0
+    out[1] = k * w1
+    out[2] = k * w2
+
+
+@njit(cache=True, nogil=True)
+def _predict(mp, bias, x, u, dt, xn, F, Q):
+    """Inertial3D (error_state=True) ``f``, ``F`` and ``Q`` at x over dt (module docstring of
+    :mod:`roboloc.models.inertial3d`); ``mp = [sigma_a, sigma_g, sigma_ba, sigma_bg, g]``."""
+    n = x.shape[0]
+    ba = np.zeros(3)
+    bg = np.zeros(3)
+    if bias:
+        for i in range(3):
+            ba[i] = x[9 + i]
+            bg[i] = x[12 + i]
+    R = np.empty((3, 3))
+    _exp(x[6], x[7], x[8], R)
+    d0 = (u[3] - bg[0]) * dt
+    d1 = (u[4] - bg[1]) * dt
+    d2 = (u[5] - bg[2]) * dt
+    Eh = np.empty((3, 3))
+    _exp(0.5 * d0, 0.5 * d1, 0.5 * d2, Eh)
+    Ed = np.empty((3, 3))
+    _exp(d0, d1, d2, Ed)
+    Rm = np.empty((3, 3))
+    _mm3(R, Eh, Rm)
+    w = np.empty(3)
+    for i in range(3):
+        w[i] = u[i] - ba[i]
+    a = np.empty(3)
+    wm = np.empty(3)
+    for i in range(3):
+        s = 0.0
+        r = 0.0
+        for j in range(3):
+            s += Rm[i, j] * w[j]
+            r += Eh[i, j] * w[j]
+        a[i] = s
+        wm[i] = r
+    a[2] += -mp[4]
+    hdt2 = 0.5 * dt * dt
+    for i in range(3):
+        xn[i] = x[i] + x[3 + i] * dt + hdt2 * a[i]
+        xn[3 + i] = x[3 + i] + a[i] * dt
+    RE = np.empty((3, 3))
+    _mm3(R, Ed, RE)
+    phi2 = np.empty(3)
+    _log(RE, phi2)
+    for i in range(3):
+        xn[6 + i] = phi2[i]
+    for i in range(9, n):
+        xn[i] = x[i]
+    # ---- F
+    for i in range(n):
+        for j in range(n):
+            F[i, j] = 1.0 if i == j else 0.0
+    for i in range(3):
+        F[i, 3 + i] = dt
+    K = np.empty((3, 3))
+    A = np.empty((3, 3))
+    _skew(wm[0], wm[1], wm[2], K)
+    _mm3(R, K, A)  # A = -R [wm]x
+    for i in range(3):
+        for j in range(3):
+            F[i, 6 + j] = hdt2 * -A[i, j]
+            F[3 + i, 6 + j] = dt * -A[i, j]
+            F[6 + i, 6 + j] = Ed[j, i]
+    Jd = np.empty((3, 3))
+    _jr(d0, d1, d2, Jd)
+    if bias:
+        Jh = np.empty((3, 3))
+        _jr(0.5 * d0, 0.5 * d1, 0.5 * d2, Jh)
+        _skew(w[0], w[1], w[2], K)
+        RmK = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for p in range(3):
+                    s += (0.5 * dt * Rm[i, p]) * K[p, j]
+                RmK[i, j] = s
+        Abg = np.empty((3, 3))
+        _mm3(RmK, Jh, Abg)
+        for i in range(3):
+            for j in range(3):
+                F[i, 9 + j] = -hdt2 * Rm[i, j]
+                F[3 + i, 9 + j] = -dt * Rm[i, j]
+                F[i, 12 + j] = hdt2 * Abg[i, j]
+                F[3 + i, 12 + j] = dt * Abg[i, j]
+                F[6 + i, 12 + j] = -dt * Jd[i, j]
+    # ---- Q
+    for i in range(n):
+        for j in range(n):
+            Q[i, j] = 0.0
+    sa2 = mp[0] ** 2
+    qpp = sa2 * dt**3 / 3.0
+    qpv = sa2 * dt**2 / 2.0
+    qvv = sa2 * dt
+    qg = mp[1] ** 2 * dt
+    for i in range(3):
+        Q[i, i] = qpp
+        Q[i, 3 + i] = qpv
+        Q[3 + i, i] = qpv
+        Q[3 + i, 3 + i] = qvv
+        for j in range(3):
+            s = 0.0
+            for p in range(3):
+                s += Jd[i, p] * Jd[j, p]
+            Q[6 + i, 6 + j] = qg * s
+    if bias:
+        qa = mp[2] ** 2 * dt
+        qb = mp[3] ** 2 * dt
+        for i in range(3):
+            Q[9 + i, 9 + i] = qa
+            Q[12 + i, 12 + i] = qb
+
+
+@njit(cache=True, nogil=True)
+def _tdoa(sp, x, zhat_H):
+    """Tdoa3D (error_state=True) h(x) and H(x) into zhat_H[0] and zhat_H[1:]:
+    ``sp = [anchor_a (3), anchor_b (3), lever_arm (3), noise mean]``."""
+    n = x.shape[0]
+    R = np.empty((3, 3))
+    _exp(x[6], x[7], x[8], R)
+    q = np.empty(3)
+    for i in range(3):
+        s = 0.0
+        for j in range(3):
+            s += R[i, j] * sp[6 + j]
+        q[i] = x[i] + s
+    da = np.empty(3)
+    db = np.empty(3)
+    for i in range(3):
+        da[i] = q[i] - sp[i]
+        db[i] = q[i] - sp[3 + i]
+    na = math.sqrt(da[0] * da[0] + da[1] * da[1] + da[2] * da[2])
+    nb = math.sqrt(db[0] * db[0] + db[1] * db[1] + db[2] * db[2])
+    zhat_H[0] = (nb - na) + sp[9]
+    na_ = max(na, 1e-12)
+    nb_ = max(nb, 1e-12)
+    g = np.empty(3)
+    for i in range(3):
+        g[i] = db[i] / nb_ - da[i] / na_
+    K = np.empty((3, 3))
+    _skew(sp[6], sp[7], sp[8], K)
+    dq = np.empty((3, 3))
+    _mm3(R, K, dq)  # dq = -R [l]x
+    for i in range(n):
+        zhat_H[1 + i] = 0.0
+    for i in range(3):
+        zhat_H[1 + i] = g[i]
+        s = 0.0
+        for p in range(3):
+            s += g[p] * -dq[p, i]
+        zhat_H[7 + i] = s
+
+
+@njit(cache=True, nogil=True)
+def _sym(A: np.ndarray, n: int) -> None:
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = 0.5 * (A[i, j] + A[j, i])
+            A[i, j] = a
+            A[j, i] = a
+
+
+@njit(cache=True, nogil=True)
+def run_eskf(
+    mp,
+    bias,
+    sp,
+    svar,
+    gate,
+    t,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    ctrl_row,
+    ctrl_u,
+    ctrl_dim,
+    t0,
+    has_u0,
+    u0,
+    m0,
+    P0,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    cross,
+    innov,
+    S_out,
+    nis_out,
+    ll_out,
+    acc_out,
+    status,
+    fail_S,
+):
+    """ErrorStateEKF over the schedule; outputs filled in place (module docstring)."""
+    n = m0.shape[0]
+    T = t.shape[0]
+    m = m0.copy()
+    P = P0.copy()
+    u = np.zeros(6)
+    have_u = has_u0
+    u_len = u0.shape[0]
+    for i in range(min(u_len, 6)):
+        u[i] = u0[i]
+    F = np.empty((n, n))
+    Q = np.empty((n, n))
+    C = np.empty((n, n))
+    A = np.empty((n, n))
+    mn = np.empty(n)
+    zH = np.empty(n + 1)
+    PHt = np.empty(n)
+    K = np.empty(n)
+    G = np.empty((3, 3))
+    E = np.empty((3, 3))
+    Ed = np.empty((3, 3))
+    RE = np.empty((3, 3))
+    phi = np.empty(3)
+    GP = np.empty((3, n))
+    t_prev = t0
+    for k in range(T):
+        dt = t[k] - t_prev
+        if dt > 0.0:
+            if not have_u:
+                status[0], status[1], status[2] = NO_CONTROL, 0, k
+                return
+            if u_len != 6:
+                status[0], status[1], status[2] = BAD_CONTROL, u_len, k
+                return
+            _predict(mp, bias, m, u, dt, mn, F, Q)
+            for i in range(n):
+                for j in range(n):
+                    s = 0.0
+                    for p in range(n):
+                        s += P[i, p] * F[j, p]
+                    C[i, j] = s
+            for i in range(n):
+                for j in range(n):
+                    s = 0.0
+                    for p in range(n):
+                        s += F[i, p] * C[p, j]
+                    P[i, j] = s + Q[i, j]
+            _sym(P, n)
+            for i in range(n):
+                m[i] = mn[i]
+                for j in range(n):
+                    cross[k, i, j] = C[i, j]
+        for i in range(n):
+            mean_p[k, i] = m[i]
+            for j in range(n):
+                cov_p[k, i, j] = P[i, j]
+        for jj in range(upd_ptr[k], upd_ptr[k + 1]):
+            s_ = upd_sensor[jj]
+            _tdoa(sp[s_], m, zH)
+            y = upd_z[jj, 0] - zH[0]
+            # PHt = P H^T (n,), S = H P H^T + R (scalar)
+            for i in range(n):
+                s = 0.0
+                for p in range(n):
+                    s += P[i, p] * zH[1 + p]
+                PHt[i] = s
+            S = 0.0
+            for p in range(n):
+                S += zH[1 + p] * PHt[p]
+            S += svar[s_]
+            innov[jj, 0] = y
+            S_out[jj, 0, 0] = S
+            if not S > 0.0:
+                fail_S[0, 0] = S
+                status[0], status[1], status[2] = S_NOT_PD, jj, k
+                return
+            L = math.sqrt(S)
+            wy = (y / L) / L
+            nis = y * wy
+            ll = -0.5 * (nis + 2.0 * math.log(L) + LOG_2PI)
+            nis_out[jj] = nis
+            ll_out[jj] = ll
+            if nis > gate[s_]:
+                acc_out[jj] = False
+                continue
+            acc_out[jj] = True
+            for i in range(n):
+                K[i] = (PHt[i] / L) / L
+            # Joseph form with m = 1: A = P - K PHt^T, P' = A - (A H^T) K^T + K R K^T
+            for i in range(n):
+                for j in range(n):
+                    A[i, j] = P[i, j] - K[i] * PHt[j]
+            for i in range(n):
+                s = 0.0
+                for p in range(n):
+                    s += A[i, p] * zH[1 + p]
+                C[i, 0] = s
+            for i in range(n):
+                kr = K[i] * svar[s_]
+                for j in range(n):
+                    P[i, j] = A[i, j] + (kr - C[i, 0]) * K[j]
+            _sym(P, n)
+            # dx = K y; finite check of dx and P (the reference's _check_posterior)
+            ok = True
+            for i in range(n):
+                mn[i] = K[i] * y
+                if not math.isfinite(mn[i]):
+                    ok = False
+                for j in range(n):
+                    if not math.isfinite(P[i, j]):
+                        ok = False
+            if not ok:
+                status[0], status[1], status[2] = NOT_FINITE, jj, k
+                return
+            # injection: additive, attitude R <- R Exp(dtheta)
+            _exp(m[6], m[7], m[8], E)
+            _exp(mn[6], mn[7], mn[8], Ed)
+            _mm3(E, Ed, RE)
+            _log(RE, phi)
+            for i in range(n):
+                m[i] = m[i] + mn[i]
+            for i in range(3):
+                m[6 + i] = phi[i]
+            # reset P <- G P G^T, G = I - [dtheta / 2]x on the attitude block
+            _skew(0.5 * mn[6], 0.5 * mn[7], 0.5 * mn[8], G)
+            for i in range(3):
+                for j in range(3):
+                    G[i, j] = (1.0 if i == j else 0.0) - G[i, j]
+            for i in range(3):
+                for j in range(n):
+                    s = 0.0
+                    for p in range(3):
+                        s += G[i, p] * P[6 + p, j]
+                    GP[i, j] = s
+            for i in range(3):
+                for j in range(n):
+                    P[6 + i, j] = GP[i, j]
+            for i in range(n):
+                for j in range(3):
+                    s = 0.0
+                    for p in range(3):
+                        s += P[i, 6 + p] * G[j, p]
+                    GP[j, i] = s
+            for i in range(n):
+                for j in range(3):
+                    P[i, 6 + j] = GP[j, i]
+            _sym(P, n)
+        for i in range(n):
+            mean[k, i] = m[i]
+            for j in range(n):
+                cov[k, i, j] = P[i, j]
+        row = ctrl_row[k]
+        if row >= 0:
+            have_u = True
+            u_len = ctrl_dim[row]
+            for i in range(min(u_len, 6)):
+                u[i] = ctrl_u[row, i]
+        t_prev = t[k]

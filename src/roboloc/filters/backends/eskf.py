@@ -1,0 +1,233 @@
+"""The compiled error-state EKF backend: :class:`ErrorStateEKF` on the 3-D inertial model.
+
+:func:`supports` accepts an :class:`~roboloc.filters.eskf.ErrorStateEKF` (attitude slice
+(6, 9)) on an :class:`~roboloc.models.inertial3d.Inertial3D` motion with ``error_state=True``
+(15 states, or 9 without biases) whose sensors are all
+:class:`~roboloc.models.inertial3d.Tdoa3D` (``error_state=True``, the model's state dimension;
+any noise family: ``h`` adds ``noise.mean``, ``R = noise.var``), with a Gaussian prior of the
+model's dimension; anything else gets the reason naming the piece. These are the models the
+``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
+the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` in
+one compiled loop (:mod:`roboloc.filters.backends._eskf_kernels`) and returns the same
+:class:`~roboloc.core.result.FilterResult` as the reference path, to round-off: the EKF
+prediction (nominal mean through ``f``, P' = F P F^T + Q on the local attitude error, eq. 27
+generalised), the Joseph-form update of the error state (eq. 18, 23, 24 generalised), the
+multiplicative attitude injection and the covariance reset (Sola 2017, eqs. 282-287), the same
+gating, traces and cross covariances P F^T. A numerical failure raises
+:class:`~roboloc.errors.NumericalError` with the reference's text, prefixed with the stream
+position of the measurement; a prediction without an IMU control raises the model's
+:class:`~roboloc.errors.ModelError`.
+
+Agreement with the reference is to round-off (~1e-14 on means, ~1e-16 on covariances on the
+UTIL flight and on simulated flights) except while the attitude passes within ~0.1 rad of a
+half turn outside ``so3_log``'s quaternion band (``pi - 1e-3 < |phi|``): there the reference's
+``arccos`` route, ``phi = theta / (2 sin theta) vee(R - R^T)``, amplifies a rounding
+difference of ``R`` by ~``1 / (pi - |phi|)^2`` (up to ~1e6 at the band edge), so the two paths
+(both correct to that conditioning) can differ by ~1e-10..1e-8 after a half-turn crossing.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.result import FilterResult
+from roboloc.core.schedule import Schedule, numerical_error_at
+from roboloc.errors import ModelError, RobolocError, ShapeError
+from roboloc.filters.backends.gaussian import _kernel_error, _traces
+from roboloc.filters.eskf import ErrorStateEKF
+from roboloc.filters.kalman import _as_gaussian
+from roboloc.models.inertial3d import Inertial3D, Tdoa3D
+
+__all__ = ["handles", "run", "supports"]
+
+Array = NDArray[np.float64]
+
+
+def handles(filt: Any) -> bool:
+    """True for the error-state EKF."""
+    return isinstance(filt, ErrorStateEKF)
+
+
+def supports(filt: Any, model: Any, prior: Any) -> str | None:
+    """None if :func:`run` can take the run, else the reason naming the unsupported piece."""
+    if type(filt) is not ErrorStateEKF:
+        return f"filter {type(filt).__name__} is not ErrorStateEKF"
+    if tuple(filt.attitude) != (6, 9):
+        return f"ErrorStateEKF(attitude={filt.attitude!r}): only the slice (6, 9) is compiled"
+    motion = model.motion
+    if type(motion) is not Inertial3D:
+        return f"motion {type(motion).__name__} has no compiled error-state form"
+    if not motion.error_state:
+        return "motion Inertial3D(error_state=False) has no compiled error-state form"
+    n = int(motion.dim)
+    if int(model.dim) != n:
+        return f"model dimension {model.dim} differs from Inertial3D's {n}"
+    for name, s in model.sensors.items():
+        if type(s) is not Tdoa3D:
+            return f"sensor {name!r} ({type(s).__name__}) has no compiled error-state form"
+        if not s.error_state:
+            return f"sensor {name!r} (Tdoa3D(error_state=False)) has no compiled error-state form"
+        if int(s.state_dim) != n:
+            return f"sensor {name!r} (Tdoa3D): state_dim {s.state_dim} differs from the model's {n}"
+        if not np.isfinite(float(s.noise.mean)):
+            return f"sensor {name!r} (Tdoa3D): noise mean {s.noise.mean!r} is not finite"
+    if not isinstance(prior, (Gaussian, tuple)):
+        return f"prior {type(prior).__name__} is not a Gaussian"
+    try:
+        g = _as_gaussian(prior, "prior")
+    except RobolocError as exc:
+        return f"prior: {exc}"
+    if g.dim != n:
+        return f"prior has dimension {g.dim}, the model {n}"
+    return None
+
+
+def _sensor_params(model: Any, names: tuple[str, ...]) -> tuple[Array, Array]:
+    """``(params (S, 10), var (S,))``: anchors a, b, lever arm, noise mean; noise variance."""
+    S = max(len(names), 1)
+    sp = np.zeros((S, 10))
+    var = np.ones(S)
+    for i, nm in enumerate(names):
+        s = model.sensors[nm]
+        sp[i, 0:3] = np.asarray(s.anchor_a, dtype=np.float64)
+        sp[i, 3:6] = np.asarray(s.anchor_b, dtype=np.float64)
+        sp[i, 6:9] = np.asarray(s.lever_arm, dtype=np.float64)
+        sp[i, 9] = float(s.noise.mean)
+        var[i] = float(s.R()[0, 0])
+    return sp, var
+
+
+def run(
+    filt: Any,
+    model: Any,
+    prior: Any,
+    schedule: Schedule,
+    *,
+    rng: np.random.Generator | None = None,
+    gates: dict[str, float] | None = None,
+    t0: float,
+    u0: Array | None = None,
+) -> FilterResult:
+    """Run the :class:`ErrorStateEKF` ``filt`` over ``schedule`` in one compiled loop.
+
+    Parameters are those of the backend interface (:mod:`roboloc.filters.backends`);
+    ``rng`` is unused (the filter is deterministic).
+    """
+    from roboloc.filters.backends import _eskf_kernels as ek
+
+    motion = model.motion
+    g = _as_gaussian(prior, "prior")
+    sched = schedule
+    n = int(motion.dim)
+    names = sched.sensor_names
+    sp, var = _sensor_params(model, names)
+    gate = np.full(max(len(names), 1), np.inf)
+    for i, nm in enumerate(names):
+        if gates and nm in gates:
+            gate[i] = float(gates[nm])
+    if u0 is not None:
+        u0a = np.asarray(u0, dtype=np.float64)
+        if u0a.ndim != 1:
+            raise ShapeError(f"u: expected [f_b (3), omega_b (3)] of shape (6,), got {u0a.shape}")
+        u0_ = np.ascontiguousarray(u0a)
+    else:
+        u0_ = np.zeros(0)
+    C = int(sched.ctrl_u.shape[0])
+    ctrl_u = np.zeros((max(C, 1), 6))
+    if C:
+        w = min(6, int(sched.ctrl_u.shape[1]))
+        ctrl_u[:C, :w] = sched.ctrl_u[:, :w]
+    ctrl_dim = np.zeros(max(C, 1), dtype=np.int64)
+    ctrl_dim[:C] = sched.ctrl_dim
+    mp = np.array(
+        [
+            motion.accel_noise,
+            motion.gyro_noise,
+            motion.accel_bias_walk,
+            motion.gyro_bias_walk,
+            motion.gravity,
+        ],
+        dtype=np.float64,
+    )
+    T = sched.n_epochs
+    U = int(sched.upd_sensor.shape[0])
+    mm = int(sched.upd_z.shape[1])
+    mean = np.empty((T, n))
+    cov = np.empty((T, n, n))
+    mean_p = np.empty((T, n))
+    cov_p = np.empty((T, n, n))
+    cross = np.full((T, n, n), np.nan)
+    innov = np.zeros((U, mm))
+    S_out = np.zeros((U, mm, mm))
+    nis = np.zeros(U)
+    ll = np.zeros(U)
+    acc = np.zeros(U, dtype=np.bool_)
+    status = np.zeros(3, dtype=np.int64)
+    fail_S = np.zeros((1, 1))
+    start = time.perf_counter()
+    ek.run_eskf(
+        mp,
+        bool(motion.bias),
+        sp,
+        var,
+        gate,
+        sched.t,
+        sched.upd_ptr,
+        sched.upd_sensor,
+        np.ascontiguousarray(sched.upd_z),
+        sched.ctrl_row,
+        ctrl_u,
+        ctrl_dim,
+        float(t0),
+        u0 is not None,
+        u0_,
+        np.ascontiguousarray(g.mean, dtype=np.float64),
+        np.ascontiguousarray(g.cov, dtype=np.float64),
+        mean,
+        cov,
+        mean_p,
+        cov_p,
+        cross,
+        innov,
+        S_out,
+        nis,
+        ll,
+        acc,
+        status,
+        fail_S,
+    )
+    code = int(status[0])
+    if code in (ek.S_NOT_PD, ek.NOT_FINITE):
+        j, k = int(status[1]), int(status[2])
+        raise numerical_error_at(sched, k, j, _kernel_error(code, fail_S))
+    if code in (ek.NO_CONTROL, ek.BAD_CONTROL):
+        k = int(status[2])
+        t_prev = float(t0) if k == 0 else float(sched.t[k - 1])
+        dt = float(sched.t[k]) - t_prev
+        if code == ek.NO_CONTROL:
+            raise ModelError(
+                f"u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
+                f"over dt={dt!r} s; pass u0 to run_filter or start the stream with a control"
+            )
+        raise ShapeError(
+            f"u: expected [f_b (3), omega_b (3)] of shape (6,), got ({int(status[1])},)"
+        )
+    traces = _traces(sched, innov, S_out, nis, ll, acc)
+    runtime = time.perf_counter() - start
+    return FilterResult(
+        t=sched.t.copy(),
+        mean=mean,
+        cov=cov,
+        mean_pred=mean_p,
+        cov_pred=cov_p,
+        cross=cross,
+        traces=traces,
+        n_skipped=dict(sched.n_skipped),
+        filter_name=type(filt).__name__,
+        runtime_s=runtime,
+    )

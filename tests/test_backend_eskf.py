@@ -1,0 +1,232 @@
+"""The compiled error-state EKF backend (``roboloc.filters.backends.eskf``).
+
+Independent answer: the reference :class:`ErrorStateEKF` stepped in Python through
+``run_filter(..., backend="reference")`` on the same schedule. The logs are simulated from the
+models' own sample functions: a truth trajectory drawn with ``Inertial3D.sample`` under a
+commanded 100 Hz IMU, and ~400 Hz TDOA (``Tdoa3D.sample``) of 8 anchor pairs taken at the truth
+propagated to each measurement time; one measurement is an outlier (gated) and one is NaN
+(skipped).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from roboloc.core.belief import Gaussian, ParticleSet
+from roboloc.core.model import StateSpaceModel
+from roboloc.core.stream import Stream
+from roboloc.errors import ConfigError, ModelError, ShapeError
+from roboloc.filters.backends import select_backend
+from roboloc.filters.ekf import ExtendedKalmanFilter
+from roboloc.filters.eskf import ErrorStateEKF
+from roboloc.filters.run import run_filter
+from roboloc.models.inertial3d import GRAVITY, Inertial3D, Tdoa3D
+from roboloc.models.noise import Gaussian1D
+
+ANCHORS = np.array(
+    [
+        [-3, -3, 0.2],
+        [3, -3, 2.8],
+        [3, 3, 0.2],
+        [-3, 3, 2.8],
+        [0, -3.5, 1.5],
+        [0, 3.5, 0.3],
+        [-3.5, 0, 2.6],
+        [3.5, 0, 0.4],
+    ],
+    float,
+)
+LEVER = np.array([0.01, -0.02, 0.09])
+NAMES = [f"tdoa/{i}" for i in range(8)]
+GATES = {nm: 0.999 for nm in NAMES}
+NAN_AT, OUTLIER_AT = 7, 50
+
+
+def _model(
+    bias: bool = True, error_state: bool = True, gyro_noise: float = 0.005
+) -> StateSpaceModel:
+    motion = Inertial3D(
+        0.05, gyro_noise, 1e-3, 1e-4, bias=bias, error_state=error_state, substeps=2
+    )
+    sensors = {
+        nm: Tdoa3D(
+            ANCHORS[i],
+            ANCHORS[(i + 3) % 8],
+            LEVER,
+            Gaussian1D(0.05, 0.01 * (i % 2)),
+            motion.dim,
+            error_state=error_state,
+        )
+        for i, nm in enumerate(NAMES)
+    }
+    return StateSpaceModel(motion, sensors, frozenset({"imu"}))
+
+
+def _flight(
+    model: StateSpaceModel,
+    duration: float,
+    phi0: tuple[float, float, float],
+    seed: int,
+    yaw_rate: float = 0.3,
+    yaw_error: float = 0.02,
+) -> tuple[Gaussian, Stream, np.ndarray]:
+    """Truth from ``Inertial3D.sample``, TDOA from ``Tdoa3D.sample``; (prior, stream, u0)."""
+    rng = np.random.default_rng(seed)
+    motion = model.motion
+    n = motion.dim
+    dt = 0.01
+    tu = np.arange(0.0, duration, dt)
+    u = np.column_stack(
+        [
+            0.3 * np.sin(0.7 * tu),
+            0.2 * np.cos(0.5 * tu),
+            GRAVITY + 0.1 * np.sin(tu),
+            0.05 * np.sin(0.9 * tu),
+            -0.04 * np.cos(0.6 * tu),
+            np.full(tu.size, yaw_rate),
+        ]
+    )
+    x = np.zeros(n)
+    x[2] = 1.0
+    x[6:9] = phi0
+    if motion.bias:
+        x[9:15] = [0.05, -0.03, 0.02, 0.003, -0.002, 0.001]
+    xs = [x]
+    for k in range(tu.size - 1):
+        x = motion.sample(x, u[k], dt, rng)
+        xs.append(x)
+    tz = np.arange(0.5 / 400.0, duration - dt, 1.0 / 400.0)
+    names, zz = [], []
+    for j, t in enumerate(tz):
+        k = int(np.floor(t / dt))
+        nm = NAMES[j % 8]
+        xt = motion.sample(xs[k], u[k], t - tu[k], rng)
+        names.append(nm)
+        zz.append(float(model.sensors[nm].sample(xt, rng)[0]))
+    z = np.asarray(zz)
+    z[NAN_AT] = np.nan
+    z[OUTLIER_AT] += 3.0
+    t_all = np.r_[tu, tz]
+    s_all = np.asarray(["imu"] * tu.size + names)
+    Z = np.full((t_all.size, 6), np.nan)
+    Z[: tu.size] = u
+    Z[tu.size :, 0] = z
+    width = np.r_[np.full(tu.size, 6), np.ones(tz.size, dtype=int)]
+    o = np.argsort(t_all, kind="stable")
+    stream = Stream.from_arrays(t_all[o], s_all[o], Z[o], width=width[o])
+    x0 = xs[0].copy()
+    x0[:3] += 0.1
+    x0[6:9] += [0.02, 0.02, yaw_error]
+    if motion.bias:
+        x0[9:15] = 0.0
+    sd = np.r_[[0.2] * 3, [0.1] * 3, [0.05] * 3, [0.1] * 3, [0.01] * 3][:n]
+    return Gaussian(x0, np.diag(sd**2)), stream, u[0]
+
+
+#: case -> (bias states, gyro noise density rad/s/sqrt(Hz), true initial attitude rad,
+#: duration s, commanded yaw rate rad/s, prior yaw error rad)
+CASES: dict[str, tuple[bool, float, tuple[float, float, float], float, float, float]] = {
+    "15-state": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02),
+    "9-state": (False, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02),
+    # A half turn about z stays a half turn under roll / pitch: Log's quaternion route
+    # (|phi| > pi - 1e-3). The yaw is held there (the commanded rate cancels the true gyro
+    # bias, a quiet gyro) clear of the band edge, where the reference's arccos route
+    # amplifies round-off ~1e6-fold (see the backend's module docstring).
+    "yaw near a half turn": (True, 1e-5, (0.0, 0.0, np.pi - 2e-4), 1.0, 0.001, 0.0),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def pair(request: Any) -> tuple[str, Any, Any]:
+    bias, gyro_noise, phi0, duration, yaw_rate, yaw_error = CASES[request.param]
+    model = _model(bias, gyro_noise=gyro_noise)
+    prior, stream, u0 = _flight(model, duration, phi0, 1, yaw_rate, yaw_error)
+    kw: dict[str, Any] = dict(u0=u0, on_nan="skip", gate_prob=GATES)
+    ref = run_filter(ErrorStateEKF(), model, prior, stream, backend="reference", **kw)
+    fast = run_filter(ErrorStateEKF(), model, prior, stream, backend="compiled", **kw)
+    return str(request.param), ref, fast
+
+
+def test_compiled_equals_reference(pair: tuple[str, Any, Any]) -> None:
+    case, ref, fast = pair
+    assert ref.backend == "reference" and fast.backend == "eskf" and fast.backend_reason == ""
+    assert fast.filter_name == ref.filter_name == "ErrorStateEKF"
+    np.testing.assert_array_equal(fast.t, ref.t)
+    for f in ("mean", "cov", "mean_pred", "cov_pred", "cross"):
+        a, b = getattr(fast, f), getattr(ref, f)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=f)
+    assert list(fast.traces) == list(ref.traces)
+    for nm, tr in ref.traces.items():
+        tf = fast.traces[nm]
+        np.testing.assert_array_equal(tf.t, tr.t)
+        np.testing.assert_array_equal(tf.row, tr.row)
+        np.testing.assert_array_equal(tf.accepted, tr.accepted)
+        for f in ("innovation", "S", "nis", "loglik"):
+            np.testing.assert_allclose(
+                getattr(tf, f), getattr(tr, f), rtol=1e-9, atol=1e-9, err_msg=f"{nm} {f}"
+            )
+    # the NaN was skipped and the outlier gated, on both paths
+    assert fast.n_skipped == ref.n_skipped == {NAMES[NAN_AT % 8]: 1}
+    assert fast.n_gated == ref.n_gated
+    assert sum(fast.n_gated.values()) >= 1
+    # the updates corrected the attitude (the injection ran) and the covariance stays PD
+    assert np.abs(fast.mean[:, 6:9] - fast.mean_pred[:, 6:9]).max() > 1e-6
+    assert np.all(np.linalg.eigvalsh(fast.cov[-1]) > 0)
+    if case == "yaw near a half turn":  # most epochs within Log's near-pi band
+        angle = np.linalg.norm(ref.mean[:, 6:9], axis=1)
+        assert np.all(angle > np.pi - 1e-3)
+
+
+def test_reasons_for_everything_else() -> None:
+    model = _model()
+    prior = Gaussian(np.zeros(15), np.eye(15))
+    c = select_backend(ErrorStateEKF(), model, prior, "auto")
+    assert c.name == "eskf" and c.reason == ""
+    # the plain EKF on the error-state model: the Gaussian backend's reason, eskf not asked
+    c = select_backend(ExtendedKalmanFilter(), model, prior, "auto")
+    assert c.name == "reference" and "Inertial3D has no compiled form" in c.reason
+    c = select_backend(ErrorStateEKF(), _model(error_state=False), prior, "auto")
+    assert c.name == "reference" and "Inertial3D(error_state=False)" in c.reason
+    odd = StateSpaceModel(
+        model.motion,
+        {**model.sensors, "t/x": Tdoa3D(ANCHORS[0], ANCHORS[1], error_state=False)},
+        frozenset({"imu"}),
+    )
+    c = select_backend(ErrorStateEKF(), odd, prior, "auto")
+    assert "sensor 't/x' (Tdoa3D(error_state=False))" in c.reason
+    c = select_backend(ErrorStateEKF(attitude=(3, 6)), model, prior, "auto")
+    assert "attitude=(3, 6)" in c.reason
+    c = select_backend(ErrorStateEKF(), model, Gaussian(np.zeros(9), np.eye(9)), "auto")
+    assert "prior has dimension 9" in c.reason
+    ps = ParticleSet(np.zeros((4, 15)), np.full(4, -np.log(4.0)))
+    c = select_backend(ErrorStateEKF(), model, ps, "auto")
+    assert "prior ParticleSet is not a Gaussian" in c.reason
+    with pytest.raises(ConfigError, match=r"backend='compiled': .*error_state=False"):
+        select_backend(ErrorStateEKF(), odd, prior, "compiled")
+
+
+def _errors_of(model: StateSpaceModel, prior: Any, stream: Stream, **kw: Any) -> list[str]:
+    out = []
+    for backend in ("reference", "compiled"):
+        with pytest.raises((ModelError, ShapeError)) as exc:
+            run_filter(ErrorStateEKF(), model, prior, stream, backend=backend, **kw)
+        out.append(f"{type(exc.value).__name__}: {exc.value}")
+    return out
+
+
+def test_control_errors_match_the_reference() -> None:
+    model = _model()
+    prior = Gaussian(np.r_[0.0, 0.0, 1.0, np.zeros(12)], 0.01 * np.eye(15))
+    z = np.array([[0.1], [0.2]])
+    stream = Stream.merge({"tdoa/0": (np.array([0.0, 0.01]), z)})
+    ref, fast = _errors_of(model, prior, stream)  # no control before a prediction
+    assert ref == fast and "ModelError: u: Inertial3D needs the IMU control" in ref
+    bad = Stream.merge(
+        {"imu": (np.array([0.0]), np.ones((1, 3))), "tdoa/0": (np.array([0.01]), z[:1])}
+    )
+    ref, fast = _errors_of(model, prior, bad, u0=np.r_[0, 0, GRAVITY, 0, 0, 0])
+    assert ref == fast and "ShapeError: u: expected [f_b (3), omega_b (3)]" in ref
