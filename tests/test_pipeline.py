@@ -41,6 +41,21 @@ ANCHORS = {
 }
 TAG = 0.3
 Q = 0.01  # m^2/s^3, white-acceleration PSD of the simulated truth (and of the filters)
+#: The filter's own (exact) model on the bias-free logs below: no bias states and no gate
+#: (the packaged defaults turn both on for uncalibrated data; tests of those are further down).
+EXACT = {"bias": {"uwb_range": False}, "sensor": {"uwb_range": {"gate_prob": 1.0}}}
+
+
+def exact(d: dict | None = None) -> RunConfig:
+    """RunConfig of ``d`` on top of :data:`EXACT` (``d`` wins, section by section)."""
+    d = dict(d or {})
+    merged = {**EXACT, **d}
+    merged["bias"] = {**EXACT["bias"], **d.get("bias", {})}
+    sens = {k: dict(v) for k, v in EXACT["sensor"].items()}
+    for k, v in d.get("sensor", {}).items():
+        sens[k] = {**sens.get(k, {}), **v}
+    merged["sensor"] = sens
+    return RunConfig.from_dict(merged)
 
 
 def _cv_truth(seed: int, T: float = 30.0, rate: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
@@ -117,9 +132,7 @@ def test_gaussian_filters_consistent_on_ranges(filt: str) -> None:
     vals, rmses = [], []
     for seed in range(6):
         log = range_log(seed)
-        cfg = RunConfig.from_dict(
-            {"filter": filt, "motion": {"accel_psd": Q}, "prior": {"velocity_sigma": 0.3}}
-        )
+        cfg = exact({"filter": filt, "motion": {"accel_psd": Q}, "prior": {"velocity_sigma": 0.3}})
         est = localize(log, cfg)
         vals.append(_pos_nees(est, log)[10::30])
         rmses.append(_rmse(est, log))
@@ -131,7 +144,7 @@ def test_gaussian_filters_consistent_on_ranges(filt: str) -> None:
 
 def test_particle_filter_consistent_on_ranges() -> None:
     log = range_log(3)
-    cfg = RunConfig.from_dict(
+    cfg = exact(
         {
             "filter": "pf",
             "seed": 7,
@@ -213,7 +226,7 @@ def test_range_bias_augmentation_recovers_bias_and_restores_consistency() -> Non
         "prior": {"kind": "given", "position": x0, "position_sigma": 0.05, "velocity_sigma": 0.3},
         "sensor": {"uwb_range": {"sigma": 0.05}},
     }
-    aug = RunConfig.from_dict({**base, "bias": {"uwb_range": True, "range_sigma0": 0.5}})
+    aug = exact({**base, "bias": {"uwb_range": True, "range_sigma0": 0.5, "range_walk": 0.0}})
     est = localize(log, aug)
     names = list(est.state_names)
     for a, b in true_bias.items():
@@ -226,7 +239,7 @@ def test_range_bias_augmentation_recovers_bias_and_restores_consistency() -> Non
     assert lo <= v_aug.mean() <= hi, v_aug.mean()
     # ignoring the bias (assumed 0) or assuming a wrong one: the NEES is far too large
     for wrong in (0.0, -0.15):
-        cfg = RunConfig.from_dict({**base, "sensor": {"uwb_range": {"sigma": 0.05, "bias": wrong}}})
+        cfg = exact({**base, "sensor": {"uwb_range": {"sigma": 0.05, "bias": wrong}}})
         v = _pos_nees(localize(log, cfg), log)[100::30]
         assert v.mean() > 3.0 * hi, (wrong, v.mean())
 
@@ -241,7 +254,7 @@ def test_gate_rejects_outlier_and_matches_deleted_row() -> None:
     i = 4 * 50 + 1  # epoch 50, anchor A2 (three other ranges in the same epoch)
     bad = uwb.copy()
     bad.loc[i, "range_m"] += 5.0
-    cfg = RunConfig.from_dict({"sensor": {"uwb_range": {"gate_prob": 0.99999}}})
+    cfg = exact({"sensor": {"uwb_range": {"gate_prob": 0.99999}}})
     est = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": bad}), cfg)
     assert est.n_gated == {
         "uwb_range/A1": 0,
@@ -256,7 +269,7 @@ def test_gate_rejects_outlier_and_matches_deleted_row() -> None:
     np.testing.assert_allclose(est.mean, ref.mean, rtol=0, atol=1e-12)
     np.testing.assert_allclose(est.cov, ref.cov, rtol=0, atol=1e-12)
     # without the gate the outlier pulls the estimate away
-    free = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": bad}), RunConfig.load())
+    free = localize(Log(log.meta, log.anchors, log.truth, {"uwb_range": bad}), exact())
     assert np.max(np.abs(free.mean[50, :2] - ref.mean[50, :2])) > 0.05
 
 
@@ -300,7 +313,7 @@ def test_multilateration_noisy_within_covariance() -> None:
 
 def test_prior_from_multilateration_in_build_run() -> None:
     log = range_log(1, sigma=0.1)
-    model, prior, stream, filt = build_run(log, RunConfig.load())
+    model, prior, stream, filt = build_run(log, exact())
     assert isinstance(filt, type(filt)) and prior.dim == 4
     assert set(model.sensors) == {f"uwb_range/{a}" for a in ANCHORS}
     x0 = log.truth[["x", "y"]].iloc[0].to_numpy()
@@ -345,7 +358,7 @@ def test_unicycle_auto_motion_and_tum_matches_evo(tmp_path) -> None:
     from roboloc.io.estimate import write_estimate
 
     log = unicycle_log(0)
-    cfg = RunConfig.from_dict({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
+    cfg = exact({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
     est = localize(log, cfg)
     assert est.resolved["motion"] == "unicycle" and est.state_names == ("x", "y", "yaw")
     assert _rmse(est, log) < 0.1
@@ -448,7 +461,7 @@ def test_wheels_differential_drive_takes_wheel_base_from_meta() -> None:
         }
     )
     tables = {"uwb_range": log.tables["uwb_range"], "wheels": wheels}
-    cfg = RunConfig.from_dict({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
+    cfg = exact({"prior": {"heading": 0.5, "heading_sigma": 0.2}})
     with pytest.raises(ConfigError, match=r"motion\.wheel_base: required"):
         plan_run(Log({"tag_height": TAG}, log.anchors, log.truth, tables), cfg)
     meta = {"tag_height": TAG, "wheel_base": b}

@@ -131,6 +131,8 @@ class BuildContext:
         Dimension of the base motion state.
     bias_ids : tuple of str
         Anchors with a range-bias state (in state order).
+    imu_bias : bool
+        The inertial motion carries accelerometer / gyro bias states (``bias.imu``, resolved).
     extra : dict
         Kind-specific values (lever arm, IMU rate ...), also written to ``run.toml``.
     """
@@ -146,6 +148,7 @@ class BuildContext:
     n: int = 0
     base_dim: int = 0
     bias_ids: tuple[str, ...] = ()
+    imu_bias: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -248,7 +251,7 @@ def _inertial(ctx: BuildContext) -> tuple[Any, list[str]]:
     m = ctx.motion_params
     rate = m["imu_rate_hz"] or median_rate(ctx.log.tables["imu"])
     names = ["x", "y", "vx", "vy", "yaw"]
-    if ctx.cfg.bias.imu:
+    if ctx.imu_bias:
         b = ctx.cfg.bias
         mot = InertialPlanarBias(
             m["accel_sigma"], m["gyro_sigma"], rate, b.accel_bias_walk, b.gyro_bias_walk
@@ -268,7 +271,7 @@ def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
         gyro_noise=float(m["gyro_sigma"]) / math.sqrt(f_imu),
         accel_bias_walk=b.accel_bias_walk,
         gyro_bias_walk=b.gyro_bias_walk,
-        bias=b.imu,
+        bias=ctx.imu_bias,
         error_state=ctx.cfg.filter == "ekf" and ctx.cfg.motion.error_state,
     )
     ctx.extra.update(

@@ -150,10 +150,10 @@ _SCHEMA: dict[str, Any] = {
         "bounds": ("bounds", None),
     },
     "bias": {
-        "uwb_range": ("bool", None),
+        "uwb_range": ("boolauto", None),
         "range_sigma0": ("float", _POS),
         "range_walk": ("float", _NONNEG),
-        "imu": ("bool", None),
+        "imu": ("boolauto", None),
         "accel_sigma0": ("float", _POS),
         "gyro_sigma0": ("float", _POS),
         "accel_bias_walk": ("float", _NONNEG),
@@ -183,6 +183,10 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
     if typ == "bool":
         if not isinstance(v, bool):
             raise bad("expected true or false")
+        return v
+    if typ == "boolauto":
+        if not isinstance(v, bool) and v != "auto":
+            raise bad('expected true, false or "auto"')
         return v
     if typ == "int":
         if isinstance(v, bool) or not isinstance(v, int):
@@ -389,12 +393,18 @@ class GridConfig:
 
 @dataclass(frozen=True)
 class BiasConfig:
-    """``[bias]``: online bias estimation (augmented state)."""
+    """``[bias]``: online bias estimation (augmented state).
 
-    uwb_range: bool
+    ``uwb_range``: ``"auto"`` (default) = one range-bias state per anchor when no noise file
+    (calibration) is given and the filter can carry it (not the grid), else none;
+    ``true`` / ``false`` force it. ``imu``: ``"auto"`` (default) = accelerometer / gyro bias
+    states when the motion is inertial and no noise file gives the IMU biases.
+    """
+
+    uwb_range: bool | str
     range_sigma0: float
     range_walk: float
-    imu: bool
+    imu: bool | str
     accel_sigma0: float
     gyro_sigma0: float
     accel_bias_walk: float

@@ -43,7 +43,7 @@ from roboloc.pipeline.build import (
     resolve_motion,
     select_sensors,
 )
-from roboloc.pipeline.config import CONTROL_TABLES, RunConfig
+from roboloc.pipeline.config import CONTROL_TABLES, MEASUREMENT_TABLES, RunConfig
 from roboloc.pipeline.noise import resolve_noise, table_ids
 from roboloc.pipeline.prior import full_prior, position_prior
 
@@ -124,6 +124,57 @@ def _tag_height(cfg: RunConfig, log: Log) -> float:
     return float(th) if ok else 0.0
 
 
+def _range_bias_on(cfg: RunConfig, sensors: list[str], applied: Sequence[str]) -> tuple[bool, str]:
+    """Whether the run carries per-anchor range-bias states, and why (for ``run.toml``).
+
+    ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range``, no ``uwb_range`` entry of
+    a noise file / noise model (a calibration that gives the biases) is applied and the
+    filter is not the grid (whose state is the position only); ``true`` / ``false`` force
+    it. ``applied`` is :attr:`ResolvedNoise.applied`.
+    """
+    mode = cfg.bias.uwb_range
+    if mode is True or mode is False:
+        return bool(mode), "config"
+    if "uwb_range" not in sensors:
+        return False, "auto: no uwb_range"
+    if cfg.filter == "grid":
+        return False, "auto: the grid filter's state is the position only"
+    if any(k.split(".")[0] == "uwb_range" for k in applied):
+        return False, "auto: the noise file gives the biases"
+    return True, "auto: no noise file"
+
+
+_INERTIAL = ("inertial", "inertial3d")
+
+
+def _imu_bias_on(cfg: RunConfig, kind: str, applied: Sequence[str]) -> tuple[bool, str]:
+    """Whether the inertial motion carries IMU bias states, and why (for ``run.toml``).
+
+    ``bias.imu = "auto"``: on for an inertial motion when no ``imu.*`` entry of a noise file
+    gives the IMU biases (an uncalibrated MEMS accelerometer's bias of a few 10 mg
+    integrates to metres within a minute); ``true`` needs an inertial motion.
+
+    Raises
+    ------
+    ConfigError
+        ``bias.imu = true`` with a motion that has no IMU.
+    """
+    mode = cfg.bias.imu
+    if mode is True:
+        if kind not in _INERTIAL:
+            raise ConfigError(
+                f"bias.imu: needs motion 'inertial' or 'inertial3d' (resolved motion: {kind!r})"
+            )
+        return True, "config"
+    if mode is False:
+        return False, "config"
+    if kind not in _INERTIAL:
+        return False, "auto: no inertial motion"
+    if any(k.split(".")[0] == "imu" for k in applied):
+        return False, "auto: the noise file gives the IMU biases"
+    return True, "auto: no noise file"
+
+
 def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = None) -> RunPlan:
     """Build the model, prior, stream and filter of a run, plus its layout (see ``docs/run.md``).
 
@@ -154,6 +205,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     present = list(sensors)
     sensors = drop_unused_controls(cfg, sensors, kind)
     noise = resolve_noise(cfg, log, noise_model)
+    imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.applied)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
     ctx = BuildContext(
         cfg=cfg,
@@ -164,11 +216,13 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         noise=noise,
         motion_params=MappingProxyType({**m, **noise.motion}),
         tag_height=_tag_height(cfg, log),
+        imu_bias=imu_on,
     )
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []
-    if cfg.bias.uwb_range:
+    bias_on, bias_why = _range_bias_on(cfg, sensors, noise.applied)
+    if bias_on:
         if "uwb_range" not in sensors:
             raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
         if cfg.filter == "grid":
@@ -177,10 +231,6 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
                 "ukf or pf for bias estimation"
             )
         bias_ids = table_ids(log, "uwb_range")
-    if cfg.bias.imu and kind.name not in ("inertial", "inertial3d"):
-        raise ConfigError(
-            f"bias.imu: needs motion 'inertial' or 'inertial3d' (resolved motion: {kind.name!r})"
-        )
     ctx = BuildContext(
         **{
             **{f: getattr(ctx, f) for f in ctx.__dataclass_fields__},
@@ -226,6 +276,10 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "prior_std": np.sqrt(np.diag(prior.cov)).tolist(),
         "tag_height": ctx.tag_height,
         "range_bias_anchors": bias_ids,
+        "range_bias_from": bias_why,
+        "imu_bias": imu_on,
+        "imu_bias_from": imu_why,
+        "gate_prob": {k: gate.get(k, 1.0) for k in models},
         "noise_keys_applied": list(noise.applied),
         "qr_latency": cfg.sensor["qr"].latency if "qr" in sensors else 0.0,
         **({"motion_details": dict(ctx.extra)} if ctx.extra else {}),
@@ -360,6 +414,7 @@ def run_from_cli(
     *,
     backend: str | None = None,
     dims: int | None = None,
+    gate: float | None = None,
 ) -> Path:
     """``roboloc run``: load the config (flags override the file), localize, write the folder.
 
@@ -385,6 +440,9 @@ def run_from_cli(
         ``--backend``.
     dims : {2, 3}, optional
         ``--dims``; default: the config's ``dims``, else the log's meta.toml.
+    gate : float, optional
+        ``--gate P``: the chi-square gate probability of every measurement kind
+        (``sensor.<kind>.gate_prob``; 1 = no gate).
 
     Returns
     -------
@@ -401,6 +459,8 @@ def run_from_cli(
         "backend": backend,
         "dims": dims,
     }
+    if gate is not None:
+        overrides.update({f"sensor.{k}.gate_prob": gate for k in MEASUREMENT_TABLES})
     cfg = RunConfig.load(config, overrides=overrides)
     target = Path(out)
     if target.exists() and not overwrite:
