@@ -150,3 +150,47 @@ def test_calibrate_cli_equals_library(tmp_path, capsys):
     assert json.loads((out.parent / "calibration.json").read_text())
     assert main(["calibrate", "gps", str(camp), "--out", str(out)]) == 1
     assert "gps" in capsys.readouterr().err
+
+
+def test_simulate_campaign_scenario_calibrates_that_set_up(tmp_path):
+    """`simulate-campaign uwb --scenario` lays the grid protocol in the scenario's room with its
+    anchors: the campaign's anchor positions equal the scenario's, and the calibrated bias of a
+    line-of-sight anchor recovers the scenario's UWB bias within its confidence interval (and
+    its sigma within 4 standard errors)."""
+    import pandas as pd
+
+    from roboloc.calibrate.noisefile import NoiseModel
+
+    scen_path = REPO / "examples" / "paper_lab.toml"
+    camp = tmp_path / "camp"
+    assert main(["simulate-campaign", "uwb", "--scenario", str(scen_path), "--out", str(camp)]) == 0
+    data = pd.read_csv(camp / "data.csv")
+    scen = load_scenario(scen_path)  # the A1 link is in line of sight of the whole grid
+    want = {a.id: a.position for a in scen.world.anchors}
+    got = data.groupby("anchor_id")[["anchor_x", "anchor_y", "anchor_z"]].first()
+    assert set(got.index) == set(want)
+    for aid, row in got.iterrows():
+        np.testing.assert_allclose(row.to_numpy(), want[aid][:3], atol=1e-12)
+    out = tmp_path / "noise.toml"
+    assert main(["calibrate", "uwb", str(camp), "--out", str(out)]) == 0
+    import tomllib
+
+    a1 = tomllib.loads(out.read_text())["sensors"]["uwb_range.A1"]
+    true = scen.sensors["uwb_range"].noise["noise"]
+    assert a1["bias_ci"][0] <= true.bias <= a1["bias_ci"][1]
+    # sigma: within 4 standard errors of the truth (se = sigma / sqrt(2 n))
+    assert abs(a1["sigma"] - true.sigma) < 4 * true.sigma / np.sqrt(2 * a1["n"])
+    assert "uwb_range.A1" in NoiseModel.load(out).sensors
+    assert (
+        main(
+            [
+                "simulate-campaign",
+                "process",
+                "--scenario",
+                str(scen_path),
+                "--out",
+                str(tmp_path / "p"),
+            ]
+        )
+        == 1
+    )

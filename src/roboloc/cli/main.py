@@ -125,11 +125,20 @@ def simulate_campaign(
     out: Annotated[Path, typer.Option("--out", help="Campaign folder to create.")],
     seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
+    scenario: Annotated[
+        Path | None,
+        typer.Option(
+            "--scenario",
+            help="uwb only: run the grid protocol in this scenario's set-up (anchors, room, "
+            "tag height, UWB noise and NLOS), so calibrate -> run uses the same hardware.",
+        ),
+    ] = None,
 ) -> None:
     """Simulate a Section V calibration campaign (the paper's protocols) into a folder."""
     from roboloc.calibrate.cli import simulate_campaign_to_dir
 
-    path = simulate_campaign_to_dir(kind, out, seed, overwrite=overwrite)
+    extra = {} if scenario is None else {"scenario": scenario}
+    path = simulate_campaign_to_dir(kind, out, seed, overwrite=overwrite, **extra)
     typer.echo(f"wrote campaign {path}")
 
 
