@@ -4,7 +4,7 @@ A model that a compiled backend can run describes itself by ``compiled_spec()``,
 :class:`MotionSpec` or :class:`SensorSpec` (``None`` when it has no compiled form, e.g. a
 user-defined :class:`~roboloc.models.base.FunctionMotion`). The spec is plain data: a kind
 code from the tables below and a float64 parameter vector whose layout the kind defines. The
-compiled building blocks (:mod:`roboloc.filters.backends._blocks`) implement one function per
+compiled building blocks (:mod:`roboloc.models._blocks`) implement one function per
 kind that reproduces the model's ``f``/``F``/``Q`` or ``h``/``H`` exactly; ``R`` and the known
 noise bias (``noise.mean``) are resolved here, in Python, through the noise family's API.
 
