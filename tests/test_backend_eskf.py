@@ -23,6 +23,7 @@ from roboloc.filters.backends import select_backend
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.run import run_filter
+from roboloc.models import Barometer, FunctionSensor, PositionFix
 from roboloc.models.inertial3d import GRAVITY, Inertial3D, Tdoa3D
 from roboloc.models.noise import Gaussian1D
 
@@ -46,12 +47,13 @@ NAN_AT, OUTLIER_AT = 7, 50
 
 
 def _model(
-    bias: bool = True, error_state: bool = True, gyro_noise: float = 0.005
+    bias: bool = True, error_state: bool = True, gyro_noise: float = 0.005, extra: bool = False
 ) -> StateSpaceModel:
+    """Inertial3D + 8 Tdoa3D (+ a barometer and a 3-D position fix with ``extra``)."""
     motion = Inertial3D(
         0.05, gyro_noise, 1e-3, 1e-4, bias=bias, error_state=error_state, substeps=2
     )
-    sensors = {
+    sensors: dict[str, Any] = {
         nm: Tdoa3D(
             ANCHORS[i],
             ANCHORS[(i + 3) % 8],
@@ -62,6 +64,9 @@ def _model(
         )
         for i, nm in enumerate(NAMES)
     }
+    if extra:
+        sensors["baro"] = Barometer(motion.dim, 2, Gaussian1D(0.1, 0.05))
+        sensors["qr"] = PositionFix(motion.dim, dims=3, sigma=0.05)
     return StateSpaceModel(motion, sensors, frozenset({"imu"}))
 
 
@@ -73,7 +78,9 @@ def _flight(
     yaw_rate: float = 0.3,
     yaw_error: float = 0.02,
 ) -> tuple[Gaussian, Stream, np.ndarray]:
-    """Truth from ``Inertial3D.sample``, TDOA from ``Tdoa3D.sample``; (prior, stream, u0)."""
+    """Truth from ``Inertial3D.sample``, each measurement from its sensor's ``sample`` at the
+    truth carried to its time (400 Hz TDOA; 50 Hz barometer, 5 Hz position fix when the model
+    has them); (prior, stream, u0)."""
     rng = np.random.default_rng(seed)
     motion = model.motion
     n = motion.dim
@@ -99,22 +106,25 @@ def _flight(
         x = motion.sample(x, u[k], dt, rng)
         xs.append(x)
     tz = np.arange(0.5 / 400.0, duration - dt, 1.0 / 400.0)
-    names, zz = [], []
-    for j, t in enumerate(tz):
+    names = [NAMES[j % 8] for j in range(tz.size)]
+    for nm, rate, off in (("baro", 50.0, 0.0031), ("qr", 5.0, 0.0057)):
+        if nm in model.sensors:
+            te = np.arange(off, duration - dt, 1.0 / rate)
+            tz = np.r_[tz, te]
+            names += [nm] * te.size
+    Z = np.full((tu.size + tz.size, 6), np.nan)
+    width = np.r_[np.full(tu.size, 6), np.zeros(tz.size, dtype=int)]
+    for j, (t, nm) in enumerate(zip(tz, names, strict=True)):
         k = int(np.floor(t / dt))
-        nm = NAMES[j % 8]
         xt = motion.sample(xs[k], u[k], t - tu[k], rng)
-        names.append(nm)
-        zz.append(float(model.sensors[nm].sample(xt, rng)[0]))
-    z = np.asarray(zz)
-    z[NAN_AT] = np.nan
-    z[OUTLIER_AT] += 3.0
+        z = model.sensors[nm].sample(xt, rng)
+        Z[tu.size + j, : z.size] = z
+        width[tu.size + j] = z.size
+    Z[tu.size + NAN_AT, 0] = np.nan
+    Z[tu.size + OUTLIER_AT, 0] += 3.0
+    Z[: tu.size] = u
     t_all = np.r_[tu, tz]
     s_all = np.asarray(["imu"] * tu.size + names)
-    Z = np.full((t_all.size, 6), np.nan)
-    Z[: tu.size] = u
-    Z[tu.size :, 0] = z
-    width = np.r_[np.full(tu.size, 6), np.ones(tz.size, dtype=int)]
     o = np.argsort(t_all, kind="stable")
     stream = Stream.from_arrays(t_all[o], s_all[o], Z[o], width=width[o])
     x0 = xs[0].copy()
@@ -127,22 +137,23 @@ def _flight(
 
 
 #: case -> (bias states, gyro noise density rad/s/sqrt(Hz), true initial attitude rad,
-#: duration s, commanded yaw rate rad/s, prior yaw error rad)
-CASES: dict[str, tuple[bool, float, tuple[float, float, float], float, float, float]] = {
-    "15-state": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02),
-    "9-state": (False, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02),
+#: duration s, commanded yaw rate rad/s, prior yaw error rad, barometer + position fix)
+CASES: dict[str, tuple[bool, float, tuple[float, float, float], float, float, float, bool]] = {
+    "15-state": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02, False),
+    "9-state": (False, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, False),
+    "15-state + barometer + position fix": (True, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, True),
     # A half turn about z stays a half turn under roll / pitch: Log's quaternion route
     # (|phi| > pi - 1e-3). The yaw is held there (the commanded rate cancels the true gyro
     # bias, a quiet gyro) clear of the band edge, where the reference's arccos route
     # amplifies round-off ~1e6-fold (see the backend's module docstring).
-    "yaw near a half turn": (True, 1e-5, (0.0, 0.0, np.pi - 2e-4), 1.0, 0.001, 0.0),
+    "yaw near a half turn": (True, 1e-5, (0.0, 0.0, np.pi - 2e-4), 1.0, 0.001, 0.0, False),
 }
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
 def pair(request: Any) -> tuple[str, Any, Any]:
-    bias, gyro_noise, phi0, duration, yaw_rate, yaw_error = CASES[request.param]
-    model = _model(bias, gyro_noise=gyro_noise)
+    bias, gyro_noise, phi0, duration, yaw_rate, yaw_error, extra = CASES[request.param]
+    model = _model(bias, gyro_noise=gyro_noise, extra=extra)
     prior, stream, u0 = _flight(model, duration, phi0, 1, yaw_rate, yaw_error)
     kw: dict[str, Any] = dict(u0=u0, on_nan="skip", gate_prob=GATES)
     ref = run_filter(ErrorStateEKF(), model, prior, stream, backend="reference", **kw)
@@ -176,6 +187,8 @@ def test_compiled_equals_reference(pair: tuple[str, Any, Any]) -> None:
     # the updates corrected the attitude (the injection ran) and the covariance stays PD
     assert np.abs(fast.mean[:, 6:9] - fast.mean_pred[:, 6:9]).max() > 1e-6
     assert np.all(np.linalg.eigvalsh(fast.cov[-1]) > 0)
+    if "position fix" in case:  # sensors through the shared compiled blocks, m = 1 and 3
+        assert fast.traces["qr"].innovation.shape[1] == 3 and fast.traces["baro"].nis.size > 0
     if case == "yaw near a half turn":  # most epochs within Log's near-pi band
         angle = np.linalg.norm(ref.mean[:, 6:9], axis=1)
         assert np.all(angle > np.pi - 1e-3)
@@ -198,6 +211,13 @@ def test_reasons_for_everything_else() -> None:
     )
     c = select_backend(ErrorStateEKF(), odd, prior, "auto")
     assert "sensor 't/x' (Tdoa3D(error_state=False))" in c.reason
+    fs = StateSpaceModel(
+        model.motion,
+        {**model.sensors, "f": FunctionSensor(lambda x: x[..., :1], 1, [[1.0]])},
+        frozenset({"imu"}),
+    )
+    c = select_backend(ErrorStateEKF(), fs, prior, "auto")
+    assert "sensor 'f' (FunctionSensor) has no compiled form" in c.reason
     c = select_backend(ErrorStateEKF(attitude=(3, 6)), model, prior, "auto")
     assert "attitude=(3, 6)" in c.reason
     c = select_backend(ErrorStateEKF(), model, Gaussian(np.zeros(9), np.eye(9)), "auto")

@@ -3,10 +3,12 @@
 :func:`run_eskf` walks the whole :class:`~roboloc.core.schedule.Schedule` of an
 :class:`~roboloc.filters.eskf.ErrorStateEKF` run on
 :class:`~roboloc.models.inertial3d.Inertial3D` (``error_state=True``, n = 15 or 9) with
-:class:`~roboloc.models.inertial3d.Tdoa3D` sensors in one call. It repeats the reference
+:class:`~roboloc.models.inertial3d.Tdoa3D` sensors (kind :data:`TDOA3D`, computed here) and
+any sensor with a compiled form (the ``SENSOR_*`` kinds, through
+:func:`roboloc.models._blocks.sensor_h` / ``sensor_H``) in one call. It repeats the reference
 equations (module docstring of :mod:`roboloc.models.inertial3d`): the strapdown mean
 propagation with the mid-interval attitude, the local-error Jacobian F and process noise Q,
-P' = F P F^T + Q, then per TDOA the Joseph-form update of the error state, the multiplicative
+P' = F P F^T + Q, then per measurement the Joseph-form update of the error state, the multiplicative
 attitude injection ``R <- R Exp(dtheta)`` and the reset ``P <- G P G^T`` with
 ``G = blockdiag(I, I - [dtheta / 2]x, I)`` (Sola 2017, eqs. 282-287), with the same SO(3)
 branches (small-angle series, the quaternion route of ``Log`` near a half turn).
@@ -23,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from roboloc.models._blocks import LOG_2PI
+from roboloc.models._blocks import LOG_2PI, cho_solve_vec, chol, sensor_H, sensor_h
 
 __all__: list[str] = []
 
@@ -31,6 +33,10 @@ S_NOT_PD = 1
 NOT_FINITE = 2
 NO_CONTROL = 3
 BAD_CONTROL = 4
+
+#: Sensor kind code of :class:`~roboloc.models.inertial3d.Tdoa3D` (the ``SENSOR_*`` codes of
+#: :mod:`roboloc.models._spec` are positive).
+TDOA3D = 0
 
 _PI = math.pi
 
@@ -328,8 +334,10 @@ def _sym(A: np.ndarray, n: int) -> None:
 def run_eskf(
     mp,
     bias,
+    skind,
     sp,
-    svar,
+    sdim,
+    sR,
     gate,
     t,
     upd_ptr,
@@ -371,9 +379,20 @@ def run_eskf(
     C = np.empty((n, n))
     A = np.empty((n, n))
     mn = np.empty(n)
+    mm = upd_z.shape[1]
     zH = np.empty(n + 1)
-    PHt = np.empty(n)
-    K = np.empty(n)
+    zhat = np.empty(mm)
+    y = np.empty(mm)
+    H = np.zeros((mm, n))
+    PHt = np.empty((n, mm))
+    AHt = np.empty((n, mm))
+    KR = np.empty((n, mm))
+    K = np.empty((n, mm))
+    S = np.empty((mm, mm))
+    L = np.zeros((mm, mm))
+    w = np.empty(mm)
+    wk = np.empty(mm)
+    prow = np.empty(sp.shape[1])
     G = np.empty((3, 3))
     E = np.empty((3, 3))
     Ed = np.empty((3, 3))
@@ -414,55 +433,94 @@ def run_eskf(
                 cov_p[k, i, j] = P[i, j]
         for jj in range(upd_ptr[k], upd_ptr[k + 1]):
             s_ = upd_sensor[jj]
-            _tdoa(sp[s_], m, zH)
-            y = upd_z[jj, 0] - zH[0]
-            # PHt = P H^T (n,), S = H P H^T + R (scalar)
+            ms = sdim[s_]
+            if skind[s_] == TDOA3D:
+                _tdoa(sp[s_], m, zH)
+                zhat[0] = zH[0]
+                for i in range(n):
+                    H[0, i] = zH[1 + i]
+            else:
+                for i in range(prow.shape[0]):
+                    prow[i] = sp[s_, i]
+                sensor_h(skind[s_], prow, m, zhat)
+                sensor_H(skind[s_], prow, m, H)
+            for i in range(ms):
+                y[i] = upd_z[jj, i] - zhat[i]
+            # PHt = P H^T (n, ms), S = H P H^T + R (ms, ms)
             for i in range(n):
-                s = 0.0
-                for p in range(n):
-                    s += P[i, p] * zH[1 + p]
-                PHt[i] = s
-            S = 0.0
-            for p in range(n):
-                S += zH[1 + p] * PHt[p]
-            S += svar[s_]
-            innov[jj, 0] = y
-            S_out[jj, 0, 0] = S
-            if not S > 0.0:
-                fail_S[0, 0] = S
+                for j in range(ms):
+                    s = 0.0
+                    for p in range(n):
+                        s += P[i, p] * H[j, p]
+                    PHt[i, j] = s
+            for i in range(ms):
+                for j in range(ms):
+                    s = 0.0
+                    for p in range(n):
+                        s += H[i, p] * PHt[p, j]
+                    S[i, j] = s + sR[s_, i, j]
+            _sym(S, ms)
+            for i in range(ms):
+                innov[jj, i] = y[i]
+                for j in range(ms):
+                    S_out[jj, i, j] = S[i, j]
+            if not chol(S, L, ms):
+                for i in range(ms):
+                    for j in range(ms):
+                        fail_S[i, j] = S[i, j]
                 status[0], status[1], status[2] = S_NOT_PD, jj, k
                 return
-            L = math.sqrt(S)
-            wy = (y / L) / L
-            nis = y * wy
-            ll = -0.5 * (nis + 2.0 * math.log(L) + LOG_2PI)
+            cho_solve_vec(L, y, w, ms)
+            nis = 0.0
+            logdet = 0.0
+            for i in range(ms):
+                nis += y[i] * w[i]
+                logdet += math.log(L[i, i])
             nis_out[jj] = nis
-            ll_out[jj] = ll
+            ll_out[jj] = -0.5 * (nis + 2.0 * logdet + ms * LOG_2PI)
             if nis > gate[s_]:
                 acc_out[jj] = False
                 continue
             acc_out[jj] = True
-            for i in range(n):
-                K[i] = (PHt[i] / L) / L
-            # Joseph form with m = 1: A = P - K PHt^T, P' = A - (A H^T) K^T + K R K^T
+            for i in range(n):  # K = P H^T S^-1, row by row
+                for j in range(ms):
+                    wk[j] = PHt[i, j]
+                cho_solve_vec(L, wk, w, ms)
+                for j in range(ms):
+                    K[i, j] = w[j]
+            # Joseph form in O(n^2 m): A = (I - K H) P = P - K (P H^T)^T,
+            # P' = A - (A H^T) K^T + K R K^T
             for i in range(n):
                 for j in range(n):
-                    A[i, j] = P[i, j] - K[i] * PHt[j]
+                    s = P[i, j]
+                    for p in range(ms):
+                        s -= K[i, p] * PHt[j, p]
+                    A[i, j] = s
             for i in range(n):
-                s = 0.0
-                for p in range(n):
-                    s += A[i, p] * zH[1 + p]
-                C[i, 0] = s
+                for j in range(ms):
+                    s = 0.0
+                    for p in range(n):
+                        s += A[i, p] * H[j, p]
+                    AHt[i, j] = s
+                    r = 0.0
+                    for p in range(ms):
+                        r += K[i, p] * sR[s_, p, j]
+                    KR[i, j] = r
             for i in range(n):
-                kr = K[i] * svar[s_]
                 for j in range(n):
-                    P[i, j] = A[i, j] + (kr - C[i, 0]) * K[j]
+                    s = A[i, j]
+                    for p in range(ms):
+                        s += (KR[i, p] - AHt[i, p]) * K[j, p]
+                    P[i, j] = s
             _sym(P, n)
             # dx = K y; finite check of dx and P (the reference's _check_posterior)
             ok = True
             for i in range(n):
-                mn[i] = K[i] * y
-                if not math.isfinite(mn[i]):
+                s = 0.0
+                for j in range(ms):
+                    s += K[i, j] * y[j]
+                mn[i] = s
+                if not math.isfinite(s):
                     ok = False
                 for j in range(n):
                     if not math.isfinite(P[i, j]):

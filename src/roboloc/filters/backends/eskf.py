@@ -2,10 +2,14 @@
 
 :func:`supports` accepts an :class:`~roboloc.filters.eskf.ErrorStateEKF` (attitude slice
 (6, 9)) on an :class:`~roboloc.models.inertial3d.Inertial3D` motion with ``error_state=True``
-(15 states, or 9 without biases) whose sensors are all
+(15 states, or 9 without biases) whose sensors are
 :class:`~roboloc.models.inertial3d.Tdoa3D` (``error_state=True``, the model's state dimension;
-any noise family: ``h`` adds ``noise.mean``, ``R = noise.var``), with a Gaussian prior of the
-model's dimension; anything else gets the reason naming the piece. These are the models the
+any noise family: ``h`` adds ``noise.mean``, ``R = noise.var``) or any sensor with a compiled
+form (``compiled_spec()``, :mod:`roboloc.models._spec`: e.g. a
+:class:`~roboloc.models.sensors.Barometer` or a 3-D
+:class:`~roboloc.models.sensors.PositionFix`, through the shared blocks of
+:mod:`roboloc.models._blocks`) and no residual function, with a Gaussian prior of the model's
+dimension; anything else gets the reason naming the piece. These are the models the
 ``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
 the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` in
 one compiled loop (:mod:`roboloc.filters.backends._eskf_kernels`) and returns the same
@@ -67,15 +71,9 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     n = int(motion.dim)
     if int(model.dim) != n:
         return f"model dimension {model.dim} differs from Inertial3D's {n}"
-    for name, s in model.sensors.items():
-        if type(s) is not Tdoa3D:
-            return f"sensor {name!r} ({type(s).__name__}) has no compiled error-state form"
-        if not s.error_state:
-            return f"sensor {name!r} (Tdoa3D(error_state=False)) has no compiled error-state form"
-        if int(s.state_dim) != n:
-            return f"sensor {name!r} (Tdoa3D): state_dim {s.state_dim} differs from the model's {n}"
-        if not np.isfinite(float(s.noise.mean)):
-            return f"sensor {name!r} (Tdoa3D): noise mean {s.noise.mean!r} is not finite"
+    got = _sensor_specs(model)
+    if isinstance(got, str):
+        return got
     if not isinstance(prior, (Gaussian, tuple)):
         return f"prior {type(prior).__name__} is not a Gaussian"
     try:
@@ -87,19 +85,70 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     return None
 
 
-def _sensor_params(model: Any, names: tuple[str, ...]) -> tuple[Array, Array]:
-    """``(params (S, 10), var (S,))``: anchors a, b, lever arm, noise mean; noise variance."""
+def _sensor_specs(model: Any) -> dict[str, Any] | str:
+    """``{name: None (a Tdoa3D) or its SensorSpec}``, or the reason (str) naming the first
+    sensor without a compiled form."""
+    n = int(model.motion.dim)
+    out: dict[str, Any] = {}
+    for name, s in model.sensors.items():
+        if type(s) is Tdoa3D:
+            if not s.error_state:
+                return (
+                    f"sensor {name!r} (Tdoa3D(error_state=False)) has no compiled error-state form"
+                )
+            if int(s.state_dim) != n:
+                return f"sensor {name!r} (Tdoa3D): state_dim {s.state_dim} differs from {n}"
+            if not np.isfinite(float(s.noise.mean)):
+                return f"sensor {name!r} (Tdoa3D): noise mean {s.noise.mean!r} is not finite"
+            out[name] = None
+            continue
+        fn = getattr(s, "compiled_spec", None)
+        sp = fn() if callable(fn) else None
+        if sp is None:
+            return f"sensor {name!r} ({type(s).__name__}) has no compiled form"
+        if callable(getattr(s, "residual", None)):
+            return f"sensor {name!r} ({type(s).__name__}) has a residual function"
+        if int(sp.dim) != int(s.dim):
+            return f"sensor {name!r} ({type(s).__name__}): compiled form has dimension {sp.dim}"
+        out[name] = sp
+    return out
+
+
+def _sensor_params(
+    model: Any, names: tuple[str, ...], mm: int
+) -> tuple[NDArray[np.int64], Array, NDArray[np.int64], Array]:
+    """``(kind (S,), params (S, P), dim (S,), R (S, mm, mm))`` of the schedule's sensors.
+
+    A :class:`Tdoa3D` is kind :data:`~roboloc.filters.backends._eskf_kernels.TDOA3D` with
+    params ``[anchor_a (3), anchor_b (3), lever_arm (3), noise mean]``; any other sensor its
+    :class:`~roboloc.models._spec.SensorSpec`.
+    """
+    from roboloc.filters.backends._eskf_kernels import TDOA3D
+
+    specs = _sensor_specs(model)
+    if isinstance(specs, str):  # pragma: no cover - select_backend checked it
+        raise ShapeError(specs)
     S = max(len(names), 1)
-    sp = np.zeros((S, 10))
-    var = np.ones(S)
+    P = max([10] + [int(sp.params.shape[0]) for sp in specs.values() if sp is not None])
+    kind = np.zeros(S, dtype=np.int64)
+    par = np.zeros((S, P))
+    dim = np.ones(S, dtype=np.int64)
+    R = np.zeros((S, mm, mm))
     for i, nm in enumerate(names):
-        s = model.sensors[nm]
-        sp[i, 0:3] = np.asarray(s.anchor_a, dtype=np.float64)
-        sp[i, 3:6] = np.asarray(s.anchor_b, dtype=np.float64)
-        sp[i, 6:9] = np.asarray(s.lever_arm, dtype=np.float64)
-        sp[i, 9] = float(s.noise.mean)
-        var[i] = float(s.R()[0, 0])
-    return sp, var
+        s, sp = model.sensors[nm], specs[nm]
+        if sp is None:
+            kind[i] = TDOA3D
+            par[i, 0:3] = np.asarray(s.anchor_a, dtype=np.float64)
+            par[i, 3:6] = np.asarray(s.anchor_b, dtype=np.float64)
+            par[i, 6:9] = np.asarray(s.lever_arm, dtype=np.float64)
+            par[i, 9] = float(s.noise.mean)
+            R[i, 0, 0] = float(s.R()[0, 0])
+        else:
+            kind[i] = int(sp.kind)
+            par[i, : sp.params.shape[0]] = sp.params
+            dim[i] = int(sp.dim)
+            R[i, : sp.dim, : sp.dim] = sp.R
+    return kind, par, dim, R
 
 
 def run(
@@ -125,7 +174,8 @@ def run(
     sched = schedule
     n = int(motion.dim)
     names = sched.sensor_names
-    sp, var = _sensor_params(model, names)
+    mm = int(sched.upd_z.shape[1])
+    skind, sp, sdim, sR = _sensor_params(model, names, mm)
     gate = np.full(max(len(names), 1), np.inf)
     for i, nm in enumerate(names):
         if gates and nm in gates:
@@ -156,7 +206,6 @@ def run(
     )
     T = sched.n_epochs
     U = int(sched.upd_sensor.shape[0])
-    mm = int(sched.upd_z.shape[1])
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
     mean_p = np.empty((T, n))
@@ -168,13 +217,15 @@ def run(
     ll = np.zeros(U)
     acc = np.zeros(U, dtype=np.bool_)
     status = np.zeros(3, dtype=np.int64)
-    fail_S = np.zeros((1, 1))
+    fail_S = np.zeros((mm, mm))
     start = time.perf_counter()
     ek.run_eskf(
         mp,
         bool(motion.bias),
+        skind,
         sp,
-        var,
+        sdim,
+        sR,
         gate,
         sched.t,
         sched.upd_ptr,
@@ -204,7 +255,8 @@ def run(
     code = int(status[0])
     if code in (ek.S_NOT_PD, ek.NOT_FINITE):
         j, k = int(status[1]), int(status[2])
-        raise numerical_error_at(sched, k, j, _kernel_error(code, fail_S))
+        md = int(sdim[sched.upd_sensor[j]])
+        raise numerical_error_at(sched, k, j, _kernel_error(code, fail_S[:md, :md]))
     if code in (ek.NO_CONTROL, ek.BAD_CONTROL):
         k = int(status[2])
         t_prev = float(t0) if k == 0 else float(sched.t[k - 1])
