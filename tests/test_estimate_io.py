@@ -99,8 +99,10 @@ def test_write_read_round_trip_is_exact(tmp_path, filt: str) -> None:
         np.testing.assert_array_equal(back.ess, est.ess)
     # header: t, position, other states, upper-triangle covariance
     header = (out / "estimate.csv").read_text().splitlines()[0].split(",")
-    assert header[:5] == ["t", "x", "y", "vx", "vy"] and header[5] == "P_0_0"
-    assert len(header) == 5 + 10
+    n = len(est.state_names)  # 4 + the per-anchor range-bias states of the defaults
+    assert header[: 1 + n] == ["t", *est.state_names] and header[1 + n] == "P_0_0"
+    assert header[:5] == ["t", "x", "y", "vx", "vy"]
+    assert len(header) == 1 + n + n * (n + 1) // 2
     # TUM rows: z = 0 and the identity quaternion for a state without yaw
     rows = read_tum(out / "trajectory.tum")
     np.testing.assert_array_equal(rows, tum_rows(est))
@@ -154,3 +156,82 @@ def test_corrupt_folder_raises_data_error_naming_file_and_row(tmp_path) -> None:
         read_estimate(tmp_path / "est2")
     with pytest.raises(DataError, match="not found"):
         read_estimate(tmp_path / "nope")
+
+
+def _reference_csv_bytes(header, columns) -> bytes:
+    """The whole table as one csv.writer pass over per-cell strings (the former writer)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(list(header))
+    cols = []
+    for c in columns:
+        a = np.asarray(c)
+        if a.dtype == bool:
+            cols.append(["true" if v else "false" for v in a.tolist()])
+        else:
+            cols.append([repr(float(v)) for v in a.tolist()])
+    w.writerows(zip(*cols, strict=True))
+    return buf.getvalue().encode("utf-8")
+
+
+def _reference_tum_bytes(rows) -> bytes:
+    return "".join(" ".join(repr(float(v)) for v in r) + "\n" for r in rows.tolist()).encode()
+
+
+def test_chunked_writer_bytes_equal_the_one_pass_table(tmp_path, monkeypatch) -> None:
+    import roboloc.io.estimate as mod
+
+    # a small chunk so the tables span several chunks, with a partial last one
+    monkeypatch.setattr(mod, "_CHUNK_ROWS", 7)
+    est = localize(small_log(T=4.0), RunConfig.load())
+    out = write_estimate(est, tmp_path / "est")
+    names, order = mod._estimate_columns(est)
+    pairs = mod._cov_names(len(est.state_names))
+    header = ["t", *names, *[f"P_{i}_{j}" for i, j in pairs]]
+    cols = [est.t, *[est.mean[:, i] for i in order], *[est.cov[:, i, j] for i, j in pairs]]
+    assert est.t.shape[0] % 7 != 0
+    assert (out / "estimate.csv").read_bytes() == _reference_csv_bytes(header, cols)
+    for s, tr in est.traces.items():
+        m = tr.innovation.shape[1]
+        hdr = ["t", *[f"innovation_{k}" for k in range(m)], "nis", "accepted"]
+        ref = _reference_csv_bytes(
+            hdr, [tr.t, *[tr.innovation[:, k] for k in range(m)], tr.nis, tr.accepted]
+        )
+        assert (out / innovation_filename(s)).read_bytes() == ref
+    assert (out / "trajectory.tum").read_bytes() == _reference_tum_bytes(tum_rows(est))
+    # an empty table is the header alone
+    mod._write_csv(tmp_path / "empty.csv", ["t", "ess"], [np.zeros(0), np.zeros(0)])
+    assert (tmp_path / "empty.csv").read_bytes() == b"t,ess\n"
+
+
+def test_fast_read_equals_the_checked_cell_loop(tmp_path, monkeypatch) -> None:
+    """The typed reader and the cell-by-cell loop give the same arrays, bit for bit, on
+    awkward values (signed zero, subnormals, extremes, NaN / inf in ``nis``)."""
+    import roboloc.io.estimate as mod
+
+    vals = [0.0, -0.0, 5e-324, 1e-310, 1.7976931348623157e308, 0.1, 1 / 3, -2.5e-17]
+    nis = [float("nan"), float("inf"), float("-inf"), 3.0, 0.0, -0.0, 7e-300, 1e300]
+    p = tmp_path / "t.csv"
+    mod._write_csv(
+        p, ["t", "v", "nis", "accepted"], [np.arange(8.0), vals, nis, np.arange(8) % 3 == 0]
+    )
+    hdr = ["t", "v", "nis", "accepted"]
+    fast = mod._read_csv(p, hdr, bool_cols=("accepted",))
+    monkeypatch.setattr(mod, "read_numeric_csv", lambda *a, **k: None)
+    slow = mod._read_csv(p, hdr, bool_cols=("accepted",))
+    for c in hdr:
+        assert fast[c].dtype == slow[c].dtype
+        assert fast[c].tobytes() == slow[c].tobytes() or (
+            c == "nis"
+            and np.array_equal(fast[c], slow[c], equal_nan=True)
+            and np.array_equal(np.signbit(fast[c]), np.signbit(slow[c]))
+        )
+    np.testing.assert_array_equal(fast["v"].view(np.int64), np.asarray(vals).view(np.int64))
+    # a non-finite value outside 'nis' is refused by the fast path and named by the loop
+    monkeypatch.undo()
+    p.write_text("t,v,nis,accepted\n0.0,inf,1.0,true\n")
+    with pytest.raises(DataError, match=r"t\.csv row 2 column 'v': expected a finite number"):
+        mod._read_csv(p, hdr, bool_cols=("accepted",))

@@ -97,8 +97,11 @@ def evaluate_estimate(
     # bound is left out with the reason.
     pcrlb = None
     bound_label = "not computed (--no-bound)"
+    has_clean = "truth_clean" in lg.tables and len(lg.tables["truth_clean"]) > 0
+    # The stored model is rebuilt once (model.json) and shared by the bound's check and the
+    # error split (rebuilding it twice cost a second model and a schedule cache miss).
+    stored = _stored(est, est_dir) if (bound or has_clean) else None
     if bound:
-        _stored(est, est_dir)  # the folder must hold the run's stream
         assert est.stream is not None  # checked by _stored
         pcrlb, bound_label = pcrlb_for_estimate(
             Path(log_dir), est.stream, est.t, len(est.state_names), list(pos_cols)
@@ -115,8 +118,9 @@ def evaluate_estimate(
         pcrlb=pcrlb,
     )
     ev.details["bound"] = bound_label
-    if "truth_clean" in lg.tables and len(lg.tables["truth_clean"]):
-        ev.details["error_split"] = _table_one(est, lg, pos_cols, _stored(est, est_dir))
+    if has_clean:
+        assert stored is not None
+        ev.details["error_split"] = _table_one(est, lg, pos_cols, stored)
     return ev
 
 

@@ -16,7 +16,6 @@ Floats are written with Python's shortest round-trip ``repr``, so a read-back is
 from __future__ import annotations
 
 import csv
-import io
 import logging
 import math
 import re
@@ -33,6 +32,7 @@ from roboloc.core.result import FilterResult, SensorTrace
 from roboloc.core.stream import Stream
 from roboloc.errors import DataError
 from roboloc.io.atomic import atomic_directory
+from roboloc.io.log import read_numeric_csv
 from roboloc.io.modelspec import load_stream, read_model, save_stream, write_model
 from roboloc.io.toml_write import dumps as toml_dumps
 
@@ -183,11 +183,14 @@ def write_tum(estimate: Estimate, path: str | Path) -> Path:
     """
     p = Path(path)
     rows = tum_rows(estimate)
-    p.write_text(
-        "".join(" ".join(repr(float(v)) for v in r) + "\n" for r in rows.tolist()),
-        encoding="utf-8",
-        newline="",
-    )
+    with p.open("w", encoding="utf-8", newline="") as fh:
+        for lo in range(0, rows.shape[0], _CHUNK_ROWS):
+            fh.write(
+                "".join(
+                    " ".join(repr(float(v)) for v in r) + "\n"
+                    for r in rows[lo : lo + _CHUNK_ROWS].tolist()
+                )
+            )
     return p
 
 
@@ -231,19 +234,35 @@ def innovation_filename(sensor: str) -> str:
     return "innovations_" + _SAFE.sub("_", sensor.replace("/", ".")) + ".csv"
 
 
-def _csv_text(header: Sequence[str], columns: Sequence[Any]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(list(header))
-    cols = []
-    for c in columns:
-        a = np.asarray(c)
-        if a.dtype == bool:
-            cols.append(["true" if v else "false" for v in a.tolist()])
-        else:
-            cols.append([repr(float(v)) for v in a.tolist()])
-    w.writerows(zip(*cols, strict=True))
-    return buf.getvalue()
+_CHUNK_ROWS = 16384
+"""Rows formatted at a time by :func:`_write_csv` (bounds the writer's string memory)."""
+
+
+def _cells(a: np.ndarray) -> list[str]:
+    """One column's cells: ``true`` / ``false`` for bool, else the shortest round-trip repr."""
+    if a.dtype == bool:
+        return ["true" if v else "false" for v in a.tolist()]
+    return [repr(float(v)) for v in a.tolist()]
+
+
+def _write_csv(path: Path, header: Sequence[str], columns: Sequence[Any]) -> None:
+    """Write a CSV table (header row, then one row per entry of the equal-length columns).
+
+    Cells are ``repr(float(v))`` (bool columns ``true`` / ``false``), rows end in a line feed; the
+    rows are formatted and written :data:`_CHUNK_ROWS` at a time straight to the file, so
+    memory does not grow with the table (the bytes are those of one ``csv.writer`` pass).
+    """
+    cols = [np.asarray(c) for c in columns]
+    lengths = {int(c.shape[0]) for c in cols}
+    if len(lengths) > 1:
+        raise DataError(f"{path.name}: columns of different lengths {sorted(lengths)}")
+    T = lengths.pop() if lengths else 0
+    with path.open("w", encoding="utf-8", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(list(header))
+        for lo in range(0, T, _CHUNK_ROWS):
+            hi = min(lo + _CHUNK_ROWS, T)
+            w.writerows(zip(*[_cells(c[lo:hi]) for c in cols], strict=True))
 
 
 def _estimate_columns(estimate: Estimate) -> tuple[list[str], list[int]]:
@@ -327,16 +346,15 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
     cols: list[Any] = [estimate.t]
     cols += [estimate.mean[:, i] for i in order]
     cols += [estimate.cov[:, i, j] for i, j in pairs]
-    est_text = _csv_text(header, cols)
     files: dict[str, str] = {}
-    inn_texts: dict[str, str] = {}
+    inn_tables: dict[str, tuple[list[str], list[Any]]] = {}
     for s, tr in estimate.traces.items():
         fname = innovation_filename(s)
-        if fname in inn_texts:
+        if fname in inn_tables:
             raise DataError(f"estimate.traces: sensors map to the same file {fname!r}")
         m = tr.innovation.shape[1] if tr.innovation.ndim == 2 else 1
         inn = tr.innovation.reshape(-1, m)
-        inn_texts[fname] = _csv_text(
+        inn_tables[fname] = (
             ["t", *[f"innovation_{k}" for k in range(m)], "nis", "accepted"],
             [tr.t, *[inn[:, k] for k in range(m)], tr.nis, tr.accepted],
         )
@@ -364,13 +382,11 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
     }
     run_text = toml_dumps(run)
     with atomic_directory(target, overwrite=overwrite) as tmp:
-        (tmp / "estimate.csv").write_text(est_text, encoding="utf-8", newline="")
-        for fname, text in inn_texts.items():
-            (tmp / fname).write_text(text, encoding="utf-8", newline="")
+        _write_csv(tmp / "estimate.csv", header, cols)
+        for fname, (hdr, inn_cols) in inn_tables.items():
+            _write_csv(tmp / fname, hdr, inn_cols)
         if estimate.ess is not None:
-            (tmp / "ess.csv").write_text(
-                _csv_text(["t", "ess"], [estimate.t, estimate.ess]), encoding="utf-8", newline=""
-            )
+            _write_csv(tmp / "ess.csv", ["t", "ess"], [estimate.t, estimate.ess])
         estimate.result.save(tmp / "result.npz")
         if estimate.model is not None:
             write_model(estimate.model, tmp / "model.json")
@@ -387,9 +403,18 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
 
 
 def _read_csv(path: Path, header: Sequence[str], bool_cols: Sequence[str] = ()) -> dict[str, Any]:
-    """Read a CSV written by :func:`_csv_text`, checking the header and every cell."""
+    """Read a CSV written by :func:`_write_csv`, checking the header and every cell.
+
+    The typed reader :func:`roboloc.io.log.read_numeric_csv` takes a plainly valid file (exact
+    header, numbers everywhere, finite except ``nis``, ``true`` / ``false`` in ``bool_cols``;
+    correctly rounded, so equal to Python's ``float`` of each cell); anything else goes
+    through the cell-by-cell loop below, which names the bad row and column.
+    """
     if not path.is_file():
         raise DataError(f"{path}: missing file")
+    fast = read_numeric_csv(path, header, bool_cols=bool_cols, nonfinite_ok=("nis",))
+    if fast is not None:
+        return fast
     with path.open(encoding="utf-8", newline="") as fh:
         rows = list(csv.reader(fh))
     if not rows:
