@@ -331,6 +331,31 @@ def _sym(A: np.ndarray, n: int) -> None:
 
 
 @njit(cache=True, nogil=True)
+def _f_pattern(n):
+    """Column indices ``fcol[i, :fcnt[i]]`` of the structural non-zeros of row i of the
+    error-state F (:func:`_predict`): p <- (p, v, theta, b_a, b_g), v <- (v, theta, b_a, b_g),
+    theta <- (theta, b_g), biases <- themselves."""
+    fcol = np.zeros((n, n), dtype=np.int64)
+    fcnt = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        c = 0
+        for j in range(n):
+            if i < 3:
+                use = j == i or j == 3 + i or j >= 6
+            elif i < 6:
+                use = j == i or j >= 6
+            elif i < 9:
+                use = (6 <= j < 9) or j >= 12
+            else:
+                use = j == i
+            if use:
+                fcol[i, c] = j
+                c += 1
+        fcnt[i] = c
+    return fcol, fcnt
+
+
+@njit(cache=True, nogil=True)
 def run_eskf(
     mp,
     bias,
@@ -399,6 +424,7 @@ def run_eskf(
     RE = np.empty((3, 3))
     phi = np.empty(3)
     GP = np.empty((3, n))
+    fcol, fcnt = _f_pattern(n)
     t_prev = t0
     for k in range(T):
         dt = t[k] - t_prev
@@ -410,16 +436,20 @@ def run_eskf(
                 status[0], status[1], status[2] = BAD_CONTROL, u_len, k
                 return
             _predict(mp, bias, m, u, dt, mn, F, Q)
+            # cross = P F^T, P' = F cross + Q over F's structural non-zeros (the skipped terms
+            # are exact zeros, so the sums equal the dense products)
             for i in range(n):
                 for j in range(n):
                     s = 0.0
-                    for p in range(n):
+                    for q in range(fcnt[j]):
+                        p = fcol[j, q]
                         s += P[i, p] * F[j, p]
                     C[i, j] = s
             for i in range(n):
                 for j in range(n):
                     s = 0.0
-                    for p in range(n):
+                    for q in range(fcnt[i]):
+                        p = fcol[i, q]
                         s += F[i, p] * C[p, j]
                     P[i, j] = s + Q[i, j]
             _sym(P, n)
