@@ -1037,6 +1037,7 @@ PRODUCT_SCRIPTS: dict[str, tuple[str, ...]] = {
     "product_particle.py": ("--repeat", "1"),
     "product_grid.py": ("--work", "{work}", "--backends", "compiled", "--repeat", "1"),
     "product_io.py": ("--work", "{work}", "--repeat", "1"),
+    "product_eskf.py": (),
 }
 
 
