@@ -18,7 +18,7 @@ import pytest
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
-from roboloc.errors import ConfigError, ModelError, ShapeError
+from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.backends import select_backend
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.eskf import ErrorStateEKF
@@ -250,3 +250,19 @@ def test_control_errors_match_the_reference() -> None:
     )
     ref, fast = _errors_of(model, prior, bad, u0=np.r_[0, 0, GRAVITY, 0, 0, 0])
     assert ref == fast and "ShapeError: u: expected [f_b (3), omega_b (3)]" in ref
+
+
+def test_numerical_failure_names_the_stream_position() -> None:
+    """A prior so wide that S = H P H^T + R is lost to cancellation: both paths raise the
+    reference's NumericalError prefixed with the measurement's stream position (the position
+    itself is round-off dependent at this conditioning, so only the form is compared)."""
+    model = _model()
+    prior, stream, u0 = _flight(model, 0.3, (0.02, -0.03, 0.4), 1)
+    bad = Gaussian(prior.mean, 1e200 * np.eye(15))
+    pattern = (
+        r"^stream position \d+ \(sensor 'tdoa/\d', t=\d+\.\d{6} s\): z: innovation covariance S "
+        r"is not positive definite \(smallest eigenvalue .*\); check R and the predicted"
+    )
+    for backend in ("reference", "compiled"):
+        with pytest.raises(NumericalError, match=pattern):
+            run_filter(ErrorStateEKF(), model, bad, stream, backend=backend, u0=u0, on_nan="skip")
