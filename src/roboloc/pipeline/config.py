@@ -138,6 +138,8 @@ _SCHEMA: dict[str, Any] = {
         "inflate": ("float", _POS),
         "attitude_sigma": ("float", _POS),
         "reduce": ("str", ("none", "median")),
+        "hypotheses": ("bool", None),
+        "prune_window": ("float", _NONNEG),
     },
     "particles": {
         "n_particles": ("int", _INT1),
@@ -358,7 +360,10 @@ class PriorConfig:
 
     ``attitude_sigma`` (rad): roll / pitch standard deviation of a 3-D attitude prior
     (inertial3d, levelled on the accelerometer); ``reduce``: ``median`` multilaterates the
-    per-anchor (pair) medians of the prior window instead of every measurement.
+    per-anchor (pair) medians of the prior window instead of every measurement;
+    ``hypotheses`` (ranges): several multilateration hypotheses (both sides of the anchors in
+    3-D) followed through the next ``prune_window`` seconds and pruned by their residuals
+    (:func:`roboloc.pipeline.prior.range_hypotheses`), the covariance covering those left.
     """
 
     kind: str
@@ -371,6 +376,8 @@ class PriorConfig:
     inflate: float
     attitude_sigma: float = 0.05
     reduce: str = "none"
+    hypotheses: bool = True
+    prune_window: float = 2.0
 
 
 @dataclass(frozen=True)

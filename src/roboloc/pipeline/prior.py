@@ -11,6 +11,7 @@ the antenna to the body origin.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -18,12 +19,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
-from roboloc.errors import ConfigError
+from roboloc.errors import ConfigError, ObservabilityError
 from roboloc.filters.lsq import multilaterate, multilaterate_tdoa
 from roboloc.models.inertial3d import so3_exp, so3_log
 from roboloc.pipeline.build import BuildContext, lever_arm
 
-__all__ = ["attitude_prior", "first_window", "full_prior", "position_prior"]
+__all__ = [
+    "PLAUSIBLE_DCOST",
+    "attitude_prior",
+    "first_window",
+    "full_prior",
+    "position_prior",
+    "range_hypotheses",
+]
 
 Array = NDArray[np.float64]
 
@@ -107,6 +115,9 @@ def position_prior(
         return Gaussian(fix, p.inflate * qs**2 * np.eye(d)), kind, float(df["t"].iloc[0])
     if kind != "multilateration":  # pragma: no cover - schema restricts
         raise ConfigError(f"prior.kind: unknown {kind!r}")
+    if "uwb_range" in sensors and p.hypotheses and d == 3:
+        g, t_used = range_hypotheses(ctx)
+        return Gaussian(g.mean, p.inflate * g.cov), kind, t_used
     if "uwb_range" in sensors:
         df = log.tables["uwb_range"]
         t = df["t"].to_numpy(np.float64)
@@ -145,6 +156,269 @@ def position_prior(
     raise ConfigError(
         f"prior.kind: 'multilateration' needs uwb_range or uwb_tdoa in sensors ({list(sensors)})"
     )
+
+
+#: Cost margin (chi-square, 2 dof, 99.9 %) within which a multilateration hypothesis stays
+#: plausible next to the best one; plausible hypotheses all enter the prior's covariance.
+PLAUSIBLE_DCOST = 13.8
+
+
+def _starts(A: Array, d: int, tag_height: float) -> list[Array]:
+    """Gauss-Newton starts: the anchors' centroid, and (3-D) the centroid moved 2 m below the
+    lowest and above the highest anchor and to the tag height (both sides of the anchors)."""
+    c = A[:, :d].mean(axis=0)
+    out = [c.copy()]
+    if d == 3:
+        for z in (A[:, 2].min() - 2.0, A[:, 2].max() + 2.0, tag_height):
+            q = c.copy()
+            q[2] = z
+            out.append(q)
+    return out
+
+
+#: Normalised residual beyond which a range is treated as an outlier (NLOS, multipath) by the
+#: truncated least squares of the prior: it is left out of the fit and costs TRUNC^2.
+TRUNC = 3.0
+
+
+#: Hypotheses kept from the first window.
+MAX_HYPOTHESES = 4
+#: Anchor subsets tried for the starts (all subsets of >= dims + 1 anchors up to this many
+#: anchors in the window; beyond it, the full set and the leave-one-out / leave-two-out sets).
+MAX_SUBSET_ANCHORS = 10
+
+
+def _subset_starts(
+    A: Array, r: Array, s: Array, b: Array, keys: list[str], d: int, th: float
+) -> list[Array]:
+    """Starts for the truncated fits: a multilateration on every subset of >= dims + 1
+    anchors of the window (so a solution that leaves the NLOS anchors out is among them),
+    each from :func:`_starts` and the linear start."""
+    uniq = list(dict.fromkeys(keys))
+    ka = np.asarray(keys, dtype=object)
+    n = len(uniq)
+    if n <= MAX_SUBSET_ANCHORS:
+        subsets = [c for k in range(d + 1, n + 1) for c in itertools.combinations(uniq, k)]
+    else:
+        subsets = [tuple(uniq)]
+        subsets += [c for k in (n - 1, n - 2) for c in itertools.combinations(uniq, k)]
+    out: list[Array] = []
+    for sub in subsets:
+        m = np.isin(ka, sub)
+        for x0 in [None, *_starts(A[m], d, th)]:
+            try:
+                g = multilaterate(A[m], r[m], s[m], dims=d, tag_height=th, bias=b[m], x0=x0)
+            except ObservabilityError:
+                continue
+            if np.all(np.isfinite(g.mean)) and all(np.linalg.norm(g.mean - q) > 0.05 for q in out):
+                out.append(g.mean)
+    return out
+
+
+def _resid(x: Array, A: Array, r: Array, s: Array, b: Array, d: int, th: float) -> Array:
+    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
+    dist = np.sqrt(np.sum((x - A[:, :d]) ** 2, axis=1) + dz**2)
+    return np.asarray((dist + b - r) / s)
+
+
+def _gn(
+    x: Array,
+    A: Array,
+    r: Array,
+    s: Array,
+    b: Array,
+    d: int,
+    th: float,
+    height: tuple[float, float] | None,
+) -> tuple[Array, Array] | None:
+    """Gauss-Newton on ranges (+ a height reading in 3-D) from ``x``; (x, information)."""
+    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
+    Ad = A[:, :d]
+    info = np.eye(d)
+    for _ in range(50):
+        dv = x - Ad
+        dist = np.maximum(np.sqrt(np.sum(dv * dv, axis=1) + dz**2), 1e-12)
+        J = dv / dist[:, None] / s[:, None]
+        res = (dist + b - r) / s
+        if height is not None and d == 3:
+            row = np.zeros((1, 3))
+            row[0, 2] = 1.0 / height[1]
+            J = np.vstack([J, row])
+            res = np.concatenate([res, [(x[2] - height[0]) / height[1]]])
+        info = J.T @ J
+        if np.linalg.cond(info) > 1e12:
+            return None
+        step = np.linalg.solve(info, -J.T @ res)
+        n = float(np.linalg.norm(step))
+        if n > 2.0:  # damp long steps (far starts)
+            step *= 2.0 / n
+        x = x + step
+        if n < 1e-10:
+            break
+    return x, info
+
+
+def _fit(
+    A: Array,
+    r: Array,
+    s: Array,
+    b: Array,
+    d: int,
+    th: float,
+    x0: Array,
+    height: tuple[float, float] | None = None,
+    keys: list[str] | None = None,
+) -> tuple[Gaussian, float] | None:
+    """Truncated least squares from ``x0``: Gauss-Newton, then ranges whose normalised
+    residual exceeds :data:`TRUNC` are left out and the fit repeated (while ``dims + 1``
+    anchors remain). Cost: sum min(res^2, TRUNC^2) over every range (+ the height term);
+    None when the measurements do not fix the position."""
+    x = np.asarray(x0, dtype=np.float64).copy()
+    key_arr = np.asarray(keys if keys is not None else [""] * r.size, dtype=object)
+    use = np.abs(_resid(x, A, r, s, b, d, th)) <= TRUNC  # outliers as seen from the start
+    if keys is None or len(set(key_arr[use].tolist())) < d + 1:
+        use = np.ones(r.size, dtype=bool)
+    out = None
+    for _ in range(6):
+        if keys is not None and len(set(key_arr[use].tolist())) < d + 1:
+            break
+        g = _gn(x, A[use], r[use], s[use], b[use], d, th, height)
+        if g is None:
+            break
+        x, info = g
+        out = (x, info)
+        res = _resid(x, A, r, s, b, d, th)
+        new = np.abs(res) <= TRUNC
+        if keys is not None and len(set(key_arr[new].tolist())) < d + 1:
+            break
+        if np.array_equal(new, use):
+            break
+        use = new
+    if out is None:
+        return None
+    x, info = out
+    res = _resid(x, A, r, s, b, d, th)
+    cost = float(np.sum(np.minimum(res**2, TRUNC**2)))
+    if height is not None and d == 3:
+        cost += ((x[2] - height[0]) / height[1]) ** 2
+    return Gaussian(x, np.asarray(np.linalg.inv(info), dtype=np.float64)), cost
+
+
+def _baro_height(ctx: BuildContext, t_lo: float, t_hi: float) -> tuple[float, float] | None:
+    """Mean barometer height in [t_lo, t_hi] less the configured bias, and the sigma of that
+    mean under the configured noise (None: not 3-D, no barometer or no reading)."""
+    if ctx.dims != 3 or "baro" not in ctx.sensors:
+        return None
+    df = ctx.log.tables["baro"]
+    tb = df["t"].to_numpy(np.float64)
+    w = (tb >= t_lo) & (tb <= t_hi)
+    if not np.any(w):
+        return None
+    fam = ctx.noise.family["baro"]
+    h = float(np.mean(df["height_m"].to_numpy(np.float64)[w])) - float(fam.mean)
+    # the barometer's offset does not average away: keep one reading's sigma
+    return h, math.sqrt(float(fam.var))
+
+
+def range_hypotheses(ctx: BuildContext) -> tuple[Gaussian, float]:
+    """Multilateration prior (3-D ranges) that resolves mirror / height / NLOS ambiguity.
+
+    The first window (``prior.window``, extended until every anchor of the table has been
+    seen, at most 1 s past ``window``) is solved on every subset of >= dims + 1 anchors from
+    several starts (:func:`_subset_starts`, :func:`_starts`: both sides of the anchors and the
+    tag height), each refined by truncated least squares on all its ranges (:func:`_fit`:
+    ranges beyond :data:`TRUNC` sigmas are left out and cost TRUNC^2, so NLOS anchors do not
+    drag the fix below the floor); with a barometer its mean height (less the configured
+    bias, one reading's sigma) is fitted jointly. The :data:`MAX_HYPOTHESES` best distinct
+    fits are followed through the next ``prior.prune_window`` seconds in 0.5 s slices --
+    re-fitted in each slice from where they stood, so each stays on its side -- and their
+    costs summed. The best is the prior mean; every hypothesis within
+    :data:`PLAUSIBLE_DCOST` of it enters the covariance as a moment-matched mixture (weights
+    exp(-dcost / 2)), so an unresolved ambiguity is covered, not hidden; the Gauss-Newton
+    covariance is scaled by the reduced chi-square of the best fit when above 1.
+
+    Returns
+    -------
+    (Gaussian, float)
+        Position prior (dims,) and the time of the last range of the first window.
+    """
+    cfg, log, d, th = ctx.cfg, ctx.log, ctx.dims, ctx.tag_height
+    p = cfg.prior
+    anchors = ctx.anchors
+    df = log.tables["uwb_range"]
+    t = df["t"].to_numpy(np.float64)
+    ids = df["anchor_id"].astype(str).tolist()
+    rng_all = df["range_m"].to_numpy(np.float64)
+    n_ids = len(set(ids))
+    need = d + 1
+    m0 = first_window(t, ids, need, p.window)
+    t_need_all = first_window(t, ids, n_ids, p.window)
+    t_end = float(t[m0][-1])
+    if float(t[t_need_all][-1]) <= float(t[0]) + p.window + 1.0:
+        m0, t_end = t_need_all, float(t[t_need_all][-1])
+    fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids)}
+    sig_all = np.array([math.sqrt(float(fams[a].var)) for a in ids])
+    bias_all = np.array([float(fams[a].mean) for a in ids])
+    A_all = np.stack([anchors[a] for a in ids])
+
+    def rows(mask: Array) -> tuple[Array, Array, Array, Array]:
+        rr, zz = _reduce(mask, ids, rng_all, p.reduce)
+        return A_all[rr], zz, sig_all[rr], bias_all[rr]
+
+    A, r, s, b = rows(m0)
+    t0 = float(t[0])
+    hb = _baro_height(ctx, t0, t_end)
+    keys0 = [ids[i] for i in _reduce(m0, ids, rng_all, p.reduce)[0]]
+    starts = _subset_starts(A, r, s, b, keys0, d, th)
+    cand: list[tuple[Gaussian, float]] = []
+    for x0 in starts:
+        f = _fit(A, r, s, b, d, th, x0, hb, keys0)
+        if f is not None:
+            cand.append(f)
+    cand.sort(key=lambda f: f[1])
+    fits: list[tuple[Gaussian, float]] = []
+    for f in cand:  # the MAX_HYPOTHESES best distinct fits
+        if all(np.linalg.norm(f[0].mean - g.mean) > 0.3 for g, _ in fits):
+            fits.append(f)
+        if len(fits) == MAX_HYPOTHESES:
+            break
+    if not fits:  # the anchors of the window do not fix the position: the plain error
+        multilaterate(A, r, s, dims=d, tag_height=th, bias=b)
+    cost = np.array([c for _, c in fits])
+    pos = [g.mean for g, _ in fits]
+    lo = t_end
+    while len(fits) > 1 and lo < t_end + p.prune_window - 1e-9:
+        hi = min(lo + 0.5, t_end + p.prune_window)
+        w = (t > lo) & (t <= hi)
+        lo = hi
+        if len(set(np.asarray(ids, dtype=object)[w].tolist())) < need:
+            continue
+        Aw, rw, sw, bw = rows(w)
+        hw = _baro_height(ctx, hi - 0.5, hi)
+        kw = [ids[i] for i in _reduce(w, ids, rng_all, p.reduce)[0]]
+        for i in range(len(fits)):
+            f = _fit(Aw, rw, sw, bw, d, th, pos[i], hw, kw)
+            if f is None:
+                continue
+            pos[i] = f[0].mean
+            cost[i] += f[1]
+    best = int(np.argmin(cost))
+    g_best, c_best = fits[best]
+    dof = max(r.size - d, 1)
+    scale = max(1.0, c_best / dof)
+    dc = cost - cost[best]
+    keep = np.flatnonzero(dc <= PLAUSIBLE_DCOST)
+    wts = np.exp(-0.5 * dc[keep])
+    wts /= wts.sum()
+    mean = g_best.mean
+    cov = np.zeros((d, d))
+    for wi, k in zip(wts.tolist(), keep.tolist(), strict=True):
+        e = fits[k][0].mean - mean
+        cov += wi * (scale * fits[k][0].cov + np.outer(e, e))
+    ctx.extra.setdefault("prior_hypotheses", []).extend(
+        {"mean": fits[i][0].mean.tolist(), "cost": float(cost[i])} for i in range(len(fits))
+    )
+    return Gaussian(mean, 0.5 * (cov + cov.T)), t_end
 
 
 def attitude_prior(ctx: BuildContext, t0: float) -> Array:
