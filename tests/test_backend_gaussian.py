@@ -633,3 +633,39 @@ def test_linear_kinds_equal_linear_models() -> None:
     for filt in (KF, EKF, UKF):
         ref, fast = both(filt, model, prior, stream, gate_prob={"z": 0.9})
         assert_same(ref, fast)
+
+
+@pytest.mark.parametrize("filt", [EKF, UKF, KF], ids=["ekf", "ukf", "kf"])
+def test_keep_levels_drop_stacks_and_leave_the_rest_identical(filt: Any) -> None:
+    """``keep="predicted"`` / ``"filtered"``: the dropped stacks have 0 rows on both paths,
+    everything kept is bit-identical to ``keep="all"`` (which itself equals the reference)."""
+    model, x0, rates, control = _biased_ranges()
+    if filt is KF:  # the linear part of the constant-velocity case
+        model, x0, rates, control = _cv2()
+        model = StateSpaceModel(model.motion, {"qr": model.sensors["qr"]})
+        rates = {"qr": 1}
+    stream = simulate(model, x0, rates, 30, 0.1, 7, control, nan_every=6)
+    prior = prior_for(x0)
+    kw: dict[str, Any] = {"on_nan": "skip", "gate_prob": {next(iter(model.sensors)): 0.6}}
+    for backend in ("compiled", "reference"):
+        full = run_filter(filt, model, prior, stream, backend=backend, **kw)
+        n = full.mean.shape[1]
+        for keep, kept_pred in (("predicted", True), ("filtered", False)):
+            part = run_filter(filt, model, prior, stream, backend=backend, keep=keep, **kw)
+            assert part.backend == full.backend
+            assert part.cross.shape == (0, n, n)
+            for f in ("t", "mean", "cov"):
+                assert getattr(part, f).tobytes() == getattr(full, f).tobytes(), (keep, f)
+            if kept_pred:
+                assert part.mean_pred.tobytes() == full.mean_pred.tobytes()
+                assert part.cov_pred.tobytes() == full.cov_pred.tobytes()
+            else:
+                assert part.mean_pred.shape == (0, n) and part.cov_pred.shape == (0, n, n)
+            for s in full.traces:
+                for f in ("t", "row", "innovation", "S", "nis", "loglik", "accepted"):
+                    a, b = getattr(part.traces[s], f), getattr(full.traces[s], f)
+                    assert a.tobytes() == b.tobytes(), (keep, s, f)
+    ref, fast = both(filt, model, prior, stream, **kw)
+    assert_same(ref, fast)
+    with pytest.raises(ConfigError, match=r"keep: expected one of .*'smoothed'"):
+        run_filter(filt, model, prior, stream, keep="smoothed")

@@ -153,3 +153,32 @@ def test_control_and_sensor_names_must_be_disjoint():
             sensors={"a": LinearSensor(np.eye(1), np.eye(1))},
             controls={"a"},
         )
+
+
+def test_keep_levels_on_the_reference_loop_and_a_backend_without_keep():
+    """``keep`` drops the smoothing stacks (0 rows) and changes nothing else: on the reference
+    loop (custom filter) and on a compiled backend that allocates them anyway (particle)."""
+    from roboloc.filters import ParticleFilter
+
+    s = Stream([Measurement(0.1 * k, "pos", [0.01 * k]) for k in range(12)])
+    full = run_filter(Recorder(), _model(), PRIOR, s)
+    for keep, kept_pred in (("predicted", True), ("filtered", False)):
+        part = run_filter(Recorder(), _model(), PRIOR, s, keep=keep)
+        assert part.cross.shape == (0, 1, 1)
+        assert full.keeps_cross and full.keeps_predicted and not part.keeps_cross
+        assert part.keeps_predicted == kept_pred
+        assert part.mean.tobytes() == full.mean.tobytes()
+        assert part.cov.tobytes() == full.cov.tobytes()
+        assert part.traces["pos"].nis.tobytes() == full.traces["pos"].nis.tobytes()
+        if kept_pred:
+            assert part.cov_pred.tobytes() == full.cov_pred.tobytes()
+        else:
+            assert part.mean_pred.shape == (0, 1) and part.cov_pred.shape == (0, 1, 1)
+    pf = ParticleFilter(n_particles=64)
+    full = run_filter(pf, _model(), PRIOR, s, rng=3)
+    part = run_filter(pf, _model(), PRIOR, s, rng=3, keep="filtered")
+    assert part.backend == full.backend
+    assert part.mean.tobytes() == full.mean.tobytes()
+    assert part.mean_pred.shape == (0, 1) and part.cross.shape == (0, 1, 1)
+    with pytest.raises(ConfigError, match="keep: expected one of"):
+        run_filter(Recorder(), _model(), PRIOR, s, keep="none")

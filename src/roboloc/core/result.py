@@ -65,7 +65,10 @@ class FilterResult:
     t : (T,) epoch times, s
     mean, cov : (T, n), (T, n, n) filtered (posterior) moments at each epoch
     mean_pred, cov_pred : (T, n), (T, n, n) predicted (prior) moments at each epoch
-    cross : (T, n, n) Cov(x_{k-1}, x_k | D_{k-1}); NaN where the filter does not provide it
+    cross : (T, n, n) Cov(x_{k-1}, x_k | D_{k-1}); NaN where the filter does not provide it.
+        ``mean_pred`` / ``cov_pred`` and ``cross`` have 0 rows, (0, n) / (0, n, n), when the
+        run did not keep them (``run_filter(keep="predicted" | "filtered")``; see
+        :attr:`keeps_predicted`, :attr:`keeps_cross`)
     traces : dict sensor -> SensorTrace
     ess : (T,) effective sample size after the epoch's updates, before resampling (NaN for
         non-particle filters)
@@ -94,6 +97,18 @@ class FilterResult:
     runtime_s: float = float("nan")
     backend: str = "reference"
     backend_reason: str = ""
+
+    @property
+    def keeps_predicted(self) -> bool:
+        """Whether the predicted moments ``mean_pred`` / ``cov_pred`` were kept (one row per
+        epoch; the error split of the evaluation needs them)."""
+        return bool(self.mean_pred.shape[0] == self.t.shape[0] and self.t.shape[0] > 0)
+
+    @property
+    def keeps_cross(self) -> bool:
+        """Whether the cross covariances were kept (what :func:`~roboloc.filters.rts_smooth`
+        needs with the predicted moments)."""
+        return bool(self.cross.shape[0] == self.t.shape[0] and self.t.shape[0] > 0)
 
     @property
     def n_gated(self) -> dict[str, int]:

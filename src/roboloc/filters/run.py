@@ -17,6 +17,7 @@ which records the backend that ran and why.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import time
 from collections.abc import Iterator, Mapping
@@ -34,7 +35,32 @@ from roboloc.filters.backends import select_backend
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.rng import SeedLike, as_generator
 
-__all__ = ["gate_thresholds", "run_filter"]
+__all__ = ["KEEP", "gate_thresholds", "kept_stacks", "run_filter"]
+
+KEEP: dict[str, tuple[bool, bool]] = {
+    "all": (True, True),
+    "predicted": (True, False),
+    "filtered": (False, False),
+}
+"""``run_filter(keep=...)``: which smoothing stacks a run keeps, (predicted moments ``mean_pred``
+/ ``cov_pred``, cross covariances ``cross``). ``"all"`` is what :func:`~roboloc.filters.rts_smooth`
+needs; ``"predicted"`` what the error split of ``roboloc evaluate`` needs (the predicted moments,
+eq. 25/27); ``"filtered"`` the filtered moments and traces alone."""
+
+
+def kept_stacks(keep: str) -> tuple[bool, bool]:
+    """``(keep predicted moments, keep cross covariances)`` for a ``keep`` setting.
+
+    Raises
+    ------
+    ConfigError
+        ``keep`` is not one of :data:`KEEP`.
+    """
+    try:
+        return KEEP[keep]
+    except (KeyError, TypeError):
+        raise ConfigError(f"keep: expected one of {sorted(KEEP)}, got {keep!r}") from None
+
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +97,7 @@ def run_filter(
     on_nan: str = "raise",
     gate_prob: Mapping[str, float] | None = None,
     backend: str = "auto",
+    keep: str = "all",
 ) -> FilterResult:
     """Run ``filt`` over ``stream`` and return the time-stacked result.
 
@@ -99,6 +126,13 @@ def run_filter(
         Engine (see :mod:`roboloc.filters.backends`): ``"auto"`` runs a compiled backend when
         one supports the filter and model, else the reference filters; ``"compiled"`` raises
         :class:`ConfigError` naming the unsupported piece instead of falling back.
+    keep : {"all", "predicted", "filtered"}
+        Which smoothing stacks the result keeps (:data:`KEEP`): ``"all"`` (default) keeps the
+        predicted moments and the cross covariances :func:`~roboloc.filters.rts_smooth` needs;
+        ``"predicted"`` drops ``cross``, ``"filtered"`` also ``mean_pred`` / ``cov_pred``. A
+        stack not kept has 0 rows, ``(0, n)`` / ``(0, n, n)``; the reference path and the
+        Gaussian backend never allocate it (other backends' stacks are dropped after the run).
+        Everything kept is identical to ``keep="all"``.
 
     Returns
     -------
@@ -115,6 +149,7 @@ def run_filter(
     """
     if on_nan not in ("raise", "skip"):
         raise ConfigError(f"on_nan: expected 'raise' or 'skip', got {on_nan!r}")
+    keep_pred, keep_cross = kept_stacks(keep)
     if getattr(filt, "stochastic", False) and rng is None:
         raise ConfigError(
             f"rng: {type(filt).__name__} is stochastic; pass an integer seed or a numpy Generator"
@@ -137,9 +172,11 @@ def run_filter(
         )
     u = None if u0 is None else np.asarray(u0, dtype=np.float64)
     if choice.runner is None:
-        res = _run_reference(filt, model, belief, sched, gen, gates, t_prev, u)
+        res = _run_reference(filt, model, belief, sched, gen, gates, t_prev, u, keep)
     else:
-        res = choice.runner(filt, model, prior, sched, rng=gen, gates=gates, t0=t_prev, u0=u)
+        kw: dict[str, Any] = {"keep": keep} if _takes_keep(choice.runner) else {}
+        res = choice.runner(filt, model, prior, sched, rng=gen, gates=gates, t0=t_prev, u0=u, **kw)
+        res = _drop_stacks(res, keep_pred, keep_cross)
     log.debug(
         "%s: %d epochs on backend %s in %.3f s%s",
         type(filt).__name__,
@@ -149,6 +186,25 @@ def run_filter(
         f" ({choice.reason})" if choice.reason else "",
     )
     return dataclasses.replace(res, backend=choice.name, backend_reason=choice.reason)
+
+
+def _takes_keep(runner: Any) -> bool:
+    """Whether a backend's runner accepts ``keep=`` (and so never allocates what is dropped)."""
+    try:
+        return "keep" in inspect.signature(runner).parameters
+    except (TypeError, ValueError):  # pragma: no cover - builtins
+        return False
+
+
+def _drop_stacks(res: FilterResult, keep_pred: bool, keep_cross: bool) -> FilterResult:
+    """``res`` with the stacks not kept cut to 0 rows (a no-op when they already are)."""
+    ch: dict[str, Any] = {}
+    if not keep_pred and res.mean_pred.shape[0]:
+        ch["mean_pred"] = res.mean_pred[:0].copy()
+        ch["cov_pred"] = res.cov_pred[:0].copy()
+    if not keep_cross and res.cross.shape[0]:
+        ch["cross"] = res.cross[:0].copy()
+    return dataclasses.replace(res, **ch) if ch else res
 
 
 class _Tracked(list[Any]):
@@ -171,8 +227,10 @@ def _run_reference(
     gates: dict[str, float],
     t_prev: float,
     u: Any,
+    keep: str = "all",
 ) -> FilterResult:
     """The reference loop: the filter's own Python steps over the schedule."""
+    keep_pred, keep_cross = kept_stacks(keep)
     sensors = model.sensors
     names = sched.sensor_names
     dims = sched.sensor_dims
@@ -181,9 +239,9 @@ def _run_reference(
     t_out = sched.t.copy()
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
-    mean_p = np.empty((T, n))
-    cov_p = np.empty((T, n, n))
-    cross = np.full((T, n, n), np.nan)
+    mean_p = np.empty((T if keep_pred else 0, n))
+    cov_p = np.empty((T if keep_pred else 0, n, n))
+    cross = np.full((T if keep_cross else 0, n, n), np.nan)
     stochastic = bool(getattr(filt, "stochastic", False))
     ess = np.full(T, np.nan) if stochastic else None
     resampled = np.zeros(T, dtype=bool) if stochastic else None
@@ -209,9 +267,10 @@ def _run_reference(
         row = int(sched.ctrl_row[k])
         if row >= 0:
             u = sched.control(row).copy()
-        mean_p[k], cov_p[k] = filt.summary(predicted)
+        if keep_pred:
+            mean_p[k], cov_p[k] = filt.summary(predicted)
         mean[k], cov[k] = filt.summary(belief)
-        if cr is not None:
+        if cr is not None and keep_cross:
             cross[k] = cr
         if stochastic:
             pre = float(getattr(belief, "ess_pre", np.nan))

@@ -8,8 +8,10 @@ every update, circular means for angle states, as :mod:`roboloc.filters.ukf`). B
 models through the shared blocks of :mod:`roboloc.models._blocks` and report a
 numerical failure through ``status = (code, update index, epoch)``: code 1 = the innovation
 covariance is not positive definite (S copied to ``fail_S``), code 2 = an update produced a
-non-finite mean or covariance. The kernels release the GIL (``nogil``), so independent runs
-(Monte Carlo campaigns) can share a process's threads.
+non-finite mean or covariance. A predicted-moment stack (``mean_p``, ``cov_p``) or the
+cross-covariance stack (``cross``) passed with 0 rows is not kept and never written. The
+kernels release the GIL (``nogil``), so independent runs (Monte Carlo campaigns) can share a
+process's threads.
 """
 
 from __future__ import annotations
@@ -126,6 +128,8 @@ def run_linearized(
     n = m0.shape[0]
     mm = upd_z.shape[1]
     T = t.shape[0]
+    keep_pred = mean_p.shape[0] > 0  # a (0, n) / (0, n, n) stack: not kept
+    keep_cross = cross.shape[0] > 0
     m = m0.copy()
     P = P0.copy()
     u = np.zeros(max(nu, 1))
@@ -184,12 +188,15 @@ def run_linearized(
             _sym(P, n)
             for i in range(n):
                 m[i] = mn[i]
+            if keep_cross:
+                for i in range(n):
+                    for j in range(n):
+                        cross[k, i, j] = C[i, j]
+        if keep_pred:
+            for i in range(n):
+                mean_p[k, i] = m[i]
                 for j in range(n):
-                    cross[k, i, j] = C[i, j]
-        for i in range(n):
-            mean_p[k, i] = m[i]
-            for j in range(n):
-                cov_p[k, i, j] = P[i, j]
+                    cov_p[k, i, j] = P[i, j]
         lo, hi = upd_ptr[k], upd_ptr[k + 1]
         for jj in range(lo, hi):
             s_ = upd_sensor[jj]
@@ -358,6 +365,8 @@ def run_unscented(
     n = m0.shape[0]
     mm = upd_z.shape[1]
     T = t.shape[0]
+    keep_pred = mean_p.shape[0] > 0  # a (0, n) / (0, n, n) stack: not kept
+    keep_cross = cross.shape[0] > 0
     ns = 2 * n + 1
     m = m0.copy()
     P = P0.copy()
@@ -425,14 +434,16 @@ def run_unscented(
                         s += Y[q, i] * Wc[q] * Y[q, j]
                         r += X[q, i] * Wc[q] * Y[q, j]
                     P[i, j] = s + Q[i, j]
-                    cross[k, i, j] = r
+                    if keep_cross:
+                        cross[k, i, j] = r
             _sym(P, n)
             for i in range(n):
                 m[i] = mn[i]
-        for i in range(n):
-            mean_p[k, i] = m[i]
-            for j in range(n):
-                cov_p[k, i, j] = P[i, j]
+        if keep_pred:
+            for i in range(n):
+                mean_p[k, i] = m[i]
+                for j in range(n):
+                    cov_p[k, i, j] = P[i, j]
         lo, hi = upd_ptr[k], upd_ptr[k + 1]
         for jj in range(lo, hi):
             s_ = upd_sensor[jj]

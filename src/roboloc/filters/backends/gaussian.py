@@ -131,13 +131,17 @@ def run(
     gates: dict[str, float] | None = None,
     t0: float,
     u0: Array | None = None,
+    keep: str = "all",
 ) -> FilterResult:
     """Run the KF / EKF / UKF ``filt`` over ``schedule`` in one compiled loop.
 
     Parameters are those of the backend interface (:mod:`roboloc.filters.backends`);
-    ``rng`` is unused (the Gaussian filters are deterministic).
+    ``rng`` is unused (the Gaussian filters are deterministic). ``keep`` is that of
+    :func:`~roboloc.filters.run.run_filter`: the stacks not kept are never allocated (0 rows
+    in the result) and the kernel skips writing them.
     """
     from roboloc.filters.backends import _gaussian_kernels as gk
+    from roboloc.filters.run import kept_stacks
 
     got = model_specs(model)
     if isinstance(got, str):  # pragma: no cover - select_backend checked it
@@ -171,9 +175,11 @@ def run(
     U = int(sched.upd_sensor.shape[0])
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
-    mean_p = np.empty((T, n))
-    cov_p = np.empty((T, n, n))
-    cross = np.full((T, n, n), np.nan)
+    keep_pred, keep_cross = kept_stacks(keep)
+    Tp, Tc = (T if keep_pred else 0), (T if keep_cross else 0)
+    mean_p = np.empty((Tp, n))
+    cov_p = np.empty((Tp, n, n))
+    cross = np.full((Tc, n, n), np.nan)
     innov = np.zeros((U, mm))
     S_out = np.zeros((U, mm, mm))
     nis = np.zeros(U)
