@@ -109,11 +109,6 @@ def test_failed_agreement_is_reported(smoke_report: tuple[dict, Path]) -> None:
     assert "FAILED: product_ekf/filterpy" in format_table(bad)
 
 
-@pytest.mark.xfail(
-    reason="roboloc.cli.main.main() drops the exit code app() returns with "
-    "standalone_mode=False, so typer.Exit(1) in `bench` exits 0 (fix belongs in cli/main.py)",
-    strict=False,
-)
 def test_cli_bench_exits_non_zero_when_an_agreement_check_fails(
     smoke_report: tuple[dict, Path], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:

@@ -194,3 +194,17 @@ def test_simulate_campaign_scenario_calibrates_that_set_up(tmp_path):
         )
         == 1
     )
+
+
+def test_keyboard_interrupt_exits_130_with_a_message(monkeypatch, capfd):
+    """Ctrl-C inside a command: exit code 130 and 'interrupted' on stderr, no traceback."""
+    import roboloc.sim
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(roboloc.sim, "simulate_to_dir", boom)
+    rc = main(["simulate", str(REPO / "examples" / "paper_lab.toml"), "--out", "x"])
+    err = capfd.readouterr().err
+    assert rc == 130
+    assert "interrupted" in err and "Traceback" not in err

@@ -179,13 +179,21 @@ def main(argv: list[str] | None = None) -> int:
     from roboloc.errors import RobolocError
 
     try:
-        app(args=argv, standalone_mode=False)
+        # Outside standalone mode click returns a command's typer.Exit code instead of raising
+        # it; keep it, so a failed step (e.g. a bench agreement check) exits non-zero.
+        rc = app(args=argv, standalone_mode=False)
+    except KeyboardInterrupt:
+        typer.echo("roboloc: interrupted", err=True)
+        return 130
     except RobolocError as exc:
         typer.echo(f"roboloc: error: {exc}", err=True)
         return 1
     except typer.Exit as exc:
         return int(exc.exit_code)
-    except typer.Abort:
+    except typer.Abort as exc:
+        if isinstance(exc.__cause__, KeyboardInterrupt):  # click turns Ctrl-C into Abort
+            typer.echo("roboloc: interrupted", err=True)
+            return 130
         typer.echo("roboloc: aborted", err=True)
         return 1
     except Exception as exc:
@@ -195,7 +203,10 @@ def main(argv: list[str] | None = None) -> int:
             show()
             return code  # 2 for usage errors
         raise
-    return 0
+    code = rc if isinstance(rc, int) and not isinstance(rc, bool) else 0
+    if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130, silently
+        typer.echo("roboloc: interrupted", err=True)
+    return code
 
 
 if __name__ == "__main__":
