@@ -235,3 +235,29 @@ def test_fast_read_equals_the_checked_cell_loop(tmp_path, monkeypatch) -> None:
     p.write_text("t,v,nis,accepted\n0.0,inf,1.0,true\n")
     with pytest.raises(DataError, match=r"t\.csv row 2 column 'v': expected a finite number"):
         mod._read_csv(p, hdr, bool_cols=("accepted",))
+
+
+def test_read_moments_equal_an_independent_parse_and_follow_the_csv(tmp_path) -> None:
+    """read_estimate's mean / cov equal pandas' parse of estimate.csv; a (valid) edited cell
+    is what comes back, not result.npz's number."""
+    est = localize(small_log(), RunConfig.load())
+    out = write_estimate(est, tmp_path / "est")
+    df = pd.read_csv(out / "estimate.csv", float_precision="round_trip")
+    back = read_estimate(out)
+    n = len(est.state_names)
+    for i, name in enumerate(est.state_names):
+        np.testing.assert_array_equal(back.mean[:, i], df[name].to_numpy())
+    for i in range(n):
+        for j in range(i, n):
+            np.testing.assert_array_equal(back.cov[:, i, j], df[f"P_{i}_{j}"].to_numpy())
+            np.testing.assert_array_equal(back.cov[:, j, i], df[f"P_{i}_{j}"].to_numpy())
+    p = out / "estimate.csv"
+    lines = p.read_text().splitlines()
+    cells = lines[4].split(",")
+    cells[1] = "123.25"  # x of the 4th epoch
+    cells[1 + n] = "7.5"  # P_0_0
+    lines[4] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+    edited = read_estimate(out)
+    assert edited.mean[3, 0] == 123.25 and edited.cov[3, 0, 0] == 7.5
+    np.testing.assert_array_equal(np.delete(edited.mean, 3, axis=0), np.delete(est.mean, 3, 0))

@@ -234,7 +234,7 @@ def innovation_filename(sensor: str) -> str:
     return "innovations_" + _SAFE.sub("_", sensor.replace("/", ".")) + ".csv"
 
 
-_CHUNK_ROWS = 16384
+_CHUNK_ROWS = 2048
 """Rows formatted at a time by :func:`_write_csv` (bounds the writer's string memory)."""
 
 
@@ -456,6 +456,47 @@ def _read_csv(path: Path, header: Sequence[str], bool_cols: Sequence[str] = ()) 
     return {c: np.asarray(v, dtype=bool if c in bool_cols else np.float64) for c, v in out.items()}
 
 
+def _moments(
+    data: dict[str, Any],
+    cols: Sequence[str],
+    order: Sequence[int],
+    pairs: Sequence[tuple[int, int]],
+    result: FilterResult,
+) -> tuple[Array, Array]:
+    """The filtered mean (T, n) and covariance (T, n, n) of ``estimate.csv``'s columns.
+
+    When every column equals ``result.npz``'s filtered moments exactly (as written: the CSV
+    is their shortest round-trip text), those arrays are returned rather than a second copy of
+    the same numbers; otherwise the CSV's values are assembled.
+    """
+    T = int(data["t"].shape[0])
+    n = len(cols)
+    rm, rc = np.asarray(result.mean), np.asarray(result.cov)
+
+    def same(a: Array, b: Array) -> bool:  # bit for bit (signed zeros too)
+        return bool(np.array_equal(a.view(np.int64), b.view(np.int64)))
+
+    if (
+        rm.shape == (T, n)
+        and rc.shape == (T, n, n)
+        and rm.dtype == np.float64
+        and rc.dtype == np.float64
+        and all(same(data[c], rm[:, i]) for c, i in zip(cols, order, strict=True))
+        and all(
+            same(data[f"P_{i}_{j}"], rc[:, i, j]) and same(data[f"P_{i}_{j}"], rc[:, j, i])
+            for i, j in pairs
+        )
+    ):
+        return rm, rc
+    mean = np.empty((T, n))
+    for c, i in zip(cols, order, strict=True):
+        mean[:, i] = data[c]
+    cov = np.empty((T, n, n))
+    for i, j in pairs:
+        cov[:, i, j] = cov[:, j, i] = data[f"P_{i}_{j}"]
+    return mean, cov
+
+
 def _meta_get(run: Mapping[str, Any], key: str, typ: type | tuple[type, ...], path: Path) -> Any:
     if key not in run:
         raise DataError(f"{path}: missing key {key!r}")
@@ -548,12 +589,8 @@ def read_estimate(path: str | Path) -> Estimate:
             f"estimate.csv row {i + 2} column 't': t={t[i]!r} s precedes "
             f"t={t[i - 1]!r} s (file {ep})"
         )
-    mean = np.empty((T, n))
-    for c, i in zip(cols, order, strict=True):
-        mean[:, i] = data[c]
-    cov = np.empty((T, n, n))
-    for i, j in pairs:
-        cov[:, i, j] = cov[:, j, i] = data[f"P_{i}_{j}"]
+    mean, cov = _moments(data, cols, order, pairs, result)
+    del data
 
     traces: dict[str, SensorTrace] = {}
     for s, fname in files.items():
