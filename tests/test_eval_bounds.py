@@ -129,7 +129,10 @@ def _uwb_mc(filt, M, T, seed):
 
 @pytest.mark.parametrize(
     "filt",
-    [ExtendedKalmanFilter(), UnscentedKalmanFilter(), ParticleFilter(n_particles=2000)],
+    # N = 5000: at N = 2000 the bootstrap PF's own covariance is overconfident on this 4-state
+    # model (NEES 4.89, 74 % in bounds, seed 7, on either backend), a known weakness that
+    # regularised resampling (issue "Accuracy without hand-tuning") addresses.
+    [ExtendedKalmanFilter(), UnscentedKalmanFilter(), ParticleFilter(n_particles=5000)],
     ids=["ekf", "ukf", "pf"],
 )
 def test_uwb_filters_do_not_beat_pcrlb_and_are_consistent(filt):

@@ -46,13 +46,13 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.schedule import numerical_error_at
 from roboloc.errors import ConfigError, NumericalError, ShapeError
-from roboloc.filters.backends import _blocks, _random
-from roboloc.filters.backends._blocks import wrap_angle
+from roboloc.filters.backends import _random
 from roboloc.filters.backends._noise import noise_logpdf_row
-from roboloc.filters.backends._schedule import numerical_error_at
 from roboloc.filters.particle import ParticleFilter
-from roboloc.models import _spec
+from roboloc.models import _blocks, _spec
+from roboloc.models._blocks import wrap_angle
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
 
 __all__ = ["handles", "run", "supports"]
@@ -908,7 +908,7 @@ def run(
     prior : Gaussian or ParticleSet
         Belief at ``t0`` (``filt.initialize`` draws the particles with ``rng``).
     schedule : Schedule
-        The run's epochs and updates (:func:`~roboloc.filters.backends._schedule.compile_stream`).
+        The run's epochs and updates (:func:`~roboloc.core.schedule.compile_stream`).
     rng : numpy.random.Generator
         Draws the prior particles and the seed of the per-block streams.
     gates : mapping sensor -> NIS threshold, optional
