@@ -107,10 +107,12 @@ def test_evaluate_reports_the_table_one_split_on_simulated_logs(sim_log, tmp_pat
     from roboloc.io.estimate import read_estimate
 
     est = tmp_path / "est"
-    assert (
-        main(["run", str(sim_log), "--filter", "ekf", "--sensors", "uwb_range", "--out", str(est)])
-        == 0
-    )
+    # the range model without bias states (their value is not geometry) and without the
+    # gate (every range enters the split): both on by default for uncalibrated data
+    cfg = tmp_path / "plain.toml"
+    cfg.write_text("[bias]\nuwb_range = false\n[sensor.uwb_range]\ngate_prob = 1.0\n")
+    run = ["run", str(sim_log), "--filter", "ekf", "--sensors", "uwb_range", "--out", str(est)]
+    assert main([*run, "--config", str(cfg)]) == 0
     out = tmp_path / "m.json"
     assert main(["evaluate", str(est), "--truth", str(sim_log), "--out", str(out)]) == 0
     split = json.loads(out.read_text())["details"]["error_split"]

@@ -206,7 +206,10 @@ def test_paper_lab_simulated_log_ekf(tmp_path) -> None:
     # bias estimation must find its extra path (0.25 m + NLOS mean ~0.3 m), the others ~0.05
     scenario = Path(__file__).resolve().parents[1] / "examples" / "paper_lab.toml"
     out = simulate_to_dir(scenario, tmp_path / "log", seed=1)
-    cfg = RunConfig.from_dict({"sensors": ["uwb_range"], "bias": {"uwb_range": True}})
+    # constant biases here (the default bias random walk would let them wander)
+    cfg = RunConfig.from_dict(
+        {"sensors": ["uwb_range"], "bias": {"uwb_range": True, "range_walk": 0.0}}
+    )
     est = localize(out, cfg)
     b = dict(zip(est.state_names, est.mean[-1], strict=True))
     assert b["b_A2"] > 0.35 and all(abs(b[k]) < 0.2 for k in ("b_A1", "b_A3", "b_A4"))
@@ -853,3 +856,102 @@ def test_shipped_examples_plan_with_no_flags(tmp_path) -> None:
                     read_log(logdir),
                     RunConfig.load(overrides={"sensors": ["uwb_range", "odometry", "wheels"]}),
                 )
+
+
+# --------------------------------------------------------------------------------------------
+# defaults of roboloc run (issue 10): gate, online biases, 3-D prior
+
+
+def test_default_gate_on_and_counted_in_run_toml(tmp_path) -> None:
+    import tomllib
+
+    from roboloc.io.estimate import write_estimate
+
+    log = range_log(2, T=10.0)
+    bad = log.tables["uwb_range"].copy()
+    i = 4 * 50 + 1  # epoch 50, anchor A2
+    bad.loc[i, "range_m"] += 5.0
+    lg = Log(log.meta, log.anchors, log.truth, {"uwb_range": bad})
+    plan = plan_run(lg, RunConfig.load())
+    assert plan.gate_prob == {f"uwb_range/{a}": 0.999 for a in ANCHORS}
+    est = localize(lg, RunConfig.load())
+    tr = est.traces["uwb_range/A2"]
+    # the 5 m outlier lies far beyond the 99.9 % chi-square(1) quantile 10.83 and is gated
+    assert not tr.accepted[50] and tr.nis[50] > 10.83
+    assert est.n_gated["uwb_range/A2"] >= 1
+    # a gated measurement is exactly one whose NIS exceeds the quantile
+    for s, t in est.traces.items():
+        np.testing.assert_array_equal(~t.accepted, t.nis > 10.827566170662733, err_msg=s)
+    out = write_estimate(est, tmp_path / "est")
+    run = tomllib.loads((out / "run.toml").read_text())
+    assert run["n_gated"] == est.n_gated
+    assert run["resolved"]["gate_prob"]["uwb_range/A2"] == 0.999
+    # the documented switch: gate_prob = 1 (or --gate 1 via run_from_cli) turns it off
+    free = localize(lg, RunConfig.load(overrides={"sensor.uwb_range.gate_prob": 1.0}))
+    assert sum(free.n_gated.values()) == 0
+
+
+def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> None:
+    log = range_log(4, T=3.0)
+    plan = plan_run(log, RunConfig.load())
+    assert plan.state_names[4:] == tuple(f"b_{a}" for a in ANCHORS)
+    assert plan.resolved["range_bias_from"] == "auto: no noise file"
+    # the bias walk makes the bias variance grow: Q's bias block is walk^2 dt
+    walk = RunConfig.load().bias.range_walk
+    assert walk > 0
+    Qb = plan.model.motion.Q(plan.prior.mean, None, 0.1)[4:, 4:]
+    np.testing.assert_allclose(Qb, walk**2 * 0.1 * np.eye(4), rtol=1e-12)
+    nm = NoiseModel(sensors={"uwb_range": SensorNoise(sigma=0.1, bias=0.05)})
+    p = nm.save(tmp_path / "noise.toml")
+    cal = plan_run(log, RunConfig.load(overrides={"noise_file": str(p)}))
+    assert cal.state_names == ("x", "y", "vx", "vy")
+    assert cal.resolved["range_bias_from"] == "auto: the noise file gives the biases"
+    # a noise file for other sensors only does not give the range biases
+    nq = NoiseModel(sensors={"uwb_range.A1": SensorNoise(sigma=0.1)}).save(tmp_path / "a1.toml")
+    assert len(plan_run(log, RunConfig.load(overrides={"noise_file": str(nq)})).state_names) == 4
+    # the grid cannot carry them; forcing false removes them
+    g = plan_run(log, RunConfig.load(overrides={"filter": "grid"}))
+    assert g.state_names == ("x", "y")
+    off = plan_run(log, RunConfig.load(overrides={"bias.uwb_range": False}))
+    assert off.state_names == ("x", "y", "vx", "vy")
+    with pytest.raises(ConfigError, match=r"bias\.uwb_range.*true, false or"):
+        RunConfig.load(overrides={"bias.uwb_range": "yes"})
+
+
+@pytest.fixture(scope="module")
+def two_floor_log(tmp_path_factory):
+    root = Path(__file__).resolve().parents[1] / "examples"
+    out = tmp_path_factory.mktemp("tf") / "log"
+    return read_log(simulate_to_dir(root / "two_floor.toml", out, 0))
+
+
+def test_3d_prior_on_the_right_side_of_the_anchors(two_floor_log) -> None:
+    log = two_floor_log
+    z_true = float(log.truth["z"].iloc[0])
+    plan = plan_run(log, RunConfig.load())
+    assert plan.resolved["dims"] == 3
+    z, sd = plan.prior.mean[2], math.sqrt(plan.prior.cov[2, 2])
+    assert abs(z - z_true) < 0.3 and abs(z - z_true) < 3.0 * sd, (z, sd, z_true)
+    xy_true = log.truth[["x", "y"]].iloc[0].to_numpy(float)
+    e = plan.prior.mean[:2] - xy_true
+    assert e @ np.linalg.solve(plan.prior.cov[:2, :2], e) < 13.8  # chi2(2) 99.9 %
+    # the single least-squares fix of the first epoch (the former default) lands below the
+    # floor (NLOS through the slab), with a sigma that excludes the truth
+    one = plan_run(log, RunConfig.load(overrides={"prior.hypotheses": False}))
+    z1, sd1 = one.prior.mean[2], math.sqrt(one.prior.cov[2, 2])
+    assert z1 < z_true - 0.5 and abs(z1 - z_true) > 5.0 * sd1, (z1, sd1, z_true)
+
+
+def test_imu_bias_states_auto_with_inertial_motion() -> None:
+    root = Path(__file__).resolve().parents[1] / "examples"
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as td:
+        lg = read_log(simulate_to_dir(root / "self_navigation.toml", Path(td) / "s", 0))
+    plan = plan_run(lg, RunConfig.load())
+    assert plan.resolved["motion"] == "inertial" and plan.resolved["imu_bias"]
+    assert plan.state_names[-3:] == ("bax", "bay", "bgz")
+    off = plan_run(lg, RunConfig.load(overrides={"bias.imu": False}))
+    assert off.state_names == ("x", "y", "vx", "vy", "yaw")
+    with pytest.raises(ConfigError, match=r"bias\.imu: needs motion"):
+        plan_run(range_log(0, T=2.0), RunConfig.load(overrides={"bias.imu": True}))
