@@ -402,6 +402,17 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
 # reading
 
 
+def _release_arrow_memory() -> None:
+    """Hand the typed reader's freed table buffers back to the OS (pyarrow's allocator keeps
+    them otherwise, and numpy's later allocations cannot reuse them)."""
+    try:
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
+    except (ImportError, AttributeError):  # pragma: no cover - older pyarrow
+        pass
+
+
 def _read_csv(path: Path, header: Sequence[str], bool_cols: Sequence[str] = ()) -> dict[str, Any]:
     """Read a CSV written by :func:`_write_csv`, checking the header and every cell.
 
@@ -413,6 +424,7 @@ def _read_csv(path: Path, header: Sequence[str], bool_cols: Sequence[str] = ()) 
     if not path.is_file():
         raise DataError(f"{path}: missing file")
     fast = read_numeric_csv(path, header, bool_cols=bool_cols, nonfinite_ok=("nis",))
+    _release_arrow_memory()
     if fast is not None:
         return fast
     with path.open(encoding="utf-8", newline="") as fh:
