@@ -66,6 +66,28 @@ def run_one(example: str, filt: str, seed: int, overrides: dict[str, Any], tmp: 
     }
 
 
+def compare_table(before: Path, after: Path) -> str:
+    """Markdown table: example x filter, RMSE and NEES-in-bounds fraction before -> after."""
+    b = {(r["example"], r["filter"]): r for r in json.loads(before.read_text())["rows"]}
+    a = {(r["example"], r["filter"]): r for r in json.loads(after.read_text())["rows"]}
+    out = [
+        "| example | filter | RMSE before (m) | RMSE after (m) | NEES in 95 % bounds before "
+        "| after | NEES mean before | after | gated after | seeds |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, ra in a.items():
+        rb = b.get(k)
+        if rb is None:
+            continue
+        out.append(
+            f"| {k[0]} | {k[1]} | {rb['rmse_m']:.3f} | {ra['rmse_m']:.3f} | "
+            f"{rb['nees_in_bounds_frac']:.2f} | {ra['nees_in_bounds_frac']:.2f} | "
+            f"{rb['nees_mean']:.3g} | {ra['nees_mean']:.3g} | {ra['gated_frac']:.3f} | "
+            f"{min(rb['n_seeds'], ra['n_seeds'])} |"
+        )
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -73,7 +95,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--filters", nargs="+", default=list(FILTERS))
     ap.add_argument("--set", action="append", default=[], help="dotted override KEY=VALUE")
     ap.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
+    ap.add_argument(
+        "--compare",
+        nargs=2,
+        type=Path,
+        metavar=("BEFORE", "AFTER"),
+        help="print the markdown before / after table of two --out files and exit",
+    )
     a = ap.parse_args(argv)
+    if a.compare is not None:
+        print(compare_table(*a.compare))
+        return 0
     logging.basicConfig(level=logging.WARNING)
     ov = _parse_set(a.set)
     rows = []
