@@ -118,6 +118,7 @@ def evaluate_estimate(
         pcrlb=pcrlb,
     )
     ev.details["bound"] = bound_label
+    del pcrlb  # (T, n, n); the evaluation keeps what it needs from it, the split does not use it
     if has_clean:
         assert stored is not None
         ev.details["error_split"] = _table_one(est, lg, pos_cols, stored)
