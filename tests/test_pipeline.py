@@ -624,7 +624,6 @@ def test_evaluate_reads_stored_model_not_the_noise_file(tmp_path) -> None:
     import subprocess
     import sys
 
-    from roboloc.eval.bounds import pcrlb_for_run, pcrlb_position_rmse
     from roboloc.eval.run import evaluate_from_cli
 
     log = range_log(2, T=6.0)
@@ -633,19 +632,10 @@ def test_evaluate_reads_stored_model_not_the_noise_file(tmp_path) -> None:
     noise.write_text("[uwb_range]\nsigma = 0.12\nbias = 0.0\n[uwb_range.A2]\nsigma = 0.3\n")
     est_dir = run_from_cli(logdir, sensors="uwb_range", noise=noise, out=tmp_path / "est")
     m1 = json.loads(evaluate_from_cli(est_dir, logdir, tmp_path / "m1.json").read_text())
-    # independent answer: the PCRLB of a freshly planned run with the noise file
-    cfg = RunConfig.from_dict({"sensors": ["uwb_range"], "noise_file": str(noise)})
-    plan = plan_run(log, cfg)
-    tr = log.truth
-    X = np.column_stack(
-        [tr["x"], tr["y"], np.gradient(tr["x"], tr["t"]), np.gradient(tr["y"], tr["t"])]
-    )
-    est = localize(log, cfg)
-    X[:, 2] = np.interp(tr["t"], est.t, est.mean[:, 2])  # as evaluation: velocities from the
-    X[:, 3] = np.interp(tr["t"], est.t, est.mean[:, 3])  # estimate (linearisation point)
-    keep = (tr["t"] >= est.t[0]).to_numpy()
-    b = pcrlb_for_run(plan.model, plan.stream, tr["t"][keep], X[keep], plan.prior.cov)
-    assert m1["metrics"]["pcrlb_rmse_m"] == pytest.approx(pcrlb_position_rmse(b), rel=1e-9)
+    # the bound comes from the log's true model (truth_model.json), never from the run's
+    # noise file: this written log has none, so there is no bound and the reason is given
+    assert m1["metrics"]["pcrlb_rmse_m"] is None
+    assert "no truth_model.json" in json.dumps(m1["details"]["bound"])
     # the A2 override is in the stored model (sigma 0.3), so it is not the config's default
     spec = json.loads((est_dir / "model.json").read_text())
     assert spec["sensors"]["uwb_range/A2"]["noise"]["sigma"] == 0.3
