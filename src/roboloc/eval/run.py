@@ -32,6 +32,16 @@ __all__ = ["evaluate_estimate", "evaluate_from_cli"]
 log = logging.getLogger(__name__)
 
 
+def _release_arrow_memory() -> None:
+    """Return pyarrow's freed buffers (the log's string columns) to the OS."""
+    try:
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
+    except (ImportError, AttributeError):  # pragma: no cover - older pyarrow
+        pass
+
+
 def _truth_states(
     truth: Any,
     est_t: np.ndarray,
@@ -97,7 +107,10 @@ def evaluate_estimate(
     # bound is left out with the reason.
     pcrlb = None
     bound_label = "not computed (--no-bound)"
-    has_clean = "truth_clean" in lg.tables and len(lg.tables["truth_clean"]) > 0
+    clean = lg.tables.get("truth_clean")
+    has_clean = clean is not None and len(clean) > 0
+    del lg, truth  # the measurement tables (10^6 rows) are not needed past this point
+    _release_arrow_memory()
     # The stored model is rebuilt once (model.json) and shared by the bound's check and the
     # error split (rebuilding it twice cost a second model and a schedule cache miss).
     stored = _stored(est, est_dir) if (bound or has_clean) else None
@@ -121,7 +134,7 @@ def evaluate_estimate(
     del pcrlb  # (T, n, n); the evaluation keeps what it needs from it, the split does not use it
     if has_clean:
         assert stored is not None
-        ev.details["error_split"] = _table_one(est, lg, pos_cols, stored)
+        ev.details["error_split"] = _table_one(est, clean, pos_cols, stored)
     return ev
 
 
@@ -135,13 +148,12 @@ def _stored(est: Any, est_dir: Any) -> StoredModel:
     return model_from_dict(est.model, where=f"{est_dir}/model.json")
 
 
-def _table_one(est: Any, lg: Any, pos_cols: list[int], stored: StoredModel) -> dict[str, Any]:
+def _table_one(est: Any, clean: Any, pos_cols: list[int], stored: StoredModel) -> dict[str, Any]:
     """The error split of Table I on the position (simulated logs hold the noise-free truth):
     e_r per step, e_m per sensor, e_p and e per epoch, and the variance reduction achieved
     by the fusion (E[e^2] / E[e_p^2]) next to the filter's own prediction (C / P)."""
     from roboloc.eval.errorsplit import error_split_from_run
 
-    clean = lg.tables["truth_clean"]
     t_c, states = _truth_states(clean, est.t, est.mean, est.state_names, clip=False)
     if t_c[0] > est.t[0] or t_c[-1] < est.t[-1]:
         return {"skipped": "truth_clean does not cover every epoch of the run"}
