@@ -74,13 +74,31 @@ def run(
         int | None,
         typer.Option("--dims", help="Position dimension 2 or 3 (default: the log's meta.toml)."),
     ] = None,
+    gate: Annotated[
+        float | None,
+        typer.Option(
+            "--gate",
+            help="Chi-square gate probability for every measurement kind (default 0.999; "
+            "1 = no gate).",
+        ),
+    ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
     """Run a filter over LOG_DIR and write the estimate folder OUT (docs/run.md)."""
     from roboloc.pipeline import run_from_cli
 
     path = run_from_cli(
-        log_dir, filter, sensors, noise, config, out, seed, overwrite, backend=backend, dims=dims
+        log_dir,
+        filter,
+        sensors,
+        noise,
+        config,
+        out,
+        seed,
+        overwrite,
+        backend=backend,
+        dims=dims,
+        gate=gate,
     )
     typer.echo(f"wrote estimate {path}")
 

@@ -10,7 +10,6 @@ resolved model and noise as data; :func:`run_from_cli` is the whole ``roboloc ru
 
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import numbers
@@ -315,24 +314,12 @@ def build_run(log: Log, config: RunConfig) -> tuple[StateSpaceModel, Gaussian, S
     return p.model, p.prior, p.stream, p.filt
 
 
-def _accepts_backend() -> bool:
-    try:
-        return "backend" in inspect.signature(run_filter).parameters
-    except (TypeError, ValueError):  # pragma: no cover - builtins
-        return False
-
-
 def run_plan(plan: RunPlan) -> Any:
     """``run_filter`` over a plan with its seed, NaN policy, gates, t0 / u0 and backend."""
     cfg = plan.config
-    kw: dict[str, Any] = {}
-    if _accepts_backend():
-        kw["backend"] = cfg.backend
-    elif cfg.backend == "compiled":
-        raise ConfigError(
-            "backend: 'compiled' requested, but this roboloc's run_filter has no compiled "
-            "backends; use backend = 'auto' or 'reference'"
-        )
+    # keep="predicted": evaluate's error split reads the predicted moments; the cross
+    # covariances (RTS smoothing only) are not kept, which saves a (T, n, n) stack.
+    kw: dict[str, Any] = {"backend": cfg.backend, "keep": "predicted"}
     return run_filter(
         plan.filt,
         plan.model,
