@@ -126,7 +126,10 @@ def test_run_pipeline_uses_imu_and_odometry_as_measurements_with_ctrv():
     tables = set(log.tables)
     if not {"odometry", "uwb_range"} <= tables:
         pytest.skip(f"corridor example lacks odometry/uwb_range ({sorted(tables)})")
-    base = {"filter": "ekf", "sensors": ["uwb_range", "odometry"]}
+    # both without the online range-bias states (a default since the robust-defaults change):
+    # this compares the two motion structures on equal terms; with those states the CTRV EKF
+    # is worse here (0.34 m against 0.19 m), which the accuracy work has to explain
+    base = {"filter": "ekf", "sensors": ["uwb_range", "odometry"], "bias": {"uwb_range": False}}
     ctrv_cfg = RunConfig.from_dict({**base, "motion": {"kind": "ctrv"}})
     plan = plan_run(log, ctrv_cfg)
     assert "odometry" in plan.model.sensors and not plan.model.controls

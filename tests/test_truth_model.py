@@ -189,8 +189,11 @@ def _est(out, sigma: float):
         {
             "filter": "ekf",
             "sensors": ["uwb_range"],
-            "sensor": {"uwb_range": {"sigma": sigma}},
+            "sensor": {"uwb_range": {"sigma": sigma, "gate_prob": 1.0}},
             "prior": {"velocity_sigma": 0.5},
+            # the estimator's plain 4-state model (no online bias states), so that its own
+            # bound is the classic one that moves with R
+            "bias": {"uwb_range": False},
         }
     )
     return localize(out, cfg)

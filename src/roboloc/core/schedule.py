@@ -29,10 +29,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from roboloc.core.result import SensorTrace
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError, UnknownSensorError
 
-__all__ = ["Schedule", "compile_stream", "numerical_error_at"]
+__all__ = ["Schedule", "compile_stream", "numerical_error_at", "sensor_traces"]
 
 Array = NDArray[np.float64]
 IArray = NDArray[np.int64]
@@ -295,3 +296,35 @@ def numerical_error_at(sched: Schedule, k: int, j: int | None, exc: Exception) -
         name = sched.sensor_names[int(sched.upd_sensor[j])]
         where = f"stream position {int(sched.upd_pos[j])} (sensor {name!r}, t={t:.6f} s)"
     return NumericalError(f"{where}: {exc}")
+
+
+def sensor_traces(
+    sched: Schedule, innov: Array, S: Array, nis: Array, ll: Array, acc: NDArray[np.bool_]
+) -> dict[str, SensorTrace]:
+    """Per-sensor :class:`~roboloc.core.result.SensorTrace` from per-update arrays in schedule
+    order (``innov (U, m_max)``, ``S (U, m_max, m_max)``, ``nis``, ``ll``, ``acc (U,)``),
+    sensors in order of their first update, as the reference loop records them. Every
+    compiled backend returns its traces through this one function."""
+    us = sched.upd_sensor
+    if us.size == 0:
+        return {}
+    ep = sched.upd_epoch
+    order = np.argsort(us, kind="stable")
+    codes, first, counts = np.unique(us, return_index=True, return_counts=True)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    out: dict[str, SensorTrace] = {}
+    for ci in np.argsort(first, kind="stable"):
+        c = int(codes[ci])
+        sel = order[bounds[ci] : bounds[ci + 1]]
+        m = int(sched.sensor_dims[c])
+        rows = ep[sel]
+        out[sched.sensor_names[c]] = SensorTrace(
+            t=sched.t[rows],
+            row=rows.astype(np.int64),
+            innovation=np.ascontiguousarray(innov[sel, :m]),
+            S=np.ascontiguousarray(S[sel, :m, :m]),
+            nis=nis[sel],
+            loglik=ll[sel],
+            accepted=acc[sel],
+        )
+    return out

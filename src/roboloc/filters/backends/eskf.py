@@ -40,9 +40,9 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import Schedule, numerical_error_at
+from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces
 from roboloc.errors import ModelError, RobolocError, ShapeError
-from roboloc.filters.backends.gaussian import _kernel_error, _traces
+from roboloc.filters.backends.gaussian import _kernel_error
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.kalman import _as_gaussian
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D
@@ -269,7 +269,7 @@ def run(
         raise ShapeError(
             f"u: expected [f_b (3), omega_b (3)] of shape (6,), got ({int(status[1])},)"
         )
-    traces = _traces(sched, innov, S_out, nis, ll, acc)
+    traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
     runtime = time.perf_counter() - start
     return FilterResult(
         t=sched.t.copy(),

@@ -24,8 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.result import FilterResult, SensorTrace
-from roboloc.core.schedule import Schedule, numerical_error_at
+from roboloc.core.result import FilterResult
+from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces
 from roboloc.errors import RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
@@ -241,7 +241,7 @@ def run(
         j, k = int(status[1]), int(status[2])
         mdim = int(sdim[sched.upd_sensor[j]])
         raise numerical_error_at(sched, k, j, _kernel_error(int(status[0]), fail_S[:mdim, :mdim]))
-    traces = _traces(sched, innov, S_out, nis, ll, acc)
+    traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
     runtime = time.perf_counter() - start
     return FilterResult(
         t=sched.t.copy(),
@@ -266,32 +266,3 @@ def _kernel_error(code: int, S: Array) -> Exception:
             f"{lo:.3g}); check R and the predicted covariance"
         )
     return Exception("z: the update produced a non-finite mean or covariance")
-
-
-def _traces(
-    sched: Schedule, innov: Array, S: Array, nis: Array, ll: Array, acc: NDArray[np.bool_]
-) -> dict[str, SensorTrace]:
-    """Per-sensor traces, sensors in order of their first update (as the reference)."""
-    us = sched.upd_sensor
-    if us.size == 0:
-        return {}
-    ep = sched.upd_epoch
-    order = np.argsort(us, kind="stable")
-    codes, first, counts = np.unique(us, return_index=True, return_counts=True)
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    out: dict[str, SensorTrace] = {}
-    for ci in np.argsort(first, kind="stable"):
-        c = int(codes[ci])
-        sel = order[bounds[ci] : bounds[ci + 1]]
-        m = int(sched.sensor_dims[c])
-        rows = ep[sel]
-        out[sched.sensor_names[c]] = SensorTrace(
-            t=sched.t[rows],
-            row=rows.astype(np.int64),
-            innovation=np.ascontiguousarray(innov[sel, :m]),
-            S=np.ascontiguousarray(S[sel, :m, :m]),
-            nis=nis[sel],
-            loglik=ll[sel],
-            accepted=acc[sel],
-        )
-    return out

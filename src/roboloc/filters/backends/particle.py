@@ -45,8 +45,8 @@ from numba import njit, prange
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian, ParticleSet
-from roboloc.core.result import FilterResult, SensorTrace
-from roboloc.core.schedule import numerical_error_at
+from roboloc.core.result import FilterResult
+from roboloc.core.schedule import numerical_error_at, sensor_traces
 from roboloc.errors import ConfigError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends._noise import noise_logpdf_row
@@ -1055,7 +1055,7 @@ def run(
     runtime = time.perf_counter() - start
     if status[0] != _OK:
         _raise(status, schedule, N)
-    traces = _traces(schedule, names, t_sched, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
+    traces = sensor_traces(schedule, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
     log.debug("particle backend: N=%d, %d epochs in %.3f s", N, T, runtime)
     return FilterResult(
         t=t_sched.copy(),
@@ -1088,34 +1088,3 @@ def _raise(status: NDArray[np.int64], schedule: Any, N: int) -> None:
     else:
         msg = f"motion.sample: particle {i} is not finite"
     raise numerical_error_at(schedule, k, jj, NumericalError(msg))
-
-
-def _traces(
-    schedule: Any,
-    names: tuple[str, ...],
-    t: Array,
-    innov: Array,
-    S: Array,
-    nis: Array,
-    ll: Array,
-    acc: NDArray[np.bool_],
-) -> dict[str, SensorTrace]:
-    sens = np.asarray(schedule.upd_sensor, dtype=np.int64)
-    if sens.size == 0:
-        return {}
-    epoch = schedule.upd_epoch
-    codes, first = np.unique(sens, return_index=True)
-    out: dict[str, SensorTrace] = {}
-    for c in codes[np.argsort(first)]:
-        sel = np.flatnonzero(sens == c)
-        m = int(schedule.sensor_dims[c])
-        out[names[int(c)]] = SensorTrace(
-            t=t[epoch[sel]],
-            row=epoch[sel].astype(np.int64),
-            innovation=innov[sel, :m].copy(),
-            S=S[sel, :m, :m].copy(),
-            nis=nis[sel].copy(),
-            loglik=ll[sel].copy(),
-            accepted=acc[sel].copy(),
-        )
-    return out
