@@ -33,7 +33,7 @@ from roboloc.core.result import SensorTrace
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError, UnknownSensorError
 
-__all__ = ["Schedule", "compile_stream", "numerical_error_at", "sensor_traces"]
+__all__ = ["Schedule", "compile_stream", "numerical_error_at", "sensor_traces", "update_buffers"]
 
 Array = NDArray[np.float64]
 IArray = NDArray[np.int64]
@@ -296,6 +296,22 @@ def numerical_error_at(sched: Schedule, k: int, j: int | None, exc: Exception) -
         name = sched.sensor_names[int(sched.upd_sensor[j])]
         where = f"stream position {int(sched.upd_pos[j])} (sensor {name!r}, t={t:.6f} s)"
     return NumericalError(f"{where}: {exc}")
+
+
+def update_buffers(
+    sched: Schedule, mm: int
+) -> tuple[Array, Array, Array, Array, NDArray[np.bool_]]:
+    """Zeroed per-update outputs a compiled backend fills in schedule order: innovation
+    ``(U, mm)``, S ``(U, mm, mm)``, NIS ``(U,)``, log-likelihood ``(U,)``, accepted ``(U,)``;
+    :func:`sensor_traces` turns them into per-sensor traces."""
+    U = int(sched.upd_sensor.shape[0])
+    return (
+        np.zeros((U, mm)),
+        np.zeros((U, mm, mm)),
+        np.zeros(U),
+        np.zeros(U),
+        np.zeros(U, dtype=np.bool_),
+    )
 
 
 def sensor_traces(

@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces
+from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ModelError, RobolocError, ShapeError
 from roboloc.filters.backends.gaussian import _kernel_error
 from roboloc.filters.eskf import ErrorStateEKF
@@ -205,17 +205,12 @@ def run(
         dtype=np.float64,
     )
     T = sched.n_epochs
-    U = int(sched.upd_sensor.shape[0])
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
     mean_p = np.empty((T, n))
     cov_p = np.empty((T, n, n))
     cross = np.full((T, n, n), np.nan)
-    innov = np.zeros((U, mm))
-    S_out = np.zeros((U, mm, mm))
-    nis = np.zeros(U)
-    ll = np.zeros(U)
-    acc = np.zeros(U, dtype=np.bool_)
+    innov, S_out, nis, ll, acc = update_buffers(sched, mm)
     status = np.zeros(3, dtype=np.int64)
     fail_S = np.zeros((mm, mm))
     start = time.perf_counter()

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces
+from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
@@ -172,7 +172,6 @@ def run(
         [int(i) for i in getattr(model.motion, "angle_indices", ()) or ()], dtype=np.int64
     )
     T = sched.n_epochs
-    U = int(sched.upd_sensor.shape[0])
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
     keep_pred, keep_cross = kept_stacks(keep)
@@ -180,11 +179,7 @@ def run(
     mean_p = np.empty((Tp, n))
     cov_p = np.empty((Tp, n, n))
     cross = np.full((Tc, n, n), np.nan)
-    innov = np.zeros((U, mm))
-    S_out = np.zeros((U, mm, mm))
-    nis = np.zeros(U)
-    ll = np.zeros(U)
-    acc = np.zeros(U, dtype=np.bool_)
+    innov, S_out, nis, ll, acc = update_buffers(sched, mm)
     status = np.zeros(3, dtype=np.int64)
     fail_S = np.zeros((mm, mm))
     mp = np.ascontiguousarray(ms.params)

@@ -39,7 +39,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import sensor_traces
+from roboloc.core.schedule import sensor_traces, update_buffers
 from roboloc.errors import ConfigError, NumericalError, ShapeError
 from roboloc.filters.backends._noise import noise_logpdf
 from roboloc.filters.grid import GridBelief, GridFilter
@@ -721,11 +721,7 @@ def run(
     cov = np.empty((T, nd, nd))
     mean_p = np.empty((T, nd))
     cov_p = np.empty((T, nd, nd))
-    tr_innov = np.zeros((U, mm))
-    tr_S = np.zeros((U, mm, mm))
-    tr_nis = np.zeros(U)
-    tr_ll = np.zeros(U)
-    tr_acc = np.zeros(U, dtype=np.bool_)
+    tr_innov, tr_S, tr_nis, tr_ll, tr_acc = update_buffers(schedule, mm)
     status = np.zeros(3, dtype=np.int64)
     start = time.perf_counter()
     _run(

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import numerical_error_at, sensor_traces
+from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ConfigError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends._noise import noise_logpdf_row
@@ -993,11 +993,7 @@ def run(
     cov_p = np.empty((T, n, n))
     ess = np.full(T, np.nan)
     resampled = np.zeros(T, dtype=np.bool_)
-    tr_innov = np.zeros((U, mm))
-    tr_S = np.zeros((U, mm, mm))
-    tr_nis = np.zeros(U)
-    tr_ll = np.zeros(U)
-    tr_acc = np.zeros(U, dtype=np.bool_)
+    tr_innov, tr_S, tr_nis, tr_ll, tr_acc = update_buffers(schedule, mm)
     status = np.zeros(4, dtype=np.int64)
     xr = np.empty_like(x)
     lw_b = np.empty_like(lw)
