@@ -25,18 +25,46 @@ app = typer.Typer(
 )
 
 
-@app.command()
-def demo(
-    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("roboloc-demo"),
-    seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
-    quick: Annotated[bool, typer.Option(help="Smaller Monte Carlo sizes (seconds).")] = False,
-) -> None:
-    """Run the paper's examples end to end and write a summary, tables and figures to OUT."""
-    from roboloc.experiments.demo import run_demo
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
 
-    summary = run_demo(out, seed=seed, overwrite=overwrite, quick=quick)
-    _echo_summary(summary, out)
+        typer.echo(f"roboloc {version('roboloc')}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _global(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bars, summaries or warnings.")
+    ] = False,
+    json: Annotated[
+        bool, typer.Option("--json", help="Print the command's result as one JSON document.")
+    ] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error.")] = False,
+) -> None:
+    """Indoor localization of mobile robots with recursive Bayesian estimation."""
+    from roboloc.cli._common import STATE
+
+    STATE.quiet, STATE.json, STATE.debug = quiet, json, debug
+
+
+def _register_command_modules() -> None:
+    """Add every ``roboloc.cli.cmd_*`` module's commands (each has ``register(app)``)."""
+    import importlib
+    import pkgutil
+
+    import roboloc.cli
+
+    for info in sorted(pkgutil.iter_modules(roboloc.cli.__path__), key=lambda m: m.name):
+        if info.name.startswith("cmd_"):
+            importlib.import_module(f"roboloc.cli.{info.name}").register(app)
 
 
 @app.command()
@@ -104,23 +132,6 @@ def run(
 
 
 @app.command()
-def evaluate(
-    est_dir: Annotated[Path, typer.Argument(help="Estimate folder written by roboloc run.")],
-    truth: Annotated[Path, typer.Option("--truth", help="Log folder holding truth.csv.")],
-    out: Annotated[Path, typer.Option("--out", help="metrics.json to write.")] = Path(
-        "metrics.json"
-    ),
-    align: Annotated[str, typer.Option(help="ATE alignment: none, translation, se, sim.")] = "none",
-    bound: Annotated[bool, typer.Option(help="Compute the PCRLB for the run.")] = True,
-) -> None:
-    """Evaluate EST_DIR against the truth of a log: accuracy, NEES/NIS, PCRLB (docs/metrics.md)."""
-    from roboloc.pipeline.evaluate import evaluate_from_cli
-
-    path = evaluate_from_cli(est_dir, truth, out, align=align, bound=bound)
-    typer.echo(f"wrote {path}")
-
-
-@app.command()
 def calibrate(
     kind: Annotated[str, typer.Argument(help="process, imu or uwb (paper Section V).")],
     input: Annotated[
@@ -180,22 +191,15 @@ def bench(
         raise typer.Exit(1)
 
 
-def _echo_summary(summary: dict[str, object], out: Path) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=f"roboloc demo -> {out}")
-    table.add_column("result")
-    table.add_column("value", justify="right")
-    for key, value in summary.items():
-        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
-    Console().print(table)
+_register_command_modules()
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
+    from roboloc.cli._common import STATE
     from roboloc.errors import RobolocError
 
+    STATE.reset()
     try:
         # Outside standalone mode click returns a command's typer.Exit code instead of raising
         # it; keep it, so a failed step (e.g. a bench agreement check) exits non-zero.
@@ -204,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         typer.echo("roboloc: interrupted", err=True)
         return 130
     except RobolocError as exc:
+        if STATE.debug:
+            import traceback
+
+            traceback.print_exc()
         typer.echo(f"roboloc: error: {exc}", err=True)
         return 1
     except typer.Exit as exc:
