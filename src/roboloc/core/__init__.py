@@ -2,7 +2,7 @@
 
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.model import StateSpaceModel
-from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.result import FilterResult, RunEvent, SensorTrace
 from roboloc.core.stream import Measurement, Stream
 
 __all__ = [
@@ -10,6 +10,7 @@ __all__ = [
     "Gaussian",
     "Measurement",
     "ParticleSet",
+    "RunEvent",
     "SensorTrace",
     "StateSpaceModel",
     "Stream",

@@ -20,11 +20,43 @@ from numpy.typing import NDArray
 
 from roboloc.errors import DataError
 
-__all__ = ["FilterResult", "SensorTrace"]
+__all__ = ["EVENT_KINDS", "FilterResult", "RunEvent", "SensorTrace"]
 
 Array = NDArray[np.float64]
 
 _FORMAT = "roboloc.FilterResult/1"
+
+
+EVENT_KINDS = (
+    "divergence",  # innovation or covariance checks say the filter has lost the target
+    "recovery",  # the filter was re-initialised (e.g. from multilateration) after divergence
+    "weight_collapse",  # every particle weight underflowed / the ESS fell to ~1
+    "covariance_floor",  # a reported covariance was raised to its floor (PF spread, grid cell)
+    "numerical",  # a covariance was repaired (symmetrised, jittered) to stay positive definite
+)
+"""What a :class:`RunEvent` may report; new kinds are added here, never ad hoc."""
+
+
+@dataclass(frozen=True)
+class RunEvent:
+    """One thing that happened to the filter during a run, at an epoch.
+
+    Attributes
+    ----------
+    kind : one of :data:`EVENT_KINDS`
+    t : float, time of the epoch, s
+    row : int, the result row (epoch)
+    detail : str, one line for people (what was seen, what was done)
+    """
+
+    kind: str
+    t: float
+    row: int
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in EVENT_KINDS:
+            raise ValueError(f"RunEvent kind {self.kind!r}; expected one of {EVENT_KINDS}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +113,8 @@ class FilterResult:
         (``"gaussian"``, ``"particle"``, ``"grid"``)
     backend_reason : str
         Why the reference path ran when a compiled backend was possible (empty otherwise)
+    events : tuple of RunEvent
+        Divergence, recovery, weight collapse, covariance floors, in time order
     """
 
     t: Array
@@ -97,6 +131,11 @@ class FilterResult:
     runtime_s: float = float("nan")
     backend: str = "reference"
     backend_reason: str = ""
+    events: tuple[RunEvent, ...] = ()
+
+    def events_of(self, kind: str) -> tuple[RunEvent, ...]:
+        """The events of one kind (see :data:`EVENT_KINDS`)."""
+        return tuple(e for e in self.events if e.kind == kind)
 
     @property
     def keeps_predicted(self) -> bool:
@@ -137,6 +176,7 @@ class FilterResult:
             "runtime_s": self.runtime_s,
             "backend": self.backend,
             "backend_reason": self.backend_reason,
+            "events": [[e.kind, e.t, e.row, e.detail] for e in self.events],
         }
         arrays["meta"] = np.array(json.dumps(meta))
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -184,4 +224,8 @@ class FilterResult:
                 runtime_s=float(meta["runtime_s"]),
                 backend=str(meta.get("backend", "reference")),
                 backend_reason=str(meta.get("backend_reason", "")),
+                events=tuple(
+                    RunEvent(str(k), float(t), int(r), str(d))
+                    for k, t, r, d in meta.get("events", [])
+                ),
             )
