@@ -152,3 +152,30 @@ def test_lias_against_authors_table(lias) -> None:  # type: ignore[no-untyped-de
     assert np.corrcoef(pred, auth)[0, 1] > 0.95
     # moving ranges are noisier than the authors' static sigma (README: 0.06-0.09 vs 0.015-0.03)
     assert (t["sigma"] > t["auth_sigma"]).all()
+
+
+def test_too_few_after_outlier_removal_one_line() -> None:
+    """12 errors, 5 of them gross: 7 usable < 8; the message counts the removed and names the
+    rule (no data set needed)."""
+    from roboloc.errors import DataError
+
+    e = np.array([0.01, -0.02, 0.0, 0.015, -0.01, 0.005, 0.02, 9.5, -8.0, 12.0, 10.0, -9.0])
+    n = e.size
+    df = pd.DataFrame(
+        {
+            "test": ["distT1"] * n,
+            "pair": ["12"] * n,
+            "err_m": e,
+            "condition": ["los"] * n,
+            "setup": ["distTest"] * n,
+            "material": ["none"] * n,
+            "d_an1_tag_m": [1.0] * n,
+            "d_an2_tag_m": [2.0] * n,
+        }
+    )
+    with pytest.raises(DataError) as ei:
+        util_static_calibration(df=df, n_boot=100, families=False)
+    msg = str(ei.value)
+    assert "\n" not in msg
+    assert "util static test distT1: 7 usable samples after removing 5 of 12 as outliers" in msg
+    assert "robust z" in msg and "at least 8" in msg

@@ -30,7 +30,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from roboloc.calibrate.fit import FAMILIES, FitReport, fit_families, flag_outliers
-from roboloc.calibrate.stats import ErrorStatistics, describe_errors
+from roboloc.calibrate.stats import MIN_SAMPLES, ErrorStatistics, describe_errors
 from roboloc.errors import DataError
 from roboloc.rng import spawn
 
@@ -44,6 +44,17 @@ __all__ = [
 ]
 
 _IQR = 1.349
+
+
+def _enough_after_screen(name: str, n_raw: int, n_flagged: int, rule: str, need: int) -> None:
+    """One-line :class:`DataError` when fewer than ``need`` samples survive the outlier rule,
+    saying how many were removed and by which rule."""
+    kept = n_raw - n_flagged
+    if kept < need:
+        raise DataError(
+            f"{name}: {kept} usable samples after removing {n_flagged} of {n_raw} as outliers "
+            f"({rule.split(':')[0]}); at least {need} are needed"
+        )
 
 
 def _robust(e: np.ndarray) -> tuple[float, float]:
@@ -161,6 +172,9 @@ def util_static_calibration(
         med, rs = _robust(e)
         out = flag_outliers(e, "mad", threshold=threshold, name=test)
         rule = rule or out.rule.split(":")[0]
+        _enough_after_screen(
+            f"util static test {test}", e.size, out.n_flagged, out.rule, MIN_SAMPLES["describe"]
+        )
         keep = e[~out.mask]
         st = describe_errors(
             keep, rng=seeds[i], n_boot=n_boot, confidence=confidence, name=test, unit="m"
@@ -327,6 +341,7 @@ def lias_link_calibration(
             b1, b0 = np.polyfit(d, r, 1)
             out = flag_outliers(r - (b1 * d + b0), "mad", threshold=threshold, name=f"t{tag}-{aid}")
             rule = rule or out.rule.split(":")[0]
+            _enough_after_screen(f"LIAS tag {tag} anchor {aid}", d.size, out.n_flagged, out.rule, 3)
             k = ~out.mask
             dk, rk = d[k], r[k]
             X = np.column_stack([dk, np.ones_like(dk)])
