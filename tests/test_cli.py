@@ -62,7 +62,13 @@ def test_run_errors_are_one_line_with_exit_1(sim_log, tmp_path, capsys):
     assert "rssi" in err and err.count("\n") == 1
     assert not (tmp_path / "e").exists()
     assert main(["run", str(tmp_path / "missing"), "--out", str(tmp_path / "e")]) == 1
-    assert main(["run", str(sim_log), "--filter", "kf9", "--out", str(tmp_path / "e")]) == 1
+    capsys.readouterr()
+    # a bad flag value is a usage error (2) that names the flag and lists the valid values
+    assert main(["run", str(sim_log), "--filter", "kf9", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "'--filter'" in err and "kf, ekf, ukf, grid, pf" in err
+    assert main(["run", str(sim_log), "--sensors", "uwb", "--out", str(tmp_path / "e")]) == 2
+    assert "'--sensors'" in capsys.readouterr().err
     assert main(["simulate", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "l")]) == 1
 
 
@@ -150,7 +156,7 @@ def test_calibrate_cli_equals_library(tmp_path, capsys):
     a, b = NoiseModel.load(out), NoiseModel.load(lib)
     assert a.sensors["uwb_range"].bias == b.sensors["uwb_range"].bias
     assert json.loads((out.parent / "calibration.json").read_text())
-    assert main(["calibrate", "gps", str(camp), "--out", str(out)]) == 1
+    assert main(["calibrate", "gps", str(camp), "--out", str(out)]) == 2  # usage error
     assert "gps" in capsys.readouterr().err
 
 

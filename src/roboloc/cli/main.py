@@ -10,11 +10,22 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 __all__ = ["app", "main"]
+
+
+def _usage_name(self: Any) -> str:
+    """Usage lines read ``LOG_DIR`` / ``[LOG_DIR]``, as in most Unix tools (typer 0.29 writes
+    required arguments as ``{LOG_DIR}``)."""
+    name = str(self.display_name_raw)
+    name = name if self.required else f"[{name}]"
+    return name + ("..." if self.nargs != 1 else "")
+
+
+typer.core.TyperArgument._usage_display_name = _usage_name  # type: ignore[method-assign]
 
 app = typer.Typer(
     name="roboloc",
@@ -22,6 +33,7 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain click help: paragraphs re-wrapped to the terminal
 )
 
 
@@ -67,58 +79,136 @@ def _register_command_modules() -> None:
             importlib.import_module(f"roboloc.cli.{info.name}").register(app)
 
 
+# The valid values are written out here so that ``roboloc --help`` does not import the library;
+# tests/test_cli_help.py checks that they equal the library's registries.
+FILTER_CHOICES = ("kf", "ekf", "ukf", "grid", "pf")
+BACKEND_CHOICES = ("auto", "reference", "compiled")
+SENSOR_CHOICES = ("uwb_range", "uwb_tdoa", "imu", "odometry", "wheels", "qr", "rssi", "baro")
+CALIBRATION_KINDS = ("process", "imu", "uwb")
+
+
+def _check_choice(value: Any, valid: tuple[Any, ...], option: str) -> None:
+    """A usage error (exit 2) naming the option and its valid values."""
+    if value is not None and value not in valid:
+        raise typer.BadParameter(
+            f"{value!r} is not one of {', '.join(map(str, valid))}", param_hint=f"'{option}'"
+        )
+
+
 @app.command()
 def simulate(
-    scenario: Annotated[Path, typer.Argument(help="Scenario TOML file.")],
-    out: Annotated[Path, typer.Option("--out", help="Output log folder.")],
+    scenario: Annotated[Path, typer.Argument(metavar="SCENARIO", help="Scenario TOML file.")],
+    out: Annotated[Path, typer.Option("--out", metavar="LOG_DIR", help="Log folder to write.")],
     seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing log folder.")] = False,
 ) -> None:
-    """Simulate SCENARIO into a log folder OUT (the documented roboloc log format)."""
+    """Simulate SCENARIO into the log folder LOG_DIR (docs/log_format.md).
+
+    The log holds every sensor table, truth.csv, meta.toml and truth_model.json (the true
+    generative model, from which `roboloc evaluate` computes the bound).
+
+    Example: roboloc simulate examples/paper_lab.toml --out lab --seed 1
+    """
+    from roboloc.cli._common import emit
     from roboloc.sim import simulate_to_dir
 
     path = simulate_to_dir(scenario, out, seed, overwrite=overwrite)
-    typer.echo(f"wrote log {path}")
+    emit({"log": str(path)}, f"wrote log {path}")
 
 
 @app.command()
 def run(
-    log_dir: Annotated[Path, typer.Argument(help="Log folder (roboloc log format).")],
-    out: Annotated[Path, typer.Option("--out", help="Output estimate folder.")],
+    log_dir: Annotated[
+        Path, typer.Argument(metavar="LOG_DIR", help="Log folder (roboloc log format).")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="EST_DIR", help="Estimate folder to write.")
+    ],
     filter: Annotated[
-        str | None, typer.Option("--filter", help="kf, ekf, ukf, grid or pf.")
+        str | None,
+        typer.Option(
+            "--filter",
+            show_default="ekf, or the config file's",
+            help="The technique: " + ", ".join(FILTER_CHOICES) + ".",
+        ),
     ] = None,
     sensors: Annotated[
-        str | None, typer.Option("--sensors", help="Comma-separated tables, e.g. uwb_range,qr.")
+        str | None,
+        typer.Option(
+            "--sensors",
+            show_default="every table in the log",
+            help="Comma-separated tables, from: " + ", ".join(SENSOR_CHOICES) + ".",
+        ),
     ] = None,
-    noise: Annotated[Path | None, typer.Option("--noise", help="Noise-model TOML.")] = None,
-    config: Annotated[Path | None, typer.Option("--config", help="Run config TOML.")] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="Random seed.")] = None,
+    noise: Annotated[
+        Path | None,
+        typer.Option(
+            "--noise",
+            show_default="built-in defaults + online bias states",
+            help="Noise-model TOML (from `roboloc calibrate`).",
+        ),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", show_default="none", help="Run config TOML (docs/run.md)."),
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option("--seed", show_default="0", help="Random seed (pf).")
+    ] = None,
     backend: Annotated[
         str | None,
-        typer.Option("--backend", help="auto (default), reference or compiled."),
+        typer.Option(
+            "--backend",
+            show_default="auto",
+            help="auto: compiled where supported; reference: the Python loop.",
+        ),
     ] = None,
     dims: Annotated[
         int | None,
-        typer.Option("--dims", help="Position dimension 2 or 3 (default: the log's meta.toml)."),
+        typer.Option(
+            "--dims",
+            show_default="the log's meta.toml",
+            help="Position dimension, 2 or 3.",
+        ),
     ] = None,
     gate: Annotated[
         float | None,
         typer.Option(
             "--gate",
-            help="Chi-square gate probability for every measurement kind (default 0.999; "
-            "1 = no gate).",
+            show_default="0.999",
+            help="Chi-square gate probability for every measurement kind (1 = no gate).",
         ),
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
-    """Run a filter over LOG_DIR and write the estimate folder OUT (docs/run.md)."""
+    """Run a filter over LOG_DIR and write the estimate folder EST_DIR (docs/run.md).
+
+    Ends with a summary: epochs, backend, accepted and gated measurements per sensor, and
+    warnings (divergence, a gated-out anchor).
+
+    Example: roboloc run lab --out est --filter ekf
+    """
+    from roboloc.cli._common import emit
+    from roboloc.cli._summary import print_run_summary, read_run_summary
     from roboloc.pipeline import run_from_cli
 
+    _check_choice(filter, FILTER_CHOICES, "--filter")
+    _check_choice(backend, BACKEND_CHOICES, "--backend")
+    _check_choice(dims, (2, 3), "--dims")
+    sensor_list = None
+    if sensors is not None:
+        sensor_list = [x.strip() for x in sensors.split(",") if x.strip()]
+        bad = [x for x in sensor_list if x not in SENSOR_CHOICES]
+        if bad or not sensor_list:
+            raise typer.BadParameter(
+                f"unknown sensor {', '.join(map(repr, bad)) or '(none given)'}; "
+                f"valid: {', '.join(SENSOR_CHOICES)}",
+                param_hint="'--sensors'",
+            )
     path = run_from_cli(
         log_dir,
         filter,
-        sensors,
+        sensor_list,
         noise,
         config,
         out,
@@ -128,47 +218,89 @@ def run(
         dims=dims,
         gate=gate,
     )
-    typer.echo(f"wrote estimate {path}")
+    summary = read_run_summary(path)
+    emit(summary, lambda: print_run_summary(summary))
 
 
 @app.command()
 def calibrate(
-    kind: Annotated[str, typer.Argument(help="process, imu or uwb (paper Section V).")],
+    kind: Annotated[
+        str,
+        typer.Argument(
+            metavar="KIND",
+            help="process, imu or uwb (paper Section V).",
+        ),
+    ],
     input: Annotated[
-        Path, typer.Argument(help="Campaign folder (simulate-campaign) or calibration CSV.")
+        Path,
+        typer.Argument(
+            metavar="INPUT", help="Campaign folder (simulate-campaign) or calibration CSV."
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", help="noise.toml to write.")] = Path("noise.toml"),
-    figures: Annotated[Path | None, typer.Option("--figures", help="Folder for figures.")] = None,
+    figures: Annotated[
+        Path | None,
+        typer.Option("--figures", show_default="none", help="Folder for figures (created)."),
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap.")] = 0,
+    overwrite: Annotated[
+        bool, typer.Option(help="Replace an existing noise file / calibration.json / figures.")
+    ] = False,
 ) -> None:
-    """Calibrate model parameters: noise.toml plus calibration.json (docs/calibration.md)."""
-    from roboloc.calibrate.cli import calibrate_from_cli
+    """Calibrate model parameters: a noise.toml plus calibration.json (docs/calibration.md).
 
+    Example: roboloc simulate-campaign uwb --out camp && roboloc calibrate uwb camp --out noise.toml
+    """
+    from roboloc.calibrate.cli import calibrate_from_cli
+    from roboloc.cli._common import emit
+    from roboloc.errors import ConfigError
+
+    _check_choice(kind, CALIBRATION_KINDS, "KIND")
+    targets = [out, out.parent / "calibration.json"] + ([figures] if figures else [])
+    existing = [str(t) for t in targets if t.exists()]
+    if existing and not overwrite:
+        raise ConfigError(f"{existing[0]}: already exists; pass --overwrite to replace it")
+    if figures is not None and figures.exists() and not figures.is_dir():
+        raise ConfigError(f"--figures {figures}: exists and is not a folder")
     path = calibrate_from_cli(kind, input, out, figures, seed)
-    typer.echo(f"wrote {path} and {path.parent / 'calibration.json'}")
+    emit(
+        {"noise": str(path), "calibration": str(path.parent / "calibration.json")},
+        f"wrote {path} and {path.parent / 'calibration.json'}",
+    )
 
 
 @app.command("simulate-campaign")
 def simulate_campaign(
-    kind: Annotated[str, typer.Argument(help="process, imu or uwb.")],
-    out: Annotated[Path, typer.Option("--out", help="Campaign folder to create.")],
+    kind: Annotated[
+        str,
+        typer.Argument(metavar="KIND", help="process, imu or uwb."),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="CAMPAIGN_DIR", help="Campaign folder to create.")
+    ],
     seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
     scenario: Annotated[
         Path | None,
         typer.Option(
             "--scenario",
+            show_default="the paper's lab",
             help="uwb only: run the grid protocol in this scenario's set-up (anchors, room, "
             "tag height, UWB noise and NLOS), so calibrate -> run uses the same hardware.",
         ),
     ] = None,
 ) -> None:
-    """Simulate a Section V calibration campaign (the paper's protocols) into a folder."""
-    from roboloc.calibrate.cli import simulate_campaign_to_dir
+    """Simulate a Section V calibration campaign (the paper's protocols) into a folder.
 
+    Example: roboloc simulate-campaign uwb --scenario examples/paper_lab.toml --out camp
+    """
+    from roboloc.calibrate.cli import simulate_campaign_to_dir
+    from roboloc.cli._common import emit
+
+    _check_choice(kind, CALIBRATION_KINDS, "KIND")
     extra = {} if scenario is None else {"scenario": scenario}
     path = simulate_campaign_to_dir(kind, out, seed, overwrite=overwrite, **extra)
-    typer.echo(f"wrote campaign {path}")
+    emit({"campaign": str(path)}, f"wrote campaign {path}")
 
 
 @app.command()
@@ -176,16 +308,27 @@ def bench(
     out: Annotated[Path, typer.Option("--out", help="Folder for bench.json.")] = Path("bench-out"),
     smoke: Annotated[bool, typer.Option(help="Tiny sizes (seconds); figures meaningless.")] = False,
     cases: Annotated[
-        str | None, typer.Option("--cases", help="Comma-separated subset: kf,kf_batch,ekf,...")
+        str | None,
+        typer.Option(
+            "--cases",
+            show_default="all",
+            help="Comma-separated cases or groups: product, kernel, product_ekf, kf, ...",
+        ),
     ] = None,
 ) -> None:
-    """Benchmark roboloc against FilterPy, pykalman, simdkalman, particles (docs/performance.md)."""
+    """Benchmark roboloc side by side with FilterPy, pykalman, simdkalman, particles.
+
+    Exits 1 when a benchmark's agreement check (same answer as the peer) fails
+    (docs/performance.md).
+
+    Example: roboloc bench --cases product --out bench-out
+    """
     from roboloc.bench import format_table, run_benchmarks
+    from roboloc.cli._common import emit
 
     names = None if cases is None else [c.strip() for c in cases.split(",") if c.strip()]
     report = run_benchmarks(out, smoke=smoke, cases=names)
-    typer.echo(format_table(report))
-    typer.echo(f"wrote {out / 'bench.json'}")
+    emit(report, lambda: typer.echo(format_table(report) + f"\nwrote {out / 'bench.json'}"))
     if not report["agreement_ok"]:
         typer.echo("roboloc: error: a benchmark's agreement check failed (see the table)", err=True)
         raise typer.Exit(1)

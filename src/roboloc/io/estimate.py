@@ -151,6 +151,25 @@ class Estimate:
         return {k: v.n_gated for k, v in self.traces.items()}
 
 
+_MAX_EVENT_LINES = 20  # run.toml lists the first events; result.npz holds every one
+
+
+def _event_counts(result: FilterResult) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for e in getattr(result, "events", ()):
+        counts[e.kind] = counts.get(e.kind, 0) + 1
+    return counts
+
+
+def _final_position_sd(estimate: Estimate) -> float:
+    """sqrt(trace) of the last epoch's position covariance, m (NaN for an empty run)."""
+    if estimate.t.shape[0] == 0 or not estimate.position_columns:
+        return float("nan")
+    idx = list(estimate.position_columns)
+    last = np.asarray(estimate.cov[-1][np.ix_(idx, idx)])
+    return float(np.sqrt(max(float(np.trace(last)), 0.0)))
+
+
 # --------------------------------------------------------------------------------------------
 # TUM
 
@@ -376,6 +395,12 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
         "n_updates": {s: int(tr.t.shape[0]) for s, tr in estimate.traces.items()},
         "n_gated": {s: int(v) for s, v in estimate.n_gated.items()},
         "n_skipped": {s: int(v) for s, v in estimate.n_skipped.items()},
+        "final_position_sd_m": _final_position_sd(estimate),
+        "events": _event_counts(estimate.result),
+        "event_lines": [
+            f"t={e.t:.3f} s {e.kind}: {e.detail}"
+            for e in tuple(getattr(estimate.result, "events", ()))[:_MAX_EVENT_LINES]
+        ],
         "innovation_files": files,
         "resolved": _toml_clean(estimate.resolved),
         "config": _toml_clean(estimate.config),

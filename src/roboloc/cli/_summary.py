@@ -1,0 +1,92 @@
+"""The end-of-command summaries of ``roboloc run``: read from the estimate's run.toml."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from roboloc.cli._common import warn
+
+__all__ = ["print_run_summary", "read_run_summary"]
+
+_GATED_WARN = 0.10  # a sensor with more than this fraction gated out is worth a warning
+
+
+def _hint(sensor: str) -> str:
+    if sensor.startswith(("uwb_range", "uwb_tdoa")):
+        return "NLOS, or a wrong anchor position?"
+    return "outliers, or a noise model tighter than the data?"
+
+
+def read_run_summary(est_dir: Path) -> dict[str, Any]:
+    """The headline facts of a run, from ``EST_DIR/run.toml`` (what ``--json`` prints)."""
+    run = tomllib.loads((est_dir / "run.toml").read_text(encoding="utf-8"))
+    updates: dict[str, int] = dict(run.get("n_updates", {}))
+    gated: dict[str, int] = dict(run.get("n_gated", {}))
+    skipped: dict[str, int] = dict(run.get("n_skipped", {}))
+    per_sensor = {
+        s: {
+            "updates": int(n),
+            "accepted": int(n) - int(gated.get(s, 0)),
+            "gated": int(gated.get(s, 0)),
+            "skipped": int(skipped.get(s, 0)),
+        }
+        for s, n in updates.items()
+    }
+    resolved = run.get("resolved", {})
+    warnings = [
+        f"{s}: {v['gated']} of {v['updates']} measurements gated out "
+        f"({100.0 * v['gated'] / v['updates']:.0f} %; {_hint(s)})"
+        for s, v in per_sensor.items()
+        if v["updates"] and v["gated"] / v["updates"] > _GATED_WARN
+    ]
+    events = dict(run.get("events", {}))
+    for kind in ("divergence", "weight_collapse", "recovery", "numerical", "covariance_floor"):
+        if events.get(kind):
+            warnings.append(f"{events[kind]} {kind.replace('_', ' ')} event(s); see run.toml")
+    for line in run.get("plausibility_warnings", []):
+        warnings.append(str(line))
+    return {
+        "estimate": str(est_dir),
+        "filter": resolved.get("filter", run.get("filter")),
+        "dims": resolved.get("dims"),
+        "motion": resolved.get("motion"),
+        "backend": run.get("backend"),
+        "backend_reason": run.get("backend_reason", ""),
+        "epochs": int(run.get("n_epochs", 0)),
+        "runtime_s": float(run.get("runtime_s", math.nan)),
+        "final_position_sd_m": float(run.get("final_position_sd_m", math.nan)),
+        "sensors": per_sensor,
+        "events": events,
+        "warnings": warnings,
+    }
+
+
+def print_run_summary(summary: dict[str, Any]) -> None:
+    """A short table on stdout, warnings on stderr."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    head = (
+        f"{summary['filter']} ({summary['dims']}-D, {summary['motion']}) on "
+        f"{summary['epochs']} epochs in {summary['runtime_s']:.2f} s, backend "
+        f"{summary['backend']}"
+    )
+    if summary["backend_reason"]:
+        head += f" ({summary['backend_reason']})"
+    console.print(head)
+    table = Table()
+    for col in ("sensor", "accepted", "gated", "skipped"):
+        table.add_column(col, justify="left" if col == "sensor" else "right")
+    for name, v in summary["sensors"].items():
+        table.add_row(name, str(v["accepted"]), str(v["gated"]), str(v["skipped"]))
+    console.print(table)
+    sd = summary["final_position_sd_m"]
+    if math.isfinite(sd):
+        console.print(f"final position sd {sd:.3f} m")
+    console.print(f"wrote estimate {summary['estimate']}")
+    for line in summary["warnings"]:
+        warn(line)
