@@ -102,7 +102,7 @@ def simulate(
     seed: Annotated[int, typer.Option("--seed", help="Random seed.")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing log folder.")] = False,
 ) -> None:
-    """Simulate SCENARIO into the log folder LOG_DIR (docs/log_format.md).
+    """Simulate SCENARIO into the log folder LOG_DIR (`roboloc docs show log_format`).
 
     The log holds every sensor table, truth.csv, meta.toml and truth_model.json (the true
     generative model, from which `roboloc evaluate` computes the bound).
@@ -150,7 +150,9 @@ def run(
     ] = None,
     config: Annotated[
         Path | None,
-        typer.Option("--config", show_default="none", help="Run config TOML (docs/run.md)."),
+        typer.Option(
+            "--config", show_default="none", help="Run config TOML (`roboloc docs show run`)."
+        ),
     ] = None,
     seed: Annotated[
         int | None, typer.Option("--seed", show_default="0", help="Random seed (pf).")
@@ -181,7 +183,7 @@ def run(
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing folder.")] = False,
 ) -> None:
-    """Run a filter over LOG_DIR and write the estimate folder EST_DIR (docs/run.md).
+    """Run a filter over LOG_DIR and write the estimate folder EST_DIR (`roboloc docs show run`).
 
     Ends with a summary: epochs, backend, accepted and gated measurements per sensor, and
     warnings (divergence, a gated-out anchor).
@@ -247,7 +249,9 @@ def calibrate(
         bool, typer.Option(help="Replace an existing noise file / calibration.json / figures.")
     ] = False,
 ) -> None:
-    """Calibrate model parameters: a noise.toml plus calibration.json (docs/calibration.md).
+    """Calibrate model parameters: a noise.toml plus calibration.json.
+
+    The protocols and the file format: `roboloc docs show calibration`.
 
     Example: roboloc simulate-campaign uwb --out camp && roboloc calibrate uwb camp --out noise.toml
     """
@@ -319,7 +323,7 @@ def bench(
     """Benchmark roboloc side by side with FilterPy, pykalman, simdkalman, particles.
 
     Exits 1 when a benchmark's agreement check (same answer as the peer) fails
-    (docs/performance.md).
+    (`roboloc docs show performance`).
 
     Example: roboloc bench --cases product --out bench-out
     """
