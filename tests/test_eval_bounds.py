@@ -370,3 +370,79 @@ def test_compiled_pcrlb_reports_what_is_not_positive_definite():
     stream = Stream.merge({"pos": (t, np.zeros((5, 2)))})
     with pytest.raises(ModelError, match="Q is not positive definite"):
         pcrlb_for_run(model, stream, t, x, np.eye(4), form="information", backend="compiled")
+
+
+# --------------------------------------------------------------------------------------------
+# bias states (BiasWalkMotion): PCRLB == FilterPy's KF covariance; attained by the KF (MC)
+# --------------------------------------------------------------------------------------------
+
+
+def _bias_case():
+    from roboloc.models.augment import BiasWalkMotion
+
+    base = ConstantVelocity(dims=2, accel_psd=0.2)
+    motion = BiasWalkMotion(base, (0.01, 0.0))  # one walking, one constant bias
+    n = motion.dim
+    # "ranges" linearised: x + b1, y + b2 (biased axes), and a rare unbiased fix
+    Hb = np.zeros((2, n))
+    Hb[0, 0] = Hb[0, 4] = 1.0
+    Hb[1, 1] = Hb[1, 5] = 1.0
+    biased = LinearSensor(H_mat=Hb, R_mat=0.04 * np.eye(2))
+    fix = LinearSensor(H_mat=np.eye(2, n), R_mat=0.01 * np.eye(2))
+    P0 = np.diag([1.0, 1.0, 0.1, 0.1, 0.09, 0.09])
+    dt = 0.1
+    sched = [(dt, None, [biased] + ([fix] if k % 25 == 24 else [])) for k in range(100)]
+    return motion, sched, P0, dt
+
+
+def test_bias_state_pcrlb_equals_filterpy_kf_covariance():
+    from filterpy.kalman import KalmanFilter as FPKF
+
+    motion, sched, P0, dt = _bias_case()
+    n = motion.dim
+    X = np.zeros((len(sched), n))
+    B = pcrlb(motion, sched, X, np.linalg.inv(P0))
+    kf = FPKF(dim_x=n, dim_z=2)
+    kf.P = P0.copy()
+    kf.F = motion.F(None, None, dt)
+    kf.Q = motion.Q(None, None, dt)
+    for k, (_, _, sensors) in enumerate(sched):
+        kf.predict()
+        for s in sensors:
+            kf.update(np.zeros(2), R=s.R(None), H=s.H(None))
+        np.testing.assert_allclose(B[k], kf.P, rtol=1e-8, atol=1e-12)
+
+
+def test_bias_state_pcrlb_attained_by_kf_monte_carlo():
+    """Linear-Gaussian: the KF is efficient, so e_k' B_k^-1 e_k summed over N runs is
+    chi-square(N d); a bound off by 15 % fails (N = 2000, d = 2 at the last epoch)."""
+    from filterpy.kalman import KalmanFilter as FPKF
+
+    motion, sched, P0, dt = _bias_case()
+    n = motion.dim
+    F, Q = motion.F(None, None, dt), motion.Q(None, None, dt)
+    B = pcrlb(motion, sched, np.zeros((len(sched), n)), np.linalg.inv(P0))
+    rng = np.random.default_rng(7)
+    N = 2000
+    x = rng.multivariate_normal(np.zeros(n), P0, size=N)
+    xh = np.zeros((N, n))
+    kf = FPKF(dim_x=n, dim_z=2)  # the gains only (identical for every run of a linear model)
+    kf.P, kf.F, kf.Q = P0.copy(), F, Q
+    lam, V = np.linalg.eigh(Q)  # Q is singular (a constant bias): sample via its eigenbasis
+    Sq = V * np.sqrt(np.maximum(lam, 0.0))
+    for _, _, sensors in sched:
+        kf.predict()
+        w = rng.standard_normal((N, n))
+        x = x @ F.T + w @ Sq.T
+        xh = xh @ F.T
+        for s in sensors:
+            H, R = s.H(None), s.R(None)
+            z = x @ H.T + rng.standard_normal((N, 2)) * np.sqrt(np.diag(R))
+            kf.update(np.zeros(2), R=R, H=H)
+            xh = xh + (z - xh @ H.T) @ kf.K.T
+    e = (xh - x)[:, :2]
+    stat = float(np.einsum("ni,ij,nj->", e, np.linalg.inv(B[-1][:2, :2]), e))
+    lo, hi = chi2.ppf([0.0005, 0.9995], 2 * N)
+    assert lo < stat < hi
+    # the same statistic against a bound 15 % too small or too large falls outside
+    assert not lo < stat * 1.15 < hi and not lo < stat / 1.15 < hi

@@ -21,6 +21,7 @@ from roboloc.eval.truth import (
     LABEL_GIVEN,
     LABEL_TRUE,
     Q_BIAS,
+    Q_BIAS_STATES,
     Q_FISHER,
     Q_MOTION,
     Q_MOTION_IMU,
@@ -236,15 +237,35 @@ def test_true_bound_does_not_move_with_the_filters_R(lab) -> None:
         pos_idx=np.asarray(e1.position_columns),
         pcrlb=got[0],
     )
-    b = ev.metrics["pcrlb_rmse_m"]
-    assert np.isfinite(b) and 0.0 < b < 0.1  # below the true range sigma
+    b_states = ev.metrics["pcrlb_rmse_m"]
+    Bk, label_k = pcrlb_for_estimate(
+        out, e1.stream, e1.t, len(e1.state_names), e1.position_columns, bias="known"
+    )
+    assert Bk is not None and Q_BIAS in label_k and Q_BIAS_STATES not in label_k
+    evk = evaluate(
+        e1.result,
+        lg.truth["t"].to_numpy(),
+        lg.truth[["x", "y"]].to_numpy(),
+        pos_idx=np.asarray(e1.position_columns),
+        pcrlb=Bk,
+    )
+    b = evk.metrics["pcrlb_rmse_m"]
+    assert np.isfinite(b) and 0.0 < b < 0.1  # known biases: below the true range sigma
+    # unknown biases (one state per anchor) can only lose information: a larger bound at
+    # every epoch; here 4 anchors' constant biases (A2 NLOS throughout, +0.6 m) are nearly
+    # inseparable from the position on a 0.5 m pattern, so it is several times larger
+    p = np.asarray(e1.position_columns)
+    tr_s = np.trace(got[0][:, p][:, :, p], axis1=1, axis2=2)
+    tr_k = np.trace(Bk[:, p][:, :, p], axis1=1, axis2=2)
+    assert np.all(tr_s >= tr_k * (1.0 - 1e-9))
+    assert b_states > 2.0 * b
 
 
 def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
     """The bound is the PCRLB of the stored true sensors (Gaussian: no substitution)."""
     _, out = lab
     est = _est(out, 0.3)
-    tb = true_bound(out, est.stream, nlos="los")
+    tb = true_bound(out, est.stream, nlos="los", bias="known")
     assert not isinstance(tb, str)
     stored = true_model(out)
     assert stored is not None
@@ -261,7 +282,7 @@ def test_true_bound_equals_bound_of_true_model_directly(lab) -> None:
     np.testing.assert_allclose(tb.bound, B, rtol=1e-9, atol=1e-15)
     assert Q_BIAS in tb.label and Q_NLOS in tb.label and Q_MOTION in tb.label
     # the exact NLOS treatment: less information on the blocked A2 epochs, never more
-    ex = true_bound(out, est.stream)
+    ex = true_bound(out, est.stream, bias="known")
     assert not isinstance(ex, str) and Q_NLOS_FISHER in ex.label and Q_NLOS not in ex.label
     np.testing.assert_array_equal(ex.t, tb.t)
     tr_los = np.trace(tb.bound[:, :2, :2], axis1=1, axis2=2)
@@ -363,3 +384,31 @@ def test_recorded_log_without_truth(tmp_path, lab) -> None:
     given = model_from_dict(est.model)
     m, label = bound_model_for(rec, ["uwb_range"], noise_model=given)
     assert m is not None and label == LABEL_GIVEN
+
+
+def test_truth_states_heading_and_bias_process(lab) -> None:
+    """The polar pattern's start heading is stated by the scenario: known to placement accuracy
+    (not uniform); the bias process per anchor is the true bias path's summary, computed here
+    independently from the world's own line-of-sight test."""
+    from roboloc.sim.scenario import load_scenario as _load
+
+    path, out = lab
+    d = read_truth(out)
+    assert d is not None
+    hd = d["prior"]["heading"]
+    assert hd["sd"] == pytest.approx(0.01) and "stated by the scenario" in hd["basis"]
+    lg = read_log(out)
+    assert hd["mean"] == pytest.approx(float(lg.tables["truth_clean"]["yaw"].iloc[0]))
+    bp = d["bias_process"]["uwb_range"]
+    sc = _load(path)
+    clean = lg.tables["truth_clean"]
+    tag = clean[["x", "y", "z"]].to_numpy()[::10]  # the 10 Hz UWB epochs of the 100 Hz path
+    for a, e in bp.items():
+        anchor = sc.world.anchor(a)
+        blocked = ~sc.world.line_of_sight(tag, anchor)
+        b = 0.05 + np.where(blocked, sc.world.nlos_bias(tag, anchor) + 0.3, 0.0)
+        assert e["mean_bias_m"] == pytest.approx(float(np.mean(b)), abs=1e-9)
+        assert e["start_bias_m"] == pytest.approx(float(b[0]), abs=1e-9)
+        q = float(np.mean(np.diff(b) ** 2 / 0.1))
+        assert e["walk_rate_m2_s"] == pytest.approx(q, rel=1e-6, abs=1e-12)
+    assert bp["A2"]["mean_bias_m"] > 0.5  # the cabinet blocks A2 on this pattern

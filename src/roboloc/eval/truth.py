@@ -62,6 +62,7 @@ __all__ = [
     "LABEL_GIVEN",
     "LABEL_TRUE",
     "Q_BIAS",
+    "Q_BIAS_STATES",
     "Q_FISHER",
     "Q_IMU_WALK",
     "Q_MOTION",
@@ -91,6 +92,11 @@ TRUTH_FORMAT = "roboloc.truth/1"
 LABEL_TRUE = "PCRLB of the log's true model"
 LABEL_GIVEN = "PCRLB under the given noise model (not the log's true model)"
 Q_BIAS = "sensor biases treated as known"
+Q_BIAS_STATES = (
+    "range / TDOA biases unknown: one bias state per anchor / pair, a random walk at the "
+    "maximum-likelihood rate of its true bias path (NLOS onsets as a Gaussian walk), prior "
+    "N(0, s^2) moment-matched to the anchors; the PCRLB of this stated Gaussian-equivalent model"
+)
 Q_FISHER = "non-Gaussian noise as the Gaussian of equal Fisher information"
 Q_NLOS = "NLOS links at line-of-sight information (a looser bound)"
 Q_NLOS_FISHER = (
@@ -554,7 +560,8 @@ def _imu_parts(
     sens = {k: dataclasses.replace(v, state_dim=5) for k, v in model.sensors.items()}
     P0 = np.zeros((5, 5))
     P0[:4, :4] = prior_cov
-    P0[4, 4] = math.pi**2 / 3.0  # heading uniform on the circle
+    hd = dict(dict(truth.get("prior", {})).get("heading", {}))
+    P0[4, 4] = float(hd["sd"]) ** 2 if "sd" in hd else math.pi**2 / 3.0  # else uniform
     walk = float(o.get("accel_bias_walk", 0.0)) > 0.0 or float(o.get("gyro_bias_walk", 0.0)) > 0.0
     t = np.asarray(tab["t"], dtype=np.float64)
     return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk
@@ -584,12 +591,57 @@ def _imu_states(lg: Log) -> tuple[Array, Array]:
     return t, np.column_stack([X, yaw])
 
 
+def _bias_ids(truth: Mapping[str, Any], sensors: Iterable[str]) -> list[str]:
+    """Sensor names (``uwb_range/A1``, ``uwb_tdoa/A1-A2``) with a bias process in the truth."""
+    bp = dict(truth.get("bias_process", {}))
+    out = []
+    for nm in sensors:
+        kind, _, ident = nm.partition("/")
+        if kind in ("uwb_range", "uwb_tdoa") and ident in dict(bp.get(kind, {})):
+            out.append(nm)
+    return out
+
+
+def _augment_bias(
+    truth: Mapping[str, Any], motion: Any, eps: list[Epoch], prior_cov: Array, ids: list[str]
+) -> tuple[Any, list[Epoch], Array]:
+    """The schedule, motion and prior information with one bias state per name in ``ids``
+    (:class:`~roboloc.models.augment.BiasWalkMotion`, :class:`BiasedRange`,
+    :class:`BiasedTdoa`); every other sensor's state dimension widened."""
+    from roboloc.models.augment import BiasedRange, BiasedTdoa, BiasWalkMotion
+
+    bp = dict(truth["bias_process"])
+    ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
+    n0 = int(motion.dim)
+    n = n0 + len(ids)
+    mot = BiasWalkMotion(motion, tuple(float(e["walk_rate_m2_s"]) for e in ent))
+    pos = {nm: n0 + i for i, nm in enumerate(ids)}
+    cache: dict[int, Any] = {}
+
+    def wrap(name: str, s: Any) -> Any:
+        key = id(s)
+        if key not in cache:
+            if name in pos:
+                cls = BiasedRange if name.startswith("uwb_range/") else BiasedTdoa
+                cache[key] = cls(s, pos[name], n)
+            else:
+                cache[key] = dataclasses.replace(s, state_dim=n)
+        return cache[key]
+
+    out = [Epoch(e.t, e.dt, e.u, [(nm, wrap(nm, s), z) for nm, s, z in e.updates]) for e in eps]
+    J0 = np.zeros((n, n))
+    J0[:n0, :n0] = np.linalg.inv(prior_cov)
+    J0[n0:, n0:] = np.diag([1.0 / float(e["prior_sd_m"]) ** 2 for e in ent])
+    return mot, out, 0.5 * (J0 + J0.T)
+
+
 def true_bound(
     log_dir: str | os.PathLike[str],
     stream: Stream,
     *,
     sensors_used: Iterable[str] | None = None,
     nlos: str = "fisher",
+    bias: str = "states",
 ) -> TrueBound | str:
     """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
 
@@ -603,6 +655,12 @@ def true_bound(
         NLOS anchor-epochs: ``"fisher"`` gives each the Fisher information of its true error
         (module docstring; reference recursion over the schedule); ``"los"`` keeps the
         line-of-sight information (the fixed model of :func:`bound_model_for`; compiled).
+    bias : {"states", "known"}
+        ``"states"``: every UWB range anchor / TDOA pair with a ``bias_process`` in the truth
+        gets a bias state (:data:`Q_BIAS_STATES`; reference recursion): the yardstick of an
+        estimator that does not know the biases; ``"known"``: the biases treated as known
+        (:data:`Q_BIAS`; a lower, looser bound). A truth without ``bias_process`` (written
+        before it existed) falls back to ``"known"``.
 
     Returns
     -------
@@ -611,6 +669,8 @@ def true_bound(
     """
     if nlos not in ("fisher", "los"):
         raise ConfigError(f"nlos: expected 'fisher' or 'los', got {nlos!r}")
+    if bias not in ("states", "known"):
+        raise ConfigError(f"bias: expected 'states' or 'known', got {bias!r}")
     lg = read_log(Path(log_dir))
     truth = read_truth(log_dir)
     if truth is None:
@@ -652,10 +712,13 @@ def true_bound(
         label = label.replace(Q_MOTION, Q_MOTION_IMU + (f"; {Q_IMU_WALK}" if walk else ""))
         motion_for_gaps = None  # the IMU epochs are the run's epochs: hold between them
     te = np.unique(sub.times)
-    if nlos == "fisher" and Q_NLOS in label:
+    ids = _bias_ids(truth, model.sensors) if bias == "states" else []
+    fisher_nlos = nlos == "fisher" and Q_NLOS in label
+    if fisher_nlos or ids:
         eps = epoch_schedule(model, sub, t0=stored.t0)
-        eps, _ = _nlos_schedule(truth, stored.model.sensors, eps)
-        label = label.replace(Q_NLOS, Q_NLOS_FISHER)
+        if fisher_nlos:
+            eps, _ = _nlos_schedule(truth, stored.model.sensors, eps)
+            label = label.replace(Q_NLOS, Q_NLOS_FISHER)
         t_first = float(eps[0].t) if stored.t0 is None else float(stored.t0)
         if tt[0] > t_first or tt[-1] < eps[-1].t:
             raise DataError(
@@ -666,8 +729,22 @@ def true_bound(
         ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
         Xe = interpolate_states(te, tt, X, ang)
         x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
+        motion = model.motion
         J0 = np.linalg.inv(prior_cov)
-        B = pcrlb(model.motion, eps, Xe, 0.5 * (J0 + J0.T), x0=x0)
+        J0 = 0.5 * (J0 + J0.T)
+        n0 = int(motion.dim)
+        if ids:
+            motion, eps, J0 = _augment_bias(truth, motion, eps, prior_cov, ids)
+            pad = np.zeros((Xe.shape[0], len(ids)))  # the bias block is linear: H ignores b
+            Xe = np.hstack([Xe, pad])
+            x0 = np.concatenate([x0, np.zeros(len(ids))])
+            quals = label.replace(Q_BIAS, Q_BIAS_STATES) if Q_BIAS in label else None
+            label = quals or (
+                label[:-1] + f"; {Q_BIAS_STATES})"
+                if label.endswith(")")
+                else f"{label} ({Q_BIAS_STATES})"
+            )
+        B = pcrlb(motion, eps, Xe, J0, x0=x0)[:, :n0, :n0]
         return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
     B = pcrlb_for_run(model, sub, tt, X, prior_cov, t0=stored.t0)
     return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
@@ -681,6 +758,7 @@ def pcrlb_for_estimate(
     pos_idx: ArrayLike,
     *,
     nlos: str = "fisher",
+    bias: str = "states",
 ) -> tuple[Array | None, str]:
     """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
     result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
@@ -697,10 +775,10 @@ def pcrlb_for_estimate(
         The estimate's state dimension.
     pos_idx : array_like of int, shape (d,)
         The estimate's position entries.
-    nlos : {"fisher", "los"}
+    nlos, bias :
         As :func:`true_bound`.
     """
-    tb = true_bound(log_dir, stream, nlos=nlos)
+    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias)
     if isinstance(tb, str):
         return None, tb
     idx = np.asarray(pos_idx, dtype=np.int64)

@@ -58,6 +58,8 @@ STORABLE: dict[str, type] = {
         inertial3d.Tdoa3D,
         augment.RangeBiasMotion,
         augment.BiasedRange,
+        augment.BiasWalkMotion,
+        augment.BiasedTdoa,
         sensors.UwbRange,
         sensors.UwbTdoa,
         sensors.PositionFix,

@@ -1,7 +1,9 @@
-"""State augmentations: per-anchor range-bias states appended to a motion model.
+"""State augmentations: per-anchor range-bias / per-pair TDOA-bias states appended to a motion.
 
-:class:`RangeBiasMotion` appends K bias states (constants or random walks) to any motion model,
-and :class:`BiasedRange` is a UWB range whose additive bias is one of those states. Both are
+:class:`RangeBiasMotion` appends K bias states (constants or random walks of one intensity) to
+any motion model, :class:`BiasWalkMotion` the same with one random-walk rate per state;
+:class:`BiasedRange` is a UWB range and :class:`BiasedTdoa` a UWB TDOA whose additive bias is
+one of those states. Both are
 ordinary motion / sensor models, so every filter and backend treats them like any other.
 """
 
@@ -20,7 +22,7 @@ from roboloc.models import _spec
 from roboloc.models.motion import LOGPDF_JITTER, batched_gaussian_logpdf
 from roboloc.models.sensors import UwbRange
 
-__all__ = ["BiasedRange", "RangeBiasMotion"]
+__all__ = ["BiasWalkMotion", "BiasedRange", "BiasedTdoa", "RangeBiasMotion"]
 
 Array = NDArray[np.float64]
 
@@ -197,6 +199,170 @@ class BiasedRange:
 
     def sample(self, x: Array, rng: np.random.Generator) -> Array:
         """base.sample + b_k, (..., 1)."""
+        xs = np.asarray(x, dtype=np.float64)
+        return np.asarray(
+            self.base.sample(xs[..., : self._n0()], rng)
+            + xs[..., self.bias_index : self.bias_index + 1]
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class BiasWalkMotion:
+    """A motion model with K bias states appended, each its own random walk.
+
+    x = [base state (n0), b_1..b_K]; f(x) = [base.f(x[:n0]), b]; F = blockdiag(base.F, I_K);
+    Q = blockdiag(base.Q, dt diag(q_1..q_K)), q_k the variance rate of b_k (m^2/s). With every
+    q_k equal to ``walk^2`` this is :class:`RangeBiasMotion`; the true-model bound
+    (:mod:`roboloc.eval.truth`) uses it with one rate per anchor / TDOA pair, fitted to the
+    true bias path of each.
+
+    Parameters
+    ----------
+    base : MotionModel
+    rates : tuple of float
+        q_k (m^2/s), >= 0, one per bias state (K >= 1).
+    """
+
+    base: Any
+    rates: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        r = tuple(self.rates)
+        if not r or not all(_is_real(v) and math.isfinite(v) and v >= 0 for v in r):
+            raise ModelError(f"rates: expected >= 1 numbers >= 0 (m^2/s), got {self.rates!r}")
+        object.__setattr__(self, "rates", tuple(float(v) for v in r))
+
+    @property
+    def n_base(self) -> int:
+        """n0, the base state dimension."""
+        return int(self.base.dim)
+
+    @property
+    def n_bias(self) -> int:
+        """K."""
+        return len(self.rates)
+
+    @property
+    def dim(self) -> int:
+        """n = n0 + K."""
+        return self.n_base + self.n_bias
+
+    @property
+    def is_linear(self) -> bool:
+        """The base model's linearity (the bias block is linear)."""
+        return bool(self.base.is_linear)
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        """The base model's angle states."""
+        return tuple(getattr(self.base, "angle_indices", ()))
+
+    def f(self, x: Array, u: Array | None, dt: float) -> Array:
+        """[base.f(x[..., :n0], u, dt), x[..., n0:]]."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.f(xs[..., : self.n_base], u, dt)
+        tail = np.broadcast_to(xs[..., self.n_base :], (*head.shape[:-1], self.n_bias))
+        return np.concatenate([head, tail], axis=-1)
+
+    def F(self, x: Array | None, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.F(x[:n0]), I_K), shape (n, n)."""
+        out = np.eye(self.dim)
+        xb = None if x is None else np.asarray(x)[: self.n_base]
+        out[: self.n_base, : self.n_base] = self.base.F(xb, u, dt)
+        return out
+
+    def Q(self, x: Array | None, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.Q(x[:n0]), dt diag(q)), shape (n, n)."""
+        out = np.zeros((self.dim, self.dim))
+        xb = None if x is None else np.asarray(x)[: self.n_base]
+        out[: self.n_base, : self.n_base] = self.base.Q(xb, u, dt)
+        i = np.arange(self.n_base, self.dim)
+        out[i, i] = np.asarray(self.rates) * float(dt)
+        return out
+
+    def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
+        """Base sample for the robot state, N(0, q_k dt) steps for the biases, x (N, n)."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.sample(xs[..., : self.n_base], u, dt, rng)
+        tail = np.array(xs[..., self.n_base :])
+        if dt > 0.0:
+            tail = tail + np.sqrt(np.asarray(self.rates) * dt) * rng.standard_normal(tail.shape)
+        return np.concatenate([head, tail], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class BiasedTdoa:
+    """UWB TDOA with its pair bias as a state: h = |p - b| - |p - a| + c_k, c_k = x[bias_index].
+
+    The pair's unknown bias (the difference of the two links' delays: antenna delays, an
+    NLOS excess on one link) is estimated like :class:`BiasedRange`'s range bias.
+
+    Parameters
+    ----------
+    base : UwbTdoa
+        The TDOA model on the base state (``state_dim = n0``) with a zero-mean error.
+    bias_index : int
+        State index of c_k (>= n0).
+    state_dim : int
+        Full state dimension n = n0 + K.
+    """
+
+    base: Any
+    bias_index: int
+    state_dim: int
+
+    def __post_init__(self) -> None:
+        n0 = int(self.base.state_dim or self.base.dims)
+        if not n0 <= int(self.bias_index) < int(self.state_dim):
+            raise ModelError(
+                f"bias_index: expected {n0} <= bias_index < state_dim={self.state_dim}, "
+                f"got {self.bias_index}"
+            )
+
+    @property
+    def dim(self) -> int:
+        """m = 1."""
+        return 1
+
+    @property
+    def is_linear(self) -> bool:
+        """False."""
+        return False
+
+    def _n0(self) -> int:
+        return int(self.base.state_dim or self.base.dims)
+
+    def h(self, x: Array) -> Array:
+        """|p - b| - |p - a| + noise.mean + c_k, x (..., n) -> (..., 1)."""
+        xs = np.asarray(x, dtype=np.float64)
+        return np.asarray(
+            self.base.h(xs[..., : self._n0()]) + xs[..., self.bias_index : self.bias_index + 1]
+        )
+
+    def H(self, x: Array) -> Array:
+        """[base.H(x[:n0]), e_k], shape (1, n)."""
+        out = np.zeros((1, int(self.state_dim)))
+        out[:, : self._n0()] = self.base.H(np.asarray(x)[: self._n0()])
+        out[0, self.bias_index] = 1.0
+        return out
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """None: the compiled TDOA block has no bias-state index yet (reference backends)."""
+        return None
+
+    def R(self, x: Array | None = None) -> Array:
+        """The base model's R (m^2)."""
+        return np.asarray(self.base.R())
+
+    def logpdf(self, z: Array, x: Array) -> Array:
+        """noise.logpdf(z - (|p - b| - |p - a|) - c_k), x (..., n) -> (...)."""
+        xs = np.asarray(x, dtype=np.float64)
+        zz = np.asarray(z, dtype=np.float64).reshape(-1)[0]
+        g = self.base.h(xs[..., : self._n0()])[..., 0] - float(self.base.noise.mean)
+        return np.asarray(self.base.noise.logpdf(zz - g - xs[..., self.bias_index]))
+
+    def sample(self, x: Array, rng: np.random.Generator) -> Array:
+        """base.sample + c_k, (..., 1)."""
         xs = np.asarray(x, dtype=np.float64)
         return np.asarray(
             self.base.sample(xs[..., : self._n0()], rng)

@@ -73,6 +73,18 @@ _REST_SIGMA = 0.01
 paths do; the estimators' prior mean 0 is then right, and a bound that ignored it would be
 beaten)."""
 
+_PLACE_SIGMA = 0.01
+"""Prior heading standard deviation (rad) when the scenario fixes the start heading (a straight
+line's ``heading``, the polar pattern's start angle, the first leg of a waypoint list): the
+robot is placed on the start pose of the experiment, so the heading is known to placement
+accuracy (0.6 deg); a randomly drawn path (``smooth_random``) starts at an unknown heading."""
+
+_HEADING_FIXED = ("straight_line", "polar_pattern", "waypoints")
+"""Trajectory kinds whose start heading is stated by the scenario."""
+
+_BIAS_SD_FLOOR = 0.01
+"""Smallest prior standard deviation (m) of a bias state in the bias-state bound."""
+
 Array = np.ndarray
 
 
@@ -225,6 +237,88 @@ def _prior(sc: Scenario, tr: Trajectory) -> Gaussian:
     return Gaussian(np.asarray(mean, dtype=np.float64), np.diag(var))
 
 
+def _heading_prior(sc: Scenario, tr: Trajectory) -> dict[str, Any]:
+    """The start heading as the scenario states it: mean = the path's start yaw; sd
+    :data:`_PLACE_SIGMA` when the scenario fixes it (:data:`_HEADING_FIXED`), else uniform on
+    the circle (sd pi / sqrt(3))."""
+    yaw0 = float(tr.yaw[0]) if getattr(tr, "yaw", None) is not None and tr.yaw.size else 0.0
+    if sc.trajectory.kind in _HEADING_FIXED:
+        return {
+            "mean": yaw0,
+            "sd": _PLACE_SIGMA,
+            "basis": f"stated by the scenario ({sc.trajectory.kind}): placement accuracy",
+        }
+    return {
+        "mean": yaw0,
+        "sd": float(np.pi / np.sqrt(3.0)),
+        "basis": "drawn with the path: uniform on the circle",
+    }
+
+
+def _bias_path(
+    sc: Scenario, tr: Trajectory, tag: Array, spec: SensorSpec, idx: Array, aid: str
+) -> Array:
+    """Expected NLOS excess (m) of the link tag -> ``aid`` at the epochs ``idx``: the blocking
+    obstacles' delay plus the mean of the random extra path, 0 on line of sight."""
+    anchor = sc.world.anchor(aid)
+    p = tag[idx]
+    blocked = ~sc.world.line_of_sight(p, anchor)
+    extra = sc.world.nlos_bias(p, anchor)
+    if spec.nlos is not None:
+        extra = extra + float(spec.nlos.mean)
+    return np.where(blocked, extra, 0.0)
+
+
+def _walk_rate(t: Array, b: Array) -> float:
+    """Maximum-likelihood variance rate q (m^2/s) of a random walk through ``b`` at times ``t``:
+    increments N(0, q dt), q = mean(db^2 / dt)."""
+    if t.size < 2:
+        return 0.0
+    dt = np.diff(t)
+    ok = dt > 0
+    if not np.any(ok):
+        return 0.0
+    return float(np.mean(np.diff(b)[ok] ** 2 / dt[ok]))
+
+
+def _bias_process(sc: Scenario, tr: Trajectory, tag: Array) -> dict[str, Any]:
+    """Per anchor (``uwb_range``) / TDOA pair (``uwb_tdoa``) the true bias path's summary the
+    bias-state bound is built from (see ``bias_process.method``)."""
+    out: dict[str, Any] = {}
+    for kind in ("uwb_range", "uwb_tdoa"):
+        spec = sc.sensors.get(kind)
+        if spec is None:
+            continue
+        idx = _epochs(tr, spec)
+        t = tr.t[idx]
+        mean = float(spec.noise["noise"].mean)
+        paths: dict[str, Array] = {}
+        ids = list(spec.options["anchors"])
+        if kind == "uwb_range":
+            for a in ids:
+                paths[str(a)] = mean + _bias_path(sc, tr, tag, spec, idx, a)
+        else:
+            ref = spec.options["reference_anchor"]
+            ex = {a: _bias_path(sc, tr, tag, spec, idx, a) for a in ids}
+            for b in ids:
+                if b != ref:
+                    paths[f"{ref}-{b}"] = mean + ex[b] - ex[ref]
+        b0 = np.array([p[0] for p in paths.values()]) if paths else np.zeros(0)
+        sd = max(float(np.sqrt(np.mean(b0**2))) if b0.size else 0.0, _BIAS_SD_FLOOR)
+        out[kind] = {
+            k: {
+                "prior_mean_m": 0.0,
+                "prior_sd_m": sd,
+                "walk_rate_m2_s": _walk_rate(t, p),
+                "start_bias_m": float(p[0]),
+                "mean_bias_m": float(np.mean(p)),
+                "max_abs_bias_m": float(np.max(np.abs(p))),
+            }
+            for k, p in paths.items()
+        }
+    return out
+
+
 def _fit_dt(sc: Scenario) -> float:
     rates = [
         s.rate_hz for k, s in sc.sensors.items() if k in BOUND_SENSOR_KINDS and k not in ("qr",)
@@ -280,7 +374,17 @@ def truth_model_dict(sc: Scenario, seed: int, tr: Trajectory, tag: Array) -> dic
             "kind": "room_uniform",
             "note": "position: moment-matched uniform over the floor plan; velocity: mean 0, "
             f"sd {_REST_SIGMA} m/s when the path starts at rest (else the cruise speed); "
-            "heading (IMU bound): uniform on the circle",
+            "heading (IMU bound): see heading",
+            "heading": _heading_prior(sc, tr),
+        },
+        "bias_process": {
+            "method": "bias b(t) = the sensor's noise mean + the expected NLOS excess of the "
+            "link (obstacle delay + mean random extra path; TDOA: extra(b) - extra(ref)); the "
+            "bias-state bound models each as a random walk with the maximum-likelihood rate "
+            "of that path (a Gaussian stand-in for its jumps) and a prior N(0, s^2), s = RMS "
+            "over the anchors / pairs of their start bias (moment-matched to the population, "
+            f"floor {_BIAS_SD_FLOOR} m)",
+            **_bias_process(sc, tr, tag),
         },
         "sensors": {k: _sensor_entry(sc, tr, tag, s) for k, s in sc.sensors.items()},
         "nlos": {
