@@ -64,7 +64,13 @@ from roboloc.calibrate.rangemodel import (
     screen_range_rows,
 )
 from roboloc.errors import ConfigError, DataError
-from roboloc.io.atomic import atomic_directory, atomic_write_text
+from roboloc.io.atomic import (
+    atomic_directory,
+    atomic_write_text,
+    check_output_file,
+    check_output_folder,
+)
+from roboloc.io.text import os_error, read_text, utf8_error
 from roboloc.models.imu import Imu
 from roboloc.rng import spawn
 from roboloc.sim.scenario import DEFAULT_REFERENCE_SIGMA
@@ -288,7 +294,11 @@ def read_calibration_csv(path: str | Path, kind: str) -> tuple[pd.DataFrame, lis
         raise DataError(f"{p}: calibration CSV not found")
     try:
         df = pd.read_csv(p, dtype=str, keep_default_na=True, skipinitialspace=True)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError:
+        raise (utf8_error(p) or DataError(f"{p}: not UTF-8 text")) from None
+    except OSError as exc:
+        raise os_error(p, exc, "read") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         raise DataError(f"{p}: not a readable CSV: {exc}") from None
     df.columns = [str(c).strip() for c in df.columns]
     return validate_table(df, kind, str(p))
@@ -429,7 +439,7 @@ def read_campaign(
             "write_campaign / simulate_campaign_to_dir or a calibration CSV"
         )
     try:
-        meta = tomllib.loads(ct.read_text(encoding="utf-8"))
+        meta = tomllib.loads(read_text(ct))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{ct}: invalid TOML: {exc}") from None
     if meta.get("format") != CAMPAIGN_FORMAT:
@@ -449,7 +459,14 @@ def read_campaign(
         sp = p / sname
         if not sp.is_file():
             raise DataError(f"{sp}: listed in campaign.toml but missing")
-        static = pd.read_csv(sp)
+        try:
+            static = pd.read_csv(sp)
+        except UnicodeDecodeError:
+            raise (utf8_error(sp) or DataError(f"{sp}: not UTF-8 text")) from None
+        except OSError as exc:
+            raise os_error(sp, exc, "read") from None
+        except (pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+            raise DataError(f"{sp}: not a readable CSV: {exc}") from None
     return kind, table, meta, static
 
 
@@ -785,6 +802,10 @@ def calibrate_from_cli(
     target = Path(out)
     if not target.parent.is_dir():
         raise ConfigError(f"out: folder {target.parent} does not exist")
+    check_output_file(target, what="--out")
+    check_output_file(target.parent / "calibration.json", what="--out")
+    if figures is not None:
+        check_output_folder(Path(figures), what="--figures")
     static = None
     ref_sigma = DEFAULT_REFERENCE_SIGMA
     ref_source = (

@@ -29,6 +29,7 @@ import pandas as pd
 
 from roboloc.errors import ConfigError, DataError, TimeOrderError
 from roboloc.io.atomic import atomic_directory
+from roboloc.io.text import os_error, read_text, utf8_error
 from roboloc.io.toml_write import dumps as toml_dumps
 
 __all__ = [
@@ -177,7 +178,11 @@ class Log:
 
 def _find_tables(folder: Path) -> dict[str, Path]:
     found: dict[str, Path] = {}
-    for p in sorted(folder.iterdir()):
+    try:
+        entries = sorted(folder.iterdir())
+    except OSError as exc:
+        raise os_error(folder, exc, "list the log folder") from None
+    for p in entries:
         if not p.is_file() or p.suffix not in _EXTS:
             continue
         name = p.stem
@@ -206,6 +211,10 @@ def _read_raw(path: Path) -> pd.DataFrame:
             raise DataError(f"{path}: empty file; expected a header row (row 1)") from exc
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: malformed CSV: {exc}") from exc
+        except UnicodeDecodeError:
+            raise (utf8_error(path) or DataError(f"{path}: not UTF-8 text")) from None
+        except OSError as exc:
+            raise os_error(path, exc, "read") from None
         return df
     import pyarrow.parquet as pq
 
@@ -213,7 +222,10 @@ def _read_raw(path: Path) -> pd.DataFrame:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises several types for corrupt files
         raise DataError(f"{path}: cannot read Parquet file: {exc}") from exc
-    return table.to_pandas()
+    try:
+        return table.to_pandas()
+    except UnicodeDecodeError:  # a string column with bytes that are not UTF-8
+        raise DataError(f"{path}: a text column holds bytes that are not UTF-8") from None
 
 
 def _csv_header(path: Path) -> list[str] | None:
@@ -549,7 +561,7 @@ def _read_meta(folder: Path) -> dict[str, Any]:
     if not mp.is_file():
         raise DataError(f"{mp}: missing meta.toml; every log folder needs one (docs/log_format.md)")
     try:
-        meta = tomllib.loads(mp.read_text(encoding="utf-8"))
+        meta = tomllib.loads(read_text(mp))
     except tomllib.TOMLDecodeError as exc:
         raise DataError(f"{mp}: invalid TOML: {exc}") from exc
     fv = meta.get("format_version", FORMAT_VERSION)

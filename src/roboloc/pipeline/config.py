@@ -103,6 +103,8 @@ _SCHEMA: dict[str, Any] = {
     "sensors": ("strlist", SENSOR_TABLES),
     "seed": ("int", None),
     "on_nan": ("str", ("raise", "skip")),
+    "on_implausible": ("str", ("raise", "drop")),
+    "max_memory": ("str", None),
     "dims": ("int", (2, 3)),
     "tag_height": ("float", None),
     "noise_file": ("str", None),
@@ -145,6 +147,7 @@ _SCHEMA: dict[str, Any] = {
         "n_particles": ("int", _INT1),
         "resampler": ("str", ("systematic", "stratified", "residual", "multinomial")),
         "ess_threshold": ("float", _FRAC),
+        "regularize": ("bool", None),
     },
     "grid": {
         "resolution": ("float", _POS),
@@ -387,6 +390,7 @@ class ParticleConfig:
     n_particles: int
     resampler: str
     ess_threshold: float
+    regularize: bool = True
 
 
 @dataclass(frozen=True)
@@ -449,6 +453,12 @@ class RunConfig:
         control tables).
     seed : int
     on_nan : {"raise", "skip"}
+    on_implausible : {"raise", "drop"}
+        Implausible measurements (:mod:`roboloc.pipeline.plausibility`, docs/bad_input.md)
+        raise a DataError or are dropped and counted (default).
+    max_memory : str or None
+        Memory limit of the run (:func:`roboloc.limits.parse_size`); None = the
+        ``ROBOLOC_MAX_MEMORY`` environment variable, else 50 % of the RAM.
     dims : {2, 3} or None
         Position dimension of the state; None = the log's ``meta.toml`` ``dims`` (else 2).
     tag_height : float or None
@@ -474,6 +484,8 @@ class RunConfig:
     bias: BiasConfig
     sensor: Mapping[str, SensorConfig]
     backend: str = "auto"
+    on_implausible: str = "drop"
+    max_memory: str | None = None
     _raw: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
 
     # ---- construction ---------------------------------------------------------------------
@@ -517,8 +529,10 @@ class RunConfig:
         if path is not None:
             p = Path(path)
             where = str(p)
+            from roboloc.io.text import read_text
+
             try:
-                data = tomllib.loads(p.read_text(encoding="utf-8"))
+                data = tomllib.loads(read_text(p))
             except FileNotFoundError:
                 raise ConfigError(f"{p}: config file not found") from None
             except tomllib.TOMLDecodeError as exc:
@@ -569,6 +583,8 @@ class RunConfig:
             sensors=tuple(d["sensors"]),
             seed=d["seed"],
             on_nan=d["on_nan"],
+            on_implausible=d.get("on_implausible", "drop"),
+            max_memory=d.get("max_memory"),
             dims=dims,
             tag_height=d.get("tag_height"),
             noise_file=d.get("noise_file"),

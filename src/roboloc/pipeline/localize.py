@@ -29,9 +29,12 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError
 from roboloc.filters import run_filter
+from roboloc.io.atomic import check_output_folder
 from roboloc.io.estimate import Estimate, write_estimate
 from roboloc.io.log import Log, read_log
 from roboloc.io.modelspec import model_to_dict
+from roboloc.io.text import check_utf8
+from roboloc.limits import check_memory, grid_bytes, run_bytes
 from roboloc.models.augment import RangeBiasMotion
 from roboloc.pipeline.build import (
     BuildContext,
@@ -44,6 +47,7 @@ from roboloc.pipeline.build import (
 )
 from roboloc.pipeline.config import CONTROL_TABLES, MEASUREMENT_TABLES, RunConfig
 from roboloc.pipeline.noise import resolve_noise, table_ids
+from roboloc.pipeline.plausibility import check_log
 from roboloc.pipeline.prior import full_prior, position_prior
 
 __all__ = [
@@ -83,6 +87,10 @@ class RunPlan:
         Prior time passed to ``run_filter`` (None = the first stream time).
     u0 : ndarray or None
         Control held before the first control measurement (3-D inertial runs).
+    build_context : BuildContext
+        What the table builders were given (``roboloc.online`` converts live rows with it).
+    motion_kind : MotionKind
+        The resolved motion kind (its kind-specific table builders).
     """
 
     model: StateSpaceModel
@@ -97,6 +105,8 @@ class RunPlan:
     config: RunConfig
     t0: float | None = None
     u0: Array | None = field(default=None, repr=False)
+    build_context: Any = field(default=None, repr=False)
+    motion_kind: Any = field(default=None, repr=False)
 
 
 def resolve_dims(cfg: RunConfig, log: Log) -> int:
@@ -174,6 +184,29 @@ def _imu_bias_on(cfg: RunConfig, kind: str, applied: Sequence[str]) -> tuple[boo
     return True, "auto: no noise file"
 
 
+def _check_run_memory(cfg: RunConfig, filt: Any, stream: Stream, n: int, dims: int) -> None:
+    """Refuse a run whose kept moments, particles or grid would exceed the memory limit
+    (:mod:`roboloc.limits`), before the filter allocates them. ``filt`` None: the moments and
+    particles only (checked before the filter is built)."""
+    n_pf = cfg.particles.n_particles if cfg.filter == "pf" else 0
+    if filt is None:
+        check_memory(
+            f"run: {len(stream)} epochs x {n} states"
+            + (f" x {n_pf} particles (particles.n_particles)" if n_pf else ""),
+            run_bytes(len(stream), n, n_pf),
+            cfg.max_memory,
+        )
+        return
+    grid = getattr(filt, "grid", None)
+    if grid is not None:
+        cells = float(np.prod([float(v) for v in grid.shape]))
+        check_memory(
+            f"grid filter: {cells:.3g} cells at grid.resolution = {cfg.grid.resolution:g} m",
+            grid_bytes(cells, dims),
+            cfg.max_memory,
+        )
+
+
 def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = None) -> RunPlan:
     """Build the model, prior, stream and filter of a run, plus its layout (see ``docs/run.md``).
 
@@ -194,6 +227,16 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     """
     cfg = config
     dims = resolve_dims(cfg, log)
+    log, plaus = check_log(
+        log,
+        policy=cfg.on_implausible,
+        dims=dims,
+        tag_height=_tag_height(cfg, log),
+        tables=list(cfg.sensors) or None,
+    )
+    if plaus.tables_dropped and cfg.sensors:
+        left = [s for s in cfg.sensors if s not in plaus.tables_dropped]
+        cfg = cfg.with_overrides({"sensors": left})
     if cfg.grid.bounds is not None and len(cfg.grid.bounds) != dims:
         raise ConfigError(
             f"grid.bounds: expected {dims} [lo, hi] pairs for dims = {dims}, got "
@@ -203,6 +246,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     kind = resolve_motion(cfg, sensors, dims)
     present = list(sensors)
     sensors = drop_unused_controls(cfg, sensors, kind)
+    if noise_model is None and cfg.noise_file:
+        check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
     noise = resolve_noise(cfg, log, noise_model)
     imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.applied)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
@@ -249,7 +294,9 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     t_first = float(stream.times[0])
     pos, prior_kind, prior_t = position_prior(cfg.prior.kind, ctx, models)
     prior = full_prior(pos, names, ctx, t_first)
+    _check_run_memory(cfg, None, stream, len(names), dims)
     filt = build_filter(ctx, motion, models, prior)
+    _check_run_memory(cfg, filt, stream, len(names), dims)
     gate: dict[str, float] = {}
     for name in models:
         sc = cfg.sensor.get(name.split("/")[0])  # ctrv's gyro / odometry have no [sensor.*]
@@ -285,6 +332,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     }
     if math.isfinite(prior_t):
         resolved["prior_data_t"] = prior_t
+    resolved["plausibility"] = plaus.to_dict()
     logger.debug("planned run: %s", resolved)
     return RunPlan(
         model,
@@ -299,6 +347,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         cfg,
         t0,
         u0,
+        build_context=ctx,
+        motion_kind=kind,
     )
 
 
@@ -452,5 +502,6 @@ def run_from_cli(
     target = Path(out)
     if target.exists() and not overwrite:
         raise ConfigError(f"{target}: already exists; pass overwrite=True (--overwrite) to replace")
+    check_output_folder(target, what="--out")  # before the run, not after it
     est = localize(log_dir, cfg)
     return write_estimate(est, target, overwrite=overwrite)

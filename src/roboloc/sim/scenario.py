@@ -652,6 +652,12 @@ def _sensor(
     default_rate = {"imu": traj_rate, "qr": traj_rate}.get(kind, 10.0)
     rate = _rate(s, default_rate, traj_rate)
     dropout = s.number("dropout", 0.0, ge=0.0, le=1.0)
+    if dropout >= 1.0:
+        raise s.error(
+            "dropout",
+            "1.0 drops every measurement (the table would be empty); use a value below 1 or "
+            "remove the sensor",
+        )
     if kind == "imu":
         opts["accel_sigma"] = s.number("accel_sigma", 0.05, ge=0.0)
         opts["gyro_sigma"] = s.number("gyro_sigma", 0.005, ge=0.0)
@@ -733,6 +739,9 @@ def _calibrated_noise(top: _Table, base_dir: Path | None) -> dict[str, NoiseFami
         p = base_dir / p
     if not p.is_file():
         raise top.error("noise_model", f"noise-model file not found: {p}")
+    from roboloc.io.text import check_utf8
+
+    check_utf8(p)  # NoiseModel.load reads text without naming a bad byte's offset
     nm = NoiseModel.load(p)
     out: dict[str, NoiseFamily] = {}
     for kind in ("uwb_range", "uwb_tdoa", "rssi", "baro"):
@@ -741,6 +750,45 @@ def _calibrated_noise(top: _Table, base_dir: Path | None) -> dict[str, NoiseFami
             if isinstance(fam, NoiseFamily):
                 out[kind] = fam
     return out
+
+
+def _sim_duration(duration: float | None, tr: TrajectorySpec) -> float | None:
+    """Simulated time (s) as far as it is known before the trajectory is generated."""
+    p = tr.params
+    if duration is not None:
+        return float(duration)
+    if "duration" in p:
+        return float(p["duration"])
+    if "length" in p:
+        return float(p["length"]) / tr.speed
+    if tr.kind == "waypoints":
+        pts = np.asarray(p["points"], dtype=np.float64)
+        length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        return length / tr.speed + float(p.get("dwell", 0.0)) * len(pts)
+    return None
+
+
+def _check_memory(
+    file: str, duration: float | None, tr: TrajectorySpec, sensors: Mapping[str, SensorSpec]
+) -> None:
+    """Refuse a scenario whose simulation would need more memory than the limit
+    (:mod:`roboloc.limits`): duration x rates x streams, before anything is generated."""
+    from roboloc.limits import check_memory, simulation_bytes
+
+    dur = _sim_duration(duration, tr)
+    if dur is None:
+        return
+    streams: dict[str, tuple[float, int]] = {}
+    for kind, sp in sensors.items():
+        n = len(sp.options.get("anchors", sp.options.get("beacons", ()))) or 1
+        if kind == "uwb_tdoa":
+            n = max(n - 1, 1)
+        streams[kind] = (sp.rate_hz * (1.0 - sp.dropout), n)
+    check_memory(
+        f"{file}: simulating {dur:.6g} s (duration) at a trajectory rate of {tr.rate_hz:g} Hz"
+        f" with {len(sensors)} sensor(s)",
+        simulation_bytes(dur, tr.rate_hz, streams),
+    )
 
 
 def parse_scenario(
@@ -797,6 +845,7 @@ def parse_scenario(
             sensors[kind] = _sensor(kind, sub, world, dims, trajectory.rate_hz, calibrated)
         st.done()
     top.done()
+    _check_memory(file, duration, trajectory, sensors)
     return Scenario(
         name=name,
         world=world,
@@ -833,9 +882,11 @@ def load_scenario(path: str | Path) -> Scenario:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: scenario file not found")
+    from roboloc.io.text import read_text
+
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        data = tomllib.loads(read_text(p))
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
+        raise ConfigError(f"{p}: invalid TOML: {exc}") from None
     sc = parse_scenario(data, file=str(p), base_dir=p.parent)
     return Scenario(**{**sc.__dict__, "path": p})
