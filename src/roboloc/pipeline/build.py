@@ -16,6 +16,7 @@ Two registries replace if-chains:
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import numbers
@@ -151,9 +152,9 @@ class BuildContext:
     imu_bias: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
-    @property
+    @functools.cached_property
     def anchors(self) -> dict[str, Array]:
-        """Anchor positions by id."""
+        """Anchor positions by id (computed once per context)."""
         return anchor_xyz(self.log)
 
 
@@ -741,6 +742,7 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
         pc.resampler,
         pc.ess_threshold,
         angle_indices=tuple(getattr(motion, "angle_indices", ())),
+        regularize=bool(getattr(pc, "regularize", True)),
     )
 
 

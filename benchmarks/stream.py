@@ -1,0 +1,114 @@
+"""Latency and soak of the streaming session (issue 13, item 4): what `roboloc stream` costs.
+
+Usage::
+
+    python benchmarks/stream.py [--n 1000000] [--scenario benchmarks/long_ranges.toml]
+                                [--filter ekf] [--json out.json]
+
+Simulates the scenario (the 10^6-range log by default: 4 anchors at 10 Hz, 2-D), then feeds
+its first ``--n`` range rows one at a time to :class:`roboloc.online.StreamSession` (the code
+behind `roboloc stream`, without the JSON parsing) and reports:
+
+* latency: wall time per row (median, 99th percentile, max of per-row times) and the mean;
+* memory: the process's RSS sampled every 10 % of the rows (flat = no growth with n);
+* consistency: the fraction of position NEES values (against truth) inside the two-sided
+  95 % chi-square interval, per tenth of the run (bounded in time = no tenth collapses).
+
+The target of issue 13 is <= 50 us per measurement on 2 cores. Times are on a shared machine:
+the load average is printed with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from roboloc.online import StreamSession
+from roboloc.pipeline import RunConfig
+from roboloc.sim import load_scenario, simulate
+
+__all__ = ["main"]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1_000_000)
+    ap.add_argument("--scenario", default=str(REPO / "benchmarks" / "long_ranges.toml"))
+    ap.add_argument("--filter", default="ekf")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    log = simulate(load_scenario(a.scenario), 0)
+    df = log.tables["uwb_range"]
+    n = min(a.n, len(df))
+    t, ids, r = (
+        df["t"].to_numpy()[:n],
+        df["anchor_id"].astype(str).tolist()[:n],
+        df["range_m"].to_numpy()[:n],
+    )
+    truth = log.truth
+    cfg = RunConfig.load(overrides={"sensors": ["uwb_range"], "filter": a.filter})
+    session = StreamSession(log, cfg, window_s=0.5, warmup_s=1.0)
+    per_row = np.empty(n)
+    rss = []
+    nees = np.full(n, np.nan)
+    tt, tx, ty = (truth[c].to_numpy() for c in ("t", "x", "y"))
+    step = max(n // 10, 1)
+    for k in range(n):
+        row = {"table": "uwb_range", "t": float(t[k]), "anchor_id": ids[k], "range_m": float(r[k])}
+        t0 = time.perf_counter()
+        out = session.feed(row)
+        per_row[k] = time.perf_counter() - t0
+        if out:
+            e = out[-1]
+            j = int(np.clip(np.searchsorted(tt, e.t), 0, tt.size - 1))
+            if tt[j] == e.t:
+                err = e.position - np.array([tx[j], ty[j]])
+                try:
+                    nees[k] = float(err @ np.linalg.solve(e.position_cov, err))
+                except np.linalg.LinAlgError:
+                    pass
+        if k % step == 0:
+            rss.append((k, _rss_mb()))
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 2)
+    tenths = []
+    for part in np.array_split(nees, 10):
+        v = part[np.isfinite(part)]
+        tenths.append(float(np.mean((v >= lo) & (v <= hi))) if v.size else float("nan"))
+    report = {
+        "n_rows": n,
+        "filter": a.filter,
+        "load_average": os.getloadavg(),
+        "latency_us": {
+            "mean": float(per_row.mean() * 1e6),
+            "median": float(np.median(per_row) * 1e6),
+            "p99": float(np.percentile(per_row, 99) * 1e6),
+            "max": float(per_row.max() * 1e6),
+        },
+        "rss_mb": rss,
+        "nees_in_95_per_tenth": tenths,
+        "counts": session.counts.as_dict(),
+    }
+    print(json.dumps(report, indent=2))
+    if a.json:
+        Path(a.json).write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""``roboloc stream``: JSON lines of measurements in on stdin, estimates out on stdout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["register"]
+
+
+def stream(
+    setup: Annotated[
+        Path,
+        typer.Option(
+            "--setup",
+            metavar="LOG_DIR",
+            help="Log folder whose meta.toml and anchors.csv describe the set-up.",
+        ),
+    ],
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", show_default="none", help="Run config TOML (as for run)."),
+    ] = None,
+    filter: Annotated[
+        str | None,
+        typer.Option("--filter", show_default="ekf", help="kf, ekf, ukf, grid or pf."),
+    ] = None,
+    sensors: Annotated[
+        str | None,
+        typer.Option("--sensors", show_default="every table that arrives", help="Tables to use."),
+    ] = None,
+    noise: Annotated[
+        Path | None, typer.Option("--noise", show_default="built-in", help="Noise-model TOML.")
+    ] = None,
+    window: Annotated[
+        float,
+        typer.Option(
+            "--window",
+            help="Reordering window, s (late rows within it are "
+            "applied at their time; older ones dropped).",
+        ),
+    ] = 0.5,
+    warmup: Annotated[
+        float, typer.Option("--warmup", help="Seconds of rows buffered to plan the run.")
+    ] = 1.0,
+) -> None:
+    """Localize live: one JSON object per line on stdin, one estimate per line on stdout.
+
+    An input line is a row of a log table plus its name, e.g.
+    {"table": "uwb_range", "t": 12.3, "anchor_id": "A1", "range_m": 4.21}.
+    An output line holds t, position, position_sd, position_cov, sensor, accepted and
+    reordered. A malformed line is reported on stderr with its line number and skipped; at
+    the end the counts (accepted, reordered, dropped late, malformed, gated) go to stderr.
+
+    Example: roboloc stream --setup lab < rows.jsonl > estimates.jsonl
+    """
+    import json
+    import sys
+
+    from roboloc.errors import DataError
+    from roboloc.online import StreamSession
+    from roboloc.pipeline import RunConfig
+
+    overrides = {
+        "filter": filter,
+        "sensors": None if sensors is None else [s.strip() for s in sensors.split(",")],
+        "noise_file": None if noise is None else str(noise),
+    }
+    session = StreamSession(
+        setup, RunConfig.load(config, overrides=overrides), window_s=window, warmup_s=warmup
+    )
+    out = sys.stdout
+
+    def write(estimates: list) -> None:
+        for e in estimates:
+            out.write(json.dumps(e.as_dict()) + "\n")
+        if estimates:
+            out.flush()
+
+    for lineno, line in enumerate(sys.stdin, start=1):
+        if not line.strip():
+            continue
+        try:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as exc:
+                session.counts.rows += 1
+                session.counts.malformed += 1
+                raise DataError(f"not JSON ({exc.msg} at column {exc.colno})") from None
+            write(session.feed(row))
+        except DataError as exc:
+            print(f"roboloc: stdin line {lineno}: {exc}; skipped", file=sys.stderr)
+    write(session.close())
+    counts = session.counts.as_dict()
+    print(
+        "roboloc: stream: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items()),
+        file=sys.stderr,
+    )
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``stream`` to ``app``."""
+    app.command()(stream)
