@@ -21,6 +21,7 @@ the load average is printed with them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import time
@@ -79,10 +80,8 @@ def main(argv: list[str] | None = None) -> dict:
             j = int(np.clip(np.searchsorted(tt, e.t), 0, tt.size - 1))
             if tt[j] == e.t:
                 err = e.position - np.array([tx[j], ty[j]])
-                try:
+                with contextlib.suppress(np.linalg.LinAlgError):
                     nees[k] = float(err @ np.linalg.solve(e.position_cov, err))
-                except np.linalg.LinAlgError:
-                    pass
         if k % step == 0:
             rss.append((k, _rss_mb()))
     lo, hi = stats.chi2.ppf([0.025, 0.975], 2)
