@@ -28,5 +28,8 @@ def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
     cmds = [b.strip() for b in _blocks("bash")]
     assert len(cmds) == 2
     assert "roboloc demo" in cmds[0]
-    ci = (REPO / ".ci" / "run").read_text(encoding="utf-8")
+    ci = (REPO / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+    # the README's test command is one line of .ci/run, word for word; the lines before it
+    # only install Debian packages that tests need (and skip without)
     assert cmds[1] in ci
+    assert ci[-1] == cmds[1]
