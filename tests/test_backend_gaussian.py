@@ -26,6 +26,7 @@ from roboloc.errors import ConfigError, NumericalError
 from roboloc.filters.backends import BACKENDS, select_backend
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter
+from roboloc.filters.robust import StudentT as RobustT
 from roboloc.filters.run import run_filter
 from roboloc.filters.ukf import UnscentedKalmanFilter
 from roboloc.models import (
@@ -295,6 +296,57 @@ def test_gating_and_nan_skipping_equal_reference(case: Any, filt: Any) -> None:
     assert_same(ref, fast)
     assert fast.n_skipped and sum(fast.n_skipped.values()) > 0
     assert sum(fast.n_gated.values()) > 0, "the 0.5 gates should reject some updates"
+
+
+def _with_outliers(stream: Stream, every: int, size: float) -> Stream:
+    """Every ``every``-th measurement (not a control) pushed by +``size`` (NLOS-like)."""
+    out = []
+    for i, ms in enumerate(stream):
+        z = np.array(ms.z, dtype=np.float64)
+        if i % every == 3 and ms.sensor not in ("imu", "odometry", "wheels", "vel"):
+            z = z + size
+        out.append(Measurement(ms.t, ms.sensor, z))
+    return Stream(out)
+
+
+ROBUST = {
+    "uwb": RobustT(3.0, 8),
+    "tdoa": RobustT(4.0, 5),
+    "qr": RobustT(2.5, 6),
+    "rssi": RobustT(5.0, 4),
+    "baro": RobustT(3.0, 3),
+}
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_robust_student_t_equals_reference(case: Any, kind: str) -> None:
+    """The Student-t (VB) update on every compiled sensor kind, with NLOS-like outliers and
+    a gate: both paths equal to 1e-9, and the outliers really got weights < 1."""
+    _name, model, prior, stream, _ = case
+    filt = (ExtendedKalmanFilter if kind == "ekf" else UnscentedKalmanFilter)(robust=ROBUST)
+    bad = _with_outliers(stream, 7, 0.8)
+    gate = {s: 0.9999 for s in list(model.sensors)[1::2]}
+    ref, fast = both(filt, model, prior, bad, gate_prob=gate)
+    assert_same(ref, fast)
+    plain = run_filter(
+        (ExtendedKalmanFilter if kind == "ekf" else UnscentedKalmanFilter)(),
+        model,
+        prior,
+        bad,
+        backend="compiled",
+        gate_prob=gate,
+    )
+    assert np.max(np.abs(plain.mean - fast.mean)) > 1e-6, "the robust update changed nothing"
+
+
+def test_robust_kf_equals_reference() -> None:
+    model, x0, rates, _ = _cv3()
+    lin = {k: s for k, s in model.sensors.items() if s.is_linear}
+    m = StateSpaceModel(model.motion, lin)
+    r = {k: v for k, v in rates.items() if k in lin}
+    stream = _with_outliers(simulate(m, x0, r, 30, 0.1, 3), 5, 1.5)
+    ref, fast = both(KalmanFilter(robust={"qr": RobustT(3.0)}), m, prior_for(x0), stream)
+    assert_same(ref, fast)
 
 
 def test_linear_kf_equals_reference() -> None:

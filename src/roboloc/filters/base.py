@@ -48,6 +48,12 @@ class UpdateInfo:
         normaliser for particle / grid filters).
     accepted : bool
         False when the measurement was gated out.
+    weight : float
+        Noise precision scale lambda of a robust (Student-t) update: the update used
+        R / lambda (1.0 for the plain Gaussian update; :mod:`roboloc.filters.robust`).
+    jitter : float
+        Added to the diagonal of S (and so of R) because S was not positive definite
+        (0.0 normally; :func:`roboloc.filters.robust.guarded_cholesky`).
     """
 
     innovation: Array
@@ -55,6 +61,8 @@ class UpdateInfo:
     nis: float
     loglik: float
     accepted: bool = True
+    weight: float = 1.0
+    jitter: float = 0.0
 
 
 class BayesFilter:

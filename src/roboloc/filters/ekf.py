@@ -31,6 +31,7 @@ from roboloc.filters.kalman import (
     _sym,
     _wrap_entries,
 )
+from roboloc.filters.robust import StudentT
 from roboloc.models.base import numerical_jacobian
 
 __all__ = ["ExtendedKalmanFilter"]
@@ -63,6 +64,7 @@ class ExtendedKalmanFilter(_GaussianFilter):
     smoothable = True
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.jacobian not in _JACOBIANS:
             raise ConfigError(
                 f"jacobian: expected one of {list(_JACOBIANS)}, got {self.jacobian!r}"
@@ -138,11 +140,15 @@ class ExtendedKalmanFilter(_GaussianFilter):
         z: Array,
         rng: np.random.Generator | None = None,
         gate: float | None = None,
+        *,
+        robust: StudentT | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
         """Measurement update with ``z (m,)``.
 
         y = residual(z, h(m)), H = dh/dx at m, then the Joseph-form Kalman update (eq. 23, 24
         generalised). With ``gate``, NIS > gate returns the belief unchanged (accepted=False).
+        With ``robust``, the Student-t (VB) update with R / lambda
+        (:mod:`roboloc.filters.robust`).
         """
         m = int(sensor.dim)
         z_ = as_vector(z, "z", m)
@@ -151,5 +157,5 @@ class ExtendedKalmanFilter(_GaussianFilter):
         R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
-        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z")
+        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z", robust)
         return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

@@ -21,6 +21,7 @@ from roboloc.errors import ConfigError
 from roboloc.filters.base import UpdateInfo
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import _linearized_update, _residual_fn, _shaped, _sym
+from roboloc.filters.robust import StudentT
 from roboloc.models.inertial3d import skew, so3_exp, so3_log
 
 __all__ = ["ErrorStateEKF"]
@@ -68,8 +69,10 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         z: Array,
         rng: np.random.Generator | None = None,
         gate: float | None = None,
+        *,
+        robust: StudentT | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
-        """Error-state update (see the class docstring); gated like the EKF."""
+        """Error-state update (see the class docstring); gated (and robust) like the EKF."""
         m = int(sensor.dim)
         z_ = as_vector(z, "z", m)
         x = belief.mean
@@ -79,7 +82,7 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
         zero = np.zeros_like(x)
-        dx, cov, info = _linearized_update(zero, belief.cov, H, R, y, gate, "z")
+        dx, cov, info = _linearized_update(zero, belief.cov, H, R, y, gate, "z", robust)
         if not info.accepted:
             return belief, info
         i0, i1 = self.attitude

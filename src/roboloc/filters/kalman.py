@@ -14,7 +14,7 @@ angle wrapping) are shared by the EKF and the UKF.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,6 +26,7 @@ from roboloc.core.validate import as_covariance, as_matrix, as_vector
 from roboloc.core.validate import wrap_angle as _wrap
 from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.base import BayesFilter, UpdateInfo
+from roboloc.filters.robust import DivergenceCheck, StudentT, guarded_cholesky
 
 __all__ = ["KalmanFilter", "kf_predict", "kf_update"]
 
@@ -99,30 +100,44 @@ def _residual_fn(sensor: Any) -> Residual | None:
     return r if callable(r) else None
 
 
-def _cho(S: Array, name: str) -> tuple[Array, bool]:
-    """Cholesky factor of the innovation covariance; NumericalError if not PD."""
-    try:
-        return sla.cho_factor(S, lower=True, check_finite=False)
-    except (np.linalg.LinAlgError, sla.LinAlgError):
+def _cho(S: Array, name: str) -> tuple[tuple[Array, bool], float]:
+    """Guarded Cholesky factor of the innovation covariance and the jitter it needed
+    (:func:`~roboloc.filters.robust.guarded_cholesky`); NumericalError if it still fails."""
+    cho, jitter = guarded_cholesky(S)
+    if cho is None:
         lo = float(np.linalg.eigvalsh(S)[0]) if np.all(np.isfinite(S)) else float("nan")
         raise NumericalError(
             f"{name}: innovation covariance S is not positive definite (smallest eigenvalue "
             f"{lo:.3g}); check R and the predicted covariance"
-        ) from None
+        )
+    return cho, jitter
 
 
-def _innovation_stats(y: Array, S: Array, name: str) -> tuple[tuple[Array, bool], float, float]:
-    """Cholesky of S, NIS y' S^-1 y and log N(y; 0, S)."""
-    cho = _cho(S, name)
+def _innovation_stats(
+    y: Array, S: Array, name: str
+) -> tuple[tuple[Array, bool], float, float, float]:
+    """Cholesky of S (guarded), NIS y' S^-1 y, log N(y; 0, S) and the jitter used."""
+    cho, jitter = _cho(S, name)
     nis = float(y @ sla.cho_solve(cho, y, check_finite=False))
     logdet = 2.0 * float(np.sum(np.log(np.diag(cho[0]))))
     loglik = -0.5 * (nis + logdet + y.shape[0] * _LOG_2PI)
-    return cho, nis, loglik
+    return cho, nis, loglik, jitter
 
 
 def _check_posterior(mean: Array, cov: Array, name: str) -> None:
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         raise NumericalError(f"{name}: the update produced a non-finite mean or covariance")
+
+
+def _robust_noise(
+    y: Array, Szz: Array, R: Array, jitter: float, robust: StudentT | None
+) -> tuple[Array, float]:
+    """The noise covariance an update uses, R / lambda + jitter I, and lambda."""
+    lam = 1.0 if robust is None else robust.weight(y, Szz, R)
+    Ru = R if lam == 1.0 else R / lam
+    if jitter > 0.0:
+        Ru = Ru + jitter * np.eye(R.shape[0])
+    return Ru, lam
 
 
 def _linearized_update(
@@ -133,47 +148,63 @@ def _linearized_update(
     y: Array,
     gate: float | None,
     name: str = "update",
+    robust: StudentT | None = None,
 ) -> tuple[Array, Array, UpdateInfo]:
     """Kalman update from the innovation ``y`` with a (linearised) ``H``, Joseph form.
 
     eq. 18 / 23 generalised: S = H P H^T + R, K = P H^T S^-1, m' = m + K y;
-    eq. 24 in Joseph form: P' = (I - K H) P (I - K H)^T + K R K^T.
+    eq. 24 in Joseph form: P' = (I - K H) P (I - K H)^T + K R K^T. NIS, gate and the recorded
+    S use the nominal R; with ``robust`` the update itself uses R / lambda
+    (:mod:`roboloc.filters.robust`).
     """
     PHt = cov @ H.T
-    S = _sym(H @ PHt + R)
-    cho, nis, loglik = _innovation_stats(y, S, name)
+    Szz = H @ PHt
+    S = _sym(Szz + R)
+    cho, nis, loglik, jit = _innovation_stats(y, S, name)
     if gate is not None and nis > gate:
-        return mean, cov, UpdateInfo(y, S, nis, loglik, False)
+        return mean, cov, UpdateInfo(y, S, nis, loglik, False, jitter=jit)
+    Ru, lam = _robust_noise(y, _sym(Szz), R, jit, robust)
+    if lam != 1.0 or jit > 0.0:
+        cho, _ = _cho(_sym(Szz + Ru), name)
     K = sla.cho_solve(cho, PHt.T, check_finite=False).T  # (n, m)
     new_mean = mean + K @ y
     IKH = np.eye(mean.shape[0]) - K @ H
-    new_cov = _sym(IKH @ cov @ IKH.T + K @ R @ K.T)
+    new_cov = _sym(IKH @ cov @ IKH.T + K @ Ru @ K.T)
     _check_posterior(new_mean, new_cov, name)
-    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True)
+    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True, lam, jit)
 
 
 def _gain_update(
     mean: Array,
     cov: Array,
     Pxz: Array,
-    S: Array,
+    Szz: Array,
+    R: Array,
     y: Array,
     gate: float | None,
     name: str = "update",
+    robust: StudentT | None = None,
 ) -> tuple[Array, Array, UpdateInfo]:
-    """Kalman update from the cross covariance ``Pxz (n, m)`` and ``S`` (sigma-point form).
+    """Kalman update from the cross covariance ``Pxz (n, m)``, the predicted-measurement
+    covariance ``Szz`` and the noise ``R`` (sigma-point form).
 
-    K = Pxz S^-1, m' = m + K y, P' = P - K S K^T.
+    S = Szz + R, K = Pxz S^-1, m' = m + K y, P' = P - K S K^T (with ``robust``, S and K from
+    R / lambda; NIS, gate and the recorded S from the nominal R).
     """
-    S = _sym(S)
-    cho, nis, loglik = _innovation_stats(y, S, name)
+    S = _sym(Szz + R)
+    cho, nis, loglik, jit = _innovation_stats(y, S, name)
     if gate is not None and nis > gate:
-        return mean, cov, UpdateInfo(y, S, nis, loglik, False)
+        return mean, cov, UpdateInfo(y, S, nis, loglik, False, jitter=jit)
+    Ru, lam = _robust_noise(y, _sym(Szz), R, jit, robust)
+    Su = S
+    if lam != 1.0 or jit > 0.0:
+        Su = _sym(Szz + Ru)
+        cho, _ = _cho(Su, name)
     K = sla.cho_solve(cho, Pxz.T, check_finite=False).T
     new_mean = mean + K @ y
-    new_cov = _sym(cov - K @ S @ K.T)
+    new_cov = _sym(cov - K @ Su @ K.T)
     _check_posterior(new_mean, new_cov, name)
-    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True)
+    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True, lam, jit)
 
 
 def _predict_linear(
@@ -188,8 +219,59 @@ def _predict_linear(
     return m, P, PFt
 
 
+def _robust_table(value: Any) -> tuple[tuple[str, StudentT], ...]:
+    """``robust=`` as a tuple of (sensor name or kind, StudentT) pairs, validated."""
+    if value is None:
+        return ()
+    items = value.items() if isinstance(value, Mapping) else value
+    out: list[tuple[str, StudentT]] = []
+    for item in items:
+        try:
+            key, spec = item
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"robust: expected a mapping sensor name (or kind) -> StudentT, got {value!r}"
+            ) from None
+        if not isinstance(spec, StudentT):
+            raise ConfigError(
+                f"robust[{key!r}]: expected a StudentT, got {type(spec).__name__} {spec!r}"
+            )
+        out.append((str(key), spec))
+    return tuple(out)
+
+
+@dataclass(frozen=True, kw_only=True)
 class _GaussianFilter(BayesFilter):
-    """``initialize`` / ``summary`` shared by the Gaussian (Kalman-type) filters."""
+    """``initialize`` / ``summary`` / ``step`` shared by the Gaussian (Kalman-type) filters.
+
+    Parameters (keyword only, every Gaussian filter)
+    ------------------------------------------------
+    robust : mapping sensor name or kind -> StudentT, optional
+        Student-t (variational Bayes) updates for these sensors
+        (:mod:`roboloc.filters.robust`); a key is a full sensor name (``"uwb_range/A1"``) or
+        the kind before the ``/`` (``"uwb_range"``). Others get the plain Gaussian update.
+    divergence : DivergenceCheck or None
+        The divergence checks :func:`~roboloc.filters.run.run_filter` applies after each
+        epoch (None = none); default: the windowed NIS test, reported only.
+    """
+
+    robust: Any = ()
+    divergence: DivergenceCheck | None = field(default_factory=DivergenceCheck)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "robust", _robust_table(self.robust))
+        if self.divergence is not None and not isinstance(self.divergence, DivergenceCheck):
+            raise ConfigError(
+                f"divergence: expected a DivergenceCheck or None, got {self.divergence!r}"
+            )
+
+    def robust_for(self, name: str) -> StudentT | None:
+        """The Student-t spec of sensor ``name`` (full name first, then its kind), or None."""
+        table = dict(self.robust)
+        spec = table.get(name)
+        if spec is None:
+            spec = table.get(name.split("/", 1)[0])
+        return spec
 
     def initialize(self, prior: Any, rng: np.random.Generator | None = None) -> Gaussian:
         """Belief at t0 from a :class:`Gaussian` or a ``(mean (n,), cov (n, n))`` tuple."""
@@ -209,9 +291,24 @@ class _GaussianFilter(BayesFilter):
         rng: np.random.Generator,
         gates: Mapping[str, float] | None = None,
     ) -> tuple[Any, Array | None, Any, list[UpdateInfo]]:
-        """:meth:`BayesFilter.step`, then the motion model's angle states are wrapped to
-        [-pi, pi) in the posterior mean (an update can push a heading across the cut)."""
-        predicted, cross, post, infos = super().step(belief, motion, u, dt, updates, rng, gates)
+        """:meth:`BayesFilter.step` with each sensor's robust spec (:meth:`robust_for`), then
+        the motion model's angle states are wrapped to [-pi, pi) in the posterior mean (an
+        update can push a heading across the cut)."""
+        if dt > 0.0:
+            predicted, cross = self.predict(belief, motion, u, dt, rng)
+        else:
+            predicted, cross = belief, None
+        post = predicted
+        infos: list[UpdateInfo] = []
+        for name, sensor, z in updates:
+            gate = gates.get(name) if gates else None
+            spec = self.robust_for(name) if self.robust else None
+            if spec is None:
+                post, info = self.update(post, sensor, z, rng, gate)
+            else:
+                upd: Any = self.update  # KF / EKF / UKF / ESKF take robust=
+                post, info = upd(post, sensor, z, rng, gate, robust=spec)
+            infos.append(info)
         idx = tuple(getattr(motion, "angle_indices", ()))
         if idx and updates:
             post = Gaussian.trusted(_wrap_entries(post.mean, idx), post.cov)
@@ -362,8 +459,11 @@ class KalmanFilter(_GaussianFilter):
         z: Array,
         rng: np.random.Generator | None = None,
         gate: float | None = None,
+        *,
+        robust: StudentT | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
-        """Measurement update with ``z (m,)``; gated out (belief unchanged) if NIS > gate."""
+        """Measurement update with ``z (m,)``; gated out (belief unchanged) if NIS > gate;
+        a Student-t (VB) update with ``robust`` (:mod:`roboloc.filters.robust`)."""
         _require_linear(sensor, "sensor")
         n = belief.dim
         m = int(sensor.dim)
@@ -374,5 +474,5 @@ class KalmanFilter(_GaussianFilter):
         zhat = _shaped(np.atleast_1d(sensor.h(belief.mean)), "sensor.h(x)", (m,))
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
-        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z")
+        mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z", robust)
         return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

@@ -26,16 +26,27 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
+from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
-from roboloc.core.result import FilterResult, SensorTrace
+from roboloc.core.result import FilterResult, RunEvent, SensorTrace
 from roboloc.core.schedule import Schedule, compile_stream, numerical_error_at
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownSensorError
 from roboloc.filters.backends import select_backend
 from roboloc.filters.base import BayesFilter, UpdateInfo
+from roboloc.filters.robust import (
+    DivergenceCheck,
+    Reinit,
+    divergence_hits,
+    numerical_events,
+    repair_covariance,
+)
 from roboloc.rng import SeedLike, as_generator
 
-__all__ = ["KEEP", "gate_thresholds", "kept_stacks", "run_filter"]
+__all__ = ["KEEP", "MAX_RECOVERIES", "gate_thresholds", "kept_stacks", "run_filter"]
+
+MAX_RECOVERIES = 20
+"""At most this many re-initialisations per run; later divergences are reported only."""
 
 KEEP: dict[str, tuple[bool, bool]] = {
     "all": (True, True),
@@ -98,6 +109,7 @@ def run_filter(
     gate_prob: Mapping[str, float] | None = None,
     backend: str = "auto",
     keep: str = "all",
+    reinit: Reinit | None = None,
 ) -> FilterResult:
     """Run ``filt`` over ``stream`` and return the time-stacked result.
 
@@ -133,6 +145,13 @@ def run_filter(
         stack not kept has 0 rows, ``(0, n)`` / ``(0, n, n)``; the reference path and the
         Gaussian backend never allocate it (other backends' stacks are dropped after the run).
         Everything kept is identical to ``keep="all"``.
+    reinit : callable, optional
+        ``reinit(t, recent) -> Gaussian | None`` (:data:`~roboloc.filters.robust.Reinit`):
+        when the filter's ``divergence`` check (:class:`~roboloc.filters.robust.DivergenceCheck`,
+        Gaussian filters) fires at an epoch, the run restarts after it from the belief this
+        returns, from the measurements of the last ``reinit_window`` s (a ``recovery``
+        event); default: the check's own ``reinit``. Without one a divergence is reported
+        (a ``divergence`` event and a warning) and the run goes on.
 
     Returns
     -------
@@ -171,12 +190,20 @@ def run_filter(
             f"t={t_first:.6f} s"
         )
     u = None if u0 is None else np.asarray(u0, dtype=np.float64)
-    if choice.runner is None:
-        res = _run_reference(filt, model, belief, sched, gen, gates, t_prev, u, keep)
-    else:
+
+    def segment(sub: Schedule, start: Any, tp: float, uu: Any) -> FilterResult:
+        if choice.runner is None:
+            b = start if start is belief else filt.initialize(start, gen)
+            return _run_reference(filt, model, b, sub, gen, gates, tp, uu, keep)
         kw: dict[str, Any] = {"keep": keep} if _takes_keep(choice.runner) else {}
-        res = choice.runner(filt, model, prior, sched, rng=gen, gates=gates, t0=t_prev, u0=u, **kw)
-        res = _drop_stacks(res, keep_pred, keep_cross)
+        r = choice.runner(filt, model, start, sub, rng=gen, gates=gates, t0=tp, u0=uu, **kw)
+        return _drop_stacks(r, keep_pred, keep_cross)
+
+    res = segment(sched, belief if choice.runner is None else prior, t_prev, u)
+    check = getattr(filt, "divergence", None)
+    if isinstance(check, DivergenceCheck):
+        fn = reinit if reinit is not None else check.reinit
+        res = _monitored(res, sched, check, fn, segment, u, int(model.dim))
     log.debug(
         "%s: %d epochs on backend %s in %.3f s%s",
         type(filt).__name__,
@@ -246,6 +273,9 @@ def _run_reference(
     ess = np.full(T, np.nan) if stochastic else None
     resampled = np.zeros(T, dtype=bool) if stochastic else None
     rec: dict[str, dict[str, list[Any]]] = {}
+    gaussian = isinstance(belief, Gaussian)
+    jit = np.zeros(sched.upd_sensor.shape[0])
+    rep = np.zeros(T, dtype=np.bool_)
 
     start = time.perf_counter()
     ptr, usens, uz = sched.upd_ptr, sched.upd_sensor, sched.upd_z
@@ -264,6 +294,13 @@ def _run_reference(
         except NumericalError as exc:
             j = None if updates.current < 0 else lo + updates.current
             raise numerical_error_at(sched, k, j, exc) from exc
+        if gaussian:
+            P, fixed = repair_covariance(belief.cov)
+            if fixed:
+                belief = Gaussian.trusted(belief.mean, P)
+                rep[k] = True
+            for j, info in zip(range(lo, hi), infos, strict=True):
+                jit[j] = info.jitter
         row = int(sched.ctrl_row[k])
         if row >= 0:
             u = sched.control(row).copy()
@@ -294,6 +331,7 @@ def _run_reference(
         n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
+        events=numerical_events(sched, jit, rep) if gaussian else (),
     )
 
 
@@ -322,3 +360,188 @@ def _stack(r: dict[str, list[Any]]) -> SensorTrace:
         loglik=np.asarray(r["loglik"], dtype=np.float64),
         accepted=np.asarray(r["accepted"], dtype=bool),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# divergence checks and re-initialisation
+# --------------------------------------------------------------------------------------------
+
+
+def _sub_schedule(sched: Schedule, k1: int) -> Schedule:
+    """The schedule of epochs ``k1 ..`` (rows renumbered from 0)."""
+    lo = int(sched.upd_ptr[k1])
+    return dataclasses.replace(
+        sched,
+        t=sched.t[k1:],
+        epoch_pos=sched.epoch_pos[k1:],
+        upd_ptr=sched.upd_ptr[k1:] - lo,
+        upd_sensor=sched.upd_sensor[lo:],
+        upd_pos=sched.upd_pos[lo:],
+        upd_z=sched.upd_z[lo:],
+        ctrl_row=sched.ctrl_row[k1:],
+    )
+
+
+def _held_control(sched: Schedule, k: int, u0: Any) -> Any:
+    """The control input held after epoch ``k`` (the last control at or before it)."""
+    rows = sched.ctrl_row[: k + 1]
+    hit = np.flatnonzero(rows >= 0)
+    return u0 if hit.size == 0 else sched.control(int(rows[hit[-1]])).copy()
+
+
+def _recent(sched: Schedule, k: int, window: float) -> list[tuple[str, Any]]:
+    """``(sensor name, z)`` of the updates of epochs within ``window`` s up to epoch ``k``."""
+    t = sched.t
+    k0 = int(np.searchsorted(t, float(t[k]) - window, side="left"))
+    lo, hi = int(sched.upd_ptr[k0]), int(sched.upd_ptr[k + 1])
+    names, dims = sched.sensor_names, sched.sensor_dims
+    return [
+        (names[s], sched.upd_z[j, : int(dims[s])].copy())
+        for j, s in zip(range(lo, hi), sched.upd_sensor[lo:hi].tolist(), strict=True)
+    ]
+
+
+def _cut(res: FilterResult, k: int, g: Gaussian | None) -> FilterResult:
+    """Rows 0..k of ``res`` (row k's filtered moments replaced by ``g`` when given)."""
+    mean, cov = res.mean[: k + 1].copy(), res.cov[: k + 1].copy()
+    if g is not None:
+        mean[k], cov[k] = g.mean, g.cov
+    traces = {}
+    for name, tr in res.traces.items():
+        sel = tr.row <= k
+        traces[name] = SensorTrace(
+            t=tr.t[sel],
+            row=tr.row[sel],
+            innovation=tr.innovation[sel],
+            S=tr.S[sel],
+            nis=tr.nis[sel],
+            loglik=tr.loglik[sel],
+            accepted=tr.accepted[sel],
+        )
+    return dataclasses.replace(
+        res,
+        t=res.t[: k + 1],
+        mean=mean,
+        cov=cov,
+        mean_pred=res.mean_pred[: k + 1],
+        cov_pred=res.cov_pred[: k + 1],
+        cross=res.cross[: k + 1],
+        traces=traces,
+        ess=None if res.ess is None else res.ess[: k + 1],
+        resampled=None if res.resampled is None else res.resampled[: k + 1],
+        events=tuple(e for e in res.events if e.row <= k),
+    )
+
+
+def _merge(pieces: list[tuple[int, FilterResult]], extra: list[RunEvent]) -> FilterResult:
+    """One result from consecutive pieces ``(first row, result)`` plus ``extra`` events."""
+    if len(pieces) == 1 and not extra:
+        return pieces[0][1]
+    first = pieces[0][1]
+    rs = [r for _, r in pieces]
+
+    def cat(name: str) -> Any:
+        return np.concatenate([getattr(r, name) for r in rs], axis=0)
+
+    traces: dict[str, dict[str, list[Any]]] = {}
+    for off, r in pieces:
+        for name, tr in r.traces.items():
+            d = traces.setdefault(name, {f: [] for f in _TRACE_FIELDS})
+            for f in _TRACE_FIELDS:
+                v = getattr(tr, f)
+                d[f].append(v + off if f == "row" else v)
+    merged = {
+        name: SensorTrace(**{f: np.concatenate(d[f], axis=0) for f in _TRACE_FIELDS})
+        for name, d in traces.items()
+    }
+    events = [
+        dataclasses.replace(e, row=e.row + off) for off, r in pieces for e in r.events
+    ] + list(extra)
+    order = {"numerical": 0, "covariance_floor": 0, "weight_collapse": 0}
+    events.sort(key=lambda e: (e.row, order.get(e.kind, 1 if e.kind == "divergence" else 2)))
+    return dataclasses.replace(
+        first,
+        t=cat("t"),
+        mean=cat("mean"),
+        cov=cat("cov"),
+        mean_pred=cat("mean_pred"),
+        cov_pred=cat("cov_pred"),
+        cross=cat("cross"),
+        traces=merged,
+        ess=None if first.ess is None else cat("ess"),
+        resampled=None if first.resampled is None else cat("resampled"),
+        runtime_s=float(sum(r.runtime_s for r in rs)),
+        events=tuple(events),
+    )
+
+
+_TRACE_FIELDS = ("t", "row", "innovation", "S", "nis", "loglik", "accepted")
+
+
+def _monitored(
+    res: FilterResult,
+    sched: Schedule,
+    check: DivergenceCheck,
+    reinit: Reinit | None,
+    segment: Any,
+    u0: Any,
+    n: int,
+) -> FilterResult:
+    """Apply ``check`` to a run; re-initialise with ``reinit`` (restarting the run after the
+    epoch of the divergence) at most :data:`MAX_RECOVERIES` times."""
+    thr = check.thresholds(int(np.max(sched.sensor_dims, initial=1)))
+    pieces: list[tuple[int, FilterResult]] = []
+    extra: list[RunEvent] = []
+    off, sub, cur, n_rec = 0, sched, res, 0
+    while True:
+        restart: tuple[int, Gaussian] | None = None
+        for k, why in divergence_hits(cur, sub, check, thr):
+            kg = off + k
+            t = float(sched.t[kg])
+            g = None
+            if reinit is not None and n_rec < MAX_RECOVERIES:
+                recent = _recent(sched, kg, float(check.reinit_window))
+                g = reinit(t, recent)
+                if g is not None and (g.dim != n or not np.all(np.isfinite(g.cov))):
+                    raise ConfigError(
+                        f"reinit: expected a finite Gaussian of dimension {n} at t={t:.6f} s, "
+                        f"got dimension {g.dim}"
+                    )
+            if g is None:
+                note = (
+                    "reported only (no reinit)"
+                    if reinit is None
+                    else "not recovered (reinit found no fix)"
+                    if n_rec < MAX_RECOVERIES
+                    else f"not recovered ({MAX_RECOVERIES} re-initialisations already)"
+                )
+                extra.append(RunEvent("divergence", t, kg, f"{why}; {note}"))
+                log.warning("divergence at t=%.3f s (epoch %d): %s; %s", t, kg, why, note)
+                continue
+            extra.append(RunEvent("divergence", t, kg, why))
+            sd = float(np.sqrt(np.trace(g.cov)))
+            extra.append(
+                RunEvent(
+                    "recovery",
+                    t,
+                    kg,
+                    f"re-initialised from {len(recent)} measurements of the last "
+                    f"{float(check.reinit_window):g} s (state sd {sd:.3g})",
+                )
+            )
+            log.warning("divergence at t=%.3f s (epoch %d): %s; re-initialised", t, kg, why)
+            restart = (k, g)
+            break
+        if restart is None:
+            pieces.append((off, cur))
+            break
+        k, g = restart
+        n_rec += 1
+        pieces.append((off, _cut(cur, k, g)))
+        kg = off + k
+        if kg + 1 >= sched.n_epochs:
+            break
+        sub = _sub_schedule(sched, kg + 1)
+        cur = segment(sub, g, float(sched.t[kg]), _held_control(sched, kg, u0))
+        off = kg + 1
+    return _merge(pieces, extra)

@@ -48,6 +48,7 @@ from roboloc.filters.kalman import (
     _sym,
     _wrap_entries,
 )
+from roboloc.filters.robust import StudentT
 
 __all__ = ["UnscentedKalmanFilter"]
 
@@ -82,6 +83,7 @@ class UnscentedKalmanFilter(_GaussianFilter):
     smoothable = True
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("alpha", "beta", "kappa"):
             v = getattr(self, name)
             if not np.isfinite(float(v)):
@@ -168,12 +170,15 @@ class UnscentedKalmanFilter(_GaussianFilter):
         z: Array,
         rng: np.random.Generator | None = None,
         gate: float | None = None,
+        *,
+        robust: StudentT | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
         """Measurement update with ``z (m,)`` from sigma points redrawn from ``belief``.
 
         zhat = sum Wm_i Z_i, S = sum Wc_i dZ_i dZ_i^T + R, P_xz = sum Wc_i dX_i dZ_i^T,
         K = P_xz S^-1, m' = m + K y, P' = P - K S K^T. With ``gate``, NIS > gate returns the
-        belief unchanged (accepted=False).
+        belief unchanged (accepted=False). With ``robust``, the Student-t (VB) update: S and K
+        from R / lambda (:mod:`roboloc.filters.robust`).
         """
         n = belief.dim
         m = int(sensor.dim)
@@ -197,7 +202,7 @@ class UnscentedKalmanFilter(_GaussianFilter):
             y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,))
         dX = X - belief.mean
         R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
-        S = dZ.T @ (Wc[:, None] * dZ) + R
+        Szz = dZ.T @ (Wc[:, None] * dZ)
         Pxz = dX.T @ (Wc[:, None] * dZ)
-        mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, S, y, gate, "z")
+        mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, Szz, R, y, gate, "z", robust)
         return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

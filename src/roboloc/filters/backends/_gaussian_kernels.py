@@ -41,6 +41,9 @@ _nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
 
 S_NOT_PD = 1
 NOT_FINITE = 2
+JITTER_STEPS = 7  # roboloc.filters.robust.JITTER_STEPS
+REPAIR_REL = 1e-9  # roboloc.filters.robust._REPAIR_REL
+FLOOR_REL = 1e-12  # roboloc.filters.robust._FLOOR_REL
 
 
 @_nonrt
@@ -64,10 +67,12 @@ def _finite(m: np.ndarray, P: np.ndarray, n: int) -> bool:
 
 
 @_nonrt
-def _innovation_stats(S, L, y, w, ms):
-    """Cholesky of S (ms, ms) into L, NIS and log N(y; 0, S); ok flag."""
-    if not chol(S, L, ms):
-        return math.nan, math.nan, False
+def _innovation_stats(S, L, A, y, w, ms):
+    """Guarded Cholesky of S (ms, ms) into L (:func:`_guarded_chol`), NIS and
+    log N(y; 0, S + jitter I); the jitter, -1.0 when S could not be factored."""
+    d = _guarded_chol(S, L, A, ms)
+    if d < 0.0:
+        return math.nan, math.nan, d
     cho_solve_vec(L, y, w, ms)
     nis = 0.0
     logdet = 0.0
@@ -75,7 +80,7 @@ def _innovation_stats(S, L, y, w, ms):
         nis += y[i] * w[i]
         logdet += math.log(L[i, i])
     loglik = -0.5 * (nis + 2.0 * logdet + ms * LOG_2PI)
-    return nis, loglik, True
+    return nis, loglik, d
 
 
 @_nonrt
@@ -89,6 +94,134 @@ def _gain(L, Pxz, K, wk, w, n, ms):
             K[i, j] = w[j]
 
 
+@_nonrt
+def _guarded_chol(S, L, A, ms):
+    """Cholesky of S into L, else of S + d I for d = 1e-12 * mean(diag S) * 10^i,
+    i = 0 .. 6 (as :func:`roboloc.filters.robust.guarded_cholesky`); the d used (0.0 for S
+    itself) or -1.0 when every try failed."""
+    for i in range(ms):
+        for j in range(ms):
+            if not math.isfinite(S[i, j]):
+                return -1.0
+    if chol(S, L, ms):
+        return 0.0
+    tr = 0.0
+    for i in range(ms):
+        tr += S[i, i]
+    base = tr / ms
+    if not base > 0.0:
+        return -1.0
+    for q in range(JITTER_STEPS):
+        d = base * 1e-12 * 10.0**q
+        for i in range(ms):
+            for j in range(ms):
+                A[i, j] = S[i, j]
+            A[i, i] += d
+        if chol(A, L, ms):
+            return d
+    return -1.0
+
+
+@_nonrt
+def _student_t_weight(y, Szz, R, Rinv, dof, iters, ms, Sw, Lw, a, r, col, bcol, B):
+    """The VB Student-t precision scale lambda (as
+    :func:`roboloc.filters.robust.student_t_weight`): ``iters`` fixed-point sweeps of
+    lambda = (nu + m) / (nu + tr(R^-1 D)), D = Re S^-1 y y^T S^-1 Re + Szz - Szz S^-1 Szz."""
+    lam = 1.0
+    for _it in range(iters):
+        for i in range(ms):
+            for j in range(ms):
+                Sw[i, j] = Szz[i, j] + R[i, j] / lam
+        if not chol(Sw, Lw, ms):
+            return lam
+        cho_solve_vec(Lw, y, a, ms)
+        for i in range(ms):
+            s = 0.0
+            for p in range(ms):
+                s += (R[i, p] / lam) * a[p]
+            r[i] = s
+        for j in range(ms):  # B = S^-1 Szz, column by column
+            for i in range(ms):
+                col[i] = Szz[i, j]
+            cho_solve_vec(Lw, col, bcol, ms)
+            for i in range(ms):
+                B[i, j] = bcol[i]
+        tr = 0.0
+        for i in range(ms):
+            for j in range(ms):
+                d = r[i] * r[j] + Szz[i, j]
+                for p in range(ms):
+                    d -= Szz[i, p] * B[p, j]
+                tr += Rinv[j, i] * d
+        lam = (dof + ms) / (dof + tr)
+    return lam
+
+
+@_nonrt
+def _robust_noise(y, Szz, R, Rinv, dof, iters, jit, ms, Ru, S, L, A, Sw, Lw, a, r, col, bcol, B):
+    """Ru = R / lambda + jit I (lambda of the Student-t update when ``iters`` > 0 and ``dof``
+    is finite, else 1); when Ru differs from R, S = Szz + Ru and L its (guarded) Cholesky
+    factor. Returns lambda, or -1.0 when S + Ru could not be factored."""
+    _sym(Szz, ms)
+    lam = 1.0
+    if iters > 0 and math.isfinite(dof):
+        lam = _student_t_weight(y, Szz, R, Rinv, dof, iters, ms, Sw, Lw, a, r, col, bcol, B)
+    for i in range(ms):
+        for j in range(ms):
+            Ru[i, j] = R[i, j] if lam == 1.0 else R[i, j] / lam
+        if jit > 0.0:
+            Ru[i, i] += jit
+    if lam != 1.0 or jit > 0.0:
+        for i in range(ms):
+            for j in range(ms):
+                S[i, j] = Szz[i, j] + Ru[i, j]
+        _sym(S, ms)
+        if _guarded_chol(S, L, A, ms) < 0.0:
+            return -1.0
+    return lam
+
+
+@njit(cache=True)
+def _repair_P(P, n):
+    """Raise the eigenvalues of an indefinite P to a floor (as
+    :func:`roboloc.filters.robust.repair_covariance`); True when it was repaired."""
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return False
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = 0.5 * (P[i, j] + P[j, i])
+    wv, V = np.linalg.eigh(A)
+    top = 0.0
+    for i in range(n):
+        top = max(top, abs(wv[i]))
+    if not wv[0] < -REPAIR_REL * top:
+        return False
+    floor = FLOOR_REL * max(wv[n - 1], 0.0)
+    if not floor > 0.0:
+        floor = 1e-300
+    for i in range(n):
+        wv[i] = max(wv[i], floor)
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for p in range(n):
+                s += V[i, p] * wv[p] * V[j, p]
+            A[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = 0.5 * (A[i, j] + A[j, i])
+    return True
+
+
+@_nonrt
+def _needs_repair(P, Lp, n):
+    """True when P has no Cholesky factor (then :func:`_repair_P` decides)."""
+    return not chol(P, Lp, n)
+
+
 @njit(cache=True, nogil=True)
 def run_linearized(
     is_kf,
@@ -100,6 +233,9 @@ def run_linearized(
     sp,
     sdim,
     sR,
+    sRinv,
+    rob_dof,
+    rob_it,
     gate,
     t,
     upd_ptr,
@@ -121,6 +257,8 @@ def run_linearized(
     nis_out,
     ll_out,
     acc_out,
+    jit_out,
+    rep_out,
     status,
     fail_S,
 ):
@@ -153,6 +291,17 @@ def run_linearized(
     L = np.zeros((mm, mm))
     w = np.empty(mm)
     wk = np.empty(mm)
+    Szz = np.empty((mm, mm))
+    Ru = np.empty((mm, mm))
+    Sj = np.empty((mm, mm))
+    Sw = np.empty((mm, mm))
+    Lw = np.zeros((mm, mm))
+    va = np.empty(mm)
+    vr = np.empty(mm)
+    vc = np.empty(mm)
+    vb = np.empty(mm)
+    Bm = np.empty((mm, mm))
+    Lp = np.zeros((n, n))
     na = angle.shape[0]
     prow = np.empty(sp.shape[1])
     t_prev = t0
@@ -218,25 +367,51 @@ def run_linearized(
                     s = 0.0
                     for p in range(n):
                         s += H[i, p] * PHt[p, j]
+                    Szz[i, j] = s
                     S[i, j] = s + sR[s_, i, j]
             _sym(S, ms)
             for i in range(ms):
                 innov[jj, i] = y[i]
                 for j in range(ms):
                     S_out[jj, i, j] = S[i, j]
-            nis, ll, ok = _innovation_stats(S, L, y, w, ms)
-            if not ok:
+            nis, ll, jit = _innovation_stats(S, L, Sj, y, w, ms)
+            if jit < 0.0:
                 for i in range(ms):
                     for j in range(ms):
                         fail_S[i, j] = S[i, j]
                 status[0], status[1], status[2] = 1, jj, k
                 return
+            jit_out[jj] = jit
             nis_out[jj] = nis
             ll_out[jj] = ll
             if nis > gate[s_]:
                 acc_out[jj] = False
                 continue
             acc_out[jj] = True
+            lam = _robust_noise(
+                y,
+                Szz,
+                sR[s_],
+                sRinv[s_],
+                rob_dof[s_],
+                rob_it[s_],
+                jit,
+                ms,
+                Ru,
+                S,
+                L,
+                Sj,
+                Sw,
+                Lw,
+                va,
+                vr,
+                vc,
+                vb,
+                Bm,
+            )
+            if lam < 0.0:
+                status[0], status[1], status[2] = 1, jj, k
+                return
             _gain(L, PHt, K, wk, w, n, ms)
             for i in range(n):
                 s = 0.0
@@ -259,7 +434,7 @@ def run_linearized(
                     IKH[i, j] = s  # A H^T (n, ms)
                     r = 0.0
                     for p in range(ms):
-                        r += K[i, p] * sR[s_, p, j]
+                        r += K[i, p] * Ru[p, j]
                     KR[i, j] = r
             for i in range(n):
                 for j in range(n):
@@ -274,6 +449,8 @@ def run_linearized(
         if na > 0 and hi > lo:
             for a in range(na):
                 m[angle[a]] = wrap_angle(m[angle[a]])
+        if _needs_repair(P, Lp, n) and _repair_P(P, n):
+            rep_out[k] = True
         for i in range(n):
             mean[k, i] = m[i]
             for j in range(n):
@@ -334,6 +511,9 @@ def run_unscented(
     sp,
     sdim,
     sR,
+    sRinv,
+    rob_dof,
+    rob_it,
     gate,
     t,
     upd_ptr,
@@ -358,6 +538,8 @@ def run_unscented(
     nis_out,
     ll_out,
     acc_out,
+    jit_out,
+    rep_out,
     status,
     fail_S,
 ):
@@ -394,6 +576,17 @@ def run_unscented(
     xq = np.empty(n)
     yq = np.empty(n)
     zq = np.empty(mm)
+    Szz = np.empty((mm, mm))
+    Ru = np.empty((mm, mm))
+    Sj = np.empty((mm, mm))
+    Sw = np.empty((mm, mm))
+    Lw = np.zeros((mm, mm))
+    va = np.empty(mm)
+    vr = np.empty(mm)
+    vc = np.empty(mm)
+    vb = np.empty(mm)
+    Bm = np.empty((mm, mm))
+    Lp = np.zeros((n, n))
     t_prev = t0
     for k in range(T):
         dt = t[k] - t_prev
@@ -473,6 +666,7 @@ def run_unscented(
                     s = 0.0
                     for q in range(ns):
                         s += Z[q, i] * Wc[q] * Z[q, j]
+                    Szz[i, j] = s
                     S[i, j] = s + sR[s_, i, j]
             for i in range(n):
                 for j in range(ms):
@@ -485,19 +679,44 @@ def run_unscented(
                 innov[jj, i] = y[i]
                 for j in range(ms):
                     S_out[jj, i, j] = S[i, j]
-            nis, ll, ok = _innovation_stats(S, L, y, w, ms)
-            if not ok:
+            nis, ll, jit = _innovation_stats(S, L, Sj, y, w, ms)
+            if jit < 0.0:
                 for i in range(ms):
                     for j in range(ms):
                         fail_S[i, j] = S[i, j]
                 status[0], status[1], status[2] = 1, jj, k
                 return
+            jit_out[jj] = jit
             nis_out[jj] = nis
             ll_out[jj] = ll
             if nis > gate[s_]:
                 acc_out[jj] = False
                 continue
             acc_out[jj] = True
+            lam = _robust_noise(
+                y,
+                Szz,
+                sR[s_],
+                sRinv[s_],
+                rob_dof[s_],
+                rob_it[s_],
+                jit,
+                ms,
+                Ru,
+                S,
+                L,
+                Sj,
+                Sw,
+                Lw,
+                va,
+                vr,
+                vc,
+                vb,
+                Bm,
+            )
+            if lam < 0.0:
+                status[0], status[1], status[2] = 1, jj, k
+                return
             _gain(L, Pxz, K, wk, w, n, ms)
             for i in range(n):
                 s = 0.0
@@ -523,6 +742,8 @@ def run_unscented(
         if na > 0 and hi > lo:
             for a in range(na):
                 m[angle[a]] = wrap_angle(m[angle[a]])
+        if _needs_repair(P, Lp, n) and _repair_P(P, n):
+            rep_out[k] = True
         for i in range(n):
             mean[k, i] = m[i]
             for j in range(n):

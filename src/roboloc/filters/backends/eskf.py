@@ -61,6 +61,8 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     """None if :func:`run` can take the run, else the reason naming the unsupported piece."""
     if type(filt) is not ErrorStateEKF:
         return f"filter {type(filt).__name__} is not ErrorStateEKF"
+    if filt.robust:
+        return "ErrorStateEKF(robust=...): the Student-t update runs on the reference path"
     if tuple(filt.attitude) != (6, 9):
         return f"ErrorStateEKF(attitude={filt.attitude!r}): only the slice (6, 9) is compiled"
     motion = model.motion

@@ -29,6 +29,7 @@ from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, u
 from roboloc.errors import RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
+from roboloc.filters.robust import numerical_events
 from roboloc.filters.ukf import UnscentedKalmanFilter
 
 __all__ = ["handles", "model_specs", "run", "supports"]
@@ -158,6 +159,9 @@ def run(
     sp = np.zeros((max(S, 1), max(P_len, 1)))
     sdim = np.ones(max(S, 1), dtype=np.int64)
     sR = np.zeros((max(S, 1), mm, mm))
+    sRinv = np.zeros((max(S, 1), mm, mm))
+    rob_dof = np.full(max(S, 1), np.inf)
+    rob_it = np.zeros(max(S, 1), dtype=np.int64)
     gate = np.full(max(S, 1), np.inf)
     for i, nm in enumerate(names):
         spec = specs[nm]
@@ -165,6 +169,11 @@ def run(
         sp[i, : spec.params.shape[0]] = spec.params
         sdim[i] = spec.dim
         sR[i, : spec.dim, : spec.dim] = spec.R
+        rob = filt.robust_for(nm) if filt.robust else None
+        if rob is not None:
+            sRinv[i, : spec.dim, : spec.dim] = np.linalg.inv(np.asarray(spec.R, dtype=float))
+            rob_dof[i] = float(rob.dof)
+            rob_it[i] = int(rob.iterations)
         if gates and nm in gates:
             gate[i] = float(gates[nm])
     nu, ctrl_u, u0_ = _controls(ms, sched, u0)
@@ -180,6 +189,8 @@ def run(
     cov_p = np.empty((Tp, n, n))
     cross = np.full((Tc, n, n), np.nan)
     innov, S_out, nis, ll, acc = update_buffers(sched, mm)
+    jit = np.zeros(acc.shape[0])
+    rep = np.zeros(T, dtype=np.bool_)
     status = np.zeros(3, dtype=np.int64)
     fail_S = np.zeros((mm, mm))
     mp = np.ascontiguousarray(ms.params)
@@ -197,7 +208,7 @@ def run(
         m0,
         P0,
     )
-    outs = (mean, cov, mean_p, cov_p, cross, innov, S_out, nis, ll, acc, status, fail_S)
+    outs = (mean, cov, mean_p, cov_p, cross, innov, S_out, nis, ll, acc, jit, rep, status, fail_S)
     start = time.perf_counter()
     if isinstance(filt, UnscentedKalmanFilter):
         Wm, Wc, c = filt.weights(n)
@@ -210,6 +221,9 @@ def run(
             sp,
             sdim,
             sR,
+            sRinv,
+            rob_dof,
+            rob_it,
             gate,
             *common_in,
             np.ascontiguousarray(Wm),
@@ -228,6 +242,9 @@ def run(
             sp,
             sdim,
             sR,
+            sRinv,
+            rob_dof,
+            rob_it,
             gate,
             *common_in,
             *outs,
@@ -238,6 +255,7 @@ def run(
         raise numerical_error_at(sched, k, j, _kernel_error(int(status[0]), fail_S[:mdim, :mdim]))
     traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
     runtime = time.perf_counter() - start
+    events = numerical_events(sched, jit, rep)
     return FilterResult(
         t=sched.t.copy(),
         mean=mean,
@@ -249,6 +267,7 @@ def run(
         n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
+        events=events,
     )
 
 

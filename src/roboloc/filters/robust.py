@@ -1,0 +1,463 @@
+"""Robust Gaussian updates, divergence checks and covariance guards for KF / EKF / UKF.
+
+Three pieces, each used by the reference filters and, with the same arithmetic, by the
+compiled Gaussian backend (:mod:`roboloc.filters.backends._gaussian_kernels`):
+
+Student-t measurement noise by variational Bayes (:class:`StudentT`)
+    The measurement noise of one update is v ~ St(0, R, nu), written as the scale mixture
+    v | lambda ~ N(0, R / lambda), lambda ~ Gamma(nu / 2, nu / 2). The mean-field variational
+    Bayes update of Agamennoni, Nieto & Nebot (IEEE Trans. Signal Processing 60(10), 2012,
+    the measurement step of their Algorithm 1; the Student-t filter of Roth, Ozkan &
+    Gustafsson, ICASSP 2013, uses the same noise model) alternates
+
+    * q(x) = N(m', P'): the Kalman update with R / E[lambda];
+    * q(lambda) = Gamma((nu + m) / 2, (nu + tr(R^-1 D)) / 2), D = E_q(x)[(z - h(x))(z - h(x))^T],
+      so E[lambda] = (nu + m) / (nu + tr(R^-1 D)).
+
+    On the linear(ised) model with Szz = H P H^T (EKF) or the sigma-point covariance of the
+    predicted measurement (UKF), Re = R / lambda and S = Szz + Re, the expectation is closed
+    form in the innovation y alone: z - H m' = Re S^-1 y and H P' H^T = Szz - Szz S^-1 Szz, so
+
+        D = Re S^-1 y y^T S^-1 Re + Szz - Szz S^-1 Szz .
+
+    The fixed point for lambda is found on these m x m quantities (``iterations`` sweeps from
+    lambda = 1), then one Kalman update is made with R / lambda. Each measurement (one scalar
+    range, one anchor) has its own lambda, so one NLOS anchor is down-weighted while the
+    others are not. nu -> inf gives lambda = 1, the plain filter.
+
+Divergence checks (:class:`DivergenceCheck`)
+    After each epoch: a windowed NIS test (the sum of the NIS of the last ``window`` updates
+    against the ``nis_prob`` quantile of chi-square with their summed dimension; Bar-Shalom,
+    Li & Kirubarajan 2001, sec. 5.4), a limit on the standard deviation of selected states
+    (``max_sd``, m, sqrt of the summed variances) and non-finite moments. A hit is a
+    ``divergence`` :class:`~roboloc.core.result.RunEvent`; with a ``reinit`` callable the
+    filter restarts from the belief it returns (``recovery`` event).
+
+Covariance guards
+    :func:`guarded_cholesky` factors an innovation covariance, adding jitter (1e-12 of its mean
+    diagonal, times 10 up to 1e-6) when it is not positive definite; the jitter is added to R
+    (extra measurement noise), and a ``numerical`` event reports it. :func:`repair_covariance`
+    clips the negative eigenvalues of an indefinite state covariance to a floor (``numerical``
+    event). A failure that survives the guard raises :class:`~roboloc.errors.NumericalError`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.result import RunEvent
+from roboloc.errors import ConfigError, ObservabilityError
+
+__all__ = [
+    "JITTER_STEPS",
+    "ROBUST_KINDS",
+    "DivergenceCheck",
+    "Reinit",
+    "StudentT",
+    "divergence_hits",
+    "guarded_cholesky",
+    "multilateration_reinit",
+    "numerical_events",
+    "repair_covariance",
+    "student_t_weight",
+]
+
+Array = NDArray[np.float64]
+
+ROBUST_KINDS = ("none", "student_t")
+"""Values of the configuration key ``robust`` of a measurement kind."""
+
+JITTER_STEPS = 7
+"""Jitter tries of :func:`guarded_cholesky`: 1e-12 .. 1e-6 of the mean diagonal."""
+
+_REPAIR_REL = 1e-9
+"""An eigenvalue below -_REPAIR_REL * max |eigenvalue| makes a covariance indefinite."""
+_FLOOR_REL = 1e-12
+"""Repaired eigenvalues are raised to _FLOOR_REL * the largest eigenvalue."""
+
+Reinit = Callable[[float, Sequence[tuple[str, Array]]], Gaussian | None]
+"""``reinit(t, recent) -> Gaussian | None``: a new belief at time ``t`` (s) from the recent
+measurements ``[(sensor name, z (m,)), ...]`` (oldest first), or None when they do not fix
+the state."""
+
+
+@dataclass(frozen=True)
+class StudentT:
+    """Student-t measurement noise, updated by variational Bayes (module docstring).
+
+    Parameters
+    ----------
+    dof : float
+        Degrees of freedom nu > 0; ``inf`` is the Gaussian (plain) update. Small nu (2-5)
+        means heavy tails: an innovation of k standard deviations gets the weight
+        lambda ~ (nu + 1) / (nu + k^2).
+    iterations : int
+        Fixed-point sweeps for lambda (>= 1).
+    """
+
+    dof: float = 4.0
+    iterations: int = 10
+
+    def __post_init__(self) -> None:
+        if not float(self.dof) > 0.0 or math.isnan(float(self.dof)):
+            raise ConfigError(f"robust_dof: expected a value > 0 (or inf), got {self.dof!r}")
+        if int(self.iterations) < 1 or int(self.iterations) != self.iterations:
+            raise ConfigError(
+                f"robust_iterations: expected an integer >= 1, got {self.iterations!r}"
+            )
+
+    def weight(self, y: Array, Szz: Array, R: Array) -> float:
+        """E[lambda] at the VB fixed point (see :func:`student_t_weight`)."""
+        return student_t_weight(y, Szz, R, float(self.dof), int(self.iterations))
+
+
+def student_t_weight(y: Array, Szz: Array, R: Array, dof: float, iterations: int) -> float:
+    """The variational-Bayes noise precision scale lambda of one Student-t update.
+
+    Parameters
+    ----------
+    y : ndarray (m,)
+        Innovation z - zhat.
+    Szz : ndarray (m, m)
+        Covariance of the predicted measurement without noise (H P H^T, or the UKF's
+        sigma-point covariance).
+    R : ndarray (m, m)
+        Nominal noise scale matrix of the Student-t (positive definite).
+    dof : float
+        nu; ``inf`` returns 1.0.
+    iterations : int
+        Fixed-point sweeps from lambda = 1.
+
+    Returns
+    -------
+    float
+        lambda in (0, (nu + m) / nu]; the update then uses R / lambda.
+    """
+    if not math.isfinite(dof):
+        return 1.0
+    m = y.shape[0]
+    Rinv = np.linalg.inv(R)
+    lam = 1.0
+    for _ in range(iterations):
+        Re = R / lam
+        S = Szz + Re
+        a = np.linalg.solve(S, y)
+        r = Re @ a
+        D = np.outer(r, r) + Szz - Szz @ np.linalg.solve(S, Szz)
+        lam = (dof + m) / (dof + float(np.sum(Rinv * D.T)))
+    return lam
+
+
+@dataclass(frozen=True)
+class DivergenceCheck:
+    """When a Gaussian filter has lost its target (module docstring).
+
+    Parameters
+    ----------
+    window : int
+        Number of most recent updates whose NIS are summed (0 = no NIS test). The test runs
+        once ``window`` updates have been seen since the start or the last divergence.
+    nis_prob : float
+        The chi-square quantile the NIS sum is compared with, in (0, 1).
+    max_sd : float
+        Limit (state units, m for positions) on sqrt(sum of the variances of ``sd_indices``)
+        (``inf`` = none). Reported once until it falls below the limit again.
+    sd_indices : tuple of int
+        State entries of the limit (empty = every entry).
+    reinit : callable, optional
+        :data:`Reinit`; on a divergence the filter restarts from its belief (a ``recovery``
+        event), else the run goes on and the divergence is only reported.
+    reinit_window : float
+        The measurements of the last ``reinit_window`` s (and of the epoch) are passed to
+        ``reinit``.
+    """
+
+    window: int = 40
+    nis_prob: float = 1.0 - 1e-6
+    max_sd: float = math.inf
+    sd_indices: tuple[int, ...] = ()
+    reinit: Reinit | None = field(default=None, compare=False, repr=False)
+    reinit_window: float = 1.0
+
+    def __post_init__(self) -> None:
+        if int(self.window) < 0 or int(self.window) != self.window:
+            raise ConfigError(f"divergence.window: expected an integer >= 0, got {self.window!r}")
+        if not 0.0 < float(self.nis_prob) < 1.0:
+            raise ConfigError(
+                f"divergence.nis_prob: expected a probability in (0, 1), got {self.nis_prob!r}"
+            )
+        if not float(self.max_sd) > 0.0:
+            raise ConfigError(f"divergence.max_sd: expected a value > 0, got {self.max_sd!r}")
+        if not float(self.reinit_window) >= 0.0:
+            raise ConfigError(
+                f"divergence.reinit_window: expected a value >= 0, got {self.reinit_window!r}"
+            )
+        object.__setattr__(self, "sd_indices", tuple(int(i) for i in self.sd_indices))
+
+    def thresholds(self, max_dim: int) -> Array:
+        """Chi-square ``nis_prob`` quantiles for summed dimensions 0 .. window * max_dim."""
+        d = np.arange(int(self.window) * max(int(max_dim), 1) + 1, dtype=np.float64)
+        out = np.full(d.shape, np.inf)
+        out[1:] = chi2.ppf(float(self.nis_prob), d[1:])
+        return out
+
+    def indices(self, n: int) -> Array:
+        """The state entries of the sd limit as an int array (all when ``sd_indices`` is ())."""
+        idx = self.sd_indices or tuple(range(n))
+        bad = [i for i in idx if not 0 <= i < n]
+        if bad:
+            raise ConfigError(f"divergence.sd_indices: {bad} outside the state of dimension {n}")
+        return np.asarray(idx, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# covariance guards
+# --------------------------------------------------------------------------------------------
+
+
+def guarded_cholesky(S: Array) -> tuple[tuple[Array, bool] | None, float]:
+    """Lower Cholesky factor of a symmetric ``S (m, m)``, with jitter when needed.
+
+    Tries S, then S + d I with d = 1e-12 * mean(diag S) * 10^i, i = 0 .. 6 (only when the
+    mean diagonal is positive: S = 0 is singular, not a round-off problem).
+
+    Returns
+    -------
+    cho : (L, True) as scipy's ``cho_factor``, or None when every try failed (or S is not
+        finite)
+    jitter : float, the d added (0.0 when S itself is positive definite)
+    """
+    if not np.all(np.isfinite(S)):
+        return None, 0.0
+    try:
+        return sla.cho_factor(S, lower=True, check_finite=False), 0.0
+    except (np.linalg.LinAlgError, sla.LinAlgError):
+        pass
+    m = S.shape[0]
+    base = float(np.trace(S)) / m
+    if not base > 0.0:  # a zero (or negative) S is singular, not a round-off problem
+        return None, 0.0
+    eye = np.eye(m)
+    for i in range(JITTER_STEPS):
+        d = base * 1e-12 * 10.0**i
+        try:
+            return sla.cho_factor(S + d * eye, lower=True, check_finite=False), d
+        except (np.linalg.LinAlgError, sla.LinAlgError):
+            continue
+    return None, 0.0
+
+
+def repair_covariance(P: Array) -> tuple[Array, bool]:
+    """``P`` made positive definite when it has become indefinite.
+
+    A finite symmetric ``P`` whose Cholesky factorisation fails and whose smallest eigenvalue
+    is below -1e-9 times the largest magnitude gets its eigenvalues raised to 1e-12 times the
+    largest (eigen-decomposition of the symmetric part); a merely singular PSD ``P`` (exactly
+    known states) is returned unchanged.
+
+    Returns
+    -------
+    P : ndarray (n, n)
+    repaired : bool
+    """
+    try:
+        np.linalg.cholesky(P)
+        return P, False
+    except np.linalg.LinAlgError:
+        pass
+    if not np.all(np.isfinite(P)):
+        return P, False
+    w, V = np.linalg.eigh(0.5 * (P + P.T))
+    top = float(np.max(np.abs(w)))
+    if not float(w[0]) < -_REPAIR_REL * top:
+        return P, False
+    floor = _FLOOR_REL * max(float(w[-1]), 0.0)
+    floor = floor if floor > 0.0 else 1e-300
+    out = (V * np.maximum(w, floor)) @ V.T
+    return np.asarray(0.5 * (out + out.T)), True
+
+
+# --------------------------------------------------------------------------------------------
+# re-initialisation from range multilateration
+# --------------------------------------------------------------------------------------------
+
+
+def _range_geometry(sensor: Any) -> tuple[Array, float, float, float, int] | None:
+    """(anchor, sigma, bias, tag height, dims) of a range sensor (or a biased wrapper)."""
+    base = getattr(sensor, "base", sensor)
+    a = getattr(base, "anchor", None)
+    if a is None or not hasattr(base, "noise") or type(base).__name__ != "UwbRange":
+        return None
+    nz = base.noise
+    return (
+        np.asarray(a, dtype=np.float64),
+        math.sqrt(float(nz.var)),
+        float(nz.mean),
+        float(getattr(base, "tag_height", 0.0)),
+        int(getattr(base, "dims", 2)),
+    )
+
+
+def multilateration_reinit(
+    sensors: Mapping[str, Any], template: Gaussian, *, inflate: float = 4.0
+) -> Reinit:
+    """A :data:`Reinit` that multilaterates the recent range measurements.
+
+    The position (state entries ``0 .. dims-1``) comes from
+    :func:`~roboloc.filters.lsq.multilaterate` on the ranges among ``recent`` (sensors that
+    are :class:`~roboloc.models.sensors.UwbRange` models, or wrap one as ``base``), with its
+    covariance times ``inflate``; every other state entry takes ``template``'s mean and
+    covariance (the run's prior: velocities, biases). None when fewer than dims + 1 distinct
+    anchors were seen or the geometry does not fix the position.
+    """
+    from roboloc.filters.lsq import multilaterate
+
+    geo = {name: g for name, s in sensors.items() if (g := _range_geometry(s)) is not None}
+
+    def reinit(t: float, recent: Sequence[tuple[str, Array]]) -> Gaussian | None:
+        rows = [(geo[name], float(z[0])) for name, z in recent if name in geo]
+        if not rows:
+            return None
+        d = rows[0][0][4]
+        if len({tuple(g[0]) for g, _ in rows}) < d + 1:
+            return None
+        try:
+            g = multilaterate(
+                np.stack([g[0] for g, _ in rows]),
+                np.asarray([r for _, r in rows]),
+                np.asarray([g[1] for g, _ in rows]),
+                dims=d,
+                tag_height=rows[0][0][3],
+                bias=np.asarray([g[2] for g, _ in rows]),
+            )
+        except (ObservabilityError, np.linalg.LinAlgError):
+            return None
+        if not (np.all(np.isfinite(g.mean)) and np.all(np.isfinite(g.cov))):
+            return None
+        mean = template.mean.copy()
+        cov = template.cov.copy()
+        cov[:d, :] = 0.0
+        cov[:, :d] = 0.0
+        mean[:d] = g.mean
+        cov[:d, :d] = inflate * g.cov
+        return Gaussian(mean, cov)
+
+    return reinit
+
+
+# --------------------------------------------------------------------------------------------
+# events
+# --------------------------------------------------------------------------------------------
+
+
+def numerical_events(
+    sched: Any, jitter: Array, repaired: NDArray[np.bool_]
+) -> tuple[RunEvent, ...]:
+    """``numerical`` events of a run: one per update whose S needed jitter (``jitter (U,)``
+    in schedule order) and one per epoch whose covariance was repaired (``repaired (T,)``),
+    in time order (an epoch's updates before its repair)."""
+    out: list[tuple[int, int, RunEvent]] = []
+    for j in np.flatnonzero(jitter > 0.0).tolist():
+        k = int(np.searchsorted(sched.upd_ptr, j, side="right") - 1)
+        name = sched.sensor_names[int(sched.upd_sensor[j])]
+        out.append(
+            (
+                k,
+                0,
+                RunEvent(
+                    "numerical",
+                    float(sched.t[k]),
+                    k,
+                    f"innovation covariance of {name!r} not positive definite: "
+                    f"{float(jitter[j]):.3g} added to its diagonal (to R)",
+                ),
+            )
+        )
+    for k in np.flatnonzero(repaired).tolist():
+        out.append(
+            (
+                int(k),
+                1,
+                RunEvent(
+                    "numerical",
+                    float(sched.t[k]),
+                    int(k),
+                    "state covariance indefinite: eigenvalues raised to "
+                    f"{_FLOOR_REL:g} of the largest",
+                ),
+            )
+        )
+    out.sort(key=lambda e: (e[0], e[1]))
+    return tuple(e for _, _, e in out)
+
+
+def divergence_hits(
+    res: Any, sched: Any, check: DivergenceCheck, thresholds: Array
+) -> list[tuple[int, str]]:
+    """Epochs (result rows) where ``check`` fires on a run's result, with the reason.
+
+    The NIS of every update (gated ones included; NaN counts as 0 with 0 dof) in schedule
+    order; after a hit of the NIS test the window restarts. The sd limit fires where it is
+    first exceeded (again only after it fell below); a row with a non-finite mean or
+    covariance always fires.
+    """
+    T = int(sched.n_epochs)
+    hits: list[tuple[int, int, str]] = []
+    W = int(check.window)
+    us = sched.upd_sensor
+    if W > 0 and us.shape[0] >= W:
+        nis = np.zeros(us.shape[0])
+        dim = sched.sensor_dims[us].astype(np.int64)
+        for name, tr in res.traces.items():
+            idx = np.flatnonzero(us == sched.sensor_names.index(name))
+            nis[idx] = tr.nis
+        bad = ~np.isfinite(nis)
+        nis[bad] = 0.0
+        dim[bad] = 0
+        cs = np.concatenate([[0.0], np.cumsum(nis)])
+        cd = np.concatenate([[0], np.cumsum(dim)])
+        e = sched.upd_ptr[1:].astype(np.int64)
+        ok = e >= W
+        eW = np.where(ok, e - W, 0)
+        nsum = cs[e] - cs[eW]
+        dsum = np.clip(cd[e] - cd[eW], 0, thresholds.shape[0] - 1)
+        thr = thresholds[dsum]
+        cand = np.flatnonzero(ok & (nsum > thr))
+        start = 0
+        for k in cand.tolist():
+            if e[k] - start < W:
+                continue
+            hits.append(
+                (
+                    k,
+                    0,
+                    f"NIS of the last {W} updates sums to {nsum[k]:.4g}, above the "
+                    f"chi-square {check.nis_prob:g} quantile {thr[k]:.4g} ({int(dsum[k])} dof)",
+                )
+            )
+            start = int(e[k])
+    n = res.mean.shape[1]
+    finite = np.all(np.isfinite(res.mean), axis=1) & np.all(
+        np.isfinite(res.cov.reshape(T, -1)), axis=1
+    )
+    for k in np.flatnonzero(~finite).tolist():
+        hits.append((k, 2, "non-finite mean or covariance"))
+    if math.isfinite(float(check.max_sd)):
+        ii = check.indices(n)
+        var = np.where(finite[:, None], res.cov[:, ii, ii], 0.0)
+        sd = np.sqrt(np.clip(var.sum(axis=1), 0.0, None))
+        over = sd > float(check.max_sd)
+        rise = over & ~np.concatenate([[False], over[:-1]])
+        for k in np.flatnonzero(rise).tolist():
+            hits.append((k, 1, f"state sd {sd[k]:.4g} above max_sd {float(check.max_sd):.4g}"))
+    hits.sort(key=lambda h: (h[0], h[1]))
+    return [(k, why) for k, _, why in hits]
