@@ -46,8 +46,9 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
     for kind in ("divergence", "weight_collapse", "recovery", "numerical", "covariance_floor"):
         if events.get(kind):
             warnings.append(f"{events[kind]} {kind.replace('_', ' ')} event(s); see run.toml")
-    for line in run.get("plausibility_warnings", []):
-        warnings.append(str(line))
+    plaus = dict(resolved.get("plausibility", {}))
+    for line in plaus.get("warnings", []):
+        warnings.append(f"implausible data: {line}")
     return {
         "estimate": str(est_dir),
         "filter": resolved.get("filter", run.get("filter")),
@@ -60,6 +61,7 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
         "final_position_sd_m": float(run.get("final_position_sd_m", math.nan)),
         "sensors": per_sensor,
         "events": events,
+        "implausible_dropped": dict(plaus.get("dropped", {})),
         "warnings": warnings,
     }
 
