@@ -1,0 +1,105 @@
+"""Exit codes under real signals (issue 13, item 1): SIGINT to a real ``roboloc`` subprocess
+exits 130 with "interrupted" on stderr, no traceback, and leaves no partial output.
+
+The signal is sent once the child has spent a few seconds of CPU time (read from
+``/proc/<pid>/stat``), i.e. after start-up, inside the command's work; the commands are sized
+to run far longer than that. This is a synchronisation condition, not a timed assertion.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    not Path("/proc/self/stat").exists() or sys.platform == "win32",
+    reason="needs /proc and POSIX signals",
+)
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+CPU_BEFORE_SIGNAL = 2.0  # s of child CPU time: start-up (imports) takes about 0.2 s
+GIVE_UP = 300.0  # s of wall time waiting for that (the machine is shared)
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks  # utime + stime
+
+
+def _interrupt(args: list[str], cwd: Path) -> tuple[int, str]:
+    """Run ``roboloc ARGS``, SIGINT it after CPU_BEFORE_SIGNAL s of CPU; (returncode, stderr)."""
+    cmd = [sys.executable, "-c", "import sys; from roboloc.cli.main import main; sys.exit(main())"]
+    proc = subprocess.Popen(
+        [*cmd, *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        start = time.monotonic()
+        while proc.poll() is None and _cpu_seconds(proc.pid) < CPU_BEFORE_SIGNAL:
+            if time.monotonic() - start > GIVE_UP:
+                pytest.fail("the child did not get CPU time")
+            time.sleep(0.05)
+        assert proc.poll() is None, "the command ended before the signal: " + proc.stderr.read()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=GIVE_UP)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, err
+
+
+def _no_partial_output(folder: Path, name: str) -> None:
+    assert not (folder / name).exists()
+    left = [p.name for p in folder.iterdir() if p.name.startswith(f".{name}.")]
+    assert left == [], f"temporary output left behind: {left}"
+
+
+@pytest.fixture(scope="module")
+def lab_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from roboloc.sim import simulate_to_dir
+
+    out = tmp_path_factory.mktemp("signals") / "lab"
+    return simulate_to_dir(EXAMPLES / "paper_lab.toml", out, 0)
+
+
+def test_sigint_during_run_exits_130(lab_log: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "slow.toml"  # a particle filter of 10^6 particles: minutes of work
+    cfg.write_text('filter = "pf"\n[particles]\nn_particles = 1000000\n', encoding="utf-8")
+    rc, err = _interrupt(
+        ["-q", "run", str(lab_log), "--config", str(cfg), "--out", "est"], tmp_path
+    )
+    assert rc == 130, err
+    assert "roboloc: interrupted" in err
+    assert "Traceback" not in err
+    _no_partial_output(tmp_path, "est")
+
+
+def test_sigint_during_demo_exits_130(tmp_path: Path) -> None:
+    rc, err = _interrupt(["-q", "demo", "--quick", "--out", "demo"], tmp_path)
+    assert rc == 130, err
+    assert "roboloc: interrupted" in err
+    assert "Traceback" not in err
+    _no_partial_output(tmp_path, "demo")
+
+
+def test_sigint_keeps_an_existing_output(lab_log: Path, tmp_path: Path) -> None:
+    """--overwrite interrupted: the old folder stays complete and unchanged."""
+    old = tmp_path / "est"
+    old.mkdir()
+    (old / "marker.txt").write_text("old\n", encoding="utf-8")
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text('filter = "pf"\n[particles]\nn_particles = 1000000\n', encoding="utf-8")
+    rc, err = _interrupt(
+        ["-q", "run", str(lab_log), "--config", str(cfg), "--out", "est", "--overwrite"],
+        tmp_path,
+    )
+    assert rc == 130, err
+    assert sorted(p.name for p in old.iterdir()) == ["marker.txt"]
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".est.")] == []
