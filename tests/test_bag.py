@@ -461,3 +461,30 @@ def test_not_a_bag_and_overwrite(tmp_path: Path, data: dict[str, Any], mapfile: 
     convert_bag(bag, mapfile, out, overwrite=True, fmt="parquet")
     assert (out / "imu.parquet").is_file() and not (out / "imu.csv").exists()
     _compare(read_log(out), data)
+
+
+def test_cli_convert_bag_lists_topics_and_converts(
+    tmp_path: Path, data: dict[str, Any], mapfile: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from roboloc.cli.main import main
+
+    bag = write_bag(tmp_path / "b2", "mcap", data)
+    assert main(["convert", "bag", str(bag)]) == 0
+    listing = capsys.readouterr().out
+    rows = {ln.split()[0]: ln.split()[1:] for ln in listing.splitlines()[1:]}
+    assert rows["/uwb/tdoa"] == ["uwb_msgs/msg/Tdoa", str(len(data["td_t"]))]
+    assert rows["/imu"] == ["sensor_msgs/msg/Imu", str(len(data["imu_t"]))]
+    out = tmp_path / "log"
+    assert main(["convert", "bag", str(bag), "--map", str(mapfile), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"wrote log {out}" in text and "uwb_range: left out {'nonfinite': 1" in text
+    _compare(read_log(out), data)
+    assert main(["convert", "bag", str(bag), "--map", str(mapfile), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and err.count("\n") == 1
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[topics."/imu"]\ntable = "imu"\nfields = { ax = "nope" }\n', encoding="utf-8")
+    assert main(["convert", "bag", str(bag), "--map", str(bad), "--out", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err
+    assert "topic '/imu'" in err and "field 'ax'" in err and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()

@@ -11,7 +11,8 @@ __all__ = ["register"]
 
 convert_app = typer.Typer(
     name="convert",
-    help="Convert a ROS bag, a CSV export or a recorded dataset into a roboloc log folder.",
+    help="Convert a ROS bag, a CSV export or a recorded dataset into a roboloc log folder."
+    "\n\nExample: roboloc convert bag run1.bag --map topics.toml --out run1",
     no_args_is_help=True,
 )
 
@@ -103,7 +104,12 @@ def bag(
     ] = None,
     out: Annotated[
         Path | None,
-        typer.Option("--out", metavar="LOG_DIR", help="Log folder to write (atomic)."),
+        typer.Option(
+            "--out",
+            metavar="LOG_DIR",
+            show_default="required with --map",
+            help="Log folder to write (atomic).",
+        ),
     ] = None,
     fmt: _Format = "csv",
     overwrite: _Overwrite = False,

@@ -11,7 +11,8 @@ __all__ = ["register"]
 
 datasets_app = typer.Typer(
     name="datasets",
-    help="The recorded datasets: list them, show source / licence / checksums, fetch them.",
+    help="The recorded datasets: list them, show source / licence / checksums, fetch them."
+    "\n\nExample: roboloc datasets fetch tuc_labyrinth --to datasets",
     no_args_is_help=True,
 )
 
