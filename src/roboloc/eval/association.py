@@ -24,6 +24,7 @@ __all__ = [
     "align_positions",
     "associate",
     "interpolate_states",
+    "match_nearest",
     "umeyama",
 ]
 
@@ -264,6 +265,60 @@ def associate(
             dt[keep],
         )
     raise ConfigError(f"method: expected 'interpolate' or 'nearest', got {method!r}")
+
+
+def match_nearest(
+    t_est: ArrayLike, t_ref: ArrayLike, max_diff: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Nearest-timestamp pairs of two trajectories, as ``evo``'s ``associate_trajectories``.
+
+    Every time of the *shorter* trajectory (the estimate on a tie) is paired with the nearest
+    time of the longer one, and kept when they differ by at most ``max_diff``; a time halfway
+    between two takes the earlier. Add a time offset to ``t_est`` before calling.
+
+    Parameters
+    ----------
+    t_est, t_ref : array_like, shape (N,), (K,)
+        Increasing times, s.
+    max_diff : float
+        Largest accepted |t_est - t_ref|, s (evo's ``--t_max_diff``, default there 0.01 s).
+
+    Returns
+    -------
+    (ie, ir) : two int arrays of equal length
+        Matched rows of the estimate and of the reference, ``ie`` increasing.
+
+    Raises
+    ------
+    ConfigError
+        ``max_diff`` negative or not finite.
+    DataError
+        No pair within ``max_diff`` (the message names ``--t-max-diff``, ``--t-offset`` and
+        both time spans).
+    """
+    te = _times(t_est, "t_est")
+    tr = _times(t_ref, "t_ref")
+    if not (np.isfinite(max_diff) and max_diff >= 0):
+        raise ConfigError(f"--t-max-diff: expected a finite time >= 0 s, got {max_diff}")
+    short, long_ = (te, tr) if te.size <= tr.size else (tr, te)
+    # evo's rule to the last rounding: times beyond either end by more than max_diff are out;
+    # past the last time the insertion index is clamped to it (a negative "upper" difference)
+    inside = (short >= long_[0] - max_diff) & (short <= long_[-1] + max_diff)
+    j = np.clip(np.searchsorted(long_, short, side="right"), 0, long_.size - 1)
+    ub = long_[j] - short
+    lb = np.where(j > 0, short - long_[np.maximum(j - 1, 0)], np.inf)
+    take_ub = inside & (ub <= max_diff) & (ub < lb)
+    take_lb = inside & ~take_ub & (lb <= max_diff) & (lb <= ub)
+    pick = np.where(take_ub, j, j - 1)
+    keep = np.flatnonzero(take_ub | take_lb)
+    if keep.size == 0:
+        raise DataError(
+            f"--t-max-diff {max_diff:g} s: no estimate time is that close to a reference time; "
+            f"the estimate spans {_span(te)} and the reference {_span(tr)} (same clock? try "
+            "--t-offset)"
+        )
+    a, b = keep.astype(np.int64), pick[keep].astype(np.int64)
+    return (a, b) if te.size <= tr.size else (b, a)
 
 
 @dataclass(frozen=True, eq=False)

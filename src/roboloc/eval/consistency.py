@@ -21,14 +21,19 @@ from scipy.stats import chi2
 from roboloc.errors import ConfigError, DataError, ShapeError
 
 __all__ = [
+    "DEGENERATE_MIN_VAR",
+    "DEGENERATE_RCOND",
     "ConsistencySummary",
+    "GuardedNees",
     "NisSummary",
     "Whiteness",
     "chi2_bounds",
     "consistency_summary",
+    "covariance_degenerate",
     "innovation_whiteness",
     "ljung_box",
     "nees",
+    "nees_guarded",
     "nis_summaries",
     "nis_summary",
     "normalised_innovations",
@@ -62,6 +67,102 @@ def nees(error: ArrayLike, cov: ArrayLike) -> Array:
     return np.asarray(np.einsum("ti,ti->t", e, sol))
 
 
+#: A covariance whose smallest eigenvalue is below this fraction of its largest is singular
+#: for the NEES (its inverse carries no information, only rounding).
+DEGENERATE_RCOND = 1e-12
+
+#: A covariance with a variance below (1 nm)^2 in some direction is degenerate: no
+#: localization system resolves a nanometre, so such a value is a collapsed particle cloud or a
+#: zero-width grid cell, not a belief (its NEES would read 1e20 .. 1e40).
+DEGENERATE_MIN_VAR = 1e-18
+
+
+def covariance_degenerate(
+    cov: ArrayLike, *, rcond: float = DEGENERATE_RCOND, min_var: float = DEGENERATE_MIN_VAR
+) -> NDArray[np.bool_]:
+    """Which covariances of a stack (T, d, d) are unusable for a chi-square statistic.
+
+    A covariance is degenerate when it holds a non-finite entry, or the smallest eigenvalue of
+    its symmetric part is below ``rcond`` times the largest or below ``min_var`` (units of the
+    state squared), or the largest is not positive.
+
+    Returns
+    -------
+    ndarray of bool, shape (T,)
+    """
+    P = np.asarray(cov, dtype=np.float64)
+    if P.ndim == 2:
+        P = P[None]
+    if P.ndim != 3 or P.shape[1] != P.shape[2]:
+        raise ShapeError(f"cov: expected a stack (T, d, d), got {P.shape}")
+    bad = ~np.all(np.isfinite(P.reshape(P.shape[0], -1)), axis=1)
+    ok = np.flatnonzero(~bad)
+    if ok.size:
+        sym = 0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2))
+        w = np.linalg.eigvalsh(sym)
+        lo, hi = w[:, 0], w[:, -1]
+        bad[ok] = (hi <= 0.0) | (lo <= rcond * hi) | (lo <= min_var)
+    return bad
+
+
+@dataclass(frozen=True, eq=False)
+class GuardedNees:
+    """NEES per step with the steps whose covariance is degenerate set aside.
+
+    Attributes
+    ----------
+    values : (T,)
+        e' P^-1 e where P is usable, NaN where it is degenerate (never +-1e39).
+    degenerate : (T,) bool
+        Steps whose covariance is degenerate (:func:`covariance_degenerate`).
+    """
+
+    values: Array
+    degenerate: NDArray[np.bool_]
+
+    @property
+    def n_degenerate(self) -> int:
+        """Number of degenerate steps."""
+        return int(np.count_nonzero(self.degenerate))
+
+
+def nees_guarded(
+    error: ArrayLike,
+    cov: ArrayLike,
+    *,
+    rcond: float = DEGENERATE_RCOND,
+    min_var: float = DEGENERATE_MIN_VAR,
+) -> GuardedNees:
+    """:func:`nees` on the steps whose covariance is usable; NaN and a flag on the others.
+
+    Parameters
+    ----------
+    error : array_like, shape (T, d)
+        Estimate minus truth.
+    cov : array_like, shape (T, d, d)
+        The filter's covariance of that estimate.
+    rcond, min_var : float
+        Thresholds of :func:`covariance_degenerate`.
+
+    Returns
+    -------
+    GuardedNees
+        The usable steps' values equal :func:`nees` bit for bit.
+    """
+    e = np.asarray(error, dtype=np.float64)
+    P = np.asarray(cov, dtype=np.float64)
+    if e.ndim != 2 or P.shape != (*e.shape, e.shape[1]):
+        raise ShapeError(
+            f"nees: expected error (T, d) and cov (T, d, d), got {e.shape} and {P.shape}"
+        )
+    bad = covariance_degenerate(P, rcond=rcond, min_var=min_var)
+    out = np.full(e.shape[0], np.nan)
+    ok = np.flatnonzero(~bad)
+    if ok.size:
+        out[ok] = nees(e[ok], P[ok])
+    return GuardedNees(out, bad)
+
+
 def chi2_bounds(dof: int, n_runs: int = 1, prob: float = 0.95) -> tuple[float, float]:
     """Two-sided ``prob`` bounds on the average of ``n_runs`` chi-square(dof) variables."""
     if dof < 1 or n_runs < 1:
@@ -88,7 +189,9 @@ def consistency_summary(values: ArrayLike, dof: int, prob: float = 0.95) -> Cons
     """Summarise per-step NEES or NIS values (T,) or (M runs, T) against chi-square bounds.
 
     ``in_bounds_frac`` is the fraction of steps whose run-average lies within the two-sided
-    ``prob`` bounds for ``M`` runs; about ``prob`` for a consistent filter.
+    ``prob`` bounds for ``M`` runs; about ``prob`` for a consistent filter. Steps with a
+    non-finite value in any run (a degenerate covariance, :func:`nees_guarded`) are left out;
+    with none left, mean and fraction are NaN.
     """
     v = np.asarray(values, dtype=np.float64)
     if v.ndim == 1:
@@ -96,6 +199,11 @@ def consistency_summary(values: ArrayLike, dof: int, prob: float = 0.95) -> Cons
     if v.ndim != 2 or v.size == 0:
         raise ShapeError(f"values: expected (T,) or (M, T) with T >= 1, got {v.shape}")
     lo, hi = chi2_bounds(dof, v.shape[0], prob)
+    finite = np.all(np.isfinite(v), axis=0)
+    if not finite.any():
+        nan = float("nan")
+        return ConsistencySummary(nan, float(dof), lo, hi, nan)
+    v = v[:, finite]
     avg = v.mean(axis=0)
     inside = float(np.mean((avg >= lo) & (avg <= hi)))
     return ConsistencySummary(float(v.mean()), float(dof), lo, hi, inside)
@@ -119,6 +227,9 @@ class NisSummary:
     in_bounds_frac : float
         Fraction of single NIS values within the single-sample ``prob`` interval (about
         ``prob`` for a consistent filter).
+    n_degenerate : int
+        Accepted updates left out because their NIS is not finite or their innovation
+        covariance S is degenerate (:func:`covariance_degenerate`).
     """
 
     n: int
@@ -127,6 +238,7 @@ class NisSummary:
     lower: float
     upper: float
     in_bounds_frac: float
+    n_degenerate: int = 0
 
     @property
     def mean_in_bounds(self) -> bool:
@@ -135,7 +247,11 @@ class NisSummary:
 
 
 def nis_summary(
-    nis: ArrayLike, dof: int, accepted: ArrayLike | None = None, prob: float = 0.95
+    nis: ArrayLike,
+    dof: int,
+    accepted: ArrayLike | None = None,
+    prob: float = 0.95,
+    S: ArrayLike | None = None,
 ) -> NisSummary:
     """Summarise NIS values (K,) of one sensor, using only accepted updates.
 
@@ -148,20 +264,32 @@ def nis_summary(
         Gate decisions; rejected updates are left out (a gate truncates the distribution).
     prob : float
         Two-sided probability of the bounds.
+    S : array_like, shape (K, m, m), optional
+        Innovation covariances: updates whose S is degenerate are left out and counted.
     """
     v = np.asarray(nis, dtype=np.float64).ravel()
+    use = np.ones(v.shape, dtype=bool)
     if accepted is not None:
         acc = np.asarray(accepted, dtype=bool).ravel()
         if acc.shape != v.shape:
             raise ShapeError(f"accepted: expected shape {v.shape} like nis, got {acc.shape}")
-        v = v[acc]
+        use &= acc
+    bad = ~np.isfinite(v)
+    if S is not None:
+        S_ = np.asarray(S, dtype=np.float64)
+        if S_.ndim == 1:
+            S_ = S_[:, None, None]
+        if S_.shape[0] == v.shape[0]:
+            bad |= covariance_degenerate(S_)
+    n_bad = int(np.count_nonzero(use & bad))
+    v = v[use & ~bad]
     if v.size == 0:
         nan = float("nan")
-        return NisSummary(0, int(dof), nan, nan, nan, nan)
+        return NisSummary(0, int(dof), nan, nan, nan, nan, n_bad)
     lo, hi = chi2_bounds(int(dof), int(v.size), prob)
     lo1, hi1 = chi2_bounds(int(dof), 1, prob)
     inside = float(np.mean((v >= lo1) & (v <= hi1)))
-    return NisSummary(int(v.size), int(dof), float(v.mean()), lo, hi, inside)
+    return NisSummary(int(v.size), int(dof), float(v.mean()), lo, hi, inside, n_bad)
 
 
 def _trace_dof(trace: Any) -> int:
@@ -172,8 +300,9 @@ def _trace_dof(trace: Any) -> int:
 def nis_summaries(traces: Mapping[str, Any] | Any, prob: float = 0.95) -> dict[str, NisSummary]:
     """Per-sensor :class:`NisSummary` of a ``FilterResult`` (or its ``traces`` mapping).
 
-    Only accepted updates count; ``dof`` is the innovation dimension of each sensor. A
-    sequence of results (Monte Carlo runs) is pooled per sensor.
+    Only accepted updates with a usable innovation covariance count (the others are counted in
+    ``n_degenerate``); ``dof`` is the innovation dimension of each sensor. A sequence of results
+    (Monte Carlo runs) is pooled per sensor.
     """
     if isinstance(traces, (list, tuple)):
         pooled: dict[str, list[Any]] = {}
@@ -185,10 +314,20 @@ def nis_summaries(traces: Mapping[str, Any] | Any, prob: float = 0.95) -> dict[s
         for k, trs in pooled.items():
             nis = np.concatenate([np.asarray(t.nis) for t in trs])
             acc = np.concatenate([np.asarray(t.accepted) for t in trs])
-            out[k] = nis_summary(nis, _trace_dof(trs[0]), acc, prob)
+            S = np.concatenate([_trace_S(t) for t in trs])
+            out[k] = nis_summary(nis, _trace_dof(trs[0]), acc, prob, S=S)
         return out
     tr_map = getattr(traces, "traces", traces)
-    return {k: nis_summary(t.nis, _trace_dof(t), t.accepted, prob) for k, t in tr_map.items()}
+    return {
+        k: nis_summary(t.nis, _trace_dof(t), t.accepted, prob, S=_trace_S(t))
+        for k, t in tr_map.items()
+    }
+
+
+def _trace_S(trace: Any) -> Array:
+    S = np.asarray(trace.S, dtype=np.float64)
+    m = _trace_dof(trace)
+    return S.reshape(-1, m, m)
 
 
 def normalised_innovations(innovation: ArrayLike, S: ArrayLike) -> Array:
@@ -212,7 +351,15 @@ def normalised_innovations(innovation: ArrayLike, S: ArrayLike) -> Array:
             f"normalised_innovations: expected innovation (K, m) and S (K, m, m), got "
             f"{y.shape} and {S_.shape}"
         )
-    L = np.linalg.cholesky(S_)
+    try:
+        L = np.linalg.cholesky(S_)
+    except np.linalg.LinAlgError:
+        bad = np.flatnonzero(covariance_degenerate(S_))
+        row = int(bad[0]) if bad.size else -1
+        raise DataError(
+            f"normalised_innovations: S at update {row} is not positive definite "
+            f"({S_[row].tolist() if row >= 0 else 'unknown'}); {bad.size} such update(s)"
+        ) from None
     return np.asarray(np.linalg.solve(L, y[..., None])[..., 0])
 
 
@@ -293,7 +440,8 @@ def innovation_whiteness(
     innovation : array_like, shape (K, m)
     S : array_like, shape (K, m, m)
     accepted : array_like of bool, shape (K,), optional
-        Only accepted updates are used.
+        Only accepted updates are used (and only those with a usable S,
+        :func:`covariance_degenerate`).
     max_lag : int, optional
         Number of lags; default ``min(20, K // 5)`` (at least 1).
 
@@ -308,6 +456,9 @@ def innovation_whiteness(
     if accepted is not None:
         acc = np.asarray(accepted, dtype=bool).ravel()
         y, S_ = y[acc], S_[acc]
+    if S_.ndim == 3 and S_.shape[0] == y.shape[0]:
+        keep = ~covariance_degenerate(S_) & np.all(np.isfinite(y), axis=1)
+        y, S_ = y[keep], S_[keep]
     nu = normalised_innovations(y, S_)
     n, m = nu.shape
     if n < 3:

@@ -33,8 +33,9 @@ from roboloc.eval.consistency import (
     NisSummary,
     Whiteness,
     consistency_summary,
+    covariance_degenerate,
     innovation_whiteness,
-    nees,
+    nees_guarded,
     nis_summaries,
 )
 from roboloc.io.atomic import atomic_directory
@@ -63,6 +64,8 @@ METRIC_KEYS = (
     "cep50_m",
     "cep95_m",
     "ate_m",
+    "rpe_trans_m",
+    "rpe_rot_deg",
     "nees_mean",
     "nees_in_bounds_frac",
     "nis_mean",
@@ -288,7 +291,8 @@ def accuracy_metrics(
     est_pos, truth_pos : array_like, shape (N, d)
         Estimated and true positions at the same times, m.
     cov : array_like, shape (N, d, d), optional
-        The filter's position covariance, for the Gaussian CEP.
+        The filter's position covariance, for the Gaussian CEP (degenerate covariances,
+        :func:`~roboloc.eval.consistency.covariance_degenerate`, are left out of it).
     align : {"none", "translation", "se", "sim"} (and aliases, see
         :func:`~roboloc.eval.association.align_positions`)
         Alignment used for the ATE only.
@@ -306,8 +310,11 @@ def accuracy_metrics(
         if C.shape != (n, d, d):
             raise ShapeError(f"cov: expected shape ({n}, {d}, {d}), got {C.shape}")
         if d >= 2:
-            c50 = gaussian_cep(C[:, :2, :2], 0.5)
-            c95 = gaussian_cep(C[:, :2, :2], 0.95)
+            H = C[:, :2, :2]
+            H = H[~covariance_degenerate(H)]  # a collapsed cloud predicts no radius
+            if H.shape[0]:
+                c50 = gaussian_cep(H, 0.5)
+                c95 = gaussian_cep(H, 0.95)
     return AccuracyMetrics(
         rmse_m=float(np.sqrt(np.mean(norm**2))),
         mean_m=float(np.mean(norm)),
@@ -358,7 +365,9 @@ class Evaluation:
     truth : TruthAtEstimate
         The association (result rows used, their times, the truth there).
     nees_pos : (N,)
-        Position-block NEES per associated step (dof = d).
+        Position-block NEES per associated step (dof = d); NaN where the covariance is
+        degenerate (``details["nees"]["n_degenerate"]``) and everywhere when the estimate has
+        no covariance (a plain trajectory).
     nees_state : (N,) or None
         Full-state NEES (dof = len of ``state_slice``) when a true state was given.
     nees_summary : ConsistencySummary
@@ -457,6 +466,39 @@ def _pos_index(pos_idx: Any, n: int, d: int) -> NDArray[np.int64]:
     return idx
 
 
+_MAX_LISTED = 20  # degenerate epochs listed by time in details.nees
+
+
+def _nees_details(
+    has_cov: bool,
+    full_state: bool,
+    dof: int,
+    summ: ConsistencySummary,
+    nees_pos: Array,
+    degenerate: NDArray[np.bool_],
+    t_rows: Array,
+    rows: NDArray[np.int64],
+) -> dict[str, Any]:
+    """``details["nees"]``: the summary, and the degenerate epochs (count, first times)."""
+    if not has_cov:
+        return {"skipped": "no NEES: the estimate has no covariance"}
+    bad = np.flatnonzero(degenerate)
+    finite = nees_pos[np.isfinite(nees_pos)]
+    return {
+        "dof": dof,
+        "kind": "state" if full_state else "position",
+        "mean": summ.mean,
+        "lower": summ.lower,
+        "upper": summ.upper,
+        "in_bounds_frac": summ.in_bounds_frac,
+        "position_mean": float(np.mean(finite)) if finite.size else float("nan"),
+        "n_steps": int(nees_pos.size),
+        "n_degenerate": int(bad.size),
+        "degenerate_t": t_rows[bad[:_MAX_LISTED]],
+        "degenerate_rows": rows[bad[:_MAX_LISTED]],
+    }
+
+
 def evaluate(
     result: Any,
     truth_t: ArrayLike,
@@ -479,7 +521,9 @@ def evaluate(
     Parameters
     ----------
     result : FilterResult
-        Output of :func:`~roboloc.filters.run.run_filter`.
+        Output of :func:`~roboloc.filters.run.run_filter` (anything with ``t``, ``mean``,
+        ``cov`` and ``traces``; ``cov = None`` for a trajectory without covariances: the NEES
+        and the Gaussian CEPs are then NaN and ``details["nees"]`` says why).
     truth_t : array_like, shape (K,)
         Truth times, s (strictly increasing).
     truth_pos : array_like, shape (K, d), d = 2 or 3
@@ -512,7 +556,8 @@ def evaluate(
     Evaluation
     """
     mean = np.asarray(result.mean, dtype=np.float64)
-    cov = np.asarray(result.cov, dtype=np.float64)
+    raw_cov = getattr(result, "cov", None)
+    cov = None if raw_cov is None else np.asarray(raw_cov, dtype=np.float64)
     n = mean.shape[1]
     tp = np.asarray(truth_pos, dtype=np.float64)
     if tp.ndim != 2:
@@ -539,36 +584,48 @@ def evaluate(
     )
     rows = assoc.index
     est = mean[rows][:, pidx]
-    Ppos = _block(cov, rows, pidx)
+    t_rows = np.asarray(result.t, dtype=np.float64)[rows]
+    Ppos = None if cov is None else _block(cov, rows, pidx)
     acc = accuracy_metrics(est, assoc.position, cov=Ppos, align=align)
-    nees_pos = nees(acc.error, Ppos)
+    nan_steps = np.full(rows.size, np.nan)
+    nees_pos = nan_steps
+    degenerate = np.zeros(rows.size, dtype=bool)
+    if Ppos is not None:
+        g = nees_guarded(acc.error, Ppos)
+        nees_pos, degenerate = g.values, g.degenerate
     nees_state = None
-    if assoc.state is not None:
+    dof = d
+    if assoc.state is not None and cov is not None:
         sidx = np.atleast_1d(np.arange(n)[slice(None) if state_slice is None else state_slice])
         e_all = mean[rows] - assoc.state
         if ang:
             e_all[:, list(ang)] = (e_all[:, list(ang)] + np.pi) % (2.0 * np.pi) - np.pi
         e_full = e_all[:, sidx]
-        nees_state = nees(e_full, _block(cov, rows, sidx))
+        gs = nees_guarded(e_full, _block(cov, rows, sidx))
+        nees_state = gs.values
+        degenerate = degenerate | gs.degenerate
         summ = consistency_summary(nees_state, int(sidx.size), prob)
         dof = int(sidx.size)
     else:
         summ = consistency_summary(nees_pos, d, prob)
-        dof = d
     traces = getattr(result, "traces", {}) or {}
     nis = nis_summaries(traces, prob)
     white: dict[str, Whiteness] = {}
     for name, tr in traces.items():
         if int(np.count_nonzero(tr.accepted)) >= 10:
-            white[name] = innovation_whiteness(
-                tr.innovation, tr.S, accepted=tr.accepted, max_lag=max_lag
-            )
+            try:
+                white[name] = innovation_whiteness(
+                    tr.innovation, tr.S, accepted=tr.accepted, max_lag=max_lag
+                )
+            except DataError:  # too few usable (non-degenerate) innovations left
+                continue
     pcrlb_rmse = float("nan")
     pcrlb_sd = None
     if pcrlb is not None:
         B = np.asarray(pcrlb, dtype=np.float64)
-        if B.shape != cov.shape:
-            raise ShapeError(f"pcrlb: expected shape {cov.shape} like result.cov, got {B.shape}")
+        want = (mean.shape[0], n, n)
+        if B.shape != want:
+            raise ShapeError(f"pcrlb: expected shape {want} like result.cov, got {B.shape}")
         Bp = _block(B, rows, pidx)
         pcrlb_rmse = pcrlb_position_rmse(Bp, slice(None))
         pcrlb_sd = np.sqrt(np.trace(Bp, axis1=1, axis2=2))
@@ -581,12 +638,14 @@ def evaluate(
         "cep50_m": acc.cep50_m,
         "cep95_m": acc.cep95_m,
         "ate_m": acc.ate_m,
+        "rpe_trans_m": float("nan"),
+        "rpe_rot_deg": float("nan"),
         "nees_mean": summ.mean,
         "nees_in_bounds_frac": summ.in_bounds_frac,
         "nis_mean": {k: v.mean for k, v in nis.items()},
         "pcrlb_rmse_m": pcrlb_rmse,
         "rmse_over_pcrlb": acc.rmse_m / pcrlb_rmse if pcrlb_rmse > 0 else float("nan"),
-        "n_gated": {k: int(v.n_gated) for k, v in traces.items()},
+        "n_gated": {k: int(getattr(v, "n_gated", 0)) for k, v in traces.items()},
         "runtime_s": float(getattr(result, "runtime_s", float("nan"))),
     }
     details: dict[str, Any] = {
@@ -598,15 +657,9 @@ def evaluate(
         "bias_axis_m": acc.bias_axis_m,
         "cep50_gauss_m": acc.cep50_gauss_m,
         "cep95_gauss_m": acc.cep95_gauss_m,
-        "nees": {
-            "dof": dof,
-            "kind": "state" if nees_state is not None else "position",
-            "mean": summ.mean,
-            "lower": summ.lower,
-            "upper": summ.upper,
-            "in_bounds_frac": summ.in_bounds_frac,
-            "position_mean": float(np.mean(nees_pos)),
-        },
+        "nees": _nees_details(
+            cov is not None, nees_state is not None, dof, summ, nees_pos, degenerate, t_rows, rows
+        ),
         "nis": {
             k: {
                 "n": v.n,
@@ -615,6 +668,7 @@ def evaluate(
                 "lower": v.lower,
                 "upper": v.upper,
                 "in_bounds_frac": v.in_bounds_frac,
+                "n_degenerate": v.n_degenerate,
             }
             for k, v in nis.items()
         },
@@ -629,7 +683,10 @@ def evaluate(
         },
         "prob": prob,
     }
-    sig = np.sqrt(np.clip(np.diagonal(Ppos, axis1=1, axis2=2), 0.0, None))
+    if Ppos is None:
+        sig = np.full((rows.size, d), np.nan)
+    else:
+        sig = np.sqrt(np.clip(np.diagonal(Ppos, axis1=1, axis2=2), 0.0, None))
     return Evaluation(
         metrics=metrics,
         accuracy=acc,
