@@ -25,6 +25,7 @@ from roboloc.eval.truth import (
     Q_FISHER,
     Q_MOTION,
     Q_MOTION_IMU,
+    Q_MOTION_IMU_BIAS,
     Q_NLOS,
     Q_NLOS_FISHER,
     REASON_NO_TRUTH,
@@ -306,8 +307,17 @@ def test_imu_run_gets_the_imu_driven_bound(lab) -> None:
     B, label = pcrlb_for_estimate(
         out, est.stream, est.t, len(est.state_names), est.position_columns
     )
-    assert B is not None and Q_MOTION_IMU in label and Q_MOTION not in label
+    assert B is not None and Q_MOTION_IMU_BIAS in label and Q_MOTION not in label
     assert "without imu" not in label
+    # the IMU biases unknown (default) vs known: never less error allowed
+    Bk, label_k = pcrlb_for_estimate(
+        out, est.stream, est.t, len(est.state_names), est.position_columns, bias="known"
+    )
+    assert Bk is not None and Q_MOTION_IMU in label_k
+    pp = np.asarray(est.position_columns)
+    tr_s = np.trace(B[:, pp][:, :, pp], axis1=1, axis2=2)
+    tr_k = np.trace(Bk[:, pp][:, :, pp], axis1=1, axis2=2)
+    assert np.all(tr_s >= tr_k * (1.0 - 1e-9)) and np.mean(tr_s) > np.mean(tr_k)
     pos = list(est.position_columns)
     P = B[:, pos][:, :, pos]
     assert np.all(np.isfinite(P))

@@ -55,7 +55,7 @@ from roboloc.eval.association import interpolate_states
 from roboloc.eval.bounds import Epoch, epoch_schedule, pcrlb, pcrlb_for_run
 from roboloc.io.log import Log, read_log
 from roboloc.io.modelspec import StoredModel, model_from_dict, read_model
-from roboloc.models.imu import InertialPlanar
+from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT, noise_from_dict
 
 __all__ = [
@@ -67,6 +67,7 @@ __all__ = [
     "Q_IMU_WALK",
     "Q_MOTION",
     "Q_MOTION_IMU",
+    "Q_MOTION_IMU_BIAS",
     "Q_NLOS",
     "Q_NLOS_FISHER",
     "Q_WITHOUT",
@@ -108,6 +109,11 @@ Q_MOTION_IMU = (
     "(biases and scale factors known)"
 )
 Q_IMU_WALK = "IMU bias random walk ignored (a looser bound)"
+Q_MOTION_IMU_BIAS = (
+    "motion: planar inertial driven by the log's IMU readings with the true IMU noise, "
+    "accelerometer / gyro biases unknown (bias states with the true walk, prior N(0, s^2) "
+    "moment-matched to the true biases; scale factors known)"
+)
 Q_WITHOUT = "without {kinds} (an estimator using them may go below it)"
 REASON_NO_TRUTH = (
     "no bound: the log has no truth_model.json (recorded data) and no noise model was given"
@@ -538,33 +544,59 @@ def _nlos_schedule(
 
 
 def _imu_parts(
-    truth: Mapping[str, Any], lg: Log, model: StateSpaceModel, prior_cov: Array
-) -> tuple[StateSpaceModel, Array, tuple[Array, Array], bool]:
-    """The IMU-driven bound model (state [x, y, vx, vy, yaw]), its prior, the IMU controls
-    (t (K,), u (K, 3): true biases and scales removed) and whether a bias walk was ignored."""
+    truth: Mapping[str, Any],
+    lg: Log,
+    model: StateSpaceModel,
+    prior_cov: Array,
+    imu_bias: bool = False,
+) -> tuple[StateSpaceModel, Array, tuple[Array, Array], bool, Array | None]:
+    """The IMU-driven bound model, its prior, the IMU controls (t (K,), u (K, 3)), whether a
+    bias walk was ignored, and the bias states' true values (None without bias states).
+
+    Without ``imu_bias`` (or when the true IMU has neither a bias nor a bias walk): state
+    [x, y, vx, vy, yaw], the controls with the true biases and scales removed (the biases
+    known). With it: :class:`~roboloc.models.imu.InertialPlanarBias`, state
+    [x, y, vx, vy, yaw, bax, bay, bgz] with the true bias walks, the controls with only the
+    scales removed, and the bias prior N(0, s^2) with s the RMS of the true x / y
+    accelerometer biases (floor 0.005 m/s^2) and |gyro z bias| (floor 1e-4 rad/s).
+    """
     e = dict(truth["sensors"]["imu"])
     o = dict(e.get("options", {}))
-    mot = InertialPlanar(float(o["accel_sigma"]), float(o["gyro_sigma"]), float(e["rate_hz"]))
     ab = list(o.get("accel_bias", (0.0, 0.0, 0.0)))
     gb = list(o.get("gyro_bias", (0.0, 0.0, 0.0)))
     asc = list(o.get("accel_scale", (1.0, 1.0, 1.0)))
     gsc = list(o.get("gyro_scale", (1.0, 1.0, 1.0)))
+    wa = float(o.get("accel_bias_walk", 0.0))
+    wg = float(o.get("gyro_bias_walk", 0.0))
+    states = imu_bias and (any(float(v) != 0.0 for v in (ab[0], ab[1], gb[2])) or wa or wg)
     tab = lg.tables["imu"]
-    u = np.column_stack(
-        [
-            (np.asarray(tab["ax"], dtype=np.float64) - ab[0]) / asc[0],
-            (np.asarray(tab["ay"], dtype=np.float64) - ab[1]) / asc[1],
-            (np.asarray(tab["gz"], dtype=np.float64) - gb[2]) / gsc[2],
-        ]
-    )
-    sens = {k: dataclasses.replace(v, state_dim=5) for k, v in model.sensors.items()}
-    P0 = np.zeros((5, 5))
-    P0[:4, :4] = prior_cov
+    raw = [np.asarray(tab[c], dtype=np.float64) for c in ("ax", "ay", "gz")]
+    sa, sg, rate = float(o["accel_sigma"]), float(o["gyro_sigma"]), float(e["rate_hz"])
     hd = dict(dict(truth.get("prior", {})).get("heading", {}))
-    P0[4, 4] = float(hd["sd"]) ** 2 if "sd" in hd else math.pi**2 / 3.0  # else uniform
-    walk = float(o.get("accel_bias_walk", 0.0)) > 0.0 or float(o.get("gyro_bias_walk", 0.0)) > 0.0
+    yaw_var = float(hd["sd"]) ** 2 if "sd" in hd else math.pi**2 / 3.0  # else uniform
     t = np.asarray(tab["t"], dtype=np.float64)
-    return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk
+    if states:
+        mot: Any = InertialPlanarBias(sa, sg, rate, wa, wg)
+        u = np.column_stack([raw[0] / asc[0], raw[1] / asc[1], raw[2] / gsc[2]])
+        b_true = np.array([ab[0] / asc[0], ab[1] / asc[1], gb[2] / gsc[2]])
+        n = 8
+    else:
+        mot = InertialPlanar(sa, sg, rate)
+        u = np.column_stack(
+            [(raw[0] - ab[0]) / asc[0], (raw[1] - ab[1]) / asc[1], (raw[2] - gb[2]) / gsc[2]]
+        )
+        b_true = None
+        n = 5
+    sens = {k: dataclasses.replace(v, state_dim=n) for k, v in model.sensors.items()}
+    P0 = np.zeros((n, n))
+    P0[:4, :4] = prior_cov
+    P0[4, 4] = yaw_var
+    if states:
+        sa0 = max(math.sqrt(0.5 * (ab[0] ** 2 + ab[1] ** 2)), _ACCEL_BIAS_SD_FLOOR)
+        P0[5, 5] = P0[6, 6] = sa0**2
+        P0[7, 7] = max(abs(float(gb[2])), _GYRO_BIAS_SD_FLOOR) ** 2
+    walk = not states and (wa > 0.0 or wg > 0.0)
+    return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk, b_true
 
 
 def _with_controls(sub: Stream, t_u: Array, u: Array, name: str) -> Stream:
@@ -580,6 +612,12 @@ def _with_controls(sub: Stream, t_u: Array, u: Array, name: str) -> Stream:
     width = np.concatenate([sub.widths, np.full(t_u.size, u.shape[1], dtype=np.int64)])
     order = np.lexsort((code != code_u, t))
     return Stream.from_arrays(t[order], code[order], z[order], names=names, width=width[order])
+
+
+_ACCEL_BIAS_SD_FLOOR = 0.005
+"""Smallest prior sd (m/s^2) of an accelerometer-bias state of the IMU bound."""
+_GYRO_BIAS_SD_FLOOR = 1e-4
+"""Smallest prior sd (rad/s) of the gyro-bias state of the IMU bound."""
 
 
 def _imu_states(lg: Log) -> tuple[Array, Array]:
@@ -705,11 +743,17 @@ def true_bound(
     prior_cov = stored.prior.cov
     motion_for_gaps: Any = model.motion
     if use_imu:
-        model, prior_cov, (t_u, u), walk = _imu_parts(truth, lg, model, prior_cov)
+        model, prior_cov, (t_u, u), walk, b_imu = _imu_parts(
+            truth, lg, model, prior_cov, imu_bias=bias == "states"
+        )
         sub = _with_controls(sub, t_u, u, "imu")
         tt, X = _imu_states(lg)
         names_state = ("x", "y", "vx", "vy", "yaw")
-        label = label.replace(Q_MOTION, Q_MOTION_IMU + (f"; {Q_IMU_WALK}" if walk else ""))
+        if b_imu is None:
+            label = label.replace(Q_MOTION, Q_MOTION_IMU + (f"; {Q_IMU_WALK}" if walk else ""))
+        else:
+            X = np.hstack([X, np.broadcast_to(b_imu, (X.shape[0], 3))])
+            label = label.replace(Q_MOTION, Q_MOTION_IMU_BIAS)
         motion_for_gaps = None  # the IMU epochs are the run's epochs: hold between them
     te = np.unique(sub.times)
     ids = _bias_ids(truth, model.sensors) if bias == "states" else []
@@ -744,10 +788,14 @@ def true_bound(
                 if label.endswith(")")
                 else f"{label} ({Q_BIAS_STATES})"
             )
-        B = pcrlb(motion, eps, Xe, J0, x0=x0)[:, :n0, :n0]
-        return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
+        nk = len(names_state) or n0  # the marginal of the robot state (no bias block)
+        B = pcrlb(motion, eps, Xe, J0, x0=x0)[:, :nk, :nk]
+        return TrueBound(te, B, names_state, label, prior_cov[:nk, :nk], motion_for_gaps, stored.t0)
     B = pcrlb_for_run(model, sub, tt, X, prior_cov, t0=stored.t0)
-    return TrueBound(te, B, names_state, label, prior_cov, motion_for_gaps, stored.t0)
+    nk = len(names_state) or B.shape[1]
+    return TrueBound(
+        te, B[:, :nk, :nk], names_state, label, prior_cov[:nk, :nk], motion_for_gaps, stored.t0
+    )
 
 
 def pcrlb_for_estimate(
