@@ -488,3 +488,23 @@ def test_cli_convert_bag_lists_topics_and_converts(
     err = capsys.readouterr().err
     assert "topic '/imu'" in err and "field 'ax'" in err and err.count("\n") == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_the_documented_maps_are_valid() -> None:
+    """Every TOML example of docs/convert.md parses with the strict readers."""
+    import re
+    import tomllib
+
+    from conftest import REPO
+    from roboloc.io.bag import parse_bag_map
+    from roboloc.io.csvmap import parse_column_map
+
+    text = (REPO / "docs" / "convert.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 3
+    for block in blocks:
+        data = tomllib.loads(block)
+        if "tables" in data:
+            parse_column_map(data, "convert.md")
+        else:
+            parse_bag_map(data, "convert.md")

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import re
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -546,6 +547,48 @@ class _Plan:
     exprs: dict[str, _Expr]
     checked: bool = False
     cols: dict[str, list[Any]] = field(default_factory=dict)
+    fast: list[tuple[list[Any], Callable[[Any], Any], bool, bool, float]] = field(
+        default_factory=list
+    )  # (column list, getter, yaw, is_id, scale) for messages after the first
+    stamp_getter: Callable[[Any], Any] | None = None
+
+
+def _getter(steps: tuple[str | int, ...]) -> Callable[[Any], Any]:
+    """An unchecked accessor for a path already validated on the first message."""
+    if all(isinstance(s, str) for s in steps):
+        return operator.attrgetter(".".join(str(s) for s in steps))
+
+    def get(msg: Any) -> Any:
+        obj = msg
+        for s in steps:
+            obj = obj[s] if isinstance(s, int) else getattr(obj, s)
+        return obj
+
+    return get
+
+
+def _take_fast(plan: _Plan, msg: Any, rec_ns: int) -> bool:
+    """Append one message through the compiled getters; False if a path fails (then the
+    checked path explains)."""
+    try:
+        t_ns = int(rec_ns) if plan.stamp_getter is None else _stamp_ns(plan.stamp_getter(msg))
+        values: list[Any] = []
+        for _, get, yaw, is_id, scale in plan.fast:
+            v = get(msg)
+            if yaw:
+                v = _quat_yaw(v)
+            if is_id:
+                values.append(v.decode() if isinstance(v, bytes) else str(v))
+            else:
+                values.append(float(v) * scale)
+    except (AttributeError, IndexError, TypeError, ValueError):
+        return False
+    plan.cols["t"].append(t_ns)
+    for (col, *_), v in zip(plan.fast, values, strict=True):
+        col.append(v)
+    for c, v in plan.tm.constants.items():
+        plan.cols[c].append(v)
+    return True
 
 
 def _plan(tm: TopicMap, msgtype: str, mapping: BagMap) -> _Plan:
@@ -663,6 +706,8 @@ def read_bag(
 
 
 def _take(plan: _Plan, msg: Any, rec_ns: int, bmap: BagMap) -> None:
+    if plan.checked and _take_fast(plan, msg, rec_ns):
+        return
     tm = plan.tm
     stamp = tm.stamp or bmap.stamp
     where = f"topic {tm.topic!r}"
@@ -710,7 +755,21 @@ def _take(plan: _Plan, msg: Any, rec_ns: int, bmap: BagMap) -> None:
         plan.cols[col].append(v)
     for col, v in tm.constants.items():
         plan.cols[col].append(v)
-    plan.checked = True
+    if not plan.checked:
+        plan.checked = True
+        if stamp != "receive":
+            expr = "header.stamp" if stamp == "header" else stamp
+            plan.stamp_getter = _getter(_compile(expr, "stamp", bmap.source).steps)
+        plan.fast = [
+            (
+                plan.cols[col],
+                _getter(ex.steps),
+                ex.yaw,
+                col in spec.ids,
+                tm.scale.get(col, 1.0),
+            )
+            for col, ex in plan.exprs.items()
+        ]
 
 
 def _to_log(path: Path, kind: str, plans: list[_Plan], bmap: BagMap) -> Log:
