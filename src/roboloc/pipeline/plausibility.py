@@ -19,7 +19,8 @@ Thresholds (module constants, all in SI units):
   (``meta.toml [sensors.<table>] rate_hz``) is a time-unit mistake; without a stated rate,
   a control table (imu, odometry, wheels) with a median interval above
   :data:`MAX_CONTROL_DT` = 1 s or a measurement table above :data:`MAX_MEASUREMENT_DT` = 60 s
-  (QR fixes, which arrive only when a marker is in view, are not checked);
+  (QR fixes, which arrive only when a marker is in view, have no interval to check: they are
+  dropped with the rest when every other table's timestamps are implausible);
 * :data:`STUCK_MIN_READINGS`, :data:`STUCK_MIN_SECONDS`: 20 identical consecutive readings of
   one stream spanning at least 2 s;
 * :data:`ANCHOR_RESIDUAL_M`, :data:`ANCHOR_RESIDUAL_FRACTION`: an anchor whose ranges differ
@@ -276,6 +277,7 @@ def _stated_rate(log: Log, table: str) -> float | None:
 
 def _time_units(ctx: _Ctx) -> list[_Hit]:
     out: list[_Hit] = []
+    checked: list[str] = []
     for table in ctx.tables:
         if table == "qr":  # fixes arrive when a marker is in view: no regular interval
             continue
@@ -283,6 +285,7 @@ def _time_units(ctx: _Ctx) -> list[_Hit]:
         med = _median_dt(df, table)
         if med is None:
             continue
+        checked.append(table)
         rate = _stated_rate(ctx.log, table)
         if rate is not None:
             ratio = med * rate
@@ -306,6 +309,16 @@ def _time_units(ctx: _Ctx) -> list[_Hit]:
                 f"exceeds {limit:g} s: timestamps in milliseconds? roboloc expects seconds"
             )
         out.append((table, np.ones(len(df), dtype=bool), msg))
+    if out and "qr" in ctx.tables and len(out) == len(checked):
+        # one clock for the whole log: every regular table in milliseconds -> the fixes too
+        out.append(
+            (
+                "qr",
+                np.ones(len(ctx.log.tables["qr"]), dtype=bool),
+                f"{_file('qr')}: on the same clock as {', '.join(_file(t) for t in checked)}, "
+                "whose timestamps are all implausible",
+            )
+        )
     return out
 
 
