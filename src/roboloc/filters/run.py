@@ -276,6 +276,9 @@ def _run_reference(
     gaussian = isinstance(belief, Gaussian)
     jit = np.zeros(sched.upd_sensor.shape[0])
     rep = np.zeros(T, dtype=np.bool_)
+    if gaussian:  # an indefinite start (a hand-made or round-off prior) is repaired first
+        P0, rep[0] = repair_covariance(belief.cov)
+        belief = Gaussian.trusted(belief.mean, P0) if rep[0] else belief
 
     start = time.perf_counter()
     ptr, usens, uz = sched.upd_ptr, sched.upd_sensor, sched.upd_z

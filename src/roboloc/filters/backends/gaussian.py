@@ -29,7 +29,7 @@ from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, u
 from roboloc.errors import RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
-from roboloc.filters.robust import numerical_events
+from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.filters.ukf import UnscentedKalmanFilter
 
 __all__ = ["handles", "model_specs", "run", "supports"]
@@ -195,7 +195,8 @@ def run(
     fail_S = np.zeros((mm, mm))
     mp = np.ascontiguousarray(ms.params)
     m0 = np.ascontiguousarray(g.mean, dtype=np.float64)
-    P0 = np.ascontiguousarray(g.cov, dtype=np.float64)
+    P_start, rep0 = repair_covariance(np.asarray(g.cov, dtype=np.float64))
+    P0 = np.ascontiguousarray(P_start)
     common_in = (
         sched.t,
         sched.upd_ptr,
@@ -255,6 +256,7 @@ def run(
         raise numerical_error_at(sched, k, j, _kernel_error(int(status[0]), fail_S[:mdim, :mdim]))
     traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
     runtime = time.perf_counter() - start
+    rep[0] |= rep0 and T > 0
     events = numerical_events(sched, jit, rep)
     return FilterResult(
         t=sched.t.copy(),
