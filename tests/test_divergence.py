@@ -10,6 +10,7 @@ definitions on hand-made results.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -98,7 +99,7 @@ def test_a_consistent_run_raises_no_divergence() -> None:
 
 
 def test_nis_window_and_sd_limit_by_their_definitions() -> None:
-    model, stream, x = _setup(T=30)
+    model, stream, _x = _setup(T=30)
     sched = compile_stream(stream, model)
     res = run_filter(ExtendedKalmanFilter(divergence=None), model, WRONG, stream)
     assert res.events == ()
@@ -110,7 +111,7 @@ def test_nis_window_and_sd_limit_by_their_definitions() -> None:
     first = next(k for k in range(1, 30) if nis[4 * k - 4 : 4 * k + 4].sum() > thr)
     nis_rows = [k for k, why in hits if why.startswith("NIS")]
     assert nis_rows[0] == first
-    for a, b in zip(nis_rows, nis_rows[1:], strict=False):
+    for a, b in itertools.pairwise(nis_rows):
         assert 4 * (b - a) >= 8  # the window restarts after a hit
     sd = np.sqrt(res.cov[:, 0, 0] + res.cov[:, 1, 1])
     sd_rows = [k for k, why in hits if why.startswith("state sd")]

@@ -109,7 +109,7 @@ def test_indefinite_covariance_is_repaired_and_reported(kind: str) -> None:
     bad[0, 1] = bad[1, 0] = 0.5  # |rho| > 1: indefinite (what round-off can produce)
     assert np.linalg.eigvalsh(bad)[0] < 0
     prior = Gaussian.trusted(np.array([4.0, 4.0, 0.15, 0.0]), bad)
-    ref, fast = _both(FILTERS[kind], model, prior, stream, t0=-0.1)
+    _ref, fast = _both(FILTERS[kind], model, prior, stream, t0=-0.1)
     ev = fast.events_of("numerical")
     assert ev and ev[0].row == 0 and "indefinite" in ev[0].detail
     for P in fast.cov:
@@ -131,7 +131,7 @@ def test_singular_innovation_covariance_is_jittered_and_reported(kind: str) -> N
         [Measurement(0.0, "qr", [1.5, 1.5])]
         + [Measurement(0.1 * k, "qr", [1.5 + 0.01 * k, 1.5]) for k in range(1, 10)]
     )
-    ref, fast = _both(FILTERS[kind], model, prior, stream)
+    _ref, fast = _both(FILTERS[kind], model, prior, stream)
     ev = fast.events_of("numerical")
     assert ev and ev[0].row == 0 and "'qr'" in ev[0].detail and "added" in ev[0].detail
     assert np.all(np.isfinite(fast.mean)) and np.all(np.isfinite(fast.cov))
@@ -194,7 +194,7 @@ def test_outliers_are_gated_and_counted(kind: str) -> None:
     clean = _ranges(times, np.random.default_rng(3))
     prior = Gaussian(np.array([4.0, 4.0, 0.15, 0.0]), np.diag([0.05, 0.05, 0.05, 0.05]))
     gate = {f"uwb/{i}": 0.999 for i in range(4)}
-    ref, fast = _both(FILTERS[kind], model, prior, stream, gate_prob=gate)
+    _ref, fast = _both(FILTERS[kind], model, prior, stream, gate_prob=gate)
     assert sum(fast.n_gated.values()) >= len(glitch)
     for (k, i), _ in glitch.items():
         tr = fast.traces[f"uwb/{i}"]
