@@ -100,7 +100,11 @@ def test_find_dataset_lookup_order(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     monkeypatch.delenv(ENV_VAR)
     monkeypatch.chdir(tmp_path / "a")
     roots = candidate_roots()
-    assert roots[-2:] == [tmp_path / "shared" / "datasets", tmp_path / "a" / "shared" / "datasets"]
+    assert roots[-3:] == [
+        tmp_path / "shared" / "datasets",
+        tmp_path / "a" / "shared" / "datasets",
+        tmp_path / "a" / "datasets",  # where `roboloc datasets fetch` writes by default
+    ]
     with pytest.raises(DataError) as exc:
         find_dataset("uci_ble", root=tmp_path / "empty")
     assert str(tmp_path / "empty" / "uci_ble_rssi_ibeacon") in str(exc.value)

@@ -111,13 +111,16 @@ def info(
 def fetch(
     name: Annotated[str, typer.Argument(metavar="NAME", help="Dataset name (datasets list).")],
     to: Annotated[
-        Path,
+        Path | None,
         typer.Option(
             "--to",
             metavar="DIR",
-            help="Folder holding the dataset folders; the dataset lands in DIR/FOLDER.",
+            show_default="$ROBOLOC_DATASETS, else ./datasets",
+            help="Folder holding the dataset folders; the dataset lands in DIR/FOLDER, where "
+            "roboloc's loaders and `convert dataset` find it (./datasets is searched by "
+            "default; elsewhere pass --path DIR or set ROBOLOC_DATASETS).",
         ),
-    ] = Path("datasets"),
+    ] = None,
     mirror: Annotated[
         str | None,
         typer.Option(
@@ -143,10 +146,15 @@ def fetch(
 
     Example: roboloc datasets fetch tuc_labyrinth --to datasets
     """
+    import os
+
     from roboloc.cli._common import emit, progress
+    from roboloc.io.datasets.convert import NOT_CONVERTIBLE
     from roboloc.io.registry import fetch_dataset, registry_entry
 
     entry = registry_entry(name)
+    if to is None:
+        to = Path(os.environ.get("ROBOLOC_DATASETS", "").strip() or "datasets")
     with progress(f"fetching {entry.name}", total=entry.size) as on_progress:
         res = fetch_dataset(
             entry, to, mirror=mirror, overwrite=overwrite, timeout=timeout, on_progress=on_progress
@@ -168,6 +176,8 @@ def fetch(
             print(f"  resumed: {', '.join(res.resumed)}")
         if res.skipped:
             print(f"  not fetched (documentation, from a mirror only): {', '.join(res.skipped)}")
+        if entry.name not in NOT_CONVERTIBLE:
+            print(f"  next: roboloc convert dataset {entry.name} --path {to} --out LOG_DIR")
 
     emit(result, text)
 

@@ -12,7 +12,8 @@ tests reproduce.
 
 Root lookup order (first match wins): the ``root`` argument; else the environment variable
 ``ROBOLOC_DATASETS``; else ``shared/datasets`` beside the source checkout holding this package,
-then ``../shared/datasets`` and ``./shared/datasets`` relative to the working directory.
+then ``../shared/datasets``, ``./shared/datasets`` and ``./datasets`` (the default target of
+``roboloc datasets fetch``) relative to the working directory.
 """
 
 from __future__ import annotations

@@ -111,7 +111,8 @@ def candidate_roots(root: str | os.PathLike[str] | None = None) -> list[Path]:
     list of Path
         ``[root]`` if ``root`` is given; else ``[$ROBOLOC_DATASETS]`` if that variable is set
         and non-empty; else ``<repo>/../shared/datasets`` (the checkout holding this package),
-        ``<cwd>/../shared/datasets`` and ``<cwd>/shared/datasets`` (duplicates removed).
+        ``<cwd>/../shared/datasets``, ``<cwd>/shared/datasets`` and ``<cwd>/datasets`` (where
+        ``roboloc datasets fetch`` puts them by default; duplicates removed).
     """
     if root is not None:
         return [Path(root).expanduser()]
@@ -125,6 +126,7 @@ def candidate_roots(root: str | os.PathLike[str] | None = None) -> list[Path]:
         repo.parent / "shared" / "datasets" if repo is not None else None,
         cwd.parent / "shared" / "datasets",
         cwd / "shared" / "datasets",
+        cwd / "datasets",
     ):
         if cand is None:
             continue
