@@ -163,23 +163,27 @@ def _checked(
     quat: Array | None,
     kind: str,
     *,
-    first_row: int,
+    lines: NDArray[np.int64] | int,
+    word: str = "row",
     cov: Array | None = None,
     estimate: Any = None,
 ) -> Trajectory:
-    """Validate finiteness, time order, quaternion norms; ``first_row`` numbers the rows."""
+    """Validate finiteness, time order, quaternion norms. ``lines`` are the file's line
+    numbers of the rows (or the number of the first row), named ``word`` in messages."""
+    nums = np.arange(t.size) + lines if isinstance(lines, int) else np.asarray(lines)
     if t.size == 0:
         raise DataError(f"{path}: no trajectory rows")
     cols = [t[:, None], pos] + ([] if quat is None else [quat])
     bad = np.flatnonzero(~np.all(np.isfinite(np.hstack(cols)), axis=1))
     if bad.size:
         i = int(bad[0])
-        raise DataError(f"{path} row {i + first_row}: a value is not finite")
+        raise DataError(f"{path} {word} {nums[i]}: a value is not finite")
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         i = int(back[0]) + 1
         raise TimeOrderError(
-            f"{path} row {i + first_row}: t={t[i]!r} s does not follow t={t[i - 1]!r} s; "
+            f"{path} {word} {nums[i]}: t={float(t[i])!r} s does not follow "
+            f"t={float(t[i - 1])!r} s; "
             "times must be strictly increasing"
         )
     if quat is not None:
@@ -187,7 +191,7 @@ def _checked(
         zero = np.flatnonzero(nq < 1e-9)
         if zero.size:
             i = int(zero[0])
-            raise DataError(f"{path} row {i + first_row}: quaternion (qx, qy, qz, qw) is zero")
+            raise DataError(f"{path} {word} {nums[i]}: quaternion (qx, qy, qz, qw) is zero")
     return Trajectory(t, pos, quat, cov, kind, str(path), estimate)
 
 
@@ -222,8 +226,8 @@ def _read_tum(path: Path) -> Trajectory:
     if not rows:
         raise DataError(f"{path}: no trajectory rows (TUM: 't x y z qx qy qz qw' per line)")
     a = np.asarray(rows, dtype=np.float64)
-    tr = _checked(path, a[:, 0], a[:, 1:4], a[:, 4:8], "tum", first_row=1)
-    return tr
+    nums = np.asarray(lines, dtype=np.int64)
+    return _checked(path, a[:, 0], a[:, 1:4], a[:, 4:8], "tum", lines=nums, word="line")
 
 
 def _read_csv(path: Path) -> Trajectory:
@@ -254,6 +258,7 @@ def _read_csv(path: Path) -> Trajectory:
     if q and "yaw" in names:
         raise DataError(f"{path}: give the heading either as yaw or as qx, qy, qz, qw, not both")
     data: list[list[float]] = []
+    rows: list[int] = []
     for i, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -261,6 +266,7 @@ def _read_csv(path: Path) -> Trajectory:
             raise DataError(f"{path} row {i}: {len(row)} values for {len(names)} columns")
         try:
             data.append([float(c) for c in row])
+            rows.append(i)
         except ValueError:
             raise DataError(f"{path} row {i}: not a number in {','.join(row)[:60]!r}") from None
     if not data:
@@ -273,7 +279,7 @@ def _read_csv(path: Path) -> Trajectory:
         quat = np.column_stack([col[c] for c in ("qx", "qy", "qz", "qw")])
     elif "yaw" in col:
         quat = quat_from_yaw(col["yaw"])
-    return _checked(path, col["t"], pos, quat, "csv", first_row=2)
+    return _checked(path, col["t"], pos, quat, "csv", lines=np.asarray(rows, dtype=np.int64))
 
 
 def _read_estimate(path: Path) -> Trajectory:
@@ -288,7 +294,7 @@ def _read_estimate(path: Path) -> Trajectory:
         est.position,
         quat,
         "estimate",
-        first_row=2,
+        lines=2,
         cov=est.position_cov,
         estimate=est,
     )
@@ -307,7 +313,7 @@ def _read_log(path: Path) -> Trajectory:
     quat = None
     if "yaw" in truth.columns:
         quat = quat_from_yaw(np.asarray(truth["yaw"], dtype=np.float64))
-    return _checked(path / "truth.csv", t, pos, quat, "log", first_row=2)
+    return _checked(path / "truth.csv", t, pos, quat, "log", lines=2)
 
 
 #: kind -> reader of a path into a :class:`Trajectory`.
