@@ -321,3 +321,22 @@ def test_millisecond_clock_refused(
         df.to_csv(f, index=False)
     line = _err(capsys, ["run", str(log), "--out", str(tmp_path / "e")])
     assert "every measurement" in line and "milliseconds" in line
+
+
+# ---- the catalogue -------------------------------------------------------------------------
+
+
+def test_every_catalogue_row_names_an_existing_test() -> None:
+    import re
+
+    root = Path(__file__).resolve().parent
+    doc = (root.parent / "docs" / "bad_input.md").read_text(encoding="utf-8")
+    refs = re.findall(r"`(test_[a-z0-9_]+\.py)::(test_[a-z0-9_]+)`", doc)
+    assert len(refs) > 40
+    missing = [
+        f"{f}::{t}"
+        for f, t in refs
+        if not (root / f).is_file()
+        or not re.search(rf"^\s*def {t}\(", (root / f).read_text(encoding="utf-8"), re.M)
+    ]
+    assert missing == []
