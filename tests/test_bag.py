@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from roboloc.errors import ConfigError, DataError
@@ -508,3 +509,95 @@ def test_the_documented_maps_are_valid() -> None:
             parse_column_map(data, "convert.md")
         else:
             parse_bag_map(data, "convert.md")
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "rosbag1"])
+def test_export_then_read_back_is_the_log(
+    storage: str, tmp_path: Path, data: dict[str, Any], mapfile: Path
+) -> None:
+    """log -> export_bag -> read_bag with export_map's map gives the log back (t to 1 ns,
+    float32 Range.range to float32 precision, everything else exact), custom tables included."""
+    from roboloc.io import Log
+    from roboloc.io.bag_export import export_bag, export_map
+
+    src = read_bag(write_bag(tmp_path / "b.bag", "rosbag1", data), mapfile)
+    n = 6
+    extra = {
+        "wheels": pd.DataFrame(
+            {"t": np.arange(n) * 0.1, "v_left": np.linspace(0, 1, n), "v_right": np.ones(n)}
+        ),
+        "rssi": pd.DataFrame(
+            {
+                "t": np.arange(n) * 0.2,
+                "beacon_id": [f"B{i % 2}" for i in range(n)],
+                "rssi_dbm": -60.0 - np.arange(n),
+            }
+        ),
+        "baro": pd.DataFrame({"t": np.arange(n) * 0.3 + 0.05, "height_m": 100.0 + np.arange(n)}),
+    }
+    anchors = src.anchors.assign(kind=["uwb"] * len(src.anchors))
+    log = Log(
+        meta={"scenario": "x", "dims": 2},
+        anchors=anchors,
+        truth=src.truth,
+        tables={**src.tables, **extra},
+    )
+    out = tmp_path / ("e.bag" if storage == "rosbag1" else "e")
+    export_bag(log, out, storage=storage)  # type: ignore[arg-type]
+    m = tmp_path / "e.topics.toml"
+    m.write_text(export_map(log), encoding="utf-8")
+    back = read_bag(out, m)
+    assert back.meta["source"]["kind"] == (
+        storage if storage == "rosbag1" else f"rosbag2-{storage}"
+    )
+    assert set(back.all_tables()) == set(log.all_tables())
+    for name, df in log.all_tables().items():
+        g = back[name]
+        assert list(g.columns) == list(df.columns), name
+        for c in df.columns:
+            if c in ("anchor_id", "anchor_a", "anchor_b", "marker_id", "beacon_id", "kind"):
+                assert g[c].astype(str).tolist() == df[c].astype(str).tolist(), (name, c)
+            elif c == "t":
+                np.testing.assert_allclose(g[c], df[c], rtol=0, atol=1e-9, err_msg=name)
+            elif c == "range_m":
+                np.testing.assert_allclose(g[c], df[c], rtol=2**-23, atol=0)
+            else:
+                np.testing.assert_allclose(
+                    g[c], df[c], rtol=1e-15, atol=1e-15, err_msg=f"{name}.{c}"
+                )
+    for p in out.rglob("*") if out.is_dir() else [out]:
+        assert p.stat().st_mode & 0o777 == (0o755 if p.is_dir() else 0o644), p
+    with pytest.raises(ConfigError, match="--overwrite"):
+        export_bag(log, out, storage=storage)  # type: ignore[arg-type]
+
+
+def test_cli_to_bag_then_convert_bag(tmp_path: Path, data: dict[str, Any], mapfile: Path) -> None:
+    from roboloc.cli.main import main
+
+    src = tmp_path / "src"
+    convert_bag(write_bag(tmp_path / "b.bag", "rosbag1", data), mapfile, src)
+    bag = tmp_path / "lab_bag"
+    assert main(["convert", "to-bag", str(src), "--out", str(bag)]) == 0
+    assert (tmp_path / "lab_bag.topics.toml").is_file()
+    out = tmp_path / "again"
+    assert (
+        main(
+            [
+                "convert",
+                "bag",
+                str(bag),
+                "--map",
+                str(tmp_path / "lab_bag.topics.toml"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    a, b = read_log(src), read_log(out)
+    for name, df in a.all_tables().items():
+        assert len(b[name]) == len(df), name
+    assert main(["convert", "to-bag", str(src), "--out", str(bag)]) == 1
+    assert (
+        main(["convert", "to-bag", str(src), "--out", str(tmp_path / "x"), "--storage", "zip"]) == 2
+    )

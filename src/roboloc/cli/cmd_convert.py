@@ -237,6 +237,64 @@ def dataset(
     emit(result, lambda: _print_summary(result))
 
 
+STORAGE_CHOICES = ("mcap", "sqlite3", "rosbag1")
+
+
+@convert_app.command("to-bag")
+def to_bag(
+    log_dir: Annotated[
+        Path, typer.Argument(metavar="LOG_DIR", help="Log folder (roboloc log format).")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            metavar="BAG",
+            help="Bag to write: a ROS 2 bag folder, or a .bag file with --storage rosbag1.",
+        ),
+    ],
+    storage: Annotated[
+        str,
+        typer.Option("--storage", metavar="STORAGE", help="mcap, sqlite3 (ROS 2) or rosbag1."),
+    ] = "mcap",
+    overwrite: _Overwrite = False,
+) -> None:
+    """Write LOG_DIR as a ROS bag BAG plus BAG.topics.toml, the map that reads it back.
+
+    Standard messages where ROS has one (Imu, Range, PoseStamped, Odometry), else
+    roboloc_msgs/msg/* with the definition embedded (docs/convert.md).
+
+    Example: roboloc convert to-bag lab --out lab_bag
+    """
+    from roboloc.cli._common import emit, progress
+    from roboloc.io import read_log
+    from roboloc.io.atomic import atomic_write_text
+    from roboloc.io.bag_export import export_bag, export_map
+
+    if storage not in STORAGE_CHOICES:
+        raise typer.BadParameter(
+            f"{storage!r} is not one of {', '.join(STORAGE_CHOICES)}", param_hint="'--storage'"
+        )
+    map_path = out.with_name(out.name + ".topics.toml")
+    for p in (out, map_path):
+        _refuse_existing(p, overwrite)
+    log = read_log(log_dir)
+    with progress(f"writing {out.name}") as on_progress:
+        bag = export_bag(
+            log,
+            out,
+            storage=storage,  # type: ignore[arg-type]
+            overwrite=overwrite,
+            on_progress=on_progress,
+        )
+    atomic_write_text(map_path, export_map(log))
+    map_path.chmod(0o644)
+    emit(
+        {"bag": str(bag), "map": str(map_path), "storage": storage},
+        f"wrote bag {bag} ({storage}) and its topic map {map_path}",
+    )
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``convert bag|csv|dataset`` to ``app``."""
+    """Add ``convert bag|csv|dataset|to-bag`` to ``app``."""
     app.add_typer(convert_app, name="convert")

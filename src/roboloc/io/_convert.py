@@ -107,7 +107,8 @@ def expect_number(value: Any, where: str, source: str) -> float:
 def parse_anchors(
     value: Any, source: str, base: Path | None, where: str = "anchors"
 ) -> pd.DataFrame:
-    """The ``[anchors]`` table: ``ID = [x, y, z]`` (m), or ``file = "anchors.csv"``.
+    """The ``[anchors]`` table: ``ID = [x, y, z]`` (m) or ``ID = { x = ..., y = ..., z = ...,
+    kind = "uwb" }``, or ``file = "anchors.csv"``.
 
     A file (relative to the mapping file's folder) has the log's ``anchors`` columns
     ``anchor_id, x, y, z`` (optional ``kind``).
@@ -141,9 +142,17 @@ def parse_anchors(
         if "kind" in raw.columns:
             out["kind"] = raw["kind"].astype(str).to_numpy(dtype=object)
         return out
-    ids, xyz = [], []
+    ids, xyz, kinds = [], [], []
     for aid, pos in table.items():
         key = f"{where}.{aid}"
+        kind = None
+        if isinstance(pos, dict):  # A1 = { x = 0.0, y = 0.0, z = 2.0, kind = "uwb" }
+            check_keys(pos, ["x", "y", "z", "kind"], key, source)
+            if "x" not in pos or "y" not in pos:
+                raise ConfigError(f"{source}: key {key!r}: needs x and y (m)")
+            if "kind" in pos:
+                kind = expect_str(pos["kind"], f"{key}.kind", source)
+            pos = [pos["x"], pos["y"], *([pos["z"]] if "z" in pos else [])]
         if (
             not isinstance(pos, list)
             or len(pos) not in (2, 3)
@@ -157,8 +166,9 @@ def parse_anchors(
             raise ConfigError(f"{source}: key {key!r}: expected finite coordinates, got {pos!r}")
         ids.append(str(aid))
         xyz.append(p3)
+        kinds.append(kind)
     arr = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
-    return pd.DataFrame(
+    out = pd.DataFrame(
         {
             "anchor_id": np.asarray(ids, dtype=object),
             "x": arr[:, 0],
@@ -166,6 +176,14 @@ def parse_anchors(
             "z": arr[:, 2],
         }
     )
+    if any(k is not None for k in kinds):
+        if any(k is None for k in kinds):
+            lacking = ids[kinds.index(None)]
+            raise ConfigError(
+                f"{source}: key '{where}.{lacking}': give kind for every anchor or for none"
+            )
+        out["kind"] = np.asarray(kinds, dtype=object)
+    return out
 
 
 def assemble_table(
