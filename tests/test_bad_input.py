@@ -340,3 +340,31 @@ def test_every_catalogue_row_names_an_existing_test() -> None:
         or not re.search(rf"^\s*def {t}\(", (root / f).read_text(encoding="utf-8"), re.M)
     ]
     assert missing == []
+
+
+_UNSAFE = (
+    r"\bimport pickle\b",
+    r"\bpickle\.load",
+    r"(?<![\w.])eval\(",
+    r"(?<![\w.])exec\(",
+    r"yaml\.load\(",
+    r"read_pickle\(",
+    r"\bjoblib\b",
+)
+
+
+def test_nothing_reads_pickles_or_evaluates_configuration() -> None:
+    """Every np.load passes allow_pickle=False; no pickle / eval / exec / yaml.load in src."""
+    import re
+
+    src = Path(__file__).resolve().parents[1] / "src" / "roboloc"
+    bad = []
+    for f in src.rglob("*.py"):
+        text = f.read_text(encoding="utf-8")
+        for m in re.finditer(r"np\.load\(([^)]*)\)", text):
+            if "allow_pickle=False" not in m.group(1):
+                bad.append(f"{f.name}: {m.group(0)}")
+        for pat in _UNSAFE:
+            if re.search(pat, text):
+                bad.append(f"{f.name}: {pat}")
+    assert bad == []
