@@ -601,3 +601,30 @@ def test_cli_to_bag_then_convert_bag(tmp_path: Path, data: dict[str, Any], mapfi
     assert (
         main(["convert", "to-bag", str(src), "--out", str(tmp_path / "x"), "--storage", "zip"]) == 2
     )
+
+
+def test_sigma_column_from_a_custom_field_and_through_export(
+    tmp_path: Path, data: dict[str, Any], mapfile: Path
+) -> None:
+    """Per-measurement sigma (a UWB quality figure) once the log format has the column."""
+    from roboloc.io import TABLES
+    from roboloc.io.bag_export import export_bag, export_map
+
+    if "sigma" not in TABLES["uwb_tdoa"].columns or "sigma" not in TABLES["uwb_range"].columns:
+        pytest.skip("the log format has no per-measurement sigma column yet (roboloc.io.log)")
+    text = mapfile.read_text(encoding="utf-8").replace(
+        'tdoa_m = "tdoa" }', 'tdoa_m = "tdoa", sigma = "quality" }'
+    )
+    m = tmp_path / "sigma.toml"
+    m.write_text(text, encoding="utf-8")
+    log = read_bag(write_bag(tmp_path / "b.bag", "rosbag1", data), m)
+    np.testing.assert_array_equal(log["uwb_tdoa"]["sigma"].to_numpy(), 0.5)  # float32 0.5 exact
+    ranges = log["uwb_range"].assign(sigma=0.1 + 0.01 * np.arange(len(log["uwb_range"])))
+    log = type(log)(log.meta, log.anchors, log.truth, {**log.tables, "uwb_range": ranges})
+    export_bag(log, tmp_path / "s", storage="mcap")
+    (tmp_path / "s.toml").write_text(export_map(log), encoding="utf-8")
+    back = read_bag(tmp_path / "s", tmp_path / "s.toml")
+    np.testing.assert_array_equal(back["uwb_range"]["sigma"].to_numpy(), ranges["sigma"].to_numpy())
+    np.testing.assert_array_equal(
+        back["uwb_range"]["range_m"].to_numpy(), ranges["range_m"].to_numpy()
+    )

@@ -72,6 +72,13 @@ def _custom_msg(name: str, df: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _standard(name: str, df: pd.DataFrame) -> bool:
+    """Whether table ``name`` goes out as its standard ROS message (a ``uwb_range`` with a
+    per-measurement ``sigma`` column does not fit sensor_msgs/Range: it gets a roboloc_msgs
+    type so the column survives)."""
+    return name in _STANDARD and not (name == "uwb_range" and "sigma" in df.columns)
+
+
 def _tables(log: Log) -> dict[str, pd.DataFrame]:
     return {
         n: df
@@ -99,7 +106,7 @@ def export_map(log: Log) -> str:
     types: dict[str, str] = {}
     topics: dict[str, Any] = {}
     for name, df in _tables(log).items():
-        if name in _STANDARD:
+        if _standard(name, df):
             topic, _ = _STANDARD[name]
             entry: dict[str, Any] = {"table": name}
             if name in ("truth", "reference"):
@@ -169,7 +176,7 @@ def export_bag(
     if not tables:
         raise DataError("log: no table with rows to export")
     for name, df in tables.items():
-        if name not in _STANDARD:
+        if not _standard(name, df):
             store.register(get_types_from_msg(_custom_msg(name, df), _custom_type(name)))
     events: list[tuple[int, int, str, int]] = []  # (ns, table order, table, row)
     for k, (name, df) in enumerate(tables.items()):
@@ -196,6 +203,15 @@ def export_bag(
         )
 
     def make(name: str, row: Any, ns: int) -> Any:
+        if not _standard(name, tables[name]):
+            cls = T[_custom_type(name)]
+            spec = TABLES[name]
+            kw = {
+                c: (str(getattr(row, c)) if c in spec.ids else float(getattr(row, c)))
+                for c in tables[name].columns
+                if c != "t"
+            }
+            return cls(header=header(ns), **kw)
         if name == "imu":
             return T["sensor_msgs/msg/Imu"](
                 header=header(ns, "base_link"),
@@ -223,30 +239,22 @@ def export_bag(
             )
             frame = str(row.marker_id) if name == "qr" else "map"
             return T["geometry_msgs/msg/PoseStamped"](header=header(ns, frame), pose=pose)
-        if name == "odometry":
-            pose = T["geometry_msgs/msg/PoseWithCovariance"](
-                pose=T["geometry_msgs/msg/Pose"](
-                    position=P(x=0.0, y=0.0, z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0)
-                ),
-                covariance=z36,
-            )
-            twist = T["geometry_msgs/msg/TwistWithCovariance"](
-                twist=T["geometry_msgs/msg/Twist"](
-                    linear=V3(x=row.v, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=row.omega)
-                ),
-                covariance=z36,
-            )
-            return T["nav_msgs/msg/Odometry"](
-                header=header(ns, "odom"), child_frame_id="base_link", pose=pose, twist=twist
-            )
-        cls = T[_custom_type(name)]
-        spec = TABLES[name]
-        kw = {
-            c: (str(getattr(row, c)) if c in spec.ids else float(getattr(row, c)))
-            for c in tables[name].columns
-            if c != "t"
-        }
-        return cls(header=header(ns), **kw)
+        # odometry
+        pose = T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](
+                position=P(x=0.0, y=0.0, z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0)
+            ),
+            covariance=z36,
+        )
+        twist = T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](
+                linear=V3(x=row.v, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=row.omega)
+            ),
+            covariance=z36,
+        )
+        return T["nav_msgs/msg/Odometry"](
+            header=header(ns, "odom"), child_frame_id="base_link", pose=pose, twist=twist
+        )
 
     rows = {name: list(df.itertuples(index=False)) for name, df in tables.items()}
     serialize = store.serialize_ros1 if ros1 else store.serialize_cdr
@@ -267,7 +275,11 @@ def export_bag(
         with writer:
             conns = {}
             for name in tables:
-                topic, msgtype = _STANDARD.get(name, (f"/roboloc/{name}", _custom_type(name)))
+                topic, msgtype = (
+                    _STANDARD[name]
+                    if _standard(name, tables[name])
+                    else (f"/roboloc/{name}", _custom_type(name))
+                )
                 conns[name] = (writer.add_connection(topic, msgtype, typestore=store), msgtype)
             for done, (ns, _, name, i) in enumerate(events, start=1):
                 conn, msgtype = conns[name]
