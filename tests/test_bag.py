@@ -628,3 +628,13 @@ def test_sigma_column_from_a_custom_field_and_through_export(
     np.testing.assert_array_equal(
         back["uwb_range"]["range_m"].to_numpy(), ranges["range_m"].to_numpy()
     )
+
+
+def test_ros2_storage_file_path_is_accepted(
+    tmp_path: Path, data: dict[str, Any], mapfile: Path
+) -> None:
+    bag = write_bag(tmp_path / "b2", "sqlite3", data)
+    (db3,) = bag.glob("*.db3")
+    _compare(read_bag(db3, mapfile), data)
+    with pytest.raises(DataError, match="bag not found"):
+        read_bag(tmp_path / "missing", mapfile)

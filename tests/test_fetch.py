@@ -376,3 +376,15 @@ def test_cli_list_info_and_derived_files_need_a_mirror(
     assert not (tmp_path / "d").exists()
     assert main(["datasets", "info", "nope"]) == 1
     assert "unknown" in capsys.readouterr().err
+
+
+def test_file_mirror(tmp_path: Path) -> None:
+    """A mirror given as a file:// URL (a copy of the collection on a shared drive)."""
+    root = tmp_path / "copy"
+    files = _fixture_files(root)
+    entry = _entry("unused", files)
+    entry = RegistryEntry(**{**entry.__dict__, "folder": "ds"})
+    res = fetch_dataset(entry, tmp_path / "to", mirror=root.as_uri())
+    assert (res.path / "sub dir" / "table.csv").read_bytes() == files["sub dir/table.csv"]
+    with pytest.raises(ConfigError, match="expected an http"):
+        fetch_dataset(entry, tmp_path / "to2", mirror="ftp://x")

@@ -4,16 +4,16 @@ A **topic map** (TOML, ``docs/convert.md``) names, for each topic to convert, th
 fills and, where the message type has no built-in mapping, which message field gives which
 column. Built in (:data:`DEFAULT_FIELDS`):
 
-==================================================  =========================================
-message type                                        tables
-==================================================  =========================================
-``sensor_msgs/msg/Imu``                             ``imu``
-``sensor_msgs/msg/Range``                           ``uwb_range`` (anchor id: ``header.frame_id``)
-``geometry_msgs/msg/PoseStamped``                   ``truth``, ``reference``, ``qr`` (position fix)
-``geometry_msgs/msg/PoseWithCovarianceStamped``     ``truth``, ``reference``, ``qr``
-``geometry_msgs/msg/PointStamped``                  ``truth``, ``reference``, ``qr``
-``nav_msgs/msg/Odometry``                           ``odometry``, ``truth``, ``reference``, ``qr``
-==================================================  =========================================
+===============================================  ===============================================
+message type                                     tables
+===============================================  ===============================================
+``sensor_msgs/msg/Imu``                          ``imu``
+``sensor_msgs/msg/Range``                        ``uwb_range`` (anchor id: ``header.frame_id``)
+``geometry_msgs/msg/PoseStamped``                ``truth``, ``reference``, ``qr`` (position fix)
+``geometry_msgs/msg/PoseWithCovarianceStamped``  ``truth``, ``reference``, ``qr``
+``geometry_msgs/msg/PointStamped``               ``truth``, ``reference``, ``qr``
+``nav_msgs/msg/Odometry``                        ``odometry``, ``truth``, ``reference``, ``qr``
+===============================================  ===============================================
 
 Any other message (a UWB range or TDOA message of a vendor driver) is mapped field by field;
 its ``.msg`` definition can be given in the map's ``[types]`` table and is registered with
