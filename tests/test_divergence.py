@@ -109,12 +109,12 @@ def test_nis_window_and_sd_limit_by_their_definitions() -> None:
     # by hand: epochs are 4 updates; first epoch whose last 8 NIS exceed chi2(0.999, 8)
     thr = chi2.ppf(0.999, 8)
     first = next(k for k in range(1, 30) if nis[4 * k - 4 : 4 * k + 4].sum() > thr)
-    nis_rows = [k for k, why in hits if why.startswith("NIS")]
+    nis_rows = [k for k, why, _ in hits if why.startswith("NIS")]
     assert nis_rows[0] == first
     for a, b in itertools.pairwise(nis_rows):
         assert 4 * (b - a) >= 8  # the window restarts after a hit
     sd = np.sqrt(res.cov[:, 0, 0] + res.cov[:, 1, 1])
-    sd_rows = [k for k, why in hits if why.startswith("state sd")]
+    sd_rows = [k for k, why, hard in hits if why.startswith("state sd") and hard]
     over = sd > 0.05
     assert sd_rows == [k for k in range(30) if over[k] and (k == 0 or not over[k - 1])]
 

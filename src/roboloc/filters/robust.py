@@ -179,6 +179,11 @@ class DivergenceCheck:
     reinit_window : float
         The measurements of the last ``reinit_window`` s (and of the epoch) are passed to
         ``reinit``.
+    reinit_nis : float
+        A NIS-test hit re-initialises only when the window's mean NIS per degree of freedom
+        exceeds this (innovations of ~sqrt(reinit_nis) standard deviations: the filter is
+        lost, not merely inconsistent, e.g. through an NLOS bias); below it the hit is
+        reported only. The sd limit and non-finite moments always re-initialise.
     """
 
     window: int = 40
@@ -187,6 +192,7 @@ class DivergenceCheck:
     sd_indices: tuple[int, ...] = ()
     reinit: Reinit | None = field(default=None, compare=False, repr=False)
     reinit_window: float = 1.0
+    reinit_nis: float = 100.0
 
     def __post_init__(self) -> None:
         if int(self.window) < 0 or int(self.window) != self.window:
@@ -200,6 +206,10 @@ class DivergenceCheck:
         if not float(self.reinit_window) >= 0.0:
             raise ConfigError(
                 f"divergence.reinit_window: expected a value >= 0, got {self.reinit_window!r}"
+            )
+        if not float(self.reinit_nis) > 0.0:
+            raise ConfigError(
+                f"divergence.reinit_nis: expected a value > 0, got {self.reinit_nis!r}"
             )
         object.__setattr__(self, "sd_indices", tuple(int(i) for i in self.sd_indices))
 
@@ -402,8 +412,9 @@ def numerical_events(
 
 def divergence_hits(
     res: Any, sched: Any, check: DivergenceCheck, thresholds: Array
-) -> list[tuple[int, str]]:
-    """Epochs (result rows) where ``check`` fires on a run's result, with the reason.
+) -> list[tuple[int, str, bool]]:
+    """Epochs (result rows) where ``check`` fires on a run's result, with the reason and
+    whether the hit is hard (a re-initialisation is due, see ``reinit_nis``).
 
     The NIS of every update (gated ones included; NaN counts as 0 with 0 dof) in schedule
     order; after a hit of the NIS test the window restarts. The sd limit fires where it is
@@ -411,7 +422,7 @@ def divergence_hits(
     covariance always fires.
     """
     T = int(sched.n_epochs)
-    hits: list[tuple[int, int, str]] = []
+    hits: list[tuple[int, int, str, bool]] = []
     W = int(check.window)
     us = sched.upd_sensor
     if W > 0 and us.shape[0] >= W:
@@ -442,6 +453,7 @@ def divergence_hits(
                     0,
                     f"NIS of the last {W} updates sums to {nsum[k]:.4g}, above the "
                     f"chi-square {check.nis_prob:g} quantile {thr[k]:.4g} ({int(dsum[k])} dof)",
+                    bool(nsum[k] > float(check.reinit_nis) * max(int(dsum[k]), 1)),
                 )
             )
             start = int(e[k])
@@ -450,7 +462,7 @@ def divergence_hits(
         np.isfinite(res.cov.reshape(T, -1)), axis=1
     )
     for k in np.flatnonzero(~finite).tolist():
-        hits.append((k, 2, "non-finite mean or covariance"))
+        hits.append((k, 2, "non-finite mean or covariance", True))
     if math.isfinite(float(check.max_sd)):
         ii = check.indices(n)
         var = np.where(finite[:, None], res.cov[:, ii, ii], 0.0)
@@ -458,6 +470,8 @@ def divergence_hits(
         over = sd > float(check.max_sd)
         rise = over & ~np.concatenate([[False], over[:-1]])
         for k in np.flatnonzero(rise).tolist():
-            hits.append((k, 1, f"state sd {sd[k]:.4g} above max_sd {float(check.max_sd):.4g}"))
+            hits.append(
+                (k, 1, f"state sd {sd[k]:.4g} above max_sd {float(check.max_sd):.4g}", True)
+            )
     hits.sort(key=lambda h: (h[0], h[1]))
-    return [(k, why) for k, _, why in hits]
+    return [(k, why, hard) for k, _, why, hard in hits]

@@ -479,6 +479,16 @@ def _merge(pieces: list[tuple[int, FilterResult]], extra: list[RunEvent]) -> Fil
 
 
 _TRACE_FIELDS = ("t", "row", "innovation", "S", "nis", "loglik", "accepted")
+_MAX_WARNINGS = 3
+
+
+def _warn(events: list[RunEvent], t: float, k: int, why: str, note: str) -> None:
+    """Log the first :data:`_MAX_WARNINGS` divergences of a run (all are in the events)."""
+    n = sum(1 for e in events if e.kind == "divergence")
+    if n <= _MAX_WARNINGS:
+        log.warning("divergence at t=%.3f s (epoch %d): %s; %s", t, k, why, note)
+    if n == _MAX_WARNINGS:
+        log.warning("further divergences of this run are in FilterResult.events only")
 
 
 def _monitored(
@@ -498,10 +508,15 @@ def _monitored(
     off, sub, cur, n_rec = 0, sched, res, 0
     while True:
         restart: tuple[int, Gaussian] | None = None
-        for k, why in divergence_hits(cur, sub, check, thr):
+        for k, why, hard in divergence_hits(cur, sub, check, thr):
             kg = off + k
             t = float(sched.t[kg])
             g = None
+            if not hard:
+                note = f"reported only (mean NIS per dof below reinit_nis {check.reinit_nis:g})"
+                extra.append(RunEvent("divergence", t, kg, f"{why}; {note}"))
+                _warn(extra, t, kg, why, note)
+                continue
             if reinit is not None and n_rec < MAX_RECOVERIES:
                 recent = _recent(sched, kg, float(check.reinit_window))
                 g = reinit(t, recent)
@@ -519,7 +534,7 @@ def _monitored(
                     else f"not recovered ({MAX_RECOVERIES} re-initialisations already)"
                 )
                 extra.append(RunEvent("divergence", t, kg, f"{why}; {note}"))
-                log.warning("divergence at t=%.3f s (epoch %d): %s; %s", t, kg, why, note)
+                _warn(extra, t, kg, why, note)
                 continue
             extra.append(RunEvent("divergence", t, kg, why))
             sd = float(np.sqrt(np.trace(g.cov)))
@@ -532,7 +547,7 @@ def _monitored(
                     f"{float(check.reinit_window):g} s (state sd {sd:.3g})",
                 )
             )
-            log.warning("divergence at t=%.3f s (epoch %d): %s; re-initialised", t, kg, why)
+            _warn(extra, t, kg, why, "re-initialised")
             restart = (k, g)
             break
         if restart is None:
