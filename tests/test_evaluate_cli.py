@@ -143,6 +143,27 @@ def test_plain_trajectories_tum_and_csv(sim, tmp_path, capsys):
     assert "no bound: the reference is a CSV file" in " ".join(c.notes)
 
 
+def test_estimate_against_log_with_t_max_diff_keeps_the_bound(sim):
+    """--t-max-diff on a roboloc log: nearest truth samples (brute force here) instead of the
+    interpolation, and the bound, NEES and NIS are still there."""
+    log, est = sim
+    c = compare(est, log, t_max_diff=0.004)
+    lg = read_log(log).truth
+    tt, xy = lg["t"].to_numpy(), lg[["x", "y"]].to_numpy()
+    e = read_estimate(est)
+    sq = []
+    for k, t in enumerate(e.t):
+        j = int(np.argmin(np.abs(tt - t)))
+        if abs(tt[j] - t) <= 0.004:
+            d = e.mean[k, :2] - xy[j]
+            sq.append(d @ d)
+    m = c.evaluation.metrics
+    assert c.evaluation.details["association"]["method"] == "nearest"
+    assert m["rmse_m"] == pytest.approx(np.sqrt(np.mean(sq)), rel=1e-12)
+    assert len(c.reference) == len(sq)
+    assert np.isfinite(m["pcrlb_rmse_m"]) and np.isfinite(m["nees_mean"]) and m["nis_mean"]
+
+
 @pytest.mark.parametrize(
     "setup, args, needle",
     [

@@ -138,7 +138,12 @@ def _print(comp: Any, written: dict[str, Path]) -> None:
         f"({ev.details['association']['n_pairs']} epochs)"
     )
     table = Table(title=escape(title))
-    for col, just in (("metric", "left"), ("value", "right"), ("bound", "left"), ("", "left")):
+    for col, just in (
+        ("metric", "left"),
+        ("value", "right"),
+        ("bound", "left"),
+        ("status", "left"),
+    ):
         table.add_column(col, justify=just)  # type: ignore[arg-type]
     for row in comp.headline():
         status = f"[bold red]{escape(row.status)}[/]" if row.out else escape(row.status)

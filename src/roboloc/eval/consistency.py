@@ -71,10 +71,11 @@ def nees(error: ArrayLike, cov: ArrayLike) -> Array:
 #: for the NEES (its inverse carries no information, only rounding).
 DEGENERATE_RCOND = 1e-12
 
-#: A covariance with a variance below (1 nm)^2 in some direction is degenerate: no
-#: localization system resolves a nanometre, so such a value is a collapsed particle cloud or a
-#: zero-width grid cell, not a belief (its NEES would read 1e20 .. 1e40).
-DEGENERATE_MIN_VAR = 1e-18
+#: A covariance with a variance below (1 um)^2 in some direction is degenerate: no indoor
+#: localization system (nor its ground truth) resolves a micrometre, so such a value is a
+#: collapsed particle cloud or a zero-width grid cell, not a belief (its NEES would read
+#: 1e10 .. 1e40).
+DEGENERATE_MIN_VAR = 1e-12
 
 
 def covariance_degenerate(
@@ -97,6 +98,7 @@ def covariance_degenerate(
         raise ShapeError(f"cov: expected a stack (T, d, d), got {P.shape}")
     bad = ~np.all(np.isfinite(P.reshape(P.shape[0], -1)), axis=1)
     ok = np.flatnonzero(~bad)
+    # (min_var = 0 keeps only the relative test: for states or measurements in other units)
     if ok.size:
         sym = 0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2))
         w = np.linalg.eigvalsh(sym)
@@ -279,8 +281,8 @@ def nis_summary(
         S_ = np.asarray(S, dtype=np.float64)
         if S_.ndim == 1:
             S_ = S_[:, None, None]
-        if S_.shape[0] == v.shape[0]:
-            bad |= covariance_degenerate(S_)
+        if S_.shape[0] == v.shape[0]:  # rcond only: measurement units vary (T, dBm, rad)
+            bad |= covariance_degenerate(S_, min_var=0.0)
     n_bad = int(np.count_nonzero(use & bad))
     v = v[use & ~bad]
     if v.size == 0:
@@ -457,7 +459,7 @@ def innovation_whiteness(
         acc = np.asarray(accepted, dtype=bool).ravel()
         y, S_ = y[acc], S_[acc]
     if S_.ndim == 3 and S_.shape[0] == y.shape[0]:
-        keep = ~covariance_degenerate(S_) & np.all(np.isfinite(y), axis=1)
+        keep = ~covariance_degenerate(S_, min_var=0.0) & np.all(np.isfinite(y), axis=1)
         y, S_ = y[keep], S_[keep]
     nu = normalised_innovations(y, S_)
     n, m = nu.shape

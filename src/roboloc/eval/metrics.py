@@ -601,7 +601,7 @@ def evaluate(
         if ang:
             e_all[:, list(ang)] = (e_all[:, list(ang)] + np.pi) % (2.0 * np.pi) - np.pi
         e_full = e_all[:, sidx]
-        gs = nees_guarded(e_full, _block(cov, rows, sidx))
+        gs = nees_guarded(e_full, _block(cov, rows, sidx), min_var=0.0)  # mixed units
         nees_state = gs.values
         degenerate = degenerate | gs.degenerate
         summ = consistency_summary(nees_state, int(sidx.size), prob)
