@@ -60,6 +60,7 @@ def test_outputs_are_written(serial: object) -> None:
         "runs.parquet",
         "summary.csv",
         "summary.json",
+        "summary.md",
         "comparisons.csv",
         "not_applicable.csv",
     ):

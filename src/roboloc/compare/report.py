@@ -1,7 +1,8 @@
 """The outputs of a campaign: tables (parquet / CSV / JSON) and figures, written atomically.
 
 * ``runs.parquet`` -- one row per run (every axis, replicate, seeds, status, every metric).
-* ``summary.csv`` / ``summary.json`` -- per configuration: mean, median and bootstrap CI.
+* ``summary.csv`` / ``summary.json`` -- per configuration: mean, median and bootstrap CI;
+  ``summary.md`` the same as a Markdown table (mean [CI]).
 * ``comparisons.csv`` -- paired Wilcoxon tests with Holm-adjusted p-values.
 * ``not_applicable.csv`` -- configuration, its axes and the reason.
 * ``figures/bars_<metric>.png`` -- grouped bars (filters x sensor sets) with CIs per
@@ -26,7 +27,7 @@ from roboloc.compare.campaign import AXES, Campaign, Configuration
 from roboloc.compare.stats import paired_comparisons, summarize
 from roboloc.io.atomic import atomic_write_text
 
-__all__ = ["not_applicable_frame", "write_figures", "write_outputs"]
+__all__ = ["markdown_table", "not_applicable_frame", "write_figures", "write_outputs"]
 
 
 def _atomic_file(path: Path, write: Any) -> None:
@@ -45,6 +46,26 @@ def not_applicable_frame(na: Sequence[tuple[Configuration, str]]) -> pd.DataFram
     """``configuration``, the axes and ``reason`` per not-applicable configuration."""
     rows = [{"configuration": c.label, **c.as_dict(), "reason": why} for c, why in na]
     return pd.DataFrame(rows, columns=["configuration", *AXES, "reason"])
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3g}" if math.isfinite(v) else "-"
+
+
+def markdown_table(summary: pd.DataFrame, metrics: Sequence[str]) -> str:
+    """The summary as a Markdown table: one row per configuration, per metric
+    ``mean [ci_lo, ci_hi]`` (``summary.md``)."""
+    head = ["configuration", "ok / runs", *metrics]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in summary.iterrows():
+        cells = [str(r["configuration"]), f"{int(r['n_ok'])} / {int(r['n_runs'])}"]
+        for m in metrics:
+            mean, lo, hi = (float(r[f"{m}_{k}"]) for k in ("mean", "ci_lo", "ci_hi"))
+            cells.append(
+                f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]" if math.isfinite(lo) else _fmt(mean)
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _json_clean(v: Any) -> Any:
@@ -102,6 +123,7 @@ def write_outputs(
         "not_applicable": _json_clean(nadf.to_dict("records")),
     }
     atomic_write_text(out / "summary.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(out / "summary.md", markdown_table(summary, campaign.metrics))
     if figures:
         write_figures(out / "figures", runs, summary, campaign.metrics)
     return summary, comparisons

@@ -314,14 +314,18 @@ def _run_local(
             return
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futs = {pool.submit(run_fn, s): s for s in pending}
-            while futs:
-                fin, _ = wait(list(futs), return_when=FIRST_COMPLETED)
-                for f in fin:
-                    s = futs.pop(f)
-                    try:
-                        done(f.result())
-                    except BrokenProcessPool:
-                        broken.append(s)
+            try:
+                while futs:
+                    fin, _ = wait(list(futs), return_when=FIRST_COMPLETED)
+                    for f in fin:
+                        s = futs.pop(f)
+                        try:
+                            done(f.result())
+                        except BrokenProcessPool:
+                            broken.append(s)
+            except BaseException:  # Ctrl-C: do not start the queued runs
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
         if broken:
             logger.warning("a worker process died; retrying %d run(s)", len(broken))
         pending = broken
