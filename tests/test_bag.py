@@ -638,3 +638,34 @@ def test_ros2_storage_file_path_is_accepted(
     _compare(read_bag(db3, mapfile), data)
     with pytest.raises(DataError, match="bag not found"):
         read_bag(tmp_path / "missing", mapfile)
+
+
+def test_init_map_is_a_valid_starting_point(
+    tmp_path: Path, data: dict[str, Any], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--init-map: built-in types mapped (pose named /mocap -> truth, the other -> qr), custom
+    ones listed in comments with their fields; with the anchors added it converts."""
+    from roboloc.cli.main import main
+
+    bag = write_bag(tmp_path / "b2", "sqlite3", data)
+    m = tmp_path / "start.toml"
+    assert main(["convert", "bag", str(bag), "--init-map", str(m)]) == 0
+    text = m.read_text(encoding="utf-8")
+    assert '# fields = { COLUMN = "FIELD" }  # its fields: id_a, id_b, tdoa, quality' in text
+    bmap = load_bag_map(m)
+    assert {t.topic: t.table for t in bmap.topics} == {
+        "/fix": "qr",
+        "/imu": "imu",
+        "/mocap": "truth",
+        "/odom": "odometry",
+        "/uwb/range": "uwb_range",
+    }
+    anchors = "\n".join(f"{k} = {list(v)}" for k, v in ANCHORS.items())
+    m.write_text(text.replace("# A1 = [0.0, 0.0, 2.0]", anchors), encoding="utf-8")
+    log = read_bag(bag, m)
+    exp = _expected(data)
+    np.testing.assert_array_equal(log["imu"]["ax"].to_numpy(), exp["imu"]["ax"])
+    np.testing.assert_array_equal(log.truth["x"].to_numpy(), exp["truth"]["x"])
+    assert log["qr"]["marker_id"].tolist() == ["map"] * len(exp["qr"]["x"])  # header.frame_id
+    assert main(["convert", "bag", str(bag), "--init-map", str(m)]) == 1  # exists
+    assert "--overwrite" in capsys.readouterr().err

@@ -72,12 +72,13 @@ def _print_summary(result: dict[str, object]) -> None:
             print(f"  {table}: left out {counts}")
 
 
-def _print_topics(topics: list[Any]) -> None:
+def _print_topics(topics: list[Any], bag: Path) -> None:
     width = max((len(t.topic) for t in topics), default=5)
     wtype = max((len(t.msgtype) for t in topics), default=4)
     print(f"{'topic':<{width}}  {'type':<{wtype}}  messages")
     for t in topics:
         print(f"{t.topic:<{width}}  {t.msgtype:<{wtype}}  {t.count}")
+    print(f"next: roboloc convert bag {bag} --init-map topics.toml (a starter map to edit)")
 
 
 def _fmt(fmt: str) -> Literal["csv", "parquet"]:
@@ -111,25 +112,47 @@ def bag(
             help="Log folder to write (atomic).",
         ),
     ] = None,
+    init_map: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-map",
+            metavar="TOPICS_TOML",
+            show_default="none",
+            help="Write a starter topic map for BAG (built-in types mapped, the others listed "
+            "with their fields) and stop.",
+        ),
+    ] = None,
     fmt: _Format = "csv",
     overwrite: _Overwrite = False,
 ) -> None:
     """Convert the mapped topics of BAG into the log folder LOG_DIR.
 
-    Without --map, list the bag's topics, message types and counts.
+    Without --map, list the bag's topics, message types and counts; --init-map FILE writes a
+    starter map to edit.
 
     Example: roboloc convert bag run1.bag --map topics.toml --out run1
     """
     from roboloc.cli._common import emit, progress
     from roboloc.errors import ConfigError
-    from roboloc.io.bag import bag_topics, convert_bag
+    from roboloc.io.bag import bag_topics, convert_bag, suggest_map
 
     _check_format(fmt)
+    if init_map is not None:
+        from roboloc.io.atomic import atomic_write_text
+
+        _refuse_existing(init_map, overwrite)
+        atomic_write_text(init_map, suggest_map(bag_path))
+        init_map.chmod(0o644)
+        emit(
+            {"map": str(init_map)},
+            f"wrote {init_map}: edit it, then --map {init_map} --out LOG_DIR",
+        )
+        return
     if mapping is None:
         topics = bag_topics(bag_path)
         emit(
             {"bag": str(bag_path), "topics": [t.__dict__ for t in topics]},
-            lambda: _print_topics(topics),
+            lambda: _print_topics(topics, bag_path),
         )
         return
     if out is None:

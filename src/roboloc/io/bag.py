@@ -34,7 +34,7 @@ import math
 import operator
 import re
 from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -66,6 +66,7 @@ __all__ = [
     "load_bag_map",
     "parse_bag_map",
     "read_bag",
+    "suggest_map",
 ]
 
 logger = logging.getLogger(__name__)
@@ -503,6 +504,105 @@ def bag_topics(bag: str | Path) -> list[BagTopic]:
             key = (c.topic, c.msgtype)
             counts[key] = counts.get(key, 0) + int(getattr(c, "msgcount", 0) or 0)
     return [BagTopic(t, m, n) for (t, m), n in sorted(counts.items())]
+
+
+_TRUTH_HINTS = ("vicon", "mocap", "optitrack", "ground_truth", "groundtruth", "truth", "gt")
+
+
+def _leaf_paths(store: Any, msgtype: str, prefix: str = "", depth: int = 0) -> list[str]:
+    """Field paths of a message type down to its base-type fields (arrays as ``[0]``)."""
+    if msgtype not in store.fielddefs or depth > 6:
+        return []
+    out: list[str] = []
+    for name, desc in store.fielddefs[msgtype][1]:
+        path = f"{prefix}{name}"
+        kind, detail = desc
+        if int(kind) == 1:  # BASE
+            out.append(path)
+        elif int(kind) == 2:  # NAME: a nested message
+            if str(detail) == "builtin_interfaces/msg/Time":
+                out.append(path)
+            else:
+                out.extend(_leaf_paths(store, str(detail), path + ".", depth + 1))
+        else:  # ARRAY / SEQUENCE of (element, length)
+            elem = detail[0]
+            if int(elem[0]) == 1:
+                out.append(path + "[0]")
+            elif int(elem[0]) == 2:
+                out.extend(_leaf_paths(store, str(elem[1]), path + "[0].", depth + 1))
+    return out
+
+
+def suggest_map(bag: str | Path) -> str:
+    """A starter topic map (TOML text with comments) for the topics of ``bag``.
+
+    Topics of a built-in type are mapped (a pose topic whose name suggests a motion-capture or
+    ground-truth source -> ``truth``, other poses -> ``qr``); every other topic is listed in
+    comments with its message fields, to be filled in. The text parses as a topic map as it is.
+    """
+    from rosbags.interfaces import MessageDefinitionFormat
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    path = Path(bag)
+    with _open_reader(path) as (reader, kind):
+        store = get_typestore(Stores.ROS1_NOETIC if kind == "rosbag1" else Stores.ROS2_HUMBLE)
+        typs: dict[str, Any] = dict(store.fielddefs)
+        for c in reader.connections:
+            if c.msgdef.format == MessageDefinitionFormat.MSG and c.msgdef.data:
+                with suppress(Exception):  # a broken definition: no field list
+                    typs.update(get_types_from_msg(c.msgdef.data, c.msgtype))
+        full = get_typestore(Stores.EMPTY)
+        full.register(typs)
+    topics = bag_topics(path)
+    lines = [
+        f"# topic map for {path.name} (roboloc convert bag; format: docs/convert.md)",
+        "",
+        "[bag]",
+        f'scenario = "{path.stem}"',
+        "# dims = 2",
+        "",
+    ]
+    if any(t.msgtype == "sensor_msgs/msg/Range" for t in topics):
+        lines += [
+            "[anchors]  # every anchor id the range topics name (header.frame_id), in m",
+            "# A1 = [0.0, 0.0, 2.0]",
+            "",
+        ]
+    mapped, other = [], []
+    truth_taken = False
+    for t in topics:
+        tables = DEFAULT_FIELDS.get(t.msgtype)
+        if tables is None:
+            other.append(t)
+            continue
+        if "imu" in tables:
+            table = "imu"
+        elif "uwb_range" in tables:
+            table = "uwb_range"
+        elif "odometry" in tables:
+            table = "odometry"
+        else:
+            name = t.topic.lower()
+            table = "truth" if any(h in name for h in _TRUTH_HINTS) and not truth_taken else "qr"
+            truth_taken = truth_taken or table == "truth"
+        mapped.append((t, table, sorted(tables)))
+    for t, table, choices in mapped:
+        lines += [
+            f'[topics."{t.topic}"]  # {t.msgtype}, {t.count} messages',
+            f'table = "{table}"  # built in: {", ".join(choices)}',
+            "",
+        ]
+    for t in other:
+        fields = [p for p in _leaf_paths(full, t.msgtype) if not p.startswith("header.")]
+        lines += [
+            f'# [topics."{t.topic}"]  # {t.msgtype}, {t.count} messages',
+            '# table = "..."  # e.g. uwb_range: fields anchor_id, range_m; uwb_tdoa: anchor_a, '
+            "anchor_b, tdoa_m",
+            '# fields = { COLUMN = "FIELD" }  # its fields: '
+            + (", ".join(fields[:24]) + (" ..." if len(fields) > 24 else "") if fields else "?"),
+            "",
+        ]
+    return "\n".join(lines).rstrip() + "\n"
 
 
 def _kind(path: Path, base: str) -> str:
