@@ -1,4 +1,4 @@
-"""``roboloc convert bag|csv|dataset``: recordings -> a roboloc log folder (docs/convert.md)."""
+"""``roboloc convert bag|csv|dataset|to-bag``: recordings <-> log folders."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ __all__ = ["register"]
 
 convert_app = typer.Typer(
     name="convert",
-    help="Convert a ROS bag, a CSV export or a recorded dataset into a roboloc log folder."
+    help="Convert a ROS bag, a CSV export or a recorded dataset into a roboloc log folder "
+    "(and a log into a ROS bag)."
     "\n\nExample: roboloc convert bag run1.bag --map topics.toml --out run1",
     no_args_is_help=True,
 )
@@ -65,7 +66,7 @@ def _print_summary(result: dict[str, object]) -> None:
     rows = result["rows"]
     assert isinstance(rows, dict)
     parts = ", ".join(f"{k} {v}" for k, v in rows.items())
-    print(f"wrote log {result['log']}: {parts}; {result['duration_s']:.1f} s")
+    print(f"wrote log {result['log']}: {parts} rows, spanning {result['duration_s']:.1f} s")
     dropped = result.get("dropped")
     if isinstance(dropped, dict):
         for table, counts in dropped.items():
