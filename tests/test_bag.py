@@ -491,7 +491,7 @@ def test_cli_convert_bag_lists_topics_and_converts(
     assert not (tmp_path / "x").exists()
 
 
-def test_the_documented_maps_are_valid() -> None:
+def test_the_documented_maps_are_valid(tmp_path: Path) -> None:
     """Every TOML example of docs/convert.md parses with the strict readers."""
     import re
     import tomllib
@@ -502,10 +502,16 @@ def test_the_documented_maps_are_valid() -> None:
 
     text = (REPO / "docs" / "convert.md").read_text(encoding="utf-8")
     blocks = re.findall(r"```toml\n(.*?)```", text, flags=re.S)
-    assert len(blocks) == 3
-    for block in blocks:
+    assert len(blocks) == 4
+    for i, block in enumerate(blocks):
         data = tomllib.loads(block)
-        if "tables" in data:
+        if "filter" in data:  # the documented run configuration of a converted dataset
+            from roboloc.pipeline import RunConfig
+
+            run_toml = tmp_path / f"run{i}.toml"
+            run_toml.write_text(block, encoding="utf-8")
+            assert RunConfig.load(run_toml).to_dict()["motion"]["kind"] == "inertial3d"
+        elif "tables" in data:
             parse_column_map(data, "convert.md")
         else:
             parse_bag_map(data, "convert.md")
