@@ -121,7 +121,7 @@ def _apply(path: Path, kind: str, k: int, draw_text: str) -> None:
     elif kind == "truncate":
         data = data[: k % n]
     else:
-        lines = data.decode("utf-8").split("\n")
+        lines = data.decode("utf-8", "surrogateescape").split("\n")
         i = k % max(len(lines), 1)
         if kind == "cell":
             cells = lines[i].split(",")
@@ -135,7 +135,7 @@ def _apply(path: Path, kind: str, k: int, draw_text: str) -> None:
             lines[0] = lines[0].replace(
                 lines[0].split(",")[k % len(lines[0].split(","))], draw_text
             )
-        data = "\n".join(lines).encode("utf-8")
+        data = "\n".join(lines).encode("utf-8", "surrogateescape")
     path.write_bytes(data)
 
 

@@ -602,9 +602,18 @@ def _trajectory(t: _Table, duration: float | None) -> TrajectorySpec:
 # sensors
 
 
+_MAX_RATE_RATIO = 1e9  # trajectory samples per sensor sample
+
+
 def _rate(s: _Table, default: float, traj_rate: float) -> float:
     r = s.number("rate_hz", default, gt=0.0)
     ratio = traj_rate / r
+    if not math.isfinite(ratio) or ratio > _MAX_RATE_RATIO:
+        raise s.error(
+            "rate_hz",
+            f"expected at least one sample per {_MAX_RATE_RATIO:g} trajectory samples "
+            f"(trajectory rate {traj_rate:g} Hz), got {r:g}",
+        )
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise s.error(
             "rate_hz",
