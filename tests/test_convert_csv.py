@@ -206,3 +206,24 @@ def test_headerless_iso_times_and_dropped_rows(tmp_path: Path) -> None:
     np.testing.assert_allclose(log.truth["t"], [0.0, 0.25, 0.5], atol=1e-9)
     assert log.truth["x"].tolist() == [1.5, 1.7, 1.8]
     assert log.meta["dropped"] == {"truth": {"nonfinite": 1, "repeated_t": 0}}
+
+
+def test_one_file_per_sensor(tmp_path: Path) -> None:
+    """Tables may come from other files beside the converted one (``file = ...``)."""
+    (tmp_path / "pose.csv").write_text("time,x,y\n0.5,1.0,2.0\n1.0,1.5,2.5\n", encoding="utf-8")
+    (tmp_path / "imu.csv").write_text(
+        "time,ax,ay,az,gx,gy,gz\n0.25,0,0,9.8,0,0,0.1\n0.75,0.1,0,9.8,0,0,0.2\n", encoding="utf-8"
+    )
+    m = tmp_path / "m.toml"
+    m.write_text(
+        "[tables.truth]\nt='time'\nx='x'\ny='y'\n"
+        "[tables.imu]\nfile='imu.csv'\nt='time'\nax='ax'\nay='ay'\naz='az'\ngx='gx'\ngy='gy'\ngz='gz'\n",
+        encoding="utf-8",
+    )
+    log = read_csv_log(tmp_path / "pose.csv", m)
+    np.testing.assert_array_equal(log.truth["t"], [0.25, 0.75])  # t0 = first row of any file
+    np.testing.assert_array_equal(log["imu"]["gz"], [0.1, 0.2])
+    assert log.meta["source"]["files"] == ["imu.csv", "pose.csv"]
+    m.write_text(m.read_text().replace("imu.csv", "nope.csv"), encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"key 'tables\.imu\.file': .*nope\.csv: file not found"):
+        read_csv_log(tmp_path / "pose.csv", m)

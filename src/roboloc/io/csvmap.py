@@ -59,7 +59,7 @@ _VALUE_COLUMN = {"uwb_range": "range_m", "rssi": "rssi_dbm", "uwb_tdoa": "tdoa_m
 _TOP_KEYS = ("csv", "meta", "anchors", "tables")
 _CSV_KEYS = ("delimiter", "header", "comment", "skip_rows", "time_unit", "origin")
 _META_KEYS = ("scenario", "dims", "tag_height")
-_TABLE_EXTRA = ("set", "scale", "where", "wide")
+_TABLE_EXTRA = ("set", "scale", "where", "wide", "file")
 
 Column = str | int
 
@@ -84,6 +84,9 @@ class TableMap:
     wide : mapping
         Id (``"A1"``; for ``uwb_tdoa`` a pair ``"A1-A2"``) -> CSV column holding that id's
         value: each row gives one log row per non-empty cell.
+    file : str or None
+        Another CSV file for this table (relative to the converted file's folder), for exports
+        written one file per sensor; None: the converted file.
     """
 
     table: str
@@ -92,6 +95,7 @@ class TableMap:
     scale: Mapping[str, float] = field(default_factory=dict)
     where: Mapping[Column, str] = field(default_factory=dict)
     wide: Mapping[str, Column] = field(default_factory=dict)
+    file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -247,7 +251,8 @@ def _parse_table(name: str, value: Any, source: str) -> TableMap:
             f"{source}: key {where!r}: no source for column(s) {missing}; give a CSV column "
             f'({missing[0]} = "...") or a fixed value (set = {{ {missing[0]} = ... }})'
         )
-    return TableMap(name, columns, constants, scale, wh, wide)
+    other = expect_str(t["file"], f"{where}.file", source) if "file" in t else None
+    return TableMap(name, columns, constants, scale, wh, wide, other)
 
 
 def load_column_map(path: str | Path) -> ColumnMap:
@@ -394,32 +399,42 @@ def read_csv_log(
     """
     cmap = mapping if isinstance(mapping, ColumnMap) else load_column_map(mapping)
     path = Path(file)
-    raw = _read_text_table(path, cmap)
     first_row = cmap.skip_rows + (2 if cmap.header else 1)  # CSV line of data row 0
-    line = np.arange(len(raw)) + first_row
+    cache: dict[Path, pd.DataFrame] = {}
     per_table: dict[str, dict[str, np.ndarray]] = {}
     for k, tm in enumerate(cmap.tables):
         where = f"tables.{tm.table}"
+        tpath = path if tm.file is None else path.parent / tm.file
+        if tpath not in cache:
+            if tm.file is not None and not tpath.is_file():
+                raise ConfigError(f"{cmap.source}: key '{where}.file': {tpath}: file not found")
+            cache[tpath] = _read_text_table(tpath, cmap)
+        raw = cache[tpath]
+        line = np.arange(len(raw)) + first_row
         keep = np.ones(len(raw), dtype=bool)
         for col, value in tm.where.items():
             ref: Column = int(col) if not cmap.header and str(col).isdigit() else col
-            s = _pick(raw, ref, f"{where}.where.{col}", cmap, path)
+            s = _pick(raw, ref, f"{where}.where.{col}", cmap, tpath)
             keep &= (s.astype(str).str.strip() == value).to_numpy()
         sub = raw.loc[keep]
         rows = line[keep]
         cols: dict[str, np.ndarray] = {}
         spec = TABLES[tm.table]
         t = _times(
-            _pick(sub, tm.columns["t"], f"{where}.t", cmap, path), rows, path, tm.columns["t"], cmap
+            _pick(sub, tm.columns["t"], f"{where}.t", cmap, tpath),
+            rows,
+            tpath,
+            tm.columns["t"],
+            cmap,
         )
         for c, ref in tm.columns.items():
             if c == "t":
                 continue
-            s = _pick(sub, ref, f"{where}.{c}", cmap, path)
+            s = _pick(sub, ref, f"{where}.{c}", cmap, tpath)
             if c in spec.ids:
                 cols[c] = np.asarray([str(v).strip() for v in s.to_numpy()], dtype=object)
             else:
-                cols[c] = _numbers(s, rows, path, ref, cmap) * tm.scale.get(c, 1.0)
+                cols[c] = _numbers(s, rows, tpath, ref, cmap) * tm.scale.get(c, 1.0)
         n = len(sub)
         for c, v in tm.constants.items():
             cols[c] = np.asarray([v] * n, dtype=object if c in spec.ids else np.float64)
@@ -428,7 +443,7 @@ def read_csv_log(
             parts: list[dict[str, np.ndarray]] = []
             for ident, ref in tm.wide.items():
                 vals = _numbers(
-                    _pick(sub, ref, f"{where}.wide.{ident}", cmap, path), rows, path, ref, cmap
+                    _pick(sub, ref, f"{where}.wide.{ident}", cmap, tpath), rows, tpath, ref, cmap
                 )
                 present = ~np.isnan(vals)  # an empty cell: no reading of this id
                 part = {c: v[present] for c, v in cols.items()}
@@ -473,7 +488,7 @@ def read_csv_log(
         **{k: v for k, v in cmap.meta.items() if k != "scenario"},
         "source": {
             "kind": "csv",
-            "file": path.name,
+            "files": sorted(p.name for p in cache),
             "t0_s": float(t0),
             "time_unit": cmap.time_unit,
         },
