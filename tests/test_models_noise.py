@@ -194,3 +194,26 @@ def test_gaussian_matches_scipy_property(sigma, bias, e):
         stats.norm(bias, sigma).logpdf(e), rel=1e-9, abs=1e-9
     )
     assert noise_from_dict(g.to_dict()) == g
+
+
+@pytest.mark.parametrize(
+    "fam",
+    [
+        Gaussian1D(0.1, 0.05),
+        StudentT(0.08, 5.0, -0.02),
+        GaussianMixture2(0.05, 0.3, 0.2, 0.0, 0.4),
+        Nlos(0.3, 0.2),
+    ],
+)
+def test_scale_family_is_the_law_of_c_times_e(fam):
+    """p_{cE}(y) = p_E(y / c) / c, and the moments scale (mean c, var c^2)."""
+    from roboloc.models.noise import scale_family
+
+    c = 0.97
+    g = scale_family(fam, c)
+    y = np.linspace(fam.mean - 1.0, fam.mean + 1.0, 41) * c
+    y = y[np.isfinite(np.asarray(fam.logpdf(y / c)))]
+    np.testing.assert_allclose(g.logpdf(y), np.asarray(fam.logpdf(y / c)) - math.log(c), atol=1e-9)
+    assert g.mean == pytest.approx(c * fam.mean) and g.var == pytest.approx(c**2 * fam.var)
+    with pytest.raises(ModelError):
+        scale_family(fam, 0.0)

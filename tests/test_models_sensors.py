@@ -289,3 +289,46 @@ def test_logpdf_from_h_equals_logpdf_for_scalar_noise_sensors():
     ):
         z = s.sample(x[0], rng)
         np.testing.assert_allclose(s.logpdf_h(z, s.h(x)), s.logpdf(z, x), rtol=1e-12, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# range-proportional error: z = (1 + scale) d + offset + e
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("noise", [Gaussian1D(0.1, 0.04), StudentT(0.08, 4.0, -0.02)])
+def test_uwb_range_scale_model_and_its_unit_scale_equivalent(noise):
+    from roboloc.models.augment import BiasedRange
+
+    s = 0.015
+    m = UwbRange((1.0, 2.0, 2.5), state_dim=4, dims=2, tag_height=0.3, noise=noise, scale=s)
+    x = np.array([4.0, -1.0, 0.2, 0.1])
+    d = math.dist((4.0, -1.0, 0.3), (1.0, 2.0, 2.5))  # independent geometry
+    assert m.distance(x) == pytest.approx(d)
+    assert m.h(x)[0] == pytest.approx((1 + s) * d + noise.mean)
+    np.testing.assert_allclose(m.H(x), numerical_jacobian(m.h, x), atol=1e-7)
+    assert m.compiled_spec() is None  # the compiled block has no scale: unit_scale() runs
+    u, c = m.unit_scale()
+    assert c == pytest.approx(1 + s) and u.scale == 0.0 and u.compiled_spec() is not None
+    z = np.linspace((1 + s) * d - 0.5, (1 + s) * d + 0.5, 11)
+    # same likelihood up to the Jacobian constant log c (location-scale family)
+    lp = np.array([m.logpdf(np.array([zi]), x) for zi in z])
+    lu = np.array([u.logpdf(np.array([zi / c]), x) for zi in z])
+    np.testing.assert_allclose(lp - lu, -math.log(c), atol=1e-12)
+    # the expected measurement of the equivalent model is h / c
+    assert u.h(x)[0] == pytest.approx(m.h(x)[0] / c)
+    # sampling: mean (1 + s) d + offset, inside a 99.9 % normal interval of the sample mean
+    rng = np.random.default_rng(4)
+    zs = m.sample(np.tile(x, (20000, 1)), rng)[:, 0]
+    se = math.sqrt(noise.var / zs.size)
+    assert abs(zs.mean() - ((1 + s) * d + noise.mean)) < 3.3 * se
+    # the bias-state range carries the scale too
+    br = BiasedRange(UwbRange((1.0, 2.0, 2.5), state_dim=4, dims=2, tag_height=0.3, scale=s), 4, 5)
+    xb = np.concatenate([x, [0.3]])
+    assert br.h(xb)[0] == pytest.approx((1 + s) * d + 0.3)
+    e = 0.07
+    assert float(br.logpdf(np.array([(1 + s) * d + 0.3 + e]), xb)) == pytest.approx(
+        float(Gaussian1D(0.1).logpdf(e))
+    )
+    with pytest.raises(ModelError, match="scale"):
+        UwbRange((0.0, 0.0), scale=-1.0)

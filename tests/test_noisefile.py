@@ -139,7 +139,8 @@ def test_atomic_write_on_rename_failure(model, tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match="disk full"):
+    # io.atomic (issue 13) turns an OS error into a one-line ConfigError naming the file
+    with pytest.raises(ConfigError, match=r"noise\.toml: cannot write"):
         model.save(target)
     assert target.read_text() == "old"
     assert sorted(f.name for f in tmp_path.iterdir()) == ["noise.toml"]

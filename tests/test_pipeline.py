@@ -945,3 +945,73 @@ def test_imu_bias_states_auto_with_inertial_motion() -> None:
     assert off.state_names == ("x", "y", "vx", "vy", "yaw")
     with pytest.raises(ConfigError, match=r"bias\.imu: needs motion"):
         plan_run(range_log(0, T=2.0), RunConfig.load(overrides={"bias.imu": True}))
+
+
+def test_noise_file_range_model_reaches_the_run(tmp_path: Path) -> None:
+    """A noise file whose per-anchor entries carry a range model (offset + scale d, own sigma):
+    roboloc run models the anchor as z = (1 + s) d + offset + e, run exactly as z / (1 + s)
+    with the noise N(offset, sigma^2) / (1 + s) (the compiled range block has no scale); on a
+    log simulated with that scale it beats the same file's constant-bias description."""
+    import dataclasses
+
+    from roboloc.calibrate.noisefile import RangeModel
+    from roboloc.eval.run import evaluate_estimate
+    from roboloc.io.estimate import write_estimate
+    from roboloc.pipeline import RunConfig, localize
+    from roboloc.pipeline.noise import resolve_noise
+    from roboloc.sim import load_scenario
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "paper_lab.toml"
+    sc = load_scenario(ex)
+    sp = sc.sensors["uwb_range"]
+    s = 0.04
+    sc = dataclasses.replace(
+        sc,
+        duration=30.0,
+        sensors={
+            "uwb_range": dataclasses.replace(
+                sp, options={**sp.options, "range_scale": s}, nlos=None
+            )
+        },
+    )
+    log = simulate_to_dir(sc, tmp_path / "log", seed=4)
+    ids = ("A1", "A2", "A3", "A4")
+    mean = float(sp.noise["noise"].mean)
+    ent = {
+        f"uwb_range.{a}": SensorNoise(
+            unit="m",
+            bias=mean,
+            sigma=0.1,
+            range_model=RangeModel(selected="linear", offset=mean, scale=s, sigma=0.1),
+        )
+        for a in ids
+    }
+    ent["uwb_range"] = SensorNoise(unit="m", bias=mean, sigma=0.1)
+    nf = NoiseModel(sensors=ent).save(tmp_path / "noise.toml")
+    cf = NoiseModel(
+        sensors={k: dataclasses.replace(v, range_model=None) for k, v in ent.items()}
+    ).save(tmp_path / "const.toml")
+    lg = read_log(log)
+    cfg = RunConfig.load(overrides={"filter": "ekf", "noise_file": str(nf)})
+    rn = resolve_noise(cfg, lg)
+    assert rn.scale_of("uwb_range", "A3") == s
+    est = localize(log, cfg)
+    from roboloc.io.modelspec import model_from_dict
+    from roboloc.models.noise import Gaussian1D
+
+    sens = model_from_dict(est.model).model.sensors["uwb_range/A2"]
+    assert sens.scale == 0.0
+    assert isinstance(sens.noise, Gaussian1D)
+    assert sens.noise.sigma == pytest.approx(0.1 / (1 + s), rel=1e-14)
+    assert sens.noise.bias == pytest.approx(mean / (1 + s), rel=1e-14)
+    st = est.stream
+    code = st.names.index("uwb_range/A2")
+    z_run = st.values[st.codes == code, 0]
+    z_log = lg.tables["uwb_range"].query("anchor_id == 'A2'")["range_m"].to_numpy()
+    np.testing.assert_allclose(z_run, z_log / (1 + s), rtol=1e-14)
+    rm = {}
+    for name, f in (("range_model", nf), ("constant", cf)):
+        e = localize(log, RunConfig.load(overrides={"filter": "ekf", "noise_file": str(f)}))
+        out = write_estimate(e, tmp_path / f"est_{name}", overwrite=True)
+        rm[name] = evaluate_estimate(out, log, bound=False).metrics["rmse_m"]
+    assert rm["range_model"] < 0.8 * rm["constant"]

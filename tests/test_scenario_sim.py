@@ -480,3 +480,55 @@ def test_scenario_reads_a_calibrated_noise_model_file(tmp_path):
     bad.write_text('noise_model = "missing.toml"\n' + text.split("\n", 1)[1])
     with pytest.raises(ConfigError, match="noise_model"):
         load_scenario(bad)
+
+
+def test_stated_range_scale_reaches_ranges_truth_model_and_campaign(tmp_path: Path) -> None:
+    """A scenario whose uwb_range states ``range_scale`` (per anchor): the log's LOS ranges are
+    (1 + s) d + noise (sample mean of z - (1 + s) d inside a 99.9 % interval of the noise mean,
+    and outside it for s = 0), truth_model.json records s and its bound sensor carries it, and
+    the scenario's calibration campaign adds s d too."""
+    import dataclasses
+    import json
+
+    from roboloc.calibrate.protocols import simulate_scenario_uwb_campaign
+    from roboloc.eval.truth import true_model
+
+    sc = load_scenario(EXAMPLES / "paper_lab.toml")
+    sp = sc.sensors["uwb_range"]
+    scales = {"A1": 0.02, "A3": -0.01}
+    sc = dataclasses.replace(
+        sc,
+        sensors={
+            **sc.sensors,
+            "uwb_range": dataclasses.replace(
+                sp, options={**sp.options, "range_scale": scales}, nlos=None
+            ),
+        },
+    )
+    out = simulate_to_dir(sc, tmp_path / "log", seed=2)
+    log = read_log(out)
+    clean = log["truth_clean"]
+    uwb = log["uwb_range"]
+    mean, sd = float(sp.noise["noise"].mean), float(np.sqrt(sp.noise["noise"].var))
+    for aid in ("A1", "A3", "A4"):  # (A2 is behind the cabinet throughout)
+        g = uwb[uwb["anchor_id"] == aid]
+        p = np.column_stack([np.interp(g["t"], clean["t"], clean[c]) for c in ("x", "y", "z")])
+        a = anchor_pos(log, [aid])[0]
+        los = sc.world.line_of_sight(p, sc.world.anchor(aid))
+        d = np.linalg.norm(p - a, axis=1)[los]
+        z = g["range_m"].to_numpy()[los]
+        s = scales.get(aid, 0.0)
+        half = 3.3 * sd / np.sqrt(z.size)
+        assert abs(np.mean(z - (1 + s) * d) - mean) < half, aid
+        if s:
+            assert abs(np.mean(z - d) - mean) > half, aid
+    truth = json.loads((out / "truth_model.json").read_text())
+    per = truth["sensors"]["uwb_range"]["per_anchor"]
+    assert per["A1"]["range_scale"] == 0.02 and per["A4"]["range_scale"] == 0.0
+    tm = true_model(out)
+    assert tm is not None and tm.model.sensors["uwb_range/A3"].scale == -0.01
+    camp = simulate_scenario_uwb_campaign(sc, nx=3, ny=3, n_per_point=200, seed=1)
+    for aid, s in (("A1", 0.02), ("A2", 0.0)):
+        g = camp[(camp["anchor_id"] == aid) & camp["los"]]
+        e = g["measured"] - g["reference"] * (1 + s)
+        assert abs(e.mean() - mean) < 3.3 * sd / np.sqrt(len(g)) + 0.002  # + survey error

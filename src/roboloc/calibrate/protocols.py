@@ -2084,6 +2084,7 @@ def simulate_scenario_uwb_campaign(
     from pathlib import Path
 
     from roboloc.sim.scenario import Scenario, load_scenario
+    from roboloc.sim.truthmodel import range_scale_of
 
     sc: Scenario = scenario if isinstance(scenario, Scenario) else load_scenario(Path(scenario))
     if "uwb_range" not in sc.sensors:
@@ -2116,6 +2117,7 @@ def simulate_scenario_uwb_campaign(
             d_ref = float(np.linalg.norm(survey - a.position))
             los = bool(world.line_of_sight(p3, a))
             e = np.asarray(noise.sample(n_per_point, g_noise), dtype=np.float64)
+            e = e + range_scale_of(spec, aid) * d_true  # a stated range-proportional error
             if not los:
                 e = e + float(world.nlos_bias(p3, a))
                 if spec.nlos is not None:

@@ -3,7 +3,7 @@
 :class:`RangeBiasMotion` appends K bias states (constants or random walks of one intensity) to
 any motion model, :class:`BiasWalkMotion` the same with one random-walk rate per state;
 :class:`BiasedRange` is a UWB range and :class:`BiasedTdoa` a UWB TDOA whose additive bias is
-one of those states. Both are
+one of those states. All are
 ordinary motion / sensor models, so every filter and backend treats them like any other.
 """
 
@@ -191,11 +191,11 @@ class BiasedRange:
         return self.base.R()
 
     def logpdf(self, z: Array, x: Array) -> Array:
-        """noise.logpdf(z - |p - a| - b_k), x (..., n) -> (...)."""
+        """noise.logpdf(z - (1 + scale) |p - a| - b_k), x (..., n) -> (...)."""
         xs = np.asarray(x, dtype=np.float64)
         zz = np.asarray(z, dtype=np.float64).reshape(-1)[0]
-        e = zz - self.base.distance(xs[..., : self._n0()]) - xs[..., self.bias_index]
-        return np.asarray(self.base.noise.logpdf(e))
+        g = self.base.h(xs[..., : self._n0()])[..., 0] - float(self.base.noise.mean)
+        return np.asarray(self.base.noise.logpdf(zz - g - xs[..., self.bias_index]))
 
     def sample(self, x: Array, rng: np.random.Generator) -> Array:
         """base.sample + b_k, (..., 1)."""

@@ -40,6 +40,7 @@ __all__ = [
     "NoiseSpec",
     "StudentT",
     "noise_from_dict",
+    "scale_family",
 ]
 
 Array = NDArray[np.float64]
@@ -535,3 +536,31 @@ def noise_from_dict(d: Mapping[str, Any], *, where: str = "noise") -> NoiseFamil
     except ModelError as exc:
         raise ConfigError(f"{where}.{exc}") from exc
     return out
+
+
+def scale_family(noise: NoiseFamily, c: float) -> NoiseFamily:
+    """The family of ``c * e`` for ``e ~ noise`` (c > 0): every location and scale times c.
+
+    Used to run a range model ``z = (1 + s) d + e`` as ``z / (1 + s) = d + e / (1 + s)``
+    (:meth:`roboloc.models.sensors.UwbRange.unit_scale`).
+
+    Raises
+    ------
+    ModelError
+        ``c`` not a finite number > 0, or a family without a scale (``Dropout``).
+    """
+    cf = _real(c, "c")
+    if not (math.isfinite(cf) and cf > 0.0):
+        raise ModelError(f"c: expected a finite factor > 0, got {c!r}")
+    if isinstance(noise, Gaussian1D):
+        return Gaussian1D(noise.sigma * cf, noise.bias * cf)
+    if isinstance(noise, StudentT):
+        return StudentT(noise.scale * cf, noise.nu, noise.bias * cf)
+    if isinstance(noise, GaussianMixture2):
+        return GaussianMixture2(
+            noise.sigma1 * cf, noise.sigma2 * cf, noise.weight2, noise.bias1 * cf, noise.bias2 * cf
+        )
+    if isinstance(noise, Nlos):
+        bs = noise.bias_sigma if noise.bias_sigma is not None else noise.bias_mean
+        return Nlos(noise.bias_mean * cf, bs * cf)
+    raise ModelError(f"noise: the {noise.family!r} family has no scale to multiply by {cf:g}")

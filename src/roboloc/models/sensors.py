@@ -243,13 +243,19 @@ class PositionFix:
 
 @dataclass(frozen=True)
 class UwbRange(_ScalarNoiseSensor):
-    """UWB two-way ranging to one anchor: z = |p - a| + e, e ~ noise (m).
+    """UWB two-way ranging to one anchor: z = (1 + scale) |p - a| + e, e ~ noise (m).
 
-    ``h = |p - a| + noise.mean`` (a known bias, paper Fig. 6, is part of the expectation),
+    ``h = (1 + scale) |p - a| + noise.mean``: the calibrated range model ``offset + scale d``
+    of :class:`roboloc.calibrate.noisefile.RangeModel` (``offset`` = the noise mean, a known
+    bias, paper Fig. 6; ``scale`` the range-proportional error, 0 by default),
     ``R = noise.var``, ``logpdf`` and ``sample`` use the full noise family.
-    H = (p - a)^T / |p - a|; at the singular point p = a (possible only when tag and anchor
-    coincide) the direction is undefined and H is set to zero: the range is stationary there
-    and carries no first-order information (divide by max(d, RANGE_EPS)).
+    H = (1 + scale) (p - a)^T / |p - a|; at the singular point p = a (possible only when tag and
+    anchor coincide) the direction is undefined and H is set to zero: the range is stationary
+    there and carries no first-order information (divide by max(d, RANGE_EPS)).
+
+    The compiled backends' range block has no scale term: :meth:`unit_scale` gives the
+    equivalent model of ``z / (1 + scale)`` (scale 0, noise divided by 1 + scale), which they
+    run exactly; ``roboloc run`` divides the anchor's ranges accordingly.
 
     Parameters
     ----------
@@ -263,6 +269,9 @@ class UwbRange(_ScalarNoiseSensor):
         Tag height (m) used when dims = 2 and the anchor has a z coordinate.
     noise : noise family
         Range error (m); default ``Gaussian1D(0.1)``.
+    scale : float
+        Range-proportional error (dimensionless, > -1): the range reads (1 + scale) times the
+        distance; default 0.
     """
 
     anchor: Any
@@ -270,6 +279,7 @@ class UwbRange(_ScalarNoiseSensor):
     dims: int = 2
     tag_height: float = 0.0
     noise: Any = field(default_factory=lambda: Gaussian1D(0.1))
+    scale: float = 0.0
     _n: int = field(init=False, repr=False, compare=False)
     _a: Array = field(init=False, repr=False, compare=False)
 
@@ -279,7 +289,32 @@ class UwbRange(_ScalarNoiseSensor):
         object.__setattr__(self, "anchor", tuple(float(v) for v in a))
         object.__setattr__(self, "_a", a)
         object.__setattr__(self, "tag_height", _real(self.tag_height, "tag_height"))
+        sc = _real(self.scale, "scale")
+        if not sc > -1.0:
+            raise ModelError(f"scale: expected a range-proportional error > -1, got {sc!r}")
+        object.__setattr__(self, "scale", sc)
         _check_noise(self.noise)
+
+    def unit_scale(self) -> tuple[UwbRange, float]:
+        """The model of ``z / c``, c = 1 + scale: (the same range with scale 0 and the noise of
+        ``e / c``, c). Exact for every location-scale family (Gaussian, Student t, mixture:
+        the likelihood of z under this model and of z / c under the returned one differ by
+        the constant log c)."""
+        from roboloc.models.noise import scale_family
+
+        c = 1.0 + float(self.scale)
+        if c == 1.0:
+            return self, 1.0
+        return (
+            UwbRange(
+                self.anchor,
+                state_dim=self.state_dim,
+                dims=self.dims,
+                tag_height=self.tag_height,
+                noise=scale_family(self.noise, 1.0 / c),
+            ),
+            c,
+        )
 
     @property
     def is_linear(self) -> bool:
@@ -293,7 +328,7 @@ class UwbRange(_ScalarNoiseSensor):
         :class:`~roboloc.models.augment.BiasedRange`).
         """
         var = _var_or_none(self.noise)
-        if var is None:
+        if var is None or self.scale != 0.0:  # scale: run unit_scale()'s model instead
             return None
         params = [
             *_spec.anchor3(self.anchor),
@@ -306,17 +341,22 @@ class UwbRange(_ScalarNoiseSensor):
 
     def distance(self, x: ArrayLike) -> Array:
         """Geometric range |p - a| (m), x (..., n) -> (...)."""
-        return self._g(_state(x, self._n))
+        dv = _diff(_state(x, self._n), self._a, int(self.dims), self.tag_height)
+        return np.asarray(np.linalg.norm(dv, axis=-1))
 
     def _g(self, x: Array) -> Array:
         dv = _diff(x, self._a, int(self.dims), self.tag_height)
-        return np.asarray(np.linalg.norm(dv, axis=-1))
+        d = np.asarray(np.linalg.norm(dv, axis=-1))
+        return d if self.scale == 0.0 else np.asarray((1.0 + self.scale) * d)
 
     def H(self, x: Array) -> Array:
-        """(1, n): unit vector from the anchor to the tag in the position columns."""
+        """(1, n): (1 + scale) times the unit vector from the anchor to the tag in the
+        position columns."""
         xs = _state(x, self._n)
         out = np.zeros((1, self._n))
-        out[0, : self.dims] = _unit_rows(xs, self._a, int(self.dims), self.tag_height)
+        out[0, : self.dims] = (1.0 + self.scale) * _unit_rows(
+            xs, self._a, int(self.dims), self.tag_height
+        )
         return out
 
 

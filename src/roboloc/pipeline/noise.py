@@ -67,12 +67,21 @@ class ResolvedNoise:
         ``accel_bias`` ...), overriding ``[motion]``.
     applied : tuple of str
         The noise-file keys used.
+    scale : mapping kind -> {id: float}
+        Range-proportional error per anchor (``uwb_range``) from the noise file's range
+        models: the anchor's ranges read ``(1 + scale) d + offset + e``
+        (:attr:`roboloc.models.sensors.UwbRange.scale`); absent = 0.
     """
 
     family: Mapping[str, NoiseFamily]
     per_id: Mapping[str, Mapping[str, NoiseFamily]]
     motion: Mapping[str, Any] = field(default_factory=dict)
     applied: tuple[str, ...] = ()
+    scale: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+
+    def scale_of(self, kind: str, ident: str) -> float:
+        """The range-proportional error of anchor ``ident`` (0 without a range model)."""
+        return float(self.scale.get(kind, {}).get(ident, 0.0))
 
     def of(self, kind: str, ident: str | None = None) -> NoiseFamily:
         """The family of ``kind`` for anchor / pair / beacon ``ident`` (or the kind's own)."""
@@ -245,6 +254,7 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
     }
     motion: dict[str, Any] = {}
     applied: list[str] = []
+    scale: dict[str, dict[str, float]] = {}
     nm = noise_model
     where = "noise model"
     if nm is None and cfg.noise_file is not None:
@@ -290,7 +300,15 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                         f"layout; {what} {sub!r} is not in this log (it has {sorted(ids)}; "
                         f"anchors.csv lists {sorted(anchors)})"
                     )
-                per_id[head][sub] = _scalar_family(nm, key, where)
+                rm = nm.range_model_for(key) if head == "uwb_range" else None
+                if rm is not None:
+                    # the selected range model (offset + scale d, its own sigma) replaces the
+                    # constant-bias description of the same samples
+                    per_id[head][sub] = Gaussian1D(float(rm.sigma), float(rm.offset))
+                    if rm.scale != 0.0:
+                        scale.setdefault(head, {})[sub] = float(rm.scale)
+                else:
+                    per_id[head][sub] = _scalar_family(nm, key, where)
             elif head == "qr":
                 sig, _ = _scalar_sigma_bias(nm, key, where)
                 if sig is not None:
@@ -322,4 +340,4 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                     "are imu.accel, imu.gyro, odometry.v, odometry.omega, wheels"
                 )
         applied.append(key)
-    return ResolvedNoise(family, per_id, motion, tuple(applied))
+    return ResolvedNoise(family, per_id, motion, tuple(applied), scale)

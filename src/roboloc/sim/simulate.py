@@ -35,7 +35,7 @@ from roboloc.models.sensors import Barometer, PositionFix, Rssi, UwbRange, UwbTd
 from roboloc.rng import spawn
 from roboloc.sim.scenario import SENSOR_KINDS, Scenario, SensorSpec, load_scenario
 from roboloc.sim.trajectory import Trajectory
-from roboloc.sim.truthmodel import TRUTH_FILE, truth_model_dict
+from roboloc.sim.truthmodel import TRUTH_FILE, range_scale_of, truth_model_dict
 from roboloc.sim.world import World
 
 __all__ = ["STREAMS", "simulate", "simulate_to_dir", "simulate_with_truth"]
@@ -90,7 +90,12 @@ def _sim_uwb_range(ctx: _Ctx, spec: SensorSpec, g: np.random.Generator) -> pd.Da
     ids = spec.options["anchors"]
     t, aid, z, keep = [], [], [], []
     for a in ids:
-        model = UwbRange(ctx.world.anchor(a).position, dims=3, noise=spec.noise["noise"])
+        model = UwbRange(
+            ctx.world.anchor(a).position,
+            dims=3,
+            noise=spec.noise["noise"],
+            scale=range_scale_of(spec, a),  # (1 + scale) d: a stated range-proportional error
+        )
         meas = model.sample(ctx.tag[idx], rn)[:, 0]
         extra, _ = _link_extra(ctx, spec, idx, a, rl)
         t.append(ctx.tr.t[idx])

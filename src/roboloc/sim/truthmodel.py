@@ -52,6 +52,7 @@ __all__ = [
     "TRUTH_FILE",
     "TRUTH_FORMAT",
     "fit_accel_psd",
+    "range_scale_of",
     "truth_model_dict",
 ]
 
@@ -86,6 +87,19 @@ _BIAS_SD_FLOOR = 0.01
 """Smallest prior standard deviation (m) of a bias state in the bias-state bound."""
 
 Array = np.ndarray
+
+
+def range_scale_of(spec: SensorSpec, anchor_id: str) -> float:
+    """The range-proportional error of ``anchor_id`` stated by a ``uwb_range`` sensor spec.
+
+    ``spec.options["range_scale"]``: a number (every anchor) or a table anchor -> number; the
+    anchor's ranges read ``(1 + scale) d + noise`` (a clock-frequency / antenna-delay scale
+    error; :class:`roboloc.models.sensors.UwbRange`). Absent: 0.
+    """
+    v = spec.options.get("range_scale", 0.0)
+    if isinstance(v, dict):
+        v = v.get(anchor_id, 0.0)
+    return float(v)
 
 
 def fit_accel_psd(position: Array, velocity: Array, dt: float) -> tuple[float, ...]:
@@ -142,6 +156,7 @@ def _uwb_anchors(sc: Scenario, tr: Trajectory, tag: Array, spec: SensorSpec) -> 
         extra = sc.world.nlos_bias(p, anchor)
         out[a] = {
             "bias_m": float(fam.mean),
+            "range_scale": range_scale_of(spec, a),
             "noise": fam.to_dict(),
             "nlos_epochs": int(np.count_nonzero(blocked)),
             "epochs": int(idx.size),
@@ -180,6 +195,7 @@ def _bound_sensors(sc: Scenario, n: int) -> dict[str, Any]:
                     dims=d,
                     tag_height=th,
                     noise=spec.noise["noise"],
+                    scale=range_scale_of(spec, a),
                 )
         elif kind == "uwb_tdoa":
             ref = spec.options["reference_anchor"]
