@@ -675,3 +675,36 @@ def test_init_map_is_a_valid_starting_point(
     assert log["qr"]["marker_id"].tolist() == ["map"] * len(exp["qr"]["x"])  # header.frame_id
     assert main(["convert", "bag", str(bag), "--init-map", str(m)]) == 1  # exists
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_unstamped_messages_ask_for_receive_time(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import Writer
+
+    store = _store(False)
+    T = store.types
+    with Writer(tmp_path / "b", version=9) as w:
+        c = w.add_connection("/uwb/range", "sensor_msgs/msg/Range", typestore=store)
+        for i in range(3):
+            m = T["sensor_msgs/msg/Range"](
+                header=T["std_msgs/msg/Header"](
+                    stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="A1"
+                ),
+                radiation_type=0,
+                field_of_view=0.0,
+                min_range=0.0,
+                max_range=9.0,
+                range=1.0 + i,
+            )
+            w.write(
+                c, 5_000_000_000 + i * 100_000_000, store.serialize_cdr(m, "sensor_msgs/msg/Range")
+            )
+    m = tmp_path / "m.toml"
+    m.write_text(
+        '[anchors]\nA1 = [0, 0, 0]\n[topics."/uwb/range"]\ntable = "uwb_range"\n', encoding="utf-8"
+    )
+    with pytest.raises(DataError, match=r"every header\.stamp is 0.*stamp = \"receive\""):
+        read_bag(tmp_path / "b", m)
+    m.write_text(m.read_text() + 'stamp = "receive"\n', encoding="utf-8")
+    log = read_bag(tmp_path / "b", m)
+    np.testing.assert_allclose(log["uwb_range"]["t"], [0.0, 0.1, 0.2], atol=1e-12)
+    np.testing.assert_array_equal(log["uwb_range"]["range_m"], [1.0, 2.0, 3.0])

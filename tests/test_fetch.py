@@ -388,3 +388,19 @@ def test_file_mirror(tmp_path: Path) -> None:
     assert (res.path / "sub dir" / "table.csv").read_bytes() == files["sub dir/table.csv"]
     with pytest.raises(ConfigError, match="expected an http"):
         fetch_dataset(entry, tmp_path / "to2", mirror="ftp://x")
+
+
+def test_registry_entry_paths_must_stay_inside(tmp_path: Path) -> None:
+    bad = RegistryEntry(
+        "x",
+        "x_ds",
+        "x",
+        "CC0",
+        "s",
+        "0" * 40,
+        "",
+        (RegistryFile("../up", 1, "0" * 64, "http://127.0.0.1:9/a"),),
+    )
+    with pytest.raises(DataError, match=r"file '\.\./up'.*'\.\.' component"):
+        fetch_dataset(bad, tmp_path / "to")
+    assert not (tmp_path / "to").exists()

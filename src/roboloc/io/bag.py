@@ -878,6 +878,13 @@ def _to_log(path: Path, kind: str, plans: list[_Plan], bmap: BagMap) -> Log:
         raise DataError(
             f"{path.name}: the mapped topics {[p.tm.topic for p in plans]} hold no message"
         )
+    for p in plans:
+        t = p.cols["t"]
+        if (p.tm.stamp or bmap.stamp) == "header" and len(t) > 1 and max(t) == min(t) == 0:
+            raise DataError(
+                f"{path.name}: topic {p.tm.topic!r}: every header.stamp is 0 (the publisher does "
+                f'not stamp its messages); set stamp = "receive" in [topics."{p.tm.topic}"]'
+            )
     t0 = min(starts) if bmap.origin == "first" else 0
     merged: dict[str, dict[str, list[Any]]] = {}
     origin: dict[str, list[str]] = {}

@@ -528,6 +528,13 @@ def fetch_dataset(
             f"({missing[0]}{', ...' if len(missing) > 1 else ''}: {entry.derived or 'derived'}); "
             "fetch from a copy of the collection with --mirror URL"
         )
+    for f in [*entry.files, *(m for g in entry.files for m in g.members)]:
+        problem = _member_problem(f.path, "file")
+        if problem or not f.path or _member_problem(entry.folder, "file") or "/" in entry.folder:
+            raise DataError(
+                f"registry entry {entry.name!r}: file {f.path!r} in folder {entry.folder!r}: "
+                f"{problem or 'not a plain relative path'}"
+            )
     base.mkdir(parents=True, exist_ok=True)
     staging = base / f".{entry.folder}.part"
     staging.mkdir(exist_ok=True)
