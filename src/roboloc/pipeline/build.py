@@ -39,6 +39,7 @@ from roboloc.filters import (
     UnscentedKalmanFilter,
 )
 from roboloc.filters.eskf import ErrorStateEKF
+from roboloc.filters.robust import DivergenceCheck, StudentT, multilateration_reinit
 from roboloc.io.log import Log
 from roboloc.models.augment import BiasedRange
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
@@ -81,6 +82,7 @@ __all__ = [
     "build_filter",
     "build_sensors",
     "drop_unused_controls",
+    "gaussian_options",
     "grid_for",
     "lever_arm",
     "merge_stream",
@@ -300,18 +302,9 @@ def _col(df: Any, c: str) -> Array:
 def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
     d, th, anchors = ctx.dims, ctx.tag_height, ctx.anchors
     ids = df["anchor_id"].astype(str).tolist()
-    z = _col(df, "range_m")
     for a in dict.fromkeys(ids):
         nz = ctx.noise.of("uwb_range", a)
         name = f"uwb_range/{a}"
-        # a calibrated range model z = (1 + s) d + offset + e runs as z / (1 + s) (exact; the
-        # compiled range block has no scale term): UwbRange.unit_scale
-        sens, c = UwbRange(
-            anchors[a], dims=d, tag_height=th, noise=nz, scale=ctx.noise.scale_of("uwb_range", a)
-        ).unit_scale()
-        if c != 1.0:
-            z = np.where(np.asarray(ids, dtype=object) == a, z / c, z)
-        nz = sens.noise
         if ctx.bias_ids:
             base = UwbRange(
                 anchors[a], state_dim=ctx.base_dim, dims=d, tag_height=th, noise=relocate(nz, 0.0)
@@ -319,7 +312,7 @@ def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Strea
             models[name] = BiasedRange(base, ctx.base_dim + ctx.bias_ids.index(a), ctx.n)
         else:
             models[name] = UwbRange(anchors[a], state_dim=ctx.n, dims=d, tag_height=th, noise=nz)
-    return [(_t(df), [f"uwb_range/{a}" for a in ids], z[:, None])]
+    return [(_t(df), [f"uwb_range/{a}" for a in ids], _col(df, "range_m")[:, None])]
 
 
 def _pair_keys(df: Any) -> tuple[list[str], list[str], list[str]]:
@@ -735,13 +728,62 @@ def _kf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
             f"filter: 'kf' needs linear models, but {what} "
             f"{'is' if not motion.is_linear else 'are'} non-linear; use 'ekf' or 'ukf'"
         )
-    return KalmanFilter()
+    return KalmanFilter(**gaussian_options(ctx, models, prior))
 
 
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
     if getattr(motion, "error_state", False):
-        return ErrorStateEKF()
-    return ExtendedKalmanFilter()
+        return ErrorStateEKF(**gaussian_options(ctx, models, prior))
+    return ExtendedKalmanFilter(**gaussian_options(ctx, models, prior))
+
+
+def gaussian_options(
+    ctx: BuildContext, models: Mapping[str, Any], prior: Gaussian
+) -> dict[str, Any]:
+    """``robust`` and ``divergence`` of the KF / EKF / UKF / ESKF (docs/robust.md).
+
+    ``robust``: a :class:`~roboloc.filters.robust.StudentT` per measurement kind with
+    ``[sensor.<kind>] robust = "student_t"``. ``divergence``: the ``[divergence]`` checks on
+    the position entries; ``max_sd = 0`` is twice the diagonal of the bounding box of the
+    anchors in use (none without anchors); ``reinit`` re-initialises from the multilateration
+    of the recent ranges (position), the rest of the state from the run's prior.
+    """
+    cfg, d = ctx.cfg, ctx.dims
+    robust = {
+        kind: StudentT(sc.robust_dof, sc.robust_iterations)
+        for kind, sc in cfg.sensor.items()
+        if sc.robust == "student_t" and kind in ctx.sensors
+    }
+    dv = cfg.divergence
+    max_sd = float(dv.max_sd)
+    if max_sd <= 0.0:
+        used = [a for m in models.values() for a in _anchors_of(m)]
+        if used:
+            pts = np.asarray(used)[:, :d]
+            max_sd = 2.0 * float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+        max_sd = max_sd if max_sd > 0.0 else math.inf
+    has_ranges = any(type(getattr(m, "base", m)).__name__ == "UwbRange" for m in models.values())
+    check = DivergenceCheck(
+        window=dv.window,
+        nis_prob=dv.nis_prob,
+        max_sd=max_sd,
+        sd_indices=tuple(range(d)),
+        reinit=multilateration_reinit(models, prior) if dv.reinit and has_ranges else None,
+        reinit_window=dv.reinit_window,
+        reinit_nis=dv.reinit_nis,
+    )
+    return {"robust": robust, "divergence": check}
+
+
+def _anchors_of(model: Any) -> list[Array]:
+    """The anchor positions a sensor model ranges to (empty for other sensors)."""
+    base = getattr(model, "base", model)
+    out = []
+    for attr in ("anchor", "anchor_a", "anchor_b"):
+        a = getattr(base, attr, None)
+        if a is not None:
+            out.append(np.asarray(a, dtype=np.float64))
+    return out
 
 
 def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
@@ -758,7 +800,9 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
 FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian], Any]] = {
     "kf": _kf,
     "ekf": _ekf,
-    "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(),
+    "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(
+        **gaussian_options(ctx, models, prior)
+    ),
     "pf": _pf,
     "grid": lambda ctx, motion, models, prior: GridFilter(grid_for(ctx, prior)),
 }

@@ -34,6 +34,7 @@ __all__ = [
     "PRIORS",
     "SENSOR_TABLES",
     "BiasConfig",
+    "DivergenceConfig",
     "GridConfig",
     "MotionConfig",
     "ParticleConfig",
@@ -66,6 +67,8 @@ BACKENDS = ("auto", "reference", "compiled")
 """``backend``: ``auto`` = a compiled backend when one supports the run, else the reference."""
 PRIORS = ("auto", "given", "qr", "multilateration")
 """Prior kinds of ``[prior] kind``."""
+ROBUST = ("none", "student_t")
+"""``[sensor.<kind>] robust``: the Gaussian filters' measurement update (docs/robust.md)."""
 
 ID_TABLE = {"uwb_range": "anchors", "uwb_tdoa": "pairs", "rssi": "beacons"}
 
@@ -79,7 +82,13 @@ _ID_ENTRY = {"bias": ("float", None), "sigma": ("float", _POS)}
 
 
 def _sensor_schema(kind: str) -> dict[str, Any]:
-    s: dict[str, Any] = {"sigma": ("float", _POS), "gate_prob": ("float", _GATE)}
+    s: dict[str, Any] = {
+        "sigma": ("float", _POS),
+        "gate_prob": ("float", _GATE),
+        "robust": ("str", ROBUST),
+        "robust_dof": ("float", _POS),
+        "robust_iterations": ("int", _INT1),
+    }
     if kind != "qr":
         s["bias"] = ("float", None)
         s["noise"] = ("noise", None)
@@ -165,6 +174,14 @@ _SCHEMA: dict[str, Any] = {
         "gyro_bias_walk": ("float", _NONNEG),
     },
     "sensor": {k: _sensor_schema(k) for k in MEASUREMENT_TABLES},
+    "divergence": {
+        "window": ("int", None),
+        "nis_prob": ("float", _FRAC),
+        "max_sd": ("float", _NONNEG),
+        "reinit": ("bool", None),
+        "reinit_window": ("float", _NONNEG),
+        "reinit_nis": ("float", _POS),
+    },
 }
 
 
@@ -437,6 +454,29 @@ class SensorConfig:
     ids: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     latency: float = 0.0
     options: Mapping[str, float] = field(default_factory=dict)
+    robust: str = "none"
+    robust_dof: float = 4.0
+    robust_iterations: int = 10
+
+
+@dataclass(frozen=True)
+class DivergenceConfig:
+    """``[divergence]``: the Gaussian filters' divergence checks and re-initialisation
+    (:class:`roboloc.filters.robust.DivergenceCheck`, docs/robust.md).
+
+    ``window`` updates' NIS summed against the ``nis_prob`` chi-square quantile (0 = no NIS
+    test); ``max_sd`` (m) limit on the position standard deviation, 0 = auto (twice the
+    diagonal of the anchors' bounding box, else none); ``reinit``: re-initialise from the
+    multilateration of the last ``reinit_window`` s of ranges, on the sd limit and on a NIS
+    hit whose mean NIS per dof exceeds ``reinit_nis`` (others are reported only).
+    """
+
+    window: int = 40
+    nis_prob: float = 0.999999
+    max_sd: float = 0.0
+    reinit: bool = True
+    reinit_window: float = 1.0
+    reinit_nis: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -486,6 +526,7 @@ class RunConfig:
     backend: str = "auto"
     on_implausible: str = "drop"
     max_memory: str | None = None
+    divergence: DivergenceConfig = field(default_factory=DivergenceConfig)
     _raw: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
 
     # ---- construction ---------------------------------------------------------------------
@@ -575,6 +616,9 @@ class RunConfig:
                 ids=MappingProxyType(dict(s.get(ID_TABLE.get(kind, ""), {}))),
                 latency=s.get("latency", 0.0),
                 options=MappingProxyType(opts),
+                robust=s.get("robust", "none"),
+                robust_dof=s.get("robust_dof", 4.0),
+                robust_iterations=s.get("robust_iterations", 10),
             )
         lever = m.get("lever_arm")
         return cls(
@@ -605,6 +649,7 @@ class RunConfig:
             ),
             bias=BiasConfig(**b),
             sensor=MappingProxyType(sensors),
+            divergence=DivergenceConfig(**d.get("divergence", {})),
             _raw=MappingProxyType(copy.deepcopy(d)),
         )
 
