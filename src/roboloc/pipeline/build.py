@@ -302,9 +302,18 @@ def _col(df: Any, c: str) -> Array:
 def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
     d, th, anchors = ctx.dims, ctx.tag_height, ctx.anchors
     ids = df["anchor_id"].astype(str).tolist()
+    z = _col(df, "range_m")
     for a in dict.fromkeys(ids):
         nz = ctx.noise.of("uwb_range", a)
         name = f"uwb_range/{a}"
+        # a calibrated range model z = (1 + s) d + offset + e runs as z / (1 + s) (exact; the
+        # compiled range block has no scale term): UwbRange.unit_scale
+        sens, c = UwbRange(
+            anchors[a], dims=d, tag_height=th, noise=nz, scale=ctx.noise.scale_of("uwb_range", a)
+        ).unit_scale()
+        if c != 1.0:
+            z = np.where(np.asarray(ids, dtype=object) == a, z / c, z)
+        nz = sens.noise
         if ctx.bias_ids:
             base = UwbRange(
                 anchors[a], state_dim=ctx.base_dim, dims=d, tag_height=th, noise=relocate(nz, 0.0)
@@ -312,7 +321,7 @@ def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Strea
             models[name] = BiasedRange(base, ctx.base_dim + ctx.bias_ids.index(a), ctx.n)
         else:
             models[name] = UwbRange(anchors[a], state_dim=ctx.n, dims=d, tag_height=th, noise=nz)
-    return [(_t(df), [f"uwb_range/{a}" for a in ids], _col(df, "range_m")[:, None])]
+    return [(_t(df), [f"uwb_range/{a}" for a in ids], z[:, None])]
 
 
 def _pair_keys(df: Any) -> tuple[list[str], list[str], list[str]]:
