@@ -404,3 +404,21 @@ def test_registry_entry_paths_must_stay_inside(tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"file '\.\./up'.*'\.\.' component"):
         fetch_dataset(bad, tmp_path / "to")
     assert not (tmp_path / "to").exists()
+
+
+def test_cli_verify(datasets_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    if not (datasets_dir / "uci_ble_rssi_ibeacon").is_dir():
+        pytest.skip("uci_ble_rssi_ibeacon not found in ../shared/datasets")
+    assert main(["datasets", "verify", "uci_ble", "--path", str(datasets_dir)]) == 0
+    assert "every size and sha256 as registered" in capsys.readouterr().out
+    copy = tmp_path / "c" / "uci_ble_rssi_ibeacon"
+    shutil.copytree(datasets_dir / "uci_ble_rssi_ibeacon", copy)
+    copy.chmod(0o755)
+    (copy / "README.md").chmod(0o644)
+    with open(copy / "README.md", "a", encoding="utf-8") as fh:
+        fh.write("edited\n")
+    assert main(["datasets", "verify", "uci_ble", "--path", str(tmp_path / "c")]) == 1
+    err = capsys.readouterr().err
+    assert "README.md: 1625 bytes, expected 1618" in err and err.count("\n") == 1

@@ -107,6 +107,40 @@ def info(
     emit(result, text)
 
 
+@datasets_app.command("verify")
+def verify(
+    name: Annotated[str, typer.Argument(metavar="NAME", help="Dataset name (datasets list).")],
+    path: Annotated[
+        Path | None,
+        typer.Option(
+            "--path",
+            metavar="DIR",
+            show_default="$ROBOLOC_DATASETS, else ../shared/datasets, ./datasets",
+            help="Folder holding the dataset folders (or the dataset folder itself).",
+        ),
+    ] = None,
+) -> None:
+    """Check a local copy of NAME against the registry: every file present, size and sha256.
+
+    Example: roboloc datasets verify tuc_labyrinth
+    """
+    from roboloc.cli._common import emit
+    from roboloc.errors import DataError
+    from roboloc.io.datasets import find_dataset
+    from roboloc.io.registry import registry_entry, verify_folder
+
+    entry = registry_entry(name)
+    folder = find_dataset(entry.name, path)
+    problems = verify_folder(entry, folder)
+    if problems:
+        more = f" ({len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise DataError(f"{folder}: does not match the registry: {problems[0]}{more}")
+    emit(
+        {"path": str(folder), "files": len(entry.files), "verified": True},
+        f"{folder}: {len(entry.files)} files, every size and sha256 as registered",
+    )
+
+
 @datasets_app.command("fetch")
 def fetch(
     name: Annotated[str, typer.Argument(metavar="NAME", help="Dataset name (datasets list).")],
