@@ -52,18 +52,25 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}" if math.isfinite(v) else "-"
 
 
-def markdown_table(summary: pd.DataFrame, metrics: Sequence[str]) -> str:
+def markdown_table(
+    summary: pd.DataFrame, metrics: Sequence[str], medians: Sequence[str] = ("rmse_m",)
+) -> str:
     """The summary as a Markdown table: one row per configuration, per metric
-    ``mean [ci_lo, ci_hi]`` (``summary.md``)."""
-    head = ["configuration", "ok / runs", *metrics]
+    ``mean [ci_lo, ci_hi]``, plus the median of the ``medians`` metrics (``summary.md``)."""
+    head = ["configuration", "ok / runs"]
+    for m in metrics:
+        head.append(f"{m} mean [95 % CI]")
+        if m in medians:
+            head.append(f"{m} median")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, r in summary.iterrows():
         cells = [str(r["configuration"]), f"{int(r['n_ok'])} / {int(r['n_runs'])}"]
         for m in metrics:
             mean, lo, hi = (float(r[f"{m}_{k}"]) for k in ("mean", "ci_lo", "ci_hi"))
-            cells.append(
-                f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]" if math.isfinite(lo) else _fmt(mean)
-            )
+            ok = math.isfinite(lo)
+            cells.append(f"{_fmt(mean)} [{_fmt(lo)}, {_fmt(hi)}]" if ok else _fmt(mean))
+            if m in medians:
+                cells.append(_fmt(float(r[f"{m}_median"])))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -167,14 +174,18 @@ def write_figures(
         fig, axes = plt.subplots(nrow, ncol, figsize=(6.5 * ncol, 3.6 * nrow), squeeze=False)
         for ax, (key, g) in zip(axes.ravel(), panels, strict=False):
             filters = list(dict.fromkeys(g.sort_values("filter")["filter"]))
-            w = 0.8 / max(1, len(sensors))
+            here = [s for s in sensors if s in set(g["sensors"])]
+            w = 0.8 / max(1, len(here))
             for j, s in enumerate(sensors):
+                if s not in here:
+                    continue
+                k = here.index(s)
                 gs = g[g["sensors"] == s].set_index("filter")
                 xs, ys, lo, hi = [], [], [], []
                 for i, f in enumerate(filters):
                     if f in gs.index:
                         r = gs.loc[f]
-                        xs.append(i + (j - (len(sensors) - 1) / 2) * w)
+                        xs.append(i + (k - (len(here) - 1) / 2) * w)
                         ys.append(r[f"{m}_mean"])
                         lo.append(r[f"{m}_mean"] - r[f"{m}_ci_lo"])
                         hi.append(r[f"{m}_ci_hi"] - r[f"{m}_mean"])
@@ -199,7 +210,13 @@ def write_figures(
                 ax.set_yscale("log")
         for ax in axes.ravel()[len(panels) :]:
             ax.axis("off")
-        axes.ravel()[0].legend(fontsize=7, title="sensors", title_fontsize=7)
+        handles: dict[str, Any] = {}
+        for ax in axes.ravel():
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                handles.setdefault(lab, h)
+        axes.ravel()[0].legend(
+            list(handles.values()), list(handles), fontsize=7, title="sensors", title_fontsize=7
+        )
         fig.suptitle(f"{_METRIC_LABEL.get(m, m)}: mean over seeds, 95 % bootstrap CI", fontsize=10)
         fig.tight_layout()
         p = folder / name
