@@ -129,8 +129,9 @@ class ExtendedKalmanFilter(_GaussianFilter):
         mean_pred = _shaped(motion.f(belief.mean, u, dt), "motion.f(x, u, dt)", (n,))
         F = self._motion_jacobian(motion, belief.mean, u, dt, idx)
         Q = _shaped(motion.Q(belief.mean, u, dt), "motion.Q(x, u, dt)", (n, n))
-        cross = belief.cov @ F.T
-        cov_pred = _sym(F @ cross + Q)
+        with np.errstate(over="ignore", invalid="ignore"):  # caught by the next update
+            cross = belief.cov @ F.T
+            cov_pred = _sym(F @ cross + Q)
         return Gaussian.trusted(_wrap_entries(mean_pred, idx), cov_pred), cross
 
     def update(

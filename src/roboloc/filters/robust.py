@@ -325,7 +325,8 @@ def multilateration_reinit(
     The position (state entries ``0 .. dims-1``) comes from
     :func:`~roboloc.filters.lsq.multilaterate` on the ranges among ``recent`` (sensors that
     are :class:`~roboloc.models.sensors.UwbRange` models, or wrap one as ``base``), with its
-    covariance times ``inflate``; every other state entry takes ``template``'s mean and
+    covariance times ``inflate`` and the fit's reduced chi-square (at least 1), plus one
+    range variance per axis; every other state entry takes ``template``'s mean and
     covariance (the run's prior: velocities, biases). None when fewer than dims + 1 distinct
     anchors were seen or the geometry does not fix the position.
     """
@@ -353,12 +354,27 @@ def multilateration_reinit(
             return None
         if not (np.all(np.isfinite(g.mean)) and np.all(np.isfinite(g.cov))):
             return None
+        # the Gauss-Newton covariance assumes the nominal sigma: scale it by the reduced
+        # chi-square of the fit (NLOS ranges, a moving robot within the window) and keep at
+        # least one range's variance per axis
+        A = np.stack([gg[0] for gg, _ in rows])
+        r = np.asarray([zz for _, zz in rows])
+        sig = np.asarray([gg[1] for gg, _ in rows])
+        b = np.asarray([gg[2] for gg, _ in rows])
+        p = np.zeros(A.shape[1])
+        p[:d] = g.mean
+        if A.shape[1] > d:
+            p[d:] = rows[0][0][3]
+        res = (np.linalg.norm(A - p, axis=1) + b - r) / sig
+        dof = max(len(rows) - d, 1)
+        scale = max(1.0, float(res @ res) / dof)
+        pos_cov = inflate * scale * g.cov + float(np.min(sig)) ** 2 * np.eye(d)
         mean = template.mean.copy()
         cov = template.cov.copy()
         cov[:d, :] = 0.0
         cov[:, :d] = 0.0
         mean[:d] = g.mean
-        cov[:d, :d] = inflate * g.cov
+        cov[:d, :d] = pos_cov
         return Gaussian(mean, cov)
 
     return reinit

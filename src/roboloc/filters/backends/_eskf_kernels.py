@@ -25,7 +25,8 @@ import math
 import numpy as np
 from numba import njit
 
-from roboloc.models._blocks import LOG_2PI, cho_solve_vec, chol, sensor_H, sensor_h
+from roboloc.filters.backends._gaussian_kernels import _guarded_chol, _needs_repair, _repair_P
+from roboloc.models._blocks import LOG_2PI, cho_solve_vec, sensor_H, sensor_h
 
 __all__: list[str] = []
 
@@ -386,6 +387,8 @@ def run_eskf(
     nis_out,
     ll_out,
     acc_out,
+    jit_out,
+    rep_out,
     status,
     fail_S,
 ):
@@ -415,6 +418,8 @@ def run_eskf(
     K = np.empty((n, mm))
     S = np.empty((mm, mm))
     L = np.zeros((mm, mm))
+    Sj = np.empty((mm, mm))
+    Lp = np.zeros((n, n))
     w = np.empty(mm)
     wk = np.empty(mm)
     prow = np.empty(sp.shape[1])
@@ -494,12 +499,14 @@ def run_eskf(
                 innov[jj, i] = y[i]
                 for j in range(ms):
                     S_out[jj, i, j] = S[i, j]
-            if not chol(S, L, ms):
+            jit = _guarded_chol(S, L, Sj, ms)  # jitter added to R (roboloc.filters.robust)
+            if jit < 0.0:
                 for i in range(ms):
                     for j in range(ms):
                         fail_S[i, j] = S[i, j]
                 status[0], status[1], status[2] = S_NOT_PD, jj, k
                 return
+            jit_out[jj] = jit
             cho_solve_vec(L, y, w, ms)
             nis = 0.0
             logdet = 0.0
@@ -532,7 +539,7 @@ def run_eskf(
                     for p in range(n):
                         s += A[i, p] * H[j, p]
                     AHt[i, j] = s
-                    r = 0.0
+                    r = K[i, j] * jit
                     for p in range(ms):
                         r += K[i, p] * sR[s_, p, j]
                     KR[i, j] = r
@@ -591,6 +598,8 @@ def run_eskf(
                 for j in range(3):
                     P[i, 6 + j] = GP[j, i]
             _sym(P, n)
+        if _needs_repair(P, Lp, n) and _repair_P(P, n):
+            rep_out[k] = True
         for i in range(n):
             mean[k, i] = m[i]
             for j in range(n):

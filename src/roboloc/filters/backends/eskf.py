@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
+from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ModelError, RobolocError, ShapeError
 from roboloc.filters.backends.gaussian import _kernel_error
@@ -213,6 +214,9 @@ def run(
     cov_p = np.empty((T, n, n))
     cross = np.full((T, n, n), np.nan)
     innov, S_out, nis, ll, acc = update_buffers(sched, mm)
+    jit = np.zeros(acc.shape[0])
+    rep = np.zeros(T, dtype=np.bool_)
+    P_start, rep0 = repair_covariance(np.asarray(g.cov, dtype=np.float64))
     status = np.zeros(3, dtype=np.int64)
     fail_S = np.zeros((mm, mm))
     start = time.perf_counter()
@@ -235,7 +239,7 @@ def run(
         u0 is not None,
         u0_,
         np.ascontiguousarray(g.mean, dtype=np.float64),
-        np.ascontiguousarray(g.cov, dtype=np.float64),
+        np.ascontiguousarray(P_start),
         mean,
         cov,
         mean_p,
@@ -246,6 +250,8 @@ def run(
         nis,
         ll,
         acc,
+        jit,
+        rep,
         status,
         fail_S,
     )
@@ -268,6 +274,8 @@ def run(
         )
     traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
     runtime = time.perf_counter() - start
+    if T:
+        rep[0] |= rep0
     return FilterResult(
         t=sched.t.copy(),
         mean=mean,
@@ -279,4 +287,5 @@ def run(
         n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
+        events=numerical_events(sched, jit, rep),
     )

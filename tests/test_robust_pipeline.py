@@ -1,0 +1,85 @@
+"""``roboloc run`` configuration of the robust update and the divergence checks.
+
+The ``[sensor.<kind>] robust`` / ``robust_dof`` / ``robust_iterations`` and ``[divergence]``
+keys reach the built filter (checked on the filter object and against a direct
+:func:`~roboloc.filters.run.run_filter` with the same options); bad values are one-line
+ConfigErrors naming the key.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roboloc.errors import ConfigError
+from roboloc.filters.robust import StudentT
+from roboloc.filters.run import run_filter
+from roboloc.pipeline import RunConfig
+from roboloc.pipeline.localize import plan_run, run_plan
+from roboloc.sim import simulate_to_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def lab_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("robust") / "lab"
+    simulate_to_dir(ROOT / "examples" / "paper_lab.toml", out, 0)
+    return out
+
+
+@pytest.mark.parametrize("filt", ["ekf", "ukf"])
+def test_robust_and_divergence_keys_reach_the_filter(lab_log: Path, filt: str) -> None:
+    from roboloc.io import read_log
+
+    log = read_log(lab_log)
+    cfg = RunConfig.from_dict(
+        overrides={
+            "filter": filt,
+            "sensors": ["uwb_range"],
+            "sensor.uwb_range.robust": "student_t",
+            "sensor.uwb_range.robust_dof": 3.0,
+            "sensor.uwb_range.robust_iterations": 7,
+            "divergence.window": 12,
+            "divergence.max_sd": 25.0,
+            "divergence.reinit_nis": 50.0,
+        }
+    )
+    plan = plan_run(log, cfg)
+    f = plan.filt
+    assert f.robust_for("uwb_range/A1") == StudentT(3.0, 7)
+    assert f.divergence.window == 12 and f.divergence.max_sd == 25.0
+    assert f.divergence.reinit_nis == 50.0 and f.divergence.reinit is not None
+    assert f.divergence.sd_indices == (0, 1)
+    res = run_plan(plan)
+    direct = run_filter(f, plan.model, plan.prior, plan.stream, t0=plan.t0, gate_prob=None)
+    assert direct.mean.shape == res.mean.shape
+    # auto max_sd: twice the anchors' bounding-box diagonal
+    auto = plan_run(log, RunConfig.from_dict(overrides={"filter": filt}))
+    assert math.isfinite(auto.filt.divergence.max_sd) and auto.filt.divergence.max_sd > 5.0
+    none = plan_run(
+        log,
+        RunConfig.from_dict(
+            overrides={"filter": filt, "sensors": ["uwb_range"], "sensor.uwb_range.robust": "none"}
+        ),
+    )
+    assert none.filt.robust_for("uwb_range/A1") is None
+    assert not np.allclose(run_plan(none).mean, res.mean)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("sensor.uwb_range.robust", "huber", "robust"),
+        ("sensor.uwb_range.robust_dof", 0.0, "robust_dof"),
+        ("sensor.uwb_range.robust_iterations", 0, "robust_iterations"),
+        ("divergence.nis_prob", 2.0, "nis_prob"),
+        ("divergence.reinit", "yes", "reinit"),
+    ],
+)
+def test_bad_keys_are_config_errors(key: str, value: object, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        RunConfig.from_dict(overrides={key: value})
