@@ -40,12 +40,12 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ModelError, RobolocError, ShapeError
 from roboloc.filters.backends.gaussian import _kernel_error
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.kalman import _as_gaussian
+from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D
 
 __all__ = ["handles", "run", "supports"]
