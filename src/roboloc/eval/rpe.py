@@ -74,7 +74,10 @@ def parse_delta(text: str | float, unit: str | None = None) -> Delta:
     if m.group(2) and unit is not None and u != unit:
         raise ConfigError(f"--delta: {text!r} has the unit {u!r} but the unit {unit!r} is given")
     if u not in DELTA_UNITS:
-        raise ConfigError(f"--delta: unknown unit {u!r} in {text!r}; expected m (metres) or s")
+        raise ConfigError(
+            f"--delta: unknown unit {u!r} in {text!r}; expected m (metres), s (seconds) or f "
+            "(frames)"
+        )
     if not value > 0 or (u == "f" and value != int(value)):
         raise ConfigError(f"--delta: expected a positive spacing, got {text!r}")
     return Delta(value, u)

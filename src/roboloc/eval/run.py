@@ -97,6 +97,7 @@ def evaluate_estimate(
     bound: bool = True,
     t_offset: float = 0.0,
     t_max_diff: float | None = None,
+    estimate: Any = None,
 ) -> Evaluation:
     """Evaluate the estimate folder ``est_dir`` against the truth in the log ``log_dir``.
 
@@ -113,6 +114,8 @@ def evaluate_estimate(
         Associate each estimate epoch with the nearest truth sample within this many seconds
         (evo's rule, :func:`~roboloc.eval.association.match_nearest`); default: the truth is
         interpolated to the estimate's epochs.
+    estimate : Estimate, optional
+        ``est_dir`` already read (:func:`~roboloc.io.estimate.read_estimate`), to read it once.
 
     Raises
     ------
@@ -120,7 +123,7 @@ def evaluate_estimate(
         The log has no truth, or the truth does not overlap the estimate in time; the estimate
         folder lacks the stored model / stream the bound and the error split need.
     """
-    est = read_estimate(Path(est_dir))
+    est = read_estimate(Path(est_dir)) if estimate is None else estimate
     lg = read_log(Path(log_dir))
     truth = lg.truth
     if truth is None or len(truth) == 0:
@@ -444,7 +447,13 @@ def compare(
     notes: list[str] = []
     if est.kind == "estimate" and ref_path.is_dir() and (ref_path / "meta.toml").is_file():
         ev = evaluate_estimate(
-            estimate, reference, align=align, bound=bound, t_offset=t_offset, t_max_diff=t_max_diff
+            estimate,
+            reference,
+            align=align,
+            bound=bound,
+            t_offset=t_offset,
+            t_max_diff=t_max_diff,
+            estimate=est.estimate,
         )
         rows = ev.truth.index
         d = ev.truth.position.shape[1]
