@@ -1015,3 +1015,40 @@ def test_noise_file_range_model_reaches_the_run(tmp_path: Path) -> None:
         out = write_estimate(e, tmp_path / f"est_{name}", overwrite=True)
         rm[name] = evaluate_estimate(out, log, bound=False).metrics["rmse_m"]
     assert rm["range_model"] < 0.8 * rm["constant"]
+
+
+def test_unknown_heading_from_ranges_against_odometry(tmp_path: Path) -> None:
+    """prior.heading_sigma ~ pi (unknown, the default): a planar run with odometry and ranges
+    takes its start heading from the data (no truth); on the corridor example it lands within
+    its own stated sd (and 0.1 rad) of the true start yaw."""
+    from roboloc.pipeline import RunConfig
+    from roboloc.pipeline.build import BuildContext
+    from roboloc.pipeline.noise import resolve_noise
+    from roboloc.pipeline.prior import HEADING_UNKNOWN, heading_from_odometry
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "corridor.toml"
+    log = read_log(simulate_to_dir(ex, tmp_path / "log", seed=3))
+    cfg = RunConfig.load(overrides={"sensors": ["uwb_range", "odometry"]})
+    assert cfg.prior.heading_sigma >= HEADING_UNKNOWN
+    ctx = BuildContext(
+        cfg, log, 2, "unicycle", ("uwb_range", "odometry"), resolve_noise(cfg, log), {},
+        float(log.meta.get("tag_height", 0.0)),
+    )  # fmt: skip
+    t0 = float(log.tables["odometry"]["t"].iloc[0])
+    reg = heading_from_odometry(ctx, t0)
+    assert reg is not None
+    yaw0 = float(
+        np.interp(t0, log.tables["truth_clean"]["t"], np.unwrap(log.tables["truth_clean"]["yaw"]))
+    )
+    err = math.atan2(math.sin(reg[0] - yaw0), math.cos(reg[0] - yaw0))
+    assert abs(err) < min(reg[1], 0.1)
+    # no odometry: no registration
+    ctx2 = _without_odometry(ctx, log)
+    assert heading_from_odometry(ctx2, t0) is None
+
+
+def _without_odometry(ctx, log):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    tables = {k: v for k, v in log.tables.items() if k != "odometry"}
+    return dataclasses.replace(ctx, log=dataclasses.replace(log, tables=tables))

@@ -50,8 +50,15 @@ def _tuc_arrays(root: Path) -> dict[str, np.ndarray]:
     return {"R": R, "O": O, "G": G}
 
 
-def _filterpy_ekf(d: dict[str, np.ndarray], heading0: float) -> np.ndarray:
-    """FilterPy EKF: x = (x, y, heading), wheel speeds as input, gated ranges. -> (T, 2)."""
+def _filterpy_ekf(
+    d: dict[str, np.ndarray],
+    heading0: float,
+    calib: dict[str, tuple[float, float]] | None = None,
+) -> np.ndarray:
+    """FilterPy EKF: x = (x, y, heading), wheel speeds as input, gated ranges. -> (T, 2).
+
+    ``calib``: anchor id -> (bias, sigma) of the range (the same calibration roboloc gets);
+    default none (sigma 0.15 m, no bias: the README's reference)."""
     from filterpy.kalman import ExtendedKalmanFilter as FPEKF
 
     R, O = d["R"], d["O"]
@@ -93,11 +100,12 @@ def _filterpy_ekf(d: dict[str, np.ndarray], heading0: float) -> np.ndarray:
             r = max(math.hypot(x[0] - a[0], x[1] - a[1]), 1e-9)
             return np.array([[(x[0] - a[0]) / r, (x[1] - a[1]) / r, 0.0]])
 
+        bias, sig = (0.0, 0.15) if calib is None else calib[str(int(R[k, 5]))]
         H = HJ(ekf.x)
-        y = R[k, 1] - hx(ekf.x)[0]
-        S = float((H @ ekf.P @ H.T)[0, 0]) + 0.15**2
+        y = R[k, 1] - bias - hx(ekf.x)[0]
+        S = float((H @ ekf.P @ H.T)[0, 0]) + sig**2
         if y * y / S <= gate:
-            ekf.update(np.array([R[k, 1]]), HJ, hx)
+            ekf.update(np.array([R[k, 1] - bias]), HJ, hx, R=np.array([[sig**2]]))
         out[k] = ekf.x[:2]
     return out
 
@@ -175,7 +183,8 @@ def tuc_refs(datasets_dir: Path) -> dict[str, float]:
 def tuc_bench(datasets_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     root = _need(datasets_dir, TUC_FOLDER)
     noise = tmp_path_factory.mktemp("tuc") / "noise.toml"
-    return tuc_labyrinth_benchmark(root, noise_path=noise, seed=0) | {"noise_path": noise}
+    bench = tuc_labyrinth_benchmark(root, noise_path=noise, seed=0, uncalibrated=("ekf",))
+    return bench | {"noise_path": noise}
 
 
 def test_tuc_references_reproduced(tuc_refs: dict[str, float]) -> None:
@@ -286,3 +295,39 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     assert tdoa and all(isinstance(s, Tdoa3D) for s in tdoa)
     np.testing.assert_array_equal(tdoa[0].lever_arm, log.meta["tag_lever_arm"])
     assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
+
+
+def test_tuc_heading_from_data_not_truth(tuc_bench: dict[str, Any], datasets_dir: Path) -> None:
+    """The benchmark's start heading comes from ranges against odometry (no truth); it lands
+    within 0.15 rad of the truth-derived one (-3.105 rad)."""
+    root = _need(datasets_dir, TUC_FOLDER)
+    assert tuc_bench["heading_source"].startswith("data:")
+    assert "prior.heading" not in tuc_bench["config"]
+    h_truth = tuc_initial_heading(load_tuc_labyrinth(root))
+    dh = math.atan2(
+        math.sin(tuc_bench["heading0"] - h_truth), math.cos(tuc_bench["heading0"] - h_truth)
+    )
+    assert abs(dh) < 0.15
+
+
+def test_tuc_fair_comparison_same_calibration(
+    tuc_bench: dict[str, Any], datasets_dir: Path
+) -> None:
+    """FilterPy's EKF given the same per-anchor calibration and the same data heading: the
+    targets (2-D RMSE <= 0.08 m, held out after the calibration window too) and a fair margin
+    (roboloc within 10 % of the calibrated peer); calibration beats the uncalibrated default."""
+    root = _need(datasets_dir, TUC_FOLDER)
+    d = _tuc_arrays(root)
+    nm = NoiseModel.load(tuc_bench["noise_path"])
+    calib = {
+        a: (float(nm.sensors[f"uwb_range.{a}"].bias), float(nm.sensors[f"uwb_range.{a}"].sigma))
+        for a in ("105", "107", "108", "109")
+    }
+    peer = _rmse_vs_truth(d["R"][:, 0], _filterpy_ekf(d, tuc_bench["heading0"], calib), d["G"])
+    for name in ("ekf", "ukf", "pf"):
+        r = tuc_bench["filters"][name]
+        assert r["rmse_2d"] <= 0.08 and r["rmse_2d_heldout"] <= 0.08
+        assert r["rmse_2d"] < 1.1 * peer
+    assert (
+        tuc_bench["filters"]["ekf"]["rmse_2d"] < tuc_bench["filters_uncalibrated"]["ekf"]["rmse_2d"]
+    )

@@ -50,6 +50,7 @@ __all__ = [
     "antenna_track",
     "calibrate_tuc_ranges",
     "calibrate_util",
+    "tuc_data_heading",
     "tuc_initial_heading",
     "tuc_labyrinth_benchmark",
     "util_flight_benchmark",
@@ -166,8 +167,9 @@ def calibrate_tuc_ranges(
 def tuc_initial_heading(log: Log, distance: float = 0.05) -> float:
     """Initial heading (rad) from the first ``distance`` m of ground-truth motion.
 
-    The data have no heading; the README suggests this (the robot stands still for 1.4 s,
-    so the ranges alone cannot give it). Used for the prior of every filter and reference.
+    The data have no heading; the README suggests this (the robot stands still for 1.4 s, so
+    the ranges of that moment alone cannot give it). Ground truth: used only for comparison
+    with :func:`tuc_data_heading` (what the benchmark uses) and by ``heading_sigma=``.
     """
     tr = log.truth
     x, y = tr["x"].to_numpy(), tr["y"].to_numpy()
@@ -183,24 +185,55 @@ def _rmse(e: Array) -> float:
     return float(np.sqrt(np.mean(np.sum(e * e, axis=-1)))) if e.size else float("nan")
 
 
+def tuc_data_heading(log: Log, noise_model: NoiseModel | None = None) -> tuple[float, float]:
+    """Start heading (rad) and its sd from the data alone (no ground truth): the ranges of the
+    first 3 m of travel fitted against odometry dead reckoning
+    (:func:`roboloc.pipeline.prior.heading_from_odometry`), with the anchors' noise from
+    ``noise_model`` (default: the packaged range noise). What ``roboloc run`` uses when
+    ``prior.heading_sigma`` says the heading is unknown (the default).
+
+    Raises
+    ------
+    DataError
+        The fit does not resolve the heading.
+    """
+    from roboloc.pipeline.build import BuildContext
+    from roboloc.pipeline.noise import resolve_noise
+    from roboloc.pipeline.prior import heading_from_odometry
+
+    cfg = RunConfig.load(overrides={"sensors": ["uwb_range", "odometry"]})
+    noise = resolve_noise(cfg, log, noise_model)
+    ctx = BuildContext(
+        cfg, log, 2, "unicycle", ("uwb_range", "odometry"), noise, {}, float(cfg.tag_height or 0.0)
+    )
+    t0 = float(min(log.tables["uwb_range"]["t"].iloc[0], log.tables["odometry"]["t"].iloc[0]))
+    reg = heading_from_odometry(ctx, t0)
+    if reg is None:
+        raise DataError("TUC labyrinth: ranges against odometry do not resolve the start heading")
+    return reg
+
+
 def tuc_labyrinth_benchmark(
     root: str | os.PathLike[str] | None = None,
     *,
     filters: tuple[str, ...] = ("ekf", "ukf", "pf"),
     calib_fraction: float = 0.2,
     gate_prob: float = 0.99,
-    heading_sigma: float = 0.1,
+    heading_sigma: float | None = None,
     n_particles: int = 1000,
     seed: int = 0,
     noise_path: str | os.PathLike[str] | None = None,
+    uncalibrated: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Calibrate on the first part of the TUC run, then localize the whole run with ``localize``.
 
     Configuration: ``sensors = ["uwb_range", "odometry"]`` (motion ``auto`` -> ``Unicycle``
     driven by ``(v, omega)``, its noise the packaged defaults ``sigma_v = sigma_omega = 0.05``,
     ``sigma_pos = 0.01``), the calibrated noise-model file (per-anchor bias and sigma),
-    ``sensor.uwb_range.gate_prob = gate_prob``, prior ``multilateration`` for the position and
-    :func:`tuc_initial_heading` +- ``heading_sigma`` for the heading.
+    ``sensor.uwb_range.gate_prob = gate_prob``, prior ``multilateration`` for the position; the
+    heading unknown (the packaged ``prior.heading_sigma``), so the run takes it from the data
+    (:func:`tuc_data_heading`: ranges against odometry, no ground truth). The calibration
+    window (first ``calib_fraction``) is disjoint from the held-out score (the rest).
 
     Parameters
     ----------
@@ -212,46 +245,61 @@ def tuc_labyrinth_benchmark(
         Calibration subset: this fraction of the run from its start.
     gate_prob : float
         Chi-square gate probability of every range (1 = no gate).
-    heading_sigma : float
-        Prior standard deviation of the heading (rad).
+    heading_sigma : float, optional
+        Prior sd of a *given* heading: then ``prior.heading`` = :func:`tuc_initial_heading`
+        (ground truth, the former set-up; labelled in ``heading_source``). Default None: the
+        heading from the data.
     n_particles : int
         Particle filter size.
     seed : int
         Seed of the particle filter and of the calibration bootstrap.
     noise_path : path, optional
         Where to write the noise-model TOML; default a temporary file (its text is returned).
+    uncalibrated : tuple of str, optional
+        Filters also run with the packaged defaults (no noise file: online per-anchor
+        range-bias states), ``filters_uncalibrated``; default every one of ``filters``.
 
     Returns
     -------
     dict
         ``{"dataset", "calibration", "noise_model_toml", "config", "t_cal", "heading0",
-        "reference", "filters": {name: {"rmse_2d", "rmse_2d_heldout", "rmse_2d_calib",
-        "nees_2d", "n_updates", "n_gated", "runtime_s"}}}`` (m, s).
+        "heading_source", "reference", "filters": {name: {"rmse_2d", "rmse_2d_heldout",
+        "rmse_2d_calib", "nees_2d", "n_updates", "n_gated", "runtime_s"}},
+        "filters_uncalibrated": {...}}`` (m, s).
     """
     log = load_tuc_labyrinth(root)
     nm, t_cal, summary = calibrate_tuc_ranges(log, calib_fraction, seed=seed)
-    heading = tuc_initial_heading(log)
+    if heading_sigma is None:
+        heading, hsd = tuc_data_heading(log, nm)
+        source = f"data: ranges against odometry dead reckoning (sd {hsd:.3f} rad)"
+        h_over: dict[str, Any] = {}
+    else:
+        heading = tuc_initial_heading(log)
+        source = "ground truth: first 5 cm of motion"
+        h_over = {"prior.heading": heading, "prior.heading_sigma": float(heading_sigma)}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(noise_path) if noise_path is not None else Path(tmp) / "tuc_noise.toml"
         nm.save(path)
         toml_text = path.read_text()
         out: dict[str, Any] = {}
+        unc: dict[str, Any] = {}
         config: dict[str, Any] = {}
         for name in filters:
-            overrides = {
+            base = {
                 "filter": name,
                 "sensors": ["uwb_range", "odometry"],
-                "noise_file": str(path),
                 "seed": int(seed),
-                "prior.heading": heading,
-                "prior.heading_sigma": float(heading_sigma),
                 "sensor.uwb_range.gate_prob": float(gate_prob),
                 "particles.n_particles": int(n_particles),
+                **h_over,
             }
+            overrides = {**base, "noise_file": str(path)}
             cfg = RunConfig.load(overrides=overrides)
             config = {k: v for k, v in overrides.items() if k != "filter"}
             est = localize(log, cfg)
             out[name] = _tuc_figures(log, est, t_cal)
+            if name in (filters if uncalibrated is None else uncalibrated):
+                unc[name] = _tuc_figures(log, localize(log, RunConfig.load(overrides=base)), t_cal)
     return {
         "dataset": "tuc_labyrinth",
         "calibration": summary,
@@ -259,8 +307,10 @@ def tuc_labyrinth_benchmark(
         "config": config,
         "t_cal": t_cal,
         "heading0": heading,
+        "heading_source": source,
         "reference": dict(TUC_REFERENCE),
         "filters": out,
+        "filters_uncalibrated": unc,
     }
 
 

@@ -12,6 +12,7 @@ the antenna to the body origin.
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 from typing import Any
 
@@ -25,15 +26,19 @@ from roboloc.models.inertial3d import so3_exp, so3_log
 from roboloc.pipeline.build import BuildContext, lever_arm
 
 __all__ = [
+    "HEADING_UNKNOWN",
     "PLAUSIBLE_DCOST",
     "attitude_prior",
     "first_window",
     "full_prior",
+    "heading_from_odometry",
     "position_prior",
     "range_hypotheses",
 ]
 
 Array = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
 
 
 def first_window(t: Array, keys: list[str], need: int, window: float) -> Array:
@@ -440,6 +445,100 @@ def attitude_prior(ctx: BuildContext, t0: float) -> Array:
     return np.asarray(so3_log(Rz @ Ry @ Rx))
 
 
+HEADING_UNKNOWN = 1.5
+"""rad: a ``prior.heading_sigma`` at or above this means "heading unknown"; a planar run with
+odometry and ranges then starts from :func:`heading_from_odometry`."""
+
+_HEADING_TRAVEL = 3.0
+"""m of odometry travel the heading registration uses (at most 60 s of data)."""
+
+_HEADING_SD_FLOOR = 0.05
+"""rad: smallest prior sd of a registered heading (odometry scale / slip over the window)."""
+
+
+def heading_from_odometry(
+    ctx: BuildContext, t0: float, *, travel: float = _HEADING_TRAVEL
+) -> tuple[float, float] | None:
+    """The start heading (rad) and its sd from the data alone: ranges against dead reckoning.
+
+    Dead reckoning of the ``odometry`` table (v, omega; zero-order hold) from ``t0`` gives the
+    path in the start frame, d(t) = int v (cos th(t), sin th(t)) dt, th(t) = int omega dt. The
+    start position p0 and heading h0 are then the robust (soft-L1) least-squares fit of every
+    range of the window, r_k = |p0 + R(h0) d(t_k) - a_k| + noise mean (the anchor's noise
+    mean and sd from the run's noise), over the data until ``travel`` m of odometry travel (at
+    most 60 s); started from 36 headings, the best kept. sd = max(3 x the fit's standard
+    error, :data:`_HEADING_SD_FLOOR`) -- the odometry's own scale / slip error is not in the
+    fit. No ground truth is used. None when the log has no odometry or ranges, the robot does
+    not travel 0.5 m, or the fit leaves the heading unresolved (sd > 0.5 rad).
+    """
+    from scipy.optimize import least_squares
+
+    log = ctx.log
+    if "odometry" not in log.tables or "uwb_range" not in log.tables or ctx.dims != 2:
+        return None
+    od = log.tables["odometry"]
+    to = od["t"].to_numpy(np.float64)
+    v = od["v"].to_numpy(np.float64)
+    w = od["omega"].to_numpy(np.float64)
+    keep = to >= t0 - 1e-9
+    to, v, w = to[keep], v[keep], w[keep]
+    if to.size < 3:
+        return None
+    dt = np.diff(to)
+    th = np.concatenate([[0.0], np.cumsum(w[:-1] * dt)])
+    step = v[:-1] * dt
+    px = np.concatenate([[0.0], np.cumsum(step * np.cos(th[:-1]))])
+    py = np.concatenate([[0.0], np.cumsum(step * np.sin(th[:-1]))])
+    dist = np.concatenate([[0.0], np.cumsum(np.abs(step))])
+    far = np.flatnonzero(dist >= travel)
+    t_end = float(to[far[0]]) if far.size else float(to[-1])
+    t_end = min(t_end, float(to[0]) + 60.0)
+    if float(np.interp(t_end, to, dist)) < 0.5:
+        return None
+    ur = log.tables["uwb_range"]
+    tr = ur["t"].to_numpy(np.float64)
+    sel = (tr >= t0 - 1e-9) & (tr <= t_end)
+    if np.count_nonzero(sel) < 6:
+        return None
+    ids = ur["anchor_id"].astype(str).to_numpy()[sel]
+    r = ur["range_m"].to_numpy(np.float64)[sel]
+    tk = tr[sel]
+    anchors = ctx.anchors
+    A = np.stack([np.asarray(anchors[a], dtype=np.float64) for a in ids])
+    fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
+    bias = np.array([float(fams[a].mean) for a in ids])
+    sd = np.array([math.sqrt(float(fams[a].var)) for a in ids])
+    dx, dy = np.interp(tk, to, px), np.interp(tk, to, py)
+    th_h = ctx.tag_height
+
+    def resid(q: Array) -> Array:
+        c, sn = math.cos(q[2]), math.sin(q[2])
+        x = q[0] + c * dx - sn * dy
+        y = q[1] + sn * dx + c * dy
+        dz = (th_h - A[:, 2]) if A.shape[1] > 2 else 0.0
+        return np.asarray(
+            (np.sqrt((x - A[:, 0]) ** 2 + (y - A[:, 1]) ** 2 + dz**2) + bias - r) / sd
+        )
+
+    p0 = np.mean(A[:, :2], axis=0)
+    best = None
+    for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
+        sol = least_squares(resid, np.array([p0[0], p0[1], h]), loss="soft_l1", f_scale=3.0)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+    J = best.jac
+    try:
+        cov = np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return None
+    se = math.sqrt(max(float(cov[2, 2]), 0.0))
+    if not math.isfinite(se) or se > 0.5:
+        return None
+    h0 = math.atan2(math.sin(best.x[2]), math.cos(best.x[2]))
+    return h0, max(3.0 * se, _HEADING_SD_FLOOR)
+
+
 def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) -> Gaussian:
     """The prior of the whole state from the position prior, by state name.
 
@@ -449,7 +548,9 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
     yaw +- ``prior.heading_sigma``, and the position moved from the antenna to the body
     origin (p = q - R l); accelerometer / gyro biases: 0 +- ``bias.accel_sigma0`` /
     ``bias.gyro_sigma0``; range biases ``b_<anchor>``: the anchor's noise mean +-
-    ``bias.range_sigma0``.
+    ``bias.range_sigma0``. An unknown heading (``prior.heading_sigma >=``
+    :data:`HEADING_UNKNOWN`) of a planar run with odometry and ranges is taken from
+    :func:`heading_from_odometry` when it resolves it.
     """
     cfg, d = ctx.cfg, ctx.dims
     p = cfg.prior
@@ -468,6 +569,17 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
         elif nm == "yaw":
             mean[i] = p.heading
             var = p.heading_sigma**2
+            if p.heading_sigma >= HEADING_UNKNOWN:
+                reg = heading_from_odometry(ctx, t0)
+                if reg is not None:
+                    mean[i], var = reg[0], reg[1] ** 2
+                    logger.info(
+                        "prior: heading %.4f +- %.3f rad from ranges against odometry dead "
+                        "reckoning (prior.heading_sigma %.3g rad = unknown)",
+                        reg[0],
+                        reg[1],
+                        p.heading_sigma,
+                    )
         elif nm in ("phix", "phiy"):
             var = p.attitude_sigma**2
         elif nm == "phiz":
