@@ -59,6 +59,7 @@ def test_evo_ape_and_rpe_programs_on_roboloc_exports(sim, tmp_path):
     for align in ("none", "se", "sim"):
         out, tum = tmp_path / f"m_{align}.json", tmp_path / f"tum_{align}"
         argv = ["evaluate", str(est), "--truth", str(log), "--out", str(out), "--align", align]
+        argv += [] if align == "none" else ["--no-bound"]  # the bound is not what is compared
         assert main([*argv, "--export-tum", str(tum), "--delta", "1m"]) == 0
         ms[align] = json.loads(out.read_text())
     tum = tmp_path / "tum_none"
@@ -72,6 +73,8 @@ def test_evo_ape_and_rpe_programs_on_roboloc_exports(sim, tmp_path):
     assert s["rmse"] == pytest.approx(ms["se"]["metrics"]["ate_m"], rel=1e-7)
     s = _evo("evo_ape", ref, est_tum, "-as", tmp_path=tmp_path, name="ape_sim")
     assert s["rmse"] == pytest.approx(ms["sim"]["metrics"]["ate_m"], rel=1e-7)
+    # the three exports are the same associated trajectories
+    assert (tmp_path / "tum_se" / "estimate.tum").read_bytes() == est_tum.read_bytes()
     # the alignment changed the number (the comparison is not trivially equal)
     assert ms["se"]["metrics"]["ate_m"] < m["rmse_m"]
     rpe = ("--delta", "1", "--delta_unit", "m", "--pairs_from_reference")
