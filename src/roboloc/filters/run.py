@@ -482,13 +482,16 @@ _TRACE_FIELDS = ("t", "row", "innovation", "S", "nis", "loglik", "accepted")
 _MAX_WARNINGS = 3
 
 
-def _warn(events: list[RunEvent], t: float, k: int, why: str, note: str) -> None:
-    """Log the first :data:`_MAX_WARNINGS` divergences of a run (all are in the events)."""
+def _warn(
+    events: list[RunEvent], t: float, k: int, why: str, note: str, level: int = logging.WARNING
+) -> None:
+    """Log the first :data:`_MAX_WARNINGS` divergences of a run (all are in the events);
+    an inconsistency that is not a lost track (a soft NIS hit) at ``level`` INFO."""
     n = sum(1 for e in events if e.kind == "divergence")
     if n <= _MAX_WARNINGS:
-        log.warning("divergence at t=%.3f s (epoch %d): %s; %s", t, k, why, note)
+        log.log(level, "divergence at t=%.3f s (epoch %d): %s; %s", t, k, why, note)
     if n == _MAX_WARNINGS:
-        log.warning("further divergences of this run are in FilterResult.events only")
+        log.log(level, "further divergences of this run are in FilterResult.events only")
 
 
 def _monitored(
@@ -513,9 +516,12 @@ def _monitored(
             t = float(sched.t[kg])
             g = None
             if not hard:
-                note = f"reported only (mean NIS per dof below reinit_nis {check.reinit_nis:g})"
+                note = (
+                    "inconsistent, reported only (mean NIS per dof below reinit_nis "
+                    f"{check.reinit_nis:g})"
+                )
                 extra.append(RunEvent("divergence", t, kg, f"{why}; {note}"))
-                _warn(extra, t, kg, why, note)
+                _warn(extra, t, kg, why, note, logging.INFO)
                 continue
             if reinit is not None and n_rec < MAX_RECOVERIES:
                 recent = _recent(sched, kg, float(check.reinit_window))
