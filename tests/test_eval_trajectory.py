@@ -33,11 +33,12 @@ def test_tum_round_trip_is_bit_exact_and_0644(tmp_path):
     np.testing.assert_array_equal(back.t, t)
     np.testing.assert_array_equal(back.position, p)
     np.testing.assert_array_equal(back.quat, q)
-    # 2-D without heading: z = 0 and the identity quaternion, as evo expects
+    # 2-D without heading: z = 0 and the identity quaternion, as evo expects; read back 2-D
     out2 = write_tum(Trajectory(t, p[:, :2]), tmp_path / "b.tum")
     rows = np.loadtxt(out2)
     np.testing.assert_array_equal(rows[:, 3], 0.0)
     np.testing.assert_array_equal(rows[:, 4:], np.tile([0, 0, 0, 1.0], (50, 1)))
+    assert read_trajectory(out2).dims == 2
 
 
 def test_csv_columns_aliases_yaw_and_quaternion(tmp_path):

@@ -137,6 +137,12 @@ def test_plain_trajectories_tum_and_csv(sim, tmp_path, capsys):
             sq.append(d @ d)
     assert m["details"]["association"]["n_pairs"] == len(sq) > 100
     assert m["metrics"]["rmse_m"] == pytest.approx(np.sqrt(np.mean(sq)), rel=1e-12)
+    # the TUM file (z = 0: planar) against the 3-D log: compared in x, y, said so; the epochs
+    # fall on truth samples, so nearest-timestamp equals the library's interpolation
+    c = compare(tum, log)
+    assert "compared in 2-D: the estimate has 2, the reference 3" in c.notes
+    lib = evaluate_estimate(est, log, bound=False).metrics["rmse_m"]
+    assert c.evaluation.metrics["rmse_m"] == pytest.approx(lib, rel=1e-12)
     # the estimate folder against the same CSV: NEES and NIS are back, the bound is not
     c = compare(est, ref)
     assert np.isfinite(c.evaluation.metrics["nees_mean"])

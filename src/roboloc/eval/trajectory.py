@@ -4,7 +4,7 @@
 ``roboloc evaluate EST --truth REF`` accepts for EST and REF each of
 
 - a **TUM** file (``t x y z qx qy qz qw`` per line, space separated, ``#`` comments; the
-  format of the TUM RGB-D benchmark and of ``evo``);
+  format of the TUM RGB-D benchmark and of ``evo``); z = 0 on every line makes it 2-D;
 - a **CSV** file with a header row: ``t`` (or ``time``, ``timestamp``), ``x``, ``y``, optionally
   ``z``, and optionally the heading as ``yaw`` (rad) or as a quaternion ``qx, qy, qz, qw``;
 - a roboloc **estimate** folder (``roboloc run``: ``run.toml``), with its covariances, NIS
@@ -227,7 +227,10 @@ def _read_tum(path: Path) -> Trajectory:
         raise DataError(f"{path}: no trajectory rows (TUM: 't x y z qx qy qz qw' per line)")
     a = np.asarray(rows, dtype=np.float64)
     nums = np.asarray(lines, dtype=np.int64)
-    return _checked(path, a[:, 0], a[:, 1:4], a[:, 4:8], "tum", lines=nums, word="line")
+    # z = 0 on every line: a planar trajectory (what roboloc writes for a 2-D estimate), so a
+    # 3-D reference is compared in x, y rather than charged its height
+    pos = a[:, 1:3] if np.all(a[:, 3] == 0.0) else a[:, 1:4]
+    return _checked(path, a[:, 0], pos, a[:, 4:8], "tum", lines=nums, word="line")
 
 
 def _read_csv(path: Path) -> Trajectory:
