@@ -269,3 +269,21 @@ def test_help_states_defaults_values_and_an_example(capsys):
         "CSV",
     ):
         assert s in h, s
+
+
+def test_t_offset_shifts_the_estimate_clock_and_in_memory_estimate(sim):
+    """--t-offset 0.05 on the interpolation path: the truth interpolated at t + 0.05 (numpy
+    here); an Estimate already in memory gives the same numbers as its folder."""
+    log, est = sim
+    e = read_estimate(est)
+    c = evaluate_estimate(est, log, t_offset=0.05, bound=False)
+    lg = read_log(log).truth
+    tt = lg["t"].to_numpy()
+    keep = (e.t + 0.05 >= tt[0]) & (e.t + 0.05 <= tt[-1])
+    truth = np.column_stack([np.interp(e.t[keep] + 0.05, tt, lg[k].to_numpy()) for k in "xy"])
+    err = e.mean[keep, :2] - truth
+    assert c.metrics["rmse_m"] == pytest.approx(np.sqrt(np.mean(np.sum(err**2, 1))), rel=1e-9)
+    same = evaluate_estimate("in-memory", log, t_offset=0.05, bound=False, estimate=e)
+    assert same.to_json_dict() == c.to_json_dict()  # (NaN != NaN in the raw dicts)
+    fast = evaluate_estimate(est, log, bound=False, error_split=False)
+    assert "error_split" not in fast.details

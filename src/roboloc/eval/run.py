@@ -98,6 +98,7 @@ def evaluate_estimate(
     t_offset: float = 0.0,
     t_max_diff: float | None = None,
     estimate: Any = None,
+    error_split: bool = True,
 ) -> Evaluation:
     """Evaluate the estimate folder ``est_dir`` against the truth in the log ``log_dir``.
 
@@ -115,7 +116,10 @@ def evaluate_estimate(
         (evo's rule, :func:`~roboloc.eval.association.match_nearest`); default: the truth is
         interpolated to the estimate's epochs.
     estimate : Estimate, optional
-        ``est_dir`` already read (:func:`~roboloc.io.estimate.read_estimate`), to read it once.
+        ``est_dir`` already read (:func:`~roboloc.io.estimate.read_estimate`), to read it once
+        (or an in-memory ``Estimate`` never written; ``est_dir`` then only names it in errors).
+    error_split : bool
+        Compute the Table I split when the log has ``truth_clean.csv`` (the costliest part).
 
     Raises
     ------
@@ -141,7 +145,7 @@ def evaluate_estimate(
     pcrlb = None
     bound_label = "not computed (--no-bound)"
     clean = lg.tables.get("truth_clean")
-    has_clean = clean is not None and len(clean) > 0
+    has_clean = error_split and clean is not None and len(clean) > 0
     del lg, truth  # the measurement tables (10^6 rows) are not needed past this point
     _release_arrow_memory()
     # The stored model is rebuilt once (model.json) and shared by the bound's check and the
