@@ -1,0 +1,127 @@
+"""How much of RMSE / PCRLB is the bound and how much the estimator (docs/accuracy.md).
+
+Per example (seed 1 by default): ``roboloc simulate``, ``roboloc run LOG --filter F`` with the
+packaged defaults, then the true-model PCRLB two ways (biases known / unknown as bias states,
+the default of ``roboloc evaluate``), and two more runs of the same filter:
+
+* ``oracle``: a noise file with the log's true noise (every anchor's / pair's mean bias from
+  ``truth_model.json``, the true sigma and family, the true IMU biases): what the estimator
+  reaches when told the constant part of the truth;
+* ``matched``: the true sigma / family only, with online range-bias states whose prior sd and
+  walk are the bound's (``bias_process``): the estimator given the bound's own model.
+
+Usage::
+
+    python benchmarks/bound_split.py --examples corridor paper_lab two_floor self_navigation
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roboloc.eval.run import evaluate_estimate
+from roboloc.eval.truth import read_truth, true_bound
+from roboloc.io.estimate import read_estimate, write_estimate
+from roboloc.pipeline import RunConfig, localize
+from roboloc.sim import simulate_to_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _noise_files(log: Path, tmp: Path) -> tuple[Path | None, Path | None, dict[str, Any]]:
+    tr = read_truth(log)
+    assert tr is not None
+    S = tr["sensors"]
+    oracle, matched = [], []
+    for kind in ("uwb_range", "uwb_tdoa"):
+        if kind not in S:
+            continue
+        nz = S[kind]["noise"]["noise"]
+        body = "\n".join(f"{k} = {json.dumps(v)}" for k, v in nz.items())
+        oracle.append(f"[{kind}]\n{body}\n")
+        matched.append(f"[{kind}]\n{body}\n")
+        for k, e in tr["bias_process"].get(kind, {}).items():
+            oracle.append(f'[{kind}."{k}"]\nbias = {e["mean_bias_m"]}\n')
+    if "imu" in S:
+        o = S["imu"]["options"]
+        ab, gb = o.get("accel_bias", [0, 0, 0]), o.get("gyro_bias", [0, 0, 0])
+        oracle.append(f"[imu.accel]\nsigma = {o['accel_sigma']}\nbias = [{ab[0]}, {ab[1]}]\n")
+        oracle.append(f"[imu.gyro]\nsigma = {o['gyro_sigma']}\nbias = {gb[2]}\n")
+    if not oracle:
+        return None, None, {}
+    of, mf = tmp / "oracle.toml", tmp / "matched.toml"
+    of.write_text("\n".join(oracle))
+    mf.write_text("\n".join(matched))
+    bp = list(tr["bias_process"].get("uwb_range", {}).values())
+    over: dict[str, Any] = {}
+    if bp:
+        over = {
+            "bias.uwb_range": True,
+            "bias.range_sigma0": bp[0]["prior_sd_m"],
+            "bias.range_walk": float(np.sqrt(np.mean([e["walk_rate_m2_s"] for e in bp]))),
+        }
+    return of, (mf if matched else None), over
+
+
+def one(example: str, filt: str, seed: int, tmp: Path) -> dict[str, Any]:
+    log = simulate_to_dir(ROOT / "examples" / f"{example}.toml", tmp / f"{example}_log", seed)
+    row: dict[str, Any] = {"example": example, "filter": filt, "seed": seed}
+    of, mf, over = _noise_files(log, tmp)
+    runs = [("default", {})]
+    if of is not None:
+        runs.append(("oracle", {"noise_file": str(of)}))
+    if mf is not None and over:
+        runs.append(("matched", {"noise_file": str(mf), **over}))
+    for name, ov in runs:
+        est = localize(log, RunConfig.load(overrides={"filter": filt, **ov}))
+        out = write_estimate(est, tmp / f"est_{example}_{name}", overwrite=True)
+        m = evaluate_estimate(out, log, bound=True).metrics
+        row[f"rmse_{name}"] = float(m["rmse_m"])
+        row[f"nees_in_{name}"] = float(m["nees_in_bounds_frac"])
+        if name == "default":
+            e = read_estimate(out)
+            for b in ("known", "states"):
+                tb = true_bound(log, e.stream, bias=b)
+                if isinstance(tb, str):
+                    row[f"pcrlb_{b}"] = float("nan")
+                    continue
+                P = tb.position_at(e.t)
+                row[f"pcrlb_{b}"] = float(np.sqrt(np.mean(np.trace(P, axis1=1, axis2=2))))
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--examples", nargs="+", default=["corridor", "paper_lab", "two_floor"])
+    ap.add_argument("--filter", default="ekf")
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args(argv)
+    logging.disable(logging.WARNING)
+    print(
+        "| example | RMSE default | PCRLB biases known | PCRLB bias states | ratio known | "
+        "ratio states | RMSE oracle | RMSE matched |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as td:
+        for ex in a.examples:
+            r = one(ex, a.filter, a.seed, Path(td))
+            d = r["rmse_default"]
+            print(
+                f"| {ex} | {d:.3f} | {r['pcrlb_known']:.4f} | {r['pcrlb_states']:.4f} | "
+                f"{d / r['pcrlb_known']:.2f} | {d / r['pcrlb_states']:.2f} | "
+                f"{r.get('rmse_oracle', float('nan')):.3f} | "
+                f"{r.get('rmse_matched', float('nan')):.3f} |",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
