@@ -181,3 +181,12 @@ def test_derived_seed_is_the_documented_hash() -> None:
         7, "log", "paper_lab", 2, 1.0, 4
     )
     assert 0 <= derive_seed(0, "x") < 2**63
+
+
+def test_min_wilcoxon_p_is_the_smallest_exact_p_value() -> None:
+    from roboloc.compare import min_wilcoxon_p
+
+    for n in (1, 4, 5, 8):
+        d = np.arange(1.0, n + 1.0)  # every difference positive: the most extreme case
+        assert min_wilcoxon_p(n) == pytest.approx(_exact_signed_rank_p(d))
+    assert min_wilcoxon_p(0) == 1.0

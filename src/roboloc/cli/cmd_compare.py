@@ -165,6 +165,19 @@ def compare(
         f"configurations, {len(res.not_applicable)} not applicable, {n_sig} of "
         f"{len(res.comparisons)} paired differences significant (Holm)"
     )
+    cmp = res.comparisons
+    if len(cmp):
+        from roboloc.cli._common import warn
+
+        for metric, g in cmp.groupby("metric"):
+            best = float((g["min_p_attainable"] * len(g)).min())
+            if best > res.campaign.alpha:
+                warn(
+                    f"{metric}: with these seeds no paired difference can be significant after "
+                    f"Holm over {len(g)} comparisons (smallest attainable adjusted p "
+                    f"{best:.3g} > alpha {res.campaign.alpha:g}); add seeds or narrow "
+                    "statistics.compare_axes"
+                )
     emit(result, text)
 
 

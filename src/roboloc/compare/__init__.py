@@ -35,7 +35,13 @@ from roboloc.compare.runner import (
     run_campaign,
     run_one,
 )
-from roboloc.compare.stats import bootstrap_ci, holm, paired_comparisons, summarize
+from roboloc.compare.stats import (
+    bootstrap_ci,
+    holm,
+    min_wilcoxon_p,
+    paired_comparisons,
+    summarize,
+)
 
 __all__ = [
     "AXES",
@@ -56,6 +62,7 @@ __all__ = [
     "derive_seed",
     "holm",
     "load_campaign",
+    "min_wilcoxon_p",
     "not_applicable_frame",
     "paired_comparisons",
     "parse_sensor_set",

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike
 from roboloc.compare.campaign import AXES, METRIC_DIRECTION, derive_seed
 from roboloc.errors import ConfigError
 
-__all__ = ["bootstrap_ci", "holm", "paired_comparisons", "summarize"]
+__all__ = ["bootstrap_ci", "holm", "min_wilcoxon_p", "paired_comparisons", "summarize"]
 
 
 def bootstrap_ci(
@@ -136,6 +136,16 @@ def summarize(
     return df
 
 
+def min_wilcoxon_p(n: int) -> float:
+    """The smallest two-sided p-value of the exact Wilcoxon signed-rank test with ``n``
+    non-zero paired differences: ``2 / 2**n`` (all differences of one sign); 1 for n = 0.
+
+    With ``m`` comparisons Holm can reject only if ``m * min_wilcoxon_p(n) <= alpha``:
+    5 seeds (0.0625) never reach 0.05; 10 seeds (0.00195) allow at most 25 comparisons.
+    """
+    return 1.0 if n <= 0 else min(1.0, 2.0 / 2.0**n)
+
+
 def _wilcoxon(d: np.ndarray) -> tuple[float, float]:
     from scipy.stats import wilcoxon
 
@@ -169,12 +179,13 @@ def paired_comparisons(
 
     Columns: metric, axis, a, b, value_a, value_b (axis values), n, mean_a, mean_b,
     mean_diff, diff_ci_lo, diff_ci_hi, median_diff, statistic, p_value, p_holm,
-    significant, better.
+    significant, better, min_p_attainable (:func:`min_wilcoxon_p` of n: with few seeds and
+    many comparisons no difference can reach Holm's threshold, whatever the data).
     """
     cols = [
         "metric", "axis", "a", "b", "value_a", "value_b", "n", "mean_a", "mean_b",
         "mean_diff", "diff_ci_lo", "diff_ci_hi", "median_diff", "statistic", "p_value",
-        "p_holm", "significant", "better",
+        "p_holm", "significant", "better", "min_p_attainable",
     ]  # fmt: skip
     ok = runs[runs["status"] == "ok"]
     confs = runs.drop_duplicates("configuration")[["configuration", *AXES]]
@@ -223,6 +234,7 @@ def paired_comparisons(
                             "median_diff": float(np.median(d)) if d.size else math.nan,
                             "statistic": stat,
                             "p_value": p,
+                            "min_p_attainable": min_wilcoxon_p(int(d.size)),
                         }
                     )
         block = recs[first:]
