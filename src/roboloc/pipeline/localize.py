@@ -10,6 +10,7 @@ resolved model and noise as data; :func:`run_from_cli` is the whole ``roboloc ru
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import numbers
@@ -384,6 +385,34 @@ def run_plan(plan: RunPlan) -> Any:
     )
 
 
+def release_free_memory() -> None:
+    """Return freed heap memory to the operating system (glibc ``malloc_trim``, pyarrow's
+    pool), so that a run's peak resident memory does not carry what reading and planning
+    freed. A no-op where neither is available."""
+    import gc
+
+    gc.collect()
+    try:
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()
+    except Exception:  # pragma: no cover - pyarrow is a dependency
+        pass
+    global _malloc_trim
+    if _malloc_trim is None:
+        try:
+            import ctypes
+
+            _malloc_trim = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim: Any = None
+
+
 def localize(
     log_or_path: Log | str | Path,
     config: RunConfig | None = None,
@@ -413,6 +442,13 @@ def localize(
     start = time.perf_counter()
     plan = plan_run(log, cfg, noise_model=noise_model)
     build_s = time.perf_counter() - start
+    if not isinstance(log_or_path, Log):
+        # the log read here is not needed by the run (the stream holds the measurements):
+        # drop it, and the plan's build context that refers to it, before the run allocates
+        # its (T, n, n) results, and hand the freed memory back to the system
+        plan = dataclasses.replace(plan, build_context=None)
+        del log
+        release_free_memory()
     res = run_plan(plan)
     backend = str(getattr(res, "backend", "reference"))
     reason = str(getattr(res, "backend_reason", "") or "")

@@ -13,7 +13,9 @@ the default). The rules and their thresholds are documented in ``docs/bad_input.
 Thresholds (module constants, all in SI units):
 
 * :data:`REACH_MARGIN_M`, :data:`REACH_MARGIN_FRACTION`: a range may exceed the anchors'
-  extent ``D`` (the diagonal of their bounding box) by ``max(5 m, 0.5 D)``;
+  extent ``D`` (the diagonal of their bounding box) by ``max(20 m, D)`` (a robot may drive
+  well outside the anchors' box; the rule is for garbage values, sentinels, per-row unit
+  slips);
 * :data:`UNIT_RATIO`: a median range above ``10 D`` (or below ``D / 20``) is a unit mistake;
 * :data:`RATE_RATIO`: a median interval ``>= 100`` (or ``<= 1/100``) times the stated period
   (``meta.toml [sensors.<table>] rate_hz``) is a time-unit mistake; without a stated rate,
@@ -69,8 +71,8 @@ Mask = NDArray[np.bool_]
 POLICIES = ("raise", "drop")
 """Values of ``on_implausible``."""
 
-REACH_MARGIN_M = 5.0
-REACH_MARGIN_FRACTION = 0.5
+REACH_MARGIN_M = 20.0
+REACH_MARGIN_FRACTION = 1.0
 UNIT_RATIO = 10.0
 UNIT_RATIO_LOW = 1.0 / 20.0
 RATE_RATIO = 100.0

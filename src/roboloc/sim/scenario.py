@@ -761,20 +761,42 @@ def _calibrated_noise(top: _Table, base_dir: Path | None) -> dict[str, NoiseFami
     return out
 
 
-def _sim_duration(duration: float | None, tr: TrajectorySpec) -> float | None:
-    """Simulated time (s) as far as it is known before the trajectory is generated."""
-    p = tr.params
-    if duration is not None:
-        return float(duration)
+def _move_s(length: float, speed: float, accel: float) -> float:
+    """Upper bound (s) of a trapezoidal-speed move: ``L / v + v / a`` bounds both the
+    trapezoid and the triangle (``2 sqrt(L / a)``, by the AM-GM inequality)."""
+    return length / speed + speed / accel
+
+
+def _traj_duration(tr: TrajectorySpec) -> float | None:
+    """Upper bound (s) of the trajectory's own length, from its parameters (None: unknown)."""
+    p, v = tr.params, tr.speed
+    turn = 2.0 * math.pi / p.get("turn_rate", math.pi / 2) + p.get("turn_rate", math.pi / 2) / (
+        p.get("turn_accel", math.pi)
+    )
     if "duration" in p:
         return float(p["duration"])
-    if "length" in p:
-        return float(p["length"]) / tr.speed
+    if tr.kind == "straight_line" and "length" in p:
+        return _move_s(float(p["length"]), v, float(p.get("accel", 2.0)))
     if tr.kind == "waypoints":
         pts = np.asarray(p["points"], dtype=np.float64)
-        length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-        return length / tr.speed + float(p.get("dwell", 0.0)) * len(pts)
+        legs = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        a = float(p.get("accel", 2.0))
+        moves = sum(_move_s(float(L), v, a) for L in legs)
+        return moves + len(legs) * turn + len(pts) * float(p.get("dwell", 0.0))
+    if tr.kind == "polar_pattern":
+        rays = int(p.get("n_rays", 8)) * int(p.get("n_laps", 1))
+        a, dwell = float(p.get("accel", 4.0)), float(p.get("dwell", 0.5))
+        leg = _move_s(float(p.get("outer_radius", 0.5)), v, a)
+        return dwell + rays * 2.0 * (leg + turn + dwell)
     return None
+
+
+def _sim_duration(duration: float | None, tr: TrajectorySpec) -> float | None:
+    """Upper bound (s) of the time simulated: the longer of the top-level ``duration`` and
+    the trajectory's own length (the trajectory is generated whole either way)."""
+    own = _traj_duration(tr)
+    known = [d for d in (duration, own) if d is not None]
+    return max(known) if known else None
 
 
 def _check_memory(
