@@ -17,7 +17,7 @@ import pytest
 from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Measurement, Stream
-from roboloc.errors import ConfigError
+from roboloc.errors import ConfigError, NumericalError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends import particle as backend
 from roboloc.filters.backends._noise import noise_logpdf_many
@@ -416,3 +416,135 @@ def test_unsupported_pieces_are_named() -> None:
         _run(ParticleFilter(n_particles=100), model2, PRIOR_CV, stream, 0, "compiled")
     res = _run(ParticleFilter(n_particles=100), model2, PRIOR_CV, stream, 0, "auto")
     assert res.backend == "reference" and "FunctionMotion" in res.backend_reason
+
+
+# --------------------------------------------------------------------------------------------
+# robustness (issue 10): regularisation, progressive correction, recovery, covariance floor
+# --------------------------------------------------------------------------------------------
+
+
+def _sharp_fix_errors(pf: ParticleFilter, seeds: range) -> tuple[float, float]:
+    """CV motion, a 0.3 m position fix every epoch and a 0.01 m fix every 5th epoch: the
+    posterior is Gaussian and the KF exact. Returns the RMS over seeds, epochs and axes of the
+    PF's mean error in KF standard deviations, and of its variance ratio minus 1."""
+    sens = {"fix": PositionFix(4, 2, sigma=0.3), "sharp": PositionFix(4, 2, sigma=0.01)}
+    model = StateSpaceModel(ConstantVelocity(2, 0.5), sens)
+    rng = np.random.default_rng(11)
+    x = PRIOR_CV.mean.copy()
+    ms = []
+    for k in range(1, 21):
+        x = model.motion.sample(x[None], None, 0.2, rng)[0]
+        ms.append(Measurement(k * 0.2, "fix", sens["fix"].sample(x[None], rng)[0]))
+        if k % 5 == 0:
+            ms.append(Measurement(k * 0.2, "sharp", sens["sharp"].sample(x[None], rng)[0]))
+    stream = Stream(ms)
+    kf = run_filter(KalmanFilter(), model, PRIOR_CV, stream, t0=0.0, backend="reference")
+    sd = np.sqrt(np.diagonal(kf.cov, axis1=1, axis2=2))
+    e_mean, e_var = [], []
+    for seed in seeds:
+        res = _run(pf, model, PRIOR_CV, stream, seed, "compiled")
+        e_mean.append((res.mean - kf.mean) / sd)
+        e_var.append(np.diagonal(res.cov, axis1=1, axis2=2) / sd**2 - 1.0)
+    return float(np.sqrt(np.mean(np.square(e_mean)))), float(np.sqrt(np.mean(np.square(e_var))))
+
+
+def test_regularised_progressive_pf_matches_kalman_on_sharp_fixes() -> None:
+    """A 0.01 m fix against a ~0.1 m predicted spread leaves a bootstrap PF of N = 4000 with an
+    ESS of a few particles: its mean error is of the order of the posterior sd and its
+    variance collapses. With progressive correction and the moment-keeping regularisation the
+    PF must track the exact posterior: mean error RMS <= 10 / sqrt(N) KF sd (i.i.d. sampling
+    gives 1 / sqrt(N); every stage's resampling and kernel draw add variance) and variance
+    ratio RMS <= 0.25; the plain bootstrap must fail the same bounds (so the test can fail)."""
+    N = 4000
+    good = ParticleFilter(N, regularize=True, progressive_ess=0.05)
+    m_good, v_good = _sharp_fix_errors(good, range(3))
+    assert m_good <= 10.0 / math.sqrt(N)
+    assert v_good <= 0.25
+    m_bad, v_bad = _sharp_fix_errors(ParticleFilter(N), range(3))
+    assert m_bad > 10.0 / math.sqrt(N) or v_bad > 0.25
+
+
+def test_regularised_run_same_for_any_thread_count() -> None:
+    model = _cv_ranges(Gaussian1D(0.05))
+    stream = _simulate(model, PRIOR_CV.mean, 15, 0.1, 4)
+    pf = ParticleFilter(5000, regularize=True, progressive_ess=0.2)
+    old = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        a = _run(pf, model, PRIOR_CV, stream, 9, "compiled")
+        numba.set_num_threads(max(old, 2) if numba.config.NUMBA_NUM_THREADS >= 2 else 1)
+        b = _run(pf, model, PRIOR_CV, stream, 9, "compiled")
+    finally:
+        numba.set_num_threads(old)
+    assert np.array_equal(a.mean, b.mean) and np.array_equal(a.cov, b.cov)
+    assert np.array_equal(a.ess, b.ess, equal_nan=True)
+
+
+def test_lost_filter_is_recovered_and_reported() -> None:
+    """A prior 4 m off with sd 0.05 m: every range is gated out. With recover_after = 8 the set
+    is broadened, the filter finds the target again (final error < 0.3 m) and the result
+    carries the divergence and recovery events; without recovery there are none."""
+    model = _cv_ranges(Gaussian1D(0.1))
+    stream = _simulate(model, PRIOR_CV.mean, 60, 0.1, 2)
+    truth = _truth_of(model, PRIOR_CV.mean, 60, 0.1, 2)
+    bad = Gaussian(
+        PRIOR_CV.mean + np.array([4.0, -1.0, 0.0, 0.0]), np.diag([0.05, 0.05, 0.1, 0.1]) ** 2
+    )
+    gates = {nm: 0.999 for nm in model.sensors}
+    sd = (2.0, 2.0, 0.5, 0.5)
+    pf = ParticleFilter(3000, regularize=True, recover_after=8, recover_sd=sd)
+    res = run_filter(pf, model, bad, stream, rng=3, t0=0.0, backend="compiled", gate_prob=gates)
+    kinds = {e.kind for e in res.events}
+    assert {"divergence", "recovery"} <= kinds
+    assert np.linalg.norm(res.mean[-1, :2] - truth[-1, :2]) < 0.3
+    lost = run_filter(
+        ParticleFilter(3000, regularize=True),
+        model,
+        bad,
+        stream,
+        rng=3,
+        t0=0.0,
+        backend="compiled",
+        gate_prob=gates,
+    )
+    assert not lost.events_of("divergence")
+
+
+def _truth_of(model, x0, T, dt, seed):
+    """The truth _simulate draws (same generator order)."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(x0, dtype=np.float64)
+    out = []
+    for _k in range(1, T + 1):
+        x = model.motion.sample(x[None], None, dt, rng)[0]
+        out.append(x.copy())
+        for sen in model.sensors.values():
+            sen.sample(x[None], rng)
+    return np.asarray(out)
+
+
+def test_zero_likelihood_is_an_event_with_recovery() -> None:
+    """Nlos noise has zero density below its offset: a range 2 m shorter than every particle's
+    is impossible. Without recovery that raises; with it the update is rejected, the set
+    broadened and a weight_collapse event recorded."""
+    model = _cv_ranges(Nlos(0.1))
+    ms = [Measurement(0.1, "uwb0", np.array([0.2]))]
+    stream = Stream(ms)
+    with pytest.raises(NumericalError):
+        _run(ParticleFilter(500), model, PRIOR_CV, stream, 0, "compiled")
+    pf = ParticleFilter(500, recover_after=5, recover_sd=(1.0, 1.0, 0.0, 0.0))
+    res = _run(pf, model, PRIOR_CV, stream, 0, "compiled")
+    assert res.events_of("weight_collapse")
+    assert not bool(res.traces["uwb0"].accepted[0])
+
+
+def test_covariance_floor_lifts_degenerate_sets() -> None:
+    """A set of identical particles has a zero covariance: the reported one is floor * I."""
+    cov = np.zeros((3, 2, 2))
+    cov[1] = np.diag([1.0, 0.0])
+    cov[2] = np.eye(2)
+    hit = backend.floor_covariance(cov, 1e-6)
+    assert hit.tolist() == [True, True, False]
+    assert np.allclose(cov[0], 1e-6 * np.eye(2))
+    assert np.min(np.linalg.eigvalsh(cov[1])) >= 1e-6 * (1 - 1e-9)
+    assert np.array_equal(cov[2], np.eye(2))

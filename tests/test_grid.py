@@ -21,7 +21,7 @@ from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError, ModelError, ShapeError
-from roboloc.filters.grid import Grid, GridBelief, GridFilter
+from roboloc.filters.grid import Grid, GridBelief, GridFilter, cell_covariance_floor
 from roboloc.filters.run import run_filter
 from roboloc.filters.scalar import ScalarKalman
 from roboloc.models.base import FunctionMotion, FunctionSensor, LinearMotion, LinearSensor
@@ -482,3 +482,36 @@ def test_belief_from_the_box_materialises_the_full_grid() -> None:
     assert np.all(lp[outside] == -np.inf)
     np.testing.assert_allclose(pred.mean, pred.p.ravel() @ grid.centres, atol=1e-12)
     np.testing.assert_allclose(pred.map_estimate(), grid.centres[np.argmax(lp)], atol=0)
+
+
+# ------------------------------------------------------------------ covariance floor (issue 10)
+
+
+def test_cell_floor_is_a_uniform_cell() -> None:
+    """All mass in one cell: the point-mass covariance is 0; the reported one is the variance
+    of a uniform distribution over the cell, r^2 / 12 per axis (closed form), and a wider
+    covariance is left alone; the lift makes C >= D in the PSD order."""
+    r = np.array([0.1, 0.2])
+    cov = np.zeros((3, 2, 2))
+    cov[1] = np.array([[1e-3, 0.9e-3], [0.9e-3, 1e-3]])  # wide along (1, 1), thin across
+    cov[2] = np.diag([0.5, 0.5])
+    hit = cell_covariance_floor(cov, r)
+    assert hit.tolist() == [True, True, False]
+    assert np.allclose(cov[0], np.diag(r**2 / 12.0))
+    D = np.diag(r**2 / 12.0)
+    assert np.min(np.linalg.eigvalsh(cov[1] - D)) >= -1e-15
+    assert np.array_equal(cov[2], np.diag([0.5, 0.5]))
+    u = np.random.default_rng(0).uniform(-0.05, 0.05, 200_000)
+    # the closed form itself: sd of a sample variance = sqrt((mu4 - s^4) / n), mu4 = r^4 / 80
+    se = np.sqrt((0.1**4 / 80.0 - (0.1**2 / 12.0) ** 2) / u.size)
+    assert abs(u.var() - 0.1**2 / 12.0) < 5 * se
+
+
+def test_summary_never_below_the_cell() -> None:
+    g = Grid.regular([0.0, 0.0], [1.0, 1.0], 0.1)
+    filt = GridFilter(g)
+    lp = np.full(g.shape, -np.inf)
+    lp[3, 4] = 0.0
+    mean, cov = filt.summary(GridBelief(g, lp))
+    assert np.allclose(mean, [0.35, 0.45])
+    assert np.allclose(cov, np.diag([0.1**2 / 12.0] * 2))

@@ -345,3 +345,58 @@ def test_bad_resampler_and_proposal() -> None:
     with pytest.raises(ConfigError, match="angle_indices"):
         ParticleFilter(angle_indices=("theta",))  # type: ignore[arg-type]
     ParticleFilter(n_particles=np.int64(5), ess_threshold=1)  # numpy ints / int fractions ok
+
+
+# ------------------------------------------------------------------ regularisation (issue 10)
+
+
+def test_bandwidth_closed_form() -> None:
+    """Musso et al.'s h_opt = (4 / (n + 2))^(1/(n+4)) N^(-1/(n+4)): n = 2 gives N^(-1/6)."""
+    from roboloc.filters.particle import regularization_bandwidth
+
+    assert regularization_bandwidth(2, 1000) == pytest.approx(1000 ** (-1.0 / 6.0), rel=1e-12)
+    assert regularization_bandwidth(4, 10**5) == pytest.approx(
+        (4 / 6) ** 0.125 * 1e5**-0.125, rel=1e-12
+    )
+
+
+def test_regularize_keeps_mean_and_covariance_and_makes_copies_distinct() -> None:
+    """Copies of 50 ancestors (a resampled set): after the moment-keeping kernel jitter every
+    particle is distinct, the set's mean moves by no more than 5 Monte Carlo standard errors
+    (the kernel noise h^2 C / N) and its covariance equals the input's within 5 standard
+    errors of a sample covariance (sqrt(2 / N) relative on the diagonal)."""
+    from roboloc.filters.particle import regularization_bandwidth, regularize
+
+    rng = np.random.default_rng(5)
+    C = np.array([[1.0, 0.6, 0.0], [0.6, 2.0, 0.3], [0.0, 0.3, 0.5]])
+    anc = rng.multivariate_normal([1.0, -2.0, 0.5], C, 50)
+    N = 40_000
+    x = anc[rng.integers(0, 50, N)]
+    m0 = x.mean(axis=0)
+    C0 = np.cov(x.T, bias=True)
+    out = regularize(x, (), np.random.default_rng(6))
+    assert np.unique(out, axis=0).shape[0] == N
+    h = regularization_bandwidth(3, N)
+    se = np.sqrt(h * h * np.diag(C0) / N)
+    assert np.all(np.abs(out.mean(axis=0) - m0) < 5 * se)
+    C1 = np.cov(out.T, bias=True)
+    assert np.all(np.abs(np.diag(C1) / np.diag(C0) - 1.0) < 5 * np.sqrt(2.0 / N))
+
+
+def test_regularize_wraps_angles() -> None:
+    from roboloc.filters.particle import regularize
+
+    x = np.column_stack([np.zeros(1000), np.full(1000, np.pi - 1e-3)])
+    x[::2, 1] = -np.pi + 1e-3
+    out = regularize(x, (1,), np.random.default_rng(0))
+    assert np.all(out[:, 1] >= -np.pi) and np.all(out[:, 1] < np.pi)
+    assert np.max(np.abs(np.angle(np.exp(1j * (out[:, 1] - np.pi))))) < 0.05
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{"recover_after": -1}, {"recover_sd": (1.0, float("nan"))}, {"progressive_ess": 1.5}],
+)
+def test_robustness_options_validated(kw: dict) -> None:
+    with pytest.raises(ConfigError, match=next(iter(kw))):
+        ParticleFilter(100, **kw)

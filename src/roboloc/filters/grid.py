@@ -11,7 +11,11 @@ normalises; the normaliser is p(z_t | D_{t-1}).
 Cells are treated as point masses at their centres: the belief's mean and covariance are the
 moments of that discrete distribution (no within-cell variance is added), which reproduces a
 Kalman filter to the accuracy of the midpoint rule when the densities are resolved by the grid
-(standard deviations of at least about one cell). Probability mass that the motion carries
+(standard deviations of at least about one cell). The covariance the filter *reports*
+(:meth:`GridFilter.summary`, the compiled backend's result) is never smaller than one cell
+allows, ``resolution^2 / 12`` per axis (:func:`cell_covariance_floor`; the backend records a
+``covariance_floor`` RunEvent where it applies), so a belief concentrated in one cell does
+not claim a precision the grid cannot have. Probability mass that the motion carries
 across the grid boundary is lost; the remaining mass is renormalised and the lost fraction is
 reported in :attr:`GridBelief.mass_lost`. Make the grid cover the whole region the state can
 reach (e.g. the room) so that this stays negligible.
@@ -48,7 +52,14 @@ from roboloc.errors import (
 )
 from roboloc.filters.base import BayesFilter, UpdateInfo
 
-__all__ = ["DEFAULT_MAX_BYTES", "Grid", "GridBelief", "GridFilter", "grid_bytes_per_cell"]
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "Grid",
+    "GridBelief",
+    "GridFilter",
+    "cell_covariance_floor",
+    "grid_bytes_per_cell",
+]
 
 log = logging.getLogger(__name__)
 
@@ -234,6 +245,45 @@ def _logsumexp(x: Array) -> float:
     if not math.isfinite(mx):
         return mx
     return mx + math.log(float(np.exp(x - mx).sum()))
+
+
+def cell_covariance_floor(cov: Array, resolution: Any) -> NDArray[np.bool_]:
+    """Raise covariances (T, d, d) in place so that none is smaller than a cell allows.
+
+    A belief held on cells of size ``r_a`` cannot resolve a position better than a uniform
+    distribution over one cell, variance ``r_a^2 / 12`` per axis. With ``D = diag(r^2 / 12)``
+    each covariance ``C`` whose whitened form ``M = D^-1/2 C D^-1/2`` has an eigenvalue below 1
+    is replaced by ``D^1/2 (M + (1 - lambda_min) I) D^1/2``, the smallest lift along the
+    identity that makes ``C >= D`` in the positive semi-definite order.
+
+    Parameters
+    ----------
+    cov : ndarray, shape (T, d, d) or (d, d)
+        Modified in place.
+    resolution : array_like, shape (d,)
+        Cell sizes (m).
+
+    Returns
+    -------
+    ndarray of bool, shape (T,) (or a 0-d array for one covariance)
+        Where the floor applied.
+    """
+    c = cov if cov.ndim == 3 else cov[None]
+    r = np.asarray(resolution, dtype=np.float64).reshape(-1)
+    sd = r / math.sqrt(12.0)
+    hit = np.zeros(c.shape[0], dtype=np.bool_)
+    for a in range(0, c.shape[0], 8192):
+        blk = c[a : a + 8192]
+        M = blk / sd[None, :, None] / sd[None, None, :]
+        M = 0.5 * (M + np.swapaxes(M, 1, 2))
+        lam = np.linalg.eigvalsh(M)[:, 0]
+        bad = ~(lam >= 1.0 - 1e-12)
+        if np.any(bad):
+            idx = np.flatnonzero(bad)
+            lift = 1.0 - np.where(np.isfinite(lam[idx]), lam[idx], 0.0)
+            blk[idx] += lift[:, None, None] * np.diag(sd * sd)[None]
+            hit[a + idx] = True
+    return hit if cov.ndim == 3 else hit.reshape(())
 
 
 def grid_bytes_per_cell(ndim: int) -> int:
@@ -815,8 +865,11 @@ class GridFilter(BayesFilter):
         return post, UpdateInfo(innov, S, nis, loglik, accepted=True)
 
     def summary(self, belief: GridBelief) -> tuple[Array, Array]:
-        """Mean (d,) and covariance (d, d) of the cell distribution."""
-        return belief.mean, belief.cov
+        """Mean (d,) and covariance (d, d) of the cell distribution, the covariance no smaller
+        than one cell allows (:func:`cell_covariance_floor`)."""
+        cov = np.array(belief.cov, dtype=np.float64)
+        cell_covariance_floor(cov, self.grid.resolution)
+        return belief.mean, cov
 
     # ------------------------------------------------------------------ kernels
     def _check_motion(self, motion: Any) -> None:

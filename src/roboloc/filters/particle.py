@@ -19,6 +19,7 @@ valid, linearised proposal otherwise).
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -34,7 +35,13 @@ from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.resampling import RESAMPLERS, get_resampler
 from roboloc.models.base import gaussian_logpdf
 
-__all__ = ["LinearGaussianProposal", "ParticleFilter", "Proposal"]
+__all__ = [
+    "LinearGaussianProposal",
+    "ParticleFilter",
+    "Proposal",
+    "regularization_bandwidth",
+    "regularize",
+]
 
 Array = NDArray[np.float64]
 
@@ -148,6 +155,75 @@ class LinearGaussianProposal:
         return gaussian_logpdf(np.asarray(x_new) - mean, cov)
 
 
+def regularization_bandwidth(n: int, N: int) -> float:
+    """Musso, Oudjane and Le Gland's (2001) optimal Gaussian-kernel bandwidth.
+
+    ``h_opt = A N^(-1 / (n + 4))`` with ``A = (4 / (n + 2))^(1 / (n + 4))``: the bandwidth that
+    minimises the mean integrated squared error of the kernel density estimate of a Gaussian
+    density in ``n`` dimensions from ``N`` equally weighted samples, with the kernel covariance
+    ``h^2 C`` (C the empirical covariance of the particles).
+
+    Parameters
+    ----------
+    n : int
+        State dimension.
+    N : int
+        Number of particles.
+    """
+    n = max(int(n), 1)
+    A = (4.0 / (n + 2.0)) ** (1.0 / (n + 4.0))
+    return float(A * max(int(N), 1) ** (-1.0 / (n + 4.0)))
+
+
+def regularize(x: Array, angles: Sequence[int], rng: np.random.Generator) -> Array:
+    """Kernel-jitter an equally weighted (resampled) particle set, moments kept.
+
+    The regularised particle filter of Musso, Oudjane and Le Gland (2001) draws the resampled
+    set from a Gaussian kernel density ``sum_i N(x; x_i, h^2 C) / N`` instead of the bare
+    empirical measure, so that copies of one ancestor become distinct particles and the set
+    cannot collapse to a point. Here the kernel is centred on the shrunk location
+    ``m + a (x_i - m)``, ``a = sqrt(1 - h^2)`` (Liu and West's 2001 correction in the same
+    volume), which keeps the set's mean ``m`` and covariance ``C``: the jitter restores
+    diversity without adding spread. ``h`` is :func:`regularization_bandwidth`.
+
+    Parameters
+    ----------
+    x : ndarray, shape (N, n)
+        Resampled particles (equal weights).
+    angles : sequence of int
+        Angle entries: deviations wrapped to [-pi, pi) and the result wrapped.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray, shape (N, n)
+    """
+    N, n = x.shape
+    if N < 2:
+        return x
+    h = regularization_bandwidth(n, N)
+    a = math.sqrt(max(1.0 - h * h, 0.0))
+    ref = x[0].copy()
+    d = x - ref
+    ang = [i for i in angles if -n <= i < n]
+    if ang:
+        d[:, ang] = _wrap(d[:, ang])
+    dbar = d.mean(axis=0)
+    dc = d - dbar
+    C = dc.T @ dc / N
+    L = _psd_factor(0.5 * (C + C.T))
+    out = ref + dbar + a * dc + h * (rng.standard_normal((N, n)) @ L.T)
+    if ang:
+        out[:, ang] = _wrap(out[:, ang])
+    return np.asarray(out)
+
+
+def _psd_factor(C: Array) -> Array:
+    """A factor L with L L^T = C for a positive semi-definite C (eigen-decomposition)."""
+    vals, vecs = np.linalg.eigh(C)
+    return np.asarray(vecs * np.sqrt(np.clip(vals, 0.0, None)))
+
+
 def _logsumexp(a: Array) -> float:
     """log(sum(exp(a))) for a 1-D array, stable; -inf if every entry is -inf."""
     m = float(np.max(a))
@@ -198,6 +274,26 @@ class ParticleFilter(BayesFilter):
     angle_indices : tuple of int
         State entries that are angles (rad): :meth:`summary` uses a circular mean and wrapped
         deviations for them. Usually the motion model's ``angle_indices``.
+    regularize : bool
+        After each resampling, jitter the particles with the moment-preserving Gaussian kernel
+        of the regularised particle filter (:func:`regularize`; Musso, Oudjane and Le Gland
+        2001), so that the set never collapses onto a few ancestors.
+    recover_after : int
+        Compiled backend only: after this many updates in a row rejected by the gate (or one
+        update with zero likelihood at every particle, or one rejected absolute position fix)
+        the filter is taken as lost, the set is
+        broadened by ``recover_sd`` and the epoch's updates are decided again; a
+        ``divergence`` and a ``recovery`` RunEvent are recorded. 0 (default) = off, and zero
+        likelihood raises a NumericalError.
+    recover_sd : tuple of float
+        Standard deviation added to each state entry when recovering (state units).
+    progressive_ess : float
+        Compiled backend only: an update that would leave an ESS below ``progressive_ess * N``
+        is applied by progressive correction (Oudjane and Musso 2000; Musso, Oudjane and Le
+        Gland 2001): as M tempered stages ``p(z | x)^(1/M)``, ``M = ceil(log2(N / ESS))`` (at
+        most 16), each followed by a resampling (regularised if ``regularize``). Its gate
+        decision, innovation and NIS are those of the whole update; its log-likelihood is the
+        sum of the stages'. 0 (default) = off.
 
     Notes
     -----
@@ -211,6 +307,10 @@ class ParticleFilter(BayesFilter):
     ess_threshold: float = 0.5
     proposal: Any = None
     angle_indices: tuple[int, ...] = ()
+    regularize: bool = False
+    recover_after: int = 0
+    recover_sd: tuple[float, ...] = ()
+    progressive_ess: float = 0.0
 
     stochastic: ClassVar[bool] = True
 
@@ -245,6 +345,24 @@ class ParticleFilter(BayesFilter):
                 f"angle_indices: expected a tuple of state indices, got {self.angle_indices!r}"
             ) from None
         object.__setattr__(self, "angle_indices", angles)
+        object.__setattr__(self, "regularize", bool(self.regularize))
+        ra = self.recover_after
+        if isinstance(ra, bool) or not isinstance(ra, numbers.Integral) or int(ra) < 0:
+            raise ConfigError(f"recover_after: expected an int >= 0, got {ra!r}")
+        object.__setattr__(self, "recover_after", int(ra))
+        try:
+            sd = tuple(float(v) for v in self.recover_sd)
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"recover_sd: expected a tuple of standard deviations, got {self.recover_sd!r}"
+            ) from None
+        if any(not (math.isfinite(v) and v >= 0.0) for v in sd):
+            raise ConfigError(f"recover_sd: expected finite values >= 0, got {sd}")
+        object.__setattr__(self, "recover_sd", sd)
+        pe = self.progressive_ess
+        if isinstance(pe, bool) or not isinstance(pe, numbers.Real) or not 0.0 <= float(pe) <= 1.0:
+            raise ConfigError(f"progressive_ess: expected a fraction of N in [0, 1], got {pe!r}")
+        object.__setattr__(self, "progressive_ess", float(pe))
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator) -> ParticleSet:
@@ -359,7 +477,10 @@ class ParticleFilter(BayesFilter):
         info = UpdateInfo(innov, S, nis, loglik, accepted=True)
         if self.ess_threshold >= 1.0 or ess < self.ess_threshold * N:
             idx = RESAMPLERS[self.resampler](w, rng)
-            post = ParticleSet.trusted(x[idx], np.full(N, -np.log(N)), ess, True)
+            xr = x[idx]
+            if self.regularize:
+                xr = regularize(xr, self._angles(x.shape[1]), rng)
+            post = ParticleSet.trusted(xr, np.full(N, -np.log(N)), ess, True)
         else:
             post = ParticleSet.trusted(x, lw, ess, False)
         return post, info

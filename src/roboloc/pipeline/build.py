@@ -803,7 +803,23 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
         pc.ess_threshold,
         angle_indices=tuple(getattr(motion, "angle_indices", ())),
         regularize=bool(getattr(pc, "regularize", True)),
+        recover_after=int(getattr(pc, "recover_after", 0)),
+        progressive_ess=float(getattr(pc, "progressive_ess", 0.0)),
+        recover_sd=pf_recover_sd(motion, int(prior.mean.shape[0])),
     )
+
+
+#: Divergence recovery of the particle filter: standard deviation added per state name.
+_PF_RECOVER_SD = {"x": 1.0, "y": 1.0, "z": 0.5, "vx": 0.5, "vy": 0.5, "vz": 0.3, "yaw": 0.5}
+
+
+def pf_recover_sd(motion: Any, n: int) -> tuple[float, ...]:
+    """Per-state broadening of a lost particle set (:data:`_PF_RECOVER_SD` by state name;
+    0 for the bias states and unnamed entries)."""
+    base = getattr(motion, "base", motion)
+    names = list(getattr(base, "state_names", ()) or ())
+    sd = [_PF_RECOVER_SD.get(str(nm), 0.0) for nm in names[:n]]
+    return tuple(sd + [0.0] * (n - len(sd)))
 
 
 FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian], Any]] = {

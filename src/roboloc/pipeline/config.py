@@ -157,6 +157,8 @@ _SCHEMA: dict[str, Any] = {
         "resampler": ("str", ("systematic", "stratified", "residual", "multinomial")),
         "ess_threshold": ("float", _FRAC),
         "regularize": ("bool", None),
+        "recover_after": ("int", None),
+        "progressive_ess": ("float", _FRAC),
     },
     "grid": {
         "resolution": ("float", _POS),
@@ -408,6 +410,8 @@ class ParticleConfig:
     resampler: str
     ess_threshold: float
     regularize: bool = True
+    recover_after: int = 20
+    progressive_ess: float = 0.05
 
 
 @dataclass(frozen=True)

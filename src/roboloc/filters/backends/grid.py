@@ -38,11 +38,11 @@ from numba import njit
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.result import FilterResult
+from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import sensor_traces, update_buffers
 from roboloc.errors import ConfigError, NumericalError, ShapeError
 from roboloc.filters.backends._noise import noise_logpdf
-from roboloc.filters.grid import GridBelief, GridFilter
+from roboloc.filters.grid import GridBelief, GridFilter, cell_covariance_floor
 from roboloc.models import _spec
 from roboloc.models._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
@@ -773,6 +773,17 @@ def run(
     runtime = time.perf_counter() - start
     if status[0] != _OK:
         _raise(status, schedule, names)
+    floored = cell_covariance_floor(cov, res) | cell_covariance_floor(cov_p, res)
+    events = tuple(
+        RunEvent(
+            "covariance_floor",
+            float(t_sched[a]),
+            int(a),
+            f"covariance raised to one cell (resolution^2 / 12 per axis) on epochs {a}-{b} "
+            f"({b - a + 1} epochs)",
+        )
+        for a, b in _runs(floored)
+    )
     traces = sensor_traces(schedule, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
     log.debug("grid backend: %d cells, %d epochs in %.3f s", n_cells, T, runtime)
     return FilterResult(
@@ -786,6 +797,16 @@ def run(
         n_skipped=dict(schedule.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
+        events=events,
+    )
+
+
+def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Consecutive True stretches of mask as (first, last) index pairs."""
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    return list(
+        zip(np.flatnonzero(d == 1).tolist(), (np.flatnonzero(d == -1) - 1).tolist(), strict=True)
     )
 
 

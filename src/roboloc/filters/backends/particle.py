@@ -45,12 +45,12 @@ from numba import njit, prange
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian, ParticleSet
-from roboloc.core.result import FilterResult
+from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ConfigError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends._noise import noise_logpdf_row
-from roboloc.filters.particle import ParticleFilter
+from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
 from roboloc.models import _blocks, _spec
 from roboloc.models._blocks import wrap_angle
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
@@ -77,6 +77,7 @@ _K_UNI = _spec.MOTION_UNICYCLE
 _K_CTRV = _spec.MOTION_CONSTANT_TURN_RATE
 _K_INS = _spec.MOTION_INERTIAL
 _K_INSB = _spec.MOTION_INERTIAL_BIAS
+_K_POS = _spec.SENSOR_POSITION
 
 # The shared building blocks (compiled without reference counting in _blocks, so a call per
 # particle with array arguments is cheap).
@@ -92,6 +93,14 @@ _OK = 0
 _ERR_ZERO_LIK = 1
 _ERR_BAD_LL = 2
 _ERR_BAD_X = 3
+
+# per-epoch flags (bit set)
+_F_COLLAPSE = 1  # every particle had zero likelihood for an update
+_F_RECOVER = 2  # the set was broadened (divergence recovery)
+_F_TEMPERED = 4  # an update was applied by progressive correction
+
+#: Most stages of one progressive correction.
+_PC_MAX = 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,6 +320,7 @@ def _pass(
     want0,
     upd_sensor,
     upd_z,
+    upd_tw,
     s_kind,
     s_par,
     s_dim,
@@ -414,6 +424,7 @@ def _pass(
                         ll += noise_logpdf_row(
                             n_kind[s, q], n_par, s * mm + q, upd_z[j, q] - hb[q] + n_mean[s, q]
                         )
+                    ll *= upd_tw[j]
                     if (ll != ll or ll == math.inf) and err[b, 0] == 0:
                         err[b, 0] = _ERR_BAD_LL
                         err[b, 1] = i
@@ -435,6 +446,99 @@ def _pass(
                     blk[b, L, w] = acc[w]
         for i in range(i0, i1):
             lw_out[i] = cb[i - i0]
+
+
+# --------------------------------------------------------------------------------------------
+# regularisation after resampling (Musso, Oudjane and Le Gland 2001)
+# --------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, parallel=True)
+def _reg_sums(x, is_ang, ref, bounds, part):
+    """Per block: sum of d = x - ref (wrapped for angles) and of d d^T (lower triangle)."""
+    nB = bounds.shape[0] - 1
+    n = x.shape[1]
+    for b in prange(nB):
+        d = np.empty(n)
+        acc = np.zeros(n + n * n)
+        for i in range(bounds[b], bounds[b + 1]):
+            for r in range(n):
+                v = x[i, r] - ref[r]
+                d[r] = wrap_angle(v) if is_ang[r] else v
+            for r in range(n):
+                acc[r] += d[r]
+                for q in range(r + 1):
+                    acc[n + r * n + q] += d[r] * d[q]
+        for w in range(n + n * n):
+            part[b, w] = acc[w]
+
+
+@njit(cache=True, parallel=True)
+def _reg_move(x, is_ang, ref, dbar, a, hL, st, zx, zr, bounds):
+    """x_i <- ref + dbar + a (d_i - dbar) + hL eps_i (the moment-keeping kernel jitter)."""
+    nB = bounds.shape[0] - 1
+    n = x.shape[1]
+    for b in prange(nB):
+        d = np.empty(n)
+        eps = np.empty(n)
+        for i in range(bounds[b], bounds[b + 1]):
+            for r in range(n):
+                v = x[i, r] - ref[r]
+                d[r] = wrap_angle(v) if is_ang[r] else v
+                eps[r] = _random.normal(st, b, zx, zr)
+            for r in range(n):
+                acc = 0.0
+                for q in range(r + 1):
+                    acc += hL[r, q] * eps[q]
+                v = ref[r] + dbar[r] + a * (d[r] - dbar[r]) + acc
+                x[i, r] = wrap_angle(v) if is_ang[r] else v
+
+
+@njit(cache=True, parallel=True)
+def _broaden(x, sd, is_ang, st, zx, zr, bounds):
+    """x_i += sd * eps_i (independent normals per entry with sd > 0, angles wrapped):
+    divergence recovery."""
+    nB = bounds.shape[0] - 1
+    n = x.shape[1]
+    for b in prange(nB):
+        for i in range(bounds[b], bounds[b + 1]):
+            for r in range(n):
+                if sd[r] > 0.0:
+                    v = x[i, r] + sd[r] * _random.normal(st, b, zx, zr)
+                    x[i, r] = wrap_angle(v) if is_ang[r] else v
+
+
+@njit(cache=True)
+def _regularize(x, is_ang, h, st, zx, zr, bounds, part, ref, dbar, C, hL):
+    """Jitter an equally weighted set with the kernel N(., h^2 C), mean and covariance kept
+    (``a = sqrt(1 - h^2)``); block sums are added in block order (thread-count free)."""
+    N = x.shape[0]
+    n = x.shape[1]
+    nB = bounds.shape[0] - 1
+    if N < 2 or h <= 0.0:
+        return
+    for r in range(n):
+        ref[r] = x[0, r]
+    _reg_sums(x, is_ang, ref, bounds, part)
+    for r in range(n):
+        s = 0.0
+        for b in range(nB):
+            s += part[b, r]
+        dbar[r] = s / N
+    for r in range(n):
+        for q in range(r + 1):
+            s = 0.0
+            for b in range(nB):
+                s += part[b, n + r * n + q]
+            v = s / N - dbar[r] * dbar[q]
+            C[r, q] = v
+            C[q, r] = v
+    _psd_chol(C, hL, n)
+    for r in range(n):
+        for q in range(n):
+            hL[r, q] *= h
+    a = math.sqrt(max(1.0 - h * h, 0.0))
+    _reg_move(x, is_ang, ref, dbar, a, hL, st, zx, zr, bounds)
 
 
 # --------------------------------------------------------------------------------------------
@@ -524,6 +628,11 @@ def _run(
     mm,
     thr,
     rcode,
+    h_reg,
+    rec_after,
+    rec_sd,
+    pc_thr,
+    flags,
     st,
     zx,
     zr,
@@ -555,11 +664,14 @@ def _run(
     for k in range(T):
         if upd_ptr[k + 1] - upd_ptr[k] > Jmax:
             Jmax = upd_ptr[k + 1] - upd_ptr[k]
-    blk = np.empty((nB, Jmax + 1, W))
-    tot = np.empty((Jmax + 1, W))
+    Lcap = Jmax + (2 * _PC_MAX if pc_thr > 0.0 else 0) + 1
+    blk = np.empty((nB, Lcap, W))
+    tot = np.empty((Lcap, W))
     err = np.zeros((nB, 3), dtype=np.int64)
-    P = np.empty(Jmax, dtype=np.int64)
-    P2 = np.empty(Jmax, dtype=np.int64)
+    Pcap = Jmax + (2 * _PC_MAX if pc_thr > 0.0 else 0)
+    P = np.empty(Pcap, dtype=np.int64)
+    P2 = np.empty(Pcap, dtype=np.int64)
+    upd_tw = np.ones(upd_sensor.shape[0])
     k_u = u0.shape[0]
     u = u0.copy()
     Q = np.zeros((n, n))
@@ -572,8 +684,14 @@ def _run(
     Sm = np.empty((mm, mm))
     sol = np.empty(mm)
     tmpL = np.zeros((mm, mm))
+    rg_part = np.empty((nB, n + n * n))
+    rg_ref = np.empty(n)
+    rg_dbar = np.empty(n)
+    rg_C = np.zeros((n, n))
+    rg_L = np.zeros((n, n))
     t_prev = t0
     cur = 0
+    n_rej = 0
     for k in range(T):
         dt = t[k] - t_prev
         predict = dt > 0.0
@@ -609,6 +727,7 @@ def _run(
                 want0,
                 upd_sensor,
                 upd_z,
+                upd_tw,
                 s_kind,
                 s_par,
                 s_dim,
@@ -647,50 +766,92 @@ def _run(
                 lo = tot[q]
                 hi = tot[q + 1]
                 s1 = lo[1]
-                for p in range(m):
-                    hbar = lo[3 + p] / s1
-                    innov[p] = upd_z[j, p] - hbar
-                    tr_innov[j, p] = innov[p]
-                for p in range(m):
-                    for r in range(m):
-                        hp = lo[3 + p] / s1
-                        hr = lo[3 + r] / s1
-                        Sm[p, r] = lo[3 + mm + p * mm + r] / s1 - hp * hr + s_R[s, p, r]
-                for p in range(m):
-                    for r in range(p):
-                        v = 0.5 * (Sm[p, r] + Sm[r, p])
-                        Sm[p, r] = v
-                        Sm[r, p] = v
-                for p in range(m):
-                    for r in range(m):
-                        tr_S[j, p, r] = Sm[p, r]
-                if _solve_spd(Sm, innov, sol, tmpL, m):
-                    nis = 0.0
-                    for p in range(m):
-                        nis += innov[p] * sol[p]
-                else:
-                    nis = math.inf
-                tr_nis[j] = nis
+                stage = upd_tw[j] < 1.0
                 if hi[0] == -math.inf:
                     ll = -math.inf
                 else:
                     ll = (hi[0] + math.log(hi[1])) - (lo[0] + math.log(lo[1]))
-                tr_ll[j] = ll
-                if s_gate[s] < math.inf and not nis <= s_gate[s]:
+                if stage:
+                    # a stage of a progressive correction: the gate and the trace were
+                    # decided on the whole update; the stages' normalisers add up
+                    tr_ll[j] += ll
+                else:
+                    for p in range(m):
+                        hbar = lo[3 + p] / s1
+                        innov[p] = upd_z[j, p] - hbar
+                        tr_innov[j, p] = innov[p]
+                    for p in range(m):
+                        for r in range(m):
+                            hp = lo[3 + p] / s1
+                            hr = lo[3 + r] / s1
+                            Sm[p, r] = lo[3 + mm + p * mm + r] / s1 - hp * hr + s_R[s, p, r]
+                    for p in range(m):
+                        for r in range(p):
+                            v = 0.5 * (Sm[p, r] + Sm[r, p])
+                            Sm[p, r] = v
+                            Sm[r, p] = v
+                    for p in range(m):
+                        for r in range(m):
+                            tr_S[j, p, r] = Sm[p, r]
+                    if _solve_spd(Sm, innov, sol, tmpL, m):
+                        nis = 0.0
+                        for p in range(m):
+                            nis += innov[p] * sol[p]
+                    else:
+                        nis = math.inf
+                    tr_nis[j] = nis
+                    tr_ll[j] = ll
+                    if s_gate[s] < math.inf and not nis <= s_gate[s]:
+                        tr_acc[j] = False
+                        if s_kind[s] == _K_POS and rec_after > 0:
+                            # an absolute position fix the set cannot explain: lost now
+                            n_rej = rec_after - 1
+                        event = 1
+                        qe = q
+                        break
+                if not ll > -math.inf:
+                    if rec_after <= 0:
+                        tr_acc[j] = True
+                        status[0] = _ERR_ZERO_LIK
+                        status[1] = k
+                        status[2] = j
+                        status[3] = -1
+                        return cur, uniform
+                    # every weight underflowed: reject it and re-disperse the set now
                     tr_acc[j] = False
+                    flags[k] |= _F_COLLAPSE
+                    n_rej = rec_after
                     event = 1
                     qe = q
                     break
                 tr_acc[j] = True
-                if not ll > -math.inf:
-                    status[0] = _ERR_ZERO_LIK
-                    status[1] = k
-                    status[2] = j
-                    status[3] = -1
-                    return cur, uniform
+                n_rej = 0
                 any_acc = True
                 e_q = hi[1] * hi[1] / hi[2]
                 ess_last = e_q
+                if stage:
+                    event = 2
+                    qe = q
+                    break
+                if pc_thr > 0.0 and e_q < pc_thr * N:
+                    # progressive correction: the update would leave too few particles;
+                    # apply it as M tempered stages p(z | x)^(1 / M), each followed by a
+                    # (regularised) resampling
+                    M = math.ceil(math.log(e_q / N) / math.log(0.5))
+                    room = Pcap - nP + 1
+                    M = min(M, _PC_MAX, room)
+                    if M >= 2:
+                        upd_tw[j] = 1.0 / M
+                        tr_ll[j] = 0.0
+                        flags[k] |= _F_TEMPERED
+                        for i in range(nP - 1, q, -1):
+                            P[i + M - 1] = P[i]
+                        for i in range(M):
+                            P[q + i] = j
+                        nP += M - 1
+                        event = 3
+                        qe = q
+                        break
                 if thr >= 1.0 or e_q < thr * N:
                     event = 2
                     qe = q
@@ -700,12 +861,23 @@ def _run(
                 uniform = False
                 _summary(tot[nP], n, mm, is_ang, shift, mean[k], cov[k])
                 break
+            if event == 3:
+                r0 = qe
+                continue
             if event == 1:
                 # drop the rejected update; re-evaluate from the level before it
                 for q in range(qe, nP - 1):
                     P[q] = P[q + 1]
                 nP -= 1
                 r0 = qe
+                n_rej += 1
+                if rec_after > 0 and n_rej >= rec_after:
+                    # lost: rec_after updates in a row rejected (or zero likelihood);
+                    # broaden the set and decide the epoch's updates again
+                    _broaden(xs, rec_sd, is_ang, st, zx, zr, bounds)
+                    flags[k] |= _F_RECOVER
+                    n_rej = 0
+                    r0 = 0
                 continue
             # resampling after update qe
             any_res = True
@@ -728,6 +900,7 @@ def _run(
                     False,
                     upd_sensor,
                     upd_z,
+                    upd_tw,
                     s_kind,
                     s_par,
                     s_dim,
@@ -748,6 +921,10 @@ def _run(
             gmax = tot[qe + 1][0]
             xd = xr if cur == 0 else x
             _random.resample(rcode, xs, lw_b, gmax, xd, anc, st, zx, bounds, cw, off)
+            if h_reg > 0.0:
+                _regularize(
+                    xd, is_ang, h_reg, st, zx, zr, bounds, rg_part, rg_ref, rg_dbar, rg_C, rg_L
+                )
             cur = 1 - cur
             uniform = True
             rest = nP - (qe + 1)
@@ -883,6 +1060,108 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     return None
 
 
+def _recovery(filt: ParticleFilter, n: int) -> tuple[int, Array]:
+    """(rec_after, rec_sd (n,)) of the filter's divergence recovery; rec_after 0 = off."""
+    sd = np.zeros(n)
+    given = tuple(float(v) for v in filt.recover_sd)
+    if int(filt.recover_after) <= 0 or not given:
+        return 0, sd
+    if len(given) != n:
+        raise ShapeError(f"recover_sd: expected {n} standard deviations, got {len(given)}")
+    sd[:] = given
+    return int(filt.recover_after), sd
+
+
+#: Covariance floor (variance per state entry) of the reported particle covariances.
+COV_FLOOR = 1e-8
+
+
+def floor_covariance(cov: Array, floor: float = COV_FLOOR) -> NDArray[np.bool_]:
+    """Raise every covariance of the stack (T, n, n) to ``floor * I`` in place.
+
+    Eigenvalues below ``floor`` are lifted to it (``C + (floor - lambda_min) I`` for the
+    epochs whose smallest eigenvalue is below the floor, the diagonal first), so a set whose
+    particles coincide in some direction still reports a positive definite covariance and
+    NEES / likelihoods stay finite.
+
+    Returns
+    -------
+    ndarray of bool, shape (T,)
+        The epochs where the floor applied.
+    """
+    T = cov.shape[0]
+    if T == 0:
+        return np.zeros(0, dtype=np.bool_)
+    hit = np.zeros(T, dtype=np.bool_)
+    chunk = 8192
+    for a in range(0, T, chunk):
+        c = cov[a : a + chunk]
+        lam = np.linalg.eigvalsh(c)[:, 0]
+        bad = ~(lam >= floor)
+        if np.any(bad):
+            idx = np.flatnonzero(bad)
+            lift = floor - np.where(np.isfinite(lam[idx]), lam[idx], 0.0)
+            n = c.shape[1]
+            c[idx] += lift[:, None, None] * np.eye(n)[None]
+            hit[a + idx] = True
+    return hit
+
+
+def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Consecutive True stretches of mask as (first, last) index pairs."""
+    if not np.any(mask):
+        return []
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    d = np.diff(m)
+    starts = np.flatnonzero(d == 1)
+    ends = np.flatnonzero(d == -1) - 1
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _events(
+    t: Array,
+    flags: NDArray[np.int64],
+    ess: Array,
+    floored: NDArray[np.bool_],
+    N: int,
+    rec_after: int,
+) -> tuple[RunEvent, ...]:
+    """The run's RunEvents: one per stretch of consecutive epochs of one kind."""
+    out: list[RunEvent] = []
+    collapse = ((flags & _F_COLLAPSE) != 0) | (np.nan_to_num(ess, nan=np.inf) < 1.5)
+    for a, b in _runs(collapse):
+        out.append(
+            RunEvent(
+                "weight_collapse",
+                float(t[a]),
+                a,
+                f"ESS < 1.5 of N = {N} (or every weight underflowed) on epochs {a}-{b} "
+                f"({b - a + 1} epochs); updates with zero likelihood were rejected",
+            )
+        )
+    for a in np.flatnonzero((flags & _F_RECOVER) != 0).tolist():
+        out.append(
+            RunEvent(
+                "divergence",
+                float(t[a]),
+                a,
+                f"{rec_after} updates in a row rejected by the gate or of zero likelihood",
+            )
+        )
+        out.append(RunEvent("recovery", float(t[a]), a, "particle set broadened by recover_sd"))
+    for a, b in _runs(floored):
+        out.append(
+            RunEvent(
+                "covariance_floor",
+                float(t[a]),
+                a,
+                f"covariance raised to {COV_FLOOR:g} I on epochs {a}-{b} ({b - a + 1} epochs)",
+            )
+        )
+    out.sort(key=lambda e: (e.row, e.kind))
+    return tuple(out)
+
+
 def _seed_from(rng: Any) -> int:
     return int(rng.integers(0, 2**63 - 1))
 
@@ -1000,6 +1279,8 @@ def run(
     mp = np.array(spec.params, dtype=np.float64)
     nd = _n_draws(int(spec.kind), mp, n)
     n_par = np.ascontiguousarray(tab["n_par"].reshape(-1, NOISE_PARAMS))
+    rec_after, rec_sd = _recovery(filt, n)
+    flags = np.zeros(T, dtype=np.int64)
     start = time.perf_counter()
     _run(
         x,
@@ -1031,6 +1312,11 @@ def run(
         mm,
         float(filt.ess_threshold),
         _random.RESAMPLER_CODES[filt.resampler],
+        regularization_bandwidth(n, N) if filt.regularize else 0.0,
+        rec_after,
+        rec_sd,
+        float(filt.progressive_ess),
+        flags,
         st,
         zx,
         zr,
@@ -1051,6 +1337,11 @@ def run(
     runtime = time.perf_counter() - start
     if status[0] != _OK:
         _raise(status, schedule, N)
+    floored = floor_covariance(cov) | floor_covariance(cov_p)
+    events = _events(t_sched, flags, ess, floored, N, rec_after)
+    for ev in events:
+        if ev.kind != "covariance_floor":
+            log.warning("particle filter: %s at t = %.3f s: %s", ev.kind, ev.t, ev.detail)
     traces = sensor_traces(schedule, tr_innov, tr_S, tr_nis, tr_ll, tr_acc)
     log.debug("particle backend: N=%d, %d epochs in %.3f s", N, T, runtime)
     return FilterResult(
@@ -1066,6 +1357,7 @@ def run(
         n_skipped=dict(schedule.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
+        events=events,
     )
 
 
