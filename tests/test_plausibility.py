@@ -9,6 +9,7 @@ of every shipped example trigger nothing.
 from __future__ import annotations
 
 import copy
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,9 @@ from roboloc.pipeline.plausibility import (
 from roboloc.sim import load_scenario, simulate
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-EXAMPLE_NAMES = sorted(p.stem for p in EXAMPLES.glob("*.toml"))
+EXAMPLE_NAMES = sorted(  # every shipped scenario (campaign files have no [trajectory])
+    p.stem for p in EXAMPLES.glob("*.toml") if "trajectory" in tomllib.loads(p.read_text("utf-8"))
+)
 
 
 @pytest.fixture(scope="module")
@@ -126,15 +129,22 @@ def test_anchors_in_millimetres(clean: dict[str, Log]) -> None:
 
 def test_timestamps_in_milliseconds_against_stated_rate(clean: dict[str, Log]) -> None:
     log = _copy(clean["corridor"])
+    for name in ("uwb_range", "odometry"):
+        log.tables[name]["t"] *= 1000.0
+    out, rep = _check(log)
+    found = {f.table for f in rep.findings if f.rule == "time_units"}
+    assert found == {"uwb_range", "odometry"}  # wheels (on seconds) and its QR fixes stay
+    assert all("milliseconds" in f.message for f in rep.findings)
+    assert rep.counts()["time_units"] == sum(len(log.tables[n]) for n in found)
+    assert {"wheels", "qr"} <= set(out.tables)
+
+
+def test_one_millisecond_clock_takes_the_qr_fixes_too(clean: dict[str, Log]) -> None:
+    log = _copy(clean["corridor"])
     for name in ("uwb_range", "odometry", "wheels"):
         log.tables[name]["t"] *= 1000.0
-    _, rep = _check(log)
-    found = {f.table for f in rep.findings if f.rule == "time_units"}
-    assert found == {"uwb_range", "odometry", "wheels"}
-    assert all("milliseconds" in f.message for f in rep.findings)
-    assert rep.counts()["time_units"] == sum(
-        len(log.tables[n]) for n in ("uwb_range", "odometry", "wheels")
-    )
+    with pytest.raises(DataError, match="every measurement of the log is implausible"):
+        _check(log)
 
 
 def test_timestamps_in_milliseconds_without_stated_rate(clean: dict[str, Log]) -> None:
