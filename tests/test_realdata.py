@@ -227,6 +227,7 @@ def util_bench(datasets_dir: Path) -> dict[str, Any]:
 
 
 def _check_util(r: dict[str, Any]) -> None:
+    assert r["rmse_3d"] <= 0.20 and r["rmse_3d_heldout"] <= 0.20  # issue 10 target
     assert r["rmse_3d"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
     assert r["rmse_3d_heldout"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
     assert r["rmse_horizontal"] < UTIL_REFERENCE["authors_eskf_rmse_horizontal"]
