@@ -368,3 +368,12 @@ def test_nothing_reads_pickles_or_evaluates_configuration() -> None:
             if re.search(pat, text):
                 bad.append(f"{f.name}: {pat}")
     assert bad == []
+
+
+@pytest.mark.parametrize("bad", ["abc", [[1.0], [2.0, 3.0]], object(), {"x": 1}])
+def test_array_checks_refuse_non_numbers_as_data_errors(bad: object) -> None:
+    from roboloc.core.validate import as_covariance, as_finite, as_matrix, as_vector
+
+    for check in (as_vector, as_matrix, as_covariance, as_finite):
+        with pytest.raises(DataError, match=r"^z: expected numbers, got "):
+            check(bad, "z")  # type: ignore[operator]

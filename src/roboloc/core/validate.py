@@ -21,9 +21,20 @@ __all__ = ["as_covariance", "as_finite", "as_matrix", "as_real", "as_vector", "w
 _SYM_RTOL = 1e-9
 
 
+def _floats(x: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``x`` as a float64 array; text, ragged nesting or objects are a :class:`DataError`
+    naming ``name`` (not NumPy's ``ValueError`` / ``TypeError``)."""
+    try:
+        return np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:
+        shown = repr(x)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise DataError(f"{name}: expected numbers, got {shown} ({exc})") from None
+
+
 def as_vector(x: ArrayLike, name: str, n: int | None = None) -> NDArray[np.float64]:
     """Return ``x`` as a finite float64 vector of shape ``(n,)``."""
-    a = np.asarray(x, dtype=np.float64)
+    a = _floats(x, name)
     if a.ndim == 0:
         a = a.reshape(1)
     if a.ndim != 1:
@@ -40,7 +51,7 @@ def as_matrix(
     x: ArrayLike, name: str, shape: tuple[int | None, int | None] = (None, None)
 ) -> NDArray[np.float64]:
     """Return ``x`` as a finite float64 matrix; ``None`` in ``shape`` accepts any size."""
-    a = np.asarray(x, dtype=np.float64)
+    a = _floats(x, name)
     if a.ndim == 0 and shape == (1, 1):
         a = a.reshape(1, 1)
     want = tuple("?" if s is None else s for s in shape)
@@ -60,7 +71,7 @@ def as_covariance(
     semi-definiteness by the smallest eigenvalue (``allow_singular``) or by a Cholesky
     factorisation (positive definite required).
     """
-    a = np.asarray(x, dtype=np.float64)
+    a = _floats(x, name)
     if a.ndim == 0 and (n is None or n == 1):
         a = a.reshape(1, 1)
     a = as_matrix(a, name, (n, n))
@@ -95,7 +106,7 @@ def as_covariance(
 
 def as_finite(x: ArrayLike, name: str) -> NDArray[np.float64]:
     """Return ``x`` as float64, raising :class:`DataError` on NaN / inf."""
-    a = np.asarray(x, dtype=np.float64)
+    a = _floats(x, name)
     if not np.all(np.isfinite(a)):
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(a))[0])
         raise DataError(f"{name}: expected finite values, got {a[idx]} at index {idx}")
