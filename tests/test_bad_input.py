@@ -377,3 +377,11 @@ def test_array_checks_refuse_non_numbers_as_data_errors(bad: object) -> None:
     for check in (as_vector, as_matrix, as_covariance, as_finite):
         with pytest.raises(DataError, match=r"^z: expected numbers, got "):
             check(bad, "z")  # type: ignore[operator]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
+def test_unreadable_log_file(lab: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = _copy_log(lab, tmp_path)
+    (log / "uwb_range.csv").chmod(0)
+    line = _err(capsys, ["run", str(log), "--out", str(tmp_path / "est")])
+    assert f"{log / 'uwb_range.csv'}: cannot read: permission denied" in line
