@@ -2,7 +2,8 @@
 
 For every example x filter x seed: ``roboloc simulate examples/X.toml --seed N``, then
 ``roboloc run LOG --out EST --filter F`` (nothing else: the packaged defaults), then
-``roboloc evaluate EST --truth LOG --no-bound``; the table is the mean over seeds of the
+``roboloc evaluate EST --truth LOG --no-bound`` (``--bound``: with the true-model PCRLB,
+the ``rmse_over_pcrlb`` column); the table is the mean over seeds of the
 position RMSE and of the fraction of epochs whose NEES lies inside its two-sided 95 % chi-square
 bounds, plus the mean NEES and the gated share of the measurements.
 
@@ -47,7 +48,9 @@ def _parse_set(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def run_one(example: str, filt: str, seed: int, overrides: dict[str, Any], tmp: Path) -> dict:
+def run_one(
+    example: str, filt: str, seed: int, overrides: dict[str, Any], tmp: Path, bound: bool = False
+) -> dict:
     log = tmp / f"{example}_{seed}"
     if not log.exists():
         simulate_to_dir(ROOT / "examples" / f"{example}.toml", log, seed)
@@ -55,7 +58,7 @@ def run_one(example: str, filt: str, seed: int, overrides: dict[str, Any], tmp: 
     est = localize(log, cfg)
     out = tmp / f"est_{example}_{filt}_{seed}"
     write_estimate(est, out, overwrite=True)
-    m = evaluate_estimate(out, log, bound=False).metrics
+    m = evaluate_estimate(out, log, bound=bound).metrics
     n_meas = sum(int(v.accepted.size) for v in est.traces.values())
     n_gated = sum(int(v) for v in est.n_gated.values())
     return {
@@ -63,6 +66,7 @@ def run_one(example: str, filt: str, seed: int, overrides: dict[str, Any], tmp: 
         "nees_mean": float(m["nees_mean"]),
         "nees_in_bounds_frac": float(m["nees_in_bounds_frac"]),
         "gated_frac": n_gated / max(n_meas, 1),
+        "rmse_over_pcrlb": float(m["rmse_over_pcrlb"]) if bound else math.nan,
     }
 
 
@@ -96,6 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], help="dotted override KEY=VALUE")
     ap.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
     ap.add_argument(
+        "--bound",
+        action="store_true",
+        help="also the true-model PCRLB (bias states, the evaluate default): rmse_over_pcrlb",
+    )
+    ap.add_argument(
         "--compare",
         nargs=2,
         type=Path,
@@ -116,17 +125,24 @@ def main(argv: list[str] | None = None) -> int:
                 per = []
                 for s in a.seeds:
                     try:
-                        per.append(run_one(ex, f, s, ov, tmp))
+                        per.append(run_one(ex, f, s, ov, tmp, a.bound))
                     except Exception as exc:  # a failed run is a table entry
                         print(f"{ex} {f} seed {s}: {type(exc).__name__}: {exc}", file=sys.stderr)
-                keys = ("rmse_m", "nees_mean", "nees_in_bounds_frac", "gated_frac")
+                keys = (
+                    "rmse_m",
+                    "nees_mean",
+                    "nees_in_bounds_frac",
+                    "gated_frac",
+                    "rmse_over_pcrlb",
+                )
                 row = {"example": ex, "filter": f, "n_seeds": len(per)}
                 for k in keys:
                     row[k] = float(np.mean([p[k] for p in per])) if per else math.nan
                 rows.append(row)
                 print(
                     f"| {ex} | {f} | {row['rmse_m']:.3f} | {row['nees_in_bounds_frac']:.2f} | "
-                    f"{row['nees_mean']:.1f} | {row['gated_frac']:.3f} | {len(per)} |",
+                    f"{row['nees_mean']:.1f} | {row['gated_frac']:.3f} | "
+                    f"{row['rmse_over_pcrlb']:.2f} | {len(per)} |",
                     flush=True,
                 )
     if a.out is not None:
