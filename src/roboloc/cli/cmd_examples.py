@@ -10,10 +10,12 @@ import typer
 __all__ = ["register"]
 
 examples_app = typer.Typer(
-    help="The shipped example scenarios and campaigns.", no_args_is_help=True
+    help="The shipped example scenarios and campaigns.\n\nExample: roboloc examples copy ex",
+    no_args_is_help=True,
 )
 docs_app = typer.Typer(
-    help="The shipped documentation (formats, metrics, ...).", no_args_is_help=True
+    help="The shipped documentation (formats, metrics, ...).\n\nExample: roboloc docs show log_format",
+    no_args_is_help=True,
 )
 
 
