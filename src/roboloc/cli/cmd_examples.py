@@ -14,7 +14,7 @@ examples_app = typer.Typer(
     no_args_is_help=True,
 )
 docs_app = typer.Typer(
-    help="The shipped documentation (formats, metrics, ...).\n\nExample: roboloc docs show log_format",
+    help="The shipped documentation.\n\nExample: roboloc docs show log_format",
     no_args_is_help=True,
 )
 
