@@ -804,7 +804,7 @@ def _check_memory(
 ) -> None:
     """Refuse a scenario whose simulation would need more memory than the limit
     (:mod:`roboloc.limits`): duration x rates x streams, before anything is generated."""
-    from roboloc.limits import check_memory, simulation_bytes
+    from roboloc.core.limits import check_memory, simulation_bytes
 
     dur = _sim_duration(duration, tr)
     if dur is None:
