@@ -574,7 +574,8 @@ def test_dims_from_meta_config_and_flag(tmp_path) -> None:
     e3, e2 = read_estimate(tmp_path / "e3"), read_estimate(tmp_path / "e2")
     assert e3.state_names[:3] == ("x", "y", "z") and e2.state_names == ("x", "y", "vx", "vy")
     assert e2.config["dims"] == 2 and e2.config["backend"] == "reference"
-    assert main([*args, "--dims", "4", "--out", str(tmp_path / "e4")]) == 2  # a usage error: --dims takes 2 or 3
+    # --dims takes 2 or 3: anything else is a usage error
+    assert main([*args, "--dims", "4", "--out", str(tmp_path / "e4")]) == 2
 
 
 def test_stored_model_round_trip_equals_planned_model() -> None:
