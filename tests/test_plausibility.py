@@ -244,3 +244,17 @@ def test_policy_raise_through_the_config(clean: dict[str, Log]) -> None:
 def test_unknown_policy() -> None:
     with pytest.raises(ConfigError, match="on_implausible"):
         RunConfig.from_dict({"on_implausible": "ignore"})
+
+
+def test_control_readings_beyond_physical_bounds(clean: dict[str, Log]) -> None:
+    log = _copy(clean["corridor"])
+    log.tables["odometry"].loc[[1, 40], "v"] = [1e308, -75.0]  # m/s
+    log.tables["odometry"].loc[41, "omega"] = 51.0  # rad/s
+    log2 = _copy(clean["paper_lab"])
+    log2.tables["imu"].loc[300, "az"] = 2000.0  # m/s^2, 200 g
+    log2.tables["imu"].loc[301, "gx"] = -101.0  # rad/s
+    for lg, table, n, row in ((log, "odometry", 3, 3), (log2, "imu", 2, 302)):
+        out, rep = _check(lg)
+        assert [f.rule for f in rep.findings] == ["control_out_of_range"]
+        assert rep.n_dropped == n and f"first row {row}" in rep.findings[0].message
+        assert len(out.tables[table]) == len(lg.tables[table]) - n

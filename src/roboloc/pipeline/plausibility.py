@@ -27,7 +27,9 @@ Thresholds (module constants, all in SI units):
   one stream spanning at least 2 s;
 * :data:`ANCHOR_RESIDUAL_M`, :data:`ANCHOR_RESIDUAL_FRACTION`: an anchor whose ranges differ
   from a multilateration of the other anchors by a median of more than ``max(1 m, 0.05 D)``;
-* :data:`TDOA_MARGIN_M`: a TDOA may exceed its anchors' baseline by at most 1 m.
+* :data:`TDOA_MARGIN_M`: a TDOA may exceed its anchors' baseline by at most 1 m;
+* :data:`CONTROL_LIMITS`: odometry / wheel speeds above 50 m/s or turn rates above 50 rad/s,
+  accelerations above 1000 m/s^2 (100 g) or rotation rates above 100 rad/s.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from roboloc.io.log import Log
 __all__ = [
     "ANCHOR_RESIDUAL_FRACTION",
     "ANCHOR_RESIDUAL_M",
+    "CONTROL_LIMITS",
     "MAX_CONTROL_DT",
     "MAX_MEASUREMENT_DT",
     "POLICIES",
@@ -85,6 +88,12 @@ ANCHOR_RESIDUAL_FRACTION = 0.05
 ANCHOR_EPOCH_WINDOW = 0.2
 ANCHOR_MAX_EPOCHS = 300
 TDOA_MARGIN_M = 1.0
+#: physical bounds of control readings: |value| above these is no robot's (units of the column)
+CONTROL_LIMITS: dict[str, dict[str, float]] = {
+    "odometry": {"v": 50.0, "omega": 50.0},  # m/s, rad/s
+    "wheels": {"v_left": 50.0, "v_right": 50.0},  # m/s
+    "imu": {"ax": 1000.0, "ay": 1000.0, "az": 1000.0, "gx": 100.0, "gy": 100.0, "gz": 100.0},
+}
 
 _CONTROL = ("imu", "odometry", "wheels")
 _MEASUREMENT = ("uwb_range", "uwb_tdoa", "qr", "rssi", "baro")
@@ -429,6 +438,35 @@ def _stuck_sensor(ctx: _Ctx) -> list[_Hit]:
     return out
 
 
+def _control_out_of_range(ctx: _Ctx) -> list[_Hit]:
+    out: list[_Hit] = []
+    for table, limits in CONTROL_LIMITS.items():
+        if table not in ctx.tables:
+            continue
+        df = ctx.log.tables[table]
+        bad = np.zeros(len(df), dtype=bool)
+        first: tuple[int, str, float] | None = None
+        for c, lim in limits.items():
+            if c not in df.columns:
+                continue
+            v = _col(df, c)
+            m = (np.abs(v) > lim) & ctx.alive(table)
+            if m.any():
+                i = _first(m)
+                if first is None or i < first[0]:
+                    first = (i, c, float(v[i]))
+                bad |= m
+        if first is None:
+            continue
+        i, c, v0 = first
+        msg = (
+            f"{_file(table)}: {int(bad.sum())} reading(s) beyond a physical bound, first row "
+            f"{_row(i)} ({c} {v0!r}, bound |{c}| <= {limits[c]:g})"
+        )
+        out.append((table, bad, msg))
+    return out
+
+
 def _fit_positions(
     R: Array, W: Mask, A: Array, dims: int, z_fixed: float, x0: Array
 ) -> tuple[Array, Mask]:
@@ -548,6 +586,7 @@ RULES: dict[str, Callable[[_Ctx], list[_Hit]]] = {
     "negative_range": _negative_range,
     "range_beyond_reach": _range_beyond_reach,
     "tdoa_beyond_baseline": _tdoa_beyond_baseline,
+    "control_out_of_range": _control_out_of_range,
     "stuck_sensor": _stuck_sensor,
     "anchor_inconsistent": _anchor_inconsistent,
 }
