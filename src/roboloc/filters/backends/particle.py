@@ -707,6 +707,7 @@ def _run(
         any_acc = False
         any_res = False
         ess_last = math.nan
+        rec_done = False
         while True:
             xs = x if cur == 0 else xr
             _pass(
@@ -865,19 +866,22 @@ def _run(
                 r0 = qe
                 continue
             if event == 1:
+                n_rej += 1
+                if rec_after > 0 and n_rej >= rec_after and not rec_done:
+                    # lost: rec_after updates in a row rejected (or zero likelihood, or a
+                    # rejected fix): broaden the set and decide the epoch's updates again,
+                    # the rejected one included (once per epoch)
+                    _broaden(xs, rec_sd, is_ang, st, zx, zr, bounds)
+                    flags[k] |= _F_RECOVER
+                    n_rej = 0
+                    r0 = 0
+                    rec_done = True
+                    continue
                 # drop the rejected update; re-evaluate from the level before it
                 for q in range(qe, nP - 1):
                     P[q] = P[q + 1]
                 nP -= 1
                 r0 = qe
-                n_rej += 1
-                if rec_after > 0 and n_rej >= rec_after:
-                    # lost: rec_after updates in a row rejected (or zero likelihood);
-                    # broaden the set and decide the epoch's updates again
-                    _broaden(xs, rec_sd, is_ang, st, zx, zr, bounds)
-                    flags[k] |= _F_RECOVER
-                    n_rej = 0
-                    r0 = 0
                 continue
             # resampling after update qe
             any_res = True
