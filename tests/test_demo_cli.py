@@ -33,7 +33,9 @@ def quick_demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str
         base.mkdir(exist_ok=True)
         buf = io.StringIO()
         with redirect_stdout(buf):
-            rc = main(["--json", "demo", "--out", str(out), "--quick", "--seed", "3"])
+            rc = main(
+                ["--json", "demo", "--out", str(out), "--quick", "--seed", "3", "--workers", "1"]
+            )
         assert rc == 0
         (base / "stdout.json").write_text(buf.getvalue(), encoding="utf-8")
     return out, json.loads((base / "stdout.json").read_text(encoding="utf-8"))
@@ -152,10 +154,16 @@ def check_page_numbers(page: str, summary: dict[str, Any]) -> list[str]:
 def test_demo_writes_one_report_folder_readable_by_others(demo):
     out, _ = demo
     assert sorted(p.name for p in out.iterdir()) == [
+        "comparison",
         "figures",
         "noise.toml",
         "report.html",
         "summary.json",
+    ]
+    assert sorted(p.name for p in (out / "comparison").iterdir()) == [
+        "comparisons.csv",
+        "not_applicable.csv",
+        "summary.csv",
     ]
     pngs = sorted(out.glob("figures/*.png"))
     assert len(pngs) >= 12
@@ -175,7 +183,7 @@ def test_report_is_self_contained_and_embeds_every_figure(demo):
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     assert "<script" not in page and "<link" not in page
     assert not re.search(r'(?:src|href)="(?:https?:)?//', page)
-    for needle in ("Fig. 3", "Fig. 5", "Fig. 6", "Fig. 7, 8", "Table I", "NEES", "NIS"):
+    for needle in ("Fig. 3", "Fig. 5", "Fig. 6", "Fig. 7, 8", "Table I", "NEES", "NIS", "95 % CI"):
         assert needle in page, needle
 
 
@@ -267,6 +275,25 @@ def test_self_navigation_nees_counts_match_the_bounds(summary):
     assert [d["speed"] for d in s["speeds"]] == [1.0, 0.5]
     for d in s["speeds"]:
         assert d["ci_t_mm"][0] < d["mean_error_mm"] < d["ci_t_mm"][1]
+
+
+def test_comparison_rows_match_the_campaign_csv_and_name_what_cannot_run(demo, summary):
+    import pandas as pd
+
+    c = summary["comparison"]
+    assert c["status"] == "done"
+    csv = pd.read_csv(demo[0] / "comparison" / "summary.csv")
+    by = {(r.filter, r.sensors, int(r.dims)): r for r in csv.itertuples()}
+    assert len(c["rows"]) == len(csv) >= 4
+    for row in c["rows"]:
+        r = by[(row["filter"], row["sensors"], row["dims"])]
+        assert row["n"] == r.n_ok == c["n_seeds"]
+        assert row["rmse_mean"] == pytest.approx(r.rmse_m_mean, rel=1e-12)
+        # the seeds' mean RMSE inside its bootstrap interval
+        assert row["rmse_ci"][0] <= row["rmse_mean"] <= row["rmse_ci"][1]
+    # a linear KF cannot take ranges: listed with its reason, never silently dropped
+    assert any(s.startswith("kf / uwb_range / 2-D") and "linear" in s for s in c["not_applicable"])
+    assert [r["rmse_mean"] for r in c["rows"]] == sorted(r["rmse_mean"] for r in c["rows"])
 
 
 # --------------------------------------------------------------------------------------------

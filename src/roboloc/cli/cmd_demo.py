@@ -32,13 +32,13 @@ def demo(
         ),
     ] = False,
     workers: Annotated[
-        int | None,
+        int,
         typer.Option(
             "--workers",
             metavar="N",
-            help="Worker processes of the comparison campaign. Default: the campaign's default.",
+            help="Worker processes of the comparison campaign (1: serial, in this process).",
         ),
-    ] = None,
+    ] = 1,
 ) -> None:
     """Run the paper end to end on the built-in lab and write DIR/report.html.
 

@@ -416,13 +416,21 @@ def _lab(sz: _Sizes, rng: Any, uc: Any, S: dict[str, Any], figs: dict[str, bytes
     from roboloc.report.figures import ess_figure, nees_time_figure
 
     bias = float(np.mean([s.mean for s in uc.per_anchor.values()]))
-    lab = lab_uwb_study(
-        duration=sz.lab_duration,
-        n_particles=sz.lab_particles,
-        sigma=float(uc.residual.std),
-        bias=bias,
-        seed=rng,
-    )
+    # the pure SIS run degenerates on purpose (the page shows and names it): its weight-collapse
+    # warnings are expected, not news for the terminal
+    pf_log = logging.getLogger("roboloc.filters.backends.particle")
+    drop = logging.Filter("no-such-logger")  # passes nothing
+    pf_log.addFilter(drop)
+    try:
+        lab = lab_uwb_study(
+            duration=sz.lab_duration,
+            n_particles=sz.lab_particles,
+            sigma=float(uc.residual.std),
+            bias=bias,
+            seed=rng,
+        )
+    finally:
+        pf_log.removeFilter(drop)
     tech: dict[str, Any] = {}
     series = {}
     for name, r in lab.runs.items():
@@ -456,9 +464,8 @@ def _calibrated_run(
     from roboloc.calibrate.protocols import simulate_uwb_log
     from roboloc.eval.association import interpolate_states
     from roboloc.eval.consistency import consistency_summary, nees, nis_summaries
-    from roboloc.eval.report import plot_nis_histograms
     from roboloc.pipeline import localize
-    from roboloc.report.figures import nees_time_figure
+    from roboloc.report.figures import nees_time_figure, nis_figure
 
     log_seed = int(np.random.SeedSequence([seed, 0xDE30]).generate_state(1)[0])
     lg = simulate_uwb_log(seed=log_seed, duration=sz.run_duration)
@@ -499,24 +506,137 @@ def _calibrated_run(
     S["calibrated_run"] = out
     figs["run_nees"] = _png(nees_time_figure(series))
     assert cal_est is not None  # the first loop pass sets it
-    figs["run_nis"] = _png(plot_nis_histograms(cal_est.traces))
+    figs["run_nis"] = _png(nis_figure(cal_est.traces))
+
+
+#: The demo's comparison campaign: every filter x IMU (dead reckoning reset at the QR codes,
+#: the paper's Section VI set-up) / UWB ranges / both x 2-D / 3-D, in the lab with the anchors
+#: at two heights (``examples/paper_lab_two_heights.toml``: 3-D is observable there, not with
+#: the four anchors of one plane), each log cut to ``duration`` seconds; ``--quick``: every
+#: filter on UWB ranges in 2-D only.
+COMPARISON_AXES: dict[str, Any] = {
+    "filters": ("kf", "ekf", "ukf", "grid", "pf"),
+    "sensors": ("imu+qr", "uwb_range", "imu+uwb_range"),
+    "dims": (2, 3),
+}
+COMPARISON_AXES_QUICK: dict[str, Any] = {
+    "filters": ("kf", "ekf", "ukf", "grid", "pf"),
+    "sensors": ("uwb_range",),
+    "dims": (2,),
+}
 
 
 def _comparison(
-    quick: bool, seed: int, workers: int | None, S: dict[str, Any], on_progress: ProgressFn | None
+    quick: bool,
+    seed: int,
+    workers: int | None,
+    S: dict[str, Any],
+    figs: dict[str, bytes],
+    files: dict[str, bytes],
+    on_progress: ProgressFn | None,
 ) -> None:
     try:
-        import roboloc.compare  # noqa: F401
+        from roboloc.compare import Campaign, run_campaign
+        from roboloc.resources import example_path
     except ImportError as exc:
         S["comparison"] = {
             "status": "not run",
             "reason": f"the comparison campaign package roboloc.compare is not available ({exc})",
         }
         return
+    import shutil
+    import tempfile
+
+    from roboloc.report.figures import comparison_figure
+
+    n_seeds, duration, n_particles = (2, 5.0, 200) if quick else (3, 8.0, 200)
+    axes = COMPARISON_AXES_QUICK if quick else COMPARISON_AXES
+    scenario = example_path("paper_lab_two_heights")
+    campaign = Campaign.from_axes(
+        scenario,
+        filters=axes["filters"],
+        sensors=axes["sensors"],
+        dims=axes["dims"],
+        seeds=n_seeds,
+        seed=seed,
+        duration=duration,
+        overrides={
+            # a 3-D inertial filter needs its start heading (the dock's): as examples/paper_campaign
+            **(
+                {"dims": {"3": {"prior": {"heading": 0.0, "heading_sigma": 0.3}}}}
+                if 3 in axes["dims"]
+                else {}
+            ),
+            "filter": {"pf": {"particles": {"n_particles": n_particles}}},
+        },
+        name="demo_comparison",
+        metrics=["rmse_m", "nees_in_bounds_frac", "runtime_s"],
+        compare=["rmse_m"],
+        n_boot=1000,
+    )
+    tmp = Path(tempfile.mkdtemp(prefix="roboloc-demo-compare-"))
+    try:
+        # default one worker, in this process: the campaign is small, and each worker process
+        # of the pool would import roboloc and load its compiled kernels again
+        res = run_campaign(
+            campaign,
+            tmp / "campaign",
+            workers=1 if workers is None else workers,
+            on_progress=on_progress,
+            figures=False,
+        )
+        for name in ("summary.csv", "comparisons.csv", "not_applicable.csv"):
+            f = tmp / "campaign" / name
+            if f.is_file():
+                files[f"comparison/{name}"] = f.read_bytes()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rows: list[dict[str, Any]] = []
+    for _, r in res.summary.iterrows():
+        rows.append(
+            {
+                "label": f"{r['filter']} / {r['sensors']} / {int(r['dims'])}-D",
+                "filter": str(r["filter"]),
+                "sensors": str(r["sensors"]),
+                "dims": int(r["dims"]),
+                "n": int(r["n_ok"]),
+                "n_failed": int(r["n_failed"]),
+                "rmse_mean": _f(r["rmse_m_mean"]),
+                "rmse_median": _f(r["rmse_m_median"]),
+                "rmse_ci": _pair(r["rmse_m_ci_lo"], r["rmse_m_ci_hi"]),
+                "nees_in_bounds": _f(r["nees_in_bounds_frac_mean"]),
+                "runtime_s": _f(r["runtime_s_mean"]),
+            }
+        )
+    rows.sort(key=lambda d: (d["dims"], math.inf if d["rmse_mean"] is None else d["rmse_mean"]))
+    comp = res.comparisons
+    n_sig = int(comp["significant"].astype(bool).sum()) if len(comp) else 0
     S["comparison"] = {
-        "status": "not run",
-        "reason": "roboloc.compare is installed but the demo is not yet wired to it",
+        "status": "done",
+        "scenario": "paper_lab_two_heights",
+        "axes": {k: list(v) for k, v in axes.items()},
+        "n_seeds": n_seeds,
+        "duration_s": duration,
+        "pf_particles": n_particles,
+        "n_runs": len(res.runs),
+        "n_failed": int(sum(d["n_failed"] for d in rows)),
+        "rows": rows,
+        "n_tests": len(comp),
+        "n_significant": n_sig,
+        "not_applicable": [
+            f"{c.filter} / {c.sensors} / {c.dims}-D: {why}" for c, why in res.not_applicable
+        ],
     }
+    ok = [d for d in rows if d["rmse_mean"] is not None]
+    if ok:
+        figs["comparison"] = _png(
+            comparison_figure(
+                [d["label"] for d in ok],
+                [d["rmse_mean"] for d in ok],
+                [d["rmse_ci"][0] if d["rmse_ci"][0] is not None else math.nan for d in ok],
+                [d["rmse_ci"][1] if d["rmse_ci"][1] is not None else math.nan for d in ok],
+            )
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,7 +669,7 @@ def run_demo(
     quick : bool
         Smaller Monte Carlo sizes (about a fifth of the work; for tests and a first look).
     workers : int, optional
-        Worker processes for the comparison campaign (default: its own default).
+        Worker processes of the comparison campaign (default 1: serial, in this process).
     on_stage : callable, optional
         ``on_stage(name, index, total)`` when each of :data:`STAGES` starts.
     on_progress : callable, optional
@@ -607,7 +727,8 @@ def run_demo(
     stage()
     _calibrated_run(sz, int(seed), uwb_nm, S, figs)
     stage()
-    _comparison(quick, int(seed), workers, S, on_progress)
+    files: dict[str, bytes] = {}
+    _comparison(quick, int(seed), workers, S, figs, files, on_progress)
     stage()
     names = list(timings_start)
     cpu: dict[str, float] = {}
@@ -619,7 +740,7 @@ def run_demo(
     S["timings_s"] = {k: round(v, 3) for k, v in timings.items() if k != "report"}
     S["cpu_s"] = {k: round(v, 3) for k, v in cpu.items() if k != "report"}
 
-    write_demo(target, S, figs, nm, overwrite=overwrite)
+    write_demo(target, S, figs, nm, overwrite=overwrite, files=files)
     elapsed = time.perf_counter() - start
     log.info("demo written to %s in %.1f s", target, elapsed)
     return DemoResult(out=target, report=target / "report.html", summary=S, elapsed_s=elapsed)
@@ -632,9 +753,11 @@ def write_demo(
     noise_model: Any,
     *,
     overwrite: bool = False,
+    files: Mapping[str, bytes] | None = None,
 ) -> Path:
     """Write the demo folder atomically: ``report.html``, ``summary.json``, ``noise.toml``,
-    ``figures/<name>.png``; files 0644, folders 0755.
+    ``figures/<name>.png`` and any ``files`` (relative path -> bytes, e.g. the comparison
+    campaign's ``comparison/summary.csv``); files 0644, folders 0755.
 
     The folder appears complete or not at all; with ``overwrite`` an existing folder is
     replaced only once the new one is complete.
@@ -653,6 +776,10 @@ def write_demo(
         fdir.mkdir()
         for name, png in figures.items():
             (fdir / f"{name}.png").write_bytes(png)
+        for rel, data in (files or {}).items():
+            dest = tmp / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(data)
         _chmod_tree(tmp)
     return target
 
@@ -690,5 +817,17 @@ def headline(summary: Mapping[str, Any]) -> list[tuple[str, str]]:
         )
     )
     comp = summary["comparison"]
-    rows.append(("comparison campaign", comp.get("headline", comp["status"])))
+    if comp["status"] == "done" and comp["rows"]:
+        for dims in (2, 3):
+            best = [d for d in comp["rows"] if d["dims"] == dims and d["rmse_mean"] is not None]
+            if best:
+                b = best[0]  # rows are sorted by dims, then mean RMSE
+                rows.append(
+                    (
+                        f"comparison, best {dims}-D ({b['n']} seeds)",
+                        f"{b['filter']} with {b['sensors']}: RMSE {b['rmse_mean']:.3f} m",
+                    )
+                )
+    else:
+        rows.append(("comparison campaign", f"not run: {comp['reason']}"))
     return rows

@@ -539,13 +539,18 @@ def _run(p: Page, figs: Mapping[str, bytes]) -> None:
 
 def _comparison(p: Page, figs: Mapping[str, bytes]) -> None:
     S = p.summary["comparison"]
-    p.section("Comparison campaign", "comparison")
+    p.section("Comparison campaign (Section VIII's future work)", "comparison")
     if S["status"] != "done":
-        p.text(
-            f"Not run: {html.escape(S['reason'])}.",
-            cls="notrun",
-        )
+        p.text(f"Not run: {html.escape(S['reason'])}.", cls="notrun")
         return
+    ax = S["axes"]
+    p.plain(
+        f"roboloc.compare on the lab with the anchors at two heights ({S['scenario']}): filters "
+        f"{', '.join(ax['filters'])} x sensor sets {', '.join(ax['sensors'])} x "
+        f"{' / '.join(f'{d}-D' for d in ax['dims'])}, {S['n_seeds']} seeds each, logs cut to "
+        f"{S['duration_s']:g} s, particle filters with {S['pf_particles']} particles; "
+        f"{S['n_runs']} runs. Mean RMSE with its 95 % bootstrap interval over the seeds."
+    )
     rows = []
     for i, r in enumerate(S["rows"]):
         k = f"comparison.rows.{i}"
@@ -556,19 +561,92 @@ def _comparison(p: Page, figs: Mapping[str, bytes]) -> None:
                 Cell(f"{k}.rmse_mean", 3),
                 Cell(f"{k}.rmse_ci", 3),
                 Cell(f"{k}.rmse_median", 3),
-                Cell(f"{k}.nees_mean", 3),
+                Cell(f"{k}.nees_in_bounds", 3),
+                Cell(f"{k}.runtime_s", 3),
             ]
         )
     p.table(
-        ["configuration", "seeds", "mean RMSE (m)", "95 % CI", "median RMSE (m)", "mean NEES"],
+        [
+            "filter / sensors / dims",
+            "seeds",
+            "mean RMSE (m)",
+            "95 % CI",
+            "median RMSE (m)",
+            "NEES in 95 % interval",
+            "run time (s)",
+        ],
         rows,
     )
     if "comparison" in figs:
         p.figure(figs["comparison"], "Mean RMSE per configuration with its 95 % CI.", "cmp")
-    for sentence in S.get("findings_html", []):
-        p.text(sentence)
+    idx = {i: r for i, r in enumerate(S["rows"]) if r["rmse_mean"] is not None}
+    parts = []
+    for dims in sorted({r["dims"] for r in idx.values()}):
+        ranked = [i for i, r in idx.items() if r["dims"] == dims]
+        best = min(ranked, key=lambda i: idx[i]["rmse_mean"])
+        b = idx[best]
+        lo, hi = b["rmse_ci"]
+        # configurations whose interval overlaps the best one's: not separable with these seeds
+        tied = [
+            idx[i]["label"]
+            for i in ranked
+            if i != best
+            and idx[i]["rmse_ci"][0] is not None
+            and hi is not None
+            and idx[i]["rmse_ci"][0] <= hi
+        ]
+        tie = (
+            f"; its interval overlaps those of {html.escape(', '.join(tied))}, so with "
+            f"{S['n_seeds']} seeds they are not separated"
+            if tied
+            else "; no other interval overlaps it"
+        )
+        parts.append(
+            f"in {dims}-D the lowest mean RMSE is {html.escape(b['label'])}'s "
+            f"({p.num(f'comparison.rows.{best}.rmse_mean', 3, 'm')}, 95 % CI "
+            f"{p.num(f'comparison.rows.{best}.rmse_ci', 3)}){tie}"
+        )
+        del lo
+    if parts:
+        p.text(
+            parts[0][0].upper()
+            + parts[0][1:]
+            + ("; " + "; ".join(parts[1:]) if parts[1:] else "")
+            + "."
+        )
+    adv = p.summary["advisor"]["uwb"]["technique"]
+    name = {"particle": "pf"}.get(adv, adv)
+    uwb2 = {i: r for i, r in idx.items() if r["sensors"] == "uwb_range" and r["dims"] == 2}
+    if uwb2:
+        best = min(uwb2, key=lambda i: uwb2[i]["rmse_mean"])
+        mine = [i for i, r in uwb2.items() if r["filter"] == name]
+        if mine:
+            m = mine[0]
+            verdict = (
+                "the advisor's choice is also the campaign's best"
+                if m == best
+                else f"the campaign's best is the {html.escape(uwb2[best]['filter'])}"
+            )
+            p.text(
+                f"The advisor recommended the {_TECH.get(adv, adv)} for UWB ranging; on UWB "
+                f"ranges in 2-D it reaches {p.num(f'comparison.rows.{m}.rmse_mean', 3, 'm')} "
+                f"against {p.num(f'comparison.rows.{best}.rmse_mean', 3, 'm')} for the best: "
+                f"{verdict}."
+            )
+    p.text(
+        f"Of {p.num('comparison.n_tests')} paired Wilcoxon tests on the RMSE, "
+        f"{p.num('comparison.n_significant')} are significant after Holm's correction"
+        + (
+            f" (with {S['n_seeds']} seeds a paired test cannot reach p < 0.05; "
+            "`roboloc compare` with more seeds can)"
+            if S["n_seeds"] < 6
+            else ""
+        )
+        + "."
+    )
     if S.get("not_applicable"):
-        p.plain("Not applicable: " + "; ".join(S["not_applicable"]))
+        p.heading("Not applicable")
+        p.bullets(S["not_applicable"])
 
 
 def demo_report_html(summary: Mapping[str, Any], figures: Mapping[str, bytes]) -> str:

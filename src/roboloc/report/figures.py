@@ -8,6 +8,7 @@
   chi-square bounds (paper Section VI; consistency of the self-navigation EKF);
 * :func:`nees_time_figure` -- NEES over time of named runs with the single-run 95 %
   chi-square interval (log scale);
+* :func:`nis_figure` -- per-sensor NIS histograms against the chi-square density;
 * :func:`ess_figure` -- effective sample size of SIR against pure SIS (eq. 49-51);
 * :func:`scalar_kalman_figure` -- the Table I errors of the scalar filter: P(t), C(t) of the
   recursion against the Monte Carlo mean squares;
@@ -33,6 +34,7 @@ __all__ = [
     "ellipse_xy",
     "ess_figure",
     "nees_time_figure",
+    "nis_figure",
     "scalar_kalman_figure",
     "self_navigation_figure",
 ]
@@ -156,6 +158,31 @@ def nees_time_figure(series: Mapping[str, tuple[Array, Array]], dof: int = 2) ->
     ax.set_xlabel("t (s)")
     ax.set_ylabel(f"NEES ({dof} dof)")
     ax.legend(fontsize=7, ncol=2)
+    return fig
+
+
+def nis_figure(traces: Mapping[str, Any], bins: int = 30) -> Figure:
+    """Per sensor: density histogram of the accepted NIS with the chi-square(m) density, the
+    y axis scaled to the histogram (the chi-square(1) density diverges at 0)."""
+    names = list(traces)
+    fig = _figure(2.9 * max(1, len(names)), 2.8)
+    axes = np.atleast_1d(fig.subplots(1, max(1, len(names))))
+    for ax, name in zip(axes, names, strict=False):
+        tr = traces[name]
+        v = np.asarray(tr.nis, dtype=np.float64)[np.asarray(tr.accepted, dtype=bool)]
+        inn = np.asarray(tr.innovation)
+        dof = int(inn.shape[1]) if inn.ndim == 2 else 1
+        top = max(float(chi2.ppf(0.995, dof)), float(np.max(v)) if v.size else 1.0)
+        h, _, _ = ax.hist(v, bins=bins, range=(0.0, top), density=True, color="0.75")
+        x = np.linspace(top / 400, top, 400)
+        ax.plot(x, chi2.pdf(x, dof), "k-", lw=1.0, label=f"chi-square({dof})")
+        ax.set_ylim(0.0, 1.3 * float(np.max(h)) if h.size and np.max(h) > 0 else 1.0)
+        ax.set_title(
+            f"{name} (n={v.size}, mean {v.mean() if v.size else float('nan'):.2f})", fontsize=8
+        )
+        ax.set_xlabel("NIS")
+    axes[0].set_ylabel("density")
+    axes[0].legend(fontsize=7)
     return fig
 
 
