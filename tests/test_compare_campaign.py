@@ -137,3 +137,14 @@ def test_baro_in_2d_is_not_applicable(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no configuration is applicable") as info:
         plan(c)
     assert "barometer measures height" in str(info.value)
+
+
+def test_narrowing_axes_drops_overrides_of_removed_values() -> None:
+    c = load_campaign(EXAMPLES / "paper_campaign.toml")
+    n = c.with_axes(dims="2", filters="ekf", seeds=2)
+    assert n.dims == (2,) and n.filters == ("ekf",) and n.seeds == (0, 1)
+    assert n.overrides.get("dims", {}) == {}
+    assert c.with_axes(dims="3").overrides["dims"]["3"] == {
+        "prior.heading": 0.0,
+        "prior.heading_sigma": 0.3,
+    }

@@ -373,6 +373,19 @@ class Campaign:
                 raise ConfigError(
                     f"with_axes: unknown axis {k!r}; valid: {[*_AXES_KEYS, 'seeds', 'seed']}"
                 )
+        # overrides of axis values the narrowed axes no longer hold do not apply: drop them
+        keep = {
+            "filter": doc["axes"]["filters"],
+            "sensors": doc["axes"]["sensors"],
+            "dims": [str(d) for d in doc["axes"]["dims"]] if "dims" in doc["axes"] else None,
+            "speed": [_axis_key(float(v)) for v in doc["axes"]["speeds"]]
+            if "speeds" in doc["axes"]
+            else None,
+        }
+        for axis, table in doc["overrides"].items():
+            valid = keep.get(axis)
+            if valid is not None:
+                doc["overrides"][axis] = {v: t for v, t in table.items() if v in valid}
         return _parse(doc, "arguments", list(self.scenarios), source=self.source)
 
     def to_document(self) -> dict[str, Any]:
