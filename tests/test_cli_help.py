@@ -94,3 +94,15 @@ def test_calibrate_refuses_to_overwrite_without_flag(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert noise.read_bytes() == before
     assert main(["--quiet", "calibrate", "uwb", str(camp), "--out", str(noise), "--overwrite"]) == 0
+
+
+def test_max_memory_refuses_before_allocating_and_resets(tmp_path, capsys):
+    scenario = str(REPO / "examples" / "paper_lab.toml")
+    out = tmp_path / "log"
+    assert main(["--max-memory", "1MB", "simulate", scenario, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "--max-memory" in err and err.count("\n") == 1 and not out.exists()
+    assert main(["--max-memory", "lots", "simulate", scenario, "--out", str(out)]) == 1
+    assert "'lots'" in capsys.readouterr().err
+    # the limit belongs to that invocation only
+    assert main(["--quiet", "simulate", scenario, "--out", str(out)]) == 0

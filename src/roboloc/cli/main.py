@@ -60,11 +60,25 @@ def _global(
         bool, typer.Option("--json", help="Print the command's result as one JSON document.")
     ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error.")] = False,
+    max_memory: Annotated[
+        str | None,
+        typer.Option(
+            "--max-memory",
+            metavar="SIZE",
+            show_default="$ROBOLOC_MAX_MEMORY, else 50% of RAM",
+            help="Refuse work estimated above SIZE (bytes, 800MB, 4GiB, 50%, none) before "
+            "allocating it: grid cells, particles, kept moments, simulated samples.",
+        ),
+    ] = None,
 ) -> None:
     """Indoor localization of mobile robots with recursive Bayesian estimation."""
     from roboloc.cli._common import STATE
 
     STATE.quiet, STATE.json, STATE.debug = quiet, json, debug
+    if max_memory is not None:
+        from roboloc.limits import set_memory_limit
+
+        set_memory_limit(max_memory)
 
 
 def _register_command_modules() -> None:
@@ -347,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     from roboloc.errors import RobolocError
 
     STATE.reset()
+    if "roboloc.core.limits" in sys.modules:  # a previous in-process call may have set it
+        sys.modules["roboloc.core.limits"].set_memory_limit(None)
     try:
         # Outside standalone mode click returns a command's typer.Exit code instead of raising
         # it; keep it, so a failed step (e.g. a bench agreement check) exits non-zero.
