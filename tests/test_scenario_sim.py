@@ -14,6 +14,7 @@ import pytest
 from scipy import stats
 
 import roboloc.io.log as logmod
+from conftest import REPO
 from roboloc.errors import ConfigError, ObservabilityError
 from roboloc.io import read_log, toml_dumps
 from roboloc.sim import (
@@ -532,3 +533,32 @@ def test_stated_range_scale_reaches_ranges_truth_model_and_campaign(tmp_path: Pa
         g = camp[(camp["anchor_id"] == aid) & camp["los"]]
         e = g["measured"] - g["reference"] * (1 + s)
         assert abs(e.mean() - mean) < 3.3 * sd / np.sqrt(len(g)) + 0.002  # + survey error
+
+
+def test_range_scale_option_scales_the_true_distance_of_its_anchor(tmp_path):
+    """`range_scale` in [sensors.uwb_range]: z = (1 + s) d + noise for the anchors it names;
+    with the same seed the noise draws are the same, so the difference is exactly s d, with d
+    the distance from the clean truth to the anchor (tag at the scenario's height)."""
+    src = (REPO / "examples" / "corridor.toml").read_text()
+    assert "[sensors.uwb_range]" in src
+    scaled = tmp_path / "scaled.toml"
+    scaled.write_text(
+        src.replace("[sensors.uwb_range]", "[sensors.uwb_range]\nrange_scale = { S1 = 0.05 }", 1)
+    )
+    plain = simulate(load_scenario(REPO / "examples" / "corridor.toml"), 3)
+    log = simulate(load_scenario(scaled), 3)
+    a, b = plain.tables["uwb_range"], log.tables["uwb_range"]
+    ids = a["anchor_id"].to_numpy()
+    diff = b["range_m"].to_numpy() - a["range_m"].to_numpy()
+    assert np.all(diff[ids != "S1"] == 0.0)
+    clean = log.tables["truth_clean"]
+    t = a["t"].to_numpy()[ids == "S1"]
+    x = np.interp(t, clean["t"], clean["x"])
+    y = np.interp(t, clean["t"], clean["y"])
+    anc = log.anchors.set_index("anchor_id").loc["S1"]
+    d = np.sqrt((x - anc.x) ** 2 + (y - anc.y) ** 2 + (float(log.meta["tag_height"]) - anc.z) ** 2)
+    np.testing.assert_allclose(diff[ids == "S1"] / 0.05, d, rtol=1e-6, atol=1e-6)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(src.replace("[sensors.uwb_range]", "[sensors.uwb_range]\nrange_scale = -1", 1))
+    with pytest.raises(ConfigError, match="range_scale"):
+        load_scenario(bad)

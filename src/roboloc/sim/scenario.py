@@ -644,6 +644,28 @@ def _layout(s: _Table, key: str, world: World, ids: list[str], dims: int, kind: 
         raise ObservabilityError(f"{s.file}: {s.key(key)} {ids}: {exc}") from exc
 
 
+def _range_scale(s: _Table, ids: list[str]) -> float | dict[str, float] | None:
+    """``range_scale``: the range-proportional error s of z = (1 + s) d + ..., one number for
+    every anchor or a table anchor -> number; each > -1."""
+    if not s.has("range_scale"):
+        return None
+    v = s.raw("range_scale")
+
+    def one(x: Any, where: str) -> float:
+        if isinstance(x, bool) or not isinstance(x, numbers.Real) or not math.isfinite(x):
+            raise s.error(where, f"expected a number > -1, got {_tname(x)} {x!r}")
+        if float(x) <= -1.0:
+            raise s.error(where, f"expected a number > -1, got {x!r}")
+        return float(x)
+
+    if isinstance(v, Mapping):
+        unknown = sorted(set(v) - set(ids))
+        if unknown:
+            raise s.error("range_scale", f"anchor {unknown[0]!r} is not one of {ids}")
+        return {str(a): one(x, f"range_scale.{a}") for a, x in v.items()}
+    return one(v, "range_scale")
+
+
 def _sensor(
     kind: str,
     s: _Table,
@@ -691,6 +713,9 @@ def _sensor(
         ids = _anchor_ids(s, "anchors", world.anchors, "anchor")
         if kind == "uwb_range":
             _layout(s, "anchors", world, ids, dims, "range")
+            scale = _range_scale(s, ids)
+            if scale is not None:
+                opts["range_scale"] = scale
         else:
             ref = s.string("reference_anchor", ids[0] if ids else None)
             if ref not in ids:
