@@ -638,7 +638,7 @@ def _comparison(p: Page, figs: Mapping[str, bytes]) -> None:
         f"{p.num('comparison.n_significant')} are significant after Holm's correction"
         + (
             f" (with {S['n_seeds']} seeds a paired test cannot reach p < 0.05; "
-            "`roboloc compare` with more seeds can)"
+            "roboloc compare with more seeds can)"
             if S["n_seeds"] < 6
             else ""
         )
