@@ -281,7 +281,8 @@ class ParticleFilter(BayesFilter):
     recover_after : int
         Compiled backend only: after this many updates in a row rejected by the gate (or one
         update with zero likelihood at every particle, or one rejected absolute position fix)
-        the filter is taken as lost, the set is
+        the filter is taken as lost (a rejected fix re-initialises the position around it,
+        3 sigma wide), the set is
         broadened by ``recover_sd`` and the epoch's updates are decided again; a
         ``divergence`` and a ``recovery`` RunEvent are recorded. 0 (default) = off, and zero
         likelihood raises a NumericalError.

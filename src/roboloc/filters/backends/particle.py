@@ -495,6 +495,16 @@ def _reg_move(x, is_ang, ref, dbar, a, hL, st, zx, zr, bounds):
 
 
 @njit(cache=True, parallel=True)
+def _reinit_at(x, z, R, m, st, zx, zr, bounds):
+    """x_i[:m] <- z + 3 sqrt(R_rr) eps (independent per axis): restart at a position fix."""
+    nB = bounds.shape[0] - 1
+    for b in prange(nB):
+        for i in range(bounds[b], bounds[b + 1]):
+            for r in range(m):
+                x[i, r] = z[r] + 3.0 * math.sqrt(R[r, r]) * _random.normal(st, b, zx, zr)
+
+
+@njit(cache=True, parallel=True)
 def _broaden(x, sd, is_ang, st, zx, zr, bounds):
     """x_i += sd * eps_i (independent normals per entry with sd > 0, angles wrapped):
     divergence recovery."""
@@ -871,6 +881,11 @@ def _run(
                     # lost: rec_after updates in a row rejected (or zero likelihood, or a
                     # rejected fix): broaden the set and decide the epoch's updates again,
                     # the rejected one included (once per epoch)
+                    jq = P[qe]
+                    sq_ = upd_sensor[jq]
+                    if s_kind[sq_] == _K_POS:
+                        # re-initialise the position at the rejected fix (3 sigma wide)
+                        _reinit_at(xs, upd_z[jq], s_R[sq_], s_dim[sq_], st, zx, zr, bounds)
                     _broaden(xs, rec_sd, is_ang, st, zx, zr, bounds)
                     flags[k] |= _F_RECOVER
                     n_rej = 0
