@@ -162,7 +162,9 @@ def test_gap_of_minutes_grows_the_uncertainty_without_nan(kind: str) -> None:
     expect = sum(c[i, i] + dt**2 * c[i + 2, i + 2] + 2 * dt * c[i, i + 2] for i in (0, 1))
     assert sd_pred**2 == pytest.approx(expect + 2 * q * dt**3 / 3, rel=1e-9)
     if kind == "ekf":
-        assert fast.events_of("divergence"), "the EKF linearised 50 m off must be flagged"
+        # flagged: NIS far above its bound (an inconsistency; the track itself is not lost)
+        flags = fast.events_of("divergence") + fast.events_of("inconsistency")
+        assert flags, "the EKF linearised 50 m off must be flagged"
     else:  # issue 10's UKF: sd ~8 km, NIS ~0.33, every update accepted; the sd limit sees it
         sd = np.sqrt(np.trace(fast.cov[:, :2, :2], axis1=1, axis2=2))
         tr = fast.traces["uwb/0"]
@@ -170,7 +172,9 @@ def test_gap_of_minutes_grows_the_uncertainty_without_nan(kind: str) -> None:
     check = DivergenceCheck(max_sd=50.0, sd_indices=(0, 1))
     cls = type(filt)
     flagged = run_filter(cls(divergence=check), model, prior, stream)
-    hit = flagged.events_of("divergence")
+    hit = sorted(
+        flagged.events_of("divergence") + flagged.events_of("inconsistency"), key=lambda e: e.row
+    )
     assert hit and hit[0].row == k_gap and "reported only" in hit[0].detail
     rec = run_filter(
         cls(divergence=check),

@@ -46,6 +46,11 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
     for kind in ("divergence", "weight_collapse", "recovery", "numerical", "covariance_floor"):
         if events.get(kind):
             warnings.append(f"{events[kind]} {kind.replace('_', ' ')} event(s); see run.toml")
+    if events.get("inconsistency"):
+        warnings.append(
+            f"{events['inconsistency']} window(s) where the innovations were too large for the "
+            "filter's covariance (overconfident, track not lost); see run.toml"
+        )
     plaus = dict(resolved.get("plausibility", {}))
     for line in plaus.get("warnings", []):
         warnings.append(f"implausible data: {line}")

@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from roboloc.compare.campaign import AXES, Campaign, Configuration, RunSpec, plan
+from roboloc.core.result import EVENT_KINDS
 from roboloc.errors import ConfigError, RobolocError
 
 __all__ = [
@@ -65,7 +66,7 @@ ROW_METRICS = (
 TIMING_COLUMNS = ("runtime_s", "wall_s", "build_s")
 """Columns that measure time: they vary between executions; everything else is reproducible."""
 
-_EVENTS = ("divergence", "recovery", "weight_collapse", "covariance_floor", "numerical")
+_EVENTS = EVENT_KINDS  # one n_<kind> column per run-event kind
 _N_QUANTILES = 101
 _DASK_CONNECT_TIMEOUT = 10.0
 

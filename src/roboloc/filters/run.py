@@ -487,7 +487,7 @@ def _warn(
 ) -> None:
     """Log the first :data:`_MAX_WARNINGS` divergences of a run (all are in the events);
     an inconsistency that is not a lost track (a soft NIS hit) at ``level`` INFO."""
-    n = sum(1 for e in events if e.kind == "divergence")
+    n = sum(1 for e in events if e.kind in ("divergence", "inconsistency"))
     if n <= _MAX_WARNINGS:
         log.log(level, "divergence at t=%.3f s (epoch %d): %s; %s", t, k, why, note)
     if n == _MAX_WARNINGS:
@@ -520,7 +520,7 @@ def _monitored(
                     "inconsistent, reported only (mean NIS per dof below reinit_nis "
                     f"{check.reinit_nis:g})"
                 )
-                extra.append(RunEvent("divergence", t, kg, f"{why}; {note}"))
+                extra.append(RunEvent("inconsistency", t, kg, f"{why}; {note}"))
                 _warn(extra, t, kg, why, note, logging.INFO)
                 continue
             if reinit is not None and n_rec < MAX_RECOVERIES:
