@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 
+import pytest
+
 from conftest import REPO
 
 
@@ -33,3 +35,35 @@ def test_readme_has_exactly_two_setup_commands_and_ci_runs_the_test_one():
     # only install Debian packages that tests need (and skip without)
     assert cmds[1] in ci
     assert ci[-1] == cmds[1]
+
+
+def _tour() -> list[str]:
+    (block,) = _blocks("console")
+    return [ln[2:] for ln in block.splitlines() if ln.startswith("$ ")]
+
+
+@pytest.mark.xdist_group("readme_tour")
+def test_readme_tour_runs_command_by_command(tmp_path, monkeypatch):
+    """Every command of the README's tour, in order, in a fresh folder (the examples come from
+    the installed package via `roboloc examples copy`), each exiting 0."""
+    import json
+    import shlex
+
+    from roboloc.cli.main import main
+
+    cmds = _tour()
+    assert cmds and all(c.startswith("roboloc ") for c in cmds)
+    monkeypatch.chdir(tmp_path)
+    for cmd in cmds:
+        argv = shlex.split(cmd)[1:]
+        assert main(["--quiet", *argv]) == 0, cmd
+    # what the tour's text says each step leaves behind
+    metrics = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
+    assert metrics["rmse_m"] < 1.0 and "pcrlb_rmse_m" in metrics
+    assert sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    assert (tmp_path / "cmp" / "summary.md").is_file() and (
+        tmp_path / "cmp" / "runs.parquet"
+    ).is_file()
+    bag = json.loads((tmp_path / "metrics_bag.json").read_text())["metrics"]
+    assert bag["rmse_m"] < 1.0
+    assert "rpe_trans_m" in json.loads((tmp_path / "metrics_tum.json").read_text())["metrics"]
