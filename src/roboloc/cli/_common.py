@@ -17,7 +17,16 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["STATE", "CliState", "ProgressFn", "emit", "progress", "warn"]
+__all__ = [
+    "STATE",
+    "CliState",
+    "ProgressFn",
+    "emit",
+    "progress",
+    "progress_bar",
+    "show_progress",
+    "warn",
+]
 
 ProgressFn = Callable[[int, int], None]
 """``on_progress(done, total)``: called by long library work; total may grow."""
@@ -42,23 +51,22 @@ def _show_progress() -> bool:
     return not (STATE.quiet or STATE.json) and sys.stderr.isatty()
 
 
-@contextmanager
-def progress(description: str, total: int | None = None) -> Iterator[ProgressFn]:
-    """A progress callback for ``description``; a bar with an ETA on a terminal only."""
-    if not _show_progress():
-        yield lambda done, total_: None
-        return
+def progress_bar() -> Any:
+    """The rich progress bar every command uses (description, bar, done/total, elapsed, ETA;
+    on stderr, cleared when done)."""
     from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
         Progress,
+        SpinnerColumn,
         TextColumn,
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
 
-    bar = Progress(
+    return Progress(
+        SpinnerColumn(),
         TextColumn("[bold]{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
@@ -68,6 +76,20 @@ def progress(description: str, total: int | None = None) -> Iterator[ProgressFn]
         console=Console(stderr=True),
         transient=True,
     )
+
+
+def show_progress() -> bool:
+    """Whether progress is drawn: stderr is a terminal and neither --quiet nor --json."""
+    return _show_progress()
+
+
+@contextmanager
+def progress(description: str, total: int | None = None) -> Iterator[ProgressFn]:
+    """A progress callback for ``description``; a bar with an ETA on a terminal only."""
+    if not _show_progress():
+        yield lambda done, total_: None
+        return
+    bar = progress_bar()
     with bar:
         task = bar.add_task(description, total=total)
 

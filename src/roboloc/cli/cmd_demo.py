@@ -89,28 +89,9 @@ def _display(
     if not (wanted and sys.stderr.isatty()):
         yield (lambda name, i, n: None), (lambda done, total: None)
         return
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        SpinnerColumn,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from roboloc.cli._common import progress_bar
 
-    bar = Progress(
-        SpinnerColumn(),
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("eta"),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    )
+    bar = progress_bar()
     with bar:
         stage_task = bar.add_task("starting", total=None)
         sub: dict[str, Any] = {}
