@@ -25,6 +25,11 @@ ALLOWED: dict[str, set[str]] = {
     "eval": {"errors", "rng", "_typing", "core", "models", "io"},
     # The noise-model file type still lives in calibrate (DESIGN.md puts it in models).
     "sim": {"errors", "rng", "_typing", "core", "models", "io", "calibrate"},
+    # Above the one door: the streaming session and the campaigns use the pipeline; the
+    # report renders numbers it is given and never runs or evaluates anything itself.
+    "online": {"errors", "rng", "_typing", "core", "models", "filters", "io", "pipeline"},
+    "compare": {"errors", "rng", "_typing", "core", "models", "io", "eval", "sim", "pipeline"},
+    "report": {"errors", "rng", "_typing", "core"},
 }
 THIRD_PARTY_CLI_ONLY = {"typer", "rich"}
 
