@@ -388,5 +388,3 @@ class StreamSession:
                 continue
         out.extend(self.close())
         return out
-
-
