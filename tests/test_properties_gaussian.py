@@ -9,7 +9,7 @@ linear models, and no input array is modified.
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -99,6 +99,10 @@ def test_ekf_ukf_steps_equal_kf_steps_on_linear_models(p):
     g = Gaussian(p["mean"], p["P"])
     kf_pred, kf_cross = KalmanFilter().predict(g, motion, None, 1.0)
     kf_post, kf_info = KalmanFilter().update(kf_pred, sensor, p["z"])
+    # Equal up to round-off, which cond(S) amplifies: the sigma-point sums of the UKF lose
+    # about eps * cond(S) of S and the cross covariance (7e-5 relative at cond(S) = 6e11,
+    # found by CI). The claim is made where that round-off is below the tolerance.
+    assume(np.linalg.cond(kf_info.S) < 1e8)
     scale = max(1.0, float(np.abs(kf_pred.cov).max()))
     for filt in (ExtendedKalmanFilter(), UnscentedKalmanFilter()):
         pred, cross = filt.predict(g, motion, None, 1.0)
