@@ -383,7 +383,9 @@ def test_ukf_sigma_point_options_and_heading_wrap() -> None:
 # --------------------------------------------------------------------------------------------
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(
     seed=st.integers(0, 10_000),
     T=st.integers(1, 25),

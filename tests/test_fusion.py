@@ -109,7 +109,7 @@ def test_vector_fusion_reduces_to_scalar() -> None:
     assert g.cov[0, 0] == pytest.approx(var, rel=1e-14)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=50, deadline=None, derandomize=True)
 @given(
     st.lists(st.floats(1e-3, 1e3), min_size=1, max_size=8),
     st.floats(-100, 100),

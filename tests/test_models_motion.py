@@ -386,7 +386,7 @@ def test_bad_call_arguments():
         m.f(np.zeros(4), np.zeros(2), 0.1)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     i=st.integers(0, len(MODELS) - 1),
     seed=st.integers(0, 2**31),

@@ -182,7 +182,7 @@ def test_same_seed_same_samples():
     np.testing.assert_array_equal(a, b)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None, derandomize=True)
 @given(
     sigma=st.floats(1e-3, 1e3),
     bias=st.floats(-1e3, 1e3),

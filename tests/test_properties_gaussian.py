@@ -19,7 +19,7 @@ from roboloc.filters.kalman import KalmanFilter, kf_predict, kf_update
 from roboloc.filters.ukf import UnscentedKalmanFilter
 from roboloc.models.base import FunctionSensor, LinearMotion, LinearSensor
 
-SETTINGS = settings(max_examples=60, deadline=None)
+SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 ELEM = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False, width=64)
 LOG_SCALE = st.floats(-4.0, 4.0)
 
