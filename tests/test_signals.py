@@ -25,6 +25,10 @@ pytestmark = pytest.mark.skipif(
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 CPU_BEFORE_SIGNAL = 2.0  # s of child CPU time: start-up (imports) takes about 0.2 s
 GIVE_UP = 300.0  # s of wall time waiting for that (the machine is shared)
+# Minutes of interruptible work: the reference particle filter's Python loop. A compiled
+# backend runs the whole stream in one kernel call and sees a signal only when it returns
+# (after numba's first-run compilation too), so a signal sent then may wait for minutes.
+SLOW_RUN = 'filter = "pf"\nbackend = "reference"\n[particles]\nn_particles = 200000\n'
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -70,8 +74,8 @@ def lab_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_sigint_during_run_exits_130(lab_log: Path, tmp_path: Path) -> None:
-    cfg = tmp_path / "slow.toml"  # a particle filter of 10^6 particles: minutes of work
-    cfg.write_text('filter = "pf"\n[particles]\nn_particles = 1000000\n', encoding="utf-8")
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text(SLOW_RUN, encoding="utf-8")
     rc, err = _interrupt(
         ["-q", "run", str(lab_log), "--config", str(cfg), "--out", "est"], tmp_path
     )
@@ -95,7 +99,7 @@ def test_sigint_keeps_an_existing_output(lab_log: Path, tmp_path: Path) -> None:
     old.mkdir()
     (old / "marker.txt").write_text("old\n", encoding="utf-8")
     cfg = tmp_path / "slow.toml"
-    cfg.write_text('filter = "pf"\n[particles]\nn_particles = 1000000\n', encoding="utf-8")
+    cfg.write_text(SLOW_RUN, encoding="utf-8")
     rc, err = _interrupt(
         ["-q", "run", str(lab_log), "--config", str(cfg), "--out", "est", "--overwrite"],
         tmp_path,
