@@ -562,3 +562,22 @@ def test_range_scale_option_scales_the_true_distance_of_its_anchor(tmp_path):
     bad.write_text(src.replace("[sensors.uwb_range]", "[sensors.uwb_range]\nrange_scale = -1", 1))
     with pytest.raises(ConfigError, match="range_scale"):
         load_scenario(bad)
+
+
+def test_a_campaign_file_given_to_simulate_says_what_it_is(tmp_path):
+    from roboloc.cli.main import main
+
+    with pytest.raises(ConfigError, match="roboloc compare"):
+        load_scenario(REPO / "examples" / "paper_campaign.toml")
+    assert (
+        main(
+            [
+                "simulate",
+                str(REPO / "examples" / "paper_campaign.toml"),
+                "--out",
+                str(tmp_path / "l"),
+            ]
+        )
+        == 1
+    )
+    assert not (tmp_path / "l").exists()

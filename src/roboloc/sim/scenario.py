@@ -944,5 +944,10 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(read_text(p))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from None
+    if "scenarios" in data and "axes" in data and "trajectory" not in data:
+        raise ConfigError(
+            f"{p}: a comparison campaign (keys 'scenarios', 'axes'), not a scenario; run it "
+            f"with `roboloc compare {p} --out DIR`, or simulate one of its scenarios"
+        )
     sc = parse_scenario(data, file=str(p), base_dir=p.parent)
     return Scenario(**{**sc.__dict__, "path": p})
