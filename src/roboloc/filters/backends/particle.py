@@ -52,7 +52,7 @@ from roboloc.filters.backends import _random
 from roboloc.filters.backends._noise import noise_logpdf_row
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
 from roboloc.models import _blocks, _spec
-from roboloc.models._blocks import wrap_angle
+from roboloc.models._blocks import cho_solve_vec, chol, wrap_angle
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
 
 __all__ = ["handles", "run", "supports"]
@@ -139,27 +139,9 @@ def _psd_chol(A, L, k):
 @njit(cache=True)
 def _solve_spd(S, b, out, tmpL, m):
     """out = S^-1 b for a small SPD S (m, m) by Cholesky; returns False if S is not PD."""
-    for i in range(m):
-        for j in range(i + 1):
-            s = S[i, j]
-            for p in range(j):
-                s -= tmpL[i, p] * tmpL[j, p]
-            if i == j:
-                if not s > 0.0:
-                    return False
-                tmpL[i, i] = math.sqrt(s)
-            else:
-                tmpL[i, j] = s / tmpL[j, j]
-    for i in range(m):
-        s = b[i]
-        for p in range(i):
-            s -= tmpL[i, p] * out[p]
-        out[i] = s / tmpL[i, i]
-    for i in range(m - 1, -1, -1):
-        s = out[i]
-        for p in range(i + 1, m):
-            s -= tmpL[p, i] * out[p]
-        out[i] = s / tmpL[i, i]
+    if not chol(S, tmpL, m):
+        return False
+    cho_solve_vec(tmpL, b, out, m)
     return True
 
 
