@@ -31,6 +31,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -40,12 +41,19 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import sensor_traces, update_buffers
-from roboloc.errors import ConfigError, NumericalError, ShapeError
+from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends._noise import noise_logpdf
 from roboloc.filters.grid import GridBelief, GridFilter, cell_covariance_floor
 from roboloc.models import _spec
 from roboloc.models._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
-from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
+from roboloc.models.noise import (
+    NOISE_GAUSSIAN,
+    NOISE_MIXTURE2,
+    NOISE_NLOS,
+    NOISE_PARAMS,
+    NOISE_STUDENT_T,
+    Gaussian1D,
+)
 
 __all__ = ["handles", "run", "supports"]
 
@@ -60,6 +68,10 @@ _ERR_ZERO_LIK = 3
 _ERR_S_NOT_PD = 4
 
 _FFT_FLOOR = 1e-13  # roboloc.filters.grid._FFT_FLOOR
+#: Wall time (s) a block of epochs aims at between returns to Python (SIGINT, progress).
+_BLOCK_S = 0.2
+#: Epochs of the first block (before the cost per epoch is known).
+_FIRST_BLOCK = 8
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,6 +272,37 @@ def _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf)
 
 
 @njit(cache=True)
+def _scale_noise(kind, p, c, out):
+    """``out`` = the compiled parameters (NOISE_PARAMS,) of the family ``p`` with its variance
+    multiplied by ``c^2`` and its bias / mean unchanged (per-measurement sigma, issue 12).
+
+    Gaussian, Student-t: the scale times c. Mixture: both components' sigmas times c (the
+    weights and component biases kept). NLOS Gamma(k, theta): its standard deviation times c
+    at the same mean, k / c^2 and theta c^2. Dropout (a binary reading): unchanged.
+    """
+    for i in range(p.shape[0]):
+        out[i] = p[i]
+    lc = math.log(c)
+    if kind == NOISE_GAUSSIAN:
+        out[1] = p[1] / c
+        out[2] = p[2] - lc
+    elif kind == NOISE_STUDENT_T:
+        out[1] = p[1] / c
+        out[3] = p[3] - lc
+    elif kind == NOISE_MIXTURE2:
+        out[3] = p[3] / c
+        out[4] = p[4] - lc
+        out[8] = p[8] / c
+        out[9] = p[9] - lc
+    elif kind == NOISE_NLOS:
+        k = (p[0] + 1.0) / (c * c)
+        theta = c * c / p[1]
+        out[0] = k - 1.0
+        out[1] = 1.0 / theta
+        out[2] = -math.lgamma(k) - k * math.log(theta)
+
+
+@njit(cache=True)
 def _update(
     lp,
     lo,
@@ -417,11 +460,11 @@ def _run(
     truncate,
     mkind,
     mp,
-    u_init,
+    u,
     ctrl_row,
     ctrl_u,
     t,
-    t_start,
+    t_prev_io,
     upd_ptr,
     upd_sensor,
     upd_z,
@@ -447,10 +490,16 @@ def _run(
     tr_ll,
     tr_acc,
     status,
+    k0,
+    k1,
+    upd_rscale,
+    npar_buf,
+    R_buf,
 ):
-    u = u_init.copy()
-    t_prev = t_start
-    for k in range(t.shape[0]):
+    """Epochs k0 <= k < k1 of the run; the state (lp, lo, hi, the held control ``u`` and
+    ``t_prev[0]``) is read and written in place, so consecutive blocks equal one call."""
+    t_prev = t_prev_io[0]
+    for k in range(k0, k1):
         dt = t[k] - t_prev
         if dt > 0.0:
             kept = _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf)
@@ -463,6 +512,17 @@ def _run(
         for j in range(upd_ptr[k], upd_ptr[k + 1]):
             s = upd_sensor[j]
             m = s_dim[s]
+            npar = n_par[s]
+            Rs = s_R[s]
+            rs = upd_rscale[j]
+            if rs != 1.0:  # per-measurement sigma: scale c = sqrt(rscale), R * rscale
+                c = math.sqrt(rs)
+                for r in range(m):
+                    _scale_noise(n_kind[s, r], n_par[s, r], c, npar_buf[r])
+                    for q in range(m):
+                        R_buf[r, q] = s_R[s, r, q] * rs
+                npar = npar_buf
+                Rs = R_buf
             nis, ll, acc = _update(
                 lp,
                 lo,
@@ -474,9 +534,9 @@ def _run(
                 s_kind[s],
                 s_par[s],
                 m,
-                s_R[s],
+                Rs,
                 n_kind[s],
-                n_par[s],
+                npar,
                 n_mean[s],
                 upd_z[j],
                 s_gate[s],
@@ -500,6 +560,7 @@ def _run(
             for i in range(u.shape[0]):
                 u[i] = ctrl_u[r, i]
         t_prev = t[k]
+        t_prev_io[0] = t_prev
 
 
 # --------------------------------------------------------------------------------------------
@@ -620,8 +681,16 @@ def run(
     gates: dict[str, float] | None = None,
     t0: float | None = None,
     u0: Any = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    block_epochs: int | None = None,
 ) -> FilterResult:
     """Run the compiled grid filter over ``schedule`` (see the module docstring).
+
+    The kernel runs over blocks of consecutive epochs with its state (belief, support box,
+    held control, last epoch time) carried from one block to the next, so the result is
+    identical to the bit to one call over every epoch; between blocks control returns to
+    Python, so SIGINT raises :class:`KeyboardInterrupt` within about ``_BLOCK_S`` s, and
+    ``on_progress`` is called.
 
     Parameters
     ----------
@@ -639,6 +708,11 @@ def run(
         Prior time (s); the first epoch's time by default.
     u0 : array_like, optional
         Velocity held until the first control measurement (zeros if None).
+    on_progress : callable, optional
+        ``on_progress(epochs_done, epochs_total)`` after each block.
+    block_epochs : int, optional
+        Epochs per block; by default the block is sized to take about ``_BLOCK_S`` s of wall
+        time (starting at ``_FIRST_BLOCK`` epochs, at most doubling per block).
 
     Returns
     -------
@@ -723,53 +797,77 @@ def run(
     cov_p = np.empty((T, nd, nd))
     tr_innov, tr_S, tr_nis, tr_ll, tr_acc = update_buffers(schedule, mm)
     status = np.zeros(3, dtype=np.int64)
+    wbuf = np.empty(n_cells)
+    u = u_init.copy()
+    t_prev_io = np.array([t_start])
+    rscale = _rscale(schedule, U)
+    npar_buf = np.zeros((mm, NOISE_PARAMS))
+    R_buf = np.zeros((mm, mm))
     start = time.perf_counter()
-    _run(
-        lp,
-        A,
-        B,
-        lo,
-        hi,
-        nd,
-        shape3,
-        axes[0],
-        axes[1],
-        axes[2],
-        res,
-        float(filt.truncate),
-        int(spec.kind),
-        np.array(spec.params, dtype=np.float64),
-        u_init,
-        np.asarray(schedule.ctrl_row, dtype=np.int64),
-        ctrl_u,
-        t_sched,
-        t_start,
-        np.asarray(schedule.upd_ptr, dtype=np.int64),
-        np.asarray(schedule.upd_sensor, dtype=np.int64),
-        upd_z,
-        tab["s_kind"],
-        tab["s_par"],
-        tab["s_dim"],
-        tab["s_R"],
-        s_gate,
-        tab["n_kind"],
-        tab["n_par"],
-        tab["n_mean"],
-        hbuf,
-        llbuf,
-        np.empty(n_cells),
-        kbuf,
-        mean,
-        cov,
-        mean_p,
-        cov_p,
-        tr_innov,
-        tr_S,
-        tr_nis,
-        tr_ll,
-        tr_acc,
-        status,
-    )
+    k0 = 0
+    block = int(block_epochs) if block_epochs is not None else _FIRST_BLOCK
+    while k0 < T:
+        k1 = min(T, k0 + max(1, block))
+        w0 = time.perf_counter()
+        _run(
+            lp,
+            A,
+            B,
+            lo,
+            hi,
+            nd,
+            shape3,
+            axes[0],
+            axes[1],
+            axes[2],
+            res,
+            float(filt.truncate),
+            int(spec.kind),
+            np.array(spec.params, dtype=np.float64),
+            u,
+            np.asarray(schedule.ctrl_row, dtype=np.int64),
+            ctrl_u,
+            t_sched,
+            t_prev_io,
+            np.asarray(schedule.upd_ptr, dtype=np.int64),
+            np.asarray(schedule.upd_sensor, dtype=np.int64),
+            upd_z,
+            tab["s_kind"],
+            tab["s_par"],
+            tab["s_dim"],
+            tab["s_R"],
+            s_gate,
+            tab["n_kind"],
+            tab["n_par"],
+            tab["n_mean"],
+            hbuf,
+            llbuf,
+            wbuf,
+            kbuf,
+            mean,
+            cov,
+            mean_p,
+            cov_p,
+            tr_innov,
+            tr_S,
+            tr_nis,
+            tr_ll,
+            tr_acc,
+            status,
+            k0,
+            k1,
+            rscale,
+            npar_buf,
+            R_buf,
+        )
+        if status[0] != _OK:
+            break
+        if block_epochs is None:  # aim at ~_BLOCK_S of wall time per block
+            per = (time.perf_counter() - w0) / (k1 - k0)
+            block = int(min(max(1.0, 2.0 * block), _BLOCK_S / max(per, 1e-9)))
+        k0 = k1
+        if on_progress is not None:
+            on_progress(k0, T)
     runtime = time.perf_counter() - start
     if status[0] != _OK:
         _raise(status, schedule, names)
@@ -799,6 +897,30 @@ def run(
         runtime_s=runtime,
         events=events,
     )
+
+
+def _rscale(schedule: Any, U: int) -> Array:
+    """``schedule.upd_rscale`` (U,) as float64 (all ones where the schedule has none).
+
+    Raises
+    ------
+    DataError
+        If it has another shape or a value that is not finite and > 0.
+    """
+    rs = getattr(schedule, "upd_rscale", None)
+    if rs is None:
+        return np.ones(U)
+    a = np.ascontiguousarray(rs, dtype=np.float64)
+    if a.shape != (U,):
+        raise DataError(f"schedule.upd_rscale: expected shape ({U},), got {a.shape}")
+    bad = np.flatnonzero(~(np.isfinite(a) & (a > 0.0)))
+    if bad.size:
+        j = int(bad[0])
+        raise DataError(
+            f"stream position {int(schedule.upd_pos[j])}: per-measurement variance scale "
+            f"rscale={a[j]!r}; expected a finite value > 0"
+        )
+    return a
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
