@@ -158,53 +158,110 @@ def test_corrupt_folder_raises_data_error_naming_file_and_row(tmp_path) -> None:
         read_estimate(tmp_path / "nope")
 
 
-def _reference_csv_bytes(header, columns) -> bytes:
-    """The whole table as one csv.writer pass over per-cell strings (the former writer)."""
+def _awkward_floats(rng: np.random.Generator, k: int) -> np.ndarray:
+    """Doubles from random bit patterns (every exponent: subnormals, huge, tiny), the
+    extremes and signed zeros; NaN / inf where ``nis`` may hold them is added by the caller."""
+    bits = rng.integers(0, 2**64, size=k, dtype=np.uint64, endpoint=False)
+    v = bits.view(np.float64)
+    v = v[np.isfinite(v)]
+    special = [
+        0.0,
+        -0.0,
+        5e-324,
+        -5e-324,
+        2.2250738585072014e-308,
+        1.7976931348623157e308,
+        -1.7976931348623157e308,
+        0.1,
+        1 / 3,
+        1e15,
+        1e16,
+        1e-5,
+        1e-7,
+        100.0,
+        2.0**53 + 2,
+    ]
+    return np.concatenate(
+        [np.asarray(special), v, rng.standard_normal(k) * 10.0 ** rng.integers(-30, 30, k)]
+    )
+
+
+def _cells_by_python(path, delimiter=","):
+    """Every cell parsed by Python's ``float`` (an independent, correctly rounded parser)."""
     import csv
-    import io
 
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(list(header))
-    cols = []
-    for c in columns:
-        a = np.asarray(c)
-        if a.dtype == bool:
-            cols.append(["true" if v else "false" for v in a.tolist()])
-        else:
-            cols.append([repr(float(v)) for v in a.tolist()])
-    w.writerows(zip(*cols, strict=True))
-    return buf.getvalue().encode("utf-8")
+    with open(path, encoding="utf-8", newline="") as fh:
+        rows = list(csv.reader(fh, delimiter=delimiter))
+    return rows
 
 
-def _reference_tum_bytes(rows) -> bytes:
-    return "".join(" ".join(repr(float(v)) for v in r) + "\n" for r in rows.tolist()).encode()
-
-
-def test_chunked_writer_bytes_equal_the_one_pass_table(tmp_path, monkeypatch) -> None:
+def test_columnar_writer_round_trips_every_float_bit_for_bit(tmp_path, monkeypatch) -> None:
     import roboloc.io.estimate as mod
 
-    # a small chunk so the tables span several chunks, with a partial last one
-    monkeypatch.setattr(mod, "_CHUNK_ROWS", 7)
-    est = localize(small_log(T=4.0), RunConfig.load())
-    out = write_estimate(est, tmp_path / "est")
-    names, order = mod._estimate_columns(est)
-    pairs = mod._cov_names(len(est.state_names))
-    header = ["t", *names, *[f"P_{i}_{j}" for i, j in pairs]]
-    cols = [est.t, *[est.mean[:, i] for i in order], *[est.cov[:, i, j] for i, j in pairs]]
-    assert est.t.shape[0] % 7 != 0
-    assert (out / "estimate.csv").read_bytes() == _reference_csv_bytes(header, cols)
-    for s, tr in est.traces.items():
-        m = tr.innovation.shape[1]
-        hdr = ["t", *[f"innovation_{k}" for k in range(m)], "nis", "accepted"]
-        ref = _reference_csv_bytes(
-            hdr, [tr.t, *[tr.innovation[:, k] for k in range(m)], tr.nis, tr.accepted]
-        )
-        assert (out / innovation_filename(s)).read_bytes() == ref
-    assert (out / "trajectory.tum").read_bytes() == _reference_tum_bytes(tum_rows(est))
+    monkeypatch.setattr(mod, "_CHUNK_ROWS", 7)  # several chunks and a partial last one
+    rng = np.random.default_rng(11)
+    v = _awkward_floats(rng, 2000)
+    T = v.size
+    assert T % 7 != 0
+    w = rng.permutation(v)
+    nis = v.copy()
+    nis[::5] = np.nan
+    nis[1::17] = np.inf
+    nis[2::19] = -np.inf
+    acc = rng.random(T) < 0.5
+    hdr = ["t", "v", "w", "nis", "accepted"]
+    p = tmp_path / "t.csv"
+    mod._write_csv(p, hdr, [np.arange(T, dtype=float), v, w, nis, acc])
+    rows = _cells_by_python(p)
+    assert rows[0] == hdr and len(rows) == T + 1
+    got = {c: np.array([float(r[k]) for r in rows[1:]]) for k, c in enumerate(hdr[:-1])}
+    assert [r[-1] for r in rows[1:]] == ["true" if a else "false" for a in acc]
+    for c, want in (("v", v), ("w", w)):
+        np.testing.assert_array_equal(got[c].view(np.int64), want.view(np.int64))
+    fin = np.isfinite(nis)
+    np.testing.assert_array_equal(got["nis"][fin].view(np.int64), nis[fin].view(np.int64))
+    np.testing.assert_array_equal(np.isnan(got["nis"]), np.isnan(nis))
+    np.testing.assert_array_equal(got["nis"][~np.isnan(nis)], nis[~np.isnan(nis)])
+    # the typed reader and pandas read the same bits
+    back = mod._read_csv(p, hdr, bool_cols=("accepted",))
+    np.testing.assert_array_equal(back["v"].view(np.int64), v.view(np.int64))
+    np.testing.assert_array_equal(back["accepted"], acc)
+    np.testing.assert_array_equal(back["nis"], nis)
+    df = pd.read_csv(p)
+    np.testing.assert_array_equal(df["w"].to_numpy().view(np.int64), w.view(np.int64))
+    np.testing.assert_array_equal(df["nis"].to_numpy(), nis)
     # an empty table is the header alone
     mod._write_csv(tmp_path / "empty.csv", ["t", "ess"], [np.zeros(0), np.zeros(0)])
     assert (tmp_path / "empty.csv").read_bytes() == b"t,ess\n"
+    with pytest.raises(DataError, match="different lengths"):
+        mod._write_csv(tmp_path / "bad.csv", ["a", "b"], [np.zeros(2), np.zeros(3)])
+
+
+def test_estimate_files_read_back_exactly_by_pandas_and_evo(tmp_path, monkeypatch) -> None:
+    import roboloc.io.estimate as mod
+
+    monkeypatch.setattr(mod, "_CHUNK_ROWS", 7)
+    est = localize(small_log(T=4.0), RunConfig.load())
+    out = write_estimate(est, tmp_path / "est")
+    df = pd.read_csv(out / "estimate.csv")
+    assert df.shape[0] == est.t.shape[0] and est.t.shape[0] % 7 != 0
+    np.testing.assert_array_equal(df["t"].to_numpy(), est.t)
+    for i, name in enumerate(est.state_names):
+        np.testing.assert_array_equal(
+            df[name].to_numpy().view(np.int64), est.mean[:, i].view(np.int64)
+        )
+    for s, tr in est.traces.items():
+        d = pd.read_csv(out / innovation_filename(s))
+        np.testing.assert_array_equal(d["innovation_0"].to_numpy(), tr.innovation[:, 0])
+        np.testing.assert_array_equal(d["nis"].to_numpy(), tr.nis)
+        np.testing.assert_array_equal(d["accepted"].to_numpy(), tr.accepted)
+    rows = tum_rows(est)
+    text = [[float(c) for c in r] for r in _cells_by_python(out / "trajectory.tum", " ")]
+    np.testing.assert_array_equal(np.asarray(text).view(np.int64), rows.view(np.int64))
+    evo_io = pytest.importorskip("evo.tools.file_interface")
+    traj = evo_io.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    np.testing.assert_array_equal(traj.timestamps, rows[:, 0])
+    np.testing.assert_array_equal(traj.positions_xyz, rows[:, 1:4])
 
 
 def test_fast_read_equals_the_checked_cell_loop(tmp_path, monkeypatch) -> None:
@@ -242,7 +299,7 @@ def test_read_moments_equal_an_independent_parse_and_follow_the_csv(tmp_path) ->
     is what comes back, not result.npz's number."""
     est = localize(small_log(), RunConfig.load())
     out = write_estimate(est, tmp_path / "est")
-    df = pd.read_csv(out / "estimate.csv", float_precision="round_trip")
+    df = pd.read_csv(out / "estimate.csv")
     back = read_estimate(out)
     n = len(est.state_names)
     for i, name in enumerate(est.state_names):

@@ -1053,3 +1053,48 @@ def _without_odometry(ctx, log):  # type: ignore[no-untyped-def]
 
     tables = {k: v for k, v in log.tables.items() if k != "odometry"}
     return dataclasses.replace(ctx, log=dataclasses.replace(log, tables=tables))
+
+
+def test_on_progress_reaches_run_filter_and_results_do_not_change(monkeypatch) -> None:
+    """localize(on_progress=...) hands the callback to run_filter when it takes the keyword
+    (and not otherwise); the result is the run without a callback, bit for bit."""
+    import importlib
+    import inspect
+
+    loc = importlib.import_module("roboloc.pipeline.localize")
+
+    log = range_log(3)
+    cfg = exact({"filter": "ekf"})
+    plain = localize(log, cfg)
+    real = loc.run_filter
+    seen: list[tuple[int, int]] = []
+    if "on_progress" in inspect.signature(real).parameters:
+        # the engine reports itself: calls non-decreasing, ending at the total
+        est = localize(log, cfg, on_progress=lambda d, n: seen.append((d, n)))
+        np.testing.assert_array_equal(est.mean, plain.mean)
+        if seen:
+            assert [d for d, _ in seen] == sorted(d for d, _ in seen)
+            assert seen[-1][0] == seen[-1][1]
+        seen.clear()
+    got: dict[str, object] = {}
+
+    def with_progress(*args, on_progress=None, **kwargs):  # a run_filter that reports
+        got["cb"] = on_progress
+        res = real(*args, **{k: v for k, v in kwargs.items() if k != "on_progress"})
+        if on_progress is not None:
+            on_progress(len(res.t), len(res.t))
+        return res
+
+    monkeypatch.setattr(loc, "run_filter", with_progress)
+    est = localize(log, cfg, on_progress=lambda d, n: seen.append((d, n)))
+    assert callable(got["cb"]) and seen == [(len(plain.t), len(plain.t))]
+    np.testing.assert_array_equal(est.mean, plain.mean)
+    np.testing.assert_array_equal(est.cov, plain.cov)
+
+    def without(*args, **kwargs):  # an older run_filter: no keyword, no reports, no error
+        assert "on_progress" not in kwargs
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loc, "run_filter", without)
+    est = localize(log, cfg, on_progress=lambda d, n: seen.append((d, n)))
+    np.testing.assert_array_equal(est.mean, plain.mean)

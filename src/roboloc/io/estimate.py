@@ -10,12 +10,14 @@ families, prior; :mod:`roboloc.io.modelspec`), the measurement stream and the
 ``stream.npz``, ``run.toml``, ``trajectory.tum``; format in ``docs/run.md``)
 atomically through :func:`~roboloc.io.atomic.atomic_directory`; :func:`read_estimate` reads it
 back and validates it (:class:`~roboloc.errors.DataError` naming the file and row).
-Floats are written with Python's shortest round-trip ``repr``, so a read-back is bit-exact.
+Floats are written column by column (Arrow's CSV writer) in their shortest round-trip text, so
+a read-back is bit-exact.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import math
 import re
@@ -202,14 +204,7 @@ def write_tum(estimate: Estimate, path: str | Path) -> Path:
     """
     p = Path(path)
     rows = tum_rows(estimate)
-    with p.open("w", encoding="utf-8", newline="") as fh:
-        for lo in range(0, rows.shape[0], _CHUNK_ROWS):
-            fh.write(
-                "".join(
-                    " ".join(repr(float(v)) for v in r) + "\n"
-                    for r in rows[lo : lo + _CHUNK_ROWS].tolist()
-                )
-            )
+    _write_table(p, None, [rows[:, k] for k in range(rows.shape[1])], " ")
     return p
 
 
@@ -253,35 +248,63 @@ def innovation_filename(sensor: str) -> str:
     return "innovations_" + _SAFE.sub("_", sensor.replace("/", ".")) + ".csv"
 
 
-_CHUNK_ROWS = 2048
-"""Rows formatted at a time by :func:`_write_csv` (bounds the writer's string memory)."""
+_CHUNK_ROWS = 65536
+"""Rows converted and written at a time by :func:`_write_csv` / :func:`write_tum` (bounds the
+writer's memory to a few MB whatever the table's length)."""
 
 
-def _cells(a: np.ndarray) -> list[str]:
-    """One column's cells: ``true`` / ``false`` for bool, else the shortest round-trip repr."""
-    if a.dtype == bool:
-        return ["true" if v else "false" for v in a.tolist()]
-    return [repr(float(v)) for v in a.tolist()]
+def _write_table(
+    path: Path, header: Sequence[str] | None, columns: Sequence[Any], delimiter: str = ","
+) -> None:
+    """Write equal-length columns as a text table, ``_CHUNK_ROWS`` rows at a time.
 
-
-def _write_csv(path: Path, header: Sequence[str], columns: Sequence[Any]) -> None:
-    """Write a CSV table (header row, then one row per entry of the equal-length columns).
-
-    Cells are ``repr(float(v))`` (bool columns ``true`` / ``false``), rows end in a line feed; the
-    rows are formatted and written :data:`_CHUNK_ROWS` at a time straight to the file, so
-    memory does not grow with the table (the bytes are those of one ``csv.writer`` pass).
+    The header row (if any) is written by :mod:`csv` (quoted only where a name needs it);
+    the cells by Arrow's columnar CSV writer: floats in the shortest text that parses back to
+    the same double (``0.1``, ``-0``, ``5e-324``, ``1e+300``, ``nan``, ``inf``), bools as
+    ``true`` / ``false``, rows ending in a line feed.
     """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
     cols = [np.asarray(c) for c in columns]
     lengths = {int(c.shape[0]) for c in cols}
     if len(lengths) > 1:
         raise DataError(f"{path.name}: columns of different lengths {sorted(lengths)}")
     T = lengths.pop() if lengths else 0
-    with path.open("w", encoding="utf-8", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(list(header))
-        for lo in range(0, T, _CHUNK_ROWS):
-            hi = min(lo + _CHUNK_ROWS, T)
-            w.writerows(zip(*[_cells(c[lo:hi]) for c in cols], strict=True))
+    types = [pa.bool_() if c.dtype == bool else pa.float64() for c in cols]
+    schema = pa.schema([pa.field(f"c{k}", ty) for k, ty in enumerate(types)])
+    opts = pacsv.WriteOptions(
+        include_header=False, delimiter=delimiter, quoting_style="none", batch_size=_CHUNK_ROWS
+    )
+    with path.open("wb") as fh:
+        if header is not None:
+            buf = io.StringIO()
+            csv.writer(buf, lineterminator="\n", delimiter=delimiter).writerow(list(header))
+            fh.write(buf.getvalue().encode("utf-8"))
+        if T == 0 or not cols:
+            return
+        with pacsv.CSVWriter(fh, schema, write_options=opts) as w:
+            for lo in range(0, T, _CHUNK_ROWS):
+                hi = min(lo + _CHUNK_ROWS, T)
+                arrays = [
+                    pa.array(
+                        np.ascontiguousarray(
+                            c[lo:hi], dtype=bool if ty == pa.bool_() else np.float64
+                        )
+                    )
+                    for c, ty in zip(cols, types, strict=True)
+                ]
+                w.write_batch(pa.record_batch(arrays, schema=schema))
+
+
+def _write_csv(path: Path, header: Sequence[str], columns: Sequence[Any]) -> None:
+    """Write a CSV table (header row, then one row per entry of the equal-length columns).
+
+    Floats are written in their shortest round-trip text (read back bit for bit by
+    :func:`_read_csv`, pandas' ``float_precision="round_trip"`` and Python's ``float``), bool
+    columns as ``true`` / ``false``; see :func:`_write_table`.
+    """
+    _write_table(path, header, columns, ",")
 
 
 def _estimate_columns(estimate: Estimate) -> tuple[list[str], list[int]]:
@@ -554,7 +577,7 @@ def read_estimate(path: str | Path) -> Estimate:
     Returns
     -------
     Estimate
-        Bit-exact copy of the written estimate (floats round-trip through ``repr``).
+        Bit-exact copy of the written estimate (floats are written in shortest round-trip text).
 
     Raises
     ------

@@ -11,11 +11,12 @@ resolved model and noise as data; :func:`run_from_cli` is the whole ``roboloc ru
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 import math
 import numbers
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -64,6 +65,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
+ProgressFn = Callable[[int, int], None]
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,12 +367,30 @@ def build_run(log: Log, config: RunConfig) -> tuple[StateSpaceModel, Gaussian, S
     return p.model, p.prior, p.stream, p.filt
 
 
-def run_plan(plan: RunPlan) -> Any:
-    """``run_filter`` over a plan with its seed, NaN policy, gates, t0 / u0 and backend."""
+def _accepts(fn: Any, name: str) -> bool:
+    """Whether ``fn`` names the keyword ``name`` in its signature."""
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # pragma: no cover - builtins
+        return False
+
+
+def run_plan(plan: RunPlan, *, on_progress: ProgressFn | None = None) -> Any:
+    """``run_filter`` over a plan with its seed, NaN policy, gates, t0 / u0 and backend.
+
+    ``on_progress(epochs_done, epochs_total)`` is passed through to ``run_filter`` (which
+    calls it between the compiled backends' blocks of epochs) when it accepts the keyword;
+    an older ``run_filter`` without it runs the plan without progress reports.
+    """
     cfg = plan.config
     # keep="predicted": evaluate's error split reads the predicted moments; the cross
     # covariances (RTS smoothing only) are not kept, which saves a (T, n, n) stack.
     kw: dict[str, Any] = {"backend": cfg.backend, "keep": "predicted"}
+    if on_progress is not None:
+        if _accepts(run_filter, "on_progress"):
+            kw["on_progress"] = on_progress
+        else:
+            logger.debug("run_filter takes no on_progress; the run reports no progress")
     return run_filter(
         plan.filt,
         plan.model,
@@ -418,6 +438,7 @@ def localize(
     config: RunConfig | None = None,
     *,
     noise_model: NoiseModel | None = None,
+    on_progress: ProgressFn | None = None,
 ) -> Estimate:
     """Run the configured filter over a log.
 
@@ -429,6 +450,10 @@ def localize(
         Defaults to :meth:`RunConfig.load` () (the packaged defaults: EKF over every sensor).
     noise_model : NoiseModel, optional
         A noise model object used instead of ``config.noise_file``.
+    on_progress : callable(done, total), optional
+        Called with ``(epochs_done, epochs_total)`` as the run advances (passed through to
+        :func:`~roboloc.filters.run.run_filter`; the compiled backends report after each
+        block of epochs). It must not raise.
 
     Returns
     -------
@@ -449,7 +474,7 @@ def localize(
         plan = dataclasses.replace(plan, build_context=None)
         del log
         release_free_memory()
-    res = run_plan(plan)
+    res = run_plan(plan, on_progress=on_progress)
     backend = str(getattr(res, "backend", "reference"))
     reason = str(getattr(res, "backend_reason", "") or "")
     resolved = {**plan.resolved, "build_s": build_s, "backend": backend}
@@ -488,6 +513,7 @@ def run_from_cli(
     backend: str | None = None,
     dims: int | None = None,
     gate: float | None = None,
+    on_progress: ProgressFn | None = None,
 ) -> Path:
     """``roboloc run``: load the config (flags override the file), localize, write the folder.
 
@@ -516,6 +542,8 @@ def run_from_cli(
     gate : float, optional
         ``--gate P``: the chi-square gate probability of every measurement kind
         (``sensor.<kind>.gate_prob``; 1 = no gate).
+    on_progress : callable(done, total), optional
+        The run's progress (:func:`localize`), e.g. ``roboloc.cli._common.progress``'s.
 
     Returns
     -------
@@ -539,5 +567,5 @@ def run_from_cli(
     if target.exists() and not overwrite:
         raise ConfigError(f"{target}: already exists; pass overwrite=True (--overwrite) to replace")
     check_output_folder(target, what="--out")  # before the run, not after it
-    est = localize(log_dir, cfg)
+    est = localize(log_dir, cfg, on_progress=on_progress)
     return write_estimate(est, target, overwrite=overwrite)
