@@ -13,6 +13,13 @@ attitude injection ``R <- R Exp(dtheta)`` and the reset ``P <- G P G^T`` with
 ``G = blockdiag(I, I - [dtheta / 2]x, I)`` (Sola 2017, eqs. 282-287), with the same SO(3)
 branches (small-angle series, the quaternion route of ``Log`` near a half turn).
 
+It runs a block of epochs ``[k_lo, k_hi)`` per call, the filter state carried in the caller's
+arrays ``m``, ``P``, ``u`` (6,), ``tp`` (1,) (time of the last epoch done) and ``ustate``
+(2,) = (a control is held, its length), so consecutive blocks equal one call bit for bit
+(as the kernels of :mod:`roboloc.filters.backends._gaussian_kernels`); each update goes
+through the one :func:`~roboloc.filters.backends._gaussian_update.kalman_update` (Joseph form,
+noise scaled by ``upd_rscale``).
+
 ``status = (code, index, epoch)``: 1 = innovation covariance not positive definite (S in
 ``fail_S``, index = update), 2 = non-finite update (index = update), 3 = a prediction without a
 control (index unused), 4 = a control of the wrong length (index = its length).
@@ -25,13 +32,17 @@ import math
 import numpy as np
 from numba import njit
 
-from roboloc.filters.backends._gaussian_kernels import _guarded_chol, _needs_repair, _repair_P
-from roboloc.models._blocks import LOG_2PI, cho_solve_vec, sensor_H, sensor_h
+from roboloc.filters.backends._gaussian_update import (
+    end_epoch,
+    linearized_moments,
+    scheduled_update,
+    sym,
+    update_workspace,
+)
+from roboloc.models._blocks import sensor_H, sensor_h
 
 __all__: list[str] = []
 
-S_NOT_PD = 1
-NOT_FINITE = 2
 NO_CONTROL = 3
 BAD_CONTROL = 4
 
@@ -323,15 +334,6 @@ def _tdoa(sp, x, zhat_H):
 
 
 @njit(cache=True, nogil=True)
-def _sym(A: np.ndarray, n: int) -> None:
-    for i in range(n):
-        for j in range(i + 1, n):
-            a = 0.5 * (A[i, j] + A[j, i])
-            A[i, j] = a
-            A[j, i] = a
-
-
-@njit(cache=True, nogil=True)
 def _f_pattern(n):
     """Column indices ``fcol[i, :fcnt[i]]`` of the structural non-zeros of row i of the
     error-state F (:func:`_predict`): p <- (p, v, theta, b_a, b_g), v <- (v, theta, b_a, b_g),
@@ -369,14 +371,17 @@ def run_eskf(
     upd_ptr,
     upd_sensor,
     upd_z,
+    upd_rscale,
     ctrl_row,
     ctrl_u,
     ctrl_dim,
-    t0,
-    has_u0,
-    u0,
-    m0,
-    P0,
+    k_lo,
+    k_hi,
+    m,
+    P,
+    u,
+    tp,
+    ustate,
     mean,
     cov,
     mean_p,
@@ -392,36 +397,30 @@ def run_eskf(
     status,
     fail_S,
 ):
-    """ErrorStateEKF over the schedule; outputs filled in place (module docstring)."""
-    n = m0.shape[0]
-    T = t.shape[0]
-    m = m0.copy()
-    P = P0.copy()
-    u = np.zeros(6)
-    have_u = has_u0
-    u_len = u0.shape[0]
-    for i in range(min(u_len, 6)):
-        u[i] = u0[i]
+    """ErrorStateEKF over epochs [k_lo, k_hi); state and outputs in place (module
+    docstring)."""
+    n = m.shape[0]
+    have_u = ustate[0] != 0
+    u_len = ustate[1]
     F = np.empty((n, n))
     Q = np.empty((n, n))
     C = np.empty((n, n))
-    A = np.empty((n, n))
     mn = np.empty(n)
+    dx = np.empty(n)
     mm = upd_z.shape[1]
+    ws = update_workspace(n, mm)
     zH = np.empty(n + 1)
     zhat = np.empty(mm)
     y = np.empty(mm)
     H = np.zeros((mm, n))
     PHt = np.empty((n, mm))
-    AHt = np.empty((n, mm))
-    KR = np.empty((n, mm))
-    K = np.empty((n, mm))
+    Szz = np.empty((mm, mm))
     S = np.empty((mm, mm))
-    L = np.zeros((mm, mm))
-    Sj = np.empty((mm, mm))
+    # noise tables: R, no Student-t update on this backend (Rinv not read), gates
+    nS = sR.shape[0]
+    tables = (sR, np.zeros_like(sR), np.full(nS, np.inf), np.zeros(nS, dtype=np.int64), gate)
+    traces = (innov, S_out, nis_out, ll_out, acc_out, jit_out)
     Lp = np.zeros((n, n))
-    w = np.empty(mm)
-    wk = np.empty(mm)
     prow = np.empty(sp.shape[1])
     G = np.empty((3, 3))
     E = np.empty((3, 3))
@@ -430,8 +429,8 @@ def run_eskf(
     phi = np.empty(3)
     GP = np.empty((3, n))
     fcol, fcnt = _f_pattern(n)
-    t_prev = t0
-    for k in range(T):
+    t_prev = tp[0]
+    for k in range(k_lo, k_hi):
         dt = t[k] - t_prev
         if dt > 0.0:
             if not have_u:
@@ -457,7 +456,7 @@ def run_eskf(
                         p = fcol[i, q]
                         s += F[i, p] * C[p, j]
                     P[i, j] = s + Q[i, j]
-            _sym(P, n)
+            sym(P, n)
             for i in range(n):
                 m[i] = mn[i]
                 for j in range(n):
@@ -481,101 +480,26 @@ def run_eskf(
                 sensor_H(skind[s_], prow, m, H)
             for i in range(ms):
                 y[i] = upd_z[jj, i] - zhat[i]
-            # PHt = P H^T (n, ms), S = H P H^T + R (ms, ms)
-            for i in range(n):
-                for j in range(ms):
-                    s = 0.0
-                    for p in range(n):
-                        s += P[i, p] * H[j, p]
-                    PHt[i, j] = s
-            for i in range(ms):
-                for j in range(ms):
-                    s = 0.0
-                    for p in range(n):
-                        s += H[i, p] * PHt[p, j]
-                    S[i, j] = s + sR[s_, i, j]
-            _sym(S, ms)
-            for i in range(ms):
-                innov[jj, i] = y[i]
-                for j in range(ms):
-                    S_out[jj, i, j] = S[i, j]
-            jit = _guarded_chol(S, L, Sj, ms)  # jitter added to R (roboloc.filters.robust)
-            if jit < 0.0:
-                for i in range(ms):
-                    for j in range(ms):
-                        fail_S[i, j] = S[i, j]
-                status[0], status[1], status[2] = S_NOT_PD, jj, k
-                return
-            jit_out[jj] = jit
-            cho_solve_vec(L, y, w, ms)
-            nis = 0.0
-            logdet = 0.0
-            for i in range(ms):
-                nis += y[i] * w[i]
-                logdet += math.log(L[i, i])
-            nis_out[jj] = nis
-            ll_out[jj] = -0.5 * (nis + 2.0 * logdet + ms * LOG_2PI)
-            if nis > gate[s_]:
-                acc_out[jj] = False
-                continue
-            acc_out[jj] = True
-            for i in range(n):  # K = P H^T S^-1, row by row
-                for j in range(ms):
-                    wk[j] = PHt[i, j]
-                cho_solve_vec(L, wk, w, ms)
-                for j in range(ms):
-                    K[i, j] = w[j]
-            # Joseph form in O(n^2 m): A = (I - K H) P = P - K (P H^T)^T,
-            # P' = A - (A H^T) K^T + K R K^T
-            for i in range(n):
-                for j in range(n):
-                    s = P[i, j]
-                    for p in range(ms):
-                        s -= K[i, p] * PHt[j, p]
-                    A[i, j] = s
-            for i in range(n):
-                for j in range(ms):
-                    s = 0.0
-                    for p in range(n):
-                        s += A[i, p] * H[j, p]
-                    AHt[i, j] = s
-                    r = K[i, j] * jit
-                    for p in range(ms):
-                        r += K[i, p] * sR[s_, p, j]
-                    KR[i, j] = r
-            for i in range(n):
-                for j in range(n):
-                    s = A[i, j]
-                    for p in range(ms):
-                        s += (KR[i, p] - AHt[i, p]) * K[j, p]
-                    P[i, j] = s
-            _sym(P, n)
-            # dx = K y; finite check of dx and P (the reference's _check_posterior)
-            ok = True
-            for i in range(n):
-                s = 0.0
-                for j in range(ms):
-                    s += K[i, j] * y[j]
-                mn[i] = s
-                if not math.isfinite(s):
-                    ok = False
-                for j in range(n):
-                    if not math.isfinite(P[i, j]):
-                        ok = False
+            linearized_moments(P, H, ms, PHt, Szz)
+            ok, acc = scheduled_update(
+                jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, False, ws, S,
+                dx, traces, status, fail_S,
+            )  # fmt: skip
             if not ok:
-                status[0], status[1], status[2] = NOT_FINITE, jj, k
                 return
+            if not acc:
+                continue
             # injection: additive, attitude R <- R Exp(dtheta)
             _exp(m[6], m[7], m[8], E)
-            _exp(mn[6], mn[7], mn[8], Ed)
+            _exp(dx[6], dx[7], dx[8], Ed)
             _mm3(E, Ed, RE)
             _log(RE, phi)
             for i in range(n):
-                m[i] = m[i] + mn[i]
+                m[i] = m[i] + dx[i]
             for i in range(3):
                 m[6 + i] = phi[i]
             # reset P <- G P G^T, G = I - [dtheta / 2]x on the attitude block
-            _skew(0.5 * mn[6], 0.5 * mn[7], 0.5 * mn[8], G)
+            _skew(0.5 * dx[6], 0.5 * dx[7], 0.5 * dx[8], G)
             for i in range(3):
                 for j in range(3):
                     G[i, j] = (1.0 if i == j else 0.0) - G[i, j]
@@ -597,13 +521,8 @@ def run_eskf(
             for i in range(n):
                 for j in range(3):
                     P[i, 6 + j] = GP[j, i]
-            _sym(P, n)
-        if _needs_repair(P, Lp, n) and _repair_P(P, n):
-            rep_out[k] = True
-        for i in range(n):
-            mean[k, i] = m[i]
-            for j in range(n):
-                cov[k, i, j] = P[i, j]
+            sym(P, n)
+        end_epoch(k, m, P, Lp, mean, cov, rep_out)
         row = ctrl_row[k]
         if row >= 0:
             have_u = True
@@ -611,3 +530,6 @@ def run_eskf(
             for i in range(min(u_len, 6)):
                 u[i] = ctrl_u[row, i]
         t_prev = t[k]
+    tp[0] = t_prev
+    ustate[0] = 1 if have_u else 0
+    ustate[1] = u_len

@@ -11,11 +11,15 @@ form (``compiled_spec()``, :mod:`roboloc.models._spec`: e.g. a
 :mod:`roboloc.models._blocks`) and no residual function, with a Gaussian prior of the model's
 dimension; anything else gets the reason naming the piece. These are the models the
 ``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
-the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` in
-one compiled loop (:mod:`roboloc.filters.backends._eskf_kernels`) and returns the same
+the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` with
+the compiled loop of :mod:`roboloc.filters.backends._eskf_kernels`, in blocks of epochs with
+the state carried between them (as the Gaussian backend,
+:func:`~roboloc.filters.backends.gaussian.run_blocks`), and returns the same
 :class:`~roboloc.core.result.FilterResult` as the reference path, to round-off: the EKF
 prediction (nominal mean through ``f``, P' = F P F^T + Q on the local attitude error, eq. 27
-generalised), the Joseph-form update of the error state (eq. 18, 23, 24 generalised), the
+generalised), the Joseph-form update of the error state (eq. 18, 23, 24 generalised; the one
+:func:`~roboloc.filters.backends._gaussian_update.kalman_update`, noise scaled per measurement by
+``schedule.upd_rscale``), the
 multiplicative attitude injection and the covariance reset (Sola 2017, eqs. 282-287), the same
 gating, traces and cross covariances P F^T. A numerical failure raises
 :class:`~roboloc.errors.NumericalError` with the reference's text, prefixed with the stream
@@ -33,6 +37,7 @@ difference of ``R`` by ~``1 / (pi - |phi|)^2`` (up to ~1e6 at the band edge), so
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -40,12 +45,17 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
+from roboloc.core.schedule import Schedule
 from roboloc.errors import ModelError, RobolocError, ShapeError
-from roboloc.filters.backends.gaussian import _kernel_error
+from roboloc.filters.backends.gaussian import (
+    _Buffers,
+    finish,
+    initial_state,
+    run_blocks,
+    update_rscale,
+)
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.kalman import _as_gaussian
-from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D
 
 __all__ = ["handles", "run", "supports"]
@@ -164,16 +174,20 @@ def run(
     gates: dict[str, float] | None = None,
     t0: float,
     u0: Array | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    block: int | None = None,
 ) -> FilterResult:
-    """Run the :class:`ErrorStateEKF` ``filt`` over ``schedule`` in one compiled loop.
+    """Run the :class:`ErrorStateEKF` ``filt`` over ``schedule`` in compiled blocks of epochs.
 
     Parameters are those of the backend interface (:mod:`roboloc.filters.backends`);
-    ``rng`` is unused (the filter is deterministic).
+    ``rng`` is unused (the filter is deterministic). ``on_progress(epochs done, total)`` is
+    called after each block; ``block`` fixes the epochs per kernel call (the result does not
+    depend on it, bit for bit; :func:`~roboloc.filters.backends.gaussian.run_blocks`). Each
+    update's noise is scaled by the schedule's ``upd_rscale``.
     """
     from roboloc.filters.backends import _eskf_kernels as ek
 
     motion = model.motion
-    g = _as_gaussian(prior, "prior")
     sched = schedule
     n = int(motion.dim)
     names = sched.sensor_names
@@ -183,13 +197,14 @@ def run(
     for i, nm in enumerate(names):
         if gates and nm in gates:
             gate[i] = float(gates[nm])
+    u = np.zeros(6)
+    ustate = np.zeros(2, dtype=np.int64)  # (a control is held, its length)
     if u0 is not None:
         u0a = np.asarray(u0, dtype=np.float64)
         if u0a.ndim != 1:
             raise ShapeError(f"u: expected [f_b (3), omega_b (3)] of shape (6,), got {u0a.shape}")
-        u0_ = np.ascontiguousarray(u0a)
-    else:
-        u0_ = np.zeros(0)
+        ustate[:] = (1, u0a.shape[0])
+        u[: min(6, u0a.shape[0])] = u0a[:6]
     C = int(sched.ctrl_u.shape[0])
     ctrl_u = np.zeros((max(C, 1), 6))
     if C:
@@ -207,61 +222,25 @@ def run(
         ],
         dtype=np.float64,
     )
-    T = sched.n_epochs
-    mean = np.empty((T, n))
-    cov = np.empty((T, n, n))
-    mean_p = np.empty((T, n))
-    cov_p = np.empty((T, n, n))
-    cross = np.full((T, n, n), np.nan)
-    innov, S_out, nis, ll, acc = update_buffers(sched, mm)
-    jit = np.zeros(acc.shape[0])
-    rep = np.zeros(T, dtype=np.bool_)
-    P_start, rep0 = repair_covariance(np.asarray(g.cov, dtype=np.float64))
-    status = np.zeros(3, dtype=np.int64)
-    fail_S = np.zeros((mm, mm))
+    buf = _Buffers.allocate(sched, n, mm)
+    m, P, rep0 = initial_state(prior)
+    tp = np.array([float(t0)])
+    upd_z = np.ascontiguousarray(sched.upd_z)
+    rscale = update_rscale(sched)
+    outs = buf.arrays()
     start = time.perf_counter()
-    ek.run_eskf(
-        mp,
-        bool(motion.bias),
-        skind,
-        sp,
-        sdim,
-        sR,
-        gate,
-        sched.t,
-        sched.upd_ptr,
-        sched.upd_sensor,
-        np.ascontiguousarray(sched.upd_z),
-        sched.ctrl_row,
-        ctrl_u,
-        ctrl_dim,
-        float(t0),
-        u0 is not None,
-        u0_,
-        np.ascontiguousarray(g.mean, dtype=np.float64),
-        np.ascontiguousarray(P_start),
-        mean,
-        cov,
-        mean_p,
-        cov_p,
-        cross,
-        innov,
-        S_out,
-        nis,
-        ll,
-        acc,
-        jit,
-        rep,
-        status,
-        fail_S,
-    )
-    code = int(status[0])
-    if code in (ek.S_NOT_PD, ek.NOT_FINITE):
-        j, k = int(status[1]), int(status[2])
-        md = int(sdim[sched.upd_sensor[j]])
-        raise numerical_error_at(sched, k, j, _kernel_error(code, fail_S[:md, :md]))
+
+    def step(k_lo: int, k_hi: int) -> None:
+        ek.run_eskf(
+            mp, bool(motion.bias), skind, sp, sdim, sR, gate, sched.t, sched.upd_ptr,
+            sched.upd_sensor, upd_z, rscale, sched.ctrl_row, ctrl_u, ctrl_dim,
+            k_lo, k_hi, m, P, u, tp, ustate, *outs,
+        )  # fmt: skip
+
+    run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
+    code = int(buf.status[0])
     if code in (ek.NO_CONTROL, ek.BAD_CONTROL):
-        k = int(status[2])
+        k = int(buf.status[2])
         t_prev = float(t0) if k == 0 else float(sched.t[k - 1])
         dt = float(sched.t[k]) - t_prev
         if code == ek.NO_CONTROL:
@@ -270,22 +249,6 @@ def run(
                 f"over dt={dt!r} s; pass u0 to run_filter or start the stream with a control"
             )
         raise ShapeError(
-            f"u: expected [f_b (3), omega_b (3)] of shape (6,), got ({int(status[1])},)"
+            f"u: expected [f_b (3), omega_b (3)] of shape (6,), got ({int(buf.status[1])},)"
         )
-    traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
-    runtime = time.perf_counter() - start
-    if T:
-        rep[0] |= rep0
-    return FilterResult(
-        t=sched.t.copy(),
-        mean=mean,
-        cov=cov,
-        mean_pred=mean_p,
-        cov_pred=cov_p,
-        cross=cross,
-        traces=traces,
-        n_skipped=dict(sched.n_skipped),
-        filter_name=type(filt).__name__,
-        runtime_s=runtime,
-        events=numerical_events(sched, jit, rep),
-    )
+    return finish(filt, sched, buf, sdim, rep0, start)

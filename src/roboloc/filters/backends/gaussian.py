@@ -1,23 +1,32 @@
-"""The compiled Gaussian backend: KF, EKF and UKF over the one schedule in one numba call.
+"""The compiled Gaussian backend: KF, EKF and UKF over the one schedule in compiled blocks.
 
 :func:`supports` accepts a :class:`~roboloc.filters.kalman.KalmanFilter`,
 :class:`~roboloc.filters.ekf.ExtendedKalmanFilter` (analytic Jacobians) or
 :class:`~roboloc.filters.ukf.UnscentedKalmanFilter` whose motion model and every sensor model
 have a compiled form (``compiled_spec()``, :mod:`roboloc.models._spec`), with a Gaussian prior
 of the model's dimension. :func:`run` then walks the whole
-:class:`~roboloc.core.schedule.Schedule` in one compiled loop
-(:mod:`roboloc.filters.backends._gaussian_kernels`) and returns the same
-:class:`~roboloc.core.result.FilterResult` as the reference path, to round-off: the same
-predictions (eq. 25/27 generalised; sigma-point form for the UKF), the Joseph-form update of
-the KF/EKF (eq. 18, 23, 24 generalised) and P' = P - K S K^T for the UKF, the same gating,
-angle wrapping, traces and RTS cross covariances. A numerical failure raises
-:class:`~roboloc.errors.NumericalError` with the reference's text, prefixed with the stream
-position of the measurement.
+:class:`~roboloc.core.schedule.Schedule` with the compiled loops of
+:mod:`roboloc.filters.backends._gaussian_kernels`, block of epochs by block of epochs
+(:func:`run_blocks`: the filter state is carried between blocks, so the result does not depend
+on the blocks, bit for bit; Python runs between blocks, so Ctrl-C interrupts a long run and
+``on_progress`` reports it), and returns the same :class:`~roboloc.core.result.FilterResult`
+as the reference path, to round-off: the same predictions (eq. 25/27 generalised; sigma-point
+form for the UKF), the one measurement update
+(:func:`~roboloc.filters.backends._gaussian_update.kalman_update`: Joseph form for the KF/EKF,
+eq. 18, 23, 24 generalised, P' = P - K S K^T for the UKF), the same gating, Student-t
+updates, per-measurement noise scale (``schedule.upd_rscale``), angle wrapping, traces and RTS
+cross covariances. A numerical failure raises :class:`~roboloc.errors.NumericalError` with the
+reference's text, prefixed with the stream position of the measurement.
+
+:func:`run_blocks`, :func:`finish`, :func:`initial_state` and :func:`update_rscale` are the
+result-assembly glue shared with the error-state backend (:mod:`roboloc.filters.backends.eskf`).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -26,13 +35,23 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
 from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
-from roboloc.errors import RobolocError, ShapeError
+from roboloc.errors import ConfigError, RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import numerical_events, repair_covariance
 from roboloc.filters.ukf import UnscentedKalmanFilter
 
-__all__ = ["handles", "model_specs", "run", "supports"]
+__all__ = [
+    "BLOCK_SECONDS",
+    "finish",
+    "handles",
+    "initial_state",
+    "model_specs",
+    "run",
+    "run_blocks",
+    "supports",
+    "update_rscale",
+]
 
 Array = NDArray[np.float64]
 
@@ -122,6 +141,154 @@ def _controls(ms: Any, sched: Schedule, u0: Array | None) -> tuple[int, Array, A
     return k, cu, (np.zeros(0) if u0 is None else np.ascontiguousarray(u0, dtype=np.float64))
 
 
+@dataclass(frozen=True)
+class _Buffers:
+    """The output arrays a Gaussian kernel fills in place, in the kernels' argument order."""
+
+    mean: Array
+    cov: Array
+    mean_p: Array
+    cov_p: Array
+    cross: Array
+    innov: Array
+    S: Array
+    nis: Array
+    ll: Array
+    acc: NDArray[np.bool_]
+    jit: Array
+    rep: NDArray[np.bool_]
+    status: NDArray[np.int64]
+    fail_S: Array
+
+    @classmethod
+    def allocate(
+        cls, sched: Schedule, n: int, mm: int, keep_pred: bool = True, keep_cross: bool = True
+    ) -> _Buffers:
+        """Zeroed / empty outputs for ``sched``; a stack not kept gets 0 rows."""
+        T = sched.n_epochs
+        Tp, Tc = (T if keep_pred else 0), (T if keep_cross else 0)
+        innov, S_out, nis, ll, acc = update_buffers(sched, mm)
+        return cls(
+            mean=np.empty((T, n)),
+            cov=np.empty((T, n, n)),
+            mean_p=np.empty((Tp, n)),
+            cov_p=np.empty((Tp, n, n)),
+            cross=np.full((Tc, n, n), np.nan),
+            innov=innov,
+            S=S_out,
+            nis=nis,
+            ll=ll,
+            acc=acc,
+            jit=np.zeros(acc.shape[0]),
+            rep=np.zeros(T, dtype=np.bool_),
+            status=np.zeros(3, dtype=np.int64),
+            fail_S=np.zeros((mm, mm)),
+        )
+
+    def arrays(self) -> tuple[Any, ...]:
+        """The arrays in the kernels' order (``mean`` ... ``fail_S``)."""
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+
+def update_rscale(sched: Schedule) -> Array:
+    """Per-update noise scale (U,) of a schedule: ``schedule.upd_rscale`` (per-measurement
+    sigma: the row's R is the sensor's R times this), ones when the schedule has none."""
+    got = getattr(sched, "upd_rscale", None)
+    U = int(sched.upd_sensor.shape[0])
+    if got is None:
+        return np.ones(U)
+    r = np.ascontiguousarray(got, dtype=np.float64)
+    if r.shape != (U,):
+        raise ShapeError(f"schedule.upd_rscale: expected shape ({U},), got {r.shape}")
+    return r
+
+
+#: Wall time aimed at per kernel call when ``block`` is None (s): a SIGINT waits at most about
+#: this long before Python sees it, and progress is reported at this pace.
+BLOCK_SECONDS = 0.05
+_FIRST_BLOCK = 256
+_MIN_BLOCK = 16
+
+
+def run_blocks(
+    step: Callable[[int, int], None],
+    T: int,
+    status: NDArray[np.int64],
+    on_progress: Callable[[int, int], None] | None = None,
+    block: int | None = None,
+) -> None:
+    """Call the kernel ``step(k_lo, k_hi)`` over consecutive blocks of the ``T`` epochs.
+
+    The kernel carries the filter state between calls in its own arrays, so the blocks give
+    the same numbers as one call over ``[0, T)``, bit for bit. Python runs between blocks,
+    so a SIGINT raises :class:`KeyboardInterrupt` here within about :data:`BLOCK_SECONDS`;
+    ``on_progress(epochs done, T)`` is called after each block. ``block`` fixes the epochs
+    per call (``>= 1``); None sizes the blocks from the measured pace (about
+    :data:`BLOCK_SECONDS` each). Stops at the first block that sets ``status[0]``.
+    """
+    if block is not None and (isinstance(block, bool) or int(block) < 1):
+        raise ConfigError(f"block: expected a whole number of epochs >= 1, got {block!r}")
+    size = int(block) if block is not None else _FIRST_BLOCK
+    k = 0
+    while k < T:
+        hi = min(T, k + size)
+        tic = time.perf_counter()
+        step(k, hi)
+        took = time.perf_counter() - tic
+        if status[0] != 0:
+            return
+        if block is None:
+            pace = (hi - k) / max(took, 1e-9)
+            size = max(_MIN_BLOCK, min(int(pace * BLOCK_SECONDS), 8 * size))
+        k = hi
+        if on_progress is not None:
+            on_progress(k, T)
+
+
+def finish(
+    filt: Any,
+    sched: Schedule,
+    buf: _Buffers,
+    sdim: NDArray[np.int64],
+    rep0: bool,
+    start: float,
+) -> FilterResult:
+    """The :class:`FilterResult` of a Gaussian kernel's outputs (``start``: the
+    ``time.perf_counter()`` before the first block), or the reference's NumericalError for a
+    kernel status 1 / 2 (named by stream position). Other status codes are the caller's."""
+    code = int(buf.status[0])
+    if code in (1, 2):
+        j, k = int(buf.status[1]), int(buf.status[2])
+        md = int(sdim[sched.upd_sensor[j]])
+        raise numerical_error_at(sched, k, j, _kernel_error(code, buf.fail_S[:md, :md]))
+    traces = sensor_traces(sched, buf.innov, buf.S, buf.nis, buf.ll, buf.acc)
+    runtime = time.perf_counter() - start
+    if sched.n_epochs:
+        buf.rep[0] |= rep0
+    return FilterResult(
+        t=sched.t.copy(),
+        mean=buf.mean,
+        cov=buf.cov,
+        mean_pred=buf.mean_p,
+        cov_pred=buf.cov_p,
+        cross=buf.cross,
+        traces=traces,
+        n_skipped=dict(sched.n_skipped),
+        filter_name=type(filt).__name__,
+        runtime_s=runtime,
+        events=numerical_events(sched, buf.jit, buf.rep),
+    )
+
+
+def initial_state(prior: Any) -> tuple[Array, Array, bool]:
+    """``(m0, P0, repaired)`` of a Gaussian prior as fresh C-contiguous arrays the kernels
+    update in place; an indefinite covariance is repaired first (as the reference)."""
+    g = _as_gaussian(prior, "prior")
+    P_start, rep0 = repair_covariance(np.asarray(g.cov, dtype=np.float64))
+    m0 = np.array(g.mean, dtype=np.float64, order="C", copy=True)
+    return m0, np.array(P_start, dtype=np.float64, order="C", copy=True), bool(rep0)
+
+
 def run(
     filt: Any,
     model: Any,
@@ -133,13 +300,18 @@ def run(
     t0: float,
     u0: Array | None = None,
     keep: str = "all",
+    on_progress: Callable[[int, int], None] | None = None,
+    block: int | None = None,
 ) -> FilterResult:
-    """Run the KF / EKF / UKF ``filt`` over ``schedule`` in one compiled loop.
+    """Run the KF / EKF / UKF ``filt`` over ``schedule`` in compiled blocks of epochs.
 
     Parameters are those of the backend interface (:mod:`roboloc.filters.backends`);
     ``rng`` is unused (the Gaussian filters are deterministic). ``keep`` is that of
     :func:`~roboloc.filters.run.run_filter`: the stacks not kept are never allocated (0 rows
-    in the result) and the kernel skips writing them.
+    in the result) and the kernel skips writing them. ``on_progress(epochs done, total)`` is
+    called after each block; ``block`` fixes the epochs per kernel call (default: blocks of
+    about :data:`BLOCK_SECONDS`); the result does not depend on it, bit for bit
+    (:func:`run_blocks`). Each update's noise is scaled by the schedule's ``upd_rscale``.
     """
     from roboloc.filters.backends import _gaussian_kernels as gk
     from roboloc.filters.run import kept_stacks
@@ -148,7 +320,6 @@ def run(
     if isinstance(got, str):  # pragma: no cover - select_backend checked it
         raise ShapeError(got)
     ms, specs = got
-    g = _as_gaussian(prior, "prior")
     sched = schedule
     n = int(model.dim)
     names = sched.sensor_names
@@ -180,97 +351,36 @@ def run(
     angle = np.asarray(
         [int(i) for i in getattr(model.motion, "angle_indices", ()) or ()], dtype=np.int64
     )
-    T = sched.n_epochs
-    mean = np.empty((T, n))
-    cov = np.empty((T, n, n))
-    keep_pred, keep_cross = kept_stacks(keep)
-    Tp, Tc = (T if keep_pred else 0), (T if keep_cross else 0)
-    mean_p = np.empty((Tp, n))
-    cov_p = np.empty((Tp, n, n))
-    cross = np.full((Tc, n, n), np.nan)
-    innov, S_out, nis, ll, acc = update_buffers(sched, mm)
-    jit = np.zeros(acc.shape[0])
-    rep = np.zeros(T, dtype=np.bool_)
-    status = np.zeros(3, dtype=np.int64)
-    fail_S = np.zeros((mm, mm))
+    buf = _Buffers.allocate(sched, n, mm, *kept_stacks(keep))
     mp = np.ascontiguousarray(ms.params)
-    m0 = np.ascontiguousarray(g.mean, dtype=np.float64)
-    P_start, rep0 = repair_covariance(np.asarray(g.cov, dtype=np.float64))
-    P0 = np.ascontiguousarray(P_start)
-    common_in = (
-        sched.t,
-        sched.upd_ptr,
-        sched.upd_sensor,
-        sched.upd_z,
-        sched.ctrl_row,
-        ctrl_u,
-        float(t0),
-        u0_,
-        m0,
-        P0,
-    )
-    outs = (mean, cov, mean_p, cov_p, cross, innov, S_out, nis, ll, acc, jit, rep, status, fail_S)
+    m, P, rep0 = initial_state(prior)
+    u = np.zeros(max(nu, 1))
+    u[: u0_.shape[0]] = u0_
+    tp = np.array([float(t0)])
+    data = (sched.t, sched.upd_ptr, sched.upd_sensor, sched.upd_z, update_rscale(sched))
+    sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate)
+    outs = buf.arrays()
     start = time.perf_counter()
     if isinstance(filt, UnscentedKalmanFilter):
         Wm, Wc, c = filt.weights(n)
-        gk.run_unscented(
-            int(ms.kind),
-            mp,
-            nu,
-            angle,
-            skind,
-            sp,
-            sdim,
-            sR,
-            sRinv,
-            rob_dof,
-            rob_it,
-            gate,
-            *common_in,
-            np.ascontiguousarray(Wm),
-            np.ascontiguousarray(Wc),
-            float(c),
-            *outs,
-        )
+        w = (np.ascontiguousarray(Wm), np.ascontiguousarray(Wc), float(c))
+
+        def step(k_lo: int, k_hi: int) -> None:
+            gk.run_unscented(
+                int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *w, *outs,
+            )  # fmt: skip
     else:
-        gk.run_linearized(
-            isinstance(filt, KalmanFilter),
-            int(ms.kind),
-            mp,
-            nu,
-            angle,
-            skind,
-            sp,
-            sdim,
-            sR,
-            sRinv,
-            rob_dof,
-            rob_it,
-            gate,
-            *common_in,
-            *outs,
-        )
-    if status[0] != 0:
-        j, k = int(status[1]), int(status[2])
-        mdim = int(sdim[sched.upd_sensor[j]])
-        raise numerical_error_at(sched, k, j, _kernel_error(int(status[0]), fail_S[:mdim, :mdim]))
-    traces = sensor_traces(sched, innov, S_out, nis, ll, acc)
-    runtime = time.perf_counter() - start
-    rep[0] |= rep0 and T > 0
-    events = numerical_events(sched, jit, rep)
-    return FilterResult(
-        t=sched.t.copy(),
-        mean=mean,
-        cov=cov,
-        mean_pred=mean_p,
-        cov_pred=cov_p,
-        cross=cross,
-        traces=traces,
-        n_skipped=dict(sched.n_skipped),
-        filter_name=type(filt).__name__,
-        runtime_s=runtime,
-        events=events,
-    )
+        is_kf = isinstance(filt, KalmanFilter)
+
+        def step(k_lo: int, k_hi: int) -> None:
+            gk.run_linearized(
+                is_kf, int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *outs,
+            )  # fmt: skip
+
+    run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
+    return finish(filt, sched, buf, sdim, rep0, start)
 
 
 def _kernel_error(code: int, S: Array) -> Exception:

@@ -1,0 +1,638 @@
+"""The one compiled Gaussian measurement update (private; shared by every Gaussian kernel).
+
+:func:`kalman_update` is the measurement-update block of the compiled linear KF, EKF, UKF
+(:mod:`roboloc.filters.backends._gaussian_kernels`) and error-state EKF
+(:mod:`roboloc.filters.backends._eskf_kernels`): noise scaling, innovation covariance, guarded
+Cholesky, NIS / log-likelihood, gate, Student-t (VB) noise weight, gain, mean increment and the
+covariance update (Joseph form, or P - K S K^T for the sigma-point form), as the reference
+updates ``_linearized_update`` / ``_gain_update`` of :mod:`roboloc.filters.kalman`. It takes
+and returns plain arrays, allocates nothing (the scratch space is an :class:`UpdateWorkspace`
+made once by :func:`update_workspace`) and can be called from any numba function, or from
+Python, on its own: a single-step EKF is ``sensor_h`` / ``sensor_H``
+(:mod:`roboloc.models._blocks`), :func:`linearized_moments`, :func:`kalman_update`, then
+``m += dx``.
+
+The smaller pieces (:func:`sym`, :func:`guarded_chol`, :func:`student_t_weight`,
+:func:`repair_covariance`, :func:`needs_repair`) are the compiled forms of
+:mod:`roboloc.filters.robust` and are shared by the kernels too.
+
+numba's on-disk cache keys a kernel on its own source file only: after editing this module,
+delete the cache files of the kernels that call it (``__pycache__/_gaussian_kernels.*`` and
+``__pycache__/_eskf_kernels.*``), otherwise a cached kernel keeps its old copy of these
+functions.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+from numba import njit
+
+from roboloc.models._blocks import (
+    LOG_2PI,
+    cho_solve_vec,
+    chol,
+    motion_F,
+    motion_f,
+    motion_Q,
+    wrap_angle,
+)
+
+__all__ = [
+    "NOT_FINITE",
+    "S_NOT_PD",
+    "UpdateWorkspace",
+    "end_epoch",
+    "finite_vec",
+    "guarded_chol",
+    "kalman_update",
+    "linearized_moments",
+    "linearized_predict",
+    "needs_repair",
+    "record_update",
+    "repair_covariance",
+    "scheduled_update",
+    "stop_at",
+    "student_t_weight",
+    "sym",
+    "update_workspace",
+]
+
+#: ``@_nonrt``: compiled without numba's reference counting (these functions allocate nothing).
+_nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
+#: ``@_inline_nonrt``: the same, inlined into the calling numba function (numba IR inlining).
+_inline_nonrt: Any = functools.partial(njit, cache=True, inline="always", _nrt=False)
+
+#: :func:`kalman_update` status codes (0 = done: accepted or gated).
+S_NOT_PD = 1
+NOT_FINITE = 2
+JITTER_STEPS = 7  # roboloc.filters.robust.JITTER_STEPS
+REPAIR_REL = 1e-9  # roboloc.filters.robust._REPAIR_REL
+FLOOR_REL = 1e-12  # roboloc.filters.robust._FLOOR_REL
+
+
+class UpdateWorkspace(NamedTuple):
+    """Scratch arrays of :func:`kalman_update` for states of dimension ``n`` and measurements
+    of dimension at most ``mm`` (made by :func:`update_workspace`; contents are scratch)."""
+
+    K: np.ndarray  # (n, mm) gain
+    A: np.ndarray  # (n, n) (I - K H) P
+    AHt: np.ndarray  # (n, mm) A H^T, or K S (sigma-point form)
+    KR: np.ndarray  # (n, mm) K Ru
+    Rr: np.ndarray  # (mm, mm) R * rscale
+    Rinv: np.ndarray  # (mm, mm) R^-1 / rscale
+    Ru: np.ndarray  # (mm, mm) R / lambda + jitter I
+    Su: np.ndarray  # (mm, mm) Szz + Ru
+    L: np.ndarray  # (mm, mm) Cholesky factor of the S in use
+    Sj: np.ndarray  # (mm, mm) jittered S
+    Sw: np.ndarray  # (mm, mm) Student-t sweep: Szz + R / lambda
+    Lw: np.ndarray  # (mm, mm) its Cholesky factor
+    B: np.ndarray  # (mm, mm) Student-t sweep: S^-1 Szz
+    w: np.ndarray  # (mm,) solves
+    wk: np.ndarray  # (mm,)
+    va: np.ndarray  # (mm,)
+    vr: np.ndarray  # (mm,)
+    vc: np.ndarray  # (mm,)
+    vb: np.ndarray  # (mm,)
+
+
+@njit(cache=True)
+def update_workspace(n: int, mm: int) -> UpdateWorkspace:
+    """A fresh :class:`UpdateWorkspace` for state dimension ``n`` and measurement dimension
+    ``mm`` (at least 1)."""
+    mm = max(mm, 1)
+    return UpdateWorkspace(
+        np.empty((n, mm)),
+        np.empty((n, n)),
+        np.empty((n, mm)),
+        np.empty((n, mm)),
+        np.empty((mm, mm)),
+        np.empty((mm, mm)),
+        np.empty((mm, mm)),
+        np.empty((mm, mm)),
+        np.zeros((mm, mm)),
+        np.empty((mm, mm)),
+        np.empty((mm, mm)),
+        np.zeros((mm, mm)),
+        np.empty((mm, mm)),
+        np.empty(mm),
+        np.empty(mm),
+        np.empty(mm),
+        np.empty(mm),
+        np.empty(mm),
+        np.empty(mm),
+    )
+
+
+@_nonrt
+def sym(A: np.ndarray, k: int) -> None:
+    """A[:k, :k] <- (A + A^T) / 2 in place."""
+    for i in range(k):
+        for j in range(i + 1, k):
+            a = 0.5 * (A[i, j] + A[j, i])
+            A[i, j] = a
+            A[j, i] = a
+
+
+@_nonrt
+def guarded_chol(S: np.ndarray, L: np.ndarray, A: np.ndarray, ms: int) -> float:
+    """Lower Cholesky factor of S[:ms, :ms] into L, else of S + d I for
+    d = 1e-12 * mean(diag S) * 10^i, i = 0 .. 6 (as
+    :func:`roboloc.filters.robust.guarded_cholesky`; A is scratch). Returns the d used (0.0
+    for S itself), or -1.0 when S is not finite or every try failed."""
+    for i in range(ms):
+        for j in range(ms):
+            if not math.isfinite(S[i, j]):
+                return -1.0
+    if chol(S, L, ms):
+        return 0.0
+    tr = 0.0
+    for i in range(ms):
+        tr += S[i, i]
+    base = tr / ms
+    if not base > 0.0:
+        return -1.0
+    for q in range(JITTER_STEPS):
+        d = base * 1e-12 * 10.0**q
+        for i in range(ms):
+            for j in range(ms):
+                A[i, j] = S[i, j]
+            A[i, i] += d
+        if chol(A, L, ms):
+            return d
+    return -1.0
+
+
+@_nonrt
+def student_t_weight(
+    y: np.ndarray,
+    Szz: np.ndarray,
+    R: np.ndarray,
+    Rinv: np.ndarray,
+    dof: float,
+    iters: int,
+    ms: int,
+    ws: UpdateWorkspace,
+) -> float:
+    """The variational-Bayes Student-t precision scale lambda (as
+    :func:`roboloc.filters.robust.student_t_weight`, Agamennoni et al. 2012): ``iters``
+    fixed-point sweeps of lambda = (nu + m) / (nu + tr(R^-1 D)) with
+    D = Re S^-1 y y^T S^-1 Re + Szz - Szz S^-1 Szz, Re = R / lambda, S = Szz + Re; starts at
+    1 and stops early (returning the last lambda) when S has no Cholesky factor."""
+    Sw, Lw, a, r, col, bcol, B = ws.Sw, ws.Lw, ws.va, ws.vr, ws.vc, ws.vb, ws.B
+    lam = 1.0
+    for _it in range(iters):
+        for i in range(ms):
+            for j in range(ms):
+                Sw[i, j] = Szz[i, j] + R[i, j] / lam
+        if not chol(Sw, Lw, ms):
+            return lam
+        cho_solve_vec(Lw, y, a, ms)
+        for i in range(ms):
+            s = 0.0
+            for p in range(ms):
+                s += (R[i, p] / lam) * a[p]
+            r[i] = s
+        for j in range(ms):  # B = S^-1 Szz, column by column
+            for i in range(ms):
+                col[i] = Szz[i, j]
+            cho_solve_vec(Lw, col, bcol, ms)
+            for i in range(ms):
+                B[i, j] = bcol[i]
+        tr = 0.0
+        for i in range(ms):
+            for j in range(ms):
+                d = r[i] * r[j] + Szz[i, j]
+                for p in range(ms):
+                    d -= Szz[i, p] * B[p, j]
+                tr += Rinv[j, i] * d
+        lam = (dof + ms) / (dof + tr)
+    return lam
+
+
+@_nonrt
+def linearized_moments(
+    P: np.ndarray, H: np.ndarray, ms: int, Pxz: np.ndarray, Szz: np.ndarray
+) -> None:
+    """Pxz = P H^T (n, ms) and Szz = H P H^T (ms, ms) of a linearised sensor with Jacobian
+    ``H[:ms]`` (eq. 23 generalised); n = P.shape[0]."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(ms):
+            s = 0.0
+            for p in range(n):
+                s += P[i, p] * H[j, p]
+            Pxz[i, j] = s
+    for i in range(ms):
+        for j in range(ms):
+            s = 0.0
+            for p in range(n):
+                s += H[i, p] * Pxz[p, j]
+            Szz[i, j] = s
+
+
+@_nonrt
+def linearized_predict(
+    is_kf: bool,
+    mkind: int,
+    mp: np.ndarray,
+    angle: np.ndarray,
+    m: np.ndarray,
+    P: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    F: np.ndarray,
+    Q: np.ndarray,
+    C: np.ndarray,
+    mn: np.ndarray,
+    bu: np.ndarray,
+) -> None:
+    """KF / EKF prediction over ``dt`` in place (eq. 25 / 27 generalised).
+
+    ``F``, ``Q`` = the motion kind's Jacobian and process noise at the old ``m``
+    (:mod:`roboloc.models._blocks`); the mean ``m <- F m + f(0, u, dt)`` (``is_kf``) or
+    ``f(m, u, dt)`` with the ``angle`` entries wrapped (EKF); ``C = P F^T`` (the RTS cross
+    covariance, left in ``C``) and ``P <- sym(F C + Q)``. ``mn``, ``bu`` (n,) are scratch.
+    """
+    n = m.shape[0]
+    motion_F(mkind, mp, m, u, dt, F)
+    motion_Q(mkind, mp, m, u, dt, Q)
+    if is_kf:
+        for i in range(n):
+            mn[i] = 0.0
+        motion_f(mkind, mp, mn, u, dt, bu)
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += F[i, j] * m[j]
+            mn[i] = s + bu[i]
+    else:
+        motion_f(mkind, mp, m, u, dt, mn)
+        for a in range(angle.shape[0]):
+            mn[angle[a]] = wrap_angle(mn[angle[a]])
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for p in range(n):
+                s += P[i, p] * F[j, p]
+            C[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for p in range(n):
+                s += F[i, p] * C[p, j]
+            P[i, j] = s + Q[i, j]
+    sym(P, n)
+    for i in range(n):
+        m[i] = mn[i]
+
+
+@_inline_nonrt
+def kalman_update(
+    P: np.ndarray,
+    y: np.ndarray,
+    Pxz: np.ndarray,
+    Szz: np.ndarray,
+    H: np.ndarray,
+    R: np.ndarray,
+    Rinv: np.ndarray,
+    rscale: float,
+    dof: float,
+    iters: int,
+    gate: float,
+    joseph: bool,
+    ms: int,
+    ws: UpdateWorkspace,
+    S: np.ndarray,
+    dx: np.ndarray,
+) -> tuple[int, bool, float, float, float]:
+    """One Gaussian measurement update of the covariance ``P`` from an innovation ``y``.
+
+    Signature (float64 C-contiguous arrays; n = ``P.shape[0]``, only the leading ``ms``
+    rows / columns of the measurement-sized arrays are read or written)::
+
+        kalman_update(P (n, n), y (ms,), Pxz (n, ms), Szz (ms, ms), H (ms, n), R (ms, ms),
+                      Rinv (ms, ms), rscale, dof, iters, gate, joseph, ms, ws, S (ms, ms),
+                      dx (n,)) -> (code, accepted, nis, loglik, jitter)
+
+    Inputs: the innovation ``y = z - zhat``, the cross covariance ``Pxz`` (P H^T for a
+    linearised sensor) and the predicted-measurement covariance ``Szz`` (H P H^T; symmetrised
+    in place), the sensor's nominal noise ``R`` and, for the Student-t update, its inverse
+    ``Rinv``; ``rscale`` > 0 multiplies the noise of this measurement (per-measurement sigma:
+    the row's R is ``R * rscale``, its inverse ``Rinv / rscale``; 1.0 changes nothing, bit for
+    bit); ``dof``, ``iters`` the Student-t (VB) robust update (off when ``iters`` is 0 or
+    ``dof`` is infinite); ``gate`` the NIS threshold (``inf``: no gate); ``joseph`` selects the
+    covariance form (``H`` is read only when True); ``ws`` from :func:`update_workspace`.
+
+    Semantics (eq. 18, 23, 24 generalised; :mod:`roboloc.filters.kalman`): ``S = sym(Szz +
+    R rscale)`` is written to ``S``; its guarded Cholesky factor (:func:`guarded_chol`, jitter
+    d) gives ``nis = y^T (S + d I)^-1 y`` and ``loglik = log N(y; 0, S + d I)``. When
+    ``nis > gate`` the update is rejected: ``P`` unchanged, ``dx = 0``, ``accepted`` False.
+    Otherwise ``Ru = R rscale / lambda + d I`` (lambda the Student-t weight, else 1) and
+    ``Su = sym(Szz + Ru)`` (S itself when Ru is the nominal R), ``K = Pxz Su^-1``,
+    ``dx = K y`` and, with ``joseph``, ``P <- (I - K H) P (I - K H)^T + K Ru K^T`` (computed in
+    O(n^2 ms) as ``A - (A H^T) K^T + K Ru K^T`` with ``A = P - K Pxz^T``), else
+    ``P <- P - K Su K^T``; then ``P`` is symmetrised. The caller applies ``dx`` (``m += dx``,
+    or the error-state injection).
+
+    Returns ``(code, accepted, nis, loglik, jitter)``: code 0 = done (accepted or gated),
+    :data:`S_NOT_PD` = S (or Su) has no Cholesky factor even with jitter (``S`` then holds the
+    matrix that failed; ``P`` unchanged), :data:`NOT_FINITE` = ``dx`` or the new ``P`` is not
+    finite.
+    """
+    n = P.shape[0]
+    Rr = ws.Rr
+    for i in range(ms):
+        for j in range(ms):
+            Rr[i, j] = R[i, j] * rscale
+            S[i, j] = Szz[i, j] + Rr[i, j]
+    sym(S, ms)
+    L, w = ws.L, ws.w
+    jit = guarded_chol(S, L, ws.Sj, ms)
+    if jit < 0.0:
+        return S_NOT_PD, False, math.nan, math.nan, jit
+    cho_solve_vec(L, y, w, ms)
+    nis = 0.0
+    logdet = 0.0
+    for i in range(ms):
+        nis += y[i] * w[i]
+        logdet += math.log(L[i, i])
+    loglik = -0.5 * (nis + 2.0 * logdet + ms * LOG_2PI)
+    if nis > gate:
+        for i in range(n):
+            dx[i] = 0.0
+        return 0, False, nis, loglik, jit
+    # the noise this update uses: Ru = R / lambda + jitter I, and Su = Szz + Ru
+    sym(Szz, ms)
+    lam = 1.0
+    if iters > 0 and math.isfinite(dof):
+        Ri = ws.Rinv
+        for i in range(ms):
+            for j in range(ms):
+                Ri[i, j] = Rinv[i, j] / rscale
+        lam = student_t_weight(y, Szz, Rr, Ri, dof, iters, ms, ws)
+    Ru, Su = ws.Ru, ws.Su
+    for i in range(ms):
+        for j in range(ms):
+            Ru[i, j] = Rr[i, j] if lam == 1.0 else Rr[i, j] / lam
+        if jit > 0.0:
+            Ru[i, i] += jit
+    if lam != 1.0 or jit > 0.0:
+        for i in range(ms):
+            for j in range(ms):
+                Su[i, j] = Szz[i, j] + Ru[i, j]
+        sym(Su, ms)
+        if guarded_chol(Su, L, ws.Sj, ms) < 0.0:
+            for i in range(ms):
+                for j in range(ms):
+                    S[i, j] = Su[i, j]
+            return S_NOT_PD, True, nis, loglik, jit
+    else:
+        for i in range(ms):
+            for j in range(ms):
+                Su[i, j] = S[i, j]
+    # K = Pxz Su^-1 row by row, dx = K y
+    K, wk = ws.K, ws.wk
+    for i in range(n):
+        for j in range(ms):
+            wk[j] = Pxz[i, j]
+        cho_solve_vec(L, wk, w, ms)
+        for j in range(ms):
+            K[i, j] = w[j]
+    ok = True
+    for i in range(n):
+        s = 0.0
+        for j in range(ms):
+            s += K[i, j] * y[j]
+        dx[i] = s
+        if not math.isfinite(s):
+            ok = False
+    A, AHt = ws.A, ws.AHt
+    if joseph:
+        # (I - K H) P (I - K H)^T + K Ru K^T in O(n^2 ms): with P symmetric,
+        # A = (I - K H) P = P - K (P H^T)^T and (I - K H) P (I - K H)^T = A - (A H^T) K^T
+        KR = ws.KR
+        for i in range(n):
+            for j in range(n):
+                s = P[i, j]
+                for p in range(ms):
+                    s -= K[i, p] * Pxz[j, p]
+                A[i, j] = s
+        for i in range(n):
+            for j in range(ms):
+                s = 0.0
+                for p in range(n):
+                    s += A[i, p] * H[j, p]
+                AHt[i, j] = s
+                r = 0.0
+                for p in range(ms):
+                    r += K[i, p] * Ru[p, j]
+                KR[i, j] = r
+        for i in range(n):
+            for j in range(n):
+                s = A[i, j]
+                for p in range(ms):
+                    s += (KR[i, p] - AHt[i, p]) * K[j, p]
+                P[i, j] = s
+    else:
+        for i in range(n):  # K Su into AHt
+            for j in range(ms):
+                s = 0.0
+                for p in range(ms):
+                    s += K[i, p] * Su[p, j]
+                AHt[i, j] = s
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for p in range(ms):
+                    s += AHt[i, p] * K[j, p]
+                P[i, j] = P[i, j] - s
+    sym(P, n)
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                ok = False
+    if not ok:
+        return NOT_FINITE, True, nis, loglik, jit
+    return 0, True, nis, loglik, jit
+
+
+@njit(cache=True)
+def repair_covariance(P: np.ndarray, n: int) -> bool:
+    """Raise the eigenvalues of an indefinite (finite) P to a floor in place (as
+    :func:`roboloc.filters.robust.repair_covariance`); True when it was repaired."""
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return False
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = 0.5 * (P[i, j] + P[j, i])
+    wv, V = np.linalg.eigh(A)
+    top = 0.0
+    for i in range(n):
+        top = max(top, abs(wv[i]))
+    if not wv[0] < -REPAIR_REL * top:
+        return False
+    floor = FLOOR_REL * max(wv[n - 1], 0.0)
+    if not floor > 0.0:
+        floor = 1e-300
+    for i in range(n):
+        wv[i] = max(wv[i], floor)
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for p in range(n):
+                s += V[i, p] * wv[p] * V[j, p]
+            A[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = 0.5 * (A[i, j] + A[j, i])
+    return True
+
+
+@_nonrt
+def needs_repair(P: np.ndarray, Lp: np.ndarray, n: int) -> bool:
+    """True when P has no Cholesky factor (then :func:`repair_covariance` decides; Lp is
+    scratch (n, n))."""
+    return not chol(P, Lp, n)
+
+
+# --------------------------------------------------------------------------------------------
+# kernel glue shared by the Gaussian kernels (per-update records, per-epoch end, stops)
+# --------------------------------------------------------------------------------------------
+
+
+@_nonrt
+def finite_vec(x: np.ndarray, n: int) -> bool:
+    """True when x[:n] is finite."""
+    for i in range(n):  # noqa: SIM110 - no generators in numba's nopython mode
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@_nonrt
+def stop_at(
+    code: int,
+    jj: int,
+    k: int,
+    S: np.ndarray,
+    ms: int,
+    status: np.ndarray,
+    fail_S: np.ndarray,
+) -> None:
+    """Record a failed update ``jj`` at epoch ``k``: ``status = (code, jj, k)`` and, for
+    :data:`S_NOT_PD`, the matrix that failed in ``fail_S``."""
+    if code == S_NOT_PD:
+        for i in range(ms):
+            for j in range(ms):
+                fail_S[i, j] = S[i, j]
+    status[0], status[1], status[2] = code, jj, k
+
+
+@_nonrt
+def record_update(
+    jj: int,
+    y: np.ndarray,
+    S: np.ndarray,
+    ms: int,
+    nis: float,
+    ll: float,
+    acc: bool,
+    jit: float,
+    innov: np.ndarray,
+    S_out: np.ndarray,
+    nis_out: np.ndarray,
+    ll_out: np.ndarray,
+    acc_out: np.ndarray,
+    jit_out: np.ndarray,
+) -> None:
+    """Write update ``jj``'s innovation, S, NIS, log-likelihood, acceptance and jitter to the
+    schedule-indexed trace buffers."""
+    for i in range(ms):
+        innov[jj, i] = y[i]
+        for j in range(ms):
+            S_out[jj, i, j] = S[i, j]
+    nis_out[jj] = nis
+    ll_out[jj] = ll
+    acc_out[jj] = acc
+    jit_out[jj] = jit
+
+
+@njit(cache=True)
+def end_epoch(
+    k: int,
+    m: np.ndarray,
+    P: np.ndarray,
+    Lp: np.ndarray,
+    mean: np.ndarray,
+    cov: np.ndarray,
+    rep_out: np.ndarray,
+) -> None:
+    """Close epoch ``k``: repair an indefinite P (``rep_out[k]`` set when repaired; Lp scratch
+    (n, n)) and store the filtered moments in ``mean[k]``, ``cov[k]``."""
+    n = m.shape[0]
+    if needs_repair(P, Lp, n) and repair_covariance(P, n):
+        rep_out[k] = True
+    for i in range(n):
+        mean[k, i] = m[i]
+        for j in range(n):
+            cov[k, i, j] = P[i, j]
+
+
+@_inline_nonrt
+def scheduled_update(
+    jj: int,
+    k: int,
+    s_: int,
+    ms: int,
+    m: np.ndarray,
+    P: np.ndarray,
+    y: np.ndarray,
+    Pxz: np.ndarray,
+    Szz: np.ndarray,
+    H: np.ndarray,
+    tables: tuple[Any, ...],
+    rscale: float,
+    joseph: bool,
+    additive: bool,
+    ws: UpdateWorkspace,
+    S: np.ndarray,
+    dx: np.ndarray,
+    traces: tuple[Any, ...],
+    status: np.ndarray,
+    fail_S: np.ndarray,
+) -> tuple[bool, bool]:
+    """Update ``jj`` of a schedule (sensor ``s_``, dimension ``ms``, epoch ``k``) through
+    :func:`kalman_update`, recorded in the trace buffers.
+
+    ``tables = (R (S, mm, mm), Rinv (S, mm, mm), dof (S,), iters (S,), gate (S,))`` are the
+    per-sensor noise, Student-t and gate tables; ``traces = (innovation (U, mm), S (U, mm,
+    mm), nis (U,), loglik (U,), accepted (U,), jitter (U,))`` the per-update outputs. With
+    ``additive`` an accepted update is applied as ``m += dx`` and a non-finite ``m`` is a
+    :data:`NOT_FINITE` failure; otherwise the caller applies ``dx``. Returns ``(ok, accepted)``;
+    ``ok`` False: ``status`` / ``fail_S`` are set (:func:`stop_at`) and the run must stop.
+    """
+    sR, sRinv, dof, iters, gate = tables
+    code, acc, nis, ll, jit = kalman_update(
+        P, y, Pxz, Szz, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], gate[s_], joseph, ms,
+        ws, S, dx,
+    )  # fmt: skip
+    if code != 0:
+        stop_at(code, jj, k, S, ms, status, fail_S)
+        return False, acc
+    innov, S_out, nis_out, ll_out, acc_out, jit_out = traces
+    record_update(jj, y, S, ms, nis, ll, acc, jit, innov, S_out, nis_out, ll_out, acc_out, jit_out)
+    if acc and additive:
+        n = m.shape[0]
+        for i in range(n):
+            m[i] += dx[i]
+        if not finite_vec(m, n):
+            stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
+            return False, acc
+    return True, acc
