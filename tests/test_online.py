@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,203 @@ def test_too_late_is_refused_with_the_window_in_the_message():
         of.process(0.1 * k, "pos", [0.0])
     with pytest.raises(TimeOrderError, match=r"window_s=0\.2"):
         of.process(0.3, "pos", [0.0])
+
+
+# ---- the compiled streaming engine (roboloc.online) -------------------------------------------
+#
+# Oracles: the Python OnlineFilter on the same events (engine level), and the offline run
+# `localize` on the reference engine (session level), as in tests/test_stream.py.
+
+
+def test_compiled_engine_equals_the_python_online_filter_with_late_events():
+    """KF on the linear case: every event in (shuffled within 0.35 s) arrival order, controls
+    included; the compiled engine's belief equals OnlineFilter's after every event."""
+    from roboloc.filters.run import gate_thresholds
+    from roboloc.online._engine import compiled_engine
+
+    rng = np.random.default_rng(7)
+    model, stream = _linear_case(rng)
+    prior = Gaussian([0.0, 0.0], np.eye(2))
+    arrival = np.array([m.t + (rng.uniform(0, 0.35) if m.sensor == "pos" else 0.0) for m in stream])
+    order = np.argsort(arrival, kind="stable")
+    t0 = float(stream.times[0])
+    gp = {"pos": 0.99}
+    eng = compiled_engine(
+        KalmanFilter(), model, prior, t0, gates=gate_thresholds(gp, model), window_s=0.5
+    )
+    assert not isinstance(eng, str), eng
+    of = OnlineFilter(KalmanFilter(), model, prior, t0=t0, window_s=0.5, gate_prob=gp)
+    n_late = 0
+    for i in order:
+        m = stream[int(i)]
+        n_late += m.t < of.t
+        r = eng.process(m.t, m.sensor, m.z)
+        info = of.process(m.t, m.sensor, m.z)
+        assert (r == -1) == (info is None)
+        if info is not None:
+            assert bool(r) == info.accepted
+        assert eng.t == of.t
+        np.testing.assert_allclose(eng.mean, of.mean, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(eng.cov, of.cov, rtol=0, atol=1e-12)
+    assert n_late > 5
+    with pytest.raises(TimeOrderError, match=r"window_s=0\.5"):
+        eng.process(of.t - 2.0, "pos", [0.0])
+    with pytest.raises(UnknownSensorError, match="lidar"):
+        eng.process(of.t, "lidar", [0.0])
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from conftest import REPO
+    from roboloc.io import read_log
+    from roboloc.io.log import write_log
+    from roboloc.sim import load_scenario, simulate
+
+    log = simulate(load_scenario(REPO / "examples" / "paper_lab.toml"), 2)
+    path = tmp_path_factory.mktemp("online") / "log"
+    write_log(log, path)
+    return read_log(path), path
+
+
+def _rows(log, tables=("uwb_range", "qr"), t_max=None):
+    rows = []
+    for name in tables:
+        for r in log.tables[name].to_dict("records"):
+            r = {k: (float(v) if isinstance(v, np.floating) else v) for k, v in r.items()}
+            r = {k: v for k, v in r.items() if not (isinstance(v, float) and np.isnan(v))}
+            r["table"] = name
+            if t_max is None or r["t"] <= t_max:
+                rows.append(r)
+    rows.sort(key=lambda r: r["t"])
+    return rows
+
+
+def _cfg(filt="ekf", backend="auto", **kw):
+    from roboloc.pipeline import RunConfig
+
+    return RunConfig.load(
+        overrides={"sensors": ["uwb_range", "qr"], "filter": filt, "backend": backend, **kw}
+    )
+
+
+def _last_per_time(estimates):
+    last = {}
+    for e in estimates:
+        last[e.t] = e.position
+    t = np.array(sorted(last))
+    return t, np.array([last[x] for x in t])
+
+
+@pytest.fixture(scope="module")
+def compiled_in_order(lab):
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    s = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0)
+    return s, s.run(_rows(log))
+
+
+@pytest.mark.parametrize("filt", ["ekf", "ukf"])
+def test_compiled_stream_equals_the_offline_reference_run(lab, compiled_in_order, filt):
+    from roboloc.online import StreamSession
+    from roboloc.pipeline import localize
+
+    log, _ = lab
+    if filt == "ekf":
+        session, out = compiled_in_order
+        t_max = None
+    else:  # the UKF on the first 20 s (the same code path; keeps the test short)
+        t_max = 20.0
+        session = StreamSession(log, _cfg(filt), window_s=0.0, warmup_s=1.0)
+        out = session.run(_rows(log, t_max=t_max))
+    assert session.engine == "compiled", session.engine_reason
+    ref_log = log
+    if t_max is not None:
+        ref_log = dataclasses.replace(
+            log, tables={k: v[v["t"] <= t_max] for k, v in log.tables.items()}
+        )
+    est = localize(ref_log, _cfg(filt, backend="reference"))
+    t, pos = _last_per_time(out)
+    np.testing.assert_array_equal(t, est.t)
+    np.testing.assert_allclose(pos, est.position, rtol=0, atol=1e-9)
+    assert session.counts.gated == sum(tr.n_gated for tr in est.traces.values())
+    assert session.counts.accepted == sum(tr.t.shape[0] for tr in est.traces.values())
+    assert session.counts.malformed == session.counts.dropped_late == 0
+
+
+def test_compiled_stream_student_t_equals_the_offline_reference_run(lab):
+    """The Student-t (VB) update of the ranges runs in the compiled step as offline."""
+    from roboloc.online import StreamSession
+    from roboloc.pipeline import localize
+
+    log, _ = lab
+    kw = {"sensor": {"uwb_range": {"robust": "student_t", "robust_dof": 3.0}}}
+    cfg = _cfg(**kw)
+    assert cfg.sensor["uwb_range"].robust == "student_t"
+    rows = _rows(log, t_max=30.0)
+    s = StreamSession(log, cfg, window_s=0.0, warmup_s=1.0)
+    out = s.run(rows)
+    assert s.engine == "compiled", s.engine_reason
+    ref = dataclasses.replace(log, tables={k: v[v["t"] <= 30.0] for k, v in log.tables.items()})
+    est = localize(ref, _cfg(backend="reference", **kw))
+    t, pos = _last_per_time(out)
+    np.testing.assert_array_equal(t, est.t)
+    np.testing.assert_allclose(pos, est.position, rtol=0, atol=1e-9)
+    plain = localize(ref, _cfg(backend="reference"))  # the option does change the answer
+    assert np.max(np.abs(plain.position - est.position)) > 1e-4
+
+
+def test_compiled_stream_shuffled_within_the_window_gives_the_in_order_answer(
+    lab, compiled_in_order
+):
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    rows = _rows(log)
+    rng = np.random.default_rng(5)
+    times = np.unique([r["t"] for r in rows])
+    lag = dict(
+        zip(times, np.where(times < 1.5, 0.0, rng.uniform(0.0, 0.3, times.size)), strict=True)
+    )
+    order = np.argsort([r["t"] + lag[r["t"]] for r in rows], kind="stable")
+    s = StreamSession(log, _cfg(), window_s=0.5, warmup_s=1.0)
+    out = s.run([rows[i] for i in order])
+    assert s.engine == "compiled"
+    assert s.counts.reordered > 100 and s.counts.dropped_late == 0
+    t_ref, p_ref = _last_per_time(compiled_in_order[1])
+    assert out[-1].t == t_ref[-1]
+    np.testing.assert_allclose(out[-1].position, p_ref[-1], rtol=0, atol=1e-9)
+
+
+def test_compiled_stream_goes_on_after_malformed_rows(lab, compiled_in_order):
+    """Malformed rows (bad JSON objects, unknown anchor, non-numbers) are counted and skipped;
+    the estimates equal the clean stream's."""
+    from roboloc.errors import DataError
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    rows = _rows(log)
+    garbage = [
+        [1, 2],
+        {"table": "uwb_range", "t": 5.0, "anchor_id": "NOPE", "range_m": 3.0},
+        {"table": "uwb_range", "t": "x", "anchor_id": "A1", "range_m": 2.0},
+        {"table": "qr", "t": 6.0},
+        {"table": "gps", "t": 7.0},
+    ]
+    mixed = list(rows)
+    for k, g in enumerate(garbage):
+        mixed.insert(200 + 150 * k, g)
+    s = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0)
+    out = []
+    n_err = 0
+    for r in mixed:
+        try:
+            out.extend(s.feed(r))
+        except DataError:
+            n_err += 1
+    out.extend(s.close())
+    assert n_err == len(garbage) and s.counts.malformed == len(garbage)
+    t_ref, p_ref = _last_per_time(compiled_in_order[1])
+    t, p = _last_per_time(out)
+    np.testing.assert_array_equal(t, t_ref)
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=0)

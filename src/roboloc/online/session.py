@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -15,17 +16,25 @@ from numpy.typing import NDArray
 from roboloc.errors import (
     ConfigError,
     DataError,
+    NumericalError,
     RobolocError,
+    ShapeError,
     TimeOrderError,
     UnknownSensorError,
 )
 from roboloc.filters.online import OnlineFilter
+from roboloc.filters.run import gate_thresholds
 from roboloc.io.log import TABLES, Log, read_log
+from roboloc.online._engine import CONTROL, GATED, compiled_engine
+from roboloc.online._plausible import ROW_RULES, RowRules
+from roboloc.online._rows import RowConverter
 from roboloc.pipeline.build import TABLE_BUILDERS
 from roboloc.pipeline.config import MEASUREMENT_TABLES, SENSOR_TABLES, RunConfig
 from roboloc.pipeline.localize import RunPlan, plan_run
 
 __all__ = ["StreamCounts", "StreamEstimate", "StreamSession", "parse_row"]
+
+logger = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
@@ -43,6 +52,9 @@ class StreamCounts:
     dropped_late : int, measurements older than the reordering window (dropped)
     malformed : int, rows refused before the filter (bad JSON, unknown table, bad value)
     gated : int, measurements the chi-square gate rejected
+    implausible : int, rows the plausibility rules dropped (or refused under
+        ``on_implausible = "raise"``); by rule in :attr:`StreamSession.implausible`
+    numerical : int, measurements whose update failed numerically (skipped, belief kept)
     warmup : int, rows buffered to plan the run (applied once it is planned)
     """
 
@@ -53,6 +65,8 @@ class StreamCounts:
     dropped_late: int = 0
     malformed: int = 0
     gated: int = 0
+    implausible: int = 0
+    numerical: int = 0
     warmup: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -136,57 +150,42 @@ def parse_row(row: Any) -> tuple[str, dict[str, Any]]:
     return str(table), out
 
 
-class _Column:
-    """The part of a pandas Series the table builders use, over one small array."""
-
-    __slots__ = ("_v",)
-
-    def __init__(self, values: Any) -> None:
-        self._v = values
-
-    def to_numpy(self, dtype: Any = None) -> Any:
-        return np.asarray(self._v, dtype=dtype)
-
-    def astype(self, kind: Any) -> _Column:
-        return _Column([kind(x) for x in self._v])
-
-    def tolist(self) -> list[Any]:
-        return list(self._v)
+# ---- session -------------------------------------------------------------------------------
 
 
-class _Rows:
-    """The part of a DataFrame the table builders use, for the rows of one table.
+class _PythonEngine:
+    """:class:`~roboloc.filters.online.OnlineFilter` behind the compiled engine's interface
+    (for models without a compiled form, the particle filter and the grid)."""
 
-    Converting a row through the builders (not a hand-written copy of them) keeps one
-    definition of every sensor; this stand-in avoids a DataFrame per measurement.
-    """
-
-    __slots__ = ("_cols",)
-
-    def __init__(self, cols: dict[str, list[Any]]) -> None:
-        self._cols = cols
+    def __init__(self, online: OnlineFilter) -> None:
+        self._of = online
 
     @property
-    def columns(self) -> list[str]:
-        return list(self._cols)
+    def t(self) -> float:
+        return self._of.t
 
-    def __getitem__(self, name: str) -> _Column:
-        return _Column(self._cols[name])
+    @property
+    def mean(self) -> Array:
+        return self._of.mean
 
-    def __len__(self) -> int:
-        return len(self._cols["t"])
+    @property
+    def cov(self) -> Array:
+        return self._of.cov
 
-
-# ---- session -------------------------------------------------------------------------------
+    def process(self, t: float, sensor: str, z: Array, rscale: float = 1.0) -> int:
+        info = self._of.process(t, sensor, z)
+        if info is None:
+            return CONTROL
+        return 1 if bool(getattr(info, "accepted", True)) else GATED
 
 
 @dataclass
 class _Planned:
     plan: RunPlan
-    online: OnlineFilter
-    builders: dict[str, Any]
-    ctx: Any
+    engine: Any
+    rows: RowConverter
     sensors: frozenset[str]
+    pos: Any  # position entries of the state: a slice, or an index list
 
 
 @dataclass
@@ -207,6 +206,22 @@ class StreamSession:
         Seconds of rows to buffer before planning (the multilateration prior needs ranges).
     max_warmup_s : float
         Give up (ConfigError) when no run can be planned from this many seconds of rows.
+
+    Notes
+    -----
+    Engine: with the config's ``backend`` ``"auto"`` (default) or ``"compiled"``, a KF / EKF /
+    UKF whose motion and sensors have compiled forms runs one compiled step per measurement
+    (:mod:`roboloc.filters.backends._step`); anything else runs the filter's Python steps
+    through :class:`~roboloc.filters.online.OnlineFilter` (``backend = "compiled"`` then
+    raises :class:`ConfigError` naming the piece). ``engine`` and ``engine_reason`` say which.
+
+    Plausibility: every row is checked by the per-row rules of
+    :mod:`roboloc.online._plausible` (negative range, range beyond the anchors' reach, TDOA
+    beyond its baseline, control beyond a physical bound) under the config's
+    ``on_implausible``: ``"drop"`` drops and counts it (one warning per rule), ``"raise"``
+    refuses it with a :class:`DataError` naming the rule (the session goes on). The rules that
+    need many rows run on the warm-up rows when the run is planned; what they drop is counted
+    too (``counts.implausible``, :attr:`implausible` by rule).
     """
 
     setup: Log | str | Path
@@ -219,6 +234,10 @@ class StreamSession:
     _planned: _Planned | None = field(default=None, repr=False)
     _log: Log | None = field(default=None, repr=False)
     _plan_error: str = field(default="", repr=False)
+    _rules: RowRules | None = field(default=None, repr=False)
+    implausible: dict[str, int] = field(default_factory=dict)
+    engine: str = ""
+    engine_reason: str = ""
 
     def __post_init__(self) -> None:
         self.config = RunConfig.load() if self.config is None else self.config
@@ -227,6 +246,17 @@ class StreamSession:
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"{name}: expected a time >= 0 s, got {v}")
         self._log = self.setup if isinstance(self.setup, Log) else read_log(self.setup)
+        self._rules = RowRules(self._log)
+        self.implausible = dict.fromkeys(ROW_RULES, 0)
+        if self.config.backend != "reference" and self.config.filter in ("kf", "ekf", "ukf"):
+            # load the compiled step now, not on the first measurement (a failure here is
+            # reported when the run is planned, which then takes the Python path)
+            try:
+                from roboloc.filters.backends._step import warm
+
+                warm(unscented=self.config.filter == "ukf")
+            except Exception as exc:
+                logger.debug("stream: compiled step not loaded: %s", exc)
 
     @property
     def planned(self) -> bool:
@@ -253,11 +283,26 @@ class StreamSession:
         except DataError:
             self.counts.malformed += 1
             raise
+        assert self._rules is not None
+        hit = self._rules.check(table, cols)
+        if hit is not None:
+            return self._implausible(*hit)
         if self._planned is None:
             self._buffer.append((table, cols))
             self.counts.warmup += 1
             return self._try_plan(final=False)
-        return self._apply_rows(table, [cols])
+        return self._apply_rows(table, cols)
+
+    def _implausible(self, rule: str, message: str, n: int = 1) -> list[StreamEstimate]:
+        assert self.config is not None
+        self.counts.implausible += n
+        first = self.implausible.get(rule, 0) == 0
+        self.implausible[rule] = self.implausible.get(rule, 0) + n
+        if self.config.on_implausible == "raise":
+            raise DataError(f"{message} (on_implausible = 'raise'; 'drop' drops such rows)")
+        if first:
+            logger.warning("stream: %s; dropped (further ones are counted only)", message)
+        return []
 
     def close(self) -> list[StreamEstimate]:
         """End of input: plan from whatever was buffered if the warm-up never ended."""
@@ -301,49 +346,83 @@ class StreamSession:
                 ) from None
             return []
         t0 = float(plan.t0) if plan.t0 is not None else float(plan.stream.times[0])
-        online = OnlineFilter(
-            plan.filt,
-            plan.model,
-            plan.prior,
-            t0,
-            rng=int(self.config.seed),
-            u0=plan.u0,
-            gate_prob=plan.gate_prob,
-            window_s=self.window_s,
-        )
+        engine = self._engine(plan, t0)
         ctx, kind = plan.build_context, plan.motion_kind
         builders = {name: kind.tables.get(name, TABLE_BUILDERS[name]) for name in SENSOR_TABLES}
         used = frozenset(s.split("/")[0] for s in plan.stream.sensors) | frozenset(
             plan.resolved.get("sensors", ())
         )
-        self._planned = _Planned(plan, online, builders, ctx, used)
+        pcols = tuple(int(i) for i in plan.position_columns)
+        pos: Any = slice(0, len(pcols)) if pcols == tuple(range(len(pcols))) else list(pcols)
+        self._planned = _Planned(plan, engine, RowConverter(builders, ctx), used, pos)
         self.counts.warmup = 0
         self._buffer = []
+        # what the whole-log rules dropped from the warm-up rows
+        dropped = dict((plan.resolved.get("plausibility") or {}).get("dropped") or {})
+        for rule, k in dropped.items():
+            if int(k):
+                self.counts.implausible += int(k)
+                self.implausible[rule] = self.implausible.get(rule, 0) + int(k)
         out: list[StreamEstimate] = []
         # the warm-up rows go in as the offline run sees them: merged in time order
         for m in plan.stream:
             out.extend(self._apply(m.t, m.sensor, m.z))
         return out
 
+    def _engine(self, plan: RunPlan, t0: float) -> Any:
+        """The compiled engine when the run has one (and the config allows it), else the
+        Python steps."""
+        backend = plan.config.backend
+        if backend != "reference":
+            gates = gate_thresholds(plan.gate_prob, plan.model)
+            got = compiled_engine(
+                plan.filt, plan.model, plan.prior, t0, u0=plan.u0, gates=gates,
+                window_s=self.window_s,
+            )  # fmt: skip
+            if not isinstance(got, str):
+                self.engine, self.engine_reason = "compiled", ""
+                return got
+            if backend == "compiled":
+                raise ConfigError(f"backend='compiled': stream: {got}")
+            self.engine_reason = got
+        self.engine = "reference"
+        assert self.config is not None
+        return _PythonEngine(
+            OnlineFilter(
+                plan.filt,
+                plan.model,
+                plan.prior,
+                t0,
+                rng=int(self.config.seed),
+                u0=plan.u0,
+                gate_prob=plan.gate_prob,
+                window_s=self.window_s,
+            )
+        )
+
     # ---- filtering
-    def _apply_rows(self, table: str, rows: list[dict[str, Any]]) -> list[StreamEstimate]:
+    def _apply_rows(self, table: str, row: dict[str, Any]) -> list[StreamEstimate]:
         p = self._planned
         assert p is not None
         if table not in p.sensors:
             return []  # a table the run does not use (e.g. truth-like extras): ignored
-        frame = _Rows({c: [r[c] for r in rows] for c in rows[0]})
+        try:
+            converted = p.rows.convert(table, row)
+        except DataError:
+            self.counts.malformed += 1
+            raise
         out: list[StreamEstimate] = []
-        for t_part, names, z in p.builders[table](p.ctx, frame, {}):
-            for k in range(len(names)):
-                out.extend(self._apply(float(t_part[k]), names[k], z[k]))
+        for t, sensor, z in converted:
+            out.extend(self._apply(t, sensor, z))
         return out
 
     def _apply(self, t: float, sensor: str, z: Array) -> list[StreamEstimate]:
         p = self._planned
         assert p is not None
-        late = t < p.online.t
+        eng = p.engine
+        late = t < eng.t
         try:
-            info = p.online.process(t, sensor, z)
+            r = eng.process(t, sensor, z)
         except TimeOrderError:
             self.counts.dropped_late += 1
             return []
@@ -355,36 +434,47 @@ class StreamSession:
                 f"{sensor}: not in the run planned from the warm-up (sensors: "
                 f"{sorted(p.plan.model.sensors)})"
             ) from None
-        if info is None:
+        except (ShapeError, DataError) as exc:
+            self.counts.malformed += 1
+            raise DataError(str(exc)) from None
+        except NumericalError:
+            self.counts.numerical += 1
+            raise
+        if r == CONTROL:
             self.counts.controls += 1
-            accepted = True
         else:
             self.counts.accepted += 1
-            accepted = bool(getattr(info, "accepted", True))
-            if not accepted:
+            if r == GATED:
                 self.counts.gated += 1
         if late:
             self.counts.reordered += 1
-        idx = list(p.plan.position_columns)
-        mean, cov = p.online.mean, p.online.cov
+        pos = p.pos
+        mean, cov = eng.mean, eng.cov
+        if isinstance(pos, slice):
+            position = mean[pos].copy()
+            position_cov = cov[pos, pos].copy()
+        else:
+            position = np.asarray(mean[pos], dtype=np.float64)
+            position_cov = np.asarray(cov[np.ix_(pos, pos)], dtype=np.float64)
         return [
             StreamEstimate(
-                t=p.online.t,
-                position=np.asarray(mean[idx], dtype=np.float64),
-                position_cov=np.asarray(cov[np.ix_(idx, idx)], dtype=np.float64),
+                t=eng.t,
+                position=position,
+                position_cov=position_cov,
                 sensor=sensor,
-                accepted=accepted,
+                accepted=r != GATED,
                 reordered=late,
             )
         ]
 
     def run(self, rows: Iterable[Any]) -> list[StreamEstimate]:
-        """Feed every row (malformed ones are counted and skipped), then close."""
+        """Feed every row (malformed, implausible and numerically failed ones are counted and
+        skipped), then close."""
         out: list[StreamEstimate] = []
         for row in rows:
             try:
                 out.extend(self.feed(row))
-            except DataError:
+            except (DataError, NumericalError):
                 continue
         out.extend(self.close())
         return out
