@@ -15,7 +15,8 @@ behind `roboloc stream`, without the JSON parsing) and reports:
   95 % chi-square interval, per tenth of the run (bounded in time = no tenth collapses).
 
 The target of issue 13 is <= 50 us per measurement on 2 cores. Times are on a shared machine:
-the load average is printed with them.
+the load average and ``uptime`` are printed with them. ``--backend reference`` times the
+Python steps (the path of filters without a compiled form) instead of the compiled step.
 """
 
 from __future__ import annotations
@@ -47,13 +48,25 @@ def _rss_mb() -> float:
     return float("nan")
 
 
+def _uptime() -> str:
+    """``uptime``'s line (machine load while the benchmark ran), or empty."""
+    import subprocess
+
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--scenario", default=str(REPO / "benchmarks" / "long_ranges.toml"))
     ap.add_argument("--filter", default="ekf")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--backend", default="auto", help="auto (compiled step) or reference")
     a = ap.parse_args(argv)
+    wall0 = time.perf_counter()
     log = simulate(load_scenario(a.scenario), 0)
     df = log.tables["uwb_range"]
     n = min(a.n, len(df))
@@ -63,7 +76,9 @@ def main(argv: list[str] | None = None) -> dict:
         df["range_m"].to_numpy()[:n],
     )
     truth = log.truth
-    cfg = RunConfig.load(overrides={"sensors": ["uwb_range"], "filter": a.filter})
+    cfg = RunConfig.load(
+        overrides={"sensors": ["uwb_range"], "filter": a.filter, "backend": a.backend}
+    )
     session = StreamSession(log, cfg, window_s=0.5, warmup_s=1.0)
     per_row = np.empty(n)
     rss = []
@@ -92,7 +107,10 @@ def main(argv: list[str] | None = None) -> dict:
     report = {
         "n_rows": n,
         "filter": a.filter,
+        "engine": session.engine,
+        "engine_reason": session.engine_reason,
         "load_average": os.getloadavg(),
+        "uptime": _uptime(),
         "latency_us": {
             "mean": float(per_row.mean() * 1e6),
             "median": float(np.median(per_row) * 1e6),
@@ -102,6 +120,8 @@ def main(argv: list[str] | None = None) -> dict:
         "rss_mb": rss,
         "nees_in_95_per_tenth": tenths,
         "counts": session.counts.as_dict(),
+        "implausible_by_rule": dict(session.implausible),
+        "wall_s": time.perf_counter() - wall0,
     }
     print(json.dumps(report, indent=2))
     if a.json:

@@ -318,3 +318,90 @@ def test_compiled_stream_goes_on_after_malformed_rows(lab, compiled_in_order):
     t, p = _last_per_time(out)
     np.testing.assert_array_equal(t, t_ref)
     np.testing.assert_allclose(p, p_ref, rtol=0, atol=0)
+
+
+def _with_implausible(rows):
+    """``rows`` with 3 negative ranges (one in the warm-up) and 2 ranges of 500 m inserted;
+    returns (mixed rows, the inserted rows)."""
+    ranges = [i for i, r in enumerate(rows) if r["table"] == "uwb_range"]
+    picks = [ranges[3], ranges[400], ranges[900], ranges[1300], ranges[1700]]
+    values = [-0.5, -2.0, 500.0, -1e-3, 500.0]
+    bad = [{**rows[i], "range_m": v} for i, v in zip(picks, values, strict=True)]
+    mixed = list(rows)
+    for k, (i, b) in enumerate(zip(picks, bad, strict=True)):
+        mixed.insert(i + 1 + k, b)
+    return mixed, bad
+
+
+def test_stream_plausibility_drops_and_counts_as_the_offline_rules(lab, compiled_in_order):
+    """Oracle for the counts: check_log (the offline rules) on a log holding the same
+    inserted rows; the estimates equal the clean stream's, bit for bit."""
+    import pandas as pd
+
+    from roboloc.online import StreamSession
+    from roboloc.pipeline.plausibility import check_log
+
+    log, _ = lab
+    rows = _rows(log)
+    mixed, bad = _with_implausible(rows)
+    s = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0)
+    out = s.run(mixed)
+    rng = log.tables["uwb_range"]
+    bad_df = pd.DataFrame([{c: b[c] for c in rng.columns if c in b} for b in bad])
+    offline = dataclasses.replace(
+        log, tables={**log.tables, "uwb_range": pd.concat([rng, bad_df], ignore_index=True)}
+    )
+    _, report = check_log(offline, policy="drop", tables=["uwb_range"])
+    want = report.counts()
+    assert want["negative_range"] == 3 and want["range_beyond_reach"] == 2
+    for rule in ("negative_range", "range_beyond_reach"):
+        assert s.implausible[rule] == want[rule]
+    assert s.counts.implausible == 5 and s.counts.malformed == 0
+    t_ref, p_ref = _last_per_time(compiled_in_order[1])
+    t, p = _last_per_time(out)
+    np.testing.assert_array_equal(t, t_ref)
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=0)
+
+
+def test_stream_plausibility_raise_refuses_each_row_and_goes_on(lab, compiled_in_order):
+    from roboloc.errors import DataError
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    mixed, _ = _with_implausible(_rows(log))
+    s = StreamSession(log, _cfg(on_implausible="raise"), window_s=0.0, warmup_s=1.0)
+    out, msgs = [], []
+    for r in mixed:
+        try:
+            out.extend(s.feed(r))
+        except DataError as exc:
+            msgs.append(str(exc))
+    out.extend(s.close())
+    assert len(msgs) == 5 and s.counts.implausible == 5
+    assert sum("negative range" in m for m in msgs) == 3
+    assert sum("beyond the anchors' reach" in m for m in msgs) == 2
+    assert all("on_implausible = 'raise'" in m for m in msgs)
+    _, p = _last_per_time(out)
+    np.testing.assert_allclose(p, _last_per_time(compiled_in_order[1])[1], rtol=0, atol=0)
+
+
+def test_cli_stream_counts_implausible_rows_by_rule(lab):
+    import json
+    import subprocess
+    import sys
+
+    log, path = lab
+    mixed, _ = _with_implausible(_rows(log, t_max=60.0))
+    proc = subprocess.run(
+        [sys.executable, "-m", "roboloc.cli.main", "stream", "--setup", str(path),
+         "--sensors", "uwb_range,qr"],
+        input="\n".join(json.dumps(r) for r in mixed) + "\n",
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.splitlines()[-1]
+    assert "implausible 5 (negative_range 3, range_beyond_reach 2)" in last, last
+    assert len(proc.stdout.splitlines()) == len(mixed) - 5

@@ -45,6 +45,16 @@ def stream(
     warmup: Annotated[
         float, typer.Option("--warmup", help="Seconds of rows buffered to plan the run.")
     ] = 1.0,
+    on_implausible: Annotated[
+        str | None,
+        typer.Option(
+            "--on-implausible",
+            show_default="the config's, drop",
+            help="drop or raise: an implausible row (negative range, range beyond the "
+            "anchors' reach, TDOA beyond its baseline, control beyond a physical bound) is "
+            "dropped and counted, or reported on stderr like a malformed line.",
+        ),
+    ] = None,
 ) -> None:
     """Localize live: one JSON object per line on stdin, one estimate per line on stdout.
 
@@ -52,21 +62,27 @@ def stream(
     {"table": "uwb_range", "t": 12.3, "anchor_id": "A1", "range_m": 4.21}.
     An output line holds t, position, position_sd, position_cov, sensor, accepted and
     reordered. A malformed line is reported on stderr with its line number and skipped; at
-    the end the counts (accepted, reordered, dropped late, malformed, gated) go to stderr.
+    the end the counts (accepted, reordered, dropped late, malformed, gated, implausible by
+    rule, numerical) go to stderr. A KF / EKF / UKF runs one compiled step per measurement.
 
     Example: roboloc stream --setup lab < rows.jsonl > estimates.jsonl
     """
     import json
     import sys
 
-    from roboloc.errors import DataError
+    from roboloc.errors import ConfigError, DataError, NumericalError
     from roboloc.online import StreamSession
     from roboloc.pipeline import RunConfig
 
+    if on_implausible is not None and on_implausible not in ("drop", "raise"):
+        raise ConfigError(
+            f"--on-implausible: expected one of ['drop', 'raise'], got {on_implausible!r}"
+        )
     overrides = {
         "filter": filter,
         "sensors": None if sensors is None else [s.strip() for s in sensors.split(",")],
         "noise_file": None if noise is None else str(noise),
+        "on_implausible": on_implausible,
     }
     session = StreamSession(
         setup, RunConfig.load(config, overrides=overrides), window_s=window, warmup_s=warmup
@@ -90,14 +106,18 @@ def stream(
                 session.counts.malformed += 1
                 raise DataError(f"not JSON ({exc.msg} at column {exc.colno})") from None
             write(session.feed(row))
-        except DataError as exc:
+        except (DataError, NumericalError) as exc:
             print(f"roboloc: stdin line {lineno}: {exc}; skipped", file=sys.stderr)
     write(session.close())
     counts = session.counts.as_dict()
-    print(
-        "roboloc: stream: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items()),
-        file=sys.stderr,
-    )
+    parts = []
+    for k, v in counts.items():
+        text = f"{k.replace('_', ' ')} {v}"
+        if k == "implausible" and v:
+            by_rule = ", ".join(f"{r} {n}" for r, n in session.implausible.items() if n)
+            text += f" ({by_rule})"
+        parts.append(text)
+    print("roboloc: stream: " + ", ".join(parts), file=sys.stderr)
 
 
 def register(app: typer.Typer) -> None:
