@@ -204,7 +204,7 @@ def run(
 
     Example: roboloc run lab --out est --filter ekf
     """
-    from roboloc.cli._common import emit
+    from roboloc.cli._common import emit, progress
     from roboloc.cli._summary import print_run_summary, read_run_summary
     from roboloc.pipeline import run_from_cli
 
@@ -221,19 +221,21 @@ def run(
                 f"valid: {', '.join(SENSOR_CHOICES)}",
                 param_hint="'--sensors'",
             )
-    path = run_from_cli(
-        log_dir,
-        filter,
-        sensor_list,
-        noise,
-        config,
-        out,
-        seed,
-        overwrite,
-        backend=backend,
-        dims=dims,
-        gate=gate,
-    )
+    with progress("filtering") as on_progress:
+        path = run_from_cli(
+            log_dir,
+            filter,
+            sensor_list,
+            noise,
+            config,
+            out,
+            seed,
+            overwrite,
+            backend=backend,
+            dims=dims,
+            gate=gate,
+            on_progress=on_progress,
+        )
     summary = read_run_summary(path)
     emit(summary, lambda: print_run_summary(summary))
 
