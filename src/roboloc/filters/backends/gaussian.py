@@ -206,8 +206,7 @@ def update_rscale(sched: Schedule) -> Array:
 #: Wall time aimed at per kernel call when ``block`` is None (s): a SIGINT waits at most about
 #: this long before Python sees it, and progress is reported at this pace.
 BLOCK_SECONDS = 0.05
-_FIRST_BLOCK = 256
-_MIN_BLOCK = 16
+_FIRST_BLOCK = 8  # then at most 8x the previous block: the pace is measured before it matters
 
 
 def run_blocks(
@@ -239,7 +238,7 @@ def run_blocks(
             return
         if block is None:
             pace = (hi - k) / max(took, 1e-9)
-            size = max(_MIN_BLOCK, min(int(pace * BLOCK_SECONDS), 8 * size))
+            size = max(1, min(int(pace * BLOCK_SECONDS), 8 * size))
         k = hi
         if on_progress is not None:
             on_progress(k, T)
