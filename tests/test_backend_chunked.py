@@ -267,7 +267,7 @@ def test_sigint_during_compiled_ekf_exits_130(tmp_path: Path) -> None:
             if time.monotonic() - start > GIVE_UP:
                 pytest.fail("the child did not get CPU time")
             time.sleep(0.05)
-        assert proc.poll() is None, "the run ended before the signal: " + proc.stderr.read()
+        assert proc.poll() is None, "the run ended before the signal: " + proc.communicate()[1]
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=GIVE_UP)
     finally:
