@@ -51,6 +51,10 @@ def test_the_default_campaign_loads() -> None:
         ("[overrides.colour.red]\nx = 1\n", r"key 'overrides.colour': unknown key"),
         ("[statistics]\nmetrics = ['rmse']\n", r"statistics.metrics': unknown value 'rmse'"),
         ("[statistics]\nn_boot = 5\n", r"statistics.n_boot': expected an integer >= 100"),
+        (
+            "[statistics]\nci_method = 'bc'\n",
+            r"statistics.ci_method': unknown value 'bc'; valid values: percentile, bca",
+        ),
         ("[scenario]\ndims = 3\n", r"key 'scenario.dims': set by the campaign"),
     ],
 )
@@ -148,3 +152,10 @@ def test_narrowing_axes_drops_overrides_of_removed_values() -> None:
         "prior.heading": 0.0,
         "prior.heading_sigma": 0.3,
     }
+
+
+def test_ci_method_is_read_and_kept_in_the_document(tmp_path: Path) -> None:
+    assert load_campaign(_write(tmp_path, "")).ci_method == "percentile"
+    c = load_campaign(_write(tmp_path, "[statistics]\nci_method = 'bca'\n"))
+    assert c.ci_method == "bca" and c.to_document()["statistics"]["ci_method"] == "bca"
+    assert Campaign.from_axes(LAB, ci_method="bca").ci_method == "bca"

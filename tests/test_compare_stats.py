@@ -190,3 +190,79 @@ def test_min_wilcoxon_p_is_the_smallest_exact_p_value() -> None:
         d = np.arange(1.0, n + 1.0)  # every difference positive: the most extreme case
         assert min_wilcoxon_p(n) == pytest.approx(_exact_signed_rank_p(d))
     assert min_wilcoxon_p(0) == 1.0
+
+
+@pytest.mark.parametrize("statistic", [np.mean, np.median])
+@pytest.mark.parametrize("n", [8, 30])
+def test_bca_equals_scipy_on_the_same_resamples(statistic, n: int) -> None:
+    """BCa (and percentile) intervals equal scipy.stats.bootstrap's from a generator with the
+    same seed: both draw rng.integers(0, n, (n_boot, n)), so the resamples are the same."""
+    from scipy.stats import bootstrap
+
+    x = np.random.default_rng(n).lognormal(0.0, 1.0, n)  # skewed: BCa differs from percentile
+    for method, sp in (("bca", "BCa"), ("percentile", "percentile")):
+        ours = bootstrap_ci(
+            x, np.random.default_rng(5), n_boot=2000, confidence=0.9, statistic=statistic,
+            method=method,
+        )  # fmt: skip
+        ref = bootstrap(
+            (x,), statistic, n_resamples=2000, confidence_level=0.9, method=sp,
+            rng=np.random.default_rng(5), vectorized=True,
+        ).confidence_interval  # fmt: skip
+        np.testing.assert_allclose(ours, (ref.low, ref.high), rtol=1e-12, atol=0.0)
+    bca = bootstrap_ci(x, np.random.default_rng(5), n_boot=2000, statistic=statistic, method="bca")
+    pct = bootstrap_ci(x, np.random.default_rng(5), n_boot=2000, statistic=statistic)
+    if statistic is np.mean:  # (a median's bootstrap distribution is discrete: may coincide)
+        assert bca != pct
+
+
+def test_bca_agrees_with_scipy_within_monte_carlo_error_on_other_resamples() -> None:
+    """With independent resamples the two intervals differ only by resampling noise: the
+    endpoints' spread over repeated draws bounds the difference (4 sd)."""
+    from scipy.stats import bootstrap
+
+    x = np.random.default_rng(1).exponential(1.0, 25)
+    ours = np.array(
+        [
+            bootstrap_ci(x, np.random.default_rng(100 + i), n_boot=1000, method="bca")
+            for i in range(30)
+        ]
+    )
+    ref = bootstrap(
+        (x,), np.mean, n_resamples=1000, method="BCa", rng=np.random.default_rng(7)
+    ).confidence_interval
+    sd = ours.std(axis=0, ddof=1)
+    assert np.all(np.abs(ours.mean(axis=0) - (ref.low, ref.high)) <= 4.0 * sd * np.sqrt(1 + 1 / 30))
+
+
+def test_bca_degenerate_and_bad_method() -> None:
+    assert bootstrap_ci([2.0] * 6, np.random.default_rng(0), method="bca") == (2.0, 2.0)
+    assert np.isnan(bootstrap_ci([1.0], np.random.default_rng(0), method="bca")[0])
+    with pytest.raises(ConfigError, match="ci_method: unknown 'bc'; valid: percentile, bca"):
+        bootstrap_ci([1.0, 2.0], np.random.default_rng(0), method="bc")
+
+
+def test_summary_and_comparisons_take_the_ci_method() -> None:
+    rng = np.random.default_rng(2)
+    rows = []
+    for conf, f in (("ekf", "ekf"), ("ukf", "ukf")):
+        for r in range(12):
+            rows.append(
+                {"configuration": conf, "scenario": "s", "filter": f, "sensors": "uwb_range",
+                 "dims": 2, "speed": 1.0, "replicate": r, "status": "ok",
+                 "rmse_m": float(rng.lognormal(0.0, 1.0))}
+            )  # fmt: skip
+    runs = pd.DataFrame(rows)
+    pct = summarize(runs, ["rmse_m"], seed=3, n_boot=500)
+    bca = summarize(runs, ["rmse_m"], seed=3, n_boot=500, ci_method="bca")
+    for i, conf in enumerate(pct["configuration"]):
+        v = runs[runs["configuration"] == conf]["rmse_m"].to_numpy()
+        from roboloc.compare.stats import _rng
+
+        want = bootstrap_ci(v, _rng(3, conf, "rmse_m"), n_boot=500, method="bca")
+        assert (bca["rmse_m_ci_lo"][i], bca["rmse_m_ci_hi"][i]) == want
+        assert bca["rmse_m_mean"][i] == pct["rmse_m_mean"][i]
+    cmp_bca = paired_comparisons(runs, ["rmse_m"], ["filter"], n_boot=500, ci_method="bca")
+    cmp_pct = paired_comparisons(runs, ["rmse_m"], ["filter"], n_boot=500)
+    assert cmp_bca["p_value"].tolist() == cmp_pct["p_value"].tolist()
+    assert cmp_bca["diff_ci_lo"].tolist() != cmp_pct["diff_ci_lo"].tolist()

@@ -95,7 +95,9 @@ _TOP_KEYS = (
     "statistics",
 )
 _AXES_KEYS = ("filters", "sensors", "dims", "speeds")
-_STAT_KEYS = ("metrics", "compare", "compare_axes", "n_boot", "confidence", "alpha")
+_STAT_KEYS = (
+    "metrics", "compare", "compare_axes", "n_boot", "confidence", "alpha", "ci_method"
+)  # fmt: skip
 _OVERRIDE_AXES = ("scenario", "filter", "sensors", "dims", "speed")
 
 
@@ -275,6 +277,8 @@ class Campaign:
         Of the bootstrap intervals (0.95).
     alpha : float
         Family-wise error rate of the Holm-corrected paired tests.
+    ci_method : {"percentile", "bca"}
+        Bootstrap interval (:func:`roboloc.compare.stats.bootstrap_ci`).
     source : Path or None
         The campaign file.
     """
@@ -296,6 +300,7 @@ class Campaign:
     n_boot: int = 2000
     confidence: float = 0.95
     alpha: float = 0.05
+    ci_method: str = "percentile"
     description: str = ""
     source: Path | None = None
 
@@ -411,6 +416,7 @@ class Campaign:
                 "n_boot": self.n_boot,
                 "confidence": self.confidence,
                 "alpha": self.alpha,
+                "ci_method": self.ci_method,
             },
         }
         return doc
@@ -762,6 +768,14 @@ def _parse(
         raise ConfigError(
             f"{where}: key 'statistics.alpha': expected a number in (0, 1), got {alpha!r}"
         )
+    from roboloc.compare.stats import CI_METHODS
+
+    ci_method = st.get("ci_method", "percentile")
+    if ci_method not in CI_METHODS:
+        raise ConfigError(
+            f"{where}: key 'statistics.ci_method': unknown value {ci_method!r}; valid values: "
+            f"{', '.join(CI_METHODS)}"
+        )
     return Campaign(
         name=name,
         scenarios=tuple(scenarios),
@@ -780,6 +794,7 @@ def _parse(
         n_boot=int(n_boot),
         confidence=float(conf),
         alpha=float(alpha),
+        ci_method=str(ci_method),
         description=desc,
         source=source,
     )

@@ -103,6 +103,7 @@ def write_outputs(
         seed=campaign.seed,
         n_boot=campaign.n_boot,
         confidence=campaign.confidence,
+        ci_method=campaign.ci_method,
     )
     comparisons = paired_comparisons(
         runs,
@@ -112,6 +113,7 @@ def write_outputs(
         n_boot=campaign.n_boot,
         confidence=campaign.confidence,
         alpha=campaign.alpha,
+        ci_method=campaign.ci_method,
     )
     _atomic_file(out / "runs.parquet", lambda p: runs.to_parquet(p, index=False))
     _atomic_file(out / "summary.csv", lambda p: summary.to_csv(p, index=False))
@@ -123,6 +125,7 @@ def write_outputs(
         "campaign": campaign.name,
         "confidence": campaign.confidence,
         "n_boot": campaign.n_boot,
+        "ci_method": campaign.ci_method,
         "metrics": list(campaign.metrics),
         "n_runs": len(runs),
         "n_failed": int((runs["status"] != "ok").sum()),

@@ -1,7 +1,7 @@
 """Statistics of a campaign: bootstrap intervals over seeds, paired tests, Holm's correction.
 
-* :func:`bootstrap_ci` -- the percentile bootstrap interval of a statistic (mean by default)
-  of the per-seed values, resampled with an explicit :class:`numpy.random.Generator`.
+* :func:`bootstrap_ci` -- the percentile or BCa bootstrap interval of a statistic (mean by
+  default) of the per-seed values, resampled with an explicit :class:`numpy.random.Generator`.
 * :func:`holm` -- Holm's step-down adjusted p-values (controls the family-wise error rate
   at ``alpha`` for any dependence between the tests).
 * :func:`summarize` -- per configuration: n, failures and per metric mean, median and the
@@ -26,7 +26,18 @@ from numpy.typing import ArrayLike
 from roboloc.compare.campaign import AXES, METRIC_DIRECTION, derive_seed
 from roboloc.errors import ConfigError
 
-__all__ = ["bootstrap_ci", "holm", "min_wilcoxon_p", "paired_comparisons", "summarize"]
+__all__ = [
+    "CI_METHODS",
+    "bootstrap_ci",
+    "holm",
+    "min_wilcoxon_p",
+    "paired_comparisons",
+    "summarize",
+]
+
+
+CI_METHODS = ("percentile", "bca")
+"""Valid ``ci_method`` values of :func:`bootstrap_ci` (and ``[statistics] ci_method``)."""
 
 
 def bootstrap_ci(
@@ -36,28 +47,45 @@ def bootstrap_ci(
     n_boot: int = 2000,
     confidence: float = 0.95,
     statistic: Callable[..., Any] = np.mean,
+    method: str = "percentile",
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``statistic`` of ``values``.
+    """Bootstrap interval of ``statistic`` of ``values``: percentile or BCa.
 
     Parameters
     ----------
     values : array_like, shape (n,)
         One value per seed; non-finite values are dropped.
     rng : numpy.random.Generator
-        The resampling generator (explicit: the interval is reproducible).
+        The resampling generator (explicit: the interval is reproducible). The resamples are
+        ``rng.integers(0, n, size=(n_boot, n))``, the draw :func:`scipy.stats.bootstrap`
+        makes from the same generator.
     n_boot : int
         Resamples.
     confidence : float
-        Coverage of the interval, e.g. 0.95: the (1 - c) / 2 and (1 + c) / 2 quantiles of
-        the bootstrap distribution.
+        Coverage of the interval, e.g. 0.95.
     statistic : callable
         ``statistic(samples, axis=1)`` of an (n_boot, n) array; ``np.mean`` or
         ``np.median``.
+    method : {"percentile", "bca"}
+        ``"percentile"``: the (1 - c) / 2 and (1 + c) / 2 quantiles of the bootstrap
+        distribution. ``"bca"``: Efron's bias-corrected and accelerated interval (Efron 1987;
+        Efron & Tibshirani 1993, ch. 14): the quantiles at
+        ``Phi(z0 + (z0 + z_q) / (1 - a (z0 + z_q)))`` for ``z_q`` the normal quantiles of the
+        percentile levels, with the bias correction ``z0 = Phi^-1(share of resampled
+        statistics below the estimate, ties counted half)`` and the acceleration ``a`` from
+        the jackknife, ``a = sum(d^3) / (6 (sum(d^2))^1.5)``, ``d_i = mean_j(theta_(j)) -
+        theta_(i)``. Second-order accurate where the percentile interval is first-order: it
+        corrects the skew of a mean of few, skewed per-seed values (RMSE, runtime).
 
     Returns
     -------
     (lo, hi) : floats
-        NaN with fewer than 2 finite values.
+        NaN with fewer than 2 finite values; ``(v, v)`` when every value is ``v``.
+
+    Raises
+    ------
+    ConfigError
+        ``rng`` not a Generator, ``confidence`` outside (0, 1), an unknown ``method``.
     """
     x = np.asarray(values, dtype=np.float64).ravel()
     x = x[np.isfinite(x)]
@@ -65,13 +93,41 @@ def bootstrap_ci(
         raise ConfigError(f"rng: expected a numpy Generator, got {type(rng).__name__}")
     if not 0.0 < confidence < 1.0:
         raise ConfigError(f"confidence: expected a number in (0, 1), got {confidence}")
+    if method not in CI_METHODS:
+        raise ConfigError(f"ci_method: unknown {method!r}; valid: {', '.join(CI_METHODS)}")
     if x.size < 2:
         return float("nan"), float("nan")
     idx = rng.integers(0, x.size, size=(int(n_boot), x.size))
     stats = np.asarray(statistic(x[idx], axis=1), dtype=np.float64)
     a = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(stats, [a, 1.0 - a])
+    levels = np.array([a, 1.0 - a])
+    if method == "bca":
+        if np.all(x == x[0]):
+            return float(x[0]), float(x[0])
+        levels = _bca_levels(x, stats, levels, statistic)
+        if not np.all(np.isfinite(levels)):
+            return float("nan"), float("nan")
+    lo, hi = np.quantile(stats, levels)
     return float(lo), float(hi)
+
+
+def _bca_levels(
+    x: np.ndarray, stats: np.ndarray, levels: np.ndarray, statistic: Callable[..., Any]
+) -> np.ndarray:
+    """The BCa-adjusted quantile levels of ``levels`` (see :func:`bootstrap_ci`)."""
+    from scipy.special import ndtr, ndtri
+
+    theta = float(np.asarray(statistic(x[None, :], axis=1), dtype=np.float64)[0])
+    share = (np.sum(stats < theta) + np.sum(stats <= theta)) / (2.0 * stats.size)
+    z0 = float(ndtri(share))
+    n = x.size
+    leave_one_out = np.broadcast_to(x, (n, n))[~np.eye(n, dtype=bool)].reshape(n, n - 1)
+    jack = np.asarray(statistic(leave_one_out, axis=1), dtype=np.float64)
+    d = jack.mean() - jack
+    den = 6.0 * float(np.sum(d**2)) ** 1.5
+    acc = float(np.sum(d**3)) / den if den > 0.0 else 0.0
+    zq = ndtri(levels)
+    return np.asarray(ndtr(z0 + (z0 + zq) / (1.0 - acc * (z0 + zq))), dtype=np.float64)
 
 
 def holm(p_values: ArrayLike) -> np.ndarray:
@@ -105,10 +161,12 @@ def summarize(
     seed: int = 0,
     n_boot: int = 2000,
     confidence: float = 0.95,
+    ci_method: str = "percentile",
 ) -> pd.DataFrame:
     """Per configuration (rows sorted by the axes): ``n_runs``, ``n_ok``, ``n_failed`` and,
     for each metric, ``<m>_n`` (finite values), ``<m>_mean``, ``<m>_median``,
-    ``<m>_ci_lo`` / ``<m>_ci_hi`` (bootstrap CI of the mean over the seeds).
+    ``<m>_ci_lo`` / ``<m>_ci_hi`` (bootstrap CI of the mean over the seeds, ``ci_method``
+    of :func:`bootstrap_ci`).
 
     Each configuration's bootstrap draws from a generator seeded by the campaign seed and
     the configuration's label, so the summary does not depend on the order of the rows.
@@ -123,7 +181,9 @@ def summarize(
         for m in metrics:
             v = np.asarray(ok[m], dtype=np.float64) if m in ok else np.array([])
             v = v[np.isfinite(v)]
-            lo, hi = bootstrap_ci(v, _rng(seed, label, m), n_boot=n_boot, confidence=confidence)
+            lo, hi = bootstrap_ci(
+                v, _rng(seed, label, m), n_boot=n_boot, confidence=confidence, method=ci_method
+            )
             rec[f"{m}_n"] = int(v.size)
             rec[f"{m}_mean"] = float(np.mean(v)) if v.size else float("nan")
             rec[f"{m}_median"] = float(np.median(v)) if v.size else float("nan")
@@ -166,6 +226,7 @@ def paired_comparisons(
     n_boot: int = 2000,
     confidence: float = 0.95,
     alpha: float = 0.05,
+    ci_method: str = "percentile",
 ) -> pd.DataFrame:
     """Paired tests between configurations that differ in exactly one of ``axes``.
 
@@ -215,7 +276,7 @@ def paired_comparisons(
                     stat, p = _wilcoxon(d)
                     lo, hi = bootstrap_ci(
                         d, _rng(seed, "paired", metric, la, lb), n_boot=n_boot,
-                        confidence=confidence,
+                        confidence=confidence, method=ci_method,
                     )  # fmt: skip
                     recs.append(
                         {
