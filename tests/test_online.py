@@ -163,6 +163,38 @@ def test_compiled_engine_equals_the_python_online_filter_with_late_events():
         eng.process(of.t, "lidar", [0.0])
 
 
+def test_compiled_engine_numerical_failure_keeps_the_belief_and_goes_on():
+    """An update whose innovation covariance overflows (H P H^T = inf) raises NumericalError
+    as the Python filter does, leaves the belief (and its time) as it was, and the next
+    measurement is applied from it (oracle: the same measurement on a fresh engine)."""
+    import warnings
+
+    from roboloc.errors import NumericalError
+    from roboloc.online._engine import compiled_engine
+
+    model = StateSpaceModel(
+        LinearMotion(np.eye(2), 0.01 * np.eye(2)),
+        {"big": LinearSensor([[1e5, 0.0]], [[1.0]]), "v": LinearSensor([[0.0, 1.0]], [[1.0]])},
+    )
+    prior = Gaussian([0.0, 0.0], np.diag([1e300, 1.0]))
+    eng = compiled_engine(KalmanFilter(), model, prior, 0.0)
+    fresh = compiled_engine(KalmanFilter(), model, prior, 0.0)
+    assert not isinstance(eng, str) and not isinstance(fresh, str)
+    with pytest.raises(NumericalError, match=r"'big' at t=1\.000000 s"):
+        eng.process(1.0, "big", [1.0])
+    of = OnlineFilter(KalmanFilter(), model, prior, t0=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        with pytest.raises(NumericalError, match="not positive definite"):
+            of.process(1.0, "big", [1.0])
+    assert eng.t == 0.0
+    np.testing.assert_array_equal(eng.mean, prior.mean)
+    np.testing.assert_array_equal(eng.cov, prior.cov)
+    assert eng.process(1.0, "v", [1.0]) == 1 and fresh.process(1.0, "v", [1.0]) == 1
+    np.testing.assert_array_equal(eng.mean, fresh.mean)
+    assert eng.mean[1] > 0.1
+
+
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
     from conftest import REPO
