@@ -25,6 +25,7 @@ import argparse
 import json
 import logging
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -40,6 +41,8 @@ logger = logging.getLogger("grid_accuracy")
 HERE = Path(__file__).resolve().parent
 EXAMPLES = HERE.parent / "examples"
 CASES = ("corridor", "paper_lab", "self_navigation", "two_floor")
+#: The command that runs roboloc (``--roboloc``, e.g. another checkout's entry point).
+ROBOLOC = ["roboloc"]
 
 
 def _sim(case: str, seed: int, work: Path) -> Path:
@@ -47,7 +50,8 @@ def _sim(case: str, seed: int, work: Path) -> Path:
     if not (out / "meta.toml").exists():
         subprocess.run(
             [
-                *("roboloc", "simulate", str(EXAMPLES / f"{case}.toml"), "--out", str(out)),
+                *ROBOLOC,
+                *("simulate", str(EXAMPLES / f"{case}.toml"), "--out", str(out)),
                 *("--seed", str(seed), "--overwrite"),
             ],
             check=True,
@@ -60,14 +64,14 @@ def run_one(case: str, seed: int, work: Path, tag: str, config: Path | None) -> 
     """Simulate (or reuse), run the grid filter and evaluate one seed; the metrics dict."""
     log_dir = _sim(case, seed, work)
     est = work / tag / case / f"E{seed}"
-    cmd = ["roboloc", "run", str(log_dir), "--out", str(est), "--filter", "grid", "--overwrite"]
+    cmd = [*ROBOLOC, "run", str(log_dir), "--out", str(est), "--filter", "grid", "--overwrite"]
     if config is not None:
         cmd += ["--config", str(config)]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         return {"error": (r.stderr.strip().splitlines() or ["?"])[-1]}
     ev = subprocess.run(
-        ["roboloc", "--json", "evaluate", str(est), "--truth", str(log_dir), "--overwrite"],
+        [*ROBOLOC, "--json", "evaluate", str(est), "--truth", str(log_dir), "--overwrite"],
         capture_output=True,
         text=True,
     )
@@ -91,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", type=Path, default=None)
     ap.add_argument("--tag", default="default")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--roboloc", default="roboloc", help="command prefix that runs roboloc")
     args = ap.parse_args(argv)
+    ROBOLOC[:] = shlex.split(args.roboloc)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     rows: dict[str, list[dict[str, Any]]] = {}
     for case in [c.strip() for c in args.cases.split(",") if c.strip()]:

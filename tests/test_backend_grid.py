@@ -88,7 +88,18 @@ def _scenario_1d():
     return GridFilter(Grid.regular(-3.0, 4.0, 0.01)), model, Gaussian([0.0], [[1.0]]), stream, {}
 
 
-SCENARIOS = {"3d": _scenario_3d, "2d_controls": _scenario_2d_controls, "1d": _scenario_1d}
+def _scenario_2d_plain():
+    """As 2d_controls with the online range biases off (the plain recursion eq. 38-39)."""
+    filt, model, prior, stream, gp = _scenario_2d_controls()
+    return GridFilter(filt.grid, range_bias=None), model, prior, stream, gp
+
+
+SCENARIOS = {
+    "3d": _scenario_3d,
+    "2d_controls": _scenario_2d_controls,
+    "2d_plain": _scenario_2d_plain,
+    "1d": _scenario_1d,
+}
 
 
 @pytest.fixture(scope="module", params=sorted(SCENARIOS))

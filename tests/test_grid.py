@@ -48,7 +48,7 @@ def _run_scalar_grid(filt, kf: ScalarKalman, x0, P0, z):
 def test_1d_matches_scalar_kalman(mode: str, phi: float, drive: float) -> None:
     h = 0.02
     grid = Grid.regular(-8.0, 12.0, h) if mode == "dense" else Grid.regular(-6.0, 10.0, h)
-    filt = GridFilter(grid, mode=mode, max_dense_cells=1200)
+    filt = GridFilter(grid, mode=mode, max_dense_cells=1200, range_bias=None)
     kf = ScalarKalman(phi=phi, Q=0.09, R=0.25, drive=drive)
     z = np.array([0.2, 0.9, 0.7, 1.6, 1.9, 2.4, 2.5])
     m, v = _run_scalar_grid(filt, kf, 0.5, 1.0, z)
@@ -62,7 +62,7 @@ def test_1d_matches_scalar_kalman(mode: str, phi: float, drive: float) -> None:
 def test_convolution_equals_dense_on_small_grid() -> None:
     grid = Grid.regular(-3.0, 3.0, 0.01)
     motion = LinearMotion([[1.0]], [[0.04]], [[1.0]])
-    b = GridFilter(grid).initialize(Gaussian([-0.4], [[0.2]]), None)
+    b = GridFilter(grid, range_bias=None).initialize(Gaussian([-0.4], [[0.2]]), None)
     u = np.array([0.123])
     pc, _ = GridFilter(grid, mode="convolution").predict(b, motion, u, 1.0, None)
     pd, _ = GridFilter(grid, mode="dense", max_dense_cells=600).predict(b, motion, u, 1.0, None)
@@ -72,9 +72,9 @@ def test_convolution_equals_dense_on_small_grid() -> None:
 def test_under_resolved_noise_keeps_the_mean() -> None:
     """Process noise far below a cell: the fractional shift is interpolated, the mean exact."""
     grid = Grid.regular(0.0, 10.0, 0.1)
-    b = GridFilter(grid).initialize(Gaussian([4.0], [[0.25]]), None)
+    b = GridFilter(grid, range_bias=None).initialize(Gaussian([4.0], [[0.25]]), None)
     motion = LinearMotion([[1.0]], [[1e-6]], [[1.0]])
-    pred, _ = GridFilter(grid).predict(b, motion, np.array([0.537]), 1.0, None)
+    pred, _ = GridFilter(grid, range_bias=None).predict(b, motion, np.array([0.537]), 1.0, None)
     assert pred.mean[0] == pytest.approx(b.mean[0] + 0.537, abs=1e-12)
     assert pred.mass_lost < 1e-12
 
@@ -102,7 +102,7 @@ def test_2d_room_grid_matches_kalman_with_correlated_Q() -> None:
     sensor = LinearSensor(np.eye(2), R)
     m0 = np.array([4.0, 3.0])
     P0 = np.array([[0.3, 0.1], [0.1, 0.2]])
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(Gaussian(m0, P0), None)
     kf = _kf2(m0, P0, np.eye(2), Q, np.eye(2), R)
     rng = np.random.default_rng(4)
@@ -137,7 +137,7 @@ def test_run_filter_with_grid_matches_kalman() -> None:
     z = np.cumsum(rng.normal(0, 0.2, (6, 2)), axis=0)
     stream = Stream.merge({"pos": (t, z)})
     prior = Gaussian([0.0, 0.0], np.diag([0.4, 0.4]))
-    res = run_filter(GridFilter(grid), model, prior, stream)
+    res = run_filter(GridFilter(grid, range_bias=None), model, prior, stream)
     kf = _kf2(prior.mean, prior.cov, np.eye(2), Q, np.eye(2), R)
     for k in range(6):
         if k > 0:
@@ -157,7 +157,7 @@ def _range_sensor(anchor, sigma, d):
 def test_1d_range_posterior_is_bimodal_and_equals_bayes_rule() -> None:
     h = 0.01
     grid = Grid.regular(-10.0, 10.0, h)
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     prior = Gaussian([0.0], [[4.0]])
     a, sigma, z = 0.5, 0.1, 1.5
     b0 = filt.initialize(prior, None)
@@ -183,7 +183,7 @@ def test_1d_range_posterior_is_bimodal_and_equals_bayes_rule() -> None:
 
 def test_2d_range_posterior_bimodal_brute_force() -> None:
     grid = Grid.regular([-4.0, -3.0], [4.0, 3.0], 0.05)
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     prior = Gaussian([0.0, 0.0], np.diag([4.0, 0.04]))
     sensor = _range_sensor([0.0, 0.0], 0.1, 2)
     z = np.array([2.0])
@@ -207,7 +207,7 @@ def test_2d_range_posterior_bimodal_brute_force() -> None:
 
 def test_mass_leaving_the_grid_is_lost_and_renormalised() -> None:
     grid = Grid.regular(0.0, 10.0, 0.02)
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(Gaussian([9.0], [[0.09]]), None)
     motion = LinearMotion([[1.0]], [[0.01]], [[1.0]])
     pred, _ = filt.predict(b, motion, np.array([0.8]), 1.0, None)
@@ -222,7 +222,7 @@ def test_mass_leaving_the_grid_is_lost_and_renormalised() -> None:
 
 def test_gate_rejects_outlier() -> None:
     grid = Grid.regular([-3.0, -3.0], [3.0, 3.0], 0.05)
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(Gaussian([0.0, 0.0], np.eye(2) * 0.1), None)
     sensor = LinearSensor(np.eye(2), np.eye(2) * 0.01)
     post, info = filt.update(b, sensor, np.array([2.5, 2.5]), None, gate=chi2.ppf(0.99, 2))
@@ -236,7 +236,7 @@ def test_dense_mode_nonlinear_motion_matches_brute_force() -> None:
     """Dense transition with a nonlinear motion vs a direct sum of eq. 38 over the cells."""
     grid = Grid.regular(-3.0, 3.0, 0.05)
     motion = FunctionMotion(lambda x, u, dt: x + 0.3 * np.sin(x), 1, [[0.04]])
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(Gaussian([0.5], [[0.3]]), None)
     pred, _ = filt.predict(b, motion, None, 1.0, None)
     x = grid.axes[0]
@@ -367,7 +367,7 @@ def _moments_whole(grid, lp):
 
 def _compare_runs(grid, sensors, prior, epochs):
     """GridFilter vs the whole-grid recursion; max |mean error| in cells and worst loglik."""
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(prior, None)
     lp = b.log_p.copy()
     h = min(grid.resolution)
@@ -469,7 +469,7 @@ def test_grid_over_the_memory_limit_is_refused_with_the_estimate() -> None:
 
 def test_belief_from_the_box_materialises_the_full_grid() -> None:
     grid = Grid.regular([0.0, 0.0], [3.0, 2.0], 0.05)
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)
     b = filt.initialize(Gaussian([1.0, 1.0], np.eye(2) * 0.01), None)
     walk = LinearMotion(np.eye(2), np.eye(2) * 0.001)
     pred, _ = filt.predict(b, walk, None, 1.0, None)
@@ -509,7 +509,7 @@ def test_cell_floor_is_a_uniform_cell() -> None:
 
 def test_summary_never_below_the_cell() -> None:
     g = Grid.regular([0.0, 0.0], [1.0, 1.0], 0.1)
-    filt = GridFilter(g)
+    filt = GridFilter(g, range_bias=None)
     lp = np.full(g.shape, -np.inf)
     lp[3, 4] = 0.0
     mean, cov = filt.summary(GridBelief(g, lp))

@@ -20,6 +20,10 @@ across the grid boundary is lost; the remaining mass is renormalised and the los
 reported in :attr:`GridBelief.mass_lost`. Make the grid cover the whole region the state can
 reach (e.g. the room) so that this stays negligible.
 
+Online per-anchor range and TDOA biases are estimated by default (:class:`RangeBias`): each
+bias is a Gaussian nuisance marginalised out of the likelihood and updated from the posterior
+residuals, so an anchor in NLOS does not pull the position by its bias.
+
 Both steps work on the belief's support box (the cells with non-zero probability), so the cost
 follows the cells the belief occupies, not the grid: the 3-D ``two_floor`` example at 0.1 m
 (835,200 cells) runs in about 4 s of CPU here, 2.3 s through the compiled backend
@@ -29,9 +33,10 @@ this reference to round-off), against about 480 s when every step touched every 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
@@ -51,14 +56,18 @@ from roboloc.errors import (
     ShapeError,
 )
 from roboloc.filters.base import BayesFilter, UpdateInfo
+from roboloc.models.noise import Gaussian1D
+from roboloc.models.sensors import UwbRange, UwbTdoa
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
     "Grid",
     "GridBelief",
     "GridFilter",
+    "RangeBias",
     "cell_covariance_floor",
     "grid_bytes_per_cell",
+    "range_bias_key",
 ]
 
 log = logging.getLogger(__name__)
@@ -432,6 +441,18 @@ class GridBelief:
         return d["_box"], d["_sub"]
 
     @property
+    def range_bias(self) -> dict[tuple[Any, ...], tuple[float, float]]:
+        """Online range-bias estimates (:class:`RangeBias`): bias slot (see
+        :func:`range_bias_key`) -> (mean (m), variance (m^2)); empty when none is estimated."""
+        return dict(self.__dict__.get("_bias", {}))
+
+    def _with_bias(self, bias: dict[tuple[Any, ...], tuple[float, float]]) -> GridBelief:
+        """This belief (the same object) with its range-bias estimates set; returns self."""
+        if bias:
+            object.__setattr__(self, "_bias", dict(bias))
+        return self
+
+    @property
     def support(self) -> tuple[slice, ...]:
         """Slices of the smallest box of cells outside which every probability is zero."""
         return _slices(self._boxed()[0])
@@ -574,6 +595,84 @@ def _conv_axis(arr: Array, axis: int, k: Array, g0: int, n_grid: int) -> tuple[A
     return out, out_lo
 
 
+@dataclass(frozen=True)
+class RangeBias:
+    """Online per-anchor range bias of the grid filter, marginalised (not a grid axis).
+
+    Each UWB anchor's ranges carry an unknown bias ``b_a``, ``z = h(x) + b_a + e``, with
+    ``e ~ N(noise.bias, sigma^2)`` the sensor's Gaussian noise. The grid cannot hold one more
+    axis per anchor, so the belief is kept in the factorised form ``p(x) prod_a N(b_a; mu_a,
+    P_a)`` and projected back onto it after every update (assumed-density filtering with a
+    product of marginals, Boyen & Koller 1998, "Tractable inference for complex stochastic
+    processes", UAI; the bias is a Gaussian nuisance marginalised analytically as in the
+    Rao-Blackwellised point-mass filter of Smidl & Gasperin 2013, FUSION):
+
+    * update likelihood (exact marginal over ``b_a``): ``p(z | x) = N(z; h(x) + mu_a,
+      sigma^2 + P_a)`` at every cell, so ``S = Cov[h] + sigma^2 + P_a`` and the gate see the
+      bias uncertainty;
+    * bias posterior (exact moments of the mixture ``sum_x p(x | z) p(b_a | z, x)``):
+      ``K = P_a / (P_a + sigma^2)``, ``mu_a <- mu_a + K (z - E[h(x) + mu_a | z])``,
+      ``P_a <- (1 - K) P_a + K^2 Var[h(x) | z]``;
+    * prediction: a random walk, ``P_a <- P_a + walk^2 dt`` (off by default, see below);
+    * a Gaussian prior given to :meth:`GridFilter.initialize` is widened by ``sigma0^2`` per
+      axis (``widen_prior``): a prior computed from the first ranges as if they had no bias
+      (``roboloc run``'s multilateration) is otherwise overconfident by about the biases'
+      effect on the position (paper_lab seed 0: 0.27 m off at sd 0.076 m, and the first QR
+      fixes gated out).
+
+    The projection drops the correlation between position and biases that the updates
+    create. With static biases this costs little; with a bias random walk the biases can
+    absorb a drifting position error, which then nothing corrects (measured on the
+    ``corridor`` example, 8 anchors along a 30 m corridor: RMSE 0.23 m with ``walk = 0`` and
+    0.01, 0.63 m with 0.02, 1.45 m with 0.05), so ``walk`` defaults to 0.
+
+    A bias starts at ``N(0, sigma0^2)`` at the anchor's first accepted range (relative to the
+    sensor's known ``noise.bias``); a gated range changes nothing. UWB ranges
+    (:class:`~roboloc.models.sensors.UwbRange`, scale 0) and TDOA range differences
+    (:class:`~roboloc.models.sensors.UwbTdoa`, one bias per pair: the NLOS excess of either
+    anchor) with Gaussian noise carry a bias; sensors to the same anchor or pair (same
+    positions, dims, tag height) share it.
+
+    Parameters
+    ----------
+    sigma0 : float
+        Prior standard deviation of each bias (m), > 0. Default 0.3 m, as ``[bias]
+        range_sigma0`` of ``roboloc run``.
+    walk : float
+        Random-walk intensity (m/sqrt(s)), >= 0. Default 0 (static biases; see above).
+    widen_prior : bool
+        Widen a Gaussian prior by ``sigma0^2`` per axis (default True).
+    """
+
+    sigma0: float = 0.3
+    walk: float = 0.0
+    widen_prior: bool = True
+
+    def __post_init__(self) -> None:
+        s0, w = float(self.sigma0), float(self.walk)
+        if not (math.isfinite(s0) and s0 > 0.0):
+            raise ConfigError(f"range_bias.sigma0: expected a standard deviation > 0 m, got {s0!r}")
+        if not (math.isfinite(w) and w >= 0.0):
+            raise ConfigError(f"range_bias.walk: expected an intensity >= 0, got {w!r}")
+        object.__setattr__(self, "sigma0", s0)
+        object.__setattr__(self, "walk", w)
+        object.__setattr__(self, "widen_prior", bool(self.widen_prior))
+
+
+def range_bias_key(sensor: Any) -> tuple[Any, ...] | None:
+    """The bias slot of ``sensor`` under :class:`RangeBias`, or None if it carries none:
+    ``("range", anchor, dims, tag_height)`` of a :class:`UwbRange` with scale 0, ``("tdoa",
+    anchor_a, anchor_b, dims, tag_height)`` of a :class:`UwbTdoa`, each with Gaussian noise."""
+    if not isinstance(getattr(sensor, "noise", None), Gaussian1D):
+        return None
+    if isinstance(sensor, UwbRange) and float(sensor.scale) == 0.0:
+        return ("range", tuple(sensor.anchor), int(sensor.dims), float(sensor.tag_height))
+    if isinstance(sensor, UwbTdoa):
+        a, b = tuple(sensor.anchor_a), tuple(sensor.anchor_b)
+        return ("tdoa", a, b, int(sensor.dims), float(sensor.tag_height))
+    return None
+
+
 @dataclass(frozen=True, eq=False)
 class GridFilter(BayesFilter):
     """Grid (histogram) Bayes filter, eq. 38 (prediction) and eq. 39 (update).
@@ -597,6 +696,11 @@ class GridFilter(BayesFilter):
         Memory limit (bytes): a grid whose working memory, ``n_cells`` x
         :func:`grid_bytes_per_cell` (``ndim``), exceeds it is refused with a
         :class:`~roboloc.errors.ConfigError` stating the estimate. Default 4 GiB.
+    range_bias : RangeBias or None
+        Online per-anchor range biases, marginalised (see :class:`RangeBias`); on by default
+        (an uncalibrated UWB anchor in NLOS is biased by decimetres, which a position-only
+        grid otherwise turns into a position error it is confident about). None: off, the
+        plain recursion eq. 38-39.
 
     Notes
     -----
@@ -615,6 +719,7 @@ class GridFilter(BayesFilter):
     max_dense_cells: int = 2500
     truncate: float = 6.0
     max_bytes: float = DEFAULT_MAX_BYTES
+    range_bias: RangeBias | None = field(default_factory=RangeBias)
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, Grid):
@@ -639,12 +744,19 @@ class GridFilter(BayesFilter):
                 f"{float(self.max_bytes) / 1024**3:.3g} GiB; use a coarser resolution or "
                 "smaller bounds"
             )
+        if self.range_bias is not None and not isinstance(self.range_bias, RangeBias):
+            raise ConfigError(
+                f"range_bias: expected a RangeBias or None, got {type(self.range_bias).__name__}"
+            )
         object.__setattr__(self, "_kernels", {})
         object.__setattr__(self, "_centres", {})
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator | None = None) -> GridBelief:
         """The belief on the grid from a Gaussian (its density at the cells) or a GridBelief.
+
+        With :attr:`range_bias` (``widen_prior``) a Gaussian's covariance is first widened by
+        ``sigma0^2`` per axis (see :class:`RangeBias`).
 
         Raises
         ------
@@ -662,6 +774,10 @@ class GridFilter(BayesFilter):
                 )
             return prior
         if isinstance(prior, Gaussian):
+            rb = self.range_bias
+            if rb is not None and rb.widen_prior:
+                widened = prior.cov + rb.sigma0**2 * np.eye(prior.dim)
+                prior = Gaussian(prior.mean, widened)
             return GridBelief.from_gaussian(self.grid, prior)
         raise ConfigError(f"prior: expected a Gaussian or a GridBelief, got {type(prior).__name__}")
 
@@ -759,7 +875,8 @@ class GridFilter(BayesFilter):
             lost = max(0.0, 1.0 - total)
             if lost > 1e-3:
                 log.debug("predict: %.3g of the probability mass left the grid", lost)
-            return GridBelief._from_box(self.grid, box, lp, lost), None
+            out = GridBelief._from_box(self.grid, box, lp, lost)
+            return out._with_bias(self._predicted_bias(belief, dt)), None
         lp_un = self._predict_dense(belief, motion, u, dt)
         total_log = float(logsumexp(lp_un))
         if not np.isfinite(total_log):
@@ -767,7 +884,18 @@ class GridFilter(BayesFilter):
         lost = max(0.0, 1.0 - math.exp(total_log))
         if lost > 1e-3:
             log.debug("predict: %.3g of the probability mass left the grid", lost)
-        return GridBelief._trusted(self.grid, lp_un - total_log, lost), None
+        out = GridBelief._trusted(self.grid, lp_un - total_log, lost)
+        return out._with_bias(self._predicted_bias(belief, dt)), None
+
+    def _predicted_bias(
+        self, belief: GridBelief, dt: float
+    ) -> dict[tuple[Any, ...], tuple[float, float]]:
+        """The range biases after ``dt`` s of random walk (:class:`RangeBias`)."""
+        bias = belief.__dict__.get("_bias")
+        if not bias or self.range_bias is None:
+            return {}
+        q = self.range_bias.walk * self.range_bias.walk * float(dt)
+        return {k: (mu, P + q) for k, (mu, P) in bias.items()}
 
     def update(
         self,
@@ -811,6 +939,36 @@ class GridFilter(BayesFilter):
             sensor's logpdf is NaN or +inf on a cell of the support box.
         """
         self._check_belief(belief)
+        key = range_bias_key(sensor) if self.range_bias is not None else None
+        bias = belief.__dict__.get("_bias", {})
+        if key is None:
+            post, info, _ = self._update(belief, sensor, z, gate)
+            return (post._with_bias(bias) if post is not belief else post), info
+        assert self.range_bias is not None
+        mu, P = bias.get(key, (0.0, self.range_bias.sigma0**2))
+        sig2 = float(sensor.noise.sigma) ** 2
+        eff = dataclasses.replace(
+            sensor, noise=Gaussian1D(math.sqrt(sig2 + P), float(sensor.noise.bias) + mu)
+        )
+        post, info, hx = self._update(belief, eff, z, gate)
+        if not info.accepted:
+            return post, info
+        # project the joint posterior onto N(b; mu, P): exact mean and variance of the bias
+        w = np.exp(post._boxed()[1].reshape(-1))
+        h1 = hx[:, 0]
+        eh = float(w @ h1)
+        dh = h1 - eh
+        vh = float(w @ (dh * dh))
+        K = P / (P + sig2)
+        zf = float(np.asarray(z, dtype=np.float64).reshape(-1)[0])
+        new = dict(bias)
+        new[key] = (mu + K * (zf - eh), (1.0 - K) * P + K * K * vh)
+        return post._with_bias(new), info
+
+    def _update(
+        self, belief: GridBelief, sensor: Any, z: Array, gate: float | None
+    ) -> tuple[GridBelief, UpdateInfo, Array]:
+        """Eq. 39 with ``sensor`` as given; also returns h at the box's cells (n_box, m)."""
         sd = getattr(sensor, "state_dim", None)
         if sd is not None and int(sd) != self.grid.ndim:
             raise ModelError(
@@ -854,7 +1012,7 @@ class GridFilter(BayesFilter):
         joint = lp + ll
         loglik = _logsumexp(joint)
         if gate is not None and nis > gate:
-            return belief, UpdateInfo(innov, S, nis, loglik, accepted=False)
+            return belief, UpdateInfo(innov, S, nis, loglik, accepted=False), hx
         if not np.isfinite(loglik):
             raise NumericalError(
                 f"update: measurement z={zv.tolist()} has zero likelihood on every cell with "
@@ -862,7 +1020,7 @@ class GridFilter(BayesFilter):
             )
         joint -= loglik
         post = GridBelief._from_box(self.grid, box, joint.reshape(sub.shape))
-        return post, UpdateInfo(innov, S, nis, loglik, accepted=True)
+        return post, UpdateInfo(innov, S, nis, loglik, accepted=True), hx
 
     def summary(self, belief: GridBelief) -> tuple[Array, Array]:
         """Mean (d,) and covariance (d, d) of the cell distribution, the covariance no smaller

@@ -43,7 +43,7 @@ from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import sensor_traces, update_buffers
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends._noise import noise_logpdf
-from roboloc.filters.grid import GridBelief, GridFilter, cell_covariance_floor
+from roboloc.filters.grid import GridBelief, GridFilter, cell_covariance_floor, range_bias_key
 from roboloc.models import _spec
 from roboloc.models._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
 from roboloc.models.noise import (
@@ -68,6 +68,7 @@ _ERR_ZERO_LIK = 3
 _ERR_S_NOT_PD = 4
 
 _FFT_FLOOR = 1e-13  # roboloc.filters.grid._FFT_FLOOR
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 #: Wall time (s) a block of epochs aims at between returns to Python (SIGINT, progress).
 _BLOCK_S = 0.2
 #: Epochs of the first block (before the cost per epoch is known).
@@ -326,8 +327,10 @@ def _update(
     innov,
     S,
     status,
+    boff,
 ):
-    """Eq. 39 on the box, in place on lp; returns (nis, loglik, accepted)."""
+    """Eq. 39 on the box, in place on lp; returns (nis, loglik, accepted). ``boff`` is
+    added to h (a range bias's current mean; 0.0 adds nothing)."""
     x = np.zeros(nd)
     h = np.zeros(max(m, 1))
     zhat = np.zeros(m)
@@ -348,6 +351,9 @@ def _update(
                 if nd > 2:
                     x[2] = ax2[i2]
                 sensor_h(skind, spar, x, h)
+                if boff != 0.0:
+                    for r in range(m):
+                        h[r] += boff
                 ll = 0.0
                 for r in range(m):
                     hbuf[c, r] = h[r]
@@ -409,6 +415,31 @@ def _update(
                 lp[i0, i1, i2] = llbuf[c] - loglik
                 c += 1
     return nis, loglik, True
+
+
+@njit(cache=True)
+def _post_h_moments(lp, lo, hi, hbuf):
+    """Mean and variance of h (hbuf[:, 0], filled by _update) under the posterior exp(lp)."""
+    eh = 0.0
+    c = 0
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = lp[i0, i1, i2]
+                if v != -math.inf:
+                    eh += math.exp(v) * hbuf[c, 0]
+                c += 1
+    vh = 0.0
+    c = 0
+    for i0 in range(lo[0], hi[0]):
+        for i1 in range(lo[1], hi[1]):
+            for i2 in range(lo[2], hi[2]):
+                v = lp[i0, i1, i2]
+                if v != -math.inf:
+                    d = hbuf[c, 0] - eh
+                    vh += math.exp(v) * d * d
+                c += 1
+    return eh, vh
 
 
 @njit(cache=True)
@@ -495,6 +526,12 @@ def _run(
     upd_rscale,
     npar_buf,
     R_buf,
+    b_slot,
+    b_mu,
+    b_P,
+    b_seen,
+    b_var0,
+    b_q,
 ):
     """Epochs k0 <= k < k1 of the run; the state (lp, lo, hi, the held control ``u`` and
     ``t_prev[0]``) is read and written in place, so consecutive blocks equal one call."""
@@ -502,6 +539,9 @@ def _run(
     for k in range(k0, k1):
         dt = t[k] - t_prev
         if dt > 0.0:
+            for b in range(b_mu.shape[0]):
+                if b_seen[b]:
+                    b_P[b] += b_q * dt
             kept = _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf)
             if not kept > 0.0:
                 status[0] = _ERR_LEFT_GRID
@@ -521,6 +561,22 @@ def _run(
                     _scale_noise(n_kind[s, r], n_par[s, r], c, npar_buf[r])
                     for q in range(m):
                         R_buf[r, q] = s_R[s, r, q] * rs
+                npar = npar_buf
+                Rs = R_buf
+            b = b_slot[s]
+            boff = 0.0
+            if b >= 0:  # a range bias, marginalised: N(h + mu, sigma^2 + P) (RangeBias)
+                if not b_seen[b]:
+                    b_mu[b] = 0.0
+                    b_P[b] = b_var0
+                boff = b_mu[b]
+                sig2 = Rs[0, 0]
+                for q in range(NOISE_PARAMS):
+                    npar_buf[0, q] = npar[0, q]
+                s_new = math.sqrt(sig2 + b_P[b])
+                npar_buf[0, 1] = 1.0 / s_new
+                npar_buf[0, 2] = -math.log(s_new) - _LOG_SQRT_2PI
+                R_buf[0, 0] = sig2 + b_P[b]
                 npar = npar_buf
                 Rs = R_buf
             nis, ll, acc = _update(
@@ -546,6 +602,7 @@ def _run(
                 tr_innov[j],
                 tr_S[j],
                 status,
+                boff,
             )
             if status[0] != _OK:
                 status[1] = k
@@ -554,6 +611,13 @@ def _run(
             tr_nis[j] = nis
             tr_ll[j] = ll
             tr_acc[j] = acc
+            if b >= 0 and acc:
+                eh, vh = _post_h_moments(lp, lo, hi, hbuf)
+                P = b_P[b]
+                K = P / (P + sig2)
+                b_mu[b] = boff + K * (upd_z[j, 0] - eh)
+                b_P[b] = (1.0 - K) * P + K * K * vh
+                b_seen[b] = 1
         _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean[k], cov[k])
         r = ctrl_row[k]
         if r >= 0:
@@ -772,6 +836,14 @@ def run(
         ctrl_u[: schedule.ctrl_u.shape[0]] = schedule.ctrl_u[:, :k_u]
     gates = gates or {}
     s_gate = np.array([float(gates.get(nm, math.inf)) for nm in names]).reshape(len(names))
+    b_slot, b_keys = _bias_slots(filt, model, names)
+    nb = max(len(b_keys), 1)
+    b_mu = np.zeros(nb)
+    b_P = np.zeros(nb)
+    b_seen = np.zeros(nb, dtype=np.int64)
+    rb = filt.range_bias
+    b_var0 = float(rb.sigma0) ** 2 if rb is not None else 0.0
+    b_q = float(rb.walk) ** 2 if rb is not None else 0.0
 
     T = schedule.n_epochs
     U = int(schedule.upd_sensor.shape[0])
@@ -859,6 +931,12 @@ def run(
             rscale,
             npar_buf,
             R_buf,
+            b_slot,
+            b_mu,
+            b_P,
+            b_seen,
+            b_var0,
+            b_q,
         )
         if status[0] != _OK:
             break
@@ -897,6 +975,24 @@ def run(
         runtime_s=runtime,
         events=events,
     )
+
+
+def _bias_slots(
+    filt: GridFilter, model: Any, names: tuple[str, ...]
+) -> tuple[NDArray[np.int64], list[tuple[Any, ...]]]:
+    """Bias slot of each sensor (-1: none) under ``filt.range_bias``, and the slots' keys."""
+    slot = np.full(len(names), -1, dtype=np.int64)
+    keys: list[tuple[Any, ...]] = []
+    if filt.range_bias is None:
+        return slot, keys
+    for i, nm in enumerate(names):
+        key = range_bias_key(model.sensors[nm])
+        if key is None:
+            continue
+        if key not in keys:
+            keys.append(key)
+        slot[i] = keys.index(key)
+    return slot, keys
 
 
 def _rscale(schedule: Any, U: int) -> Array:
