@@ -283,3 +283,45 @@ def test_rscale_one_changes_nothing_bit_for_bit(i: int) -> None:
         **dict(kw),
     )
     assert np.max(np.abs(twice.cov - base.cov)) > 1e-9, "upd_rscale was not read"
+
+
+def _reference_takes_sigma() -> bool:
+    """Whether measurements carry a sigma and the reference loop applies it (issue 12's
+    plumbing, owned by the sigma work): probed on one range."""
+    from roboloc.core import Measurement
+
+    if "sigma" not in {f.name for f in dataclasses.fields(Measurement)}:
+        return False
+    model, _stream, prior, _zr, _sig = _range_log(1, 0)
+    one = [Measurement(0.0, "uwb/A1", np.array([3.0]), sigma=1.0)]  # type: ignore[call-arg,unused-ignore]
+    res = run_filter(ExtendedKalmanFilter(), model, prior, Stream(one), backend="reference")
+    return bool(res.traces["uwb/A1"].S[0, 0, 0] > 1.0)
+
+
+@pytest.mark.skipif(
+    not _reference_takes_sigma(), reason="the reference loop does not apply sigma yet (issue 12)"
+)
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_stream_sigmas_compiled_equal_reference(kind: str) -> None:
+    """End to end: measurements carrying their own sigma through run_filter, compiled and
+    reference paths equal to 1e-9 (some rows without a sigma, a gate)."""
+    from roboloc.core import Measurement
+
+    model, stream, prior, _zr, sig = _range_log(80, 2)
+    ms = []
+    for i, m in enumerate(stream):
+        k, j = round(m.t / DT), int(m.sensor.rsplit("A", 1)[1]) - 1
+        s = math.nan if i % 5 == 0 else float(sig[k, j])
+        ms.append(Measurement(m.t, m.sensor, m.z, sigma=s))  # type: ignore[call-arg,unused-ignore]
+    with_sig = Stream(ms)
+    filt = ExtendedKalmanFilter() if kind == "ekf" else UnscentedKalmanFilter()
+    gate = {"uwb/A2": 0.99}
+    ref = run_filter(filt, model, prior, with_sig, backend="reference", gate_prob=gate)
+    fast = run_filter(filt, model, prior, with_sig, backend="compiled", gate_prob=gate)
+    assert fast.backend == "gaussian"
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=ATOL)
+    for nm in ref.traces:
+        np.testing.assert_allclose(fast.traces[nm].S, ref.traces[nm].S, rtol=0, atol=ATOL)
+    plain = run_filter(filt, model, prior, stream, backend="compiled", gate_prob=gate)
+    assert np.max(np.abs(plain.mean - fast.mean)) > 1e-3
