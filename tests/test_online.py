@@ -437,3 +437,36 @@ def test_cli_stream_counts_implausible_rows_by_rule(lab):
     last = proc.stderr.splitlines()[-1]
     assert "implausible 5 (negative_range 3, range_beyond_reach 2)" in last, last
     assert len(proc.stdout.splitlines()) == len(mixed) - 5
+
+
+def test_compiled_stream_applies_per_measurement_sigma_as_offline(lab):
+    """Rows with their own ``sigma`` (issue 12): the compiled stream scales the noise as the
+    offline run does (oracle: localize over the same sigma column, on the offline compiled
+    kernel, and on the reference engine where that honours sigma)."""
+    from roboloc.online import StreamSession
+    from roboloc.pipeline import build, localize
+
+    if not hasattr(build, "sigma_part"):
+        pytest.skip("the per-measurement sigma plumbing (issue 12) is not in this tree")
+    log, _ = lab
+    t_max = 30.0
+    tables = {k: v[v["t"] <= t_max].reset_index(drop=True) for k, v in log.tables.items()}
+    rng = np.random.default_rng(3)
+    sig = rng.uniform(0.05, 0.5, len(tables["uwb_range"]))
+    sig[rng.uniform(size=sig.size) < 0.3] = np.nan  # rows without one: the configured noise
+    tables["uwb_range"] = tables["uwb_range"].assign(sigma=sig)
+    slog = dataclasses.replace(log, tables=tables)
+    s = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0)
+    out = s.run(_rows(slog))
+    assert s.engine == "compiled", s.engine_reason
+    t, pos = _last_per_time(out)
+    plain_tables = {**tables, "uwb_range": tables["uwb_range"].drop(columns="sigma")}
+    plain = localize(dataclasses.replace(log, tables=plain_tables), _cfg(backend="reference"))
+    oracles = [localize(slog, _cfg(backend="compiled"))]
+    ref = localize(slog, _cfg(backend="reference"))
+    if np.max(np.abs(ref.position - plain.position)) > 0.0:  # the reference honours sigma
+        oracles.append(ref)
+    for est in oracles:
+        np.testing.assert_array_equal(t, est.t)
+        np.testing.assert_allclose(pos, est.position, rtol=0, atol=1e-9)
+    assert np.max(np.abs(plain.position - pos)) > 1e-3

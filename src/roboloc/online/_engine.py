@@ -184,6 +184,20 @@ class CompiledGaussian:
             f"{sorted(self._tables.names)} and controls {sorted(self._controls)}"
         )
 
+    def _rscale(self, s: int, sigma: float, t: float) -> float:
+        name = self._tables.names[s]
+        if int(self._tables.dims[s]) != 1:
+            raise DataError(
+                f"sigma for {name!r} at t={t:.6f} s: only scalar sensors take a sigma (this one "
+                f"has dimension {int(self._tables.dims[s])})"
+            )
+        if not (math.isfinite(sigma) and sigma > 0.0):
+            raise DataError(
+                f"sigma for {name!r} at t={t:.6f} s: expected a number > 0, got {sigma}"
+            )
+        r0 = float(self._tables.args[7][s, 0, 0])  # sR: the sensor's nominal R
+        return sigma * sigma / r0
+
     def _control(self, z: Array, name: str) -> Array:
         if not np.all(np.isfinite(z)):
             raise DataError(f"{name}: expected finite values, got {z.tolist()}")
@@ -193,18 +207,20 @@ class CompiledGaussian:
         out[: self._nu] = z
         return out
 
-    def process(self, t: float, sensor: str | int, z: Any, rscale: float = 1.0) -> int:
+    def process(self, t: float, sensor: str | int, z: Any, sigma: float = math.nan) -> int:
         """Apply one measurement (or control input) that refers to time ``t``.
 
-        ``sensor`` is a name or an index from :meth:`sensor_index`; ``rscale`` multiplies the
-        sensor's noise variance for this measurement (a per-measurement sigma:
-        ``sigma**2 / R[0, 0]``). Returns 1 (accepted),
+        ``sensor`` is a name or an index from :meth:`sensor_index`. ``sigma`` (units of z,
+        > 0; NaN = none) is the measurement's own noise standard deviation: the update uses
+        the sensor's noise with its variance scaled by ``sigma**2 / R[0, 0]`` (scalar sensors
+        only, as :attr:`roboloc.core.schedule.Schedule.upd_rscale`). Returns 1 (accepted),
         :data:`GATED` (rejected by the gate) or :data:`CONTROL`.
 
         Raises
         ------
         UnknownSensorError, ShapeError, DataError
-            An unknown sensor, a ``z`` of the wrong shape, a non-finite value.
+            An unknown sensor, a ``z`` of the wrong shape, a non-finite value, a sigma that is
+            not > 0 or on a sensor of dimension > 1.
         TimeOrderError
             Older than the reordering window allows.
         NumericalError
@@ -212,6 +228,7 @@ class CompiledGaussian:
         """
         s = self.sensor_index(sensor) if isinstance(sensor, str) else int(sensor)
         t = float(t)
+        rscale = 1.0
         if s == CONTROL:
             zz: Array | None = (
                 self._control(np.asarray(z, dtype=np.float64), "control")
@@ -225,10 +242,12 @@ class CompiledGaussian:
                 raise ShapeError(
                     f"z for {self._tables.names[s]!r}: expected shape ({d},), got {zz.shape}"
                 )
-            if not np.all(np.isfinite(zz)):
+            if not (math.isfinite(zz[0]) if d == 1 else np.all(np.isfinite(zz))):
                 raise DataError(
                     f"z for {self._tables.names[s]!r} at t={t:.6f} s: measurement is not finite"
                 )
+            if sigma == sigma:  # not NaN
+                rscale = self._rscale(s, float(sigma), t)
         ev = (t, s, zz, float(rscale))
         if t < self._t:
             return self._insert_late(ev)

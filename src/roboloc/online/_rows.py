@@ -15,6 +15,7 @@ rows go through the builder one at a time, as before.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -30,7 +31,8 @@ __all__ = ["Column", "RowConverter", "Rows", "frame"]
 logger = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
-Converted = list[tuple[float, str, Array]]
+Converted = list[tuple[float, str, Array, float]]
+"""Measurements of a row: (t, sensor name, z, sigma (NaN = none))."""
 
 _REL = 1e-12  # tolerance of the affine check, relative to the values' size
 
@@ -85,6 +87,7 @@ class _Affine:
     A: Array  # (m, len(cols))
     b: Array  # (m,)
     scalar: tuple[float, float] | None  # (a, b) when m == 1 and one column
+    sigma: float  # the measurement's sigma = the row's sigma times this (NaN: not used)
 
 
 Builder = Callable[[Any, Any, dict[str, Any]], list[tuple[Any, Any, Any]]]
@@ -117,10 +120,13 @@ class RowConverter:
                 f"{table}: row cannot be converted ({type(exc).__name__}: {exc})"
             ) from None
         out: Converted = []
-        for t_part, names, z in parts:
+        for part in parts:
+            t_part, names, z = part
             zz = np.asarray(z, dtype=np.float64)
+            sig = getattr(part, "sigma", None)  # a builder's per-row sigmas (sigma_part)
             for k in range(len(names)):
-                out.append((float(t_part[k]), str(names[k]), np.array(zz[k], dtype=np.float64)))
+                sk = math.nan if sig is None else float(sig[k])
+                out.append((float(t_part[k]), str(names[k]), np.array(zz[k], dtype=np.float64), sk))
         return out
 
     def convert(self, table: str, row: dict[str, Any]) -> Converted:
@@ -135,11 +141,12 @@ class RowConverter:
             self.n_slow += 1
             return self.through_builder(table, [row])
         t = row["t"] + aff.shift
+        sig = math.nan if aff.sigma != aff.sigma else row["sigma"] * aff.sigma
         if aff.scalar is not None:
             a, b = aff.scalar
-            return [(t, aff.name, np.array([a * row[aff.cols[0]] + b]))]
+            return [(t, aff.name, np.array([a * row[aff.cols[0]] + b]), sig)]
         v = np.array([row[c] for c in aff.cols], dtype=np.float64)
-        return [(t, aff.name, aff.A @ v + aff.b)]
+        return [(t, aff.name, aff.A @ v + aff.b, sig)]
 
     @staticmethod
     def _shift(t_in: list[float], t_out: list[float]) -> float | None:
@@ -166,7 +173,7 @@ class RowConverter:
             check[c] = base[c] + 0.5 + 0.25 * k
         probes.append(check)
         out = self.through_builder(table, probes)
-        if len(out) != len(probes) or len({name for _, name, _ in out}) != 1:
+        if len(out) != len(probes) or len({o[1] for o in out}) != 1:
             logger.debug("stream: %s rows go through the builder (not one row per row)", table)
             return None
         name = out[0][1]
@@ -185,7 +192,28 @@ class RowConverter:
         if np.max(np.abs(A @ vc + b - zc), initial=0.0) > _REL * scale:
             logger.debug("stream: %s rows go through the builder (not affine)", table)
             return None
+        sig = self._sigma_factor(row, probes, out)
+        if sig is None:
+            logger.debug("stream: %s rows go through the builder (sigma map)", table)
+            return None
         used = tuple(c for k, c in enumerate(cols) if np.any(A[:, k] != 0.0))
         A = A[:, [cols.index(c) for c in used]] if used else np.zeros((z0.shape[0], 0))
         scalar = (float(A[0, 0]), float(b[0])) if A.shape == (1, 1) else None
-        return _Affine(name, shift, used, np.ascontiguousarray(A), b, scalar)
+        return _Affine(name, shift, used, np.ascontiguousarray(A), b, scalar, sig)
+
+    @staticmethod
+    def _sigma_factor(
+        row: dict[str, Any], probes: list[dict[str, Any]], out: Converted
+    ) -> float | None:
+        """f of sigma_out = f sigma_row (NaN when the builder gives no sigma: none is used),
+        None when the builder's sigmas are not of that form."""
+        outs = [o[3] for o in out]
+        if all(x != x for x in outs):
+            return math.nan
+        if "sigma" not in row:
+            return None
+        f = outs[0] / row["sigma"]
+        for p, o in zip(probes, outs, strict=True):
+            if not abs(p["sigma"] * f - o) <= _REL * (1.0 + abs(o)):
+                return None
+        return f

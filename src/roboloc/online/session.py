@@ -159,6 +159,7 @@ class _PythonEngine:
 
     def __init__(self, online: OnlineFilter) -> None:
         self._of = online
+        self.sigma_ignored = False
 
     @property
     def t(self) -> float:
@@ -172,7 +173,13 @@ class _PythonEngine:
     def cov(self) -> Array:
         return self._of.cov
 
-    def process(self, t: float, sensor: str, z: Array, rscale: float = 1.0) -> int:
+    def process(self, t: float, sensor: str, z: Array, sigma: float = math.nan) -> int:
+        if sigma == sigma and not self.sigma_ignored:  # a sigma the Python steps cannot use
+            self.sigma_ignored = True
+            logger.warning(
+                "stream: per-measurement sigma is applied by the compiled engine only; this "
+                "run's filter uses its configured noise for every row"
+            )
         info = self._of.process(t, sensor, z)
         if info is None:
             return CONTROL
@@ -366,7 +373,7 @@ class StreamSession:
         out: list[StreamEstimate] = []
         # the warm-up rows go in as the offline run sees them: merged in time order
         for m in plan.stream:
-            out.extend(self._apply(m.t, m.sensor, m.z))
+            out.extend(self._apply(m.t, m.sensor, m.z, float(getattr(m, "sigma", math.nan))))
         return out
 
     def _engine(self, plan: RunPlan, t0: float) -> Any:
@@ -412,17 +419,19 @@ class StreamSession:
             self.counts.malformed += 1
             raise
         out: list[StreamEstimate] = []
-        for t, sensor, z in converted:
-            out.extend(self._apply(t, sensor, z))
+        for t, sensor, z, sigma in converted:
+            out.extend(self._apply(t, sensor, z, sigma))
         return out
 
-    def _apply(self, t: float, sensor: str, z: Array) -> list[StreamEstimate]:
+    def _apply(
+        self, t: float, sensor: str, z: Array, sigma: float = math.nan
+    ) -> list[StreamEstimate]:
         p = self._planned
         assert p is not None
         eng = p.engine
         late = t < eng.t
         try:
-            r = eng.process(t, sensor, z)
+            r = eng.process(t, sensor, z, sigma)
         except TimeOrderError:
             self.counts.dropped_late += 1
             return []
