@@ -616,8 +616,7 @@ def test_sigma_column_from_a_custom_field_and_through_export(
     from roboloc.io import TABLES
     from roboloc.io.bag_export import export_bag, export_map
 
-    if "sigma" not in TABLES["uwb_tdoa"].columns or "sigma" not in TABLES["uwb_range"].columns:
-        pytest.skip("the log format has no per-measurement sigma column yet (roboloc.io.log)")
+    assert "sigma" in TABLES["uwb_tdoa"].columns and "sigma" in TABLES["uwb_range"].columns
     text = mapfile.read_text(encoding="utf-8").replace(
         'tdoa_m = "tdoa" }', 'tdoa_m = "tdoa", sigma = "quality" }'
     )

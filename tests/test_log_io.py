@@ -286,11 +286,11 @@ def test_failed_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyP
     calls = {"n": 0}
     real = logmod._write_csv
 
-    def flaky(df, path, ids):  # type: ignore[no-untyped-def]
+    def flaky(df, path, *args):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         if calls["n"] == 3:
             raise OSError("disk full (simulated)")
-        real(df, path, ids)
+        real(df, path, *args)
 
     monkeypatch.setattr(logmod, "_write_csv", flaky)
     with pytest.raises(OSError, match="disk full"):

@@ -16,12 +16,23 @@ same schedule::
     for k in range(T):                      # epoch k at time t[k]
         predict over t[k] - t_prev with the held control (skipped when dt == 0)
         for j in range(upd_ptr[k], upd_ptr[k + 1]):
-            update with sensor sensor_names[upd_sensor[j]] and z = upd_z[j, :dim]
+            update with sensor sensor_names[upd_sensor[j]] and z = upd_z[j, :dim],
+            its noise variance times upd_rscale[j]
         if ctrl_row[k] >= 0: u = ctrl_u[ctrl_row[k], :ctrl_dim[ctrl_row[k]]]
+
+Per-measurement sigma (``Stream.sigmas``, the log's ``sigma`` column): update ``j`` of a row
+with a finite sigma uses the sensor's configured noise with its variance multiplied by
+``upd_rscale[j] = sigma**2 / R_nominal[0, 0]`` (Gaussian filters: ``R * rscale = sigma**2``;
+particle and grid likelihoods: the family's scale parameter(s) times ``sqrt(rscale)``, the
+mean unchanged; :func:`roboloc.models.sensors.scaled_sensor`). Rows without a sigma have
+``upd_rscale`` exactly 1.0, so a schedule without any sigma has all ones. Only scalar sensors
+take a sigma; one on a multi-dimensional sensor or a control is a :class:`DataError` naming
+the stream position and the sensor.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from operator import attrgetter
 from typing import Any
@@ -31,9 +42,23 @@ from numpy.typing import NDArray
 
 from roboloc.core.result import SensorTrace
 from roboloc.core.stream import Stream
-from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError, UnknownSensorError
+from roboloc.errors import (
+    ConfigError,
+    DataError,
+    ModelError,
+    NumericalError,
+    ShapeError,
+    UnknownSensorError,
+)
 
-__all__ = ["Schedule", "compile_stream", "numerical_error_at", "sensor_traces", "update_buffers"]
+__all__ = [
+    "Schedule",
+    "compile_stream",
+    "nominal_variance",
+    "numerical_error_at",
+    "sensor_traces",
+    "update_buffers",
+]
 
 Array = NDArray[np.float64]
 IArray = NDArray[np.int64]
@@ -62,6 +87,8 @@ class Schedule:
         ``upd_sensor``)
     sensor_dims : (S,) int, measurement dimension of each sensor
     n_skipped : sensor -> number of non-finite measurements skipped (``on_nan="skip"``)
+    upd_rscale : (U,) noise-variance factor of each update, ``sigma**2 / R_nominal[0, 0]``
+        for a row with its own sigma, exactly 1.0 otherwise (all ones when not given)
     """
 
     t: Array
@@ -76,6 +103,21 @@ class Schedule:
     sensor_names: tuple[str, ...]
     sensor_dims: IArray
     n_skipped: dict[str, int] = field(default_factory=dict)
+    upd_rscale: Array = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        U = int(self.upd_sensor.shape[0])
+        rs = np.asarray(self.upd_rscale, dtype=np.float64)
+        if rs.shape == (0,) and U:
+            rs = np.ones(U)
+        if rs.shape != (U,):
+            raise ShapeError(f"upd_rscale: expected shape ({U},) like upd_sensor, got {rs.shape}")
+        object.__setattr__(self, "upd_rscale", rs)
+
+    @property
+    def has_rscale(self) -> bool:
+        """Whether any update has a per-measurement noise scale (``upd_rscale != 1``)."""
+        return bool(np.any(self.upd_rscale != 1.0))
 
     @property
     def n_epochs(self) -> int:
@@ -113,10 +155,13 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
     DataError
         An empty stream; a non-finite control; a non-finite measurement with
         ``on_nan="raise"`` (naming the stream position, sensor and time).
+        A per-measurement sigma on a control or on a sensor whose dimension is not 1.
     ShapeError
         A measurement whose shape is not ``(sensor.dim,)``.
     UnknownSensorError
         A name that is neither a sensor nor a control of the model.
+    ConfigError
+        A per-measurement sigma for a sensor whose noise has no finite variance to scale.
     """
     if on_nan not in ("raise", "skip"):
         raise ConfigError(f"on_nan: expected 'raise' or 'skip', got {on_nan!r}")
@@ -132,6 +177,7 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
     sdims = np.array([int(sensors[nm].dim) for nm in snames], dtype=np.int64)
 
     t_all, s_code, s_names, Z, lens = _columns(stream)
+    sig = _sigmas(stream, K)
     lut = np.array([lookup.get(nm, -1) for nm in s_names] or [-1], dtype=np.int64)
     code = lut[s_code]
     width = Z.shape[1]
@@ -153,11 +199,18 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
     nonfinite = np.any(~np.isfinite(Z) & inside, axis=1)
     bad_ctrl = is_ctrl & nonfinite
     bad_meas = is_sens & ~bad_shape & nonfinite
+    has_sig = np.zeros(K, dtype=bool) if sig is None else ~np.isnan(sig)
+    bad_sig = np.zeros(K, dtype=bool)
+    if sig is not None:
+        bad_sig = has_sig & ~(np.isfinite(sig) & (sig > 0.0))
     first = [
         (_first(unknown), "unknown"),
         (_first(bad_ctrl), "control"),
         (_first(bad_shape), "shape"),
         (_first(bad_meas) if on_nan == "raise" else -1, "nan"),
+        (_first(bad_sig), "sigma"),
+        (_first(has_sig & is_ctrl), "sigma_ctrl"),
+        (_first(has_sig & is_sens & (want != 1)), "sigma_dim"),
     ]
     hits = [(p, what) for p, what in first if p >= 0]
     if hits:
@@ -173,6 +226,20 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
             raise DataError(
                 f"stream position {pos} (control {nm!r}, t={t:.6f} s): "
                 f"control input must be finite, got {z_at(pos).tolist()}"
+            )
+        if what in ("sigma", "sigma_ctrl", "sigma_dim"):
+            sv = float(sig[pos]) if sig is not None else math.nan
+            why = {
+                "sigma": "expected a finite standard deviation > 0 (or NaN for none)",
+                "sigma_ctrl": "a control input takes no per-measurement sigma",
+                "sigma_dim": (
+                    f"a per-measurement sigma applies to scalar sensors only, and {nm!r} "
+                    f"measures {int(want[pos])} values"
+                ),
+            }[what]
+            kind = "control" if what == "sigma_ctrl" else "sensor"
+            raise DataError(
+                f"stream position {pos} ({kind} {nm!r}, t={t:.6f} s): sigma {sv!r}: {why}"
             )
         if what == "shape":
             raise ShapeError(
@@ -200,8 +267,16 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
     upd_pos = np.flatnonzero(use).astype(np.int64)
     upd_sensor = code[upd_pos]
     m_max = int(sdims.max()) if S else 1
-    upd_pos.shape[0]
     upd_z = _padded(Z, lens, upd_pos, max(m_max, 1))
+    upd_rscale = np.ones(upd_pos.shape[0])
+    if sig is not None:
+        us = sig[upd_pos]
+        sel = np.flatnonzero(~np.isnan(us))
+        if sel.size:
+            nominal = np.ones(S)
+            for c in np.unique(upd_sensor[sel]).tolist():
+                nominal[c] = nominal_variance(sensors[snames[c]], snames[c], int(model.dim))
+            upd_rscale[sel] = us[sel] ** 2 / nominal[upd_sensor[sel]]
     upd_ptr = np.searchsorted(epoch_of[upd_pos], np.arange(T + 1), side="left").astype(np.int64)
     n_skipped: dict[str, int] = {}
     if skipped.any():
@@ -238,7 +313,54 @@ def compile_stream(stream: Stream, model: Any, on_nan: str = "raise") -> Schedul
         sensor_names=snames,
         sensor_dims=sdims,
         n_skipped=n_skipped,
+        upd_rscale=upd_rscale,
     )
+
+
+def nominal_variance(sensor: Any, name: str, n: int) -> float:
+    """``R_nominal[0, 0]`` of a scalar sensor: its configured noise variance (units of z
+    squared), the denominator of ``upd_rscale``.
+
+    Raises
+    ------
+    ConfigError
+        The noise has no finite, positive variance (e.g. Student-t with nu <= 2), so a
+        per-measurement sigma cannot be expressed as a scale of it.
+    """
+    try:
+        try:
+            R = sensor.R(None)
+        except TypeError:  # a sensor whose R needs a state
+            R = sensor.R(np.zeros(n))
+    except ModelError as exc:
+        raise ConfigError(
+            f"sensor {name!r}: a per-measurement sigma scales the noise variance, but {exc}"
+        ) from None
+    r = float(np.asarray(R, dtype=np.float64).reshape(-1)[0])
+    if not (math.isfinite(r) and r > 0.0):
+        raise ConfigError(
+            f"sensor {name!r}: a per-measurement sigma scales the noise variance, but R[0, 0] "
+            f"is {r!r}; expected a finite variance > 0"
+        )
+    return r
+
+
+def _sigmas(stream: Any, K: int) -> Array | None:
+    """The stream's per-measurement sigmas (K,), or None when it has none."""
+    if hasattr(stream, "has_sigmas"):
+        if not stream.has_sigmas:
+            return None
+        return np.asarray(stream.sigmas, dtype=np.float64)
+    sig = getattr(stream, "sigmas", None)
+    if sig is None:
+        vals = [getattr(m, "sigma", math.nan) for m in stream]
+        if not vals:
+            return None
+        sig = np.asarray(vals, dtype=np.float64)
+    out = np.asarray(sig, dtype=np.float64).reshape(-1)
+    if out.shape != (K,):
+        raise ShapeError(f"stream sigmas: expected shape ({K},), got {out.shape}")
+    return out if bool(np.any(~np.isnan(out))) else None
 
 
 def _columns(

@@ -11,10 +11,16 @@ the :class:`Measurement` objects it yields are made on the fly. Code that walks 
 measurements reads the columns (:attr:`Stream.times`, :attr:`Stream.codes`,
 :attr:`Stream.names`, :attr:`Stream.values`, :attr:`Stream.widths`) instead, and
 :meth:`Stream.from_arrays` builds a stream from such columns without any per-row object.
+
+A measurement may carry its own noise standard deviation ``sigma`` (a UWB quality figure, in
+the measurement's units; NaN = none): :attr:`Stream.sigmas`. Every filter then uses the
+sensor's configured noise with its variance scaled to ``sigma**2``
+(:attr:`roboloc.core.schedule.Schedule.upd_rscale`). Only scalar sensors take one.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import islice
@@ -40,16 +46,33 @@ class Measurement:
         Name of the sensor model (or control input) in the state-space model.
     z : array_like, shape (m,)
         Measured value; may contain NaN (a missing value, raising or skipped per run option).
+    sigma : float, optional
+        This measurement's own noise standard deviation (units of ``z``), > 0; NaN (default)
+        means none: the sensor's configured noise applies. Scalar sensors only.
     """
 
     t: float
     sensor: str
     z: NDArray[np.float64]
+    sigma: float = math.nan
 
     def __post_init__(self) -> None:
         t = float(self.t)
         if not np.isfinite(t):
             raise DataError(f"Measurement t: expected a finite time in seconds, got {self.t!r}")
+        try:
+            sig = float(self.sigma)
+        except (TypeError, ValueError):
+            raise DataError(
+                f"Measurement sigma for sensor {self.sensor!r}: expected a number, got "
+                f"{self.sigma!r}"
+            ) from None
+        if not (math.isnan(sig) or (math.isfinite(sig) and sig > 0.0)):
+            raise DataError(
+                f"Measurement sigma for sensor {self.sensor!r} at t={t:.6f} s: expected a "
+                f"finite standard deviation > 0 (or NaN for none), got {self.sigma!r}"
+            )
+        object.__setattr__(self, "sigma", sig)
         z = np.asarray(self.z, dtype=np.float64)
         if z.ndim == 0:
             z = z.reshape(1)
@@ -67,11 +90,32 @@ _CHUNK = 65536  # measurements per block when converting between objects and col
 _NEW = object.__new__
 
 
-def _measurement(t: float, sensor: str, z: NDArray[np.float64]) -> Measurement:
+def _measurement(
+    t: float, sensor: str, z: NDArray[np.float64], sigma: float = math.nan
+) -> Measurement:
     """A Measurement from already validated parts (no checks, no copy)."""
     m: Measurement = _NEW(Measurement)
-    m.__dict__.update(t=t, sensor=sensor, z=z)  # frozen: bypass __setattr__, as __init__ does
+    # frozen: bypass __setattr__, as __init__ does
+    m.__dict__.update(t=t, sensor=sensor, z=z, sigma=sigma)
     return m
+
+
+def _check_sigmas(sig: NDArray[np.float64], where: str) -> None:
+    """DataError naming the first entry that is neither NaN nor a finite number > 0."""
+    bad = np.flatnonzero(~(np.isnan(sig) | (np.isfinite(sig) & (sig > 0.0))))
+    if bad.size:
+        i = int(bad[0])
+        raise DataError(
+            f"{where}: position {i} has sigma {sig[i]!r}; expected a finite standard "
+            "deviation > 0 (or NaN for none)"
+        )
+
+
+def _sigma_column(sig: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    """The stored form of a sigma column: None when every entry is NaN."""
+    if sig is None or not bool(np.any(~np.isnan(sig))):
+        return None
+    return sig
 
 
 def _readonly(a: NDArray[Any]) -> NDArray[Any]:
@@ -103,23 +147,25 @@ class Stream(Sequence[Measurement]):
     new :class:`Measurement` objects whose ``z`` is a read-only view of the stream's values.
     """
 
-    __slots__ = ("_code", "_names", "_sensors", "_t", "_width", "_z")
+    __slots__ = ("_code", "_names", "_sensors", "_sigma", "_t", "_width", "_z")
 
     _t: NDArray[np.float64]
     _code: NDArray[np.int64]
     _names: tuple[str, ...]
     _z: NDArray[np.float64]
     _width: NDArray[np.int64]
+    _sigma: NDArray[np.float64] | None
     _sensors: tuple[str, ...] | None
 
     def __init__(self, measurements: Iterable[Measurement]):
         if isinstance(measurements, Stream):
             src = measurements
-            self._set(src._t, src._code, src._names, src._z, src._width)
+            self._set(src._t, src._code, src._names, src._z, src._width, src._sigma)
             return
         lookup: dict[str, int] = {}
         parts: list[tuple[NDArray[np.float64], NDArray[np.int64], list[NDArray[np.float64]]]]
         parts = []
+        sigs: list[NDArray[np.float64]] = []
         it = iter(measurements)
         while True:  # in chunks, so a generator's objects need not all exist at once
             chunk = list(islice(it, _CHUNK))
@@ -132,6 +178,13 @@ class Stream(Sequence[Measurement]):
                 count=len(chunk),
             )
             parts.append((t, code, [m.z for m in chunk]))
+            sigs.append(
+                np.fromiter(
+                    (getattr(m, "sigma", math.nan) for m in chunk),
+                    dtype=np.float64,
+                    count=len(chunk),
+                )
+            )
             del chunk
         names = tuple(lookup)
         t_all = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0)
@@ -157,7 +210,9 @@ class Stream(Sequence[Measurement]):
                 for j, z in enumerate(zs):
                     z_all[row + j, : z.shape[0]] = z
             row += n
-        self._set(t_all, code_all, names, z_all, width)
+        sig = np.concatenate(sigs) if sigs else np.zeros(0)
+        _check_sigmas(sig, "Stream")
+        self._set(t_all, code_all, names, z_all, width, _sigma_column(sig))
 
     def _set(
         self,
@@ -166,12 +221,14 @@ class Stream(Sequence[Measurement]):
         names: tuple[str, ...],
         z: NDArray[np.float64],
         width: NDArray[np.int64],
+        sigma: NDArray[np.float64] | None = None,
     ) -> None:
         self._t = _readonly(t)
         self._code = _readonly(code)
         self._names = names
         self._z = _readonly(z)
         self._width = _readonly(width)
+        self._sigma = None if sigma is None else _readonly(sigma)
         self._sensors = None
 
     @classmethod
@@ -182,9 +239,10 @@ class Stream(Sequence[Measurement]):
         names: tuple[str, ...],
         z: NDArray[np.float64],
         width: NDArray[np.int64],
+        sigma: NDArray[np.float64] | None = None,
     ) -> Stream:
         out = cls.__new__(cls)
-        out._set(t, code, names, z, width)
+        out._set(t, code, names, z, width, sigma)
         return out
 
     @classmethod
@@ -196,6 +254,7 @@ class Stream(Sequence[Measurement]):
         *,
         names: Sequence[str] | None = None,
         width: ArrayLike | None = None,
+        sigmas: ArrayLike | None = None,
     ) -> Stream:
         """A stream from columns, without a Python object per measurement.
 
@@ -213,12 +272,16 @@ class Stream(Sequence[Measurement]):
             The names the integer codes index (required with codes).
         width : array_like of int, shape (K,), optional
             Length of each measurement, ``0 <= width[i] <= m``; default ``m`` for every row.
+        sigmas : array_like, shape (K,), optional
+            Per-measurement noise standard deviations (units of z), each > 0 and finite, or
+            NaN for none (:attr:`sigmas`); default none.
 
         Raises
         ------
         ShapeError, DataError, TimeOrderError
             Mismatched lengths, codes outside ``names``, widths outside ``[0, m]``,
-            non-finite times, time going backwards.
+            non-finite times, a sigma that is neither NaN nor finite and > 0, time going
+            backwards.
         """
         tt = np.array(t, dtype=np.float64)
         if tt.ndim != 1:
@@ -276,31 +339,51 @@ class Stream(Sequence[Measurement]):
                     f"Stream.from_arrays width: position {i} has width {int(wd[i])}, expected "
                     f"0..{m} (the columns of z)"
                 )
+        sg: NDArray[np.float64] | None = None
+        if sigmas is not None:
+            sg = np.array(sigmas, dtype=np.float64)
+            if sg.shape != (K,):
+                raise ShapeError(
+                    f"Stream.from_arrays sigmas: expected shape ({K},) like t, got {sg.shape}"
+                )
+            _check_sigmas(sg, "Stream.from_arrays sigmas")
         i = _first_back(tt)
         if i >= 0:
             raise TimeOrderError(
                 f"stream position {i} (sensor {nm[int(code[i])]!r}): t={tt[i]:.6f} s precedes "
                 f"t={tt[i - 1]:.6f} s of position {i - 1}; measurements must be time-ordered"
             )
-        return cls._from_columns(tt, code, nm, zz, wd)
+        return cls._from_columns(tt, code, nm, zz, wd, _sigma_column(sg))
 
     @classmethod
     def merge(
-        cls, per_sensor: Mapping[str, tuple[ArrayLike, ArrayLike]], *, sort: bool = True
+        cls,
+        per_sensor: Mapping[
+            str, tuple[ArrayLike, ArrayLike] | tuple[ArrayLike, ArrayLike, ArrayLike]
+        ],
+        *,
+        sort: bool = True,
     ) -> Stream:
         """Merge per-sensor arrays into one stream.
 
         Parameters
         ----------
-        per_sensor : mapping sensor name -> (t (K,), z (K, m) or (K,))
-            Each sensor's own times must be non-decreasing.
+        per_sensor : mapping sensor name -> (t (K,), z (K, m) or (K,)[, sigma (K,)])
+            Each sensor's own times must be non-decreasing; the optional third entry is the
+            per-measurement noise standard deviation (NaN = none, see :attr:`sigmas`).
         sort : bool
             Stable-sort the merged stream by time (ties keep the mapping's order).
         """
         ts: list[NDArray[np.float64]] = []
         zs: list[NDArray[np.float64]] = []
+        ss: list[NDArray[np.float64]] = []
         names = tuple(per_sensor)
-        for name, (t, z) in per_sensor.items():
+        for name, item in per_sensor.items():
+            if len(item) not in (2, 3):
+                raise ShapeError(
+                    f"{name}: expected (t, z) or (t, z, sigma), got a tuple of {len(item)}"
+                )
+            t, z = item[0], item[1]
             t = np.asarray(t, dtype=np.float64)
             z = np.asarray(z, dtype=np.float64)
             if t.ndim != 1:
@@ -327,8 +410,19 @@ class Stream(Sequence[Measurement]):
                     f"{name} row {i}: t={t[i]:.6f} s precedes t={t[i - 1]:.6f} s; "
                     "a sensor's measurements must be time-ordered"
                 )
+            if len(item) == 3:
+                sg = np.array(item[2], dtype=np.float64).reshape(-1)
+                if sg.shape != t.shape:
+                    raise ShapeError(
+                        f"{name}: expected {t.shape[0]} sigmas to match the times, got "
+                        f"shape {np.shape(item[2])}"
+                    )
+                _check_sigmas(sg, f"{name} sigma")
+            else:
+                sg = np.full(t.shape[0], np.nan)
             ts.append(t)
             zs.append(z)
+            ss.append(sg)
         K = sum(t.shape[0] for t in ts)
         w = max((z.shape[1] for z in zs), default=0)
         t_all = np.concatenate(ts) if ts else np.zeros(0)
@@ -341,9 +435,11 @@ class Stream(Sequence[Measurement]):
         for z in zs:
             z_all[row : row + z.shape[0], : z.shape[1]] = z
             row += z.shape[0]
+        s_all = np.concatenate(ss) if ss else np.zeros(0)
         if sort and K:
             order = np.argsort(t_all, kind="stable")
             t_all, code, width, z_all = t_all[order], code[order], width[order], z_all[order]
+            s_all = s_all[order]
         i = _first_back(t_all)
         if i >= 0:
             raise TimeOrderError(
@@ -351,7 +447,9 @@ class Stream(Sequence[Measurement]):
                 f"precedes t={t_all[i - 1]:.6f} s of position {i - 1}; measurements must be "
                 "time-ordered"
             )
-        return cls._from_columns(t_all, code, names, z_all, width.astype(np.int64))
+        return cls._from_columns(
+            t_all, code, names, z_all, width.astype(np.int64), _sigma_column(s_all)
+        )
 
     @property
     def times(self) -> NDArray[np.float64]:
@@ -380,6 +478,19 @@ class Stream(Sequence[Measurement]):
         return self._width
 
     @property
+    def sigmas(self) -> NDArray[np.float64]:
+        """Per-measurement noise standard deviations, shape (K,) (read-only), NaN where a
+        measurement has none (all NaN for a stream without a sigma column)."""
+        if self._sigma is None:
+            return _readonly(np.full(self._t.shape[0], np.nan))
+        return self._sigma
+
+    @property
+    def has_sigmas(self) -> bool:
+        """Whether any measurement carries its own sigma."""
+        return self._sigma is not None
+
+    @property
     def sensors(self) -> tuple[str, ...]:
         """Distinct sensor names in order of first appearance."""
         if self._sensors is None:
@@ -392,8 +503,9 @@ class Stream(Sequence[Measurement]):
         return self._sensors
 
     def _make(self, i: int) -> Measurement:
+        sig = math.nan if self._sigma is None else float(self._sigma[i])
         return _measurement(
-            float(self._t[i]), self._names[self._code[i]], self._z[i, : self._width[i]]
+            float(self._t[i]), self._names[self._code[i]], self._z[i, : self._width[i]], sig
         )
 
     def _range(self, lo: int, hi: int) -> list[Measurement]:
@@ -406,7 +518,10 @@ class Stream(Sequence[Measurement]):
             rows = list(block)  # every row at full width: plain row views
         else:
             rows = [r[:w] for r, w in zip(block, wd.tolist(), strict=True)]
-        return [mk(ts[j], names[cs[j]], rows[j]) for j in range(hi - lo)]
+        if self._sigma is None:
+            return [mk(ts[j], names[cs[j]], rows[j]) for j in range(hi - lo)]
+        sg = self._sigma[lo:hi].tolist()
+        return [mk(ts[j], names[cs[j]], rows[j], sg[j]) for j in range(hi - lo)]
 
     def epoch_starts(self) -> NDArray[np.int64]:
         """Stream position of the first measurement of each distinct timestamp, shape (T,)."""
@@ -444,8 +559,9 @@ class Stream(Sequence[Measurement]):
                     f"t={t[j]:.6f} s precedes t={t[j - 1]:.6f} s of position {j - 1}; "
                     "measurements must be time-ordered"
                 )
+            sig = None if self._sigma is None else _sigma_column(self._sigma[idx])
             return Stream._from_columns(
-                t, self._code[idx], self._names, self._z[idx], self._width[idx]
+                t, self._code[idx], self._names, self._z[idx], self._width[idx], sig
             )
         k = len(self)
         j = int(i)

@@ -382,6 +382,7 @@ def _sub_schedule(sched: Schedule, k1: int) -> Schedule:
         upd_pos=sched.upd_pos[lo:],
         upd_z=sched.upd_z[lo:],
         ctrl_row=sched.ctrl_row[k1:],
+        upd_rscale=sched.upd_rscale[lo:],
     )
 
 

@@ -66,6 +66,10 @@ class TableSpec:
         ``t`` must be strictly increasing.
     timed : bool
         Whether the table has a ``t`` column (all but ``anchors``).
+    nullable : tuple of str
+        Numeric columns whose cells may be empty (read as NaN, written as an empty cell);
+        all other numeric cells must be finite. A ``sigma`` column must also be > 0 where
+        given.
     """
 
     required: tuple[str, ...]
@@ -73,6 +77,7 @@ class TableSpec:
     ids: tuple[str, ...] = ()
     key: tuple[str, ...] = ()
     timed: bool = True
+    nullable: tuple[str, ...] = ()
 
     @property
     def columns(self) -> tuple[str, ...]:
@@ -87,11 +92,19 @@ TABLES: dict[str, TableSpec] = {
     "truth": TableSpec(("t", "x", "y"), ("z", "yaw")),
     "truth_clean": TableSpec(("t", "x", "y"), ("z", "yaw")),
     "reference": TableSpec(("t", "x", "y"), ("z", "yaw")),
-    "uwb_range": TableSpec(("t", "anchor_id", "range_m"), ids=("anchor_id",), key=("anchor_id",)),
+    "uwb_range": TableSpec(
+        ("t", "anchor_id", "range_m"),
+        ("sigma",),
+        ids=("anchor_id",),
+        key=("anchor_id",),
+        nullable=("sigma",),
+    ),
     "uwb_tdoa": TableSpec(
         ("t", "anchor_a", "anchor_b", "tdoa_m"),
+        ("sigma",),
         ids=("anchor_a", "anchor_b"),
         key=("anchor_a", "anchor_b"),
+        nullable=("sigma",),
     ),
     "imu": TableSpec(("t", "ax", "ay", "az", "gx", "gy", "gz")),
     "odometry": TableSpec(("t", "v", "omega")),
@@ -103,6 +116,9 @@ TABLES: dict[str, TableSpec] = {
 """Every table a log may hold, by name (the file stem)."""
 
 _UWB_ID_COLUMNS = {"uwb_range": ("anchor_id",), "uwb_tdoa": ("anchor_a", "anchor_b")}
+SIGMA = "sigma"
+"""The optional per-measurement noise standard deviation column of ``uwb_range`` and
+``uwb_tdoa`` (m, > 0; empty = the sensor's configured noise)."""
 _NAN_TOKENS = {"", "nan", "-nan", "+nan", "na", "n/a", "null", "none"}
 _EXTS = (".csv", ".parquet")
 _HEADER_ROWS = 1  # data row i (0-based) is reported as row i + 2
@@ -166,7 +182,9 @@ class Log:
                     if [str(v) for v in x[c]] != [str(v) for v in y[c]]:
                         return False
                 elif not np.array_equal(
-                    np.asarray(x[c], dtype=np.float64), np.asarray(y[c], dtype=np.float64)
+                    np.asarray(x[c], dtype=np.float64),
+                    np.asarray(y[c], dtype=np.float64),
+                    equal_nan=name in TABLES and str(c) in TABLES[name].nullable,
                 ):
                     return False
         return True
@@ -261,17 +279,27 @@ def _arrow_ids(col: Any) -> pd.Series | None:
     return pd.Series(pd.array(col.combine_chunks(), dtype=pd.StringDtype(na_value=np.nan)))
 
 
-def _arrow_floats(col: Any) -> np.ndarray | None:
+def _arrow_floats(col: Any, nullable: bool = False) -> np.ndarray | None:
     """An Arrow numeric column as float64, or None when a cell is missing or not finite (the
-    checked path then names it)."""
+    checked path then names it); with ``nullable`` a missing cell is NaN (inf still None)."""
     import pyarrow as pa
 
-    if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type)):
+    if not (
+        pa.types.is_floating(col.type)
+        or pa.types.is_integer(col.type)
+        or pa.types.is_null(col.type)
+    ):
         return None
+    if col.null_count and not nullable:
+        return None
+    if pa.types.is_null(col.type):
+        return np.full(len(col), np.nan)
     if col.null_count:
-        return None
-    out = np.asarray(col.to_numpy(), dtype=np.float64)
-    if not np.all(np.isfinite(out)):
+        out = np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64)
+    else:
+        out = np.asarray(col.to_numpy(), dtype=np.float64)
+    ok = np.isfinite(out) | np.isnan(out) if nullable else np.isfinite(out)
+    if not np.all(ok):
         return None
     return out
 
@@ -325,7 +353,7 @@ def _fast_table(name: str, path: Path) -> pd.DataFrame | None:
         if c not in cols:
             continue
         col = table.column(c)
-        v = _arrow_ids(col) if c in spec.ids else _arrow_floats(col)
+        v = _arrow_ids(col) if c in spec.ids else _arrow_floats(col, c in spec.nullable)
         if v is None:
             return None
         out[c] = v
@@ -399,8 +427,9 @@ def read_numeric_csv(
     return out
 
 
-def _to_float(values: pd.Series, path: Path, col: str) -> np.ndarray:
-    """Convert one numeric column, naming the first bad cell."""
+def _to_float(values: pd.Series, path: Path, col: str, nullable: bool = False) -> np.ndarray:
+    """Convert one numeric column, naming the first bad cell (``nullable``: an empty / NaN
+    cell is NaN, an infinite one still an error)."""
     if values.dtype == object or pd.api.types.is_string_dtype(values.dtype):
         text = values.astype(str).to_numpy()
         try:
@@ -427,12 +456,17 @@ def _to_float(values: pd.Series, path: Path, col: str) -> np.ndarray:
         )
     else:
         out = values.to_numpy(dtype=np.float64, na_value=np.nan)
-    bad = ~np.isfinite(out)
+    bad = np.isinf(out) if nullable else ~np.isfinite(out)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
+        allowed = (
+            "an empty cell means none; inf is not allowed"
+            if nullable
+            else "missing values, NaN and inf are not allowed"
+        )
         raise DataError(
             f"{path.name} row {_row(i)} column {col!r}: expected a finite number, got "
-            f"{out[i]!r} (missing values, NaN and inf are not allowed; file {path})"
+            f"{out[i]!r} ({allowed}; file {path})"
         )
     return out
 
@@ -477,7 +511,10 @@ def _validate_table(name: str, raw: pd.DataFrame, path: Path) -> pd.DataFrame:
     for c in spec.columns:
         if c not in cols:
             continue
-        out[c] = _to_ids(raw[c], path, c) if c in spec.ids else _to_float(raw[c], path, c)
+        if c in spec.ids:
+            out[c] = _to_ids(raw[c], path, c)
+        else:
+            out[c] = _to_float(raw[c], path, c, c in spec.nullable)
     return _check_table(name, pd.DataFrame(out), path)
 
 
@@ -485,6 +522,8 @@ def _check_table(name: str, df: pd.DataFrame, path: Path) -> pd.DataFrame:
     """Table-level checks of a table whose cells are valid: time order, unique keys and
     (anchors) unique ids."""
     spec = TABLES[name]
+    if SIGMA in spec.nullable and SIGMA in df.columns:
+        _check_sigma(df[SIGMA].to_numpy(dtype=np.float64), f"{path.name} row {{row}}", path)
     if spec.timed and len(df):
         _check_time(df, spec, path)
     if name == "anchors":
@@ -497,6 +536,19 @@ def _check_table(name: str, df: pd.DataFrame, path: Path) -> pd.DataFrame:
                 f"{ids[dup]!r} (file {path})"
             )
     return df
+
+
+def _check_sigma(sig: np.ndarray, where: str, path: Path | None = None) -> None:
+    """A DataError naming the first ``sigma`` cell that is given but not a finite number > 0
+    (``where`` has a ``{row}`` placeholder)."""
+    bad = np.flatnonzero(~(np.isnan(sig) | (np.isfinite(sig) & (sig > 0.0))))
+    if bad.size:
+        i = int(bad[0])
+        tail = f"; file {path})" if path is not None else ")"
+        raise DataError(
+            f"{where.format(row=_row(i))} column {SIGMA!r}: expected a standard deviation > 0 "
+            f"in metres, got {sig[i]!r} (an empty cell means none{tail}"
+        )
 
 
 def _first_repeated_key(t: np.ndarray, codes: np.ndarray, n_codes: int) -> int | None:
@@ -665,8 +717,10 @@ def _table_for_write(name: str, df: pd.DataFrame) -> pd.DataFrame:
         if c in spec.ids:
             out[c] = np.asarray([str(v) for v in df[c].to_numpy()], dtype=object)
         else:
-            v = np.asarray(df[c].to_numpy(), dtype=np.float64)
-            if not np.all(np.isfinite(v)):
+            v = np.asarray(df[c].to_numpy(dtype=np.float64, na_value=np.nan))
+            if c == SIGMA and c in spec.nullable:
+                _check_sigma(v, f"table {name!r} row {{row}}")
+            elif not np.all(np.isfinite(v)):
                 i = int(np.flatnonzero(~np.isfinite(v))[0])
                 raise DataError(
                     f"table {name!r} row {_row(i)} column {c!r}: expected a finite number, "
@@ -676,14 +730,26 @@ def _table_for_write(name: str, df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out, columns=list(out))
 
 
-def _write_csv(df: pd.DataFrame, path: Path, ids: tuple[str, ...]) -> None:
+def _fmt_cell(x: float) -> str:
+    """A nullable cell: empty for NaN, else the exact repr."""
+    return "" if x != x else repr(float(x))
+
+
+def _write_csv(
+    df: pd.DataFrame, path: Path, ids: tuple[str, ...], nullable: tuple[str, ...] = ()
+) -> None:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(list(df.columns))
     columns = []
     for c in df.columns:
         vals = df[c].to_numpy()
-        columns.append([str(v) for v in vals] if c in ids else [_fmt_float(v) for v in vals])
+        if c in ids:
+            columns.append([str(v) for v in vals])
+        elif c in nullable:
+            columns.append([_fmt_cell(v) for v in vals])
+        else:
+            columns.append([_fmt_float(v) for v in vals])
     w.writerows(zip(*columns, strict=True))
     path.write_text(buf.getvalue(), encoding="utf-8", newline="")
 
@@ -697,8 +763,8 @@ def _write_parquet(df: pd.DataFrame, path: Path) -> None:
         v = df[c].to_numpy()
         if v.dtype == object:
             arrays.append(pa.array([str(s) for s in v], type=pa.string()))
-        else:
-            arrays.append(pa.array(v, type=pa.float64()))
+        else:  # NaN (a nullable column's "none") is stored as null
+            arrays.append(pa.array(v, type=pa.float64(), from_pandas=True))
     table = pa.Table.from_arrays(arrays, names=[str(c) for c in df.columns])
     pq.write_table(table, path, compression="zstd", write_statistics=False)
 
@@ -771,7 +837,7 @@ def write_log(
         (tmp / "meta.toml").write_text(meta_text, encoding="utf-8", newline="\n")
         for name, df in prepared.items():
             if fmt == "csv":
-                _write_csv(df, tmp / f"{name}.csv", TABLES[name].ids)
+                _write_csv(df, tmp / f"{name}.csv", TABLES[name].ids, TABLES[name].nullable)
             else:
                 _write_parquet(df, tmp / f"{name}.parquet")
     logger.debug("wrote log %s (%s, %d tables)", target, fmt, len(prepared))

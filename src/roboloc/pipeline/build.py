@@ -88,6 +88,7 @@ __all__ = [
     "merge_stream",
     "resolve_motion",
     "select_sensors",
+    "sigma_part",
 ]
 
 logger = logging.getLogger(__name__)
@@ -95,7 +96,26 @@ logger = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 StreamPart = tuple[Array, list[str], Array]
-"""One table's contribution to the stream: times (K,), sensor names (K,), values (K, m)."""
+"""One table's contribution to the stream: times (K,), sensor names (K,), values (K, m).
+A part may also carry per-row noise standard deviations as its attribute ``sigma`` (K,)
+(:func:`sigma_part`), which :func:`merge_stream` puts into ``Stream.sigmas``."""
+
+
+class _SigmaPart(tuple[Array, list[str], Array]):
+    """A :data:`StreamPart` (still a 3-tuple) with per-row sigmas in ``.sigma``."""
+
+    sigma: Array
+
+
+def sigma_part(t: Array, names: list[str], z: Array, df: Any, scale: Any = 1.0) -> StreamPart:
+    """The stream part ``(t, names, z)``, with the table's optional ``sigma`` column (m; NaN
+    where empty) divided by ``scale`` (a number or (K,) per row, as ``z`` was) attached."""
+    if "sigma" not in getattr(df, "columns", ()):
+        return (t, names, z)
+    sig = np.asarray(df["sigma"].to_numpy(np.float64), dtype=np.float64) / scale
+    part = _SigmaPart((t, names, z))
+    part.sigma = sig
+    return part
 
 
 def _is_real(v: Any) -> bool:
@@ -303,6 +323,7 @@ def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Strea
     d, th, anchors = ctx.dims, ctx.tag_height, ctx.anchors
     ids = df["anchor_id"].astype(str).tolist()
     z = _col(df, "range_m")
+    c_row = np.ones(len(ids))  # the divisor of each row (unit_scale), applied to sigma too
     for a in dict.fromkeys(ids):
         nz = ctx.noise.of("uwb_range", a)
         name = f"uwb_range/{a}"
@@ -313,6 +334,7 @@ def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Strea
         ).unit_scale()
         if c != 1.0:
             z = np.where(np.asarray(ids, dtype=object) == a, z / c, z)
+            c_row = np.where(np.asarray(ids, dtype=object) == a, c, c_row)
         nz = sens.noise
         if ctx.bias_ids:
             base = UwbRange(
@@ -321,7 +343,7 @@ def _uwb_range(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Strea
             models[name] = BiasedRange(base, ctx.base_dim + ctx.bias_ids.index(a), ctx.n)
         else:
             models[name] = UwbRange(anchors[a], state_dim=ctx.n, dims=d, tag_height=th, noise=nz)
-    return [(_t(df), [f"uwb_range/{a}" for a in ids], z[:, None])]
+    return [sigma_part(_t(df), [f"uwb_range/{a}" for a in ids], z[:, None], df, c_row)]
 
 
 def _pair_keys(df: Any) -> tuple[list[str], list[str], list[str]]:
@@ -342,7 +364,7 @@ def _uwb_tdoa(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Stream
             tag_height=ctx.tag_height,
             noise=ctx.noise.of("uwb_tdoa", key),
         )
-    return [(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None])]
+    return [sigma_part(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None], df)]
 
 
 def _qr(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
@@ -469,7 +491,7 @@ def _tdoa3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPa
         models[f"uwb_tdoa/{key}"] = Tdoa3D(
             anchors[a], anchors[b], lever, ctx.noise.of("uwb_tdoa", key), ctx.n, error_state=es
         )
-    return [(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None])]
+    return [sigma_part(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None], df)]
 
 
 def _imu3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
@@ -690,13 +712,20 @@ def merge_stream(parts: list[StreamPart]) -> Stream:
     m = max(int(p[2].shape[1]) for p in parts)
     z = np.full((t_all.shape[0], m), np.nan)
     width = np.empty(t_all.shape[0], dtype=np.int64)
+    sig = np.full(t_all.shape[0], np.nan)  # per-row sigma (sigma_part), NaN = none
     row = 0
-    for _, _, zz in parts:
+    for part in parts:
+        zz = part[2]
         k, w = zz.shape
         z[row : row + k, :w] = zz
         width[row : row + k] = w
+        ps = getattr(part, "sigma", None)
+        if ps is not None:
+            sig[row : row + k] = ps
         row += k
-    return Stream.from_arrays(t_all[order], codes[order], z[order], names=uniq, width=width[order])
+    return Stream.from_arrays(
+        t_all[order], codes[order], z[order], names=uniq, width=width[order], sigmas=sig[order]
+    )
 
 
 def grid_for(ctx: BuildContext, prior: Gaussian) -> Grid:
