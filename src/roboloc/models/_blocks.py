@@ -423,6 +423,9 @@ def sensor_h(kind: int, p: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
         da = _anchor_diff(x, p[0], p[1], p[2], alen, dims, th)[3]
         db = _anchor_diff(x, p[3], p[4], p[5], alen, dims, th)[3]
         out[0] = (db - da) + p[9]
+        bi = int(p[10])
+        if bi >= 0:
+            out[0] = out[0] + x[bi]
     elif kind == SENSOR_POSITION:
         for i in range(int(p[0])):
             out[i] = x[i]
@@ -472,6 +475,9 @@ def sensor_H(kind: int, p: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
         out[0, 1] = by / dnb - ay / dna
         if dims == 3:
             out[0, 2] = bz / dnb - az / dna
+        bi = int(p[10])
+        if bi >= 0:
+            out[0, bi] = 1.0
     elif kind == SENSOR_POSITION:
         for i in range(int(p[0])):
             out[i, i] = 1.0

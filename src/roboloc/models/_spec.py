@@ -30,8 +30,9 @@ Sensor kinds and their ``params``::
 
     SENSOR_RANGE        1  [a_x, a_y, a_z, len(anchor), dims, tag_height, mean, bias_index]
                            h = |p - a| + mean (+ x[bias_index] if bias_index >= 0)
-    SENSOR_TDOA         2  [a_x, a_y, a_z, b_x, b_y, b_z, len(anchor), dims, tag_height, mean]
-                           h = |p - b| - |p - a| + mean
+    SENSOR_TDOA         2  [a_x, a_y, a_z, b_x, b_y, b_z, len(anchor), dims, tag_height, mean,
+                            bias_index]
+                           h = |p - b| - |p - a| + mean (+ x[bias_index] if bias_index >= 0)
     SENSOR_POSITION     3  [dims]                                 h = x[:dims]
     SENSOR_STATE_ENTRY  4  [index, mean]                          h = x[index] + mean
     SENSOR_WHEEL        5  [v_index, omega_index, mean_v, mean_omega]
@@ -39,7 +40,11 @@ Sensor kinds and their ``params``::
                             d_min, mean]   h = p0 - 10 n log10(max(d, d_min) / d0) + mean
     SENSOR_LINEAR       7  [m, n, H (m n, row-major)]             h = H x (a LinearSensor)
 
-Unused anchor coordinates (a 2-D anchor) are 0. This module imports nothing from
+Unused anchor coordinates (a 2-D anchor) are 0. ``bias_index`` (the state index of an appended
+bias state, see :class:`~roboloc.models.augment.BiasedRange` / ``BiasedTdoa``) is ``-1`` for
+none; a ``SENSOR_TDOA`` spec built without it (10 parameters) gets ``-1`` appended by
+:class:`SensorSpec`, so a backend that pads parameter rows with zeros never reads a stray
+index 0. This module imports nothing from
 :mod:`roboloc.filters` (models never import filters).
 """
 
@@ -50,6 +55,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from roboloc.errors import ModelError
 
 __all__ = [
     "MOTION_CONSTANT_TURN_RATE",
@@ -73,6 +80,7 @@ __all__ = [
     "SensorSpec",
     "motion_spec",
     "sensor_spec",
+    "with_bias_index",
 ]
 
 Array = NDArray[np.float64]
@@ -103,6 +111,10 @@ SENSOR_STATE_ENTRY = 4
 SENSOR_WHEEL = 5
 SENSOR_RSSI = 6
 SENSOR_LINEAR = 7
+
+#: Position of ``bias_index`` in the ``SENSOR_RANGE`` and ``SENSOR_TDOA`` parameters.
+_RANGE_BIAS_AT = 7
+_TDOA_BIAS_AT = 10
 
 #: kind code -> name, for messages and docs.
 SENSOR_KINDS: dict[int, str] = {
@@ -154,9 +166,10 @@ class MotionSpec:
 
     def augmented(self, n_extra: int, var_rate: float) -> MotionSpec | None:
         """This motion with ``n_extra`` random-walk states of variance rate ``var_rate``
-        (``None`` if it already has appended states: one augmentation per model)."""
+        appended. A spec that already has appended states can take more of the same rate
+        (every appended state shares ``p[1]``); ``None`` for a different rate."""
         p = np.array(self.params)
-        if int(p[0]) != self.dim:
+        if int(p[0]) != self.dim and float(p[1]) != float(var_rate):
             return None
         p[1] = float(var_rate)
         return MotionSpec(
@@ -194,7 +207,10 @@ class SensorSpec:
     is_linear: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "params", _frozen(self.params))
+        p = np.array(self.params, dtype=np.float64).ravel()
+        if int(self.kind) == SENSOR_TDOA and p.shape[0] == _TDOA_BIAS_AT:
+            p = np.append(p, -1.0)  # no bias state (the layout's last entry)
+        object.__setattr__(self, "params", _frozen(p))
         R = np.array(self.R, dtype=np.float64).reshape(self.dim, self.dim)
         R.setflags(write=False)
         object.__setattr__(self, "R", R)
@@ -224,6 +240,28 @@ def sensor_spec(
     return SensorSpec(
         int(kind), np.asarray(params, dtype=np.float64), int(dim), np.asarray(R), bool(is_linear)
     )
+
+
+def with_bias_index(spec: SensorSpec, bias_index: int) -> SensorSpec:
+    """``spec`` (kind ``SENSOR_RANGE`` or ``SENSOR_TDOA``) with its ``bias_index`` set: h gains
+    the state ``x[bias_index]`` (m), H a 1 in that column.
+
+    Raises
+    ------
+    ModelError
+        Another kind (it has no bias entry), or a negative index.
+    """
+    at = {SENSOR_RANGE: _RANGE_BIAS_AT, SENSOR_TDOA: _TDOA_BIAS_AT}.get(int(spec.kind))
+    if at is None:
+        raise ModelError(
+            f"bias_index: sensor kind {SENSOR_KINDS.get(int(spec.kind), spec.kind)!r} has no "
+            "bias state entry (range and tdoa have)"
+        )
+    if isinstance(bias_index, bool) or int(bias_index) < 0:
+        raise ModelError(f"bias_index: expected a state index >= 0, got {bias_index!r}")
+    p = np.array(spec.params)
+    p[at] = float(int(bias_index))
+    return SensorSpec(spec.kind, p, spec.dim, spec.R, spec.is_linear)
 
 
 def anchor3(a: Any) -> tuple[float, float, float, float]:

@@ -129,26 +129,30 @@ class RangeBiasMotion:
 
 
 @dataclass(frozen=True, eq=False)
-class BiasedRange:
-    """UWB range with its bias as a state: h = |p - a_k| + b_k, b_k = x[bias_index] (m).
+class _BiasedScalar:
+    """A scalar sensor whose additive bias is a state: h(x) = base.h(x[:n0]) + x[bias_index].
+
+    The shared part of :class:`BiasedRange` and :class:`BiasedTdoa` (and of any scalar sensor
+    ``base`` with ``h``, ``H``, ``R``, ``sample`` and a location-family ``noise``). ``base``
+    works on the first n0 state entries (its ``state_dim``) and carries a zero-mean or known
+    error; the unknown remainder is the state b = x[bias_index].
 
     Parameters
     ----------
-    base : UwbRange
-        The range model on the base state (``state_dim = n0``) with a zero-mean error (its
-        location is carried by the state).
+    base : sensor model
+        m = 1, ``state_dim = n0`` (or ``dims`` when ``state_dim`` is None).
     bias_index : int
-        State index of b_k (>= n0).
+        State index of b (n0 <= bias_index < state_dim).
     state_dim : int
-        Full state dimension n = n0 + K.
+        Full state dimension n.
     """
 
-    base: UwbRange
+    base: Any
     bias_index: int
     state_dim: int
 
     def __post_init__(self) -> None:
-        n0 = int(self.base.state_dim or self.base.dims)
+        n0 = self._n0()
         if not n0 <= int(self.bias_index) < int(self.state_dim):
             raise ModelError(
                 f"bias_index: expected {n0} <= bias_index < state_dim={self.state_dim}, "
@@ -166,10 +170,10 @@ class BiasedRange:
         return False
 
     def _n0(self) -> int:
-        return int(self.base.state_dim or self.base.dims)
+        return int(getattr(self.base, "state_dim", None) or self.base.dims)
 
     def h(self, x: Array) -> Array:
-        """|p - a| + noise.mean + b_k, x (..., n) -> (..., 1)."""
+        """base.h(x[..., :n0]) + b (``noise.mean`` included), x (..., n) -> (..., 1)."""
         xs = np.asarray(x, dtype=np.float64)
         return np.asarray(
             self.base.h(xs[..., : self._n0()]) + xs[..., self.bias_index : self.bias_index + 1]
@@ -183,27 +187,53 @@ class BiasedRange:
         return out
 
     def compiled_spec(self) -> _spec.SensorSpec | None:
-        """The base range's compiled form with ``bias_index`` set (kind ``SENSOR_RANGE``)."""
-        return self.base.compiled_spec(bias_index=int(self.bias_index))
+        """The base model's compiled form with ``bias_index`` set; ``None`` without one."""
+        fn = getattr(self.base, "compiled_spec", None)
+        sp = fn() if callable(fn) else None
+        if sp is None:
+            return None
+        return _spec.with_bias_index(sp, int(self.bias_index))
 
     def R(self, x: Array | None = None) -> Array:
         """The base model's R (m^2)."""
-        return self.base.R()
+        return np.asarray(self.base.R())
 
     def logpdf(self, z: Array, x: Array) -> Array:
-        """noise.logpdf(z - (1 + scale) |p - a| - b_k), x (..., n) -> (...)."""
+        """noise.logpdf(z - g(x[:n0]) - b) with g = base.h - noise.mean, x (..., n) -> (...)."""
         xs = np.asarray(x, dtype=np.float64)
         zz = np.asarray(z, dtype=np.float64).reshape(-1)[0]
         g = self.base.h(xs[..., : self._n0()])[..., 0] - float(self.base.noise.mean)
         return np.asarray(self.base.noise.logpdf(zz - g - xs[..., self.bias_index]))
 
     def sample(self, x: Array, rng: np.random.Generator) -> Array:
-        """base.sample + b_k, (..., 1)."""
+        """base.sample + b, (..., 1)."""
         xs = np.asarray(x, dtype=np.float64)
         return np.asarray(
             self.base.sample(xs[..., : self._n0()], rng)
             + xs[..., self.bias_index : self.bias_index + 1]
         )
+
+
+@dataclass(frozen=True, eq=False)
+class BiasedRange(_BiasedScalar):
+    """UWB range with its bias as a state: h = (1 + scale) |p - a_k| + b_k, b_k = x[bias_index] (m).
+
+    Parameters
+    ----------
+    base : UwbRange
+        The range model on the base state (``state_dim = n0``) with a zero-mean error (its
+        location is carried by the state).
+    bias_index : int
+        State index of b_k (>= n0).
+    state_dim : int
+        Full state dimension n = n0 + K.
+    """
+
+    base: UwbRange
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """The base range's compiled form with ``bias_index`` set (kind ``SENSOR_RANGE``)."""
+        return self.base.compiled_spec(bias_index=int(self.bias_index))
 
 
 @dataclass(frozen=True, eq=False)
@@ -257,6 +287,16 @@ class BiasWalkMotion:
         """The base model's angle states."""
         return tuple(getattr(self.base, "angle_indices", ()))
 
+    def compiled_spec(self) -> _spec.MotionSpec | None:
+        """The base model's compiled form with the K random-walk states appended when every
+        q_k is the same (the compiled motion kinds carry one appended-state rate); else
+        ``None``."""
+        if len(set(self.rates)) != 1:
+            return None
+        fn = getattr(self.base, "compiled_spec", None)
+        base = fn() if callable(fn) else None
+        return None if base is None else base.augmented(self.n_bias, self.rates[0])
+
     def f(self, x: Array, u: Array | None, dt: float) -> Array:
         """[base.f(x[..., :n0], u, dt), x[..., n0:]]."""
         xs = np.asarray(x, dtype=np.float64)
@@ -291,80 +331,21 @@ class BiasWalkMotion:
 
 
 @dataclass(frozen=True, eq=False)
-class BiasedTdoa:
+class BiasedTdoa(_BiasedScalar):
     """UWB TDOA with its pair bias as a state: h = |p - b| - |p - a| + c_k, c_k = x[bias_index].
 
     The pair's unknown bias (the difference of the two links' delays: antenna delays, an
-    NLOS excess on one link) is estimated like :class:`BiasedRange`'s range bias.
+    NLOS excess on one link) is estimated like :class:`BiasedRange`'s range bias. ``base`` is
+    a :class:`~roboloc.models.sensors.UwbTdoa` (compiled kind ``SENSOR_TDOA`` with
+    ``bias_index``) or a :class:`~roboloc.models.inertial3d.Tdoa3D` (no compiled form: the
+    reference filters run it).
 
     Parameters
     ----------
-    base : UwbTdoa
-        The TDOA model on the base state (``state_dim = n0``) with a zero-mean error.
+    base : UwbTdoa or Tdoa3D
+        The TDOA model on the base state (``state_dim = n0``) with a zero-mean (or known) error.
     bias_index : int
         State index of c_k (>= n0).
     state_dim : int
         Full state dimension n = n0 + K.
     """
-
-    base: Any
-    bias_index: int
-    state_dim: int
-
-    def __post_init__(self) -> None:
-        n0 = int(self.base.state_dim or self.base.dims)
-        if not n0 <= int(self.bias_index) < int(self.state_dim):
-            raise ModelError(
-                f"bias_index: expected {n0} <= bias_index < state_dim={self.state_dim}, "
-                f"got {self.bias_index}"
-            )
-
-    @property
-    def dim(self) -> int:
-        """m = 1."""
-        return 1
-
-    @property
-    def is_linear(self) -> bool:
-        """False."""
-        return False
-
-    def _n0(self) -> int:
-        return int(self.base.state_dim or self.base.dims)
-
-    def h(self, x: Array) -> Array:
-        """|p - b| - |p - a| + noise.mean + c_k, x (..., n) -> (..., 1)."""
-        xs = np.asarray(x, dtype=np.float64)
-        return np.asarray(
-            self.base.h(xs[..., : self._n0()]) + xs[..., self.bias_index : self.bias_index + 1]
-        )
-
-    def H(self, x: Array) -> Array:
-        """[base.H(x[:n0]), e_k], shape (1, n)."""
-        out = np.zeros((1, int(self.state_dim)))
-        out[:, : self._n0()] = self.base.H(np.asarray(x)[: self._n0()])
-        out[0, self.bias_index] = 1.0
-        return out
-
-    def compiled_spec(self) -> _spec.SensorSpec | None:
-        """None: the compiled TDOA block has no bias-state index yet (reference backends)."""
-        return None
-
-    def R(self, x: Array | None = None) -> Array:
-        """The base model's R (m^2)."""
-        return np.asarray(self.base.R())
-
-    def logpdf(self, z: Array, x: Array) -> Array:
-        """noise.logpdf(z - (|p - b| - |p - a|) - c_k), x (..., n) -> (...)."""
-        xs = np.asarray(x, dtype=np.float64)
-        zz = np.asarray(z, dtype=np.float64).reshape(-1)[0]
-        g = self.base.h(xs[..., : self._n0()])[..., 0] - float(self.base.noise.mean)
-        return np.asarray(self.base.noise.logpdf(zz - g - xs[..., self.bias_index]))
-
-    def sample(self, x: Array, rng: np.random.Generator) -> Array:
-        """base.sample + c_k, (..., 1)."""
-        xs = np.asarray(x, dtype=np.float64)
-        return np.asarray(
-            self.base.sample(xs[..., : self._n0()], rng)
-            + xs[..., self.bias_index : self.bias_index + 1]
-        )

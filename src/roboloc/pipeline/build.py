@@ -16,6 +16,7 @@ Two registries replace if-chains:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -41,7 +42,7 @@ from roboloc.filters import (
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.robust import DivergenceCheck, StudentT, multilateration_reinit
 from roboloc.io.log import Log
-from roboloc.models.augment import BiasedRange
+from roboloc.models.augment import BiasedRange, BiasedTdoa, RangeBiasMotion
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D, imu_controls
 from roboloc.models.motion import (
@@ -68,7 +69,7 @@ from roboloc.pipeline.config import (
     SENSOR_TABLES,
     RunConfig,
 )
-from roboloc.pipeline.noise import ResolvedNoise, median_rate, relocate
+from roboloc.pipeline.noise import ResolvedNoise, median_rate, relocate, table_ids
 
 __all__ = [
     "FILTER_KINDS",
@@ -89,6 +90,7 @@ __all__ = [
     "resolve_motion",
     "select_sensors",
     "sigma_part",
+    "tdoa_bias_pairs",
 ]
 
 logger = logging.getLogger(__name__)
@@ -356,13 +358,12 @@ def _uwb_tdoa(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[Stream
     keys, pa, pb = _pair_keys(df)
     anchors = ctx.anchors
     for key, a, b in dict.fromkeys(zip(keys, pa, pb, strict=True)):
-        models[f"uwb_tdoa/{key}"] = UwbTdoa(
-            anchors[a],
-            anchors[b],
-            state_dim=ctx.n,
-            dims=ctx.dims,
-            tag_height=ctx.tag_height,
-            noise=ctx.noise.of("uwb_tdoa", key),
+        models[f"uwb_tdoa/{key}"] = _tdoa_bias_model(
+            ctx,
+            key,
+            functools.partial(
+                UwbTdoa, anchors[a], anchors[b], dims=ctx.dims, tag_height=ctx.tag_height
+            ),
         )
     return [sigma_part(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None], df)]
 
@@ -488,8 +489,10 @@ def _tdoa3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPa
     ctx.extra["lever_arm"] = lever.tolist()
     es = bool(ctx.extra.get("error_state", False))
     for key, a, b in dict.fromkeys(zip(keys, pa, pb, strict=True)):
-        models[f"uwb_tdoa/{key}"] = Tdoa3D(
-            anchors[a], anchors[b], lever, ctx.noise.of("uwb_tdoa", key), ctx.n, error_state=es
+        models[f"uwb_tdoa/{key}"] = _tdoa_bias_model(
+            ctx,
+            key,
+            functools.partial(Tdoa3D, anchors[a], anchors[b], lever, error_state=es),
         )
     return [sigma_part(_t(df), [f"uwb_tdoa/{k}" for k in keys], _col(df, "tdoa_m")[:, None], df)]
 
@@ -512,8 +515,87 @@ def _imu3d(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPar
     return [(tu, ["imu"] * len(tu), u)]
 
 
+# --------------------------------------------------------------------------------------------
+# TDOA pair-bias states
+# --------------------------------------------------------------------------------------------
+
+
+def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
+    """The TDOA pairs that get a bias state, and why (``bias.uwb_tdoa``; for ``run.toml``).
+
+    ``"auto"``: every pair of the ``uwb_tdoa`` table when the run uses it, the filter is not
+    the grid (whose state is the position only) and no ``uwb_tdoa`` entry of a noise file /
+    noise model (a calibration that gives the pair biases) is applied; ``true`` / ``false``
+    force it.
+
+    Raises
+    ------
+    ConfigError
+        ``bias.uwb_tdoa = true`` without ``uwb_tdoa`` in the sensors, or with the grid.
+    """
+    mode = ctx.cfg.bias.uwb_tdoa
+    if mode is False:
+        return [], "config"
+    forced = mode is True
+    if "uwb_tdoa" not in ctx.sensors:
+        if forced:
+            raise ConfigError("bias.uwb_tdoa: needs 'uwb_tdoa' in sensors")
+        return [], "auto: no uwb_tdoa"
+    if ctx.cfg.filter == "grid":
+        if forced:
+            raise ConfigError(
+                "bias.uwb_tdoa: the grid filter's state must be the position only; use ekf, "
+                "ukf or pf for bias estimation"
+            )
+        return [], "auto: the grid filter's state is the position only"
+    if not forced and any(k.split(".")[0] == "uwb_tdoa" for k in ctx.noise.applied):
+        return [], "auto: the noise file gives the biases"
+    return table_ids(ctx.log, "uwb_tdoa"), "config" if forced else "auto: no noise file"
+
+
+def _with_tdoa_bias(build: Callable[[BuildContext], tuple[Any, list[str]]]) -> Any:
+    """``build`` followed by the TDOA pair-bias states of :func:`tdoa_bias_pairs`: the motion
+    gets one random walk per pair appended (:class:`RangeBiasMotion`, intensity
+    ``bias.range_walk``), named ``b_<a>-<b>``; ``ctx.extra`` records the pairs and the index
+    of the first (the TDOA table builders read it)."""
+
+    @functools.wraps(build)
+    def wrapped(ctx: BuildContext) -> tuple[Any, list[str]]:
+        motion, names = build(ctx)
+        pairs, why = tdoa_bias_pairs(ctx)
+        if not pairs:
+            return motion, names
+        n0 = int(motion.dim)
+        ctx.extra.update(tdoa_bias_pairs=list(pairs), tdoa_bias_from=why, tdoa_bias_index=n0)
+        aug = RangeBiasMotion(motion, len(pairs), float(ctx.cfg.bias.range_walk))
+        return aug, [*names, *(f"b_{p}" for p in pairs)]
+
+    return wrapped
+
+
+def _tdoa_bias_model(ctx: BuildContext, key: str, make: Callable[..., Any]) -> Any:
+    """The TDOA model of pair ``key``: ``make(state_dim=n, noise=...)`` on the full state, or, when
+    the run carries TDOA bias states, ``make`` on the state before them wrapped as a
+    :class:`BiasedTdoa` on the pair's bias state.
+
+    The pair's configured (known) bias stays in the sensor's noise; the state is the unknown
+    remainder. Its prior mean comes from :func:`roboloc.pipeline.prior.full_prior`'s ``b_``
+    branch (the ``uwb_range`` noise mean), which is subtracted here so that the prior
+    prediction is the configured one whatever ``sensor.uwb_range.bias`` is.
+    """
+    nz = ctx.noise.of("uwb_tdoa", key)
+    pairs = ctx.extra.get("tdoa_bias_pairs")
+    if not pairs:
+        return make(state_dim=ctx.n, noise=nz)
+    n0 = int(ctx.extra["tdoa_bias_index"])
+    shift = float(ctx.noise.of("uwb_range", key).mean)
+    if shift != 0.0:
+        nz = relocate(nz, float(nz.mean) - shift)
+    return BiasedTdoa(make(state_dim=n0, noise=nz), n0 + list(pairs).index(key), ctx.n)
+
+
 MOTION_KINDS: dict[str, MotionKind] = {
-    k.name: k
+    k.name: dataclasses.replace(k, build=_with_tdoa_bias(k.build))
     for k in (
         MotionKind("constant_velocity", _cv),
         MotionKind("random_walk", _rw, filters=("kf", "ekf", "ukf", "pf", "grid")),
@@ -769,8 +851,15 @@ def _kf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
     return KalmanFilter(**gaussian_options(ctx, models, prior))
 
 
+def _base_motion(motion: Any) -> Any:
+    """The innermost motion under any bias augmentations (``.base`` chain)."""
+    while not hasattr(motion, "state_names") and hasattr(motion, "base"):
+        motion = motion.base
+    return motion
+
+
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
-    if getattr(motion, "error_state", False):
+    if getattr(_base_motion(motion), "error_state", False):
         return ErrorStateEKF(**gaussian_options(ctx, models, prior))
     return ExtendedKalmanFilter(**gaussian_options(ctx, models, prior))
 
@@ -845,7 +934,7 @@ _PF_RECOVER_SD = {"x": 1.0, "y": 1.0, "z": 0.5, "vx": 0.5, "vy": 0.5, "vz": 0.3,
 def pf_recover_sd(motion: Any, n: int) -> tuple[float, ...]:
     """Per-state broadening of a lost particle set (:data:`_PF_RECOVER_SD` by state name;
     0 for the bias states and unnamed entries)."""
-    base = getattr(motion, "base", motion)
+    base = _base_motion(motion)
     names = list(getattr(base, "state_names", ()) or ())
     sd = [_PF_RECOVER_SD.get(str(nm), 0.0) for nm in names[:n]]
     return tuple(sd + [0.0] * (n - len(sd)))

@@ -167,6 +167,7 @@ _SCHEMA: dict[str, Any] = {
     },
     "bias": {
         "uwb_range": ("boolauto", None),
+        "uwb_tdoa": ("boolauto", None),
         "range_sigma0": ("float", _POS),
         "range_walk": ("float", _NONNEG),
         "imu": ("boolauto", None),
@@ -431,9 +432,14 @@ class BiasConfig:
     (calibration) is given and the filter can carry it (not the grid), else none;
     ``true`` / ``false`` force it. ``imu``: ``"auto"`` (default) = accelerometer / gyro bias
     states when the motion is inertial and no noise file gives the IMU biases.
+    ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair when no noise file
+    gives the uwb_tdoa biases and the filter is not the grid (2-D and 3-D inertial runs);
+    ``true`` / ``false`` force it. Range and pair biases share ``range_sigma0`` (prior sd)
+    and ``range_walk`` (random-walk intensity); docs/robust.md says why.
     """
 
     uwb_range: bool | str
+    uwb_tdoa: bool | str
     range_sigma0: float
     range_walk: float
     imu: bool | str
