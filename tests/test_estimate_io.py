@@ -318,3 +318,18 @@ def test_read_moments_equal_an_independent_parse_and_follow_the_csv(tmp_path) ->
     edited = read_estimate(out)
     assert edited.mean[3, 0] == 123.25 and edited.cov[3, 0, 0] == 7.5
     np.testing.assert_array_equal(np.delete(edited.mean, 3, axis=0), np.delete(est.mean, 3, 0))
+
+
+def test_result_npz_leaves_the_moments_to_the_csv_and_read_restores_them(tmp_path) -> None:
+    from roboloc.core.result import FilterResult
+
+    est = localize(small_log(), RunConfig.load())
+    out = write_estimate(est, tmp_path / "est")
+    raw = FilterResult.load(out / "result.npz")
+    n = len(est.state_names)
+    assert raw.mean.shape == (0, n) and raw.cov.shape == (0, n, n)
+    np.testing.assert_array_equal(raw.cov_pred, est.result.cov_pred)
+    back = read_estimate(out)
+    for name in ("t", "mean", "cov", "mean_pred", "cov_pred"):
+        np.testing.assert_array_equal(getattr(back.result, name), getattr(est.result, name))
+    assert back.result.mean is back.mean and back.result.cov is back.cov

@@ -17,6 +17,7 @@ a read-back is bit-exact.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import logging
 import math
@@ -248,7 +249,7 @@ def innovation_filename(sensor: str) -> str:
     return "innovations_" + _SAFE.sub("_", sensor.replace("/", ".")) + ".csv"
 
 
-_CHUNK_ROWS = 65536
+_CHUNK_ROWS = 8192
 """Rows converted and written at a time by :func:`_write_csv` / :func:`write_tum` (bounds the
 writer's memory to a few MB whatever the table's length)."""
 
@@ -305,6 +306,7 @@ def _write_csv(path: Path, header: Sequence[str], columns: Sequence[Any]) -> Non
     columns as ``true`` / ``false``; see :func:`_write_table`.
     """
     _write_table(path, header, columns, ",")
+    _release_arrow_memory()
 
 
 def _estimate_columns(estimate: Estimate) -> tuple[list[str], list[int]]:
@@ -352,11 +354,12 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
     Files (``docs/run.md``): ``estimate.csv`` (t, position, yaw, other states, upper-triangle
     covariance ``P_i_j`` with i <= j state indices), ``innovations_<sensor>.csv`` (t,
     ``innovation_0..``, nis, accepted), ``ess.csv`` (particle filter), ``result.npz``
-    (:meth:`FilterResult.save`), ``model.json`` and ``stream.npz`` (the resolved model and the
-    measurements, when the estimate has them), ``run.toml`` (format, roboloc version, backend
-    and why, state layout, counts, runtime, files, resolved settings, config) and
-    ``trajectory.tum``. Everything is written
-    into a temporary sibling folder renamed into place when complete: an interrupted write
+    (:meth:`FilterResult.save` of the result without its filtered ``mean`` / ``cov``, which
+    are ``estimate.csv``'s; :func:`read_estimate` puts them back), ``model.json`` and
+    ``stream.npz`` (the resolved model and the measurements, when the estimate has them),
+    ``run.toml`` (format, roboloc version, backend and why, state layout, counts, runtime,
+    files, resolved settings, config) and ``trajectory.tum``. Everything is written into a
+    temporary sibling folder renamed into place when complete: an interrupted write
     leaves no folder.
 
     Parameters
@@ -415,6 +418,7 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
         "position_columns": [int(i) for i in estimate.position_columns],
         "yaw_column": -1 if estimate.yaw_column is None else int(estimate.yaw_column),
         "has_ess": estimate.ess is not None,
+        "result_moments": "estimate.csv",
         "n_updates": {s: int(tr.t.shape[0]) for s, tr in estimate.traces.items()},
         "n_gated": {s: int(v) for s, v in estimate.n_gated.items()},
         "n_skipped": {s: int(v) for s, v in estimate.n_skipped.items()},
@@ -435,7 +439,13 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
             _write_csv(tmp / fname, hdr, inn_cols)
         if estimate.ess is not None:
             _write_csv(tmp / "ess.csv", ["t", "ess"], [estimate.t, estimate.ess])
-        estimate.result.save(tmp / "result.npz")
+        # the filtered moments are estimate.csv's (read back bit for bit): result.npz holds the
+        # rest of the run (predicted moments, traces, events), not a second, compressed copy
+        # of the (T, n, n) covariance (half of the write's time on a 10^6-range log)
+        n_st = len(estimate.state_names)
+        dataclasses.replace(
+            estimate.result, mean=np.zeros((0, n_st)), cov=np.zeros((0, n_st, n_st))
+        ).save(tmp / "result.npz")
         if estimate.model is not None:
             write_model(estimate.model, tmp / "model.json")
         if estimate.stream is not None:
@@ -650,6 +660,8 @@ def read_estimate(path: str | Path) -> Estimate:
             f"t={t[i - 1]!r} s (file {ep})"
         )
     mean, cov = _moments(data, cols, order, pairs, result)
+    if mean is not result.mean:  # result.npz without the moments (or edited cells)
+        result = dataclasses.replace(result, mean=mean, cov=cov)
     del data
 
     traces: dict[str, SensorTrace] = {}
