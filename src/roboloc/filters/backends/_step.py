@@ -3,10 +3,11 @@
 The streaming session (:mod:`roboloc.online`) applies one measurement (or one control change)
 per call: predict from the belief's time to the measurement's time, then update with it.
 
-* :func:`linearized_step` (KF / EKF) is built from the shared pieces: the motion and sensor
-  blocks of :mod:`roboloc.models._blocks` (``motion_f`` / ``motion_F`` / ``motion_Q``,
-  ``sensor_h`` / ``sensor_H``) for the prediction m' = f(m, u, dt), P' = F P F^T + Q (eq. 25,
-  27 generalised) and the linearisation, and the one Gaussian update
+* :func:`linearized_step` (KF / EKF) is built from the shared pieces: the prediction
+  :func:`~roboloc.filters.backends._gaussian_update.linearized_predict` (m' = f(m, u, dt),
+  P' = F P F^T + Q, eq. 25, 27 generalised, on the motion blocks of
+  :mod:`roboloc.models._blocks`), the sensor blocks ``sensor_h`` / ``sensor_H`` for the
+  linearisation, and the one Gaussian update
   :func:`~roboloc.filters.backends._gaussian_update.kalman_update` (eq. 18, 23, 24
   generalised, Joseph form; gate, Student-t noise, per-measurement noise scale), then the angle
   wrap and the covariance repair of an epoch's end, in the order of the offline kernel
@@ -45,14 +46,15 @@ from numpy.typing import NDArray
 
 from roboloc.filters.backends import _gaussian_kernels as gk
 from roboloc.filters.backends._gaussian_update import (
+    finite_vec,
     kalman_update,
     linearized_moments,
+    linearized_predict,
     needs_repair,
     repair_covariance,
-    sym,
     update_workspace,
 )
-from roboloc.models._blocks import motion_F, motion_f, motion_Q, sensor_H, sensor_h, wrap_angle
+from roboloc.models._blocks import sensor_H, sensor_h, wrap_angle
 
 __all__ = ["StepTables", "linearized_step", "step_tables", "unscented_step", "warm"]
 
@@ -98,37 +100,9 @@ def linearized_step(
         F = np.empty((n, n))
         Q = np.empty((n, n))
         C = np.empty((n, n))
-        mn = np.empty(n)
-        motion_F(mkind, mp, mw, u, dt, F)
-        motion_Q(mkind, mp, mw, u, dt, Q)
-        if is_kf:
-            zero = np.zeros(n)
-            bu = np.empty(n)
-            motion_f(mkind, mp, zero, u, dt, bu)
-            for i in range(n):
-                acc = 0.0
-                for j in range(n):
-                    acc += F[i, j] * mw[j]
-                mn[i] = acc + bu[i]
-        else:
-            motion_f(mkind, mp, mw, u, dt, mn)
-            for a in range(na):
-                mn[angle[a]] = wrap_angle(mn[angle[a]])
-        for i in range(n):  # C = P F^T, P' = F C + Q
-            for j in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += Pw[i, p] * F[j, p]
-                C[i, j] = acc
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += F[i, p] * C[p, j]
-                Pw[i, j] = acc + Q[i, j]
-        sym(Pw, n)
-        for i in range(n):
-            mw[i] = mn[i]
+        linearized_predict(
+            is_kf, mkind, mp, angle, mw, Pw, u, dt, F, Q, C, np.empty(n), np.empty(n)
+        )
     if s >= 0:
         ms = sdim[s]
         ws = update_workspace(n, mm)
@@ -173,9 +147,9 @@ def linearized_step(
             out[2] = 1.0
             for i in range(n):
                 mw[i] += dx[i]
-                if not np.isfinite(mw[i]):
-                    out[0] = 2.0
-                    return
+            if not finite_vec(mw, n):
+                out[0] = 2.0
+                return
         for a in range(na):
             mw[angle[a]] = wrap_angle(mw[angle[a]])
     Lp = np.zeros((n, n))
