@@ -242,9 +242,12 @@ class StreamSession:
     _log: Log | None = field(default=None, repr=False)
     _plan_error: str = field(default="", repr=False)
     _rules: RowRules | None = field(default=None, repr=False)
-    implausible: dict[str, int] = field(default_factory=dict)
-    engine: str = ""
-    engine_reason: str = ""
+    #: rows dropped (or refused) by each plausibility rule
+    implausible: dict[str, int] = field(default_factory=dict, init=False)
+    #: ``"compiled"`` or ``"reference"`` once the run is planned
+    engine: str = field(default="", init=False)
+    #: why the compiled engine was not used (empty when it is)
+    engine_reason: str = field(default="", init=False)
 
     def __post_init__(self) -> None:
         self.config = RunConfig.load() if self.config is None else self.config
@@ -290,9 +293,9 @@ class StreamSession:
         except DataError:
             self.counts.malformed += 1
             raise
-        assert self._rules is not None
+        assert self._rules is not None and self.config is not None
         hit = self._rules.check(table, cols)
-        if hit is not None:
+        if hit is not None and (not self.config.sensors or table in self.config.sensors):
             return self._implausible(*hit)
         if self._planned is None:
             self._buffer.append((table, cols))
