@@ -182,3 +182,32 @@ def test_keep_levels_on_the_reference_loop_and_a_backend_without_keep():
     assert part.mean_pred.shape == (0, 1) and part.cross.shape == (0, 1, 1)
     with pytest.raises(ConfigError, match="keep: expected one of"):
         run_filter(Recorder(), _model(), PRIOR, s, keep="none")
+
+
+def test_on_progress_from_the_reference_loop_and_a_compiled_backend():
+    """About every 1 % of the epochs and at the end, in order; a compiled backend whose run
+    accepts on_progress gets it (the callback changes nothing in the result)."""
+    from roboloc.filters import KalmanFilter
+
+    s = Stream([Measurement(0.01 * k, "pos", [0.001 * k]) for k in range(450)])
+    seen: list[tuple[int, int]] = []
+    res = run_filter(Recorder(), _model(), PRIOR, s, on_progress=lambda d, t: seen.append((d, t)))
+    assert seen[-1] == (450, 450) and all(t == 450 for _, t in seen)
+    done = [d for d, _ in seen]
+    assert done == sorted(done) and len(done) == len(set(done))
+    assert 90 <= len(seen) <= 151  # every 4 epochs here (450 // 100), plus the last
+    plain = run_filter(Recorder(), _model(), PRIOR, s)
+    assert plain.mean.tobytes() == res.mean.tobytes()
+    seen.clear()
+    fast = run_filter(
+        KalmanFilter(),
+        _model(),
+        PRIOR,
+        s,
+        backend="compiled",
+        on_progress=lambda d, t: seen.append((d, t)),
+    )
+    assert fast.backend != "reference"
+    assert seen and seen[-1] == (450, 450)
+    ref = run_filter(KalmanFilter(), _model(), PRIOR, s, backend="compiled")
+    assert ref.mean.tobytes() == fast.mean.tobytes()

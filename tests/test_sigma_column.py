@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from roboloc.core import Measurement, StateSpaceModel, Stream
+from roboloc.core import Gaussian, Measurement, StateSpaceModel, Stream
 from roboloc.core.schedule import compile_stream
 from roboloc.errors import ConfigError, DataError
 from roboloc.io.log import TABLES, Log, read_log, write_log
@@ -243,3 +244,263 @@ def test_table_builders_put_the_column_into_the_stream() -> None:
     ts = plan_run(log, tcfg).stream
     sel = np.array([n.startswith("uwb_tdoa/") for n in np.asarray(ts.names)[ts.codes]])
     np.testing.assert_array_equal(ts.sigmas[sel], 1.0 / 3.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the noise families and sensors with a variance factor
+
+
+def test_noise_families_scale_the_variance_and_keep_the_mean() -> None:
+    from roboloc.models.noise import Dropout, GaussianMixture2, Nlos
+
+    k = 2.7
+    fams = [
+        Gaussian1D(0.2, bias=0.05),
+        StudentT(0.1, nu=5.0, bias=-0.02),
+        GaussianMixture2(0.1, 0.4, 0.2, bias1=0.03, bias2=0.03),
+        Nlos(0.3, 0.2),
+    ]
+    for f in fams:
+        g = f.scaled(k)
+        assert type(g) is type(f)
+        assert g.mean == pytest.approx(f.mean, abs=1e-15)
+        assert g.var == pytest.approx(k * f.var, rel=1e-12)
+        assert f.scaled(1.0) is f
+    # location-scale families: the density of the scaled family is the rescaled density
+    e = np.linspace(-1.0, 1.0, 41)
+    for f in fams[:3]:
+        r = math.sqrt(k)
+        g = f.scaled(k)
+        want = f.logpdf(f.mean + (e - f.mean) / r) - math.log(r)
+        np.testing.assert_allclose(g.logpdf(e), want, rtol=0, atol=1e-12)
+    assert fams[1].scaled(4.0).scale == pytest.approx(0.2, rel=1e-15)
+    assert Dropout(0.1).scaled(1.0) == Dropout(0.1)
+    from roboloc.errors import ModelError
+
+    with pytest.raises(ModelError, match="dropout"):
+        Dropout(0.1).scaled(2.0)
+    with pytest.raises(ModelError, match="k: expected a finite variance factor"):
+        fams[0].scaled(0.0)
+
+
+def test_scaled_sensor_is_the_same_object_at_one_and_r_times_k_otherwise() -> None:
+    from roboloc.models.augment import BiasedRange
+    from roboloc.models.inertial3d import Tdoa3D
+    from roboloc.models.sensors import scaled_sensor
+
+    rng = UwbRange(ANCHORS["A1"], state_dim=4, tag_height=TAG, noise=Gaussian1D(0.2, 0.1))
+    base = UwbRange(ANCHORS["A2"], state_dim=4, tag_height=TAG, noise=Gaussian1D(0.2))
+    sensors = [
+        rng,
+        UwbTdoa(ANCHORS["A1"], ANCHORS["A3"], state_dim=4, noise=StudentT(0.1, 4.0)),
+        BiasedRange(base, 4, 5),
+        Tdoa3D(ANCHORS["A1"], ANCHORS["A2"], np.zeros(3), Gaussian1D(0.1), 9, error_state=False),
+    ]
+    for s in sensors:
+        assert scaled_sensor(s, 1.0) is s
+        g = scaled_sensor(s, 6.25)
+        assert type(g) is type(s)
+        np.testing.assert_allclose(g.R(None), 6.25 * np.asarray(s.R(None)), rtol=1e-14)
+    x = np.array([3.0, 2.0, 0.1, -0.1])
+    g = scaled_sensor(rng, 6.25)
+    np.testing.assert_array_equal(g.h(x), rng.h(x))  # the bias stays in h
+    np.testing.assert_allclose(
+        g.logpdf(np.array([4.0]), x), Gaussian1D(0.5, 0.1).logpdf(4.0 - rng.distance(x)), 1e-13
+    )
+    from roboloc.errors import ModelError
+
+    with pytest.raises(ModelError, match="PositionFix"):
+        scaled_sensor(PositionFix(state_dim=4), 2.0)
+
+
+# --------------------------------------------------------------------------------------------
+# the reference loop
+
+
+def _range_stream(seed: int, T: int, *, dt: float = 0.1) -> tuple[Stream, np.ndarray, np.ndarray]:
+    """A drive inside the anchors: ranges to all four anchors each epoch; half of the rows
+    (at random) with true noise sd 0.05 m, the others 0.5 m; the stream's sigma is that sd.
+    Returns (stream with sigmas, the true positions (T, 2), the per-row sd)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(T) * dt
+    pos = np.column_stack([4.0 + 2.5 * np.cos(0.11 * t), 3.0 + 1.8 * np.sin(0.17 * t)])
+    A = np.array(list(ANCHORS.values()))
+    d = np.sqrt(np.sum((pos[:, None, :] - A[None, :, :2]) ** 2, axis=-1) + (TAG - A[:, 2]) ** 2)
+    sd = np.where(rng.random(d.shape) < 0.5, 0.05, 0.5)
+    z = d + sd * rng.standard_normal(d.shape)
+    names = [f"r/{a}" for a in ANCHORS]
+    s = Stream.from_arrays(np.repeat(t, 4), np.tile(names, T), z.reshape(-1), sigmas=sd.reshape(-1))
+    return s, pos, sd
+
+
+def _range_model(sigma: float, q: float = 0.05) -> StateSpaceModel:
+    sensors = {
+        f"r/{a}": UwbRange(p, state_dim=4, tag_height=TAG, noise=Gaussian1D(sigma))
+        for a, p in ANCHORS.items()
+    }
+    return StateSpaceModel(ConstantVelocity(2, q), sensors)
+
+
+def _prior(pos0: np.ndarray) -> Gaussian:
+    return Gaussian(np.array([pos0[0], pos0[1], 0.0, 0.0]), np.diag([0.1, 0.1, 0.3, 0.3]))
+
+
+def test_reference_ekf_equals_filterpy_with_r_per_update() -> None:
+    import filterpy.kalman as fp
+
+    from roboloc.filters import ExtendedKalmanFilter, run_filter
+
+    T = 150
+    stream, pos, sd = _range_stream(1, T)
+    model = _range_model(0.2)
+    prior = _prior(pos[0])
+    res = run_filter(ExtendedKalmanFilter(), model, prior, stream, backend="reference")
+    assert res.backend == "reference"
+    ekf = fp.ExtendedKalmanFilter(dim_x=4, dim_z=1)
+    ekf.x, ekf.P = prior.mean.copy(), prior.cov.copy()
+    ekf.F, ekf.Q = model.motion.F(None, None, 0.1), model.motion.Q(None, None, 0.1)
+    sensors = list(model.sensors.values())
+    z = np.asarray(stream.values[:, 0]).reshape(T, 4)
+    peer, peer_cov = np.empty((T, 4)), np.empty((T, 4, 4))
+    for k in range(T):
+        if k:
+            ekf.predict()
+        for j, s in enumerate(sensors):
+            ekf.update(z[k, j : j + 1], HJacobian=s.H, Hx=s.h, R=np.array([[sd[k, j] ** 2]]))
+        peer[k], peer_cov[k] = ekf.x, ekf.P
+    np.testing.assert_allclose(res.mean, peer, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.cov, peer_cov, rtol=0, atol=1e-9)
+    S = res.traces["r/A1"].S[:, 0, 0]
+    assert np.all(sd[:, 0] ** 2 < S) and np.all(sd[:, 0] ** 2 + 0.2 > S)
+
+
+def test_reference_kf_equals_filterpy_with_r_per_update() -> None:
+    import filterpy.kalman as fp
+
+    from roboloc.filters import KalmanFilter, run_filter
+    from roboloc.models.sensors import Barometer
+
+    rng = np.random.default_rng(5)
+    T = 120
+    t = np.arange(T) * 0.1
+    sd = np.where(rng.random(T) < 0.5, 0.02, 0.3)
+    z = 1.0 + 0.1 * t + sd * rng.standard_normal(T)
+    model = StateSpaceModel(
+        ConstantVelocity(3, 0.02), {"baro": Barometer(6, 2, Gaussian1D(0.1, bias=0.01))}
+    )
+    prior = Gaussian(np.zeros(6), np.eye(6))
+    sig = np.where(np.arange(T) % 7 == 0, np.nan, sd)  # some rows use the configured noise
+    stream = Stream.from_arrays(t, ["baro"] * T, z, sigmas=sig)
+    res = run_filter(KalmanFilter(), model, prior, stream, backend="reference")
+    kf = fp.KalmanFilter(dim_x=6, dim_z=1)
+    kf.x, kf.P = np.zeros(6), np.eye(6)
+    kf.F, kf.Q = model.motion.F(None, None, 0.1), model.motion.Q(None, None, 0.1)
+    kf.H = np.eye(1, 6, 2)
+    for k in range(T):
+        if k:
+            kf.predict()
+        r = 0.1**2 if np.isnan(sig[k]) else sig[k] ** 2
+        kf.update(z[k : k + 1] - 0.01, R=np.array([[r]]))
+        np.testing.assert_allclose(res.mean[k], kf.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res.cov[k], kf.P, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "pf", "grid"])
+def test_reference_without_sigma_is_bit_identical(kind: str) -> None:
+    """NaN sigmas (a column with no entry) give exactly the run without a column."""
+    from roboloc.filters import (
+        ExtendedKalmanFilter,
+        Grid,
+        GridFilter,
+        ParticleFilter,
+        UnscentedKalmanFilter,
+        run_filter,
+    )
+
+    stream, pos, _ = _range_stream(2, 30)
+    plain = Stream.from_arrays(stream.times, stream.codes, stream.values, names=stream.names)
+    nan = Stream.from_arrays(
+        stream.times,
+        stream.codes,
+        stream.values,
+        names=stream.names,
+        sigmas=np.full(len(stream), np.nan),
+    )
+    model = _range_model(0.2)
+    prior = _prior(pos[0])
+    if kind == "grid":
+        from roboloc.models.motion import RandomWalk
+
+        model = StateSpaceModel(
+            RandomWalk(2, 0.05),
+            {
+                n: UwbRange(ANCHORS[n[2:]], tag_height=TAG, noise=Gaussian1D(0.2))
+                for n in model.sensors
+            },
+        )
+        prior = Gaussian(pos[0], 0.1 * np.eye(2))
+        filt: Any = GridFilter(Grid.regular((0.0, 0.0), (8.0, 6.0), 0.1))
+    else:
+        filt = {
+            "ekf": ExtendedKalmanFilter(),
+            "ukf": UnscentedKalmanFilter(),
+            "pf": ParticleFilter(n_particles=300),
+        }[kind]
+    a = run_filter(filt, model, prior, plain, backend="reference", rng=3)
+    b = run_filter(filt, model, prior, nan, backend="reference", rng=3)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    np.testing.assert_array_equal(a.cov, b.cov)
+    c = run_filter(filt, model, prior, stream, backend="reference", rng=3)
+    assert np.max(np.abs(c.mean - a.mean)) > 1e-4  # and a real sigma column changes the run
+
+
+@pytest.mark.parametrize("kind", ["pf", "grid"])
+def test_reference_particle_and_grid_use_the_scaled_family(kind: str) -> None:
+    """A Student-t range: the run with sigma_row equals the run on a model whose noise is
+    that family with its scale times sqrt(sigma_row^2 / var), built here by hand (rows
+    alternate between two sigmas, so one model per sigma is one sensor per row kind)."""
+    from roboloc.filters import Grid, GridFilter, ParticleFilter, run_filter
+    from roboloc.models.motion import RandomWalk
+
+    nz = StudentT(0.2, nu=4.0, bias=0.05)
+    T = 12
+    t = np.repeat(np.arange(T) * 0.1, 2)
+    names = ["r/A1", "r/A2"] * T
+    rng = np.random.default_rng(8)
+    z = np.tile([3.6, 5.0], T) + 0.05 * rng.standard_normal(2 * T)
+    sig = np.tile([0.05, np.nan], T)
+
+    def model(n1: Any) -> StateSpaceModel:
+        return StateSpaceModel(
+            RandomWalk(2, 0.01),
+            {
+                "r/A1": UwbRange(ANCHORS["A1"], tag_height=TAG, noise=n1),
+                "r/A2": UwbRange(ANCHORS["A2"], tag_height=TAG, noise=nz),
+            },
+        )
+
+    k = 0.05**2 / nz.var
+    by_hand = StudentT(0.2 * math.sqrt(k), nu=4.0, bias=0.05)
+    prior = Gaussian(np.array([3.0, 2.0]), 0.3 * np.eye(2))
+    filt: Any = (
+        GridFilter(Grid.regular((0.0, 0.0), (8.0, 6.0), 0.1))
+        if kind == "grid"
+        else ParticleFilter(n_particles=500)
+    )
+    got = run_filter(
+        filt,
+        model(nz),
+        prior,
+        Stream.from_arrays(t, names, z, sigmas=sig),
+        backend="reference",
+        rng=4,
+    )
+    want = run_filter(
+        filt, model(by_hand), prior, Stream.from_arrays(t, names, z), backend="reference", rng=4
+    )
+    np.testing.assert_allclose(got.mean, want.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.cov, want.cov, rtol=0, atol=1e-9)
+    plain = run_filter(
+        filt, model(nz), prior, Stream.from_arrays(t, names, z), backend="reference", rng=4
+    )
+    assert np.max(np.abs(plain.cov - got.cov)) > 1e-4

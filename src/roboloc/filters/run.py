@@ -12,6 +12,12 @@ to a compiled backend when one supports the filter and model
 (:func:`~roboloc.filters.backends.select_backend`), else walks the schedule with the reference
 filters step by step. Both paths return the same :class:`~roboloc.core.result.FilterResult`,
 which records the backend that ran and why.
+
+A measurement with its own sigma (``Stream.sigmas``, issue 12) is an update whose noise
+variance is scaled by ``Schedule.upd_rscale[j]``: the reference loop hands the filter
+:func:`~roboloc.models.sensors.scaled_sensor` ``(sensor, rscale)`` for that update (the very
+same sensor object where ``rscale == 1``, so a run without sigmas is unchanged to the bit),
+and the compiled backends read ``upd_rscale`` in their kernels.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import dataclasses
 import inspect
 import logging
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -41,9 +47,13 @@ from roboloc.filters.robust import (
     numerical_events,
     repair_covariance,
 )
+from roboloc.models.sensors import scaled_sensor
 from roboloc.rng import SeedLike, as_generator
 
-__all__ = ["KEEP", "MAX_RECOVERIES", "gate_thresholds", "kept_stacks", "run_filter"]
+__all__ = ["KEEP", "MAX_RECOVERIES", "Progress", "gate_thresholds", "kept_stacks", "run_filter"]
+
+Progress = Callable[[int, int], None]
+"""``on_progress(epochs_done, epochs_total)``: called by :func:`run_filter` as a run advances."""
 
 MAX_RECOVERIES = 20
 """At most this many re-initialisations per run; later divergences are reported only."""
@@ -110,6 +120,7 @@ def run_filter(
     backend: str = "auto",
     keep: str = "all",
     reinit: Reinit | None = None,
+    on_progress: Progress | None = None,
 ) -> FilterResult:
     """Run ``filt`` over ``stream`` and return the time-stacked result.
 
@@ -152,6 +163,11 @@ def run_filter(
         returns, from the measurements of the last ``reinit_window`` s (a ``recovery``
         event); default: the check's own ``reinit``. Without one a divergence is reported
         (a ``divergence`` event and a warning) and the run goes on.
+    on_progress : callable (epochs_done, epochs_total) -> None, optional
+        Progress callback: the reference loop calls it about every 1 % of the epochs and at
+        the end; a compiled backend whose ``run`` accepts ``on_progress`` gets it (it calls
+        it between its blocks of epochs). After a re-initialisation the count goes on from
+        the restart epoch. It must not raise (a KeyboardInterrupt passes through).
 
     Returns
     -------
@@ -191,11 +207,16 @@ def run_filter(
         )
     u = None if u0 is None else np.asarray(u0, dtype=np.float64)
 
+    T_all = sched.n_epochs
+
     def segment(sub: Schedule, start: Any, tp: float, uu: Any) -> FilterResult:
+        prog = _offset_progress(on_progress, T_all - sub.n_epochs, T_all)
         if choice.runner is None:
             b = start if start is belief else filt.initialize(start, gen)
-            return _run_reference(filt, model, b, sub, gen, gates, tp, uu, keep)
+            return _run_reference(filt, model, b, sub, gen, gates, tp, uu, keep, prog)
         kw: dict[str, Any] = {"keep": keep} if _takes_keep(choice.runner) else {}
+        if prog is not None and _takes(choice.runner, "on_progress"):
+            kw["on_progress"] = prog
         r = choice.runner(filt, model, start, sub, rng=gen, gates=gates, t0=tp, u0=uu, **kw)
         return _drop_stacks(r, keep_pred, keep_cross)
 
@@ -215,12 +236,29 @@ def run_filter(
     return dataclasses.replace(res, backend=choice.name, backend_reason=choice.reason)
 
 
-def _takes_keep(runner: Any) -> bool:
-    """Whether a backend's runner accepts ``keep=`` (and so never allocates what is dropped)."""
+def _takes(runner: Any, name: str) -> bool:
+    """Whether a backend's runner accepts the keyword ``name``."""
     try:
-        return "keep" in inspect.signature(runner).parameters
+        return name in inspect.signature(runner).parameters
     except (TypeError, ValueError):  # pragma: no cover - builtins
         return False
+
+
+def _takes_keep(runner: Any) -> bool:
+    """Whether a backend's runner accepts ``keep=`` (and so never allocates what is dropped)."""
+    return _takes(runner, "keep")
+
+
+def _offset_progress(fn: Progress | None, off: int, total: int) -> Progress | None:
+    """``fn`` for a run over the epochs ``off ..`` of ``total``: counts in the whole run's
+    epochs (a segment after a re-initialisation goes on from its restart)."""
+    if fn is None or off == 0:
+        return fn
+
+    def prog(done: int, _total: int) -> None:
+        fn(off + int(done), total)
+
+    return prog
 
 
 def _drop_stacks(res: FilterResult, keep_pred: bool, keep_cross: bool) -> FilterResult:
@@ -255,8 +293,10 @@ def _run_reference(
     t_prev: float,
     u: Any,
     keep: str = "all",
+    on_progress: Progress | None = None,
 ) -> FilterResult:
-    """The reference loop: the filter's own Python steps over the schedule."""
+    """The reference loop: the filter's own Python steps over the schedule (an update with
+    ``upd_rscale != 1`` through :func:`~roboloc.models.sensors.scaled_sensor`)."""
     keep_pred, keep_cross = kept_stacks(keep)
     sensors = model.sensors
     names = sched.sensor_names
@@ -282,13 +322,26 @@ def _run_reference(
 
     start = time.perf_counter()
     ptr, usens, uz = sched.upd_ptr, sched.upd_sensor, sched.upd_z
+    rscale = sched.upd_rscale
+    scaled = bool(np.any(rscale != 1.0))
+    every = max(1, T // 100)
     for k in range(T):
         t = float(t_out[k])
         lo, hi = int(ptr[k]), int(ptr[k + 1])
-        updates = _Tracked(
-            (names[s], sensors[names[s]], uz[j, : dims[s]].copy())
-            for j, s in zip(range(lo, hi), usens[lo:hi].tolist(), strict=True)
-        )
+        if scaled:
+            updates = _Tracked(
+                (
+                    names[s],
+                    _row_sensor(sensors[names[s]], float(rscale[j])),
+                    uz[j, : dims[s]].copy(),
+                )
+                for j, s in zip(range(lo, hi), usens[lo:hi].tolist(), strict=True)
+            )
+        else:
+            updates = _Tracked(
+                (names[s], sensors[names[s]], uz[j, : dims[s]].copy())
+                for j, s in zip(range(lo, hi), usens[lo:hi].tolist(), strict=True)
+            )
         dt = t - t_prev
         try:
             predicted, cr, belief, infos = filt.step(
@@ -319,6 +372,8 @@ def _run_reference(
         for (name, _, _), info in zip(updates, infos, strict=True):
             _record(rec, name, t, k, info)
         t_prev = t
+        if on_progress is not None and ((k + 1) % every == 0 or k + 1 == T):
+            on_progress(k + 1, T)
     runtime = time.perf_counter() - start
     traces = {name: _stack(r) for name, r in rec.items()}
     return FilterResult(
@@ -336,6 +391,12 @@ def _run_reference(
         runtime_s=runtime,
         events=numerical_events(sched, jit, rep) if gaussian else (),
     )
+
+
+def _row_sensor(sensor: Any, rscale: float) -> Any:
+    """The sensor of one update: ``sensor`` itself for ``rscale == 1``, else the same sensor
+    with its noise variance times ``rscale`` (a measurement's own sigma)."""
+    return sensor if rscale == 1.0 else scaled_sensor(sensor, rscale)
 
 
 def _record(

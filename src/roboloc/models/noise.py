@@ -5,9 +5,10 @@ A sensor model (``roboloc.models.sensors``) adds one of these to its noise-free 
 interface: ``mean`` (the bias E[e], which the sensor folds into ``h``), ``var`` (the variance
 about that mean, the Gaussian filters' ``R``), ``logpdf(e)`` (used by particle and grid filters,
 so heavy tails are honoured), ``cdf(e)`` (for Kolmogorov-Smirnov tests of calibration and
-simulation) and ``sample(shape, rng)``. The paper's UWB error (Section V-D, Fig. 6) is normal
-but not centred at zero, hence a biased :class:`Gaussian1D`. :func:`noise_from_dict` and
-``to_dict`` give TOML round trips.
+simulation), ``sample(shape, rng)`` and ``scaled(k)`` (the same family with its variance
+times ``k`` and its mean unchanged: a measurement's own sigma, issue 12). The paper's UWB
+error (Section V-D, Fig. 6) is normal but not centred at zero, hence a biased
+:class:`Gaussian1D`. :func:`noise_from_dict` and ``to_dict`` give TOML round trips.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ __all__ = [
     "StudentT",
     "noise_from_dict",
     "scale_family",
+    "variance_factor",
 ]
 
 Array = NDArray[np.float64]
@@ -109,6 +111,20 @@ def _gauss_const(sigma: float) -> float:
     return -math.log(sigma) - _LOG_SQRT_2PI
 
 
+def variance_factor(k: float) -> float:
+    """``k`` as a finite float > 0 (the argument of every family's ``scaled``).
+
+    Raises
+    ------
+    ModelError
+        ``k`` is not a finite number > 0.
+    """
+    kf = _real(k, "k")
+    if not (math.isfinite(kf) and kf > 0.0):
+        raise ModelError(f"k: expected a finite variance factor > 0, got {k!r}")
+    return kf
+
+
 def _shape(shape: int | tuple[int, ...]) -> tuple[int, ...]:
     return tuple(int(s) for s in np.atleast_1d(np.asarray(shape, dtype=np.int64)))
 
@@ -155,6 +171,11 @@ class Gaussian1D:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> Array:
         """Draw errors of the given shape from ``rng``."""
         return self.bias + self.sigma * rng.standard_normal(_shape(shape))
+
+    def scaled(self, k: float) -> Gaussian1D:
+        """N(bias, k sigma^2): sigma times sqrt(k), the bias unchanged; ``self`` for k == 1."""
+        kf = variance_factor(k)
+        return self if kf == 1.0 else Gaussian1D(self.sigma * math.sqrt(kf), self.bias)
 
     def compiled_spec(self) -> NoiseSpec:
         """Compiled form for the particle and grid backends (kind ``NOISE_GAUSSIAN``)."""
@@ -226,6 +247,12 @@ class StudentT:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> Array:
         """Draw errors of the given shape from ``rng``."""
         return self.bias + self.scale * rng.standard_t(self.nu, _shape(shape))
+
+    def scaled(self, k: float) -> StudentT:
+        """The scale times sqrt(k) (so the variance, where finite, times k); nu and the
+        location unchanged; ``self`` for k == 1."""
+        kf = variance_factor(k)
+        return self if kf == 1.0 else StudentT(self.scale * math.sqrt(kf), self.nu, self.bias)
 
     def compiled_spec(self) -> NoiseSpec:
         """Compiled form (kind ``NOISE_STUDENT_T``), the log normaliser precomputed."""
@@ -314,6 +341,12 @@ class Nlos:
         """Draw positive biases (m) of the given shape from ``rng``."""
         return rng.gamma(self.shape_k, self.scale_theta, _shape(shape))
 
+    def scaled(self, k: float) -> Nlos:
+        """The same mean with bias_sigma times sqrt(k) (variance times k: Gamma shape / k,
+        scale theta times k); ``self`` for k == 1."""
+        kf = variance_factor(k)
+        return self if kf == 1.0 else Nlos(self.bias_mean, self._sigma * math.sqrt(kf))
+
     def compiled_spec(self) -> NoiseSpec:
         """Compiled form (kind ``NOISE_NLOS``): Gamma(k, theta) with its normaliser."""
         k, th = self.shape_k, self.scale_theta
@@ -398,6 +431,17 @@ class GaussianMixture2:
         z = rng.standard_normal(shp)
         return np.where(second, self.bias2 + self.sigma2 * z, self.bias1 + self.sigma1 * z)
 
+    def scaled(self, k: float) -> GaussianMixture2:
+        """Both component sigmas times sqrt(k); weights and component means unchanged (the
+        variance is exactly k times for equal component means); ``self`` for k == 1."""
+        kf = variance_factor(k)
+        if kf == 1.0:
+            return self
+        r = math.sqrt(kf)
+        return GaussianMixture2(
+            self.sigma1 * r, self.sigma2 * r, self.weight2, self.bias1, self.bias2
+        )
+
     def compiled_spec(self) -> NoiseSpec:
         """Compiled form (kind ``NOISE_MIXTURE2``); a component of weight 0 is left out."""
         p: list[float] = []
@@ -472,6 +516,12 @@ class Dropout:
     def sample(self, shape: int | tuple[int, ...], rng: np.random.Generator) -> NDArray[np.bool_]:
         """Boolean mask of the given shape, True where the measurement is missing."""
         return rng.random(_shape(shape)) < self.p
+
+    def scaled(self, k: float) -> Dropout:
+        """A drop probability has no scale: ``self`` for k == 1, else :class:`ModelError`."""
+        if variance_factor(k) == 1.0:
+            return self
+        raise ModelError(f"noise: the 'dropout' family has no scale to multiply by {k!r}")
 
     def compiled_spec(self) -> NoiseSpec:
         """Compiled form (kind ``NOISE_DROPOUT``): log P(d = 1), log P(d = 0)."""

@@ -5,7 +5,9 @@ Every model implements :class:`~roboloc.models.base.SensorModel`: ``h(x (..., n)
 is the expected measurement E[z | x] with the noise family's bias (``noise.mean``) included,
 ``H(x (n,)) -> (m, n)`` its analytic Jacobian, ``R`` the covariance about ``h``, ``logpdf`` the
 exact likelihood of the noise family (heavy tails and positive NLOS biases are honoured by
-particle and grid filters) and ``sample`` draws a measurement.
+particle and grid filters) and ``sample`` draws a measurement. A scalar sensor's
+``scaled(k)`` is the same sensor with its noise variance times ``k`` (a measurement's own
+sigma, issue 12); :func:`scaled_sensor` applies it to any scalar sensor.
 
 The position is ``x[..., :dims]`` (``dims`` = 2 or 3). ``state_dim`` is the dimension n of the
 state the sensor reads (default ``dims``; checked by :class:`~roboloc.core.model.StateSpaceModel`).
@@ -14,6 +16,7 @@ With a 2-D position and 3-D anchors the tag is assumed at the fixed height ``tag
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from dataclasses import dataclass, field
@@ -37,6 +40,7 @@ __all__ = [
     "UwbTdoa",
     "WheelOdometry",
     "anchors_layout_check",
+    "scaled_sensor",
 ]
 
 Array = NDArray[np.float64]
@@ -172,6 +176,14 @@ class _ScalarNoiseSensor:
         """g(x) + noise.sample, x (..., n) -> (..., 1)."""
         g = self._g(_state(x, self._n))
         return np.asarray(g + self.noise.sample(np.shape(g), rng))[..., None]
+
+    def scaled(self, k: float) -> Any:
+        """This sensor with ``noise.scaled(k)``: variance (``R``) times k, bias unchanged
+        (Gaussian sigma, Student-t scale, mixture sigmas times sqrt(k)); ``self`` for
+        k == 1."""
+        if k == 1.0:
+            return self
+        return dataclasses.replace(self, noise=self.noise.scaled(k))  # type: ignore[type-var]
 
 
 @dataclass(frozen=True)
@@ -768,3 +780,40 @@ def anchors_layout_check(anchors: ArrayLike, dims: int, kind: str = "range") -> 
             f"and its mirror image across that {mirror} have identical {what}, and the "
             f"measurements carry no information perpendicular to it near the {mirror}"
         )
+
+
+def scaled_sensor(sensor: Any, k: float) -> Any:
+    """``sensor`` with its noise variance multiplied by ``k`` (> 0), its mean unchanged.
+
+    The per-measurement sigma of issue 12: a row with sigma runs with
+    ``scaled_sensor(sensor, sigma**2 / R[0, 0])``, so a Gaussian filter sees R = sigma^2 and a
+    particle or grid filter the noise family with its scale parameter(s) times sqrt(k)
+    (:meth:`~roboloc.models.noise.Gaussian1D.scaled` and the other families). ``k == 1``
+    returns ``sensor`` itself. Works for a sensor with its own ``scaled(k)``, a dataclass
+    with a ``noise`` field (e.g. the 3-D TDOA), or one wrapping a ``base`` sensor (the
+    bias-augmented range and TDOA).
+
+    Raises
+    ------
+    ModelError
+        ``k`` is not a finite number > 0, or the sensor has no scalar noise to scale.
+    """
+    from roboloc.models.noise import variance_factor
+
+    kf = variance_factor(k)
+    if kf == 1.0:
+        return sensor
+    own = getattr(sensor, "scaled", None)
+    if callable(own):
+        return own(kf)
+    if dataclasses.is_dataclass(sensor) and not isinstance(sensor, type):
+        names = {f.name for f in dataclasses.fields(sensor) if f.init}
+        noise = getattr(sensor, "noise", None)
+        if "noise" in names and callable(getattr(noise, "scaled", None)):
+            return dataclasses.replace(sensor, noise=noise.scaled(kf))  # type: ignore[union-attr]
+        if "base" in names:
+            return dataclasses.replace(sensor, base=scaled_sensor(sensor.base, kf))  # type: ignore[attr-defined]
+    raise ModelError(
+        f"sensor: {type(sensor).__name__} has no scalar noise family to scale by {kf:g} "
+        "(a per-measurement sigma needs a scalar sensor with a noise field)"
+    )
