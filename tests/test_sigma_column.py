@@ -504,3 +504,89 @@ def test_reference_particle_and_grid_use_the_scaled_family(kind: str) -> None:
         filt, model(nz), prior, Stream.from_arrays(t, names, z), backend="reference", rng=4
     )
     assert np.max(np.abs(plain.cov - got.cov)) > 1e-4
+
+
+# --------------------------------------------------------------------------------------------
+# end to end: a log whose rows have their own true noise
+
+
+def _cv_truth(seed: int, T: float, q: float, rate: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Positions sampled exactly from the constant-velocity model the filter uses."""
+    rng = np.random.default_rng(seed)
+    cv = ConstantVelocity(2, q)
+    dt = 1.0 / rate
+    n = round(T * rate) + 1
+    x = np.array([4.0, 3.0, 0.15, 0.1])
+    L = np.linalg.cholesky(cv.Q(None, None, dt))
+    out = np.empty((n, 4))
+    for k in range(n):
+        out[k] = x
+        x = cv.f(x, None, dt) + L @ rng.standard_normal(4)
+    return np.arange(n) * dt, out
+
+
+def _varying_noise_log(seed: int, T: float = 30.0, q: float = 0.01) -> Log:
+    """Ranges to the four anchors every 0.1 s; each row's true noise sd is 0.05 or 0.5 m (at
+    random, half each) and the ``sigma`` column holds that sd."""
+    t, X = _cv_truth(seed, T, q)
+    rng = np.random.default_rng(seed + 500)
+    A = np.array(list(ANCHORS.values()))
+    d = np.sqrt(np.sum((X[:, None, :2] - A[None, :, :2]) ** 2, axis=-1) + (TAG - A[:, 2]) ** 2)
+    sd = np.where(rng.random(d.shape) < 0.5, 0.05, 0.5)
+    z = d + sd * rng.standard_normal(d.shape)
+    uwb = pd.DataFrame(
+        {
+            "t": np.repeat(t, 4),
+            "anchor_id": np.tile(list(ANCHORS), t.size),
+            "range_m": z.reshape(-1),
+            "sigma": sd.reshape(-1),
+        }
+    )
+    truth = pd.DataFrame({"t": t, "x": X[:, 0], "y": X[:, 1]})
+    meta = {"scenario": "sigma", "tag_height": TAG, "dims": 2}
+    return Log(meta, _anchors_df(), truth, {"uwb_range": uwb})
+
+
+def _errors(est: Any, log: Log) -> tuple[np.ndarray, np.ndarray]:
+    tr = log.truth
+    truth = np.column_stack([np.interp(est.t, tr["t"], tr[c]) for c in ("x", "y")])
+    return est.position - truth, est.position_cov
+
+
+def test_sigma_column_lowers_the_ekf_error_and_keeps_nees_in_bounds() -> None:
+    """The statistical claim: with rows of true sd 0.05 m and 0.5 m (half each) and the column
+    holding that sd, the EKF weights each range by its own variance (the best linear
+    estimator for this noise), so its RMSE is below the run that gives every row the same
+    variance (the rows' mean variance, so that run is matched on average): here by a factor
+    of about 2, asserted per seed at 0.8. The run with the column is the filter of the true
+    model, so its NEES (subsampled every 3 s, ~independent) lies in the two-sided 99 %
+    chi-square bounds over the seeds."""
+    from roboloc.eval.consistency import chi2_bounds, nees
+    from roboloc.pipeline import RunConfig, localize
+
+    q = 0.01
+    nominal = math.sqrt((0.05**2 + 0.5**2) / 2.0)
+    cfg = RunConfig.from_dict(
+        {
+            "filter": "ekf",
+            "bias": {"uwb_range": False},
+            "sensor": {"uwb_range": {"gate_prob": 1.0, "sigma": nominal}},
+            "motion": {"accel_psd": q},
+            "prior": {"velocity_sigma": 0.3},
+        }
+    )
+    vals = []
+    for seed in range(4):
+        log = _varying_noise_log(seed, q=q)
+        plain = Log(
+            log.meta, log.anchors, log.truth, {"uwb_range": log["uwb_range"].drop(columns="sigma")}
+        )
+        e_sig, P_sig = _errors(localize(log, cfg), log)
+        e_plain, _ = _errors(localize(plain, cfg), log)
+        rmse_sig = float(np.sqrt(np.mean(np.sum(e_sig**2, axis=1))))
+        rmse_plain = float(np.sqrt(np.mean(np.sum(e_plain**2, axis=1))))
+        assert rmse_sig < 0.8 * rmse_plain, (seed, rmse_sig, rmse_plain)
+        vals.append(nees(e_sig, P_sig)[10::30])
+    v = np.concatenate(vals)
+    lo, hi = chi2_bounds(2, v.size, 0.99)
+    assert lo <= v.mean() <= hi, (v.mean(), lo, hi)
