@@ -20,7 +20,8 @@ difference between the backends' filtered means (in cells). ``--cli`` also times
 run`` end to end in a fresh process (imports, reading the log, writing the estimate). The
 target is two_floor 3-D at 0.1 m, whole run <= 30 s (it took about 480 s before the grid
 filter worked on the belief's support box). Times are on a shared machine: the load average
-is printed with them, and CPU time is given next to wall time.
+is printed with them, and CPU time is given next to wall time (the grid kernel is
+single-threaded, so on a quiet machine wall ~ CPU; under load, CPU is the run's own cost).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import argparse
 import json
 import logging
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -102,17 +104,22 @@ def run_case(
     return out
 
 
-def _cli_time(log_dir: Path, resolution: float) -> float:
+def _cli_time(log_dir: Path, resolution: float) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``roboloc run`` in a fresh process."""
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "run.toml"
         cfg.write_text(f'filter = "grid"\n\n[grid]\nresolution = {resolution}\n')
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         subprocess.run(
             ["roboloc", "run", str(log_dir), "--config", str(cfg), "--out", str(Path(tmp) / "e")],
             check=True,
             capture_output=True,
         )
-        return time.perf_counter() - t0
+        wall = time.perf_counter() - t0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        return wall, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         backends = [b.strip() for b in args.backends.split(",") if b.strip()]
         row = run_case(case, log_dir, backends, args.repeat, args.resolution)
         if args.cli:
-            row["cli_wall_s"] = _cli_time(log_dir, args.resolution)
+            row["cli_wall_s"], row["cli_cpu_s"] = _cli_time(log_dir, args.resolution)
         row["load_avg"] = list(os.getloadavg())
         rows.append(row)
         logger.info(
@@ -159,13 +166,21 @@ def main(argv: list[str] | None = None) -> int:
                 "  backends agree: max |mean difference| %.2e cells", row["max_mean_diff_cells"]
             )
         if "cli_wall_s" in row:
-            logger.info("  roboloc run (fresh process, auto backend): %.3f s", row["cli_wall_s"])
+            logger.info(
+                "  roboloc run (fresh process, auto backend): wall %.3f s  cpu %.3f s",
+                row["cli_wall_s"],
+                row["cli_cpu_s"],
+            )
         if case in TARGET_S:
             best = min(r["localize_wall_s"] for r in row["backends"].values())
+            cpu = min(r["localize_cpu_s"] for r in row["backends"].values())
             logger.info(
-                "  target <= %.0f s: %s",
+                "  target <= %.0f s: wall %s, CPU %s (load %.1f on %d cores)",
                 TARGET_S[case],
                 "met" if best <= TARGET_S[case] else "NOT met",
+                "met" if cpu <= TARGET_S[case] else "NOT met",
+                row["load_avg"][0],
+                os.cpu_count() or 1,
             )
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=2))
