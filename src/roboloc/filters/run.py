@@ -324,6 +324,7 @@ def _run_reference(
     ptr, usens, uz = sched.upd_ptr, sched.upd_sensor, sched.upd_z
     rscale = sched.upd_rscale
     scaled = bool(np.any(rscale != 1.0))
+    cache: dict[tuple[str, float], Any] = {}  # (sensor, rscale) -> scaled sensor
     every = max(1, T // 100)
     for k in range(T):
         t = float(t_out[k])
@@ -332,7 +333,7 @@ def _run_reference(
             updates = _Tracked(
                 (
                     names[s],
-                    _row_sensor(sensors[names[s]], float(rscale[j])),
+                    _row_sensor(cache, names[s], sensors[names[s]], float(rscale[j])),
                     uz[j, : dims[s]].copy(),
                 )
                 for j, s in zip(range(lo, hi), usens[lo:hi].tolist(), strict=True)
@@ -393,10 +394,22 @@ def _run_reference(
     )
 
 
-def _row_sensor(sensor: Any, rscale: float) -> Any:
+_SCALED_CACHE = 4096
+
+
+def _row_sensor(cache: dict[tuple[str, float], Any], name: str, sensor: Any, rscale: float) -> Any:
     """The sensor of one update: ``sensor`` itself for ``rscale == 1``, else the same sensor
-    with its noise variance times ``rscale`` (a measurement's own sigma)."""
-    return sensor if rscale == 1.0 else scaled_sensor(sensor, rscale)
+    with its noise variance times ``rscale`` (a measurement's own sigma), kept in ``cache``
+    (quality figures repeat; at most :data:`_SCALED_CACHE` entries)."""
+    if rscale == 1.0:
+        return sensor
+    key = (name, rscale)
+    out = cache.get(key)
+    if out is None:
+        if len(cache) >= _SCALED_CACHE:
+            cache.clear()
+        out = cache[key] = scaled_sensor(sensor, rscale)
+    return out
 
 
 def _record(
