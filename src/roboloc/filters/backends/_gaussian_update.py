@@ -63,8 +63,11 @@ __all__ = [
 
 #: ``@_nonrt``: compiled without numba's reference counting (these functions allocate nothing).
 _nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
-#: ``@_inline_nonrt``: the same, inlined into the calling numba function (numba IR inlining).
-_inline_nonrt: Any = functools.partial(njit, cache=True, inline="always", _nrt=False)
+#: ``@_inline_nonrt``: the same, inlined by LLVM into the calling numba function
+#: (``forceinline``: no call with a long argument list per update; numba's IR inlining,
+#: ``inline="always"``, would instead compile the body with the caller's reference counting,
+#: measured 1.6x slower per epoch).
+_inline_nonrt: Any = functools.partial(njit, cache=True, forceinline=True, _nrt=False)
 
 #: :func:`kalman_update` status codes (0 = done: accepted or gated).
 S_NOT_PD = 1
@@ -76,27 +79,23 @@ FLOOR_REL = 1e-12  # roboloc.filters.robust._FLOOR_REL
 
 class UpdateWorkspace(NamedTuple):
     """Scratch arrays of :func:`kalman_update` for states of dimension ``n`` and measurements
-    of dimension at most ``mm`` (made by :func:`update_workspace`; contents are scratch)."""
+    of dimension at most ``mm`` (made by :func:`update_workspace`; contents are scratch).
 
-    K: np.ndarray  # (n, mm) gain
-    A: np.ndarray  # (n, n) (I - K H) P
-    AHt: np.ndarray  # (n, mm) A H^T, or K S (sigma-point form)
-    KR: np.ndarray  # (n, mm) K Ru
-    Rr: np.ndarray  # (mm, mm) R * rscale
-    Rinv: np.ndarray  # (mm, mm) R^-1 / rscale
-    Ru: np.ndarray  # (mm, mm) R / lambda + jitter I
-    Su: np.ndarray  # (mm, mm) Szz + Ru
-    L: np.ndarray  # (mm, mm) Cholesky factor of the S in use
-    Sj: np.ndarray  # (mm, mm) jittered S
-    Sw: np.ndarray  # (mm, mm) Student-t sweep: Szz + R / lambda
-    Lw: np.ndarray  # (mm, mm) its Cholesky factor
-    B: np.ndarray  # (mm, mm) Student-t sweep: S^-1 Szz
-    w: np.ndarray  # (mm,) solves
-    wk: np.ndarray  # (mm,)
-    va: np.ndarray  # (mm,)
-    vr: np.ndarray  # (mm,)
-    vc: np.ndarray  # (mm,)
-    vb: np.ndarray  # (mm,)
+    Four stacks rather than one array per quantity: a compiled call passes every array as
+    several machine words, so a short argument list keeps the per-update call cheap.
+    """
+
+    nm: np.ndarray  # (3, n, mm): gain K, A H^T (or K S), K Ru
+    nn: np.ndarray  # (n, n): A = (I - K H) P
+    mmm: np.ndarray  # (9, mm, mm): R rscale, R^-1 / rscale, Ru, Su, L, jittered S, Student-t
+    #                  sweep S and its factor, S^-1 Szz
+    vm: np.ndarray  # (6, mm): solves and Student-t sweep vectors
+
+
+# slots of UpdateWorkspace.nm / .mmm / .vm
+_K, _AHT, _KR = 0, 1, 2
+_RR, _RINV, _RU, _SU, _L, _SJ, _SW, _LW, _B = 0, 1, 2, 3, 4, 5, 6, 7, 8
+_W, _WK, _VA, _VR, _VC, _VB = 0, 1, 2, 3, 4, 5
 
 
 @njit(cache=True)
@@ -105,25 +104,7 @@ def update_workspace(n: int, mm: int) -> UpdateWorkspace:
     ``mm`` (at least 1)."""
     mm = max(mm, 1)
     return UpdateWorkspace(
-        np.empty((n, mm)),
-        np.empty((n, n)),
-        np.empty((n, mm)),
-        np.empty((n, mm)),
-        np.empty((mm, mm)),
-        np.empty((mm, mm)),
-        np.empty((mm, mm)),
-        np.empty((mm, mm)),
-        np.zeros((mm, mm)),
-        np.empty((mm, mm)),
-        np.empty((mm, mm)),
-        np.zeros((mm, mm)),
-        np.empty((mm, mm)),
-        np.empty(mm),
-        np.empty(mm),
-        np.empty(mm),
-        np.empty(mm),
-        np.empty(mm),
-        np.empty(mm),
+        np.zeros((3, n, mm)), np.zeros((n, n)), np.zeros((9, mm, mm)), np.zeros((6, mm))
     )
 
 
@@ -182,7 +163,9 @@ def student_t_weight(
     fixed-point sweeps of lambda = (nu + m) / (nu + tr(R^-1 D)) with
     D = Re S^-1 y y^T S^-1 Re + Szz - Szz S^-1 Szz, Re = R / lambda, S = Szz + Re; starts at
     1 and stops early (returning the last lambda) when S has no Cholesky factor."""
-    Sw, Lw, a, r, col, bcol, B = ws.Sw, ws.Lw, ws.va, ws.vr, ws.vc, ws.vb, ws.B
+    M, V = ws.mmm, ws.vm
+    Sw, Lw, B = M[_SW], M[_LW], M[_B]
+    a, r, col, bcol = V[_VA], V[_VR], V[_VC], V[_VB]
     lam = 1.0
     for _it in range(iters):
         for i in range(ms):
@@ -344,14 +327,15 @@ def kalman_update(
     finite.
     """
     n = P.shape[0]
-    Rr = ws.Rr
+    M, V = ws.mmm, ws.vm
+    Rr = M[_RR]
     for i in range(ms):
         for j in range(ms):
             Rr[i, j] = R[i, j] * rscale
             S[i, j] = Szz[i, j] + Rr[i, j]
     sym(S, ms)
-    L, w = ws.L, ws.w
-    jit = guarded_chol(S, L, ws.Sj, ms)
+    L, w = M[_L], V[_W]
+    jit = guarded_chol(S, L, M[_SJ], ms)
     if jit < 0.0:
         return S_NOT_PD, False, math.nan, math.nan, jit
     cho_solve_vec(L, y, w, ms)
@@ -369,12 +353,12 @@ def kalman_update(
     sym(Szz, ms)
     lam = 1.0
     if iters > 0 and math.isfinite(dof):
-        Ri = ws.Rinv
+        Ri = M[_RINV]
         for i in range(ms):
             for j in range(ms):
                 Ri[i, j] = Rinv[i, j] / rscale
         lam = student_t_weight(y, Szz, Rr, Ri, dof, iters, ms, ws)
-    Ru, Su = ws.Ru, ws.Su
+    Ru, Su = M[_RU], M[_SU]
     for i in range(ms):
         for j in range(ms):
             Ru[i, j] = Rr[i, j] if lam == 1.0 else Rr[i, j] / lam
@@ -385,7 +369,7 @@ def kalman_update(
             for j in range(ms):
                 Su[i, j] = Szz[i, j] + Ru[i, j]
         sym(Su, ms)
-        if guarded_chol(Su, L, ws.Sj, ms) < 0.0:
+        if guarded_chol(Su, L, M[_SJ], ms) < 0.0:
             for i in range(ms):
                 for j in range(ms):
                     S[i, j] = Su[i, j]
@@ -395,7 +379,7 @@ def kalman_update(
             for j in range(ms):
                 Su[i, j] = S[i, j]
     # K = Pxz Su^-1 row by row, dx = K y
-    K, wk = ws.K, ws.wk
+    K, wk = ws.nm[_K], V[_WK]
     for i in range(n):
         for j in range(ms):
             wk[j] = Pxz[i, j]
@@ -410,11 +394,11 @@ def kalman_update(
         dx[i] = s
         if not math.isfinite(s):
             ok = False
-    A, AHt = ws.A, ws.AHt
+    A, AHt = ws.nn, ws.nm[_AHT]
     if joseph:
         # (I - K H) P (I - K H)^T + K Ru K^T in O(n^2 ms): with P symmetric,
         # A = (I - K H) P = P - K (P H^T)^T and (I - K H) P (I - K H)^T = A - (A H^T) K^T
-        KR = ws.KR
+        KR = ws.nm[_KR]
         for i in range(n):
             for j in range(n):
                 s = P[i, j]
