@@ -20,7 +20,17 @@ step by step:
   centre and the innovation moments ``E[h]``, ``S = Cov[h] + R`` under the predicted belief,
   a chi-square gate rejects on the NIS, the posterior is normalised by log-sum-exp;
 * the summary per epoch is the mean and covariance of the cell masses (point masses at the
-  centres), before (predicted) and after the epoch's updates.
+  centres), before (predicted) and after the epoch's updates;
+* online range / TDOA biases (:class:`~roboloc.filters.grid.RangeBias`, on by default): one
+  Gaussian ``N(mu, P)`` per anchor or pair, marginalised in the update (``h + mu``, variance
+  ``sigma^2 + P``) and projected from the posterior afterwards, as the reference does;
+* per-measurement sigma (``schedule.upd_rscale``, issue 12): an update with ``rscale != 1``
+  uses its noise family with every scale times ``sqrt(rscale)`` and ``R * rscale``
+  (:func:`_scale_noise`); ``rscale == 1`` runs the unchanged arithmetic.
+
+The run goes over blocks of epochs (about ``_BLOCK_S`` s each) with the whole state carried,
+so the result does not depend on the block size to the bit; between blocks Python runs
+(SIGINT, ``on_progress``).
 
 Work per epoch is proportional to the cells in the support box, without Python in the loop.
 The kernel is single-threaded: the box is usually a few thousand cells, too small to share.
