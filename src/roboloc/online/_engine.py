@@ -132,8 +132,8 @@ class CompiledGaussian:
         if isinstance(filt, UnscentedKalmanFilter):
             Wm, Wc, c = filt.weights(int(model.dim))
             self._ukf: tuple[Array, Array, float] | None = (
-                np.ascontiguousarray(Wm),
-                np.ascontiguousarray(Wc),
+                np.array(Wm, dtype=np.float64),  # writable copies: the types warm() compiles
+                np.array(Wc, dtype=np.float64),
                 float(c),
             )
         else:
