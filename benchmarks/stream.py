@@ -9,7 +9,9 @@ Simulates the scenario (the 10^6-range log by default: 4 anchors at 10 Hz, 2-D),
 its first ``--n`` range rows one at a time to :class:`roboloc.online.StreamSession` (the code
 behind `roboloc stream`, without the JSON parsing) and reports:
 
-* latency: wall time per row (median, 99th percentile, max of per-row times) and the mean;
+* latency: wall time per row (median, 99th percentile, max of per-row times) and the mean,
+  and the mean CPU time of the process per row (what the mean would be on an idle core: on a
+  loaded machine a row that waits for the processor carries the wait in its wall time);
 * memory: the process's RSS sampled every 10 % of the rows (flat = no growth with n);
 * consistency: the fraction of position NEES values (against truth) inside the two-sided
   95 % chi-square interval, per tenth of the run (bounded in time = no tenth collapses).
@@ -81,15 +83,18 @@ def main(argv: list[str] | None = None) -> dict:
     )
     session = StreamSession(log, cfg, window_s=0.5, warmup_s=1.0)
     per_row = np.empty(n)
+    cpu = 0.0  # CPU time of the process inside feed (s): the mean without the machine's load
     rss = []
     nees = np.full(n, np.nan)
     tt, tx, ty = (truth[c].to_numpy() for c in ("t", "x", "y"))
     step = max(n // 10, 1)
     for k in range(n):
         row = {"table": "uwb_range", "t": float(t[k]), "anchor_id": ids[k], "range_m": float(r[k])}
+        c0 = time.process_time()
         t0 = time.perf_counter()
         out = session.feed(row)
         per_row[k] = time.perf_counter() - t0
+        cpu += time.process_time() - c0
         if out:
             e = out[-1]
             j = int(np.clip(np.searchsorted(tt, e.t), 0, tt.size - 1))
@@ -116,6 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
             "median": float(np.median(per_row) * 1e6),
             "p99": float(np.percentile(per_row, 99) * 1e6),
             "max": float(per_row.max() * 1e6),
+            "cpu_mean": float(cpu / n * 1e6),
         },
         "rss_mb": rss,
         "nees_in_95_per_tenth": tenths,
