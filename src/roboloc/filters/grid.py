@@ -375,8 +375,13 @@ class GridBelief:
             return cls(grid, np.log(pa))
 
     @classmethod
-    def from_gaussian(cls, grid: Grid, prior: Gaussian, *, min_mass: float = 1e-9) -> GridBelief:
+    def from_gaussian(
+        cls, grid: Grid, prior: Gaussian, *, min_mass: float = 1e-9, warn_mass: float = 0.99
+    ) -> GridBelief:
         """Evaluate a Gaussian density at the cell centres (times the cell volume).
+
+        A warning is logged when the mean is on the grid but less than ``warn_mass`` of the
+        probability is.
 
         Raises
         ------
@@ -406,7 +411,7 @@ class GridBelief:
                 f"and only {math.exp(mass):.3g} of its probability falls on the grid; enlarge the "
                 "grid or move the prior"
             )
-        if inside and mass < math.log(0.99) and np.isfinite(mass):
+        if inside and mass < math.log(warn_mass) and np.isfinite(mass):
             log.warning("prior: only %.3g of the prior's mass falls on the grid", math.exp(mass))
         return cls(grid, lp.reshape(grid.shape))
 
@@ -777,7 +782,9 @@ class GridFilter(BayesFilter):
             rb = self.range_bias
             if rb is not None and rb.widen_prior:
                 widened = prior.cov + rb.sigma0**2 * np.eye(prior.dim)
-                prior = Gaussian(prior.mean, widened)
+                # the widening itself may put a few % of the mass beyond a 1 m margin
+                wide = Gaussian(prior.mean, widened)
+                return GridBelief.from_gaussian(self.grid, wide, warn_mass=0.9)
             return GridBelief.from_gaussian(self.grid, prior)
         raise ConfigError(f"prior: expected a Gaussian or a GridBelief, got {type(prior).__name__}")
 
