@@ -271,3 +271,25 @@ def test_uwb_range_bias_does_not_leak_into_the_pair_prior(lab_log: Path) -> None
     assert b.prior.mean[i] == pytest.approx(0.07)  # full_prior's b_ branch
     s_a, s_b = a.model.sensors["uwb_tdoa/A1-A3"], b.model.sensors["uwb_tdoa/A1-A3"]
     np.testing.assert_allclose(s_a.h(a.prior.mean), s_b.h(b.prior.mean), atol=1e-12)
+
+
+def test_auto_is_off_in_3d_and_true_forces_it(lab_log: Path) -> None:
+    from types import SimpleNamespace
+
+    from roboloc.io import read_log
+    from roboloc.pipeline import RunConfig
+    from roboloc.pipeline.build import tdoa_bias_pairs
+    from roboloc.pipeline.noise import ResolvedNoise
+
+    log = read_log(lab_log)
+    noise = ResolvedNoise({}, {})
+
+    def ctx(dims: int, **over: object) -> SimpleNamespace:
+        cfg = RunConfig.from_dict(overrides={"filter": "ekf", **over})
+        return SimpleNamespace(cfg=cfg, log=log, dims=dims, sensors=("uwb_tdoa",), noise=noise)
+
+    assert tdoa_bias_pairs(ctx(2)) == (["A1-A2", "A1-A3", "A1-A4"], "auto: no noise file")
+    pairs, why = tdoa_bias_pairs(ctx(3))
+    assert pairs == [] and "3-D" in why
+    assert tdoa_bias_pairs(ctx(3, **{"bias.uwb_tdoa": True}))[0] == ["A1-A2", "A1-A3", "A1-A4"]
+    assert tdoa_bias_pairs(ctx(2, **{"bias.uwb_tdoa": False})) == ([], "config")

@@ -432,9 +432,9 @@ class BiasConfig:
     (calibration) is given and the filter can carry it (not the grid), else none;
     ``true`` / ``false`` force it. ``imu``: ``"auto"`` (default) = accelerometer / gyro bias
     states when the motion is inertial and no noise file gives the IMU biases.
-    ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair when no noise file
-    gives the uwb_tdoa biases and the filter is not the grid (2-D and 3-D inertial runs);
-    ``true`` / ``false`` force it. Range and pair biases share ``range_sigma0`` (prior sd)
+    ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair in a 2-D run when
+    no noise file gives the uwb_tdoa biases and the filter is not the grid; off in 3-D;
+    ``true`` / ``false`` force it (3-D inertial runs included). Range and pair biases share ``range_sigma0`` (prior sd)
     and ``range_walk`` (random-walk intensity); docs/robust.md says why.
     """
 
