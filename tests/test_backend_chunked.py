@@ -13,16 +13,14 @@ and exits 130 with "interrupted" and no output folder.
 from __future__ import annotations
 
 import dataclasses
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+import test_signals
 from roboloc.core import StateSpaceModel
 from roboloc.core.result import FilterResult
 from roboloc.core.schedule import compile_stream
@@ -214,20 +212,7 @@ HEAVY_EKF = (
 )
 SIGNAL_AFTER_CPU = 7.0
 GIVE_UP = 600.0  # s of wall time for anything the machine is slow at (not an assertion)
-
-
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _roboloc(*args: str) -> list[str]:
-    return [
-        sys.executable,
-        "-c",
-        "import sys; from roboloc.cli.main import main; sys.exit(main())",
-        *args,
-    ]
+CLI = [sys.executable, "-c", "import sys; from roboloc.cli.main import main; sys.exit(main())"]
 
 
 @pytest.mark.slow
@@ -235,7 +220,9 @@ def _roboloc(*args: str) -> list[str]:
     not Path("/proc/self/stat").exists() or sys.platform == "win32",
     reason="needs /proc and POSIX signals",
 )
-def test_sigint_during_compiled_ekf_exits_130(tmp_path: Path) -> None:
+def test_sigint_during_compiled_ekf_exits_130(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from roboloc.sim import simulate_to_dir
 
     logs = {}
@@ -247,34 +234,18 @@ def test_sigint_during_compiled_ekf_exits_130(tmp_path: Path) -> None:
     cfg.write_text(HEAVY_EKF, encoding="utf-8")
     # warm the numba cache: the same kernels on a 20-epoch log
     warm = subprocess.run(
-        _roboloc("-q", "run", str(logs["warm"]), "--config", str(cfg), "--out", "warm"),
+        [*CLI, "-q", "run", str(logs["warm"]), "--config", str(cfg), "--out", "w"],
         cwd=tmp_path,
         capture_output=True,
         text=True,
         timeout=GIVE_UP,
     )
     assert warm.returncode == 0, warm.stderr
-    proc = subprocess.Popen(
-        _roboloc("-q", "run", str(logs["long"]), "--config", str(cfg), "--out", "est"),
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    monkeypatch.setattr(test_signals, "CPU_BEFORE_SIGNAL", SIGNAL_AFTER_CPU)
+    monkeypatch.setattr(test_signals, "GIVE_UP", GIVE_UP)
+    rc, err = test_signals._interrupt(
+        ["-q", "run", str(logs["long"]), "--config", str(cfg), "--out", "est"], tmp_path
     )
-    try:
-        start = time.monotonic()
-        while proc.poll() is None and _cpu_seconds(proc.pid) < SIGNAL_AFTER_CPU:
-            if time.monotonic() - start > GIVE_UP:
-                pytest.fail("the child did not get CPU time")
-            time.sleep(0.05)
-        assert proc.poll() is None, "the run ended before the signal: " + proc.communicate()[1]
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=GIVE_UP)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 130, err
+    assert rc == 130, err
     assert "interrupted" in err and "Traceback" not in err
-    assert not (tmp_path / "est").exists()
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".est")] == []
+    test_signals._no_partial_output(tmp_path, "est")
