@@ -11,7 +11,15 @@ IMU + UWB, ``--seeds`` replicates):
 
 * wall time and runs / min of the serial executor (``workers = 1``, in this process) and of
   the local process pool (``--workers``), and the speed-up (target >= 1.8x on 2 cores);
-  the pool's time includes starting its worker processes (imports, numba cache loads);
+  the pool's time includes starting its worker processes (imports, numba cache loads), so
+  it is split from the completion times: the **start-up** (first completion minus the
+  median run's wall time: what the pool spent before its first run began) and the
+  **steady-state** throughput (runs completed per second between the first and the last
+  completion), and the speed-up they predict for ``--predict`` runs (80):
+  ``serial_per_run * N / (start_up + N / steady)``;
+* ``--no-preload``: the same without the fork server's preloaded imports
+  (:data:`roboloc.compare.runner.WORKER_PRELOAD`), i.e. each worker importing roboloc,
+  numba, scipy and pandas itself (the start-up that preloading removes);
 * the Dask executor on a LocalCluster of ``--workers`` single-threaded processes: the
   cluster start-up, and the per-run overhead against the local pool
   ``(wall_dask - wall_local) / runs``;
@@ -44,13 +52,30 @@ def _load() -> str:
 
 
 def _timed(campaign: Any, out: Path, **kw: Any) -> tuple[float, int]:
+    wall, n, _ = _timed_split(campaign, out, **kw)
+    return wall, n
+
+
+def _timed_split(campaign: Any, out: Path, **kw: Any) -> tuple[float, int, dict[str, float]]:
+    """Wall time, runs, and the start-up / steady-state split of the completion times."""
     from roboloc.compare import run_campaign
 
     if out.exists():
         shutil.rmtree(out)
+    stamps: list[float] = []
     t0 = time.perf_counter()
-    res = run_campaign(campaign, out, figures=False, **kw)
-    return time.perf_counter() - t0, len(res.runs)
+    res = run_campaign(
+        campaign, out, figures=False, on_progress=lambda d, n: stamps.append(time.perf_counter()),
+        **kw,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    done = [t - t0 for t in stamps[1:]]  # stamps[0]: the (0, n) call before any run
+    run_wall = float(res.runs["wall_s"].median())
+    split: dict[str, float] = {"median_run_wall_s": run_wall}
+    if len(done) >= 3:
+        split["start_up_s"] = max(done[0] - run_wall, 0.0)
+        split["steady_runs_per_s"] = (len(done) - 1) / (done[-1] - done[0])
+    return wall, len(res.runs), split
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +87,15 @@ def main(argv: list[str] | None = None) -> int:
         "--paper-seeds", type=int, default=0, help="also run the paper campaign with N seeds"
     )
     ap.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    ap.add_argument("--predict", type=int, default=80, help="runs of the predicted speed-up")
+    ap.add_argument("--no-preload", action="store_true", help="workers import everything")
+    ap.add_argument("--no-serial", action="store_true", help="skip serial (give --serial-per-run)")
+    ap.add_argument("--serial-per-run", type=float, default=None, help="s per serial run")
     args = ap.parse_args(argv)
+    if args.no_preload:
+        import roboloc.compare.runner as runner
+
+        runner.WORKER_PRELOAD = ()  # type: ignore[misc]
 
     from roboloc.compare import Campaign, load_campaign, plan, run_one
 
@@ -80,18 +113,36 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, Any] = {"runs": n, "workers": args.workers, "cpu_count": os.cpu_count()}
     try:
         print(f"small campaign: {n} runs; load average {_load()}", flush=True)
-        t_serial, _ = _timed(camp, tmp / "serial", workers=1)
+        if args.no_serial:
+            t_serial = float(args.serial_per_run) * n
+        else:
+            t_serial, _ = _timed(camp, tmp / "serial", workers=1)
         out["serial_s"] = t_serial
+        out["serial_per_run_s"] = t_serial / n
         print(f"serial:          {t_serial:7.1f} s  {60 * n / t_serial:6.1f} runs/min", flush=True)
         print(f"  load average {_load()}", flush=True)
-        t_local, _ = _timed(camp, tmp / "local", workers=args.workers)
+        t_local, _, split = _timed_split(camp, tmp / "local", workers=args.workers)
         out["local_s"] = t_local
         out["speedup"] = t_serial / t_local
+        out["preload"] = not args.no_preload
+        out.update({f"local_{k}": v for k, v in split.items()})
         print(
             f"local x{args.workers}:       {t_local:7.1f} s  {60 * n / t_local:6.1f} runs/min  "
             f"speed-up {t_serial / t_local:.2f}x",
             flush=True,
         )
+        if "steady_runs_per_s" in split:
+            per = t_serial / n
+            steady = split["steady_runs_per_s"]
+            big = args.predict
+            pred = per * big / (split["start_up_s"] + big / steady)
+            out.update(steady_speedup=steady * per, predicted_runs=big, predicted_speedup=pred)
+            print(
+                f"  start-up {split['start_up_s']:.1f} s (before the first run began), steady "
+                f"{60 * steady:.1f} runs/min = {steady * per:.2f}x serial; predicted for "
+                f"{big} runs: {pred:.2f}x",
+                flush=True,
+            )
         if not args.no_dask:
             from distributed import Client, LocalCluster
 

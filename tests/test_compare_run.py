@@ -192,6 +192,12 @@ _DYING = textwrap.dedent(
             MARKER.write_text("died")
             os._exit(3)
         return run_one(spec)
+
+    def mixed(spec):
+        # ekf replicate 1 kills its worker once, ukf replicate 1 every time
+        if spec.replicate == 1 and spec.config.filter == "ukf":
+            os._exit(3)
+        return once(spec) if spec.config.filter == "ekf" else run_one(spec)
     """
 )
 
@@ -222,6 +228,49 @@ def test_a_dying_worker_is_retried_or_reported(
         _stable(good), _stable(ref[ref["replicate"] != 1].reset_index(drop=True))
     )
     assert res.summary["n_failed"].tolist() == [1]
+
+
+def test_a_dying_dask_worker_is_retried_or_reported(
+    serial: object, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A real LocalCluster of two worker processes; one run's worker process exits
+    (os._exit) once, another's every time. The first is retried and equals the serial row,
+    the second is reported worker_died with the reason, the others are all there and equal
+    the serial rows. allowed-failures = 0: the scheduler gives up on a task at its first
+    dead worker (so a bystander on the same worker is lost too, and must be retried)."""
+    pytest.importorskip("distributed")
+    import cloudpickle
+    import dask
+
+    src = _DYING.replace("MARKER_PATH", repr(str(tmp_path / "marker")))
+    (tmp_path / "dying_worker_dask.py").write_text(src, encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import dying_worker_dask  # type: ignore[import-not-found]
+
+    cloudpickle.register_pickle_by_value(dying_worker_dask)
+    try:
+        with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+            res = run_campaign(
+                _campaign(), tmp_path / "c", executor="dask", workers=2, figures=False,
+                _run_fn=dying_worker_dask.mixed,
+            )  # fmt: skip
+    finally:
+        cloudpickle.unregister_pickle_by_value(dying_worker_dask)
+    assert (tmp_path / "marker").exists()  # the ekf run did kill its worker once
+    ref = serial.runs  # type: ignore[attr-defined]
+    lost = (res.runs["filter"] == "ukf") & (res.runs["replicate"] == 1)
+    bad = res.runs[lost]
+    assert list(bad["status"]) == ["worker_died"]
+    assert "worker process died" in bad["reason"].iloc[0]
+    assert "KilledWorker" in bad["reason"].iloc[0]
+    good = res.runs[~lost].reset_index(drop=True)
+    want = ref[~((ref["filter"] == "ukf") & (ref["replicate"] == 1))].reset_index(drop=True)
+    assert list(good["status"]) == ["ok"] * 3, list(good["reason"])
+    pd.testing.assert_frame_equal(_stable(good), _stable(want))
+    # every run has its row file; the summary counts the failure
+    assert len(list((tmp_path / "c" / "runs").glob("*.parquet"))) == 4
+    summ = res.summary.set_index("filter")
+    assert summ.loc["ukf", "n_failed"] == 1 and summ.loc["ekf", "n_failed"] == 0
 
 
 def _sql_blocks() -> list[str]:

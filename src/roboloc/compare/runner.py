@@ -276,11 +276,29 @@ def _read_rows(runs_dir: Path, wanted: set[str]) -> dict[str, dict[str, Any]]:
 RunFn = Callable[[RunSpec], dict[str, Any]]
 
 
+WORKER_PRELOAD = (
+    "roboloc.compare.runner",
+    "roboloc.pipeline",
+    "roboloc.sim",
+    "roboloc.eval.metrics",
+    "roboloc.eval.truth",
+)
+"""Modules the fork server imports once, before it forks the pool's workers: each worker
+starts with them imported (numba, scipy, pandas, pyarrow and roboloc take seconds to import,
+several times one short run) instead of importing them itself."""
+
+
 def _mp_context() -> Any:
+    """The pool's start method: ``forkserver`` with :data:`WORKER_PRELOAD` preloaded (a
+    worker is a fork of a clean, single-threaded server that imported them), else ``spawn``.
+    """
     import multiprocessing as mp
 
-    methods = mp.get_all_start_methods()
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(list(WORKER_PRELOAD))  # applies when the server starts
+        return ctx
+    return mp.get_context("spawn")
 
 
 def _run_local(
@@ -332,28 +350,66 @@ def _run_local(
         pending = broken
 
 
+def _is_killed_worker(exc: BaseException) -> bool:
+    """Whether ``exc`` says the task's worker died (Dask's ``KilledWorker``)."""
+    try:
+        from distributed.scheduler import KilledWorker
+    except ImportError:  # pragma: no cover - an optional extra
+        return type(exc).__name__ == "KilledWorker"
+    return isinstance(exc, KilledWorker)
+
+
+def _one_line(exc: BaseException) -> str:
+    msg = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
+
+
 def _run_dask(
     specs: list[RunSpec],
     client: Any,
     done: Callable[[dict[str, Any]], None],
     run_fn: RunFn,
 ) -> None:
+    """Every run as a Dask task. A worker that dies takes the tasks it was running with it:
+    the scheduler re-runs them elsewhere until one has been on ``allowed-failures`` + 1
+    dying workers (``KilledWorker``). Such a run is then retried alone -- so a run that was
+    only a bystander of another's crash finishes -- and one that kills its worker alone
+    too is reported ``worker_died`` with the reason; every other run is kept."""
     from distributed import as_completed
 
-    futs = {}
-    for s in specs:
-        f = client.submit(run_fn, s, key=f"roboloc-run-{s.run_id}", pure=False, retries=1)
-        futs[f] = s
+    def submit(s: RunSpec, attempt: int) -> Any:
+        key = f"roboloc-run-{s.run_id}" + (f"-retry{attempt}" if attempt else "")
+        return client.submit(run_fn, s, key=key, pure=False, retries=1)
+
+    futs = {submit(s, 0): s for s in specs}
+    killed: list[tuple[RunSpec, str]] = []
     for f in as_completed(list(futs)):
         s = futs[f]
         try:
             done(f.result())
         except Exception as exc:  # KilledWorker and friends
+            if _is_killed_worker(exc):
+                killed.append((s, _one_line(exc)))
+            else:
+                done(_died_row(s, f"dask: {_one_line(exc)}"))
+        finally:
+            f.release()
+    if killed:
+        logger.warning("%d run(s) lost with a dying Dask worker; retrying each alone", len(killed))
+    for s, first in killed:
+        f = submit(s, 1)
+        try:
+            done(f.result())
+        except Exception as exc:
             done(
                 _died_row(
-                    s, f"dask: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                    s,
+                    f"dask: the worker process died while running it, then again when it ran "
+                    f"alone ({first}; then {_one_line(exc)})",
                 )
             )
+        finally:
+            f.release()
 
 
 def _dask_client(
