@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_preload:
         import roboloc.compare.runner as runner
 
-        runner.WORKER_PRELOAD = ()  # type: ignore[misc]
+        runner.WORKER_PRELOAD = ()
 
     from roboloc.compare import Campaign, load_campaign, plan, run_one
 

@@ -276,7 +276,7 @@ def _read_rows(runs_dir: Path, wanted: set[str]) -> dict[str, dict[str, Any]]:
 RunFn = Callable[[RunSpec], dict[str, Any]]
 
 
-WORKER_PRELOAD = (
+WORKER_PRELOAD: tuple[str, ...] = (
     "roboloc.compare.runner",
     "roboloc.pipeline",
     "roboloc.sim",
