@@ -470,3 +470,93 @@ def test_compiled_stream_applies_per_measurement_sigma_as_offline(lab):
         np.testing.assert_array_equal(t, est.t)
         np.testing.assert_allclose(pos, est.position, rtol=0, atol=1e-9)
     assert np.max(np.abs(plain.position - pos)) > 1e-3
+
+
+def test_a_clock_jump_is_implausible_and_the_stream_goes_on(lab, compiled_in_order):
+    """A row stamped hours ahead (a clock jump / milliseconds) would move the belief so far
+    that every later row is dropped as late: it is refused as ``time_jump`` instead, and the
+    stream's answer is the clean stream's, bit for bit."""
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    rows = _rows(log)
+    jump = {**rows[700], "t": rows[700]["t"] * 1000.0 + 4000.0}
+    mixed = [*rows[:701], jump, *rows[701:]]
+    s = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0)
+    out = s.run(mixed)
+    assert s.implausible["time_jump"] == 1 and s.counts.implausible == 1
+    assert s.counts.dropped_late == 0
+    t_ref, p_ref = _last_per_time(compiled_in_order[1])
+    t, p = _last_per_time(out)
+    np.testing.assert_array_equal(t, t_ref)
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=0)
+    # without the rule (max_gap_s = inf) the jump swallows the rest of the stream
+    s2 = StreamSession(log, _cfg(), window_s=0.0, warmup_s=1.0, max_gap_s=float("inf"))
+    s2.run(mixed)
+    assert s2.counts.dropped_late == len(rows) - 701
+
+
+def test_random_stream_rows_only_raise_roboloc_errors(lab):
+    """Property: any JSON-like row fed to a planned compiled session either gives estimates
+    with finite positions or raises DataError / NumericalError; the session goes on and
+    every row is counted (hypothesis, derandomized)."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from roboloc.errors import DataError, NumericalError
+    from roboloc.online import StreamSession
+
+    log, _ = lab
+    rows = _rows(log, t_max=3.0)
+    s = StreamSession(log, _cfg(), window_s=0.5, warmup_s=1.0)
+    s.run(rows[:-1])
+    assert s.planned and s.engine == "compiled"
+    t_end = rows[-1]["t"]
+    num = st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.floats(min_value=-5.0, max_value=60.0),
+        st.integers(-(10**20), 10**20),
+        st.just(True),
+        st.text(max_size=3),
+        st.none(),
+    )
+    ids = st.one_of(st.sampled_from(["A1", "A2", "A3", "A4", "ZZ", ""]), st.integers(), num)
+    row = st.fixed_dictionaries(
+        {
+            "table": st.sampled_from(["uwb_range", "qr", "imu", "gps", 3]),
+            "t": st.one_of(st.floats(min_value=t_end - 2.0, max_value=t_end + 5.0), num),
+        },
+        optional={
+            "anchor_id": ids,
+            "range_m": num,
+            "x": num,
+            "y": num,
+            "marker_id": ids,
+            "sigma": num,
+            "junk": num,
+        },
+    )
+    anything = st.one_of(row, st.lists(num, max_size=3), num)
+
+    @settings(
+        max_examples=300,
+        deadline=None,
+        derandomize=True,
+        suppress_health_check=[HealthCheck.function_scoped_fixture],
+    )
+    @given(anything)
+    def feed(r):
+        before = s.counts.rows
+        try:
+            out = s.feed(r)
+        except (DataError, NumericalError) as exc:
+            assert str(exc)
+            out = []
+        assert s.counts.rows == before + 1
+        for e in out:
+            assert np.all(np.isfinite(e.position)) and np.all(np.isfinite(e.position_cov))
+
+    feed()
+    c = s.counts
+    handled = c.accepted + c.controls + c.dropped_late + c.malformed + c.implausible
+    assert handled + c.numerical <= c.rows

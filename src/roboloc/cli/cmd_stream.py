@@ -45,6 +45,14 @@ def stream(
     warmup: Annotated[
         float, typer.Option("--warmup", help="Seconds of rows buffered to plan the run.")
     ] = 1.0,
+    max_gap: Annotated[
+        float,
+        typer.Option(
+            "--max-gap",
+            help="Seconds: a row stamped more than this after the newest row is implausible "
+            "(a clock jump); > 0.",
+        ),
+    ] = 3600.0,
     on_implausible: Annotated[
         str | None,
         typer.Option(
@@ -85,7 +93,11 @@ def stream(
         "on_implausible": on_implausible,
     }
     session = StreamSession(
-        setup, RunConfig.load(config, overrides=overrides), window_s=window, warmup_s=warmup
+        setup,
+        RunConfig.load(config, overrides=overrides),
+        window_s=window,
+        warmup_s=warmup,
+        max_gap_s=max_gap,
     )
     out = sys.stdout
 

@@ -213,6 +213,12 @@ class StreamSession:
         Seconds of rows to buffer before planning (the multilateration prior needs ranges).
     max_warmup_s : float
         Give up (ConfigError) when no run can be planned from this many seconds of rows.
+    max_gap_s : float
+        A row stamped more than this after the newest row so far is implausible (rule
+        ``time_jump``: a clock jump, or a time in milliseconds): applied, it would move the
+        belief so far ahead that every later row is older than the reordering window. Gaps
+        up to it are predicted over as any gap (the uncertainty grows). Default 1 hour;
+        ``inf`` turns the rule off.
 
     Notes
     -----
@@ -224,7 +230,8 @@ class StreamSession:
 
     Plausibility: every row is checked by the per-row rules of
     :mod:`roboloc.online._plausible` (negative range, range beyond the anchors' reach, TDOA
-    beyond its baseline, control beyond a physical bound) under the config's
+    beyond its baseline, control beyond a physical bound) and for a jump of the clock (rule
+    ``time_jump``, ``max_gap_s``) under the config's
     ``on_implausible``: ``"drop"`` drops and counts it (one warning per rule), ``"raise"``
     refuses it with a :class:`DataError` naming the rule (the session goes on). The rules that
     need many rows run on the warm-up rows when the run is planned; what they drop is counted
@@ -236,12 +243,14 @@ class StreamSession:
     window_s: float = 0.5
     warmup_s: float = 1.0
     max_warmup_s: float = 30.0
+    max_gap_s: float = 3600.0
     counts: StreamCounts = field(default_factory=StreamCounts)
     _buffer: list[tuple[str, dict[str, Any]]] = field(default_factory=list, repr=False)
     _planned: _Planned | None = field(default=None, repr=False)
     _log: Log | None = field(default=None, repr=False)
     _plan_error: str = field(default="", repr=False)
     _rules: RowRules | None = field(default=None, repr=False)
+    _newest: float = field(default=math.nan, init=False, repr=False)
     #: rows dropped (or refused) by each plausibility rule
     implausible: dict[str, int] = field(default_factory=dict, init=False)
     #: ``"compiled"`` or ``"reference"`` once the run is planned
@@ -255,9 +264,11 @@ class StreamSession:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"{name}: expected a time >= 0 s, got {v}")
+        if not float(self.max_gap_s) > 0.0:  # inf: no limit
+            raise ConfigError(f"max_gap_s: expected a time > 0 s, got {self.max_gap_s}")
         self._log = self.setup if isinstance(self.setup, Log) else read_log(self.setup)
         self._rules = RowRules(self._log)
-        self.implausible = dict.fromkeys(ROW_RULES, 0)
+        self.implausible = dict.fromkeys((*ROW_RULES, "time_jump"), 0)
         if self.config.backend != "reference" and self.config.filter in ("kf", "ekf", "ukf"):
             # load the compiled step now, not on the first measurement (a failure here is
             # reported when the run is planned, which then takes the Python path)
@@ -297,6 +308,17 @@ class StreamSession:
         hit = self._rules.check(table, cols)
         if hit is not None and (not self.config.sensors or table in self.config.sensors):
             return self._implausible(*hit)
+        t = cols["t"]
+        newest = self._newest
+        if t > newest + self.max_gap_s:
+            return self._implausible(
+                "time_jump",
+                f"{table}: t={t!r} s is {t - newest:.6g} s after the newest row (t={newest!r} s),"
+                f" more than max_gap_s={self.max_gap_s:g} s: a clock jump, or a time in "
+                "milliseconds?",
+            )
+        if t > newest or newest != newest:
+            self._newest = t
         if self._planned is None:
             self._buffer.append((table, cols))
             self.counts.warmup += 1
