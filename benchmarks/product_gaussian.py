@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -119,19 +120,34 @@ def measure(T: int, T_slow: int, repeat: int = 3) -> dict[str, Any]:
     p = make_problem(T)
     model, stream, prior = roboloc_inputs(p, T)
     model_s, stream_s, _ = roboloc_inputs(p, T_slow)
-    out: dict[str, Any] = {"epochs": T, "slow_epochs": T_slow, "ranges_per_epoch": 4}
-    for which, filt, peer in (
+    out: dict[str, Any] = {
+        "epochs": T,
+        "slow_epochs": T_slow,
+        "ranges_per_epoch": 4,
+        "cpus": os.cpu_count(),
+        "load_average_before": list(os.getloadavg()),
+    }
+    peers: tuple[tuple[str, Any, Callable[[dict[str, Any], int], np.ndarray]], ...] = (
         ("ekf", ExtendedKalmanFilter(), filterpy_ekf),
         ("ukf", UnscentedKalmanFilter(), filterpy_ukf),
-    ):
+    )
+    for which, filt, peer in peers:
         t_c0 = time.perf_counter()
         run_filter(filt, model_s, prior, stream_s)  # first call: compile or load the cache
+
+        def compiled(f: Any = filt) -> Any:
+            return run_filter(f, model, prior, stream)
+
+        def reference(f: Any = filt) -> Any:
+            return run_filter(f, model_s, prior, stream_s, backend="reference")
+
+        def filterpy(pf: Callable[[dict[str, Any], int], np.ndarray] = peer) -> np.ndarray:
+            return pf(p, T_slow)
+
         first_s = time.perf_counter() - t_c0
-        t_c, c_c, res = best(lambda f=filt: run_filter(f, model, prior, stream), repeat)
-        t_r, c_r, ref = best(
-            lambda f=filt: run_filter(f, model_s, prior, stream_s, backend="reference"), 1
-        )
-        t_p, c_p, mp = best(lambda pf=peer: pf(p, T_slow), repeat)
+        t_c, c_c, res = best(compiled, repeat)
+        t_r, c_r, ref = best(reference, 1)
+        t_p, c_p, mp = best(filterpy, repeat)
         us_c = 1e6 * t_c / T
         us_r = 1e6 * t_r / T_slow
         us_p = 1e6 * t_p / T_slow
@@ -151,6 +167,7 @@ def measure(T: int, T_slow: int, repeat: int = 3) -> dict[str, Any]:
             "max_abs_diff_vs_reference": float(np.max(np.abs(res.mean[:T_slow] - ref.mean))),
             "max_abs_diff_vs_filterpy": float(np.max(np.abs(res.mean[:T_slow] - mp))),
         }
+    out["load_average_after"] = list(os.getloadavg())
     return out
 
 
@@ -162,6 +179,11 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     res = measure(a.epochs, a.slow_epochs, a.repeat)
+    print(
+        f"{res['cpus']} CPUs; load average (1, 5, 15 min) before "
+        f"{', '.join(f'{x:.1f}' for x in res['load_average_before'])}, after "
+        f"{', '.join(f'{x:.1f}' for x in res['load_average_after'])}"
+    )
     for which in ("ekf", "ukf"):
         r = res[which]
         print(
