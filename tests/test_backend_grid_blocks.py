@@ -222,3 +222,40 @@ def test_rscale_one_is_identical_to_no_rscale(case) -> None:
     ones = np.ones(sched.upd_sensor.shape[0])
     res = backend.run(filt, model, prior, _WithRscale(sched, ones), gates=gates)
     _assert_identical(res, whole)
+
+
+@pytest.mark.parametrize("family", ["gaussian", "student_t", "nlos"])
+def test_stream_sigma_compiled_equals_reference(family) -> None:
+    """Through the one door: a stream with per-row sigmas (Stream.merge's third entry), the
+    compiled grid against the reference loop's scaled sensors."""
+    rng = np.random.default_rng(4)
+    make = _FAMILIES[family]
+    sensors = {
+        "r": UwbRange(_ANCHOR, dims=2, tag_height=0.3, noise=make(1.0)),
+        "o": UwbRange((3.5, 2.8, 2.0), dims=2, tag_height=0.3),
+    }
+    model = StateSpaceModel(RandomWalk(dims=2, sigma_rate=0.2), sensors)
+    t = np.arange(0.0, 2.0, 0.05)
+    x = np.array([1.2, 1.3])
+    z = np.array([[sensors["r"].sample(x, rng)[0]] for _ in t])
+    zo = np.array([[sensors["o"].sample(x, rng)[0]] for _ in t])
+    nominal = float(np.sqrt(sensors["r"].R(None)[0, 0]))
+    sig = np.full(t.shape[0], np.nan)
+    sig[::3] = 1.7 * nominal
+    sig[1::4] = 0.6 * nominal
+    stream = Stream.merge({"r": (t, z, sig), "o": (t + 0.025, zo)})
+    filt = GridFilter(Grid.regular([-0.5, -0.5], [4.5, 3.5], 0.05))
+    prior = Gaussian([1.1, 1.1], np.diag([0.2, 0.2]))
+    gp = {"r": 0.99, "o": 0.99}
+    c = run_filter(filt, model, prior, stream, backend="compiled", gate_prob=gp)
+    r = run_filter(filt, model, prior, stream, backend="reference", gate_prob=gp)
+    assert c.backend == "grid" and r.backend == "reference"
+    h = min(filt.grid.resolution)
+    np.testing.assert_allclose(c.mean, r.mean, rtol=0, atol=1e-9 * h)
+    np.testing.assert_allclose(c.cov, r.cov, rtol=0, atol=1e-9 * h**2)
+    for nm in ("r", "o"):
+        np.testing.assert_array_equal(c.traces[nm].accepted, r.traces[nm].accepted)
+        np.testing.assert_allclose(c.traces[nm].S, r.traces[nm].S, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(c.traces[nm].loglik, r.traces[nm].loglik, atol=1e-9)
+    plain = run_filter(filt, model, prior, Stream.merge({"r": (t, z), "o": (t + 0.025, zo)}))
+    assert np.max(np.abs(plain.mean - c.mean)) > 1e-3 * h
