@@ -7,19 +7,22 @@ Cholesky, NIS / log-likelihood, gate, Student-t (VB) noise weight, gain, mean in
 covariance update (Joseph form, or P - K S K^T for the sigma-point form), as the reference
 updates ``_linearized_update`` / ``_gain_update`` of :mod:`roboloc.filters.kalman`. It takes
 and returns plain arrays, allocates nothing (the scratch space is an :class:`UpdateWorkspace`
-made once by :func:`update_workspace`) and can be called from any numba function, or from
-Python, on its own: a single-step EKF is ``sensor_h`` / ``sensor_H``
-(:mod:`roboloc.models._blocks`), :func:`linearized_moments`, :func:`kalman_update`, then
+made once by :func:`update_workspace`) and can be called from any numba function (LLVM
+inlines it there, ``forceinline``), or from Python, on its own: a single-step EKF is
+:func:`linearized_predict`, then per measurement ``sensor_h`` / ``sensor_H``
+(:mod:`roboloc.models._blocks`), :func:`linearized_moments`, :func:`kalman_update` and
 ``m += dx``.
 
-The smaller pieces (:func:`sym`, :func:`guarded_chol`, :func:`student_t_weight`,
-:func:`repair_covariance`, :func:`needs_repair`) are the compiled forms of
-:mod:`roboloc.filters.robust` and are shared by the kernels too.
+Shared by the kernels too: :func:`scheduled_update` (one schedule update through
+:func:`kalman_update`, recorded in the per-update trace buffers), :func:`end_epoch`,
+:func:`stop_at`, and the compiled forms of :mod:`roboloc.filters.robust` (:func:`sym`,
+:func:`guarded_chol`, :func:`student_t_weight`, :func:`repair_covariance`,
+:func:`needs_repair`).
 
 numba's on-disk cache keys a kernel on its own source file only: after editing this module,
-delete the cache files of the kernels that call it (``__pycache__/_gaussian_kernels.*`` and
-``__pycache__/_eskf_kernels.*``), otherwise a cached kernel keeps its old copy of these
-functions.
+delete the cache files of the kernels that call it (``__pycache__/_gaussian_kernels.*``,
+``__pycache__/_eskf_kernels.*`` and those of any other caller, e.g. the online single-step
+kernels), otherwise a cached kernel keeps its old copy of these functions.
 """
 
 from __future__ import annotations
@@ -324,7 +327,7 @@ def kalman_update(
     Returns ``(code, accepted, nis, loglik, jitter)``: code 0 = done (accepted or gated),
     :data:`S_NOT_PD` = S (or Su) has no Cholesky factor even with jitter (``S`` then holds the
     matrix that failed; ``P`` unchanged), :data:`NOT_FINITE` = ``dx`` or the new ``P`` is not
-    finite.
+    finite (``P`` then holds that non-finite update).
     """
     n = P.shape[0]
     M, V = ws.mmm, ws.vm
