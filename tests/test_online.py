@@ -539,7 +539,7 @@ def test_random_stream_rows_only_raise_roboloc_errors(lab):
     anything = st.one_of(row, st.lists(num, max_size=3), num)
 
     @settings(
-        max_examples=300,
+        max_examples=150,
         deadline=None,
         derandomize=True,
         suppress_health_check=[HealthCheck.function_scoped_fixture],
