@@ -1,8 +1,9 @@
 """How much of RMSE / PCRLB is the bound and how much the estimator (docs/accuracy.md).
 
-Per example (seed 1 by default): ``roboloc simulate``, ``roboloc run LOG --filter F`` with the
-packaged defaults, then the true-model PCRLB two ways (biases known / unknown as bias states,
-the default of ``roboloc evaluate``), and two more runs of the same filter:
+Per example (seed 1 by default, ``--seeds``: the mean over several): ``roboloc simulate``,
+``roboloc run LOG --filter F`` with the packaged defaults, then the true-model PCRLB two ways
+(biases known / unknown as bias states, the default of ``roboloc evaluate``), and two more
+runs of the same filter:
 
 * ``oracle``: a noise file with the log's true noise (every anchor's / pair's mean bias from
   ``truth_model.json``, the true sigma and family, the true IMU biases): what the estimator
@@ -10,9 +11,16 @@ the default of ``roboloc evaluate``), and two more runs of the same filter:
 * ``matched``: the true sigma / family only, with online range-bias states whose prior sd and
   walk are the bound's (``bias_process``): the estimator given the bound's own model.
 
+and one more bound, ``exchangeable``: the bias-state PCRLB with every anchor's / pair's walk
+rate replaced by the mean over the anchors / pairs (the prior sd already is the population
+RMS). The per-link rate tells the bound *which* links will go NLOS, which no estimator that is
+not told the geometry of the obstacles knows; the exchangeable bound is the yardstick of an
+estimator that treats the anchors alike (docs/accuracy.md).
+
 Usage::
 
     python benchmarks/bound_split.py --examples corridor paper_lab two_floor self_navigation
+    python benchmarks/bound_split.py --examples corridor two_floor --seeds 0 1 2 3 4
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -70,25 +79,47 @@ def _noise_files(log: Path, tmp: Path) -> tuple[Path | None, Path | None, dict[s
     return of, (mf if matched else None), over
 
 
+def exchangeable_log(log: Path, tmp: Path) -> Path:
+    """A copy of ``log`` whose truth_model.json has every link's walk rate set to the mean."""
+    out = tmp / f"{log.name}_exchangeable"
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(log, out)
+    tm = json.loads((out / "truth_model.json").read_text())
+    for links in tm.get("bias_process", {}).values():
+        if not isinstance(links, dict):
+            continue
+        vals = [v for v in links.values() if isinstance(v, dict) and "walk_rate_m2_s" in v]
+        if vals:
+            m = float(np.mean([v["walk_rate_m2_s"] for v in vals]))
+            for v in vals:
+                v["walk_rate_m2_s"] = m
+    (out / "truth_model.json").write_text(json.dumps(tm))
+    return out
+
+
 def one(example: str, filt: str, seed: int, tmp: Path) -> dict[str, Any]:
-    log = simulate_to_dir(ROOT / "examples" / f"{example}.toml", tmp / f"{example}_log", seed)
+    log = simulate_to_dir(
+        ROOT / "examples" / f"{example}.toml", tmp / f"{example}_{seed}_log", seed, overwrite=True
+    )
     row: dict[str, Any] = {"example": example, "filter": filt, "seed": seed}
     of, mf, over = _noise_files(log, tmp)
-    runs = [("default", {})]
+    runs: list[tuple[str, dict[str, Any]]] = [("default", {})]
     if of is not None:
         runs.append(("oracle", {"noise_file": str(of)}))
     if mf is not None and over:
         runs.append(("matched", {"noise_file": str(mf), **over}))
     for name, ov in runs:
         est = localize(log, RunConfig.load(overrides={"filter": filt, **ov}))
-        out = write_estimate(est, tmp / f"est_{example}_{name}", overwrite=True)
+        out = write_estimate(est, tmp / f"est_{example}_{seed}_{name}", overwrite=True)
         m = evaluate_estimate(out, log, bound=True).metrics
         row[f"rmse_{name}"] = float(m["rmse_m"])
         row[f"nees_in_{name}"] = float(m["nees_in_bounds_frac"])
         if name == "default":
             e = read_estimate(out)
-            for b in ("known", "states"):
-                tb = true_bound(log, e.stream, bias=b)
+            assert e.stream is not None
+            xlog = exchangeable_log(log, tmp)
+            for b, lg in (("known", log), ("states", log), ("exchangeable", xlog)):
+                tb = true_bound(lg, e.stream, bias="known" if b == "known" else "states")
                 if isinstance(tb, str):
                     row[f"pcrlb_{b}"] = float("nan")
                     continue
@@ -101,23 +132,34 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--examples", nargs="+", default=["corridor", "paper_lab", "two_floor"])
     ap.add_argument("--filter", default="ekf")
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1], help="mean over these seeds")
     a = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     print(
-        "| example | RMSE default | PCRLB biases known | PCRLB bias states | ratio known | "
-        "ratio states | RMSE oracle | RMSE matched |"
+        "| example | seeds | RMSE default | PCRLB biases known | PCRLB bias states | ratio known | "
+        "ratio states | PCRLB exchangeable | ratio exchangeable | RMSE oracle | RMSE matched |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    nan = float("nan")
     with tempfile.TemporaryDirectory() as td:
         for ex in a.examples:
-            r = one(ex, a.filter, a.seed, Path(td))
+            rs = [one(ex, a.filter, s, Path(td)) for s in a.seeds]
+            r = {
+                k: float(np.mean([x.get(k, nan) for x in rs]))
+                for k in rs[0]
+                if k.startswith(("rmse_", "pcrlb_"))
+            }
             d = r["rmse_default"]
+            ratio = {
+                b: float(np.mean([x["rmse_default"] / x[f"pcrlb_{b}"] for x in rs]))
+                for b in ("known", "states", "exchangeable")
+            }
             print(
-                f"| {ex} | {d:.3f} | {r['pcrlb_known']:.4f} | {r['pcrlb_states']:.4f} | "
-                f"{d / r['pcrlb_known']:.2f} | {d / r['pcrlb_states']:.2f} | "
-                f"{r.get('rmse_oracle', float('nan')):.3f} | "
-                f"{r.get('rmse_matched', float('nan')):.3f} |",
+                f"| {ex} | {len(rs)} | {d:.3f} | {r['pcrlb_known']:.4f} | "
+                f"{r['pcrlb_states']:.4f} | "
+                f"{ratio['known']:.2f} | {ratio['states']:.2f} | "
+                f"{r['pcrlb_exchangeable']:.4f} | {ratio['exchangeable']:.2f} | "
+                f"{r.get('rmse_oracle', nan):.3f} | {r.get('rmse_matched', nan):.3f} |",
                 flush=True,
             )
     return 0

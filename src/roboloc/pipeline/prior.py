@@ -31,6 +31,7 @@ __all__ = [
     "attitude_prior",
     "first_window",
     "full_prior",
+    "heading_from_imu",
     "heading_from_odometry",
     "position_prior",
     "range_hypotheses",
@@ -539,6 +540,181 @@ def heading_from_odometry(
     return h0, max(3.0 * se, _HEADING_SD_FLOOR)
 
 
+_IMU_HEADING_DR_SD = 0.2
+"""m: the IMU dead reckoning of :func:`heading_from_imu` is used while the position error an
+unknown accelerometer bias of sd ``bias.accel_sigma0`` leaves, b t^2 / 2, stays below this."""
+
+_IMU_REST_WINDOW = 0.2
+"""s of IMU samples after the prior time that decide whether the run starts at rest."""
+
+
+def _imu_at_rest(ax: Array, ay: Array, gz: Array, accel_sigma: float, gyro_sigma: float) -> bool:
+    """A stationarity test on the first IMU samples (the idea of a zero-velocity detector,
+    Skog et al., IEEE Trans. Biomed. Eng. 57(11), 2010): the mean horizontal specific force
+    and yaw rate within 3 standard errors of the sensor noise, plus 0.1 m/s^2 / 0.02 rad/s of
+    an uncalibrated bias, and no sample beyond 5 sigma of the mean."""
+    n = ax.size
+    if n < 5:
+        return False
+    se_a, se_g = 3.0 * accel_sigma / math.sqrt(n), 3.0 * gyro_sigma / math.sqrt(n)
+    if math.hypot(float(ax.mean()), float(ay.mean())) > se_a + 0.1:
+        return False
+    if abs(float(gz.mean())) > se_g + 0.02:
+        return False
+    spread = np.hypot(ax - ax.mean(), ay - ay.mean())
+    return bool(np.all(spread <= 5.0 * accel_sigma + 0.05))
+
+
+def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None:
+    """The start heading (rad) and its sd of a planar inertial run from the data alone.
+
+    From rest at ``t0`` (:func:`_imu_at_rest` on the first :data:`_IMU_REST_WINDOW` s of the
+    ``imu`` table; else None), the IMU is dead-reckoned in the start body frame,
+    th(t) = int gz dt, d(t) = int int R(th) (ax, ay) dt dt (zero-order hold, the configured
+    ``motion.accel_bias`` / ``motion.gyro_bias`` subtracted). The start position p0 and
+    heading h0 are the robust (soft-L1) least-squares fit of the position fixes (``qr``:
+    p0 + R(h0) d(t_k) = z_k) and ranges (``uwb_range``: |p0 + R(h0) d(t_k) - a_k| + noise
+    mean = r_k) while the dead reckoning is good: until an unknown accelerometer bias of sd
+    ``bias.accel_sigma0`` could have moved it by :data:`_IMU_HEADING_DR_SD` m. The body-frame
+    accelerometer bias (bx, by) is a fitted unknown with the prior N(0, bias.accel_sigma0^2)
+    (its dead-reckoning response is linear: d(t) - bx Ux(t) - by Uy(t)), so the heading's
+    standard error carries the bias's correlated effect on every residual; each residual is
+    weighted by sqrt(sigma^2 + s_vrw(t)^2), the accelerometer white noise integrated twice.
+    Started from 36 headings, the best kept; sd = max(the fit's standard error,
+    :data:`_HEADING_SD_FLOOR`). The fixes only resolve the heading once the robot has moved
+    between two of them, so a run whose first fixes are where it stands gets None (as do: no
+    IMU or position data, not at rest, fewer residuals than 6, a fit whose normalised
+    residual RMS exceeds 3, sd > 0.5 rad). No ground truth is used.
+    """
+    from scipy.optimize import least_squares
+
+    log, cfg = ctx.log, ctx.cfg
+    if ctx.dims != 2 or "imu" not in log.tables or "imu" not in ctx.sensors:
+        return None
+    im = log.tables["imu"]
+    if not {"t", "ax", "ay", "gz"} <= set(im.columns):
+        return None
+    ti = im["t"].to_numpy(np.float64)
+    keep = ti >= t0 - 1e-9
+    ti = ti[keep]
+    mp = cfg.motion
+    ab = np.asarray(mp.accel_bias, dtype=np.float64).reshape(-1)
+    ax = im["ax"].to_numpy(np.float64)[keep] - float(ab[0])
+    ay = im["ay"].to_numpy(np.float64)[keep] - float(ab[1] if ab.size > 1 else 0.0)
+    gz = im["gz"].to_numpy(np.float64)[keep] - float(mp.gyro_bias)
+    if ti.size < 10:
+        return None
+    rest = ti <= ti[0] + _IMU_REST_WINDOW
+    if not _imu_at_rest(ax[rest], ay[rest], gz[rest], mp.accel_sigma, mp.gyro_sigma):
+        return None
+    sb = float(cfg.bias.accel_sigma0)
+    t_max = math.sqrt(2.0 * _IMU_HEADING_DR_SD / max(sb, 1e-6))
+    sel = ti <= ti[0] + t_max
+    ti, ax, ay, gz = ti[sel], ax[sel], ay[sel], gz[sel]
+    if ti.size < 3:
+        return None
+    dt = np.diff(ti)
+    th = np.concatenate([[0.0], np.cumsum(gz[:-1] * dt)])
+    t_hi = float(ti[-1])
+    dt_imu = float(np.median(dt)) if dt.size else 0.01
+
+    def integrate(bx: Array, by: Array) -> tuple[Array, Array]:
+        """Start-frame position of body accelerations (bx, by) held over each interval."""
+        wx = np.cos(th[:-1]) * bx[:-1] - np.sin(th[:-1]) * by[:-1]
+        wy = np.sin(th[:-1]) * bx[:-1] + np.cos(th[:-1]) * by[:-1]
+        vx = np.concatenate([[0.0], np.cumsum(wx * dt)])
+        vy = np.concatenate([[0.0], np.cumsum(wy * dt)])
+        px = np.concatenate([[0.0], np.cumsum(vx[:-1] * dt + 0.5 * wx * dt**2)])
+        py = np.concatenate([[0.0], np.cumsum(vy[:-1] * dt + 0.5 * wy * dt**2)])
+        return px, py
+
+    one, zero = np.ones_like(ax), np.zeros_like(ax)
+    px, py = integrate(ax, ay)
+    ux = integrate(one, zero)  # response to a unit body-x accelerometer bias
+    uy = integrate(zero, one)
+
+    def s_dr(t: Array) -> Array:
+        """m: the accelerometer white noise integrated twice (the bias is a fitted unknown)."""
+        tau = np.maximum(t - ti[0], 0.0)
+        vrw = mp.accel_sigma * math.sqrt(dt_imu)  # m/s/sqrt(s)
+        return np.asarray(vrw * tau**1.5 / math.sqrt(3.0))
+
+    blocks: list[tuple[str, Array, Array, Array, Array]] = []  # kind, t, z/anchor, r, sd
+    if "qr" in log.tables and "qr" in ctx.sensors:
+        qr = log.tables["qr"]
+        tq = qr["t"].to_numpy(np.float64)
+        m = (tq >= t0 - 1e-9) & (tq <= t_hi)
+        if np.any(m):
+            z = np.column_stack([qr["x"].to_numpy(np.float64)[m], qr["y"].to_numpy(np.float64)[m]])
+            sq = math.sqrt(float(ctx.noise.family["qr"].var))
+            sd = np.hypot(sq, s_dr(tq[m]))
+            blocks.append(("qr", tq[m], z, np.zeros(0), sd))
+    if "uwb_range" in log.tables and "uwb_range" in ctx.sensors:
+        ur = log.tables["uwb_range"]
+        tr = ur["t"].to_numpy(np.float64)
+        m = (tr >= t0 - 1e-9) & (tr <= t_hi)
+        if np.any(m):
+            ids = ur["anchor_id"].astype(str).to_numpy()[m]
+            if all(a in ctx.anchors for a in set(ids.tolist())):
+                A = np.stack([np.asarray(ctx.anchors[a], dtype=np.float64) for a in ids])
+                fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
+                b = np.array([float(fams[a].mean) for a in ids])
+                sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
+                r = ur["range_m"].to_numpy(np.float64)[m] - b
+                blocks.append(("uwb_range", tr[m], A, r, np.hypot(sr, s_dr(tr[m]))))
+    if not blocks:
+        return None
+    th_h = ctx.tag_height
+    pre: list[tuple[str, Array, Array, Array, Array, Array, Array, Array, Array, Array, Array]]
+    pre = [
+        (k, tt, z, r, sd, *(np.interp(tt, ti, c) for c in (px, py, *ux, *uy)))  # type: ignore[misc]
+        for k, tt, z, r, sd in blocks
+    ]
+    n_res = sum(2 * b[1].size if b[0] == "qr" else b[1].size for b in pre) + 2
+    if n_res <= 5:
+        return None
+
+    def resid(q: Array) -> Array:
+        c, sn = math.cos(q[2]), math.sin(q[2])
+        out = []
+        for k, _tt, z, r, sd, dx0, dy0, uxx, uxy, uyx, uyy in pre:
+            dx = dx0 - q[3] * uxx - q[4] * uyx  # the bias (q[3], q[4]) taken out
+            dy = dy0 - q[3] * uxy - q[4] * uyy
+            x = q[0] + c * dx - sn * dy
+            y = q[1] + sn * dx + c * dy
+            if k == "qr":
+                out.append((x - z[:, 0]) / sd)
+                out.append((y - z[:, 1]) / sd)
+            else:
+                dz = (th_h - z[:, 2]) if z.shape[1] > 2 else 0.0
+                out.append((np.sqrt((x - z[:, 0]) ** 2 + (y - z[:, 1]) ** 2 + dz**2) - r) / sd)
+        out.append(np.asarray(q[3:5]) / sb)  # the bias prior N(0, bias.accel_sigma0^2)
+        return np.concatenate(out)
+
+    k0, _t0, z0, *_ = pre[0]
+    p_start = z0[0] if k0 == "qr" else np.mean(z0[:, :2], axis=0)
+    best = None
+    for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
+        sol = least_squares(
+            resid, np.array([p_start[0], p_start[1], h, 0.0, 0.0]), loss="soft_l1", f_scale=3.0
+        )
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+    res = resid(best.x)
+    if float(np.sqrt(np.mean(res**2))) > 3.0:
+        return None
+    try:
+        cov = np.linalg.inv(best.jac.T @ best.jac)
+    except np.linalg.LinAlgError:
+        return None
+    se = math.sqrt(max(float(cov[2, 2]), 0.0))
+    if not math.isfinite(se) or se > 0.5:
+        return None
+    h0 = math.atan2(math.sin(best.x[2]), math.cos(best.x[2]))
+    return h0, max(se, _HEADING_SD_FLOOR)
+
+
 def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) -> Gaussian:
     """The prior of the whole state from the position prior, by state name.
 
@@ -550,7 +726,8 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
     ``bias.gyro_sigma0``; range biases ``b_<anchor>``: the anchor's noise mean +-
     ``bias.range_sigma0``. An unknown heading (``prior.heading_sigma >=``
     :data:`HEADING_UNKNOWN`) of a planar run with odometry and ranges is taken from
-    :func:`heading_from_odometry` when it resolves it.
+    :func:`heading_from_odometry` when it resolves it, else (planar IMU run starting at rest,
+    with position fixes or ranges) from :func:`heading_from_imu`.
     """
     cfg, d = ctx.cfg, ctx.dims
     p = cfg.prior
@@ -571,13 +748,18 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
             var = p.heading_sigma**2
             if p.heading_sigma >= HEADING_UNKNOWN:
                 reg = heading_from_odometry(ctx, t0)
+                how = "ranges against odometry dead reckoning"
+                if reg is None:
+                    reg = heading_from_imu(ctx, t0)
+                    how = "position fixes / ranges against IMU dead reckoning from rest"
                 if reg is not None:
                     mean[i], var = reg[0], reg[1] ** 2
                     logger.info(
-                        "prior: heading %.4f +- %.3f rad from ranges against odometry dead "
-                        "reckoning (prior.heading_sigma %.3g rad = unknown)",
+                        "prior: heading %.4f +- %.3f rad from %s (prior.heading_sigma %.3g "
+                        "rad = unknown)",
                         reg[0],
                         reg[1],
+                        how,
                         p.heading_sigma,
                     )
         elif nm in ("phix", "phiy"):
