@@ -158,20 +158,20 @@ def _cv3() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
 
 def _rw_tag_height() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
     sens = {**ranges(2, A3, dims=2, tag_height=0.4), "qr": PositionFix(state_dim=2, sigma=0.05)}
-    m = StateSpaceModel(RandomWalk(2, 0.3), sens, controls={"vel"})
+    m = StateSpaceModel(RandomWalk(2, 0.3), sens, controls=frozenset({"vel"}))
     rates = {**{f"uwb/{i}": 2 for i in range(4)}, "qr": 3}
     return m, np.array([3.0, 2.0]), rates, ("vel", lambda k: (0.2, -0.1 + 0.01 * k))
 
 
 def _unicycle() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
-    m = StateSpaceModel(Unicycle(0.05, 0.02, 0.01), ranges(3), controls={"odometry"})
+    m = StateSpaceModel(Unicycle(0.05, 0.02, 0.01), ranges(3), controls=frozenset({"odometry"}))
     rates = {f"uwb/{i}": 1 + i % 2 for i in range(4)}
     return m, np.array([3.0, 2.0, 3.0]), rates, ("odometry", lambda k: (0.5, 0.4))
 
 
 def _diffdrive() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
     sens = {**ranges(3), "qr": PositionFix(state_dim=3, sigma=0.05)}
-    m = StateSpaceModel(DifferentialDrive(0.4, 0.03, 0.01), sens, controls={"wheels"})
+    m = StateSpaceModel(DifferentialDrive(0.4, 0.03, 0.01), sens, controls=frozenset({"wheels"}))
     rates = {**{f"uwb/{i}": 1 for i in range(4)}, "qr": 4}
     return m, np.array([3.0, 2.0, -3.0]), rates, ("wheels", lambda k: (0.4, 0.5 + 0.01 * k))
 
@@ -193,14 +193,16 @@ def _inertial() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
         f"tdoa/{a}-{b}": UwbTdoa(A2[a], A2[b], state_dim=5, noise=Gaussian1D(0.1, 0.01))
         for a, b in pairs
     }
-    m = StateSpaceModel(InertialPlanar(0.05, 0.01, 100.0), sens, controls={"imu"})
+    m = StateSpaceModel(InertialPlanar(0.05, 0.01, 100.0), sens, controls=frozenset({"imu"}))
     rates = {nm: 1 for nm in sens}
     return m, np.array([3.0, 2.0, 0.3, 0.2, 3.1]), rates, ("imu", lambda k: (0.1, -0.05, 0.2))
 
 
 def _inertial_bias() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
     sens = {**ranges(8), "qr": PositionFix(state_dim=8, sigma=0.05)}
-    m = StateSpaceModel(InertialPlanarBias(0.05, 0.01, 100.0, 0.01, 0.001), sens, controls={"imu"})
+    m = StateSpaceModel(
+        InertialPlanarBias(0.05, 0.01, 100.0, 0.01, 0.001), sens, controls=frozenset({"imu"})
+    )
     rates = {**{f"uwb/{i}": 1 for i in range(4)}, "qr": 5}
     x0 = np.array([3.0, 2.0, 0.3, 0.2, 1.0, 0.01, -0.02, 0.003])
     return m, x0, rates, ("imu", lambda k: (0.1, 0.05, -0.2))
@@ -208,7 +210,7 @@ def _inertial_bias() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
 
 def _biased_ranges() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
     motion = RangeBiasMotion(ConstantVelocity(2, 0.5), 4, 0.01)
-    sens = {
+    sens: dict[str, Any] = {
         f"uwb/{i}": BiasedRange(UwbRange(a, state_dim=4, noise=Gaussian1D(0.1)), 4 + i, 8)
         for i, a in enumerate(A2)
     }
@@ -224,14 +226,14 @@ def _biased_unicycle() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any
         f"uwb/{i}": BiasedRange(UwbRange(a, state_dim=3, noise=Gaussian1D(0.1)), 3 + i, 7)
         for i, a in enumerate(A2)
     }
-    m = StateSpaceModel(motion, sens, controls={"odometry"})
+    m = StateSpaceModel(motion, sens, controls=frozenset({"odometry"}))
     rates = {f"uwb/{i}": 1 for i in range(4)}
     x0 = np.array([3.0, 2.0, 0.5, 0.1, -0.05, 0.2, 0.0])
     return m, x0, rates, ("odometry", lambda k: (0.3, -0.2))
 
 
 def _rssi() -> tuple[StateSpaceModel, np.ndarray, dict[str, int], Any]:
-    sens = {
+    sens: dict[str, Any] = {
         f"rssi/{i}": Rssi(a, state_dim=4, noise=Gaussian1D(3.0, 0.5), d_min=0.2)
         for i, a in enumerate(A3)
     }
@@ -359,7 +361,7 @@ def test_linear_kf_equals_reference() -> None:
         ref, fast = both(KF, m, prior_for(x0), stream, on_nan="skip", gate_prob={"qr": 0.95})
         assert_same(ref, fast)
     model, x0, rates, control = _rw_tag_height()
-    m = StateSpaceModel(model.motion, {"qr": model.sensors["qr"]}, controls={"vel"})
+    m = StateSpaceModel(model.motion, {"qr": model.sensors["qr"]}, controls=frozenset({"vel"}))
     stream = simulate(m, x0, {"qr": 1}, 30, 0.2, 4, control)
     ref, fast = both(KF, m, prior_for(x0), stream, u0=(0.1, 0.1))
     assert_same(ref, fast)
@@ -546,7 +548,7 @@ def test_infinite_variance_noise_falls_back_to_the_reference_error() -> None:
 
     sens = {"uwb/0": UwbRange((0.0, 0.0), state_dim=4, noise=StudentT(0.1, 2.0))}
     model = StateSpaceModel(ConstantVelocity(2, 0.5), sens)
-    stream = Stream([Measurement(0.0, "uwb/0", [1.0])])
+    stream = Stream([Measurement(0.0, "uwb/0", np.array([1.0]))])
     c = select_backend(EKF, model, prior_for(np.zeros(4)), "auto")
     assert c.name == "reference" and "uwb/0" in c.reason
     with pytest.raises(ModelError, match="infinite variance"):
@@ -576,10 +578,10 @@ def test_result_records_backend_and_loads_old_files(tmp_path: Any) -> None:
 def test_numerical_error_names_the_stream_position_on_both_paths() -> None:
     model, x0, _, _ = _cv2()
     ms = [
-        Measurement(0.0, "uwb/0", [3.0]),
-        Measurement(0.1, "qr", [3.0, 2.0]),
-        Measurement(0.1, "uwb/1", [1e308]),
-        Measurement(0.2, "uwb/2", [4.0]),
+        Measurement(0.0, "uwb/0", np.array([3.0])),
+        Measurement(0.1, "qr", np.array([3.0, 2.0])),
+        Measurement(0.1, "uwb/1", np.array([1e308])),
+        Measurement(0.2, "uwb/2", np.array([4.0])),
     ]
     stream = Stream(ms)
     # a huge innovation overflows the update: a non-finite posterior at position 2
@@ -606,7 +608,9 @@ def test_not_positive_definite_S_names_position_on_both_paths() -> None:
     )
     # no uncertainty and the tag on the anchor (H = 0): S = R = 1e-600 underflows to 0
     prior = Gaussian(np.array([0.0, 6.0, 0.0, 0.0]), np.zeros((4, 4)))
-    stream = Stream([Measurement(0.5, "qr", [0.0, 6.0]), Measurement(0.5, "uwb/3", [0.0])])
+    stream = Stream(
+        [Measurement(0.5, "qr", np.array([0.0, 6.0])), Measurement(0.5, "uwb/3", np.array([0.0]))]
+    )
     msgs = []
     for backend in ("reference", "compiled"):
         with pytest.raises(NumericalError, match=r"stream position 1 \(sensor 'uwb/3'") as e:
@@ -622,9 +626,9 @@ def test_control_shape_error_matches_model() -> None:
     model, x0, _rates, _ = _unicycle()
     stream = Stream(
         [
-            Measurement(0.0, "uwb/0", [3.0]),
-            Measurement(0.0, "odometry", [1.0, 2.0, 3.0]),
-            Measurement(0.1, "uwb/1", [3.0]),
+            Measurement(0.0, "uwb/0", np.array([3.0])),
+            Measurement(0.0, "odometry", np.array([1.0, 2.0, 3.0])),
+            Measurement(0.1, "uwb/1", np.array([3.0])),
         ]
     )
     for backend in ("reference", "compiled"):
@@ -676,7 +680,7 @@ def test_linear_kinds_equal_linear_models() -> None:
     np.testing.assert_allclose(h, ls.h(x), rtol=0, atol=1e-12)
     np.testing.assert_allclose(H, ls.H(x), rtol=0, atol=0)
 
-    model = StateSpaceModel(lm, {"z": ls}, controls={"u"})
+    model = StateSpaceModel(lm, {"z": ls}, controls=frozenset({"u"}))
     ms_: list[Measurement] = []
     for k in range(30):
         ms_.append(Measurement(0.1 * k, "z", rng.standard_normal(2)))

@@ -8,6 +8,8 @@ linear models, and no input array is modified.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
@@ -25,7 +27,7 @@ LOG_SCALE = st.floats(-4.0, 4.0)
 
 
 @st.composite
-def spd(draw, n: int, log_scale=LOG_SCALE):
+def spd(draw: Any, n: int, log_scale: Any = LOG_SCALE) -> np.ndarray:
     """A symmetric positive definite (n, n) matrix s (A A^T / n + 1e-3 I), s in 1e-4 .. 1e4."""
     A = draw(hnp.arrays(np.float64, (n, n), elements=ELEM))
     s = 10.0 ** draw(log_scale)
