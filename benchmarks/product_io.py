@@ -182,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     if "evaluate" not in skip:
         cmd = [*_roboloc(), "evaluate", str(est_dir), "--truth", str(log_dir)]
         try:
-            res = _measure_isolated([*cmd, "--out", str(metrics)])
+            res = _measure_isolated([*cmd, "--out", str(metrics), "--overwrite"])
         except RuntimeError as exc:
             logger.error("roboloc evaluate failed: %s", str(exc)[-600:])
             report["evaluate_error"] = str(exc)[-600:]

@@ -287,3 +287,23 @@ def test_t_offset_shifts_the_estimate_clock_and_in_memory_estimate(sim):
     assert same.to_json_dict() == c.to_json_dict()  # (NaN != NaN in the raw dicts)
     fast = evaluate_estimate(est, log, bound=False, error_split=False)
     assert "error_split" not in fast.details
+
+
+def test_position_block_evaluation_equals_the_full_estimate(sim):
+    """evaluate_estimate on the folder cuts the covariance stacks to the position block
+    before the bound; every metric and the Table-I split equal the evaluation of the full,
+    uncut estimate (passed in as ``estimate=``), bit for bit."""
+    import roboloc.eval.run as er
+
+    log, est = sim
+    full = read_estimate(est)
+    n = len(full.state_names)
+    assert n > 2 and full.result.cov_pred.shape[1:] == (n, n)  # bias states: a real cut
+    cut = er._position_moments_only(full)
+    assert cut.cov.shape[1:] == (2, 2) and cut.result.cov_pred.shape[1:] == (2, 2)
+    np.testing.assert_array_equal(cut.cov, full.cov[:, :2, :2])
+    np.testing.assert_array_equal(cut.result.cov_pred, full.result.cov_pred[:, :2, :2])
+    a = evaluate_estimate(est, log).to_json_dict()
+    b = evaluate_estimate(est, log, estimate=full).to_json_dict()
+    assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
+    assert "variance_reduction" in a["details"]["error_split"]

@@ -128,6 +128,8 @@ def evaluate_estimate(
         folder lacks the stored model / stream the bound and the error split need.
     """
     est = read_estimate(Path(est_dir)) if estimate is None else estimate
+    if estimate is None:
+        est = _position_moments_only(est)
     lg = read_log(Path(log_dir))
     truth = lg.truth
     if truth is None or len(truth) == 0:
@@ -188,6 +190,28 @@ def evaluate_estimate(
         assert stored is not None
         ev.details["error_split"] = _table_one(est, clean, pos_cols, stored)
     return ev
+
+
+def _position_moments_only(est: Any) -> Any:
+    """``est`` with its filtered and predicted covariances cut to the position block.
+
+    Evaluation reads no other block of them (the NEES and the error split are on the
+    position), and the full (T, n, n) stacks of a long run with bias states are most of the
+    memory evaluation holds (2 x 128 MB for 250,000 epochs and 8 states). Done only when the
+    position is the leading ``d`` states (as :func:`~roboloc.pipeline.localize` lays it
+    out), where indexing the cut stacks with the position columns selects what the full
+    stacks would: the metrics are unchanged, bit for bit.
+    """
+    pos = [int(i) for i in est.position_columns]
+    res = est.result
+    cov, cov_p = np.asarray(res.cov), np.asarray(res.cov_pred)
+    if pos != list(range(len(pos))) or cov.ndim != 3 or cov.shape[1] <= len(pos):
+        return est
+    d = len(pos)
+    small = np.ascontiguousarray(cov[:, :d, :d])
+    small_p = np.ascontiguousarray(cov_p[:, :d, :d]) if cov_p.shape[0] else cov_p
+    res = replace(res, cov=small, cov_pred=small_p)
+    return replace(est, cov=small, result=res)
 
 
 def _unique_pairs(
