@@ -1,0 +1,75 @@
+"""Headline accuracy of ``roboloc run LOG --out EST`` (no flags) on shipped examples, pinned.
+
+Each case runs exactly ``roboloc simulate examples/X.toml --seed N``, ``roboloc run LOG
+--filter F`` with the packaged defaults and ``roboloc evaluate EST --truth LOG`` (the library
+calls of those commands) on seeds 0, 1, 2, and judges the estimator against two independent
+yardsticks: the PCRLB of the log's true generative model (``truth_model.json``, never the
+estimator's settings) and the two-sided 95 % chi-square bounds of the NEES.
+
+The reference values are the 10-seed means and seed-to-seed standard deviations of
+docs/accuracy.md (``python benchmarks/accuracy.py --filters ekf ukf --seeds 0 1 2 3 4 5 6 7 8
+9``). A regression is a 3-seed mean worse than the 10-seed mean by more than two standard
+errors (sd / sqrt(3)): one-sided, about a 2.3 % false alarm for a change that only reshuffles
+the noise, while the losses this file exists for are 3x (self_navigation UKF before the IMU
+heading prior: RMSE / PCRLB 4.46) or a NEES-in-bounds drop of 0.05 and more.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from roboloc.eval.run import evaluate_estimate
+from roboloc.io.estimate import write_estimate
+from roboloc.pipeline import RunConfig, localize
+from roboloc.sim import simulate_to_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = (0, 1, 2)
+
+# (example, filter): 10-seed mean and sd of RMSE / PCRLB, of the NEES-in-bounds fraction
+REFERENCE = {
+    ("self_navigation", "ekf"): (1.285, 0.136, 0.882, 0.029),
+    ("self_navigation", "ukf"): (1.513, 0.163, 0.910, 0.024),
+    ("corridor", "ekf"): (2.534, 0.229, 0.887, 0.044),
+}
+TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], Path]:
+    root = tmp_path_factory.mktemp("accuracy")
+    out = {}
+    for ex in sorted({k[0] for k in REFERENCE}):
+        for s in SEEDS:
+            out[ex, s] = simulate_to_dir(ROOT / "examples" / f"{ex}.toml", root / f"{ex}_{s}", s)
+    return out
+
+
+@pytest.mark.parametrize(("example", "filt"), sorted(REFERENCE))
+def test_defaults_hold_their_measured_accuracy(
+    logs: dict[tuple[str, int], Path], tmp_path: Path, example: str, filt: str
+) -> None:
+    ratios, fracs = [], []
+    for s in SEEDS:
+        est = localize(logs[example, s], RunConfig.load(overrides={"filter": filt}))
+        assert est.resolved["dims_from"] == "log"
+        out = write_estimate(est, tmp_path / f"est_{s}", overwrite=True)
+        m = evaluate_estimate(out, logs[example, s], bound=True).metrics
+        assert math.isfinite(m["pcrlb_rmse_m"]) and m["pcrlb_rmse_m"] > 0
+        ratios.append(m["rmse_m"] / m["pcrlb_rmse_m"])
+        fracs.append(m["nees_in_bounds_frac"])
+    mu_r, sd_r, mu_n, sd_n = REFERENCE[example, filt]
+    k = math.sqrt(len(SEEDS))
+    r, n = float(np.mean(ratios)), float(np.mean(fracs))
+    assert r <= mu_r + 2.0 * sd_r / k, (
+        f"{example} {filt}: RMSE / PCRLB {r:.3f} over seeds {SEEDS} (per seed "
+        f"{np.round(ratios, 3)}), reference {mu_r} +- {sd_r} (10 seeds); target {TARGET_RATIO}"
+    )
+    assert n >= mu_n - 2.0 * sd_n / k, (
+        f"{example} {filt}: NEES in 95 % bounds {n:.3f} over seeds {SEEDS} (per seed "
+        f"{np.round(fracs, 3)}), reference {mu_n} +- {sd_n} (10 seeds); target {TARGET_NEES}"
+    )
