@@ -121,9 +121,22 @@ class OnlineFilter:
         """
         m = Measurement(t, sensor, np.asarray(z, dtype=np.float64))
         self._check(m)
-        if m.t < self._t:
-            return self._insert_late(m)
-        info = self._apply(m, record=True)
+        # a failed step (NumericalError ...) leaves the filter as it was before this call:
+        # belief, time, held control and the reordering history
+        state = (self._t, self._belief, self._u, self._pending_u)
+        history = (list(self._events), list(self._before)) if m.t < self._t else None
+        n_events = len(self._events)
+        try:
+            if m.t < self._t:
+                return self._insert_late(m)
+            info = self._apply(m, record=True)
+        except Exception:
+            self._t, self._belief, self._u, self._pending_u = state
+            if history is not None:
+                self._events, self._before = history
+            else:
+                del self._events[n_events:], self._before[n_events:]
+            raise
         self._prune()
         return info
 
