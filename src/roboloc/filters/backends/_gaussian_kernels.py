@@ -61,6 +61,20 @@ __all__: list[str] = []
 _nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
 
 
+@njit(cache=True)
+def _close_epoch(k, updated, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov, rep_out):
+    """End of epoch ``k``: wrap the angle states after its updates, store the moments
+    (:func:`~roboloc.filters.backends._gaussian_update.end_epoch`) and take up its control."""
+    if updated:
+        for a in range(angle.shape[0]):
+            m[angle[a]] = wrap_angle(m[angle[a]])
+    end_epoch(k, m, P, Lp, mean, cov, rep_out)
+    row = ctrl_row[k]
+    if row >= 0:
+        for i in range(nu):
+            u[i] = ctrl_u[row, i]
+
+
 @njit(cache=True, nogil=True)
 def run_linearized(is_kf, motion, sensors, data, k_lo, k_hi, state, outs):
     """KF (``is_kf``) or EKF over epochs [k_lo, k_hi); state and outputs in place (module
@@ -91,7 +105,6 @@ def run_linearized(is_kf, motion, sensors, data, k_lo, k_hi, state, outs):
     S = np.empty((mm, mm))
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
-    na = angle.shape[0]
     prow = np.empty(sp.shape[1])
     t_prev = tp[0]
     for k in range(k_lo, k_hi):
@@ -124,14 +137,7 @@ def run_linearized(is_kf, motion, sensors, data, k_lo, k_hi, state, outs):
             )  # fmt: skip
             if not ok:
                 return
-        if na > 0 and hi > lo:
-            for a in range(na):
-                m[angle[a]] = wrap_angle(m[angle[a]])
-        end_epoch(k, m, P, Lp, mean, cov, rep_out)
-        row = ctrl_row[k]
-        if row >= 0:
-            for i in range(nu):
-                u[i] = ctrl_u[row, i]
+        _close_epoch(k, hi > lo, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov, rep_out)
         t_prev = t[k]
     tp[0] = t_prev
 
@@ -305,13 +311,6 @@ def run_unscented(motion, sensors, data, k_lo, k_hi, state, weights, outs):
             )  # fmt: skip
             if not ok:
                 return
-        if na > 0 and hi > lo:
-            for a in range(na):
-                m[angle[a]] = wrap_angle(m[angle[a]])
-        end_epoch(k, m, P, Lp, mean, cov, rep_out)
-        row = ctrl_row[k]
-        if row >= 0:
-            for i in range(nu):
-                u[i] = ctrl_u[row, i]
+        _close_epoch(k, hi > lo, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov, rep_out)
         t_prev = t[k]
     tp[0] = t_prev
