@@ -82,7 +82,7 @@ _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 #: Wall time (s) a block of epochs aims at between returns to Python (SIGINT, progress).
 _BLOCK_S = 0.2
 #: Epochs of the first block (before the cost per epoch is known).
-_FIRST_BLOCK = 8
+_FIRST_BLOCK = 1
 
 
 # --------------------------------------------------------------------------------------------
