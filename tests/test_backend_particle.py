@@ -379,7 +379,9 @@ def biased_model():
     return model, stream, prior, u
 
 
-def test_same_seed_same_result_any_thread_count(biased_model) -> None:
+def test_same_seed_same_result_any_thread_count(biased_model, monkeypatch) -> None:
+    # N = 5000 runs on one thread by default; force the parallel kernels
+    monkeypatch.setattr(backend, "PARALLEL_MIN_PARTICLES", 0)
     model, stream, prior, u = biased_model
     pf = ParticleFilter(n_particles=5000, resampler="stratified", angle_indices=(2,))
     a = _run(pf, model, prior, stream, 42, "compiled", u0=u)
@@ -464,7 +466,8 @@ def test_regularised_progressive_pf_matches_kalman_on_sharp_fixes() -> None:
     assert m_bad > 10.0 / math.sqrt(N) or v_bad > 0.25
 
 
-def test_regularised_run_same_for_any_thread_count() -> None:
+def test_regularised_run_same_for_any_thread_count(monkeypatch) -> None:
+    monkeypatch.setattr(backend, "PARALLEL_MIN_PARTICLES", 0)
     model = _cv_ranges(Gaussian1D(0.05))
     stream = _simulate(model, PRIOR_CV.mean, 15, 0.1, 4)
     pf = ParticleFilter(5000, regularize=True, progressive_ess=0.2)

@@ -23,7 +23,7 @@ from roboloc.models.noise import (
     NOISE_STUDENT_T,
 )
 
-__all__ = ["noise_logpdf", "noise_logpdf_many", "noise_logpdf_row"]
+__all__ = ["noise_logpdf", "noise_logpdf_many", "noise_logpdf_row", "noise_logpdf_row_scaled"]
 
 _GAUSS = NOISE_GAUSSIAN
 _STUDENT = NOISE_STUDENT_T
@@ -82,6 +82,53 @@ def noise_logpdf_row(kind: int, p: NDArray[np.float64], row: int, e: float) -> f
             return p[row, 1]
         return -math.inf
     return math.nan
+
+
+@njit(cache=True, inline="always")
+def _gauss_s(p: NDArray[np.float64], row: int, o: int, e: float, sc: float, lsc: float) -> float:
+    r = (e - p[row, o]) * p[row, o + 1] / sc
+    return -0.5 * r * r + p[row, o + 2] - lsc
+
+
+@njit(cache=True, inline="always")
+def noise_logpdf_row_scaled(
+    kind: int, p: NDArray[np.float64], row: int, e: float, sc: float
+) -> float:
+    """:func:`noise_logpdf_row` with the family's scale parameter(s) multiplied by ``sc > 0``
+    (per-measurement sigma: ``sc = sqrt(rscale)``, the variance times ``rscale``); the bias
+    and the mean are unchanged. ``sc == 1`` is :func:`noise_logpdf_row` exactly.
+
+    Gaussian ``sigma sc``; Student-t ``scale sc``; NLOS Gamma ``theta sc`` (the normaliser
+    gains ``-k log sc``); mixture: both components' ``sigma sc``; dropout: unchanged.
+    """
+    if sc == 1.0:
+        return noise_logpdf_row(kind, p, row, e)
+    lsc = math.log(sc)
+    if kind == _GAUSS:
+        return _gauss_s(p, row, 0, e, sc, lsc)
+    if kind == _STUDENT:
+        r = (e - p[row, 0]) * p[row, 1] / sc
+        return p[row, 3] - lsc + p[row, 4] * math.log1p(r * r / p[row, 2])
+    if kind == _NLOS:
+        if not e >= 0.0:
+            return -math.inf
+        km1 = p[row, 0]
+        t = 0.0 if km1 == 0.0 else km1 * math.log(e)
+        return t - e * p[row, 1] / sc + p[row, 2] - (km1 + 1.0) * lsc
+    if kind == _MIX:
+        has1 = p[row, 0] != 0.0
+        has2 = p[row, 5] != 0.0
+        a = p[row, 1] + _gauss_s(p, row, 2, e, sc, lsc) if has1 else -math.inf
+        b = p[row, 6] + _gauss_s(p, row, 7, e, sc, lsc) if has2 else -math.inf
+        if not has2:
+            return a
+        if not has1:
+            return b
+        m = a if a > b else b
+        if m == -math.inf:
+            return m
+        return m + math.log(math.exp(a - m) + math.exp(b - m))
+    return noise_logpdf_row(kind, p, row, e)
 
 
 @njit(cache=True)

@@ -38,8 +38,11 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
+import numba
 import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
@@ -47,9 +50,10 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buffers
-from roboloc.errors import ConfigError, NumericalError, ShapeError
+from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
-from roboloc.filters.backends._noise import noise_logpdf_row
+from roboloc.filters.backends._noise import noise_logpdf_row_scaled
+from roboloc.filters.backends.gaussian import run_blocks
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
 from roboloc.models import _blocks, _spec
 from roboloc.models._blocks import cho_solve_vec, chol, wrap_angle
@@ -220,18 +224,6 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, eps, nd, out, st, b, zx, 
             e += 1
 
 
-@njit(cache=True)
-def _loglik(s, xi, z, j, s_kind, sp, s_dim, n_kind, n_par, n_mean, mm, hb):
-    """h(xi) into hb and log p(z | xi) = sum_c logpdf_c(z_c - h_c + mean_c) of sensor s for
-    update j (``sp`` a block-local copy of the sensor parameter table; ``n_par`` the noise
-    table flattened to rows s * mm + c)."""
-    sensor_h(s_kind[s], sp[s], xi, hb)
-    ll = 0.0
-    for c in range(s_dim[s]):
-        ll += noise_logpdf_row(n_kind[s, c], n_par, s * mm + c, z[j, c] - hb[c] + n_mean[s, c])
-    return ll
-
-
 # --------------------------------------------------------------------------------------------
 # the fused pass
 # --------------------------------------------------------------------------------------------
@@ -303,6 +295,7 @@ def _pass(
     upd_sensor,
     upd_z,
     upd_tw,
+    upd_rs,
     s_kind,
     s_par,
     s_dim,
@@ -397,14 +390,19 @@ def _pass(
                 kind = s_kind[s]
                 pS = sp[s]
                 mj = s_dim[s]
+                sc = math.sqrt(upd_rs[j])
                 for i in range(i0, i1):
                     for r in range(n):
                         xi[r] = x[i, r]
                     sensor_h(kind, pS, xi, hb)
                     ll = 0.0
                     for q in range(mj):
-                        ll += noise_logpdf_row(
-                            n_kind[s, q], n_par, s * mm + q, upd_z[j, q] - hb[q] + n_mean[s, q]
+                        ll += noise_logpdf_row_scaled(
+                            n_kind[s, q],
+                            n_par,
+                            s * mm + q,
+                            upd_z[j, q] - hb[q] + n_mean[s, q],
+                            sc,
                         )
                     ll *= upd_tw[j]
                     if (ll != ll or ll == math.inf) and err[b, 0] == 0:
@@ -591,22 +589,26 @@ def _summary(tot, n, mm, is_ang, shift, mean, cov):
 
 @njit(cache=True)
 def _run(
+    k0,
+    k1,
     x,
     xr,
     lw_a,
     lw_b,
-    uniform,
+    ist,
+    fst,
+    u,
     t,
-    t0,
     mkind,
     mp,
     nd,
-    u0,
     ctrl_row,
     ctrl_u,
     upd_ptr,
     upd_sensor,
     upd_z,
+    upd_tw,
+    upd_rs,
     s_kind,
     s_par,
     s_dim,
@@ -642,30 +644,41 @@ def _run(
     tr_acc,
     status,
 ):
-    """Filter every epoch of the schedule; outputs are written in place.
+    """Filter the epochs ``k0 .. k1 - 1`` of the schedule; outputs are written in place.
 
-    ``status = (code, epoch, update, particle)``; code 0 on success. Returns the final particle
-    buffer index (0: ``x``, 1: ``xr``) and whether the final weights are uniform.
+    The filter state that crosses epochs lives in the caller's arrays, so consecutive calls
+    over ``[0, a), [a, b), ...`` give the numbers of one call over ``[0, T)``, bit for bit:
+    the particle buffers ``x`` / ``xr`` and log-weight buffers ``lw_a`` / ``lw_b``, ``ist =
+    (current particle buffer, weights uniform, current weight buffer, rejected-in-a-row
+    count, speculation depth)``, ``fst = (previous epoch time,)``, the held control ``u``,
+    ``shift`` (the previous mean), the stage weights ``upd_tw`` and the random streams ``st``.
+    ``status = (code, epoch, update, particle)``; code 0 on success.
+
+    Each epoch runs passes of :func:`_pass` over the pending updates ``P``: a pass applies
+    the first ``nE`` of them (at most the speculation depth ``ist[4]``, which follows how many
+    updates the last passes got through before an event) and records their level sums; the
+    decisions (gate, zero likelihood, ESS test, progressive correction) are then taken update
+    by update on those sums. What a pass applied without an event is committed; an event
+    re-decides from the level before it. How far a pass speculates changes only the work,
+    never the numbers.
     """
     N = x.shape[0]
     n = x.shape[1]
-    T = t.shape[0]
     nB = bounds.shape[0] - 1
     W = 3 + mm + mm * mm + n + n * n + 2 * n
-    Jmax = 0
-    for k in range(T):
+    Jmax = 1
+    for k in range(k0, k1):
         if upd_ptr[k + 1] - upd_ptr[k] > Jmax:
             Jmax = upd_ptr[k + 1] - upd_ptr[k]
     Lcap = Jmax + (2 * _PC_MAX if pc_thr > 0.0 else 0) + 1
     blk = np.empty((nB, Lcap, W))
     tot = np.empty((Lcap, W))
     err = np.zeros((nB, 3), dtype=np.int64)
-    Pcap = Jmax + (2 * _PC_MAX if pc_thr > 0.0 else 0)
+    Pcap = Lcap - 1
     P = np.empty(Pcap, dtype=np.int64)
-    P2 = np.empty(Pcap, dtype=np.int64)
-    upd_tw = np.ones(upd_sensor.shape[0])
-    k_u = u0.shape[0]
-    u = u0.copy()
+    Pc = np.empty(Pcap, dtype=np.int64)
+    lw_c = np.empty(N)
+    k_u = u.shape[0]
     Q = np.zeros((n, n))
     Lq = np.zeros((n, n))
     zero = np.zeros(n)
@@ -681,10 +694,15 @@ def _run(
     rg_dbar = np.empty(n)
     rg_C = np.zeros((n, n))
     rg_L = np.zeros((n, n))
-    t_prev = t0
-    cur = 0
-    n_rej = 0
-    for k in range(T):
+    cur = ist[0]
+    uniform = ist[1] != 0
+    swp = ist[2]
+    if swp != 0:
+        lw_a, lw_b = lw_b, lw_a
+    n_rej = ist[3]
+    depth = max(ist[4], 1)
+    t_prev = fst[0]
+    for k in range(k0, k1):
         dt = t[k] - t_prev
         predict = dt > 0.0
         if predict and (mkind in (_K_CV, _K_RW)):
@@ -700,8 +718,15 @@ def _run(
         any_res = False
         ess_last = math.nan
         rec_done = False
+        pend = False  # the next pass only brings the weights to a resampling level
+        # updates committed since the base (epoch start or last resampling), kept for a
+        # recovery, which re-decides them on the broadened set from the base weights
+        nC = 0
+        base_uniform = uniform
+        nEp = 0
         while True:
             xs = x if cur == 0 else xr
+            nE = nEp if pend else min(nP, max(depth, r0 + 1))
             _pass(
                 xs,
                 lw_a,
@@ -715,12 +740,13 @@ def _run(
                 dt,
                 Lq,
                 P,
-                nP,
+                nE,
                 r0,
                 want0,
                 upd_sensor,
                 upd_z,
                 upd_tw,
+                upd_rs,
                 s_kind,
                 s_par,
                 s_dim,
@@ -743,16 +769,20 @@ def _run(
                     status[1] = k
                     status[2] = err[b, 2]
                     status[3] = err[b, 1]
-                    return cur, uniform
-            for L in range(r0, nP + 1):
+                    return
+            for L in range(r0, nE + 1):
                 _combine(blk, L, tot[L])
             if want0:
                 _summary(tot[r0], n, mm, is_ang, shift, mean_p[k], cov_p[k])
                 want0 = False
             predict = False
-            event = 0  # 0 none, 1 rejected, 2 resample
-            qe = nP
-            for q in range(r0, nP):
+            event = 0  # 0 none, 1 rejected, 2 resample, 3 tempered stages inserted
+            qe = nE
+            if pend:
+                event = 2
+                qe = nE - 1
+                pend = False
+            for q in range(r0, nE if event == 0 else r0):
                 j = P[q]
                 s = upd_sensor[j]
                 m = s_dim[s]
@@ -769,6 +799,7 @@ def _run(
                     # decided on the whole update; the stages' normalisers add up
                     tr_ll[j] += ll
                 else:
+                    rs = upd_rs[j]
                     for p in range(m):
                         hbar = lo[3 + p] / s1
                         innov[p] = upd_z[j, p] - hbar
@@ -777,7 +808,8 @@ def _run(
                         for r in range(m):
                             hp = lo[3 + p] / s1
                             hr = lo[3 + r] / s1
-                            Sm[p, r] = lo[3 + mm + p * mm + r] / s1 - hp * hr + s_R[s, p, r]
+                            Rpr = s_R[s, p, r] if rs == 1.0 else s_R[s, p, r] * rs
+                            Sm[p, r] = lo[3 + mm + p * mm + r] / s1 - hp * hr + Rpr
                     for p in range(m):
                         for r in range(p):
                             v = 0.5 * (Sm[p, r] + Sm[r, p])
@@ -809,7 +841,7 @@ def _run(
                         status[1] = k
                         status[2] = j
                         status[3] = -1
-                        return cur, uniform
+                        return
                     # every weight underflowed: reject it and re-disperse the set now
                     tr_acc[j] = False
                     flags[k] |= _F_COLLAPSE
@@ -849,11 +881,30 @@ def _run(
                     event = 2
                     qe = q
                     break
+            # speculation depth: how far the passes get before an event
+            if event == 0:
+                depth = min(2 * depth, Lcap)
+            elif event != 2 or qe < nE - 1:
+                depth = max(qe - r0 + 1, 1)
             if event == 0:
                 lw_a, lw_b = lw_b, lw_a
+                swp = 1 - swp
                 uniform = False
-                _summary(tot[nP], n, mm, is_ang, shift, mean[k], cov[k])
-                break
+                if nE == nP:
+                    _summary(tot[nP], n, mm, is_ang, shift, mean[k], cov[k])
+                    break
+                # commit the updates applied so far and go on with the rest
+                if nC == 0 and not base_uniform:
+                    for i in range(N):
+                        lw_c[i] = lw_b[i]  # the base weights (lw_b after the swap)
+                for q in range(nE):
+                    Pc[nC + q] = P[q]
+                nC += nE
+                for q in range(nP - nE):
+                    P[q] = P[nE + q]
+                nP -= nE
+                r0 = 0
+                continue
             if event == 3:
                 r0 = qe
                 continue
@@ -869,6 +920,19 @@ def _run(
                         # re-initialise the position at the rejected fix (3 sigma wide)
                         _reinit_at(xs, upd_z[jq], s_R[sq_], s_dim[sq_], st, zx, zr, bounds)
                     _broaden(xs, rec_sd, is_ang, st, zx, zr, bounds)
+                    if nC > 0:
+                        # back to the base: the committed updates are decided again
+                        for i in range(nP - 1, -1, -1):
+                            P[i + nC] = P[i]
+                        for i in range(nC):
+                            P[i] = Pc[i]
+                        nP += nC
+                        nC = 0
+                        if base_uniform:
+                            uniform = True
+                        else:
+                            for i in range(N):
+                                lw_a[i] = lw_c[i]
                     flags[k] |= _F_RECOVER
                     n_rej = 0
                     r0 = 0
@@ -880,45 +944,14 @@ def _run(
                 nP -= 1
                 r0 = qe
                 continue
-            # resampling after update qe
+            # resampling after update qe: the weights of level qe + 1 are needed in lw_b
+            if qe < nE - 1:
+                # one more pass brings lw_b to level qe + 1 (nothing is re-decided)
+                nEp = qe + 1
+                r0 = qe + 1
+                pend = True
+                continue
             any_res = True
-            if qe < nP - 1:
-                _pass(
-                    xs,
-                    lw_a,
-                    lw_b,
-                    uniform,
-                    False,
-                    mkind,
-                    mp,
-                    nd,
-                    u,
-                    dt,
-                    Lq,
-                    P,
-                    qe + 1,
-                    qe + 1,
-                    False,
-                    upd_sensor,
-                    upd_z,
-                    upd_tw,
-                    s_kind,
-                    s_par,
-                    s_dim,
-                    n_kind,
-                    n_par,
-                    n_mean,
-                    is_ang,
-                    shift,
-                    mm,
-                    st,
-                    zx,
-                    zr,
-                    bounds,
-                    blk,
-                    err,
-                )
-                _combine(blk, qe + 1, tot[qe + 1])
             gmax = tot[qe + 1][0]
             xd = xr if cur == 0 else x
             _random.resample(rcode, xs, lw_b, gmax, xd, anc, st, zx, bounds, cw, off)
@@ -928,11 +961,11 @@ def _run(
                 )
             cur = 1 - cur
             uniform = True
+            nC = 0
+            base_uniform = True
             rest = nP - (qe + 1)
             for q in range(rest):
-                P2[q] = P[qe + 1 + q]
-            for q in range(rest):
-                P[q] = P2[q]
+                P[q] = P[qe + 1 + q]
             nP = rest
             r0 = 0
         ess[k] = ess_last if any_acc else tot[nP][1] * tot[nP][1] / tot[nP][2]
@@ -943,7 +976,12 @@ def _run(
             for r in range(k_u):
                 u[r] = ctrl_u[ctrl_row[k], r]
         t_prev = t[k]
-    return cur, uniform
+    ist[0] = cur
+    ist[1] = 1 if uniform else 0
+    ist[2] = swp
+    ist[3] = n_rej
+    ist[4] = depth
+    fst[0] = t_prev
 
 
 # --------------------------------------------------------------------------------------------
@@ -1163,6 +1201,28 @@ def _events(
     return tuple(out)
 
 
+#: Below this many particles the kernels run on the calling thread alone: a parallel region
+#: costs a few microseconds on an idle machine but up to milliseconds when the cores are
+#: shared (the threads wait for each other at every barrier, thousands of times per run),
+#: and a few blocks of particles leave little to share. The numbers do not change (block
+#: streams, block-ordered sums).
+PARALLEL_MIN_PARTICLES = 16 * _random.BLOCK
+
+
+@contextmanager
+def _threads_for(N: int) -> Iterator[int]:
+    """Run the enclosed kernels on one thread when ``N < PARALLEL_MIN_PARTICLES``."""
+    prev = numba.get_num_threads()
+    use = 1 if N < PARALLEL_MIN_PARTICLES else prev
+    if use != prev:
+        numba.set_num_threads(use)
+    try:
+        yield use
+    finally:
+        if use != prev:
+            numba.set_num_threads(prev)
+
+
 def _seed_from(rng: Any) -> int:
     return int(rng.integers(0, 2**63 - 1))
 
@@ -1177,6 +1237,8 @@ def run(
     gates: dict[str, float] | None = None,
     t0: float | None = None,
     u0: Any = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    block: int | None = None,
 ) -> FilterResult:
     """Run the compiled particle filter over ``schedule`` (see the module docstring).
 
@@ -1196,6 +1258,13 @@ def run(
         Prior time (s); the first epoch's time by default.
     u0 : array_like, optional
         Control held until the first control measurement (zeros if None).
+    on_progress : callable, optional
+        ``on_progress(epochs done, epochs total)`` after each block of epochs.
+    block : int, optional
+        Epochs per kernel call (>= 1); None sizes the blocks from the measured pace (about
+        ``gaussian.BLOCK_SECONDS`` of wall time each). The filter state crosses the blocks in
+        arrays, so every block size gives the same numbers, bit for bit; Python runs between
+        blocks, so a SIGINT (``KeyboardInterrupt``) is honoured promptly.
 
     Returns
     -------
@@ -1282,59 +1351,86 @@ def run(
     n_par = np.ascontiguousarray(tab["n_par"].reshape(-1, NOISE_PARAMS))
     rec_after, rec_sd = _recovery(filt, n)
     flags = np.zeros(T, dtype=np.int64)
+    rs = getattr(schedule, "upd_rscale", None)
+    upd_rs = np.ones(U) if rs is None else np.array(rs, dtype=np.float64).reshape(U)
+    bad = np.flatnonzero(~(upd_rs > 0.0) | ~np.isfinite(upd_rs))
+    if bad.size:
+        j = int(bad[0])
+        raise DataError(
+            f"stream position {int(schedule.upd_pos[j])}: per-measurement noise factor "
+            f"upd_rscale[{j}] = {upd_rs[j]!r}; expected a finite number > 0"
+        )
+    upd_tw = np.ones(U)
+    ist = np.array([0, 1 if uniform else 0, 0, 0, 4], dtype=np.int64)
+    fst = np.array([t_start])
+    u = u_init.copy()
+    ctrl_row = np.array(schedule.ctrl_row, dtype=np.int64)
+    upd_ptr = np.array(schedule.upd_ptr, dtype=np.int64)
+    upd_sensor = np.array(schedule.upd_sensor, dtype=np.int64)
+    rcode = _random.RESAMPLER_CODES[filt.resampler]
+    h_reg = regularization_bandwidth(n, N) if filt.regularize else 0.0
+
+    def step(k0: int, k1: int) -> None:
+        _run(
+            k0,
+            k1,
+            x,
+            xr,
+            lw,
+            lw_b,
+            ist,
+            fst,
+            u,
+            t_sched,
+            int(spec.kind),
+            mp,
+            nd,
+            ctrl_row,
+            ctrl_u,
+            upd_ptr,
+            upd_sensor,
+            upd_z,
+            upd_tw,
+            upd_rs,
+            tab["s_kind"],
+            tab["s_par"],
+            tab["s_dim"],
+            tab["s_R"],
+            s_gate,
+            tab["n_kind"],
+            n_par,
+            tab["n_mean"],
+            is_ang,
+            shift,
+            mm,
+            float(filt.ess_threshold),
+            rcode,
+            h_reg,
+            rec_after,
+            rec_sd,
+            float(filt.progressive_ess),
+            flags,
+            st,
+            zx,
+            zr,
+            bounds,
+            mean,
+            cov,
+            mean_p,
+            cov_p,
+            ess,
+            resampled,
+            tr_innov,
+            tr_S,
+            tr_nis,
+            tr_ll,
+            tr_acc,
+            status,
+        )
+
     start = time.perf_counter()
-    _run(
-        x,
-        xr,
-        lw,
-        lw_b,
-        uniform,
-        t_sched,
-        t_start,
-        int(spec.kind),
-        mp,
-        nd,
-        u_init,
-        np.array(schedule.ctrl_row, dtype=np.int64),
-        ctrl_u,
-        np.array(schedule.upd_ptr, dtype=np.int64),
-        np.array(schedule.upd_sensor, dtype=np.int64),
-        upd_z,
-        tab["s_kind"],
-        tab["s_par"],
-        tab["s_dim"],
-        tab["s_R"],
-        s_gate,
-        tab["n_kind"],
-        n_par,
-        tab["n_mean"],
-        is_ang,
-        shift,
-        mm,
-        float(filt.ess_threshold),
-        _random.RESAMPLER_CODES[filt.resampler],
-        regularization_bandwidth(n, N) if filt.regularize else 0.0,
-        rec_after,
-        rec_sd,
-        float(filt.progressive_ess),
-        flags,
-        st,
-        zx,
-        zr,
-        bounds,
-        mean,
-        cov,
-        mean_p,
-        cov_p,
-        ess,
-        resampled,
-        tr_innov,
-        tr_S,
-        tr_nis,
-        tr_ll,
-        tr_acc,
-        status,
-    )
+    with _threads_for(N):
+        run_blocks(step, T, status, on_progress, block)
     runtime = time.perf_counter() - start
     if status[0] != _OK:
         _raise(status, schedule, N)
