@@ -293,3 +293,18 @@ def test_auto_is_off_in_3d_and_true_forces_it(lab_log: Path) -> None:
     assert pairs == [] and "3-D" in why
     assert tdoa_bias_pairs(ctx(3, **{"bias.uwb_tdoa": True}))[0] == ["A1-A2", "A1-A3", "A1-A4"]
     assert tdoa_bias_pairs(ctx(2, **{"bias.uwb_tdoa": False})) == ([], "config")
+
+
+def test_error_state_backend_declines_pair_biases_by_name() -> None:
+    """The compiled ESKF has no pair-bias states (docs/robust.md "Not done"): it names the
+    augmented motion, so run_filter takes the reference ESKF instead of a wrong kernel."""
+    from roboloc.filters.backends import eskf as eskf_backend
+    from roboloc.filters.eskf import ErrorStateEKF
+    from roboloc.models.inertial3d import Inertial3D
+
+    mot = RangeBiasMotion(Inertial3D(error_state=True), 1, 0.05)
+    base = Tdoa3D((0.0, 0.0, 2.0), (4.0, 1.0, 0.3), (0.0, 0.0, 0.0), Gaussian1D(0.1), 15, True)
+    model = StateSpaceModel(mot, {"uwb_tdoa/A-B": BiasedTdoa(base, 15, 16)}, frozenset({"imu"}))
+    prior = Gaussian(np.zeros(16), np.eye(16) * 0.01)
+    why = eskf_backend.supports(ErrorStateEKF(), model, prior)
+    assert why is not None and "RangeBiasMotion" in why
