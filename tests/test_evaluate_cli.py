@@ -289,7 +289,7 @@ def test_t_offset_shifts_the_estimate_clock_and_in_memory_estimate(sim):
     assert "error_split" not in fast.details
 
 
-def test_position_block_evaluation_equals_the_full_estimate(sim):
+def test_position_block_evaluation_equals_the_full_estimate(sim, monkeypatch):
     """evaluate_estimate on the folder cuts the covariance stacks to the position block
     before the bound; every metric and the Table-I split equal the evaluation of the full,
     uncut estimate (passed in as ``estimate=``), bit for bit."""
@@ -307,3 +307,9 @@ def test_position_block_evaluation_equals_the_full_estimate(sim):
     b = evaluate_estimate(est, log, estimate=full).to_json_dict()
     assert json.dumps(a, sort_keys=True, default=str) == json.dumps(b, sort_keys=True, default=str)
     assert "variance_reduction" in a["details"]["error_split"]
+    # the command's path (compare: trajectory + estimate) cuts too, with the same outcome
+    c = compare(est, log).to_json_dict()
+    monkeypatch.setattr(er, "_position_moments_only", lambda e: e)
+    c_full = compare(est, log).to_json_dict()
+    dump = json.dumps(c, sort_keys=True, default=str)
+    assert dump == json.dumps(c_full, sort_keys=True, default=str)

@@ -474,6 +474,9 @@ def compare(
     ref_path = Path(reference)
     notes: list[str] = []
     if est.kind == "estimate" and ref_path.is_dir() and (ref_path / "meta.toml").is_file():
+        # only the position block of the covariance stacks is read from here on: drop the
+        # rest before the bound allocates its own (see _position_moments_only)
+        est = replace(est, estimate=_position_moments_only(est.estimate))
         ev = evaluate_estimate(
             estimate,
             reference,
