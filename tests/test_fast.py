@@ -299,7 +299,7 @@ def test_fused_pf_rejects_non_gaussian_noise() -> None:
 def test_grid_ranges_update_equals_sequential_grid_updates() -> None:
     grid = Grid.regular((0.0, 0.0), (8.692, 5.866), 0.1)
     sensors = [UwbRange(a, tag_height=0.3, noise=Gaussian1D(0.15, 0.05)) for a in ANCHORS]
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)  # the plain recursion the fused update computes
     prior = GridBelief.from_gaussian(grid, Gaussian(np.array([4.0, 3.0]), 0.5 * np.eye(2)))
     pred, _ = filt.predict(prior, RandomWalk(2, 0.3), None, DT)
     z = np.array([s.h(np.array([4.3, 2.8]))[0] for s in sensors]) + 0.05

@@ -8,8 +8,9 @@ minus one, where an innovation covariance was not positive definite).
 
 Random numbers for the particle kernels come from xoshiro256++ streams, one per *chunk* of
 particles (a fixed partition of the particle index range, independent of the number of
-threads), seeded by the public wrapper from a :class:`numpy.random.SeedSequence`. Normal
-deviates are drawn by the 128-layer ziggurat (one 64-bit word for 99 % of the draws).
+threads), seeded by the public wrapper from a :class:`numpy.random.SeedSequence`. The
+generator, the ziggurat normals and the resampler are the compiled backends' one set
+(:mod:`roboloc.filters.backends._random`); none is repeated here.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-# the shared building blocks of the compiled backends (one Cholesky, one solve for all kernels)
+# the shared building blocks of the compiled backends (one Cholesky, one solve, one RNG)
+from roboloc.filters.backends._random import normal as _normal
 from roboloc.models._blocks import cho_solve_vec as _cho_solve_vec
 from roboloc.models._blocks import chol as _chol_inplace
 
@@ -665,107 +667,6 @@ def _ukf_ranges(
 
 
 # --------------------------------------------------------------------------------------------
-# random numbers: xoshiro256++ per chunk, Box-Muller normals
-# --------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, inline="always")
-def _rotl(x, k):
-    return (x << np.uint64(k)) | (x >> np.uint64(64 - k))
-
-
-@njit(cache=True, inline="always")
-def _next_u64(s, c):
-    """Advance stream ``c`` of the state array s (C, 4) and return 64 random bits."""
-    s0 = s[c, 0]
-    s1 = s[c, 1]
-    s2 = s[c, 2]
-    s3 = s[c, 3]
-    result = _rotl(s0 + s3, 23) + s0
-    t = s1 << np.uint64(17)
-    s2 ^= s0
-    s3 ^= s1
-    s1 ^= s2
-    s0 ^= s3
-    s2 ^= t
-    s3 = _rotl(s3, 45)
-    s[c, 0] = s0
-    s[c, 1] = s1
-    s[c, 2] = s2
-    s[c, 3] = s3
-    return result
-
-
-@njit(cache=True, inline="always")
-def _uniform(s, c):
-    """U[0, 1) with 53 random bits."""
-    return float(np.int64(_next_u64(s, c) >> np.uint64(11))) * (1.0 / 9007199254740992.0)
-
-
-def zig_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Tables of the 128-layer ziggurat for N(0, 1) (Marsaglia & Tsang 2000, Doornik's ZIGNOR).
-
-    Returns ``x (129,)`` (layer edges, x[1] = R = 3.4426..., x[128] = 0) and
-    ``ratio (128,)`` = x[i + 1] / x[i].
-    """
-    C = 128
-    R = 3.442619855899
-    V = 9.91256303526217e-3
-    x = np.zeros(C + 1)
-    f = math.exp(-0.5 * R * R)
-    x[0] = V / f
-    x[1] = R
-    for i in range(2, C):
-        x[i] = math.sqrt(-2.0 * math.log(V / x[i - 1] + f))
-        f = math.exp(-0.5 * x[i] * x[i])
-    x[C] = 0.0
-    return x, x[1:] / x[:-1]
-
-
-@njit(cache=True, inline="always")
-def _normal(s, c, zx, zr):
-    """One N(0, 1) deviate from stream c by the ziggurat (97 % of draws: one 64-bit word).
-
-    Written as a single loop with a tail flag: nested loops or a call to an out-of-line
-    slow path made numba's generated code about 6x slower.
-    """
-    tail = False
-    neg = False
-    while True:
-        if tail:
-            # tail beyond R (Marsaglia's method)
-            R = zx[1]
-            xt = math.log(1.0 - _uniform(s, c)) / R
-            yt = math.log(1.0 - _uniform(s, c))
-            if -2.0 * yt >= xt * xt:
-                return xt - R if neg else R - xt
-            continue
-        r = _next_u64(s, c)
-        i = np.int64(r & np.uint64(127))
-        u = 2.0 * (float(np.int64(r >> np.uint64(11))) * (1.0 / 9007199254740992.0)) - 1.0
-        if abs(u) < zr[i]:
-            return u * zx[i]
-        if i == 0:
-            tail = True
-            neg = u < 0.0
-            continue
-        xx = u * zx[i]
-        f0 = math.exp(-0.5 * (zx[i] * zx[i] - xx * xx))
-        f1 = math.exp(-0.5 * (zx[i + 1] * zx[i + 1] - xx * xx))
-        if f1 + _uniform(s, c) * (f0 - f1) < 1.0:
-            return xx
-
-
-@njit(cache=True)
-def random_normal(state, n, zx, zr):
-    """n standard normals from stream 0 (test hook for the generator)."""
-    out = np.empty(n)
-    for i in range(n):
-        out[i] = _normal(state, 0, zx, zr)
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # bootstrap particle filter: unicycle + UWB ranges
 # particles are stored as (x, y, cos yaw, sin yaw): the heading is rotated, never wrapped
 # --------------------------------------------------------------------------------------------
@@ -946,38 +847,6 @@ def pf_step(
         cstat[c, 4] = sy
         cstat[c, 5] = sc
         cstat[c, 6] = ss
-
-
-@njit(cache=True, parallel=True)
-def pf_systematic(x, lw, xout, u0, gmax, offsets, bounds, N):
-    """Systematic resampling of x (weights exp(lw - gmax)) into xout.
-
-    The comb points are (j + u0) W / N, j = 0 .. N - 1, W = offsets[C] the total weight.
-    Chunk c owns the points in its cumulative-weight interval [offsets[c], offsets[c + 1])
-    (offsets: exclusive prefix sums of the chunk weights, in chunk order) and writes them in
-    order, so the result equals serial systematic resampling up to the rounding of the chunk
-    offsets and does not depend on the number of threads.
-    """
-    C = bounds.shape[0] - 1
-    step = offsets[C] / N
-    nc = x.shape[1]
-    for c in prange(C):
-        j_lo = int(math.ceil(offsets[c] / step - u0))  # noqa: RUF046
-        j_hi = N if c == C - 1 else int(math.ceil(offsets[c + 1] / step - u0))  # noqa: RUF046
-        j_lo = min(max(j_lo, 0), N)
-        j_hi = min(max(j_hi, 0), N)
-        if j_hi <= j_lo:
-            continue
-        i = bounds[c]
-        end = bounds[c + 1]
-        cum = offsets[c] + math.exp(lw[i] - gmax)
-        for j in range(j_lo, j_hi):
-            target = (j + u0) * step
-            while cum <= target and i < end - 1:
-                i += 1
-                cum += math.exp(lw[i] - gmax)
-            for r in range(nc):
-                xout[j, r] = x[i, r]
 
 
 # --------------------------------------------------------------------------------------------

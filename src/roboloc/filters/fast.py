@@ -16,7 +16,8 @@ common, fixed-structure problem into one compiled kernel and reproduce the refer
   as the reference EKF / UKF do for an epoch of range measurements.
 - :class:`BootstrapUnicycleUwb`: a multi-threaded bootstrap particle filter (eq. 46, 50, 51)
   for the :class:`~roboloc.models.motion.Unicycle` with Gaussian UWB ranges, systematic
-  resampling when the ESS drops below a threshold.
+  resampling when the ESS drops below a threshold (random streams, normals and resampler are
+  the compiled backends' one set, :mod:`roboloc.filters.backends._random`).
 - :func:`grid_ranges_update` / :func:`grid_ranges_step`: the grid filter's update (eq. 39) for
   Gaussian range measurements fused into one pass over the cells.
 
@@ -69,7 +70,9 @@ _ZIG: tuple[Array, Array] | None = None
 def _zig() -> tuple[Array, Array]:
     global _ZIG
     if _ZIG is None:
-        _ZIG = _k().zig_tables()
+        from roboloc.filters.backends import _random
+
+        _ZIG = _random.zig_tables()
     return _ZIG
 
 
@@ -708,7 +711,17 @@ class BootstrapUnicycleUwb:
         xb = np.empty((N, 4))
         lw = np.zeros(N)
         cstat = np.empty((C, 7))
-        offsets = np.empty(C + 1)
+        from roboloc.filters.backends import _random  # numba: imported on first use
+
+        # resampling: the shared resampler of the compiled backends (backends._random) over
+        # its own fixed blocks; its comb offset comes from this run's resampling stream
+        rb = _random.block_bounds(N)
+        nrb = rb.shape[0] - 1
+        rstate = np.zeros((nrb + 1, 8), dtype=np.uint64)
+        rstate[nrb, :4] = state[C, :4]
+        anc = np.empty(N, dtype=np.int64)
+        cw = np.empty(N)
+        off = np.empty(nrb + 1)
         uniform = False
         if isinstance(prior, ParticleSet):
             if prior.x.shape != (N, 3):
@@ -795,10 +808,7 @@ class BootstrapUnicycleUwb:
             lognorm = gmax + math.log(s1)
             uniform = False
             if thr >= 1.0 or ess[t] < thr * N:
-                offsets[0] = 0.0
-                np.cumsum(scale * cstat[:, 1], out=offsets[1:])
-                u0 = k._uniform(state, C)
-                k.pf_systematic(x, lw, xo, u0, gmax, offsets, bounds, N)
+                _random.resample(0, x, lw, gmax, xo, anc, rstate, zx, rb, cw, off)
                 x, xo = xo, x
                 lognorm = math.log(N)
                 uniform = True
