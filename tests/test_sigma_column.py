@@ -590,3 +590,137 @@ def test_sigma_column_lowers_the_ekf_error_and_keeps_nees_in_bounds() -> None:
     v = np.concatenate(vals)
     lo, hi = chi2_bounds(2, v.size, 0.99)
     assert lo <= v.mean() <= hi, (v.mean(), lo, hi)
+
+
+# --------------------------------------------------------------------------------------------
+# every compiled backend equals the reference loop with the sigma column
+
+
+def _with_sigmas(stream: Stream, model: StateSpaceModel, seed: int) -> Stream:
+    """``stream`` with a sigma on 4 of 5 scalar-sensor rows (0.3 .. 3 times the configured
+    sd, log-uniform), none on other rows."""
+    rng = np.random.default_rng(seed)
+    names = np.asarray(stream.names, dtype=object)[stream.codes]
+    sd = np.full(len(stream), np.nan)
+    for i, nm in enumerate(names):
+        s = model.sensors.get(nm)
+        if s is not None and int(s.dim) == 1 and i % 5:
+            sd[i] = math.sqrt(float(s.R(None)[0, 0])) * math.exp(rng.uniform(-1.2, 1.1))
+    return Stream.from_arrays(
+        stream.times,
+        stream.codes,
+        stream.values,
+        names=stream.names,
+        width=stream.widths,
+        sigmas=sd,
+    )
+
+
+def _both(filt: Any, model: Any, prior: Any, stream: Stream, **kw: Any) -> tuple[Any, Any]:
+    from roboloc.filters import run_filter
+
+    ref = run_filter(filt, model, prior, stream, backend="reference", **kw)
+    fast = run_filter(filt, model, prior, stream, backend="compiled", **kw)
+    return ref, fast
+
+
+def _assert_close(ref: Any, fast: Any, atol: float = 1e-9) -> None:
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=atol)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=atol)
+    for nm in ref.traces:
+        np.testing.assert_allclose(fast.traces[nm].S, ref.traces[nm].S, rtol=0, atol=atol)
+        np.testing.assert_array_equal(fast.traces[nm].accepted, ref.traces[nm].accepted)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf", "kf"])
+def test_gaussian_backend_equals_reference_with_sigmas(kind: str) -> None:
+    from roboloc.filters import ExtendedKalmanFilter, KalmanFilter, UnscentedKalmanFilter
+    from roboloc.models.sensors import Barometer
+
+    if kind == "kf":
+        rng = np.random.default_rng(5)
+        T = 120
+        t = np.arange(T) * 0.1
+        z = 1.0 + 0.1 * t + 0.1 * rng.standard_normal(T)
+        model = StateSpaceModel(
+            ConstantVelocity(3, 0.02), {"baro": Barometer(6, 2, Gaussian1D(0.1, bias=0.01))}
+        )
+        stream = _with_sigmas(Stream.from_arrays(t, ["baro"] * T, z), model, 1)
+        prior: Any = Gaussian(np.zeros(6), np.eye(6))
+        filt: Any = KalmanFilter()
+        gate = None
+    else:
+        s, pos, _ = _range_stream(3, 120)
+        model = _range_model(0.2)
+        stream = _with_sigmas(s, model, 2)
+        prior = _prior(pos[0])
+        filt = ExtendedKalmanFilter() if kind == "ekf" else UnscentedKalmanFilter()
+        gate = {"r/A2": 0.99}
+    ref, fast = _both(filt, model, prior, stream, gate_prob=gate)
+    assert fast.backend == "gaussian", fast.backend_reason
+    _assert_close(ref, fast)
+
+
+def test_eskf_backend_equals_reference_with_sigmas() -> None:
+    from roboloc.filters.eskf import ErrorStateEKF
+    from test_backend_eskf import GATES, _flight
+    from test_backend_eskf import _model as eskf_model
+
+    model = eskf_model(True)
+    prior, stream, u0 = _flight(model, 0.4, (0.02, -0.03, 0.4), 1)
+    stream = _with_sigmas(stream, model, 3)
+    assert stream.has_sigmas
+    ref, fast = _both(ErrorStateEKF(), model, prior, stream, u0=u0, on_nan="skip", gate_prob=GATES)
+    assert fast.backend == "eskf", fast.backend_reason
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=1e-9, atol=1e-9)
+    assert fast.n_gated == ref.n_gated
+
+
+def test_grid_backend_equals_reference_with_sigmas() -> None:
+    from roboloc.filters import Grid, GridFilter
+    from roboloc.models.motion import RandomWalk
+
+    s, pos, _ = _range_stream(4, 40)
+    nz = {"r/A1": Gaussian1D(0.2, 0.02), "r/A2": StudentT(0.15, 5.0), "r/A3": Gaussian1D(0.2)}
+    model = StateSpaceModel(
+        RandomWalk(2, 0.05),
+        {
+            n: UwbRange(ANCHORS[n[2:]], tag_height=TAG, noise=nz.get(n, Gaussian1D(0.3)))
+            for n in (f"r/{a}" for a in ANCHORS)
+        },
+    )
+    stream = _with_sigmas(s, model, 4)
+    filt = GridFilter(Grid.regular((0.0, 0.0), (8.0, 6.0), 0.1))
+    ref, fast = _both(filt, model, Gaussian(pos[0], 0.1 * np.eye(2)), stream)
+    assert fast.backend == "grid", fast.backend_reason
+    _assert_close(ref, fast)
+
+
+def test_particle_backend_agrees_with_reference_with_sigmas() -> None:
+    """Statistical: the compiled and reference particle filters draw different random
+    numbers, so they agree only to Monte Carlo error. The test statistic is the posterior
+    spread, which the sigma column changes several-fold here (half the rows 0.05 m against a
+    configured 0.36 m): the time-averaged posterior variance of the two paths agrees within
+    25 % (Monte Carlo error of 4000 particles averaged over 100 epochs: a few %), and both
+    differ from the run without the column by more than a factor 2; the means differ by less
+    than half the posterior sd (Monte Carlo error ~ sd / sqrt(ESS))."""
+    from roboloc.filters import ParticleFilter, run_filter
+
+    s, pos, _ = _range_stream(6, 100)
+    model = _range_model(math.sqrt((0.05**2 + 0.5**2) / 2.0), q=0.05)
+    prior = _prior(pos[0])
+    pf = ParticleFilter(n_particles=4000)
+    ref, fast = _both(pf, model, prior, s, rng=11)
+    assert fast.backend == "particle", fast.backend_reason
+    plain_s = Stream.from_arrays(s.times, s.codes, s.values, names=s.names)
+    plain = run_filter(pf, model, prior, plain_s, backend="compiled", rng=11)
+
+    def spread(r: Any) -> float:
+        return float(np.mean(np.trace(r.cov[10:, :2, :2], axis1=1, axis2=2)))
+
+    v_ref, v_fast, v_plain = spread(ref), spread(fast), spread(plain)
+    assert 0.8 < v_fast / v_ref < 1.25, (v_fast, v_ref)
+    assert v_plain > 2.0 * max(v_fast, v_ref), (v_plain, v_fast, v_ref)
+    d = np.sqrt(np.mean(np.sum((fast.mean[10:, :2] - ref.mean[10:, :2]) ** 2, axis=1)))
+    assert d < 0.5 * math.sqrt(v_ref), (d, v_ref)
