@@ -17,7 +17,7 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, NumericalError
 from roboloc.filters.backends import grid as backend
-from roboloc.filters.grid import Grid, GridBelief, GridFilter
+from roboloc.filters.grid import Grid, GridBelief, GridFilter, RangeBias
 from roboloc.filters.run import run_filter
 from roboloc.models.base import FunctionSensor, LinearMotion
 from roboloc.models.motion import ConstantVelocity, RandomWalk
@@ -88,6 +88,12 @@ def _scenario_1d():
     return GridFilter(Grid.regular(-3.0, 4.0, 0.01)), model, Gaussian([0.0], [[1.0]]), stream, {}
 
 
+def _scenario_3d_biased():
+    """The 3-D scenario with the online range / TDOA biases forced on (off by default in 3-D)."""
+    filt, model, prior, stream, gp = _scenario_3d()
+    return GridFilter(filt.grid, range_bias=RangeBias(max_dims=3)), model, prior, stream, gp
+
+
 def _scenario_2d_plain():
     """As 2d_controls with the online range biases off (the plain recursion eq. 38-39)."""
     filt, model, prior, stream, gp = _scenario_2d_controls()
@@ -96,6 +102,7 @@ def _scenario_2d_plain():
 
 SCENARIOS = {
     "3d": _scenario_3d,
+    "3d_biased": _scenario_3d_biased,
     "2d_controls": _scenario_2d_controls,
     "2d_plain": _scenario_2d_plain,
     "1d": _scenario_1d,

@@ -133,3 +133,14 @@ def test_a_biased_anchor_is_found_and_the_position_improves() -> None:
     for nm in ("a0", "a2", "a3"):
         m0, _ = b.range_bias[range_bias_key(sensors[nm])]
         assert abs(m0) < 0.05
+
+
+def test_no_biases_on_a_3d_grid_by_default() -> None:
+    g3 = Grid.regular([0.0, 0.0, 0.0], [2.0, 2.0, 2.0], 0.2)
+    assert GridFilter(g3).bias_model is None
+    assert GridFilter(g3, range_bias=RangeBias(max_dims=3)).bias_model is not None
+    assert GridFilter(GRID).bias_model == RangeBias()
+    prior = Gaussian([1.0, 1.0, 1.0], np.eye(3) * 0.1)
+    np.testing.assert_array_equal(
+        GridFilter(g3).initialize(prior).p, GridBelief.from_gaussian(g3, prior).p
+    )

@@ -629,7 +629,11 @@ class RangeBias:
     create. With static biases this costs little; with a bias random walk the biases can
     absorb a drifting position error, which then nothing corrects (measured on the
     ``corridor`` example, 8 anchors along a 30 m corridor: RMSE 0.23 m with ``walk = 0`` and
-    0.01, 0.63 m with 0.02, 1.45 m with 0.05), so ``walk`` defaults to 0.
+    0.01, 0.63 m with 0.02, 1.45 m with 0.05), so ``walk`` defaults to 0. In 3-D, with the
+    anchors above the tag, a bias common to all anchors is confounded with the height, and
+    the factorised biases took the height and the floor with them (``two_floor`` 3-D, 10
+    seeds: NEES in bounds 0.59 -> 0.09, 3 to 3.4 m off on 4 seeds), so by default
+    (``max_dims = 2``) a 3-D grid estimates no biases.
 
     A bias starts at ``N(0, sigma0^2)`` at the anchor's first accepted range (relative to the
     sensor's known ``noise.bias``); a gated range changes nothing. UWB ranges
@@ -647,11 +651,15 @@ class RangeBias:
         Random-walk intensity (m/sqrt(s)), >= 0. Default 0 (static biases; see above).
     widen_prior : bool
         Widen a Gaussian prior by ``sigma0^2`` per axis (default True).
+    max_dims : int
+        Biases are estimated on grids of at most this many axes (default 2: off in 3-D, see
+        above).
     """
 
     sigma0: float = 0.3
     walk: float = 0.0
     widen_prior: bool = True
+    max_dims: int = 2
 
     def __post_init__(self) -> None:
         s0, w = float(self.sigma0), float(self.walk)
@@ -662,6 +670,9 @@ class RangeBias:
         object.__setattr__(self, "sigma0", s0)
         object.__setattr__(self, "walk", w)
         object.__setattr__(self, "widen_prior", bool(self.widen_prior))
+        if int(self.max_dims) < 1:
+            raise ConfigError(f"range_bias.max_dims: expected >= 1, got {self.max_dims!r}")
+        object.__setattr__(self, "max_dims", int(self.max_dims))
 
 
 def range_bias_key(sensor: Any) -> tuple[Any, ...] | None:
@@ -703,9 +714,9 @@ class GridFilter(BayesFilter):
         :class:`~roboloc.errors.ConfigError` stating the estimate. Default 4 GiB.
     range_bias : RangeBias or None
         Online per-anchor range biases, marginalised (see :class:`RangeBias`); on by default
-        (an uncalibrated UWB anchor in NLOS is biased by decimetres, which a position-only
-        grid otherwise turns into a position error it is confident about). None: off, the
-        plain recursion eq. 38-39.
+        for 1-D and 2-D grids (an uncalibrated UWB anchor in NLOS is biased by decimetres,
+        which a position-only grid otherwise turns into a position error it is confident
+        about). None: off, the plain recursion eq. 38-39.
 
     Notes
     -----
@@ -756,6 +767,13 @@ class GridFilter(BayesFilter):
         object.__setattr__(self, "_kernels", {})
         object.__setattr__(self, "_centres", {})
 
+    @property
+    def bias_model(self) -> RangeBias | None:
+        """:attr:`range_bias` where it applies (a grid of at most ``range_bias.max_dims``
+        axes), else None."""
+        rb = self.range_bias
+        return rb if rb is not None and self.grid.ndim <= rb.max_dims else None
+
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator | None = None) -> GridBelief:
         """The belief on the grid from a Gaussian (its density at the cells) or a GridBelief.
@@ -779,7 +797,7 @@ class GridFilter(BayesFilter):
                 )
             return prior
         if isinstance(prior, Gaussian):
-            rb = self.range_bias
+            rb = self.bias_model
             if rb is not None and rb.widen_prior:
                 widened = prior.cov + rb.sigma0**2 * np.eye(prior.dim)
                 # the widening itself may put a few % of the mass beyond a 1 m margin
@@ -899,9 +917,10 @@ class GridFilter(BayesFilter):
     ) -> dict[tuple[Any, ...], tuple[float, float]]:
         """The range biases after ``dt`` s of random walk (:class:`RangeBias`)."""
         bias = belief.__dict__.get("_bias")
-        if not bias or self.range_bias is None:
+        rb = self.bias_model
+        if not bias or rb is None:
             return {}
-        q = self.range_bias.walk * self.range_bias.walk * float(dt)
+        q = rb.walk * rb.walk * float(dt)
         return {k: (mu, P + q) for k, (mu, P) in bias.items()}
 
     def update(
@@ -946,13 +965,14 @@ class GridFilter(BayesFilter):
             sensor's logpdf is NaN or +inf on a cell of the support box.
         """
         self._check_belief(belief)
-        key = range_bias_key(sensor) if self.range_bias is not None else None
+        rb = self.bias_model
+        key = range_bias_key(sensor) if rb is not None else None
         bias = belief.__dict__.get("_bias", {})
         if key is None:
             post, info, _ = self._update(belief, sensor, z, gate)
             return (post._with_bias(bias) if post is not belief else post), info
-        assert self.range_bias is not None
-        mu, P = bias.get(key, (0.0, self.range_bias.sigma0**2))
+        assert rb is not None
+        mu, P = bias.get(key, (0.0, rb.sigma0**2))
         sig2 = float(sensor.noise.sigma) ** 2
         eff = dataclasses.replace(
             sensor, noise=Gaussian1D(math.sqrt(sig2 + P), float(sensor.noise.bias) + mu)

@@ -851,7 +851,7 @@ def run(
     b_mu = np.zeros(nb)
     b_P = np.zeros(nb)
     b_seen = np.zeros(nb, dtype=np.int64)
-    rb = filt.range_bias
+    rb = filt.bias_model
     b_var0 = float(rb.sigma0) ** 2 if rb is not None else 0.0
     b_q = float(rb.walk) ** 2 if rb is not None else 0.0
 
@@ -990,10 +990,10 @@ def run(
 def _bias_slots(
     filt: GridFilter, model: Any, names: tuple[str, ...]
 ) -> tuple[NDArray[np.int64], list[tuple[Any, ...]]]:
-    """Bias slot of each sensor (-1: none) under ``filt.range_bias``, and the slots' keys."""
+    """Bias slot of each sensor (-1: none) under ``filt.bias_model``, and the slots' keys."""
     slot = np.full(len(names), -1, dtype=np.int64)
     keys: list[tuple[Any, ...]] = []
-    if filt.range_bias is None:
+    if filt.bias_model is None:
         return slot, keys
     for i, nm in enumerate(names):
         key = range_bias_key(model.sensors[nm])
