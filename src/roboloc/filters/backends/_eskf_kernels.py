@@ -14,11 +14,9 @@ attitude injection ``R <- R Exp(dtheta)`` and the reset ``P <- G P G^T`` with
 branches (small-angle series, the quaternion route of ``Log`` near a half turn).
 
 It runs a block of epochs ``[k_lo, k_hi)`` per call, the filter state carried in the caller's
-arrays ``state = (m, P, u (6,), tp (1,): time of the last epoch done, ustate (2,): a control
-is held, its length)``, so consecutive blocks equal one call bit for bit; ``sensors = (kind,
-params, dim, R, gate)``, ``data = (t, upd_ptr, upd_sensor, upd_z, upd_rscale, ctrl_row,
-ctrl_u, ctrl_dim)`` and ``outs`` as those of the kernels of
-:mod:`roboloc.filters.backends._gaussian_kernels`. Each update goes
+arrays ``m``, ``P``, ``u`` (6,), ``tp`` (1,) (time of the last epoch done) and ``ustate``
+(2,) = (a control is held, its length), so consecutive blocks equal one call bit for bit
+(as the kernels of :mod:`roboloc.filters.backends._gaussian_kernels`); each update goes
 through the one :func:`~roboloc.filters.backends._gaussian_update.kalman_update` (Joseph form,
 noise scaled by ``upd_rscale``).
 
@@ -361,14 +359,46 @@ def _f_pattern(n):
 
 
 @njit(cache=True, nogil=True)
-def run_eskf(mp, bias, sensors, data, k_lo, k_hi, state, outs):
+def run_eskf(
+    mp,
+    bias,
+    skind,
+    sp,
+    sdim,
+    sR,
+    gate,
+    t,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    upd_rscale,
+    ctrl_row,
+    ctrl_u,
+    ctrl_dim,
+    k_lo,
+    k_hi,
+    m,
+    P,
+    u,
+    tp,
+    ustate,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    cross,
+    innov,
+    S_out,
+    nis_out,
+    ll_out,
+    acc_out,
+    jit_out,
+    rep_out,
+    status,
+    fail_S,
+):
     """ErrorStateEKF over epochs [k_lo, k_hi); state and outputs in place (module
     docstring)."""
-    skind, sp, sdim, sR, gate = sensors
-    t, upd_ptr, upd_sensor, upd_z, upd_rscale, ctrl_row, ctrl_u, ctrl_dim = data
-    m, P, u, tp, ustate = state
-    mean, cov, mean_p, cov_p, cross, innov, S_out, nis_out, ll_out, acc_out = outs[:10]
-    jit_out, rep_out, status, fail_S = outs[10:]
     n = m.shape[0]
     have_u = ustate[0] != 0
     u_len = ustate[1]

@@ -9,13 +9,6 @@ P' = P - K S K^T, as :mod:`roboloc.filters.ukf`). Both read the models through t
 blocks of :mod:`roboloc.models._blocks` and update through the one
 :func:`~roboloc.filters.backends._gaussian_update.kalman_update`.
 
-Arguments come in tuples: ``motion = (kind, params, nu, angle indices)``, ``sensors = (kind
-(S,), params (S, P), dim (S,), R (S, mm, mm), R^-1 (S, mm, mm), Student-t dof (S,), Student-t
-sweeps (S,), NIS gate (S,))``, ``data = (t, upd_ptr, upd_sensor, upd_z, upd_rscale, ctrl_row,
-ctrl_u)`` (the schedule), ``state = (m, P, u, tp)`` and ``outs`` (the arrays of
-:class:`~roboloc.filters.backends.gaussian._Buffers`, in its order); the UKF also takes
-``weights = (Wm, Wc, c)``.
-
 The filter state between blocks lives in the caller's arrays: ``m`` (n,), ``P`` (n, n), the
 held control ``u`` (max(nu, 1),) and ``tp`` (1,) = the time of the last epoch done (the
 prior's time before the first block); the kernels update them in place, so consecutive calls
@@ -76,15 +69,50 @@ def _close_epoch(k, updated, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov
 
 
 @njit(cache=True, nogil=True)
-def run_linearized(is_kf, motion, sensors, data, k_lo, k_hi, state, outs):
+def run_linearized(
+    is_kf,
+    mkind,
+    mp,
+    nu,
+    angle,
+    skind,
+    sp,
+    sdim,
+    sR,
+    sRinv,
+    rob_dof,
+    rob_it,
+    gate,
+    t,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    upd_rscale,
+    ctrl_row,
+    ctrl_u,
+    k_lo,
+    k_hi,
+    m,
+    P,
+    u,
+    tp,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    cross,
+    innov,
+    S_out,
+    nis_out,
+    ll_out,
+    acc_out,
+    jit_out,
+    rep_out,
+    status,
+    fail_S,
+):
     """KF (``is_kf``) or EKF over epochs [k_lo, k_hi); state and outputs in place (module
     docstring)."""
-    mkind, mp, nu, angle = motion
-    skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate = sensors
-    t, upd_ptr, upd_sensor, upd_z, upd_rscale, ctrl_row, ctrl_u = data
-    m, P, u, tp = state
-    mean, cov, mean_p, cov_p, cross, innov, S_out, nis_out, ll_out, acc_out = outs[:10]
-    jit_out, rep_out, status, fail_S = outs[10:]
     n = m.shape[0]
     mm = upd_z.shape[1]
     keep_pred = mean_p.shape[0] > 0  # a (0, n) / (0, n, n) stack: not kept
@@ -182,15 +210,51 @@ def _sigma_points(m, P, c, X, A, L, n):
 
 
 @njit(cache=True, nogil=True)
-def run_unscented(motion, sensors, data, k_lo, k_hi, state, weights, outs):
+def run_unscented(
+    mkind,
+    mp,
+    nu,
+    angle,
+    skind,
+    sp,
+    sdim,
+    sR,
+    sRinv,
+    rob_dof,
+    rob_it,
+    gate,
+    t,
+    upd_ptr,
+    upd_sensor,
+    upd_z,
+    upd_rscale,
+    ctrl_row,
+    ctrl_u,
+    k_lo,
+    k_hi,
+    m,
+    P,
+    u,
+    tp,
+    Wm,
+    Wc,
+    c,
+    mean,
+    cov,
+    mean_p,
+    cov_p,
+    cross,
+    innov,
+    S_out,
+    nis_out,
+    ll_out,
+    acc_out,
+    jit_out,
+    rep_out,
+    status,
+    fail_S,
+):
     """UKF over epochs [k_lo, k_hi); state and outputs in place (module docstring)."""
-    mkind, mp, nu, angle = motion
-    skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate = sensors
-    t, upd_ptr, upd_sensor, upd_z, upd_rscale, ctrl_row, ctrl_u = data
-    m, P, u, tp = state
-    mean, cov, mean_p, cov_p, cross, innov, S_out, nis_out, ll_out, acc_out = outs[:10]
-    jit_out, rep_out, status, fail_S = outs[10:]
-    Wm, Wc, c = weights
     n = m.shape[0]
     mm = upd_z.shape[1]
     keep_pred = mean_p.shape[0] > 0  # a (0, n) / (0, n, n) stack: not kept

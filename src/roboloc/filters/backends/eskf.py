@@ -225,24 +225,17 @@ def run(
     buf = _Buffers.allocate(sched, n, mm)
     m, P, rep0 = initial_state(prior)
     tp = np.array([float(t0)])
-    sensors = (skind, sp, sdim, sR, gate)
-    data = (
-        sched.t,
-        sched.upd_ptr,
-        sched.upd_sensor,
-        np.ascontiguousarray(sched.upd_z),
-        update_rscale(sched),
-        sched.ctrl_row,
-        ctrl_u,
-        ctrl_dim,
-    )
-    state = (m, P, u, tp, ustate)
+    upd_z = np.ascontiguousarray(sched.upd_z)
+    rscale = update_rscale(sched)
     outs = buf.arrays()
-    bias = bool(motion.bias)
     start = time.perf_counter()
 
     def step(k_lo: int, k_hi: int) -> None:
-        ek.run_eskf(mp, bias, sensors, data, k_lo, k_hi, state, outs)
+        ek.run_eskf(
+            mp, bool(motion.bias), skind, sp, sdim, sR, gate, sched.t, sched.upd_ptr,
+            sched.upd_sensor, upd_z, rscale, sched.ctrl_row, ctrl_u, ctrl_dim,
+            k_lo, k_hi, m, P, u, tp, ustate, *outs,
+        )  # fmt: skip
 
     run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
     code = int(buf.status[0])

@@ -356,18 +356,8 @@ def run(
     u = np.zeros(max(nu, 1))
     u[: u0_.shape[0]] = u0_
     tp = np.array([float(t0)])
-    motion = (int(ms.kind), mp, nu, angle)
+    data = (sched.t, sched.upd_ptr, sched.upd_sensor, sched.upd_z, update_rscale(sched))
     sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate)
-    data = (
-        sched.t,
-        sched.upd_ptr,
-        sched.upd_sensor,
-        sched.upd_z,
-        update_rscale(sched),
-        sched.ctrl_row,
-        ctrl_u,
-    )
-    state = (m, P, u, tp)
     outs = buf.arrays()
     start = time.perf_counter()
     if isinstance(filt, UnscentedKalmanFilter):
@@ -375,12 +365,18 @@ def run(
         w = (np.ascontiguousarray(Wm), np.ascontiguousarray(Wc), float(c))
 
         def step(k_lo: int, k_hi: int) -> None:
-            gk.run_unscented(motion, sensors, data, k_lo, k_hi, state, w, outs)
+            gk.run_unscented(
+                int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *w, *outs,
+            )  # fmt: skip
     else:
         is_kf = isinstance(filt, KalmanFilter)
 
         def step(k_lo: int, k_hi: int) -> None:
-            gk.run_linearized(is_kf, motion, sensors, data, k_lo, k_hi, state, outs)
+            gk.run_linearized(
+                is_kf, int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *outs,
+            )  # fmt: skip
 
     run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
     return finish(filt, sched, buf, sdim, rep0, start)
