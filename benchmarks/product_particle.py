@@ -108,14 +108,21 @@ def numpy_pf(p: dict[str, Any], T: int, N: int, seed: int) -> np.ndarray:
     return out
 
 
-def _best(fn: Any, repeat: int) -> tuple[float, Any]:
+def _best(fn: Any, repeat: int) -> tuple[float, Any, float]:
+    """(best wall s, result, process CPU s of that run: all threads, so under load the
+    CPU time shows the work and the wall time the share of the machine it got)."""
     best = math.inf
+    cpu = math.nan
     res = None
     for _ in range(repeat):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         res = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, res
+        w = time.perf_counter() - t0
+        if w < best:
+            best = w
+            cpu = time.process_time() - c0
+    return best, res, cpu
 
 
 def _rmse(mean: np.ndarray, pos: np.ndarray) -> float:
@@ -172,12 +179,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     for label, N in (("product_path", a.n), ("kernel", a.n_kernel)):
         filt = ParticleFilter(n_particles=N)
-        wall, res = _best(lambda f=filt: run_filter(f, model, prior, stream, rng=1), a.repeat)
+        load0 = os.getloadavg()[0]
+        wall, res, cpu = _best(lambda f=filt: run_filter(f, model, prior, stream, rng=1), a.repeat)
         assert res.backend == "particle", res.backend_reason
-        np_wall, np_mean = _best(lambda n=N: numpy_pf(p, T, n, 2), max(1, a.repeat - 1))
+        np_wall, np_mean, np_cpu = _best(lambda n=N: numpy_pf(p, T, n, 2), max(1, a.repeat - 1))
         row = {
             "N": N,
+            "load_avg_1min": load0,
             "wall_s": wall,
+            "cpu_s": cpu,
+            "numpy_cpu_s": np_cpu,
+            "roboloc_M_per_cpu_s": N * T / cpu / 1e6,
+            "numpy_M_per_cpu_s": N * T / np_cpu / 1e6,
             "kernel_s": res.runtime_s,
             "roboloc_M_per_s": N * T / wall / 1e6,
             "kernel_M_per_s": N * T / res.runtime_s / 1e6,
@@ -192,8 +205,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(
             f"{label:13s} N={N:>8d}: roboloc run_filter {row['roboloc_M_per_s']:6.2f} M/s "
             f"(kernel {row['kernel_M_per_s']:6.2f} M/s), numpy {row['numpy_M_per_s']:5.2f} M/s, "
-            f"ratio {row['ratio_vs_numpy']:5.2f}x; RMSE {row['rmse_roboloc_m']:.4f} m "
-            f"vs numpy {row['rmse_numpy_m']:.4f} m",
+            f"ratio {row['ratio_vs_numpy']:5.2f}x; per CPU-s {row['roboloc_M_per_cpu_s']:.2f} "
+            f"vs {row['numpy_M_per_cpu_s']:.2f} M; RMSE {row['rmse_roboloc_m']:.4f} m "
+            f"vs numpy {row['rmse_numpy_m']:.4f} m; load {load0:.1f}",
             flush=True,
         )
 
