@@ -26,9 +26,10 @@ residuals, so an anchor in NLOS does not pull the position by its bias.
 
 Both steps work on the belief's support box (the cells with non-zero probability), so the cost
 follows the cells the belief occupies, not the grid: the 3-D ``two_floor`` example at 0.1 m
-(835,200 cells) runs in about 4 s of CPU here, 2.3 s through the compiled backend
+(739,200 cells) localizes in 4.4 s of CPU through the compiled backend
 (:mod:`roboloc.filters.backends.grid`, which ``run_filter`` picks by default and which equals
-this reference to round-off), against about 480 s when every step touched every cell.
+this reference to round-off; the whole ``roboloc run`` 8.2 s of CPU, docs/grid.md), against
+about 480 s when every step touched every cell.
 """
 
 from __future__ import annotations
