@@ -583,8 +583,9 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     Started from 36 headings, the best kept; sd = max(the fit's standard error,
     :data:`_HEADING_SD_FLOOR`). The fixes only resolve the heading once the robot has moved
     between two of them, so a run whose first fixes are where it stands gets None (as do: no
-    IMU or position data, not at rest, fewer residuals than 6, a fit whose normalised
-    residual RMS exceeds 3, sd > 0.5 rad). No ground truth is used.
+    IMU or position data, not at rest, fewer residuals than 6, a fit whose robust residual
+    scale 1.4826 median|r| exceeds 3, sd > 0.5 rad). The standard error is multiplied by that
+    scale when it exceeds 1 (unmodelled NLOS ranges). No ground truth is used.
     """
     from scipy.optimize import least_squares
 
@@ -702,13 +703,14 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
             best = sol
     assert best is not None
     res = resid(best.x)
-    if float(np.sqrt(np.mean(res**2))) > 3.0:
+    scale = 1.4826 * float(np.median(np.abs(res)))  # robust residual scale (MAD)
+    if scale > 3.0:
         return None
     try:
         cov = np.linalg.inv(best.jac.T @ best.jac)
     except np.linalg.LinAlgError:
         return None
-    se = math.sqrt(max(float(cov[2, 2]), 0.0))
+    se = math.sqrt(max(float(cov[2, 2]), 0.0)) * max(1.0, scale)
     if not math.isfinite(se) or se > 0.5:
         return None
     h0 = math.atan2(math.sin(best.x[2]), math.cos(best.x[2]))
