@@ -237,10 +237,40 @@ def pcrlb(
     return out
 
 
+def _motion_spec(motion: Any) -> tuple[Any, bool] | None:
+    """The compiled form of ``motion`` and whether the recursion must take F and Q from the
+    model's own ``F`` / ``Q`` once per epoch interval (the linear path of :func:`_linear_steps`).
+
+    A :class:`~roboloc.models.augment.BiasWalkMotion` whose bias states have different walk
+    rates has no compiled form of its own (the compiled kinds carry one appended-state rate);
+    over a linear base it is still compiled here: its F and Q depend on dt only, so the
+    per-interval matrices come from its own ``F`` / ``Q`` (each state its rate) and the kernel
+    never evaluates the spec's motion blocks. None when there is no compiled form.
+    """
+    fn = getattr(motion, "compiled_spec", None)
+    ms = fn() if callable(fn) else None
+    if ms is not None:
+        return ms, False
+    from roboloc.models.augment import BiasWalkMotion
+
+    if not isinstance(motion, BiasWalkMotion) or getattr(motion, "is_linear", False) is not True:
+        return None
+    fb = getattr(motion.base, "compiled_spec", None)
+    base = fb() if callable(fb) else None
+    if base is None or not bool(base.is_linear):
+        return None
+    aug = base.augmented(motion.n_bias, motion.rates[0])
+    return None if aug is None else (aug, True)
+
+
 def _specs(model: Any) -> tuple[Any, dict[str, Any]] | None:
     """Compiled forms of the motion and of every sensor of ``model``, or None if one lacks it."""
     fn = getattr(model.motion, "compiled_spec", None)
     ms = fn() if callable(fn) else None
+    return _with_sensor_specs(model, ms)
+
+
+def _with_sensor_specs(model: Any, ms: Any) -> tuple[Any, dict[str, Any]] | None:
     if ms is None or int(ms.dim) != int(model.dim):
         return None
     out: dict[str, Any] = {}
@@ -251,6 +281,16 @@ def _specs(model: Any) -> tuple[Any, dict[str, Any]] | None:
             return None
         out[name] = sp
     return ms, out
+
+
+def _bound_specs(model: Any) -> tuple[tuple[Any, dict[str, Any]], bool] | None:
+    """:func:`_specs` for the PCRLB recursion, and whether F and Q must come from the model's
+    own ``F`` / ``Q`` per epoch interval (:func:`_motion_spec`)."""
+    got = _motion_spec(model.motion)
+    if got is None:
+        return None
+    specs = _with_sensor_specs(model, got[0])
+    return None if specs is None else (specs, got[1])
 
 
 _FORMS = {"auto": 0, "information": 1, "covariance": 2}
@@ -270,10 +310,11 @@ def _kernel() -> Any:
 
 
 def _linear_steps(
-    motion: Any, ms: Any, te: Array, t0: float, x0: Array, form: str
+    motion: Any, ms: Any, te: Array, t0: float, x0: Array, form: str, force: bool = False
 ) -> tuple[bool, NDArray[np.int64], Array, Array, Array, NDArray[np.bool_]]:
     """For a linear motion (F, Q depend on dt only): F, Q, Q^-1 and the form choice of
-    :func:`pcrlb` once per distinct epoch interval, from the model's own ``F`` and ``Q``."""
+    :func:`pcrlb` once per distinct epoch interval, from the model's own ``F`` and ``Q``.
+    ``force``: also for irregular epoch times (the spec cannot give F and Q itself)."""
     n = int(x0.shape[0])
     none = (
         False,
@@ -288,7 +329,9 @@ def _linear_steps(
     dts = np.diff(np.concatenate([[float(t0)], te]))
     udt, inv = np.unique(dts, return_inverse=True)
     n_dt = udt.shape[0]
-    if n_dt > max(64, te.shape[0] // 8):  # irregular times: computing per epoch is as cheap
+    if not force and n_dt > max(
+        64, te.shape[0] // 8
+    ):  # irregular times: computing per epoch is as cheap
         return none
     Fs, Qs, Qis = np.zeros((n_dt, n, n)), np.zeros((n_dt, n, n)), np.zeros((n_dt, n, n))
     infos = np.zeros(n_dt, dtype=np.bool_)
@@ -317,26 +360,43 @@ def _pcrlb_compiled(
     t0: float,
     u0: ArrayLike | None,
     form: str,
+    *,
+    force_linear: bool = False,
+    extra_sensors: Sequence[Any] = (),
+    upd_sensor: NDArray[np.int64] | None = None,
 ) -> Array | None:
-    """The recursion of :func:`pcrlb` over ``sched`` in one compiled loop (None: unavailable)."""
+    """The recursion of :func:`pcrlb` over ``sched`` in one compiled loop (None: unavailable).
+
+    ``force_linear``: F and Q come from the model's own ``F`` / ``Q`` per epoch interval (the
+    motion spec's blocks are not used; :func:`_bound_specs`), None when the motion is not
+    linear. ``extra_sensors`` (compiled specs) are sensor slots after the schedule's
+    ``sensor_names``, and ``upd_sensor`` (U,) replaces the schedule's slot of each update
+    (e.g. an NLOS update with its own noise).
+    """
     kernel = _kernel()
     if kernel is None:  # pragma: no cover
         return None
     ms, sspecs = specs
     names = sched.sensor_names
-    S = max(len(names), 1)
-    mm = max([int(sspecs[nm].dim) for nm in names] + [1])
-    plen = max([int(sspecs[nm].params.shape[0]) for nm in names] + [1])
+    slots = [sspecs[nm] for nm in names] + list(extra_sensors)
+    S = max(len(slots), 1)
+    mm = max([int(sp.dim) for sp in slots] + [1])
+    plen = max([int(sp.params.shape[0]) for sp in slots] + [1])
     skind = np.zeros(S, dtype=np.int64)
     sp = np.zeros((S, plen))
     sdim = np.ones(S, dtype=np.int64)
     Rinv = np.zeros((S, mm, mm))
-    for i, nm in enumerate(names):
-        spec = sspecs[nm]
+    for i, spec in enumerate(slots):
         skind[i] = int(spec.kind)
         sp[i, : spec.params.shape[0]] = spec.params
         sdim[i] = int(spec.dim)
         Rinv[i, : spec.dim, : spec.dim] = np.linalg.inv(np.asarray(spec.R, dtype=np.float64))
+    us = sched.upd_sensor if upd_sensor is None else np.ascontiguousarray(upd_sensor)
+    if us.shape != sched.upd_sensor.shape:
+        raise ShapeError(
+            f"upd_sensor: expected shape {sched.upd_sensor.shape} (one slot per update), "
+            f"got {us.shape}"
+        )
     nu = int(ms.n_control)
     width = max(nu, 1)
     ctrl_u = np.zeros((max(sched.ctrl_u.shape[0], 1), width))
@@ -351,7 +411,11 @@ def _pcrlb_compiled(
     elif u0a.shape[0] not in (0, nu):
         return None
     T, n = Xe.shape
-    lin, dt_idx, Fs, Qs, Qis, infos = _linear_steps(model.motion, ms, sched.t, t0, x0, form)
+    lin, dt_idx, Fs, Qs, Qis, infos = _linear_steps(
+        model.motion, ms, sched.t, t0, x0, form, force=force_linear
+    )
+    if force_linear and not lin:
+        return None
     out = np.empty((T, n, n))
     status = np.zeros(2, dtype=np.int64)
     fail = np.zeros((n, n))
@@ -367,7 +431,7 @@ def _pcrlb_compiled(
         ctrl_u,
         u0a,
         sched.upd_ptr,
-        sched.upd_sensor,
+        us,
         skind,
         sp,
         sdim,
@@ -456,11 +520,14 @@ def pcrlb_for_run(
     x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
     J0 = _inv_spd(np.asarray(prior_cov, dtype=np.float64), "prior_cov")
     if backend != "reference":
-        specs = _specs(model)
-        if specs is not None:
+        got = _bound_specs(model)
+        if got is not None:
             if not np.all(np.isfinite(Xe)):
                 raise DataError("truth_states: contains non-finite values")
-            B = _pcrlb_compiled(model, specs, sched, Xe, x0, J0, t_first, u0, form)
+            specs, force = got
+            B = _pcrlb_compiled(
+                model, specs, sched, Xe, x0, J0, t_first, u0, form, force_linear=force
+            )
             if B is not None:
                 return B
         if backend == "compiled":

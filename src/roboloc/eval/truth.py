@@ -52,7 +52,15 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, DataError
 from roboloc.eval.association import interpolate_states
-from roboloc.eval.bounds import Epoch, epoch_schedule, pcrlb, pcrlb_for_run
+from roboloc.eval.bounds import (
+    Epoch,
+    _bound_specs,
+    _pcrlb_compiled,
+    epoch_schedule,
+    pcrlb,
+    pcrlb_for_run,
+    run_schedule,
+)
 from roboloc.io.log import Log, read_log
 from roboloc.io.modelspec import StoredModel, model_from_dict, read_model
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
@@ -673,6 +681,170 @@ def _augment_bias(
     return mot, out, 0.5 * (J0 + J0.T)
 
 
+def _bias_parts(
+    truth: Mapping[str, Any], model: StateSpaceModel, prior_cov: Array, ids: list[str]
+) -> tuple[StateSpaceModel, Any, Array]:
+    """The bias-state model of :func:`_augment_bias` without a schedule: the augmented
+    :class:`~roboloc.core.model.StateSpaceModel`, the ``wrap(name, sensor)`` that augments
+    any further sensor object (an NLOS variant) the same way, and the prior information."""
+    from roboloc.models.augment import BiasedRange, BiasedTdoa, BiasWalkMotion
+
+    bp = dict(truth["bias_process"])
+    ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
+    n0 = int(model.motion.dim)
+    n = n0 + len(ids)
+    mot = BiasWalkMotion(model.motion, tuple(float(e["walk_rate_m2_s"]) for e in ent))
+    pos = {nm: n0 + i for i, nm in enumerate(ids)}
+
+    def wrap(name: str, s: Any) -> Any:
+        if name in pos:
+            cls = BiasedRange if name.startswith("uwb_range/") else BiasedTdoa
+            return cls(s, pos[name], n)
+        return dataclasses.replace(s, state_dim=n)
+
+    sensors = {nm: wrap(nm, s) for nm, s in model.sensors.items()}
+    J0 = np.zeros((n, n))
+    J0[:n0, :n0] = np.linalg.inv(prior_cov)
+    J0[n0:, n0:] = np.diag([1.0 / float(e["prior_sd_m"]) ** 2 for e in ent])
+    return StateSpaceModel(mot, sensors, model.controls), wrap, 0.5 * (J0 + J0.T)
+
+
+def _nlos_slots(
+    truth: Mapping[str, Any],
+    true_sensors: Mapping[str, Any],
+    base_sensors: Mapping[str, Any],
+    sched: Any,
+    wrap: Any,
+) -> tuple[list[Any], NDArray[np.int64]]:
+    """:func:`_nlos_schedule` on the engine's schedule, without per-epoch objects: the NLOS
+    variants of the sensors (their Fisher-equivalent noise, then ``wrap``-ped like the bound
+    model's sensors) as extra sensor slots after ``sched.sensor_names``, and each update's
+    slot (U,)."""
+    te = sched.t
+    names = list(sched.sensor_names)
+    us = np.array(sched.upd_sensor, dtype=np.int64)
+    ep = np.asarray(sched.upd_epoch, dtype=np.int64)
+    masks = {k: _nlos_masks(truth, k, te) for k in ("uwb_range", "uwb_tdoa")}
+    fams: dict[str, Any] = {}
+    for k in ("uwb_range", "uwb_tdoa"):
+        nl = dict(truth.get("sensors", {})).get(k, {}).get("nlos")
+        fams[k] = None if nl is None else noise_from_dict(nl, where=f"{TRUTH_FILE}: {k}.nlos")
+    extra: list[Any] = []
+    codes = sched.upd_sensor
+    none = np.zeros(te.size, dtype=bool)
+    for c, name in enumerate(names):
+        kind = _kind(name)
+        if kind not in masks or fams[kind] is None:
+            continue
+        sel = np.flatnonzero(codes == c)
+        if sel.size == 0:
+            continue
+        ids = name.split("/", 1)[1].split("-")
+        mk = masks[kind]
+        if kind == "uwb_range":
+            blk_b, blk_r = mk.get(ids[0], none)[ep[sel]], np.zeros(sel.size, dtype=bool)
+        else:
+            blk_b, blk_r = mk.get(ids[-1], none)[ep[sel]], mk.get(ids[0], none)[ep[sel]]
+        sensor = base_sensors[name]
+        for bb, br in ((True, False), (False, True), (True, True)):
+            hit = sel[(blk_b == bb) & (blk_r == br)]
+            if hit.size == 0:
+                continue
+            terms: list[tuple[float, Any]] = [(1.0, true_sensors[name].noise)]
+            if bb:
+                terms.append((1.0, fams[kind]))
+            if br:
+                terms.append((-1.0, fams[kind]))
+            info = fisher_of_sum(terms)
+            eq = Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(sensor.noise.mean))
+            us[hit] = len(names) + len(extra)
+            extra.append(wrap(name, dataclasses.replace(sensor, noise=eq)))
+    return extra, us
+
+
+def _compiled_true_bound(
+    truth: Mapping[str, Any],
+    stored: StoredModel,
+    model: StateSpaceModel,
+    sub: Stream,
+    tt: Array,
+    X: Array,
+    prior_cov: Array,
+    ids: list[str],
+    fisher_nlos: bool,
+    where: str,
+) -> tuple[Array, Array] | None:
+    """(epoch times (T,), bound (T, n, n)) of the bias-state / NLOS-Fisher bound in one
+    compiled loop over the engine's schedule (:func:`~roboloc.eval.bounds._pcrlb_compiled`),
+    or None when a model piece has no compiled form. Equal to the reference path of
+    :func:`true_bound` (``_nlos_schedule``, ``_augment_bias``, :func:`pcrlb`) to round-off."""
+    sched = run_schedule(model, sub)
+    te = sched.t
+    t_first = float(te[0]) if stored.t0 is None else float(stored.t0)
+    if te[0] < t_first:
+        raise DataError(f"t0={t_first:.6f} s is after the first epoch t={te[0]:.6f} s")
+    if tt[0] > t_first or tt[-1] < te[-1]:
+        raise DataError(
+            f"{where}: the true trajectory spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the "
+            f"run spans [{t_first:.6f}, {te[-1]:.6f}] s"
+        )
+    J0 = np.linalg.inv(prior_cov)
+    J0 = 0.5 * (J0 + J0.T)
+    bmodel = model
+
+    def wrap(name: str, s: Any) -> Any:
+        return s
+
+    if ids:
+        bmodel, wrap, J0 = _bias_parts(truth, model, prior_cov, ids)
+    got = _bound_specs(bmodel)
+    if got is None:
+        return None
+    specs, force = got
+    extra: list[Any] = []
+    us = None
+    if fisher_nlos:
+        extra, us = _nlos_slots(truth, stored.model.sensors, model.sensors, sched, wrap)
+    extra_specs = []
+    for s in extra:
+        fn = getattr(s, "compiled_spec", None)
+        sp = fn() if callable(fn) else None
+        if sp is None:
+            return None
+        extra_specs.append(sp)
+    ang = tuple(getattr(model.motion, "angle_indices", ()) or ())
+    Xe = interpolate_states(te, tt, X, ang)
+    x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
+    if ids:  # the bias block is linear: H ignores b
+        Xe = np.hstack([Xe, np.zeros((Xe.shape[0], len(ids)))])
+        x0 = np.concatenate([x0, np.zeros(len(ids))])
+    if not np.all(np.isfinite(Xe)):
+        raise DataError(f"{where}: the true states at the epochs contain non-finite values")
+    B = _pcrlb_compiled(
+        bmodel,
+        specs,
+        sched,
+        Xe,
+        x0,
+        J0,
+        t_first,
+        None,
+        "auto",
+        force_linear=force,
+        extra_sensors=extra_specs,
+        upd_sensor=us,
+    )
+    return None if B is None else (te, B)
+
+
+def _bias_label(label: str) -> str:
+    """``label`` with the bias qualifier :data:`Q_BIAS_STATES` (replacing :data:`Q_BIAS`)."""
+    quals = label.replace(Q_BIAS, Q_BIAS_STATES) if Q_BIAS in label else None
+    return quals or (
+        label[:-1] + f"; {Q_BIAS_STATES})" if label.endswith(")") else f"{label} ({Q_BIAS_STATES})"
+    )
+
+
 def true_bound(
     log_dir: str | os.PathLike[str],
     stream: Stream,
@@ -680,6 +852,8 @@ def true_bound(
     sensors_used: Iterable[str] | None = None,
     nlos: str = "fisher",
     bias: str = "states",
+    backend: str = "auto",
+    log: Log | None = None,
 ) -> TrueBound | str:
     """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
 
@@ -699,6 +873,14 @@ def true_bound(
         estimator that does not know the biases; ``"known"``: the biases treated as known
         (:data:`Q_BIAS`; a lower, looser bound). A truth without ``bias_process`` (written
         before it existed) falls back to ``"known"``.
+    backend : {"auto", "reference", "compiled"}
+        ``"auto"``: one compiled loop over the engine's schedule whenever the (bias-state)
+        motion and every sensor have a compiled form (a bias walk with one rate per state
+        over a linear motion included), else the reference recursion :func:`pcrlb` epoch by
+        epoch; ``"reference"``: always the latter; ``"compiled"``: a :class:`ConfigError`
+        when it cannot be compiled. Both give the same bound to round-off.
+    log : Log, optional
+        The log of ``log_dir`` when the caller has already read it (not read again).
 
     Returns
     -------
@@ -709,10 +891,12 @@ def true_bound(
         raise ConfigError(f"nlos: expected 'fisher' or 'los', got {nlos!r}")
     if bias not in ("states", "known"):
         raise ConfigError(f"bias: expected 'states' or 'known', got {bias!r}")
-    lg = read_log(Path(log_dir))
+    if backend not in ("auto", "reference", "compiled"):
+        raise ConfigError(f"backend: expected 'auto', 'reference' or 'compiled', got {backend!r}")
     truth = read_truth(log_dir)
     if truth is None:
         return REASON_NO_TRUTH
+    lg = log if log is not None else read_log(Path(log_dir))
     used = list(stream.sensors) if sensors_used is None else list(sensors_used)
     use_imu = (
         any(_kind(u) == "imu" for u in used)
@@ -758,6 +942,27 @@ def true_bound(
     te = np.unique(sub.times)
     ids = _bias_ids(truth, model.sensors) if bias == "states" else []
     fisher_nlos = nlos == "fisher" and Q_NLOS in label
+    if (fisher_nlos or ids) and backend != "reference":
+        got = _compiled_true_bound(
+            truth, stored, model, sub, tt, X, prior_cov, ids, fisher_nlos, str(log_dir)
+        )
+        if got is None and backend == "compiled":
+            raise ConfigError(
+                "backend='compiled': the true-model bound needs a compiled form "
+                f"(compiled_spec()) of the motion {type(model.motion).__name__} (with its bias "
+                "states) and of every sensor"
+            )
+        if got is not None:
+            te, B = got
+            if fisher_nlos:
+                label = label.replace(Q_NLOS, Q_NLOS_FISHER)
+            if ids:
+                label = _bias_label(label)
+            nk = len(names_state) or int(model.motion.dim)
+            B = np.ascontiguousarray(B[:, :nk, :nk])
+            return TrueBound(
+                te, B, names_state, label, prior_cov[:nk, :nk], motion_for_gaps, stored.t0
+            )
     if fisher_nlos or ids:
         eps = epoch_schedule(model, sub, t0=stored.t0)
         if fisher_nlos:
@@ -782,12 +987,7 @@ def true_bound(
             pad = np.zeros((Xe.shape[0], len(ids)))  # the bias block is linear: H ignores b
             Xe = np.hstack([Xe, pad])
             x0 = np.concatenate([x0, np.zeros(len(ids))])
-            quals = label.replace(Q_BIAS, Q_BIAS_STATES) if Q_BIAS in label else None
-            label = quals or (
-                label[:-1] + f"; {Q_BIAS_STATES})"
-                if label.endswith(")")
-                else f"{label} ({Q_BIAS_STATES})"
-            )
+            label = _bias_label(label)
         nk = len(names_state) or n0  # the marginal of the robot state (no bias block)
         B = pcrlb(motion, eps, Xe, J0, x0=x0)[:, :nk, :nk]
         return TrueBound(te, B, names_state, label, prior_cov[:nk, :nk], motion_for_gaps, stored.t0)
@@ -807,6 +1007,7 @@ def pcrlb_for_estimate(
     *,
     nlos: str = "fisher",
     bias: str = "states",
+    log: Log | None = None,
 ) -> tuple[Array | None, str]:
     """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
     result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
@@ -823,10 +1024,10 @@ def pcrlb_for_estimate(
         The estimate's state dimension.
     pos_idx : array_like of int, shape (d,)
         The estimate's position entries.
-    nlos, bias :
+    nlos, bias, log :
         As :func:`true_bound`.
     """
-    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias)
+    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias, log=log)
     if isinstance(tb, str):
         return None, tb
     idx = np.asarray(pos_idx, dtype=np.int64)
