@@ -155,8 +155,18 @@ class FilterResult:
         """Gated-out measurements per sensor."""
         return {k: v.n_gated for k, v in self.traces.items()}
 
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the result to ``path`` (``.npz``), atomically."""
+    def save(self, path: str | os.PathLike[str], *, compress: bool = False) -> Path:
+        """Write the result to ``path`` (``.npz``), atomically, mode 0644.
+
+        Parameters
+        ----------
+        path : path
+            The ``.npz`` file.
+        compress : bool
+            Deflate the arrays (``np.savez_compressed``). Default False (``np.savez``): a
+            result is mostly random doubles, which barely compress (a few per cent) at a
+            large cost in time. :meth:`load` reads both.
+        """
         path = Path(path)
         arrays: dict[str, np.ndarray] = {}
         for name in ("t", "mean", "cov", "mean_pred", "cov_pred", "cross"):
@@ -184,7 +194,9 @@ class FilterResult:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
+                write = np.savez_compressed if compress else np.savez
+                write(fh, **arrays)  # type: ignore[arg-type]
+            os.chmod(tmp, 0o644)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
