@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -30,7 +31,7 @@ from roboloc.models.sensors import PositionFix, UwbRange
 ANCHORS = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 5.0], [0.0, 5.0]])
 
 
-def _arrays(r):
+def _arrays(r: Any) -> list[Any]:
     out = [r.mean, r.cov, r.mean_pred, r.cov_pred, r.ess, r.resampled]
     for nm in sorted(r.traces):
         tr = r.traces[nm]
@@ -38,18 +39,18 @@ def _arrays(r):
     return out
 
 
-def _assert_same(a, b) -> None:
+def _assert_same(a: Any, b: Any) -> None:
     for x, y in zip(_arrays(a), _arrays(b), strict=True):
         np.testing.assert_array_equal(x, y)
     assert [(e.kind, e.row) for e in a.events] == [(e.kind, e.row) for e in b.events]
 
 
 @pytest.fixture(scope="module")
-def hard_case():
+def hard_case() -> tuple[Any, ...]:
     """CV with sharp ranges, a few outliers and two position fixes: gating, resampling,
     regularisation, progressive correction and recovery all happen."""
     rng = np.random.default_rng(11)
-    sens = {
+    sens: dict[str, Any] = {
         f"r{i}": UwbRange(a, state_dim=4, noise=Gaussian1D(0.05)) for i, a in enumerate(ANCHORS)
     }
     sens["fix"] = PositionFix(4, 2, sigma=0.01)
@@ -80,12 +81,12 @@ def hard_case():
     return filt, model, prior, sched, gates
 
 
-def _go(case, **kw):
+def _go(case: tuple[Any, ...], **kw: Any) -> Any:
     filt, model, prior, sched, gates = case
     return backend.run(filt, model, prior, sched, rng=np.random.default_rng(3), gates=gates, **kw)
 
 
-def test_any_block_size_gives_the_same_run(hard_case) -> None:
+def test_any_block_size_gives_the_same_run(hard_case: tuple[Any, ...]) -> None:
     whole = _go(hard_case, block=10**9)
     assert whole.resampled.any()
     kinds = {e.kind for e in whole.events}
@@ -101,14 +102,16 @@ def test_any_block_size_gives_the_same_run(hard_case) -> None:
             assert len(seen) == math.ceil(T / 3)
 
 
-def test_serial_and_parallel_kernels_agree(hard_case, monkeypatch) -> None:
+def test_serial_and_parallel_kernels_agree(
+    hard_case: tuple[Any, ...], monkeypatch: pytest.MonkeyPatch
+) -> None:
     serial = _go(hard_case, block=7)
     monkeypatch.setattr(backend, "PARALLEL_MIN_PARTICLES", 0)
     parallel = _go(hard_case, block=5)
     _assert_same(serial, parallel)
 
 
-def test_bad_block_is_refused(hard_case) -> None:
+def test_bad_block_is_refused(hard_case: tuple[Any, ...]) -> None:
     with pytest.raises(Exception, match="block"):
         _go(hard_case, block=0)
 
@@ -121,7 +124,7 @@ ANCHOR = np.array([1.0, -2.0])
 Z = 4.3
 
 
-def _ref_logpdf(fam, e: np.ndarray, sc: float) -> np.ndarray:
+def _ref_logpdf(fam: Any, e: np.ndarray, sc: float) -> Any:
     """log p(e) of the family with its scale parameter(s) times sc, by scipy.stats."""
     if isinstance(fam, Gaussian1D):
         return stats.norm.logpdf(e, loc=fam.bias, scale=fam.sigma * sc)
@@ -144,7 +147,7 @@ SCALED_FAMILIES = [
 ]
 
 
-def _one_update(fam, rscale: float | None):
+def _one_update(fam: Any, rscale: float | None) -> tuple[np.ndarray, Any]:
     rng = np.random.default_rng(7)
     N = 4000
     x = np.column_stack(
@@ -169,7 +172,7 @@ def _one_update(fam, rscale: float | None):
 
 @pytest.mark.parametrize("fam", SCALED_FAMILIES, ids=lambda f: type(f).__name__)
 @pytest.mark.parametrize("rscale", [1.0, 0.36, 4.0])
-def test_rscale_scales_the_family(fam, rscale: float) -> None:
+def test_rscale_scales_the_family(fam: Any, rscale: float) -> None:
     x, res = _one_update(fam, rscale)
     e = Z - np.hypot(x[:, 0] - ANCHOR[0], x[:, 1] - ANCHOR[1])
     lp = _ref_logpdf(fam, e, math.sqrt(rscale))
@@ -187,7 +190,7 @@ def test_rscale_scales_the_family(fam, rscale: float) -> None:
 
 
 @pytest.mark.parametrize("fam", SCALED_FAMILIES, ids=lambda f: type(f).__name__)
-def test_rscale_one_changes_nothing(fam) -> None:
+def test_rscale_one_changes_nothing(fam: Any) -> None:
     _, a = _one_update(fam, None)
     _, b = _one_update(fam, 1.0)
     _assert_same(a, b)

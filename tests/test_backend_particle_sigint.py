@@ -75,7 +75,8 @@ def test_sigint_inside_the_compiled_pf_exits_130(lab_log: Path, tmp_path: Path) 
             if time.monotonic() - start > GIVE_UP:
                 pytest.fail("the child did not get CPU time")
             time.sleep(0.1)
-        assert proc.poll() is None, "the run ended before the signal: " + proc.stderr.read()
+        if proc.poll() is not None:
+            pytest.fail("the run ended before the signal: " + proc.communicate()[1])
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=ENDED)
     finally:
