@@ -293,6 +293,9 @@ def test_auto_is_off_in_3d_and_true_forces_it(lab_log: Path) -> None:
     assert pairs == [] and "3-D" in why
     assert tdoa_bias_pairs(ctx(3, **{"bias.uwb_tdoa": True}))[0] == ["A1-A2", "A1-A3", "A1-A4"]
     assert tdoa_bias_pairs(ctx(2, **{"bias.uwb_tdoa": False})) == ([], "config")
+    pairs, why = tdoa_bias_pairs(ctx(2, filter="pf"))
+    assert pairs == [] and "particle" in why
+    assert len(tdoa_bias_pairs(ctx(2, filter="pf", **{"bias.uwb_tdoa": True}))[0]) == 3
 
 
 def test_error_state_backend_declines_pair_biases_by_name() -> None:

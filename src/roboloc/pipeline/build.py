@@ -524,9 +524,10 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
     """The TDOA pairs that get a bias state, and why (``bias.uwb_tdoa``; for ``run.toml``).
 
     ``"auto"``: every pair of the ``uwb_tdoa`` table when the run uses it, the filter is not
-    the grid (whose state is the position only), no ``uwb_tdoa`` entry of a noise file /
-    noise model (a calibration that gives the pair biases) is applied and the run is 2-D (on
-    the 3-D UTIL flight the pair biases were measured to cost accuracy, docs/robust.md);
+    the grid (whose state is the position only) or the particle filter, no ``uwb_tdoa`` entry
+    of a noise file / noise model (a calibration that gives the pair biases) is applied and the
+    run is 2-D (on the 3-D UTIL flight, and with the particle filter on paper_lab, the pair
+    biases were measured to cost accuracy, docs/robust.md);
     ``true`` / ``false`` force it (``true`` works in 3-D, the inertial kind included).
 
     Raises
@@ -551,6 +552,10 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
         return [], "auto: the grid filter's state is the position only"
     if not forced and any(k.split(".")[0] == "uwb_tdoa" for k in ctx.noise.applied):
         return [], "auto: the noise file gives the biases"
+    if not forced and ctx.cfg.filter == "pf":
+        # measured on paper_lab (docs/robust.md "TDOA pair biases"): three more dimensions
+        # for the same particles cost the particle filter accuracy (seed 1: 0.065 -> 0.127 m)
+        return [], "auto: off for the particle filter (docs/robust.md)"
     if not forced and ctx.dims == 3:
         # measured on the UTIL flight (docs/robust.md "TDOA pair biases"): free pair biases
         # absorb the weakly observed height and cost accuracy (0.22 -> 0.53 m with the IMU)

@@ -432,10 +432,11 @@ class BiasConfig:
     (calibration) is given and the filter can carry it (not the grid), else none;
     ``true`` / ``false`` force it. ``imu``: ``"auto"`` (default) = accelerometer / gyro bias
     states when the motion is inertial and no noise file gives the IMU biases.
-    ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair in a 2-D run when
-    no noise file gives the uwb_tdoa biases and the filter is not the grid; off in 3-D;
-    ``true`` / ``false`` force it (3-D inertial runs included). Range and pair biases share ``range_sigma0`` (prior sd)
-    and ``range_walk`` (random-walk intensity); docs/robust.md says why.
+    ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair in a 2-D KF / EKF /
+    UKF run when no noise file gives the uwb_tdoa biases; off in 3-D, for the PF and the grid;
+    ``true`` / ``false`` force it (3-D inertial runs included). Range and pair biases share
+    ``range_sigma0`` (prior sd) and ``range_walk`` (random-walk intensity); docs/robust.md says
+    why.
     """
 
     uwb_range: bool | str
