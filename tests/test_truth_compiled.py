@@ -62,11 +62,27 @@ nlos = { family = "nlos", bias_mean = 0.3 }
 )
 
 
-def _log(tmp_path_factory: pytest.TempPathFactory, text: str, kind: str, seed: int):
+IMU = (
+    RANGES
+    + """
+[sensors.imu]
+rate_hz = 100.0
+accel_sigma = 0.05
+gyro_sigma = 0.005
+accel_bias = [0.02, -0.01, 0.0]
+gyro_bias = [0.0, 0.0, 0.001]
+"""
+)
+
+
+def _log(
+    tmp_path_factory: pytest.TempPathFactory, text: str, kind: str, seed: int, imu: bool = False
+):
     d = tmp_path_factory.mktemp(kind)
     (d / "s.toml").write_text(text, encoding="utf-8")
     out = simulate_to_dir(d / "s.toml", d / "log", seed=seed)
-    cfg = RunConfig.from_dict({"filter": "ekf", "sensors": [kind], "bias": {kind: False}})
+    sensors = ["imu", kind] if imu else [kind]
+    cfg = RunConfig.from_dict({"filter": "ekf", "sensors": sensors, "bias": {kind: False}})
     return out, localize(out, cfg).stream
 
 
@@ -93,7 +109,7 @@ def _rates(out) -> list[float]:
     ]
 
 
-def _check(out, stream, kind: str) -> None:
+def _check(out, stream, kind: str, n: int = 4) -> None:
     # every pair of treatments, the compiled loop against the Python recursion
     for nlos in ("fisher", "los"):
         ref = true_bound(out, stream, nlos=nlos, backend="reference")
@@ -101,7 +117,7 @@ def _check(out, stream, kind: str) -> None:
         assert not isinstance(ref, str) and not isinstance(got, str)
         assert Q_BIAS_STATES in got.label and got.label == ref.label
         np.testing.assert_array_equal(got.t, ref.t)
-        assert got.bound.shape == ref.bound.shape == (ref.t.size, 4, 4)
+        assert got.bound.shape == ref.bound.shape == (ref.t.size, n, n)
         # 1e-9 relative to each epoch's matrix (entries that are round-off zeros included)
         scale = np.max(np.abs(ref.bound), axis=(1, 2))[:, None, None]
         err = np.abs(got.bound - ref.bound) / scale
@@ -153,3 +169,12 @@ def test_tdoa_bias_states_compiled_equals_reference(tdoa) -> None:
     out, stream = tdoa
     assert len(_rates(out)) == 3  # one bias state per pair A2-A1, A2-A3, A2-A4
     _check(out, stream, "uwb_tdoa")
+
+
+def test_imu_driven_bound_with_bias_states_compiled_equals_reference(tmp_path_factory) -> None:
+    """The IMU-driven bound (planar inertial with accelerometer / gyro bias states, the IMU
+    readings as controls) with range bias states: a nonlinear motion in the compiled loop."""
+    out, stream = _log(tmp_path_factory, IMU, "uwb_range", 3, imu=True)
+    got = true_bound(out, stream, backend="compiled")
+    assert not isinstance(got, str) and "planar inertial" in got.label
+    _check(out, stream, "uwb_range", n=5)
