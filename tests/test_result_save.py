@@ -82,5 +82,5 @@ def test_default_is_uncompressed_and_old_compressed_files_read(tmp_path: Path) -
     # object arrays (pickles) are refused: allow_pickle=False
     bad = tmp_path / "bad.npz"
     np.savez(bad, meta=np.array([{"a": 1}], dtype=object))
-    with pytest.raises((ValueError, DataError)):
+    with pytest.raises(DataError, match=r"bad\.npz: not a readable roboloc result file"):
         FilterResult.load(bad)

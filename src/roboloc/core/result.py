@@ -14,6 +14,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -212,33 +213,40 @@ class FilterResult:
         except (OSError, ValueError) as exc:
             raise DataError(f"{path}: not a readable roboloc result file ({exc})") from exc
         with data:
-            if "meta" not in data:
-                raise DataError(f"{path}: missing key 'meta'; not a roboloc result file")
-            meta = json.loads(str(data["meta"]))
-            if meta.get("format") != _FORMAT:
-                raise DataError(f"{path}: format {meta.get('format')!r}, expected {_FORMAT!r}")
-            traces = {}
-            for i, s in enumerate(meta["sensors"]):
-                traces[s] = SensorTrace(
-                    **{f.name: data[f"trace{i}.{f.name}"] for f in fields(SensorTrace)}
-                )
-            return cls(
-                t=data["t"],
-                mean=data["mean"],
-                cov=data["cov"],
-                mean_pred=data["mean_pred"],
-                cov_pred=data["cov_pred"],
-                cross=data["cross"],
-                traces=traces,
-                ess=data["ess"] if "ess" in data else None,
-                resampled=data["resampled"] if "resampled" in data else None,
-                n_skipped={k: int(v) for k, v in meta["n_skipped"].items()},
-                filter_name=meta["filter_name"],
-                runtime_s=float(meta["runtime_s"]),
-                backend=str(meta.get("backend", "reference")),
-                backend_reason=str(meta.get("backend_reason", "")),
-                events=tuple(
-                    RunEvent(str(k), float(t), int(r), str(d))
-                    for k, t, r, d in meta.get("events", [])
-                ),
+            try:
+                return cls._from_npz(path, data)
+            except (ValueError, KeyError, TypeError) as exc:
+                # an object array (pickle refused), a missing member, a malformed meta
+                raise DataError(f"{path}: not a readable roboloc result file ({exc})") from exc
+
+    @classmethod
+    def _from_npz(cls, path: Path, data: Any) -> FilterResult:
+        if "meta" not in data:
+            raise DataError(f"{path}: missing key 'meta'; not a roboloc result file")
+        meta = json.loads(str(data["meta"]))
+        if meta.get("format") != _FORMAT:
+            raise DataError(f"{path}: format {meta.get('format')!r}, expected {_FORMAT!r}")
+        traces = {}
+        for i, s in enumerate(meta["sensors"]):
+            traces[s] = SensorTrace(
+                **{f.name: data[f"trace{i}.{f.name}"] for f in fields(SensorTrace)}
             )
+        return cls(
+            t=data["t"],
+            mean=data["mean"],
+            cov=data["cov"],
+            mean_pred=data["mean_pred"],
+            cov_pred=data["cov_pred"],
+            cross=data["cross"],
+            traces=traces,
+            ess=data["ess"] if "ess" in data else None,
+            resampled=data["resampled"] if "resampled" in data else None,
+            n_skipped={k: int(v) for k, v in meta["n_skipped"].items()},
+            filter_name=meta["filter_name"],
+            runtime_s=float(meta["runtime_s"]),
+            backend=str(meta.get("backend", "reference")),
+            backend_reason=str(meta.get("backend_reason", "")),
+            events=tuple(
+                RunEvent(str(k), float(t), int(r), str(d)) for k, t, r, d in meta.get("events", [])
+            ),
+        )
