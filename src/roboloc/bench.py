@@ -661,7 +661,7 @@ def _case_grid(sz: dict[str, Any]) -> dict[str, Any]:
     from roboloc.models.sensors import UwbRange
 
     grid = Grid.regular((0.0, 0.0), ROOM, sz["grid_res"])
-    filt = GridFilter(grid)
+    filt = GridFilter(grid, range_bias=None)  # the plain recursion the fast kernel computes
     motion = RandomWalk(2, 0.3)
     sensors = [UwbRange(a, tag_height=TAG_HEIGHT, noise=Gaussian1D(0.1, 0.05)) for a in ANCHORS]
     rng = np.random.default_rng(6)
@@ -859,11 +859,18 @@ def _product_config(api: Any, filt: str, n_particles: int | None = None) -> dict
     if "backend" in defaults:
         d["backend"] = "auto"  # the default: what a user gets
     # the benchmark model is plain 2-D CV + 4 ranges, the peers' model: no per-anchor bias
-    # states and no innovation gate (both on by default in roboloc.pipeline)
+    # states, no innovation gate and the Gaussian update (all on by default in
+    # roboloc.pipeline, the robust Student-t update among them)
     if "uwb_range" in defaults.get("bias", {}):
         d["bias"] = {"uwb_range": False}
-    if "gate_prob" in defaults.get("sensor", {}).get("uwb_range", {}):
-        d["sensor"] = {"uwb_range": {"gate_prob": 1.0}}
+    range_defaults = defaults.get("sensor", {}).get("uwb_range", {})
+    sensor: dict[str, Any] = {}
+    if "gate_prob" in range_defaults:
+        sensor["gate_prob"] = 1.0
+    if "robust" in range_defaults:
+        sensor["robust"] = "none"
+    if sensor:
+        d["sensor"] = {"uwb_range": sensor}
     return d
 
 
