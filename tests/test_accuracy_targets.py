@@ -34,7 +34,7 @@ SEEDS = (0, 1, 2)
 REFERENCE = {
     ("self_navigation", "ekf"): (1.285, 0.136, 0.882, 0.029),
     ("self_navigation", "ukf"): (1.513, 0.163, 0.910, 0.024),
-    ("corridor", "ekf"): (2.534, 0.229, 0.887, 0.044),
+    ("corridor", "ekf"): (2.448, 0.211, 0.885, 0.044),  # Student-t update on (the default)
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 
