@@ -31,12 +31,9 @@ receives ``[status, nis, accepted, jitter, repaired, loglik]``: status 0 = done,
 1 = the innovation covariance is not positive definite, 2 = a non-finite update.
 
 numba's on-disk cache keys a kernel on its own source file only, while these kernels carry
-compiled copies of the functions they call. A cached step built against an older
-``_gaussian_update.py`` / ``_gaussian_kernels.py`` / ``models/_blocks.py`` is not just stale:
-loaded beside kernels built from the newer source it can crash the process. So this module
-keeps a digest of those sources beside its cache (``__pycache__/_step.deps.sha256``) and, when
-it differs on import, deletes its own cache files (``__pycache__/_step.*.nbi`` / ``.nbc``) so
-the steps are compiled afresh.
+compiled copies of the functions they call; :mod:`roboloc._jitcache` drops every cached
+kernel when any kernel source changes, so a step is never loaded beside kernels built from
+newer sources.
 """
 
 from __future__ import annotations
@@ -63,49 +60,6 @@ from roboloc.models._blocks import sensor_H, sensor_h, wrap_angle
 __all__ = ["StepTables", "linearized_step", "step_tables", "unscented_step", "warm"]
 
 Array = NDArray[np.float64]
-
-
-def _refresh_cache() -> None:
-    """Delete this module's numba cache when a source its kernels compile in has changed
-    (module docstring)."""
-    import hashlib
-    import os
-    from pathlib import Path
-
-    here = Path(__file__).resolve()
-    deps = (
-        here,
-        here.parent / "_gaussian_update.py",
-        here.parent / "_gaussian_kernels.py",
-        here.parents[2] / "models" / "_blocks.py",
-        here.parents[2] / "models" / "_spec.py",
-    )
-    h = hashlib.sha256()
-    try:
-        for p in deps:
-            h.update(p.read_bytes())
-    except OSError:  # pragma: no cover - an installed package without sources
-        return
-    digest = h.hexdigest()
-    cache = here.parent / "__pycache__"
-    stamp = cache / "_step.deps.sha256"
-    try:
-        if stamp.read_text(encoding="ascii") == digest:
-            return
-    except OSError:
-        pass
-    try:
-        cache.mkdir(exist_ok=True)
-        for f in cache.glob("_step.*.nb[ic]"):
-            f.unlink(missing_ok=True)
-        tmp = cache / f"_step.deps.{os.getpid()}.tmp"
-        tmp.write_text(digest, encoding="ascii")
-        os.replace(tmp, stamp)
-    except OSError:  # pragma: no cover - a read-only install: numba then caches elsewhere
-        pass
-
-
-_refresh_cache()
 
 
 @njit(cache=True, nogil=True)
