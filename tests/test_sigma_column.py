@@ -570,7 +570,7 @@ def test_sigma_column_lowers_the_ekf_error_and_keeps_nees_in_bounds() -> None:
         {
             "filter": "ekf",
             "bias": {"uwb_range": False},
-            "sensor": {"uwb_range": {"gate_prob": 1.0, "sigma": nominal}},
+            "sensor": {"uwb_range": {"gate_prob": 1.0, "sigma": nominal, "robust": "none"}},
             "motion": {"accel_psd": q},
             "prior": {"velocity_sigma": 0.3},
         }
