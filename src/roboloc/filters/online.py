@@ -8,16 +8,19 @@ gives exactly what :func:`~roboloc.filters.run.run_filter` gives for the whole s
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.model import StateSpaceModel
+from roboloc.core.schedule import nominal_variance
 from roboloc.core.stream import Measurement
 from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.run import gate_thresholds
+from roboloc.models.sensors import scaled_sensor
 from roboloc.rng import SeedLike, as_generator
 
 __all__ = ["OnlineFilter"]
@@ -113,13 +116,19 @@ class OnlineFilter:
         return self._filt.summary(self._belief)[1]
 
     # ------------------------------------------------------------------ processing
-    def process(self, t: float, sensor: str, z: ArrayLike) -> UpdateInfo | None:
+    def process(
+        self, t: float, sensor: str, z: ArrayLike, sigma: float = math.nan
+    ) -> UpdateInfo | None:
         """Apply one measurement (or control input) that refers to time ``t``.
 
         Returns the update's :class:`UpdateInfo`, or ``None`` for a control input. A
         measurement older than the current belief is inserted within the reordering window.
+        ``sigma`` (units of z, scalar sensors only) is the measurement's own standard deviation:
+        the update uses the sensor's noise with its variance scaled to ``sigma**2`` (as
+        :func:`~roboloc.filters.run_filter` does with a stream's sigma column); NaN: the
+        configured noise.
         """
-        m = Measurement(t, sensor, np.asarray(z, dtype=np.float64))
+        m = Measurement(t, sensor, np.asarray(z, dtype=np.float64), sigma)
         self._check(m)
         # a failed step (NumericalError ...) leaves the filter as it was before this call:
         # belief, time, held control and the reordering history
@@ -168,6 +177,9 @@ class OnlineFilter:
             self._pending_u = m.z
             return None
         s = self._model.sensors[m.sensor]
+        if m.sigma == m.sigma:  # a measurement with its own sigma
+            k = m.sigma**2 / nominal_variance(s, m.sensor, self.mean.shape[0])
+            s = scaled_sensor(s, k)
         _, _, self._belief, infos = self._filt.step(
             self._belief,
             self._model.motion,

@@ -159,7 +159,6 @@ class _PythonEngine:
 
     def __init__(self, online: OnlineFilter) -> None:
         self._of = online
-        self.sigma_ignored = False
 
     @property
     def t(self) -> float:
@@ -174,13 +173,7 @@ class _PythonEngine:
         return self._of.cov
 
     def process(self, t: float, sensor: str, z: Array, sigma: float = math.nan) -> int:
-        if sigma == sigma and not self.sigma_ignored:  # a sigma the Python steps cannot use
-            self.sigma_ignored = True
-            logger.warning(
-                "stream: per-measurement sigma is applied by the compiled engine only; this "
-                "run's filter uses its configured noise for every row"
-            )
-        info = self._of.process(t, sensor, z)
+        info = self._of.process(t, sensor, z, sigma)
         if info is None:
             return CONTROL
         return 1 if bool(getattr(info, "accepted", True)) else GATED
