@@ -147,10 +147,10 @@ def test_localize_releases_the_log_it_read(tmp_path: Path, monkeypatch: pytest.M
     alive: list[bool] = []
     real_run = loc.run_plan
 
-    def run_spy(plan: object) -> object:
+    def run_spy(plan: object, **kw: object) -> object:
         gc.collect()
         alive.append(seen[0]() is not None)
-        return real_run(plan)
+        return real_run(plan, **kw)
 
     monkeypatch.setattr(loc, "run_plan", run_spy)
     est = loc.localize(folder, RunConfig.load())

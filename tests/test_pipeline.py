@@ -43,7 +43,12 @@ TAG = 0.3
 Q = 0.01  # m^2/s^3, white-acceleration PSD of the simulated truth (and of the filters)
 #: The filter's own (exact) model on the bias-free logs below: no bias states and no gate
 #: (the packaged defaults turn both on for uncalibrated data; tests of those are further down).
-EXACT = {"bias": {"uwb_range": False}, "sensor": {"uwb_range": {"gate_prob": 1.0}}}
+# the model the test logs are simulated from: Gaussian ranges without biases, so no bias
+# states, no gate and the plain Gaussian update (the defaults add all three)
+EXACT = {
+    "bias": {"uwb_range": False},
+    "sensor": {"uwb_range": {"gate_prob": 1.0, "robust": "none"}},
+}
 
 
 def exact(d: dict | None = None) -> RunConfig:
@@ -726,7 +731,7 @@ def inertial3d_log(seed: int = 0, T: float = 6.0) -> Log:
 INERTIAL3D_CFG = {
     "sensors": ["imu", "uwb_tdoa"],
     "motion": {"accel_sigma": 0.05, "gyro_sigma": 0.005, "control_rate_hz": 50.0},
-    "sensor": {"uwb_tdoa": {"sigma": 0.05}},
+    "sensor": {"uwb_tdoa": {"sigma": 0.05, "robust": "none"}},  # Gaussian, as simulated
     "prior": {"heading": 0.3, "heading_sigma": 0.1, "velocity_sigma": 0.1, "reduce": "median"},
     "bias": {"imu": True, "accel_bias_walk": 1e-3, "gyro_bias_walk": 1e-4},
 }

@@ -424,11 +424,11 @@ def test_failed_simulation_leaves_no_output(
     calls = {"n": 0}
     real = logmod._write_csv
 
-    def flaky(df, path, ids):  # type: ignore[no-untyped-def]
+    def flaky(*args, **kw):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         if calls["n"] == 4:
             raise RuntimeError("writer crashed mid-way")
-        real(df, path, ids)
+        real(*args, **kw)
 
     monkeypatch.setattr(logmod, "_write_csv", flaky)
     out = tmp_path / "out"
