@@ -39,6 +39,20 @@ def _gauss(p: NDArray[np.float64], row: int, o: int, e: float) -> float:
 
 
 @njit(cache=True, inline="always")
+def _mix_logsum(a: float, b: float, has1: bool, has2: bool) -> float:
+    """log(exp(a) + exp(b)) of a two-component mixture's weighted component log-densities,
+    either component possibly absent (``has1`` / ``has2``)."""
+    if not has2:
+        return a
+    if not has1:
+        return b
+    m = a if a > b else b
+    if m == -math.inf:
+        return m
+    return m + math.log(math.exp(a - m) + math.exp(b - m))
+
+
+@njit(cache=True, inline="always")
 def noise_logpdf_row(kind: int, p: NDArray[np.float64], row: int, e: float) -> float:
     """``log p(e)`` of the family ``kind`` with parameters ``p[row]`` of a table
     (rows, NOISE_PARAMS) (kernels index the table instead of slicing it, so no array view is
@@ -67,14 +81,7 @@ def noise_logpdf_row(kind: int, p: NDArray[np.float64], row: int, e: float) -> f
         has2 = p[row, 5] != 0.0
         a = p[row, 1] + _gauss(p, row, 2, e) if has1 else -math.inf
         b = p[row, 6] + _gauss(p, row, 7, e) if has2 else -math.inf
-        if not has2:
-            return a
-        if not has1:
-            return b
-        m = a if a > b else b
-        if m == -math.inf:
-            return m
-        return m + math.log(math.exp(a - m) + math.exp(b - m))
+        return _mix_logsum(a, b, has1, has2)
     if kind == _DROP:
         if e == 1.0:
             return p[row, 0]
@@ -120,14 +127,7 @@ def noise_logpdf_row_scaled(
         has2 = p[row, 5] != 0.0
         a = p[row, 1] + _gauss_s(p, row, 2, e, sc, lsc) if has1 else -math.inf
         b = p[row, 6] + _gauss_s(p, row, 7, e, sc, lsc) if has2 else -math.inf
-        if not has2:
-            return a
-        if not has1:
-            return b
-        m = a if a > b else b
-        if m == -math.inf:
-            return m
-        return m + math.log(math.exp(a - m) + math.exp(b - m))
+        return _mix_logsum(a, b, has1, has2)
     return noise_logpdf_row(kind, p, row, e)
 
 
