@@ -54,8 +54,8 @@ def _handler(state: ServerState) -> type[BaseHTTPRequestHandler]:
             rel = unquote(self.path.lstrip("/"))
             p = state.root / rel
             if not p.is_file():
-                self.send_error(404)
                 state.requests.append((rel, None, 0))
+                self.send_error(404)
                 return
             data = p.read_bytes()
             rng = self.headers.get("Range")
@@ -64,10 +64,10 @@ def _handler(state: ServerState) -> type[BaseHTTPRequestHandler]:
             if m and state.range_support:
                 start = int(m.group(1))
                 if start >= len(data):
+                    state.requests.append((rel, rng, 0))
                     self.send_response(416)
                     self.send_header("Content-Range", f"bytes */{len(data)}")
                     self.end_headers()
-                    state.requests.append((rel, rng, 0))
                     return
                 self.send_response(206)
                 self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
@@ -78,9 +78,11 @@ def _handler(state: ServerState) -> type[BaseHTTPRequestHandler]:
             self.end_headers()
             cut = state.cut_after.pop(rel, None)
             sent = body if cut is None else body[:cut]
+            # Record before writing: the client may finish (and the test read the list)
+            # before this thread runs again once the last byte is out.
+            state.requests.append((rel, rng, len(sent)))
             self.wfile.write(sent)
             self.wfile.flush()
-            state.requests.append((rel, rng, len(sent)))
             if cut is not None:
                 self.close_connection = True
 
