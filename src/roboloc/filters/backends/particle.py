@@ -10,7 +10,16 @@ filter's semantics:
   per particle), perturbed controls ``u + N(0, Sigma_u / dt)`` propagated through ``f`` for the
   unicycle / differential drive and the planar inertial kinds (plus ``sigma_pos`` position
   diffusion and bias random walks), appended random-walk states ``N(0, q dt)``; skipped at
-  ``dt = 0``;
+  ``dt = 0``. The 3-D strapdown motion :class:`~roboloc.models.inertial3d.Inertial3D` with
+  ``error_state=False`` (15 states, 9 without biases; alone or with appended random-walk
+  states, :class:`~roboloc.models.augment.RangeBiasMotion` or a one-rate
+  :class:`~roboloc.models.augment.BiasWalkMotion`) is recognised by type and gets a
+  particle-local kind (it carries no ``compiled_spec``, so the Gaussian backends do not take
+  it): ``substeps`` sub-intervals ``h = dt / M``, each with its own accelerometer and gyro
+  draw ``u + sigma / sqrt(h) eps`` propagated through ``f`` over h (mid-interval attitude,
+  ``Log(R Exp(delta))`` with ``so3_log``'s branches, its quaternion route near a half turn
+  included) and bias steps ``sigma_b sqrt(h) eps``, as ``Inertial3D.sample``. The
+  error-state form (``error_state=True``) is not sampled here: it is the ESKF's;
 * each update (eq. 51) adds ``log p(z | x_i) = sum_c noise_c.logpdf(z_c - h_c(x_i) +
   noise_c.mean)`` (the sensor's ``h`` from :mod:`._blocks`, the family's density from
   :mod:`._noise`: heavy-tailed Student-t, Gamma NLOS and two-component mixtures included) to
@@ -52,11 +61,14 @@ from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
+from roboloc.filters.backends._eskf_kernels import _log_near_pi
 from roboloc.filters.backends._noise import noise_logpdf_row_scaled
 from roboloc.filters.backends.gaussian import run_blocks
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
 from roboloc.models import _blocks, _spec
 from roboloc.models._blocks import cho_solve_vec, chol, wrap_angle
+from roboloc.models.augment import BiasWalkMotion, RangeBiasMotion
+from roboloc.models.inertial3d import Inertial3D
 from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
 
 __all__ = ["handles", "run", "supports"]
@@ -82,6 +94,10 @@ _K_CTRV = _spec.MOTION_CONSTANT_TURN_RATE
 _K_INS = _spec.MOTION_INERTIAL
 _K_INSB = _spec.MOTION_INERTIAL_BIAS
 _K_POS = _spec.SENSOR_POSITION
+#: Particle-backend-local motion kind (not a ``_spec`` code: the Gaussian backends must not
+#: see it): :class:`~roboloc.models.inertial3d.Inertial3D` with ``error_state=False``, params
+#: ``[n_base, aug_q, sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, substeps, bias (0 / 1)]``.
+_K_INS3 = -3
 
 # The shared building blocks (compiled without reference counting in _blocks, so a call per
 # particle with array arguments is cheap).
@@ -158,6 +174,8 @@ def _n_draws(kind: int, params: Array, n: int) -> int:
     """Number of standard normals one particle's motion draw uses."""
     nb = int(params[0])
     aug = n - nb if params[1] > 0.0 else 0
+    if kind == _K_INS3:  # the sub-step draws are taken inline (see _ins3_sample)
+        return aug
     if kind in (_K_CV, _K_RW, _K_CTRV):
         return n
     if kind == _K_UNI:
@@ -165,17 +183,157 @@ def _n_draws(kind: int, params: Array, n: int) -> int:
     return 3 + (3 if kind == _K_INSB else 0) + aug
 
 
+# --------------------------------------------------------------------------------------------
+# the 3-D strapdown inertial motion (Inertial3D, error_state=False)
+# --------------------------------------------------------------------------------------------
+
+
 @njit(cache=True, inline="always")
-def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, eps, nd, out, st, b, zx, zr):
+def _exp3(v0, v1, v2, S, k):
+    """S[k] = Exp(v) (Rodrigues, ``[v]x^2 = v v^T - |v|^2 I``) with the reference's
+    small-angle series below 1e-4 rad."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    if t < 1e-4:
+        a = 1.0 - t2 / 6.0
+        c = 0.5 - t2 / 24.0
+    else:
+        a = math.sin(t) / t
+        c = (1.0 - math.cos(t)) / t2
+    S[k, 0, 0] = 1.0 - c * (v1 * v1 + v2 * v2)
+    S[k, 0, 1] = -a * v2 + c * v0 * v1
+    S[k, 0, 2] = a * v1 + c * v0 * v2
+    S[k, 1, 0] = a * v2 + c * v0 * v1
+    S[k, 1, 1] = 1.0 - c * (v0 * v0 + v2 * v2)
+    S[k, 1, 2] = -a * v0 + c * v1 * v2
+    S[k, 2, 0] = -a * v1 + c * v0 * v2
+    S[k, 2, 1] = a * v0 + c * v1 * v2
+    S[k, 2, 2] = 1.0 - c * (v0 * v0 + v1 * v1)
+
+
+@njit(cache=True, inline="always")
+def _mm3s(S, a, b, c):
+    """S[c] = S[a] @ S[b] (c distinct from a and b)."""
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for p in range(3):
+                s += S[a, i, p] * S[b, p, j]
+            S[c, i, j] = s
+
+
+@njit(cache=True)
+def _log3s(S, k, out, o):
+    """out[o:o+3] = Log(S[k]), ``|phi| <= pi``, with the branches of ``so3_log``: the arccos
+    route, its series below 1e-4 rad, and the quaternion route within 1e-3 rad of a half turn
+    (the ESKF kernels' ``_log_near_pi``, the numpy ``quat_to_rotvec(rotmat_to_quat(R))``)."""
+    w0 = S[k, 2, 1] - S[k, 1, 2]
+    w1 = S[k, 0, 2] - S[k, 2, 0]
+    w2 = S[k, 1, 0] - S[k, 0, 1]
+    c = min(1.0, max(-1.0, (S[k, 0, 0] + S[k, 1, 1] + S[k, 2, 2] - 1.0) / 2.0))
+    t = math.acos(c)
+    if t > math.pi - 1e-3:
+        tmp = np.empty(3)
+        _log_near_pi(S[k], tmp)
+        for j in range(3):
+            out[o + j] = tmp[j]
+        return
+    kk = 0.5 + t * t / 12.0 if t < 1e-4 else t / (2.0 * math.sin(t))
+    out[o] = kk * w0
+    out[o + 1] = kk * w1
+    out[o + 2] = kk * w2
+
+
+@njit(cache=True)
+def _ins3_f(g, bias, x, u, h, out, S):
+    """out = ``Inertial3D.f(x, u, h)`` (error_state=False; module docstring of
+    :mod:`roboloc.models.inertial3d`): mid-interval attitude ``R Exp(delta / 2)`` for the
+    specific force, ``phi' = Log(R Exp(delta))``, gravity ``(0, 0, -g)``; states from 9 on
+    (biases, appended random walks) are copied. ``out`` may be ``x``; ``S`` (5, 3, 3) scratch."""
+    n = x.shape[0]
+    ba0 = ba1 = ba2 = bg0 = bg1 = bg2 = 0.0
+    if bias:
+        ba0 = x[9]
+        ba1 = x[10]
+        ba2 = x[11]
+        bg0 = x[12]
+        bg1 = x[13]
+        bg2 = x[14]
+    d0 = (u[3] - bg0) * h
+    d1 = (u[4] - bg1) * h
+    d2 = (u[5] - bg2) * h
+    _exp3(x[6], x[7], x[8], S, 0)  # R
+    _exp3(0.5 * d0, 0.5 * d1, 0.5 * d2, S, 1)  # Exp(delta / 2)
+    _exp3(d0, d1, d2, S, 2)  # Exp(delta)
+    _mm3s(S, 0, 1, 3)  # mid-interval attitude
+    _mm3s(S, 0, 2, 4)  # R'
+    w0 = u[0] - ba0
+    w1 = u[1] - ba1
+    w2 = u[2] - ba2
+    a0 = S[3, 0, 0] * w0 + S[3, 0, 1] * w1 + S[3, 0, 2] * w2
+    a1 = S[3, 1, 0] * w0 + S[3, 1, 1] * w1 + S[3, 1, 2] * w2
+    a2 = S[3, 2, 0] * w0 + S[3, 2, 1] * w1 + S[3, 2, 2] * w2 - g
+    hh = 0.5 * h * h
+    out[0] = x[0] + x[3] * h + hh * a0
+    out[1] = x[1] + x[4] * h + hh * a1
+    out[2] = x[2] + x[5] * h + hh * a2
+    out[3] = x[3] + a0 * h
+    out[4] = x[4] + a1 * h
+    out[5] = x[5] + a2 * h
+    _log3s(S, 4, out, 6)
+    for i in range(9, n):
+        out[i] = x[i]
+
+
+@njit(cache=True)
+def _ins3_sample(mp, xin, u, uu, dt, out, S, st, b, zx, zr):
+    """out = one ``Inertial3D.sample`` draw over dt > 0 (appended random walks excluded):
+    ``M = mp[7]`` sub-intervals ``h = dt / M``, each with its own accelerometer and gyro
+    white-noise draw ``u + sigma / sqrt(h) eps`` through ``f`` over h, then (``mp[8] > 0``)
+    bias random-walk steps ``sigma_b sqrt(h) eps``."""
+    n = xin.shape[0]
+    for i in range(n):
+        out[i] = xin[i]
+    M = int(mp[7])
+    h = dt / M
+    sh = math.sqrt(h)
+    sa = mp[2] / sh
+    sg = mp[3] / sh
+    wa = mp[4] * sh
+    wg = mp[5] * sh
+    bias = mp[8] > 0.0
+    for _ in range(M):
+        for a in range(3):
+            uu[a] = u[a] + sa * _random.normal(st, b, zx, zr)
+        for a in range(3):
+            uu[3 + a] = u[3 + a] + sg * _random.normal(st, b, zx, zr)
+        _ins3_f(mp[6], bias, out, uu, h, out, S)
+        if bias:
+            for a in range(3):
+                out[9 + a] += wa * _random.normal(st, b, zx, zr)
+            for a in range(3):
+                out[12 + a] += wg * _random.normal(st, b, zx, zr)
+
+
+@njit(cache=True, inline="always")
+def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, zx, zr):
     """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0.
 
     ``sq`` = sqrt(dt); ``Lq`` the per-epoch factor of Q for the constant-Q kinds; ``nd``
-    standard normals are drawn into ``eps`` first; ``uu``, ``Qb``, ``Lb`` are scratch.
+    standard normals are drawn into ``eps`` first; ``uu``, ``Qb``, ``Lb``, ``S3`` (5, 3, 3)
+    are scratch.
     """
     n = xin.shape[0]
     nb = int(mp[0])
     for i in range(nd):
         eps[i] = _random.normal(st, b, zx, zr)
+    if mkind == _K_INS3:
+        _ins3_sample(mp, xin, u, uu, dt, out, S3, st, b, zx, zr)
+        if mp[1] > 0.0:
+            sw = math.sqrt(mp[1] * dt)
+            for i in range(nb, n):
+                out[i] += sw * eps[i - nb]
+        return
     if mkind in (_K_CV, _K_RW, _K_CTRV):
         motion_f(mkind, mp, xin, u, dt, out)
         L = Lq
@@ -347,6 +505,7 @@ def _pass(
         uu = np.empty(u.shape[0])
         Qb = np.zeros((n, n))
         Lb = np.zeros((n, n))
+        S3 = np.empty((5, 3, 3))
         eps = np.empty(n + 8)
         hb = np.empty(mm)
         d = np.empty(n)
@@ -356,7 +515,7 @@ def _pass(
             for i in range(i0, i1):
                 for r in range(n):
                     xin[r] = x[i, r]
-                _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, eps, nd, xi, st, b, zx, zr)
+                _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, xi, st, b, zx, zr)
                 ok = True
                 for r in range(n):
                     v = xi[r]
@@ -1008,7 +1167,48 @@ def _sensor_noises(sensor: Any, spec: Any) -> list[Any] | None:
     return [noise]
 
 
+def _inertial3d_spec(motion: Any) -> tuple[Any, str | None]:
+    """The particle-local spec (kind ``_K_INS3``) of an :class:`Inertial3D`, plain or with
+    appended random-walk states (:class:`RangeBiasMotion`, :class:`BiasWalkMotion` with one
+    rate), or (None, None) if the motion is not one of these, or (None, reason)."""
+    base, extra, rate = motion, 0, 0.0
+    if type(motion) is RangeBiasMotion:
+        base, extra, rate = motion.base, int(motion.n_bias), float(motion.walk) ** 2
+    elif type(motion) is BiasWalkMotion:
+        base, extra = motion.base, int(motion.n_bias)
+        if type(base) is Inertial3D and len(set(motion.rates)) != 1:
+            return None, "motion BiasWalkMotion(Inertial3D) with unequal rates is not compiled"
+        rate = float(motion.rates[0])
+    if type(base) is not Inertial3D:
+        return None, None
+    if base.error_state:
+        return None, (
+            "motion Inertial3D(error_state=True) has no compiled particle sampler "
+            "(the particle filter samples the rotation vector: error_state=False)"
+        )
+    own = [
+        base.accel_noise,
+        base.gyro_noise,
+        base.accel_bias_walk,
+        base.gyro_bias_walk,
+        base.gravity,
+        float(int(base.substeps)),
+        1.0 if base.bias else 0.0,
+    ]
+    n0 = int(base.dim)
+    spec = _spec.MotionSpec(_K_INS3, np.concatenate([[float(n0), 0.0], own]), n0, 6)
+    if extra:
+        aug = spec.augmented(extra, rate)
+        if aug is None:  # pragma: no cover - a fresh spec takes any rate
+            return None, f"motion {type(motion).__name__}: appended states not compiled"
+        spec = aug
+    return spec, None
+
+
 def _motion_spec(model: Any) -> tuple[Any, str | None]:
+    spec, why = _inertial3d_spec(model.motion)
+    if spec is not None or why is not None:
+        return spec, why
     fn = getattr(model.motion, "compiled_spec", None)
     name = type(model.motion).__name__
     if not callable(fn):
