@@ -19,6 +19,14 @@ Angles: state entries listed in the motion model's ``angle_indices`` get a circu
 mean (atan2 of the weighted sines and cosines) and wrapped residuals; a sensor ``residual``
 defines measurement differences, and its mean is taken as ``Z_0 + sum_i Wm_i r(Z_i, Z_0)``.
 
+Rotation vectors: a motion model's rotation-vector (SO(3)) blocks (:func:`rotvec_indices`;
+``Inertial3D``'s attitude ``phi``) are returned by ``f`` as ``Log(R)``, ``|phi| <= pi``, so the
+propagated sigma points of an attitude near a half turn land on both sides of the cut, 2 pi
+apart. Before the weighted sums each is replaced by its equivalent rotation vector nearest
+``Y_0 = f(m)`` (:func:`unwrap_rotvec`): the moments are then those of one smooth chart about
+the predicted attitude, the covariance stays over ``phi`` itself (as the EKF's), and the mean
+may have ``|phi|`` slightly above pi (the same rotation; the next ``f`` returns ``Log``).
+
 Difference from FilterPy: roboloc redraws the sigma points from the current (mean, cov) before
 *every* update (textbook / Särkkä form), so consecutive updates at one epoch see the
 already-updated belief. FilterPy's ``UnscentedKalmanFilter.update`` uses its stored
@@ -49,10 +57,53 @@ from roboloc.filters.kalman import (
     _wrap_entries,
 )
 from roboloc.filters.robust import StudentT
+from roboloc.models.inertial3d import Inertial3D
 
-__all__ = ["UnscentedKalmanFilter"]
+__all__ = ["UnscentedKalmanFilter", "rotvec_indices", "unwrap_rotvec"]
 
 Array = NDArray[np.float64]
+
+
+def rotvec_indices(motion: Any) -> tuple[int, ...]:
+    """First indices of the rotation-vector (SO(3)) blocks of a motion model's state.
+
+    A model (or a wrapper on its ``.base`` chain, whose own states come first) declares them
+    as ``rotvec_indices``; :class:`~roboloc.models.inertial3d.Inertial3D` (attitude ``phi`` at
+    6:9) is recognised without the declaration.
+    """
+    m = motion
+    for _ in range(16):  # the .base chain of bias augmentations is short
+        declared = getattr(m, "rotvec_indices", None)
+        if declared is not None:
+            return tuple(int(i) for i in declared)
+        if isinstance(m, Inertial3D):
+            return (6,)
+        m = getattr(m, "base", None)
+        if m is None:
+            break
+    return ()
+
+
+def unwrap_rotvec(phi: Array, ref: Array) -> Array:
+    """The rotation vectors equivalent to ``phi (k, 3)`` nearest to ``ref (3,)`` (rad).
+
+    ``phi`` and ``phi (1 + 2 pi j / |phi|)`` (any integer j) are the same rotation; a model's
+    ``Log`` returns the one with ``|phi| <= pi``, so sigma points of an attitude near a half
+    turn land on both sides of the cut, 2 pi apart. Choosing, for each, the representative
+    nearest the reference (the image of the mean) puts them back in one smooth chart, where
+    their weighted mean and deviations are meaningful (j in -2..2 covers ``|ref| < 3 pi``).
+    """
+    t = np.sqrt(np.sum(phi * phi, axis=-1))
+    safe = np.where(t > 1e-12, t, 1.0)
+    best = phi.copy()
+    best_d = np.sum((phi - ref) ** 2, axis=-1)
+    for j in (-2, -1, 1, 2):
+        cand = phi * (1.0 + 2.0 * np.pi * j / safe)[:, None]
+        d = np.sum((cand - ref) ** 2, axis=-1)
+        take = (d < best_d) & (t > 1e-12)
+        best[take] = cand[take]
+        best_d = np.where(take, d, best_d)
+    return best
 
 
 @dataclass(frozen=True)
@@ -136,8 +187,9 @@ class UnscentedKalmanFilter(_GaussianFilter):
         Returns
         -------
         predicted : Gaussian
-            m' = sum Wm_i Y_i (circular for angle states), P' = sum Wc_i dY_i dY_i^T + Q
-            (sigma-point eq. 27), Y_i = f(X_i, u, dt).
+            m' = sum Wm_i Y_i (circular for angle states; rotation-vector blocks unwrapped
+            to the chart about Y_0 first), P' = sum Wc_i dY_i dY_i^T + Q (sigma-point
+            eq. 27), Y_i = f(X_i, u, dt).
         cross : ndarray (n, n)
             Cov(x_k, x_{k+1} | D_k) = sum_i Wc_i (X_i - m)(Y_i - m')^T.
         """
@@ -151,6 +203,8 @@ class UnscentedKalmanFilter(_GaussianFilter):
                 f"motion.f(x, u, dt): expected shape {X.shape} for {X.shape[0]} sigma points, "
                 f"got {Y.shape}; the motion model must broadcast over leading axes"
             )
+        for r in rotvec_indices(motion):
+            Y[:, r : r + 3] = unwrap_rotvec(Y[:, r : r + 3], Y[0, r : r + 3])
         m = Wm @ Y
         if idx:
             ii = list(idx)
