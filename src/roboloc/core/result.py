@@ -117,6 +117,11 @@ class FilterResult:
         Why the reference path ran when a compiled backend was possible (empty otherwise)
     events : tuple of RunEvent
         Divergence, recovery, weight collapse, covariance floors, in time order
+    cov_pred_states : tuple of int or None
+        None: ``cov_pred`` is the whole predicted covariance (T, n, n). Else the states whose
+        block alone was kept (``run_filter(pred_cov_states=...)``): ``cov_pred`` is
+        ``(T, d, d)``, entry ``[k, a, b]`` the predicted covariance of states
+        ``cov_pred_states[a]`` and ``cov_pred_states[b]``
     """
 
     t: Array
@@ -134,6 +139,7 @@ class FilterResult:
     backend: str = "reference"
     backend_reason: str = ""
     events: tuple[RunEvent, ...] = ()
+    cov_pred_states: tuple[int, ...] | None = None
 
     def events_of(self, kind: str) -> tuple[RunEvent, ...]:
         """The events of one kind (see :data:`EVENT_KINDS`)."""
@@ -190,6 +196,8 @@ class FilterResult:
             "backend_reason": self.backend_reason,
             "events": [[e.kind, e.t, e.row, e.detail] for e in self.events],
         }
+        if self.cov_pred_states is not None:  # absent: the whole predicted covariance
+            meta["cov_pred_states"] = [int(i) for i in self.cov_pred_states]
         arrays["meta"] = np.array(json.dumps(meta))
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -248,5 +256,10 @@ class FilterResult:
             backend_reason=str(meta.get("backend_reason", "")),
             events=tuple(
                 RunEvent(str(k), float(t), int(r), str(d)) for k, t, r, d in meta.get("events", [])
+            ),
+            cov_pred_states=(
+                None
+                if meta.get("cov_pred_states") is None
+                else tuple(int(i) for i in meta["cov_pred_states"])
             ),
         )

@@ -57,6 +57,7 @@ __all__ = [
     "nominal_variance",
     "numerical_error_at",
     "sensor_traces",
+    "sensor_traces_inplace",
     "update_buffers",
 ]
 
@@ -464,5 +465,47 @@ def sensor_traces(
             nis=nis[sel],
             loglik=ll[sel],
             accepted=acc[sel],
+        )
+    return out
+
+
+def sensor_traces_inplace(
+    sched: Schedule, innov: Array, S: Array, nis: Array, ll: Array, acc: NDArray[np.bool_]
+) -> dict[str, SensorTrace]:
+    """:func:`sensor_traces` without a second copy of the per-update buffers.
+
+    The buffers (schedule order, as :func:`update_buffers` made them) are reordered in place,
+    one at a time, so that each sensor's updates are consecutive, and every trace's
+    ``innovation``, ``S``, ``nis``, ``loglik`` and ``accepted`` is a slice (a view) of them;
+    only ``innovation`` / ``S`` of a sensor of lower dimension than the buffers' width are
+    copies. The traces hold the same numbers, in the same order, as :func:`sensor_traces`'s,
+    bit for bit; the buffers must not be used afterwards except through the traces. The extra
+    memory is one buffer's reordered copy at a time (freed before the next) instead of all of
+    them.
+    """
+    us = sched.upd_sensor
+    if us.size == 0:
+        return {}
+    order = np.argsort(us, kind="stable")
+    codes, first, counts = np.unique(us, return_index=True, return_counts=True)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    for buf in (innov, S, nis, ll, acc):
+        buf[...] = buf[order]  # one reordered temporary at a time
+    rows_all = sched.upd_epoch[order]
+    del order
+    out: dict[str, SensorTrace] = {}
+    for ci in np.argsort(first, kind="stable"):
+        c = int(codes[ci])
+        a, b = int(bounds[ci]), int(bounds[ci + 1])
+        m = int(sched.sensor_dims[c])
+        rows = rows_all[a:b]
+        out[sched.sensor_names[c]] = SensorTrace(
+            t=sched.t[rows],
+            row=rows,
+            innovation=np.ascontiguousarray(innov[a:b, :m]),
+            S=np.ascontiguousarray(S[a:b, :m, :m]),
+            nis=nis[a:b],
+            loglik=ll[a:b],
+            accepted=acc[a:b],
         )
     return out

@@ -26,7 +26,7 @@ import dataclasses
 import inspect
 import logging
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -121,6 +121,7 @@ def run_filter(
     keep: str = "all",
     reinit: Reinit | None = None,
     on_progress: Progress | None = None,
+    pred_cov_states: Sequence[int] | None = None,
 ) -> FilterResult:
     """Run ``filt`` over ``stream`` and return the time-stacked result.
 
@@ -168,6 +169,14 @@ def run_filter(
         the end; a compiled backend whose ``run`` accepts ``on_progress`` gets it (it calls
         it between its blocks of epochs). After a re-initialisation the count goes on from
         the restart epoch. It must not raise (a KeyboardInterrupt passes through).
+    pred_cov_states : sequence of int, optional
+        With the predicted moments kept (``keep`` "all" or "predicted"): keep of the
+        predicted covariance only the block of these states, ``cov_pred`` (T, d, d) with
+        ``result.cov_pred_states`` naming them (e.g. the position, which is all the error
+        split of ``roboloc evaluate`` reads of it). The reference path and the Gaussian
+        backend never hold the (T, n, n) stack (the backend keeps one chunk of epochs at a
+        time); other backends' stacks are cut after the run. Every number kept equals the
+        full run's, bit for bit. Default None: the whole predicted covariance.
 
     Returns
     -------
@@ -185,6 +194,7 @@ def run_filter(
     if on_nan not in ("raise", "skip"):
         raise ConfigError(f"on_nan: expected 'raise' or 'skip', got {on_nan!r}")
     keep_pred, keep_cross = kept_stacks(keep)
+    pstates = _pred_states(pred_cov_states, int(model.dim)) if keep_pred else None
     if getattr(filt, "stochastic", False) and rng is None:
         raise ConfigError(
             f"rng: {type(filt).__name__} is stochastic; pass an integer seed or a numpy Generator"
@@ -213,12 +223,16 @@ def run_filter(
         prog = _offset_progress(on_progress, T_all - sub.n_epochs, T_all)
         if choice.runner is None:
             b = start if start is belief else filt.initialize(start, gen)
-            return _run_reference(filt, model, b, sub, gen, gates, tp, uu, keep, prog)
+            return _run_reference(
+                filt, model, b, sub, gen, gates, tp, uu, keep, prog, pred_cov_states=pstates
+            )
         kw: dict[str, Any] = {"keep": keep} if _takes_keep(choice.runner) else {}
         if prog is not None and _takes(choice.runner, "on_progress"):
             kw["on_progress"] = prog
+        if pstates is not None and _takes(choice.runner, "pred_cov_states"):
+            kw["pred_cov_states"] = pstates
         r = choice.runner(filt, model, start, sub, rng=gen, gates=gates, t0=tp, u0=uu, **kw)
-        return _drop_stacks(r, keep_pred, keep_cross)
+        return _cut_pred_cov(_drop_stacks(r, keep_pred, keep_cross), pstates)
 
     res = segment(sched, belief if choice.runner is None else prior, t_prev, u)
     check = getattr(filt, "divergence", None)
@@ -261,6 +275,39 @@ def _offset_progress(fn: Progress | None, off: int, total: int) -> Progress | No
     return prog
 
 
+def _pred_states(states: Sequence[int] | None, n: int) -> tuple[int, ...] | None:
+    """``pred_cov_states`` as a tuple of distinct indices in ``[0, n)`` (None stays None).
+
+    Raises
+    ------
+    ConfigError
+        An index outside the state, a repeated index, an empty selection.
+    """
+    if states is None:
+        return None
+    try:
+        out = tuple(int(i) for i in states)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"pred_cov_states: expected a sequence of state indices, got {states!r}"
+        ) from None
+    if not out or len(set(out)) != len(out) or any(not 0 <= i < n for i in out):
+        raise ConfigError(
+            f"pred_cov_states: expected distinct state indices in [0, {n}), got {list(out)}"
+        )
+    return out
+
+
+def _cut_pred_cov(res: FilterResult, states: tuple[int, ...] | None) -> FilterResult:
+    """``res`` with ``cov_pred`` cut to the block of ``states`` (a no-op when ``states`` is
+    None or the backend already kept only that block)."""
+    if states is None or res.cov_pred_states is not None:
+        return res
+    ix = list(states)
+    block = np.ascontiguousarray(np.asarray(res.cov_pred)[:, ix][:, :, ix])
+    return dataclasses.replace(res, cov_pred=block, cov_pred_states=states)
+
+
 def _drop_stacks(res: FilterResult, keep_pred: bool, keep_cross: bool) -> FilterResult:
     """``res`` with the stacks not kept cut to 0 rows (a no-op when they already are)."""
     ch: dict[str, Any] = {}
@@ -294,10 +341,14 @@ def _run_reference(
     u: Any,
     keep: str = "all",
     on_progress: Progress | None = None,
+    *,
+    pred_cov_states: tuple[int, ...] | None = None,
 ) -> FilterResult:
     """The reference loop: the filter's own Python steps over the schedule (an update with
-    ``upd_rscale != 1`` through :func:`~roboloc.models.sensors.scaled_sensor`)."""
+    ``upd_rscale != 1`` through :func:`~roboloc.models.sensors.scaled_sensor`);
+    ``pred_cov_states``: store only that block of each predicted covariance."""
     keep_pred, keep_cross = kept_stacks(keep)
+    pix = None if pred_cov_states is None or not keep_pred else np.asarray(pred_cov_states)
     sensors = model.sensors
     names = sched.sensor_names
     dims = sched.sensor_dims
@@ -307,7 +358,8 @@ def _run_reference(
     mean = np.empty((T, n))
     cov = np.empty((T, n, n))
     mean_p = np.empty((T if keep_pred else 0, n))
-    cov_p = np.empty((T if keep_pred else 0, n, n))
+    dp = n if pix is None else int(pix.shape[0])
+    cov_p = np.empty((T if keep_pred else 0, dp, dp))
     cross = np.full((T if keep_cross else 0, n, n), np.nan)
     stochastic = bool(getattr(filt, "stochastic", False))
     ess = np.full(T, np.nan) if stochastic else None
@@ -362,7 +414,8 @@ def _run_reference(
         if row >= 0:
             u = sched.control(row).copy()
         if keep_pred:
-            mean_p[k], cov_p[k] = filt.summary(predicted)
+            mean_p[k], cp = filt.summary(predicted)
+            cov_p[k] = cp if pix is None else np.asarray(cp)[np.ix_(pix, pix)]
         mean[k], cov[k] = filt.summary(belief)
         if cr is not None and keep_cross:
             cross[k] = cr
@@ -391,6 +444,7 @@ def _run_reference(
         filter_name=type(filt).__name__,
         runtime_s=runtime,
         events=numerical_events(sched, jit, rep) if gaussian else (),
+        cov_pred_states=None if pix is None else tuple(int(i) for i in pix),
     )
 
 

@@ -53,8 +53,10 @@ from roboloc.pipeline.plausibility import check_log
 from roboloc.pipeline.prior import full_prior, position_prior
 
 __all__ = [
+    "PRED_COV_KEPT",
     "RunPlan",
     "build_run",
+    "lean_allocator",
     "localize",
     "plan_run",
     "resolve_dims",
@@ -294,6 +296,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
     model = StateSpaceModel(motion, models, controls)
     stream = merge_stream(parts)
+    del parts  # the stream holds the measurements; the per-table parts are a second copy
     t_first = float(stream.times[0])
     pos, prior_kind, prior_t = position_prior(cfg.prior.kind, ctx, models)
     prior = full_prior(pos, names, ctx, t_first)
@@ -384,8 +387,16 @@ def run_plan(plan: RunPlan, *, on_progress: ProgressFn | None = None) -> Any:
     """
     cfg = plan.config
     # keep="predicted": evaluate's error split reads the predicted moments; the cross
-    # covariances (RTS smoothing only) are not kept, which saves a (T, n, n) stack.
+    # covariances (RTS smoothing only) are not kept, which saves a (T, n, n) stack. Of the
+    # predicted covariance the split reads the position block only (PRED_COV_KEPT).
     kw: dict[str, Any] = {"backend": cfg.backend, "keep": "predicted"}
+    pos = tuple(int(i) for i in plan.position_columns)
+    if (
+        PRED_COV_KEPT == "position"
+        and pos == tuple(range(len(pos)))
+        and _accepts(run_filter, "pred_cov_states")
+    ):
+        kw["pred_cov_states"] = pos
     if on_progress is not None:
         if _accepts(run_filter, "on_progress"):
             kw["on_progress"] = on_progress
@@ -403,6 +414,47 @@ def run_plan(plan: RunPlan, *, on_progress: ProgressFn | None = None) -> Any:
         gate_prob=plan.gate_prob or None,
         **kw,
     )
+
+
+PRED_COV_KEPT = "position"
+"""What :func:`run_plan` keeps of the predicted covariance: ``"position"`` (the default) the
+position block, (T, d, d), when the position is the leading ``d`` states (as
+:func:`plan_run` lays it out), which is all that ``roboloc evaluate`` reads of it (the error
+split's C / P on the position); ``"all"`` the whole (T, n, n) stack. The predicted mean is
+always kept whole."""
+
+
+def lean_allocator() -> None:
+    """Make freed array memory go back to the operating system at once, for the rest of the
+    process (``roboloc run``: :func:`run_from_cli`).
+
+    glibc's malloc raises its mmap threshold after each large block is freed (up to 32 MB),
+    so the temporaries of reading and planning a long log end up in the heap and stay
+    resident; pyarrow's mimalloc pool keeps freed pages as well. This fixes the threshold at
+    128 KiB (``mallopt(M_MMAP_THRESHOLD)``) and routes pyarrow through the system allocator.
+    No number computed changes; only where memory comes from. Called once; a no-op where
+    glibc is not available.
+    """
+    global _lean_done
+    if _lean_done:
+        return
+    _lean_done = True
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(_M_MMAP_THRESHOLD, 128 * 1024)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass
+    try:
+        import pyarrow as pa
+
+        pa.set_memory_pool(pa.system_memory_pool())
+    except Exception:  # pragma: no cover - pyarrow is a dependency
+        pass
+
+
+_M_MMAP_THRESHOLD = -3  # glibc malloc.h
+_lean_done = False
 
 
 def release_free_memory() -> None:
@@ -560,6 +612,7 @@ def run_from_cli(
         "backend": backend,
         "dims": dims,
     }
+    lean_allocator()
     if gate is not None:
         overrides.update({f"sensor.{k}.gate_prob": gate for k in MEASUREMENT_TABLES})
     cfg = RunConfig.load(config, overrides=overrides)

@@ -24,8 +24,9 @@ result-assembly glue shared with the error-state backend (:mod:`roboloc.filters.
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -34,7 +35,13 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
-from roboloc.core.schedule import Schedule, numerical_error_at, sensor_traces, update_buffers
+from roboloc.core.schedule import (
+    Schedule,
+    numerical_error_at,
+    sensor_traces,
+    sensor_traces_inplace,
+    update_buffers,
+)
 from roboloc.errors import ConfigError, RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
@@ -43,6 +50,7 @@ from roboloc.filters.ukf import UnscentedKalmanFilter
 
 __all__ = [
     "BLOCK_SECONDS",
+    "PRED_CHUNK",
     "finish",
     "handles",
     "initial_state",
@@ -251,16 +259,22 @@ def finish(
     sdim: NDArray[np.int64],
     rep0: bool,
     start: float,
+    *,
+    inplace: bool = False,
 ) -> FilterResult:
     """The :class:`FilterResult` of a Gaussian kernel's outputs (``start``: the
     ``time.perf_counter()`` before the first block), or the reference's NumericalError for a
-    kernel status 1 / 2 (named by stream position). Other status codes are the caller's."""
+    kernel status 1 / 2 (named by stream position). Other status codes are the caller's.
+    ``inplace``: the traces are views of ``buf``'s per-update arrays, reordered in place
+    (:func:`~roboloc.core.schedule.sensor_traces_inplace`: the same numbers without a second
+    copy; ``buf`` must not be used afterwards)."""
     code = int(buf.status[0])
     if code in (1, 2):
         j, k = int(buf.status[1]), int(buf.status[2])
         md = int(sdim[sched.upd_sensor[j]])
         raise numerical_error_at(sched, k, j, _kernel_error(code, buf.fail_S[:md, :md]))
-    traces = sensor_traces(sched, buf.innov, buf.S, buf.nis, buf.ll, buf.acc)
+    make = sensor_traces_inplace if inplace else sensor_traces
+    traces = make(sched, buf.innov, buf.S, buf.nis, buf.ll, buf.acc)
     runtime = time.perf_counter() - start
     if sched.n_epochs:
         buf.rep[0] |= rep0
@@ -301,6 +315,7 @@ def run(
     keep: str = "all",
     on_progress: Callable[[int, int], None] | None = None,
     block: int | None = None,
+    pred_cov_states: Sequence[int] | None = None,
 ) -> FilterResult:
     """Run the KF / EKF / UKF ``filt`` over ``schedule`` in compiled blocks of epochs.
 
@@ -311,9 +326,15 @@ def run(
     called after each block; ``block`` fixes the epochs per kernel call (default: blocks of
     about :data:`BLOCK_SECONDS`); the result does not depend on it, bit for bit
     (:func:`run_blocks`). Each update's noise is scaled by the schedule's ``upd_rscale``.
+    ``pred_cov_states`` (with the predicted moments kept): the result's ``cov_pred`` is only
+    the block of these states, (T, d, d); the kernel writes each block of at most
+    :data:`PRED_CHUNK` epochs' full predicted covariances into a scratch stack, from which
+    the block is copied, so the (T, n, n) stack is never allocated. The per-sensor traces
+    are views of the kernel's per-update outputs (no second copy). Every number is that of
+    the full run, bit for bit.
     """
     from roboloc.filters.backends import _gaussian_kernels as gk
-    from roboloc.filters.run import kept_stacks
+    from roboloc.filters.run import _pred_states, kept_stacks
 
     got = model_specs(model)
     if isinstance(got, str):  # pragma: no cover - select_backend checked it
@@ -358,28 +379,88 @@ def run(
     tp = np.array([float(t0)])
     data = (sched.t, sched.upd_ptr, sched.upd_sensor, sched.upd_z, update_rscale(sched))
     sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate)
+    keep_pred = buf.mean_p.shape[0] > 0
+    states = _pred_states(pred_cov_states, n) if keep_pred else None
+    if states is not None:  # the full predicted covariances of one chunk at a time only
+        T = sched.n_epochs
+        buf = dataclasses.replace(buf, cov_p=np.empty((min(T, PRED_CHUNK), n, n)))
+        cov_pb = np.empty((T, len(states), len(states)))
     outs = buf.arrays()
+    run_u: Any = gk.run_unscented  # numba dispatchers (any arity for the type checker)
+    run_l: Any = gk.run_linearized
     start = time.perf_counter()
     if isinstance(filt, UnscentedKalmanFilter):
         Wm, Wc, c = filt.weights(n)
         w = (np.ascontiguousarray(Wm), np.ascontiguousarray(Wc), float(c))
 
-        def step(k_lo: int, k_hi: int) -> None:
-            gk.run_unscented(
-                int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, *w, *outs,
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any) -> None:
+            run_u(
+                int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *w, *o,
             )  # fmt: skip
     else:
         is_kf = isinstance(filt, KalmanFilter)
 
-        def step(k_lo: int, k_hi: int) -> None:
-            gk.run_linearized(
-                is_kf, int(ms.kind), mp, nu, angle, *sensors, *data, sched.ctrl_row, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, *outs,
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any) -> None:
+            run_l(
+                is_kf, int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
+                k_lo, k_hi, m, P, u, tp, *o,
             )  # fmt: skip
 
+    if states is None:
+
+        def step(k_lo: int, k_hi: int) -> None:
+            kernel(data, sched.ctrl_row, k_lo, k_hi, outs)
+    else:
+        ix = np.asarray(states, dtype=np.int64)
+
+        def step(k_lo: int, k_hi: int) -> None:
+            for a in range(k_lo, k_hi, PRED_CHUNK):
+                b = min(k_hi, a + PRED_CHUNK)
+                _rebased_call(kernel, data, sched.ctrl_row, a, b, outs)
+                if buf.status[0] != 0:
+                    return
+                cov_pb[a:b] = buf.cov_p[: b - a][:, ix][:, :, ix]
+
     run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
-    return finish(filt, sched, buf, sdim, rep0, start)
+    res = finish(filt, sched, buf, sdim, rep0, start, inplace=True)
+    if states is None:
+        return res
+    return dataclasses.replace(res, cov_pred=cov_pb, cov_pred_states=states)
+
+
+#: Epochs per kernel call when only a block of the predicted covariance is kept
+#: (``pred_cov_states``): the size of the (PRED_CHUNK, n, n) scratch stack.
+PRED_CHUNK = 2048
+
+
+def _rebased_call(
+    kernel: Callable[..., None],
+    data: tuple[Any, ...],
+    ctrl_row: NDArray[np.int64],
+    a: int,
+    b: int,
+    outs: tuple[Any, ...],
+) -> None:
+    """Run the kernel over epochs ``[a, b)`` on views of the schedule and the outputs that
+    start at epoch ``a`` (and its first update), the predicted covariances into the scratch
+    stack ``outs[3]`` from its row 0. The kernels index only by epoch / update, so the
+    numbers are those of the call over ``[a, b)`` on the whole arrays; a failure's update and
+    epoch in ``status`` are shifted back to the whole schedule's."""
+    t, ptr, usens, uz, rs = data
+    lo, hi = int(ptr[a]), int(ptr[b])
+    d = (t[a:b], ptr[a : b + 1] - lo, usens[lo:hi], uz[lo:hi], rs[lo:hi])
+    mean, cov, mean_p, cov_s, cross, innov, S, nis, ll, acc, jit, rep, status, fail_S = outs
+    o = (
+        mean[a:b], cov[a:b], mean_p[a:b], cov_s,
+        cross[a:b] if cross.shape[0] else cross,
+        innov[lo:hi], S[lo:hi], nis[lo:hi], ll[lo:hi], acc[lo:hi], jit[lo:hi], rep[a:b],
+        status, fail_S,
+    )  # fmt: skip
+    kernel(d, ctrl_row[a:b], 0, b - a, o)
+    if status[0] != 0:
+        status[1] += lo
+        status[2] += a
 
 
 def _kernel_error(code: int, S: Array) -> Exception:
