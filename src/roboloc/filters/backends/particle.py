@@ -245,11 +245,11 @@ def _log3s(S, k, out, o):
 
 
 @njit(cache=True)
-def _ins3_f(g, bias, x, u, h, out, S):
-    """out = ``Inertial3D.f(x, u, h)`` (error_state=False; module docstring of
-    :mod:`roboloc.models.inertial3d`): mid-interval attitude ``R Exp(delta / 2)`` for the
-    specific force, ``phi' = Log(R Exp(delta))``, gravity ``(0, 0, -g)``; states from 9 on
-    (biases, appended random walks) are copied. ``out`` may be ``x``; ``S`` (5, 3, 3) scratch."""
+def _ins3_step(g, bias, x, u, h, out, S):
+    """One ``Inertial3D.f`` step over h with the attitude carried as a matrix: ``S[0] = R``
+    on entry (``Exp(phi)``), ``R' = R Exp(delta)`` on exit; writes p', v' and copies the
+    states from 9 on (biases, appended random walks) into ``out`` (which may be ``x``); the
+    rotation-vector entries of ``out`` are left alone. ``S`` (5, 3, 3) scratch."""
     n = x.shape[0]
     ba0 = ba1 = ba2 = bg0 = bg1 = bg2 = 0.0
     if bias:
@@ -262,11 +262,9 @@ def _ins3_f(g, bias, x, u, h, out, S):
     d0 = (u[3] - bg0) * h
     d1 = (u[4] - bg1) * h
     d2 = (u[5] - bg2) * h
-    _exp3(x[6], x[7], x[8], S, 0)  # R
     _exp3(0.5 * d0, 0.5 * d1, 0.5 * d2, S, 1)  # Exp(delta / 2)
-    _exp3(d0, d1, d2, S, 2)  # Exp(delta)
-    _mm3s(S, 0, 1, 3)  # mid-interval attitude
-    _mm3s(S, 0, 2, 4)  # R'
+    _mm3s(S, 0, 1, 3)  # mid-interval attitude R Exp(delta / 2)
+    _mm3s(S, 3, 1, 4)  # R' = R Exp(delta / 2)^2 = R Exp(delta)
     w0 = u[0] - ba0
     w1 = u[1] - ba1
     w2 = u[2] - ba2
@@ -280,9 +278,23 @@ def _ins3_f(g, bias, x, u, h, out, S):
     out[3] = x[3] + a0 * h
     out[4] = x[4] + a1 * h
     out[5] = x[5] + a2 * h
-    _log3s(S, 4, out, 6)
     for i in range(9, n):
         out[i] = x[i]
+    for i in range(3):
+        for j in range(3):
+            S[0, i, j] = S[4, i, j]
+
+
+@njit(cache=True)
+def _ins3_f(g, bias, x, u, h, out, S):
+    """out = ``Inertial3D.f(x, u, h)`` (error_state=False; module docstring of
+    :mod:`roboloc.models.inertial3d`): mid-interval attitude ``R Exp(delta / 2)`` for the
+    specific force, ``phi' = Log(R Exp(delta))`` (``so3_log``'s branches), gravity
+    ``(0, 0, -g)``; states from 9 on (biases, appended random walks) are copied. ``out`` may
+    be ``x``; ``S`` (5, 3, 3) scratch."""
+    _exp3(x[6], x[7], x[8], S, 0)
+    _ins3_step(g, bias, x, u, h, out, S)
+    _log3s(S, 0, out, 6)
 
 
 @njit(cache=True)
@@ -290,7 +302,12 @@ def _ins3_sample(mp, xin, u, uu, dt, out, S, st, b, zx, zr):
     """out = one ``Inertial3D.sample`` draw over dt > 0 (appended random walks excluded):
     ``M = mp[7]`` sub-intervals ``h = dt / M``, each with its own accelerometer and gyro
     white-noise draw ``u + sigma / sqrt(h) eps`` through ``f`` over h, then (``mp[8] > 0``)
-    bias random-walk steps ``sigma_b sqrt(h) eps``."""
+    bias random-walk steps ``sigma_b sqrt(h) eps``.
+
+    The attitude crosses the sub-steps as a rotation matrix (``Exp`` once before the first,
+    ``Log`` once after the last): the reference's ``Log`` / ``Exp`` round trip between two
+    sub-steps returns the same rotation (its rotation vector is only re-charted to
+    ``|phi| <= pi``), so the draw is the same one, up to rounding."""
     n = xin.shape[0]
     for i in range(n):
         out[i] = xin[i]
@@ -302,17 +319,19 @@ def _ins3_sample(mp, xin, u, uu, dt, out, S, st, b, zx, zr):
     wa = mp[4] * sh
     wg = mp[5] * sh
     bias = mp[8] > 0.0
+    _exp3(xin[6], xin[7], xin[8], S, 0)
     for _ in range(M):
         for a in range(3):
             uu[a] = u[a] + sa * _random.normal(st, b, zx, zr)
         for a in range(3):
             uu[3 + a] = u[3 + a] + sg * _random.normal(st, b, zx, zr)
-        _ins3_f(mp[6], bias, out, uu, h, out, S)
+        _ins3_step(mp[6], bias, out, uu, h, out, S)
         if bias:
             for a in range(3):
                 out[9 + a] += wa * _random.normal(st, b, zx, zr)
             for a in range(3):
                 out[12 + a] += wg * _random.normal(st, b, zx, zr)
+    _log3s(S, 0, out, 6)
 
 
 @njit(cache=True, inline="always")
