@@ -169,3 +169,17 @@ def test_inertial3d_ukf_nees_within_chi_square_bounds(nees: np.ndarray) -> None:
     hi = stats.chi2.ppf(1 - a / 2, n * S) / S
     anees = nees.mean(axis=0)
     assert np.all((anees > lo) & (anees < hi)), (anees, lo, hi)
+
+
+def test_compiled_gaussian_backend_leaves_rotvec_states_to_the_reference() -> None:
+    """The compiled UKF kernel has no rotation-vector unwrap: a model with an SO(3) block
+    must keep running on the reference UKF (this fails if Inertial3D gains a compiled form
+    without the kernel learning the unwrap)."""
+    from roboloc.core import StateSpaceModel
+    from roboloc.filters.backends import gaussian
+    from roboloc.models.sensors import UwbRange
+
+    sens = UwbRange((0.0, 0.0, 2.0), state_dim=15, dims=3)
+    model = StateSpaceModel(Inertial3D(), {"r": sens}, controls=frozenset({"imu"}))
+    prior = Gaussian(np.zeros(15), np.eye(15))
+    assert gaussian.supports(UnscentedKalmanFilter(), model, prior) is not None
