@@ -99,8 +99,8 @@ def test_predict_near_half_turn_matches_monte_carlo_on_so3() -> None:
 # ranged from 4 anchors at two heights, 15 states (biases included).
 ANCHORS = np.array([[0.0, 0.0, 0.2], [8.0, 0.0, 2.5], [8.0, 6.0, 0.2], [0.0, 6.0, 2.5]])
 SIGMA_R = 0.1  # m
-DT = 0.02  # s, IMU control interval
-RANGE_EVERY = 5  # a range to every anchor each 0.1 s
+DT = 0.04  # s, IMU control interval
+RANGE_EVERY = 3  # a range to every anchor each 0.12 s
 T_END = 8.0  # s
 SEEDS = 24
 CHECK_S = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
