@@ -238,11 +238,20 @@ def run_filter(
     check = getattr(filt, "divergence", None)
     if isinstance(check, DivergenceCheck):
         fn = reinit if reinit is not None else check.reinit
-        res = _monitored(res, sched, check, fn, segment, u, int(model.dim))
+        # the check reads the epochs and which sensor each update is: the schedule's
+        # measured values and stream positions (a (U,) array each) are let go, and compiled
+        # again from the stream (the same schedule) only if a re-initialisation needs them
+        outline = _Outline.of(sched)
+        del sched
+
+        def full() -> Schedule:
+            return compile_stream(stream, model, on_nan)
+
+        res = _monitored(res, outline, check, fn, segment, u, int(model.dim), full)
     log.debug(
         "%s: %d epochs on backend %s in %.3f s%s",
         type(filt).__name__,
-        sched.n_epochs,
+        T_all,
         choice.name,
         res.runtime_s,
         f" ({choice.reason})" if choice.reason else "",
@@ -498,6 +507,32 @@ def _stack(r: dict[str, list[Any]]) -> SensorTrace:
 # --------------------------------------------------------------------------------------------
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Outline:
+    """What :func:`~roboloc.filters.robust.divergence_hits` reads of a schedule: the epoch
+    times, the epochs' update ranges and each update's sensor (not the measured values)."""
+
+    t: np.ndarray
+    upd_ptr: np.ndarray
+    upd_sensor: np.ndarray
+    sensor_names: tuple[str, ...]
+    sensor_dims: np.ndarray
+
+    @classmethod
+    def of(cls, sched: Schedule) -> _Outline:
+        """The outline of ``sched``; the sensor codes in the smallest integer type that
+        holds them (the check only compares and indexes with them)."""
+        codes = sched.upd_sensor
+        small = np.min_scalar_type(max(len(sched.sensor_names) - 1, 0))
+        if np.dtype(small).itemsize < codes.dtype.itemsize:
+            codes = codes.astype(small)
+        return cls(sched.t, sched.upd_ptr, codes, sched.sensor_names, sched.sensor_dims)
+
+    @property
+    def n_epochs(self) -> int:
+        return int(self.t.shape[0])
+
+
 def _sub_schedule(sched: Schedule, k1: int) -> Schedule:
     """The schedule of epochs ``k1 ..`` (rows renumbered from 0)."""
     lo = int(sched.upd_ptr[k1])
@@ -625,15 +660,27 @@ def _warn(
 
 def _monitored(
     res: FilterResult,
-    sched: Schedule,
+    sched: Schedule | _Outline,
     check: DivergenceCheck,
     reinit: Reinit | None,
     segment: Any,
     u0: Any,
     n: int,
+    full: Callable[[], Schedule] | None = None,
 ) -> FilterResult:
     """Apply ``check`` to a run; re-initialise with ``reinit`` (restarting the run after the
-    epoch of the divergence) at most :data:`MAX_RECOVERIES` times."""
+    epoch of the divergence) at most :data:`MAX_RECOVERIES` times. ``sched`` may be the
+    run's :class:`_Outline`; ``full()`` then gives the whole schedule when a
+    re-initialisation needs it."""
+    whole: list[Schedule] = [sched] if isinstance(sched, Schedule) else []
+
+    def schedule() -> Schedule:
+        if not whole:
+            if full is None:  # pragma: no cover - run_filter passes it with an outline
+                raise ConfigError("divergence check: the run's schedule is not available")
+            whole.append(full())
+        return whole[0]
+
     thr = check.thresholds(int(np.max(sched.sensor_dims, initial=1)))
     pieces: list[tuple[int, FilterResult]] = []
     extra: list[RunEvent] = []
@@ -653,7 +700,7 @@ def _monitored(
                 _warn(extra, t, kg, why, note, logging.INFO)
                 continue
             if reinit is not None and n_rec < MAX_RECOVERIES:
-                recent = _recent(sched, kg, float(check.reinit_window))
+                recent = _recent(schedule(), kg, float(check.reinit_window))
                 g = reinit(t, recent)
                 if g is not None and (g.dim != n or not np.all(np.isfinite(g.cov))):
                     raise ConfigError(
@@ -694,7 +741,7 @@ def _monitored(
         kg = off + k
         if kg + 1 >= sched.n_epochs:
             break
-        sub = _sub_schedule(sched, kg + 1)
-        cur = segment(sub, g, float(sched.t[kg]), _held_control(sched, kg, u0))
+        sub = _sub_schedule(schedule(), kg + 1)
+        cur = segment(sub, g, float(sched.t[kg]), _held_control(schedule(), kg, u0))
         off = kg + 1
     return _merge(pieces, extra)
