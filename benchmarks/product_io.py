@@ -17,6 +17,11 @@ Steps, each in a fresh Python process so peak memory is that step's own:
 CPU seconds (user + system of the child) are printed next to wall times: on a loaded machine
 they are the steadier figure.
 
+``--arrow-system-pool`` runs the ``run`` step with ``ARROW_DEFAULT_MEMORY_POOL=system`` in its
+environment (pyarrow's C++ default pool is the system allocator from the start, so the pages
+its mimalloc pool keeps after reading the log are not resident): what the command would
+measure if it set that itself before pyarrow is imported.
+
 Peak RSS comes from :func:`os.wait4` on the child (``ru_maxrss``, KiB on Linux). The targets
 are those of issue 9: read <= 2 s, run <= 600 MB, evaluate <= 15 s and <= 1 GB. Times are on
 a shared machine: read the load average printed with them.
@@ -81,8 +86,9 @@ print(json.dumps({{"seconds": best, "rows": n}}))
 """
 
 
-def measure(cmd: list[str]) -> dict[str, Any]:
-    """Run ``cmd`` in a child process; return wall seconds, stdout and stderr.
+def measure(cmd: list[str], env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run ``cmd`` in a child process (``env``: extra environment variables); return wall
+    seconds, stdout and stderr.
 
     Raises
     ------
@@ -90,7 +96,10 @@ def measure(cmd: list[str]) -> dict[str, Any]:
         The command failed (its stderr tail is in the message).
     """
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    full_env = None if env is None else {**os.environ, **env}
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=full_env
+    )
     out, err = proc.communicate()
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -98,8 +107,9 @@ def measure(cmd: list[str]) -> dict[str, Any]:
     return {"seconds": wall, "stdout": out, "stderr": err}
 
 
-def _measure_isolated(cmd: list[str]) -> dict[str, Any]:
-    """Run ``cmd`` through a wrapper that reports the child's own ``ru_maxrss``."""
+def _measure_isolated(cmd: list[str], env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run ``cmd`` through a wrapper that reports the child's own ``ru_maxrss`` (``env``:
+    extra environment variables for the child)."""
     wrapper = (
         "import json, os, subprocess, sys, time\n"
         "t0 = time.perf_counter()\n"
@@ -112,7 +122,7 @@ def _measure_isolated(cmd: list[str]) -> dict[str, Any]:
         " 'cpu_s': ru.ru_utime + ru.ru_stime, 'stdout': out.decode()}))\n"
         "sys.exit(rc)\n"
     )
-    res = measure([sys.executable, "-c", wrapper, *cmd])
+    res = measure([sys.executable, "-c", wrapper, *cmd], env)
     info = json.loads(res["stdout"].strip().splitlines()[-1])
     info["peak_mb"] = info.pop("maxrss_kb") / 1024.0
     info["stderr"] = res["stderr"]
@@ -131,6 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="read_log repetitions (best of)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument(
+        "--arrow-system-pool",
+        action="store_true",
+        help="run `roboloc run` with ARROW_DEFAULT_MEMORY_POOL=system (default: unset)",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     skip = {s for s in args.skip.split(",") if s}
@@ -164,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     if "run" not in skip:
         cmd = [*_roboloc(), "run", str(log_dir), "--filter", args.filter]
         try:
-            res = _measure_isolated([*cmd, "--out", str(est_dir), "--overwrite"])
+            env = {"ARROW_DEFAULT_MEMORY_POOL": "system"} if args.arrow_system_pool else None
+            report["run_env"] = env or {}
+            res = _measure_isolated([*cmd, "--out", str(est_dir), "--overwrite"], env)
         except RuntimeError as exc:
             logger.error("roboloc run failed: %s", str(exc)[-600:])
             report["run_error"] = str(exc)[-600:]
