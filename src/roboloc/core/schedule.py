@@ -489,9 +489,11 @@ def sensor_traces_inplace(
     order = np.argsort(us, kind="stable")
     codes, first, counts = np.unique(us, return_index=True, return_counts=True)
     bounds = np.concatenate([[0], np.cumsum(counts)])
+    # the epoch of each update in the new order (upd_epoch[order], without upd_epoch)
+    rows_all = np.searchsorted(sched.upd_ptr, order, side="right")
+    np.subtract(rows_all, 1, out=rows_all)
     for buf in (innov, S, nis, ll, acc):
         buf[...] = buf[order]  # one reordered temporary at a time
-    rows_all = sched.upd_epoch[order]
     del order
     out: dict[str, SensorTrace] = {}
     for ci in np.argsort(first, kind="stable"):
