@@ -487,8 +487,11 @@ def sensor_traces_inplace(
     if us.size == 0:
         return {}
     order = np.argsort(us, kind="stable")
-    codes, first, counts = np.unique(us, return_index=True, return_counts=True)
+    counts = np.bincount(us, minlength=len(sched.sensor_names))  # (np.unique: 3 (U,) copies)
     bounds = np.concatenate([[0], np.cumsum(counts)])
+    codes = np.flatnonzero(counts)
+    first = order[bounds[codes]]  # a stable sort puts each sensor's first update first
+    bounds = np.concatenate([bounds[codes], [us.shape[0]]])
     # the epoch of each update in the new order (upd_epoch[order], without upd_epoch)
     rows_all = np.searchsorted(sched.upd_ptr, order, side="right")
     np.subtract(rows_all, 1, out=rows_all)
