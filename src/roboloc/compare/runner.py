@@ -118,7 +118,7 @@ def evaluate_in_memory(est: Any, log_dir: Path) -> Any:
     :mod:`roboloc.eval.run` as ``evaluate_estimate`` on an ``Estimate`` object.
     """
     from roboloc.eval.metrics import evaluate
-    from roboloc.eval.truth import pcrlb_for_estimate
+    from roboloc.eval.truth import given_prior, pcrlb_for_estimate
     from roboloc.io import read_log
 
     lg = read_log(log_dir)
@@ -132,7 +132,12 @@ def evaluate_in_memory(est: Any, log_dir: Path) -> Any:
     tyaw = np.asarray(truth["yaw"], dtype=np.float64) if "yaw" in truth.columns else None
     del lg, truth
     pcrlb, label = pcrlb_for_estimate(
-        log_dir, est.stream, est.t, len(est.state_names), list(pos_cols)
+        log_dir,
+        est.stream,
+        est.t,
+        len(est.state_names),
+        list(pos_cols),
+        given=given_prior(est.config, est.resolved, est.state_names),
     )
     angle = () if est.yaw_column is None else (est.yaw_column,)
     ev = evaluate(

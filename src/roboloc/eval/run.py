@@ -34,7 +34,7 @@ from roboloc.eval.consistency import chi2_bounds
 from roboloc.eval.metrics import Evaluation, evaluate
 from roboloc.eval.rpe import Delta, RelativePoseError, parse_delta, relative_pose_error
 from roboloc.eval.trajectory import Trajectory, quat_from_yaw, read_trajectory, write_tum
-from roboloc.eval.truth import pcrlb_for_estimate
+from roboloc.eval.truth import given_prior, pcrlb_for_estimate
 from roboloc.io import read_log
 from roboloc.io.atomic import atomic_directory, atomic_write_text
 from roboloc.io.estimate import read_estimate
@@ -156,7 +156,12 @@ def evaluate_estimate(
     if bound:
         assert est.stream is not None  # checked by _stored
         pcrlb, bound_label = pcrlb_for_estimate(
-            Path(log_dir), est.stream, est.t, len(est.state_names), list(pos_cols)
+            Path(log_dir),
+            est.stream,
+            est.t,
+            len(est.state_names),
+            list(pos_cols),
+            given=given_prior(est.config, est.resolved, est.state_names),
         )
         if pcrlb is not None and d != len(est.position_columns):
             pcrlb, bound_label = (

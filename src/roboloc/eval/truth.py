@@ -26,6 +26,15 @@ computed under and says which bound it is:
   and scale factors removed) with the true IMU noise as its process noise -- the actual
   generative process of an IMU-propagated state (:data:`Q_MOTION_IMU`; a bias random walk is
   left out, :data:`Q_IMU_WALK`);
+- when the run used the IMU of a 3-D log: the 3-D strapdown model
+  (:class:`~roboloc.models.inertial3d.Inertial3D`, local attitude error) driven by the IMU
+  readings with the true IMU noise, bias states as in 2-D (:data:`Q_MOTION_IMU3D`,
+  :data:`Q_MOTION_IMU3D_BIAS`);
+- the prior is the truth's, except what the run gave the filter (:class:`GivenPrior`,
+  :func:`given_prior` of what ``run.toml`` records): a given start heading and the filter's
+  prior means of its bias states, quantities the scenario fixes on every seed, get the prior
+  d d' + floor^2 about the filter's mean, d its actual error (:func:`_fixed_prior`,
+  :data:`Q_FIXED_PRIOR`); a given roll / pitch sd is the 3-D tilt prior;
 - log sensors the bound's state cannot hold (IMU, odometry): :data:`Q_WITHOUT`.
 
 On a recorded log (no ``truth_model.json``) the bound is computed only under an explicitly given
@@ -67,14 +76,18 @@ from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.noise import Gaussian1D, GaussianMixture2, Nlos, StudentT, noise_from_dict
 
 __all__ = [
+    "HEADING_GIVEN_BELOW",
     "LABEL_GIVEN",
     "LABEL_TRUE",
     "Q_BIAS",
     "Q_BIAS_STATES",
     "Q_FISHER",
+    "Q_FIXED_PRIOR",
     "Q_IMU_WALK",
     "Q_MOTION",
     "Q_MOTION_IMU",
+    "Q_MOTION_IMU3D",
+    "Q_MOTION_IMU3D_BIAS",
     "Q_MOTION_IMU_BIAS",
     "Q_NLOS",
     "Q_NLOS_FISHER",
@@ -82,11 +95,13 @@ __all__ = [
     "REASON_NO_TRUTH",
     "TRUTH_FILE",
     "TRUTH_FORMAT",
+    "GivenPrior",
     "TrueBound",
     "bound_model_for",
     "fisher_equivalent",
     "fisher_information",
     "fisher_of_sum",
+    "given_prior",
     "pcrlb_for_estimate",
     "read_truth",
     "true_bound",
@@ -121,6 +136,20 @@ Q_MOTION_IMU_BIAS = (
     "motion: planar inertial driven by the log's IMU readings with the true IMU noise, "
     "accelerometer / gyro biases unknown (bias states with the true walk, prior N(0, s^2) "
     "moment-matched to the true biases; scale factors known)"
+)
+Q_MOTION_IMU3D = (
+    "motion: 3-D strapdown inertial driven by the log's IMU readings with the true IMU noise "
+    "(biases and scale factors known; start tilt prior: the run's prior.attitude_sigma)"
+)
+Q_MOTION_IMU3D_BIAS = (
+    "motion: 3-D strapdown inertial driven by the log's IMU readings with the true IMU noise, "
+    "accelerometer / gyro biases unknown (bias states with the true walk, prior N(0, s^2) "
+    "moment-matched to the true biases; scale factors known; start tilt prior: the run's "
+    "prior.attitude_sigma)"
+)
+Q_FIXED_PRIOR = (
+    "the quantities the scenario fixes and the run gave a prior mean for ({names}): prior "
+    "d d' + floor^2 about that mean, d its actual error (the LMMSE of a fixed truth)"
 )
 Q_WITHOUT = "without {kinds} (an estimator using them may go below it)"
 REASON_NO_TRUTH = (
@@ -441,8 +470,14 @@ class TrueBound:
 
     @property
     def dims(self) -> int:
-        """Position dimension."""
-        return len(self.state_names) // 2
+        """Position dimension: the leading ``x, y[, z]`` of ``state_names`` (else half the
+        state, the [position, velocity] layout)."""
+        d = 0
+        for nm in self.state_names:
+            if nm not in ("x", "y", "z")[d : d + 1]:
+                break
+            d += 1
+        return d if d else len(self.state_names) // 2
 
     def position_at(self, times: ArrayLike) -> Array:
         """Position block of the bound at ``times``, shape (N, d, d).
@@ -557,6 +592,7 @@ def _imu_parts(
     model: StateSpaceModel,
     prior_cov: Array,
     imu_bias: bool = False,
+    given: GivenPrior | None = None,
 ) -> tuple[StateSpaceModel, Array, tuple[Array, Array], bool, Array | None]:
     """The IMU-driven bound model, its prior, the IMU controls (t (K,), u (K, 3)), whether a
     bias walk was ignored, and the bias states' true values (None without bias states).
@@ -566,7 +602,8 @@ def _imu_parts(
     known). With it: :class:`~roboloc.models.imu.InertialPlanarBias`, state
     [x, y, vx, vy, yaw, bax, bay, bgz] with the true bias walks, the controls with only the
     scales removed, and the bias prior N(0, s^2) with s the RMS of the true x / y
-    accelerometer biases (floor 0.005 m/s^2) and |gyro z bias| (floor 1e-4 rad/s).
+    accelerometer biases (floor 0.005 m/s^2) and |gyro z bias| (floor 1e-4 rad/s). The
+    heading prior: :func:`_heading_var` (the run's given heading, else the truth's).
     """
     e = dict(truth["sensors"]["imu"])
     o = dict(e.get("options", {}))
@@ -580,8 +617,7 @@ def _imu_parts(
     tab = lg.tables["imu"]
     raw = [np.asarray(tab[c], dtype=np.float64) for c in ("ax", "ay", "gz")]
     sa, sg, rate = float(o["accel_sigma"]), float(o["gyro_sigma"]), float(e["rate_hz"])
-    hd = dict(dict(truth.get("prior", {})).get("heading", {}))
-    yaw_var = float(hd["sd"]) ** 2 if "sd" in hd else math.pi**2 / 3.0  # else uniform
+    yaw_var = _heading_var(truth, given)
     t = np.asarray(tab["t"], dtype=np.float64)
     if states:
         mot: Any = InertialPlanarBias(sa, sg, rate, wa, wg)
@@ -605,6 +641,281 @@ def _imu_parts(
         P0[7, 7] = max(abs(float(gb[2])), _GYRO_BIAS_SD_FLOOR) ** 2
     walk = not states and (wa > 0.0 or wg > 0.0)
     return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk, b_true
+
+
+HEADING_GIVEN_BELOW = 1.5
+"""rad: a run's ``prior.heading_sigma`` below this is a start heading the experimenter gave the
+filter (a dock), which the bound shares; at or above it the heading is unknown and the bound
+keeps the truth's. Equal to :data:`roboloc.pipeline.prior.HEADING_UNKNOWN` (eval does not
+import the pipeline; ``tests/test_truth_prior.py`` checks that they agree)."""
+
+
+@dataclass(frozen=True)
+class GivenPrior:
+    """Prior information the run gave the estimator, which the bound must share.
+
+    Read from what the run recorded (``run.toml``: the configuration's ``[prior]`` and the
+    resolved prior mean / sd per state; :func:`given_prior`). The bound comes from the true
+    model, but a start heading given to the filter (a dock) and the prior means of its
+    bias states are part of the problem statement (:func:`_fixed_prior`). The filter's noise
+    settings (R, Q) are never read.
+
+    Attributes
+    ----------
+    heading : float or None
+        The given start heading (rad), when ``prior.heading_sigma`` says it is known.
+    heading_sd : float or None
+        Its sd (rad); None: not given (the truth's heading prior is used).
+    attitude_sd : float or None
+        sd of the start roll / pitch (rad) about the levelled attitude (3-D inertial runs);
+        None: not given (the truth's heading sd, its placement accuracy, is used).
+    means, sds : mapping state name -> float
+        The filter's prior mean and sd of each state (``bax``, ``bgz``, ``b_A1`` ...); empty
+        when the run did not record them.
+    """
+
+    heading: float | None = None
+    heading_sd: float | None = None
+    attitude_sd: float | None = None
+    means: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    sds: Mapping[str, float] = dataclasses.field(default_factory=dict)
+
+
+def _positive_sd(v: Any, key: str) -> float:
+    x = float(v)
+    if not (math.isfinite(x) and x > 0.0):
+        raise ConfigError(f"run config: key {key!r}: expected a finite sd > 0, got {v!r}")
+    return x
+
+
+def given_prior(
+    config: Mapping[str, Any] | None,
+    resolved: Mapping[str, Any] | None = None,
+    state_names: Iterable[str] | None = None,
+) -> GivenPrior:
+    """The :class:`GivenPrior` of a run: its configuration dict (``Estimate.config``,
+    ``run.toml``'s ``[config]``), and optionally its ``resolved`` dict (``prior_mean``,
+    ``prior_std``) with the ``state_names`` they are over.
+
+    ``prior.heading_sigma`` counts as given when below :data:`HEADING_GIVEN_BELOW` (the
+    default ~pi means unknown); ``prior.attitude_sigma`` whenever present.
+
+    Raises
+    ------
+    ConfigError
+        A non-positive or non-finite ``prior.heading_sigma`` / ``prior.attitude_sigma``.
+    """
+    pr = dict(config.get("prior") or {}) if config is not None else {}
+    heading = heading_sd = attitude_sd = None
+    if pr.get("heading_sigma") is not None:
+        v = _positive_sd(pr["heading_sigma"], "prior.heading_sigma")
+        if v < HEADING_GIVEN_BELOW:
+            heading_sd = v
+            heading = float(pr.get("heading", 0.0))
+    if pr.get("attitude_sigma") is not None:
+        attitude_sd = _positive_sd(pr["attitude_sigma"], "prior.attitude_sigma")
+    means: dict[str, float] = {}
+    sds: dict[str, float] = {}
+    if resolved is not None and state_names is not None:
+        names = list(state_names)
+        pm = list(resolved.get("prior_mean") or [])
+        ps = list(resolved.get("prior_std") or [])
+        if len(pm) == len(names) and len(ps) == len(names):
+            for nm, m, sd in zip(names, pm, ps, strict=True):
+                if m is not None and sd is not None and math.isfinite(float(m)):
+                    means[nm], sds[nm] = float(m), float(sd)
+    return GivenPrior(heading, heading_sd, attitude_sd, means, sds)
+
+
+_IMU3D_BIAS_NAMES = ("bax", "bay", "baz", "bgx", "bgy", "bgz")
+
+_BIAS_SD_FLOOR = 0.01
+"""m: smallest prior sd of a range / TDOA bias state of the bound (the truth model's floor)."""
+
+
+def _bias_prior_sds(truth: Mapping[str, Any], ids: list[str]) -> list[float]:
+    """The truth's population prior sd (m) of each bias state ``ids`` (``prior_sd_m``)."""
+    bp = dict(truth["bias_process"])
+    return [
+        float(dict(dict(bp[nm.partition("/")[0]])[nm.partition("/")[2]])["prior_sd_m"])
+        for nm in ids
+    ]
+
+
+def _range_fixed(
+    truth: Mapping[str, Any], ids: list[str], n0: int, given: GivenPrior | None
+) -> list[tuple[int, float, float]]:
+    """:func:`_fixed_prior` entries (state index, prior-mean error d, floor) of the range /
+    TDOA bias states ``ids`` (at ``n0 + j``) whose prior mean the filter recorded: d = the
+    filter's mean - the true start bias; floor = min(0.01 m, the filter's sd)."""
+    if given is None or not given.means:
+        return []
+    bp = dict(truth["bias_process"])
+    out = []
+    for j, nm in enumerate(ids):
+        kind, _, ident = nm.partition("/")
+        e = dict(dict(bp[kind])[ident])
+        key = f"b_{ident}"
+        if key in given.means and "start_bias_m" in e:
+            d = given.means[key] - float(e["start_bias_m"])
+            out.append((n0 + j, d, min(_BIAS_SD_FLOOR, given.sds[key])))
+    return out
+
+
+def _fixed_prior(P: Array, fixed: list[tuple[int, float, float]]) -> Array:
+    """The prior covariance ``P`` (n, n) with the block of the ``fixed`` states (index,
+    d, floor) replaced by ``d d' + diag(floor^2)``.
+
+    These are the quantities a scenario fixes (the same on every seed: the range / TDOA
+    biases, the IMU biases, the start heading) and of which the run gave the filter a prior
+    mean, off by d. A population prior for them is not what the seeds sample, and a filter
+    whose prior mean sits on the truth beats it on average. For a linear-Gaussian model the
+    mean-square error at a fixed truth of any estimator ``A z + (I - A H) mu`` (a prior mean
+    mu off by d, any gain) is that of the LMMSE estimator of a state with prior covariance
+    d d', so the bound takes that prior (rank one: the prior mean tells everything but the
+    size of its own error along d), with a floor to keep it invertible.
+    """
+    if not fixed:
+        return P
+    idx = [i for i, _, _ in fixed]
+    d = np.array([v for _, v, _ in fixed])
+    f = np.array([v for _, _, v in fixed])
+    out = np.array(P, dtype=np.float64, copy=True)
+    out[idx, :] = 0.0
+    out[:, idx] = 0.0
+    out[np.ix_(idx, idx)] = np.outer(d, d) + np.diag(f**2)
+    return out
+
+
+def _imu_fixed(
+    names: tuple[str, ...],
+    b_true: Array | None,
+    yaw0: float,
+    truth: Mapping[str, Any],
+    given: GivenPrior | None,
+) -> list[tuple[int, float, float]]:
+    """:func:`_fixed_prior` entries of the IMU bound's heading and IMU-bias states.
+
+    The heading (``yaw`` / ``phiz``) when the run gave one: d = given - true start heading
+    (wrapped), floor = min(given sd, the truth's heading sd); the bias states (``bax`` ...,
+    after the robot state ``names``) whose prior mean the filter recorded: d = the filter's
+    mean - the true bias, floor = min(the bound's bias floor, the filter's sd).
+    """
+    out: list[tuple[int, float, float]] = []
+    if given is None:
+        return out
+    if given.heading is not None and given.heading_sd is not None:
+        i = names.index("yaw") if "yaw" in names else names.index("phiz")
+        d = math.remainder(float(given.heading) - yaw0, 2.0 * math.pi)
+        hd = dict(dict(truth.get("prior", {})).get("heading", {}))
+        floor = min(float(given.heading_sd), float(hd.get("sd", given.heading_sd)))
+        out.append((i, d, floor))
+    if b_true is not None and given.means:
+        bn = ("bax", "bay", "bgz") if b_true.size == 3 else _IMU3D_BIAS_NAMES
+        for j, nm in enumerate(bn):
+            if nm in given.means:
+                fl = _GYRO_BIAS_SD_FLOOR if nm.startswith("bg") else _ACCEL_BIAS_SD_FLOOR
+                out.append(
+                    (len(names) + j, given.means[nm] - float(b_true[j]), min(fl, given.sds[nm]))
+                )
+    return out
+
+
+def _heading_var(truth: Mapping[str, Any], given: GivenPrior | None) -> float:
+    """Variance (rad^2) of the bound's start heading: the given one, else the truth's, else
+    uniform on the circle (pi^2 / 3)."""
+    if given is not None and given.heading_sd is not None:
+        return float(given.heading_sd) ** 2
+    hd = dict(dict(truth.get("prior", {})).get("heading", {}))
+    return float(hd["sd"]) ** 2 if "sd" in hd else math.pi**2 / 3.0
+
+
+def _imu3d_parts(
+    truth: Mapping[str, Any],
+    lg: Log,
+    model: StateSpaceModel,
+    prior_cov: Array,
+    imu_bias: bool,
+    given: GivenPrior | None,
+) -> tuple[StateSpaceModel, Array, tuple[Array, Array], bool, Array | None]:
+    """The 3-D IMU-driven bound model (:class:`~roboloc.models.inertial3d.Inertial3D`, local
+    attitude error), its prior, the IMU controls (t (K,), u (K, 6)), whether a bias walk was
+    ignored, and the bias states' true values (6,) (None without bias states).
+
+    The process noise is the true IMU noise as densities (per-sample sigma / sqrt(rate), as
+    the run builder converts it). Without ``imu_bias`` (or with neither a bias nor a walk in
+    the truth): state [p, v, theta] (9), the controls with the true biases and scales
+    removed. With it: 15 states, the bias walks of the truth, the controls with the scales
+    removed, bias prior N(0, s^2) with s the RMS of the true accelerometer biases (floor
+    0.005 m/s^2) and of the gyro biases (floor 1e-4 rad/s). Prior of the attitude error
+    (body frame; the true attitude is yaw-only): roll / pitch sd ``given.attitude_sd``
+    (else the truth's heading sd), yaw :func:`_heading_var`. Position / velocity: the
+    truth's prior.
+    """
+    from roboloc.models.inertial3d import Inertial3D
+
+    e = dict(truth["sensors"]["imu"])
+    o = dict(e.get("options", {}))
+
+    def vec(key: str, default: float) -> Array:
+        v = np.asarray(o.get(key, (default, default, default)), dtype=np.float64)
+        return np.broadcast_to(v, (3,)).astype(np.float64)
+
+    ab, gb = vec("accel_bias", 0.0), vec("gyro_bias", 0.0)
+    asc, gsc = vec("accel_scale", 1.0), vec("gyro_scale", 1.0)
+    wa = float(o.get("accel_bias_walk", 0.0))
+    wg = float(o.get("gyro_bias_walk", 0.0))
+    states = bool(imu_bias and (np.any(ab != 0.0) or np.any(gb != 0.0) or wa or wg))
+    rate = float(e["rate_hz"])
+    tab = lg.tables["imu"]
+    raw = np.column_stack(
+        [np.asarray(tab[c], dtype=np.float64) for c in ("ax", "ay", "az", "gx", "gy", "gz")]
+    )
+    scale = np.concatenate([asc, gsc])
+    bias = np.concatenate([ab, gb])
+    u = raw / scale if states else (raw - bias) / scale
+    mot = Inertial3D(
+        accel_noise=float(o["accel_sigma"]) / math.sqrt(rate),
+        gyro_noise=float(o["gyro_sigma"]) / math.sqrt(rate),
+        accel_bias_walk=wa,
+        gyro_bias_walk=wg,
+        bias=states,
+        error_state=True,
+    )
+    n = int(mot.dim)
+    sens = {k: dataclasses.replace(v, state_dim=n) for k, v in model.sensors.items()}
+    P0 = np.zeros((n, n))
+    P0[:6, :6] = prior_cov[:6, :6]
+    if given is not None and given.attitude_sd is not None:
+        tilt_var = float(given.attitude_sd) ** 2
+    else:
+        hd = dict(dict(truth.get("prior", {})).get("heading", {}))
+        tilt_var = float(hd["sd"]) ** 2 if "sd" in hd else 0.05**2
+    P0[6, 6] = P0[7, 7] = tilt_var
+    P0[8, 8] = _heading_var(truth, given)
+    b_true = None
+    if states:
+        sa0 = max(float(np.sqrt(np.mean(ab**2))), _ACCEL_BIAS_SD_FLOOR)
+        sg0 = max(float(np.sqrt(np.mean(gb**2))), _GYRO_BIAS_SD_FLOOR)
+        P0[9:12, 9:12] = np.eye(3) * sa0**2
+        P0[12:15, 12:15] = np.eye(3) * sg0**2
+        b_true = bias / scale
+    walk = not states and (wa > 0.0 or wg > 0.0)
+    t = np.asarray(tab["t"], dtype=np.float64)
+    return StateSpaceModel(mot, sens, frozenset({"imu"})), P0, (t, u), walk, b_true
+
+
+def _imu3d_states(lg: Log) -> tuple[Array, Array]:
+    """(t, [p (3), v (3), phi (3)]) with phi = (0, 0, unwrapped yaw): the simulated 3-D
+    trajectories of a ground robot are level (the truth carries yaw only); unwrapped so that
+    linear interpolation between samples stays on the short arc."""
+    tab = lg.tables.get("truth_clean")
+    if tab is None or len(tab) == 0:
+        tab = lg.truth
+    t, X = _true_states(lg, 3)
+    yaw = np.unwrap(np.asarray(tab["yaw"], dtype=np.float64))
+    z = np.zeros_like(yaw)
+    return t, np.column_stack([X, z, z, yaw])
 
 
 def _with_controls(sub: Stream, t_u: Array, u: Array, name: str) -> Stream:
@@ -649,7 +960,13 @@ def _bias_ids(truth: Mapping[str, Any], sensors: Iterable[str]) -> list[str]:
 
 
 def _augment_bias(
-    truth: Mapping[str, Any], motion: Any, eps: list[Epoch], prior_cov: Array, ids: list[str]
+    truth: Mapping[str, Any],
+    motion: Any,
+    eps: list[Epoch],
+    prior_cov: Array,
+    ids: list[str],
+    given: GivenPrior | None = None,
+    fixed: list[tuple[int, float, float]] | None = None,
 ) -> tuple[Any, list[Epoch], Array]:
     """The schedule, motion and prior information with one bias state per name in ``ids``
     (:class:`~roboloc.models.augment.BiasWalkMotion`, :class:`BiasedRange`,
@@ -675,14 +992,21 @@ def _augment_bias(
         return cache[key]
 
     out = [Epoch(e.t, e.dt, e.u, [(nm, wrap(nm, s), z) for nm, s, z in e.updates]) for e in eps]
-    J0 = np.zeros((n, n))
-    J0[:n0, :n0] = np.linalg.inv(prior_cov)
-    J0[n0:, n0:] = np.diag([1.0 / float(e["prior_sd_m"]) ** 2 for e in ent])
+    P = np.zeros((n, n))
+    P[:n0, :n0] = prior_cov
+    P[n0:, n0:] = np.diag([sd**2 for sd in _bias_prior_sds(truth, ids)])
+    P = _fixed_prior(P, [*(fixed or []), *_range_fixed(truth, ids, n0, given)])
+    J0 = np.linalg.inv(P)
     return mot, out, 0.5 * (J0 + J0.T)
 
 
 def _bias_parts(
-    truth: Mapping[str, Any], model: StateSpaceModel, prior_cov: Array, ids: list[str]
+    truth: Mapping[str, Any],
+    model: StateSpaceModel,
+    prior_cov: Array,
+    ids: list[str],
+    given: GivenPrior | None = None,
+    fixed: list[tuple[int, float, float]] | None = None,
 ) -> tuple[StateSpaceModel, Any, Array]:
     """The bias-state model of :func:`_augment_bias` without a schedule: the augmented
     :class:`~roboloc.core.model.StateSpaceModel`, the ``wrap(name, sensor)`` that augments
@@ -703,9 +1027,11 @@ def _bias_parts(
         return dataclasses.replace(s, state_dim=n)
 
     sensors = {nm: wrap(nm, s) for nm, s in model.sensors.items()}
-    J0 = np.zeros((n, n))
-    J0[:n0, :n0] = np.linalg.inv(prior_cov)
-    J0[n0:, n0:] = np.diag([1.0 / float(e["prior_sd_m"]) ** 2 for e in ent])
+    P = np.zeros((n, n))
+    P[:n0, :n0] = prior_cov
+    P[n0:, n0:] = np.diag([sd**2 for sd in _bias_prior_sds(truth, ids)])
+    P = _fixed_prior(P, [*(fixed or []), *_range_fixed(truth, ids, n0, given)])
+    J0 = np.linalg.inv(P)
     return StateSpaceModel(mot, sensors, model.controls), wrap, 0.5 * (J0 + J0.T)
 
 
@@ -773,6 +1099,8 @@ def _compiled_true_bound(
     ids: list[str],
     fisher_nlos: bool,
     where: str,
+    given: GivenPrior | None = None,
+    fixed: list[tuple[int, float, float]] | None = None,
 ) -> tuple[Array, Array] | None:
     """(epoch times (T,), bound (T, n, n)) of the bias-state / NLOS-Fisher bound in one
     compiled loop over the engine's schedule (:func:`~roboloc.eval.bounds._pcrlb_compiled`),
@@ -788,7 +1116,7 @@ def _compiled_true_bound(
             f"{where}: the true trajectory spans [{tt[0]:.6f}, {tt[-1]:.6f}] s but the "
             f"run spans [{t_first:.6f}, {te[-1]:.6f}] s"
         )
-    J0 = np.linalg.inv(prior_cov)
+    J0 = np.linalg.inv(_fixed_prior(prior_cov, fixed or []))
     J0 = 0.5 * (J0 + J0.T)
     bmodel = model
 
@@ -796,7 +1124,7 @@ def _compiled_true_bound(
         return s
 
     if ids:
-        bmodel, wrap, J0 = _bias_parts(truth, model, prior_cov, ids)
+        bmodel, wrap, J0 = _bias_parts(truth, model, prior_cov, ids, given, fixed)
     got = _bound_specs(bmodel)
     if got is None:
         return None
@@ -837,6 +1165,11 @@ def _compiled_true_bound(
     return None if B is None else (te, B)
 
 
+def _with_qual(label: str, q: str) -> str:
+    """``label`` with one more qualifier ``q`` in its parentheses."""
+    return label[:-1] + f"; {q})" if label.endswith(")") else f"{label} ({q})"
+
+
 def _bias_label(label: str) -> str:
     """``label`` with the bias qualifier :data:`Q_BIAS_STATES` (replacing :data:`Q_BIAS`)."""
     quals = label.replace(Q_BIAS, Q_BIAS_STATES) if Q_BIAS in label else None
@@ -854,6 +1187,7 @@ def true_bound(
     bias: str = "states",
     backend: str = "auto",
     log: Log | None = None,
+    given: GivenPrior | None = None,
 ) -> TrueBound | str:
     """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
 
@@ -881,6 +1215,9 @@ def true_bound(
         when it cannot be compiled. Both give the same bound to round-off.
     log : Log, optional
         The log of ``log_dir`` when the caller has already read it (not read again).
+    given : GivenPrior, optional
+        Prior information the run gave the filter (:func:`given_prior` of its config): a
+        given start heading / attitude sd replaces the truth's in the IMU bound's prior.
 
     Returns
     -------
@@ -901,7 +1238,7 @@ def true_bound(
     use_imu = (
         any(_kind(u) == "imu" for u in used)
         and "imu" in dict(truth.get("sensors", {}))
-        and int(truth["dims"]) == 2
+        and int(truth["dims"]) in (2, 3)
         and "imu" in lg.tables
     )
     model, label = bound_model_for(truth, [u for u in used if _kind(u) != "imu"])
@@ -926,9 +1263,9 @@ def true_bound(
     names_state = tuple(truth.get("state_names", ()))
     prior_cov = stored.prior.cov
     motion_for_gaps: Any = model.motion
-    if use_imu:
+    if use_imu and dims == 2:
         model, prior_cov, (t_u, u), walk, b_imu = _imu_parts(
-            truth, lg, model, prior_cov, imu_bias=bias == "states"
+            truth, lg, model, prior_cov, imu_bias=bias == "states", given=given
         )
         sub = _with_controls(sub, t_u, u, "imu")
         tt, X = _imu_states(lg)
@@ -939,12 +1276,54 @@ def true_bound(
             X = np.hstack([X, np.broadcast_to(b_imu, (X.shape[0], 3))])
             label = label.replace(Q_MOTION, Q_MOTION_IMU_BIAS)
         motion_for_gaps = None  # the IMU epochs are the run's epochs: hold between them
+    elif use_imu:
+        model, prior_cov, (t_u, u), walk, b_imu = _imu3d_parts(
+            truth, lg, model, prior_cov, imu_bias=bias == "states", given=given
+        )
+        sub = _with_controls(sub, t_u, u, "imu")
+        tt, X = _imu3d_states(lg)
+        names_state = ("x", "y", "z", "vx", "vy", "vz", "phix", "phiy", "phiz")
+        if b_imu is None:
+            q = Q_MOTION_IMU3D + (f"; {Q_IMU_WALK}" if walk else "")
+        else:
+            X = np.hstack([X, np.broadcast_to(b_imu, (X.shape[0], 6))])
+            q = Q_MOTION_IMU3D_BIAS
+        label = label.replace(Q_MOTION, q) if Q_MOTION in label else _with_qual(label, q)
+        motion_for_gaps = None
+    fixed: list[tuple[int, float, float]] = []
+    if use_imu:
+        yaw0 = float(
+            np.interp(tt[0] if stored.t0 is None else stored.t0, tt, X[:, len(names_state) - 1])
+        )
+        fixed = _imu_fixed(names_state, b_imu, yaw0, truth, given)
     te = np.unique(sub.times)
     ids = _bias_ids(truth, model.sensors) if bias == "states" else []
+    n_robot = int(model.motion.dim)
+    all_names = (*names_state, *(("bax", "bay", "bgz") if dims == 2 else _IMU3D_BIAS_NAMES))
+    fixed_names = [
+        *(all_names[i] for i, _, _ in fixed),
+        *(ids[i - n_robot] for i, _, _ in _range_fixed(truth, ids, n_robot, given)),
+    ]
+    if fixed_names:
+        label = _with_qual(label, Q_FIXED_PRIOR.format(names=", ".join(fixed_names)))
+    if not ids and fixed:  # the rank-one block over the robot state alone
+        prior_cov = _fixed_prior(prior_cov, fixed)
+        fixed = []
     fisher_nlos = nlos == "fisher" and Q_NLOS in label
     if (fisher_nlos or ids) and backend != "reference":
         got = _compiled_true_bound(
-            truth, stored, model, sub, tt, X, prior_cov, ids, fisher_nlos, str(log_dir)
+            truth,
+            stored,
+            model,
+            sub,
+            tt,
+            X,
+            prior_cov,
+            ids,
+            fisher_nlos,
+            str(log_dir),
+            given,
+            fixed,
         )
         if got is None and backend == "compiled":
             raise ConfigError(
@@ -979,11 +1358,11 @@ def true_bound(
         Xe = interpolate_states(te, tt, X, ang)
         x0 = interpolate_states(np.array([t_first]), tt, X, ang)[0]
         motion = model.motion
-        J0 = np.linalg.inv(prior_cov)
+        J0 = np.linalg.inv(_fixed_prior(prior_cov, fixed))
         J0 = 0.5 * (J0 + J0.T)
         n0 = int(motion.dim)
         if ids:
-            motion, eps, J0 = _augment_bias(truth, motion, eps, prior_cov, ids)
+            motion, eps, J0 = _augment_bias(truth, motion, eps, prior_cov, ids, given, fixed)
             pad = np.zeros((Xe.shape[0], len(ids)))  # the bias block is linear: H ignores b
             Xe = np.hstack([Xe, pad])
             x0 = np.concatenate([x0, np.zeros(len(ids))])
@@ -1008,6 +1387,7 @@ def pcrlb_for_estimate(
     nlos: str = "fisher",
     bias: str = "states",
     log: Log | None = None,
+    given: GivenPrior | None = None,
 ) -> tuple[Array | None, str]:
     """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
     result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
@@ -1026,8 +1406,11 @@ def pcrlb_for_estimate(
         The estimate's position entries.
     nlos, bias, log :
         As :func:`true_bound`.
+    given : GivenPrior, optional
+        The prior the run gave the filter (:func:`given_prior` of the estimate's ``config``,
+        ``resolved`` and ``state_names``, all recorded in ``run.toml``); it enters the bound.
     """
-    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias, log=log)
+    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias, log=log, given=given)
     if isinstance(tb, str):
         return None, tb
     idx = np.asarray(pos_idx, dtype=np.int64)
