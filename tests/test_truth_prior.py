@@ -231,3 +231,15 @@ def test_fixed_prior_is_the_best_a_prior_mean_allows() -> None:
     A = S @ H.T @ np.linalg.inv(H @ S @ H.T + R)
     IA = np.eye(n) - A @ H
     assert np.trace(IA @ S @ IA.T + A @ R @ A.T) == pytest.approx(np.trace(bound), abs=1e-6)
+
+
+def test_population_prior_ignores_the_filters_means(runs) -> None:
+    d, est = runs[0]
+    g = GivenPrior(heading=0.4, heading_sd=0.3, attitude_sd=0.05)
+    pop = true_bound(d, est.stream, given=g, fixed_prior="population")
+    bayes = true_bound(d, est.stream, given=GivenPrior(heading_sd=0.3, attitude_sd=0.05))
+    assert not isinstance(pop, str) and not isinstance(bayes, str)
+    np.testing.assert_array_equal(pop.bound, bayes.bound)
+    assert Q_FIXED_PRIOR.split("(")[0] not in pop.label
+    with pytest.raises(ConfigError, match="fixed_prior"):
+        true_bound(d, est.stream, fixed_prior="oracle")

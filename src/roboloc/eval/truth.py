@@ -1188,6 +1188,7 @@ def true_bound(
     backend: str = "auto",
     log: Log | None = None,
     given: GivenPrior | None = None,
+    fixed_prior: str = "lmmse",
 ) -> TrueBound | str:
     """The PCRLB from the log's true model on the measurements of ``stream`` (the run's).
 
@@ -1218,6 +1219,13 @@ def true_bound(
     given : GivenPrior, optional
         Prior information the run gave the filter (:func:`given_prior` of its config): a
         given start heading / attitude sd replaces the truth's in the IMU bound's prior.
+    fixed_prior : {"lmmse", "population"}
+        ``"lmmse"``: the given heading and the filter's bias-state prior means give the
+        quantities the scenario fixes the prior d d' + floor^2 (:func:`_fixed_prior`; a bound
+        a filter cannot beat by a prior mean that happens to sit on the fixed truth);
+        ``"population"``: the Bayesian prior of a population (the given heading sd, the
+        truth's moment-matched bias priors), valid only when the seeds sample the truth
+        from it (the scenarios fix it: a filter can go below this one).
 
     Returns
     -------
@@ -1230,6 +1238,10 @@ def true_bound(
         raise ConfigError(f"bias: expected 'states' or 'known', got {bias!r}")
     if backend not in ("auto", "reference", "compiled"):
         raise ConfigError(f"backend: expected 'auto', 'reference' or 'compiled', got {backend!r}")
+    if fixed_prior not in ("lmmse", "population"):
+        raise ConfigError(f"fixed_prior: expected 'lmmse' or 'population', got {fixed_prior!r}")
+    if fixed_prior == "population" and given is not None:
+        given = GivenPrior(heading_sd=given.heading_sd, attitude_sd=given.attitude_sd)
     truth = read_truth(log_dir)
     if truth is None:
         return REASON_NO_TRUTH
@@ -1388,6 +1400,7 @@ def pcrlb_for_estimate(
     bias: str = "states",
     log: Log | None = None,
     given: GivenPrior | None = None,
+    fixed_prior: str = "lmmse",
 ) -> tuple[Array | None, str]:
     """The true-model PCRLB for ``metrics.evaluate(..., pcrlb=)``: one (n, n) matrix per
     result row, the position block (rows / columns ``pos_idx``) from :func:`true_bound`, NaN
@@ -1404,13 +1417,15 @@ def pcrlb_for_estimate(
         The estimate's state dimension.
     pos_idx : array_like of int, shape (d,)
         The estimate's position entries.
-    nlos, bias, log :
+    nlos, bias, log, fixed_prior :
         As :func:`true_bound`.
     given : GivenPrior, optional
         The prior the run gave the filter (:func:`given_prior` of the estimate's ``config``,
         ``resolved`` and ``state_names``, all recorded in ``run.toml``); it enters the bound.
     """
-    tb = true_bound(log_dir, stream, nlos=nlos, bias=bias, log=log, given=given)
+    tb = true_bound(
+        log_dir, stream, nlos=nlos, bias=bias, log=log, given=given, fixed_prior=fixed_prior
+    )
     if isinstance(tb, str):
         return None, tb
     idx = np.asarray(pos_idx, dtype=np.int64)
