@@ -123,7 +123,8 @@ def test_estimates_bound_the_real_arrays() -> None:
         if getattr(r, k, None) is not None
     )
     assert r.cov_pred is not None  # the pipeline keeps the predicted moments
-    assert kept == 2 * (r.mean.nbytes + r.cov.nbytes)
+    assert r.cov_pred_states == tuple(est.position_columns)  # only the position block
+    assert kept == 2 * r.mean.nbytes + r.cov.nbytes + r.cov_pred.nbytes
     assert run_bytes(len(est.stream), est.mean.shape[1]) >= kept
     assert grid_bytes(1000, 2) == 1000 * 8 * (2 + 6)
 

@@ -298,7 +298,8 @@ def test_position_block_evaluation_equals_the_full_estimate(sim, monkeypatch):
     log, est = sim
     full = read_estimate(est)
     n = len(full.state_names)
-    assert n > 2 and full.result.cov_pred.shape[1:] == (n, n)  # bias states: a real cut
+    # bias states: a real cut (run keeps only the position block of the predicted covariance)
+    assert n > 2 and full.cov.shape[1:] == (n, n) and full.result.cov_pred_states == (0, 1)
     cut = er._position_moments_only(full)
     assert cut.cov.shape[1:] == (2, 2) and cut.result.cov_pred.shape[1:] == (2, 2)
     np.testing.assert_array_equal(cut.cov, full.cov[:, :2, :2])

@@ -204,6 +204,11 @@ def run(
 
     Example: roboloc run lab --out est --filter ekf
     """
+    import os
+
+    # pyarrow's C++ pool (mimalloc) keeps the pages of reading the log for the whole run
+    # (~40 MB on a 10^6-range log); it reads this variable once, when pyarrow loads
+    os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
     from roboloc.cli._common import emit, progress
     from roboloc.cli._summary import print_run_summary, read_run_summary
     from roboloc.pipeline import run_from_cli

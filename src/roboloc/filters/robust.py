@@ -442,16 +442,22 @@ def divergence_hits(
     W = int(check.window)
     us = sched.upd_sensor
     if W > 0 and us.shape[0] >= W:
-        nis = np.zeros(us.shape[0])
-        dim = sched.sensor_dims[us].astype(np.int64)
+        # running sums built in place, degrees of freedom in small integers: the check runs
+        # after the result exists, so its temporaries add to the run's peak memory
+        U = us.shape[0]
+        cs = np.zeros(U + 1)
+        nis = cs[1:]
         for name, tr in res.traces.items():
-            idx = np.flatnonzero(us == sched.sensor_names.index(name))
-            nis[idx] = tr.nis
+            nis[us == sched.sensor_names.index(name)] = tr.nis
         bad = ~np.isfinite(nis)
         nis[bad] = 0.0
+        np.cumsum(nis, out=nis)
+        cd = np.zeros(U + 1, dtype=np.int32)
+        dim = cd[1:]
+        np.take(sched.sensor_dims.astype(np.int32), us, out=dim)
         dim[bad] = 0
-        cs = np.concatenate([[0.0], np.cumsum(nis)])
-        cd = np.concatenate([[0], np.cumsum(dim)])
+        del bad
+        np.cumsum(dim, out=dim)
         e = sched.upd_ptr[1:].astype(np.int64)
         ok = e >= W
         eW = np.where(ok, e - W, 0)
@@ -474,9 +480,10 @@ def divergence_hits(
             )
             start = int(e[k])
     n = res.mean.shape[1]
-    finite = np.all(np.isfinite(res.mean), axis=1) & np.all(
-        np.isfinite(res.cov.reshape(T, -1)), axis=1
-    )
+    finite = np.all(np.isfinite(res.mean), axis=1)
+    cov = res.cov.reshape(T, -1)
+    for a in range(0, T, 8192):  # blocks: no (T, n * n) boolean temporary
+        finite[a : a + 8192] &= np.all(np.isfinite(cov[a : a + 8192]), axis=1)
     for k in np.flatnonzero(~finite).tolist():
         hits.append((k, 2, "non-finite mean or covariance", True))
     if math.isfinite(float(check.max_sd)):
