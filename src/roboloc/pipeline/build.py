@@ -298,6 +298,10 @@ def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
         gyro_bias_walk=b.gyro_bias_walk,
         bias=ctx.imu_bias,
         error_state=ctx.cfg.filter == "ekf" and ctx.cfg.motion.error_state,
+        # one noise draw per IMU interval: a reading's error is held over the interval it is
+        # integrated on (zero-order hold), which is how the log's per-sample IMU noise enters
+        # (only the particle filter samples; 8 sub-steps cost it 5x for no fidelity)
+        substeps=1,
     )
     ctx.extra.update(
         imu_rate_hz=f_imu,
