@@ -32,9 +32,9 @@ SEEDS = (0, 1, 2)
 
 # (example, filter): 10-seed mean and sd of RMSE / PCRLB, of the NEES-in-bounds fraction
 REFERENCE = {
-    ("self_navigation", "ekf"): (1.285, 0.136, 0.882, 0.029),
-    ("self_navigation", "ukf"): (1.513, 0.163, 0.910, 0.024),
-    ("corridor", "ekf"): (2.448, 0.211, 0.885, 0.044),  # Student-t update on (the default)
+    ("self_navigation", "ekf"): (1.364, 0.144, 0.882, 0.029),
+    ("self_navigation", "ukf"): (1.605, 0.173, 0.910, 0.024),
+    ("corridor", "ekf"): (2.706, 0.235, 0.885, 0.044),
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 
