@@ -10,7 +10,7 @@ examples/paper_campaign.toml --out CAMPAIGN_DIR``) and writes
 * ``paper_campaign_summary.csv``: the campaign's summary as written;
 * the campaign's figures (``figures/*.png``) as ``paper_campaign_<name>.png``;
 * on standard output, the Markdown results table of docs/comparison.md (one row per
-  configuration: runs, RMSE mean [95 % CI], median, RMSE / PCRLB, NEES in bounds, runtime).
+  configuration: runs, RMSE mean [95 % CI], median, RMSE / PCRLB, NEES in bounds, median runtime).
 
 ``tests/test_comparison_claims.py`` checks the docs table and the README's figures against
 these files and re-runs a few of the campaign's runs to check they still give the shipped rows.
@@ -58,7 +58,7 @@ def g3(v: float) -> str:
 def table(summary: pd.DataFrame) -> str:
     head = (
         "| configuration | ok / runs | RMSE m, mean [95 % CI] | median | RMSE / PCRLB | "
-        "NEES in bounds | runtime s |\n|---|---|---|---|---|---|---|\n"
+        "NEES in bounds | runtime s, median |\n|---|---|---|---|---|---|---|\n"
     )
     rows = []
     for _, r in summary.iterrows():
@@ -68,7 +68,7 @@ def table(summary: pd.DataFrame) -> str:
             f"| {SHORT.get(scen, scen)}/{rest} | {int(r['n_ok'])} / {int(r['n_runs'])} | "
             f"{g3(r['rmse_m_mean'])} [{g3(r['rmse_m_ci_lo'])}, {g3(r['rmse_m_ci_hi'])}] | "
             f"{g3(r['rmse_m_median'])} | {g3(r['rmse_over_pcrlb_mean'])} | "
-            f"{g3(r['nees_in_bounds_frac_mean'])} | {g3(r['runtime_s_mean'])} |"
+            f"{g3(r['nees_in_bounds_frac_mean'])} | {g3(r['runtime_s_median'])} |"
         )
     return head + "\n".join(rows) + "\n"
 
