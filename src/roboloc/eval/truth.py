@@ -571,19 +571,29 @@ def _nlos_schedule(
                 continue
             key = (name, blk_b, blk_r)
             if key not in cache:
-                true_fam = true_sensors[name].noise
-                terms: list[tuple[float, Any]] = [(1.0, true_fam)]
-                if blk_b:
-                    terms.append((1.0, fams[kind]))
-                if blk_r:
-                    terms.append((-1.0, fams[kind]))
-                info = fisher_of_sum(terms)
-                eq = Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(sensor.noise.mean))
-                cache[key] = dataclasses.replace(sensor, noise=eq)
+                cache[key] = _nlos_equivalent(
+                    sensor, true_sensors[name].noise, fams[kind], blk_b, blk_r
+                )
             ups.append((name, cache[key], z))
             changed += 1
         out.append(Epoch(ep.t, ep.dt, ep.u, ups))
     return out, changed
+
+
+def _nlos_equivalent(
+    sensor: Any, true_noise: Any, nlos_fam: Any, blocked_b: bool, blocked_r: bool
+) -> Any:
+    """``sensor`` with the Gaussian of equal Fisher information for an NLOS-blocked epoch:
+    the true noise plus the random NLOS excess on the ranged (``blocked_b``) and minus it on
+    the reference (``blocked_r``, TDOA) link; the mean stays the sensor's."""
+    terms: list[tuple[float, Any]] = [(1.0, true_noise)]
+    if blocked_b:
+        terms.append((1.0, nlos_fam))
+    if blocked_r:
+        terms.append((-1.0, nlos_fam))
+    info = fisher_of_sum(terms)
+    eq = Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(sensor.noise.mean))
+    return dataclasses.replace(sensor, noise=eq)
 
 
 def _imu_parts(
@@ -1076,15 +1086,10 @@ def _nlos_slots(
             hit = sel[(blk_b == bb) & (blk_r == br)]
             if hit.size == 0:
                 continue
-            terms: list[tuple[float, Any]] = [(1.0, true_sensors[name].noise)]
-            if bb:
-                terms.append((1.0, fams[kind]))
-            if br:
-                terms.append((-1.0, fams[kind]))
-            info = fisher_of_sum(terms)
-            eq = Gaussian1D(sigma=1.0 / math.sqrt(info), bias=float(sensor.noise.mean))
             us[hit] = len(names) + len(extra)
-            extra.append(wrap(name, dataclasses.replace(sensor, noise=eq)))
+            extra.append(
+                wrap(name, _nlos_equivalent(sensor, true_sensors[name].noise, fams[kind], bb, br))
+            )
     return extra, us
 
 
