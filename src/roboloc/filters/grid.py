@@ -20,9 +20,11 @@ across the grid boundary is lost; the remaining mass is renormalised and the los
 reported in :attr:`GridBelief.mass_lost`. Make the grid cover the whole region the state can
 reach (e.g. the room) so that this stays negligible.
 
-Online per-anchor range and TDOA biases are estimated by default (:class:`RangeBias`): each
-bias is a Gaussian nuisance marginalised out of the likelihood and updated from the posterior
-residuals, so an anchor in NLOS does not pull the position by its bias.
+Online per-anchor range and TDOA biases are estimated by default (:class:`RangeBias`): the
+biases are held as a Gaussian given the position, ``N(m + G x, P)``, marginalised out of the
+likelihood at each cell and updated from the posterior residuals, so an anchor in NLOS does
+not pull the position by its bias, and the position-bias correlation is kept (the reported
+covariance admits what the biases leave unknown).
 
 Both steps work on the belief's support box (the cells with non-zero probability), so the cost
 follows the cells the belief occupies, not the grid: the 3-D ``two_floor`` example at 0.1 m
@@ -449,13 +451,22 @@ class GridBelief:
     @property
     def range_bias(self) -> dict[tuple[Any, ...], tuple[float, float]]:
         """Online range-bias estimates (:class:`RangeBias`): bias slot (see
-        :func:`range_bias_key`) -> (mean (m), variance (m^2)); empty when none is estimated."""
-        return dict(self.__dict__.get("_bias", {}))
+        :func:`range_bias_key`) -> marginal (mean (m), variance (m^2)) of the bias under this
+        belief, ``m + G E[x]`` and ``P_aa + G_a (Cov[x] + D) G_a^T``; empty when none is
+        estimated."""
+        st: _BiasState | None = self.__dict__.get("_bias")
+        if st is None:
+            return {}
+        mean, cov = self._moments()
+        Sw = cov + _cell_var(self.grid)
+        mu = st.m + st.G @ mean
+        var = np.diag(st.P) + np.einsum("ai,ij,aj->a", st.G, Sw, st.G)
+        return {k: (float(mu[i]), float(var[i])) for i, k in enumerate(st.keys)}
 
-    def _with_bias(self, bias: dict[tuple[Any, ...], tuple[float, float]]) -> GridBelief:
-        """This belief (the same object) with its range-bias estimates set; returns self."""
-        if bias:
-            object.__setattr__(self, "_bias", dict(bias))
+    def _with_bias(self, bias: _BiasState | None) -> GridBelief:
+        """This belief (the same object) with its range-bias state set; returns self."""
+        if bias is not None:
+            object.__setattr__(self, "_bias", bias)
         return self
 
     @property
@@ -533,6 +544,38 @@ def _box_moments(grid: Grid, box: Box, w: Array) -> tuple[Array, Array]:
     return mean, cov
 
 
+def _cell_var(grid: Grid) -> Array:
+    """Within-cell covariance of a uniform cell, diag(resolution^2 / 12), shape (d, d)."""
+    r = np.asarray(grid.resolution, dtype=np.float64)
+    return np.diag(r * r / 12.0)
+
+
+@dataclass(frozen=True, eq=False)
+class _BiasState:
+    """Range biases given the position, ``b | x ~ N(m + G x, P)`` (:class:`RangeBias`).
+
+    ``keys`` (B,) name the slots (:func:`range_bias_key`), ``m`` (B,) m, ``G`` (B, d) m/m,
+    ``P`` (B, B) m^2. A slot is added at its first accepted range as ``N(0, sigma0^2)``,
+    independent of the rest.
+    """
+
+    keys: tuple[tuple[Any, ...], ...]
+    m: Array
+    G: Array
+    P: Array
+
+    def with_slot(self, key: tuple[Any, ...], var0: float) -> tuple[_BiasState, int]:
+        """This state with slot ``key`` present (added as N(0, var0)); and its index."""
+        if key in self.keys:
+            return self, self.keys.index(key)
+        B, d = self.G.shape
+        P = np.zeros((B + 1, B + 1))
+        P[:B, :B] = self.P
+        P[B, B] = var0
+        G = np.vstack([self.G, np.zeros((1, d))])
+        return _BiasState((*self.keys, key), np.append(self.m, 0.0), G, P), B
+
+
 def _is_translation(motion: Any, d: int, u: Array | None, dt: float) -> bool:
     if not bool(getattr(motion, "is_linear", False)):
         return False
@@ -607,34 +650,37 @@ class RangeBias:
 
     Each UWB anchor's ranges carry an unknown bias ``b_a``, ``z = h(x) + b_a + e``, with
     ``e ~ N(noise.bias, sigma^2)`` the sensor's Gaussian noise. The grid cannot hold one more
-    axis per anchor, so the belief is kept in the factorised form ``p(x) prod_a N(b_a; mu_a,
-    P_a)`` and projected back onto it after every update (assumed-density filtering with a
-    product of marginals, Boyen & Koller 1998, "Tractable inference for complex stochastic
-    processes", UAI; the bias is a Gaussian nuisance marginalised analytically as in the
-    Rao-Blackwellised point-mass filter of Smidl & Gasperin 2013, FUSION):
+    axis per anchor, so the biases are held *given the position* as a linear-Gaussian
+    conditional, ``b | x ~ N(m + G x, P)`` (``m`` (B,), ``G`` (B, d), ``P`` (B, B)): the
+    position-bias correlation that the ranges create is kept (a Rao-Blackwellised point-mass
+    filter, Smidl & Gasperin 2013, FUSION, with the conditional mean projected onto an affine
+    function of x after every step, assumed-density filtering):
 
-    * update likelihood (exact marginal over ``b_a``): ``p(z | x) = N(z; h(x) + mu_a,
-      sigma^2 + P_a)`` at every cell, so ``S = Cov[h] + sigma^2 + P_a`` and the gate see the
-      bias uncertainty;
-    * bias posterior (exact moments of the mixture ``sum_x p(x | z) p(b_a | z, x)``):
-      ``K = P_a / (P_a + sigma^2)``, ``mu_a <- mu_a + K (z - E[h(x) + mu_a | z])``,
-      ``P_a <- (1 - K) P_a + K^2 Var[h(x) | z]``;
-    * prediction: a random walk, ``P_a <- P_a + walk^2 dt`` (off by default, see below);
+    * update likelihood (exact marginal over ``b_a`` given x): ``p(z | x) = N(z; h(x) + m_a +
+      G_a x, sigma^2 + P_aa)`` at every cell, so ``S`` and the gate see the bias uncertainty;
+    * bias update: given x the update is linear, ``K = P[:, a] / (sigma^2 + P_aa)``; the
+      residual ``z - h(x) - m_a - G_a x`` is fitted by least squares under the posterior by
+      an affine function of x, which updates ``m`` and ``G``; ``P <- P - K P[a, :]`` plus
+      ``K K^T`` times the variance the fit leaves (the bias marginal has the exact posterior
+      mean and variance);
+    * prediction: the joint of (b, x') is moment-matched, ``G' = G S S'^-1`` with ``S``,
+      ``S'`` the belief's covariance before and after (plus the within-cell variance
+      ``resolution^2 / 12``), and a random walk ``P <- P + walk^2 dt`` (off by default);
     * a Gaussian prior given to :meth:`GridFilter.initialize` is widened by ``sigma0^2`` per
       axis (``widen_prior``): a prior computed from the first ranges as if they had no bias
       (``roboloc run``'s multilateration) is otherwise overconfident by about the biases'
       effect on the position (paper_lab seed 0: 0.27 m off at sd 0.076 m, and the first QR
       fixes gated out).
 
-    The projection drops the correlation between position and biases that the updates
-    create. With static biases this costs little; with a bias random walk the biases can
-    absorb a drifting position error, which then nothing corrects (measured on the
-    ``corridor`` example, 8 anchors along a 30 m corridor: RMSE 0.23 m with ``walk = 0`` and
-    0.01, 0.63 m with 0.02, 1.45 m with 0.05), so ``walk`` defaults to 0. In 3-D, with the
+    An earlier form kept the biases as a product of independent marginals ``N(b_a; mu_a,
+    P_a)``, dropping the position-bias correlation: where the geometry confounds a bias with
+    the position (the paper's lab, the robot near the centre: the bias of the east anchor
+    against x), the position was reported about 0.07 m sd while 0.4 m off (NEES in bounds 0.03
+    over the default campaign's 2-D UWB grid runs); keeping the correlation gives sd ~0.1 m,
+    RMSE 0.2 m, NEES in bounds ~0.8 (tests/test_grid_consistency.py). The ``walk`` defaults to
+    0 (static biases), which was measured better on the paper's lab; in 3-D, with the
     anchors above the tag, a bias common to all anchors is confounded with the height, and
-    the factorised biases took the height and the floor with them (``two_floor`` 3-D, 10
-    seeds: NEES in bounds 0.59 -> 0.09, 3 to 3.4 m off on 4 seeds), so by default
-    (``max_dims = 2``) a 3-D grid estimates no biases.
+    by default (``max_dims = 2``) a 3-D grid estimates no biases.
 
     A bias starts at ``N(0, sigma0^2)`` at the anchor's first accepted range (relative to the
     sensor's known ``noise.bias``); a gated range changes nothing. UWB ranges
@@ -902,7 +948,7 @@ class GridFilter(BayesFilter):
             if lost > 1e-3:
                 log.debug("predict: %.3g of the probability mass left the grid", lost)
             out = GridBelief._from_box(self.grid, box, lp, lost)
-            return out._with_bias(self._predicted_bias(belief, dt)), None
+            return out._with_bias(self._predicted_bias(belief, out, dt)), None
         lp_un = self._predict_dense(belief, motion, u, dt)
         total_log = float(logsumexp(lp_un))
         if not np.isfinite(total_log):
@@ -911,18 +957,33 @@ class GridFilter(BayesFilter):
         if lost > 1e-3:
             log.debug("predict: %.3g of the probability mass left the grid", lost)
         out = GridBelief._trusted(self.grid, lp_un - total_log, lost)
-        return out._with_bias(self._predicted_bias(belief, dt)), None
+        return out._with_bias(self._predicted_bias(belief, out, dt)), None
 
-    def _predicted_bias(
-        self, belief: GridBelief, dt: float
-    ) -> dict[tuple[Any, ...], tuple[float, float]]:
-        """The range biases after ``dt`` s of random walk (:class:`RangeBias`)."""
-        bias = belief.__dict__.get("_bias")
+    def _predicted_bias(self, belief: GridBelief, pred: GridBelief, dt: float) -> _BiasState | None:
+        """The range biases given the predicted position (:class:`RangeBias`).
+
+        With ``b | x ~ N(m + G x, P)`` before and ``x' = x + d + w`` (w independent of b),
+        the joint of (b, x') is matched by a Gaussian: ``Cov(b, x') = G S`` with ``S`` the
+        belief's covariance, so ``G' = G S S'^-1``, ``m' = m + G E[x] - G' E[x']`` and ``P' =
+        P + G S G^T - G' S' G'^T + walk^2 dt I`` (S, S' the cell moments plus the within-cell
+        variance ``D = diag(resolution^2 / 12)``, which keeps them invertible).
+        """
+        st: _BiasState | None = belief.__dict__.get("_bias")
         rb = self.bias_model
-        if not bias or rb is None:
-            return {}
-        q = rb.walk * rb.walk * float(dt)
-        return {k: (mu, P + q) for k, (mu, P) in bias.items()}
+        if st is None or rb is None:
+            return None
+        D = _cell_var(self.grid)
+        x0, c0 = belief._moments()
+        x1, c1 = pred._moments()
+        S0 = c0 + D
+        S1 = c1 + D
+        GS = st.G @ S0
+        G1 = np.asarray(np.linalg.solve(S1, GS.T).T, dtype=np.float64)
+        m1 = st.m + st.G @ x0 - G1 @ x1
+        P1 = st.P + GS @ st.G.T - G1 @ S1 @ G1.T
+        P1 = 0.5 * (P1 + P1.T)
+        P1[np.diag_indices_from(P1)] += rb.walk * rb.walk * float(dt)
+        return _BiasState(st.keys, m1, G1, P1)
 
     def update(
         self,
@@ -968,35 +1029,73 @@ class GridFilter(BayesFilter):
         self._check_belief(belief)
         rb = self.bias_model
         key = range_bias_key(sensor) if rb is not None else None
-        bias = belief.__dict__.get("_bias", {})
+        st: _BiasState | None = belief.__dict__.get("_bias")
         if key is None:
             post, info, _ = self._update(belief, sensor, z, gate)
-            return (post._with_bias(bias) if post is not belief else post), info
+            return (post._with_bias(st) if post is not belief else post), info
         assert rb is not None
-        mu, P = bias.get(key, (0.0, rb.sigma0**2))
+        if st is None:
+            st = _BiasState((), np.zeros(0), np.zeros((0, self.grid.ndim)), np.zeros((0, 0)))
+        st1, a = st.with_slot(key, rb.sigma0**2)
         sig2 = float(sensor.noise.sigma) ** 2
+        Paa = float(st1.P[a, a])
+        # p(z | x) = N(z; h(x) + m_a + G_a x, sigma^2 + P_aa), h(x) holding the noise bias
+        off = (float(st1.m[a]), st1.G[a].copy())
         eff = dataclasses.replace(
-            sensor, noise=Gaussian1D(math.sqrt(sig2 + P), float(sensor.noise.bias) + mu)
+            sensor, noise=Gaussian1D(math.sqrt(sig2 + Paa), float(sensor.noise.bias))
         )
-        post, info, hx = self._update(belief, eff, z, gate)
+        post, info, hx = self._update(belief, eff, z, gate, off)
         if not info.accepted:
             return post, info
-        # project the joint posterior onto N(b; mu, P): exact mean and variance of the bias
-        w = np.exp(post._boxed()[1].reshape(-1))
-        h1 = hx[:, 0]
-        eh = float(w @ h1)
-        dh = h1 - eh
-        vh = float(w @ (dh * dh))
-        K = P / (P + sig2)
+        post._with_bias(self._updated_bias(post, st1, a, sig2, hx[:, 0], z))
+        return post, info
+
+    def _updated_bias(
+        self, post: GridBelief, st: _BiasState, a: int, sig2: float, e: Array, z: Array
+    ) -> _BiasState:
+        """The biases after an accepted range of slot ``a`` (:class:`RangeBias`).
+
+        Given x the update of b is linear: ``K = P[:, a] / (sigma^2 + P_aa)``, ``mu(x) <-
+        mu(x) + K r(x)`` with the residual ``r(x) = z - e(x)``, ``e(x) = h(x) + m_a + G_a x``,
+        ``P <- P - K P[a, :]``. The residual is projected onto an affine function of x by
+        least squares under the posterior, ``r ~ r_bar + g (x - x_bar)`` with ``g = (Cov[x] +
+        D)^-1 Cov[x, r]``, and the variance it leaves, ``Var[r] - g Cov[x, r]``, is added as
+        ``K K^T``: the bias marginal keeps the exact posterior mean and variance.
+        """
+        box, sub = post._boxed()
+        w = np.exp(sub.reshape(-1))
+        c = self._box_centres(box)
         zf = float(np.asarray(z, dtype=np.float64).reshape(-1)[0])
-        new = dict(bias)
-        new[key] = (mu + K * (zf - eh), (1.0 - K) * P + K * K * vh)
-        return post._with_bias(new), info
+        r = zf - e
+        xb = w @ c
+        rb_ = float(w @ r)
+        dx = c - xb
+        dr = r - rb_
+        Sw = (dx * w[:, None]).T @ dx + _cell_var(self.grid)
+        cxr = (w * dr) @ dx
+        vr = float(w @ (dr * dr))
+        g = np.linalg.solve(Sw, cxr)
+        v = vr - float(g @ cxr)
+        K = st.P[:, a] / (sig2 + st.P[a, a])
+        m = st.m + K * (rb_ - float(g @ xb))
+        G = st.G + np.outer(K, g)
+        P = st.P - np.outer(K, st.P[a, :]) + v * np.outer(K, K)
+        P = 0.5 * (P + P.T)
+        return _BiasState(st.keys, m, G, P)
 
     def _update(
-        self, belief: GridBelief, sensor: Any, z: Array, gate: float | None
+        self,
+        belief: GridBelief,
+        sensor: Any,
+        z: Array,
+        gate: float | None,
+        off: tuple[float, Array] | None = None,
     ) -> tuple[GridBelief, UpdateInfo, Array]:
-        """Eq. 39 with ``sensor`` as given; also returns h at the box's cells (n_box, m)."""
+        """Eq. 39 with ``sensor`` as given; also returns h at the box's cells (n_box, m).
+
+        ``off = (m_a, G_a)`` adds ``m_a + G_a x`` to the (scalar) h at each cell, the sensor's
+        logpdf then being that of its noise at ``z - h(x) - m_a - G_a x`` (a range bias given
+        the position, :class:`RangeBias`)."""
         sd = getattr(sensor, "state_dim", None)
         if sd is not None and int(sd) != self.grid.ndim:
             raise ModelError(
@@ -1007,8 +1106,13 @@ class GridFilter(BayesFilter):
         box, sub = belief._boxed()
         c = self._box_centres(box)
         try:
-            ll = np.asarray(sensor.logpdf(zv, c), dtype=np.float64)
             hx = np.asarray(sensor.h(c), dtype=np.float64).reshape(c.shape[0], m)
+            if off is None:
+                ll = np.asarray(sensor.logpdf(zv, c), dtype=np.float64)
+            else:
+                hx = hx + (off[0] + c @ off[1])[:, None]
+                mean = float(sensor.noise.mean)  # h holds the noise mean
+                ll = np.asarray(sensor.noise.logpdf(zv[0] - hx[:, 0] + mean), dtype=np.float64)
         except RobolocError:
             raise
         except (ValueError, IndexError) as exc:

@@ -21,9 +21,10 @@ step by step:
   a chi-square gate rejects on the NIS, the posterior is normalised by log-sum-exp;
 * the summary per epoch is the mean and covariance of the cell masses (point masses at the
   centres), before (predicted) and after the epoch's updates;
-* online range / TDOA biases (:class:`~roboloc.filters.grid.RangeBias`, on by default): one
-  Gaussian ``N(mu, P)`` per anchor or pair, marginalised in the update (``h + mu``, variance
-  ``sigma^2 + P``) and projected from the posterior afterwards, as the reference does;
+* online range / TDOA biases (:class:`~roboloc.filters.grid.RangeBias`, on by default): the
+  biases given the position, ``b | x ~ N(m + G x, P)`` (one slot per anchor or pair),
+  marginalised in the update (``h + m_a + G_a x``, variance ``sigma^2 + P_aa``), refitted from
+  the posterior afterwards and moment-matched through the prediction, as the reference does;
 * per-measurement sigma (``schedule.upd_rscale``, issue 12): an update with ``rscale != 1``
   uses its noise family with every scale times ``sqrt(rscale)`` and ``R * rscale``
   (:func:`_scale_noise`); ``rscale == 1`` runs the unchanged arithmetic.
@@ -76,6 +77,7 @@ _ERR_LEFT_GRID = 1
 _ERR_BAD_LL = 2
 _ERR_ZERO_LIK = 3
 _ERR_S_NOT_PD = 4
+_ERR_BIAS = 5  # a range-bias moment matrix (position covariance + D) not positive definite
 
 _FFT_FLOOR = 1e-13  # roboloc.filters.grid._FFT_FLOOR
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -338,9 +340,10 @@ def _update(
     S,
     status,
     boff,
+    bg,
 ):
-    """Eq. 39 on the box, in place on lp; returns (nis, loglik, accepted). ``boff`` is
-    added to h (a range bias's current mean; 0.0 adds nothing)."""
+    """Eq. 39 on the box, in place on lp; returns (nis, loglik, accepted). ``boff + bg . x``
+    is added to h at cell x (a range bias's mean given the position; 0.0 adds nothing)."""
     x = np.zeros(nd)
     h = np.zeros(max(m, 1))
     zhat = np.zeros(m)
@@ -361,9 +364,12 @@ def _update(
                 if nd > 2:
                     x[2] = ax2[i2]
                 sensor_h(skind, spar, x, h)
-                if boff != 0.0:
+                off = boff
+                for a in range(nd):
+                    off += bg[a] * x[a]
+                if off != 0.0:
                     for r in range(m):
-                        h[r] += boff
+                        h[r] += off
                 ll = 0.0
                 for r in range(m):
                     hbuf[c, r] = h[r]
@@ -428,28 +434,148 @@ def _update(
 
 
 @njit(cache=True)
-def _post_h_moments(lp, lo, hi, hbuf):
-    """Mean and variance of h (hbuf[:, 0], filled by _update) under the posterior exp(lp)."""
-    eh = 0.0
+def _post_regress(lp, lo, hi, nd, ax0, ax1, ax2, hbuf, z0, dvar, xb, Sw, cxr):
+    """Posterior moments for the range-bias update (GridFilter._updated_bias): mean ``xb``
+    (nd,) and covariance plus the within-cell variance ``Sw`` (nd, nd) of x, ``cxr`` (nd,)
+    = Cov[x, r] with the residual r = z0 - hbuf[:, 0]; returns (E[r], Var[r])."""
+    x = np.zeros(3)
+    rb = 0.0
+    for q in range(nd):
+        xb[q] = 0.0
     c = 0
     for i0 in range(lo[0], hi[0]):
+        x[0] = ax0[i0]
         for i1 in range(lo[1], hi[1]):
+            x[1] = ax1[i1]
             for i2 in range(lo[2], hi[2]):
+                x[2] = ax2[i2]
                 v = lp[i0, i1, i2]
                 if v != -math.inf:
-                    eh += math.exp(v) * hbuf[c, 0]
+                    w = math.exp(v)
+                    rb += w * (z0 - hbuf[c, 0])
+                    for q in range(nd):
+                        xb[q] += w * x[q]
                 c += 1
-    vh = 0.0
+    vr = 0.0
+    for q in range(nd):
+        cxr[q] = 0.0
+        for q2 in range(nd):
+            Sw[q, q2] = 0.0
     c = 0
     for i0 in range(lo[0], hi[0]):
+        x[0] = ax0[i0] - xb[0]
         for i1 in range(lo[1], hi[1]):
+            x[1] = ax1[i1] - (xb[1] if nd > 1 else 0.0)
             for i2 in range(lo[2], hi[2]):
+                x[2] = ax2[i2] - (xb[2] if nd > 2 else 0.0)
                 v = lp[i0, i1, i2]
                 if v != -math.inf:
-                    d = hbuf[c, 0] - eh
-                    vh += math.exp(v) * d * d
+                    w = math.exp(v)
+                    d = (z0 - hbuf[c, 0]) - rb
+                    vr += w * d * d
+                    for q in range(nd):
+                        cxr[q] += w * x[q] * d
+                        for q2 in range(q + 1):
+                            Sw[q, q2] += w * x[q] * x[q2]
                 c += 1
-    return eh, vh
+    for q in range(nd):
+        Sw[q, q] += dvar[q]
+        for q2 in range(q):
+            Sw[q2, q] = Sw[q, q2]
+    return rb, vr
+
+
+@njit(cache=True)
+def _bias_update(b_mu, b_G, b_P, b_seen, a, sig2, rb, vr, xb, Sw, cxr, nd):
+    """GridFilter._updated_bias: the biases after an accepted range of slot ``a``."""
+    nb = b_mu.shape[0]
+    L = np.zeros((nd, nd))
+    g = np.zeros(nd)
+    if not chol(Sw, L, nd):
+        return False
+    cho_solve_vec(L, cxr, g, nd)
+    gx = 0.0
+    gc = 0.0
+    for q in range(nd):
+        gx += g[q] * xb[q]
+        gc += g[q] * cxr[q]
+    v = vr - gc
+    s2 = sig2 + b_P[a, a]
+    K = np.empty(nb)
+    Pa = np.empty(nb)
+    for i in range(nb):
+        K[i] = b_P[i, a] / s2
+        Pa[i] = b_P[a, i]
+    for i in range(nb):
+        b_mu[i] = b_mu[i] + K[i] * (rb - gx)
+        for q in range(nd):
+            b_G[i, q] = b_G[i, q] + K[i] * g[q]
+        for j in range(nb):
+            b_P[i, j] = b_P[i, j] - K[i] * Pa[j] + v * (K[i] * K[j])
+    for i in range(nb):
+        for j in range(i):
+            sym = 0.5 * (b_P[i, j] + b_P[j, i])
+            b_P[i, j] = sym
+            b_P[j, i] = sym
+    b_seen[a] = 1
+    return True
+
+
+@njit(cache=True)
+def _bias_predict(b_mu, b_G, b_P, x0, c0, x1, c1, dvar, nd):
+    """GridFilter._predicted_bias without the walk: the biases given the predicted position
+    (``G' = G S0 S1^-1``, ``m' = m + G x0 - G' x1``, ``P' = P + G S0 G^T - G' S1 G'^T``)."""
+    nb = b_mu.shape[0]
+    S0 = c0.copy()
+    S1 = c1.copy()
+    for q in range(nd):
+        S0[q, q] += dvar[q]
+        S1[q, q] += dvar[q]
+    L = np.zeros((nd, nd))
+    if not chol(S1, L, nd):
+        return False
+    GS = np.zeros((nb, nd))
+    G1 = np.zeros((nb, nd))
+    row = np.zeros(nd)
+    sol = np.zeros(nd)
+    for i in range(nb):
+        for q in range(nd):
+            acc = 0.0
+            for q2 in range(nd):
+                acc += b_G[i, q2] * S0[q2, q]
+            GS[i, q] = acc
+            row[q] = acc
+        cho_solve_vec(L, row, sol, nd)
+        for q in range(nd):
+            G1[i, q] = sol[q]
+    for i in range(nb):
+        acc = b_mu[i]
+        for q in range(nd):
+            acc += b_G[i, q] * x0[q] - G1[i, q] * x1[q]
+        b_mu[i] = acc
+    GSG = np.zeros((nb, nb))
+    for i in range(nb):
+        for j in range(nb):
+            a0 = 0.0
+            a1 = 0.0
+            for q in range(nd):
+                a0 += GS[i, q] * b_G[j, q]
+                t1 = 0.0
+                for q2 in range(nd):
+                    t1 += G1[i, q2] * S1[q2, q]
+                a1 += t1 * G1[j, q]
+            GSG[i, j] = a0 - a1
+    for i in range(nb):
+        for j in range(nb):
+            b_P[i, j] = b_P[i, j] + GSG[i, j]
+    for i in range(nb):
+        for j in range(i):
+            sym = 0.5 * (b_P[i, j] + b_P[j, i])
+            b_P[i, j] = sym
+            b_P[j, i] = sym
+        for q in range(nd):
+            b_G[i, q] = G1[i, q]
+    return True
 
 
 @njit(cache=True)
@@ -538,20 +664,35 @@ def _run(
     R_buf,
     b_slot,
     b_mu,
+    b_G,
     b_P,
     b_seen,
     b_var0,
     b_q,
+    dvar,
 ):
     """Epochs k0 <= k < k1 of the run; the state (lp, lo, hi, the held control ``u`` and
-    ``t_prev[0]``) is read and written in place, so consecutive blocks equal one call."""
+    ``t_prev[0]``, the biases) is read and written in place, so consecutive blocks equal one
+    call."""
     t_prev = t_prev_io[0]
+    x0 = np.zeros(nd)
+    c0 = np.zeros((nd, nd))
+    xb = np.zeros(nd)
+    Sw = np.zeros((nd, nd))
+    cxr = np.zeros(nd)
+    bg = np.zeros(nd)
     for k in range(k0, k1):
         dt = t[k] - t_prev
+        any_seen = False
+        for b in range(b_mu.shape[0]):
+            if b_seen[b]:
+                any_seen = True
         if dt > 0.0:
             for b in range(b_mu.shape[0]):
                 if b_seen[b]:
-                    b_P[b] += b_q * dt
+                    b_P[b, b] += b_q * dt
+            if any_seen:
+                _moments(lp, lo, hi, nd, ax0, ax1, ax2, x0, c0)
             kept = _predict(lp, A, B, lo, hi, nd, shape, mkind, mp, u, dt, res, truncate, kbuf)
             if not kept > 0.0:
                 status[0] = _ERR_LEFT_GRID
@@ -559,6 +700,14 @@ def _run(
                 status[2] = -1
                 return
         _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean_p[k], cov_p[k])
+        ok = True
+        if dt > 0.0 and any_seen:
+            ok = _bias_predict(b_mu, b_G, b_P, x0, c0, mean_p[k], cov_p[k], dvar, nd)
+        if not ok:
+            status[0] = _ERR_BIAS
+            status[1] = k
+            status[2] = -1
+            return
         for j in range(upd_ptr[k], upd_ptr[k + 1]):
             s = upd_sensor[j]
             m = s_dim[s]
@@ -575,18 +724,25 @@ def _run(
                 Rs = R_buf
             b = b_slot[s]
             boff = 0.0
-            if b >= 0:  # a range bias, marginalised: N(h + mu, sigma^2 + P) (RangeBias)
+            for q in range(nd):
+                bg[q] = 0.0
+            sig2 = 0.0
+            if b >= 0:  # a range bias given x: N(h + m + G x, sigma^2 + P) (RangeBias)
                 if not b_seen[b]:
                     b_mu[b] = 0.0
-                    b_P[b] = b_var0
+                    b_P[b, b] = b_var0
+                    for q in range(nd):
+                        b_G[b, q] = 0.0
                 boff = b_mu[b]
+                for q in range(nd):
+                    bg[q] = b_G[b, q]
                 sig2 = Rs[0, 0]
                 for q in range(NOISE_PARAMS):
                     npar_buf[0, q] = npar[0, q]
-                s_new = math.sqrt(sig2 + b_P[b])
+                s_new = math.sqrt(sig2 + b_P[b, b])
                 npar_buf[0, 1] = 1.0 / s_new
                 npar_buf[0, 2] = -math.log(s_new) - _LOG_SQRT_2PI
-                R_buf[0, 0] = sig2 + b_P[b]
+                R_buf[0, 0] = sig2 + b_P[b, b]
                 npar = npar_buf
                 Rs = R_buf
             nis, ll, acc = _update(
@@ -613,6 +769,7 @@ def _run(
                 tr_S[j],
                 status,
                 boff,
+                bg,
             )
             if status[0] != _OK:
                 status[1] = k
@@ -622,12 +779,14 @@ def _run(
             tr_ll[j] = ll
             tr_acc[j] = acc
             if b >= 0 and acc:
-                eh, vh = _post_h_moments(lp, lo, hi, hbuf)
-                P = b_P[b]
-                K = P / (P + sig2)
-                b_mu[b] = boff + K * (upd_z[j, 0] - eh)
-                b_P[b] = (1.0 - K) * P + K * K * vh
-                b_seen[b] = 1
+                rb, vr = _post_regress(
+                    lp, lo, hi, nd, ax0, ax1, ax2, hbuf, upd_z[j, 0], dvar, xb, Sw, cxr
+                )
+                if not _bias_update(b_mu, b_G, b_P, b_seen, b, sig2, rb, vr, xb, Sw, cxr, nd):
+                    status[0] = _ERR_BIAS
+                    status[1] = k
+                    status[2] = j
+                    return
         _moments(lp, lo, hi, nd, ax0, ax1, ax2, mean[k], cov[k])
         r = ctrl_row[k]
         if r >= 0:
@@ -849,7 +1008,8 @@ def run(
     b_slot, b_keys = _bias_slots(filt, model, names)
     nb = max(len(b_keys), 1)
     b_mu = np.zeros(nb)
-    b_P = np.zeros(nb)
+    b_G = np.zeros((nb, nd))
+    b_P = np.zeros((nb, nb))
     b_seen = np.zeros(nb, dtype=np.int64)
     rb = filt.bias_model
     b_var0 = float(rb.sigma0) ** 2 if rb is not None else 0.0
@@ -943,10 +1103,12 @@ def run(
             R_buf,
             b_slot,
             b_mu,
+            b_G,
             b_P,
             b_seen,
             b_var0,
             b_q,
+            res * res / 12.0,
         )
         if status[0] != _OK:
             break
@@ -1041,6 +1203,11 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 def _raise(status: NDArray[np.int64], schedule: Any, names: tuple[str, ...]) -> None:
     code, k, j = (int(v) for v in status)
     t = float(schedule.t[k])
+    if code == _ERR_BIAS:
+        raise NumericalError(
+            f"epoch {k} (t={t:.6f} s): the range-bias update met a position covariance that "
+            "is not positive definite"
+        )
     if j < 0:
         pos = int(schedule.epoch_pos[k])
         raise NumericalError(
