@@ -452,7 +452,7 @@ class GridBelief:
     def range_bias(self) -> dict[tuple[Any, ...], tuple[float, float]]:
         """Online range-bias estimates (:class:`RangeBias`): bias slot (see
         :func:`range_bias_key`) -> marginal (mean (m), variance (m^2)) of the bias under this
-        belief, ``m + G E[x]`` and ``P_aa + G_a (Cov[x] + D) G_a^T``; empty when none is
+        belief, ``m + G E[x]`` and ``P_aa + G_a Cov[x] G_a^T``; empty when none is
         estimated."""
         st: _BiasState | None = self.__dict__.get("_bias")
         if st is None:
@@ -544,10 +544,17 @@ def _box_moments(grid: Grid, box: Box, w: Array) -> tuple[Array, Array]:
     return mean, cov
 
 
+#: Regulariser of the position covariance in the range-bias regressions, as a fraction of the
+#: within-cell variance resolution^2 / 12: it only keeps the matrix invertible when the belief
+#: sits in one cell. (The full within-cell variance would be wrong here: the belief is the
+#: point masses, and with it the linear-Gaussian test drifted by 4 % of an sd in 4 epochs.)
+_BIAS_REG = 1e-9
+
+
 def _cell_var(grid: Grid) -> Array:
-    """Within-cell covariance of a uniform cell, diag(resolution^2 / 12), shape (d, d)."""
+    """The regulariser diag(_BIAS_REG resolution^2 / 12), shape (d, d) (m^2)."""
     r = np.asarray(grid.resolution, dtype=np.float64)
-    return np.diag(r * r / 12.0)
+    return np.diag(_BIAS_REG * r * r / 12.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -664,8 +671,8 @@ class RangeBias:
       ``K K^T`` times the variance the fit leaves (the bias marginal has the exact posterior
       mean and variance);
     * prediction: the joint of (b, x') is moment-matched, ``G' = G S S'^-1`` with ``S``,
-      ``S'`` the belief's covariance before and after (plus the within-cell variance
-      ``resolution^2 / 12``), and a random walk ``P <- P + walk^2 dt`` (off by default);
+      ``S'`` the belief's covariance before and after, and a random walk ``P <- P + walk^2
+      dt`` (off by default);
     * a Gaussian prior given to :meth:`GridFilter.initialize` is widened by ``sigma0^2`` per
       axis (``widen_prior``): a prior computed from the first ranges as if they had no bias
       (``roboloc run``'s multilateration) is otherwise overconfident by about the biases'
@@ -965,8 +972,8 @@ class GridFilter(BayesFilter):
         With ``b | x ~ N(m + G x, P)`` before and ``x' = x + d + w`` (w independent of b),
         the joint of (b, x') is matched by a Gaussian: ``Cov(b, x') = G S`` with ``S`` the
         belief's covariance, so ``G' = G S S'^-1``, ``m' = m + G E[x] - G' E[x']`` and ``P' =
-        P + G S G^T - G' S' G'^T + walk^2 dt I`` (S, S' the cell moments plus the within-cell
-        variance ``D = diag(resolution^2 / 12)``, which keeps them invertible).
+        P + G S G^T - G' S' G'^T + walk^2 dt I`` (S, S' the cell moments plus the tiny
+        regulariser ``D = diag(1e-9 resolution^2 / 12)``, which keeps them invertible).
         """
         st: _BiasState | None = belief.__dict__.get("_bias")
         rb = self.bias_model

@@ -54,7 +54,13 @@ from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import sensor_traces, update_buffers
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends._noise import noise_logpdf
-from roboloc.filters.grid import GridBelief, GridFilter, cell_covariance_floor, range_bias_key
+from roboloc.filters.grid import (
+    _BIAS_REG,
+    GridBelief,
+    GridFilter,
+    cell_covariance_floor,
+    range_bias_key,
+)
 from roboloc.models import _spec
 from roboloc.models._blocks import cho_solve_vec, chol, motion_f, motion_Q, sensor_h
 from roboloc.models.noise import (
@@ -436,7 +442,7 @@ def _update(
 @njit(cache=True)
 def _post_regress(lp, lo, hi, nd, ax0, ax1, ax2, hbuf, z0, dvar, xb, Sw, cxr):
     """Posterior moments for the range-bias update (GridFilter._updated_bias): mean ``xb``
-    (nd,) and covariance plus the within-cell variance ``Sw`` (nd, nd) of x, ``cxr`` (nd,)
+    (nd,) and covariance plus the regulariser ``dvar`` ``Sw`` (nd, nd) of x, ``cxr`` (nd,)
     = Cov[x, r] with the residual r = z0 - hbuf[:, 0]; returns (E[r], Var[r])."""
     x = np.zeros(3)
     rb = 0.0
@@ -1108,7 +1114,7 @@ def run(
             b_seen,
             b_var0,
             b_q,
-            res * res / 12.0,
+            _BIAS_REG * res * res / 12.0,
         )
         if status[0] != _OK:
             break
