@@ -684,10 +684,13 @@ class RangeBias:
     the position (the paper's lab, the robot near the centre: the bias of the east anchor
     against x), the position was reported about 0.07 m sd while 0.4 m off (NEES in bounds 0.03
     over the default campaign's 2-D UWB grid runs); keeping the correlation gives sd ~0.1 m,
-    RMSE 0.2 m, NEES in bounds ~0.8 (tests/test_grid_consistency.py). The ``walk`` defaults to
-    0 (static biases), which was measured better on the paper's lab; in 3-D, with the
-    anchors above the tag, a bias common to all anchors is confounded with the height, and
-    by default (``max_dims = 2``) a 3-D grid estimates no biases.
+    RMSE 0.22 m, NEES in bounds 0.72 (20 runs; tests/test_grid_consistency.py). ``walk``
+    defaults to 0 here (static biases); ``roboloc run`` passes ``bias.range_walk`` (0.05
+    m/sqrt(s), as for the Gaussian filters' bias states), which keeps the time-varying NLOS
+    error of the paper's lab consistent (NEES in bounds 0.88, RMSE 0.29 m; the ``corridor``
+    example 0.97 and 0.19 m against 0.33 and 0.32 m static). In 3-D, with the anchors above
+    the tag, a bias common to all anchors is confounded with the height, and by default
+    (``max_dims = 2``) a 3-D grid estimates no biases.
 
     A bias starts at ``N(0, sigma0^2)`` at the anchor's first accepted range (relative to the
     sensor's known ``noise.bias``); a gated range changes nothing. UWB ranges
