@@ -116,3 +116,45 @@ def test_monte_carlo_nees_inside_its_chi_square_interval() -> None:
     nees = np.array([_room_run(1000 + s, 25) for s in range(n_seeds)])
     lo, hi = chi2.ppf([0.025, 0.975], 2 * n_seeds) / n_seeds
     assert lo < float(nees.mean()) < hi, (float(nees.mean()), lo, hi)
+
+
+def test_compiled_equals_reference_with_walking_biases() -> None:
+    """The compiled backend keeps the same b | x ~ N(m + G x, P) through a random walk of the
+    biases (what ``roboloc run`` uses), ranges and a TDOA pair, a gate: 1e-9 of a cell."""
+    from roboloc.core.model import StateSpaceModel
+    from roboloc.core.stream import Stream
+    from roboloc.filters.run import run_filter
+    from roboloc.models.sensors import UwbTdoa
+
+    rng = np.random.default_rng(11)
+    anchors = [(0.0, 0.0, 2.0), (4.0, 0.0, 2.0), (4.0, 4.0, 2.0), (0.0, 4.0, 2.0)]
+    sensors: dict = {
+        f"r{i}": UwbRange(a, dims=2, tag_height=0.3, noise=Gaussian1D(SIG, bias=0.03))
+        for i, a in enumerate(anchors)
+    }
+    sensors["td"] = UwbTdoa(anchors[0], anchors[2], dims=2, tag_height=0.3)
+    model = StateSpaceModel(RandomWalk(dims=2, sigma_rate=0.2), sensors)
+    off = {"r1": 0.4}  # an anchor in NLOS
+    parts = {}
+    for name, s in sensors.items():
+        t = np.arange(0.0, 6.0, 0.1) + 0.01 * (sum(map(ord, name)) % 7)
+        x = np.column_stack([1.5 + 0.2 * t, 2.0 + 0.3 * np.sin(t)])
+        z = np.array([s.sample(xx, rng) for xx in x]).reshape(t.shape[0], -1) + off.get(name, 0.0)
+        parts[name] = (t, z)
+    stream = Stream.merge(parts)
+    grid = Grid.regular([-1.0, -1.0], [5.0, 5.0], 0.05)
+    filt = GridFilter(grid, range_bias=RangeBias(sigma0=S0, walk=0.05))
+    prior = Gaussian(np.array([1.6, 2.1]), np.diag([0.1, 0.1]))
+    gp = {"r1": 0.99}
+    c = run_filter(filt, model, prior, stream, gate_prob=gp, backend="compiled")
+    r = run_filter(filt, model, prior, stream, gate_prob=gp, backend="reference")
+    assert c.backend == "grid" and r.backend == "reference"
+    h = 0.05
+    np.testing.assert_allclose(c.mean, r.mean, rtol=0, atol=1e-9 * h)
+    np.testing.assert_allclose(c.cov, r.cov, rtol=0, atol=1e-9 * h**2)
+    np.testing.assert_allclose(c.mean_pred, r.mean_pred, rtol=0, atol=1e-9 * h)
+    for name, tc in c.traces.items():
+        tr = r.traces[name]
+        np.testing.assert_array_equal(tc.accepted, tr.accepted)
+        np.testing.assert_allclose(tc.nis, tr.nis, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(tc.loglik, tr.loglik, rtol=1e-9, atol=1e-9)
