@@ -14,7 +14,9 @@ are now held given the position, ``b | x ~ N(m + G x, P)``. Against independent 
   truncation, both far below the 1e-4 (mean, in sds) and 1e-4 (covariance, relative) allowed;
   the product-of-marginals form is off by ~2 sd there;
 * a Monte Carlo over seeds of a small 2-D room with the biases drawn from their prior: the
-  seed-average NEES at the last epoch lies in its two-sided chi-square 95 % interval.
+  seed-average NEES at the last epoch lies in its two-sided chi-square 95 % interval (the
+  product-of-marginals form: 34, against the interval [1.35, 2.78]);
+* the compiled backend equals the reference with walking biases (1e-9 of a cell).
 """
 
 from __future__ import annotations
