@@ -29,6 +29,8 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
+from roboloc.filters.backends._fastexp import exp_fast
+
 __all__ = [
     "BLOCK",
     "RESAMPLER_CODES",
@@ -179,7 +181,7 @@ def _block_cumsum(lw, gmax, uniform_w, bounds, cw, bsum, blast):
         acc = 0.0
         last = -1
         for i in range(bounds[b], bounds[b + 1]):
-            e = 1.0 if uniform_w else math.exp(lw[i] - gmax)
+            e = 1.0 if uniform_w else exp_fast(lw[i] - gmax)
             if e > 0.0:
                 last = i
             acc += e
@@ -188,9 +190,20 @@ def _block_cumsum(lw, gmax, uniform_w, bounds, cw, bsum, blast):
         blast[b] = last
 
 
+@njit(cache=True, parallel=True)
+def _globalize(cw, off, bounds):
+    """cw[i] += off[b] for the particles of block b: per-block sums to global cumulative
+    weights (the same additions as ``off[b] + cw[i]`` at each look-up, done once)."""
+    B = bounds.shape[0] - 1
+    for b in prange(1, B):
+        o = off[b]
+        for i in range(bounds[b], bounds[b + 1]):
+            cw[i] = o + cw[i]
+
+
 @njit(cache=True, inline="always")
 def _cum(cw, off, i, bs):
-    return off[i // bs] + cw[i]
+    return cw[i]
 
 
 @njit(cache=True, inline="always")
@@ -262,7 +275,7 @@ def _residual_counts(lw, gmax, wsum, bounds, cnt, frac, csum):
     for b in prange(B):
         acc = 0
         for i in range(bounds[b], bounds[b + 1]):
-            sc = N * math.exp(lw[i] - gmax) / wsum
+            sc = N * exp_fast(lw[i] - gmax) / wsum
             fl = math.floor(sc)
             cnt[i] = np.int64(fl)
             r = sc - fl
@@ -287,8 +300,9 @@ def _residual_place(x, xout, cnt, coff, bounds, anc):
 
 @njit(cache=True)
 def _cumulative(lw, gmax, uniform_w, bounds, cw, off):
-    """Global cumulative weights as per-block sums cw plus block offsets off (B + 1,);
-    returns (total, last positive index)."""
+    """Global cumulative weights into cw (per-block sums plus the block offsets off (B + 1,),
+    added in block order, so they do not depend on the thread count); returns (total, last
+    positive index)."""
     B = bounds.shape[0] - 1
     bsum = np.empty(B)
     blast = np.empty(B, dtype=np.int64)
@@ -299,6 +313,7 @@ def _cumulative(lw, gmax, uniform_w, bounds, cw, off):
         off[b + 1] = off[b] + bsum[b]
         if blast[b] >= 0:
             last = blast[b]
+    _globalize(cw, off, bounds)
     return off[B], last
 
 

@@ -62,6 +62,7 @@ from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buff
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends._eskf_kernels import _log_near_pi
+from roboloc.filters.backends._fastexp import exp_fast
 from roboloc.filters.backends._noise import noise_logpdf_row_scaled
 from roboloc.filters.backends.gaussian import run_blocks
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
@@ -69,7 +70,7 @@ from roboloc.models import _blocks, _spec
 from roboloc.models._blocks import cho_solve_vec, chol, wrap_angle
 from roboloc.models.augment import BiasWalkMotion, RangeBiasMotion
 from roboloc.models.inertial3d import Inertial3D
-from roboloc.models.noise import NOISE_PARAMS, Gaussian1D
+from roboloc.models.noise import NOISE_GAUSSIAN, NOISE_PARAMS, Gaussian1D
 
 __all__ = ["handles", "run", "supports"]
 
@@ -94,6 +95,8 @@ _K_CTRV = _spec.MOTION_CONSTANT_TURN_RATE
 _K_INS = _spec.MOTION_INERTIAL
 _K_INSB = _spec.MOTION_INERTIAL_BIAS
 _K_POS = _spec.SENSOR_POSITION
+_K_RANGE = _spec.SENSOR_RANGE
+_N_GAUSS = NOISE_GAUSSIAN
 #: Particle-backend-local motion kind (not a ``_spec`` code: the Gaussian backends must not
 #: see it): :class:`~roboloc.models.inertial3d.Inertial3D` with ``error_state=False``, params
 #: ``[n_base, aug_q, sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, substeps, bias (0 / 1)]``.
@@ -335,6 +338,16 @@ def _ins3_sample(mp, xin, u, uu, dt, out, S, st, b, zx, zr):
 
 
 @njit(cache=True, inline="always")
+def _add_lower(L, eps, out, n):
+    """out += L eps for a lower-triangular L (n, n)."""
+    for i in range(n):
+        acc = 0.0
+        for j in range(i + 1):
+            acc += L[i, j] * eps[j]
+        out[i] += acc
+
+
+@njit(cache=True, inline="always")
 def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, zx, zr):
     """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0.
 
@@ -353,22 +366,18 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, 
             for i in range(nb, n):
                 out[i] += sw * eps[i - nb]
         return
-    if mkind in (_K_CV, _K_RW, _K_CTRV):
+    if mkind in (_K_CV, _K_RW):
         motion_f(mkind, mp, xin, u, dt, out)
-        L = Lq
-        if mkind == _K_CTRV:
-            motion_Q(mkind, mp, xin, u, dt, Qb)
-            for i in range(nb):
-                Qb[i, i] += _JITTER
-            _psd_chol(Qb, Lb, n)
-            L = Lb
-        for i in range(n):
-            acc = 0.0
-            for j in range(i + 1):
-                acc += L[i, j] * eps[j]
-            out[i] += acc
-        if mkind == _K_CTRV:
-            out[2] = wrap_angle(out[2])
+        _add_lower(Lq, eps, out, n)
+        return
+    if mkind == _K_CTRV:
+        motion_f(mkind, mp, xin, u, dt, out)
+        motion_Q(mkind, mp, xin, u, dt, Qb)
+        for i in range(nb):
+            Qb[i, i] += _JITTER
+        _psd_chol(Qb, Lb, n)
+        _add_lower(Lb, eps, out, n)
+        out[2] = wrap_angle(out[2])
         return
     # control-perturbing kinds: u + N(0, Sigma_u / dt) held over the step, through f
     k = u.shape[0]
@@ -407,49 +416,47 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, 
 
 
 @njit(cache=True, inline="always")
-def _accumulate(acc, c, W):
-    """Add log weight c to the level sums acc = [mx, sum e, sum e^2, ...] with online
-    rescaling; returns e = exp(c - mx) (0 for c = -inf)."""
-    if c == -math.inf:
-        return 0.0
-    mx = acc[0]
-    if c > mx:
-        f = math.exp(mx - c)
-        acc[0] = c
-        acc[1] *= f
-        acc[2] *= f * f
-        for w in range(3, W):
-            acc[w] *= f
-        e = 1.0
-    elif c == mx:
-        e = 1.0
-    else:
-        e = math.exp(c - mx)
-    acc[1] += e
-    acc[2] += e * e
-    return e
+def _level_sums(row, nb, e, out):
+    """Sums of one weight level of a block: ``out[0] = mx = max(row)``, ``out[1] = sum e``,
+    ``out[2] = sum e^2`` with ``e = exp(row - mx)`` written to ``e`` (0 for ``-inf``); returns
+    False (and zero sums) if every log weight is ``-inf``."""
+    mx = -math.inf
+    for i in range(nb):
+        if row[i] > mx:
+            mx = row[i]
+    out[0] = mx
+    if mx == -math.inf:
+        out[1] = 0.0
+        out[2] = 0.0
+        for i in range(nb):
+            e[i] = 0.0
+        return False
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(nb):
+        ei = exp_fast(row[i] - mx)
+        e[i] = ei
+        s1 += ei
+        s2 += ei * ei
+    out[1] = s1
+    out[2] = s2
+    return True
 
 
 @njit(cache=True, inline="always")
-def _add_summary(acc, e, xi, is_ang, shift, d, n, ox1):
-    """e-weighted moments of d = x - shift (wrapped for angles) and of sin / cos of angles."""
-    if e == 0.0:
-        return
-    ox2 = ox1 + n
-    osn = ox2 + n * n
-    ocs = osn + n
-    for r in range(n):
-        if is_ang[r]:
-            d[r] = wrap_angle(xi[r] - shift[r])
-            acc[osn + r] += e * math.sin(xi[r])
-            acc[ocs + r] += e * math.cos(xi[r])
-        else:
-            d[r] = xi[r] - shift[r]
-    for r in range(n):
-        ed = e * d[r]
-        acc[ox1 + r] += ed
-        for q in range(r + 1):
-            acc[ox2 + r * n + q] += ed * d[q]
+def _weighted_sum(e, a, nb):
+    s = 0.0
+    for i in range(nb):
+        s += e[i] * a[i]
+    return s
+
+
+@njit(cache=True, inline="always")
+def _weighted_sum2(e, a, c, nb):
+    s = 0.0
+    for i in range(nb):
+        s += e[i] * a[i] * c[i]
+    return s
 
 
 @njit(cache=True, parallel=True)
@@ -494,14 +501,16 @@ def _pass(
     Optionally moves every particle (``predict``), then applies the updates ``U[:nU]`` (global
     update indices) to the log weights ``lw_in`` (ignored, taken as 0, when ``uniform``) and
     writes the result to ``lw_out``. For every weight level L = r0 .. nU (L = after the first
-    L updates) block b accumulates into ``blk[b, L]``: the running maximum ``mx`` of the log
+    L updates) block b writes into ``blk[b, L]``: the maximum ``mx`` of the block's log
     weights, ``sum e``, ``sum e^2`` with ``e = exp(lw - mx)``, the e-weighted first and second
     moments of ``h`` of update ``U[L]`` (L < nU), and at L = r0 (if ``want0``) and L = nU the
     e-weighted moments of ``d = x - shift`` (wrapped for angles) and of sin / cos of the angles.
     ``err[b] = (code, particle, update)`` flags a non-finite particle or log density.
 
-    Within a block the updates are the outer loop and the block's particles (L1/L2 resident)
-    the inner one, so each update's parameters are looked up once per block.
+    Within a block (L1 / L2 resident) the work is done in column passes: the particles are
+    moved, then each update's log densities are added level by level into ``lev[L]`` (the
+    update's parameters looked up once per block), keeping ``h`` per particle; then each
+    level's exponentials and weighted sums are plain loops over contiguous columns.
     """
     nB = bounds.shape[0] - 1
     n = x.shape[1]
@@ -509,7 +518,11 @@ def _pass(
     oh1 = 3
     oh2 = oh1 + mm
     ox1 = oh2 + mm * mm
+    ox2 = ox1 + n
+    osn = ox2 + n * n
+    ocs = osn + n
     sq = math.sqrt(dt) if dt > 0.0 else 0.0
+    nH = max(nU - r0, 1)
     for b in prange(nB):
         # block-local copies: slicing shared arrays per particle would contend on their
         # reference counts across threads
@@ -518,7 +531,11 @@ def _pass(
         sp = s_par.copy()
         i0 = bounds[b]
         i1 = bounds[b + 1]
-        cb = np.empty(i1 - i0)
+        nb = i1 - i0
+        lev = np.empty((nU + 1, nb))
+        hcol = np.empty((nH, mm, nb))
+        ecol = np.empty(nb)
+        dcol = np.empty((n, nb))
         xin = np.empty(n)
         xi = np.empty(n)
         uu = np.empty(u.shape[0])
@@ -527,14 +544,24 @@ def _pass(
         S3 = np.empty((5, 3, 3))
         eps = np.empty(n + 8)
         hb = np.empty(mm)
-        d = np.empty(n)
-        acc = np.empty(W)
+        acc = np.empty(3)
         err[b, 0] = 0
         if predict:
+            additive = mkind in (_K_CV, _K_RW)
             for i in range(i0, i1):
                 for r in range(n):
                     xin[r] = x[i, r]
-                _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, xi, st, b, zx, zr)
+                if additive:
+                    # f(x) + L eps with the epoch's factor of Q: the common case, kept out
+                    # of the general sampler (the same draws and arithmetic, in less code)
+                    for r in range(n):
+                        eps[r] = _random.normal(st, b, zx, zr)
+                    motion_f(mkind, mp, xin, u, dt, xi)
+                    _add_lower(Lq, eps, xi, n)
+                else:
+                    _sample(
+                        mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, xi, st, b, zx, zr
+                    )
                 ok = True
                 for r in range(n):
                     v = xi[r]
@@ -545,65 +572,133 @@ def _pass(
                     err[b, 0] = _ERR_BAD_X
                     err[b, 1] = i
                     err[b, 2] = -1
-        for i in range(i0, i1):
-            cb[i - i0] = 0.0 if uniform else lw_in[i]
-        for L in range(nU + 1):
-            rec = r0 <= L
-            summ = nU == L or (want0 and r0 == L)
-            if rec:
-                acc[0] = -math.inf
-                for w in range(1, W):
-                    acc[w] = 0.0
-            if nU == L:
-                if rec:
-                    for i in range(i0, i1):
-                        e = _accumulate(acc, cb[i - i0], W)
-                        if summ:
-                            for r in range(n):
-                                xi[r] = x[i, r]
-                            _add_summary(acc, e, xi, is_ang, shift, d, n, ox1)
-            else:
-                j = U[L]
-                s = upd_sensor[j]
-                kind = s_kind[s]
-                pS = sp[s]
-                mj = s_dim[s]
-                sc = math.sqrt(upd_rs[j])
-                for i in range(i0, i1):
-                    for r in range(n):
-                        xi[r] = x[i, r]
-                    sensor_h(kind, pS, xi, hb)
-                    ll = 0.0
+        l0 = lev[0]
+        if uniform:
+            for i in range(nb):
+                l0[i] = 0.0
+        else:
+            for i in range(nb):
+                l0[i] = lw_in[i0 + i]
+        for L in range(nU):
+            j = U[L]
+            s = upd_sensor[j]
+            kind = s_kind[s]
+            pS = sp[s]
+            mj = s_dim[s]
+            sc = math.sqrt(upd_rs[j])
+            tw = upd_tw[j]
+            keep = r0 <= L
+            lo = lev[L]
+            hi = lev[L + 1]
+            if kind == _K_RANGE and n_kind[s, 0] == _N_GAUSS and sc == 1.0:
+                # the common case, with the arithmetic of sensor_h (range) and the Gaussian
+                # log density in the same order, without a call per particle
+                a0 = pS[0]
+                a1 = pS[1]
+                a2 = pS[2]
+                alen = int(pS[3])
+                dims = int(pS[4])
+                th = pS[5]
+                off = pS[6]
+                bi = int(pS[7])
+                ze = upd_z[j, 0]
+                zm = n_mean[s, 0]
+                row = s * mm
+                gb = n_par[row, 0]
+                gi = n_par[row, 1]
+                gc = n_par[row, 2]
+                z3 = alen == dims and dims == 3
+                zc = 0.0 if alen == dims else th - a2
+                bad = False
+                for i in range(nb):
+                    dx = x[i0 + i, 0] - a0
+                    dy = x[i0 + i, 1] - a1
+                    dz = x[i0 + i, 2] - a2 if z3 else zc
+                    h = math.sqrt(dx * dx + dy * dy + dz * dz) + off
+                    if bi >= 0:
+                        h = h + x[i0 + i, bi]
+                    r = ((ze - h + zm) - gb) * gi
+                    ll = (-0.5 * r * r + gc) * tw
+                    if ll != ll or ll == math.inf:
+                        bad = True
+                    hi[i] = lo[i] + ll
+                    if keep:
+                        hcol[L - r0, 0, i] = h
+                if bad and err[b, 0] == 0:
+                    for i in range(nb):
+                        v = hi[i] - lo[i]
+                        if v != v or v == math.inf:
+                            err[b, 0] = _ERR_BAD_LL
+                            err[b, 1] = i0 + i
+                            err[b, 2] = j
+                            break
+                continue
+            for i in range(nb):
+                for r in range(n):
+                    xi[r] = x[i0 + i, r]
+                sensor_h(kind, pS, xi, hb)
+                ll = 0.0
+                for q in range(mj):
+                    ll += noise_logpdf_row_scaled(
+                        n_kind[s, q],
+                        n_par,
+                        s * mm + q,
+                        upd_z[j, q] - hb[q] + n_mean[s, q],
+                        sc,
+                    )
+                ll *= tw
+                if (ll != ll or ll == math.inf) and err[b, 0] == 0:
+                    err[b, 0] = _ERR_BAD_LL
+                    err[b, 1] = i0 + i
+                    err[b, 2] = j
+                hi[i] = lo[i] + ll
+                if keep:
                     for q in range(mj):
-                        ll += noise_logpdf_row_scaled(
-                            n_kind[s, q],
-                            n_par,
-                            s * mm + q,
-                            upd_z[j, q] - hb[q] + n_mean[s, q],
-                            sc,
-                        )
-                    ll *= upd_tw[j]
-                    if (ll != ll or ll == math.inf) and err[b, 0] == 0:
-                        err[b, 0] = _ERR_BAD_LL
-                        err[b, 1] = i
-                        err[b, 2] = j
-                    c = cb[i - i0]
-                    if rec:
-                        e = _accumulate(acc, c, W)
-                        if e != 0.0:
-                            for p in range(mj):
-                                eh = e * hb[p]
-                                acc[oh1 + p] += eh
-                                for q in range(mj):
-                                    acc[oh2 + p * mm + q] += eh * hb[q]
-                        if summ:
-                            _add_summary(acc, e, xi, is_ang, shift, d, n, ox1)
-                    cb[i - i0] = c + ll
-            if rec:
-                for w in range(W):
-                    blk[b, L, w] = acc[w]
-        for i in range(i0, i1):
-            lw_out[i] = cb[i - i0]
+                        hcol[L - r0, q, i] = hb[q]
+        for L in range(r0, nU + 1):
+            out = blk[b, L]
+            for w in range(W):
+                out[w] = 0.0
+            alive = _level_sums(lev[L], nb, ecol, acc)
+            out[0] = acc[0]
+            out[1] = acc[1]
+            out[2] = acc[2]
+            if not alive:
+                continue
+            if nU > L:
+                mj = s_dim[upd_sensor[U[L]]]
+                hL = hcol[L - r0]
+                for p in range(mj):
+                    out[oh1 + p] = _weighted_sum(ecol, hL[p], nb)
+                    for q in range(p + 1):
+                        v = _weighted_sum2(ecol, hL[p], hL[q], nb)
+                        out[oh2 + p * mm + q] = v
+                        out[oh2 + q * mm + p] = v
+            if nU == L or (want0 and r0 == L):
+                for r in range(n):
+                    dr = dcol[r]
+                    sh = shift[r]
+                    if is_ang[r]:
+                        ssn = 0.0
+                        scs = 0.0
+                        for i in range(nb):
+                            v = x[i0 + i, r]
+                            dr[i] = wrap_angle(v - sh)
+                            ei = ecol[i]
+                            ssn += ei * math.sin(v)
+                            scs += ei * math.cos(v)
+                        out[osn + r] = ssn
+                        out[ocs + r] = scs
+                    else:
+                        for i in range(nb):
+                            dr[i] = x[i0 + i, r] - sh
+                for r in range(n):
+                    out[ox1 + r] = _weighted_sum(ecol, dcol[r], nb)
+                    for q in range(r + 1):
+                        out[ox2 + r * n + q] = _weighted_sum2(ecol, dcol[r], dcol[q], nb)
+        ln = lev[nU]
+        for i in range(nb):
+            lw_out[i0 + i] = ln[i]
 
 
 # --------------------------------------------------------------------------------------------
