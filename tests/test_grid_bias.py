@@ -126,8 +126,7 @@ def test_a_biased_anchor_is_found_and_the_position_improves() -> None:
     rms_on = float(np.sqrt(np.mean(err_on[150:] ** 2)))
     rms_off = float(np.sqrt(np.mean(err_off[150:] ** 2)))
     assert rms_on < 0.5 * rms_off
-    # the biases are found to a few cm (their variances are smaller than their errors: the
-    # factorised projection drops the position-bias correlation, see RangeBias)
+    # the biases are found to a few cm (RangeBias holds them given the position)
     mu, _ = b.range_bias[range_bias_key(sensors["a1"])]
     assert abs(mu - 0.5) < 0.05
     for nm in ("a0", "a2", "a3"):
