@@ -32,6 +32,7 @@ KERNEL_SOURCES: tuple[str, ...] = (
     "eval/metrics.py",
     "filters/_kernels.py",
     "filters/backends/_eskf_kernels.py",
+    "filters/backends/_fastexp.py",
     "filters/backends/_gaussian_kernels.py",
     "filters/backends/_gaussian_update.py",
     "filters/backends/_noise.py",
