@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import hashlib
+import signal
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -43,6 +44,20 @@ def datasets_dir() -> Path:
             f"recorded datasets not found at {DATASETS}; place ../shared/datasets beside the repo"
         )
     return DATASETS
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _sigint_as_a_user_sends_it() -> None:
+    """Give SIGINT Python's handler if the suite inherited it ignored.
+
+    A shell without job control starts a background command (``cmd &``, ``nohup``) with
+    SIGINT ignored, and an ignored signal stays ignored across ``exec``: the Ctrl-C tests'
+    subprocesses would then never see the signal, and the in-process ones would get no
+    KeyboardInterrupt. With a handler installed here, children start with the default
+    disposition (handlers are reset on exec), as from a terminal.
+    """
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)
