@@ -202,18 +202,13 @@ def _globalize(cw, off, bounds):
 
 
 @njit(cache=True, inline="always")
-def _cum(cw, off, i, bs):
-    return cw[i]
-
-
-@njit(cache=True, inline="always")
-def _search(cw, off, bs, n, t):
+def _search(cw, n, t):
     """First index i with C_i > t (C the global cumulative weights), or n if none."""
     lo = 0
     hi = n
     while lo < hi:
         mid = (lo + hi) >> 1
-        if _cum(cw, off, mid, bs) > t:
+        if cw[mid] > t:
             hi = mid
         else:
             lo = mid + 1
@@ -234,16 +229,15 @@ def _sorted_targets(x, xout, cw, off, total, last, code, u0, s, zx, bounds, anc)
     N = x.shape[0]
     B = bounds.shape[0] - 1
     step = total / N
-    bs = bounds[1] - bounds[0] if B > 0 else 1
     for b in prange(B):
         j0 = bounds[b]
         j1 = bounds[b + 1]
         t = (j0 + (u0 if code == 0 else uniform(s, b))) * step
-        i = _search(cw, off, bs, N, t)
+        i = _search(cw, N, t)
         for j in range(j0, j1):
             if j > j0:
                 t = (j + (u0 if code == 0 else uniform(s, b))) * step
-                while i < N and _cum(cw, off, i, bs) <= t:
+                while i < N and cw[i] <= t:
                     i += 1
             k = i if i <= last else last
             anc[j] = k
@@ -256,11 +250,10 @@ def _iid_targets(x, xout, cw, off, total, last, s, bounds, j_start, anc):
     binary search each (multinomial, and the residual part of residual resampling)."""
     N = x.shape[0]
     B = bounds.shape[0] - 1
-    bs = bounds[1] - bounds[0] if B > 0 else 1
     for b in prange(B):
         for j in range(max(bounds[b], j_start), bounds[b + 1]):
             t = uniform(s, b) * total
-            i = _search(cw, off, bs, N, t)
+            i = _search(cw, N, t)
             k = i if i <= last else last
             anc[j] = k
             _copy_row(x, k, xout, j)

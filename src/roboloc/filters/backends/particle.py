@@ -348,6 +348,17 @@ def _add_lower(L, eps, out, n):
 
 
 @njit(cache=True, inline="always")
+def _sample_additive(mkind, mp, xin, u, dt, Lq, eps, out, st, b, zx, zr):
+    """out = f(xin, u, dt) + L eps, eps ~ N(0, I_n) drawn first: the additive-noise kinds
+    (constant velocity, random walk) with the epoch's factor ``Lq`` of Q."""
+    n = xin.shape[0]
+    for r in range(n):
+        eps[r] = _random.normal(st, b, zx, zr)
+    motion_f(mkind, mp, xin, u, dt, out)
+    _add_lower(Lq, eps, out, n)
+
+
+@njit(cache=True, inline="always")
 def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, zx, zr):
     """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0.
 
@@ -356,6 +367,9 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, 
     are scratch.
     """
     n = xin.shape[0]
+    if mkind in (_K_CV, _K_RW):
+        _sample_additive(mkind, mp, xin, u, dt, Lq, eps, out, st, b, zx, zr)
+        return
     nb = int(mp[0])
     for i in range(nd):
         eps[i] = _random.normal(st, b, zx, zr)
@@ -365,10 +379,6 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, 
             sw = math.sqrt(mp[1] * dt)
             for i in range(nb, n):
                 out[i] += sw * eps[i - nb]
-        return
-    if mkind in (_K_CV, _K_RW):
-        motion_f(mkind, mp, xin, u, dt, out)
-        _add_lower(Lq, eps, out, n)
         return
     if mkind == _K_CTRV:
         motion_f(mkind, mp, xin, u, dt, out)
@@ -552,12 +562,9 @@ def _pass(
                 for r in range(n):
                     xin[r] = x[i, r]
                 if additive:
-                    # f(x) + L eps with the epoch's factor of Q: the common case, kept out
-                    # of the general sampler (the same draws and arithmetic, in less code)
-                    for r in range(n):
-                        eps[r] = _random.normal(st, b, zx, zr)
-                    motion_f(mkind, mp, xin, u, dt, xi)
-                    _add_lower(Lq, eps, xi, n)
+                    # the common case called directly, not through the general sampler's
+                    # dispatch (the same draws and arithmetic)
+                    _sample_additive(mkind, mp, xin, u, dt, Lq, eps, xi, st, b, zx, zr)
                 else:
                     _sample(
                         mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, xi, st, b, zx, zr
