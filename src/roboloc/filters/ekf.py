@@ -31,7 +31,7 @@ from roboloc.filters.kalman import (
     _sym,
     _wrap_entries,
 )
-from roboloc.filters.robust import StudentT
+from roboloc.filters.robust import BiasReacquire, StudentT
 from roboloc.models.base import numerical_jacobian
 
 __all__ = ["ExtendedKalmanFilter"]
@@ -52,6 +52,10 @@ class ExtendedKalmanFilter(_GaussianFilter):
         ``f`` / ``h`` when a model raises ``NotImplementedError``); ``"numeric"`` always uses
         central differences (:func:`~roboloc.models.base.numerical_jacobian`), with wrapped
         differences for angle states and the sensor's ``residual``.
+    reacquire : BiasReacquire, optional
+        Re-acquire a bias state (add its prior variance) after that many consecutive gate
+        rejections of the measurements on it (:class:`~roboloc.filters.robust.BiasReacquire`;
+        applied by :func:`~roboloc.filters.run_filter` and the compiled backend); None = off.
 
     Notes
     -----
@@ -60,11 +64,16 @@ class ExtendedKalmanFilter(_GaussianFilter):
     """
 
     jacobian: str = "analytic"
+    reacquire: BiasReacquire | None = None
 
     smoothable = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.reacquire is not None and not isinstance(self.reacquire, BiasReacquire):
+            raise ConfigError(
+                f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
+            )
         if self.jacobian not in _JACOBIANS:
             raise ConfigError(
                 f"jacobian: expected one of {list(_JACOBIANS)}, got {self.jacobian!r}"

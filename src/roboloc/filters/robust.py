@@ -33,6 +33,18 @@ Divergence checks (:class:`DivergenceCheck`)
     ``divergence`` :class:`~roboloc.core.result.RunEvent`; with a ``reinit`` callable the
     filter restarts from the belief it returns (``recovery`` event).
 
+Bias re-acquisition (:class:`BiasReacquire`)
+    A measurement whose additive bias is a state (a UWB range's anchor bias, a TDOA pair's
+    bias, :mod:`roboloc.models.augment`) that the chi-square gate rejects ``after`` times in a
+    row is taken as a sign that its bias has jumped (an NLOS step the random walk cannot
+    follow): at the end of that epoch ``variance`` is added to the diagonal entry of that bias
+    state (P stays symmetric positive semi-definite), the count restarts, and the next
+    measurement can pass the gate and re-estimate the bias. A jump detection followed by a
+    covariance increase of the state that jumped: the maneuver detection with a switched
+    process-noise level of Bar-Shalom, Li & Kirubarajan (2001, ch. 11), here per bias state
+    and with a count of gate rejections as the detector (Willsky & Jones, IEEE TAC 21(1),
+    1976, detect jumps in a linear system and then correct the state and its covariance).
+
 Covariance guards
     :func:`guarded_cholesky` factors an innovation covariance, adding jitter (1e-12 of its mean
     diagonal, times 10 up to 1e-6) when it is not positive definite; the jitter is added to R
@@ -54,19 +66,23 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.result import RunEvent
+from roboloc.core.result import EVENT_KINDS, RunEvent
 from roboloc.errors import ConfigError, ObservabilityError
 
 __all__ = [
     "JITTER_STEPS",
+    "REACQUIRE_EVENT",
     "ROBUST_KINDS",
+    "BiasReacquire",
     "DivergenceCheck",
     "Reinit",
     "StudentT",
     "divergence_hits",
     "guarded_cholesky",
+    "merge_events",
     "multilateration_reinit",
     "numerical_events",
+    "reacquire_events",
     "repair_covariance",
     "student_t_weight",
 ]
@@ -227,6 +243,85 @@ class DivergenceCheck:
         if bad:
             raise ConfigError(f"divergence.sd_indices: {bad} outside the state of dimension {n}")
         return np.asarray(idx, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# bias re-acquisition
+# --------------------------------------------------------------------------------------------
+
+REACQUIRE_EVENT = "reacquisition" if "reacquisition" in EVENT_KINDS else "recovery"
+"""The :class:`~roboloc.core.result.RunEvent` kind of a bias re-acquisition (``recovery``,
+as the particle filter's broadening of a lost set, until a kind of its own exists)."""
+
+
+@dataclass(frozen=True)
+class BiasReacquire:
+    """Re-acquisition of a measurement's bias state after consecutive gate rejections.
+
+    Parameters
+    ----------
+    after : int
+        k >= 1: the k-th consecutive gate rejection of the measurements on one bias state
+        (an accepted update of one of them restarts the count) triggers a re-acquisition.
+    variance : float
+        Added to that bias state's variance at the end of the epoch (m^2, > 0; the pipeline
+        gives the bias prior ``bias.range_sigma0 ** 2``).
+
+    Notes
+    -----
+    The count is per bias state (x index), kept by the run (:func:`~roboloc.filters.run_filter`
+    and the compiled Gaussian backend alike) and restarted after each re-acquisition and at a
+    re-initialisation. Only sensors whose additive bias is a state
+    (:func:`~roboloc.models.augment.bias_index_of`) take part. Each re-acquisition is a
+    :data:`REACQUIRE_EVENT` event of the run.
+    """
+
+    after: int
+    variance: float
+
+    def __post_init__(self) -> None:
+        a = self.after
+        if isinstance(a, bool) or not isinstance(a, (int, np.integer)) or int(a) < 1:
+            raise ConfigError(f"bias.reacquire_after: expected an integer >= 1, got {a!r}")
+        v = self.variance
+        if isinstance(v, bool) or not math.isfinite(float(v)) or not float(v) > 0.0:
+            raise ConfigError(f"bias.reacquire variance: expected a value > 0 (m^2), got {v!r}")
+        object.__setattr__(self, "after", int(a))
+        object.__setattr__(self, "variance", float(v))
+
+
+def reacquire_events(
+    sched: Any, flags: NDArray[np.bool_], bias: NDArray[np.int64], spec: BiasReacquire
+) -> tuple[RunEvent, ...]:
+    """The :data:`REACQUIRE_EVENT` events of a run: one per update flagged in ``flags (U,)``
+    (schedule order; the update whose rejection triggered it), ``bias (S,)`` the bias state
+    of each sensor of the schedule."""
+    out: list[RunEvent] = []
+    for j in np.flatnonzero(flags).tolist():
+        k = int(np.searchsorted(sched.upd_ptr, j, side="right") - 1)
+        s = int(sched.upd_sensor[j])
+        out.append(
+            RunEvent(
+                REACQUIRE_EVENT,
+                float(sched.t[k]),
+                k,
+                f"bias state {int(bias[s])} of {sched.sensor_names[s]!r} re-acquired after "
+                f"{spec.after} consecutive gated updates: {spec.variance:.3g} added to its "
+                "variance",
+            )
+        )
+    return tuple(out)
+
+
+def merge_events(first: tuple[RunEvent, ...], second: tuple[RunEvent, ...]) -> tuple[RunEvent, ...]:
+    """``first`` and ``second`` (each in row order) as one tuple in row order, ``first``'s
+    events of a row before ``second``'s."""
+    if not second:
+        return first
+    tagged = [(e.row, 0, i, e) for i, e in enumerate(first)]
+    tagged += [(e.row, 1, i, e) for i, e in enumerate(second)]
+    tagged.sort(key=lambda x: (x[0], x[1], x[2]))
+    return tuple(e for *_, e in tagged)
 
 
 # --------------------------------------------------------------------------------------------

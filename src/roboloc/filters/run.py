@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from roboloc.core.belief import Gaussian
@@ -41,16 +42,30 @@ from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownS
 from roboloc.filters.backends import select_backend
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.robust import (
+    BiasReacquire,
     DivergenceCheck,
     Reinit,
     divergence_hits,
+    merge_events,
     numerical_events,
+    reacquire_events,
     repair_covariance,
 )
+from roboloc.models.augment import bias_index_of
 from roboloc.models.sensors import scaled_sensor
 from roboloc.rng import SeedLike, as_generator
 
-__all__ = ["KEEP", "MAX_RECOVERIES", "Progress", "gate_thresholds", "kept_stacks", "run_filter"]
+__all__ = [
+    "KEEP",
+    "MAX_RECOVERIES",
+    "Progress",
+    "bias_states",
+    "gate_thresholds",
+    "kept_stacks",
+    "reacquire_after_gating",
+    "reacquire_spec",
+    "run_filter",
+]
 
 Progress = Callable[[int, int], None]
 """``on_progress(epochs_done, epochs_total)``: called by :func:`run_filter` as a run advances."""
@@ -104,6 +119,50 @@ def gate_thresholds(
             raise ConfigError(f"gate_prob[{name!r}]: expected a probability in (0, 1), got {p}")
         out[name] = float(chi2.ppf(float(p), int(model.sensors[name].dim)))
     return out
+
+
+def reacquire_spec(filt: Any) -> BiasReacquire | None:
+    """The bias re-acquisition of a Gaussian filter (its ``reacquire`` field), or None."""
+    spec = getattr(filt, "reacquire", None)
+    return spec if isinstance(spec, BiasReacquire) else None
+
+
+def bias_states(model: StateSpaceModel, names: Sequence[str]) -> NDArray[np.int64]:
+    """``(S,)`` the bias state index of each sensor ``names[s]`` of ``model``
+    (:func:`~roboloc.models.augment.bias_index_of`), -1 for a sensor without one."""
+    out = np.full(max(len(names), 1), -1, dtype=np.int64)
+    for i, nm in enumerate(names):
+        b = bias_index_of(model.sensors[nm])
+        if b is not None:
+            out[i] = b
+    return out
+
+
+def reacquire_after_gating(
+    spec: BiasReacquire,
+    sbias: NDArray[np.int64],
+    cnt: NDArray[np.int64],
+    codes: Sequence[int],
+    accepted: Sequence[bool],
+) -> list[int]:
+    """Advance the per-bias-state counts ``cnt (n,)`` in place over an epoch's updates
+    (sensor codes and acceptance, in order) and return the positions (in the epoch) of the
+    updates that trigger a re-acquisition (:class:`~roboloc.filters.robust.BiasReacquire`):
+    an accepted update restarts its bias state's count, a rejected one adds one, and the
+    ``spec.after``-th restarts it and triggers."""
+    hits: list[int] = []
+    for i, (s, acc) in enumerate(zip(codes, accepted, strict=True)):
+        b = int(sbias[s])
+        if b < 0:
+            continue
+        if acc:
+            cnt[b] = 0
+            continue
+        cnt[b] += 1
+        if cnt[b] >= spec.after:
+            cnt[b] = 0
+            hits.append(i)
+    return hits
 
 
 def run_filter(
@@ -377,6 +436,11 @@ def _run_reference(
     gaussian = isinstance(belief, Gaussian)
     jit = np.zeros(sched.upd_sensor.shape[0])
     rep = np.zeros(T, dtype=np.bool_)
+    spec = reacquire_spec(filt) if gaussian else None
+    # bias re-acquisition: the bias state of each sensor, a count per state, a flag per update
+    sbias = bias_states(model, names) if spec is not None else np.full(1, -1, dtype=np.int64)
+    cnt = np.zeros(n, dtype=np.int64)
+    rq = np.zeros(sched.upd_sensor.shape[0] if spec is not None else 0, dtype=np.bool_)
     if gaussian:  # an indefinite start (a hand-made or round-off prior) is repaired first
         P0, rep[0] = repair_covariance(belief.cov)
         belief = Gaussian.trusted(belief.mean, P0) if rep[0] else belief
@@ -412,6 +476,17 @@ def _run_reference(
         except NumericalError as exc:
             j = None if updates.current < 0 else lo + updates.current
             raise numerical_error_at(sched, k, j, exc) from exc
+        if spec is not None and hi > lo:
+            hits = reacquire_after_gating(
+                spec, sbias, cnt, usens[lo:hi].tolist(), [i.accepted for i in infos]
+            )
+            if hits:  # the variance added at the end of the epoch, before the repair
+                P = np.array(belief.cov, dtype=np.float64, copy=True)
+                for i in hits:
+                    b = int(sbias[int(usens[lo + i])])
+                    P[b, b] = P[b, b] + spec.variance
+                    rq[lo + i] = True
+                belief = Gaussian.trusted(belief.mean, P)
         if gaussian:
             P, fixed = repair_covariance(belief.cov)
             if fixed:
@@ -452,9 +527,25 @@ def _run_reference(
         n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
-        events=numerical_events(sched, jit, rep) if gaussian else (),
+        events=_gaussian_events(sched, jit, rep, spec, sbias, rq) if gaussian else (),
         cov_pred_states=None if pix is None else tuple(int(i) for i in pix),
     )
+
+
+def _gaussian_events(
+    sched: Schedule,
+    jit: NDArray[np.float64],
+    rep: NDArray[np.bool_],
+    spec: BiasReacquire | None,
+    sbias: NDArray[np.int64],
+    rq: NDArray[np.bool_],
+) -> tuple[RunEvent, ...]:
+    """A Gaussian run's events: the numerical ones, then its bias re-acquisitions (of the
+    updates flagged in ``rq``; ``sbias`` the bias state of each sensor)."""
+    ev = numerical_events(sched, jit, rep)
+    if spec is None:
+        return ev
+    return merge_events(ev, reacquire_events(sched, rq, sbias, spec))
 
 
 _SCALED_CACHE = 4096

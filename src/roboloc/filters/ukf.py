@@ -56,7 +56,7 @@ from roboloc.filters.kalman import (
     _sym,
     _wrap_entries,
 )
-from roboloc.filters.robust import StudentT
+from roboloc.filters.robust import BiasReacquire, StudentT
 from roboloc.models.inertial3d import Inertial3D
 
 __all__ = ["UnscentedKalmanFilter", "rotvec_indices", "unwrap_rotvec"]
@@ -119,6 +119,10 @@ class UnscentedKalmanFilter(_GaussianFilter):
         Prior-knowledge term in Wc_0 (2 is optimal for Gaussian priors).
     kappa : float
         Secondary scaling; ``n + kappa`` must be > 0.
+    reacquire : BiasReacquire, optional
+        Re-acquire a bias state (add its prior variance) after that many consecutive gate
+        rejections of the measurements on it (:class:`~roboloc.filters.robust.BiasReacquire`;
+        applied by :func:`~roboloc.filters.run_filter` and the compiled backend); None = off.
 
     Notes
     -----
@@ -130,11 +134,16 @@ class UnscentedKalmanFilter(_GaussianFilter):
     alpha: float = 1.0
     beta: float = 2.0
     kappa: float = 0.0
+    reacquire: BiasReacquire | None = None
 
     smoothable = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.reacquire is not None and not isinstance(self.reacquire, BiasReacquire):
+            raise ConfigError(
+                f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
+            )
         for name in ("alpha", "beta", "kappa"):
             v = getattr(self, name)
             if not np.isfinite(float(v)):

@@ -22,7 +22,7 @@ from roboloc.models import _spec
 from roboloc.models.motion import LOGPDF_JITTER, batched_gaussian_logpdf
 from roboloc.models.sensors import UwbRange
 
-__all__ = ["BiasWalkMotion", "BiasedRange", "BiasedTdoa", "RangeBiasMotion"]
+__all__ = ["BiasWalkMotion", "BiasedRange", "BiasedTdoa", "RangeBiasMotion", "bias_index_of"]
 
 Array = NDArray[np.float64]
 
@@ -349,3 +349,11 @@ class BiasedTdoa(_BiasedScalar):
     state_dim : int
         Full state dimension n = n0 + K.
     """
+
+
+def bias_index_of(sensor: Any) -> int | None:
+    """The state index of ``sensor``'s additive bias (a :class:`BiasedRange` /
+    :class:`BiasedTdoa`), or None for a sensor without a bias state."""
+    if isinstance(sensor, _BiasedScalar):
+        return int(sensor.bias_index)
+    return None

@@ -41,7 +41,12 @@ from roboloc.filters import (
 )
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.grid import RangeBias
-from roboloc.filters.robust import DivergenceCheck, StudentT, multilateration_reinit
+from roboloc.filters.robust import (
+    BiasReacquire,
+    DivergenceCheck,
+    StudentT,
+    multilateration_reinit,
+)
 from roboloc.io.log import Log
 from roboloc.models.augment import BiasedRange, BiasedTdoa, RangeBiasMotion
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
@@ -88,6 +93,7 @@ __all__ = [
     "grid_for",
     "lever_arm",
     "merge_stream",
+    "reacquire_option",
     "resolve_motion",
     "select_sensors",
     "sigma_part",
@@ -876,7 +882,19 @@ def _base_motion(motion: Any) -> Any:
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
     if getattr(_base_motion(motion), "error_state", False):
         return ErrorStateEKF(**gaussian_options(ctx, models, prior))
-    return ExtendedKalmanFilter(**gaussian_options(ctx, models, prior))
+    return ExtendedKalmanFilter(**gaussian_options(ctx, models, prior), **reacquire_option(ctx))
+
+
+def reacquire_option(ctx: BuildContext) -> dict[str, Any]:
+    """``{"reacquire": BiasReacquire}`` of the EKF / UKF with ``bias.reacquire_after`` > 0
+    (variance ``bias.reacquire_sigma ** 2``, ``bias.range_sigma0 ** 2`` when that is 0), else
+    ``{}`` (docs/robust.md "Bias re-acquisition")."""
+    b = ctx.cfg.bias
+    k = int(getattr(b, "reacquire_after", 0))
+    if k <= 0:
+        return {}
+    sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
+    return {"reacquire": BiasReacquire(k, sd * sd)}
 
 
 def gaussian_options(
@@ -959,7 +977,7 @@ FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian
     "kf": _kf,
     "ekf": _ekf,
     "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(
-        **gaussian_options(ctx, models, prior)
+        **gaussian_options(ctx, models, prior), **reacquire_option(ctx)
     ),
     "pf": _pf,
     "grid": lambda ctx, motion, models, prior: GridFilter(

@@ -170,6 +170,8 @@ _SCHEMA: dict[str, Any] = {
         "uwb_tdoa": ("boolauto", None),
         "range_sigma0": ("float", _POS),
         "range_walk": ("float", _NONNEG),
+        "reacquire_after": ("int", _NONNEG),
+        "reacquire_sigma": ("float", _NONNEG),
         "imu": ("boolauto", None),
         "accel_sigma0": ("float", _POS),
         "gyro_sigma0": ("float", _POS),
@@ -220,6 +222,8 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
             raise ConfigError(f"{where}: key {path!r}: expected one of {list(con)}, got {v!r}")
         if con == _INT1 and v < 1:
             raise bad("expected an integer >= 1")
+        if con == _NONNEG and v < 0:
+            raise bad("expected an integer >= 0")
         return v
     if typ == "float":
         if not _is_real(v) or not math.isfinite(float(v)):
@@ -436,13 +440,18 @@ class BiasConfig:
     UKF run when no noise file gives the uwb_tdoa biases; off in 3-D, for the PF and the grid;
     ``true`` / ``false`` force it (3-D inertial runs included). Range and pair biases share
     ``range_sigma0`` (prior sd) and ``range_walk`` (random-walk intensity); docs/robust.md says
-    why.
+    why. ``reacquire_after`` = k >= 1: the EKF / UKF add ``reacquire_sigma ** 2``
+    (``range_sigma0 ** 2`` when 0) to a range / pair bias state's variance after k consecutive
+    gate rejections of its measurements (:class:`~roboloc.filters.robust.BiasReacquire`);
+    0 = off.
     """
 
     uwb_range: bool | str
     uwb_tdoa: bool | str
     range_sigma0: float
     range_walk: float
+    reacquire_after: int
+    reacquire_sigma: float
     imu: bool | str
     accel_sigma0: float
     gyro_sigma0: float

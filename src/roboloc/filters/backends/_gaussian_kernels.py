@@ -19,6 +19,11 @@ covariance is not positive definite (S copied to ``fail_S``), code 2 = an update
 non-finite mean or covariance. A predicted-moment stack (``mean_p``, ``cov_p``) or the
 cross-covariance stack (``cross``) passed with 0 rows is not kept and never written.
 ``upd_rscale`` (U,) scales each update's noise (per-measurement sigma; 1.0 = the sensor's R).
+Bias re-acquisition (:class:`~roboloc.filters.robust.BiasReacquire`; off when ``rq_after`` is
+0): ``sbias`` (S,) is each sensor's bias state (-1: none), ``rq_cnt`` (n,) the consecutive
+gate rejections per state (carried between blocks like ``m``, ``P``), ``rq_out`` (U,) flags the
+updates that triggered one; at the end of such an epoch ``rq_var`` is added to the flagged
+bias states' variances (before the angle wrap and the covariance repair).
 The kernels release the GIL (``nogil``), so independent runs (Monte Carlo campaigns) can share
 a process's threads.
 """
@@ -68,6 +73,35 @@ def _close_epoch(k, updated, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov
             u[i] = ctrl_u[row, i]
 
 
+@_nonrt
+def _count_gated(b, acc, after, cnt, rq_out, jj):
+    """Bias re-acquisition count of update ``jj`` on bias state ``b`` (-1: none): an accepted
+    update restarts ``cnt[b]``, a gated one adds one; the ``after``-th restarts it and flags
+    ``rq_out[jj]``. Returns 1 when it flagged, else 0 (as
+    :func:`roboloc.filters.run.reacquire_after_gating`)."""
+    if b < 0:
+        return 0
+    if acc:
+        cnt[b] = 0
+        return 0
+    cnt[b] += 1
+    if cnt[b] >= after:
+        cnt[b] = 0
+        rq_out[jj] = True
+        return 1
+    return 0
+
+
+@_nonrt
+def _reacquire(lo, hi, upd_sensor, sbias, var, rq_out, P):
+    """End of an epoch with re-acquisitions: ``var`` added to the variance of the bias state
+    of each update ``lo .. hi - 1`` flagged in ``rq_out``, in update order."""
+    for jj in range(lo, hi):
+        if rq_out[jj]:
+            b = sbias[upd_sensor[jj]]
+            P[b, b] = P[b, b] + var
+
+
 @njit(cache=True, nogil=True)
 def run_linearized(
     is_kf,
@@ -83,6 +117,9 @@ def run_linearized(
     rob_dof,
     rob_it,
     gate,
+    sbias,
+    rq_after,
+    rq_var,
     t,
     upd_ptr,
     upd_sensor,
@@ -96,6 +133,7 @@ def run_linearized(
     P,
     u,
     tp,
+    rq_cnt,
     mean,
     cov,
     mean_p,
@@ -108,6 +146,7 @@ def run_linearized(
     acc_out,
     jit_out,
     rep_out,
+    rq_out,
     status,
     fail_S,
 ):
@@ -135,6 +174,7 @@ def run_linearized(
     Lp = np.zeros((n, n))
     prow = np.empty(sp.shape[1])
     t_prev = tp[0]
+    hits = 0
     for k in range(k_lo, k_hi):
         dt = t[k] - t_prev
         if dt > 0.0:
@@ -159,12 +199,17 @@ def run_linearized(
             for i in range(ms):
                 y[i] = upd_z[jj, i] - zhat[i]
             linearized_moments(P, H, ms, PHt, Szz)
-            ok, _acc = scheduled_update(
+            ok, acc = scheduled_update(
                 jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, True, ws, S,
                 dx, traces, status, fail_S,
             )  # fmt: skip
             if not ok:
                 return
+            if rq_after > 0:
+                hits += _count_gated(sbias[s_], acc, rq_after, rq_cnt, rq_out, jj)
+        if hits > 0:
+            _reacquire(lo, hi, upd_sensor, sbias, rq_var, rq_out, P)
+            hits = 0
         _close_epoch(k, hi > lo, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov, rep_out)
         t_prev = t[k]
     tp[0] = t_prev
@@ -223,6 +268,9 @@ def run_unscented(
     rob_dof,
     rob_it,
     gate,
+    sbias,
+    rq_after,
+    rq_var,
     t,
     upd_ptr,
     upd_sensor,
@@ -236,6 +284,7 @@ def run_unscented(
     P,
     u,
     tp,
+    rq_cnt,
     Wm,
     Wc,
     c,
@@ -251,6 +300,7 @@ def run_unscented(
     acc_out,
     jit_out,
     rep_out,
+    rq_out,
     status,
     fail_S,
 ):
@@ -284,6 +334,7 @@ def run_unscented(
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
     t_prev = tp[0]
+    hits = 0
     for k in range(k_lo, k_hi):
         dt = t[k] - t_prev
         if dt > 0.0:
@@ -369,12 +420,17 @@ def run_unscented(
                     for q in range(ns):
                         s += X[q, i] * Wc[q] * Z[q, j]
                     Pxz[i, j] = s
-            ok, _acc = scheduled_update(
+            ok, acc = scheduled_update(
                 jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, True, ws, S,
                 dx, traces, status, fail_S,
             )  # fmt: skip
             if not ok:
                 return
+            if rq_after > 0:
+                hits += _count_gated(sbias[s_], acc, rq_after, rq_cnt, rq_out, jj)
+        if hits > 0:
+            _reacquire(lo, hi, upd_sensor, sbias, rq_var, rq_out, P)
+            hits = 0
         _close_epoch(k, hi > lo, m, P, Lp, angle, ctrl_row, ctrl_u, nu, u, mean, cov, rep_out)
         t_prev = t[k]
     tp[0] = t_prev

@@ -15,7 +15,9 @@ per call: predict from the belief's time to the measurement's time, then update 
 * :func:`unscented_step` (UKF) runs the offline kernel
   :func:`~roboloc.filters.backends._gaussian_kernels.run_unscented` over a one-epoch schedule.
 
-So a streamed step is an epoch of the offline compiled run with one measurement.
+So a streamed step is an epoch of the offline compiled run with one measurement (without the
+bias re-acquisition of :class:`~roboloc.filters.robust.BiasReacquire`, whose count of gate
+rejections is the offline run's: a streaming session does not re-acquire).
 
 Calling convention (float64 C-contiguous arrays; ``m``, ``P`` and ``u`` are the caller's
 state and are written only when the step succeeds)::
@@ -238,6 +240,9 @@ def unscented_step(
         rob_dof,
         rob_it,
         gate,
+        np.full(sdim.shape[0], -1, dtype=np.int64),  # no bias re-acquisition in a step
+        0,
+        0.0,
         tt,
         ptr,
         us,
@@ -251,6 +256,7 @@ def unscented_step(
         Pw,
         uw,
         tp,
+        np.zeros(n, dtype=np.int64),
         Wm,
         Wc,
         c,
@@ -266,6 +272,7 @@ def unscented_step(
         acc,
         jit,
         rep,
+        np.zeros(1, dtype=np.bool_),
         status,
         fail_S,
     )

@@ -45,7 +45,12 @@ from roboloc.core.schedule import (
 from roboloc.errors import ConfigError, RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
-from roboloc.filters.robust import numerical_events, repair_covariance
+from roboloc.filters.robust import (
+    merge_events,
+    numerical_events,
+    reacquire_events,
+    repair_covariance,
+)
 from roboloc.filters.ukf import UnscentedKalmanFilter
 
 __all__ = [
@@ -334,7 +339,7 @@ def run(
     the full run, bit for bit.
     """
     from roboloc.filters.backends import _gaussian_kernels as gk
-    from roboloc.filters.run import _pred_states, kept_stacks
+    from roboloc.filters.run import _pred_states, bias_states, kept_stacks, reacquire_spec
 
     got = model_specs(model)
     if isinstance(got, str):  # pragma: no cover - select_backend checked it
@@ -378,7 +383,13 @@ def run(
     u[: u0_.shape[0]] = u0_
     tp = np.array([float(t0)])
     data = (sched.t, sched.upd_ptr, sched.upd_sensor, sched.upd_z, update_rscale(sched))
-    sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate)
+    rq_spec = reacquire_spec(filt)
+    sbias = bias_states(model, names)
+    rq_after = 0 if rq_spec is None else rq_spec.after
+    rq_var = 0.0 if rq_spec is None else rq_spec.variance
+    sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias, rq_after, rq_var)
+    rq_cnt = np.zeros(n, dtype=np.int64)  # consecutive gate rejections per bias state
+    rq_out = np.zeros(sched.upd_sensor.shape[0], dtype=np.bool_)
     keep_pred = buf.mean_p.shape[0] > 0
     states = _pred_states(pred_cov_states, n) if keep_pred else None
     if states is not None:  # the full predicted covariances of one chunk at a time only
@@ -393,37 +404,40 @@ def run(
         Wm, Wc, c = filt.weights(n)
         w = (np.ascontiguousarray(Wm), np.ascontiguousarray(Wc), float(c))
 
-        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any) -> None:
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any) -> None:
             run_u(
                 int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, *w, *o,
+                k_lo, k_hi, m, P, u, tp, rq_cnt, *w, *o[:12], rqo, *o[12:],
             )  # fmt: skip
     else:
         is_kf = isinstance(filt, KalmanFilter)
 
-        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any) -> None:
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any) -> None:
             run_l(
                 is_kf, int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, *o,
+                k_lo, k_hi, m, P, u, tp, rq_cnt, *o[:12], rqo, *o[12:],
             )  # fmt: skip
 
     if states is None:
 
         def step(k_lo: int, k_hi: int) -> None:
-            kernel(data, sched.ctrl_row, k_lo, k_hi, outs)
+            kernel(data, sched.ctrl_row, k_lo, k_hi, outs, rq_out)
     else:
         ix = np.asarray(states, dtype=np.int64)
 
         def step(k_lo: int, k_hi: int) -> None:
             for a in range(k_lo, k_hi, PRED_CHUNK):
                 b = min(k_hi, a + PRED_CHUNK)
-                _rebased_call(kernel, data, sched.ctrl_row, a, b, outs)
+                _rebased_call(kernel, data, sched.ctrl_row, a, b, outs, rq_out)
                 if buf.status[0] != 0:
                     return
                 cov_pb[a:b] = buf.cov_p[: b - a][:, ix][:, :, ix]
 
     run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
     res = finish(filt, sched, buf, sdim, rep0, start, inplace=True)
+    if rq_spec is not None:
+        ev = merge_events(res.events, reacquire_events(sched, rq_out, sbias, rq_spec))
+        res = dataclasses.replace(res, events=ev)
     if states is None:
         return res
     return dataclasses.replace(res, cov_pred=cov_pb, cov_pred_states=states)
@@ -441,6 +455,7 @@ def _rebased_call(
     a: int,
     b: int,
     outs: tuple[Any, ...],
+    rq_out: NDArray[np.bool_],
 ) -> None:
     """Run the kernel over epochs ``[a, b)`` on views of the schedule and the outputs that
     start at epoch ``a`` (and its first update), the predicted covariances into the scratch
@@ -457,7 +472,7 @@ def _rebased_call(
         innov[lo:hi], S[lo:hi], nis[lo:hi], ll[lo:hi], acc[lo:hi], jit[lo:hi], rep[a:b],
         status, fail_S,
     )  # fmt: skip
-    kernel(d, ctrl_row[a:b], 0, b - a, o)
+    kernel(d, ctrl_row[a:b], 0, b - a, o, rq_out[lo:hi])
     if status[0] != 0:
         status[1] += lo
         status[2] += a
