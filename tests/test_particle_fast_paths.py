@@ -20,7 +20,7 @@ from numba import njit
 from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Measurement, Stream
-from roboloc.filters.backends._fastexp import exp_fast
+from roboloc.filters.backends._fastexp import exp_fast, exp_minus
 from roboloc.filters.particle import ParticleFilter
 from roboloc.filters.run import run_filter
 from roboloc.models.augment import BiasedRange, RangeBiasMotion
@@ -55,11 +55,44 @@ def test_exp_fast_is_within_one_ulp_of_numpy() -> None:
 
 
 def test_exp_fast_edges_are_libm() -> None:
-    x = np.array([-np.inf, -1e4, -745.2, -745.0, -720.0, -708.5, 709.5, 709.78, 710.0, np.inf])
+    # -746 is where exp_fast returns +0 itself; around it libm's subnormal / zero results
+    x = np.array(
+        [
+            *(-np.inf, -1e4, -746.5, -746.0, np.nextafter(-746.0, 0.0), -745.2, -745.1332),
+            *(-745.0, -720.0, -708.5, 709.5, 709.78, 710.0, np.inf),
+        ]
+    )
     with np.errstate(over="ignore"):
         want = np.exp(x)
     np.testing.assert_array_equal(_exp_many(x), want)
     assert math.isnan(_exp_many(np.array([np.nan]))[0])
+
+
+@njit(cache=True)
+def _exp_minus_many(x: np.ndarray, c: float) -> np.ndarray:
+    out = np.empty(x.shape[0])
+    exp_minus(x, c, out)
+    return out
+
+
+def test_exp_minus_equals_exp_fast_elementwise() -> None:
+    """The vectorised loop gives exp_fast's bits, with arguments outside the fast range (NaN,
+    infinities, subnormal and zero results) mixed into the same array, and without any."""
+    rng = np.random.default_rng(5)
+    inside = -np.abs(rng.standard_normal(5000)) * 50.0
+    edges = np.array(
+        [
+            *(np.nan, -np.inf, np.inf, -1e4, -746.0, -745.5, -720.0, -708.0, -707.999),
+            *(708.9, 709.0, 709.5, 800.0),
+        ]
+    )
+    mixed = inside.copy()
+    mixed[rng.choice(mixed.size, edges.size, replace=False)] = edges
+    low = np.linspace(-712.0, -690.0, 2201)  # across the fast range's lower edge
+    for x, c in ((inside, 0.0), (mixed, 0.0), (mixed, -3.25), (inside + 700.0, 1.5), (low, 0.0)):
+        want = _exp_many(x - c)
+        got = _exp_minus_many(x, c)
+        np.testing.assert_array_equal(got, want)
 
 
 # --------------------------------------------------------------------------------------------

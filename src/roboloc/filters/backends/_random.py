@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
-from roboloc.filters.backends._fastexp import exp_fast
+from roboloc.filters.backends._fastexp import exp_fast, exp_minus
 
 __all__ = [
     "BLOCK",
@@ -178,10 +178,14 @@ def _block_cumsum(lw, gmax, uniform_w, bounds, cw, bsum, blast):
     totals into bsum and the last index with positive weight into blast (-1 if none)."""
     B = bounds.shape[0] - 1
     for b in prange(B):
+        i0 = bounds[b]
+        i1 = bounds[b + 1]
+        if not uniform_w:
+            exp_minus(lw[i0:i1], gmax, cw[i0:i1])
         acc = 0.0
         last = -1
-        for i in range(bounds[b], bounds[b + 1]):
-            e = 1.0 if uniform_w else exp_fast(lw[i] - gmax)
+        for i in range(i0, i1):
+            e = 1.0 if uniform_w else cw[i]
             if e > 0.0:
                 last = i
             acc += e

@@ -62,7 +62,7 @@ from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buff
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
 from roboloc.filters.backends._eskf_kernels import _log_near_pi
-from roboloc.filters.backends._fastexp import exp_fast
+from roboloc.filters.backends._fastexp import exp_minus
 from roboloc.filters.backends._noise import noise_logpdf_row_scaled
 from roboloc.filters.backends.gaussian import run_blocks
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
@@ -441,11 +441,11 @@ def _level_sums(row, nb, e, out):
         for i in range(nb):
             e[i] = 0.0
         return False
+    exp_minus(row[:nb], mx, e[:nb])
     s1 = 0.0
     s2 = 0.0
     for i in range(nb):
-        ei = exp_fast(row[i] - mx)
-        e[i] = ei
+        ei = e[i]
         s1 += ei
         s2 += ei * ei
     out[1] = s1
@@ -469,6 +469,58 @@ def _weighted_sum2(e, a, c, nb):
     return s
 
 
+@njit(cache=True, inline="always")
+def _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs):
+    """The e-weighted moments of ``d = x - shift`` (wrapped for angles) over the block's
+    particles ``i0 .. i0 + nb - 1`` into ``out``, and of sin / cos of the angles."""
+    n = x.shape[1]
+    for r in range(n):
+        dr = dcol[r]
+        sh = shift[r]
+        if is_ang[r]:
+            ssn = 0.0
+            scs = 0.0
+            for i in range(nb):
+                v = x[i0 + i, r]
+                dr[i] = wrap_angle(v - sh)
+                ei = ecol[i]
+                ssn += ei * math.sin(v)
+                scs += ei * math.cos(v)
+            out[osn + r] = ssn
+            out[ocs + r] = scs
+        else:
+            for i in range(nb):
+                dr[i] = x[i0 + i, r] - sh
+    for r in range(n):
+        out[ox1 + r] = _weighted_sum(ecol, dcol[r], nb)
+        for q in range(r + 1):
+            out[ox2 + r * n + q] = _weighted_sum2(ecol, dcol[r], dcol[q], nb)
+
+
+@njit(cache=True, parallel=True)
+def _end_moments(x, row, L, is_ang, shift, mm, bounds, blk):
+    """The state moments of weight level L (log weights ``row``) into ``blk[b, L]``, after a
+    :func:`_pass` that left them out: the exponentials ``exp(lw - mx)`` with the block's
+    maximum of that pass, so the sums are those the pass would have made, bit for bit."""
+    nB = bounds.shape[0] - 1
+    n = x.shape[1]
+    ox1 = 3 + mm + mm * mm
+    ox2 = ox1 + n
+    osn = ox2 + n * n
+    ocs = osn + n
+    for b in prange(nB):
+        out = blk[b, L]
+        mx = out[0]
+        if mx == -math.inf:
+            continue
+        i0 = bounds[b]
+        nb = bounds[b + 1] - i0
+        ecol = np.empty(nb)
+        dcol = np.empty((n, nb))
+        exp_minus(row[i0 : i0 + nb], mx, ecol)
+        _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
+
+
 @njit(cache=True, parallel=True)
 def _pass(
     x,
@@ -486,6 +538,7 @@ def _pass(
     nU,
     r0,
     want0,
+    want_end,
     upd_sensor,
     upd_z,
     upd_tw,
@@ -503,6 +556,7 @@ def _pass(
     zx,
     zr,
     bounds,
+    levs,
     blk,
     err,
 ):
@@ -510,15 +564,17 @@ def _pass(
 
     Optionally moves every particle (``predict``), then applies the updates ``U[:nU]`` (global
     update indices) to the log weights ``lw_in`` (ignored, taken as 0, when ``uniform``) and
-    writes the result to ``lw_out``. For every weight level L = r0 .. nU (L = after the first
-    L updates) block b writes into ``blk[b, L]``: the maximum ``mx`` of the block's log
-    weights, ``sum e``, ``sum e^2`` with ``e = exp(lw - mx)``, the e-weighted first and second
-    moments of ``h`` of update ``U[L]`` (L < nU), and at L = r0 (if ``want0``) and L = nU the
-    e-weighted moments of ``d = x - shift`` (wrapped for angles) and of sin / cos of the angles.
+    writes the result to ``lw_out``; the log weights of every level L = 0 .. nU (L = after the
+    first L updates) are kept in ``levs[L]``. For every weight level L = r0 .. nU block b
+    writes into ``blk[b, L]``: the maximum ``mx`` of the block's log weights, ``sum e``,
+    ``sum e^2`` with ``e = exp(lw - mx)``, the e-weighted first and second moments of ``h`` of
+    update ``U[L]`` (L < nU), and at L = r0 (if ``want0``) and L = nU (if ``want_end``; else
+    :func:`_end_moments` adds them when the driver needs them) the e-weighted moments of
+    ``d = x - shift`` (wrapped for angles) and of sin / cos of the angles.
     ``err[b] = (code, particle, update)`` flags a non-finite particle or log density.
 
     Within a block (L1 / L2 resident) the work is done in column passes: the particles are
-    moved, then each update's log densities are added level by level into ``lev[L]`` (the
+    moved, then each update's log densities are added level by level into ``levs[L]`` (the
     update's parameters looked up once per block), keeping ``h`` per particle; then each
     level's exponentials and weighted sums are plain loops over contiguous columns.
     """
@@ -542,7 +598,6 @@ def _pass(
         i0 = bounds[b]
         i1 = bounds[b + 1]
         nb = i1 - i0
-        lev = np.empty((nU + 1, nb))
         hcol = np.empty((nH, mm, nb))
         ecol = np.empty(nb)
         dcol = np.empty((n, nb))
@@ -579,7 +634,7 @@ def _pass(
                     err[b, 0] = _ERR_BAD_X
                     err[b, 1] = i
                     err[b, 2] = -1
-        l0 = lev[0]
+        l0 = levs[0, i0:i1]
         if uniform:
             for i in range(nb):
                 l0[i] = 0.0
@@ -595,8 +650,8 @@ def _pass(
             sc = math.sqrt(upd_rs[j])
             tw = upd_tw[j]
             keep = r0 <= L
-            lo = lev[L]
-            hi = lev[L + 1]
+            lo = levs[L, i0:i1]
+            hi = levs[L + 1, i0:i1]
             if kind == _K_RANGE and n_kind[s, 0] == _N_GAUSS and sc == 1.0:
                 # the common case, with the arithmetic of sensor_h (range) and the Gaussian
                 # log density in the same order, without a call per particle
@@ -666,7 +721,7 @@ def _pass(
             out = blk[b, L]
             for w in range(W):
                 out[w] = 0.0
-            alive = _level_sums(lev[L], nb, ecol, acc)
+            alive = _level_sums(levs[L, i0:i1], nb, ecol, acc)
             out[0] = acc[0]
             out[1] = acc[1]
             out[2] = acc[2]
@@ -681,29 +736,9 @@ def _pass(
                         v = _weighted_sum2(ecol, hL[p], hL[q], nb)
                         out[oh2 + p * mm + q] = v
                         out[oh2 + q * mm + p] = v
-            if nU == L or (want0 and r0 == L):
-                for r in range(n):
-                    dr = dcol[r]
-                    sh = shift[r]
-                    if is_ang[r]:
-                        ssn = 0.0
-                        scs = 0.0
-                        for i in range(nb):
-                            v = x[i0 + i, r]
-                            dr[i] = wrap_angle(v - sh)
-                            ei = ecol[i]
-                            ssn += ei * math.sin(v)
-                            scs += ei * math.cos(v)
-                        out[osn + r] = ssn
-                        out[ocs + r] = scs
-                    else:
-                        for i in range(nb):
-                            dr[i] = x[i0 + i, r] - sh
-                for r in range(n):
-                    out[ox1 + r] = _weighted_sum(ecol, dcol[r], nb)
-                    for q in range(r + 1):
-                        out[ox2 + r * n + q] = _weighted_sum2(ecol, dcol[r], dcol[q], nb)
-        ln = lev[nU]
+            if (want_end and nU == L) or (want0 and r0 == L):
+                _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
+        ln = levs[nU, i0:i1]
         for i in range(nb):
             lw_out[i0 + i] = ln[i]
 
@@ -952,6 +987,7 @@ def _run(
             Jmax = upd_ptr[k + 1] - upd_ptr[k]
     Lcap = Jmax + (2 * _PC_MAX if pc_thr > 0.0 else 0) + 1
     blk = np.empty((nB, Lcap, W))
+    levs = np.empty((Lcap, N))
     tot = np.empty((Lcap, W))
     err = np.zeros((nB, 3), dtype=np.int64)
     Pcap = Lcap - 1
@@ -998,15 +1034,13 @@ def _run(
         any_res = False
         ess_last = math.nan
         rec_done = False
-        pend = False  # the next pass only brings the weights to a resampling level
         # updates committed since the base (epoch start or last resampling), kept for a
         # recovery, which re-decides them on the broadened set from the base weights
         nC = 0
         base_uniform = uniform
-        nEp = 0
         while True:
             xs = x if cur == 0 else xr
-            nE = nEp if pend else min(nP, max(depth, r0 + 1))
+            nE = min(nP, max(depth, r0 + 1))
             _pass(
                 xs,
                 lw_a,
@@ -1023,6 +1057,7 @@ def _run(
                 nE,
                 r0,
                 want0,
+                nE == 0,
                 upd_sensor,
                 upd_z,
                 upd_tw,
@@ -1040,6 +1075,7 @@ def _run(
                 zx,
                 zr,
                 bounds,
+                levs,
                 blk,
                 err,
             )
@@ -1058,11 +1094,7 @@ def _run(
             predict = False
             event = 0  # 0 none, 1 rejected, 2 resample, 3 tempered stages inserted
             qe = nE
-            if pend:
-                event = 2
-                qe = nE - 1
-                pend = False
-            for q in range(r0, nE if event == 0 else r0):
+            for q in range(r0, nE):
                 j = P[q]
                 s = upd_sensor[j]
                 m = s_dim[s]
@@ -1171,6 +1203,9 @@ def _run(
                 swp = 1 - swp
                 uniform = False
                 if nE == nP:
+                    if nE > 0:
+                        _end_moments(xs, levs[nE], nE, is_ang, shift, mm, bounds, blk)
+                        _combine(blk, nE, tot[nE])
                     _summary(tot[nP], n, mm, is_ang, shift, mean[k], cov[k])
                     break
                 # commit the updates applied so far and go on with the rest
@@ -1224,17 +1259,11 @@ def _run(
                 nP -= 1
                 r0 = qe
                 continue
-            # resampling after update qe: the weights of level qe + 1 are needed in lw_b
-            if qe < nE - 1:
-                # one more pass brings lw_b to level qe + 1 (nothing is re-decided)
-                nEp = qe + 1
-                r0 = qe + 1
-                pend = True
-                continue
+            # resampling after update qe, from the pass's log weights of level qe + 1
             any_res = True
             gmax = tot[qe + 1][0]
             xd = xr if cur == 0 else x
-            _random.resample(rcode, xs, lw_b, gmax, xd, anc, st, zx, bounds, cw, off)
+            _random.resample(rcode, xs, levs[qe + 1], gmax, xd, anc, st, zx, bounds, cw, off)
             if h_reg > 0.0:
                 _regularize(
                     xd, is_ang, h_reg, st, zx, zr, bounds, rg_part, rg_ref, rg_dbar, rg_C, rg_L
