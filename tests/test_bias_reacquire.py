@@ -216,3 +216,11 @@ def test_config_key_default_and_validation() -> None:
             BiasReacquire(2, bad_v)
     with pytest.raises(ConfigError, match="reacquire"):
         ExtendedKalmanFilter(reacquire=3)  # type: ignore[arg-type]
+
+
+def test_error_state_ekf_refuses_it() -> None:
+    """The compiled ESKF does not carry the count: refused rather than run differently."""
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    with pytest.raises(ConfigError, match="ErrorStateEKF does not re-acquire"):
+        run_filter(ErrorStateEKF(reacquire=SPEC), MODEL, prior(), STREAM, gate_prob=GATES)

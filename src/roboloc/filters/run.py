@@ -260,6 +260,7 @@ def run_filter(
         )
     gen = as_generator(rng if rng is not None else 0, name="rng")
     gates = gate_thresholds(gate_prob, model)
+    _check_reacquire(filt)
     choice = select_backend(filt, model, prior, backend)
     belief = None
     if choice.runner is None:
@@ -316,6 +317,27 @@ def run_filter(
         f" ({choice.reason})" if choice.reason else "",
     )
     return dataclasses.replace(res, backend=choice.name, backend_reason=choice.reason)
+
+
+def _check_reacquire(filt: Any) -> None:
+    """Bias re-acquisition is for the EKF / UKF only (the error-state EKF's compiled backend
+    does not carry it, so the reference and compiled paths would differ).
+
+    Raises
+    ------
+    ConfigError
+        ``reacquire`` set on an :class:`~roboloc.filters.eskf.ErrorStateEKF`.
+    """
+    if reacquire_spec(filt) is None:
+        return
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    if isinstance(filt, ErrorStateEKF):
+        raise ConfigError(
+            f"reacquire: {type(filt).__name__} does not re-acquire biases; set it on an "
+            "ExtendedKalmanFilter or UnscentedKalmanFilter (got reacquire="
+            f"{reacquire_spec(filt)!r})"
+        )
 
 
 def _takes(runner: Any, name: str) -> bool:
