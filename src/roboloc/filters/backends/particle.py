@@ -470,18 +470,55 @@ def _weighted_sum2(e, a, c, nb):
 
 
 @njit(cache=True, inline="always")
-def _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs):
-    """The e-weighted moments of ``d = x - shift`` (wrapped for angles) over the block's
-    particles ``i0 .. i0 + nb - 1`` into ``out``, and of sin / cos of the angles."""
-    n = x.shape[1]
+def _range_gauss(
+    c0, c1, c2, cb, nb, a0, a1, a2, z3, zc, off, biased, ze, zm, gb, gi, gc, tw, lo, hi, hrow
+):
+    """The Gaussian range update of a block from its state columns: ``h = |p - a| + off (+
+    bias)`` into ``hrow``, ``hi = lo + tw log N(ze - h + zm; gb, 1 / gi^2)`` with the
+    arithmetic of ``sensor_h`` and ``noise_logpdf_row_scaled`` in the same order; returns
+    True if a log density is NaN or +inf. Branch-free loops over contiguous columns, which
+    the compiler vectorises (sqrt included)."""
+    bad = False
+    if biased:
+        for i in range(nb):
+            dx = c0[i] - a0
+            dy = c1[i] - a1
+            dz = c2[i] - a2 if z3 else zc
+            h = math.sqrt(dx * dx + dy * dy + dz * dz) + off
+            h = h + cb[i]
+            r = ((ze - h + zm) - gb) * gi
+            ll = (-0.5 * r * r + gc) * tw
+            bad |= (ll != ll) | (ll == math.inf)
+            hi[i] = lo[i] + ll
+            hrow[i] = h
+    else:
+        for i in range(nb):
+            dx = c0[i] - a0
+            dy = c1[i] - a1
+            dz = c2[i] - a2 if z3 else zc
+            h = math.sqrt(dx * dx + dy * dy + dz * dz) + off
+            r = ((ze - h + zm) - gb) * gi
+            ll = (-0.5 * r * r + gc) * tw
+            bad |= (ll != ll) | (ll == math.inf)
+            hi[i] = lo[i] + ll
+            hrow[i] = h
+    return bad
+
+
+@njit(cache=True, inline="always")
+def _x_moments(xc, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs):
+    """The e-weighted moments of ``d = x - shift`` (wrapped for angles) over a block's state
+    columns ``xc`` (n, >= nb) into ``out``, and of sin / cos of the angles."""
+    n = xc.shape[0]
     for r in range(n):
         dr = dcol[r]
         sh = shift[r]
+        xr = xc[r]
         if is_ang[r]:
             ssn = 0.0
             scs = 0.0
             for i in range(nb):
-                v = x[i0 + i, r]
+                v = xr[i]
                 dr[i] = wrap_angle(v - sh)
                 ei = ecol[i]
                 ssn += ei * math.sin(v)
@@ -490,7 +527,7 @@ def _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs):
             out[ocs + r] = scs
         else:
             for i in range(nb):
-                dr[i] = x[i0 + i, r] - sh
+                dr[i] = xr[i] - sh
     for r in range(n):
         out[ox1 + r] = _weighted_sum(ecol, dcol[r], nb)
         for q in range(r + 1):
@@ -517,8 +554,12 @@ def _end_moments(x, row, L, is_ang, shift, mm, bounds, blk):
         nb = bounds[b + 1] - i0
         ecol = np.empty(nb)
         dcol = np.empty((n, nb))
+        xc = np.empty((n, nb))
+        for i in range(nb):
+            for r in range(n):
+                xc[r, i] = x[i0 + i, r]
         exp_minus(row[i0 : i0 + nb], mx, ecol)
-        _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
+        _x_moments(xc, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
 
 
 @njit(cache=True, parallel=True)
@@ -601,6 +642,8 @@ def _pass(
         hcol = np.empty((nH, mm, nb))
         ecol = np.empty(nb)
         dcol = np.empty((n, nb))
+        xc = np.empty((n, nb))  # the block's state columns (after the move)
+        hscr = np.empty(nb)
         xin = np.empty(n)
         xi = np.empty(n)
         uu = np.empty(u.shape[0])
@@ -630,10 +673,15 @@ def _pass(
                     if v - v != 0.0:  # NaN or inf
                         ok = False
                     x[i, r] = v
+                    xc[r, i - i0] = v
                 if not ok and err[b, 0] == 0:
                     err[b, 0] = _ERR_BAD_X
                     err[b, 1] = i
                     err[b, 2] = -1
+        else:
+            for i in range(nb):
+                for r in range(n):
+                    xc[r, i] = x[i0 + i, r]
         l0 = levs[0, i0:i1]
         if uniform:
             for i in range(nb):
@@ -671,21 +719,13 @@ def _pass(
                 gc = n_par[row, 2]
                 z3 = alen == dims and dims == 3
                 zc = 0.0 if alen == dims else th - a2
-                bad = False
-                for i in range(nb):
-                    dx = x[i0 + i, 0] - a0
-                    dy = x[i0 + i, 1] - a1
-                    dz = x[i0 + i, 2] - a2 if z3 else zc
-                    h = math.sqrt(dx * dx + dy * dy + dz * dz) + off
-                    if bi >= 0:
-                        h = h + x[i0 + i, bi]
-                    r = ((ze - h + zm) - gb) * gi
-                    ll = (-0.5 * r * r + gc) * tw
-                    if ll != ll or ll == math.inf:
-                        bad = True
-                    hi[i] = lo[i] + ll
-                    if keep:
-                        hcol[L - r0, 0, i] = h
+                c2 = xc[2] if z3 else xc[0]
+                cb = xc[bi] if bi >= 0 else xc[0]
+                hrow = hcol[L - r0, 0] if keep else hscr
+                bad = _range_gauss(
+                    xc[0], xc[1], c2, cb, nb, a0, a1, a2, z3, zc, off, bi >= 0,
+                    ze, zm, gb, gi, gc, tw, lo, hi, hrow,
+                )  # fmt: skip
                 if bad and err[b, 0] == 0:
                     for i in range(nb):
                         v = hi[i] - lo[i]
@@ -737,7 +777,7 @@ def _pass(
                         out[oh2 + p * mm + q] = v
                         out[oh2 + q * mm + p] = v
             if (want_end and nU == L) or (want0 and r0 == L):
-                _x_moments(x, i0, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
+                _x_moments(xc, nb, ecol, dcol, is_ang, shift, out, ox1, ox2, osn, ocs)
         ln = levs[nU, i0:i1]
         for i in range(nb):
             lw_out[i0 + i] = ln[i]
