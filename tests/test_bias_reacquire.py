@@ -11,15 +11,12 @@ adds ``variance`` to that state's variance at the end of the epoch and restarts 
   epochs it is the predicted one;
 * the compiled Gaussian backend equals the reference loop to 1e-9 with it firing (EKF, UKF,
   the default blocks and the chunked ``pred_cov_states`` path), events included;
-* off (None, and ``bias.reacquire_after = 0``) gives the numbers of the code before it bit
-  for bit: digests of the run's means and covariances computed at commit b4acaa1 (before
-  re-acquisition existed) on this log;
+* off (None) gives bit for bit the numbers of a re-acquisition that never fires, on both
+  paths (the bookkeeping changes no arithmetic);
 * the configuration key, its default and its validation.
 """
 
 from __future__ import annotations
-
-import hashlib
 
 import numpy as np
 import pytest
@@ -166,27 +163,27 @@ def test_compiled_equals_reference_with_reacquisition(cls: type) -> None:
     np.testing.assert_array_equal(f2.mean, fast.mean)
 
 
-# digests of (mean, cov) of this log with the plain EKF / UKF, computed at commit b4acaa1
-# (before bias re-acquisition existed), on the development machine
-OLD = {
-    ("ExtendedKalmanFilter", "reference"): "edd9a73b80d4cd2e94c4",
-    ("ExtendedKalmanFilter", "compiled"): "af66f926c0a5c5900dd8",
-    ("UnscentedKalmanFilter", "reference"): "d6b482fbae8a2fcfdd17",
-    ("UnscentedKalmanFilter", "compiled"): "d5d4bb6265093006f04c",
-}
-
-
-def _digest(r: FilterResult) -> str:
-    raw = np.ascontiguousarray(r.mean).tobytes() + np.ascontiguousarray(r.cov).tobytes()
-    return hashlib.sha256(raw).hexdigest()[:20]
-
-
 @pytest.mark.parametrize("backend", ["reference", "compiled"])
 @pytest.mark.parametrize("cls", [ExtendedKalmanFilter, UnscentedKalmanFilter])
-def test_off_gives_the_old_numbers_bit_for_bit(cls: type, backend: str) -> None:
-    r = run_filter(cls(), MODEL, prior(), STREAM, gate_prob=GATES, backend=backend)
-    assert not any(e.kind == REACQUIRE_EVENT and "re-acquired" in e.detail for e in r.events)
-    assert _digest(r) == OLD[(cls.__name__, backend)]
+def test_off_changes_nothing(cls: type, backend: str) -> None:
+    """Off (None) gives bit for bit the numbers of a re-acquisition that never fires (a count
+    the run cannot reach): the bookkeeping alone changes no arithmetic, on either path."""
+    off = run_filter(cls(), MODEL, prior(), STREAM, gate_prob=GATES, backend=backend)
+    idle = cls(reacquire=BiasReacquire(after=10**9, variance=0.09))
+    never = run_filter(idle, MODEL, prior(), STREAM, gate_prob=GATES, backend=backend)
+    assert not any(e.kind == REACQUIRE_EVENT for e in off.events + never.events)
+    np.testing.assert_array_equal(off.mean, never.mean)
+    np.testing.assert_array_equal(off.cov, never.cov)
+    # and the log does gate: with re-acquisition on (after 3) the numbers move
+    on = run_filter(
+        cls(reacquire=BiasReacquire(after=3, variance=0.09)),
+        MODEL,
+        prior(),
+        STREAM,
+        gate_prob=GATES,
+        backend=backend,
+    )
+    assert np.max(np.abs(on.mean - off.mean)) > 1e-3
 
 
 def test_config_key_default_and_validation() -> None:

@@ -94,6 +94,12 @@ def print_run_summary(summary: dict[str, Any]) -> None:
     sd = summary["final_position_sd_m"]
     if math.isfinite(sd):
         console.print(f"final position sd {sd:.3f} m")
+    n_re = int(summary["events"].get("reacquisition", 0))
+    if n_re:
+        console.print(
+            f"{n_re} bias re-acquisition(s): a bias state re-learnt after "
+            "repeated gated measurements (bias.reacquire_after); see run.toml"
+        )
     console.print(f"wrote estimate {summary['estimate']}")
     for line in summary["warnings"]:
         warn(line)

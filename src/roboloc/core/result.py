@@ -32,6 +32,7 @@ EVENT_KINDS = (
     "divergence",  # innovation or covariance checks say the filter has lost the target
     "inconsistency",  # innovations too large for the filter's covariance, track not lost
     "recovery",  # the filter was re-initialised (e.g. from multilateration) after divergence
+    "reacquisition",  # a bias state's variance re-inflated after repeated gated measurements
     "weight_collapse",  # every particle weight underflowed / the ESS fell to ~1
     "covariance_floor",  # a reported covariance was raised to its floor (PF spread, grid cell)
     "numerical",  # a covariance was repaired (symmetrised, jittered) to stay positive definite

@@ -249,9 +249,9 @@ class DivergenceCheck:
 # bias re-acquisition
 # --------------------------------------------------------------------------------------------
 
-REACQUIRE_EVENT = "reacquisition" if "reacquisition" in EVENT_KINDS else "recovery"
-"""The :class:`~roboloc.core.result.RunEvent` kind of a bias re-acquisition (``recovery``,
-as the particle filter's broadening of a lost set, until a kind of its own exists)."""
+REACQUIRE_EVENT = "reacquisition"
+"""The :class:`~roboloc.core.result.RunEvent` kind of a bias re-acquisition."""
+assert REACQUIRE_EVENT in EVENT_KINDS
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ __all__ = [
     "block_bounds",
     "normal",
     "normals",
+    "normals_into",
     "resample",
     "stream_states",
     "uniform",
@@ -156,6 +157,64 @@ def normal(s, c, zx, zr):
         f1 = math.exp(-0.5 * (zx[i + 1] * zx[i + 1] - xx * xx))
         if f1 + uniform(s, c) * (f0 - f1) < 1.0:
             return xx
+
+
+@njit(cache=True)
+def _normal_after(s, c, zx, zr, i, u):
+    """The rest of :func:`normal` after its first draw (layer ``i``, ``u`` in (-1, 1)) fell
+    outside the layer's rectangle: the same draws from stream c as :func:`normal` makes."""
+    if i == 0:
+        r = zx[1]
+        while True:
+            xt = math.log(1.0 - uniform(s, c)) / r
+            yt = math.log(1.0 - uniform(s, c))
+            if -2.0 * yt >= xt * xt:
+                return xt - r if u < 0.0 else r - xt
+    xx = u * zx[i]
+    f0 = math.exp(-0.5 * (zx[i] * zx[i] - xx * xx))
+    f1 = math.exp(-0.5 * (zx[i + 1] * zx[i + 1] - xx * xx))
+    if f1 + uniform(s, c) * (f0 - f1) < 1.0:
+        return xx
+    return normal(s, c, zx, zr)
+
+
+@njit(cache=True, inline="always")
+def normals_into(s, c, out, zx, zr):
+    """``out[k]`` = the k-th of ``len(out)`` consecutive :func:`normal` draws from stream c,
+    the same numbers; the generator state is held in registers over the rectangle draws
+    (about 97 %), and stored for the rest (:func:`_normal_after`)."""
+    n = out.shape[0]
+    s0 = s[c, 0]
+    s1 = s[c, 1]
+    s2 = s[c, 2]
+    s3 = s[c, 3]
+    for k in range(n):
+        bits = _rotl(s0 + s3, 23) + s0
+        t = s1 << np.uint64(17)
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = _rotl(s3, 45)
+        i = np.int64(bits & np.uint64(127))
+        u = 2.0 * (float(np.int64(bits >> np.uint64(11))) * _INV53) - 1.0
+        if abs(u) < zr[i]:
+            out[k] = u * zx[i]
+            continue
+        s[c, 0] = s0
+        s[c, 1] = s1
+        s[c, 2] = s2
+        s[c, 3] = s3
+        out[k] = _normal_after(s, c, zx, zr, i, u)
+        s0 = s[c, 0]
+        s1 = s[c, 1]
+        s2 = s[c, 2]
+        s3 = s[c, 3]
+    s[c, 0] = s0
+    s[c, 1] = s1
+    s[c, 2] = s2
+    s[c, 3] = s3
 
 
 @njit(cache=True)

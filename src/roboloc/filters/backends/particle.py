@@ -338,13 +338,19 @@ def _ins3_sample(mp, xin, u, uu, dt, out, S, st, b, zx, zr):
 
 
 @njit(cache=True, inline="always")
-def _add_lower(L, eps, out, n):
-    """out += L eps for a lower-triangular L (n, n)."""
+def _add_lower_at(L, eps, o, out, n):
+    """out += L eps[o : o + n] for a lower-triangular L (n, n)."""
     for i in range(n):
         acc = 0.0
         for j in range(i + 1):
-            acc += L[i, j] * eps[j]
+            acc += L[i, j] * eps[o + j]
         out[i] += acc
+
+
+@njit(cache=True, inline="always")
+def _add_lower(L, eps, out, n):
+    """out += L eps for a lower-triangular L (n, n)."""
+    _add_lower_at(L, eps, 0, out, n)
 
 
 @njit(cache=True, inline="always")
@@ -656,13 +662,17 @@ def _pass(
         err[b, 0] = 0
         if predict:
             additive = mkind in (_K_CV, _K_RW)
+            if additive:
+                # the common case: the block's normals drawn at once, in the order the
+                # per-particle sampler draws them (n per particle), then f + L eps
+                epsb = np.empty(nb * n)
+                _random.normals_into(st, b, epsb, zx, zr)
             for i in range(i0, i1):
                 for r in range(n):
                     xin[r] = x[i, r]
                 if additive:
-                    # the common case called directly, not through the general sampler's
-                    # dispatch (the same draws and arithmetic)
-                    _sample_additive(mkind, mp, xin, u, dt, Lq, eps, xi, st, b, zx, zr)
+                    motion_f(mkind, mp, xin, u, dt, xi)
+                    _add_lower_at(Lq, epsb, (i - i0) * n, xi, n)
                 else:
                     _sample(
                         mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, xi, st, b, zx, zr
