@@ -13,6 +13,7 @@ import math
 import numba
 import numpy as np
 import pytest
+from numba import njit
 
 from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
@@ -99,6 +100,29 @@ def test_ziggurat_normals_moments() -> None:
     p_tail = 2.0 * 0.5 * math.erfc(3.442619855899 / math.sqrt(2.0))
     k = np.count_nonzero(np.abs(z) > 3.442619855899)
     assert abs(k - n * p_tail) < 5.0 * math.sqrt(n * p_tail)
+
+
+@njit(cache=True)
+def _normals_into_many(st: np.ndarray, c: int, n: int, zx: np.ndarray, zr: np.ndarray):  # type: ignore[no-untyped-def]
+    out = np.empty(n)
+    _random.normals_into(st, c, out, zx, zr)
+    return out
+
+
+def test_block_normals_are_the_per_draw_sequence() -> None:
+    """normals_into (state in registers, the wedge / tail draws through memory) gives the
+    numbers and the final stream state of one normal() call per draw, in pieces too."""
+    zx, zr = _random.zig_tables()
+    for seed in (1, 7):
+        a = _random.stream_states(seed, 3)
+        b = a.copy()
+        want = _random.normals(a, 2, 300_001, zx, zr)
+        got = np.concatenate(
+            [_normals_into_many(b, 2, k, zx, zr) for k in (1, 4, 100_000, 199_996)]
+        )
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(a, b)
+        assert np.count_nonzero(np.abs(want) > 3.442619855899) > 50  # the tail ran
 
 
 def test_streams_keyed_by_seed_and_block() -> None:
