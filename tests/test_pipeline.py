@@ -905,9 +905,21 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
     # a noise file for other sensors only does not give the range biases
     nq = NoiseModel(sensors={"uwb_range.A1": SensorNoise(sigma=0.1)}).save(tmp_path / "a1.toml")
     assert len(plan_run(log, RunConfig.load(overrides={"noise_file": str(nq)})).state_names) == 4
-    # the grid cannot carry them; forcing false removes them
-    g = plan_run(log, RunConfig.load(overrides={"filter": "grid"}))
-    assert g.state_names == ("x", "y")
+    # the grid holds them in its likelihood, not as states, under the same switch: on
+    # without a noise file, off with one that gives the biases (its means are then the
+    # biases) and when forced off; forcing them on is allowed for the grid too
+    from roboloc.filters.grid import RangeBias
+
+    def grid_bias(over: dict[str, object]) -> object:
+        g = plan_run(log, RunConfig.load(overrides={"filter": "grid", **over}))
+        assert g.state_names == ("x", "y")
+        return g.filt.range_bias
+
+    assert isinstance(grid_bias({}), RangeBias)
+    assert grid_bias({"noise_file": str(p)}) is None
+    assert grid_bias({"bias.uwb_range": False}) is None
+    assert isinstance(grid_bias({"noise_file": str(p), "bias.uwb_range": True}), RangeBias)
+    assert grid_bias({"noise_file": str(nq)}) is None  # as the Gaussian filters' 4 states
     off = plan_run(log, RunConfig.load(overrides={"bias.uwb_range": False}))
     assert off.state_names == ("x", "y", "vx", "vy")
     with pytest.raises(ConfigError, match=r"bias\.uwb_range.*true, false or"):

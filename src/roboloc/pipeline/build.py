@@ -987,11 +987,20 @@ FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian
 """``filter`` -> builder ``(ctx, motion, sensor models, prior) -> filter``."""
 
 
-def grid_range_bias(ctx: BuildContext) -> RangeBias:
+def grid_range_bias(ctx: BuildContext) -> RangeBias | None:
     """The grid's online range biases with the run's ``bias.range_sigma0`` and
     ``bias.range_walk``, as the Gaussian filters' bias states have (the random walk keeps
     time-varying NLOS errors consistent: paper_lab 2-D UWB, 20 runs, NEES in bounds 0.72 with
-    a static bias, 0.88 with the walk of 0.05 m/sqrt(s); corridor 0.33 -> 0.97)."""
+    a static bias, 0.88 with the walk of 0.05 m/sqrt(s); corridor 0.33 -> 0.97).
+
+    The switch is the Gaussian filters' ``bias.uwb_range``: ``false``, or ``"auto"`` with a
+    noise file whose ``uwb_range`` entries give the calibrated biases, gives None (the noise
+    model's own means are then the biases)."""
+    mode = ctx.cfg.bias.uwb_range
+    if mode is False:
+        return None
+    if mode == "auto" and any(k.split(".")[0] == "uwb_range" for k in ctx.noise.applied):
+        return None
     return RangeBias(sigma0=float(ctx.cfg.bias.range_sigma0), walk=float(ctx.cfg.bias.range_walk))
 
 

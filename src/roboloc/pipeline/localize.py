@@ -141,18 +141,17 @@ def _tag_height(cfg: RunConfig, log: Log) -> float:
 def _range_bias_on(cfg: RunConfig, sensors: list[str], applied: Sequence[str]) -> tuple[bool, str]:
     """Whether the run carries per-anchor range-bias states, and why (for ``run.toml``).
 
-    ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range``, no ``uwb_range`` entry of
-    a noise file / noise model (a calibration that gives the biases) is applied and the
-    filter is not the grid (whose state is the position only); ``true`` / ``false`` force
-    it. ``applied`` is :attr:`ResolvedNoise.applied`.
+    ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range`` and no ``uwb_range`` entry
+    of a noise file / noise model (a calibration that gives the biases) is applied; ``true``
+    / ``false`` force it. ``applied`` is :attr:`ResolvedNoise.applied`. The grid filter
+    takes the same decision, but holds the biases in its likelihood (marginalised, given the
+    position) instead of as states (:func:`roboloc.pipeline.build.grid_range_bias`).
     """
     mode = cfg.bias.uwb_range
     if mode is True or mode is False:
         return bool(mode), "config"
     if "uwb_range" not in sensors:
         return False, "auto: no uwb_range"
-    if cfg.filter == "grid":
-        return False, "auto: the grid filter's state is the position only"
     if any(k.split(".")[0] == "uwb_range" for k in applied):
         return False, "auto: the noise file gives the biases"
     return True, "auto: no noise file"
@@ -271,14 +270,12 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     n0 = int(base.dim)
     bias_ids: list[str] = []
     bias_on, bias_why = _range_bias_on(cfg, sensors, noise.applied)
-    if bias_on:
-        if "uwb_range" not in sensors:
-            raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
-        if cfg.filter == "grid":
-            raise ConfigError(
-                "bias.uwb_range: the grid filter's state must be the position only; use ekf, "
-                "ukf or pf for bias estimation"
-            )
+    if bias_on and "uwb_range" not in sensors:
+        raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
+    if cfg.filter == "grid":
+        # the grid's biases live in its likelihood (pipeline.build.grid_range_bias)
+        bias_why = f"{bias_why}; grid: {'in the likelihood' if bias_on else 'none'}"
+    elif bias_on:
         bias_ids = table_ids(log, "uwb_range")
     ctx = BuildContext(
         **{
