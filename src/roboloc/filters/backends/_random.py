@@ -102,12 +102,8 @@ def _rotl(x, k):
 
 
 @njit(cache=True, inline="always")
-def next_u64(s, c):
-    """Advance stream ``c`` of the states ``s`` (S, 8) and return 64 random bits."""
-    s0 = s[c, 0]
-    s1 = s[c, 1]
-    s2 = s[c, 2]
-    s3 = s[c, 3]
+def _xoshiro(s0, s1, s2, s3):
+    """One xoshiro256++ step: (64 random bits, the next state s0 .. s3)."""
     result = _rotl(s0 + s3, 23) + s0
     t = s1 << np.uint64(17)
     s2 ^= s0
@@ -116,6 +112,13 @@ def next_u64(s, c):
     s0 ^= s3
     s2 ^= t
     s3 = _rotl(s3, 45)
+    return result, s0, s1, s2, s3
+
+
+@njit(cache=True, inline="always")
+def next_u64(s, c):
+    """Advance stream ``c`` of the states ``s`` (S, 8) and return 64 random bits."""
+    result, s0, s1, s2, s3 = _xoshiro(s[c, 0], s[c, 1], s[c, 2], s[c, 3])
     s[c, 0] = s0
     s[c, 1] = s1
     s[c, 2] = s2
@@ -189,14 +192,7 @@ def normals_into(s, c, out, zx, zr):
     s2 = s[c, 2]
     s3 = s[c, 3]
     for k in range(n):
-        bits = _rotl(s0 + s3, 23) + s0
-        t = s1 << np.uint64(17)
-        s2 ^= s0
-        s3 ^= s1
-        s1 ^= s2
-        s0 ^= s3
-        s2 ^= t
-        s3 = _rotl(s3, 45)
+        bits, s0, s1, s2, s3 = _xoshiro(s0, s1, s2, s3)
         i = np.int64(bits & np.uint64(127))
         u = 2.0 * (float(np.int64(bits >> np.uint64(11))) * _INV53) - 1.0
         if abs(u) < zr[i]:
