@@ -902,7 +902,7 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
     cal = plan_run(log, RunConfig.load(overrides={"noise_file": str(p)}))
     assert cal.state_names == ("x", "y", "vx", "vy")
     assert cal.resolved["range_bias_from"] == "auto: the noise file gives the biases"
-    # a noise file for other sensors only does not give the range biases
+    # any uwb_range entry counts as a calibration (one anchor's sigma here): no bias states
     nq = NoiseModel(sensors={"uwb_range.A1": SensorNoise(sigma=0.1)}).save(tmp_path / "a1.toml")
     assert len(plan_run(log, RunConfig.load(overrides={"noise_file": str(nq)})).state_names) == 4
     # the grid holds them in its likelihood, not as states, under the same switch: on
