@@ -354,28 +354,16 @@ def _add_lower(L, eps, out, n):
 
 
 @njit(cache=True, inline="always")
-def _sample_additive(mkind, mp, xin, u, dt, Lq, eps, out, st, b, zx, zr):
-    """out = f(xin, u, dt) + L eps, eps ~ N(0, I_n) drawn first: the additive-noise kinds
-    (constant velocity, random walk) with the epoch's factor ``Lq`` of Q."""
-    n = xin.shape[0]
-    for r in range(n):
-        eps[r] = _random.normal(st, b, zx, zr)
-    motion_f(mkind, mp, xin, u, dt, out)
-    _add_lower(Lq, eps, out, n)
-
-
-@njit(cache=True, inline="always")
 def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, zx, zr):
-    """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0.
+    """out = one draw of x_k ~ p(. | xin, u, dt) (the motion model's ``sample``), dt > 0, for
+    the kinds other than constant velocity / random walk (whose draws :func:`_pass` makes a
+    block at a time: f + L eps with the epoch's factor ``Lq`` of Q).
 
-    ``sq`` = sqrt(dt); ``Lq`` the per-epoch factor of Q for the constant-Q kinds; ``nd``
+    ``sq`` = sqrt(dt); ``nd``
     standard normals are drawn into ``eps`` first; ``uu``, ``Qb``, ``Lb``, ``S3`` (5, 3, 3)
     are scratch.
     """
     n = xin.shape[0]
-    if mkind in (_K_CV, _K_RW):
-        _sample_additive(mkind, mp, xin, u, dt, Lq, eps, out, st, b, zx, zr)
-        return
     nb = int(mp[0])
     for i in range(nd):
         eps[i] = _random.normal(st, b, zx, zr)
