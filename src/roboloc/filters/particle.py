@@ -33,6 +33,7 @@ from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.resampling import RESAMPLERS, get_resampler
+from roboloc.filters.robust import BiasReacquire
 from roboloc.models.base import gaussian_logpdf
 
 __all__ = [
@@ -295,6 +296,13 @@ class ParticleFilter(BayesFilter):
         most 16), each followed by a resampling (regularised if ``regularize``). Its gate
         decision, innovation and NIS are those of the whole update; its log-likelihood is the
         sum of the stages'. 0 (default) = off.
+    reacquire : BiasReacquire, optional
+        Bias re-acquisition (:class:`~roboloc.filters.robust.BiasReacquire`), as in the EKF /
+        UKF: after ``reacquire.after`` consecutive gate rejections of the measurements on one
+        range / TDOA-pair bias state, every particle's entry of that state gets an independent
+        ``N(0, reacquire.variance)`` draw at the end of the epoch (the set's spread in it grows
+        by that variance, the weights stay), so the next measurements re-estimate a bias that
+        jumped (a NLOS step). None (default) = off.
 
     Notes
     -----
@@ -312,6 +320,7 @@ class ParticleFilter(BayesFilter):
     recover_after: int = 0
     recover_sd: tuple[float, ...] = ()
     progressive_ess: float = 0.0
+    reacquire: BiasReacquire | None = None
 
     stochastic: ClassVar[bool] = True
 
@@ -364,6 +373,10 @@ class ParticleFilter(BayesFilter):
         if isinstance(pe, bool) or not isinstance(pe, numbers.Real) or not 0.0 <= float(pe) <= 1.0:
             raise ConfigError(f"progressive_ess: expected a fraction of N in [0, 1], got {pe!r}")
         object.__setattr__(self, "progressive_ess", float(pe))
+        if self.reacquire is not None and not isinstance(self.reacquire, BiasReacquire):
+            raise ConfigError(
+                f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
+            )
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator) -> ParticleSet:

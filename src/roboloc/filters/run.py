@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import logging
+import math
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
@@ -33,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from roboloc.core.belief import Gaussian
+from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.result import FilterResult, RunEvent, SensorTrace
 from roboloc.core.schedule import Schedule, compile_stream, numerical_error_at
@@ -320,8 +321,9 @@ def run_filter(
 
 
 def _check_reacquire(filt: Any) -> None:
-    """Bias re-acquisition is for the EKF / UKF only (the error-state EKF's compiled backend
-    does not carry it, so the reference and compiled paths would differ).
+    """Bias re-acquisition is for the EKF / UKF and the particle filter (the error-state
+    EKF's compiled backend does not carry it, so the reference and compiled paths would
+    differ).
 
     Raises
     ------
@@ -335,7 +337,7 @@ def _check_reacquire(filt: Any) -> None:
     if isinstance(filt, ErrorStateEKF):
         raise ConfigError(
             f"reacquire: {type(filt).__name__} does not re-acquire biases; set it on an "
-            "ExtendedKalmanFilter or UnscentedKalmanFilter (got reacquire="
+            "ExtendedKalmanFilter, UnscentedKalmanFilter or ParticleFilter (got reacquire="
             f"{reacquire_spec(filt)!r})"
         )
 
@@ -458,7 +460,8 @@ def _run_reference(
     gaussian = isinstance(belief, Gaussian)
     jit = np.zeros(sched.upd_sensor.shape[0])
     rep = np.zeros(T, dtype=np.bool_)
-    spec = reacquire_spec(filt) if gaussian else None
+    particles = isinstance(belief, ParticleSet)
+    spec = reacquire_spec(filt) if gaussian or particles else None
     # bias re-acquisition: the bias state of each sensor, a count per state, a flag per update
     sbias = bias_states(model, names) if spec is not None else np.full(1, -1, dtype=np.int64)
     cnt = np.zeros(n, dtype=np.int64)
@@ -502,13 +505,18 @@ def _run_reference(
             hits = reacquire_after_gating(
                 spec, sbias, cnt, usens[lo:hi].tolist(), [i.accepted for i in infos]
             )
-            if hits:  # the variance added at the end of the epoch, before the repair
+            if hits and gaussian:  # the variance added at the end of the epoch, before the repair
                 P = np.array(belief.cov, dtype=np.float64, copy=True)
                 for i in hits:
                     b = int(sbias[int(usens[lo + i])])
                     P[b, b] = P[b, b] + spec.variance
                     rq[lo + i] = True
                 belief = Gaussian.trusted(belief.mean, P)
+            elif hits:  # particles: an independent N(0, variance) draw per particle
+                belief = _broaden_bias(
+                    belief, [int(sbias[int(usens[lo + i])]) for i in hits], spec, gen
+                )
+                rq[lo + np.asarray(hits)] = True
         if gaussian:
             P, fixed = repair_covariance(belief.cov)
             if fixed:
@@ -549,9 +557,23 @@ def _run_reference(
         n_skipped=dict(sched.n_skipped),
         filter_name=type(filt).__name__,
         runtime_s=runtime,
-        events=_gaussian_events(sched, jit, rep, spec, sbias, rq) if gaussian else (),
+        events=_gaussian_events(sched, jit, rep, spec, sbias, rq)
+        if gaussian
+        else (reacquire_events(sched, rq, sbias, spec) if spec is not None else ()),
         cov_pred_states=None if pix is None else tuple(int(i) for i in pix),
     )
+
+
+def _broaden_bias(
+    belief: ParticleSet, states: Sequence[int], spec: BiasReacquire, gen: np.random.Generator
+) -> ParticleSet:
+    """A particle set's bias re-acquisition: each bias state in ``states`` (in order) gets an
+    independent ``N(0, spec.variance)`` draw per particle; the weights stay."""
+    x = np.array(belief.x, dtype=np.float64, copy=True)
+    sd = math.sqrt(spec.variance)
+    for b in states:
+        x[:, b] += sd * gen.standard_normal(x.shape[0])
+    return ParticleSet(x, belief.log_w, ess_pre=belief.ess_pre, resampled=belief.resampled)
 
 
 def _gaussian_events(

@@ -48,7 +48,7 @@ from roboloc.filters.robust import (
     multilateration_reinit,
 )
 from roboloc.io.log import Log
-from roboloc.models.augment import BiasedRange, BiasedTdoa, RangeBiasMotion
+from roboloc.models.augment import BiasedRange, BiasedTdoa, RangeBiasMotion, bias_index_of
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D, imu_controls
 from roboloc.models.motion import (
@@ -882,17 +882,35 @@ def _base_motion(motion: Any) -> Any:
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
     if getattr(_base_motion(motion), "error_state", False):
         return ErrorStateEKF(**gaussian_options(ctx, models, prior))
-    return ExtendedKalmanFilter(**gaussian_options(ctx, models, prior), **reacquire_option(ctx))
+    return ExtendedKalmanFilter(
+        **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
+    )
 
 
-def reacquire_option(ctx: BuildContext) -> dict[str, Any]:
-    """``{"reacquire": BiasReacquire}`` of the EKF / UKF with ``bias.reacquire_after`` > 0
+def reacquire_option(ctx: BuildContext, models: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``{"reacquire": BiasReacquire}`` of the EKF / UKF / PF with ``bias.reacquire_after`` > 0
     (variance ``bias.reacquire_sigma ** 2``, ``bias.range_sigma0 ** 2`` when that is 0), else
-    ``{}`` (docs/robust.md "Bias re-acquisition")."""
+    ``{}`` (docs/robust.md "Bias re-acquisition").
+
+    With the run's sensor ``models`` given, it is also ``{}`` when fewer than ``dims + 2``
+    sensors carry a bias state (:func:`~roboloc.models.augment.bias_index_of`): re-opening one
+    bias then leaves at most ``dims`` biased measurements for ``dims`` position unknowns, no
+    redundancy to tell a jumped bias from a wrong position, and the re-opened bias absorbs the
+    position error (four anchors in 3-D: the two-heights lab's range-only 3-D runs)."""
     b = ctx.cfg.bias
     k = int(getattr(b, "reacquire_after", 0))
     if k <= 0:
         return {}
+    if models is not None:
+        nb = sum(bias_index_of(m) is not None for m in models.values())
+        if nb < int(ctx.dims) + 2:
+            logger.info(
+                "bias re-acquisition off: %d sensors with a bias state in %d-D (needs >= %d)",
+                nb,
+                int(ctx.dims),
+                int(ctx.dims) + 2,
+            )
+            return {}
     sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
     return {"reacquire": BiasReacquire(k, sd * sd)}
 
@@ -957,6 +975,7 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
         recover_after=int(getattr(pc, "recover_after", 0)),
         progressive_ess=float(getattr(pc, "progressive_ess", 0.0)),
         recover_sd=pf_recover_sd(motion, int(prior.mean.shape[0])),
+        **reacquire_option(ctx, models),
     )
 
 
@@ -977,7 +996,7 @@ FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian
     "kf": _kf,
     "ekf": _ekf,
     "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(
-        **gaussian_options(ctx, models, prior), **reacquire_option(ctx)
+        **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
     ),
     "pf": _pf,
     "grid": lambda ctx, motion, models, prior: GridFilter(

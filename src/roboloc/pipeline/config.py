@@ -442,7 +442,8 @@ class BiasConfig:
     ``range_sigma0`` (prior sd) and ``range_walk`` (random-walk intensity); docs/robust.md says
     why. ``reacquire_after`` = k >= 1: the EKF / UKF add ``reacquire_sigma ** 2``
     (``range_sigma0 ** 2`` when 0) to a range / pair bias state's variance after k consecutive
-    gate rejections of its measurements (:class:`~roboloc.filters.robust.BiasReacquire`);
+    gate rejections of its measurements (the particle filter spreads that state's particles
+    by an independent normal of that variance) (:class:`~roboloc.filters.robust.BiasReacquire`);
     0 = off.
     """
 

@@ -66,6 +66,7 @@ from roboloc.filters.backends._fastexp import exp_minus
 from roboloc.filters.backends._noise import noise_logpdf_row_scaled
 from roboloc.filters.backends.gaussian import run_blocks
 from roboloc.filters.particle import ParticleFilter, regularization_bandwidth
+from roboloc.filters.robust import merge_events, reacquire_events
 from roboloc.models import _blocks, _spec
 from roboloc.models._blocks import cho_solve_vec, chol, wrap_angle
 from roboloc.models.augment import BiasWalkMotion, RangeBiasMotion
@@ -978,6 +979,11 @@ def _run(
     h_reg,
     rec_after,
     rec_sd,
+    rq_after,
+    rq_var,
+    sbias,
+    rq_cnt,
+    rq_out,
     pc_thr,
     flags,
     st,
@@ -1004,7 +1010,8 @@ def _run(
     the particle buffers ``x`` / ``xr`` and log-weight buffers ``lw_a`` / ``lw_b``, ``ist =
     (current particle buffer, weights uniform, current weight buffer, rejected-in-a-row
     count, speculation depth)``, ``fst = (previous epoch time,)``, the held control ``u``,
-    ``shift`` (the previous mean), the stage weights ``upd_tw`` and the random streams ``st``.
+    ``shift`` (the previous mean), the stage weights ``upd_tw``, the random streams ``st`` and
+    the bias re-acquisition counts ``rq_cnt (n,)``.
     ``status = (code, epoch, update, particle)``; code 0 on success.
 
     Each epoch runs passes of :func:`_pass` over the pending updates ``P``: a pass applies
@@ -1048,6 +1055,8 @@ def _run(
     rg_dbar = np.empty(n)
     rg_C = np.zeros((n, n))
     rg_L = np.zeros((n, n))
+    rq_add = np.zeros(n)
+    rq_sdv = np.zeros(n)
     cur = ist[0]
     uniform = ist[1] != 0
     swp = ist[2]
@@ -1315,6 +1324,36 @@ def _run(
                 P[q] = P[qe + 1 + q]
             nP = rest
             r0 = 0
+        if rq_after > 0 and upd_ptr[k + 1] > j0:
+            # bias re-acquisition: the epoch's final gate decisions, in update order, advance
+            # the count of each update's bias state (a recovery restarts them); the k-th
+            # consecutive rejection spreads that state's particles by N(0, rq_var)
+            if flags[k] & _F_RECOVER:
+                for r in range(n):
+                    rq_cnt[r] = 0
+            fired = False
+            for jj in range(j0, upd_ptr[k + 1]):
+                b = sbias[upd_sensor[jj]]
+                if b < 0:
+                    continue
+                if tr_acc[jj]:
+                    rq_cnt[b] = 0
+                    continue
+                rq_cnt[b] += 1
+                if rq_cnt[b] >= rq_after:
+                    rq_cnt[b] = 0
+                    rq_out[jj] = True
+                    rq_add[b] += rq_var
+                    fired = True
+            if fired:
+                for r in range(n):
+                    rq_sdv[r] = math.sqrt(rq_add[r])
+                _broaden(x if cur == 0 else xr, rq_sdv, is_ang, st, zx, zr, bounds)
+                for r in range(n):
+                    # the broadened set's expected covariance
+                    cov[k, r, r] += rq_add[r]
+                    rq_add[r] = 0.0
+                    rq_sdv[r] = 0.0
         ess[k] = ess_last if any_acc else tot[nP][1] * tot[nP][1] / tot[nP][2]
         resampled[k] = any_res
         for r in range(n):
@@ -1501,6 +1540,19 @@ def _recovery(filt: ParticleFilter, n: int) -> tuple[int, Array]:
 
 #: Covariance floor (variance per state entry) of the reported particle covariances.
 COV_FLOOR = 1e-8
+
+
+def _reacquisition(
+    filt: ParticleFilter, model: Any, names: tuple[str, ...]
+) -> tuple[int, float, NDArray[np.int64]]:
+    """(after, variance, bias state per sensor (S,)) of the filter's bias re-acquisition
+    (:class:`~roboloc.filters.robust.BiasReacquire`); after 0 = off."""
+    from roboloc.filters.run import bias_states
+
+    spec = filt.reacquire
+    if spec is None:
+        return 0, 0.0, np.full(max(len(names), 1), -1, dtype=np.int64)
+    return int(spec.after), float(spec.variance), bias_states(model, names)
 
 
 def floor_covariance(cov: Array, floor: float = COV_FLOOR) -> NDArray[np.bool_]:
@@ -1738,6 +1790,9 @@ def run(
     nd = _n_draws(int(spec.kind), mp, n)
     n_par = np.ascontiguousarray(tab["n_par"].reshape(-1, NOISE_PARAMS))
     rec_after, rec_sd = _recovery(filt, n)
+    rq_after, rq_var, sbias = _reacquisition(filt, model, names)
+    rq_cnt = np.zeros(n, dtype=np.int64)
+    rq_out = np.zeros(U, dtype=np.bool_)
     flags = np.zeros(T, dtype=np.int64)
     rs = getattr(schedule, "upd_rscale", None)
     upd_rs = np.ones(U) if rs is None else np.array(rs, dtype=np.float64).reshape(U)
@@ -1796,6 +1851,11 @@ def run(
             h_reg,
             rec_after,
             rec_sd,
+            rq_after,
+            rq_var,
+            sbias,
+            rq_cnt,
+            rq_out,
             float(filt.progressive_ess),
             flags,
             st,
@@ -1824,6 +1884,10 @@ def run(
         _raise(status, schedule, N)
     floored = floor_covariance(cov) | floor_covariance(cov_p)
     events = _events(t_sched, flags, ess, floored, N, rec_after)
+    if rq_after > 0:
+        spec = filt.reacquire
+        assert spec is not None
+        events = merge_events(events, reacquire_events(schedule, rq_out, sbias, spec))
     for ev in events:
         if ev.kind != "covariance_floor":
             log.warning("particle filter: %s at t = %.3f s: %s", ev.kind, ev.t, ev.detail)
