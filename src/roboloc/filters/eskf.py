@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
@@ -20,13 +21,96 @@ from roboloc.core.validate import as_vector
 from roboloc.errors import ConfigError
 from roboloc.filters.base import UpdateInfo
 from roboloc.filters.ekf import ExtendedKalmanFilter
-from roboloc.filters.kalman import _linearized_update, _residual_fn, _shaped, _sym
+from roboloc.filters.kalman import (
+    _check_posterior,
+    _cho,
+    _innovation_stats,
+    _linearized_update,
+    _residual_fn,
+    _robust_noise,
+    _shaped,
+    _sym,
+)
 from roboloc.filters.robust import StudentT
+from roboloc.io import modelspec as _modelspec
+from roboloc.models.augment import GaussMarkovBiasMotion
 from roboloc.models.inertial3d import skew, so3_exp, so3_log
 
-__all__ = ["ErrorStateEKF"]
+__all__ = ["ErrorStateEKF", "schmidt_update"]
 
 Array = NDArray[np.float64]
+
+# The consider states' motion must be storable like every model ``roboloc run`` builds (the
+# run writes its model as data); registered here until io/modelspec.STORABLE lists it.
+_modelspec.STORABLE.setdefault(GaussMarkovBiasMotion.__name__, GaussMarkovBiasMotion)
+
+
+def schmidt_update(
+    mean: Array,
+    cov: Array,
+    H: Array,
+    R: Array,
+    y: Array,
+    gate: float | None,
+    consider: tuple[int, int],
+    name: str = "update",
+    robust: StudentT | None = None,
+) -> tuple[Array, Array, UpdateInfo]:
+    """Schmidt-Kalman ("consider") update from the innovation ``y`` with a linearised ``H``.
+
+    S = H P H^T + R over the full state, K = P H^T S^-1 with the rows ``consider`` =
+    [c0, c1) set to zero, m' = m + K y, P' = (I - K H) P (I - K H)^T + K R K^T (Joseph form:
+    the exact covariance of the error after an update with any gain; Schmidt 1966, Zanetti &
+    D'Souza 2013). Robust weighting, the recorded S and NIS as
+    :func:`~roboloc.filters.kalman._linearized_update` (eq. 18, 23, 24 generalised).
+
+    The gate tests the NIS of the estimated part, y^T S_x^-1 y with S_x = H_x P_xx H_x^T + R
+    (the consider columns of H dropped): the outlier test of the calibrated core noise the
+    chi-square gate was chosen for, so that the consider states change the bookkeeping of the
+    covariance, not which measurements are rejected (with the full S, the consider variance
+    widens the gate and lets the NLOS tails in: UTIL flight 0.197 -> 0.220 m,
+    docs/realdata.md). The recorded NIS is the full one, y^T S^-1 y.
+
+    Parameters
+    ----------
+    mean : (n,) ndarray
+    cov : (n, n) ndarray
+    H : (m, n) ndarray
+    R : (m, m) ndarray
+        Measurement noise covariance (units of z squared).
+    y : (m,) ndarray
+        Innovation z - h(m).
+    gate : float or None
+        NIS threshold; above it the update is rejected (mean and cov returned unchanged).
+    consider : (int, int)
+        Slice of the consider states.
+
+    Returns
+    -------
+    mean, cov : (n,), (n, n) ndarrays
+    info : UpdateInfo
+    """
+    c0, c1 = consider
+    PHt = cov @ H.T
+    Szz = H @ PHt
+    S = _sym(Szz + R)
+    cho, nis, loglik, jit = _innovation_stats(y, S, name)
+    if gate is not None:
+        Hx = np.array(H)
+        Hx[:, c0:c1] = 0.0
+        nis_x = _innovation_stats(y, _sym(Hx @ cov @ Hx.T + R), name)[1]
+        if nis_x > gate:
+            return mean, cov, UpdateInfo(y, S, nis, loglik, False, jitter=jit)
+    Ru, lam = _robust_noise(y, _sym(Szz), R, jit, robust)
+    if lam != 1.0 or jit > 0.0:
+        cho, _ = _cho(_sym(Szz + Ru), name)
+    K = sla.cho_solve(cho, PHt.T, check_finite=False).T  # (n, m)
+    K[c0:c1] = 0.0
+    new_mean = mean + K @ y
+    IKH = np.eye(mean.shape[0]) - K @ H
+    new_cov = _sym(IKH @ cov @ IKH.T + K @ Ru @ K.T)
+    _check_posterior(new_mean, new_cov, name)
+    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True, lam, jit)
 
 
 @dataclass(frozen=True)
@@ -40,13 +124,30 @@ class ErrorStateEKF(ExtendedKalmanFilter):
     error covariance with ``G = blockdiag(I, I - [dtheta / 2]x, I)``: P <- G P G^T (the ESKF
     reset). Requires analytic Jacobians from error-state models.
 
+    With ``consider`` the states of that slice are Schmidt "consider" states (Schmidt 1966,
+    "Application of state-space methods to navigation problems"; Zanetti & D'Souza 2013,
+    "Recursive implementations of the Schmidt-Kalman 'consider' filter", J. Astronaut. Sci.
+    60): they are propagated like any state (their variance and cross covariances evolve,
+    e.g. the time-correlated TDOA pair biases of
+    :class:`~roboloc.models.augment.GaussMarkovBiasMotion`) but never estimated: the rows of
+    the gain K = P H^T S^-1 (S = H P H^T + R over the full state) for the consider states are
+    set to zero, K_c = 0, and the covariance is the Joseph form
+    P <- (I - K H) P (I - K H)^T + K R K^T, the exact error covariance of the update for any
+    gain (eq. 24 in Joseph form). So the consider block P_cc is left unchanged, the estimated
+    block's gain accounts for the correlated error through S and P_xc, and the consider means
+    stay as propagated (0 for zero-mean biases).
+
     Parameters
     ----------
     attitude : (int, int)
         Slice ``[start, stop)`` of the three attitude entries (default (6, 9)).
+    consider : (int, int), optional
+        Slice ``[start, stop)`` of the consider states (default None: none; the update is then
+        the plain ESKF's, bit for bit).
     """
 
     attitude: tuple[int, int] = (6, 9)
+    consider: tuple[int, int] | None = None
 
     #: The predicted cross covariance refers to the error state, not to additive states.
     smoothable = False
@@ -61,6 +162,15 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         i0, i1 = self.attitude
         if i1 - i0 != 3 or i0 < 0:
             raise ConfigError(f"attitude: expected a slice of 3 entries, got {self.attitude!r}")
+        if self.consider is not None:
+            c = tuple(self.consider)
+            ok = len(c) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in c)
+            if not ok or not 0 <= c[0] < c[1] or (c[0] < i1 and c[1] > i0):
+                raise ConfigError(
+                    "consider: expected a slice (start, stop) with 0 <= start < stop apart from "
+                    f"the attitude {self.attitude!r}, got {self.consider!r}"
+                )
+            object.__setattr__(self, "consider", (int(c[0]), int(c[1])))
 
     def update(
         self,
@@ -82,7 +192,15 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
         zero = np.zeros_like(x)
-        dx, cov, info = _linearized_update(zero, belief.cov, H, R, y, gate, "z", robust)
+        if self.consider is None:
+            dx, cov, info = _linearized_update(zero, belief.cov, H, R, y, gate, "z", robust)
+        else:
+            c0, c1 = self.consider
+            if c1 > x.shape[0]:
+                raise ConfigError(
+                    f"consider: slice {self.consider!r} exceeds the state dimension {x.shape[0]}"
+                )
+            dx, cov, info = schmidt_update(zero, belief.cov, H, R, y, gate, (c0, c1), "z", robust)
         if not info.accepted:
             return belief, info
         i0, i1 = self.attitude

@@ -3,8 +3,11 @@
 :class:`RangeBiasMotion` appends K bias states (constants or random walks of one intensity) to
 any motion model, :class:`BiasWalkMotion` the same with one random-walk rate per state;
 :class:`BiasedRange` is a UWB range and :class:`BiasedTdoa` a UWB TDOA whose additive bias is
-one of those states. All are
-ordinary motion / sensor models, so every filter and backend treats them like any other.
+one of those states. :class:`GaussMarkovBiasMotion` appends K stationary first-order
+Gauss-Markov biases (time constant tau_k, stationary sd sigma_k), the bounded correlated-error
+model of the Schmidt "consider" states (:class:`~roboloc.filters.eskf.ErrorStateEKF`
+``consider``). All are ordinary motion / sensor models, so every filter and backend treats
+them like any other.
 """
 
 from __future__ import annotations
@@ -22,7 +25,14 @@ from roboloc.models import _spec
 from roboloc.models.motion import LOGPDF_JITTER, batched_gaussian_logpdf
 from roboloc.models.sensors import UwbRange
 
-__all__ = ["BiasWalkMotion", "BiasedRange", "BiasedTdoa", "RangeBiasMotion", "bias_index_of"]
+__all__ = [
+    "BiasWalkMotion",
+    "BiasedRange",
+    "BiasedTdoa",
+    "GaussMarkovBiasMotion",
+    "RangeBiasMotion",
+    "bias_index_of",
+]
 
 Array = NDArray[np.float64]
 
@@ -328,6 +338,126 @@ class BiasWalkMotion:
         if dt > 0.0:
             tail = tail + np.sqrt(np.asarray(self.rates) * dt) * rng.standard_normal(tail.shape)
         return np.concatenate([head, tail], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class GaussMarkovBiasMotion:
+    """A motion model with K stationary first-order Gauss-Markov biases appended.
+
+    x = [base state (n0), b_1..b_K]; each bias is the exponentially correlated process
+    b_k(t + dt) = phi_k b_k(t) + w_k, phi_k = exp(-dt / tau_k),
+    Var(w_k) = sigma_k^2 (1 - phi_k^2) (Maybeck 1979, *Stochastic Models, Estimation and
+    Control* vol. 1, sec. 4.11: the discretised first-order Gauss-Markov shaping filter of a
+    time-correlated error). Its stationary variance is sigma_k^2 and its autocorrelation
+    sigma_k^2 exp(-|lag| / tau_k); unlike a random walk the variance stays bounded, which the
+    Schmidt "consider" states need (updates never reduce their variance).
+    f(x) = [base.f(x[:n0]), phi b]; F = blockdiag(base.F, diag(phi));
+    Q = blockdiag(base.Q, diag(sigma^2 (1 - phi^2))).
+
+    Parameters
+    ----------
+    base : MotionModel
+    taus : tuple of float
+        tau_k (s), > 0, one per bias state (K >= 1).
+    sigmas : tuple of float
+        sigma_k (m), >= 0, the stationary standard deviations (same length as ``taus``).
+    """
+
+    base: Any
+    taus: tuple[float, ...]
+    sigmas: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        t, s = tuple(self.taus), tuple(self.sigmas)
+        if not t or not all(_is_real(v) and math.isfinite(v) and v > 0 for v in t):
+            raise ModelError(f"taus: expected >= 1 numbers > 0 (s), got {self.taus!r}")
+        if len(s) != len(t) or not all(_is_real(v) and math.isfinite(v) and v >= 0 for v in s):
+            raise ModelError(
+                f"sigmas: expected {len(t)} numbers >= 0 (m) (one per tau), got {self.sigmas!r}"
+            )
+        object.__setattr__(self, "taus", tuple(float(v) for v in t))
+        object.__setattr__(self, "sigmas", tuple(float(v) for v in s))
+
+    @property
+    def n_base(self) -> int:
+        """n0, the base state dimension."""
+        return int(self.base.dim)
+
+    @property
+    def n_bias(self) -> int:
+        """K."""
+        return len(self.taus)
+
+    @property
+    def dim(self) -> int:
+        """n = n0 + K."""
+        return self.n_base + self.n_bias
+
+    @property
+    def is_linear(self) -> bool:
+        """The base model's linearity (the bias block is linear)."""
+        return bool(self.base.is_linear)
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        """The base model's angle states."""
+        return tuple(getattr(self.base, "angle_indices", ()))
+
+    def compiled_spec(self) -> None:
+        """None: the compiled motion kinds append random walks only."""
+        return None
+
+    def phi(self, dt: float) -> Array:
+        """(K,) exp(-dt / tau_k)."""
+        return np.exp(-float(dt) / np.asarray(self.taus))
+
+    def step_var(self, dt: float) -> Array:
+        """(K,) Var(w_k) = sigma_k^2 (1 - exp(-2 dt / tau_k)) (m^2)."""
+        return np.asarray(self.sigmas) ** 2 * -np.expm1(-2.0 * float(dt) / np.asarray(self.taus))
+
+    def f(self, x: Array, u: Array | None, dt: float) -> Array:
+        """[base.f(x[..., :n0], u, dt), phi x[..., n0:]]."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.f(xs[..., : self.n_base], u, dt)
+        tail = np.broadcast_to(
+            xs[..., self.n_base :] * self.phi(dt), (*head.shape[:-1], self.n_bias)
+        )
+        return np.concatenate([head, tail], axis=-1)
+
+    def F(self, x: Array | None, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.F(x[:n0]), diag(phi)), shape (n, n)."""
+        out = np.eye(self.dim)
+        xb = None if x is None else np.asarray(x)[: self.n_base]
+        out[: self.n_base, : self.n_base] = self.base.F(xb, u, dt)
+        i = np.arange(self.n_base, self.dim)
+        out[i, i] = self.phi(dt)
+        return out
+
+    def Q(self, x: Array | None, u: Array | None, dt: float) -> Array:
+        """blockdiag(base.Q(x[:n0]), diag(sigma^2 (1 - phi^2))), shape (n, n)."""
+        out = np.zeros((self.dim, self.dim))
+        xb = None if x is None else np.asarray(x)[: self.n_base]
+        out[: self.n_base, : self.n_base] = self.base.Q(xb, u, dt)
+        i = np.arange(self.n_base, self.dim)
+        out[i, i] = self.step_var(dt)
+        return out
+
+    def sample(self, x: Array, u: Array | None, dt: float, rng: np.random.Generator) -> Array:
+        """Base sample for the robot state, phi b + N(0, Var(w)) for the biases, x (N, n)."""
+        xs = np.asarray(x, dtype=np.float64)
+        head = self.base.sample(xs[..., : self.n_base], u, dt, rng)
+        tail = xs[..., self.n_base :] * self.phi(dt)
+        tail = tail + np.sqrt(self.step_var(dt)) * rng.standard_normal(tail.shape)
+        return np.concatenate([head, tail], axis=-1)
+
+    def logpdf(self, x_new: Array, x_old: Array, u: Array | None, dt: float) -> Array:
+        """Base transition density plus the biases' N(phi b_old, Var(w) + jitter)."""
+        xn = np.asarray(x_new, dtype=np.float64)
+        xo = np.asarray(x_old, dtype=np.float64)
+        lp = self.base.logpdf(xn[..., : self.n_base], xo[..., : self.n_base], u, dt)
+        r = xn[..., self.n_base :] - xo[..., self.n_base :] * self.phi(dt)
+        cov = np.diag(self.step_var(dt) + LOGPDF_JITTER)
+        return np.asarray(lp + batched_gaussian_logpdf(r, cov))
 
 
 @dataclass(frozen=True, eq=False)

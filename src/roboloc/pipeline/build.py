@@ -48,7 +48,13 @@ from roboloc.filters.robust import (
     multilateration_reinit,
 )
 from roboloc.io.log import Log
-from roboloc.models.augment import BiasedRange, BiasedTdoa, RangeBiasMotion, bias_index_of
+from roboloc.models.augment import (
+    BiasedRange,
+    BiasedTdoa,
+    GaussMarkovBiasMotion,
+    RangeBiasMotion,
+    bias_index_of,
+)
 from roboloc.models.imu import InertialPlanar, InertialPlanarBias
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D, imu_controls
 from roboloc.models.motion import (
@@ -549,6 +555,8 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
     mode = ctx.cfg.bias.uwb_tdoa
     if mode is False:
         return [], "config"
+    if mode == "consider":
+        return _tdoa_consider_pairs(ctx), "consider"
     forced = mode is True
     if "uwb_tdoa" not in ctx.sensors:
         if forced:
@@ -574,6 +582,28 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
     return table_ids(ctx.log, "uwb_tdoa"), "config" if forced else "auto: no noise file"
 
 
+def _tdoa_consider_pairs(ctx: BuildContext) -> list[str]:
+    """Every pair of the ``uwb_tdoa`` table for ``bias.uwb_tdoa = "consider"`` (Schmidt
+    consider states, :class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider``).
+
+    Raises
+    ------
+    ConfigError
+        Without ``uwb_tdoa`` in the sensors, or when the filter is not the error-state EKF
+        (``filter = "ekf"``, ``motion.kind = "inertial3d"``, ``motion.error_state = true``).
+    """
+    if "uwb_tdoa" not in ctx.sensors:
+        raise ConfigError("bias.uwb_tdoa = 'consider': needs 'uwb_tdoa' in sensors")
+    cfg = ctx.cfg
+    if cfg.filter != "ekf" or ctx.kind != "inertial3d" or not cfg.motion.error_state:
+        raise ConfigError(
+            "bias.uwb_tdoa = 'consider': needs the error-state EKF (filter 'ekf', motion.kind "
+            f"'inertial3d', motion.error_state true), got filter {cfg.filter!r}, motion.kind "
+            f"{ctx.kind!r}, error_state {cfg.motion.error_state!r}"
+        )
+    return table_ids(ctx.log, "uwb_tdoa")
+
+
 def _with_tdoa_bias(build: Callable[[BuildContext], tuple[Any, list[str]]]) -> Any:
     """``build`` followed by the TDOA pair-bias states of :func:`tdoa_bias_pairs`: the motion
     gets one random walk per pair appended (:class:`RangeBiasMotion`, intensity
@@ -588,7 +618,26 @@ def _with_tdoa_bias(build: Callable[[BuildContext], tuple[Any, list[str]]]) -> A
             return motion, names
         n0 = int(motion.dim)
         ctx.extra.update(tdoa_bias_pairs=list(pairs), tdoa_bias_from=why, tdoa_bias_index=n0)
-        aug = RangeBiasMotion(motion, len(pairs), float(ctx.cfg.bias.range_walk))
+        b = ctx.cfg.bias
+        if why == "consider":
+            # stationary Gauss-Markov pair biases, the Schmidt filter's consider states
+            sd0 = float(b.tdoa_sigma) or float(b.range_sigma0)
+            unknown = sorted(set(b.tdoa_pair_sigma) - set(pairs))
+            if unknown:
+                raise ConfigError(
+                    f"bias.tdoa_pair_sigma: pairs {unknown} are not in the uwb_tdoa table "
+                    f"(pairs {list(pairs)})"
+                )
+            sds = tuple(float(b.tdoa_pair_sigma.get(p, sd0)) for p in pairs)
+            k = len(pairs)
+            ctx.extra.update(
+                tdoa_consider=(n0, n0 + k),
+                tdoa_tau=float(b.tdoa_tau),
+                tdoa_sigma=dict(zip(pairs, sds, strict=True)),
+            )
+            gm = GaussMarkovBiasMotion(motion, (float(b.tdoa_tau),) * k, sds)
+            return gm, [*names, *(f"b_{p}" for p in pairs)]
+        aug = RangeBiasMotion(motion, len(pairs), float(b.range_walk))
         return aug, [*names, *(f"b_{p}" for p in pairs)]
 
     return wrapped
@@ -609,7 +658,8 @@ def _tdoa_bias_model(ctx: BuildContext, key: str, make: Callable[..., Any]) -> A
     if not pairs:
         return make(state_dim=ctx.n, noise=nz)
     n0 = int(ctx.extra["tdoa_bias_index"])
-    shift = float(ctx.noise.of("uwb_range", key).mean)
+    # consider states are zero-mean Gauss-Markov biases (their prior mean decays): no shift
+    shift = 0.0 if "tdoa_consider" in ctx.extra else float(ctx.noise.of("uwb_range", key).mean)
     if shift != 0.0:
         nz = relocate(nz, float(nz.mean) - shift)
     return BiasedTdoa(make(state_dim=n0, noise=nz), n0 + list(pairs).index(key), ctx.n)
@@ -881,7 +931,10 @@ def _base_motion(motion: Any) -> Any:
 
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
     if getattr(_base_motion(motion), "error_state", False):
-        return ErrorStateEKF(**gaussian_options(ctx, models, prior))
+        c = ctx.extra.get("tdoa_consider")
+        return ErrorStateEKF(
+            **gaussian_options(ctx, models, prior), **({"consider": c} if c else {})
+        )
     return ExtendedKalmanFilter(
         **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
     )

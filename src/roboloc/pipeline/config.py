@@ -167,7 +167,10 @@ _SCHEMA: dict[str, Any] = {
     },
     "bias": {
         "uwb_range": ("boolauto", None),
-        "uwb_tdoa": ("boolauto", None),
+        "uwb_tdoa": ("boolauto", ("consider",)),
+        "tdoa_tau": ("float", _POS),
+        "tdoa_sigma": ("float", _NONNEG),
+        "tdoa_pair_sigma": ("floatmap", _NONNEG),
         "range_sigma0": ("float", _POS),
         "range_walk": ("float", _NONNEG),
         "reacquire_after": ("int", _NONNEG),
@@ -212,8 +215,11 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
             raise bad("expected true or false")
         return v
     if typ == "boolauto":
-        if not isinstance(v, bool) and v != "auto":
-            raise bad('expected true, false or "auto"')
+        extra = tuple(con or ())
+        if not isinstance(v, bool) and v != "auto" and v not in extra:
+            if not extra:
+                raise bad('expected true, false or "auto"')
+            raise bad('expected true, false, "auto" or ' + " or ".join(f'"{e}"' for e in extra))
         return v
     if typ == "int":
         if isinstance(v, bool) or not isinstance(v, int):
@@ -266,6 +272,10 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
             raise bad("expected a noise table like { family = 'gaussian', sigma = 0.1 }")
         noise_from_dict(v, where=f"{where}: key {path!r}")
         return dict(v)
+    if typ == "floatmap":
+        if not isinstance(v, Mapping):
+            raise bad('expected a table of numbers like { "0-1" = 0.1 }')
+        return {str(k): _leaf(e, ("float", con), f"{path}.{k}", where) for k, e in v.items()}
     if typ == "ids":
         if not isinstance(v, Mapping):
             raise bad("expected a table of ids")
@@ -326,6 +336,7 @@ _CODE_DEFAULTS: dict[str, Any] = {
     "backend": "auto",
     "motion": {"control_rate_hz": 0.0, "error_state": True},
     "prior": {"attitude_sigma": 0.05, "reduce": "none"},
+    "bias": {"tdoa_tau": 5.0, "tdoa_sigma": 0.0, "tdoa_pair_sigma": {}},
 }
 #: Keys whose absence means "from the log" (the packaged file's value is not used for them).
 _FROM_LOG = ("dims",)
@@ -444,7 +455,11 @@ class BiasConfig:
     (``range_sigma0 ** 2`` when 0) to a range / pair bias state's variance after k consecutive
     gate rejections of its measurements (the particle filter spreads that state's particles
     by an independent normal of that variance) (:class:`~roboloc.filters.robust.BiasReacquire`);
-    0 = off.
+    0 = off. ``uwb_tdoa = "consider"`` (error-state EKF of the ``inertial3d`` motion): one
+    Schmidt *consider* state per pair, propagated but never estimated, a stationary
+    first-order Gauss-Markov bias of time constant ``tdoa_tau`` (s) and sd ``tdoa_sigma``
+    (m; 0 = ``range_sigma0``), per pair ``tdoa_pair_sigma`` (``{"a-b": sd}``) where given
+    (:class:`~roboloc.models.augment.GaussMarkovBiasMotion`, docs/realdata.md).
     """
 
     uwb_range: bool | str
@@ -458,6 +473,9 @@ class BiasConfig:
     gyro_sigma0: float
     accel_bias_walk: float
     gyro_bias_walk: float
+    tdoa_tau: float = 5.0
+    tdoa_sigma: float = 0.0
+    tdoa_pair_sigma: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -668,7 +686,9 @@ class RunConfig:
                 g["margin"],
                 None if bounds is None else tuple((lo, hi) for lo, hi in bounds),
             ),
-            bias=BiasConfig(**b),
+            bias=BiasConfig(
+                **{**b, "tdoa_pair_sigma": MappingProxyType(dict(b.get("tdoa_pair_sigma", {})))}
+            ),
             sensor=MappingProxyType(sensors),
             divergence=DivergenceConfig(**d.get("divergence", {})),
             _raw=MappingProxyType(copy.deepcopy(d)),

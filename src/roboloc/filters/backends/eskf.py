@@ -74,6 +74,11 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
         return f"filter {type(filt).__name__} is not ErrorStateEKF"
     if filt.robust:
         return "ErrorStateEKF(robust=...): the Student-t update runs on the reference path"
+    if getattr(filt, "consider", None) is not None:
+        return (
+            f"ErrorStateEKF(consider={filt.consider!r}): the Schmidt consider update runs on "
+            "the reference path"
+        )
     if tuple(filt.attitude) != (6, 9):
         return f"ErrorStateEKF(attitude={filt.attitude!r}): only the slice (6, 9) is compiled"
     motion = model.motion
