@@ -83,3 +83,36 @@ def test_robust_and_divergence_keys_reach_the_filter(lab_log: Path, filt: str) -
 def test_bad_keys_are_config_errors(key: str, value: object, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         RunConfig.from_dict(overrides={key: value})
+
+
+def test_pf_runs_the_student_t_of_the_robust_key(lab_log: Path) -> None:
+    """``robust = "student_t"`` is one sensor model for every filter: the Gaussian filters
+    approximate it by VB, the particle filter evaluates it (uwb_range; checked against
+    scipy.stats.t); off, or for another filter, the Gaussian stays."""
+    from scipy import stats
+
+    from roboloc.io import read_log
+    from roboloc.models.noise import Gaussian1D
+    from roboloc.models.noise import StudentT as StudentTNoise
+
+    log = read_log(lab_log)
+
+    def noise(filt: str, **ov: object) -> dict[str, object]:
+        cfg = RunConfig.from_dict(overrides={"filter": filt, **ov})
+        sens = plan_run(log, cfg).model.sensors
+        return {k: getattr(m, "base", m).noise for k, m in sens.items() if k.startswith("uwb")}
+
+    pf = noise("pf")
+    ranges = {k: v for k, v in pf.items() if k.startswith("uwb_range/")}
+    assert len(ranges) == 4
+    for fam in ranges.values():
+        assert isinstance(fam, StudentTNoise)
+        assert (fam.scale, fam.nu, fam.bias) == (0.1, 4.0, 0.0)
+        e = np.linspace(-1.0, 1.0, 9)
+        np.testing.assert_allclose(fam.logpdf(e), stats.t.logpdf(e, 4.0, scale=0.1), rtol=1e-12)
+    tdoa = [v for k, v in pf.items() if k.startswith("uwb_tdoa/")]
+    assert tdoa and all(isinstance(v, Gaussian1D) for v in tdoa)  # measured: stays Gaussian
+    dof3 = noise("pf", **{"sensor.uwb_range.robust_dof": 3.0})
+    assert all(v.nu == 3.0 for k, v in dof3.items() if k.startswith("uwb_range/"))  # type: ignore[attr-defined]
+    for off in (noise("pf", **{"sensor.uwb_range.robust": "none"}), noise("ekf"), noise("grid")):
+        assert all(isinstance(v, Gaussian1D) for k, v in off.items() if k.startswith("uwb_range/"))

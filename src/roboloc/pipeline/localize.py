@@ -48,7 +48,7 @@ from roboloc.pipeline.build import (
     select_sensors,
 )
 from roboloc.pipeline.config import CONTROL_TABLES, MEASUREMENT_TABLES, RunConfig
-from roboloc.pipeline.noise import resolve_noise, table_ids
+from roboloc.pipeline.noise import resolve_noise, robust_likelihood, table_ids
 from roboloc.pipeline.plausibility import check_log
 from roboloc.pipeline.prior import full_prior, position_prior
 
@@ -252,7 +252,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     sensors = drop_unused_controls(cfg, sensors, kind)
     if noise_model is None and cfg.noise_file:
         check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
-    noise = resolve_noise(cfg, log, noise_model)
+    noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model))
     imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.applied)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
     ctx = BuildContext(

@@ -42,11 +42,13 @@ from roboloc.pipeline.config import (
 )
 
 __all__ = [
+    "PF_STUDENT_T_KINDS",
     "ResolvedNoise",
     "load_noise_model",
     "median_rate",
     "relocate",
     "resolve_noise",
+    "robust_likelihood",
     "shift_family",
     "table_ids",
 ]
@@ -233,6 +235,46 @@ def _per_id(cfg: RunConfig, kind: str, base: NoiseFamily) -> dict[str, NoiseFami
         )
         for i, over in cfg.sensor[kind].ids.items()
     }
+
+
+#: Measurement kinds whose Gaussian noise the particle filter runs as the Student t of
+#: ``robust = "student_t"`` (:func:`robust_likelihood`). uwb_range: paper_lab, 10 seeds, 0.060
+#: -> 0.054 m, NEES in bounds 0.81 -> 0.89; uwb_tdoa as well was worse on it (0.056 m, 0.86),
+#: so TDOA keeps the Gaussian (docs/particle.md).
+PF_STUDENT_T_KINDS = ("uwb_range",)
+
+
+def robust_likelihood(cfg: RunConfig, noise: ResolvedNoise) -> ResolvedNoise:
+    """The noise of a particle-filter run under ``robust = "student_t"``.
+
+    A Gaussian family of a kind in :data:`PF_STUDENT_T_KINDS` (the kind's own and each
+    anchor's) becomes the Student t of the same location and scale with ``robust_dof``
+    degrees of freedom: the model the Gaussian filters approximate by variational Bayes
+    (:class:`~roboloc.filters.robust.StudentT`), here evaluated exactly, and the one the
+    run's prior (multilateration) then uses too. Other families (a noise file's Student t or
+    mixture), other kinds, ``robust = "none"`` and the other filters keep ``noise`` (the grid
+    too: its marginalised range biases need a Gaussian, docs/grid.md).
+    """
+    if cfg.filter != "pf":
+        return noise
+    family = dict(noise.family)
+    per_id = {k: dict(v) for k, v in noise.per_id.items()}
+    for kind in PF_STUDENT_T_KINDS:
+        sc = cfg.sensor.get(kind)
+        if sc is None or sc.robust != "student_t":
+            continue
+        nu = float(sc.robust_dof)
+
+        def t_of(f: NoiseFamily, nu: float = nu) -> NoiseFamily:
+            if not isinstance(f, Gaussian1D):
+                return f
+            return StudentT(scale=float(f.sigma), nu=nu, bias=float(f.bias))
+
+        if kind in family:
+            family[kind] = t_of(family[kind])
+        if kind in per_id:
+            per_id[kind] = {i: t_of(f) for i, f in per_id[kind].items()}
+    return dataclasses.replace(noise, family=family, per_id=per_id)
 
 
 def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = None) -> ResolvedNoise:
