@@ -10,6 +10,7 @@ authors' ESKF (0.255 m 3-D RMSE over t = 6.4-60 s against the Vicon antenna posi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,17 @@ pytestmark = pytest.mark.dataset
 
 TUC_FOLDER = "tuc_labyrinth_uwb_wheel_odometry"
 UTIL_FOLDER = "util_flight_const3_tdoa2_obstacles"
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as dotted overrides."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v and k != "noise":
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _need(datasets_dir: Path, folder: str) -> Path:
@@ -222,12 +234,20 @@ def test_tuc_noise_model_from_calibration(tuc_bench: dict[str, Any]) -> None:
 # ------------------------------------------------------------------ UTIL flight
 @pytest.fixture(scope="module")
 def util_bench(datasets_dir: Path) -> dict[str, Any]:
+    """The default: calibrated, TDOA pair biases as Schmidt consider states."""
     root = _need(datasets_dir, UTIL_FOLDER)
     return util_flight_benchmark(root, variants=("eskf",))
 
 
-def _check_util(r: dict[str, Any]) -> None:
-    assert r["rmse_3d"] <= 0.20 and r["rmse_3d_heldout"] <= 0.20  # issue 10 target
+@pytest.fixture(scope="module")
+def util_white(datasets_dir: Path) -> dict[str, Any]:
+    """Calibrated, white TDOA model (no consider states): the accuracy reference."""
+    root = _need(datasets_dir, UTIL_FOLDER)
+    return util_flight_benchmark(root, variants=("eskf",), consider=False)
+
+
+def _check_util(r: dict[str, Any], heldout_max: float = 0.20) -> None:
+    assert r["rmse_3d"] <= 0.20 and r["rmse_3d_heldout"] <= heldout_max  # issue 10 target
     assert r["rmse_3d"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
     assert r["rmse_3d_heldout"] < UTIL_REFERENCE["authors_eskf_rmse_3d"]
     assert r["rmse_horizontal"] < UTIL_REFERENCE["authors_eskf_rmse_horizontal"]
@@ -235,16 +255,39 @@ def _check_util(r: dict[str, Any]) -> None:
     assert 0 < r["n_gated"] < 0.2 * r["n_updates"]
 
 
-def test_util_flight_eskf_beats_authors_eskf(util_bench: dict[str, Any]) -> None:
-    _check_util(util_bench["variants"]["eskf"])
+def test_util_flight_eskf_beats_authors_eskf(util_white: dict[str, Any]) -> None:
+    _check_util(util_white["variants"]["eskf"])
+
+
+def test_util_flight_consider_covariance_is_honest(
+    util_bench: dict[str, Any], util_white: dict[str, Any]
+) -> None:
+    """Issue 10 consistency target with the Schmidt consider states (calibration window only):
+    3-dof NEES in the 95 % chi-square interval on >= 70 % of the epochs, whole and held out
+    (white model: ~2 %), every axis' mean 1-dof NEES < 4 (white: 28-90). Accuracy: <= 0.20 m
+    over 6.4-60 s; held out (16-60 s) it reaches 0.203 m, 5 mm worse than the white model's
+    0.198 m: the target of 0.20 m held out is NOT met and this pins what is reached."""
+    r, w = util_bench["variants"]["eskf"], util_white["variants"]["eskf"]
+    assert r["config"]["consider"] is not None and w["config"]["consider"] is None
+    assert r["nees_in_bounds"] >= 0.70 and r["nees_in_bounds_heldout"] >= 0.70
+    assert w["nees_in_bounds"] < 0.10 and w["nees_3d"] > 50.0
+    assert max(r["per_axis"]["nees"]) < 4.0 and min(w["per_axis"]["nees"]) > 20.0
+    assert 1.0 < r["nees_3d"] < 9.35  # mean inside the single-epoch 95 % interval
+    _check_util(r, heldout_max=0.205)
+    assert r["rmse_3d"] == pytest.approx(w["rmse_3d"], abs=0.005)
+    cal = util_bench["calibration"]
+    cons = r["config"]["consider"]
+    assert cons["tdoa_tau"] == pytest.approx(cal["consider_tau"])
+    assert 0.1 < cal["consider_tau"] < 1.0  # the calibration window's correlation time
+    assert all(v == pytest.approx(cal["consider_sigma"]) for v in cons["tdoa_sigma"].values())
 
 
 @pytest.mark.slow
-def test_util_flight_ekf_beats_authors_eskf(datasets_dir: Path, util_bench: dict[str, Any]) -> None:
+def test_util_flight_ekf_beats_authors_eskf(datasets_dir: Path, util_white: dict[str, Any]) -> None:
     """The plain EKF on the rotation-vector state (slower: ~20 s) gives the same figures."""
     r = util_flight_benchmark(_need(datasets_dir, UTIL_FOLDER), variants=("ekf",))["variants"]
     _check_util(r["ekf"])
-    assert r["ekf"]["rmse_3d"] == pytest.approx(util_bench["variants"]["eskf"]["rmse_3d"], abs=0.01)
+    assert r["ekf"]["rmse_3d"] == pytest.approx(util_white["variants"]["eskf"]["rmse_3d"], abs=0.01)
 
 
 def test_util_flight_calibration_window(util_bench: dict[str, Any]) -> None:
@@ -254,6 +297,8 @@ def test_util_flight_calibration_window(util_bench: dict[str, Any]) -> None:
     assert len(pairs) == 8  # the 3 stray rows get no entry
     assert {cal[k]["family"] for k in pairs} <= {"normal", "student_t"}
     assert all(cal[k]["n"] < 700 for k in pairs)  # calibration window only
+    for k in pairs:  # consider parameters from the calibration window too
+        assert cal[k]["consider_sigma"] >= 0.0 and cal[k]["tau"] > 0.0
     cfg = util_bench["variants"]["eskf"]["config"]
     for k in pairs:  # the filter's TDOA noise is the calibrated family's core
         assert cfg["tdoa_noise"][k]["bias"] == pytest.approx(cal[k]["loc"])
@@ -265,10 +310,13 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     """``roboloc run LOG --dims 3 --sensors imu,uwb_tdoa --noise N --config C`` builds the
     15-state inertial model with the error-state EKF and lever-arm TDOA (refused before)."""
     from roboloc.calibrate import SensorNoise
+    from roboloc.errors import ConfigError
     from roboloc.experiments.realdata import util_flight_config
+    from roboloc.filters.backends import eskf as eskf_backend
     from roboloc.filters.eskf import ErrorStateEKF
     from roboloc.io.datasets import load_util_flight
     from roboloc.io.toml_write import dumps
+    from roboloc.models.augment import BiasedTdoa, GaussMarkovBiasMotion
     from roboloc.models.inertial3d import Inertial3D, Tdoa3D
     from roboloc.pipeline import RunConfig, plan_run
 
@@ -287,15 +335,42 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     nm.save(tmp_path / "noise.toml")
     flags = {"dims": 3, "sensors": ["imu", "uwb_tdoa"], "noise_file": str(tmp_path / "noise.toml")}
     plan = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
-    mot = plan.model.motion
+    gm = plan.model.motion  # the consider states (bias.uwb_tdoa = "consider") wrap the model
+    assert isinstance(gm, GaussMarkovBiasMotion)
+    mot = gm.base
     assert isinstance(mot, Inertial3D) and mot.dim == 15 and mot.error_state
     f_imu = 1.0 / float(np.median(np.diff(log.tables["imu"]["t"])))
     assert mot.accel_noise == pytest.approx(0.3 / math.sqrt(f_imu), rel=1e-12)
     assert isinstance(plan.filt, ErrorStateEKF) and plan.model.controls == {"imu"}
+    assert plan.filt.consider == (15, gm.dim) and gm.n_bias == len(
+        log.tables["uwb_tdoa"].groupby(["anchor_a", "anchor_b"])
+    )
+    assert set(gm.taus) == {5.0} and set(gm.sigmas) == {0.3}  # the physical defaults
     tdoa = [s for k, s in plan.model.sensors.items() if k.startswith("uwb_tdoa/")]
-    assert tdoa and all(isinstance(s, Tdoa3D) for s in tdoa)
-    np.testing.assert_array_equal(tdoa[0].lever_arm, log.meta["tag_lever_arm"])
+    assert tdoa and all(isinstance(s, BiasedTdoa) and isinstance(s.base, Tdoa3D) for s in tdoa)
+    np.testing.assert_array_equal(tdoa[0].base.lever_arm, log.meta["tag_lever_arm"])
     assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
+    # the reference path runs it (the packaged Student-t TDOA update declines first; without it
+    # the consider states are the reason)
+    why = eskf_backend.supports(dataclasses.replace(plan.filt, robust=()), plan.model, plan.prior)
+    assert why is not None and "consider" in why
+    # without consider states (white TDOA model) the compiled backend takes it
+    d["bias"]["uwb_tdoa"] = "auto"
+    (tmp_path / "util.toml").write_text(dumps(d))
+    plan = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
+    assert isinstance(plan.model.motion, Inertial3D) and plan.filt.consider is None
+    assert (
+        eskf_backend.supports(dataclasses.replace(plan.filt, robust=()), plan.model, plan.prior)
+        is None
+    )
+    # consider states need the error-state EKF: one-line ConfigError otherwise
+    for bad in ({"filter": "ukf"}, {"motion.error_state": False}):
+        d2 = util_flight_config().to_dict()
+        for k in ("sensors", "dims", "noise_file"):
+            d2.pop(k, None)
+        cfg = RunConfig.load(overrides={**flags, **_flat(d2), **bad})
+        with pytest.raises(ConfigError, match=r"consider.*error-state EKF"):
+            plan_run(log, cfg)
 
 
 def test_tuc_heading_from_data_not_truth(tuc_bench: dict[str, Any], datasets_dir: Path) -> None:

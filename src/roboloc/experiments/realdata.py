@@ -23,6 +23,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,7 @@ from numpy.typing import NDArray
 from roboloc.calibrate import NoiseModel, SensorNoise, describe_errors, fit_families
 from roboloc.core.result import FilterResult
 from roboloc.errors import ConfigError, DataError
-from roboloc.eval.consistency import nees
+from roboloc.eval.consistency import chi2_bounds, nees
 from roboloc.io.datasets import load_tuc_labyrinth, load_util_flight
 from roboloc.io.log import Log
 from roboloc.models.inertial3d import (
@@ -350,6 +351,70 @@ def _anchor_xyz(log: Log) -> dict[str, Array]:
     }
 
 
+def consider_parameters(
+    err: Array,
+    t: Array,
+    scale: float,
+    window: tuple[float, float],
+    bin_s: float = 0.05,
+    spread: str = "std",
+) -> tuple[float, float]:
+    """Correlated sd and time constant of one TDOA pair's errors over a calibration window.
+
+    Parameters
+    ----------
+    err : (n,) ndarray
+        The pair's TDOA errors (m) at times ``t`` (s), all inside ``window``.
+    scale : float
+        The core (white) scale of the pair's calibrated family (m).
+    window : (float, float)
+        The calibration window (s).
+    bin_s : float
+        Bin width (s) of the median-binned error series the autocorrelation is taken of.
+    spread : {"std", "mad"}
+        s is the sample standard deviation of ``err`` ("std", default) or 1.4826 MAD(err)
+        ("mad", robust: without the NLOS tails).
+
+    Returns
+    -------
+    sigma_b : float
+        sqrt(max(s^2 - scale^2, 0)) (m).
+    tau : float
+        First lag (s, linearly interpolated) where the autocorrelation of the binned,
+        mean-removed series drops below 1/e (the time constant of a first-order Gauss-Markov
+        process, Maybeck 1979 sec. 4.11); NaN if it never does within 5 s.
+    """
+    e = np.asarray(err, dtype=np.float64)
+    tt = np.asarray(t, dtype=np.float64)
+    if spread == "std":
+        s = float(np.std(e))
+    elif spread == "mad":
+        s = 1.4826 * float(np.median(np.abs(e - np.median(e))))
+    else:
+        raise ConfigError(f"spread: expected 'std' or 'mad', got {spread!r}")
+    sigma_b = math.sqrt(max(s * s - scale * scale, 0.0))
+    nb = max(round((window[1] - window[0]) / bin_s), 1)
+    idx = np.clip(((tt - window[0]) / bin_s).astype(int), 0, nb - 1)
+    series = np.full(nb, np.nan)
+    for i in np.unique(idx):
+        series[i] = np.median(e[idx == i])
+    ok = np.isfinite(series)
+    x = np.where(ok, series - np.nanmean(series), 0.0)
+    lags = np.arange(min(int(5.0 / bin_s), nb - 1) + 1)
+    ac = np.array(
+        [np.sum(x[: nb - k] * x[k:]) / max(int(np.sum(ok[: nb - k] & ok[k:])), 1) for k in lags]
+    )
+    if ac[0] <= 0.0:
+        return sigma_b, float("nan")
+    ac = ac / ac[0]
+    below = np.flatnonzero(ac < math.exp(-1.0))
+    if below.size == 0:
+        return sigma_b, float("nan")
+    j = int(below[0])
+    frac = (ac[j - 1] - math.exp(-1.0)) / (ac[j - 1] - ac[j])
+    return sigma_b, float(bin_s * (j - 1 + frac))
+
+
 def calibrate_util(
     log: Log,
     *,
@@ -358,6 +423,7 @@ def calibrate_util(
     min_samples: int = 50,
     families: tuple[str, ...] = ("normal", "student_t"),
     seed: int = 0,
+    consider_spread: str = "mad",
 ) -> tuple[NoiseModel, dict[str, Any]]:
     """Calibrate the UTIL flight's TDOA and IMU errors on calibration windows.
 
@@ -367,6 +433,16 @@ def calibrate_util(
     :func:`fit_families` over ``families`` selects the family by BIC (Student t for the heavy
     NLOS tails, normal for clean pairs). Pairs with fewer than ``min_samples`` errors in the
     window (the 3 stray rows) get no entry and are not used.
+
+    TDOA correlation (for the Schmidt consider states, :func:`consider_parameters`): per pair
+    the correlated sd ``consider_sigma`` = sqrt(max(s^2 - scale^2, 0)), s the window's
+    1.4826 MAD (``consider_spread = "mad"``, default: the heavy NLOS tails are left to the
+    gate) or sample sd (``"std"``) and ``scale`` the core scale of the selected family;
+    ``tau`` (s) the lag at which the autocorrelation of the pair's error (medians of 0.05 s
+    bins) falls below 1/e. Pooled over the pairs (``summary["consider_sigma"]``, the RMS of the
+    pairs' values; ``summary["consider_tau"]``, their median): which pair is in an NLOS zone
+    changes over the flight, so the early window's per-pair values do not carry over, their
+    pooled size does.
 
     IMU: per-sample standard deviation of the readings about their mean, pooled over the three
     axes, over ``imu_window`` (default 4.5-6.2 s: on the ground with the motors spinning, so
@@ -405,6 +481,9 @@ def calibrate_util(
         fr = fit_families(err[m], families=families, name=f"uwb_tdoa.{k}")
         sensors[f"uwb_tdoa.{k}"] = SensorNoise.from_statistics(st, fr, protocol=proto)
         p = fr.fits[fr.selected_bic].params
+        sd_b, tau = consider_parameters(
+            err[m], t[m], float(p["scale"]), tdoa_window, spread=consider_spread
+        )
         summary[k] = {
             "n": st.n,
             "mean": st.mean,
@@ -414,9 +493,15 @@ def calibrate_util(
             "loc": p["loc"],
             "scale": p["scale"],
             **({"nu": p["nu"]} if "nu" in p else {}),
+            "consider_sigma": sd_b,
+            "tau": tau,
         }
     if not sensors:
         raise DataError(f"uwb_tdoa: no pair has {min_samples} errors in {tdoa_window}")
+    taus = [v["tau"] for v in summary.values() if isinstance(v, dict) and np.isfinite(v["tau"])]
+    summary["consider_tau"] = float(np.median(taus)) if taus else float("nan")
+    sds = [v["consider_sigma"] for v in summary.values() if isinstance(v, dict)]
+    summary["consider_sigma"] = float(np.sqrt(np.mean(np.square(sds))))
     imu = log.tables["imu"]
     ti = imu["t"].to_numpy()
     w = (ti >= imu_window[0]) & (ti < imu_window[1])
@@ -507,6 +592,10 @@ def util_flight_config(
     accel_bias_walk: float = 1e-3,
     gyro_bias_walk: float = 1e-4,
     noise_file: str | None = None,
+    tdoa_bias: bool | str | None = None,
+    tdoa_tau: float = 5.0,
+    tdoa_sigma: float = 0.3,
+    tdoa_pair_sigma: Mapping[str, float] | None = None,
 ) -> RunConfig:
     """The ``roboloc run`` configuration of the UTIL flight (3-D IMU + TDOA).
 
@@ -523,7 +612,18 @@ def util_flight_config(
       is placed facing +x), biases 0 +- the given sigmas.
     * ``filter = "ekf"``: the error-state EKF (``error_state``) or the plain EKF on the
       rotation vector.
+    * TDOA pair biases (``bias.uwb_tdoa``): ``tdoa_bias`` None (default) = ``"consider"`` for
+      the error-state EKF (Schmidt consider states: stationary Gauss-Markov pair biases of time
+      constant ``tdoa_tau`` s and sd ``tdoa_sigma`` m, per pair ``tdoa_pair_sigma`` where
+      given; propagated, never estimated, so the covariance accounts for the time-correlated
+      NLOS errors; docs/realdata.md "Consistency") and ``"auto"`` (none in 3-D) for the plain
+      EKF; any ``bias.uwb_tdoa`` value otherwise. The uncalibrated defaults are physical:
+      ``tdoa_sigma`` 0.3 m (``bias.range_sigma0``, an NLOS excess), ``tdoa_tau`` 5 s (the
+      time the drone needs to cross an obstacle's NLOS shadow of ~1-2 m at ~0.3 m/s);
+      :func:`util_flight_benchmark` calibrates both on the calibration window.
     """
+    if tdoa_bias is None:
+        tdoa_bias = "consider" if error_state else "auto"
     overrides: dict[str, Any] = {
         "filter": "ekf",
         "dims": 3,
@@ -544,6 +644,10 @@ def util_flight_config(
         "bias.gyro_sigma0": float(gyro_bias_sigma0),
         "bias.accel_bias_walk": float(accel_bias_walk),
         "bias.gyro_bias_walk": float(gyro_bias_walk),
+        "bias.uwb_tdoa": tdoa_bias,
+        "bias.tdoa_tau": float(tdoa_tau),
+        "bias.tdoa_sigma": float(tdoa_sigma),
+        "bias.tdoa_pair_sigma": {str(k): float(v) for k, v in (tdoa_pair_sigma or {}).items()},
     }
     return RunConfig.load(overrides=overrides)
 
@@ -583,6 +687,8 @@ def util_flight_benchmark(
     gate_prob: float = 0.99,
     seed: int = 0,
     noise_path: str | os.PathLike[str] | None = None,
+    calibrated: bool = True,
+    consider: bool = True,
 ) -> dict[str, Any]:
     """Calibrate on the early flight, run the 3-D IMU + TDOA filter(s), score against Vicon.
 
@@ -607,13 +713,26 @@ def util_flight_benchmark(
         Calibration bootstrap seed.
     noise_path : path, optional
         Where to write the noise-model TOML (default: a temporary file; text returned).
+    calibrated : bool
+        Run with the calibrated noise model (default) or with the packaged defaults (no noise
+        file; the calibration is still computed and returned, but not used).
+    consider : bool
+        TDOA pair biases as Schmidt consider states (``bias.uwb_tdoa = "consider"``, the
+        error-state EKF only; default) or none (the white TDOA model). Calibrated:
+        ``tdoa_tau`` and ``tdoa_sigma`` the calibration's pooled ``consider_tau`` and
+        ``consider_sigma`` (:func:`calibrate_util`, calibration window only); uncalibrated:
+        :func:`util_flight_config`'s physical defaults.
 
     Returns
     -------
     dict
         ``{"dataset", "calibration", "noise_model_toml", "reference", "variants": {name:
         {"rmse_3d", "rmse_3d_heldout", "rmse_horizontal", "rmse_vertical", "nees_3d",
-        "n_updates", "n_gated", "runtime_s", "n_epochs", "config"}}}``.
+        "nees_3d_heldout", "nees_in_bounds", "nees_in_bounds_heldout", "per_axis",
+        "n_updates", "n_gated", "runtime_s", "n_epochs", "config"}}}``; ``per_axis`` holds the
+        x / y / z RMSE, mean reported sd and mean 1-dof NEES e_i^2 / P_ii over
+        ``eval_window``. NEES in bounds: the fraction of epochs whose 3-dof NEES lies within
+        the two-sided 95 % chi-square interval (:func:`~roboloc.eval.consistency.chi2_bounds`).
     """
     log = load_util_flight(root, truth_point="antenna")
     nm, summary = calibrate_util(log, tdoa_window=tdoa_window, imu_window=imu_window, seed=seed)
@@ -623,15 +742,27 @@ def util_flight_benchmark(
         toml_text = path.read_text()
         nm = NoiseModel.load(path)  # the run uses what the file says
     tr = log.truth
+    lo, hi = chi2_bounds(3)
+    cons: dict[str, Any] = {}
+    if calibrated:
+        cons = {
+            "tdoa_tau": float(summary["consider_tau"]),
+            "tdoa_sigma": float(summary["consider_sigma"]),
+        }
     out: dict[str, Any] = {}
     for v in variants:
         if v not in ("ekf", "eskf"):
             raise ConfigError(f"variants: expected 'ekf' or 'eskf', got {v!r}")
+        use = consider and v == "eskf"
         cfg = util_flight_config(
-            error_state=(v == "eskf"), imu_rate_hz=imu_rate_hz, gate_prob=gate_prob
+            error_state=(v == "eskf"),
+            imu_rate_hz=imu_rate_hz,
+            gate_prob=gate_prob,
+            tdoa_bias="consider" if use else "auto",
+            **(cons if use else {}),
         )
         start = time.perf_counter()
-        est = localize(log, cfg, noise_model=nm)
+        est = localize(log, cfg, noise_model=nm if calibrated else None)
         wall = time.perf_counter() - start
         res = est.result
         lever = np.asarray(est.resolved["motion_details"]["lever_arm"], dtype=np.float64)
@@ -640,14 +771,17 @@ def util_flight_benchmark(
         truth = np.c_[[np.interp(res.t[ev], tr["t"], tr[c]) for c in ("x", "y", "z")]].T
         e = q[ev] - truth
         held = res.t[ev] >= tdoa_window[1]
+        n3 = nees(e, P[ev])
+        inside = (n3 >= lo) & (n3 <= hi)
+        var = np.diagonal(P[ev], axis1=1, axis2=2)
         n_up = sum(int(s.accepted.size) for s in res.traces.values())
         n_gated = sum(int((~s.accepted).sum()) for s in res.traces.values())
         details = dict(est.resolved["motion_details"])
         assert est.model is not None
         tdoa_noise = {
             k.split("/", 1)[1]: {
-                "bias": float(s["noise"]["bias"]),
-                "sigma": float(s["noise"]["sigma"]),
+                "bias": float(s.get("noise", s.get("base", {}).get("noise"))["bias"]),
+                "sigma": float(s.get("noise", s.get("base", {}).get("noise"))["sigma"]),
             }
             for k, s in est.model["sensors"].items()
             if k.startswith("uwb_tdoa/")
@@ -657,7 +791,15 @@ def util_flight_benchmark(
             "rmse_3d_heldout": _rmse(e[held]),
             "rmse_horizontal": _rmse(e[:, :2]),
             "rmse_vertical": _rmse(e[:, 2:]),
-            "nees_3d": float(np.mean(nees(e, P[ev]))),
+            "nees_3d": float(np.mean(n3)),
+            "nees_3d_heldout": float(np.mean(n3[held])),
+            "nees_in_bounds": float(np.mean(inside)),
+            "nees_in_bounds_heldout": float(np.mean(inside[held])),
+            "per_axis": {
+                "rmse": np.sqrt(np.mean(e * e, axis=0)).tolist(),
+                "sd": np.mean(np.sqrt(var), axis=0).tolist(),
+                "nees": np.mean(e * e / var, axis=0).tolist(),
+            },
             "n_updates": n_up,
             "n_gated": n_gated,
             "runtime_s": float(res.runtime_s),
@@ -667,6 +809,17 @@ def util_flight_benchmark(
             "backend": str(est.resolved.get("backend", "reference")),
             "config": {
                 "filter": v,
+                "calibrated": bool(calibrated),
+                "consider": (
+                    {
+                        "tdoa_tau": float(
+                            est.resolved["motion_details"].get("tdoa_tau", float("nan"))
+                        ),
+                        "tdoa_sigma": est.resolved["motion_details"].get("tdoa_sigma"),
+                    }
+                    if use
+                    else None
+                ),
                 "imu_rate_hz": float(imu_rate_hz),
                 "gate_prob": float(gate_prob),
                 "accel_noise_density": float(details["accel_noise_density"]),
