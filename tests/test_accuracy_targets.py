@@ -8,7 +8,7 @@ estimator's settings) and the two-sided 95 % chi-square bounds of the NEES.
 
 The reference values are the 10-seed means and seed-to-seed standard deviations of
 docs/accuracy.md (``python benchmarks/accuracy.py --filters ekf ukf --seeds 0 1 2 3 4 5 6 7 8
-9``). A regression is a 3-seed mean worse than the 10-seed mean by more than two standard
+9``, and ``--filters pf`` for the particle filter's rows). A regression is a 3-seed mean worse than the 10-seed mean by more than two standard
 errors (sd / sqrt(3)): one-sided, about a 2.3 % false alarm for a change that only reshuffles
 the noise, while the losses this file exists for are 3x (self_navigation UKF before the IMU
 heading prior: RMSE / PCRLB 4.46) or a NEES-in-bounds drop of 0.05 and more.
@@ -35,6 +35,10 @@ REFERENCE = {
     ("self_navigation", "ekf"): (1.364, 0.144, 0.882, 0.029),
     ("self_navigation", "ukf"): (1.605, 0.173, 0.910, 0.024),
     ("corridor", "ekf"): (2.706, 0.235, 0.885, 0.044),
+    # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (039f850: bias re-acquisition
+    # and the Student-t range likelihood; without the re-acquisition two_floor is at 7.93)
+    ("paper_lab", "pf"): (3.630, 0.420, 0.887, 0.044),
+    ("two_floor", "pf"): (2.067, 0.604, 0.474, 0.121),
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 
