@@ -852,10 +852,15 @@ def _main() -> None:  # pragma: no cover - the docs' regeneration command
         r = tuc_labyrinth_benchmark()
         r.pop("noise_model_toml")
         res["tuc"] = r
-    if "util" in which:
-        r = util_flight_benchmark()
-        r.pop("noise_model_toml")
-        res["util"] = r
+    if "util" in which:  # calibrated / uncalibrated, consider states / white TDOA model
+        for cal in (True, False):
+            for cons in (True, False):
+                r = util_flight_benchmark(calibrated=cal, consider=cons, variants=("eskf",))
+                r.pop("noise_model_toml")
+                name = ("calibrated" if cal else "uncalibrated") + (
+                    "_consider" if cons else "_white"
+                )
+                res[f"util_{name}"] = r
     print(json.dumps(res, indent=1, default=str))
 
 
