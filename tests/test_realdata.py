@@ -262,19 +262,22 @@ def test_util_flight_eskf_beats_authors_eskf(util_white: dict[str, Any]) -> None
 def test_util_flight_consider_covariance_is_honest(
     util_bench: dict[str, Any], util_white: dict[str, Any]
 ) -> None:
-    """Issue 10 consistency target with the Schmidt consider states (calibration window only):
-    3-dof NEES in the 95 % chi-square interval on >= 70 % of the epochs, whole and held out
-    (white model: ~2 %), every axis' mean 1-dof NEES < 4 (white: 28-90). Accuracy: <= 0.20 m
-    over 6.4-60 s; held out (16-60 s) it reaches 0.203 m, 5 mm worse than the white model's
-    0.198 m: the target of 0.20 m held out is NOT met and this pins what is reached."""
+    """Issue 10 targets with the TDOA pair biases as consider states (consider covariance
+    analysis; sigma_b, tau from the calibration window only): 3-dof NEES in the 95 %
+    chi-square interval on >= 70 % of the epochs, whole and held out (0.96 / 0.97; white
+    model: ~2 %), every axis' mean 1-dof NEES within [0.2, 3] (white: 28-90), and RMSE <= 0.20
+    m whole and held out: the estimate is the white model's (to 1e-9)."""
     r, w = util_bench["variants"]["eskf"], util_white["variants"]["eskf"]
-    assert r["config"]["consider"] is not None and w["config"]["consider"] is None
+    assert r["config"]["consider"]["mode"] == "analysis" and w["config"]["consider"] is None
     assert r["nees_in_bounds"] >= 0.70 and r["nees_in_bounds_heldout"] >= 0.70
     assert w["nees_in_bounds"] < 0.10 and w["nees_3d"] > 50.0
-    assert max(r["per_axis"]["nees"]) < 4.0 and min(w["per_axis"]["nees"]) > 20.0
+    assert min(r["per_axis"]["nees"]) > 0.2 and max(r["per_axis"]["nees"]) < 3.0
+    assert min(w["per_axis"]["nees"]) > 20.0
     assert 1.0 < r["nees_3d"] < 9.35  # mean inside the single-epoch 95 % interval
-    _check_util(r, heldout_max=0.205)
-    assert r["rmse_3d"] == pytest.approx(w["rmse_3d"], abs=0.005)
+    _check_util(r)
+    for k in ("rmse_3d", "rmse_3d_heldout", "rmse_horizontal", "rmse_vertical"):
+        assert r[k] == pytest.approx(w[k], abs=1e-9)
+    assert r["n_gated"] == w["n_gated"]  # the white model's gate
     cal = util_bench["calibration"]
     cons = r["config"]["consider"]
     assert cons["tdoa_tau"] == pytest.approx(cal["consider_tau"])
@@ -342,6 +345,7 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     f_imu = 1.0 / float(np.median(np.diff(log.tables["imu"]["t"])))
     assert mot.accel_noise == pytest.approx(0.3 / math.sqrt(f_imu), rel=1e-12)
     assert isinstance(plan.filt, ErrorStateEKF) and plan.model.controls == {"imu"}
+    assert plan.filt.consider_mode == "analysis"
     assert plan.filt.consider == (15, gm.dim) and gm.n_bias == len(
         log.tables["uwb_tdoa"].groupby(["anchor_a", "anchor_b"])
     )

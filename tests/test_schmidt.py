@@ -214,6 +214,79 @@ class _WhiteZ:
         return np.array([[R_Z]])
 
 
+# ------------------------------------------------------------- consider covariance analysis
+def _plain_run(zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ESKF without the bias (white model) on one sequence: (T, 4) means, (T, 4, 4)."""
+    plain = ErrorStateEKF(attitude=(0, 3), divergence=None)
+    b = Gaussian(np.zeros(4), np.diag([1e-6, 1e-6, 1e-6, 0.2**2]))
+    means, covs = [], []
+    for z in zs:
+        b, _ = plain.predict(b, _Base(), None, DT)
+        b, _ = plain.update(b, _WhiteZ(), np.array([z]))
+        means.append(b.mean)
+        covs.append(b.cov)
+    return np.array(means), np.array(covs)
+
+
+def _analysis() -> ErrorStateEKF:
+    return ErrorStateEKF(
+        attitude=(0, 3), divergence=None, consider=(4, 5), consider_mode="analysis"
+    )
+
+
+def test_analysis_estimate_is_the_plain_filter() -> None:
+    """Consider analysis (sigma_b = 0.5 m): mean and carried filter covariance equal the
+    plain ESKF without the bias state to 1e-12; the reported covariance is larger."""
+    rng = np.random.default_rng(5)
+    _, zs = _simulate(rng, 1, 30)
+    filt, mot, sen = _analysis(), _motion(), _Z()
+    b: Any = _prior()
+    pm, pc = _plain_run(zs[0])
+    for k, z in enumerate(zs[0]):
+        b, _ = filt.predict(b, mot, None, DT)
+        b, info = filt.update(b, sen, np.array([z]))
+        assert info.accepted
+        np.testing.assert_allclose(b.mean[:4], pm[k], rtol=0, atol=1e-12)
+        assert b.mean[4] == 0.0
+        np.testing.assert_allclose(b.filter_cov, pc[k], rtol=0, atol=1e-12)
+        assert b.cov[3, 3] > 2.0 * pc[k][3, 3]
+
+
+def test_analysis_covariance_is_the_actual_error_covariance_monte_carlo() -> None:
+    """Monte Carlo as for the Schmidt update: the plain filter's estimate, whose own variance
+    is overconfident (fails), has the analysis' reported variance (within 99.9 %)."""
+    rng = np.random.default_rng(13)
+    M, T = 400, 25
+    truth, zs = _simulate(rng, M, T)
+    filt, mot, sen = _analysis(), _motion(), _Z()
+    err = np.empty((M, T))
+    P = Pf = None
+    for i in range(M):
+        b: Any = _prior()
+        for k, z in enumerate(zs[i]):
+            b, _ = filt.predict(b, mot, None, DT)
+            b, _ = filt.update(b, sen, np.array([z]))
+            err[i, k] = b.mean[3] - truth[i, k, 0]
+            if i == 0 and k == T - 1:
+                P, Pf = b.cov, b.filter_cov
+    assert P is not None and Pf is not None
+    lo, hi = stats.chi2.ppf([0.0005, 0.9995], M)
+    s2 = float(np.sum(err[:, -1] ** 2))
+    assert lo <= s2 / float(P[3, 3]) <= hi
+    assert s2 / float(Pf[3, 3]) > hi  # the plain filter's own covariance is overconfident
+
+
+def test_analysis_gate_is_the_plain_filters() -> None:
+    """A measurement the plain filter's gate rejects is rejected, the belief unchanged."""
+    filt = _analysis()
+    g = _prior()
+    plain_S = 0.2**2 + R_Z
+    z = np.array([3.0 * math.sqrt(plain_S)])  # NIS 9 for the plain filter, ~0.3 with the bias
+    post, info = filt.update(g, _Z(), z, gate=6.63)
+    assert not info.accepted and info.nis == pytest.approx(9.0, rel=1e-12)
+    assert post is g
+
+
 # --------------------------------------------------------- (b) zero consider variance = plain
 def test_zero_consider_variance_equals_the_plain_filter() -> None:
     """With sigma_b = 0 (and a zero prior variance) the consider state carries nothing: the
@@ -242,6 +315,11 @@ def test_consider_none_is_the_unchanged_update() -> None:
     rb, _ = b.update(g, _Z(), np.array([0.3]))
     np.testing.assert_array_equal(ra.mean, rb.mean)
     np.testing.assert_array_equal(ra.cov, rb.cov)
+
+
+def test_consider_mode_validated() -> None:
+    with pytest.raises(ConfigError, match="consider_mode"):
+        ErrorStateEKF(consider=(15, 20), consider_mode="both")
 
 
 def test_consider_slice_validated() -> None:
@@ -315,6 +393,9 @@ def test_gauss_markov_validation() -> None:
 def test_config_keys_validated() -> None:
     c = RunConfig.load(overrides={"bias.uwb_tdoa": "consider", "bias.tdoa_tau": 2.0})
     assert c.bias.uwb_tdoa == "consider" and c.bias.tdoa_tau == 2.0 and c.bias.tdoa_sigma == 0.0
+    assert c.bias.tdoa_consider == "analysis"
+    with pytest.raises(ConfigError, match="tdoa_consider"):
+        RunConfig.load(overrides={"bias.tdoa_consider": "both"})
     assert dict(RunConfig.load().bias.tdoa_pair_sigma) == {}
     with pytest.raises(ConfigError, match=r'"auto" or "consider"'):
         RunConfig.load(overrides={"bias.uwb_tdoa": "schmidt"})

@@ -596,6 +596,7 @@ def util_flight_config(
     tdoa_tau: float = 5.0,
     tdoa_sigma: float = 0.3,
     tdoa_pair_sigma: Mapping[str, float] | None = None,
+    tdoa_consider: str = "analysis",
 ) -> RunConfig:
     """The ``roboloc run`` configuration of the UTIL flight (3-D IMU + TDOA).
 
@@ -621,6 +622,9 @@ def util_flight_config(
       ``tdoa_sigma`` 0.3 m (``bias.range_sigma0``, an NLOS excess), ``tdoa_tau`` 5 s (the
       time the drone needs to cross an obstacle's NLOS shadow of ~1-2 m at ~0.3 m/s);
       :func:`util_flight_benchmark` calibrates both on the calibration window.
+      ``tdoa_consider``: ``"analysis"`` (default: the mean, gain and gate of the filter without
+      the bias states, the actual error covariance reported) or ``"schmidt"`` (the
+      Schmidt-Kalman gain) (``bias.tdoa_consider``).
     """
     if tdoa_bias is None:
         tdoa_bias = "consider" if error_state else "auto"
@@ -648,6 +652,7 @@ def util_flight_config(
         "bias.tdoa_tau": float(tdoa_tau),
         "bias.tdoa_sigma": float(tdoa_sigma),
         "bias.tdoa_pair_sigma": {str(k): float(v) for k, v in (tdoa_pair_sigma or {}).items()},
+        "bias.tdoa_consider": tdoa_consider,
     }
     return RunConfig.load(overrides=overrides)
 
@@ -689,6 +694,7 @@ def util_flight_benchmark(
     noise_path: str | os.PathLike[str] | None = None,
     calibrated: bool = True,
     consider: bool = True,
+    consider_mode: str = "analysis",
 ) -> dict[str, Any]:
     """Calibrate on the early flight, run the 3-D IMU + TDOA filter(s), score against Vicon.
 
@@ -722,6 +728,9 @@ def util_flight_benchmark(
         ``tdoa_tau`` and ``tdoa_sigma`` the calibration's pooled ``consider_tau`` and
         ``consider_sigma`` (:func:`calibrate_util`, calibration window only); uncalibrated:
         :func:`util_flight_config`'s physical defaults.
+    consider_mode : {"analysis", "schmidt"}
+        The consider covariance analysis (default: the white model's estimate, its actual error
+        covariance) or the Schmidt-Kalman gain (``bias.tdoa_consider``).
 
     Returns
     -------
@@ -759,6 +768,7 @@ def util_flight_benchmark(
             imu_rate_hz=imu_rate_hz,
             gate_prob=gate_prob,
             tdoa_bias="consider" if use else "auto",
+            tdoa_consider=consider_mode,
             **(cons if use else {}),
         )
         start = time.perf_counter()
@@ -816,6 +826,7 @@ def util_flight_benchmark(
                             est.resolved["motion_details"].get("tdoa_tau", float("nan"))
                         ),
                         "tdoa_sigma": est.resolved["motion_details"].get("tdoa_sigma"),
+                        "mode": consider_mode,
                     }
                     if use
                     else None

@@ -932,9 +932,8 @@ def _base_motion(motion: Any) -> Any:
 def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussian) -> Any:
     if getattr(_base_motion(motion), "error_state", False):
         c = ctx.extra.get("tdoa_consider")
-        return ErrorStateEKF(
-            **gaussian_options(ctx, models, prior), **({"consider": c} if c else {})
-        )
+        mode = {"consider": c, "consider_mode": ctx.cfg.bias.tdoa_consider} if c else {}
+        return ErrorStateEKF(**gaussian_options(ctx, models, prior), **mode)
     return ExtendedKalmanFilter(
         **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
     )

@@ -171,6 +171,7 @@ _SCHEMA: dict[str, Any] = {
         "tdoa_tau": ("float", _POS),
         "tdoa_sigma": ("float", _NONNEG),
         "tdoa_pair_sigma": ("floatmap", _NONNEG),
+        "tdoa_consider": ("str", ("analysis", "schmidt")),
         "range_sigma0": ("float", _POS),
         "range_walk": ("float", _NONNEG),
         "reacquire_after": ("int", _NONNEG),
@@ -336,7 +337,12 @@ _CODE_DEFAULTS: dict[str, Any] = {
     "backend": "auto",
     "motion": {"control_rate_hz": 0.0, "error_state": True},
     "prior": {"attitude_sigma": 0.05, "reduce": "none"},
-    "bias": {"tdoa_tau": 5.0, "tdoa_sigma": 0.0, "tdoa_pair_sigma": {}},
+    "bias": {
+        "tdoa_tau": 5.0,
+        "tdoa_sigma": 0.0,
+        "tdoa_pair_sigma": {},
+        "tdoa_consider": "analysis",
+    },
 }
 #: Keys whose absence means "from the log" (the packaged file's value is not used for them).
 _FROM_LOG = ("dims",)
@@ -459,7 +465,10 @@ class BiasConfig:
     Schmidt *consider* state per pair, propagated but never estimated, a stationary
     first-order Gauss-Markov bias of time constant ``tdoa_tau`` (s) and sd ``tdoa_sigma``
     (m; 0 = ``range_sigma0``), per pair ``tdoa_pair_sigma`` (``{"a-b": sd}``) where given
-    (:class:`~roboloc.models.augment.GaussMarkovBiasMotion`, docs/realdata.md).
+    (:class:`~roboloc.models.augment.GaussMarkovBiasMotion`, docs/realdata.md);
+    ``tdoa_consider``: ``"analysis"`` (default: the estimate of the filter without them, the
+    actual error covariance reported) or ``"schmidt"`` (the Schmidt-Kalman gain)
+    (:class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider_mode``).
     """
 
     uwb_range: bool | str
@@ -476,6 +485,7 @@ class BiasConfig:
     tdoa_tau: float = 5.0
     tdoa_sigma: float = 0.0
     tdoa_pair_sigma: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+    tdoa_consider: str = "analysis"
 
 
 @dataclass(frozen=True)
