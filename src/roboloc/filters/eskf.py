@@ -5,6 +5,11 @@
 through the local Jacobians); the update injects the estimated error multiplicatively into the
 attitude and resets the error covariance (Sola 2017, "Quaternion kinematics for the
 error-state Kalman filter", eqs. 282-287, written on a rotation-vector nominal).
+
+Optional *consider* states (``consider``, e.g. time-correlated TDOA pair biases): propagated,
+never estimated, by the Schmidt-Kalman update (:func:`schmidt_update`) or by the consider
+covariance analysis (``consider_mode = "analysis"``: the estimate of the filter without them,
+with its actual error covariance; :class:`ConsiderGaussian`). docs/realdata.md.
 """
 
 from __future__ import annotations

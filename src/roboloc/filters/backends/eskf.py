@@ -9,7 +9,8 @@ form (``compiled_spec()``, :mod:`roboloc.models._spec`: e.g. a
 :class:`~roboloc.models.sensors.Barometer` or a 3-D
 :class:`~roboloc.models.sensors.PositionFix`, through the shared blocks of
 :mod:`roboloc.models._blocks`) and no residual function, with a Gaussian prior of the model's
-dimension; anything else gets the reason naming the piece. These are the models the
+dimension; anything else gets the reason naming the piece (consider states,
+``ErrorStateEKF(consider=...)``, run on the reference path). These are the models the
 ``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
 the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` with
 the compiled loop of :mod:`roboloc.filters.backends._eskf_kernels`, in blocks of epochs with
