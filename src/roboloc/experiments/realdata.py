@@ -872,6 +872,11 @@ def _main() -> None:  # pragma: no cover - the docs' regeneration command
                     "_consider" if cons else "_white"
                 )
                 res[f"util_{name}"] = r
+    if "util-schmidt" in which:  # the Schmidt consider filter instead of the analysis
+        for cal in (True, False):
+            r = util_flight_benchmark(calibrated=cal, consider_mode="schmidt", variants=("eskf",))
+            r.pop("noise_model_toml")
+            res[f"util_{'calibrated' if cal else 'uncalibrated'}_schmidt"] = r
     print(json.dumps(res, indent=1, default=str))
 
 
