@@ -405,3 +405,28 @@ def test_config_keys_validated() -> None:
         RunConfig.load(overrides={"bias.tdoa_pair_sigma": {"0-1": -1.0}})
     with pytest.raises(ConfigError, match='expected true, false or "auto"'):
         RunConfig.load(overrides={"bias.uwb_range": "consider"})
+
+
+def test_gauss_markov_motion_is_stored_as_data() -> None:
+    """A consider run writes its model as data (``roboloc evaluate`` reads it back): the
+    Gauss-Markov bias motion round-trips bit for bit without importing the filter."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from roboloc.core import Gaussian, StateSpaceModel\n"
+        "from roboloc.io.modelspec import model_from_dict, model_to_dict\n"
+        "from roboloc.models.augment import GaussMarkovBiasMotion\n"
+        "from roboloc.models.motion import ConstantVelocity\n"
+        "from roboloc.models.sensors import PositionFix\n"
+        "m = GaussMarkovBiasMotion(ConstantVelocity(2, 0.5), (0.5, 3.0), (0.3, 1.2))\n"
+        "model = StateSpaceModel(m, {'qr': PositionFix(state_dim=6, sigma=0.05)})\n"
+        "prior = Gaussian(np.zeros(6), np.eye(6))\n"
+        "back = model_from_dict(model_to_dict(model, prior)).model.motion\n"
+        "x = np.arange(6.0) / 7.0\n"
+        "assert type(back) is type(m) and repr(back) == repr(m), (back, m)\n"
+        "assert np.array_equal(back.Q(x, None, 0.1), m.Q(x, None, 0.1))\n"
+        "assert np.array_equal(back.f(x, None, 0.1), m.f(x, None, 0.1))\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

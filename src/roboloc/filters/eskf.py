@@ -39,8 +39,6 @@ from roboloc.filters.kalman import (
     _wrap_entries,
 )
 from roboloc.filters.robust import StudentT
-from roboloc.io import modelspec as _modelspec
-from roboloc.models.augment import GaussMarkovBiasMotion
 from roboloc.models.inertial3d import skew, so3_exp, so3_log
 
 __all__ = ["CONSIDER_MODES", "ConsiderGaussian", "ErrorStateEKF", "schmidt_update"]
@@ -49,10 +47,6 @@ Array = NDArray[np.float64]
 
 CONSIDER_MODES = ("schmidt", "analysis")
 """``ErrorStateEKF.consider_mode`` values: the Schmidt-Kalman update or the consider analysis."""
-
-# The consider states' motion must be storable like every model ``roboloc run`` builds (the
-# run writes its model as data); registered here until io/modelspec.STORABLE lists it.
-_modelspec.STORABLE.setdefault(GaussMarkovBiasMotion.__name__, GaussMarkovBiasMotion)
 
 
 def schmidt_update(

@@ -59,6 +59,7 @@ STORABLE: dict[str, type] = {
         augment.RangeBiasMotion,
         augment.BiasedRange,
         augment.BiasWalkMotion,
+        augment.GaussMarkovBiasMotion,
         augment.BiasedTdoa,
         sensors.UwbRange,
         sensors.UwbTdoa,
