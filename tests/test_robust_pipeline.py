@@ -116,3 +116,30 @@ def test_pf_runs_the_student_t_of_the_robust_key(lab_log: Path) -> None:
     assert all(v.nu == 3.0 for k, v in dof3.items() if k.startswith("uwb_range/"))  # type: ignore[attr-defined]
     for off in (noise("pf", **{"sensor.uwb_range.robust": "none"}), noise("ekf"), noise("grid")):
         assert all(isinstance(v, Gaussian1D) for k, v in off.items() if k.startswith("uwb_range/"))
+
+
+def test_the_3d_grid_runs_the_student_t_the_2d_grid_the_gaussian() -> None:
+    """The grid holds range biases only up to 2-D (their marginalisation needs a Gaussian);
+    in 3-D it has none and takes the Student t of ``robust`` as the PF does."""
+    from roboloc.models.noise import Gaussian1D
+    from roboloc.models.noise import StudentT as StudentTNoise
+    from roboloc.pipeline.noise import ResolvedNoise, robust_likelihood
+
+    base = ResolvedNoise(
+        family={"uwb_range": Gaussian1D(0.1), "qr": Gaussian1D(0.01)},
+        per_id={"uwb_range": {"A1": Gaussian1D(0.2, 0.05)}},
+    )
+    for filt, dims, t in (
+        ("grid", 3, True),
+        ("grid", 2, False),
+        ("pf", 2, True),
+        ("ekf", 3, False),
+    ):
+        got = robust_likelihood(RunConfig.from_dict(overrides={"filter": filt}), base, dims)
+        fam, a1 = got.family["uwb_range"], got.per_id["uwb_range"]["A1"]
+        assert got.family["qr"] == Gaussian1D(0.01)  # other kinds untouched
+        if t:
+            assert fam == StudentTNoise(scale=0.1, nu=4.0, bias=0.0), (filt, dims)
+            assert a1 == StudentTNoise(scale=0.2, nu=4.0, bias=0.05), (filt, dims)
+        else:
+            assert got is base, (filt, dims)

@@ -252,7 +252,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     sensors = drop_unused_controls(cfg, sensors, kind)
     if noise_model is None and cfg.noise_file:
         check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
-    noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model))
+    noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model), dims)
     imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.applied)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
     ctx = BuildContext(

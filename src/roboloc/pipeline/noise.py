@@ -240,22 +240,25 @@ def _per_id(cfg: RunConfig, kind: str, base: NoiseFamily) -> dict[str, NoiseFami
 #: Measurement kinds whose Gaussian noise the particle filter runs as the Student t of
 #: ``robust = "student_t"`` (:func:`robust_likelihood`). uwb_range: paper_lab, 10 seeds, 0.060
 #: -> 0.054 m, NEES in bounds 0.81 -> 0.89; uwb_tdoa as well was worse on it (0.056 m, 0.86),
-#: so TDOA keeps the Gaussian (docs/particle.md).
+#: so TDOA keeps the Gaussian (docs/particle.md). The 3-D grid: two_floor, 5 seeds, 1.81 ->
+#: 0.79 m (docs/grid.md).
 PF_STUDENT_T_KINDS = ("uwb_range",)
 
 
-def robust_likelihood(cfg: RunConfig, noise: ResolvedNoise) -> ResolvedNoise:
-    """The noise of a particle-filter run under ``robust = "student_t"``.
+def robust_likelihood(cfg: RunConfig, noise: ResolvedNoise, dims: int) -> ResolvedNoise:
+    """The noise of a particle-filter or 3-D grid run under ``robust = "student_t"``.
 
     A Gaussian family of a kind in :data:`PF_STUDENT_T_KINDS` (the kind's own and each
     anchor's) becomes the Student t of the same location and scale with ``robust_dof``
     degrees of freedom: the model the Gaussian filters approximate by variational Bayes
     (:class:`~roboloc.filters.robust.StudentT`), here evaluated exactly, and the one the
-    run's prior (multilateration) then uses too. Other families (a noise file's Student t or
-    mixture), other kinds, ``robust = "none"`` and the other filters keep ``noise`` (the grid
-    too: its marginalised range biases need a Gaussian, docs/grid.md).
+    run's prior (multilateration) then uses too. For the particle filter in any dimension;
+    for the grid in 3-D, where it holds no range biases (``RangeBias.max_dims = 2``; in 2-D
+    its marginalised biases need the Gaussian, docs/grid.md). Other families (a noise file's
+    Student t or mixture), other kinds, ``robust = "none"`` and the other filters keep
+    ``noise``.
     """
-    if cfg.filter != "pf":
+    if not (cfg.filter == "pf" or (cfg.filter == "grid" and int(dims) == 3)):
         return noise
     family = dict(noise.family)
     per_id = {k: dict(v) for k, v in noise.per_id.items()}
