@@ -8,10 +8,11 @@ estimator's settings) and the two-sided 95 % chi-square bounds of the NEES.
 
 The reference values are the 10-seed means and seed-to-seed standard deviations of
 docs/accuracy.md (``python benchmarks/accuracy.py --filters ekf ukf --seeds 0 1 2 3 4 5 6 7 8
-9``, and ``--filters pf`` for the particle filter's rows). A regression is a 3-seed mean worse than the 10-seed mean by more than two standard
-errors (sd / sqrt(3)): one-sided, about a 2.3 % false alarm for a change that only reshuffles
-the noise, while the losses this file exists for are 3x (self_navigation UKF before the IMU
-heading prior: RMSE / PCRLB 4.46) or a NEES-in-bounds drop of 0.05 and more.
+9``, and ``--filters pf`` for the particle filter's rows). A regression is a 3-seed mean
+worse than the 10-seed mean by more than two standard errors (sd / sqrt(3)): one-sided,
+about a 2.3 % false alarm for a change that only reshuffles the noise, while the losses this
+file exists for are 3x (self_navigation UKF before the IMU heading prior: RMSE / PCRLB 4.46)
+or a NEES-in-bounds drop of 0.05 and more.
 """
 
 from __future__ import annotations

@@ -243,3 +243,55 @@ def test_population_prior_ignores_the_filters_means(runs) -> None:
     assert Q_FIXED_PRIOR.split("(")[0] not in pop.label
     with pytest.raises(ConfigError, match="fixed_prior"):
         true_bound(d, est.stream, fixed_prior="oracle")
+
+
+def test_one_bound_per_log_whatever_the_filter(tmp_path) -> None:
+    """The issue-10 complaint: the grid got another bound on the same log and beat it. A
+    filter without bias states assumes the configured bias (0), a prior mean with no spread,
+    so it gets the prior of an EKF whose bias states start there: the position bound of the
+    grid equals the EKF's on paper_lab (A2 0.6 m behind its cabinet on every seed). Without
+    that (the population prior for the grid's biases) the two differ."""
+    import dataclasses
+    from pathlib import Path
+
+    log = simulate_to_dir(
+        Path(__file__).resolve().parents[1] / "examples" / "paper_lab.toml", tmp_path / "l", 0
+    )
+    got = {}
+    for f in ("ekf", "grid"):
+        est = localize(log, RunConfig.from_dict(overrides={"filter": f, "sensors": ["uwb_range"]}))
+        g = given_prior(est.config, est.resolved, est.state_names)
+        B, _ = pcrlb_for_estimate(
+            log, est.stream, est.t, len(est.state_names), list(est.position_columns), given=g
+        )
+        got[f] = (np.asarray(B)[:, :2, :2], est, g)
+    np.testing.assert_allclose(got["grid"][0], got["ekf"][0], rtol=1e-10, atol=0)
+    _, est, g = got["grid"]
+    pop, _ = pcrlb_for_estimate(
+        log,
+        est.stream,
+        est.t,
+        len(est.state_names),
+        list(est.position_columns),
+        given=dataclasses.replace(g, assumed={}),
+    )
+    assert np.mean(np.asarray(pop)[:, :2, :2]) > 1.5 * np.mean(got["ekf"][0])
+
+
+def test_given_prior_reads_the_assumed_biases() -> None:
+    cfg = {
+        "sensor": {
+            "uwb_range": {"bias": 0.05, "anchors": {"A2": {"bias": 0.6}}},
+            "uwb_tdoa": {"bias": 0.0, "pairs": {"A1-A2": {"bias": -0.1}}},
+        }
+    }
+    g = given_prior(cfg, {"noise_keys_applied": []}, ())
+    assert g.assumed_bias("uwb_range", "A1") == 0.05
+    assert g.assumed_bias("uwb_range", "A2") == 0.6
+    assert g.assumed_bias("uwb_tdoa", "A1-A2") == -0.1
+    assert g.assumed_bias("uwb_tdoa", "A2-A3") == 0.0
+    # biases from a noise file are not recorded in the run: no assumed value
+    g2 = given_prior(cfg, {"noise_keys_applied": ["uwb_range.A1"]}, ())
+    assert g2.assumed_bias("uwb_range", "A1") is None
+    assert g2.assumed_bias("uwb_tdoa", "A1-A2") == -0.1
+    assert given_prior({**cfg, "noise_file": "n.toml"}).assumed_bias("uwb_tdoa", "x") is None

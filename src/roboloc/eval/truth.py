@@ -682,6 +682,15 @@ class GivenPrior:
     means, sds : mapping state name -> float
         The filter's prior mean and sd of each state (``bax``, ``bgz``, ``b_A1`` ...); empty
         when the run did not record them.
+    assumed : mapping str -> float
+        The range / TDOA bias (m) the run's configuration assumes where the filter carries no
+        bias state: ``"uwb_range"`` (the kind's ``bias``) and ``"uwb_range/A1"`` (a per-anchor
+        or per-pair override). A filter without a bias state takes that value as known, a
+        prior mean with no spread, so the bound gives it the same prior about it as a filter
+        whose bias state starts there (:func:`_range_fixed`): one bound per log, whatever
+        the filter.
+    unknown : frozenset of str
+        Kinds whose biases came from a noise file (not recorded here): no assumed value.
     """
 
     heading: float | None = None
@@ -689,6 +698,15 @@ class GivenPrior:
     attitude_sd: float | None = None
     means: Mapping[str, float] = dataclasses.field(default_factory=dict)
     sds: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    assumed: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    unknown: frozenset[str] = frozenset()
+
+    def assumed_bias(self, kind: str, ident: str) -> float | None:
+        """The bias the run assumes for ``kind`` / ``ident`` (None: not known here)."""
+        if kind in self.unknown:
+            return None
+        v = self.assumed.get(f"{kind}/{ident}", self.assumed.get(kind))
+        return None if v is None else float(v)
 
 
 def _positive_sd(v: Any, key: str) -> float:
@@ -724,6 +742,19 @@ def given_prior(
             heading = float(pr.get("heading", 0.0))
     if pr.get("attitude_sigma") is not None:
         attitude_sd = _positive_sd(pr["attitude_sigma"], "prior.attitude_sigma")
+    assumed: dict[str, float] = {}
+    for kind, sub in (("uwb_range", "anchors"), ("uwb_tdoa", "pairs")):
+        sc = dict((config or {}).get("sensor", {}).get(kind) or {})
+        b = sc.get("bias")
+        if b is not None and math.isfinite(float(b)):
+            assumed[kind] = float(b)
+        for ident, o in dict(sc.get(sub) or {}).items():
+            if isinstance(o, Mapping) and o.get("bias") is not None:
+                assumed[f"{kind}/{ident}"] = float(o["bias"])
+    applied = list((resolved or {}).get("noise_keys_applied") or [])
+    unknown = frozenset(str(k).split(".")[0] for k in applied) | (
+        frozenset({"uwb_range", "uwb_tdoa"}) if (config or {}).get("noise_file") else frozenset()
+    )
     means: dict[str, float] = {}
     sds: dict[str, float] = {}
     if resolved is not None and state_names is not None:
@@ -734,7 +765,7 @@ def given_prior(
             for nm, m, sd in zip(names, pm, ps, strict=True):
                 if m is not None and sd is not None and math.isfinite(float(m)):
                     means[nm], sds[nm] = float(m), float(sd)
-    return GivenPrior(heading, heading_sd, attitude_sd, means, sds)
+    return GivenPrior(heading, heading_sd, attitude_sd, means, sds, assumed, unknown)
 
 
 _IMU3D_BIAS_NAMES = ("bax", "bay", "baz", "bgx", "bgy", "bgz")
@@ -757,7 +788,10 @@ def _range_fixed(
 ) -> list[tuple[int, float, float]]:
     """:func:`_fixed_prior` entries (state index, prior-mean error d, floor) of the range /
     TDOA bias states ``ids`` (at ``n0 + j``) whose prior mean the filter recorded: d = the
-    filter's mean - the true start bias; floor = min(0.01 m, the filter's sd)."""
+    filter's mean - the true start bias; floor = min(0.01 m, the filter's sd). A filter that
+    carries no state for a bias (the grid, a run with the bias states off) assumes the
+    configured bias (:meth:`GivenPrior.assumed_bias`): d = that - the true start bias, floor
+    0.01 m, so it is bounded like a filter whose bias state starts at the same value."""
     if given is None or not given.means:
         return []
     bp = dict(truth["bias_process"])
@@ -765,10 +799,16 @@ def _range_fixed(
     for j, nm in enumerate(ids):
         kind, _, ident = nm.partition("/")
         e = dict(dict(bp[kind])[ident])
+        if "start_bias_m" not in e:
+            continue
         key = f"b_{ident}"
-        if key in given.means and "start_bias_m" in e:
+        if key in given.means:
             d = given.means[key] - float(e["start_bias_m"])
             out.append((n0 + j, d, min(_BIAS_SD_FLOOR, given.sds[key])))
+            continue
+        a = given.assumed_bias(kind, ident)
+        if a is not None:
+            out.append((n0 + j, a - float(e["start_bias_m"]), _BIAS_SD_FLOOR))
     return out
 
 
