@@ -31,6 +31,7 @@ from roboloc.filters.kalman import (
     _check_posterior,
     _cho,
     _innovation_stats,
+    _joseph_step,
     _linearized_update,
     _residual_fn,
     _robust_noise,
@@ -105,16 +106,8 @@ def schmidt_update(
         nis_x = _innovation_stats(y, _sym(Hx @ cov @ Hx.T + R), name)[1]
         if nis_x > gate:
             return mean, cov, UpdateInfo(y, S, nis, loglik, False, jitter=jit)
-    Ru, lam = _robust_noise(y, _sym(Szz), R, jit, robust)
-    if lam != 1.0 or jit > 0.0:
-        cho, _ = _cho(_sym(Szz + Ru), name)
-    K = sla.cho_solve(cho, PHt.T, check_finite=False).T  # (n, m)
-    K[c0:c1] = 0.0
-    new_mean = mean + K @ y
-    IKH = np.eye(mean.shape[0]) - K @ H
-    new_cov = _sym(IKH @ cov @ IKH.T + K @ Ru @ K.T)
-    _check_posterior(new_mean, new_cov, name)
-    return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True, lam, jit)
+    stats = (S, cho, nis, loglik, jit)
+    return _joseph_step(mean, cov, H, PHt, Szz, R, y, stats, name, robust, (c0, c1))
 
 
 def _analysis_update(

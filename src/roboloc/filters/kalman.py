@@ -163,10 +163,33 @@ def _linearized_update(
     cho, nis, loglik, jit = _innovation_stats(y, S, name)
     if gate is not None and nis > gate:
         return mean, cov, UpdateInfo(y, S, nis, loglik, False, jitter=jit)
+    return _joseph_step(mean, cov, H, PHt, Szz, R, y, (S, cho, nis, loglik, jit), name, robust)
+
+
+def _joseph_step(
+    mean: Array,
+    cov: Array,
+    H: Array,
+    PHt: Array,
+    Szz: Array,
+    R: Array,
+    y: Array,
+    stats: tuple[Array, Any, float, float, float],
+    name: str,
+    robust: StudentT | None,
+    zero_rows: tuple[int, int] | None = None,
+) -> tuple[Array, Array, UpdateInfo]:
+    """The accepted update of :func:`_linearized_update`: K = P H^T (Szz + R_u)^-1 (R_u =
+    the robust noise), the rows ``zero_rows`` = [c0, c1) of K set to zero (the Schmidt
+    consider states), m' = m + K y, P' in Joseph form (the exact error covariance for that
+    gain). ``stats`` = (S, its Cholesky factor, NIS, log-likelihood, jitter)."""
+    S, cho, nis, loglik, jit = stats
     Ru, lam = _robust_noise(y, _sym(Szz), R, jit, robust)
     if lam != 1.0 or jit > 0.0:
         cho, _ = _cho(_sym(Szz + Ru), name)
     K = sla.cho_solve(cho, PHt.T, check_finite=False).T  # (n, m)
+    if zero_rows is not None:
+        K[zero_rows[0] : zero_rows[1]] = 0.0
     new_mean = mean + K @ y
     IKH = np.eye(mean.shape[0]) - K @ H
     new_cov = _sym(IKH @ cov @ IKH.T + K @ Ru @ K.T)

@@ -246,8 +246,40 @@ class BiasedRange(_BiasedScalar):
         return self.base.compiled_spec(bias_index=int(self.bias_index))
 
 
+class _AppendedBiases:
+    """The shape of a motion with K bias states appended to ``base`` (n0 states): ``n_base``
+    = n0, ``dim`` = n0 + K (the subclass's ``n_bias``), the base's linearity and angles."""
+
+    base: Any
+
+    @property
+    def n_bias(self) -> int:
+        """K, the number of bias states (the subclass's)."""
+        raise NotImplementedError
+
+    @property
+    def n_base(self) -> int:
+        """n0, the base state dimension."""
+        return int(self.base.dim)
+
+    @property
+    def dim(self) -> int:
+        """n = n0 + K."""
+        return self.n_base + self.n_bias
+
+    @property
+    def is_linear(self) -> bool:
+        """The base model's linearity (the bias block is linear)."""
+        return bool(self.base.is_linear)
+
+    @property
+    def angle_indices(self) -> tuple[int, ...]:
+        """The base model's angle states."""
+        return tuple(getattr(self.base, "angle_indices", ()))
+
+
 @dataclass(frozen=True, eq=False)
-class BiasWalkMotion:
+class BiasWalkMotion(_AppendedBiases):
     """A motion model with K bias states appended, each its own random walk.
 
     x = [base state (n0), b_1..b_K]; f(x) = [base.f(x[:n0]), b]; F = blockdiag(base.F, I_K);
@@ -273,29 +305,9 @@ class BiasWalkMotion:
         object.__setattr__(self, "rates", tuple(float(v) for v in r))
 
     @property
-    def n_base(self) -> int:
-        """n0, the base state dimension."""
-        return int(self.base.dim)
-
-    @property
     def n_bias(self) -> int:
         """K."""
         return len(self.rates)
-
-    @property
-    def dim(self) -> int:
-        """n = n0 + K."""
-        return self.n_base + self.n_bias
-
-    @property
-    def is_linear(self) -> bool:
-        """The base model's linearity (the bias block is linear)."""
-        return bool(self.base.is_linear)
-
-    @property
-    def angle_indices(self) -> tuple[int, ...]:
-        """The base model's angle states."""
-        return tuple(getattr(self.base, "angle_indices", ()))
 
     def compiled_spec(self) -> _spec.MotionSpec | None:
         """The base model's compiled form with the K random-walk states appended when every
@@ -341,7 +353,7 @@ class BiasWalkMotion:
 
 
 @dataclass(frozen=True, eq=False)
-class GaussMarkovBiasMotion:
+class GaussMarkovBiasMotion(_AppendedBiases):
     """A motion model with K stationary first-order Gauss-Markov biases appended.
 
     x = [base state (n0), b_1..b_K]; each bias is the exponentially correlated process
@@ -379,29 +391,9 @@ class GaussMarkovBiasMotion:
         object.__setattr__(self, "sigmas", tuple(float(v) for v in s))
 
     @property
-    def n_base(self) -> int:
-        """n0, the base state dimension."""
-        return int(self.base.dim)
-
-    @property
     def n_bias(self) -> int:
         """K."""
         return len(self.taus)
-
-    @property
-    def dim(self) -> int:
-        """n = n0 + K."""
-        return self.n_base + self.n_bias
-
-    @property
-    def is_linear(self) -> bool:
-        """The base model's linearity (the bias block is linear)."""
-        return bool(self.base.is_linear)
-
-    @property
-    def angle_indices(self) -> tuple[int, ...]:
-        """The base model's angle states."""
-        return tuple(getattr(self.base, "angle_indices", ()))
 
     def compiled_spec(self) -> None:
         """None: the compiled motion kinds append random walks only."""
