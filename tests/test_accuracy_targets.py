@@ -8,7 +8,7 @@ estimator's settings) and the two-sided 95 % chi-square bounds of the NEES.
 
 The reference values are the 10-seed means and seed-to-seed standard deviations of
 docs/accuracy.md (``python benchmarks/accuracy.py --filters ekf ukf --seeds 0 1 2 3 4 5 6 7 8
-9``, and ``--filters pf`` for the particle filter's rows). A regression is a 3-seed mean
+9``, and ``--filters pf`` / ``grid`` for the other filters' rows). A regression is a 3-seed mean
 worse than the 10-seed mean by more than two standard errors (sd / sqrt(3)): one-sided,
 about a 2.3 % false alarm for a change that only reshuffles the noise, while the losses this
 file exists for are 3x (self_navigation UKF before the IMU heading prior: RMSE / PCRLB 4.46)
@@ -40,6 +40,10 @@ REFERENCE = {
     # and the Student-t range likelihood; without the re-acquisition two_floor is at 7.93)
     ("paper_lab", "pf"): (3.630, 0.420, 0.887, 0.044),
     ("two_floor", "pf"): (2.067, 0.604, 0.474, 0.121),
+    # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
+    # two_floor with the Gaussian likelihood is at 9.43)
+    ("paper_lab", "grid"): (2.685, 0.119, 0.949, 0.012),
+    ("two_floor", "grid"): (4.180, 3.058, 0.768, 0.115),
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 
