@@ -350,6 +350,20 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
         log.tables["uwb_tdoa"].groupby(["anchor_a", "anchor_b"])
     )
     assert set(gm.taus) == {5.0} and set(gm.sigmas) == {0.3}  # the physical defaults
+    # the consider biases start in their stationary distribution, N(0, sigma^2): with one
+    # pair's sigma set apart and the others' at 0.45, the prior sds follow them (not
+    # bias.range_sigma0, 0.3)
+    names = list(plan.state_names)
+    pair = names[15][2:]
+    orig = dict(d["bias"])
+    d["bias"]["tdoa_pair_sigma"] = {pair: 0.07}
+    d["bias"]["tdoa_sigma"] = 0.45
+    (tmp_path / "util.toml").write_text(dumps(d))
+    p2 = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
+    sd = np.sqrt(np.diag(p2.prior.cov))
+    assert sd[15] == pytest.approx(0.07) and np.allclose(sd[16:], 0.45)
+    np.testing.assert_array_equal(p2.prior.mean[15:], 0.0)
+    d["bias"] = orig
     tdoa = [s for k, s in plan.model.sensors.items() if k.startswith("uwb_tdoa/")]
     assert tdoa and all(isinstance(s, BiasedTdoa) and isinstance(s.base, Tdoa3D) for s in tdoa)
     np.testing.assert_array_equal(tdoa[0].base.lever_arm, log.meta["tag_lever_arm"])

@@ -726,7 +726,8 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
     yaw +- ``prior.heading_sigma``, and the position moved from the antenna to the body
     origin (p = q - R l); accelerometer / gyro biases: 0 +- ``bias.accel_sigma0`` /
     ``bias.gyro_sigma0``; range biases ``b_<anchor>``: the anchor's noise mean +-
-    ``bias.range_sigma0``. An unknown heading (``prior.heading_sigma >=``
+    ``bias.range_sigma0`` (a TDOA pair's Gauss-Markov consider bias, ``bias.uwb_tdoa =
+    "consider"``: 0 +- its stationary sd). An unknown heading (``prior.heading_sigma >=``
     :data:`HEADING_UNKNOWN`) of a planar run with odometry and ranges is taken from
     :func:`heading_from_odometry` when it resolves it, else (planar IMU run starting at rest,
     with position fixes or ranges) from :func:`heading_from_imu`.
@@ -738,6 +739,7 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
     cov = np.zeros((n, n))
     cov[:d, :d] = pos.cov
     mean[:d] = pos.mean
+    consider_sd = dict(ctx.extra.get("tdoa_sigma") or {}) if "tdoa_consider" in ctx.extra else {}
     for i, nm in enumerate(names):
         if i < d:
             continue
@@ -772,6 +774,9 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
             var = cfg.bias.accel_sigma0**2
         elif nm in ("bgx", "bgy", "bgz"):
             var = cfg.bias.gyro_sigma0**2
+        elif nm.startswith("b_") and nm[2:] in consider_sd:
+            # a Gauss-Markov consider bias: its stationary distribution, N(0, sigma^2)
+            var = consider_sd[nm[2:]] ** 2
         elif nm.startswith("b_"):
             mean[i] = float(ctx.noise.of("uwb_range", nm[2:]).mean)
             var = cfg.bias.range_sigma0**2
