@@ -155,7 +155,7 @@ def test_the_pipeline_gives_the_pf_the_default() -> None:
 def test_no_reacquisition_without_redundancy() -> None:
     """Fewer than dims + 2 biased sensors: re-opening one bias leaves no redundancy, so the
     pipeline does not re-acquire (any filter)."""
-    from roboloc.pipeline.build import reacquire_option
+    from roboloc.pipeline.build import reacquire_choice, reacquire_option
     from roboloc.pipeline.config import RunConfig
 
     class Ctx:
@@ -168,5 +168,7 @@ def test_no_reacquisition_without_redundancy() -> None:
     with_fix = {**three, "qr": MODEL.sensors["qr"]}  # a sensor without a bias state
     assert reacquire_option(Ctx(cfg, 2), four)["reacquire"].after == 4  # type: ignore[arg-type]
     assert reacquire_option(Ctx(cfg, 3), four) == {}  # type: ignore[arg-type]
+    spec, why = reacquire_choice(Ctx(cfg, 3), four)  # type: ignore[arg-type]
+    assert spec is None and why.startswith("off: 4 sensors with a bias state in 3-D; it needs >= 5")
     assert reacquire_option(Ctx(cfg, 2), three) == {}  # type: ignore[arg-type]
     assert reacquire_option(Ctx(cfg, 2), with_fix) == {}  # type: ignore[arg-type]

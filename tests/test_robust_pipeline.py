@@ -143,3 +143,21 @@ def test_the_3d_grid_runs_the_student_t_the_2d_grid_the_gaussian() -> None:
             assert a1 == StudentTNoise(scale=0.2, nu=4.0, bias=0.05), (filt, dims)
         else:
             assert got is base, (filt, dims)
+
+
+def test_the_run_records_its_bias_reacquisition(lab_log: Path) -> None:
+    """``resolved.bias_reacquire`` (run.toml) says what the run does and why not."""
+    from roboloc.io import read_log
+
+    log = read_log(lab_log)
+
+    def why(**ov: object) -> str:
+        return str(plan_run(log, RunConfig.from_dict(overrides=ov)).resolved["bias_reacquire"])
+
+    assert why(filter="ekf", sensors=["uwb_range"]).startswith(
+        "after 4 consecutive gated measurements of one bias state, 0.09 m^2 added"
+    )
+    assert why(filter="ekf", **{"bias.reacquire_after": 0}) == "off (bias.reacquire_after = 0)"
+    assert why(filter="grid", sensors=["uwb_range"]) == (
+        "off: the GridFilter does not re-acquire biases"
+    )

@@ -99,6 +99,7 @@ __all__ = [
     "grid_for",
     "lever_arm",
     "merge_stream",
+    "reacquire_choice",
     "reacquire_option",
     "resolve_motion",
     "select_sensors",
@@ -942,9 +943,21 @@ def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gauss
 def reacquire_option(ctx: BuildContext, models: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """``{"reacquire": BiasReacquire}`` of the EKF / UKF / PF with ``bias.reacquire_after`` > 0
     (variance ``bias.reacquire_sigma ** 2``, ``bias.range_sigma0 ** 2`` when that is 0), else
-    ``{}`` (docs/robust.md "Bias re-acquisition").
+    ``{}`` (docs/robust.md "Bias re-acquisition"; :func:`reacquire_choice`)."""
+    spec, why = reacquire_choice(ctx, models)
+    if spec is None:
+        logger.info("bias re-acquisition %s", why)
+        return {}
+    return {"reacquire": spec}
 
-    With the run's sensor ``models`` given, it is also ``{}`` when fewer than ``dims + 2``
+
+def reacquire_choice(
+    ctx: BuildContext, models: Mapping[str, Any] | None = None
+) -> tuple[BiasReacquire | None, str]:
+    """The run's bias re-acquisition and why, as ``run.toml`` records it
+    (``resolved.bias_reacquire``).
+
+    With the run's sensor ``models`` given, there is none when fewer than ``dims + 2``
     sensors carry a bias state (:func:`~roboloc.models.augment.bias_index_of`): re-opening one
     bias then leaves at most ``dims`` biased measurements for ``dims`` position unknowns, no
     redundancy to tell a jumped bias from a wrong position, and the re-opened bias absorbs the
@@ -952,19 +965,18 @@ def reacquire_option(ctx: BuildContext, models: Mapping[str, Any] | None = None)
     b = ctx.cfg.bias
     k = int(getattr(b, "reacquire_after", 0))
     if k <= 0:
-        return {}
+        return None, "off (bias.reacquire_after = 0)"
     if models is not None:
         nb = sum(bias_index_of(m) is not None for m in models.values())
         if nb < int(ctx.dims) + 2:
-            logger.info(
-                "bias re-acquisition off: %d sensors with a bias state in %d-D (needs >= %d)",
-                nb,
-                int(ctx.dims),
-                int(ctx.dims) + 2,
+            return None, (
+                f"off: {nb} sensors with a bias state in {int(ctx.dims)}-D; it needs >= "
+                f"{int(ctx.dims) + 2} (no redundancy to tell a jumped bias from a wrong position)"
             )
-            return {}
     sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
-    return {"reacquire": BiasReacquire(k, sd * sd)}
+    return BiasReacquire(k, sd * sd), (
+        f"after {k} consecutive gated measurements of one bias state, {sd * sd:g} m^2 added"
+    )
 
 
 def gaussian_options(

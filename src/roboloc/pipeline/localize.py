@@ -16,7 +16,7 @@ import logging
 import math
 import numbers
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
@@ -44,6 +44,7 @@ from roboloc.pipeline.build import (
     build_sensors,
     drop_unused_controls,
     merge_stream,
+    reacquire_choice,
     resolve_motion,
     select_sensors,
 )
@@ -328,6 +329,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "range_bias_from": bias_why,
         "imu_bias": imu_on,
         "imu_bias_from": imu_why,
+        "bias_reacquire": _reacquire_record(ctx, models, filt),
         "gate_prob": {k: gate.get(k, 1.0) for k in models},
         "noise_keys_applied": list(noise.applied),
         "qr_latency": cfg.sensor["qr"].latency if "qr" in sensors else 0.0,
@@ -353,6 +355,20 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         build_context=ctx,
         motion_kind=kind,
     )
+
+
+#: The filters that carry a bias re-acquisition (``reacquire``; the error-state EKF does not).
+_REACQUIRING = ("ExtendedKalmanFilter", "UnscentedKalmanFilter", "ParticleFilter")
+
+
+def _reacquire_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:
+    """``resolved.bias_reacquire``: what the filter does (``reacquire_choice``'s reason), or
+    that this filter does not re-acquire (the grid, the error-state EKF, the KF)."""
+    _, why = reacquire_choice(ctx, models)
+    able = type(filt).__name__ in _REACQUIRING
+    if int(ctx.cfg.bias.reacquire_after) > 0 and not able:
+        return f"off: the {type(filt).__name__} does not re-acquire biases"
+    return why
 
 
 def build_run(log: Log, config: RunConfig) -> tuple[StateSpaceModel, Gaussian, Stream, Any]:
