@@ -61,6 +61,7 @@ __all__ = [
     "MAX_RECOVERIES",
     "Progress",
     "bias_states",
+    "can_reacquire",
     "gate_thresholds",
     "kept_stacks",
     "reacquire_after_gating",
@@ -320,6 +321,15 @@ def run_filter(
     return dataclasses.replace(res, backend=choice.name, backend_reason=choice.reason)
 
 
+def can_reacquire(filt: Any) -> bool:
+    """Whether ``filt`` carries a bias re-acquisition: a ``reacquire`` field, and not the
+    error-state EKF (its compiled backend does not carry the count)."""
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    names = {f.name for f in dataclasses.fields(filt)} if dataclasses.is_dataclass(filt) else ()
+    return "reacquire" in names and not isinstance(filt, ErrorStateEKF)
+
+
 def _check_reacquire(filt: Any) -> None:
     """Bias re-acquisition is for the EKF / UKF and the particle filter (the error-state
     EKF's compiled backend does not carry it, so the reference and compiled paths would
@@ -332,9 +342,7 @@ def _check_reacquire(filt: Any) -> None:
     """
     if reacquire_spec(filt) is None:
         return
-    from roboloc.filters.eskf import ErrorStateEKF
-
-    if isinstance(filt, ErrorStateEKF):
+    if not can_reacquire(filt):
         raise ConfigError(
             f"reacquire: {type(filt).__name__} does not re-acquire biases; set it on an "
             "ExtendedKalmanFilter, UnscentedKalmanFilter or ParticleFilter (got reacquire="

@@ -31,6 +31,7 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError
 from roboloc.filters import run_filter
+from roboloc.filters.run import can_reacquire
 from roboloc.io.atomic import check_output_folder
 from roboloc.io.estimate import Estimate, write_estimate
 from roboloc.io.log import Log, read_log
@@ -357,16 +358,11 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     )
 
 
-#: The filters that carry a bias re-acquisition (``reacquire``; the error-state EKF does not).
-_REACQUIRING = ("ExtendedKalmanFilter", "UnscentedKalmanFilter", "ParticleFilter")
-
-
 def _reacquire_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:
     """``resolved.bias_reacquire``: what the filter does (``reacquire_choice``'s reason), or
     that this filter does not re-acquire (the grid, the error-state EKF, the KF)."""
     _, why = reacquire_choice(ctx, models)
-    able = type(filt).__name__ in _REACQUIRING
-    if int(ctx.cfg.bias.reacquire_after) > 0 and not able:
+    if int(ctx.cfg.bias.reacquire_after) > 0 and not can_reacquire(filt):
         return f"off: the {type(filt).__name__} does not re-acquire biases"
     return why
 

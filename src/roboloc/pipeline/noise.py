@@ -24,6 +24,7 @@ import pandas as pd
 from roboloc.calibrate.noisefile import NoiseModel, SensorNoise
 from roboloc.core.belief import Gaussian
 from roboloc.errors import ConfigError, DataError
+from roboloc.filters.grid import RangeBias
 from roboloc.io.log import Log
 from roboloc.models.noise import (
     Gaussian1D,
@@ -258,7 +259,8 @@ def robust_likelihood(cfg: RunConfig, noise: ResolvedNoise, dims: int) -> Resolv
     Student t or mixture), other kinds, ``robust = "none"`` and the other filters keep
     ``noise``.
     """
-    if not (cfg.filter == "pf" or (cfg.filter == "grid" and int(dims) == 3)):
+    grid_unbiased = cfg.filter == "grid" and int(dims) > RangeBias.max_dims
+    if not (cfg.filter == "pf" or grid_unbiased):
         return noise
     family = dict(noise.family)
     per_id = {k: dict(v) for k, v in noise.per_id.items()}
