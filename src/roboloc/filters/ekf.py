@@ -25,13 +25,15 @@ from roboloc.filters.base import UpdateInfo
 from roboloc.filters.kalman import (
     _angle_indices,
     _GaussianFilter,
+    _jump_merge,
     _linearized_update,
     _residual_fn,
     _shaped,
     _sym,
     _wrap_entries,
 )
-from roboloc.filters.robust import BiasReacquire, StudentT
+from roboloc.filters.robust import BiasJump, BiasReacquire, StudentT
+from roboloc.models.augment import bias_index_of
 from roboloc.models.base import numerical_jacobian
 
 __all__ = ["ExtendedKalmanFilter"]
@@ -56,6 +58,10 @@ class ExtendedKalmanFilter(_GaussianFilter):
         Re-acquire a bias state (add its prior variance) after that many consecutive gate
         rejections of the measurements on it (:class:`~roboloc.filters.robust.BiasReacquire`;
         applied by :func:`~roboloc.filters.run_filter` and the compiled backend); None = off.
+    jump : BiasJump, optional
+        Update every accepted measurement on a bias state under a "walked only" and a
+        "jumped" hypothesis and merge them (:class:`~roboloc.filters.robust.BiasJump`; the
+        reference update and the compiled backend alike); None = off.
 
     Notes
     -----
@@ -65,6 +71,7 @@ class ExtendedKalmanFilter(_GaussianFilter):
 
     jacobian: str = "analytic"
     reacquire: BiasReacquire | None = None
+    jump: BiasJump | None = None
 
     smoothable = True
 
@@ -74,6 +81,8 @@ class ExtendedKalmanFilter(_GaussianFilter):
             raise ConfigError(
                 f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
             )
+        if self.jump is not None and not isinstance(self.jump, BiasJump):
+            raise ConfigError(f"jump: expected a BiasJump or None, got {self.jump!r}")
         if self.jacobian not in _JACOBIANS:
             raise ConfigError(
                 f"jacobian: expected one of {list(_JACOBIANS)}, got {self.jacobian!r}"
@@ -168,4 +177,10 @@ class ExtendedKalmanFilter(_GaussianFilter):
         res = _residual_fn(sensor)
         y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
         mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z", robust)
+        b = bias_index_of(sensor) if self.jump is not None else None
+        if b is not None and info.accepted and self.jump is not None:
+            P1 = np.array(belief.cov, dtype=np.float64, copy=True)
+            P1[b, b] += self.jump.variance
+            jumped = _linearized_update(belief.mean, P1, H, R, y, None, "z", robust)
+            mean, cov = _jump_merge((mean, cov, info), jumped, self.jump, robust)
         return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

@@ -13,6 +13,7 @@ angle wrapping) are shared by the EKF and the UKF.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -195,6 +196,29 @@ def _joseph_step(
     new_cov = _sym(IKH @ cov @ IKH.T + K @ Ru @ K.T)
     _check_posterior(new_mean, new_cov, name)
     return new_mean, new_cov, UpdateInfo(y, S, nis, loglik, True, lam, jit)
+
+
+def _jump_merge(
+    post: tuple[Array, Array, UpdateInfo],
+    jumped: tuple[Array, Array, UpdateInfo],
+    jump: Any,
+    robust: StudentT | None,
+) -> tuple[Array, Array]:
+    """The moment-matched merge of an accepted update ``post`` (walk-only hypothesis) and
+    ``jumped`` (the same measurement with the bias variance plus ``jump.variance``) of
+    :class:`~roboloc.filters.robust.BiasJump`: weights from :func:`jump_weight`, mean
+    ``w0 m0 + w1 m1``, covariance ``w0 P0 + w1 P1 + w0 w1 d d^T`` with ``d = m0 - m1``."""
+    from roboloc.filters.robust import jump_weight
+
+    m0, P0, i0 = post
+    m1, P1, i1 = jumped
+    dof = float(robust.dof) if robust is not None else math.inf
+    w1 = jump_weight(jump.prob, (i0.nis, i0.loglik), (i1.nis, i1.loglik), len(i0.innovation), dof)
+    if not w1 > 0.0:
+        return m0, P0
+    w0 = 1.0 - w1
+    d = m0 - m1
+    return m0 - w1 * d, _sym(w0 * P0 + w1 * P1 + (w0 * w1) * np.outer(d, d))
 
 
 def _gain_update(

@@ -73,12 +73,14 @@ __all__ = [
     "JITTER_STEPS",
     "REACQUIRE_EVENT",
     "ROBUST_KINDS",
+    "BiasJump",
     "BiasReacquire",
     "DivergenceCheck",
     "Reinit",
     "StudentT",
     "divergence_hits",
     "guarded_cholesky",
+    "jump_weight",
     "merge_events",
     "multilateration_reinit",
     "numerical_events",
@@ -288,6 +290,74 @@ class BiasReacquire:
             raise ConfigError(f"bias.reacquire variance: expected a value > 0 (m^2), got {v!r}")
         object.__setattr__(self, "after", int(a))
         object.__setattr__(self, "variance", float(v))
+
+
+@dataclass(frozen=True)
+class BiasJump:
+    """A jump hypothesis at every measurement of a bias state (the bias-jump mixture update).
+
+    Parameters
+    ----------
+    prob : float
+        Prior probability, in (0, 1), that the bias jumped since its previous measurement
+        (the pipeline gives 1 - exp(-dt / ``bias.jump_time``), dt the log's median interval
+        between measurements of one biased sensor).
+    variance : float
+        Variance of a jump (m^2, > 0; the pipeline gives ``bias.range_sigma0 ** 2``).
+
+    Notes
+    -----
+    The bias of a UWB link is a random walk (the motion model's bias states) plus rare jumps:
+    an anchor that goes into or out of NLOS changes its bias by the NLOS excess within a
+    fraction of a second. An EKF / UKF with a ``jump`` updates each accepted measurement on a
+    bias state under both hypotheses, "walked only" (the predicted covariance) and "also
+    jumped" (its bias variance plus ``variance``), weighs them by their predictive likelihoods
+    (Student t under the robust update, else Gaussian) and the prior ``prob``, and merges them
+    into one Gaussian by moment matching: the GPB1 estimator of a two-mode jump-Markov model
+    (Bar-Shalom, Li and Kirubarajan 2001, sec. 11.6; the bias-jump detection of Willsky and
+    Jones 1976 in its Bayesian, soft form). A gated measurement stays rejected (the gate is
+    the walk-only hypothesis's); a jump the gate rejects is taken by :class:`BiasReacquire`.
+    """
+
+    prob: float
+    variance: float
+
+    def __post_init__(self) -> None:
+        p = self.prob
+        if isinstance(p, bool) or not math.isfinite(float(p)) or not 0.0 < float(p) < 1.0:
+            raise ConfigError(f"bias jump probability: expected a value in (0, 1), got {p!r}")
+        v = self.variance
+        if isinstance(v, bool) or not math.isfinite(float(v)) or not float(v) > 0.0:
+            raise ConfigError(f"bias jump variance: expected a value > 0 (m^2), got {v!r}")
+        object.__setattr__(self, "prob", float(p))
+        object.__setattr__(self, "variance", float(v))
+
+
+def _predictive_loglik(nis: float, ll: float, m: int, dof: float) -> float:
+    """log t(y; 0, S, dof) from NIS and ll = log N(y; 0, S) (ll itself for an infinite dof)."""
+    if not math.isfinite(dof):
+        return ll
+    logdet = -2.0 * ll - nis - m * math.log(2.0 * math.pi)
+    return (
+        math.lgamma(0.5 * (dof + m))
+        - math.lgamma(0.5 * dof)
+        - 0.5 * m * math.log(dof * math.pi)
+        - 0.5 * logdet
+        - 0.5 * (dof + m) * math.log1p(nis / dof)
+    )
+
+
+def jump_weight(
+    prob: float, stats0: tuple[float, float], stats1: tuple[float, float], m: int, dof: float
+) -> float:
+    """The posterior probability of the jump hypothesis of :class:`BiasJump` from the prior
+    ``prob`` and each hypothesis's ``(nis, loglik)`` of an ``m``-dimensional innovation
+    (``dof``: the Student-t degrees of freedom of the robust update, ``inf`` without)."""
+    l0 = math.log1p(-prob) + _predictive_loglik(stats0[0], stats0[1], m, dof)
+    l1 = math.log(prob) + _predictive_loglik(stats1[0], stats1[1], m, dof)
+    if not (math.isfinite(l0) and math.isfinite(l1)):
+        return 0.0
+    return 1.0 / (1.0 + math.exp(l0 - l1)) if l0 - l1 < 700.0 else 0.0
 
 
 def reacquire_events(

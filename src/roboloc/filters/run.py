@@ -43,6 +43,7 @@ from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownS
 from roboloc.filters.backends import select_backend
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.robust import (
+    BiasJump,
     BiasReacquire,
     DivergenceCheck,
     Reinit,
@@ -63,6 +64,7 @@ __all__ = [
     "bias_states",
     "can_reacquire",
     "gate_thresholds",
+    "jump_spec",
     "kept_stacks",
     "reacquire_after_gating",
     "reacquire_spec",
@@ -127,6 +129,12 @@ def reacquire_spec(filt: Any) -> BiasReacquire | None:
     """The bias re-acquisition of a Gaussian filter (its ``reacquire`` field), or None."""
     spec = getattr(filt, "reacquire", None)
     return spec if isinstance(spec, BiasReacquire) else None
+
+
+def jump_spec(filt: Any) -> BiasJump | None:
+    """The bias-jump mixture of a Gaussian filter (its ``jump`` field), or None."""
+    spec = getattr(filt, "jump", None)
+    return spec if isinstance(spec, BiasJump) else None
 
 
 def bias_states(model: StateSpaceModel, names: Sequence[str]) -> NDArray[np.int64]:
@@ -263,6 +271,7 @@ def run_filter(
     gen = as_generator(rng if rng is not None else 0, name="rng")
     gates = gate_thresholds(gate_prob, model)
     _check_reacquire(filt)
+    _check_jump(filt)
     choice = select_backend(filt, model, prior, backend)
     belief = None
     if choice.runner is None:
@@ -328,6 +337,24 @@ def can_reacquire(filt: Any) -> bool:
 
     names = {f.name for f in dataclasses.fields(filt)} if dataclasses.is_dataclass(filt) else ()
     return "reacquire" in names and not isinstance(filt, ErrorStateEKF)
+
+
+def _check_jump(filt: Any) -> None:
+    """The bias-jump mixture is for the EKF / UKF (the error-state EKF's compiled backend
+    does not carry it).
+
+    Raises
+    ------
+    ConfigError
+        ``jump`` set on an :class:`~roboloc.filters.eskf.ErrorStateEKF`.
+    """
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    if jump_spec(filt) is not None and isinstance(filt, ErrorStateEKF):
+        raise ConfigError(
+            "jump: the ErrorStateEKF does not take bias jumps; set it on an "
+            f"ExtendedKalmanFilter or UnscentedKalmanFilter (got jump={jump_spec(filt)!r})"
+        )
 
 
 def _check_reacquire(filt: Any) -> None:

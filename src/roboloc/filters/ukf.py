@@ -51,12 +51,14 @@ from roboloc.filters.kalman import (
     _angle_indices,
     _gain_update,
     _GaussianFilter,
+    _jump_merge,
     _residual_fn,
     _shaped,
     _sym,
     _wrap_entries,
 )
-from roboloc.filters.robust import BiasReacquire, StudentT
+from roboloc.filters.robust import BiasJump, BiasReacquire, StudentT
+from roboloc.models.augment import bias_index_of
 from roboloc.models.inertial3d import Inertial3D
 
 __all__ = ["UnscentedKalmanFilter", "rotvec_indices", "unwrap_rotvec"]
@@ -123,6 +125,10 @@ class UnscentedKalmanFilter(_GaussianFilter):
         Re-acquire a bias state (add its prior variance) after that many consecutive gate
         rejections of the measurements on it (:class:`~roboloc.filters.robust.BiasReacquire`;
         applied by :func:`~roboloc.filters.run_filter` and the compiled backend); None = off.
+    jump : BiasJump, optional
+        Update every accepted measurement on a bias state under a "walked only" and a
+        "jumped" hypothesis and merge them (:class:`~roboloc.filters.robust.BiasJump`; the
+        reference update and the compiled backend alike); None = off.
 
     Notes
     -----
@@ -135,6 +141,7 @@ class UnscentedKalmanFilter(_GaussianFilter):
     beta: float = 2.0
     kappa: float = 0.0
     reacquire: BiasReacquire | None = None
+    jump: BiasJump | None = None
 
     smoothable = True
 
@@ -144,6 +151,8 @@ class UnscentedKalmanFilter(_GaussianFilter):
             raise ConfigError(
                 f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
             )
+        if self.jump is not None and not isinstance(self.jump, BiasJump):
+            raise ConfigError(f"jump: expected a BiasJump or None, got {self.jump!r}")
         for name in ("alpha", "beta", "kappa"):
             v = getattr(self, name)
             if not np.isfinite(float(v)):
@@ -268,4 +277,14 @@ class UnscentedKalmanFilter(_GaussianFilter):
         Szz = dZ.T @ (Wc[:, None] * dZ)
         Pxz = dX.T @ (Wc[:, None] * dZ)
         mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, Szz, R, y, gate, "z", robust)
+        b = bias_index_of(sensor) if self.jump is not None else None
+        if b is not None and info.accepted and self.jump is not None:
+            # the bias enters h additively (coefficient 1): the jump's moments in closed form
+            v = self.jump.variance
+            P1 = np.array(belief.cov, dtype=np.float64, copy=True)
+            P1[b, b] += v
+            Pxz1 = Pxz.copy()
+            Pxz1[b] += v
+            jumped = _gain_update(belief.mean, P1, Pxz1, Szz + v, R, y, None, "z", robust)
+            mean, cov = _jump_merge((mean, cov, info), jumped, self.jump, robust)
         return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info

@@ -42,6 +42,7 @@ from roboloc.filters import (
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.grid import RangeBias
 from roboloc.filters.robust import (
+    BiasJump,
     BiasReacquire,
     DivergenceCheck,
     StudentT,
@@ -92,11 +93,14 @@ __all__ = [
     "MotionKind",
     "StreamPart",
     "anchor_xyz",
+    "bias_walk",
     "build_filter",
     "build_sensors",
     "drop_unused_controls",
     "gaussian_options",
     "grid_for",
+    "jump_choice",
+    "jump_option",
     "lever_arm",
     "merge_stream",
     "reacquire_choice",
@@ -104,6 +108,7 @@ __all__ = [
     "resolve_motion",
     "select_sensors",
     "sigma_part",
+    "takes_jumps",
     "tdoa_bias_pairs",
 ]
 
@@ -638,7 +643,7 @@ def _with_tdoa_bias(build: Callable[[BuildContext], tuple[Any, list[str]]]) -> A
             )
             gm = GaussMarkovBiasMotion(motion, (float(b.tdoa_tau),) * k, sds)
             return gm, [*names, *(f"b_{p}" for p in pairs)]
-        aug = RangeBiasMotion(motion, len(pairs), float(b.range_walk))
+        aug = RangeBiasMotion(motion, len(pairs), bias_walk(ctx.cfg, motion))
         return aug, [*names, *(f"b_{p}" for p in pairs)]
 
     return wrapped
@@ -936,8 +941,88 @@ def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gauss
         mode = {"consider": c, "consider_mode": ctx.cfg.bias.tdoa_consider} if c else {}
         return ErrorStateEKF(**gaussian_options(ctx, models, prior), **mode)
     return ExtendedKalmanFilter(
-        **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
+        **gaussian_options(ctx, models, prior),
+        **reacquire_option(ctx, models),
+        **jump_option(ctx, models),
     )
+
+
+def takes_jumps(cfg: Any, motion: Any) -> bool:
+    """Whether the run's filter takes the bias-jump mixture (``bias.jump_time`` > 0, the EKF
+    on a motion that is not error-state, or the UKF; :func:`jump_choice`)."""
+    if float(getattr(cfg.bias, "jump_time", 0.0)) <= 0.0:
+        return False
+    if cfg.filter == "ukf":
+        return True
+    return cfg.filter == "ekf" and not getattr(_base_motion(motion), "error_state", False)
+
+
+def bias_walk(cfg: Any, motion: Any) -> float:
+    """The random-walk intensity of the range / pair bias states (m/sqrt(s)):
+    ``bias.jump_walk`` (the walk between jumps) for a filter that takes the bias-jump mixture
+    (:func:`takes_jumps`), else ``bias.range_walk`` (a walk that stands for the jumps too)."""
+    b = cfg.bias
+    return float(b.jump_walk) if takes_jumps(cfg, motion) else float(b.range_walk)
+
+
+def jump_option(ctx: BuildContext, models: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``{"jump": BiasJump}`` of the EKF / UKF with ``bias.jump_time`` > 0 and a sensor with a
+    bias state, else ``{}`` (:func:`jump_choice`)."""
+    spec, why = jump_choice(ctx, models)
+    if spec is None:
+        logger.info("bias jumps %s", why)
+        return {}
+    return {"jump": spec}
+
+
+def jump_choice(
+    ctx: BuildContext, models: Mapping[str, Any] | None = None
+) -> tuple[BiasJump | None, str]:
+    """The run's bias-jump mixture and why (:class:`~roboloc.filters.robust.BiasJump`):
+    prior probability 1 - exp(-dt / ``bias.jump_time``) per measurement, dt the median over
+    the biased sensors of the median interval between their measurements in the log; jump
+    variance ``bias.reacquire_sigma ** 2`` (``bias.range_sigma0 ** 2`` when that is 0)."""
+    b = ctx.cfg.bias
+    tau = float(getattr(b, "jump_time", 0.0))
+    if tau <= 0.0:
+        return None, "off (bias.jump_time = 0)"
+    names = [nm for nm, m in (models or {}).items() if bias_index_of(m) is not None]
+    if not names:
+        return None, "off: no sensor with a bias state"
+    dts = [_median_interval(ctx.log, nm) for nm in names]
+    dts = [d for d in dts if np.isfinite(d) and d > 0.0]
+    if not dts:
+        return None, "off: no biased sensor with two measurements"
+    dt = float(np.median(dts))
+    prob = float(-np.expm1(-dt / tau))
+    sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
+    return BiasJump(prob, sd * sd), (
+        f"jump probability {prob:.3g} per measurement (median interval {dt:.3g} s, "
+        f"jump_time {tau:g} s), jump sd {sd:g} m"
+    )
+
+
+def _median_interval(log: Any, sensor: str) -> float:
+    """The median time between consecutive measurements of ``sensor`` (``kind/id``; a pair id
+    ``a-b`` for TDOA) in ``log``, NaN when it has fewer than two."""
+    kind, _, sid = sensor.partition("/")
+    if kind not in log.tables:
+        return float("nan")
+    df = log.tables[kind]
+    if kind == "uwb_tdoa":
+        key = df["anchor_a"].astype(str) + "-" + df["anchor_b"].astype(str)
+    elif "anchor_id" in df.columns:
+        key = df["anchor_id"].astype(str)
+    else:
+        key = None
+    t = (
+        df["t"].to_numpy(dtype=np.float64)
+        if key is None
+        else df.loc[key == sid, "t"].to_numpy(dtype=np.float64)
+    )
+    if t.shape[0] < 2:
+        return float("nan")
+    return float(np.median(np.diff(np.sort(t))))
 
 
 def reacquire_option(ctx: BuildContext, models: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -1060,7 +1145,9 @@ FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian
     "kf": _kf,
     "ekf": _ekf,
     "ukf": lambda ctx, motion, models, prior: UnscentedKalmanFilter(
-        **gaussian_options(ctx, models, prior), **reacquire_option(ctx, models)
+        **gaussian_options(ctx, models, prior),
+        **reacquire_option(ctx, models),
+        **jump_option(ctx, models),
     ),
     "pf": _pf,
     "grid": lambda ctx, motion, models, prior: GridFilter(

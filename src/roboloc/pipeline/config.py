@@ -176,6 +176,8 @@ _SCHEMA: dict[str, Any] = {
         "range_walk": ("float", _NONNEG),
         "reacquire_after": ("int", _NONNEG),
         "reacquire_sigma": ("float", _NONNEG),
+        "jump_time": ("float", _NONNEG),
+        "jump_walk": ("float", _NONNEG),
         "imu": ("boolauto", None),
         "accel_sigma0": ("float", _POS),
         "gyro_sigma0": ("float", _POS),
@@ -461,11 +463,18 @@ class BiasConfig:
     (``range_sigma0 ** 2`` when 0) to a range / pair bias state's variance after k consecutive
     gate rejections of its measurements (the particle filter spreads that state's particles
     by an independent normal of that variance) (:class:`~roboloc.filters.robust.BiasReacquire`);
-    0 = off. ``uwb_tdoa = "consider"`` (error-state EKF of the ``inertial3d`` motion): one
-    Schmidt *consider* state per pair, propagated but never estimated, a stationary
-    first-order Gauss-Markov bias of time constant ``tdoa_tau`` (s) and sd ``tdoa_sigma``
-    (m; 0 = ``range_sigma0``), per pair ``tdoa_pair_sigma`` (``{"a-b": sd}``) where given
-    (:class:`~roboloc.models.augment.GaussMarkovBiasMotion`, docs/realdata.md);
+    0 = off. ``jump_time`` = tau > 0 (s): the EKF / UKF update each measurement on a range /
+    pair bias state under a "walked only" and a "jumped by N(0, reacquire_sigma ** 2)"
+    hypothesis, prior probability 1 - exp(-dt / tau) with dt the log's median interval
+    between measurements of one biased sensor, and merge the two
+    (:class:`~roboloc.filters.robust.BiasJump`); 0 = off. Their bias states then walk at
+    ``jump_walk`` (between jumps) instead of ``range_walk`` (the walk of the filters without
+    jumps, which stands for the jumps too). ``uwb_tdoa = "consider"`` (error-state EKF of
+    the ``inertial3d`` motion): one Schmidt *consider* state per pair, propagated but never
+    estimated, a stationary first-order Gauss-Markov bias of time constant ``tdoa_tau`` (s)
+    and sd ``tdoa_sigma`` (m; 0 = ``range_sigma0``), per pair ``tdoa_pair_sigma``
+    (``{"a-b": sd}``) where given (:class:`~roboloc.models.augment.GaussMarkovBiasMotion`,
+    docs/realdata.md);
     ``tdoa_consider``: ``"analysis"`` (default: the estimate of the filter without them, the
     actual error covariance reported) or ``"schmidt"`` (the Schmidt-Kalman gain)
     (:class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider_mode``).
@@ -486,6 +495,8 @@ class BiasConfig:
     tdoa_sigma: float = 0.0
     tdoa_pair_sigma: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
     tdoa_consider: str = "analysis"
+    jump_time: float = 0.0
+    jump_walk: float = 0.0
 
 
 @dataclass(frozen=True)

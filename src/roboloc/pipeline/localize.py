@@ -31,7 +31,7 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError
 from roboloc.filters import run_filter
-from roboloc.filters.run import can_reacquire
+from roboloc.filters.run import can_reacquire, jump_spec
 from roboloc.io.atomic import check_output_folder
 from roboloc.io.estimate import Estimate, write_estimate
 from roboloc.io.log import Log, read_log
@@ -41,9 +41,11 @@ from roboloc.limits import check_memory, grid_bytes, run_bytes
 from roboloc.models.augment import RangeBiasMotion
 from roboloc.pipeline.build import (
     BuildContext,
+    bias_walk,
     build_filter,
     build_sensors,
     drop_unused_controls,
+    jump_choice,
     merge_stream,
     reacquire_choice,
     resolve_motion,
@@ -290,7 +292,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     models, parts = build_sensors(ctx, kind)
     motion: Any = base
     if bias_ids:
-        motion = RangeBiasMotion(base, len(bias_ids), cfg.bias.range_walk)
+        motion = RangeBiasMotion(base, len(bias_ids), bias_walk(cfg, base))
         names = names + [f"b_{a}" for a in bias_ids]
     controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
     model = StateSpaceModel(motion, models, controls)
@@ -331,6 +333,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "imu_bias": imu_on,
         "imu_bias_from": imu_why,
         "bias_reacquire": _reacquire_record(ctx, models, filt),
+        "bias_jump": _jump_record(ctx, models, filt),
         "gate_prob": {k: gate.get(k, 1.0) for k in models},
         "noise_keys_applied": list(noise.applied),
         "qr_latency": cfg.sensor["qr"].latency if "qr" in sensors else 0.0,
@@ -356,6 +359,15 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         build_context=ctx,
         motion_kind=kind,
     )
+
+
+def _jump_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:
+    """``resolved.bias_jump``: the bias-jump mixture the filter runs (``jump_choice``'s
+    reason), or that this filter has none (only the EKF / UKF take it)."""
+    spec, why = jump_choice(ctx, models)
+    if spec is not None and jump_spec(filt) is None:
+        return f"off: the {type(filt).__name__} does not take bias jumps"
+    return why
 
 
 def _reacquire_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:

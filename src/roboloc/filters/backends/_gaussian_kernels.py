@@ -24,6 +24,10 @@ Bias re-acquisition (:class:`~roboloc.filters.robust.BiasReacquire`; off when ``
 gate rejections per state (carried between blocks like ``m``, ``P``), ``rq_out`` (U,) flags the
 updates that triggered one; at the end of such an epoch ``rq_var`` is added to the flagged
 bias states' variances (before the angle wrap and the covariance repair).
+Bias jumps (:class:`~roboloc.filters.robust.BiasJump`; off when ``jp_var`` is 0): an update of
+a sensor ``s`` with a bias state and ``jp_prob[s]`` > 0 goes through
+:func:`~roboloc.filters.backends._gaussian_update.jump_update` (walk-only and jumped
+hypotheses merged), its jump's posterior probability written to ``jp_out`` (U,).
 The kernels release the GIL (``nogil``), so independent runs (Monte Carlo campaigns) can share
 a process's threads.
 """
@@ -39,6 +43,7 @@ from numba import njit
 
 from roboloc.filters.backends._gaussian_update import (
     end_epoch,
+    jump_update,
     linearized_moments,
     linearized_predict,
     scheduled_update,
@@ -120,6 +125,8 @@ def run_linearized(
     sbias,
     rq_after,
     rq_var,
+    jp_prob,
+    jp_var,
     t,
     upd_ptr,
     upd_sensor,
@@ -147,6 +154,7 @@ def run_linearized(
     jit_out,
     rep_out,
     rq_out,
+    jp_out,
     status,
     fail_S,
 ):
@@ -173,6 +181,8 @@ def run_linearized(
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
     prow = np.empty(sp.shape[1])
+    cb, P1, Pxz1 = np.empty(mm), np.empty((n, n)), np.empty((n, mm))
+    Szz1, S1, dx1 = np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):
@@ -199,10 +209,20 @@ def run_linearized(
             for i in range(ms):
                 y[i] = upd_z[jj, i] - zhat[i]
             linearized_moments(P, H, ms, PHt, Szz)
-            ok, acc = scheduled_update(
-                jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, True, ws, S,
-                dx, traces, status, fail_S,
-            )  # fmt: skip
+            b_ = sbias[s_]
+            if jp_var > 0.0 and b_ >= 0 and jp_prob[s_] > 0.0:
+                for i in range(ms):
+                    cb[i] = H[i, b_]
+                ok, acc, jp_out[jj] = jump_update(
+                    jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, ws, S,
+                    dx, traces, status, fail_S, b_, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1,
+                    S1, dx1,
+                )  # fmt: skip
+            else:
+                ok, acc = scheduled_update(
+                    jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, True, ws,
+                    S, dx, traces, status, fail_S,
+                )  # fmt: skip
             if not ok:
                 return
             if rq_after > 0:
@@ -271,6 +291,8 @@ def run_unscented(
     sbias,
     rq_after,
     rq_var,
+    jp_prob,
+    jp_var,
     t,
     upd_ptr,
     upd_sensor,
@@ -301,6 +323,7 @@ def run_unscented(
     jit_out,
     rep_out,
     rq_out,
+    jp_out,
     status,
     fail_S,
 ):
@@ -333,6 +356,8 @@ def run_unscented(
     zq = np.empty(mm)
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
+    cb, P1, Pxz1 = np.ones(mm), np.empty((n, n)), np.empty((n, mm))
+    Szz1, S1, dx1 = np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):
@@ -420,10 +445,18 @@ def run_unscented(
                     for q in range(ns):
                         s += X[q, i] * Wc[q] * Z[q, j]
                     Pxz[i, j] = s
-            ok, acc = scheduled_update(
-                jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, True, ws, S,
-                dx, traces, status, fail_S,
-            )  # fmt: skip
+            b_ = sbias[s_]
+            if jp_var > 0.0 and b_ >= 0 and jp_prob[s_] > 0.0:
+                ok, acc, jp_out[jj] = jump_update(
+                    jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, ws, S,
+                    dx, traces, status, fail_S, b_, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1,
+                    S1, dx1,
+                )  # fmt: skip
+            else:
+                ok, acc = scheduled_update(
+                    jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, True, ws,
+                    S, dx, traces, status, fail_S,
+                )  # fmt: skip
             if not ok:
                 return
             if rq_after > 0:

@@ -51,10 +51,12 @@ __all__ = [
     "end_epoch",
     "finite_vec",
     "guarded_chol",
+    "jump_update",
     "kalman_update",
     "linearized_moments",
     "linearized_predict",
     "needs_repair",
+    "predictive_loglik",
     "record_update",
     "repair_covariance",
     "scheduled_update",
@@ -623,3 +625,116 @@ def scheduled_update(
             stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
             return False, acc
     return True, acc
+
+
+@_nonrt
+def predictive_loglik(nis: float, ll: float, ms: int, dof: float) -> float:
+    """The log predictive density of an innovation, from its NIS and Gaussian ``ll = log
+    N(y; 0, S)``: ``ll`` itself when ``dof`` is infinite, else the Student t of scale ``S``
+    and ``dof`` degrees of freedom, log t(y; 0, S, nu) (the likelihood the robust update
+    approximates)."""
+    if not math.isfinite(dof):
+        return ll
+    logdet = -2.0 * ll - nis - ms * LOG_2PI
+    return (
+        math.lgamma(0.5 * (dof + ms))
+        - math.lgamma(0.5 * dof)
+        - 0.5 * ms * math.log(dof * math.pi)
+        - 0.5 * logdet
+        - 0.5 * (dof + ms) * math.log1p(nis / dof)
+    )
+
+
+@_nonrt
+def jump_update(
+    jj: int,
+    k: int,
+    s_: int,
+    ms: int,
+    m: np.ndarray,
+    P: np.ndarray,
+    y: np.ndarray,
+    Pxz: np.ndarray,
+    Szz: np.ndarray,
+    H: np.ndarray,
+    tables: tuple[Any, ...],
+    rscale: float,
+    joseph: bool,
+    ws: UpdateWorkspace,
+    S: np.ndarray,
+    dx: np.ndarray,
+    traces: tuple[Any, ...],
+    status: np.ndarray,
+    fail_S: np.ndarray,
+    b: int,
+    prob: float,
+    var: float,
+    cb: np.ndarray,
+    P1: np.ndarray,
+    Pxz1: np.ndarray,
+    Szz1: np.ndarray,
+    S1: np.ndarray,
+    dx1: np.ndarray,
+) -> tuple[bool, bool, float]:
+    """:func:`scheduled_update` of a measurement whose additive bias is state ``b``, under a
+    two-hypothesis bias-jump model (:class:`~roboloc.filters.robust.BiasJump`; a GPB1
+    step, Bar-Shalom, Li and Kirubarajan 2001, sec. 11.6): with probability ``1 - prob`` the
+    bias only walked since its last measurement (the predicted ``P``), with probability
+    ``prob`` it also jumped by N(0, ``var``) (``P + var e_b e_b^T``). Both are updated
+    (``cb`` (ms,): the measurement's coefficients of the bias, the column ``H[:, b]``; the
+    jump's moments are ``Pxz + var e_b cb^T`` and ``Szz + var cb cb^T``), weighted by their
+    predictive likelihoods (:func:`predictive_loglik`) and merged into one Gaussian by moment
+    matching. The gate, the recorded innovation, S, NIS and log-likelihood are those of the
+    no-jump hypothesis, so a gated measurement is rejected as by :func:`scheduled_update`.
+    Scratch: ``P1`` (n, n), ``Pxz1`` (n, mm), ``Szz1``, ``S1`` (mm, mm), ``dx1`` (n,).
+    Returns ``(ok, accepted, w)``, ``w`` the jump's posterior probability (0 when gated)."""
+    n = m.shape[0]
+    sR, sRinv, dof, iters, gate = tables
+    for i in range(n):
+        for j in range(n):
+            P1[i, j] = P[i, j]
+        for j in range(ms):
+            Pxz1[i, j] = Pxz[i, j]
+    for j in range(ms):
+        Pxz1[b, j] += var * cb[j]
+        for i in range(ms):
+            Szz1[i, j] = Szz[i, j] + var * cb[i] * cb[j]
+    P1[b, b] += var
+    code, acc, nis, ll, jit = kalman_update(
+        P, y, Pxz, Szz, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], gate[s_], joseph, ms,
+        ws, S, dx,
+    )  # fmt: skip
+    if code != 0:
+        stop_at(code, jj, k, S, ms, status, fail_S)
+        return False, acc, 0.0
+    innov, S_out, nis_out, ll_out, acc_out, jit_out = traces
+    record_update(jj, y, S, ms, nis, ll, acc, jit, innov, S_out, nis_out, ll_out, acc_out, jit_out)
+    if not acc:
+        return True, False, 0.0
+    code1, acc1, nis1, ll1, _ = kalman_update(
+        P1, y, Pxz1, Szz1, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf, joseph,
+        ms, ws, S1, dx1,
+    )  # fmt: skip
+    w1 = 0.0
+    if code1 == 0 and acc1:
+        nu = dof[s_] if iters[s_] > 0 else math.inf
+        l0 = math.log1p(-prob) + predictive_loglik(nis, ll, ms, nu)
+        l1 = math.log(prob) + predictive_loglik(nis1, ll1, ms, nu)
+        if math.isfinite(l0) and math.isfinite(l1):
+            w1 = 1.0 / (1.0 + math.exp(l0 - l1)) if l0 - l1 < 700.0 else 0.0
+    if w1 > 0.0:
+        w0 = 1.0 - w1
+        for i in range(n):
+            dx1[i] = dx[i] - dx1[i]  # d = dx0 - dx1, and dx <- w0 dx0 + w1 dx1 = dx0 - w1 d
+        for i in range(n):
+            for j in range(n):
+                P[i, j] = w0 * P[i, j] + w1 * P1[i, j] + w0 * w1 * dx1[i] * dx1[j]
+        for i in range(n):
+            dx[i] -= w1 * dx1[i]
+        sym(P, n)
+    for i in range(n):
+        m[i] += dx[i]
+    if not finite_vec(m, n):
+        stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
+        return False, True, w1
+    return True, True, w1

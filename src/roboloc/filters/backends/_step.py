@@ -243,6 +243,8 @@ def unscented_step(
         np.full(sdim.shape[0], -1, dtype=np.int64),  # no bias re-acquisition in a step
         0,
         0.0,
+        np.zeros(sdim.shape[0]),  # nor a bias jump
+        0.0,
         tt,
         ptr,
         us,
@@ -273,6 +275,7 @@ def unscented_step(
         jit,
         rep,
         np.zeros(1, dtype=np.bool_),
+        np.zeros(1),
         status,
         fail_S,
     )

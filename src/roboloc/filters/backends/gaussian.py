@@ -339,7 +339,13 @@ def run(
     the full run, bit for bit.
     """
     from roboloc.filters.backends import _gaussian_kernels as gk
-    from roboloc.filters.run import _pred_states, bias_states, kept_stacks, reacquire_spec
+    from roboloc.filters.run import (
+        _pred_states,
+        bias_states,
+        jump_spec,
+        kept_stacks,
+        reacquire_spec,
+    )
 
     got = model_specs(model)
     if isinstance(got, str):  # pragma: no cover - select_backend checked it
@@ -387,9 +393,16 @@ def run(
     sbias = bias_states(model, names)
     rq_after = 0 if rq_spec is None else rq_spec.after
     rq_var = 0.0 if rq_spec is None else rq_spec.variance
-    sensors = (skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias, rq_after, rq_var)
+    jp_spec = jump_spec(filt)
+    jp_var = 0.0 if jp_spec is None else jp_spec.variance
+    jp_prob = np.full(max(S, 1), 0.0 if jp_spec is None else jp_spec.prob)
+    sensors = (
+        skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias, rq_after, rq_var, jp_prob,
+        jp_var,
+    )  # fmt: skip
     rq_cnt = np.zeros(n, dtype=np.int64)  # consecutive gate rejections per bias state
     rq_out = np.zeros(sched.upd_sensor.shape[0], dtype=np.bool_)
+    jp_out = np.zeros(sched.upd_sensor.shape[0])  # each update's posterior jump probability
     keep_pred = buf.mean_p.shape[0] > 0
     states = _pred_states(pred_cov_states, n) if keep_pred else None
     if states is not None:  # the full predicted covariances of one chunk at a time only
@@ -404,31 +417,31 @@ def run(
         Wm, Wc, c = filt.weights(n)
         w = (np.ascontiguousarray(Wm), np.ascontiguousarray(Wc), float(c))
 
-        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any) -> None:
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any, jpo: Any) -> None:
             run_u(
                 int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, rq_cnt, *w, *o[:12], rqo, *o[12:],
+                k_lo, k_hi, m, P, u, tp, rq_cnt, *w, *o[:12], rqo, jpo, *o[12:],
             )  # fmt: skip
     else:
         is_kf = isinstance(filt, KalmanFilter)
 
-        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any) -> None:
+        def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any, jpo: Any) -> None:
             run_l(
                 is_kf, int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, rq_cnt, *o[:12], rqo, *o[12:],
+                k_lo, k_hi, m, P, u, tp, rq_cnt, *o[:12], rqo, jpo, *o[12:],
             )  # fmt: skip
 
     if states is None:
 
         def step(k_lo: int, k_hi: int) -> None:
-            kernel(data, sched.ctrl_row, k_lo, k_hi, outs, rq_out)
+            kernel(data, sched.ctrl_row, k_lo, k_hi, outs, rq_out, jp_out)
     else:
         ix = np.asarray(states, dtype=np.int64)
 
         def step(k_lo: int, k_hi: int) -> None:
             for a in range(k_lo, k_hi, PRED_CHUNK):
                 b = min(k_hi, a + PRED_CHUNK)
-                _rebased_call(kernel, data, sched.ctrl_row, a, b, outs, rq_out)
+                _rebased_call(kernel, data, sched.ctrl_row, a, b, outs, rq_out, jp_out)
                 if buf.status[0] != 0:
                     return
                 cov_pb[a:b] = buf.cov_p[: b - a][:, ix][:, :, ix]
@@ -456,6 +469,7 @@ def _rebased_call(
     b: int,
     outs: tuple[Any, ...],
     rq_out: NDArray[np.bool_],
+    jp_out: NDArray[np.float64],
 ) -> None:
     """Run the kernel over epochs ``[a, b)`` on views of the schedule and the outputs that
     start at epoch ``a`` (and its first update), the predicted covariances into the scratch
@@ -472,7 +486,7 @@ def _rebased_call(
         innov[lo:hi], S[lo:hi], nis[lo:hi], ll[lo:hi], acc[lo:hi], jit[lo:hi], rep[a:b],
         status, fail_S,
     )  # fmt: skip
-    kernel(d, ctrl_row[a:b], 0, b - a, o, rq_out[lo:hi])
+    kernel(d, ctrl_row[a:b], 0, b - a, o, rq_out[lo:hi], jp_out[lo:hi])
     if status[0] != 0:
         status[1] += lo
         status[2] += a
