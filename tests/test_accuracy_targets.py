@@ -35,7 +35,9 @@ SEEDS = (0, 1, 2)
 REFERENCE = {
     ("self_navigation", "ekf"): (1.364, 0.144, 0.882, 0.029),
     ("self_navigation", "ukf"): (1.605, 0.173, 0.910, 0.024),
-    ("corridor", "ekf"): (2.706, 0.235, 0.885, 0.044),
+    # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044)
+    ("corridor", "ekf"): (2.044, 0.328, 0.876, 0.059),
+    ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (039f850: bias re-acquisition
     # and the Student-t range likelihood; without the re-acquisition two_floor is at 7.93)
     ("paper_lab", "pf"): (3.630, 0.420, 0.887, 0.044),

@@ -17,14 +17,16 @@ per call: predict from the belief's time to the measurement's time, then update 
 
 So a streamed step is an epoch of the offline compiled run with one measurement (without the
 bias re-acquisition of :class:`~roboloc.filters.robust.BiasReacquire`, whose count of gate
-rejections is the offline run's: a streaming session does not re-acquire).
+rejections is the offline run's: a streaming session does not re-acquire). The bias jumps of
+:class:`~roboloc.filters.robust.BiasJump` are per measurement and are applied (``sbias`` the
+bias state of each sensor, -1 for none; ``jp_prob``, ``jp_var`` as in the offline kernels).
 
 Calling convention (float64 C-contiguous arrays; ``m``, ``P`` and ``u`` are the caller's
 state and are written only when the step succeeds)::
 
     linearized_step(is_kf, mkind, mp, nu, angle, skind, sp, sdim, sR, sRinv, rob_dof, rob_it,
-                    gate, s, z (mm,), rscale, t, t_prev, u (max(nu, 1),), m (n,), P (n, n),
-                    out (6,))
+                    gate, sbias, jp_prob, jp_var, s, z (mm,), rscale, t, t_prev,
+                    u (max(nu, 1),), m (n,), P (n, n), out (6,))
     unscented_step(mkind, ... the same after is_kf ..., P, Wm, Wc, c, out)
 
 ``s`` is the sensor index (a row of the tables), ``-1`` for a prediction without an update;
@@ -50,6 +52,7 @@ from numpy.typing import NDArray
 from roboloc.filters.backends import _gaussian_kernels as gk
 from roboloc.filters.backends._gaussian_update import (
     finite_vec,
+    jump_update,
     kalman_update,
     linearized_moments,
     linearized_predict,
@@ -79,6 +82,9 @@ def linearized_step(
     rob_dof,
     rob_it,
     gate,
+    sbias,
+    jp_prob,
+    jp_var,
     s,
     z,
     rscale,
@@ -122,6 +128,40 @@ def linearized_step(
         for i in range(ms):
             y[i] = z[i] - zhat[i]
         linearized_moments(Pw, H, ms, PHt, Szz)
+        b_ = sbias[s]
+        if jp_var > 0.0 and b_ >= 0 and jp_prob[s] > 0.0:  # the bias-jump mixture
+            cb = np.empty(mm)
+            for i in range(ms):
+                cb[i] = H[i, b_]
+            tr = (
+                np.zeros((1, mm)), np.zeros((1, mm, mm)), np.zeros(1), np.zeros(1),
+                np.zeros(1, dtype=np.bool_), np.zeros(1),
+            )  # fmt: skip
+            st = np.zeros(3, dtype=np.int64)
+            ok, accepted, _w = jump_update(
+                0, 0, s, ms, mw, Pw, y, PHt, Szz, H, (sR, sRinv, rob_dof, rob_it, gate), rscale,
+                True, ws, S, dx, tr, st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb,
+                np.empty((n, n)), np.empty((n, mm)), np.empty((mm, mm)), np.empty((mm, mm)),
+                np.empty(n),
+            )  # fmt: skip
+            out[1] = tr[2][0]
+            out[3] = tr[5][0]
+            out[5] = tr[3][0]
+            if not ok:
+                out[0] = st[0]
+                return
+            if accepted:
+                out[2] = 1.0
+            for a in range(na):
+                mw[angle[a]] = wrap_angle(mw[angle[a]])
+            Lp = np.zeros((n, n))
+            if needs_repair(Pw, Lp, n) and repair_covariance(Pw, n):
+                out[4] = 1.0
+            for i in range(n):
+                m[i] = mw[i]
+                for j in range(n):
+                    P[i, j] = Pw[i, j]
+            return
         code, accepted, nis, ll, jit = kalman_update(
             Pw,
             y,
@@ -178,6 +218,9 @@ def unscented_step(
     rob_dof,
     rob_it,
     gate,
+    sbias,
+    jp_prob,
+    jp_var,
     s,
     z,
     rscale,
@@ -240,11 +283,11 @@ def unscented_step(
         rob_dof,
         rob_it,
         gate,
-        np.full(sdim.shape[0], -1, dtype=np.int64),  # no bias re-acquisition in a step
+        sbias,  # the bias states, for the bias jumps (no re-acquisition in a step)
         0,
         0.0,
-        np.zeros(sdim.shape[0]),  # nor a bias jump
-        0.0,
+        jp_prob,
+        jp_var,
         tt,
         ptr,
         us,
@@ -305,7 +348,8 @@ class StepTables:
         ``names`` inverted.
     dims : (S,) int, measurement dimension per sensor
     args : tuple
-        ``(mkind, mp, nu, angle, skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate)``, the
+        ``(mkind, mp, nu, angle, skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias,
+        jp_prob, jp_var)``, the
         leading arguments of :func:`linearized_step` / :func:`unscented_step` after ``is_kf``.
     n_control : int
         Length of the control ``u`` (0 when the motion ignores it).
@@ -364,6 +408,12 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
     angle = np.asarray(
         [int(i) for i in getattr(model.motion, "angle_indices", ()) or ()], dtype=np.int64
     )
+    from roboloc.filters.run import bias_states, jump_spec
+
+    sbias = bias_states(model, names)
+    jp = jump_spec(filt)
+    jp_prob = np.full(S, 0.0 if jp is None else jp.prob)
+    jp_var = 0.0 if jp is None else float(jp.variance)
     nu = int(ms.n_control)
     args = (
         int(ms.kind),
@@ -378,6 +428,9 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
         rob_dof,
         rob_it,
         gate,
+        sbias,
+        jp_prob,
+        jp_var,
     )
     return StepTables(names, {nm: i for i, nm in enumerate(names)}, sdim, args, nu, mm)
 
@@ -401,6 +454,9 @@ def warm(unscented: bool = False) -> None:
         np.full(1, np.inf),
         np.zeros(1, dtype=np.int64),
         np.full(1, np.inf),
+        np.full(1, -1, dtype=np.int64),
+        np.zeros(1),
+        0.0,
     )
     z, u, out = np.zeros(2), np.zeros(1), np.zeros(6)
     linearized_step(False, *args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), out)
