@@ -13,10 +13,13 @@ two predictive likelihoods and the prior probability of a jump, and merged by mo
   re-acquisition both firing;
 * a 0.35 m bias step, below the gate, is learnt within a second with the jumps and not
   without them (the walk alone follows it at 0.01 m/sqrt(s));
+* the particle filter's sampled jumps: the number of particles that jump in an epoch is
+  binomial and the jump sizes normal of the stated variance (compiled kernel and reference
+  loop), and the PF learns the same sub-gate step with them and not without;
 * the pipeline: the jump probability is 1 - exp(-dt / jump_time) with dt the log's median
-  interval, computed here from the log's table; the EKF's bias states walk at
-  ``bias.jump_walk``, the particle filter's at ``bias.range_walk``; ``run.toml`` records it;
-  bad values are one-line errors.
+  interval, computed here from the log's table; the EKF / PF bias states walk at
+  ``bias.jump_walk``, the grid's at ``bias.range_walk``; ``run.toml`` records it; bad values
+  are one-line errors.
 """
 
 from __future__ import annotations
@@ -210,8 +213,12 @@ def test_the_pipeline_builds_the_jump_from_the_log(lab_log: Path) -> None:
     assert plan.model.motion.walk == pytest.approx(0.01)
     assert plan.resolved["bias_jump"].startswith(f"jump probability {spec.prob:.3g}")
     pf = plan_run(log, RunConfig.from_dict(overrides={"filter": "pf", "sensors": ["uwb_range"]}))
-    assert pf.model.motion.walk == pytest.approx(0.05)
-    assert pf.resolved["bias_jump"] == "off: the ParticleFilter does not take bias jumps"
+    assert pf.filt.jump == spec and pf.model.motion.walk == pytest.approx(0.01)
+    grid = plan_run(
+        log, RunConfig.from_dict(overrides={"filter": "grid", "sensors": ["uwb_range"]})
+    )
+    assert grid.filt.range_bias.walk == pytest.approx(0.05)  # the walk that folds jumps in
+    assert grid.resolved["bias_jump"] == "off: the GridFilter does not take bias jumps"
     off = plan_run(
         log,
         RunConfig.from_dict(
@@ -240,3 +247,61 @@ def test_the_error_state_ekf_refuses_jumps() -> None:
 
     with pytest.raises(ConfigError, match="ErrorStateEKF does not take bias jumps"):
         _check_jump(ErrorStateEKF(jump=JUMP))
+
+
+# ---- the particle filter ---------------------------------------------------------------------
+
+
+def _jump_counts(x0: np.ndarray, x1: np.ndarray, b: int) -> tuple[int, np.ndarray]:
+    d = x1[:, b] - x0[:, b]
+    moved = d != 0.0
+    others = np.delete(np.arange(x0.shape[1]), b)
+    assert np.array_equal(x1[:, others], x0[:, others])  # only that state moves
+    return int(moved.sum()), d[moved]
+
+
+@pytest.mark.parametrize("path", ["compiled", "reference"])
+def test_the_particle_jump_draws_are_binomial_and_normal(path: str) -> None:
+    """One epoch's jumps of a bias state: the number of particles that jump is within the
+    99.9 % interval of Binomial(N, prob), and the jump sizes' variance within the 99.9 %
+    chi-square interval of ``variance`` (compiled kernel and reference alike)."""
+    from roboloc.core.belief import ParticleSet
+    from roboloc.filters.backends import _random
+    from roboloc.filters.backends.particle import _jump
+    from roboloc.filters.run import _jump_bias
+
+    N, b, spec = 200_000, 5, BiasJump(0.02, 0.09)
+    rng = np.random.default_rng(4)
+    x0 = rng.standard_normal((N, 8))
+    if path == "compiled":
+        x1 = x0.copy()
+        bounds = _random.block_bounds(N)
+        st = _random.stream_states(9, bounds.shape[0] - 1)
+        zx, zr = _random.zig_tables()
+        _jump(x1, b, spec.prob, math.sqrt(spec.variance), st, zx, zr, bounds)
+    else:
+        x1 = _jump_bias(ParticleSet(x0.copy(), np.zeros(N)), [b], spec, rng).x
+    k, d = _jump_counts(x0, x1, b)
+    lo, hi = stats.binom(N, spec.prob).ppf([0.0005, 0.9995])
+    assert lo <= k <= hi, (k, lo, hi)
+    v_lo, v_hi = spec.variance * stats.chi2(k).ppf([0.0005, 0.9995]) / k
+    assert v_lo <= float(np.mean(d**2)) <= v_hi
+
+
+@pytest.mark.parametrize("path", ["compiled", "reference"])
+def test_the_particle_filter_learns_a_step_below_the_gate_with_jumps(path: str) -> None:
+    """The 0.35 m step of anchor 1 (as for the EKF above), 4000 particles: with the jumps the
+    PF has it within 0.12 m one second later, with the walk alone it is still > 0.2 m off."""
+    from roboloc.filters.particle import ParticleFilter
+
+    mdl, st = model(), stream({1: (4.0, 0.35)})
+
+    def go(jump: BiasJump | None) -> np.ndarray:
+        filt = ParticleFilter(4000, regularize=True, jump=jump)
+        res = run_filter(filt, mdl, prior(), st, rng=3, gate_prob=GATES, backend=path)
+        assert res.backend == ("reference" if path == "reference" else "particle")
+        return res.mean[np.searchsorted(res.t, 5.0) :, 5]
+
+    on, off = go(JUMP), go(None)
+    assert abs(on[0] - 0.35) < 0.12
+    assert abs(off[0] - 0.35) > 0.2

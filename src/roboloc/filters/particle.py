@@ -33,7 +33,7 @@ from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.resampling import RESAMPLERS, get_resampler
-from roboloc.filters.robust import BiasReacquire
+from roboloc.filters.robust import BiasJump, BiasReacquire
 from roboloc.models.base import gaussian_logpdf
 
 __all__ = [
@@ -303,6 +303,12 @@ class ParticleFilter(BayesFilter):
         ``N(0, reacquire.variance)`` draw at the end of the epoch (the set's spread in it grows
         by that variance, the weights stay), so the next measurements re-estimate a bias that
         jumped (a NLOS step). None (default) = off.
+    jump : BiasJump, optional
+        Bias jumps (:class:`~roboloc.filters.robust.BiasJump`): after each epoch, every
+        range / TDOA-pair bias state it measured jumps by ``N(0, jump.variance)`` in each
+        particle with probability ``jump.prob`` (part of the transition to that state's next
+        measurement, which weighs the jumped particles; the epoch's moments are those before).
+        The sampled form of the EKF / UKF's two-hypothesis update. None (default) = off.
 
     Notes
     -----
@@ -321,6 +327,7 @@ class ParticleFilter(BayesFilter):
     recover_sd: tuple[float, ...] = ()
     progressive_ess: float = 0.0
     reacquire: BiasReacquire | None = None
+    jump: BiasJump | None = None
 
     stochastic: ClassVar[bool] = True
 
@@ -377,6 +384,8 @@ class ParticleFilter(BayesFilter):
             raise ConfigError(
                 f"reacquire: expected a BiasReacquire or None, got {self.reacquire!r}"
             )
+        if self.jump is not None and not isinstance(self.jump, BiasJump):
+            raise ConfigError(f"jump: expected a BiasJump or None, got {self.jump!r}")
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator) -> ParticleSet:

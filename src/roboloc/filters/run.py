@@ -62,6 +62,7 @@ __all__ = [
     "MAX_RECOVERIES",
     "Progress",
     "bias_states",
+    "can_jump",
     "can_reacquire",
     "gate_thresholds",
     "jump_spec",
@@ -339,9 +340,18 @@ def can_reacquire(filt: Any) -> bool:
     return "reacquire" in names and not isinstance(filt, ErrorStateEKF)
 
 
+def can_jump(filt: Any) -> bool:
+    """Whether ``filt`` takes bias jumps: a ``jump`` field (EKF, UKF, particle filter), and
+    not the error-state EKF."""
+    from roboloc.filters.eskf import ErrorStateEKF
+
+    names = {f.name for f in dataclasses.fields(filt)} if dataclasses.is_dataclass(filt) else ()
+    return "jump" in names and not isinstance(filt, ErrorStateEKF)
+
+
 def _check_jump(filt: Any) -> None:
-    """The bias-jump mixture is for the EKF / UKF (the error-state EKF's compiled backend
-    does not carry it).
+    """Bias jumps are for the EKF / UKF / particle filter (the error-state EKF's compiled
+    backend does not carry them).
 
     Raises
     ------
@@ -497,8 +507,13 @@ def _run_reference(
     rep = np.zeros(T, dtype=np.bool_)
     particles = isinstance(belief, ParticleSet)
     spec = reacquire_spec(filt) if gaussian or particles else None
+    pjump = jump_spec(filt) if particles else None  # the Gaussian filters' is in their update
     # bias re-acquisition: the bias state of each sensor, a count per state, a flag per update
-    sbias = bias_states(model, names) if spec is not None else np.full(1, -1, dtype=np.int64)
+    sbias = (
+        bias_states(model, names)
+        if spec is not None or pjump is not None
+        else np.full(1, -1, dtype=np.int64)
+    )
     cnt = np.zeros(n, dtype=np.int64)
     rq = np.zeros(sched.upd_sensor.shape[0] if spec is not None else 0, dtype=np.bool_)
     if gaussian:  # an indefinite start (a hand-made or round-off prior) is repaired first
@@ -566,6 +581,9 @@ def _run_reference(
             mean_p[k], cp = filt.summary(predicted)
             cov_p[k] = cp if pix is None else np.asarray(cp)[np.ix_(pix, pix)]
         mean[k], cov[k] = filt.summary(belief)
+        if pjump is not None and hi > lo:  # the transition to the next measurements
+            jumped = list(dict.fromkeys(int(sbias[int(s)]) for s in usens[lo:hi].tolist()))
+            belief = _jump_bias(belief, [b for b in jumped if b >= 0], pjump, gen)
         if cr is not None and keep_cross:
             cross[k] = cr
         if stochastic:
@@ -608,6 +626,22 @@ def _broaden_bias(
     sd = math.sqrt(spec.variance)
     for b in states:
         x[:, b] += sd * gen.standard_normal(x.shape[0])
+    return ParticleSet(x, belief.log_w, ess_pre=belief.ess_pre, resampled=belief.resampled)
+
+
+def _jump_bias(
+    belief: ParticleSet, states: Sequence[int], spec: BiasJump, gen: np.random.Generator
+) -> ParticleSet:
+    """A particle set's bias jumps after an epoch: in each bias state of ``states`` (in
+    order), each particle jumps by ``N(0, spec.variance)`` with probability ``spec.prob``;
+    the weights stay."""
+    if not states:
+        return belief
+    x = np.array(belief.x, dtype=np.float64, copy=True)
+    sd = math.sqrt(spec.variance)
+    for b in states:
+        hit = np.asarray(gen.random(x.shape[0]) < spec.prob)
+        x[hit, b] += sd * gen.standard_normal(int(hit.sum()))
     return ParticleSet(x, belief.log_w, ess_pre=belief.ess_pre, resampled=belief.resampled)
 
 

@@ -948,11 +948,11 @@ def _ekf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gauss
 
 
 def takes_jumps(cfg: Any, motion: Any) -> bool:
-    """Whether the run's filter takes the bias-jump mixture (``bias.jump_time`` > 0, the EKF
-    on a motion that is not error-state, or the UKF; :func:`jump_choice`)."""
+    """Whether the run's filter takes the bias jumps (``bias.jump_time`` > 0; the EKF on a
+    motion that is not error-state, the UKF, the particle filter; :func:`jump_choice`)."""
     if float(getattr(cfg.bias, "jump_time", 0.0)) <= 0.0:
         return False
-    if cfg.filter == "ukf":
+    if cfg.filter in ("ukf", "pf"):
         return True
     return cfg.filter == "ekf" and not getattr(_base_motion(motion), "error_state", False)
 
@@ -1125,6 +1125,7 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
         progressive_ess=float(getattr(pc, "progressive_ess", 0.0)),
         recover_sd=pf_recover_sd(motion, int(prior.mean.shape[0])),
         **reacquire_option(ctx, models),
+        **jump_option(ctx, models),
     )
 
 

@@ -31,7 +31,7 @@ from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError
 from roboloc.filters import run_filter
-from roboloc.filters.run import can_reacquire, jump_spec
+from roboloc.filters.run import can_jump, can_reacquire
 from roboloc.io.atomic import check_output_folder
 from roboloc.io.estimate import Estimate, write_estimate
 from roboloc.io.log import Log, read_log
@@ -362,10 +362,11 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
 
 
 def _jump_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:
-    """``resolved.bias_jump``: the bias-jump mixture the filter runs (``jump_choice``'s
-    reason), or that this filter has none (only the EKF / UKF take it)."""
-    spec, why = jump_choice(ctx, models)
-    if spec is not None and jump_spec(filt) is None:
+    """``resolved.bias_jump``: the bias jumps the filter runs (``jump_choice``'s reason), or
+    that this filter has none (the EKF / UKF / PF take them; not the grid, the KF or the
+    error-state EKF)."""
+    _, why = jump_choice(ctx, models)
+    if float(ctx.cfg.bias.jump_time) > 0.0 and not can_jump(filt):
         return f"off: the {type(filt).__name__} does not take bias jumps"
     return why
 

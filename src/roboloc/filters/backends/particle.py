@@ -852,6 +852,17 @@ def _broaden(x, sd, is_ang, st, zx, zr, bounds):
                     x[i, r] = wrap_angle(v) if is_ang[r] else v
 
 
+@njit(cache=True, parallel=True)
+def _jump(x, b, prob, sd, st, zx, zr, bounds):
+    """x_ib += sd * eps_i for the particles i whose uniform draw is below ``prob`` (the bias
+    jumps of :class:`~roboloc.filters.robust.BiasJump`)."""
+    nB = bounds.shape[0] - 1
+    for blk in prange(nB):
+        for i in range(bounds[blk], bounds[blk + 1]):
+            if _random.uniform(st, blk) < prob:
+                x[i, b] += sd * _random.normal(st, blk, zx, zr)
+
+
 @njit(cache=True)
 def _regularize(x, is_ang, h, st, zx, zr, bounds, part, ref, dbar, C, hL):
     """Jitter an equally weighted set with the kernel N(., h^2 C), mean and covariance kept
@@ -984,6 +995,8 @@ def _run(
     sbias,
     rq_cnt,
     rq_out,
+    jp_prob,
+    jp_sd,
     pc_thr,
     flags,
     st,
@@ -1354,6 +1367,18 @@ def _run(
                     cov[k, r, r] += rq_add[r]
                     rq_add[r] = 0.0
                     rq_sdv[r] = 0.0
+        if jp_sd > 0.0 and upd_ptr[k + 1] > j0:
+            # bias jumps: after the epoch, each bias state it measured jumps by
+            # N(0, jp_sd^2) in a fraction jp_prob of the particles (the transition to its next
+            # measurement; the epoch's own moments are those before)
+            for jj in range(j0, upd_ptr[k + 1]):
+                b = sbias[upd_sensor[jj]]
+                first = b >= 0
+                for j2 in range(j0, jj):
+                    if sbias[upd_sensor[j2]] == b:
+                        first = False
+                if first:
+                    _jump(x if cur == 0 else xr, b, jp_prob, jp_sd, st, zx, zr, bounds)
         ess[k] = ess_last if any_acc else tot[nP][1] * tot[nP][1] / tot[nP][2]
         resampled[k] = any_res
         for r in range(n):
@@ -1791,6 +1816,13 @@ def run(
     n_par = np.ascontiguousarray(tab["n_par"].reshape(-1, NOISE_PARAMS))
     rec_after, rec_sd = _recovery(filt, n)
     rq_after, rq_var, sbias = _reacquisition(filt, model, names)
+    jspec = getattr(filt, "jump", None)
+    jp_prob = 0.0 if jspec is None else float(jspec.prob)
+    jp_sd = 0.0 if jspec is None else math.sqrt(float(jspec.variance))
+    if jspec is not None and rq_after == 0:
+        from roboloc.filters.run import bias_states
+
+        sbias = bias_states(model, names)
     rq_cnt = np.zeros(n, dtype=np.int64)
     rq_out = np.zeros(U, dtype=np.bool_)
     flags = np.zeros(T, dtype=np.int64)
@@ -1856,6 +1888,8 @@ def run(
             sbias,
             rq_cnt,
             rq_out,
+            jp_prob,
+            jp_sd,
             float(filt.progressive_ess),
             flags,
             st,
