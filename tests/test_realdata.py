@@ -425,3 +425,12 @@ def test_tuc_fair_comparison_same_calibration(
     assert (
         tuc_bench["filters"]["ekf"]["rmse_2d"] < tuc_bench["filters_uncalibrated"]["ekf"]["rmse_2d"]
     )
+
+
+def test_tuc_uncalibrated_default_holds_its_figure(tuc_bench: dict[str, Any]) -> None:
+    """The README's uncalibrated labyrinth figure (EKF 0.081 m whole run, 0.079 m held out,
+    with the bias jumps; 0.090 / 0.088 m without them): a deterministic run, pinned within
+    1.5 mm, so losing the jumps (or the slow walk between them) fails it."""
+    r = tuc_bench["filters_uncalibrated"]["ekf"]
+    assert r["rmse_2d"] <= 0.0812 + 0.0015, r
+    assert r["rmse_2d_heldout"] <= 0.0791 + 0.0015, r
