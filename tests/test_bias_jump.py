@@ -305,3 +305,26 @@ def test_the_particle_filter_learns_a_step_below_the_gate_with_jumps(path: str) 
     on, off = go(JUMP), go(None)
     assert abs(on[0] - 0.35) < 0.12
     assert abs(off[0] - 0.35) > 0.2
+
+
+def test_the_online_particle_filter_takes_the_jumps() -> None:
+    """The streaming (Python) particle filter draws the jumps too: fed the stream one
+    measurement at a time it learns the 0.35 m sub-gate step, and without them it does not."""
+    from roboloc.filters.online import OnlineFilter
+    from roboloc.filters.particle import ParticleFilter
+
+    mdl, st = model(), stream({1: (4.0, 0.35)}, T=60)
+
+    def bias_at_5s(jump: BiasJump | None) -> float:
+        of = OnlineFilter(
+            ParticleFilter(4000, regularize=True, jump=jump), mdl, prior(), 0.0, rng=3,
+            gate_prob=GATES,
+        )  # fmt: skip
+        for m in st:
+            if m.t > 5.0:
+                break
+            of.process(m.t, m.sensor, m.z)
+        return float(of.mean[5])
+
+    assert abs(bias_at_5s(JUMP) - 0.35) < 0.12
+    assert abs(bias_at_5s(None) - 0.35) > 0.2

@@ -3,7 +3,10 @@
 FilterPy users expect ``kf.predict(); kf.update(z)`` on a live object. :class:`OnlineFilter`
 offers that on a robot (one measurement at a time, as it arrives), while every computation is
 still the pure ``step`` of the wrapped filter: feeding it a stream measurement by measurement
-gives exactly what :func:`~roboloc.filters.run.run_filter` gives for the whole stream.
+gives exactly what :func:`~roboloc.filters.run.run_filter` gives for the whole stream. (A
+particle filter with bias jumps, :class:`~roboloc.filters.robust.BiasJump`, draws a bias
+state's jumps just before its measurement rather than at the end of its previous one's
+epoch: the same jump process, so the same answer in distribution, not bit for bit.)
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from roboloc.core.schedule import nominal_variance
 from roboloc.core.stream import Measurement
 from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
 from roboloc.filters.base import BayesFilter, UpdateInfo
-from roboloc.filters.run import gate_thresholds
+from roboloc.filters.run import _jump_bias, gate_thresholds, jump_spec
+from roboloc.models.augment import bias_index_of
 from roboloc.models.sensors import scaled_sensor
 from roboloc.rng import SeedLike, as_generator
 
@@ -83,6 +87,8 @@ class OnlineFilter:
         if getattr(filt, "stochastic", False) and rng is None:
             raise ConfigError(f"rng: {type(filt).__name__} is stochastic; pass a seed or Generator")
         self._gates = gate_thresholds(gate_prob, model)
+        # the particle filter's bias jumps (the Gaussian filters' are in their update)
+        self._jump = jump_spec(filt) if getattr(filt, "stochastic", False) else None
         self._belief = filt.initialize(prior, self._rng)
         self._t = float(t0)
         self._u = None if u0 is None else np.asarray(u0, dtype=np.float64)
@@ -177,6 +183,11 @@ class OnlineFilter:
             self._pending_u = m.z
             return None
         s = self._model.sensors[m.sensor]
+        b = bias_index_of(s) if self._jump is not None else None
+        if b is not None and self._jump is not None:
+            # the jumps since this bias state's previous measurement (the batch run draws them
+            # at the end of that measurement's epoch: the same process, one step earlier)
+            self._belief = _jump_bias(self._belief, [b], self._jump, self._rng)
         if m.sigma == m.sigma:  # a measurement with its own sigma
             k = m.sigma**2 / nominal_variance(s, m.sensor, self.mean.shape[0])
             s = scaled_sensor(s, k)
