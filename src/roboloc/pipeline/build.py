@@ -99,6 +99,7 @@ __all__ = [
     "drop_unused_controls",
     "gaussian_options",
     "grid_for",
+    "gyro_walk",
     "jump_choice",
     "jump_option",
     "lever_arm",
@@ -291,6 +292,16 @@ def _diff_drive(ctx: BuildContext) -> tuple[Any, list[str]]:
     return DifferentialDrive(float(wb), m["sigma_wheel"], m["sigma_pos"]), ["x", "y", "yaw"]
 
 
+def gyro_walk(cfg: Any) -> float:
+    """The gyro-bias random walk of the run's motion (rad/s/sqrt(s)): ``bias.gyro_bias_walk``,
+    with the particle filter's ``particles.gyro_roughening`` added in quadrature."""
+    w = float(cfg.bias.gyro_bias_walk)
+    if cfg.filter != "pf":
+        return w
+    r = float(getattr(cfg.particles, "gyro_roughening", 0.0))
+    return math.hypot(w, r)
+
+
 def _inertial(ctx: BuildContext) -> tuple[Any, list[str]]:
     m = ctx.motion_params
     rate = m["imu_rate_hz"] or median_rate(ctx.log.tables["imu"])
@@ -298,7 +309,7 @@ def _inertial(ctx: BuildContext) -> tuple[Any, list[str]]:
     if ctx.imu_bias:
         b = ctx.cfg.bias
         mot = InertialPlanarBias(
-            m["accel_sigma"], m["gyro_sigma"], rate, b.accel_bias_walk, b.gyro_bias_walk
+            m["accel_sigma"], m["gyro_sigma"], rate, b.accel_bias_walk, gyro_walk(ctx.cfg)
         )
         return mot, [*names, "bax", "bay", "bgz"]
     return InertialPlanar(m["accel_sigma"], m["gyro_sigma"], rate), names
@@ -314,7 +325,7 @@ def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
         accel_noise=float(m["accel_sigma"]) / math.sqrt(f_imu),
         gyro_noise=float(m["gyro_sigma"]) / math.sqrt(f_imu),
         accel_bias_walk=b.accel_bias_walk,
-        gyro_bias_walk=b.gyro_bias_walk,
+        gyro_bias_walk=gyro_walk(ctx.cfg),
         bias=ctx.imu_bias,
         error_state=ctx.cfg.filter == "ekf" and ctx.cfg.motion.error_state,
         # one noise draw per IMU interval: a reading's error is held over the interval it is

@@ -159,6 +159,7 @@ _SCHEMA: dict[str, Any] = {
         "regularize": ("bool", None),
         "recover_after": ("int", None),
         "progressive_ess": ("float", _FRAC),
+        "gyro_roughening": ("float", _NONNEG),
     },
     "grid": {
         "resolution": ("float", _POS),
@@ -428,7 +429,10 @@ class PriorConfig:
 
 @dataclass(frozen=True)
 class ParticleConfig:
-    """``[particles]``: particle-filter options."""
+    """``[particles]``: particle-filter options. ``gyro_roughening`` (rad/s/sqrt(s)): an
+    artificial random walk of the gyro bias states in the particle filter only, added to
+    ``bias.gyro_bias_walk`` in quadrature (roughening of a static parameter, Gordon, Salmond
+    and Smith 1993: without it the resampled set loses its gyro-bias diversity)."""
 
     n_particles: int
     resampler: str
@@ -436,6 +440,7 @@ class ParticleConfig:
     regularize: bool = True
     recover_after: int = 20
     progressive_ess: float = 0.05
+    gyro_roughening: float = 0.0
 
 
 @dataclass(frozen=True)
