@@ -38,10 +38,10 @@ REFERENCE = {
     # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044)
     ("corridor", "ekf"): (2.044, 0.328, 0.876, 0.059),
     ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
-    # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (4470a70: the bias jumps, on
-    # top of 039f850's re-acquisition and Student-t likelihood; without the jumps the corridor
-    # is at 2.37, without the re-acquisition two_floor at 7.93)
-    ("paper_lab", "pf"): (3.442, 0.494, 0.883, 0.058),
+    # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
+    # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
+    # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93)
+    ("paper_lab", "pf"): (3.468, 0.330, 0.881, 0.032),
     ("corridor", "pf"): (1.748, 0.317, 0.895, 0.044),
     ("two_floor", "pf"): (1.929, 0.618, 0.527, 0.187),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
