@@ -32,61 +32,26 @@ import pytest
 from scipy import stats
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.model import StateSpaceModel
-from roboloc.core.stream import Measurement, Stream
+from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.robust import BiasJump, BiasReacquire, _predictive_loglik
 from roboloc.filters.run import run_filter
 from roboloc.filters.ukf import UnscentedKalmanFilter
-from roboloc.models import ConstantVelocity, PositionFix, UwbRange
-from roboloc.models.augment import BiasedRange, RangeBiasMotion
-from roboloc.models.noise import Gaussian1D
 from roboloc.pipeline import RunConfig
 from roboloc.pipeline.localize import plan_run
 from roboloc.sim import simulate_to_dir
+from test_bias_reacquire import GATES, model, prior
+from test_bias_reacquire import stream as reacquire_stream
 
 ROOT = Path(__file__).resolve().parents[1]
-ANCHORS = [(0.0, 0.0), (8.0, 0.0), (8.0, 6.0), (0.0, 6.0)]
 JUMP = BiasJump(0.01, 0.09)
 
 
-def model(walk: float = 0.01) -> StateSpaceModel:
-    motion = RangeBiasMotion(ConstantVelocity(2, 0.5), 4, walk)
-    sens: dict[str, object] = {
-        f"uwb/{i}": BiasedRange(UwbRange(a, state_dim=4, noise=Gaussian1D(0.1)), 4 + i, 8)
-        for i, a in enumerate(ANCHORS)
-    }
-    sens["qr"] = PositionFix(state_dim=8, sigma=0.05)
-    return StateSpaceModel(motion, sens)
-
-
 def stream(steps: dict[int, tuple[float, float]], seed: int = 5, T: int = 120) -> Stream:
-    """A robot at 0.3 m/s, anchor i ranged at k 0.1 s + 0.02 i, a position fix every 0.5 s;
-    ``steps``: anchor -> (time s, its bias from then on, m)."""
-    rng = np.random.default_rng(seed)
-    ms = []
-    for k in range(T):
-        t = 0.1 * k
-        p = np.array([2.0 + 0.3 * t, 2.0 + 0.1 * t])
-        for i, a in enumerate(ANCHORS):
-            ti = t + 0.02 * i
-            b = steps[i][1] if i in steps and ti >= steps[i][0] else 0.0
-            z = float(np.hypot(*(p - np.asarray(a)))) + b + 0.1 * rng.standard_normal()
-            ms.append(Measurement(ti, f"uwb/{i}", np.array([z])))
-        if k % 5 == 0:
-            ms.append(Measurement(t + 0.09, "qr", p + 0.05 * rng.standard_normal(2)))
-    return Stream(ms)
-
-
-def prior() -> Gaussian:
-    return Gaussian(
-        np.array([2.0, 2.0, 0.3, 0.1, 0.0, 0.0, 0.0, 0.0]),
-        np.diag([0.04, 0.04, 0.25, 0.25, 0.09, 0.09, 0.09, 0.09]),
-    )
-
-
-GATES = {f"uwb/{i}": 0.999 for i in range(4)}
+    """The log of tests/test_bias_reacquire.py with its bias ``steps`` (anchor -> (time s,
+    its bias from then on, m))."""
+    return reacquire_stream(seed=seed, T=T, steps=steps)
 
 
 # ---- one update against the exact mixture posterior -----------------------------------

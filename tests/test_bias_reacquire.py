@@ -50,9 +50,16 @@ def model() -> StateSpaceModel:
     return StateSpaceModel(motion, sens)
 
 
-def stream(seed: int = 3, T: int = 120, dt: float = 0.1) -> Stream:
+def stream(
+    seed: int = 3,
+    T: int = 120,
+    dt: float = 0.1,
+    steps: dict[int, tuple[float, float]] | None = None,
+) -> Stream:
     """A robot at 0.3 m/s; anchor i ranged at k dt + 0.02 i (one range per epoch), a position
-    fix every 0.5 s; the biases of anchors 1 and 3 jump (JUMPS)."""
+    fix every 0.5 s; the biases of anchors 1 and 3 jump (``steps``: anchor -> (time s, its
+    bias from then on, m); default JUMPS)."""
+    steps = JUMPS if steps is None else steps
     rng = np.random.default_rng(seed)
     ms = []
     for k in range(T):
@@ -60,7 +67,7 @@ def stream(seed: int = 3, T: int = 120, dt: float = 0.1) -> Stream:
         p = np.array([2.0 + 0.3 * t, 2.0 + 0.1 * t])
         for i, a in enumerate(ANCHORS):
             ti = t + 0.02 * i
-            b = JUMPS[i][1] if i in JUMPS and ti >= JUMPS[i][0] else 0.0
+            b = steps[i][1] if i in steps and ti >= steps[i][0] else 0.0
             z = float(np.hypot(*(p - np.asarray(a)))) + b + 0.1 * rng.standard_normal()
             ms.append(Measurement(ti, f"uwb/{i}", np.array([z])))
         if k % 5 == 0:

@@ -145,10 +145,11 @@ def test_the_pipeline_gives_the_pf_the_default() -> None:
         def __init__(self, cfg: RunConfig) -> None:
             self.cfg, self.dims = cfg, 2
 
-    cfg = RunConfig.load()
+    # (the bias jumps read the log's measurement intervals, which this context has not)
+    cfg = RunConfig.load(overrides={"bias": {"jump_time": 0.0}})
     got = _pf(Ctx(cfg), MODEL.motion, MODEL.sensors, prior())  # type: ignore[arg-type]
     assert got.reacquire == BiasReacquire(4, cfg.bias.range_sigma0**2)
-    off = RunConfig.load(overrides={"bias": {"reacquire_after": 0}})
+    off = RunConfig.load(overrides={"bias": {"reacquire_after": 0, "jump_time": 0.0}})
     assert _pf(Ctx(off), MODEL.motion, MODEL.sensors, prior()).reacquire is None  # type: ignore[arg-type]
 
 

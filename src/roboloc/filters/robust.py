@@ -334,17 +334,11 @@ class BiasJump:
 
 
 def _predictive_loglik(nis: float, ll: float, m: int, dof: float) -> float:
-    """log t(y; 0, S, dof) from NIS and ll = log N(y; 0, S) (ll itself for an infinite dof)."""
-    if not math.isfinite(dof):
-        return ll
-    logdet = -2.0 * ll - nis - m * math.log(2.0 * math.pi)
-    return (
-        math.lgamma(0.5 * (dof + m))
-        - math.lgamma(0.5 * dof)
-        - 0.5 * m * math.log(dof * math.pi)
-        - 0.5 * logdet
-        - 0.5 * (dof + m) * math.log1p(nis / dof)
-    )
+    """log t(y; 0, S, dof) from NIS and ll = log N(y; 0, S) (ll itself for an infinite dof):
+    the compiled kernels' own function, called from Python."""
+    from roboloc.filters.backends._gaussian_update import predictive_loglik
+
+    return float(predictive_loglik(float(nis), float(ll), int(m), float(dof)))
 
 
 def jump_weight(

@@ -138,48 +138,19 @@ def linearized_step(
                 np.zeros(1, dtype=np.bool_), np.zeros(1),
             )  # fmt: skip
             st = np.zeros(3, dtype=np.int64)
-            ok, accepted, _w = jump_update(
+            _ok, accepted, _w = jump_update(
                 0, 0, s, ms, mw, Pw, y, PHt, Szz, H, (sR, sRinv, rob_dof, rob_it, gate), rscale,
                 True, ws, S, dx, tr, st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb,
                 np.empty((n, n)), np.empty((n, mm)), np.empty((mm, mm)), np.empty((mm, mm)),
                 np.empty(n),
             )  # fmt: skip
-            out[1] = tr[2][0]
-            out[3] = tr[5][0]
-            out[5] = tr[3][0]
-            if not ok:
-                out[0] = st[0]
-                return
-            if accepted:
-                out[2] = 1.0
-            for a in range(na):
-                mw[angle[a]] = wrap_angle(mw[angle[a]])
-            Lp = np.zeros((n, n))
-            if needs_repair(Pw, Lp, n) and repair_covariance(Pw, n):
-                out[4] = 1.0
-            for i in range(n):
-                m[i] = mw[i]
-                for j in range(n):
-                    P[i, j] = Pw[i, j]
-            return
-        code, accepted, nis, ll, jit = kalman_update(
-            Pw,
-            y,
-            PHt,
-            Szz,
-            H,
-            sR[s],
-            sRinv[s],
-            rscale,
-            rob_dof[s],
-            rob_it[s],
-            gate[s],
-            True,
-            ms,
-            ws,
-            S,
-            dx,
-        )
+            code, nis, ll, jit = st[0], tr[2][0], tr[3][0], tr[5][0]
+            dx[:] = 0.0  # jump_update applied its increment to mw
+        else:
+            code, accepted, nis, ll, jit = kalman_update(
+                Pw, y, PHt, Szz, H, sR[s], sRinv[s], rscale, rob_dof[s], rob_it[s], gate[s],
+                True, ms, ws, S, dx,
+            )  # fmt: skip
         out[1] = nis
         out[3] = jit
         out[5] = ll
