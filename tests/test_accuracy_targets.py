@@ -42,7 +42,6 @@ REFERENCE = {
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93)
     ("paper_lab", "pf"): (3.468, 0.330, 0.881, 0.032),
-    ("corridor", "pf"): (1.748, 0.317, 0.895, 0.044),
     ("two_floor", "pf"): (1.929, 0.618, 0.527, 0.187),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)

@@ -259,7 +259,7 @@ def test_the_particle_filter_learns_a_step_below_the_gate_with_jumps(path: str) 
     PF has it within 0.12 m one second later, with the walk alone it is still > 0.2 m off."""
     from roboloc.filters.particle import ParticleFilter
 
-    mdl, st = model(), stream({1: (4.0, 0.35)})
+    mdl, st = model(), stream({1: (4.0, 0.35)}, T=55)
 
     def go(jump: BiasJump | None) -> np.ndarray:
         filt = ParticleFilter(4000, regularize=True, jump=jump)

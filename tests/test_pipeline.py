@@ -234,7 +234,13 @@ def test_range_bias_augmentation_recovers_bias_and_restores_consistency() -> Non
         "prior": {"kind": "given", "position": x0, "position_sigma": 0.05, "velocity_sigma": 0.3},
         "sensor": {"uwb_range": {"sigma": 0.05}},
     }
-    aug = exact({**base, "bias": {"uwb_range": True, "range_sigma0": 0.5, "range_walk": 0.0}})
+    # constant biases, the exact model: no walk and no jumps
+    aug = exact(
+        {
+            **base,
+            "bias": {"uwb_range": True, "range_sigma0": 0.5, "range_walk": 0.0, "jump_time": 0.0},
+        }
+    )
     est = localize(log, aug)
     names = list(est.state_names)
     for a, b in true_bias.items():
@@ -892,9 +898,12 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
     plan = plan_run(log, RunConfig.load())
     assert plan.state_names[4:] == tuple(f"b_{a}" for a in ANCHORS)
     assert plan.resolved["range_bias_from"] == "auto: no noise file"
-    # the bias walk makes the bias variance grow: Q's bias block is walk^2 dt
-    walk = RunConfig.load().bias.range_walk
-    assert walk > 0
+    # the bias walk makes the bias variance grow: Q's bias block is walk^2 dt, the walk between
+    # jumps for a filter that takes them (bias.jump_walk), else bias.range_walk
+    from roboloc.pipeline.build import bias_walk
+
+    walk = bias_walk(plan.config, plan.model.motion)
+    assert walk == RunConfig.load().bias.jump_walk > 0
     Qb = plan.model.motion.Q(plan.prior.mean, None, 0.1)[4:, 4:]
     np.testing.assert_allclose(Qb, walk**2 * 0.1 * np.eye(4), rtol=1e-12)
     nm = NoiseModel(sensors={"uwb_range": SensorNoise(sigma=0.1, bias=0.05)})
