@@ -21,11 +21,12 @@ import functools
 import logging
 import math
 import numbers
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
@@ -1000,8 +1001,7 @@ def jump_choice(
     names = [nm for nm, m in (models or {}).items() if bias_index_of(m) is not None]
     if not names:
         return None, "off: no sensor with a bias state"
-    dts = [_median_interval(ctx.log, nm) for nm in names]
-    dts = [d for d in dts if np.isfinite(d) and d > 0.0]
+    dts = [d for d in _median_intervals(ctx.log, names) if np.isfinite(d) and d > 0.0]
     if not dts:
         return None, "off: no biased sensor with two measurements"
     dt = float(np.median(dts))
@@ -1013,27 +1013,37 @@ def jump_choice(
     )
 
 
-def _median_interval(log: Any, sensor: str) -> float:
-    """The median time between consecutive measurements of ``sensor`` (``kind/id``; a pair id
-    ``a-b`` for TDOA) in ``log``, NaN when it has fewer than two."""
-    kind, _, sid = sensor.partition("/")
+def _median_intervals(log: Any, sensors: Sequence[str]) -> list[float]:
+    """The median time between consecutive measurements of each of ``sensors`` (``kind/id``;
+    a pair id ``a-b`` for TDOA) in ``log``, NaN for one with fewer than two; one grouping pass
+    per table."""
+    by_kind: dict[str, dict[str, float]] = {}
+    out = []
+    for sensor in sensors:
+        kind, _, sid = sensor.partition("/")
+        if kind not in by_kind:
+            by_kind[kind] = _table_intervals(log, kind)
+        out.append(by_kind[kind].get(sid, float("nan")))
+    return out
+
+
+def _table_intervals(log: Any, kind: str) -> dict[str, float]:
+    """Sensor id -> median interval between its measurements in table ``kind`` ("" for a table
+    without ids)."""
     if kind not in log.tables:
-        return float("nan")
+        return {}
     df = log.tables[kind]
     if kind == "uwb_tdoa":
         key = df["anchor_a"].astype(str) + "-" + df["anchor_b"].astype(str)
     elif "anchor_id" in df.columns:
         key = df["anchor_id"].astype(str)
     else:
-        key = None
-    t = (
-        df["t"].to_numpy(dtype=np.float64)
-        if key is None
-        else df.loc[key == sid, "t"].to_numpy(dtype=np.float64)
-    )
-    if t.shape[0] < 2:
-        return float("nan")
-    return float(np.median(np.diff(np.sort(t))))
+        key = pd.Series("", index=df.index)
+    out = {}
+    for sid, t in df["t"].groupby(key):
+        tt = np.sort(t.to_numpy(dtype=np.float64))
+        out[str(sid)] = float(np.median(np.diff(tt))) if tt.shape[0] >= 2 else float("nan")
+    return out
 
 
 def reacquire_option(ctx: BuildContext, models: Mapping[str, Any] | None = None) -> dict[str, Any]:

@@ -62,6 +62,7 @@ from roboloc.models._blocks import (
 __all__: list[str] = []
 
 _nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
+_inline: Any = functools.partial(njit, cache=True, forceinline=True)
 
 
 @njit(cache=True)
@@ -105,6 +106,41 @@ def _reacquire(lo, hi, upd_sensor, sbias, var, rq_out, P):
         if rq_out[jj]:
             b = sbias[upd_sensor[jj]]
             P[b, b] = P[b, b] + var
+
+
+@njit(cache=True)
+def _jump_tables(sbias, jp_prob, jp_var, n, mm):
+    """The bias-jump tables and scratch space of :func:`_update`: ``(sbias, jp_prob, jp_var,
+    cb, P1, Pxz1, Szz1, S1, dx1)``."""
+    return (
+        sbias, jp_prob, jp_var, np.ones(mm), np.empty((n, n)), np.empty((n, mm)),
+        np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n),
+    )  # fmt: skip
+
+
+@_inline
+def _update(
+    jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces, status,
+    fail_S, jumps, jp_out,
+):  # fmt: skip
+    """Update ``jj`` through :func:`jump_update` when its sensor has a bias state and the run
+    takes bias jumps (its posterior jump probability into ``jp_out[jj]``), else through
+    :func:`scheduled_update`; ``joseph`` (the EKF): the bias coefficients are the column
+    ``H[:, b]``, else (the UKF's sigma-point form) 1. Returns ``(ok, accepted)``."""
+    sbias, jp_prob, jp_var, cb, P1, Pxz1, Szz1, S1, dx1 = jumps
+    b = sbias[s_]
+    if jp_var > 0.0 and b >= 0 and jp_prob[s_] > 0.0:
+        for i in range(ms):
+            cb[i] = H[i, b] if joseph else 1.0
+        ok, acc, jp_out[jj] = jump_update(
+            jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces,
+            status, fail_S, b, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1, S1, dx1,
+        )  # fmt: skip
+        return ok, acc
+    return scheduled_update(
+        jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, True, ws, S, dx, traces,
+        status, fail_S,
+    )  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
@@ -181,8 +217,7 @@ def run_linearized(
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
     prow = np.empty(sp.shape[1])
-    cb, P1, Pxz1 = np.empty(mm), np.empty((n, n)), np.empty((n, mm))
-    Szz1, S1, dx1 = np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n)
+    jumps = _jump_tables(sbias, jp_prob, jp_var, n, mm)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):
@@ -209,20 +244,10 @@ def run_linearized(
             for i in range(ms):
                 y[i] = upd_z[jj, i] - zhat[i]
             linearized_moments(P, H, ms, PHt, Szz)
-            b_ = sbias[s_]
-            if jp_var > 0.0 and b_ >= 0 and jp_prob[s_] > 0.0:
-                for i in range(ms):
-                    cb[i] = H[i, b_]
-                ok, acc, jp_out[jj] = jump_update(
-                    jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, ws, S,
-                    dx, traces, status, fail_S, b_, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1,
-                    S1, dx1,
-                )  # fmt: skip
-            else:
-                ok, acc = scheduled_update(
-                    jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, True, ws,
-                    S, dx, traces, status, fail_S,
-                )  # fmt: skip
+            ok, acc = _update(
+                jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, ws, S, dx,
+                traces, status, fail_S, jumps, jp_out,
+            )  # fmt: skip
             if not ok:
                 return
             if rq_after > 0:
@@ -356,8 +381,7 @@ def run_unscented(
     zq = np.empty(mm)
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
-    cb, P1, Pxz1 = np.ones(mm), np.empty((n, n)), np.empty((n, mm))
-    Szz1, S1, dx1 = np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n)
+    jumps = _jump_tables(sbias, jp_prob, jp_var, n, mm)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):
@@ -445,18 +469,10 @@ def run_unscented(
                     for q in range(ns):
                         s += X[q, i] * Wc[q] * Z[q, j]
                     Pxz[i, j] = s
-            b_ = sbias[s_]
-            if jp_var > 0.0 and b_ >= 0 and jp_prob[s_] > 0.0:
-                ok, acc, jp_out[jj] = jump_update(
-                    jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, ws, S,
-                    dx, traces, status, fail_S, b_, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1,
-                    S1, dx1,
-                )  # fmt: skip
-            else:
-                ok, acc = scheduled_update(
-                    jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, True, ws,
-                    S, dx, traces, status, fail_S,
-                )  # fmt: skip
+            ok, acc = _update(
+                jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, upd_rscale[jj], False, ws, S, dx,
+                traces, status, fail_S, jumps, jp_out,
+            )  # fmt: skip
             if not ok:
                 return
             if rq_after > 0:
