@@ -35,13 +35,17 @@ SEEDS = (0, 1, 2)
 REFERENCE = {
     ("self_navigation", "ekf"): (1.364, 0.144, 0.882, 0.029),
     ("self_navigation", "ukf"): (1.605, 0.173, 0.910, 0.024),
-    # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044)
-    ("corridor", "ekf"): (2.044, 0.328, 0.876, 0.059),
+    # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044);
+    # then the multilateration prior coupled to the bias states (before it: corridor 2.044 +-
+    # 0.328, paper_lab 2.624 +- 0.849, whose seeds 0-2 give 3.13 against this limit of 2.38)
+    ("paper_lab", "ekf"): (2.060, 0.276, 0.929, 0.033),
+    ("corridor", "ekf"): (1.988, 0.366, 0.879, 0.065),
     ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
-    # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93)
-    ("paper_lab", "pf"): (3.468, 0.330, 0.881, 0.032),
+    # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;
+    # paper_lab was at 3.468 +- 0.330, 0.881 +- 0.032 before the coupled prior)
+    ("paper_lab", "pf"): (3.226, 0.345, 0.906, 0.025),
     ("two_floor", "pf"): (1.929, 0.618, 0.527, 0.187),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)

@@ -428,9 +428,15 @@ def test_tuc_fair_comparison_same_calibration(
 
 
 def test_tuc_uncalibrated_default_holds_its_figure(tuc_bench: dict[str, Any]) -> None:
-    """The README's uncalibrated labyrinth figure (EKF 0.081 m whole run, 0.079 m held out,
-    with the bias jumps; 0.090 / 0.088 m without them): a deterministic run, pinned within
-    1.5 mm, so losing the jumps (or the slow walk between them) fails it."""
+    """The README's uncalibrated labyrinth figures (EKF 0.078 m whole run, 0.079 m held out;
+    UKF 0.079 / 0.081 m; with the bias jumps and the multilateration prior coupled to the
+    bias states; 0.081 m whole run before the coupling, 0.090 / 0.088 m without the jumps):
+    deterministic runs, pinned within 1.5 mm, so losing the jumps (or the slow walk between
+    them, or the coupling) fails it. The issue's target is 0.08 m."""
     r = tuc_bench["filters_uncalibrated"]["ekf"]
-    assert r["rmse_2d"] <= 0.0812 + 0.0015, r
+    assert r["rmse_2d"] <= 0.0778 + 0.0015, r
     assert r["rmse_2d_heldout"] <= 0.0791 + 0.0015, r
+    assert r["rmse_2d"] <= 0.08, r
+    u = tuc_bench["filters_uncalibrated"]["ukf"]
+    assert u["rmse_2d"] <= 0.0792 + 0.0015, u
+    assert u["rmse_2d"] <= 0.08, u

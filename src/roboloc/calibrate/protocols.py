@@ -605,6 +605,15 @@ def _wls_line(x: Array, y: Array, w: Array, conf: float) -> dict[str, Any]:
     }
 
 
+def _working_copy(table: pd.DataFrame) -> pd.DataFrame:
+    """A copy of an input table without its ``attrs`` (provenance): pandas deep-copies
+    ``attrs`` into the result of every operation, which made the analyses 3-8x slower on a
+    simulated campaign's table; the provenance is read from ``table`` itself."""
+    df = table.copy()
+    df.attrs = {}
+    return df
+
+
 def analyse_process(
     table: pd.DataFrame,
     *,
@@ -649,7 +658,7 @@ def analyse_process(
         Missing columns, a group with fewer than 8 runs, constant errors.
     """
     _require(table, ["reference", "measured", "speed", "axis"], "process table")
-    df = table.copy()
+    df = _working_copy(table)
     df["axis"] = df["axis"].astype(str)
     bad_axes = sorted(set(df["axis"]) - {"x", "y"})
     if bad_axes:
@@ -1198,7 +1207,7 @@ def analyse_imu(
         Missing columns (named), fewer than 8 runs of a sensor, constant errors.
     """
     _require(table, ["sensor", "reference", "measured", "duration", "rate_hz"], "IMU table")
-    df = table.copy()
+    df = _working_copy(table)
     df["sensor"] = df["sensor"].astype(str)
     if "axis" not in df.columns:
         df["axis"] = np.where(df["sensor"] == "accel", "along", "z")
@@ -1812,7 +1821,7 @@ def analyse_uwb(
     if criterion not in ("bic", "aic"):
         raise ConfigError(f"criterion: expected 'bic' or 'aic', got {criterion!r}")
     source = dict(table.attrs.get("roboloc_campaign", {}))
-    df = table.copy()
+    df = _working_copy(table)
     df["anchor_id"] = df["anchor_id"].astype(str)
     ref = pd.to_numeric(df["reference"], errors="coerce").to_numpy(float)
     meas = pd.to_numeric(df["measured"], errors="coerce").to_numpy(float)

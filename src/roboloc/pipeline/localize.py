@@ -299,8 +299,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     stream = merge_stream(parts)
     del parts  # the stream holds the measurements; the per-table parts are a second copy
     t_first = float(stream.times[0])
-    pos, prior_kind, prior_t = position_prior(cfg.prior.kind, ctx, models)
-    prior = full_prior(pos, names, ctx, t_first)
+    pos, prior_kind, prior_t, coupling = position_prior(cfg.prior.kind, ctx, models)
+    prior = full_prior(pos, names, ctx, t_first, coupling)
     _check_run_memory(cfg, None, stream, len(names), dims)
     filt = build_filter(ctx, motion, models, prior)
     _check_run_memory(cfg, filt, stream, len(names), dims)

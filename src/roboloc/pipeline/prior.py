@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,7 @@ from roboloc.pipeline.build import BuildContext, lever_arm
 __all__ = [
     "HEADING_UNKNOWN",
     "PLAUSIBLE_DCOST",
+    "BiasCoupling",
     "attitude_prior",
     "first_window",
     "full_prior",
@@ -40,6 +42,44 @@ __all__ = [
 Array = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BiasCoupling:
+    """How a multilateration prior's position error depends on the biases of what it was
+    solved from: e_p = gain @ (db + v), db the rows' bias errors (true minus assumed), v
+    their noise.
+
+    Attributes
+    ----------
+    keys : tuple of str
+        The bias key of each measurement row (anchor id, TDOA pair ``a-b``).
+    gain : ndarray (dims, K)
+        The weighted least-squares gain (J' W J)^-1 J' W at the solution, W = diag(sigma^-2).
+    """
+
+    keys: tuple[str, ...]
+    gain: Array
+
+
+def _wls_gain(J: Array, s: Array) -> Array:
+    """(J' W J)^-1 J' W, W = diag(s^-2): d solution / d rows of a weighted least squares."""
+    w = 1.0 / np.asarray(s, dtype=np.float64) ** 2
+    info = J.T @ (w[:, None] * J)
+    return np.asarray(np.linalg.solve(info, J.T * w[None, :]), dtype=np.float64)
+
+
+def _range_jacobian(x: Array, A: Array, d: int, th: float) -> Array:
+    """d range / d position (K, dims) at ``x`` (2-D positions with 3-D anchors at ``th``)."""
+    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
+    dv = x - A[:, :d]
+    dist = np.maximum(np.sqrt(np.sum(dv * dv, axis=1) + dz**2), 1e-12)
+    return np.asarray(dv / dist[:, None], dtype=np.float64)
+
+
+def _tdoa_jacobian(x: Array, A: Array, B: Array, d: int, th: float) -> Array:
+    """d (|p - b| - |p - a|) / d position (K, dims) at ``x``."""
+    return _range_jacobian(x, B, d, th) - _range_jacobian(x, A, d, th)
 
 
 def first_window(t: Array, keys: list[str], need: int, window: float) -> Array:
@@ -72,11 +112,18 @@ def _reduce(mask: Array, keys: list[str], z: Array, how: str) -> tuple[list[int]
 
 def position_prior(
     kind: str, ctx: BuildContext, models: dict[str, Any]
-) -> tuple[Gaussian, str, float]:
-    """Prior of the position (dims,), the resolved kind and the time of the data it used.
+) -> tuple[Gaussian, str, float, BiasCoupling | None]:
+    """Prior of the position (dims,), the resolved kind, the time of the data it used, and
+    (multilateration on 2-D ranges or on TDOA; not the 3-D hypotheses of
+    :func:`range_hypotheses`) how its error depends on the biases of the rows it was solved
+    from, for :func:`full_prior`.
 
     ``auto``: ``given`` with ``prior.position``, else multilateration with ranges / TDOA,
     else the first QR fix.
+
+    The covariance returned here is that of the measurement noise only, with the biases at
+    their assumed values (the noise means); :func:`full_prior` adds what the run's bias
+    states' prior uncertainty puts on the position, and the cross-covariance.
 
     Raises
     ------
@@ -111,6 +158,7 @@ def position_prior(
             Gaussian(np.asarray(p.position, float), p.position_sigma**2 * np.eye(d)),
             kind,
             math.nan,
+            None,
         )
     if kind == "qr":
         if "qr" not in sensors:
@@ -118,12 +166,12 @@ def position_prior(
         df = log.tables["qr"]
         fix = np.array([float(df[c].iloc[0]) for c in ["x", "y", "z"][:d]])
         qs = float(models["qr"].sigma)
-        return Gaussian(fix, p.inflate * qs**2 * np.eye(d)), kind, float(df["t"].iloc[0])
+        return Gaussian(fix, p.inflate * qs**2 * np.eye(d)), kind, float(df["t"].iloc[0]), None
     if kind != "multilateration":  # pragma: no cover - schema restricts
         raise ConfigError(f"prior.kind: unknown {kind!r}")
     if "uwb_range" in sensors and p.hypotheses and d == 3:
         g, t_used = range_hypotheses(ctx)
-        return Gaussian(g.mean, p.inflate * g.cov), kind, t_used
+        return Gaussian(g.mean, p.inflate * g.cov), kind, t_used, None
     if "uwb_range" in sensors:
         df = log.tables["uwb_range"]
         t = df["t"].to_numpy(np.float64)
@@ -131,15 +179,19 @@ def position_prior(
         mask = first_window(t, ids, d + 1, p.window)
         rows, z = _reduce(mask, ids, df["range_m"].to_numpy(np.float64), p.reduce)
         fams = [ctx.noise.of("uwb_range", ids[i]) for i in rows]
+        A = np.stack([anchors[ids[i]] for i in rows])
+        sig = np.array([math.sqrt(float(f.var)) for f in fams])
         g = multilaterate(
-            np.stack([anchors[ids[i]] for i in rows]),
+            A,
             z,
-            np.array([math.sqrt(float(f.var)) for f in fams]),
+            sig,
             dims=d,
             tag_height=ctx.tag_height,
             bias=np.array([float(f.mean) for f in fams]),
         )
-        return Gaussian(g.mean, p.inflate * g.cov), kind, float(t[mask][-1])
+        gain = _wls_gain(_range_jacobian(g.mean, A, d, ctx.tag_height), sig)
+        coupling = BiasCoupling(tuple(ids[i] for i in rows), gain)
+        return Gaussian(g.mean, p.inflate * g.cov), kind, float(t[mask][-1]), coupling
     if "uwb_tdoa" in sensors:
         df = log.tables["uwb_tdoa"]
         t = df["t"].to_numpy(np.float64)
@@ -149,16 +201,21 @@ def position_prior(
         mask = first_window(t, keys, d + 1, p.window)
         rows, z = _reduce(mask, keys, df["tdoa_m"].to_numpy(np.float64), p.reduce)
         fams = [ctx.noise.of("uwb_tdoa", keys[i]) for i in rows]
+        Aa = np.stack([anchors[pa[i]] for i in rows])
+        Ab = np.stack([anchors[pb[i]] for i in rows])
+        sig = np.array([math.sqrt(float(f.var)) for f in fams])
         g = multilaterate_tdoa(
-            np.stack([anchors[pa[i]] for i in rows]),
-            np.stack([anchors[pb[i]] for i in rows]),
+            Aa,
+            Ab,
             z,
-            np.array([math.sqrt(float(f.var)) for f in fams]),
+            sig,
             dims=d,
             tag_height=ctx.tag_height,
             bias=np.array([float(f.mean) for f in fams]),
         )
-        return Gaussian(g.mean, p.inflate * g.cov), kind, float(t[mask][-1])
+        gain = _wls_gain(_tdoa_jacobian(g.mean, Aa, Ab, d, ctx.tag_height), sig)
+        coupling = BiasCoupling(tuple(keys[i] for i in rows), gain)
+        return Gaussian(g.mean, p.inflate * g.cov), kind, float(t[mask][-1]), coupling
     raise ConfigError(
         f"prior.kind: 'multilateration' needs uwb_range or uwb_tdoa in sensors ({list(sensors)})"
     )
@@ -342,6 +399,12 @@ def range_hypotheses(ctx: BuildContext) -> tuple[Gaussian, float]:
     :data:`PLAUSIBLE_DCOST` of it enters the covariance as a moment-matched mixture (weights
     exp(-dcost / 2)), so an unresolved ambiguity is covered, not hidden; the Gauss-Newton
     covariance is scaled by the reduced chi-square of the best fit when above 1.
+
+    No :class:`BiasCoupling`: measured on two_floor (EKF, 10 seeds), coupling the best fit's
+    position to the kept anchors' bias states cost 35 +- 9 mm (0.329 -> 0.364 m, 8 of 10
+    seeds worse; docs/accuracy.md): with the anchors of one floor nearly coplanar the
+    height's share of the bias prior is large, and the wider prior let the blocked anchors'
+    ranges through the gate before the prune had settled the side.
 
     Returns
     -------
@@ -717,7 +780,13 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     return h0, max(se, _HEADING_SD_FLOOR)
 
 
-def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) -> Gaussian:
+def full_prior(
+    pos: Gaussian,
+    names: list[str],
+    ctx: BuildContext,
+    t0: float,
+    coupling: BiasCoupling | None = None,
+) -> Gaussian:
     """The prior of the whole state from the position prior, by state name.
 
     Velocities ``vx, vy, vz, v``: 0 +- ``prior.velocity_sigma``; ``yaw``: ``prior.heading`` +-
@@ -731,6 +800,15 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
     :data:`HEADING_UNKNOWN`) of a planar run with odometry and ranges is taken from
     :func:`heading_from_odometry` when it resolves it, else (planar IMU run starting at rest,
     with position fixes or ranges) from :func:`heading_from_imu`.
+
+    ``coupling`` (a multilateration prior's :class:`BiasCoupling`): the position was solved
+    with each row's bias at its assumed value, so its error carries the error of those
+    biases. With C = gain @ M (M: row -> bias state) and S_b the bias states' prior
+    covariance, the position block gains C S_b C' and the position / bias cross-covariance
+    is -C S_b: the joint distribution of the two errors, to first order. Without it a biased
+    anchor in the first window (an NLOS link) put the position off by many of its stated
+    standard deviations, and the filter then gated the first QR fixes that would have
+    corrected it. Consider biases (Schmidt) are left uncoupled.
     """
     cfg, d = ctx.cfg, ctx.dims
     p = cfg.prior
@@ -783,9 +861,32 @@ def full_prior(pos: Gaussian, names: list[str], ctx: BuildContext, t0: float) ->
         else:  # pragma: no cover - every builder's names are listed above
             raise ConfigError(f"prior: no prior for state {nm!r}")
         cov[i, i] = var
+    if coupling is not None:
+        _couple_biases(cov, names, d, coupling, set(consider_sd))
     if "phix" in names:
         i = names.index("phix")
         phi0 = attitude_prior(ctx, t0)
         mean[i : i + 3] = phi0
         mean[:3] = mean[:3] - so3_exp(phi0) @ lever_arm(ctx)
     return Gaussian(mean, cov)
+
+
+def _couple_biases(
+    cov: Array, names: list[str], d: int, coupling: BiasCoupling, skip: set[str]
+) -> None:
+    """Add to ``cov`` (in place) the position's dependence on the bias states' errors (see
+    :func:`full_prior`)."""
+    state = {nm[2:]: i for i, nm in enumerate(names) if nm.startswith("b_") and nm[2:] not in skip}
+    js = sorted({state[k] for k in coupling.keys if k in state})
+    if not js:
+        return
+    M = np.zeros((len(coupling.keys), len(js)))
+    for row, key in enumerate(coupling.keys):
+        if key in state:
+            M[row, js.index(state[key])] = 1.0
+    C = coupling.gain @ M
+    Sb = cov[np.ix_(js, js)]
+    cov[:d, :d] += C @ Sb @ C.T
+    cross = -C @ Sb
+    cov[:d, js] = cross
+    cov[js, :d] = cross.T
