@@ -86,7 +86,7 @@ def test_docs_table_is_the_shipped_summary(summary: pd.DataFrame) -> None:
 #: (README phrase holding the figure, configuration, summary column, format)
 README_CLAIMS: list[tuple[str, str, str, str]] = [
     (
-        "IMU + QR set-up with the EKF is best: {} m",
+        "IMU + QR set-up with the EKF gives {} m",
         "paper_lab/ekf/imu+qr/2d/1.0",
         "rmse_m_mean",
         ".2g",
