@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import hashlib
+import shutil
 import signal
 import tempfile
 from collections.abc import Callable
@@ -58,6 +59,44 @@ def _sigint_as_a_user_sends_it() -> None:
     """
     if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+#: Filters whose 2-D kernels each xdist worker compiles first (see
+#: :func:`_compile_side_by_side`): the particle filter's take about as long as the others'.
+_WARM_UP = {0: ("pf",), 1: ("ekf", "ukf", "grid")}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compile_side_by_side(request: pytest.FixtureRequest) -> None:
+    """Compile disjoint sets of kernels on the first two xdist workers before their tests.
+
+    On a cold numba cache (a fresh clone: CI) the particle filter's kernels take about 130 s
+    to compile and the EKF's, UKF's and grid's about 75 s together. A worker that needs a
+    kernel the other one is compiling waits for it (:func:`_serialise_numba_compiles`), and
+    the first tests of both workers need the same ones; so worker 0 compiles the PF and
+    worker 1 the others, side by side, through one short run each on a one-ray paper_lab
+    log (every sensor set shares these kernels). With a warm cache this costs a second or
+    two per worker; without xdist it does nothing.
+    """
+    worker = getattr(request.config, "workerinput", {}).get("workerid", "")
+    if not worker.startswith("gw") or int(worker[2:]) not in _WARM_UP:
+        return
+    import tomllib
+
+    from roboloc.pipeline import RunConfig, localize
+    from roboloc.sim import simulate_to_dir
+    from roboloc.sim.scenario import parse_scenario
+
+    data = tomllib.loads((REPO / "examples" / "paper_lab.toml").read_text(encoding="utf-8"))
+    data["trajectory"]["n_rays"] = 1
+    sc = parse_scenario(data, file="examples/paper_lab.toml", base_dir=REPO / "examples")
+    root = Path(tempfile.mkdtemp(prefix=f"roboloc-warm-up-{worker}-"))
+    try:
+        simulate_to_dir(sc, root / "log", 0, fmt="parquet")
+        for filt in _WARM_UP[int(worker[2:])]:
+            localize(root / "log", RunConfig.load(overrides={"filter": filt}))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

@@ -195,7 +195,7 @@ def tuc_refs(datasets_dir: Path) -> dict[str, float]:
 def tuc_bench(datasets_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     root = _need(datasets_dir, TUC_FOLDER)
     noise = tmp_path_factory.mktemp("tuc") / "noise.toml"
-    bench = tuc_labyrinth_benchmark(root, noise_path=noise, seed=0, uncalibrated=("ekf",))
+    bench = tuc_labyrinth_benchmark(root, noise_path=noise, seed=0, uncalibrated=("ekf", "ukf"))
     return bench | {"noise_path": noise}
 
 
