@@ -13,6 +13,10 @@
   around each compile-or-load, so each kernel is compiled once per cache and the other worker
   loads it instead of compiling it again (a lock is held only while that function is being
   compiled or loaded; workers never wait for kernels they do not use).
+- On a cold cache the first two workers compile disjoint kernel sets side by side before
+  their first tests (:func:`_compile_side_by_side`: worker 0 the particle filter's, about
+  130 s, worker 1 the EKF's, UKF's and grid's, about 75 s); before, both workers' first tests
+  needed the same kernels and one waited on the other's lock (cold suite 10:20 -> 9:47).
 - Distribution (``--dist loadgroup`` in ``pyproject.toml``): tests are spread over the workers
   one by one, except that :func:`pytest_collection_modifyitems` puts the tests that share a
   module- or class-scoped fixture instance (a simulated log, a benchmark report, a fitted
