@@ -369,7 +369,8 @@ def _sample(mkind, mp, xin, u, uu, dt, sq, Lq, Qb, Lb, S3, eps, nd, out, st, b, 
     for i in range(nd):
         eps[i] = _random.normal(st, b, zx, zr)
     if mkind == _K_INS3:
-        _ins3_sample(mp, xin, u, uu, dt, out, S3, st, b, zx, zr)
+        # b as int64 from every caller (a prange index is uint64): one compile, not two
+        _ins3_sample(mp, xin, u, uu, dt, out, S3, st, np.int64(b), zx, zr)
         if mp[1] > 0.0:
             sw = math.sqrt(mp[1] * dt)
             for i in range(nb, n):
@@ -1088,8 +1089,11 @@ def _run(
         nP = upd_ptr[k + 1] - j0
         for q in range(nP):
             P[q] = j0 + q
-        r0 = 0
-        want0 = True
+        # r0 / want0 start as int64 / bool values, not as the literals 0 / True: a literal
+        # argument made numba compile the large parallel _pass twice (Literal[int](0) and
+        # int64; about 50 s of a cold start)
+        r0 = j0 - j0
+        want0 = r0 == 0
         any_acc = False
         any_res = False
         ess_last = math.nan
