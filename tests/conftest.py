@@ -15,7 +15,7 @@
   compiled or loaded; workers never wait for kernels they do not use).
 - On a cold cache the first two workers compile disjoint kernel sets side by side before
   their first tests (:func:`_compile_side_by_side`: worker 0 the particle filter's, about
-  130 s, worker 1 the EKF's, UKF's and grid's, about 75 s); before, both workers' first tests
+  100 s, worker 1 the EKF's, UKF's and grid's, about 75 s); before, both workers' first tests
   needed the same kernels and one waited on the other's lock (cold suite 10:20 -> 9:47).
 - Distribution (``--dist loadgroup`` in ``pyproject.toml``): tests are spread over the workers
   one by one, except that :func:`pytest_collection_modifyitems` puts the tests that share a
@@ -74,7 +74,7 @@ _WARM_UP = {0: ("pf",), 1: ("ekf", "ukf", "grid")}
 def _compile_side_by_side(request: pytest.FixtureRequest) -> None:
     """Compile disjoint sets of kernels on the first two xdist workers before their tests.
 
-    On a cold numba cache (a fresh clone: CI) the particle filter's kernels take about 130 s
+    On a cold numba cache (a fresh clone: CI) the particle filter's kernels take about 100 s
     to compile and the EKF's, UKF's and grid's about 75 s together. A worker that needs a
     kernel the other one is compiling waits for it (:func:`_serialise_numba_compiles`), and
     the first tests of both workers need the same ones; so worker 0 compiles the PF and

@@ -23,7 +23,11 @@ pytestmark = pytest.mark.skipif(
 )
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-CPU_BEFORE_SIGNAL = 2.0  # s of child CPU time: start-up (imports) takes about 0.2 s
+# s of child CPU time before the signal: start-up (the interpreter and a command's imports:
+# roboloc.pipeline, roboloc.calibrate, numba, scipy, pandas) takes 2.5-3.0 s of CPU (measured
+# 17 Dec; it was about 0.2 s when this was first written), and a signal sent at 2.0 s once
+# landed inside an import
+CPU_BEFORE_SIGNAL = 4.0
 GIVE_UP = 300.0  # s of wall time waiting for that (the machine is shared)
 # Minutes of interruptible work: the reference particle filter's Python loop. A compiled
 # backend runs the whole stream in one kernel call and sees a signal only when it returns
@@ -107,3 +111,26 @@ def test_sigint_keeps_an_existing_output(lab_log: Path, tmp_path: Path) -> None:
     assert rc == 130, err
     assert sorted(p.name for p in old.iterdir()) == ["marker.txt"]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".est.")] == []
+
+
+def test_an_interrupt_wrapped_by_another_exception_exits_130(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Ctrl-C landing in a command's lazy import reached the user as a traceback (CI saw it:
+    the KeyboardInterrupt inside a dataclass's ``__set_name__``, re-raised by Python as a
+    RuntimeError); an exception caused by an interrupt is an interrupt."""
+    import roboloc.pipeline
+    from roboloc.cli.main import main
+
+    def interrupted_import(*args: object, **kwargs: object) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise RuntimeError("Error calling __set_name__ on '_Field' instance") from exc
+
+    monkeypatch.setattr(roboloc.pipeline, "run_from_cli", interrupted_import)
+    rc = main(["run", str(tmp_path), "--out", str(tmp_path / "est")])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert "roboloc: interrupted" in err
+    assert not (tmp_path / "est").exists()

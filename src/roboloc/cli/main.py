@@ -362,6 +362,20 @@ def bench(
 _register_command_modules()
 
 
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in ``exc``'s cause / context chain: Ctrl-C during a
+    command's lazy import can surface as another exception (Python wraps an exception raised
+    while a class body's ``__set_name__`` runs, e.g. a dataclass, in a RuntimeError)."""
+    seen: set[int] = set()
+    cur: BaseException | None = exc
+    while cur is not None and id(cur) not in seen:
+        if isinstance(cur, KeyboardInterrupt):
+            return True
+        seen.add(id(cur))
+        cur = cur.__cause__ or cur.__context__
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     from roboloc.cli._common import STATE
@@ -398,6 +412,9 @@ def main(argv: list[str] | None = None) -> int:
         if callable(show) and isinstance(code, int):
             show()
             return code  # 2 for usage errors
+        if _caused_by_interrupt(exc):
+            typer.echo("roboloc: interrupted", err=True)
+            return 130
         raise
     code = rc if isinstance(rc, int) and not isinstance(rc, bool) else 0
     if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130, silently
