@@ -33,7 +33,7 @@ from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.resampling import RESAMPLERS, get_resampler
-from roboloc.filters.robust import BiasJump, BiasReacquire
+from roboloc.filters.robust import BiasJump, BiasReacquire, DivergenceCheck
 from roboloc.models.base import gaussian_logpdf
 
 __all__ = [
@@ -309,6 +309,16 @@ class ParticleFilter(BayesFilter):
         particle with probability ``jump.prob`` (part of the transition to that state's next
         measurement, which weighs the jumped particles; the epoch's moments are those before).
         The sampled form of the EKF / UKF's two-hypothesis update. None (default) = off.
+    divergence : DivergenceCheck, optional
+        The checks :func:`~roboloc.filters.run.run_filter` applies to the run's moments after
+        it, as for the Gaussian filters (:class:`~roboloc.filters.robust.DivergenceCheck`):
+        non-finite moments, a position sd limit, sensor-bias states outside their physical
+        limits, and (``window`` > 0) the windowed NIS test. A hit is a ``divergence`` event;
+        with ``reinit`` the run restarts after that epoch from a fresh particle set drawn
+        from the Gaussian it returns (a ``recovery`` event). These see what the in-kernel
+        recovery (``recover_after``, which counts gate rejections) cannot: a set whose bias
+        particles have absorbed the position error fits every measurement. None (default) =
+        off.
 
     Notes
     -----
@@ -328,6 +338,7 @@ class ParticleFilter(BayesFilter):
     progressive_ess: float = 0.0
     reacquire: BiasReacquire | None = None
     jump: BiasJump | None = None
+    divergence: DivergenceCheck | None = None
 
     stochastic: ClassVar[bool] = True
 
@@ -386,6 +397,10 @@ class ParticleFilter(BayesFilter):
             )
         if self.jump is not None and not isinstance(self.jump, BiasJump):
             raise ConfigError(f"jump: expected a BiasJump or None, got {self.jump!r}")
+        if self.divergence is not None and not isinstance(self.divergence, DivergenceCheck):
+            raise ConfigError(
+                f"divergence: expected a DivergenceCheck or None, got {self.divergence!r}"
+            )
 
     # ------------------------------------------------------------------ contract
     def initialize(self, prior: Any, rng: np.random.Generator) -> ParticleSet:

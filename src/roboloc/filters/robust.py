@@ -201,7 +201,16 @@ class DivergenceCheck:
         A NIS-test hit re-initialises only when the window's mean NIS per degree of freedom
         exceeds this (innovations of ~sqrt(reinit_nis) standard deviations: the filter is
         lost, not merely inconsistent, e.g. through an NLOS bias); below it the hit is
-        reported only. The sd limit and non-finite moments always re-initialise.
+        reported only. The sd limit, the bias limits and non-finite moments always
+        re-initialise.
+    bias_indices : tuple of int
+        Sensor-bias states whose estimate must stay within physical limits (empty = no
+        bias test).
+    bias_low, bias_high : tuple of float
+        The limits of each of ``bias_indices`` (state units, m for range biases). An epoch
+        whose mean leaves them fires (once, until the mean is back inside): a range bias
+        the filter has pushed far below zero or far above any NLOS excess is the position
+        error absorbed into the biases, which no NIS test sees (the biased measurements fit).
     """
 
     window: int = 40
@@ -211,6 +220,9 @@ class DivergenceCheck:
     reinit: Reinit | None = field(default=None, compare=False, repr=False)
     reinit_window: float = 1.0
     reinit_nis: float = 100.0
+    bias_indices: tuple[int, ...] = ()
+    bias_low: tuple[float, ...] = ()
+    bias_high: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if int(self.window) < 0 or int(self.window) != self.window:
@@ -230,6 +242,21 @@ class DivergenceCheck:
                 f"divergence.reinit_nis: expected a value > 0, got {self.reinit_nis!r}"
             )
         object.__setattr__(self, "sd_indices", tuple(int(i) for i in self.sd_indices))
+        bi = tuple(int(i) for i in self.bias_indices)
+        lo = tuple(float(v) for v in self.bias_low)
+        hi = tuple(float(v) for v in self.bias_high)
+        if not len(bi) == len(lo) == len(hi):
+            raise ConfigError(
+                f"divergence: bias_indices, bias_low and bias_high need one entry each per "
+                f"bias state, got {len(bi)}, {len(lo)} and {len(hi)}"
+            )
+        if any(not a < b for a, b in zip(lo, hi, strict=True)):
+            raise ConfigError(
+                f"divergence: expected bias_low < bias_high per bias state, got {lo} and {hi}"
+            )
+        object.__setattr__(self, "bias_indices", bi)
+        object.__setattr__(self, "bias_low", lo)
+        object.__setattr__(self, "bias_high", hi)
 
     def thresholds(self, max_dim: int) -> Array:
         """Chi-square ``nis_prob`` quantiles for summed dimensions 0 .. window * max_dim."""
@@ -654,6 +681,22 @@ def divergence_hits(
         for k in np.flatnonzero(rise).tolist():
             hits.append(
                 (k, 1, f"state sd {sd[k]:.4g} above max_sd {float(check.max_sd):.4g}", True)
+            )
+    for i, lo, hi in zip(check.bias_indices, check.bias_low, check.bias_high, strict=True):
+        if not 0 <= i < n:
+            raise ConfigError(f"divergence.bias_indices: {i} outside the state of dimension {n}")
+        b = res.mean[:, i]
+        out = finite & ((b < lo) | (b > hi))
+        rise = out & ~np.concatenate([[False], out[:-1]])
+        for k in np.flatnonzero(rise).tolist():
+            hits.append(
+                (
+                    k,
+                    1,
+                    f"bias state {i} estimated at {b[k]:.4g}, outside its plausible range "
+                    f"[{lo:.4g}, {hi:.4g}] (the position error absorbed into the biases)",
+                    True,
+                )
             )
     hits.sort(key=lambda h: (h[0], h[1]))
     return [(k, why, hard) for k, _, why, hard in hits]

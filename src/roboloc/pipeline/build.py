@@ -97,6 +97,7 @@ __all__ = [
     "bias_walk",
     "build_filter",
     "build_sensors",
+    "divergence_check",
     "drop_unused_controls",
     "gaussian_options",
     "grid_for",
@@ -1096,13 +1097,30 @@ def gaussian_options(
     anchors in use (none without anchors); ``reinit`` re-initialises from the multilateration
     of the recent ranges (position), the rest of the state from the run's prior.
     """
-    cfg, d = ctx.cfg, ctx.dims
+    cfg = ctx.cfg
     robust = {
         kind: StudentT(sc.robust_dof, sc.robust_iterations)
         for kind, sc in cfg.sensor.items()
         if sc.robust == "student_t" and kind in ctx.sensors
     }
-    dv = cfg.divergence
+    return {"robust": robust, "divergence": divergence_check(ctx, models, prior)}
+
+
+def divergence_check(
+    ctx: BuildContext, models: Mapping[str, Any], prior: Gaussian, window: int | None = None
+) -> DivergenceCheck:
+    """The run's ``[divergence]`` checks (:class:`~roboloc.filters.robust.DivergenceCheck`).
+
+    ``max_sd = 0`` is twice the diagonal of the bounding box of the anchors in use (none
+    without anchors). The bias limits: every range-bias state within ``[b0 + bias_min, b0 +
+    bias_max]`` of its prior mean b0, every TDOA pair-bias state within ``b0 +- (bias_max -
+    bias_min)``. ``reinit`` re-initialises from the multilateration of the recent ranges
+    (position), the rest of the state from the run's prior. ``window`` overrides
+    ``divergence.window`` (the particle filter takes 0: its in-kernel recovery watches the
+    gate).
+    """
+    d = ctx.dims
+    dv = ctx.cfg.divergence
     max_sd = float(dv.max_sd)
     if max_sd <= 0.0:
         used = [a for m in models.values() for a in _anchors_of(m)]
@@ -1111,16 +1129,30 @@ def gaussian_options(
             max_sd = 2.0 * float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
         max_sd = max_sd if max_sd > 0.0 else math.inf
     has_ranges = any(type(getattr(m, "base", m)).__name__ == "UwbRange" for m in models.values())
-    check = DivergenceCheck(
-        window=dv.window,
+    lim: dict[int, tuple[float, float]] = {}
+    span = float(dv.bias_max) - float(dv.bias_min)
+    for m in models.values():
+        i = bias_index_of(m)
+        if i is None or i in lim:
+            continue
+        b0 = float(prior.mean[i])
+        if isinstance(m, BiasedTdoa):
+            lim[i] = (b0 - span, b0 + span)
+        else:
+            lim[i] = (b0 + float(dv.bias_min), b0 + float(dv.bias_max))
+    idx = sorted(lim)
+    return DivergenceCheck(
+        window=dv.window if window is None else int(window),
         nis_prob=dv.nis_prob,
         max_sd=max_sd,
         sd_indices=tuple(range(d)),
         reinit=multilateration_reinit(models, prior) if dv.reinit and has_ranges else None,
         reinit_window=dv.reinit_window,
         reinit_nis=dv.reinit_nis,
+        bias_indices=tuple(idx),
+        bias_low=tuple(lim[i][0] for i in idx),
+        bias_high=tuple(lim[i][1] for i in idx),
     )
-    return {"robust": robust, "divergence": check}
 
 
 def _anchors_of(model: Any) -> list[Array]:
@@ -1147,6 +1179,7 @@ def _pf(ctx: BuildContext, motion: Any, models: Mapping[str, Any], prior: Gaussi
         recover_sd=pf_recover_sd(motion, int(prior.mean.shape[0])),
         **reacquire_option(ctx, models),
         **jump_option(ctx, models),
+        divergence=divergence_check(ctx, models, prior, window=0),
     )
 
 

@@ -77,7 +77,7 @@ ID_TABLE = {"uwb_range": "anchors", "uwb_tdoa": "pairs", "rssi": "beacons"}
 # --------------------------------------------------------------------------------------------
 
 # leaf spec: (type, constraint); constraint: None, a tuple of choices, or one of the tags below
-_POS, _NONNEG, _GATE, _FRAC, _INT1 = ">0", ">=0", "(0,1]", "[0,1]", ">=1"
+_POS, _NONNEG, _GATE, _FRAC, _INT1, _NEG = ">0", ">=0", "(0,1]", "[0,1]", ">=1", "<0"
 _ID_ENTRY = {"bias": ("float", None), "sigma": ("float", _POS)}
 
 
@@ -193,6 +193,8 @@ _SCHEMA: dict[str, Any] = {
         "reinit": ("bool", None),
         "reinit_window": ("float", _NONNEG),
         "reinit_nis": ("float", _POS),
+        "bias_min": ("float", _NEG),
+        "bias_max": ("float", _POS),
     },
 }
 
@@ -243,6 +245,8 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
             raise bad("expected a number > 0")
         if con == _NONNEG and f < 0.0:
             raise bad("expected a number >= 0")
+        if con == _NEG and f >= 0.0:
+            raise bad("expected a number < 0")
         if con == _GATE and not 0.0 < f <= 1.0:
             raise bad("expected a probability in (0, 1] (1 = no gate)")
         if con == _FRAC and not 0.0 <= f <= 1.0:
@@ -534,6 +538,9 @@ class DivergenceConfig:
     diagonal of the anchors' bounding box, else none); ``reinit``: re-initialise from the
     multilateration of the last ``reinit_window`` s of ranges, on the sd limit and on a NIS
     hit whose mean NIS per dof exceeds ``reinit_nis`` (others are reported only).
+    ``bias_min`` / ``bias_max`` (m): the physical limits of a UWB range bias state's estimate
+    about its prior mean (a TDOA pair's bias, a difference of two: +-(bias_max - bias_min));
+    outside them the run is taken as lost (every filter with bias states, the PF included).
     """
 
     window: int = 40
@@ -542,6 +549,8 @@ class DivergenceConfig:
     reinit: bool = True
     reinit_window: float = 1.0
     reinit_nis: float = 100.0
+    bias_min: float = -1.0
+    bias_max: float = 3.0
 
 
 @dataclass(frozen=True)
