@@ -18,7 +18,7 @@ from roboloc.core.belief import Gaussian
 from roboloc.errors import ModelError, ObservabilityError
 from roboloc.models.sensors import anchors_layout_check
 
-__all__ = ["multilaterate", "multilaterate_tdoa"]
+__all__ = ["multilaterate", "multilaterate_tdoa", "ranges_and_directions"]
 
 Array = NDArray[np.float64]
 
@@ -29,6 +29,17 @@ def _geometry(anchors: ArrayLike, dims: int, tag_height: float) -> tuple[Array, 
         raise ModelError(f"anchors: expected shape (K, {dims}) or (K, 3), got {a.shape}")
     dz = np.zeros(a.shape[0]) if a.shape[1] == dims else tag_height - a[:, 2]
     return a[:, :dims], dz
+
+
+def ranges_and_directions(p: Array, anchors: Array, dz: Array) -> tuple[Array, Array]:
+    """Distances from ``p`` (dims,) to ``anchors`` (K, dims) with the height offsets ``dz``
+    (K,) of 2-D positions below 3-D anchors, and their gradients d distance / d p (K, dims),
+    the unit vectors from each anchor (a zero distance gives a zero row). The Jacobian of the
+    range model and, differenced, of the TDOA model, for every least-squares fit here and for
+    the prior's gain (:mod:`roboloc.pipeline.prior`)."""
+    d = p - anchors
+    dist = np.sqrt(np.sum(d * d, axis=1) + dz**2)
+    return dist, d / np.maximum(dist, 1e-12)[:, None]
 
 
 def _gauss_newton(
@@ -126,9 +137,7 @@ def multilaterate(
         start = np.asarray(x0, dtype=np.float64).reshape(dims)
 
     def rj(p: Array) -> tuple[Array, Array]:
-        d = p - A
-        rng_ = np.sqrt(np.sum(d * d, axis=1) + dz**2)
-        J = d / np.maximum(rng_, 1e-12)[:, None]
+        rng_, J = ranges_and_directions(p, A, dz)
         return rng_ - rg, J
 
     w = 1.0 / s**2
@@ -175,11 +184,9 @@ def multilaterate_tdoa(
     start = uniq.mean(axis=0) if x0 is None else np.asarray(x0, dtype=np.float64).reshape(dims)
 
     def rj(p: Array) -> tuple[Array, Array]:
-        da, db = p - A, p - B
-        ra = np.sqrt(np.sum(da * da, axis=1) + dza**2)
-        rb = np.sqrt(np.sum(db * db, axis=1) + dzb**2)
-        J = db / np.maximum(rb, 1e-12)[:, None] - da / np.maximum(ra, 1e-12)[:, None]
-        return rb - ra - zg, J
+        ra, ua = ranges_and_directions(p, A, dza)
+        rb, ub = ranges_and_directions(p, B, dzb)
+        return rb - ra - zg, ub - ua
 
     w = 1.0 / s**2
     p, J = _gauss_newton(rj, start, w, max_iter, tol)

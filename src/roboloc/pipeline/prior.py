@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.errors import ConfigError, ObservabilityError
-from roboloc.filters.lsq import multilaterate, multilaterate_tdoa
+from roboloc.filters.lsq import multilaterate, multilaterate_tdoa, ranges_and_directions
 from roboloc.models.inertial3d import so3_exp, so3_log
 from roboloc.pipeline.build import BuildContext, lever_arm
 
@@ -69,12 +69,14 @@ def _wls_gain(J: Array, s: Array) -> Array:
     return np.asarray(np.linalg.solve(info, J.T * w[None, :]), dtype=np.float64)
 
 
+def _height_offsets(A: Array, d: int, th: float) -> Array:
+    """Height of a 2-D position (tag at ``th``) above each 3-D anchor; zeros otherwise."""
+    return np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
+
+
 def _range_jacobian(x: Array, A: Array, d: int, th: float) -> Array:
     """d range / d position (K, dims) at ``x`` (2-D positions with 3-D anchors at ``th``)."""
-    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
-    dv = x - A[:, :d]
-    dist = np.maximum(np.sqrt(np.sum(dv * dv, axis=1) + dz**2), 1e-12)
-    return np.asarray(dv / dist[:, None], dtype=np.float64)
+    return ranges_and_directions(x, A[:, :d], _height_offsets(A, d, th))[1]
 
 
 def _tdoa_jacobian(x: Array, A: Array, B: Array, d: int, th: float) -> Array:
@@ -279,8 +281,7 @@ def _subset_starts(
 
 
 def _resid(x: Array, A: Array, r: Array, s: Array, b: Array, d: int, th: float) -> Array:
-    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
-    dist = np.sqrt(np.sum((x - A[:, :d]) ** 2, axis=1) + dz**2)
+    dist = ranges_and_directions(x, A[:, :d], _height_offsets(A, d, th))[0]
     return np.asarray((dist + b - r) / s)
 
 
@@ -295,13 +296,12 @@ def _gn(
     height: tuple[float, float] | None,
 ) -> tuple[Array, Array] | None:
     """Gauss-Newton on ranges (+ a height reading in 3-D) from ``x``; (x, information)."""
-    dz = np.zeros(A.shape[0]) if A.shape[1] == d else th - A[:, 2]
+    dz = _height_offsets(A, d, th)
     Ad = A[:, :d]
     info = np.eye(d)
     for _ in range(50):
-        dv = x - Ad
-        dist = np.maximum(np.sqrt(np.sum(dv * dv, axis=1) + dz**2), 1e-12)
-        J = dv / dist[:, None] / s[:, None]
+        dist, u = ranges_and_directions(x, Ad, dz)
+        J = u / s[:, None]
         res = (dist + b - r) / s
         if height is not None and d == 3:
             row = np.zeros((1, 3))
