@@ -33,20 +33,25 @@ SEEDS = (0, 1, 2)
 
 # (example, filter): 10-seed mean and sd of RMSE / PCRLB, of the NEES-in-bounds fraction
 REFERENCE = {
-    ("self_navigation", "ekf"): (1.364, 0.144, 0.882, 0.029),
-    ("self_navigation", "ukf"): (1.605, 0.173, 0.910, 0.024),
+    # the velocity prior of a run starting at rest (prior.velocity_sigma_at_rest; before it:
+    # self_navigation EKF 1.364 +- 0.144, UKF 1.605 +- 0.173, PF 1.99, paper_lab EKF 2.060 +-
+    # 0.276, PF 3.226 +- 0.345; the old code's seeds 0-2 give paper_lab EKF 2.117 against the
+    # limit of 1.932 below and the self_navigation PF 1.843 against 1.611)
+    ("self_navigation", "ekf"): (1.196, 0.166, 0.868, 0.043),
+    ("self_navigation", "ukf"): (1.553, 0.173, 0.899, 0.024),
     # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044);
     # then the multilateration prior coupled to the bias states (before it: corridor 2.044 +-
     # 0.328, paper_lab 2.624 +- 0.849, whose seeds 0-2 give 3.13 against this limit of 2.38)
-    ("paper_lab", "ekf"): (2.060, 0.276, 0.929, 0.033),
+    ("paper_lab", "ekf"): (1.732, 0.173, 0.929, 0.035),
     ("corridor", "ekf"): (1.988, 0.366, 0.879, 0.065),
     ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;
     # paper_lab was at 3.468 +- 0.330, 0.881 +- 0.032 before the coupled prior)
-    ("paper_lab", "pf"): (3.226, 0.345, 0.906, 0.025),
-    ("two_floor", "pf"): (1.929, 0.618, 0.527, 0.187),
+    ("paper_lab", "pf"): (2.939, 0.343, 0.916, 0.035),
+    ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
+    ("two_floor", "pf"): (1.919, 0.610, 0.535, 0.181),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)
     ("paper_lab", "grid"): (2.685, 0.119, 0.949, 0.012),

@@ -145,6 +145,7 @@ _SCHEMA: dict[str, Any] = {
         "heading": ("float", None),
         "heading_sigma": ("float", _POS),
         "velocity_sigma": ("float", _POS),
+        "velocity_sigma_at_rest": ("float", _NONNEG),
         "window": ("float", _NONNEG),
         "inflate": ("float", _POS),
         "attitude_sigma": ("float", _POS),
@@ -415,6 +416,9 @@ class PriorConfig:
     ``hypotheses`` (ranges): several multilateration hypotheses (both sides of the anchors in
     3-D) followed through the next ``prune_window`` seconds and pruned by their residuals
     (:func:`roboloc.pipeline.prior.range_hypotheses`), the covariance covering those left.
+    ``velocity_sigma_at_rest`` (m/s): the velocity states' sd when the run's IMU shows the
+    body at rest at the start (:func:`roboloc.pipeline.prior.imu_starts_at_rest`; 0 = always
+    ``velocity_sigma``).
     """
 
     kind: str
@@ -429,6 +433,7 @@ class PriorConfig:
     reduce: str = "none"
     hypotheses: bool = True
     prune_window: float = 2.0
+    velocity_sigma_at_rest: float = 0.05
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian
 from roboloc.errors import ConfigError, ObservabilityError
 from roboloc.filters.lsq import multilaterate, multilaterate_tdoa, ranges_and_directions
-from roboloc.models.inertial3d import so3_exp, so3_log
+from roboloc.models.inertial3d import GRAVITY, so3_exp, so3_log
 from roboloc.pipeline.build import BuildContext, lever_arm
 
 __all__ = [
@@ -35,6 +35,7 @@ __all__ = [
     "full_prior",
     "heading_from_imu",
     "heading_from_odometry",
+    "imu_starts_at_rest",
     "position_prior",
     "range_hypotheses",
 ]
@@ -628,6 +629,57 @@ def _imu_at_rest(ax: Array, ay: Array, gz: Array, accel_sigma: float, gyro_sigma
     return bool(np.all(spread <= 5.0 * accel_sigma + 0.05))
 
 
+def _imu_at_rest_3d(f: Array, w: Array, accel_sigma: float, gyro_sigma: float) -> bool:
+    """:func:`_imu_at_rest` for a 3-D IMU (specific force ``f`` and rate ``w``, (n, 3)): the
+    mean specific force's magnitude within the same margin of g (the tilt is unknown, so
+    only its magnitude is tested), the mean rate's norm within its margin, and no sample
+    farther than the same bound from the mean."""
+    n = f.shape[0]
+    if n < 5:
+        return False
+    se_a, se_g = 3.0 * accel_sigma / math.sqrt(n), 3.0 * gyro_sigma / math.sqrt(n)
+    fm = f.mean(axis=0)
+    if abs(float(np.linalg.norm(fm)) - GRAVITY) > se_a + 0.1:
+        return False
+    if float(np.linalg.norm(w.mean(axis=0))) > se_g + 0.02:
+        return False
+    return bool(np.all(np.linalg.norm(f - fm, axis=1) <= 5.0 * accel_sigma + 0.05))
+
+
+def imu_starts_at_rest(ctx: BuildContext, t0: float) -> bool:
+    """Whether the run's ``imu`` shows the body at rest over the first
+    :data:`_IMU_REST_WINDOW` s after ``t0`` (planar: :func:`_imu_at_rest` on ax, ay, gz less
+    the configured ``motion`` biases; 3-D: :func:`_imu_at_rest_3d`). False without an IMU in
+    the run. The zero-velocity test (Skog et al. 2010) cannot tell rest from a constant
+    velocity; the IMU heading (:func:`heading_from_imu`) and the 3-D levelling
+    (:func:`attitude_prior`) assume rest on the same evidence, and the velocity prior
+    (:func:`full_prior`, ``prior.velocity_sigma_at_rest``) follows them."""
+    log = ctx.log
+    if "imu" not in log.tables or "imu" not in ctx.sensors:
+        return False
+    im = log.tables["imu"]
+    ti = im["t"].to_numpy(np.float64)
+    keep = ti >= t0 - 1e-9
+    if int(np.count_nonzero(keep)) < 5:
+        return False
+    rest = keep & (ti <= ti[keep][0] + _IMU_REST_WINDOW)
+    mp = ctx.cfg.motion
+    cols = set(im.columns)
+    if ctx.dims == 2:
+        if not {"ax", "ay", "gz"} <= cols:
+            return False
+        ab = np.asarray(mp.accel_bias, dtype=np.float64).reshape(-1)
+        ax = im["ax"].to_numpy(np.float64)[rest] - float(ab[0])
+        ay = im["ay"].to_numpy(np.float64)[rest] - float(ab[1] if ab.size > 1 else 0.0)
+        gz = im["gz"].to_numpy(np.float64)[rest] - float(mp.gyro_bias)
+        return _imu_at_rest(ax, ay, gz, mp.accel_sigma, mp.gyro_sigma)
+    if not {"ax", "ay", "az", "gx", "gy", "gz"} <= cols:
+        return False
+    f = im.loc[rest, ["ax", "ay", "az"]].to_numpy(np.float64)
+    w = im.loc[rest, ["gx", "gy", "gz"]].to_numpy(np.float64)
+    return _imu_at_rest_3d(f, w, mp.accel_sigma, mp.gyro_sigma)
+
+
 def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None:
     """The start heading (rad) and its sd of a planar inertial run from the data alone.
 
@@ -789,7 +841,11 @@ def full_prior(
 ) -> Gaussian:
     """The prior of the whole state from the position prior, by state name.
 
-    Velocities ``vx, vy, vz, v``: 0 +- ``prior.velocity_sigma``; ``yaw``: ``prior.heading`` +-
+    Velocities ``vx, vy, vz, v``: 0 +- ``prior.velocity_sigma``, or +-
+    ``prior.velocity_sigma_at_rest`` when the IMU shows the body at rest at the start
+    (:func:`imu_starts_at_rest`; a velocity sd of 0.5 m/s for a robot at rest spread a
+    particle set over 0.6 m before the second QR fix, whose 2 mm then left a few particles
+    with wrong velocities and accelerometer biases); ``yaw``: ``prior.heading`` +-
     ``prior.heading_sigma``; ``omega``: 0 +- ``prior.heading_sigma`` (rad/s); ``phix, phiy,
     phiz`` (3-D attitude): :func:`attitude_prior`, roll / pitch +- ``prior.attitude_sigma``,
     yaw +- ``prior.heading_sigma``, and the position moved from the antenna to the body
@@ -818,11 +874,16 @@ def full_prior(
     cov[:d, :d] = pos.cov
     mean[:d] = pos.mean
     consider_sd = dict(ctx.extra.get("tdoa_sigma") or {}) if "tdoa_consider" in ctx.extra else {}
+    v_sd = p.velocity_sigma
+    has_v = any(nm in ("vx", "vy", "vz", "v") for nm in names)
+    if p.velocity_sigma_at_rest > 0.0 and has_v and imu_starts_at_rest(ctx, t0):
+        v_sd = p.velocity_sigma_at_rest
+        logger.info("prior: velocity 0 +- %g m/s (the IMU shows the body at rest)", v_sd)
     for i, nm in enumerate(names):
         if i < d:
             continue
         if nm in ("vx", "vy", "vz", "v"):
-            var = p.velocity_sigma**2
+            var = v_sd**2
         elif nm == "omega":
             var = p.heading_sigma**2  # rad/s: as unknown as the heading (rad) by default
         elif nm == "yaw":
