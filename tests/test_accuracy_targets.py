@@ -94,3 +94,23 @@ def test_defaults_hold_their_measured_accuracy(
         f"{example} {filt}: NEES in 95 % bounds {n:.3f} over seeds {SEEDS} (per seed "
         f"{np.round(fracs, 3)}), reference {mu_n} +- {sd_n} (10 seeds); target {TARGET_NEES}"
     )
+
+
+def test_readme_table_states_the_pinned_means() -> None:
+    """The README's table of what a new user gets is the REFERENCE above (EKF, and the UKF
+    where it is pinned), so a re-measurement that moves a pin moves the README too."""
+    rows = {}
+    for line in (ROOT / "README.md").read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 6 and cells[0].split(" ")[0] in {k[0] for k in REFERENCE}:
+            rows[cells[0].split(" ")[0]] = cells
+    examples = sorted({ex for ex, f in REFERENCE if f == "ekf"})
+    assert sorted(rows) == examples
+    for ex in examples:
+        ratio = [v.strip() for v in rows[ex][4].split(",")]
+        nees = [v.strip() for v in rows[ex][5].split(",")]
+        for i, f in enumerate(("ekf", "ukf")):
+            if (ex, f) in REFERENCE:
+                mu_r, _, mu_n, _ = REFERENCE[ex, f]
+                assert ratio[i] == f"{mu_r:.2f}", f"README {ex} {f}: {ratio[i]} vs pin {mu_r}"
+                assert nees[i] == f"{mu_n:.2f}", f"README {ex} {f}: {nees[i]} vs pin {mu_n}"
