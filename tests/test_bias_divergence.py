@@ -86,7 +86,9 @@ def _campaign_run(overrides: dict[str, object]) -> dict[str, object]:
     camp = load_campaign(ROOT / "examples" / "paper_campaign.toml")
     conf = Configuration("paper_lab", "pf", "imu+uwb_range", 2, 0.5)
     (spec,) = camp.with_axes(seeds=[3]).run_specs([conf])
-    ov = {**spec.run_overrides, **overrides}
+    # the velocity prior of that run (0.5 m/s; since 50ff406 a run starting at rest gets
+    # 0.05 m/s and this replicate no longer drifts): the limits are tested on the drift
+    ov = {**spec.run_overrides, "prior.velocity_sigma_at_rest": 0.0, **overrides}
     return run_one(dataclasses.replace(spec, run_overrides=ov))
 
 
