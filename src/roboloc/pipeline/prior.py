@@ -720,8 +720,7 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     gz = im["gz"].to_numpy(np.float64)[keep] - float(mp.gyro_bias)
     if ti.size < 10:
         return None
-    rest = ti <= ti[0] + _IMU_REST_WINDOW
-    if not _imu_at_rest(ax[rest], ay[rest], gz[rest], mp.accel_sigma, mp.gyro_sigma):
+    if not imu_starts_at_rest(ctx, t0):  # the same window and biases as the velocity prior
         return None
     sb = float(cfg.bias.accel_sigma0)
     t_max = math.sqrt(2.0 * _IMU_HEADING_DR_SD / max(sb, 1e-6))
