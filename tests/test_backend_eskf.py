@@ -142,10 +142,8 @@ CASES: dict[str, tuple[bool, float, tuple[float, float, float], float, float, fl
     "15-state": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02, False),
     "9-state": (False, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, False),
     "15-state + barometer + position fix": (True, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, True),
-    # A half turn about z stays a half turn under roll / pitch: Log's quaternion route
-    # (|phi| > pi - 1e-3). The yaw is held there (the commanded rate cancels the true gyro
-    # bias, a quiet gyro) clear of the band edge, where the reference's arccos route
-    # amplifies round-off ~1e6-fold (see the backend's module docstring).
+    # A half turn about z stays a half turn under roll / pitch, where Log wraps phi to -phi.
+    # The yaw is held there (the commanded rate cancels the true gyro bias, a quiet gyro).
     "yaw near a half turn": (True, 1e-5, (0.0, 0.0, np.pi - 2e-4), 1.0, 0.001, 0.0, False),
 }
 
@@ -189,7 +187,7 @@ def test_compiled_equals_reference(pair: tuple[str, Any, Any]) -> None:
     assert np.all(np.linalg.eigvalsh(fast.cov[-1]) > 0)
     if "position fix" in case:  # sensors through the shared compiled blocks, m = 1 and 3
         assert fast.traces["qr"].innovation.shape[1] == 3 and fast.traces["baro"].nis.size > 0
-    if case == "yaw near a half turn":  # most epochs within Log's near-pi band
+    if case == "yaw near a half turn":  # every epoch within 1e-3 rad of a half turn
         angle = np.linalg.norm(ref.mean[:, 6:9], axis=1)
         assert np.all(angle > np.pi - 1e-3)
 

@@ -1,8 +1,7 @@
 """The compiled particle sampler of the 3-D strapdown inertial motion against the reference.
 
-Independent answers: ``Inertial3D.f`` (the numpy mean propagation, to 1e-12 and, on the
-ill-conditioned ring of ``so3_log``'s arccos route just outside its quaternion band, to the
-route's conditioning bound), ``Inertial3D.sample`` / ``RangeBiasMotion.sample`` with a numpy
+Independent answers: ``Inertial3D.f`` (the numpy mean propagation, to 1e-12, near a half
+turn included), ``Inertial3D.sample`` / ``RangeBiasMotion.sample`` with a numpy
 Generator (one prediction step: means and covariances within Monte Carlo error), and the
 reference particle filter on a short simulated 3-D flight (seed-averaged estimates within
 Monte Carlo error). Reproducibility: same seed -> identical arrays, one thread vs two ->
@@ -51,12 +50,9 @@ def _random_case(rng: np.random.Generator, n: int, kind: int) -> tuple[np.ndarra
 
 @pytest.mark.parametrize("bias", [True, False])
 def test_compiled_f_equals_reference_f(bias: bool) -> None:
-    """One sub-step of the compiled f equals Inertial3D.f on 4000 random cases. Position,
-    velocity and biases to 1e-12 everywhere; the rotation vector to 1e-12 except on the
-    arccos route's ring pi - 0.1 < |phi'| <= pi - 1e-3, where phi = t / (2 sin t) vee(R - R^T)
-    with t = arccos((tr R - 1) / 2) has a derivative ~ 1 / (pi - t)^2 in the entries of R,
-    so the ~1e-16 rounding difference of R (same formula, different operation order) is
-    bounded by 1e-14 / (pi - t)^2 there (observed <= 3.1e-15 / (pi - t)^2)."""
+    """One sub-step of the compiled f equals Inertial3D.f on 4000 random cases, every state to
+    1e-12, within 1e-3 rad of a half turn included (``so3_log``'s quaternion route is well
+    conditioned there; the arccos route it replaced needed 1e-14 / (pi - |phi|)^2)."""
     m = Inertial3D(bias=bias)
     n = m.dim
     rng = np.random.default_rng(11 if bias else 12)
@@ -70,11 +66,9 @@ def test_compiled_f_equals_reference_f(bias: bool) -> None:
         ref = m.f(x, u, h)
         keep = np.r_[0:6, 9:n]
         np.testing.assert_allclose(out[keep], ref[keep], rtol=0.0, atol=1e-12)
-        gap = math.pi - float(np.linalg.norm(ref[6:9]))
-        tol = 1e-12 if not (1e-3 <= gap < 0.1) else max(1e-12, 1e-14 / gap**2)
-        n_pi += gap < 1e-3
-        np.testing.assert_allclose(out[6:9], ref[6:9], rtol=0.0, atol=tol)
-    assert n_pi > 50  # the quaternion band was exercised
+        n_pi += math.pi - float(np.linalg.norm(ref[6:9])) < 1e-3
+        np.testing.assert_allclose(out[6:9], ref[6:9], rtol=0.0, atol=1e-12)
+    assert n_pi > 50  # cases near a half turn were exercised
 
 
 # --------------------------------------------------------------------------------------------
@@ -144,7 +138,7 @@ def _moments_agree(a: np.ndarray, b: np.ndarray) -> None:
 def _state(n: int) -> np.ndarray:
     x = np.zeros(n)
     x[0:6] = [1.0, 2.0, 0.5, 0.6, -0.3, 0.1]
-    x[6:9] = [0.4, -2.2, 1.9]  # |phi| = 2.93 rad: a turn of 0.2 rad reaches the quaternion band
+    x[6:9] = [0.4, -2.2, 1.9]  # |phi| = 2.93 rad: a turn of 0.2 rad reaches a half turn
     if n >= 15:
         x[9:15] = [0.05, -0.02, 0.1, 0.01, -0.02, 0.015]
     x[15:] = 0.3

@@ -69,6 +69,21 @@ def test_so3_log_near_half_turn() -> None:
     np.testing.assert_allclose(so3_log(so3_exp(phi[None]))[0], phi, atol=1e-8)
 
 
+def test_so3_log_is_well_conditioned_towards_a_half_turn() -> None:
+    """Log of scipy's rotation matrices (an independent rounding of R) returns phi to a few ulp
+    for every |phi| from pi - 0.3 to pi - 1e-6, as scipy's own as_rotvec does. The arccos route
+    (theta / (2 sin theta) vee(R - R^T)) misses by up to 4e-10 rad on these matrices."""
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=(400, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    phi = axis * (np.pi - np.geomspace(0.3, 1e-6, 400))[:, None]
+    R = Rotation.from_rotvec(phi).as_matrix()
+    tol = 4 * np.finfo(float).eps
+    np.testing.assert_allclose(Rotation.from_matrix(R).as_rotvec(), phi, atol=tol)  # the oracle
+    np.testing.assert_allclose(so3_log(R), phi, atol=tol)
+    np.testing.assert_allclose(np.array([so3_log(r) for r in R]), phi, atol=tol)
+
+
 @pytest.mark.parametrize("phi", PHIS[:2])
 def test_right_jacobian_finite_differences(phi: np.ndarray) -> None:
     def local(d: np.ndarray) -> np.ndarray:  # Log(Exp(phi)^T Exp(phi + d)) ~= J_r d
@@ -166,7 +181,10 @@ def test_noise_free_imu_integrates_back_to_helix(error_state: bool) -> None:
         x = m.f(x, u[k], dt)
     assert np.linalg.norm(x[0:3] - p[-1]) < 1e-5  # second-order scheme: ~1e-7 m
     assert np.linalg.norm(x[3:6] - v[-1]) < 1e-6
-    np.testing.assert_allclose(so3_log(R[-1].T @ so3_exp(x[6:9])), 0.0, atol=1e-9)
+    # the body rate is constant, so R' = R Exp(delta) is exact and only round-off is left: 5e-14
+    # here (1e4 Exp/Log round trips, passing within 3e-5 rad of a half turn); the arccos Log
+    # gathered 1.2e-9
+    np.testing.assert_allclose(so3_log(R[-1].T @ so3_exp(x[6:9])), 0.0, atol=1e-11)
 
 
 def test_averaged_controls_through_run_filter() -> None:

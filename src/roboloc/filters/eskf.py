@@ -336,7 +336,9 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         new[i0:i1] = so3_log(so3_exp(x[i0:i1]) @ so3_exp(dx[i0:i1]))
         G = np.eye(x.shape[0])
         G[i0:i1, i0:i1] -= skew(0.5 * dx[i0:i1])
-        if pf_new is not None:
-            Ge = G[np.ix_(est, est)]
-            return ConsiderGaussian.make(new, _sym(G @ cov @ G.T), _sym(Ge @ pf_new @ Ge.T)), info
-        return Gaussian.trusted(new, _sym(G @ cov @ G.T)), info
+        with np.errstate(over="ignore", invalid="ignore"):  # caught by the next update
+            cov_reset = _sym(G @ cov @ G.T)
+            if pf_new is not None:
+                Ge = G[np.ix_(est, est)]
+                return ConsiderGaussian.make(new, cov_reset, _sym(Ge @ pf_new @ Ge.T)), info
+        return Gaussian.trusted(new, cov_reset), info

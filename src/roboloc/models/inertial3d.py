@@ -131,34 +131,47 @@ def so3_exp(phi: ArrayLike) -> Array:
 def so3_log(R: ArrayLike) -> Array:
     """Rotation vector ``Log(R)`` (rad, ``|phi| <= pi``), R (..., 3, 3) -> (..., 3).
 
-    Uses ``theta = arccos((tr R - 1) / 2)`` and ``phi = theta / (2 sin theta) vee(R - R^T)``;
-    near ``theta = pi`` the axis comes from the symmetric part (quaternion route).
+    Through the unit quaternion: Shepperd's pivot on the largest of ``4 q_i^2`` (so no
+    quaternion entry is recovered by dividing by a small one), then
+    ``phi = 2 atan2(|q_v|, q_w) q_v / |q_v|``. This is well conditioned at every angle. The
+    textbook ``theta = arccos((tr R - 1) / 2)``, ``phi = theta / (2 sin theta) vee(R - R^T)``
+    is not: its derivative in the entries of ``R`` grows like ``1 / (pi - theta)^2`` towards a
+    half turn, so a rotation vector carried through ``Exp``/``Log`` at every step (the filters'
+    attitude) gathered ~1e-9 rad of round-off in 1e4 steps of a turning helix
+    (tests/test_inertial3d.py), and differently on machines whose BLAS rounds differently.
     """
     R = np.asarray(R, dtype=np.float64)
     if R.shape[-2:] != (3, 3):
         raise ShapeError(f"so3_log: expected R of shape (..., 3, 3), got {R.shape}")
-    if R.ndim == 2:  # fast path
-        w1 = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-        c1 = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
-        t = math.acos(c1)
-        if t > math.pi - 1e-3:
-            return quat_to_rotvec(rotmat_to_quat(R))
-        k1 = 0.5 + t * t / 12.0 if t < 1e-4 else t / (2.0 * math.sin(t))
-        return k1 * w1
-    w = np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1
-    )
-    c = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(c)
-    s = np.sin(th)
-    small = th < 1e-4
-    k = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * np.where(small, 1.0, s)))
-    out = k[..., None] * w
-    near_pi = th > np.pi - 1e-3
-    if np.any(near_pi):
-        q = rotmat_to_quat(R[near_pi])
-        out[near_pi] = quat_to_rotvec(q)
-    return out
+    if R.ndim == 2:  # fast path, the operations of the compiled kernels' ``_log``
+        return _log_single(R)
+    return quat_to_rotvec(rotmat_to_quat(R))
+
+
+def _log_single(R: Array) -> Array:
+    """``so3_log`` of one (3, 3) matrix with scalar arithmetic (the kernels' order of
+    operations, so the reference and compiled filters agree to round-off)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    m = (1.0 + 2.0 * R[0, 0] - tr, 1.0 + 2.0 * R[1, 1] - tr, 1.0 + 2.0 * R[2, 2] - tr, 1.0 + tr)
+    ii = 0
+    for j in range(1, 4):
+        if m[j] > m[ii]:
+            ii = j
+    d = math.sqrt(max(m[ii], 1e-300))
+    if ii == 3:
+        q = [(R[2, 1] - R[1, 2]) / d, (R[0, 2] - R[2, 0]) / d, (R[1, 0] - R[0, 1]) / d, d]
+    elif ii == 0:
+        q = [d, (R[0, 1] + R[1, 0]) / d, (R[0, 2] + R[2, 0]) / d, (R[2, 1] - R[1, 2]) / d]
+    elif ii == 1:
+        q = [(R[0, 1] + R[1, 0]) / d, d, (R[1, 2] + R[2, 1]) / d, (R[0, 2] - R[2, 0]) / d]
+    else:
+        q = [(R[0, 2] + R[2, 0]) / d, (R[1, 2] + R[2, 1]) / d, d, (R[1, 0] - R[0, 1]) / d]
+    nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sg = -1.0 if q[3] < 0.0 else 1.0
+    q0, q1, q2, q3 = (sg * (qi / nq) for qi in q)
+    sv = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    k = 2.0 if sv < 1e-12 else 2.0 * math.atan2(sv, q3) / sv
+    return np.array([k * q0, k * q1, k * q2])
 
 
 def rotmat_to_quat(R: ArrayLike) -> Array:

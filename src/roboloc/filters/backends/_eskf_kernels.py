@@ -118,8 +118,9 @@ def _jr(v0: float, v1: float, v2: float, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def _log_near_pi(R: np.ndarray, out: np.ndarray) -> None:
-    """Log(R) through the unit quaternion (the reference's route near a half turn)."""
+def _log(R: np.ndarray, out: np.ndarray) -> None:
+    """Log(R), ``|phi| <= pi``, through the unit quaternion: ``so3_log``'s route and order of
+    operations (well conditioned at every angle, unlike the arccos of the trace)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     m = np.empty(4)
     m[0] = 1.0 + 2.0 * R[0, 0] - tr
@@ -152,33 +153,15 @@ def _log_near_pi(R: np.ndarray, out: np.ndarray) -> None:
         q[1] = (R[1, 2] + R[2, 1]) / d
         q[2] = d
         q[3] = (R[1, 0] - R[0, 1]) / d
-    for _rep in range(2):  # rotmat_to_quat normalises, quat_to_rotvec again
-        nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        sg = -1.0 if q[3] / nq < 0.0 else 1.0
-        for j in range(4):
-            q[j] = sg * (q[j] / nq)
+    nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sg = -1.0 if q[3] < 0.0 else 1.0
+    for j in range(4):
+        q[j] = sg * (q[j] / nq)
     sv = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
     th = 2.0 * math.atan2(sv, q[3])
     k = 2.0 if sv < 1e-12 else th / sv
     for j in range(3):
         out[j] = k * q[j]
-
-
-@njit(cache=True, nogil=True)
-def _log(R: np.ndarray, out: np.ndarray) -> None:
-    """Log(R), |phi| <= pi, with the reference's branches."""
-    w0 = R[2, 1] - R[1, 2]
-    w1 = R[0, 2] - R[2, 0]
-    w2 = R[1, 0] - R[0, 1]
-    c = min(1.0, max(-1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
-    t = math.acos(c)
-    if t > _PI - 1e-3:
-        _log_near_pi(R, out)
-        return
-    k = 0.5 + t * t / 12.0 if t < 1e-4 else t / (2.0 * math.sin(t))
-    out[0] = k * w0
-    out[1] = k * w1
-    out[2] = k * w2
 
 
 @njit(cache=True, nogil=True)

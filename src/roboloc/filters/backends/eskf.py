@@ -28,11 +28,8 @@ position of the measurement; a prediction without an IMU control raises the mode
 :class:`~roboloc.errors.ModelError`.
 
 Agreement with the reference is to round-off (~1e-14 on means, ~1e-16 on covariances on the
-UTIL flight and on simulated flights) except while the attitude passes within ~0.1 rad of a
-half turn outside ``so3_log``'s quaternion band (``pi - 1e-3 < |phi|``): there the reference's
-``arccos`` route, ``phi = theta / (2 sin theta) vee(R - R^T)``, amplifies a rounding
-difference of ``R`` by ~``1 / (pi - |phi|)^2`` (up to ~1e6 at the band edge), so the two paths
-(both correct to that conditioning) can differ by ~1e-10..1e-8 after a half-turn crossing.
+UTIL flight and on simulated flights), through a half turn of the attitude too: both take
+``Log`` by the same quaternion route, which is well conditioned at every angle.
 """
 
 from __future__ import annotations

@@ -61,7 +61,7 @@ from roboloc.core.result import FilterResult, RunEvent
 from roboloc.core.schedule import numerical_error_at, sensor_traces, update_buffers
 from roboloc.errors import ConfigError, DataError, NumericalError, ShapeError
 from roboloc.filters.backends import _random
-from roboloc.filters.backends._eskf_kernels import _log_near_pi
+from roboloc.filters.backends._eskf_kernels import _log
 from roboloc.filters.backends._fastexp import exp_minus
 from roboloc.filters.backends._noise import noise_logpdf_row_scaled
 from roboloc.filters.backends.gaussian import run_blocks
@@ -228,24 +228,12 @@ def _mm3s(S, a, b, c):
 
 @njit(cache=True)
 def _log3s(S, k, out, o):
-    """out[o:o+3] = Log(S[k]), ``|phi| <= pi``, with the branches of ``so3_log``: the arccos
-    route, its series below 1e-4 rad, and the quaternion route within 1e-3 rad of a half turn
-    (the ESKF kernels' ``_log_near_pi``, the numpy ``quat_to_rotvec(rotmat_to_quat(R))``)."""
-    w0 = S[k, 2, 1] - S[k, 1, 2]
-    w1 = S[k, 0, 2] - S[k, 2, 0]
-    w2 = S[k, 1, 0] - S[k, 0, 1]
-    c = min(1.0, max(-1.0, (S[k, 0, 0] + S[k, 1, 1] + S[k, 2, 2] - 1.0) / 2.0))
-    t = math.acos(c)
-    if t > math.pi - 1e-3:
-        tmp = np.empty(3)
-        _log_near_pi(S[k], tmp)
-        for j in range(3):
-            out[o + j] = tmp[j]
-        return
-    kk = 0.5 + t * t / 12.0 if t < 1e-4 else t / (2.0 * math.sin(t))
-    out[o] = kk * w0
-    out[o + 1] = kk * w1
-    out[o + 2] = kk * w2
+    """out[o:o+3] = Log(S[k]), ``|phi| <= pi``: ``so3_log``'s quaternion route (the ESKF
+    kernels' ``_log``)."""
+    tmp = np.empty(3)
+    _log(S[k], tmp)
+    for j in range(3):
+        out[o + j] = tmp[j]
 
 
 @njit(cache=True)
