@@ -149,7 +149,7 @@ def test_uwb_filters_do_not_beat_pcrlb_and_are_consistent(filt):
     assert mc.nees.in_bounds_frac > 0.8
 
 
-@pytest.mark.slow
+@pytest.mark.exhaustive
 @pytest.mark.parametrize("filt", [ExtendedKalmanFilter(), UnscentedKalmanFilter()])
 def test_uwb_pcrlb_large(filt):
     mc = _uwb_mc(filt, 100, 200, seed=8)

@@ -100,7 +100,7 @@ def test_process_cis_cover_truth_at_nominal_rate() -> None:
     assert _binom_ok(h, n, p=0.93), h / n
 
 
-@pytest.mark.slow
+@pytest.mark.exhaustive
 @pytest.mark.xdist_group("protocols_process_seeds")
 def test_process_cis_cover_truth_many_seeds() -> None:
     cov = _process_coverage(300)
@@ -254,7 +254,7 @@ def test_uwb_anchor_bias_cis_cover_truth() -> None:
     assert _binom_ok(hit, tot), hit / tot
 
 
-@pytest.mark.slow
+@pytest.mark.exhaustive
 @pytest.mark.xdist_group("protocols_uwb_seeds")
 def test_uwb_anchor_bias_cis_cover_truth_many_seeds() -> None:
     hit, tot, _, _ = _uwb_coverage(500)

@@ -285,7 +285,7 @@ def test_util_flight_consider_covariance_is_honest(
     assert all(v == pytest.approx(cal["consider_sigma"]) for v in cons["tdoa_sigma"].values())
 
 
-@pytest.mark.slow
+@pytest.mark.exhaustive
 def test_util_flight_ekf_beats_authors_eskf(datasets_dir: Path, util_white: dict[str, Any]) -> None:
     """The plain EKF on the rotation-vector state (slower: ~20 s) gives the same figures."""
     r = util_flight_benchmark(_need(datasets_dir, UTIL_FOLDER), variants=("ekf",))["variants"]
