@@ -40,7 +40,7 @@ from roboloc.core.result import FilterResult, RunEvent, SensorTrace
 from roboloc.core.schedule import Schedule, compile_stream, numerical_error_at
 from roboloc.core.stream import Stream
 from roboloc.errors import ConfigError, NumericalError, TimeOrderError, UnknownSensorError
-from roboloc.filters.backends import select_backend
+from roboloc.filters.backends import first_compile_note, select_backend
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.robust import (
     BiasJump,
@@ -274,6 +274,9 @@ def run_filter(
     _check_reacquire(filt)
     _check_jump(filt)
     choice = select_backend(filt, model, prior, backend)
+    note = first_compile_note(choice, filt)
+    if note is not None:
+        log.warning(note)
     belief = None
     if choice.runner is None:
         belief = filt.initialize(prior, gen)

@@ -34,6 +34,7 @@ Selection, ``backend=``:
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
@@ -41,7 +42,7 @@ from typing import Any
 
 from roboloc.errors import ConfigError
 
-__all__ = ["BACKENDS", "COMPILED_BACKENDS", "Choice", "select_backend"]
+__all__ = ["BACKENDS", "COMPILED_BACKENDS", "Choice", "first_compile_note", "select_backend"]
 
 #: Valid values of ``backend=`` (config key ``backend``, CLI ``--backend``).
 BACKENDS: tuple[str, ...] = ("auto", "reference", "compiled")
@@ -53,6 +54,47 @@ COMPILED_BACKENDS: dict[str, str] = {
     "grid": "roboloc.filters.backends.grid",
     "eskf": "roboloc.filters.backends.eskf",
 }
+
+
+#: The kernel whose on-disk numba cache stands for each backend's (module, function by
+#: filter family), and the first-use compile time measured on a 2-core machine (AMD EPYC,
+#: a cold ``NUMBA_CACHE_DIR``: PF ~90 s, EKF ~35 s, UKF ~20 s, grid ~15 s, ESKF ~12 s).
+_ENTRY_KERNELS: dict[str, tuple[str, str, str]] = {
+    "particle": ("roboloc.filters.backends.particle", "_run", "about 1.5 min"),
+    "grid": ("roboloc.filters.backends.grid", "_run", "about 15 s"),
+    "eskf": ("roboloc.filters.backends._eskf_kernels", "run_eskf", "about 15 s"),
+    "gaussian": ("roboloc.filters.backends._gaussian_kernels", "run_linearized", "about 35 s"),
+    "gaussian/ukf": ("roboloc.filters.backends._gaussian_kernels", "run_unscented", "about 20 s"),
+}
+
+
+def first_compile_note(choice: Choice, filt: Any) -> str | None:
+    """A one-line notice when ``choice``'s compiled kernels are not in numba's on-disk cache.
+
+    Their first use then compiles them (seconds to a minute and a half) before the first
+    epoch, with nothing else on the terminal; later runs load them from the cache. The test
+    is whether the cache index of the backend's entry kernel exists (numba's own locator,
+    ``NUMBA_CACHE_DIR`` included); None when it does, or for the reference path.
+    """
+    if choice.runner is None:
+        return None
+    key = choice.name
+    if key == "gaussian" and type(filt).__name__ == "UnscentedKalmanFilter":
+        key = "gaussian/ukf"
+    spec = _ENTRY_KERNELS.get(key)
+    if spec is None:
+        return None
+    try:
+        kernel = getattr(importlib.import_module(spec[0]), spec[1])
+        index = kernel._cache._cache_file._index_path
+    except (AttributeError, ImportError):  # numba internals moved: no notice, no failure
+        return None
+    if not isinstance(index, str) or os.path.exists(index):
+        return None
+    return (
+        f"roboloc: compiling the {choice.name} backend's kernels for this machine ({spec[2]} on 2 "
+        "cores, first run only; numba caches them for later runs)"
+    )
 
 
 @dataclass(frozen=True)
