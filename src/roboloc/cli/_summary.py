@@ -51,6 +51,12 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
             f"{events['inconsistency']} window(s) where the innovations were too large for the "
             "filter's covariance (overconfident, track not lost); see run.toml"
         )
+    if resolved.get("filter") == "pf" and resolved.get("motion") == "inertial3d":
+        warnings.append(
+            "the particle filter on the 3-D strapdown model is a bootstrap PF over 15 states and "
+            "loses the track between sparse fixes (the default campaign: metres to tens of "
+            "metres, docs/comparison.md); use --filter ekf for 3-D inertial runs"
+        )
     plaus = dict(resolved.get("plausibility", {}))
     for line in plaus.get("warnings", []):
         warnings.append(f"implausible data: {line}")
