@@ -18,7 +18,7 @@ def _run_toml(folder: Path, filt: str, motion: str) -> Path:
     folder.mkdir()
     (folder / "run.toml").write_text(
         f'[resolved]\nfilter = "{filt}"\nmotion = "{motion}"\ndims = 3\n'
-        '[n_updates]\nqr = 17\n[n_gated]\nqr = 0\n',
+        "[n_updates]\nqr = 17\n[n_gated]\nqr = 0\n",
         encoding="utf-8",
     )
     return folder
