@@ -75,7 +75,7 @@ def test_uwb_files_and_json(uwb_calibrated: Path) -> None:
     assert doc["reference_sigma_source"] == "campaign.toml"
 
 
-def _mean_nees(noise: Path, seeds: range) -> tuple[float, int]:
+def _mean_nees(noise: Path, seeds: range, **over: object) -> tuple[float, int]:
     vals = []
     for s in seeds:
         log = simulate_uwb_log(UwbTruth(anchor_bias=BIASES, sigma=0.05), seed=s, duration=60.0)
@@ -87,6 +87,7 @@ def _mean_nees(noise: Path, seeds: range) -> tuple[float, int]:
                 "noise_file": str(noise),
                 "seed": 0,
                 "motion.accel_psd": 0.01,
+                **over,
             },
         )
         est = localize(log, cfg)
@@ -103,7 +104,8 @@ def _mean_nees(noise: Path, seeds: range) -> tuple[float, int]:
 
 def test_calibrated_model_is_consistent_on_fresh_data(uwb_calibrated: Path, tmp_path: Path) -> None:
     """Calibrate on campaign seed 11, run on fresh logs (seeds 500..): NEES within bounds;
-    the same model without the per-anchor biases is far outside."""
+    the same model without the per-anchor biases (and without the online bias states that a
+    kind-level entry alone leaves on) is far outside."""
     nm = NoiseModel.load(uwb_calibrated)
     par = nm.sensors["uwb_range"]
     assert par.noise is not None
@@ -122,7 +124,7 @@ def test_calibrated_model_is_consistent_on_fresh_data(uwb_calibrated: Path, tmp_
     lo = stats.chi2.ppf(0.005, 2 * n) / n
     hi = stats.chi2.ppf(0.995, 2 * n) / n
     assert lo <= m_cal <= hi, (m_cal, lo, hi)
-    m_zero, _ = _mean_nees(z, range(500, 505))
+    m_zero, _ = _mean_nees(z, range(500, 505), **{"bias.uwb_range": False})
     assert m_zero > 3 * hi, m_zero
 
 

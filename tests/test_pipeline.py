@@ -897,7 +897,7 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
     log = range_log(4, T=3.0)
     plan = plan_run(log, RunConfig.load())
     assert plan.state_names[4:] == tuple(f"b_{a}" for a in ANCHORS)
-    assert plan.resolved["range_bias_from"] == "auto: no noise file"
+    assert plan.resolved["range_bias_from"] == "auto: no noise file gives the range biases"
     # the bias walk makes the bias variance grow: Q's bias block is walk^2 dt, the walk between
     # jumps for a filter that takes them (bias.jump_walk), else bias.range_walk
     from roboloc.pipeline.build import bias_walk
@@ -906,14 +906,20 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
     assert walk == RunConfig.load().bias.jump_walk > 0
     Qb = plan.model.motion.Q(plan.prior.mean, None, 0.1)[4:, 4:]
     np.testing.assert_allclose(Qb, walk**2 * 0.1 * np.eye(4), rtol=1e-12)
+    # a kind-level entry describes every anchor alike (sigma, a common bias): the states stay,
+    # started at its bias (a file with the true sigmas only took paper_lab's EKF from 0.023 to
+    # 0.126 m when it turned them off, docs/run.md)
     nm = NoiseModel(sensors={"uwb_range": SensorNoise(sigma=0.1, bias=0.05)})
     p = nm.save(tmp_path / "noise.toml")
     cal = plan_run(log, RunConfig.load(overrides={"noise_file": str(p)}))
-    assert cal.state_names == ("x", "y", "vx", "vy")
-    assert cal.resolved["range_bias_from"] == "auto: the noise file gives the biases"
-    # any uwb_range entry counts as a calibration (one anchor's sigma here): no bias states
+    assert cal.state_names[4:] == tuple(f"b_{a}" for a in ANCHORS)
+    np.testing.assert_allclose(cal.prior.mean[4:], 0.05)
+    assert cal.resolved["range_bias_from"] == "auto: no noise file gives the range biases"
+    # a per-anchor entry is a calibration of the anchors (one anchor's sigma here): no states
     nq = NoiseModel(sensors={"uwb_range.A1": SensorNoise(sigma=0.1)}).save(tmp_path / "a1.toml")
-    assert len(plan_run(log, RunConfig.load(overrides={"noise_file": str(nq)})).state_names) == 4
+    calq = plan_run(log, RunConfig.load(overrides={"noise_file": str(nq)}))
+    assert len(calq.state_names) == 4
+    assert calq.resolved["range_bias_from"] == "auto: the noise file gives the biases"
     # the grid holds them in its likelihood, not as states, under the same switch: on
     # without a noise file, off with one that gives the biases (its means are then the
     # biases) and when forced off; forcing them on is allowed for the grid too
@@ -925,7 +931,7 @@ def test_bias_states_by_default_without_noise_file_not_with_one(tmp_path) -> Non
         return g.filt.range_bias
 
     assert isinstance(grid_bias({}), RangeBias)
-    assert grid_bias({"noise_file": str(p)}) is None
+    assert isinstance(grid_bias({"noise_file": str(p)}), RangeBias)  # kind-level: kept
     assert grid_bias({"bias.uwb_range": False}) is None
     assert isinstance(grid_bias({"noise_file": str(p), "bias.uwb_range": True}), RangeBias)
     assert grid_bias({"noise_file": str(nq)}) is None  # as the Gaussian filters' 4 states

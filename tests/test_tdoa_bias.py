@@ -248,10 +248,17 @@ def test_run_plan_carries_pair_biases_by_default(lab_log: Path, tmp_path: Path) 
                 overrides={"filter": "grid", "sensors": ["uwb_tdoa"], "bias.uwb_tdoa": True}
             ),
         )
+    # a noise file's kind-level entry (sigma, a common bias) describes every pair alike: the
+    # pair states stay, started at its bias; per-pair entries calibrate the pairs: no states
     nf = tmp_path / "noise.toml"
     nf.write_text('[uwb_tdoa]\nfamily = "gaussian"\nsigma = 0.1\nbias = 0.0\n')
     cal = plan_run(log, RunConfig.from_dict(overrides={"filter": "ekf", "noise_file": str(nf)}))
+    assert isinstance(cal.model.sensors["uwb_tdoa/A1-A2"], BiasedTdoa)
+    assert "b_A1-A2" in cal.state_names
+    nf.write_text('[uwb_tdoa]\nsigma = 0.1\n[uwb_tdoa."A1-A2"]\nbias = 0.02\n')
+    cal = plan_run(log, RunConfig.from_dict(overrides={"filter": "ekf", "noise_file": str(nf)}))
     assert type(cal.model.sensors["uwb_tdoa/A1-A2"]) is UwbTdoa
+    assert not any(n.startswith("b_A1-") for n in cal.state_names)
     assert isinstance(cal.model.sensors["uwb_range/A1"], BiasedRange)
 
 
@@ -288,7 +295,10 @@ def test_auto_is_off_in_3d_and_true_forces_it(lab_log: Path) -> None:
         cfg = RunConfig.from_dict(overrides={"filter": "ekf", **over})
         return SimpleNamespace(cfg=cfg, log=log, dims=dims, sensors=("uwb_tdoa",), noise=noise)
 
-    assert tdoa_bias_pairs(ctx(2)) == (["A1-A2", "A1-A3", "A1-A4"], "auto: no noise file")
+    assert tdoa_bias_pairs(ctx(2)) == (
+        ["A1-A2", "A1-A3", "A1-A4"],
+        "auto: no noise file gives the pair biases",
+    )
     pairs, why = tdoa_bias_pairs(ctx(3))
     assert pairs == [] and "3-D" in why
     assert tdoa_bias_pairs(ctx(3, **{"bias.uwb_tdoa": True}))[0] == ["A1-A2", "A1-A3", "A1-A4"]

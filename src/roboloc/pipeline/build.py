@@ -560,9 +560,10 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
     """The TDOA pairs that get a bias state, and why (``bias.uwb_tdoa``; for ``run.toml``).
 
     ``"auto"``: every pair of the ``uwb_tdoa`` table when the run uses it, the filter is not
-    the grid (whose state is the position only) or the particle filter, no ``uwb_tdoa`` entry
-    of a noise file / noise model (a calibration that gives the pair biases) is applied and the
-    run is 2-D (on the 3-D UTIL flight, and with the particle filter on paper_lab, the pair
+    the grid (whose state is the position only) or the particle filter, no noise file / noise
+    model gives the pair biases (:attr:`~roboloc.pipeline.noise.ResolvedNoise.bias_given`: a
+    per-pair entry or a nonzero bias; sigmas alone do not) and the run is 2-D (on the 3-D
+    UTIL flight, and with the particle filter on paper_lab, the pair
     biases were measured to cost accuracy, docs/robust.md);
     ``true`` / ``false`` force it (``true`` works in 3-D, the inertial kind included).
 
@@ -588,7 +589,7 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
                 "ukf or pf for bias estimation"
             )
         return [], "auto: the grid filter's state is the position only"
-    if not forced and any(k.split(".")[0] == "uwb_tdoa" for k in ctx.noise.applied):
+    if not forced and "uwb_tdoa" in ctx.noise.bias_given:
         return [], "auto: the noise file gives the biases"
     if not forced and ctx.cfg.filter == "pf":
         # measured on paper_lab (docs/robust.md "TDOA pair biases"): three more dimensions
@@ -598,7 +599,9 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
         # measured on the UTIL flight (docs/robust.md "TDOA pair biases"): free pair biases
         # absorb the weakly observed height and cost accuracy (0.22 -> 0.53 m with the IMU)
         return [], "auto: off in 3-D (docs/robust.md)"
-    return table_ids(ctx.log, "uwb_tdoa"), "config" if forced else "auto: no noise file"
+    return table_ids(
+        ctx.log, "uwb_tdoa"
+    ), "config" if forced else "auto: no noise file gives the pair biases"
 
 
 def _tdoa_consider_pairs(ctx: BuildContext) -> list[str]:
@@ -1219,12 +1222,12 @@ def grid_range_bias(ctx: BuildContext) -> RangeBias | None:
     a static bias, 0.88 with the walk of 0.05 m/sqrt(s); corridor 0.33 -> 0.97).
 
     The switch is the Gaussian filters' ``bias.uwb_range``: ``false``, or ``"auto"`` with a
-    noise file whose ``uwb_range`` entries give the calibrated biases, gives None (the noise
-    model's own means are then the biases)."""
+    noise file that gives the ``uwb_range`` biases (``ResolvedNoise.bias_given``), gives None
+    (the noise model's own means are then the biases)."""
     mode = ctx.cfg.bias.uwb_range
     if mode is False:
         return None
-    if mode == "auto" and any(k.split(".")[0] == "uwb_range" for k in ctx.noise.applied):
+    if mode == "auto" and "uwb_range" in ctx.noise.bias_given:
         return None
     return RangeBias(sigma0=float(ctx.cfg.bias.range_sigma0), walk=float(ctx.cfg.bias.range_walk))
 

@@ -142,12 +142,13 @@ def _tag_height(cfg: RunConfig, log: Log) -> float:
     return float(th) if ok else 0.0
 
 
-def _range_bias_on(cfg: RunConfig, sensors: list[str], applied: Sequence[str]) -> tuple[bool, str]:
+def _range_bias_on(cfg: RunConfig, sensors: list[str], given: frozenset[str]) -> tuple[bool, str]:
     """Whether the run carries per-anchor range-bias states, and why (for ``run.toml``).
 
-    ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range`` and no ``uwb_range`` entry
-    of a noise file / noise model (a calibration that gives the biases) is applied; ``true``
-    / ``false`` force it. ``applied`` is :attr:`ResolvedNoise.applied`. The grid filter
+    ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range`` and no noise file / noise
+    model gives the range biases (a per-anchor entry, a range model or a nonzero bias; a file
+    that sets only sigmas does not); ``true`` / ``false`` force it. ``given`` is
+    :attr:`ResolvedNoise.bias_given`. The grid filter
     takes the same decision, but holds the biases in its likelihood (marginalised, given the
     position) instead of as states (:func:`roboloc.pipeline.build.grid_range_bias`).
     """
@@ -156,20 +157,21 @@ def _range_bias_on(cfg: RunConfig, sensors: list[str], applied: Sequence[str]) -
         return bool(mode), "config"
     if "uwb_range" not in sensors:
         return False, "auto: no uwb_range"
-    if any(k.split(".")[0] == "uwb_range" for k in applied):
+    if "uwb_range" in given:
         return False, "auto: the noise file gives the biases"
-    return True, "auto: no noise file"
+    return True, "auto: no noise file gives the range biases"
 
 
 _INERTIAL = ("inertial", "inertial3d")
 
 
-def _imu_bias_on(cfg: RunConfig, kind: str, applied: Sequence[str]) -> tuple[bool, str]:
+def _imu_bias_on(cfg: RunConfig, kind: str, given: frozenset[str]) -> tuple[bool, str]:
     """Whether the inertial motion carries IMU bias states, and why (for ``run.toml``).
 
     ``bias.imu = "auto"``: on for an inertial motion when no ``imu.*`` entry of a noise file
-    gives the IMU biases (an uncalibrated MEMS accelerometer's bias of a few 10 mg
-    integrates to metres within a minute); ``true`` needs an inertial motion.
+    gives nonzero IMU biases (``given``: :attr:`ResolvedNoise.bias_given`; an uncalibrated MEMS
+    accelerometer's bias of a few 10 mg integrates to metres within a minute); ``true`` needs
+    an inertial motion.
 
     Raises
     ------
@@ -187,9 +189,9 @@ def _imu_bias_on(cfg: RunConfig, kind: str, applied: Sequence[str]) -> tuple[boo
         return False, "config"
     if kind not in _INERTIAL:
         return False, "auto: no inertial motion"
-    if any(k.split(".")[0] == "imu" for k in applied):
+    if "imu" in given:
         return False, "auto: the noise file gives the IMU biases"
-    return True, "auto: no noise file"
+    return True, "auto: no noise file gives the IMU biases"
 
 
 def _check_run_memory(cfg: RunConfig, filt: Any, stream: Stream, n: int, dims: int) -> None:
@@ -257,7 +259,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     if noise_model is None and cfg.noise_file:
         check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
     noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model), dims)
-    imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.applied)
+    imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.bias_given)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
     ctx = BuildContext(
         cfg=cfg,
@@ -273,7 +275,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []
-    bias_on, bias_why = _range_bias_on(cfg, sensors, noise.applied)
+    bias_on, bias_why = _range_bias_on(cfg, sensors, noise.bias_given)
     if bias_on and "uwb_range" not in sensors:
         raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
     if cfg.filter == "grid":

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,6 +70,12 @@ class ResolvedNoise:
         ``accel_bias`` ...), overriding ``[motion]``.
     applied : tuple of str
         The noise-file keys used.
+    bias_given : frozenset of str
+        The kinds (``uwb_range``, ``uwb_tdoa``, ``imu``) whose biases the noise file gives:
+        for UWB a per-anchor / per-pair entry (``uwb_range.A1``) or a range model (the kind's
+        own ``[uwb_range]`` entry describes every link alike: its bias becomes the online
+        states' prior mean); for the IMU a nonzero bias. A file that sets only sigmas gives
+        none, so ``bias.* = "auto"`` keeps the online bias states for that kind.
     scale : mapping kind -> {id: float}
         Range-proportional error per anchor (``uwb_range``) from the noise file's range
         models: the anchor's ranges read ``(1 + scale) d + offset + e``
@@ -81,6 +87,7 @@ class ResolvedNoise:
     motion: Mapping[str, Any] = field(default_factory=dict)
     applied: tuple[str, ...] = ()
     scale: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    bias_given: frozenset[str] = frozenset()
 
     def scale_of(self, kind: str, ident: str) -> float:
         """The range-proportional error of anchor ``ident`` (0 without a range model)."""
@@ -387,4 +394,26 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                     "are imu.accel, imu.gyro, odometry.v, odometry.omega, wheels"
                 )
         applied.append(key)
-    return ResolvedNoise(family, per_id, motion, tuple(applied), scale)
+    given = frozenset(head for head in _BIAS_KINDS if _gives_bias(nm, head, applied))
+    return ResolvedNoise(family, per_id, motion, tuple(applied), scale, given)
+
+
+#: The kinds whose biases ``bias.* = "auto"`` estimates online unless a noise file gives them.
+_BIAS_KINDS = ("uwb_range", "uwb_tdoa", "imu")
+
+
+def _gives_bias(nm: NoiseModel, head: str, applied: Sequence[str]) -> bool:
+    """Whether the applied noise-file keys of ``head`` state its biases (see
+    :attr:`ResolvedNoise.bias_given`)."""
+    for key in applied:
+        h, _, sub = key.partition(".")
+        if h != head:
+            continue
+        if head != "imu":
+            if sub or nm.range_model_for(key) is not None:
+                return True  # a per-anchor / per-pair calibration
+            continue  # the kind's own entry: its bias is the online states' prior mean
+        bias = np.atleast_1d(np.asarray(nm.sensors[key].bias, dtype=np.float64))
+        if np.any(bias != 0.0):
+            return True
+    return False
