@@ -561,8 +561,8 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
 
     ``"auto"``: every pair of the ``uwb_tdoa`` table when the run uses it, the filter is not
     the grid (whose state is the position only) or the particle filter, no noise file / noise
-    model gives the pair biases (:attr:`~roboloc.pipeline.noise.ResolvedNoise.bias_given`: a
-    per-pair entry or a nonzero bias; sigmas alone do not) and the run is 2-D (on the 3-D
+    model gives the pair biases (:attr:`~roboloc.pipeline.noise.ResolvedNoise.bias_given`:
+    per-pair entries; a kind-level entry does not) and the run is 2-D (on the 3-D
     UTIL flight, and with the particle filter on paper_lab, the pair
     biases were measured to cost accuracy, docs/robust.md);
     ``true`` / ``false`` force it (``true`` works in 3-D, the inertial kind included).

@@ -146,8 +146,8 @@ def _range_bias_on(cfg: RunConfig, sensors: list[str], given: frozenset[str]) ->
     """Whether the run carries per-anchor range-bias states, and why (for ``run.toml``).
 
     ``bias.uwb_range = "auto"``: on when the run uses ``uwb_range`` and no noise file / noise
-    model gives the range biases (a per-anchor entry, a range model or a nonzero bias; a file
-    that sets only sigmas does not); ``true`` / ``false`` force it. ``given`` is
+    model gives the range biases (a per-anchor entry or a range model; a kind-level entry
+    does not, its bias starts the states); ``true`` / ``false`` force it. ``given`` is
     :attr:`ResolvedNoise.bias_given`. The grid filter
     takes the same decision, but holds the biases in its likelihood (marginalised, given the
     position) instead of as states (:func:`roboloc.pipeline.build.grid_range_bias`).

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -308,6 +308,7 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
     }
     motion: dict[str, Any] = {}
     applied: list[str] = []
+    given: set[str] = set()  # ResolvedNoise.bias_given
     scale: dict[str, dict[str, float]] = {}
     nm = noise_model
     where = "noise model"
@@ -354,6 +355,8 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                         f"layout; {what} {sub!r} is not in this log (it has {sorted(ids)}; "
                         f"anchors.csv lists {sorted(anchors)})"
                     )
+                if head in ("uwb_range", "uwb_tdoa"):
+                    given.add(head)  # a per-anchor / per-pair calibration
                 rm = nm.range_model_for(key) if head == "uwb_range" else None
                 if rm is not None:
                     # the selected range model (offset + scale d, its own sigma) replaces the
@@ -368,12 +371,16 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                 if sig is not None:
                     family["qr"] = Gaussian1D(float(sig))
             else:
+                if head == "uwb_range" and nm.range_model_for(key) is not None:
+                    given.add(head)
                 family[head] = _scalar_family(nm, key, where)
                 # keys are sorted, so per-id entries (head.<id>) are applied after this
                 per_id[head] = _per_id(cfg, head, family[head])
         else:
             sig, bias = _scalar_sigma_bias(nm, key, where)
             b = np.atleast_1d(np.asarray(bias, dtype=np.float64))
+            if head == "imu" and np.any(b != 0.0):
+                given.add("imu")
             rate = median_rate(log.tables[head])
             if key == "imu.accel":
                 if sig is not None:
@@ -394,26 +401,4 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                     "are imu.accel, imu.gyro, odometry.v, odometry.omega, wheels"
                 )
         applied.append(key)
-    given = frozenset(head for head in _BIAS_KINDS if _gives_bias(nm, head, applied))
-    return ResolvedNoise(family, per_id, motion, tuple(applied), scale, given)
-
-
-#: The kinds whose biases ``bias.* = "auto"`` estimates online unless a noise file gives them.
-_BIAS_KINDS = ("uwb_range", "uwb_tdoa", "imu")
-
-
-def _gives_bias(nm: NoiseModel, head: str, applied: Sequence[str]) -> bool:
-    """Whether the applied noise-file keys of ``head`` state its biases (see
-    :attr:`ResolvedNoise.bias_given`)."""
-    for key in applied:
-        h, _, sub = key.partition(".")
-        if h != head:
-            continue
-        if head != "imu":
-            if sub or nm.range_model_for(key) is not None:
-                return True  # a per-anchor / per-pair calibration
-            continue  # the kind's own entry: its bias is the online states' prior mean
-        bias = np.atleast_1d(np.asarray(nm.sensors[key].bias, dtype=np.float64))
-        if np.any(bias != 0.0):
-            return True
-    return False
+    return ResolvedNoise(family, per_id, motion, tuple(applied), scale, frozenset(given))

@@ -230,10 +230,7 @@ def _mm3s(S, a, b, c):
 def _log3s(S, k, out, o):
     """out[o:o+3] = Log(S[k]), ``|phi| <= pi``: ``so3_log``'s quaternion route (the ESKF
     kernels' ``_log``)."""
-    tmp = np.empty(3)
-    _log(S[k], tmp)
-    for j in range(3):
-        out[o + j] = tmp[j]
+    _log(S[k], out[o : o + 3])
 
 
 @njit(cache=True)
