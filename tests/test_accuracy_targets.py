@@ -42,7 +42,11 @@ REFERENCE = {
     # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044);
     # then the multilateration prior coupled to the bias states (before it: corridor 2.044 +-
     # 0.328, paper_lab 2.624 +- 0.849, whose seeds 0-2 give 3.13 against this limit of 2.38)
-    ("paper_lab", "ekf"): (1.732, 0.173, 0.929, 0.035),
+    ("paper_lab", "ekf"): (1.366, 0.120, 0.932, 0.029),
+    # sensor.uwb_tdoa.sigma = "auto": 0.1 m on a pair with a bias state (before it, 0.3 m for
+    # every pair: paper_lab EKF 1.732 +- 0.173, 0.929 +- 0.035, UKF 1.75; the old default's
+    # seeds 0-2 give EKF 1.721 / UKF 1.707 against these limits of 1.505 / 1.509)
+    ("paper_lab", "ukf"): (1.374, 0.117, 0.935, 0.029),
     ("corridor", "ekf"): (1.988, 0.366, 0.879, 0.065),
     ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening

@@ -321,3 +321,68 @@ def test_error_state_backend_declines_pair_biases_by_name() -> None:
     prior = Gaussian(np.zeros(16), np.eye(16) * 0.01)
     why = eskf_backend.supports(ErrorStateEKF(), model, prior)
     assert why is not None and "RangeBiasMotion" in why
+
+
+def test_auto_sigma_follows_the_pair_bias_states(lab_log: Path, tmp_path: Path) -> None:
+    """``sensor.uwb_tdoa.sigma = "auto"``: 0.1 m for a pair measured through its bias state,
+    0.3 m for a pair without one (PF, grid, states off) and in the multilateration prior; a
+    given sigma (a number, a per-pair override, a noise file's entry) is used everywhere."""
+    from roboloc.io import read_log
+    from roboloc.pipeline import RunConfig
+    from roboloc.pipeline.localize import plan_run
+
+    log = read_log(lab_log)
+
+    def sigmas(**over: object) -> dict[str, float]:
+        plan = plan_run(log, RunConfig.from_dict(overrides=over))
+        out = {}
+        for p in ("A1-A2", "A1-A3", "A1-A4"):
+            s = plan.model.sensors[f"uwb_tdoa/{p}"]
+            base = s.base if isinstance(s, BiasedTdoa) else s
+            out[p] = float(base.noise.sigma)
+        return out
+
+    every = dict.fromkeys(("A1-A2", "A1-A3", "A1-A4"))
+    assert sigmas(filter="ekf") == dict.fromkeys(every, 0.1)
+    assert sigmas(filter="ukf") == dict.fromkeys(every, 0.1)
+    assert sigmas(filter="ekf", **{"bias.uwb_tdoa": False}) == dict.fromkeys(every, 0.3)
+    assert sigmas(filter="pf", **{"particles.n_particles": 10}) == dict.fromkeys(every, 0.3)
+    assert sigmas(filter="pf", **{"bias.uwb_tdoa": True}) == dict.fromkeys(every, 0.1)
+    grid = {"filter": "grid", "sensors": ["uwb_tdoa"], "grid.resolution": 0.5}
+    assert sigmas(**grid) == dict.fromkeys(every, 0.3)
+    # the defaults file's two numbers are what "auto" picks
+    assert sigmas(
+        filter="ekf",
+        **{"sensor.uwb_tdoa.auto_sigma_with_bias_states": 0.05, "bias.uwb_tdoa": True},
+    ) == dict.fromkeys(every, 0.05)
+    assert sigmas(filter="pf", **{"sensor.uwb_tdoa.auto_sigma": 0.4}) == dict.fromkeys(every, 0.4)
+    # a given sigma wins, with and without states
+    for f in ("ekf", "pf"):
+        assert sigmas(filter=f, **{"sensor.uwb_tdoa.sigma": 0.2}) == dict.fromkeys(every, 0.2)
+    one = {"sensor.uwb_tdoa.pairs": {"A1-A3": {"sigma": 0.25}}}
+    assert sigmas(filter="ekf", **one) == {"A1-A2": 0.1, "A1-A3": 0.25, "A1-A4": 0.1}
+    nf = tmp_path / "noise.toml"
+    nf.write_text('[uwb_tdoa]\nfamily = "gaussian"\nsigma = 0.08\nbias = 0.0\n')
+    assert sigmas(filter="ekf", noise_file=str(nf)) == dict.fromkeys(every, 0.08)
+    nf.write_text('[uwb_tdoa."A1-A4"]\nsigma = 0.07\nbias = 0.0\n')
+    with_file = sigmas(filter="ekf", noise_file=str(nf), **{"bias.uwb_tdoa": True})
+    assert with_file == {"A1-A2": 0.1, "A1-A3": 0.1, "A1-A4": 0.07}
+    # the multilateration prior has no pair-bias states: the white sigma of a pair without one
+    from roboloc.pipeline.noise import resolve_noise
+
+    rn = resolve_noise(RunConfig.from_dict(overrides={"filter": "ekf"}), log)
+    assert rn.of("uwb_tdoa", "A1-A2").sigma == 0.3
+    assert rn.with_bias_state("uwb_tdoa", "A1-A2").sigma == 0.1
+    # a noise table replaces sigma: no auto
+    st = {"sensor.uwb_tdoa.noise": {"family": "student_t", "scale": 0.15, "nu": 5.0}}
+    plan = plan_run(log, RunConfig.from_dict(overrides={"filter": "ekf", **st}))
+    assert plan.model.sensors["uwb_tdoa/A1-A2"].base.noise.scale == 0.15
+
+
+def test_tdoa_sigma_rejects_a_word_other_than_auto() -> None:
+    from roboloc.pipeline import RunConfig
+
+    with pytest.raises(ConfigError, match=r"sensor\.uwb_tdoa\.sigma.*\"auto\""):
+        RunConfig.from_dict(overrides={"sensor.uwb_tdoa.sigma": "big"})
+    with pytest.raises(ConfigError, match=r"sensor\.uwb_tdoa\.sigma.*> 0"):
+        RunConfig.from_dict(overrides={"sensor.uwb_tdoa.sigma": -0.1})

@@ -673,15 +673,21 @@ def _tdoa_bias_model(ctx: BuildContext, key: str, make: Callable[..., Any]) -> A
     The pair's configured (known) bias stays in the sensor's noise; the state is the unknown
     remainder. Its prior mean comes from :func:`roboloc.pipeline.prior.full_prior`'s ``b_``
     branch (the ``uwb_range`` noise mean), which is subtracted here so that the prior
-    prediction is the configured one whatever ``sensor.uwb_range.bias`` is.
+    prediction is the configured one whatever ``sensor.uwb_range.bias`` is. With
+    ``sensor.uwb_tdoa.sigma = "auto"`` a pair with an estimated bias state takes
+    ``auto_sigma_with_bias_states`` as its sigma (docs/run.md "Online bias estimation").
     """
-    nz = ctx.noise.of("uwb_tdoa", key)
     pairs = ctx.extra.get("tdoa_bias_pairs")
     if not pairs:
-        return make(state_dim=ctx.n, noise=nz)
+        return make(state_dim=ctx.n, noise=ctx.noise.of("uwb_tdoa", key))
     n0 = int(ctx.extra["tdoa_bias_index"])
+    consider = "tdoa_consider" in ctx.extra
+    # an estimated pair-bias state carries the slow NLOS part: sigma = "auto" takes its
+    # smaller white sigma (ResolvedNoise.with_bias_state); consider states are never
+    # estimated, so their pairs keep the white noise of a pair without one
+    nz = ctx.noise.of("uwb_tdoa", key) if consider else ctx.noise.with_bias_state("uwb_tdoa", key)
     # consider states are zero-mean Gauss-Markov biases (their prior mean decays): no shift
-    shift = 0.0 if "tdoa_consider" in ctx.extra else float(ctx.noise.of("uwb_range", key).mean)
+    shift = 0.0 if consider else float(ctx.noise.of("uwb_range", key).mean)
     if shift != 0.0:
         nz = relocate(nz, float(nz.mean) - shift)
     return BiasedTdoa(make(state_dim=n0, noise=nz), n0 + list(pairs).index(key), ctx.n)

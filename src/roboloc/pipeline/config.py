@@ -101,6 +101,10 @@ def _sensor_schema(kind: str) -> dict[str, Any]:
             d0=("float", _POS),
             d_min=("float", _POS),
         )
+    if kind == "uwb_tdoa":
+        s["sigma"] = ("floatauto", _POS)
+        s["auto_sigma"] = ("float", _POS)
+        s["auto_sigma_with_bias_states"] = ("float", _POS)
     if kind in ID_TABLE:
         s[ID_TABLE[kind]] = ("ids", _ID_ENTRY)
     return s
@@ -238,6 +242,12 @@ def _leaf(v: Any, spec: tuple[str, Any], path: str, where: str) -> Any:
         if con == _NONNEG and v < 0:
             raise bad("expected an integer >= 0")
         return v
+    if typ == "floatauto":
+        if v == "auto":
+            return v
+        if not _is_real(v):
+            raise bad('expected a finite number or "auto"')
+        return _leaf(v, ("float", con), path, where)
     if typ == "float":
         if not _is_real(v) or not math.isfinite(float(v)):
             raise bad("expected a finite number")
@@ -520,6 +530,13 @@ class SensorConfig:
     ``noise`` is the noise-family object (:mod:`roboloc.models.noise`) built once from the
     ``noise`` table or from ``sigma`` / ``bias``; ``ids`` holds per-anchor / pair / beacon
     overrides ``{id: {"bias": .., "sigma": ..}}``.
+
+    ``sigma_with_bias_states``: ``uwb_tdoa`` with ``sigma = "auto"`` (the default) and no
+    ``noise`` table: the Gaussian sigma of a pair whose measurement model carries a pair-bias
+    state (``auto_sigma_with_bias_states``; the slowly varying NLOS part is in the state);
+    ``noise`` then has ``auto_sigma``, the sigma of a pair without one (the PF, the grid, 3-D
+    runs and the multilateration prior). None when a sigma is given: that sigma is used
+    everywhere (:meth:`roboloc.pipeline.noise.ResolvedNoise.with_bias_state`).
     """
 
     kind: str
@@ -531,6 +548,7 @@ class SensorConfig:
     robust: str = "none"
     robust_dof: float = 4.0
     robust_iterations: int = 10
+    sigma_with_bias_states: float | None = None
 
 
 @dataclass(frozen=True)
@@ -681,12 +699,18 @@ class RunConfig:
         for kind, s in d["sensor"].items():
             w = f"{where}: key 'sensor.{kind}"
             noise: NoiseFamily
+            with_states: float | None = None
+            sigma = s["sigma"]
+            if sigma == "auto":
+                # uwb_tdoa: the white noise without / with pair-bias states (SensorConfig)
+                sigma = s["auto_sigma"]
+                with_states = None if "noise" in s else float(s["auto_sigma_with_bias_states"])
             if kind == "qr":
-                noise = Gaussian1D(s["sigma"])
+                noise = Gaussian1D(sigma)
             elif "noise" in s:
                 noise = noise_from_dict(s["noise"], where=f"{w}.noise'")
             else:
-                noise = Gaussian1D(s["sigma"], bias=s.get("bias", 0.0))
+                noise = Gaussian1D(sigma, bias=s.get("bias", 0.0))
             opts = {k: s[k] for k in ("p0_dbm", "path_loss_exponent", "d0", "d_min") if k in s}
             sensors[kind] = SensorConfig(
                 kind=kind,
@@ -698,6 +722,7 @@ class RunConfig:
                 robust=s.get("robust", "none"),
                 robust_dof=s.get("robust_dof", 4.0),
                 robust_iterations=s.get("robust_iterations", 10),
+                sigma_with_bias_states=with_states,
             )
         lever = m.get("lever_arm")
         return cls(

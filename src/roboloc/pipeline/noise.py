@@ -80,6 +80,12 @@ class ResolvedNoise:
         Range-proportional error per anchor (``uwb_range``) from the noise file's range
         models: the anchor's ranges read ``(1 + scale) d + offset + e``
         (:attr:`roboloc.models.sensors.UwbRange.scale`); absent = 0.
+    bias_state_sigma : mapping kind -> (sigma, ids)
+        ``uwb_tdoa`` with ``sigma = "auto"``
+        (:attr:`~roboloc.pipeline.config.SensorConfig.sigma_with_bias_states`): the sigma of a
+        pair measured through a pair-bias state, and the pairs excluded because their sigma is
+        given (a per-pair config override or noise-file entry). Absent when the kind's sigma is
+        given (a number, a ``noise`` table, a kind-level noise-file entry).
     """
 
     family: Mapping[str, NoiseFamily]
@@ -88,6 +94,7 @@ class ResolvedNoise:
     applied: tuple[str, ...] = ()
     scale: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     bias_given: frozenset[str] = frozenset()
+    bias_state_sigma: Mapping[str, tuple[float, frozenset[str]]] = field(default_factory=dict)
 
     def scale_of(self, kind: str, ident: str) -> float:
         """The range-proportional error of anchor ``ident`` (0 without a range model)."""
@@ -98,6 +105,15 @@ class ResolvedNoise:
         if ident is not None and ident in self.per_id.get(kind, {}):
             return self.per_id[kind][ident]
         return self.family[kind]
+
+    def with_bias_state(self, kind: str, ident: str) -> NoiseFamily:
+        """The family of ``ident`` when its measurement model carries a bias state: as
+        :meth:`of`, with the ``auto`` sigma of :attr:`bias_state_sigma` where it applies."""
+        fam = self.of(kind, ident)
+        auto = self.bias_state_sigma.get(kind)
+        if auto is None or ident in auto[1] or not isinstance(fam, Gaussian1D):
+            return fam
+        return dataclasses.replace(fam, sigma=auto[0])
 
 
 def load_noise_model(path: str | Path) -> NoiseModel:
@@ -310,6 +326,12 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
     applied: list[str] = []
     given: set[str] = set()  # ResolvedNoise.bias_given
     scale: dict[str, dict[str, float]] = {}
+    # SensorConfig.sigma_with_bias_states: kind -> (sigma, ids whose sigma is given)
+    auto: dict[str, tuple[float, set[str]]] = {
+        k: (s.sigma_with_bias_states, {i for i, o in s.ids.items() if "sigma" in o})
+        for k, s in cfg.sensor.items()
+        if s.sigma_with_bias_states is not None
+    }
     nm = noise_model
     where = "noise model"
     if nm is None and cfg.noise_file is not None:
@@ -318,7 +340,7 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
     elif cfg.noise_file is not None:
         where = str(cfg.noise_file)
     if nm is None:
-        return ResolvedNoise(family, per_id)
+        return ResolvedNoise(family, per_id, bias_state_sigma=_frozen(auto))
     tables = set(log.tables)
     anchors = set(log.anchors["anchor_id"].astype(str).tolist())
     for key in sorted(nm.sensors):
@@ -357,6 +379,8 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                     )
                 if head in ("uwb_range", "uwb_tdoa"):
                     given.add(head)  # a per-anchor / per-pair calibration
+                if head in auto:
+                    auto[head][1].add(sub)
                 rm = nm.range_model_for(key) if head == "uwb_range" else None
                 if rm is not None:
                     # the selected range model (offset + scale d, its own sigma) replaces the
@@ -373,6 +397,7 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
             else:
                 if head == "uwb_range" and nm.range_model_for(key) is not None:
                     given.add(head)
+                auto.pop(head, None)  # the file's sigma, for every id
                 family[head] = _scalar_family(nm, key, where)
                 # keys are sorted, so per-id entries (head.<id>) are applied after this
                 per_id[head] = _per_id(cfg, head, family[head])
@@ -401,4 +426,12 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
                     "are imu.accel, imu.gyro, odometry.v, odometry.omega, wheels"
                 )
         applied.append(key)
-    return ResolvedNoise(family, per_id, motion, tuple(applied), scale, frozenset(given))
+    return ResolvedNoise(
+        family, per_id, motion, tuple(applied), scale, frozenset(given), _frozen(auto)
+    )
+
+
+def _frozen(
+    auto: Mapping[str, tuple[float, set[str]]],
+) -> dict[str, tuple[float, frozenset[str]]]:
+    return {k: (float(v), frozenset(ids)) for k, (v, ids) in auto.items()}
