@@ -53,12 +53,16 @@ REFERENCE = {
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;
     # paper_lab was at 3.468 +- 0.330, 0.881 +- 0.032 before the coupled prior)
-    ("paper_lab", "pf"): (2.939, 0.343, 0.916, 0.035),
+    # bias.uwb_tdoa = "auto" on for the PF, with the pair sigma of 0.1 m (before: 2.939 +-
+    # 0.343, 0.916 +- 0.035; seeds 0-2 2.961 against this limit of 1.682)
+    ("paper_lab", "pf"): (1.532, 0.130, 0.935, 0.023),
     ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
     ("two_floor", "pf"): (1.919, 0.610, 0.535, 0.181),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)
-    ("paper_lab", "grid"): (2.685, 0.119, 0.949, 0.012),
+    # the 2-D grid's pair sigma of 0.1 m under its marginalised pair biases (before: 2.685 +-
+    # 0.119, 0.949 +- 0.012)
+    ("paper_lab", "grid"): (1.968, 0.112, 0.955, 0.010),
     ("two_floor", "grid"): (4.180, 3.058, 0.768, 0.115),
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages

@@ -303,9 +303,11 @@ def test_auto_is_off_in_3d_and_true_forces_it(lab_log: Path) -> None:
     assert pairs == [] and "3-D" in why
     assert tdoa_bias_pairs(ctx(3, **{"bias.uwb_tdoa": True}))[0] == ["A1-A2", "A1-A3", "A1-A4"]
     assert tdoa_bias_pairs(ctx(2, **{"bias.uwb_tdoa": False})) == ([], "config")
-    pairs, why = tdoa_bias_pairs(ctx(2, filter="pf"))
-    assert pairs == [] and "particle" in why
-    assert len(tdoa_bias_pairs(ctx(2, filter="pf", **{"bias.uwb_tdoa": True}))[0]) == 3
+    # the PF takes them in 2-D (paper_lab, 10 seeds: 0.043 -> 0.022 m), not in 3-D
+    assert tdoa_bias_pairs(ctx(2, filter="pf"))[0] == ["A1-A2", "A1-A3", "A1-A4"]
+    pairs, why = tdoa_bias_pairs(ctx(3, filter="pf"))
+    assert pairs == [] and "3-D" in why
+    assert len(tdoa_bias_pairs(ctx(2, filter="pf", **{"bias.uwb_tdoa": False}))[0]) == 0
 
 
 def test_error_state_backend_declines_pair_biases_by_name() -> None:
@@ -324,9 +326,10 @@ def test_error_state_backend_declines_pair_biases_by_name() -> None:
 
 
 def test_auto_sigma_follows_the_pair_bias_states(lab_log: Path, tmp_path: Path) -> None:
-    """``sensor.uwb_tdoa.sigma = "auto"``: 0.1 m for a pair measured through its bias state,
-    0.3 m for a pair without one (PF, grid, states off) and in the multilateration prior; a
-    given sigma (a number, a per-pair override, a noise file's entry) is used everywhere."""
+    """``sensor.uwb_tdoa.sigma = "auto"``: 0.1 m for a pair measured through its bias state
+    (the 2-D grid's marginalised pair bias included), 0.3 m for a pair without one (states
+    off, the grid without biases) and in the multilateration prior; a given sigma (a number,
+    a per-pair override, a noise file's entry) is used everywhere."""
     from roboloc.io import read_log
     from roboloc.pipeline import RunConfig
     from roboloc.pipeline.localize import plan_run
@@ -346,16 +349,18 @@ def test_auto_sigma_follows_the_pair_bias_states(lab_log: Path, tmp_path: Path) 
     assert sigmas(filter="ekf") == dict.fromkeys(every, 0.1)
     assert sigmas(filter="ukf") == dict.fromkeys(every, 0.1)
     assert sigmas(filter="ekf", **{"bias.uwb_tdoa": False}) == dict.fromkeys(every, 0.3)
-    assert sigmas(filter="pf", **{"particles.n_particles": 10}) == dict.fromkeys(every, 0.3)
-    assert sigmas(filter="pf", **{"bias.uwb_tdoa": True}) == dict.fromkeys(every, 0.1)
+    assert sigmas(filter="pf") == dict.fromkeys(every, 0.1)
+    assert sigmas(filter="pf", **{"bias.uwb_tdoa": False}) == dict.fromkeys(every, 0.3)
     grid = {"filter": "grid", "sensors": ["uwb_tdoa"], "grid.resolution": 0.5}
-    assert sigmas(**grid) == dict.fromkeys(every, 0.3)
+    assert sigmas(**grid) == dict.fromkeys(every, 0.1)  # RangeBias: a bias per pair
+    assert sigmas(**grid, **{"bias.uwb_range": False}) == dict.fromkeys(every, 0.3)
     # the defaults file's two numbers are what "auto" picks
     assert sigmas(
         filter="ekf",
         **{"sensor.uwb_tdoa.auto_sigma_with_bias_states": 0.05, "bias.uwb_tdoa": True},
     ) == dict.fromkeys(every, 0.05)
-    assert sigmas(filter="pf", **{"sensor.uwb_tdoa.auto_sigma": 0.4}) == dict.fromkeys(every, 0.4)
+    no_states = {"sensor.uwb_tdoa.auto_sigma": 0.4, "bias.uwb_tdoa": False}
+    assert sigmas(filter="pf", **no_states) == dict.fromkeys(every, 0.4)
     # a given sigma wins, with and without states
     for f in ("ekf", "pf"):
         assert sigmas(filter=f, **{"sensor.uwb_tdoa.sigma": 0.2}) == dict.fromkeys(every, 0.2)

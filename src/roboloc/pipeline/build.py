@@ -560,11 +560,12 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
     """The TDOA pairs that get a bias state, and why (``bias.uwb_tdoa``; for ``run.toml``).
 
     ``"auto"``: every pair of the ``uwb_tdoa`` table when the run uses it, the filter is not
-    the grid (whose state is the position only) or the particle filter, no noise file / noise
-    model gives the pair biases (:attr:`~roboloc.pipeline.noise.ResolvedNoise.bias_given`:
-    per-pair entries; a kind-level entry does not) and the run is 2-D (on the 3-D
-    UTIL flight, and with the particle filter on paper_lab, the pair
-    biases were measured to cost accuracy, docs/robust.md);
+    the grid (whose state is the position only; it marginalises its own pair biases,
+    :func:`grid_range_bias`), no noise file / noise model gives the pair biases
+    (:attr:`~roboloc.pipeline.noise.ResolvedNoise.bias_given`: per-pair entries; a kind-level
+    entry does not) and the run is 2-D (on the 3-D UTIL flight the pair biases were measured
+    to cost accuracy, docs/robust.md; the particle filter takes them since 10 seeds of
+    paper_lab with them were 0.043 -> 0.022 m, docs/accuracy.md);
     ``true`` / ``false`` force it (``true`` works in 3-D, the inertial kind included).
 
     Raises
@@ -591,10 +592,6 @@ def tdoa_bias_pairs(ctx: BuildContext) -> tuple[list[str], str]:
         return [], "auto: the grid filter's state is the position only"
     if not forced and "uwb_tdoa" in ctx.noise.bias_given:
         return [], "auto: the noise file gives the biases"
-    if not forced and ctx.cfg.filter == "pf":
-        # measured on paper_lab (docs/robust.md "TDOA pair biases"): three more dimensions
-        # for the same particles cost the particle filter accuracy (seed 1: 0.065 -> 0.127 m)
-        return [], "auto: off for the particle filter (docs/robust.md)"
     if not forced and ctx.dims == 3:
         # measured on the UTIL flight (docs/robust.md "TDOA pair biases"): free pair biases
         # absorb the weakly observed height and cost accuracy (0.22 -> 0.53 m with the IMU)
@@ -679,7 +676,10 @@ def _tdoa_bias_model(ctx: BuildContext, key: str, make: Callable[..., Any]) -> A
     """
     pairs = ctx.extra.get("tdoa_bias_pairs")
     if not pairs:
-        return make(state_dim=ctx.n, noise=ctx.noise.of("uwb_tdoa", key))
+        # the 2-D grid marginalises a bias per pair (RangeBias): a pair with a bias as well
+        grid_bias = ctx.cfg.filter == "grid" and _grid_marginalises_biases(ctx)
+        fam = ctx.noise.with_bias_state if grid_bias else ctx.noise.of
+        return make(state_dim=ctx.n, noise=fam("uwb_tdoa", key))
     n0 = int(ctx.extra["tdoa_bias_index"])
     consider = "tdoa_consider" in ctx.extra
     # an estimated pair-bias state carries the slow NLOS part: sigma = "auto" takes its
@@ -1219,6 +1219,13 @@ FILTER_KINDS: dict[str, Callable[[BuildContext, Any, Mapping[str, Any], Gaussian
     ),
 }
 """``filter`` -> builder ``(ctx, motion, sensor models, prior) -> filter``."""
+
+
+def _grid_marginalises_biases(ctx: BuildContext) -> bool:
+    """Whether the grid of this run holds :class:`RangeBias` biases (on, and its axes no more
+    than ``RangeBias.max_dims``)."""
+    rb = grid_range_bias(ctx)
+    return rb is not None and int(ctx.dims) <= rb.max_dims
 
 
 def grid_range_bias(ctx: BuildContext) -> RangeBias | None:

@@ -480,7 +480,7 @@ class BiasConfig:
     ``true`` / ``false`` force it. ``imu``: ``"auto"`` (default) = accelerometer / gyro bias
     states when the motion is inertial and no noise file gives the IMU biases.
     ``uwb_tdoa``: ``"auto"`` (default) = one pair-bias state per TDOA pair in a 2-D KF / EKF /
-    UKF run when no noise file gives the uwb_tdoa biases; off in 3-D, for the PF and the grid;
+    UKF / PF run when no noise file gives the uwb_tdoa biases; off in 3-D and for the grid;
     ``true`` / ``false`` force it (3-D inertial runs included). Range and pair biases share
     ``range_sigma0`` (prior sd) and ``range_walk`` (random-walk intensity); docs/robust.md says
     why. ``reacquire_after`` = k >= 1: the EKF / UKF add ``reacquire_sigma ** 2``
@@ -533,9 +533,10 @@ class SensorConfig:
 
     ``sigma_with_bias_states``: ``uwb_tdoa`` with ``sigma = "auto"`` (the default) and no
     ``noise`` table: the Gaussian sigma of a pair whose measurement model carries a pair-bias
-    state (``auto_sigma_with_bias_states``; the slowly varying NLOS part is in the state);
-    ``noise`` then has ``auto_sigma``, the sigma of a pair without one (the PF, the grid, 3-D
-    runs and the multilateration prior). None when a sigma is given: that sigma is used
+    state (``auto_sigma_with_bias_states``; the slowly varying NLOS part is in the state; the
+    2-D grid's marginalised pair bias counts as one); ``noise`` then has ``auto_sigma``, the
+    sigma of a pair without one (3-D runs, states off, consider states, the multilateration
+    prior). None when a sigma is given: that sigma is used
     everywhere (:meth:`roboloc.pipeline.noise.ResolvedNoise.with_bias_state`).
     """
 

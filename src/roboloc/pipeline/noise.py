@@ -264,7 +264,8 @@ def _per_id(cfg: RunConfig, kind: str, base: NoiseFamily) -> dict[str, NoiseFami
 #: Measurement kinds whose Gaussian noise the particle filter runs as the Student t of
 #: ``robust = "student_t"`` (:func:`robust_likelihood`). uwb_range: paper_lab, 10 seeds, 0.060
 #: -> 0.054 m, NEES in bounds 0.81 -> 0.89; uwb_tdoa as well was worse on it (0.056 m, 0.86),
-#: so TDOA keeps the Gaussian (docs/particle.md). The 3-D grid: two_floor, 5 seeds, 1.81 ->
+#: so TDOA keeps the Gaussian (docs/particle.md); re-measured with the PF's pair-bias states,
+#: 10 seeds: 0.022 -> 0.027 m, worse on 10 of 10. The 3-D grid: two_floor, 5 seeds, 1.81 ->
 #: 0.79 m (docs/grid.md).
 PF_STUDENT_T_KINDS = ("uwb_range",)
 
