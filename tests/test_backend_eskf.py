@@ -22,6 +22,7 @@ from roboloc.errors import ConfigError, ModelError, NumericalError, ShapeError
 from roboloc.filters.backends import select_backend
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.eskf import ErrorStateEKF
+from roboloc.filters.robust import StudentT
 from roboloc.filters.run import run_filter
 from roboloc.models import Barometer, FunctionSensor, PositionFix
 from roboloc.models.inertial3d import GRAVITY, Inertial3D, Tdoa3D
@@ -138,7 +139,9 @@ def _flight(
 
 #: case -> (bias states, gyro noise density rad/s/sqrt(Hz), true initial attitude rad,
 #: duration s, commanded yaw rate rad/s, prior yaw error rad, barometer + position fix)
+#: ("Student-t": the same flight as "15-state" with the robust update on the TDOA)
 CASES: dict[str, tuple[bool, float, tuple[float, float, float], float, float, float, bool]] = {
+    "Student-t": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02, False),
     "15-state": (True, 0.005, (0.02, -0.03, 0.4), 2.0, 0.3, 0.02, False),
     "9-state": (False, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, False),
     "15-state + barometer + position fix": (True, 0.005, (0.02, -0.03, 0.4), 1.0, 0.3, 0.02, True),
@@ -154,8 +157,9 @@ def pair(request: Any) -> tuple[str, Any, Any]:
     model = _model(bias, gyro_noise=gyro_noise, extra=extra)
     prior, stream, u0 = _flight(model, duration, phi0, 1, yaw_rate, yaw_error)
     kw: dict[str, Any] = dict(u0=u0, on_nan="skip", gate_prob=GATES)
-    ref = run_filter(ErrorStateEKF(), model, prior, stream, backend="reference", **kw)
-    fast = run_filter(ErrorStateEKF(), model, prior, stream, backend="compiled", **kw)
+    robust = {"tdoa": StudentT(4.0, 10)} if request.param == "Student-t" else None
+    ref = run_filter(ErrorStateEKF(robust=robust), model, prior, stream, backend="reference", **kw)
+    fast = run_filter(ErrorStateEKF(robust=robust), model, prior, stream, backend="compiled", **kw)
     return str(request.param), ref, fast
 
 
@@ -187,6 +191,14 @@ def test_compiled_equals_reference(pair: tuple[str, Any, Any]) -> None:
     assert np.all(np.linalg.eigvalsh(fast.cov[-1]) > 0)
     if "position fix" in case:  # sensors through the shared compiled blocks, m = 1 and 3
         assert fast.traces["qr"].innovation.shape[1] == 3 and fast.traces["baro"].nis.size > 0
+    if case == "Student-t":  # the robust weights changed the estimate (not a plain run)
+        bias, gyro_noise, phi0, duration, yaw_rate, yaw_error, _ = CASES[case]
+        model = _model(bias, gyro_noise=gyro_noise)
+        prior, stream, u0 = _flight(model, duration, phi0, 1, yaw_rate, yaw_error)
+        plain = run_filter(
+            ErrorStateEKF(), model, prior, stream, u0=u0, on_nan="skip", gate_prob=GATES
+        )
+        assert np.abs(plain.mean - fast.mean).max() > 1e-4
     if case == "yaw near a half turn":  # every epoch within 1e-3 rad of a half turn
         angle = np.linalg.norm(ref.mean[:, 6:9], axis=1)
         assert np.all(angle > np.pi - 1e-3)

@@ -10,7 +10,6 @@ authors' ESKF (0.255 m 3-D RMSE over t = 6.4-60 s against the Vicon antenna posi
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -368,19 +367,17 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     assert tdoa and all(isinstance(s, BiasedTdoa) and isinstance(s.base, Tdoa3D) for s in tdoa)
     np.testing.assert_array_equal(tdoa[0].base.lever_arm, log.meta["tag_lever_arm"])
     assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
-    # the reference path runs it (the packaged Student-t TDOA update declines first; without it
-    # the consider states are the reason)
-    why = eskf_backend.supports(dataclasses.replace(plan.filt, robust=()), plan.model, plan.prior)
+    # the reference path runs it: the consider states are the reason (the packaged Student-t
+    # TDOA update is compiled)
+    assert plan.filt.robust
+    why = eskf_backend.supports(plan.filt, plan.model, plan.prior)
     assert why is not None and "consider" in why
     # without consider states (white TDOA model) the compiled backend takes it
     d["bias"]["uwb_tdoa"] = "auto"
     (tmp_path / "util.toml").write_text(dumps(d))
     plan = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
     assert isinstance(plan.model.motion, Inertial3D) and plan.filt.consider is None
-    assert (
-        eskf_backend.supports(dataclasses.replace(plan.filt, robust=()), plan.model, plan.prior)
-        is None
-    )
+    assert plan.filt.robust and eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
     # consider states need the error-state EKF: one-line ConfigError otherwise
     for bad in ({"filter": "ukf"}, {"motion.error_state": False}):
         d2 = util_flight_config().to_dict()

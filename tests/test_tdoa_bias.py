@@ -343,6 +343,7 @@ def test_auto_sigma_follows_the_pair_bias_states(lab_log: Path, tmp_path: Path) 
             s = plan.model.sensors[f"uwb_tdoa/{p}"]
             base = s.base if isinstance(s, BiasedTdoa) else s
             out[p] = float(base.noise.sigma)
+        assert plan.resolved["tdoa_sigma"] == out  # run.toml says what "auto" chose
         return out
 
     every = dict.fromkeys(("A1-A2", "A1-A3", "A1-A4"))

@@ -338,6 +338,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "bias_jump": _jump_record(ctx, models, filt),
         "gate_prob": {k: gate.get(k, 1.0) for k in models},
         "noise_keys_applied": list(noise.applied),
+        **_tdoa_sigma_record(models),
         "qr_latency": cfg.sensor["qr"].latency if "qr" in sensors else 0.0,
         **({"motion_details": dict(ctx.extra)} if ctx.extra else {}),
     }
@@ -371,6 +372,17 @@ def _jump_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:
     if float(ctx.cfg.bias.jump_time) > 0.0 and not can_jump(filt):
         return f"off: the {type(filt).__name__} does not take bias jumps"
     return why
+
+
+def _tdoa_sigma_record(models: Mapping[str, Any]) -> dict[str, Any]:
+    """``tdoa_sigma``: each TDOA pair's white-noise sd as the run uses it (m), so that
+    ``sensor.uwb_tdoa.sigma = "auto"`` shows its choice (docs/run.md); {} without TDOA."""
+    out = {}
+    for key, m in models.items():
+        if key.startswith("uwb_tdoa/"):
+            fam = getattr(m, "base", m).noise
+            out[key.split("/", 1)[1]] = round(math.sqrt(float(fam.var)), 12)
+    return {"tdoa_sigma": out} if out else {}
 
 
 def _reacquire_record(ctx: Any, models: Mapping[str, Any], filt: Any) -> str:

@@ -18,7 +18,8 @@ arrays ``m``, ``P``, ``u`` (6,), ``tp`` (1,) (time of the last epoch done) and `
 (2,) = (a control is held, its length), so consecutive blocks equal one call bit for bit
 (as the kernels of :mod:`roboloc.filters.backends._gaussian_kernels`); each update goes
 through the one :func:`~roboloc.filters.backends._gaussian_update.kalman_update` (Joseph form,
-noise scaled by ``upd_rscale``).
+noise scaled by ``upd_rscale``; the Student-t weight by variational Bayes for a sensor with a
+finite ``rob_dof``).
 
 ``status = (code, index, epoch)``: 1 = innovation covariance not positive definite (S in
 ``fail_S``, index = update), 2 = non-finite update (index = update), 3 = a prediction without a
@@ -354,6 +355,9 @@ def run_eskf(
     sp,
     sdim,
     sR,
+    sRinv,
+    rob_dof,
+    rob_it,
     gate,
     t,
     upd_ptr,
@@ -404,9 +408,9 @@ def run_eskf(
     PHt = np.empty((n, mm))
     Szz = np.empty((mm, mm))
     S = np.empty((mm, mm))
-    # noise tables: R, no Student-t update on this backend (Rinv not read), gates
-    nS = sR.shape[0]
-    tables = (sR, np.zeros_like(sR), np.full(nS, np.inf), np.zeros(nS, dtype=np.int64), gate)
+    # noise tables: R, R^-1 / dof / iterations of the Student-t update (dof inf = Gaussian),
+    # gates; the update is the Gaussian backend's (kalman_update)
+    tables = (sR, sRinv, rob_dof, rob_it, gate)
     traces = (innov, S_out, nis_out, ll_out, acc_out, jit_out)
     Lp = np.zeros((n, n))
     prow = np.empty(sp.shape[1])

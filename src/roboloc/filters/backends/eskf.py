@@ -9,7 +9,8 @@ form (``compiled_spec()``, :mod:`roboloc.models._spec`: e.g. a
 :class:`~roboloc.models.sensors.Barometer` or a 3-D
 :class:`~roboloc.models.sensors.PositionFix`, through the shared blocks of
 :mod:`roboloc.models._blocks`) and no residual function, with a Gaussian prior of the model's
-dimension; anything else gets the reason naming the piece (consider states,
+dimension; the Student-t update of ``ErrorStateEKF(robust=...)`` (variational Bayes, the
+Gaussian backend's) included; anything else gets the reason naming the piece (consider states,
 ``ErrorStateEKF(consider=...)``, run on the reference path). These are the models the
 ``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
 the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` with
@@ -20,7 +21,7 @@ the state carried between them (as the Gaussian backend,
 prediction (nominal mean through ``f``, P' = F P F^T + Q on the local attitude error, eq. 27
 generalised), the Joseph-form update of the error state (eq. 18, 23, 24 generalised; the one
 :func:`~roboloc.filters.backends._gaussian_update.kalman_update`, noise scaled per measurement by
-``schedule.upd_rscale``), the
+``schedule.upd_rscale``, with its Student-t weight where ``robust`` names the sensor), the
 multiplicative attitude injection and the covariance reset (Sola 2017, eqs. 282-287), the same
 gating, traces and cross covariances P F^T. A numerical failure raises
 :class:`~roboloc.errors.NumericalError` with the reference's text, prefixed with the stream
@@ -70,8 +71,6 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     """None if :func:`run` can take the run, else the reason naming the unsupported piece."""
     if type(filt) is not ErrorStateEKF:
         return f"filter {type(filt).__name__} is not ErrorStateEKF"
-    if filt.robust:
-        return "ErrorStateEKF(robust=...): the Student-t update runs on the reference path"
     if getattr(filt, "consider", None) is not None:
         return (
             f"ErrorStateEKF(consider={filt.consider!r}): the Schmidt consider update runs on "
@@ -196,10 +195,20 @@ def run(
     names = sched.sensor_names
     mm = int(sched.upd_z.shape[1])
     skind, sp, sdim, sR = _sensor_params(model, names, mm)
-    gate = np.full(max(len(names), 1), np.inf)
+    S = max(len(names), 1)
+    gate = np.full(S, np.inf)
+    sRinv = np.zeros_like(sR)
+    rob_dof = np.full(S, np.inf)  # inf: the Gaussian update
+    rob_it = np.zeros(S, dtype=np.int64)
     for i, nm in enumerate(names):
         if gates and nm in gates:
             gate[i] = float(gates[nm])
+        rob = filt.robust_for(nm) if filt.robust else None
+        if rob is not None:
+            d = int(sdim[i])
+            sRinv[i, :d, :d] = np.linalg.inv(sR[i, :d, :d])
+            rob_dof[i] = float(rob.dof)
+            rob_it[i] = int(rob.iterations)
     u = np.zeros(6)
     ustate = np.zeros(2, dtype=np.int64)  # (a control is held, its length)
     if u0 is not None:
@@ -235,8 +244,8 @@ def run(
 
     def step(k_lo: int, k_hi: int) -> None:
         ek.run_eskf(
-            mp, bool(motion.bias), skind, sp, sdim, sR, gate, sched.t, sched.upd_ptr,
-            sched.upd_sensor, upd_z, rscale, sched.ctrl_row, ctrl_u, ctrl_dim,
+            mp, bool(motion.bias), skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sched.t,
+            sched.upd_ptr, sched.upd_sensor, upd_z, rscale, sched.ctrl_row, ctrl_u, ctrl_dim,
             k_lo, k_hi, m, P, u, tp, ustate, *outs,
         )  # fmt: skip
 
