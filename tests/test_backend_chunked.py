@@ -33,7 +33,7 @@ from roboloc.filters.kalman import KalmanFilter
 from roboloc.filters.run import gate_thresholds, run_filter
 from roboloc.filters.ukf import UnscentedKalmanFilter
 from test_backend_eskf import GATES as ESKF_GATES
-from test_backend_eskf import _flight, _model
+from test_backend_eskf import _consider_model, _consider_prior, _flight, _model
 from test_backend_gaussian import CASES, ROBUST, _with_outliers, prior_for, simulate
 
 BLOCKS = (1, 3, 7, None)
@@ -145,6 +145,17 @@ def test_eskf_blocks_equal_one_call(extra: bool) -> None:
     prior, stream, u0 = _flight(model, 0.4, (0.02, -0.03, 0.4), 1)
     kw = {"u0": u0, "gate_prob": ESKF_GATES}
     _check_blocks(eskf_backend, ErrorStateEKF(), model, prior, stream, kw)
+
+
+def test_eskf_consider_analysis_blocks_equal_one_call() -> None:
+    """The consider analysis carries the plain filter's covariance between blocks too."""
+    base = _model(True)
+    prior0, stream, u0 = _flight(base, 0.4, (0.02, -0.03, 0.4), 1)
+    model = _consider_model(base)
+    prior = _consider_prior(prior0, model)
+    filt = ErrorStateEKF(consider=(base.motion.dim, model.motion.dim), consider_mode="analysis")
+    kw = {"u0": u0, "gate_prob": ESKF_GATES}
+    _check_blocks(eskf_backend, filt, model, prior, stream, kw)
 
 
 def test_eskf_held_control_state_crosses_blocks() -> None:

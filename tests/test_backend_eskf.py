@@ -25,6 +25,7 @@ from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.robust import StudentT
 from roboloc.filters.run import run_filter
 from roboloc.models import Barometer, FunctionSensor, PositionFix
+from roboloc.models.augment import BiasedTdoa, GaussMarkovBiasMotion
 from roboloc.models.inertial3d import GRAVITY, Inertial3D, Tdoa3D
 from roboloc.models.noise import Gaussian1D
 
@@ -202,6 +203,65 @@ def test_compiled_equals_reference(pair: tuple[str, Any, Any]) -> None:
     if case == "yaw near a half turn":  # every epoch within 1e-3 rad of a half turn
         angle = np.linalg.norm(ref.mean[:, 6:9], axis=1)
         assert np.all(angle > np.pi - 1e-3)
+
+
+def _consider_model(model: StateSpaceModel) -> StateSpaceModel:
+    """``model`` with one Gauss-Markov bias state per TDOA sensor (``BiasedTdoa``): the
+    consider states of ``bias.uwb_tdoa = "consider"``."""
+    base = model.motion
+    k = len(NAMES)
+    gm = GaussMarkovBiasMotion(base, tuple(0.3 + 0.1 * j for j in range(k)), (0.08,) * k)
+    sensors: dict[str, Any] = {
+        nm: BiasedTdoa(model.sensors[nm], base.dim + j, gm.dim) for j, nm in enumerate(NAMES)
+    }
+    return StateSpaceModel(gm, sensors, frozenset({"imu"}))
+
+
+def _consider_prior(prior0: Gaussian, model: StateSpaceModel) -> Gaussian:
+    """``prior0`` of the base state with the consider biases at their stationary N(0, s^2)."""
+    n0, n = prior0.dim, model.motion.dim
+    cov = np.zeros((n, n))
+    cov[:n0, :n0] = prior0.cov
+    cov[n0:, n0:] = np.diag(np.asarray(model.motion.sigmas) ** 2)
+    return Gaussian(np.r_[prior0.mean, np.zeros(n - n0)], cov)
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_consider_analysis_compiled_equals_reference(robust: bool) -> None:
+    """The consider covariance analysis (``consider_mode = "analysis"``, the UTIL flight's
+    default) through the compiled backend: the same mean, actual error covariance, traces and
+    gating as the reference, with and without the Student-t update; and the estimate is the
+    plain filter's (the analysis changes the covariance only)."""
+    base_model = _model()
+    prior0, stream, u0 = _flight(base_model, 2.0, (0.02, -0.03, 0.4), 3)
+    model = _consider_model(base_model)
+    n0, n = base_model.motion.dim, model.motion.dim
+    prior = _consider_prior(prior0, model)
+    rob = {"tdoa": StudentT(4.0, 10)} if robust else None
+    filt = ErrorStateEKF(consider=(n0, n), consider_mode="analysis", robust=rob)
+    kw: dict[str, Any] = dict(u0=u0, on_nan="skip", gate_prob=GATES)
+    assert select_backend(filt, model, prior, "auto").name == "eskf"
+    ref = run_filter(filt, model, prior, stream, backend="reference", **kw)
+    fast = run_filter(filt, model, prior, stream, backend="compiled", **kw)
+    assert ref.backend == "reference" and fast.backend == "eskf"
+    for f in ("mean", "cov", "mean_pred", "cov_pred", "cross"):
+        np.testing.assert_allclose(
+            getattr(fast, f), getattr(ref, f), rtol=1e-9, atol=1e-9, equal_nan=True, err_msg=f
+        )
+    for nm, tr in ref.traces.items():
+        tf = fast.traces[nm]
+        np.testing.assert_array_equal(tf.accepted, tr.accepted)
+        for f in ("innovation", "S", "nis", "loglik"):
+            np.testing.assert_allclose(getattr(tf, f), getattr(tr, f), rtol=1e-9, atol=1e-9)
+    assert fast.n_gated == ref.n_gated and sum(fast.n_gated.values()) >= 1
+    plain = run_filter(ErrorStateEKF(robust=rob), base_model, prior0, stream, **kw)
+    np.testing.assert_allclose(fast.mean[:, :n0], plain.mean, rtol=0, atol=1e-9)
+    # the actual error covariance is larger than the plain filter's where the biases enter
+    assert np.trace(fast.cov[-1, :3, :3]) > np.trace(plain.cov[-1, :3, :3]) * 1.01
+    np.testing.assert_array_equal(fast.mean[:, n0:], 0.0)  # consider means stay at 0
+    schmidt = ErrorStateEKF(consider=(n0, n))
+    why = select_backend(schmidt, model, prior, "auto").reason
+    assert "consider_mode='schmidt'" in why
 
 
 def test_reasons_for_everything_else() -> None:

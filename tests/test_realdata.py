@@ -10,6 +10,7 @@ authors' ESKF (0.255 m 3-D RMSE over t = 6.4-60 s against the Vicon antenna posi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -367,11 +368,13 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     assert tdoa and all(isinstance(s, BiasedTdoa) and isinstance(s.base, Tdoa3D) for s in tdoa)
     np.testing.assert_array_equal(tdoa[0].base.lever_arm, log.meta["tag_lever_arm"])
     assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
-    # the reference path runs it: the consider states are the reason (the packaged Student-t
-    # TDOA update is compiled)
+    # the compiled backend runs it: the consider analysis and the packaged Student-t TDOA
+    # update are compiled (the Schmidt-Kalman mode is not)
     assert plan.filt.robust
-    why = eskf_backend.supports(plan.filt, plan.model, plan.prior)
-    assert why is not None and "consider" in why
+    assert eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
+    schmidt = dataclasses.replace(plan.filt, consider_mode="schmidt")
+    why = eskf_backend.supports(schmidt, plan.model, plan.prior)
+    assert why is not None and "schmidt" in why
     # without consider states (white TDOA model) the compiled backend takes it
     d["bias"]["uwb_tdoa"] = "auto"
     (tmp_path / "util.toml").write_text(dumps(d))

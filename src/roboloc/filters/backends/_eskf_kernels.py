@@ -34,9 +34,13 @@ import numpy as np
 from numba import njit
 
 from roboloc.filters.backends._gaussian_update import (
+    _K,
+    _RU,
+    NOT_FINITE,
     end_epoch,
     linearized_moments,
     scheduled_update,
+    stop_at,
     sym,
     update_workspace,
 )
@@ -348,6 +352,68 @@ def _f_pattern(n):
 
 
 @njit(cache=True, nogil=True)
+def _reset(P, G, n, GP):
+    """P[:n, :n] <- G P G^T with G the identity but for its attitude block G[6:9, 6:9]."""
+    for i in range(3):
+        for j in range(n):
+            s = 0.0
+            for p in range(3):
+                s += G[i, p] * P[6 + p, j]
+            GP[i, j] = s
+    for i in range(3):
+        for j in range(n):
+            P[6 + i, j] = GP[i, j]
+    for i in range(n):
+        for j in range(3):
+            s = 0.0
+            for p in range(3):
+                s += P[i, 6 + p] * G[j, p]
+            GP[j, i] = s
+    for i in range(n):
+        for j in range(3):
+            P[i, 6 + j] = GP[j, i]
+    sym(P, n)
+
+
+@njit(cache=True, nogil=True)
+def _joseph_gain(P, Pxz, H, K, Ru, n, n0, ms, A, AHt, KR):
+    """P <- (I - K H) P (I - K H)^T + K Ru K^T for a gain K whose rows n0.. are zero (the
+    consider analysis' actual error covariance), as ``A - (A H^T) K^T + K Ru K^T`` with
+    ``A = P - K Pxz^T``, ``Pxz = P H^T``; False when the result is not finite."""
+    for i in range(n):
+        for j in range(n):
+            s = P[i, j]
+            if i < n0:
+                for p in range(ms):
+                    s -= K[i, p] * Pxz[j, p]
+            A[i, j] = s
+    for i in range(n):
+        for j in range(ms):
+            s = 0.0
+            for p in range(n):
+                s += A[i, p] * H[j, p]
+            AHt[i, j] = s
+            r = 0.0
+            if i < n0:
+                for p in range(ms):
+                    r += K[i, p] * Ru[p, j]
+            KR[i, j] = r
+    for i in range(n):
+        for j in range(n):
+            s = A[i, j]
+            if j < n0:
+                for p in range(ms):
+                    s += (KR[i, p] - AHt[i, p]) * K[j, p]
+            P[i, j] = s
+    sym(P, n)
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(P[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def run_eskf(
     mp,
     bias,
@@ -369,8 +435,13 @@ def run_eskf(
     ctrl_dim,
     k_lo,
     k_hi,
+    n0,
+    gm_tau,
+    gm_sigma,
+    analysis,
     m,
     P,
+    pf,
     u,
     tp,
     ustate,
@@ -390,7 +461,10 @@ def run_eskf(
     fail_S,
 ):
     """ErrorStateEKF over epochs [k_lo, k_hi); state and outputs in place (module
-    docstring)."""
+    docstring). States ``n0`` .. n - 1 are first-order Gauss-Markov biases (time constants
+    ``gm_tau``, stationary sds ``gm_sigma``; none when n0 = n); with ``analysis`` they are
+    the consider states of the consider covariance analysis, ``pf`` (n0, n0) the covariance
+    of the filter without them (carried between blocks like ``P``)."""
     n = m.shape[0]
     have_u = ustate[0] != 0
     u_len = ustate[1]
@@ -401,6 +475,14 @@ def run_eskf(
     dx = np.empty(n)
     mm = upd_z.shape[1]
     ws = update_workspace(n, mm)
+    ws_f = update_workspace(n0, mm)  # the filter without consider states (analysis)
+    PHt_f = np.empty((n0, mm))
+    Szz_f = np.empty((mm, mm))
+    Cf = np.empty((n0, n0))
+    Kfull = np.zeros((n, mm))
+    A_an = np.empty((n, n))
+    AHt_an = np.empty((n, mm))
+    KR_an = np.empty((n, mm))
     zH = np.empty(n + 1)
     zhat = np.empty(mm)
     y = np.empty(mm)
@@ -432,6 +514,30 @@ def run_eskf(
                 status[0], status[1], status[2] = BAD_CONTROL, u_len, k
                 return
             _predict(mp, bias, m, u, dt, mn, F, Q)
+            for i in range(n - n0):  # Gauss-Markov biases: phi b, phi, sigma^2 (1 - phi^2)
+                tau = gm_tau[i]
+                ph = math.exp(-dt / tau)
+                mn[n0 + i] = m[n0 + i] * ph
+                F[n0 + i, n0 + i] = ph
+                Q[n0 + i, n0 + i] = gm_sigma[i] ** 2 * -math.expm1(-2.0 * dt / tau)
+            if analysis:  # pf <- F_x pf F_x^T + Q_x (the estimated states' blocks)
+                for i in range(n0):
+                    for j in range(n0):
+                        s = 0.0
+                        for q in range(fcnt[j]):
+                            p = fcol[j, q]
+                            if p < n0:
+                                s += pf[i, p] * F[j, p]
+                        Cf[i, j] = s
+                for i in range(n0):
+                    for j in range(n0):
+                        s = 0.0
+                        for q in range(fcnt[i]):
+                            p = fcol[i, q]
+                            if p < n0:
+                                s += F[i, p] * Cf[p, j]
+                        pf[i, j] = s + Q[i, j]
+                sym(pf, n0)
             # cross = P F^T, P' = F cross + Q over F's structural non-zeros (the skipped terms
             # are exact zeros, so the sums equal the dense products)
             for i in range(n):
@@ -465,6 +571,10 @@ def run_eskf(
                 zhat[0] = zH[0]
                 for i in range(n):
                     H[0, i] = zH[1 + i]
+                bi = int(sp[s_, 10])
+                if bi >= 0:  # a pair-bias state (BiasedTdoa): h + b, dh/db = 1
+                    zhat[0] += m[bi]
+                    H[0, bi] = 1.0
             else:
                 for i in range(prow.shape[0]):
                     prow[i] = sp[s_, i]
@@ -472,15 +582,38 @@ def run_eskf(
                 sensor_H(skind[s_], prow, m, H)
             for i in range(ms):
                 y[i] = upd_z[jj, i] - zhat[i]
-            linearized_moments(P, H, ms, PHt, Szz)
-            ok, acc = scheduled_update(
-                jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, False, ws, S,
-                dx, traces, status, fail_S,
-            )  # fmt: skip
-            if not ok:
-                return
-            if not acc:
-                continue
+            if analysis:
+                # gain, gate and mean of the filter without the consider states (its pf and
+                # the columns of H before n0), then the actual error covariance with that gain
+                linearized_moments(pf, H, ms, PHt_f, Szz_f)
+                ok, acc = scheduled_update(
+                    jj, k, s_, ms, m, pf, y, PHt_f, Szz_f, H, tables, upd_rscale[jj], True,
+                    False, ws_f, S, dx, traces, status, fail_S,
+                )  # fmt: skip
+                if not ok:
+                    return
+                if not acc:
+                    continue
+                for i in range(n0, n):
+                    dx[i] = 0.0
+                Kf, Ru = ws_f.nm[_K], ws_f.mmm[_RU]
+                for i in range(n0):
+                    for j in range(ms):
+                        Kfull[i, j] = Kf[i, j]
+                linearized_moments(P, H, ms, PHt, Szz)
+                if not _joseph_gain(P, PHt, H, Kfull, Ru, n, n0, ms, A_an, AHt_an, KR_an):
+                    stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
+                    return
+            else:
+                linearized_moments(P, H, ms, PHt, Szz)
+                ok, acc = scheduled_update(
+                    jj, k, s_, ms, m, P, y, PHt, Szz, H, tables, upd_rscale[jj], True, False,
+                    ws, S, dx, traces, status, fail_S,
+                )  # fmt: skip
+                if not ok:
+                    return
+                if not acc:
+                    continue
             # injection: additive, attitude R <- R Exp(dtheta)
             _exp(m[6], m[7], m[8], E)
             _exp(dx[6], dx[7], dx[8], Ed)
@@ -495,25 +628,9 @@ def run_eskf(
             for i in range(3):
                 for j in range(3):
                     G[i, j] = (1.0 if i == j else 0.0) - G[i, j]
-            for i in range(3):
-                for j in range(n):
-                    s = 0.0
-                    for p in range(3):
-                        s += G[i, p] * P[6 + p, j]
-                    GP[i, j] = s
-            for i in range(3):
-                for j in range(n):
-                    P[6 + i, j] = GP[i, j]
-            for i in range(n):
-                for j in range(3):
-                    s = 0.0
-                    for p in range(3):
-                        s += P[i, 6 + p] * G[j, p]
-                    GP[j, i] = s
-            for i in range(n):
-                for j in range(3):
-                    P[i, 6 + j] = GP[j, i]
-            sym(P, n)
+            _reset(P, G, n, GP)
+            if analysis:
+                _reset(pf, G, n0, GP)
         end_epoch(k, m, P, Lp, mean, cov, rep_out)
         row = ctrl_row[k]
         if row >= 0:

@@ -10,8 +10,15 @@ form (``compiled_spec()``, :mod:`roboloc.models._spec`: e.g. a
 :class:`~roboloc.models.sensors.PositionFix`, through the shared blocks of
 :mod:`roboloc.models._blocks`) and no residual function, with a Gaussian prior of the model's
 dimension; the Student-t update of ``ErrorStateEKF(robust=...)`` (variational Bayes, the
-Gaussian backend's) included; anything else gets the reason naming the piece (consider states,
-``ErrorStateEKF(consider=...)``, run on the reference path). These are the models the
+Gaussian backend's) included. With ``consider`` under ``consider_mode = "analysis"`` the
+motion may be a :class:`~roboloc.models.augment.GaussMarkovBiasMotion` over that
+:class:`Inertial3D` whose appended states are exactly the consider slice, and a TDOA a
+:class:`~roboloc.models.augment.BiasedTdoa` on one of them (``bias.uwb_tdoa = "consider"``):
+the kernel then carries the plain filter's covariance ``P_f`` beside the actual error
+covariance, takes gain, gate and Student-t weight from ``P_f`` and updates the actual
+covariance with that gain in Joseph form (:class:`~roboloc.filters.eskf.ErrorStateEKF`).
+Anything else gets the reason naming the piece (the Schmidt-Kalman consider update, runs on
+the reference path). These are the models the
 ``inertial3d`` runs build (:mod:`roboloc.pipeline.build`: the IMU as control, UWB TDOA with
 the tag's lever arm). :func:`run` walks the whole :class:`~roboloc.core.schedule.Schedule` with
 the compiled loop of :mod:`roboloc.filters.backends._eskf_kernels`, in blocks of epochs with
@@ -55,6 +62,7 @@ from roboloc.filters.backends.gaussian import (
 )
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.kalman import _as_gaussian
+from roboloc.models.augment import BiasedTdoa, GaussMarkovBiasMotion
 from roboloc.models.inertial3d import Inertial3D, Tdoa3D
 
 __all__ = ["handles", "run", "supports"]
@@ -71,21 +79,34 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
     """None if :func:`run` can take the run, else the reason naming the unsupported piece."""
     if type(filt) is not ErrorStateEKF:
         return f"filter {type(filt).__name__} is not ErrorStateEKF"
-    if getattr(filt, "consider", None) is not None:
-        return (
-            f"ErrorStateEKF(consider={filt.consider!r}): the Schmidt consider update runs on "
-            "the reference path"
-        )
     if tuple(filt.attitude) != (6, 9):
         return f"ErrorStateEKF(attitude={filt.attitude!r}): only the slice (6, 9) is compiled"
+    consider = getattr(filt, "consider", None)
+    if consider is not None and filt.consider_mode != "analysis":
+        return (
+            f"ErrorStateEKF(consider={consider!r}, consider_mode={filt.consider_mode!r}): the "
+            "Schmidt consider update runs on the reference path"
+        )
     motion = model.motion
+    if consider is not None:
+        if type(motion) is not GaussMarkovBiasMotion:
+            return (
+                f"ErrorStateEKF(consider={consider!r}): motion {type(motion).__name__}; only "
+                "Gauss-Markov consider states (GaussMarkovBiasMotion) are compiled"
+            )
+        if tuple(consider) != (int(motion.base.dim), int(motion.dim)):
+            return (
+                f"ErrorStateEKF(consider={consider!r}): only the Gauss-Markov states "
+                f"({int(motion.base.dim)}, {int(motion.dim)}) as the consider slice are compiled"
+            )
+        motion = motion.base
     if type(motion) is not Inertial3D:
         return f"motion {type(motion).__name__} has no compiled error-state form"
     if not motion.error_state:
         return "motion Inertial3D(error_state=False) has no compiled error-state form"
-    n = int(motion.dim)
+    n = int(model.motion.dim)
     if int(model.dim) != n:
-        return f"model dimension {model.dim} differs from Inertial3D's {n}"
+        return f"model dimension {model.dim} differs from the motion's {n}"
     got = _sensor_specs(model)
     if isinstance(got, str):
         return got
@@ -104,15 +125,25 @@ def _sensor_specs(model: Any) -> dict[str, Any] | str:
     """``{name: None (a Tdoa3D) or its SensorSpec}``, or the reason (str) naming the first
     sensor without a compiled form."""
     n = int(model.motion.dim)
+    gm = model.motion if type(model.motion) is GaussMarkovBiasMotion else None
     out: dict[str, Any] = {}
     for name, s in model.sensors.items():
+        if gm is not None and type(s) is BiasedTdoa and type(s.base) is Tdoa3D:
+            # a pair whose bias is a Gauss-Markov (consider) state: the TDOA3D block + x[b]
+            n0 = int(gm.base.dim)
+            if not (n0 <= int(s.bias_index) < n and int(s.state_dim) == n):
+                return f"sensor {name!r} (BiasedTdoa): bias index {s.bias_index} not in [{n0}, {n})"
+            s = s.base
+            n_s = n0
+        else:
+            n_s = n
         if type(s) is Tdoa3D:
             if not s.error_state:
                 return (
                     f"sensor {name!r} (Tdoa3D(error_state=False)) has no compiled error-state form"
                 )
-            if int(s.state_dim) != n:
-                return f"sensor {name!r} (Tdoa3D): state_dim {s.state_dim} differs from {n}"
+            if int(s.state_dim) != n_s:
+                return f"sensor {name!r} (Tdoa3D): state_dim {s.state_dim} differs from {n_s}"
             if not np.isfinite(float(s.noise.mean)):
                 return f"sensor {name!r} (Tdoa3D): noise mean {s.noise.mean!r} is not finite"
             out[name] = None
@@ -144,15 +175,19 @@ def _sensor_params(
     if isinstance(specs, str):  # pragma: no cover - select_backend checked it
         raise ShapeError(specs)
     S = max(len(names), 1)
-    P = max([10] + [int(sp.params.shape[0]) for sp in specs.values() if sp is not None])
+    P = max([11] + [int(sp.params.shape[0]) for sp in specs.values() if sp is not None])
     kind = np.zeros(S, dtype=np.int64)
     par = np.zeros((S, P))
     dim = np.ones(S, dtype=np.int64)
     R = np.zeros((S, mm, mm))
     for i, nm in enumerate(names):
         s, sp = model.sensors[nm], specs[nm]
+        bias_index = -1
+        if type(s) is BiasedTdoa:  # a Gauss-Markov pair bias (_sensor_specs checked it)
+            bias_index, s = int(s.bias_index), s.base
         if sp is None:
             kind[i] = TDOA3D
+            par[i, 10] = bias_index
             par[i, 0:3] = np.asarray(s.anchor_a, dtype=np.float64)
             par[i, 3:6] = np.asarray(s.anchor_b, dtype=np.float64)
             par[i, 6:9] = np.asarray(s.lever_arm, dtype=np.float64)
@@ -189,9 +224,14 @@ def run(
     """
     from roboloc.filters.backends import _eskf_kernels as ek
 
-    motion = model.motion
+    gm = model.motion if type(model.motion) is GaussMarkovBiasMotion else None
+    motion = model.motion.base if gm is not None else model.motion
     sched = schedule
-    n = int(motion.dim)
+    n = int(model.motion.dim)
+    n0 = int(motion.dim)  # states n0 .. n - 1: Gauss-Markov biases (consider states)
+    gm_tau = np.asarray(gm.taus if gm is not None else (1.0,), dtype=np.float64)
+    gm_sigma = np.asarray(gm.sigmas if gm is not None else (0.0,), dtype=np.float64)
+    analysis = filt.consider is not None  # supports(): the consider analysis
     names = sched.sensor_names
     mm = int(sched.upd_z.shape[1])
     skind, sp, sdim, sR = _sensor_params(model, names, mm)
@@ -236,6 +276,8 @@ def run(
     )
     buf = _Buffers.allocate(sched, n, mm)
     m, P, rep0 = initial_state(prior)
+    # the covariance of the filter without the consider states starts as their prior block
+    pf = np.ascontiguousarray(P[:n0, :n0]) if analysis else np.zeros((1, 1))
     tp = np.array([float(t0)])
     upd_z = np.ascontiguousarray(sched.upd_z)
     rscale = update_rscale(sched)
@@ -246,7 +288,7 @@ def run(
         ek.run_eskf(
             mp, bool(motion.bias), skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sched.t,
             sched.upd_ptr, sched.upd_sensor, upd_z, rscale, sched.ctrl_row, ctrl_u, ctrl_dim,
-            k_lo, k_hi, m, P, u, tp, ustate, *outs,
+            k_lo, k_hi, n0, gm_tau, gm_sigma, analysis, m, P, pf, u, tp, ustate, *outs,
         )  # fmt: skip
 
     run_blocks(step, sched.n_epochs, buf.status, on_progress, block)
