@@ -38,6 +38,7 @@ from roboloc.filters.backends._gaussian_update import (
     _RU,
     NOT_FINITE,
     end_epoch,
+    joseph_form,
     linearized_moments,
     scheduled_update,
     stop_at,
@@ -376,44 +377,6 @@ def _reset(P, G, n, GP):
 
 
 @njit(cache=True, nogil=True)
-def _joseph_gain(P, Pxz, H, K, Ru, n, n0, ms, A, AHt, KR):
-    """P <- (I - K H) P (I - K H)^T + K Ru K^T for a gain K whose rows n0.. are zero (the
-    consider analysis' actual error covariance), as ``A - (A H^T) K^T + K Ru K^T`` with
-    ``A = P - K Pxz^T``, ``Pxz = P H^T``; False when the result is not finite."""
-    for i in range(n):
-        for j in range(n):
-            s = P[i, j]
-            if i < n0:
-                for p in range(ms):
-                    s -= K[i, p] * Pxz[j, p]
-            A[i, j] = s
-    for i in range(n):
-        for j in range(ms):
-            s = 0.0
-            for p in range(n):
-                s += A[i, p] * H[j, p]
-            AHt[i, j] = s
-            r = 0.0
-            if i < n0:
-                for p in range(ms):
-                    r += K[i, p] * Ru[p, j]
-            KR[i, j] = r
-    for i in range(n):
-        for j in range(n):
-            s = A[i, j]
-            if j < n0:
-                for p in range(ms):
-                    s += (KR[i, p] - AHt[i, p]) * K[j, p]
-            P[i, j] = s
-    sym(P, n)
-    for i in range(n):
-        for j in range(n):
-            if not math.isfinite(P[i, j]):
-                return False
-    return True
-
-
-@njit(cache=True, nogil=True)
 def run_eskf(
     mp,
     bias,
@@ -600,10 +563,15 @@ def run_eskf(
                 for i in range(n0):
                     for j in range(ms):
                         Kfull[i, j] = Kf[i, j]
+                # the actual error covariance with that gain (zero on the consider rows)
                 linearized_moments(P, H, ms, PHt, Szz)
-                if not _joseph_gain(P, PHt, H, Kfull, Ru, n, n0, ms, A_an, AHt_an, KR_an):
-                    stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
-                    return
+                joseph_form(P, PHt, H, Kfull, Ru, n, ms, A_an, AHt_an, KR_an)
+                sym(P, n)
+                for i in range(n):
+                    for j in range(n):
+                        if not math.isfinite(P[i, j]):
+                            stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
+                            return
             else:
                 linearized_moments(P, H, ms, PHt, Szz)
                 ok, acc = scheduled_update(

@@ -279,6 +279,47 @@ def linearized_predict(
 
 
 @_inline_nonrt
+def joseph_form(
+    P: np.ndarray,
+    Pxz: np.ndarray,
+    H: np.ndarray,
+    K: np.ndarray,
+    Ru: np.ndarray,
+    n: int,
+    ms: int,
+    A: np.ndarray,
+    AHt: np.ndarray,
+    KR: np.ndarray,
+) -> None:
+    """P <- (I - K H) P (I - K H)^T + K Ru K^T in place, for any gain ``K`` (n, ms), in
+    O(n^2 ms): with P symmetric and ``Pxz = P H^T``, A = (I - K H) P = P - K Pxz^T and
+    (I - K H) P (I - K H)^T = A - (A H^T) K^T. ``A`` (n, n), ``AHt``, ``KR`` (n, ms) are
+    scratch; P is not symmetrised."""
+    for i in range(n):
+        for j in range(n):
+            s = P[i, j]
+            for p in range(ms):
+                s -= K[i, p] * Pxz[j, p]
+            A[i, j] = s
+    for i in range(n):
+        for j in range(ms):
+            s = 0.0
+            for p in range(n):
+                s += A[i, p] * H[j, p]
+            AHt[i, j] = s
+            r = 0.0
+            for p in range(ms):
+                r += K[i, p] * Ru[p, j]
+            KR[i, j] = r
+    for i in range(n):
+        for j in range(n):
+            s = A[i, j]
+            for p in range(ms):
+                s += (KR[i, p] - AHt[i, p]) * K[j, p]
+            P[i, j] = s
+
+
+@_inline_nonrt
 def kalman_update(
     P: np.ndarray,
     y: np.ndarray,
@@ -401,31 +442,7 @@ def kalman_update(
             ok = False
     A, AHt = ws.nn, ws.nm[_AHT]
     if joseph:
-        # (I - K H) P (I - K H)^T + K Ru K^T in O(n^2 ms): with P symmetric,
-        # A = (I - K H) P = P - K (P H^T)^T and (I - K H) P (I - K H)^T = A - (A H^T) K^T
-        KR = ws.nm[_KR]
-        for i in range(n):
-            for j in range(n):
-                s = P[i, j]
-                for p in range(ms):
-                    s -= K[i, p] * Pxz[j, p]
-                A[i, j] = s
-        for i in range(n):
-            for j in range(ms):
-                s = 0.0
-                for p in range(n):
-                    s += A[i, p] * H[j, p]
-                AHt[i, j] = s
-                r = 0.0
-                for p in range(ms):
-                    r += K[i, p] * Ru[p, j]
-                KR[i, j] = r
-        for i in range(n):
-            for j in range(n):
-                s = A[i, j]
-                for p in range(ms):
-                    s += (KR[i, p] - AHt[i, p]) * K[j, p]
-                P[i, j] = s
+        joseph_form(P, Pxz, H, K, Ru, n, ms, A, AHt, ws.nm[_KR])
     else:
         for i in range(n):  # K Su into AHt
             for j in range(ms):
