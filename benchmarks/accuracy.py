@@ -46,7 +46,7 @@ from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import simulate_to_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-EXAMPLES = ("paper_lab", "corridor", "self_navigation", "two_floor")
+EXAMPLES = ("paper_lab", "corridor", "self_navigation", "two_floor", "paper_lab_two_heights")
 FILTERS = ("ekf", "ukf", "pf", "grid")
 RMSE_TARGET = 1.5
 NEES_TARGET = 0.85

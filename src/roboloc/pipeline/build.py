@@ -767,10 +767,10 @@ def select_sensors(cfg: RunConfig, log: Log) -> list[str]:
     return chosen
 
 
-def _auto_kind(cfg: RunConfig, controls: list[str], dims: int) -> str:
+def _auto_kind(cfg: RunConfig, controls: list[str], dims: int, heading_from_data: bool) -> str:
     if cfg.filter == "grid":
         return "random_walk"
-    unknown_heading = cfg.prior.heading_sigma > HEADING_KNOWN
+    unknown_heading = cfg.prior.heading_sigma > HEADING_KNOWN and not heading_from_data
     for kind in MOTION_KINDS.values():  # the first kind driven by a selected control
         if kind.control is not None and kind.control in controls and dims in kind.dims:
             if kind.needs_heading and unknown_heading and not cfg.sensors:
@@ -787,10 +787,16 @@ def _auto_kind(cfg: RunConfig, controls: list[str], dims: int) -> str:
     return "constant_velocity"
 
 
-def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
+def resolve_motion(
+    cfg: RunConfig, sensors: list[str], dims: int, *, heading_from_data: bool = False
+) -> MotionKind:
     """The motion kind of a run (``auto``: grid -> random walk; else the kind driven by the
     selected control table -- odometry -> unicycle, wheels -> differential drive, imu ->
     inertial (2-D) / inertial3d (3-D); no control -> constant velocity).
+
+    ``heading_from_data``: the start heading is known from the data
+    (:func:`roboloc.pipeline.prior.heading_from_imu_3d`), so a kind that needs it runs
+    although ``prior.heading_sigma`` says unknown.
 
     With ``sensors = []`` (every table of the log) control tables the kind does not use are
     left out by :func:`drop_unused_controls` instead of refused.
@@ -804,9 +810,9 @@ def resolve_motion(cfg: RunConfig, sensors: list[str], dims: int) -> MotionKind:
     controls = [s for s in sensors if s in CONTROL_TABLES]
     name = cfg.motion.kind
     if name == "auto":
-        name = _auto_kind(cfg, controls, dims)
+        name = _auto_kind(cfg, controls, dims, heading_from_data)
     kind = MOTION_KINDS[name]
-    if kind.needs_heading and cfg.prior.heading_sigma > HEADING_KNOWN:
+    if kind.needs_heading and cfg.prior.heading_sigma > HEADING_KNOWN and not heading_from_data:
         raise ConfigError(
             f"prior.heading_sigma: motion {name!r} needs the start heading to within "
             f"{HEADING_KNOWN:.3g} rad (the 3-D attitude filter cannot start from an unknown "

@@ -40,6 +40,7 @@ from roboloc.io.text import check_utf8
 from roboloc.limits import check_memory, grid_bytes, run_bytes
 from roboloc.models.augment import RangeBiasMotion
 from roboloc.pipeline.build import (
+    HEADING_KNOWN,
     BuildContext,
     bias_walk,
     build_filter,
@@ -217,6 +218,58 @@ def _check_run_memory(cfg: RunConfig, filt: Any, stream: Stream, n: int, dims: i
         )
 
 
+def _heading_from_data_3d(
+    cfg: RunConfig,
+    log: Log,
+    dims: int,
+    sensors: list[str],
+    noise: Any,
+    motion_params: dict[str, Any],
+) -> tuple[float, float] | None:
+    """The start heading of a 3-D run with an IMU from its data
+    (:func:`~roboloc.pipeline.prior.heading_from_imu_3d`), tried only where it decides the
+    motion: ``dims = 3``, the ``imu`` table selected, ``prior.heading_sigma`` unknown, the
+    motion ``auto`` with every table (``sensors = []``) or ``inertial3d``, and an EKF / UKF
+    (the particle filter stays on the constant-velocity model in 3-D). None otherwise or
+    when the data do not resolve it (logged at INFO)."""
+    if dims != 3 or "imu" not in sensors or cfg.prior.heading_sigma <= HEADING_KNOWN:
+        return None
+    if cfg.filter not in ("ekf", "ukf"):
+        return None
+    if not (cfg.motion.kind == "inertial3d" or (cfg.motion.kind == "auto" and not cfg.sensors)):
+        return None
+    from roboloc.pipeline.prior import heading_from_imu_3d
+
+    probe = BuildContext(
+        cfg=cfg,
+        log=log,
+        dims=dims,
+        kind="inertial3d",
+        sensors=tuple(sensors),
+        noise=noise,
+        motion_params=MappingProxyType({**motion_params, **noise.motion}),
+        tag_height=_tag_height(cfg, log),
+    )
+    stream_t0 = min(
+        float(tab["t"].iloc[0]) for k, tab in log.tables.items() if k in sensors and len(tab)
+    )
+    reg = heading_from_imu_3d(probe, stream_t0)
+    if reg is None:
+        logger.info(
+            "motion auto: the start heading of this 3-D IMU run is not resolved by its data "
+            "(not at rest at the start, or ranges / fixes that do not fix it)"
+        )
+    else:
+        logger.info(
+            "motion: start heading %.4f +- %.3f rad from ranges / fixes against IMU dead "
+            "reckoning from rest (prior.heading_sigma %.3g rad = unknown)",
+            reg[0],
+            reg[1],
+            cfg.prior.heading_sigma,
+        )
+    return reg
+
+
 def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = None) -> RunPlan:
     """Build the model, prior, stream and filter of a run, plus its layout (see ``docs/run.md``).
 
@@ -253,14 +306,17 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
             f"{[list(b) for b in cfg.grid.bounds]}"
         )
     sensors = select_sensors(cfg, log)
-    kind = resolve_motion(cfg, sensors, dims)
-    present = list(sensors)
-    sensors = drop_unused_controls(cfg, sensors, kind)
     if noise_model is None and cfg.noise_file:
         check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
     noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model), dims)
-    imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.bias_given)
     m = {f: getattr(cfg.motion, f) for f in cfg.motion.__dataclass_fields__}
+    heading3 = _heading_from_data_3d(cfg, log, dims, sensors, noise, m)
+    kind = resolve_motion(cfg, sensors, dims, heading_from_data=heading3 is not None)
+    present = list(sensors)
+    sensors = drop_unused_controls(cfg, sensors, kind)
+    imu_on, imu_why = _imu_bias_on(cfg, kind.name, noise.bias_given)
+    if kind.name != "inertial3d":
+        heading3 = None
     ctx = BuildContext(
         cfg=cfg,
         log=log,
@@ -272,6 +328,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         tag_height=_tag_height(cfg, log),
         imu_bias=imu_on,
     )
+    if heading3 is not None:
+        ctx.extra["heading_from_data"] = [float(heading3[0]), float(heading3[1])]
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []

@@ -34,6 +34,7 @@ __all__ = [
     "first_window",
     "full_prior",
     "heading_from_imu",
+    "heading_from_imu_3d",
     "heading_from_odometry",
     "imu_starts_at_rest",
     "position_prior",
@@ -493,8 +494,9 @@ def range_hypotheses(ctx: BuildContext) -> tuple[Gaussian, float]:
 
 def attitude_prior(ctx: BuildContext, t0: float) -> Array:
     """Rotation vector (3,) of the start attitude: roll and pitch from the mean specific force
-    of the IMU over [t0, t0 + max(prior.window, 1 s)) (the body at rest measures +g along its
-    z axis), yaw ``prior.heading``; R = Rz(yaw) Ry(pitch) Rx(roll)."""
+        of the IMU over [t0, t0 + max(prior.window, 1 s)) (the body at rest measures +g along its
+        z axis), yaw ``prior.heading`` (or the data's, :func:`heading_from_imu_3d`, when
+    ``ctx.extra["heading_from_data"]`` holds it); R = Rz(yaw) Ry(pitch) Rx(roll)."""
     imu = ctx.log.tables["imu"]
     ti = imu["t"].to_numpy(np.float64)
     w = ti < t0 + max(ctx.cfg.prior.window, 1.0)
@@ -504,7 +506,9 @@ def attitude_prior(ctx: BuildContext, t0: float) -> Array:
     f0 = imu.loc[w, ["ax", "ay", "az"]].to_numpy(np.float64).mean(axis=0)
     roll = math.atan2(f0[1], f0[2])
     pitch = math.atan2(-f0[0], math.hypot(f0[1], f0[2]))
-    Rz = so3_exp(np.array([0.0, 0.0, ctx.cfg.prior.heading]))
+    reg = ctx.extra.get("heading_from_data")
+    yaw = float(reg[0]) if reg is not None else ctx.cfg.prior.heading
+    Rz = so3_exp(np.array([0.0, 0.0, yaw]))
     Ry = so3_exp(np.array([0.0, pitch, 0.0]))
     Rx = so3_exp(np.array([roll, 0.0, 0.0]))
     return np.asarray(so3_log(Rz @ Ry @ Rx))
@@ -831,6 +835,184 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     return h0, max(se, _HEADING_SD_FLOOR)
 
 
+def _dead_reckon_3d(ti: Array, f: Array, w: Array, R0: Array) -> tuple[Array, Array]:
+    """Strapdown integration from rest in the levelled start frame (yaw 0): attitudes R_k
+    (zero-order hold of the rate ``w``, R_{k+1} = R_k exp(w_k dt)) from ``R0`` and the
+    position of the specific force ``f`` less gravity, held over each interval. Returns
+    (R (n, 3, 3), p (n, 3))."""
+    n = ti.size
+    dt = np.diff(ti)
+    R = np.empty((n, 3, 3))
+    R[0] = R0
+    for k in range(n - 1):
+        R[k + 1] = R[k] @ so3_exp(w[k] * dt[k])
+    return R, _integrate_world(R, f, dt, gravity=True)
+
+
+def _integrate_world(R: Array, f: Array, dt: Array, *, gravity: bool) -> Array:
+    """Position (n, 3) of the body-frame acceleration ``f`` (n, 3) rotated by ``R`` (and less
+    gravity), zero-order hold, from p = v = 0."""
+    a = np.einsum("kij,kj->ki", R[:-1], f[:-1])
+    if gravity:
+        a[:, 2] -= GRAVITY
+    v = np.vstack([np.zeros(3), np.cumsum(a * dt[:, None], axis=0)])
+    step = v[:-1] * dt[:, None] + 0.5 * a * (dt**2)[:, None]
+    return np.vstack([np.zeros(3), np.cumsum(step, axis=0)])
+
+
+def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | None:
+    """The start heading (rad) and its sd of a 3-D inertial run from the data alone.
+
+    The 3-D counterpart of :func:`heading_from_imu`: from rest at ``t0``
+    (:func:`imu_starts_at_rest`), the attitude is levelled on the mean specific force of the
+    first :data:`_IMU_REST_WINDOW` s (roll, pitch; yaw 0) and the IMU is dead-reckoned in that
+    levelled frame (:func:`_dead_reckon_3d`, the lever arm's rotation included). The antenna
+    start position p0 (3-D), the heading h0 and a body-frame accelerometer bias (3, prior
+    N(0, ``bias.accel_sigma0``^2)) are the robust (soft-L1) least-squares fit of the ranges
+    (|p0 + Rz(h0) d(t_k) - a_k| + noise mean = r_k) and of the position fixes' x, y, while
+    the dead reckoning holds (the window of :func:`heading_from_imu`). Started from 36
+    headings at the anchors' horizontal centroid and the tag height; sd = the fit's
+    standard error (times the robust residual scale when above 1), floored at
+    :data:`_HEADING_SD_FLOOR`. None as for the planar fit (not at rest, too few residuals,
+    residual scale > 3, sd > 0.5 rad). No ground truth is used.
+    """
+    from scipy.optimize import least_squares
+
+    log, cfg = ctx.log, ctx.cfg
+    if ctx.dims != 3 or "imu" not in log.tables or "imu" not in ctx.sensors:
+        return None
+    im = log.tables["imu"]
+    if not {"t", "ax", "ay", "az", "gx", "gy", "gz"} <= set(im.columns):
+        return None
+    ti = im["t"].to_numpy(np.float64)
+    keep = ti >= t0 - 1e-9
+    if int(np.count_nonzero(keep)) < 10 or not imu_starts_at_rest(ctx, t0):
+        return None
+    mp = cfg.motion
+    sb = float(cfg.bias.accel_sigma0)
+    t_max = math.sqrt(2.0 * _IMU_HEADING_DR_SD / max(sb, 1e-6))
+    ti = ti[keep]
+    f = im.loc[keep, ["ax", "ay", "az"]].to_numpy(np.float64)
+    w = im.loc[keep, ["gx", "gy", "gz"]].to_numpy(np.float64)
+    rest = ti <= ti[0] + _IMU_REST_WINDOW
+    f0, w0 = f[rest].mean(axis=0), w[rest].mean(axis=0)
+    # the body stays at rest (v = 0, p = p0) until a sample leaves the detector's margins;
+    # the dead reckoning's clock (and its accelerometer-bias drift) starts there
+    moved = (np.linalg.norm(f - f0, axis=1) > 5.0 * mp.accel_sigma + 0.05) | (
+        np.linalg.norm(w - w0, axis=1) > 5.0 * mp.gyro_sigma + 0.02
+    )
+    i_go = int(np.argmax(moved)) if np.any(moved) else ti.size - 1
+    t_go = float(ti[max(i_go - 1, 0)])
+    sel = ti <= t_go + t_max
+    t_rest = np.asarray(ti[: max(i_go, 1)])
+    ti, f, w = ti[sel], f[sel], w[sel]
+    if ti.size < 3:
+        return None
+    f0 = f[: t_rest.size].mean(axis=0)  # level on the whole rest
+    roll = math.atan2(f0[1], f0[2])
+    pitch = math.atan2(-f0[0], math.hypot(f0[1], f0[2]))
+    R0 = so3_exp(np.array([0.0, pitch, 0.0])) @ so3_exp(np.array([roll, 0.0, 0.0]))
+    go = ti >= t_go - 1e-12  # integrate from the last sample at rest (v = 0 there)
+    R = np.broadcast_to(R0, (ti.size, 3, 3)).copy()
+    pb = np.zeros((ti.size, 3))
+    if np.count_nonzero(go) >= 2:
+        R[go], pb[go] = _dead_reckon_3d(ti[go], f[go], w[go], R0)
+    lev = np.asarray(lever_arm(ctx), dtype=np.float64)
+    d = pb + np.einsum("kij,j->ki", R, lev) - R0 @ lev  # antenna path, from its start
+    dt = np.diff(ti)
+    U = []
+    for e in np.eye(3):  # response to a unit body-frame accelerometer bias, from t_go
+        u = np.zeros((ti.size, 3))
+        if np.count_nonzero(go) >= 2:
+            u[go] = _integrate_world(R[go], np.tile(e, (int(np.count_nonzero(go)), 1)),
+                                     np.diff(ti[go]), gravity=False)  # fmt: skip
+        U.append(u)
+    t_hi = float(ti[-1])
+    dt_imu = float(np.median(dt)) if dt.size else 0.01
+
+    def s_dr(t: Array) -> Array:
+        tau = np.maximum(t - t_go, 0.0)
+        return np.asarray(mp.accel_sigma * math.sqrt(dt_imu) * tau**1.5 / math.sqrt(3.0))
+
+    def at(tt: Array, P: Array) -> Array:
+        return np.column_stack([np.interp(tt, ti, P[:, j]) for j in range(3)])
+
+    blocks: list[tuple[str, Array, Array, Array, Array, list[Array]]] = []
+    if "qr" in log.tables and "qr" in ctx.sensors:
+        qr = log.tables["qr"]
+        tq = qr["t"].to_numpy(np.float64)
+        m = (tq >= t0 - 1e-9) & (tq <= t_hi)
+        if np.any(m):
+            z = np.column_stack([qr["x"].to_numpy(np.float64)[m], qr["y"].to_numpy(np.float64)[m]])
+            sd = np.hypot(math.sqrt(float(ctx.noise.family["qr"].var)), s_dr(tq[m]))
+            blocks.append(("qr", z, np.zeros(0), sd, at(tq[m], d), [at(tq[m], u) for u in U]))
+    if "uwb_range" in log.tables and "uwb_range" in ctx.sensors:
+        ur = log.tables["uwb_range"]
+        tr = ur["t"].to_numpy(np.float64)
+        m = (tr >= t0 - 1e-9) & (tr <= t_hi)
+        ids = ur["anchor_id"].astype(str).to_numpy()[m]
+        if ids.size and all(a in ctx.anchors for a in set(ids.tolist())):
+            A = np.stack([np.asarray(ctx.anchors[a], dtype=np.float64) for a in ids])
+            fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
+            b = np.array([float(fams[a].mean) for a in ids])
+            sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
+            r = ur["range_m"].to_numpy(np.float64)[m] - b
+            blocks.append(
+                (
+                    "uwb_range",
+                    A,
+                    r,
+                    np.hypot(sr, s_dr(tr[m])),
+                    at(tr[m], d),
+                    [at(tr[m], u) for u in U],
+                )
+            )
+    n_res = sum(2 * b[1].shape[0] if b[0] == "qr" else b[1].shape[0] for b in blocks)
+    if n_res < 7:
+        return None
+
+    def resid(q: Array) -> Array:
+        c, sn = math.cos(q[3]), math.sin(q[3])
+        out = []
+        for k, z, r, sd, dd, uu in blocks:
+            p = dd - q[4] * uu[0] - q[5] * uu[1] - q[6] * uu[2]  # the bias taken out
+            x = q[0] + c * p[:, 0] - sn * p[:, 1]
+            y = q[1] + sn * p[:, 0] + c * p[:, 1]
+            if k == "qr":
+                out.append((x - z[:, 0]) / sd)
+                out.append((y - z[:, 1]) / sd)
+            else:
+                zz = q[2] + p[:, 2]
+                rng_ = np.sqrt((x - z[:, 0]) ** 2 + (y - z[:, 1]) ** 2 + (zz - z[:, 2]) ** 2)
+                out.append((rng_ - r) / sd)
+        out.append(np.asarray(q[4:7]) / sb)
+        return np.concatenate(out)
+
+    xy0 = np.mean(np.stack(list(ctx.anchors.values()))[:, :2], axis=0) if ctx.anchors else [0, 0]
+    for k, z, *_ in blocks:
+        if k == "qr":
+            xy0 = z[0]
+    best = None
+    for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
+        q0 = np.array([xy0[0], xy0[1], ctx.tag_height, h, 0.0, 0.0, 0.0])
+        sol = least_squares(resid, q0, loss="soft_l1", f_scale=3.0)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+    scale = 1.4826 * float(np.median(np.abs(resid(best.x))))
+    if scale > 3.0:
+        return None
+    try:
+        cov = np.linalg.inv(best.jac.T @ best.jac)
+    except np.linalg.LinAlgError:
+        return None
+    se = math.sqrt(max(float(cov[3, 3]), 0.0)) * max(1.0, scale)
+    if not math.isfinite(se) or se > 0.5:
+        return None
+    h0 = math.atan2(math.sin(best.x[3]), math.cos(best.x[3]))
+    return h0, max(se, _HEADING_SD_FLOOR)
+
+
 def full_prior(
     pos: Gaussian,
     names: list[str],
@@ -907,7 +1089,8 @@ def full_prior(
         elif nm in ("phix", "phiy"):
             var = p.attitude_sigma**2
         elif nm == "phiz":
-            var = p.heading_sigma**2
+            reg3 = ctx.extra.get("heading_from_data")
+            var = (float(reg3[1]) if reg3 is not None else p.heading_sigma) ** 2
         elif nm in ("bax", "bay", "baz"):
             var = cfg.bias.accel_sigma0**2
         elif nm in ("bgx", "bgy", "bgz"):
