@@ -51,8 +51,9 @@ REFERENCE = {
     ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
     # the 3-D start heading fitted from the data, so the IMU is used (before: the
     # constant-velocity model without it, 2.045 +- 0.047, 0.922 +- 0.010; its seeds 0-2 give
-    # 2.03 against this limit of 1.886)
-    ("paper_lab_two_heights", "ekf"): (1.672, 0.185, 0.910, 0.035),
+    # 2.03 against this limit of 1.699), and motion.error_state = "auto": the EKF on the
+    # rotation vector, which takes the bias jumps (the error-state EKF: 1.672 +- 0.185)
+    ("paper_lab_two_heights", "ekf"): (1.502, 0.171, 0.908, 0.024),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;

@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from roboloc.filters import ExtendedKalmanFilter
+from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.io.log import Log, read_log
 from roboloc.models.inertial3d import GRAVITY, so3_exp
-from roboloc.pipeline import RunConfig, localize
+from roboloc.pipeline import RunConfig, localize, plan_run
 from roboloc.pipeline.build import BuildContext
 from roboloc.pipeline.noise import resolve_noise
 from roboloc.pipeline.prior import HEADING_UNKNOWN, _dead_reckon_3d, heading_from_imu_3d
@@ -123,6 +125,15 @@ def test_run_uses_the_imu_when_the_data_give_the_heading(log_dir: Path, log: Log
     assert "imu" in est.resolved["sensors"]
     h0, sd = est.resolved["motion_details"]["heading_from_data"]
     assert abs(_wrap(h0 - float(log.tables["truth_clean"]["yaw"].iloc[0]))) <= 3.0 * sd
+    # with range-bias states (on by default) the EKF on the rotation vector, which takes their
+    # bias jumps; without them the error-state EKF (motion.error_state = "auto")
+    md = est.resolved["motion_details"]
+    assert md["error_state"] is False and "range-bias states" in md["error_state_from"]
+    lg = read_log(log_dir)
+    assert type(plan_run(lg, RunConfig.load()).filt) is ExtendedKalmanFilter
+    no_bias = plan_run(lg, RunConfig.load(overrides={"bias.uwb_range": False}))
+    assert isinstance(no_bias.filt, ErrorStateEKF)
+    assert no_bias.resolved["motion_details"]["error_state"] is True
     i = list(est.state_names).index("phiz")
     assert est.result.cov[0][i, i] <= (sd + 1e-9) ** 2 + 1e-6  # the prior carries the sd
     pf = localize(log_dir, RunConfig.load(overrides={"filter": "pf", "particles.n_particles": 200}))

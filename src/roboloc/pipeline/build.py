@@ -99,6 +99,7 @@ __all__ = [
     "build_sensors",
     "divergence_check",
     "drop_unused_controls",
+    "error_state_choice",
     "gaussian_options",
     "grid_for",
     "gyro_walk",
@@ -109,6 +110,7 @@ __all__ = [
     "reacquire_choice",
     "reacquire_option",
     "resolve_motion",
+    "resolved_error_state",
     "select_sensors",
     "sigma_part",
     "takes_jumps",
@@ -317,6 +319,34 @@ def _inertial(ctx: BuildContext) -> tuple[Any, list[str]]:
     return InertialPlanar(m["accel_sigma"], m["gyro_sigma"], rate), names
 
 
+def error_state_choice(cfg: RunConfig, range_bias_states: bool) -> tuple[bool, str]:
+    """Whether a 3-D inertial EKF run is the error-state EKF, and why (``motion.error_state``).
+
+    ``true`` / ``false`` as given. ``"auto"``: the error-state EKF, unless the run carries
+    range-bias states, which then take the bias jumps and the re-acquisition
+    (docs/robust.md) that only the EKF on the rotation vector has (the error-state EKF's
+    compiled backend carries neither, and without them the slab of examples/two_floor.toml
+    costs it 2.7x: 0.458 against 0.168 m, docs/accuracy.md)."""
+    mode = cfg.motion.error_state
+    if isinstance(mode, bool):
+        return mode, "config"
+    if range_bias_states:
+        return False, (
+            "auto: range-bias states, whose jumps and re-acquisition the error-state EKF "
+            "does not take"
+        )
+    return True, "auto: no range-bias states"
+
+
+def resolved_error_state(ctx: BuildContext) -> bool:
+    """``motion.error_state`` as the run resolved it (``ctx.extra["error_state"]``, set by the
+    run's planning from :func:`error_state_choice`); without it, the choice for a run without
+    range-bias states."""
+    if "error_state" in ctx.extra:
+        return bool(ctx.extra["error_state"])
+    return error_state_choice(ctx.cfg, False)[0]
+
+
 def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
     """15-state (9 without ``bias.imu``) strapdown model; per-sample IMU sigmas at the IMU
     rate become white-noise densities sigma / sqrt(f_imu)."""
@@ -329,7 +359,7 @@ def _inertial3d(ctx: BuildContext) -> tuple[Any, list[str]]:
         accel_bias_walk=b.accel_bias_walk,
         gyro_bias_walk=gyro_walk(ctx.cfg),
         bias=ctx.imu_bias,
-        error_state=ctx.cfg.filter == "ekf" and ctx.cfg.motion.error_state,
+        error_state=ctx.cfg.filter == "ekf" and resolved_error_state(ctx),
         # one noise draw per IMU interval: a reading's error is held over the interval it is
         # integrated on (zero-order hold), which is how the log's per-sample IMU noise enters
         # (only the particle filter samples; 8 sub-steps cost it 5x for no fidelity)
@@ -614,7 +644,7 @@ def _tdoa_consider_pairs(ctx: BuildContext) -> list[str]:
     if "uwb_tdoa" not in ctx.sensors:
         raise ConfigError("bias.uwb_tdoa = 'consider': needs 'uwb_tdoa' in sensors")
     cfg = ctx.cfg
-    if cfg.filter != "ekf" or ctx.kind != "inertial3d" or not cfg.motion.error_state:
+    if cfg.filter != "ekf" or ctx.kind != "inertial3d" or not resolved_error_state(ctx):
         raise ConfigError(
             "bias.uwb_tdoa = 'consider': needs the error-state EKF (filter 'ekf', motion.kind "
             f"'inertial3d', motion.error_state true), got filter {cfg.filter!r}, motion.kind "

@@ -140,7 +140,7 @@ _SCHEMA: dict[str, Any] = {
         "gyro_bias": ("float", None),
         "control_rate_hz": ("float", _NONNEG),
         "lever_arm": ("floatlist", 3),
-        "error_state": ("bool", None),
+        "error_state": ("boolauto", None),
     },
     "prior": {
         "kind": ("str", PRIORS),
@@ -353,7 +353,7 @@ def _nest(overrides: Mapping[str, Any]) -> dict[str, Any]:
 #: Defaults of keys the packaged file does not (yet) list.
 _CODE_DEFAULTS: dict[str, Any] = {
     "backend": "auto",
-    "motion": {"control_rate_hz": 0.0, "error_state": True},
+    "motion": {"control_rate_hz": 0.0, "error_state": "auto"},
     "prior": {"attitude_sigma": 0.05, "reduce": "none"},
     "bias": {
         "tdoa_tau": 5.0,
@@ -391,8 +391,9 @@ class MotionConfig:
     ``control_rate_hz`` (inertial3d): the IMU is averaged to increments at this rate
     (0 = every sample is a control); ``lever_arm`` (inertial3d): the UWB antenna in the body
     frame (m), None = meta.toml's ``tag_lever_arm`` or zero; ``error_state`` (inertial3d with
-    ``filter = "ekf"``): the error-state EKF on local attitude errors (else the plain EKF on
-    the rotation vector).
+    ``filter = "ekf"``): true = the error-state EKF on local attitude errors, false = the
+    plain EKF on the rotation vector, ``"auto"`` = the error-state EKF unless the run has
+    range-bias states (:func:`roboloc.pipeline.build.error_state_choice`).
     """
 
     kind: str
@@ -413,7 +414,7 @@ class MotionConfig:
     gyro_bias: float
     control_rate_hz: float = 0.0
     lever_arm: tuple[float, float, float] | None = None
-    error_state: bool = True
+    error_state: bool | str = "auto"
 
 
 @dataclass(frozen=True)

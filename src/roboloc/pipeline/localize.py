@@ -46,6 +46,7 @@ from roboloc.pipeline.build import (
     build_filter,
     build_sensors,
     drop_unused_controls,
+    error_state_choice,
     jump_choice,
     merge_stream,
     reacquire_choice,
@@ -330,10 +331,13 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     )
     if heading3 is not None:
         ctx.extra["heading_from_data"] = [float(heading3[0]), float(heading3[1])]
+    bias_on, bias_why = _range_bias_on(cfg, sensors, noise.bias_given)
+    if kind.name == "inertial3d" and cfg.filter == "ekf":
+        es, es_why = error_state_choice(cfg, bias_on)
+        ctx.extra.update(error_state=es, error_state_from=es_why)
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []
-    bias_on, bias_why = _range_bias_on(cfg, sensors, noise.bias_given)
     if bias_on and "uwb_range" not in sensors:
         raise ConfigError("bias.uwb_range: needs 'uwb_range' in sensors")
     if cfg.filter == "grid":
