@@ -48,7 +48,10 @@ REFERENCE = {
     # seeds 0-2 give EKF 1.721 / UKF 1.707 against these limits of 1.505 / 1.509)
     ("paper_lab", "ukf"): (1.374, 0.117, 0.935, 0.029),
     ("corridor", "ekf"): (1.988, 0.366, 0.879, 0.065),
-    ("two_floor", "ekf"): (1.716, 0.546, 0.594, 0.155),
+    # with the IMU since its start heading is fitted from the data (before: 1.716 +- 0.546,
+    # 0.594 +- 0.155, against the bound without the IMU; the ratio is now below 1 because the
+    # bias-state bound's random walk is not a bound for the slab's steps, docs/accuracy.md)
+    ("two_floor", "ekf"): (0.667, 0.112, 0.592, 0.067),
     # the 3-D start heading fitted from the data, so the IMU is used (before: the
     # constant-velocity model without it, 2.045 +- 0.047, 0.922 +- 0.010; its seeds 0-2 give
     # 2.03 against this limit of 1.699), and motion.error_state = "auto": the EKF on the

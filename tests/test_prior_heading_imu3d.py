@@ -31,6 +31,7 @@ from roboloc.pipeline.prior import HEADING_UNKNOWN, _dead_reckon_3d, heading_fro
 from roboloc.sim import simulate_to_dir
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "paper_lab_two_heights.toml"
+TWO_FLOOR = EX.with_name("two_floor.toml")
 SENSORS = ("imu", "uwb_range", "qr")
 
 
@@ -42,6 +43,13 @@ def log_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def log(log_dir: Path) -> Log:
     return read_log(log_dir)
+
+
+@pytest.fixture(scope="module")
+def two_floor(tmp_path_factory: pytest.TempPathFactory) -> Log:
+    """Four of its eight anchors (the upper floor's) behind the slab at the start: +1.0 m of
+    NLOS bias on half the ranges of the fit's window."""
+    return read_log(simulate_to_dir(TWO_FLOOR, tmp_path_factory.mktemp("floors") / "log", seed=1))
 
 
 def _ctx(log: Log) -> BuildContext:
@@ -80,6 +88,19 @@ def test_heading_found_within_its_sd_under_rotation(log: Log, alpha: float) -> N
     assert 0.0 < sd <= 0.5
     assert abs(err) <= 3.0 * sd, (h0, yaw0, sd)
     assert abs(err) <= 0.2  # and useful: the inertial filter's linearisation holds from it
+
+
+@pytest.mark.parametrize("alpha", [0.0, 2.0])
+def test_heading_found_under_nlos_biases(two_floor: Log, alpha: float) -> None:
+    """The per-anchor bias unknowns of the fit take a constant NLOS offset (without them the
+    residual scale is 4.4 and the fit is refused): the heading within 3 sd, sd above the floor
+    (it is honestly less certain than on a clean start)."""
+    reg = heading_from_imu_3d(_ctx(_rotated(two_floor, alpha)), 0.0)
+    assert reg is not None
+    h0, sd = reg
+    yaw0 = float(two_floor.tables["truth_clean"]["yaw"].iloc[0]) + alpha
+    assert abs(_wrap(h0 - yaw0)) <= 3.0 * sd, (h0, yaw0, sd)
+    assert 0.05 < sd <= 0.5
 
 
 def test_not_at_rest_no_heading(log: Log) -> None:

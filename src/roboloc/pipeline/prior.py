@@ -866,11 +866,14 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
     The 3-D counterpart of :func:`heading_from_imu`: from rest at ``t0``
     (:func:`imu_starts_at_rest`), the attitude is levelled on the mean specific force of the
     first :data:`_IMU_REST_WINDOW` s (roll, pitch; yaw 0) and the IMU is dead-reckoned in that
-    levelled frame (:func:`_dead_reckon_3d`, the lever arm's rotation included). The antenna
-    start position p0 (3-D), the heading h0 and a body-frame accelerometer bias (3, prior
-    N(0, ``bias.accel_sigma0``^2)) are the robust (soft-L1) least-squares fit of the ranges
-    (|p0 + Rz(h0) d(t_k) - a_k| + noise mean = r_k) and of the position fixes' x, y, while
-    the dead reckoning holds (the window of :func:`heading_from_imu`). Started from 36
+    levelled frame (:func:`_dead_reckon_3d`, the lever arm's rotation included) from the last
+    sample at rest. The antenna start position p0 (3-D), the heading h0, a body-frame
+    accelerometer bias (3, prior N(0, ``bias.accel_sigma0``^2)) and a range bias per anchor
+    (prior N(0, ``bias.range_sigma0``^2) about its noise mean: a link behind an obstacle for
+    the whole window is a constant offset) are the robust (soft-L1) least-squares fit of the
+    ranges (|p0 + Rz(h0) d(t_k) - a_k| + noise mean + b_a = r_k) and of the position fixes'
+    x, y, while the dead reckoning holds (the window of :func:`heading_from_imu`, counted
+    from the end of the rest). Started from 36
     headings at the anchors' horizontal centroid and the tag height; sd = the fit's
     standard error (times the robust residual scale when above 1), floored at
     :data:`_HEADING_SD_FLOOR`. None as for the planar fit (not at rest, too few residuals,
@@ -938,6 +941,9 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
         return np.column_stack([np.interp(tt, ti, P[:, j]) for j in range(3)])
 
     blocks: list[tuple[str, Array, Array, Array, Array, list[Array]]] = []
+    ai = np.zeros(0, dtype=np.int64)
+    nb = 0
+    s_bias = float(cfg.bias.range_sigma0)
     if "qr" in log.tables and "qr" in ctx.sensors:
         qr = log.tables["qr"]
         tq = qr["t"].to_numpy(np.float64)
@@ -957,6 +963,9 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
             b = np.array([float(fams[a].mean) for a in ids])
             sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
             r = ur["range_m"].to_numpy(np.float64)[m] - b
+            order = sorted(set(ids.tolist()))
+            ai = np.array([order.index(a) for a in ids], dtype=np.int64)
+            nb = len(order)
             blocks.append(
                 (
                     "uwb_range",
@@ -984,8 +993,9 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
             else:
                 zz = q[2] + p[:, 2]
                 rng_ = np.sqrt((x - z[:, 0]) ** 2 + (y - z[:, 1]) ** 2 + (zz - z[:, 2]) ** 2)
-                out.append((rng_ - r) / sd)
+                out.append((rng_ + q[7:][ai] - r) / sd)
         out.append(np.asarray(q[4:7]) / sb)
+        out.append(np.asarray(q[7:]) / s_bias)
         return np.concatenate(out)
 
     xy0 = np.mean(np.stack(list(ctx.anchors.values()))[:, :2], axis=0) if ctx.anchors else [0, 0]
@@ -994,7 +1004,7 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
             xy0 = z[0]
     best = None
     for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
-        q0 = np.array([xy0[0], xy0[1], ctx.tag_height, h, 0.0, 0.0, 0.0])
+        q0 = np.array([xy0[0], xy0[1], ctx.tag_height, h, 0.0, 0.0, 0.0] + [0.0] * nb)
         sol = least_squares(resid, q0, loss="soft_l1", f_scale=3.0)
         if best is None or sol.cost < best.cost:
             best = sol
