@@ -839,13 +839,13 @@ def test_inertial3d_kind_choices_and_refusals() -> None:
 
 def test_shipped_examples_plan_with_no_flags(tmp_path) -> None:
     # corridor has odometry AND wheels: the unicycle runs on the odometry, wheels left out
-    # (naming them explicitly is refused); two_floor (dims = 3 in meta.toml) runs in 3-D, with
-    # constant velocity as the default heading is unknown
+    # (naming them explicitly is refused); two_floor (dims = 3 in meta.toml) runs in 3-D, on
+    # its IMU from the start heading its data give (pipeline.prior.heading_from_imu_3d)
     root = Path(__file__).resolve().parents[1] / "examples"
     expect = {
         "corridor": ("unicycle", 2),
         "self_navigation": ("inertial", 2),
-        "two_floor": ("constant_velocity", 3),  # heading unknown by default: no inertial3d
+        "two_floor": ("inertial3d", 3),  # the heading from the data, not the config
     }
     for name, (motion, dims) in expect.items():
         logdir = simulate_to_dir(root / f"{name}.toml", tmp_path / name, seed=0)
