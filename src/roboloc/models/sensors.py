@@ -585,7 +585,8 @@ class _StateEntry(_ScalarNoiseSensor):
 
 @dataclass(frozen=True)
 class Barometer(_StateEntry):
-    """Barometric height: z = x[z_index] + e (m); linear (with the bias in ``h``).
+    """Barometric height: z = x[z_index] (+ x[offset_index]) + e (m); linear (with the bias in
+    ``h``).
 
     Parameters
     ----------
@@ -595,13 +596,51 @@ class Barometer(_StateEntry):
         Index of the height in the state (default 2, i.e. ``[x, y, z, ...]``).
     noise : noise family
         Height error (m); default ``Gaussian1D(0.1)``.
+    offset_index : int
+        State index of the barometer's offset ``b_baro`` (``bias.baro``), added to h; -1
+        (default) = none (a known offset goes into ``noise.mean``).
     """
 
     state_dim: int = 3
     z_index: int = 2
     noise: Any = field(default_factory=lambda: Gaussian1D(0.1))
+    offset_index: int = -1
     _n: int = field(init=False, repr=False, compare=False)
     _index_field: ClassVar[str] = "z_index"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        k = _int(self.offset_index, "offset_index")
+        if k != -1 and not (0 <= k < self._n and k != self.z_index):
+            raise ModelError(
+                f"offset_index: expected -1 or a state index other than z_index below "
+                f"state_dim={self._n}, got {k}"
+            )
+
+    def compiled_spec(self) -> _spec.SensorSpec | None:
+        """Compiled form: kind ``SENSOR_STATE_ENTRY`` without an offset state; with one, kind
+        ``SENSOR_LINEAR`` (H = e_z + e_offset), which needs a zero noise mean (else None)."""
+        if self.offset_index < 0:
+            return super().compiled_spec()
+        var = _var_or_none(self.noise)
+        if var is None or float(self.noise.mean) != 0.0:
+            return None
+        H = self.H()
+        return _spec.sensor_spec(_spec.SENSOR_LINEAR, [1, self._n, *np.ravel(H)], 1, [[var]], True)
+
+    def _g(self, x: Array) -> Array:
+        g = np.asarray(x[..., self.z_index])
+        if self.offset_index >= 0:
+            g = g + np.asarray(x[..., self.offset_index])
+        return np.asarray(g)
+
+    def H(self, x: Array | None = None) -> Array:
+        """(1, n): 1 at z_index (and at offset_index)."""
+        out = np.zeros((1, self._n))
+        out[0, self.z_index] = 1.0
+        if self.offset_index >= 0:
+            out[0, self.offset_index] = 1.0
+        return out
 
 
 @dataclass(frozen=True)

@@ -471,7 +471,17 @@ def _rssi(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart
 def _baro(ctx: BuildContext, df: Any, models: dict[str, Any]) -> list[StreamPart]:
     if ctx.dims != 3:
         raise ConfigError("sensors: 'baro' measures height; it needs dims = 3")
-    models["baro"] = Barometer(state_dim=ctx.n, z_index=2, noise=ctx.noise.family["baro"])
+    fam = ctx.noise.family["baro"]
+    k = ctx.extra.get("baro_bias_index")
+    if k is None:
+        models["baro"] = Barometer(state_dim=ctx.n, z_index=2, noise=fam)
+    else:  # the offset is the state b_baro (its prior mean carries the configured bias)
+        models["baro"] = Barometer(
+            state_dim=ctx.n,
+            z_index=2,
+            noise=Gaussian1D(math.sqrt(float(fam.var))),
+            offset_index=int(k),
+        )
     t = _t(df)
     return [(t, ["baro"] * len(t), _col(df, "height_m")[:, None])]
 

@@ -39,6 +39,7 @@ from roboloc.io.modelspec import model_to_dict
 from roboloc.io.text import check_utf8
 from roboloc.limits import check_memory, grid_bytes, run_bytes
 from roboloc.models.augment import RangeBiasMotion
+from roboloc.models.noise import Gaussian1D
 from roboloc.pipeline.build import (
     HEADING_KNOWN,
     BuildContext,
@@ -162,6 +163,44 @@ def _range_bias_on(cfg: RunConfig, sensors: list[str], given: frozenset[str]) ->
     if "uwb_range" in given:
         return False, "auto: the noise file gives the biases"
     return True, "auto: no noise file gives the range biases"
+
+
+def _baro_bias_on(
+    cfg: RunConfig, sensors: list[str], noise: Any, error_state: bool
+) -> tuple[bool, str]:
+    """Whether the run carries a barometer offset state ``b_baro``, and why (``bias.baro``).
+
+    ``"auto"``: on when the run uses ``baro``, its noise is Gaussian, no noise file gives the
+    barometer's error (``ResolvedNoise.bias_given``) and the filter is a KF / EKF / UKF / PF
+    other than the error-state EKF (``error_state``); ``true`` / ``false`` force it.
+    """
+    mode = cfg.bias.baro
+    if mode is True or mode is False:
+        if mode and "baro" not in sensors:
+            raise ConfigError("bias.baro: needs 'baro' in sensors")
+        if mode and not isinstance(noise.family.get("baro"), Gaussian1D):
+            raise ConfigError(
+                "bias.baro: the barometer offset state needs a Gaussian barometer noise, got "
+                f"{type(noise.family.get('baro')).__name__}"
+            )
+        if mode and cfg.filter == "grid":
+            raise ConfigError("bias.baro: the grid filter carries no offset states")
+        if mode and error_state:
+            raise ConfigError(
+                "bias.baro: not with the error-state EKF; set motion.error_state = false"
+            )
+        return bool(mode), "config"
+    if "baro" not in sensors:
+        return False, "auto: no baro"
+    if cfg.filter == "grid":
+        return False, "auto: the grid filter"
+    if error_state:
+        return False, "auto: the error-state EKF"
+    if "baro" in noise.bias_given:
+        return False, "auto: the noise file gives the barometer's error"
+    if not isinstance(noise.family.get("baro"), Gaussian1D):
+        return False, "auto: the barometer's noise is not Gaussian"
+    return True, "auto: no noise file gives the barometer's offset"
 
 
 _INERTIAL = ("inertial", "inertial3d")
@@ -332,9 +371,11 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     if heading3 is not None:
         ctx.extra["heading_from_data"] = [float(heading3[0]), float(heading3[1])]
     bias_on, bias_why = _range_bias_on(cfg, sensors, noise.bias_given)
+    es = False
     if kind.name == "inertial3d" and cfg.filter == "ekf":
         es, es_why = error_state_choice(cfg, bias_on)
         ctx.extra.update(error_state=es, error_state_from=es_why)
+    baro_on, baro_why = _baro_bias_on(cfg, sensors, noise, es)
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []
@@ -345,19 +386,22 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         bias_why = f"{bias_why}; grid: {'in the likelihood' if bias_on else 'none'}"
     elif bias_on:
         bias_ids = table_ids(log, "uwb_range")
+    if baro_on:
+        ctx.extra["baro_bias_index"] = n0 + len(bias_ids)
+    n_app = len(bias_ids) + int(baro_on)
     ctx = BuildContext(
         **{
             **{f: getattr(ctx, f) for f in ctx.__dataclass_fields__},
-            "n": n0 + len(bias_ids),
+            "n": n0 + n_app,
             "base_dim": n0,
             "bias_ids": tuple(bias_ids),
         }
     )
     models, parts = build_sensors(ctx, kind)
     motion: Any = base
-    if bias_ids:
-        motion = RangeBiasMotion(base, len(bias_ids), bias_walk(cfg, base))
-        names = names + [f"b_{a}" for a in bias_ids]
+    if n_app:
+        motion = RangeBiasMotion(base, n_app, bias_walk(cfg, base))
+        names = names + [f"b_{a}" for a in bias_ids] + (["b_baro"] if baro_on else [])
     controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
     model = StateSpaceModel(motion, models, controls)
     stream = merge_stream(parts)
@@ -394,6 +438,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         "tag_height": ctx.tag_height,
         "range_bias_anchors": bias_ids,
         "range_bias_from": bias_why,
+        "baro_bias": baro_on,
+        "baro_bias_from": baro_why,
         "imu_bias": imu_on,
         "imu_bias_from": imu_why,
         "bias_reacquire": _reacquire_record(ctx, models, filt),

@@ -398,6 +398,8 @@ def resolve_noise(cfg: RunConfig, log: Log, noise_model: NoiseModel | None = Non
             else:
                 if head == "uwb_range" and nm.range_model_for(key) is not None:
                     given.add(head)
+                if head == "baro":
+                    given.add("baro")  # a calibrated barometer: its offset is known
                 auto.pop(head, None)  # the file's sigma, for every id
                 family[head] = _scalar_family(nm, key, where)
                 # keys are sorted, so per-id entries (head.<id>) are applied after this

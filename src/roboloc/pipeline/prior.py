@@ -1105,6 +1105,9 @@ def full_prior(
             var = cfg.bias.accel_sigma0**2
         elif nm in ("bgx", "bgy", "bgz"):
             var = cfg.bias.gyro_sigma0**2
+        elif nm == "b_baro":  # the barometer's offset (bias.baro): the configured bias +- sd0
+            mean[i] = float(ctx.noise.family["baro"].mean)
+            var = cfg.bias.baro_sigma0**2
         elif nm.startswith("b_") and nm[2:] in consider_sd:
             # a Gauss-Markov consider bias: its stationary distribution, N(0, sigma^2)
             var = consider_sd[nm[2:]] ** 2
