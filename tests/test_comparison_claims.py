@@ -15,7 +15,6 @@ shipped results of ``roboloc compare examples/paper_campaign.toml`` (written by
 from __future__ import annotations
 
 import dataclasses
-
 import re
 from pathlib import Path
 
