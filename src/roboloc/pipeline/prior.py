@@ -706,8 +706,6 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     scale 1.4826 median|r| exceeds 3, sd > 0.5 rad). The standard error is multiplied by that
     scale when it exceeds 1 (unmodelled NLOS ranges). No ground truth is used.
     """
-    from scipy.optimize import least_squares
-
     log, cfg = ctx.log, ctx.cfg
     if ctx.dims != 2 or "imu" not in log.tables or "imu" not in ctx.sensors:
         return None
@@ -812,26 +810,34 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
 
     k0, _t0, z0, *_ = pre[0]
     p_start = z0[0] if k0 == "qr" else np.mean(z0[:, :2], axis=0)
+    return _heading_fit(resid, lambda h: np.array([p_start[0], p_start[1], h, 0.0, 0.0]), 2)
+
+
+def _heading_fit(resid: Any, start: Any, k: int) -> tuple[float, float] | None:
+    """The robust (soft-L1, f_scale 3) least-squares fit of ``resid`` from 36 start headings
+    (``start(h)`` -> the parameter vector, the heading at index ``k``), the best kept; the
+    heading and its sd = standard error x max(1, robust residual scale 1.4826 median|r|),
+    at least :data:`_HEADING_SD_FLOOR`. None when that scale exceeds 3, the information is
+    singular or the sd exceeds 0.5 rad."""
+    from scipy.optimize import least_squares
+
     best = None
     for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
-        sol = least_squares(
-            resid, np.array([p_start[0], p_start[1], h, 0.0, 0.0]), loss="soft_l1", f_scale=3.0
-        )
+        sol = least_squares(resid, start(h), loss="soft_l1", f_scale=3.0)
         if best is None or sol.cost < best.cost:
             best = sol
     assert best is not None
-    res = resid(best.x)
-    scale = 1.4826 * float(np.median(np.abs(res)))  # robust residual scale (MAD)
+    scale = 1.4826 * float(np.median(np.abs(resid(best.x))))  # robust residual scale (MAD)
     if scale > 3.0:
         return None
     try:
         cov = np.linalg.inv(best.jac.T @ best.jac)
     except np.linalg.LinAlgError:
         return None
-    se = math.sqrt(max(float(cov[2, 2]), 0.0)) * max(1.0, scale)
+    se = math.sqrt(max(float(cov[k, k]), 0.0)) * max(1.0, scale)
     if not math.isfinite(se) or se > 0.5:
         return None
-    h0 = math.atan2(math.sin(best.x[2]), math.cos(best.x[2]))
+    h0 = math.atan2(math.sin(best.x[k]), math.cos(best.x[k]))
     return h0, max(se, _HEADING_SD_FLOOR)
 
 
@@ -879,8 +885,6 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
     :data:`_HEADING_SD_FLOOR`. None as for the planar fit (not at rest, too few residuals,
     residual scale > 3, sd > 0.5 rad). No ground truth is used.
     """
-    from scipy.optimize import least_squares
-
     log, cfg = ctx.log, ctx.cfg
     if ctx.dims != 3 or "imu" not in log.tables or "imu" not in ctx.sensors:
         return None
@@ -1002,25 +1006,10 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
     for k, z, *_ in blocks:
         if k == "qr":
             xy0 = z[0]
-    best = None
-    for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
-        q0 = np.array([xy0[0], xy0[1], ctx.tag_height, h, 0.0, 0.0, 0.0] + [0.0] * nb)
-        sol = least_squares(resid, q0, loss="soft_l1", f_scale=3.0)
-        if best is None or sol.cost < best.cost:
-            best = sol
-    assert best is not None
-    scale = 1.4826 * float(np.median(np.abs(resid(best.x))))
-    if scale > 3.0:
-        return None
-    try:
-        cov = np.linalg.inv(best.jac.T @ best.jac)
-    except np.linalg.LinAlgError:
-        return None
-    se = math.sqrt(max(float(cov[3, 3]), 0.0)) * max(1.0, scale)
-    if not math.isfinite(se) or se > 0.5:
-        return None
-    h0 = math.atan2(math.sin(best.x[3]), math.cos(best.x[3]))
-    return h0, max(se, _HEADING_SD_FLOOR)
+    h_tag = ctx.tag_height
+    return _heading_fit(
+        resid, lambda h: np.array([xy0[0], xy0[1], h_tag, h, 0.0, 0.0, 0.0] + [0.0] * nb), 3
+    )
 
 
 def full_prior(
