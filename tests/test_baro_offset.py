@@ -23,6 +23,7 @@ from roboloc.pipeline import RunConfig, localize, plan_run
 from roboloc.sim import simulate_to_dir
 
 EX = Path(__file__).resolve().parents[1] / "examples" / "two_floor.toml"
+SENS = ["uwb_range", "baro"]
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,11 @@ def test_offset_model_against_finite_differences() -> None:
 
 
 def test_offset_state_recovers_the_simulated_offset(log_dir: Path) -> None:
-    cfg = RunConfig.load(overrides={"bias.baro": True})
+    # the constant-velocity EKF on ranges and barometer (the compiled backend: fast); the
+    # ranges fix z, so the barometer's offset is observable
+    cfg = RunConfig.load(
+        overrides={"bias.baro": True, "motion.kind": "constant_velocity", "sensors": SENS}
+    )
     est = localize(log_dir, cfg)
     names = list(est.state_names)
     assert names[-1] == "b_baro" and est.resolved["baro_bias"] is True
@@ -63,7 +68,7 @@ def test_offset_state_recovers_the_simulated_offset(log_dir: Path) -> None:
 
 
 def test_compiled_equals_reference_with_the_offset_state(log_dir: Path) -> None:
-    ov = {"bias.baro": True, "motion.kind": "constant_velocity", "sensors": ["uwb_range", "baro"]}
+    ov = {"bias.baro": True, "motion.kind": "constant_velocity", "sensors": SENS}
     fast = localize(log_dir, RunConfig.load(overrides={**ov, "backend": "compiled"}))
     ref = localize(log_dir, RunConfig.load(overrides={**ov, "backend": "reference"}))
     assert fast.resolved["backend"] != "reference"
@@ -73,12 +78,14 @@ def test_compiled_equals_reference_with_the_offset_state(log_dir: Path) -> None:
 
 def test_choice_and_refusals(log_dir: Path) -> None:
     lg = read_log(log_dir)
-    off = plan_run(lg, RunConfig.load())
+    off = plan_run(lg, RunConfig.load(overrides={"sensors": SENS}))
     assert "b_baro" not in off.state_names and off.resolved["baro_bias_from"] == "config"
-    auto = plan_run(lg, RunConfig.load(overrides={"bias.baro": "auto"}))
+    auto = plan_run(lg, RunConfig.load(overrides={"bias.baro": "auto", "sensors": SENS}))
     assert auto.state_names[-1] == "b_baro"
     assert auto.resolved["baro_bias_from"] == "auto: no noise file gives the barometer's offset"
     with pytest.raises(ConfigError, match=r"bias\.baro: the grid filter"):
-        plan_run(lg, RunConfig.load(overrides={"bias.baro": True, "filter": "grid"}))
+        plan_run(
+            lg, RunConfig.load(overrides={"bias.baro": True, "filter": "grid", "sensors": SENS})
+        )
     with pytest.raises(ConfigError, match=r"bias\.baro: needs 'baro'"):
         plan_run(lg, RunConfig.load(overrides={"bias.baro": True, "sensors": ["uwb_range"]}))

@@ -24,7 +24,7 @@ from roboloc.filters import ExtendedKalmanFilter
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.io.log import Log, read_log
 from roboloc.models.inertial3d import GRAVITY, so3_exp
-from roboloc.pipeline import RunConfig, localize, plan_run
+from roboloc.pipeline import RunConfig, plan_run
 from roboloc.pipeline.build import BuildContext
 from roboloc.pipeline.noise import resolve_noise
 from roboloc.pipeline.prior import HEADING_UNKNOWN, _dead_reckon_3d, heading_from_imu_3d
@@ -138,25 +138,26 @@ def _wrapv(a: np.ndarray) -> np.ndarray:
 
 
 def test_run_uses_the_imu_when_the_data_give_the_heading(log_dir: Path, log: Log) -> None:
-    """``roboloc run LOG`` with no flags on a 3-D log with an IMU: the inertial model with the
-    data's heading (recorded in run.toml's [resolved]); the particle filter, and a log whose
-    IMU does not start at rest, keep the constant-velocity model without the IMU."""
-    est = localize(log_dir, RunConfig.load())
-    assert est.resolved["motion"] == "inertial3d"
-    assert "imu" in est.resolved["sensors"]
-    h0, sd = est.resolved["motion_details"]["heading_from_data"]
+    """``roboloc run LOG`` with no flags on a 3-D log with an IMU (its plan): the inertial
+    model with the data's heading (recorded in run.toml's [resolved]) as the prior's yaw; the
+    particle filter keeps the constant-velocity model without the IMU."""
+    lg = read_log(log_dir)
+    plan = plan_run(lg, RunConfig.load())
+    assert plan.resolved["motion"] == "inertial3d"
+    assert "imu" in plan.resolved["sensors"]
+    md = plan.resolved["motion_details"]
+    h0, sd = md["heading_from_data"]
     assert abs(_wrap(h0 - float(log.tables["truth_clean"]["yaw"].iloc[0]))) <= 3.0 * sd
+    i = list(plan.state_names).index("phiz")
+    assert plan.prior.cov[i, i] == pytest.approx(sd**2)  # the prior carries the fit's sd
+    assert plan.prior.mean[i] == pytest.approx(h0, abs=0.05)  # levelled: yaw ~ the heading
     # with range-bias states (on by default) the EKF on the rotation vector, which takes their
     # bias jumps; without them the error-state EKF (motion.error_state = "auto")
-    md = est.resolved["motion_details"]
     assert md["error_state"] is False and "range-bias states" in md["error_state_from"]
-    lg = read_log(log_dir)
-    assert type(plan_run(lg, RunConfig.load()).filt) is ExtendedKalmanFilter
+    assert type(plan.filt) is ExtendedKalmanFilter
     no_bias = plan_run(lg, RunConfig.load(overrides={"bias.uwb_range": False}))
     assert isinstance(no_bias.filt, ErrorStateEKF)
     assert no_bias.resolved["motion_details"]["error_state"] is True
-    i = list(est.state_names).index("phiz")
-    assert est.result.cov[0][i, i] <= (sd + 1e-9) ** 2 + 1e-6  # the prior carries the sd
-    pf = localize(log_dir, RunConfig.load(overrides={"filter": "pf", "particles.n_particles": 200}))
+    pf = plan_run(lg, RunConfig.load(overrides={"filter": "pf", "particles.n_particles": 200}))
     assert pf.resolved["motion"] == "constant_velocity"
     assert "imu" in pf.resolved["sensors_unused"]
