@@ -163,6 +163,10 @@ def student_t_weight(y: Array, Szz: Array, R: Array, dof: float, iterations: int
     if not math.isfinite(dof):
         return 1.0
     m = y.shape[0]
+    if m == 1:  # a scalar measurement (range, TDOA, barometer): the same sweeps in floats
+        return _student_t_weight_scalar(
+            float(y[0]), float(Szz[0, 0]), float(R[0, 0]), dof, iterations
+        )
     Rinv = np.linalg.inv(R)
     lam = 1.0
     for _ in range(iterations):
@@ -172,6 +176,20 @@ def student_t_weight(y: Array, Szz: Array, R: Array, dof: float, iterations: int
         r = Re @ a
         D = np.outer(r, r) + Szz - Szz @ np.linalg.solve(S, Szz)
         lam = (dof + m) / (dof + float(np.sum(Rinv * D.T)))
+    return lam
+
+
+def _student_t_weight_scalar(y: float, szz: float, r: float, dof: float, iterations: int) -> float:
+    """:func:`student_t_weight` for m = 1: S = szz + r / lam, D = (r / lam)^2 y^2 / S^2 + szz
+    - szz^2 / S, lam = (nu + 1) / (nu + D / r)."""
+    lam = 1.0
+    rinv = 1.0 / r
+    for _ in range(iterations):
+        re = r / lam
+        s = szz + re
+        rr = re * (y / s)
+        d = rr * rr + szz - szz * (szz / s)
+        lam = (dof + 1.0) / (dof + rinv * d)
     return lam
 
 
