@@ -751,34 +751,16 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     uy = integrate(zero, one)
 
     def s_dr(t: Array) -> Array:
-        """m: the accelerometer white noise integrated twice (the bias is a fitted unknown)."""
-        tau = np.maximum(t - ti[0], 0.0)
-        vrw = mp.accel_sigma * math.sqrt(dt_imu)  # m/s/sqrt(s)
-        return np.asarray(vrw * tau**1.5 / math.sqrt(3.0))
+        return _dr_sd(t, float(ti[0]), mp.accel_sigma, dt_imu)
 
+    fixes, ranges = _window_rows(ctx, t0, t_hi)
     blocks: list[tuple[str, Array, Array, Array, Array]] = []  # kind, t, z/anchor, r, sd
-    if "qr" in log.tables and "qr" in ctx.sensors:
-        qr = log.tables["qr"]
-        tq = qr["t"].to_numpy(np.float64)
-        m = (tq >= t0 - 1e-9) & (tq <= t_hi)
-        if np.any(m):
-            z = np.column_stack([qr["x"].to_numpy(np.float64)[m], qr["y"].to_numpy(np.float64)[m]])
-            sq = math.sqrt(float(ctx.noise.family["qr"].var))
-            sd = np.hypot(sq, s_dr(tq[m]))
-            blocks.append(("qr", tq[m], z, np.zeros(0), sd))
-    if "uwb_range" in log.tables and "uwb_range" in ctx.sensors:
-        ur = log.tables["uwb_range"]
-        tr = ur["t"].to_numpy(np.float64)
-        m = (tr >= t0 - 1e-9) & (tr <= t_hi)
-        if np.any(m):
-            ids = ur["anchor_id"].astype(str).to_numpy()[m]
-            if all(a in ctx.anchors for a in set(ids.tolist())):
-                A = np.stack([np.asarray(ctx.anchors[a], dtype=np.float64) for a in ids])
-                fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
-                b = np.array([float(fams[a].mean) for a in ids])
-                sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
-                r = ur["range_m"].to_numpy(np.float64)[m] - b
-                blocks.append(("uwb_range", tr[m], A, r, np.hypot(sr, s_dr(tr[m]))))
+    if fixes is not None:
+        tq, z, sq = fixes
+        blocks.append(("qr", tq, z, np.zeros(0), np.hypot(sq, s_dr(tq))))
+    if ranges is not None:
+        tr, A, r, sr, _ids = ranges
+        blocks.append(("uwb_range", tr, A, r, np.hypot(sr, s_dr(tr))))
     if not blocks:
         return None
     th_h = ctx.tag_height
@@ -839,6 +821,43 @@ def _heading_fit(resid: Any, start: Any, k: int) -> tuple[float, float] | None:
         return None
     h0 = math.atan2(math.sin(best.x[k]), math.cos(best.x[k]))
     return h0, max(se, _HEADING_SD_FLOOR)
+
+
+def _dr_sd(t: Array, t_start: float, accel_sigma: float, dt_imu: float) -> Array:
+    """m: the accelerometer's white noise (``accel_sigma`` per sample of ``dt_imu`` s)
+    integrated twice from ``t_start`` (an accelerometer bias is a fitted unknown)."""
+    tau = np.maximum(t - t_start, 0.0)
+    return np.asarray(accel_sigma * math.sqrt(dt_imu) * tau**1.5 / math.sqrt(3.0))
+
+
+def _window_rows(
+    ctx: BuildContext, t0: float, t_hi: float
+) -> tuple[tuple[Array, Array, float] | None, tuple[Array, Array, Array, Array, Array] | None]:
+    """The position fixes and ranges of [t0, t_hi] that the IMU heading fits use:
+    ``(t, z (k, 2), qr sd)`` of the ``qr`` table and ``(t, anchors (k, 3), range less its
+    noise mean, noise sd (k,), anchor ids)`` of ``uwb_range`` (None for a table the run
+    does not use, with no rows in the window, or with an anchor ``anchors.csv`` lacks)."""
+    log = ctx.log
+    fixes = ranges = None
+    if "qr" in log.tables and "qr" in ctx.sensors:
+        qr = log.tables["qr"]
+        tq = qr["t"].to_numpy(np.float64)
+        m = (tq >= t0 - 1e-9) & (tq <= t_hi)
+        if np.any(m):
+            z = np.column_stack([qr["x"].to_numpy(np.float64)[m], qr["y"].to_numpy(np.float64)[m]])
+            fixes = (tq[m], z, math.sqrt(float(ctx.noise.family["qr"].var)))
+    if "uwb_range" in log.tables and "uwb_range" in ctx.sensors:
+        ur = log.tables["uwb_range"]
+        tr = ur["t"].to_numpy(np.float64)
+        m = (tr >= t0 - 1e-9) & (tr <= t_hi)
+        ids = ur["anchor_id"].astype(str).to_numpy()[m]
+        if ids.size and all(a in ctx.anchors for a in set(ids.tolist())):
+            A = np.stack([np.asarray(ctx.anchors[a], dtype=np.float64) for a in ids])
+            fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
+            b = np.array([float(fams[a].mean) for a in ids])
+            sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
+            ranges = (tr[m], A, ur["range_m"].to_numpy(np.float64)[m] - b, sr, ids)
+    return fixes, ranges
 
 
 def _dead_reckon_3d(ti: Array, f: Array, w: Array, R0: Array) -> tuple[Array, Array]:
@@ -938,8 +957,7 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
     dt_imu = float(np.median(dt)) if dt.size else 0.01
 
     def s_dr(t: Array) -> Array:
-        tau = np.maximum(t - t_go, 0.0)
-        return np.asarray(mp.accel_sigma * math.sqrt(dt_imu) * tau**1.5 / math.sqrt(3.0))
+        return _dr_sd(t, t_go, mp.accel_sigma, dt_imu)
 
     def at(tt: Array, P: Array) -> Array:
         return np.column_stack([np.interp(tt, ti, P[:, j]) for j in range(3)])
@@ -948,38 +966,19 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
     ai = np.zeros(0, dtype=np.int64)
     nb = 0
     s_bias = float(cfg.bias.range_sigma0)
-    if "qr" in log.tables and "qr" in ctx.sensors:
-        qr = log.tables["qr"]
-        tq = qr["t"].to_numpy(np.float64)
-        m = (tq >= t0 - 1e-9) & (tq <= t_hi)
-        if np.any(m):
-            z = np.column_stack([qr["x"].to_numpy(np.float64)[m], qr["y"].to_numpy(np.float64)[m]])
-            sd = np.hypot(math.sqrt(float(ctx.noise.family["qr"].var)), s_dr(tq[m]))
-            blocks.append(("qr", z, np.zeros(0), sd, at(tq[m], d), [at(tq[m], u) for u in U]))
-    if "uwb_range" in log.tables and "uwb_range" in ctx.sensors:
-        ur = log.tables["uwb_range"]
-        tr = ur["t"].to_numpy(np.float64)
-        m = (tr >= t0 - 1e-9) & (tr <= t_hi)
-        ids = ur["anchor_id"].astype(str).to_numpy()[m]
-        if ids.size and all(a in ctx.anchors for a in set(ids.tolist())):
-            A = np.stack([np.asarray(ctx.anchors[a], dtype=np.float64) for a in ids])
-            fams = {a: ctx.noise.of("uwb_range", a) for a in set(ids.tolist())}
-            b = np.array([float(fams[a].mean) for a in ids])
-            sr = np.array([math.sqrt(float(fams[a].var)) for a in ids])
-            r = ur["range_m"].to_numpy(np.float64)[m] - b
-            order = sorted(set(ids.tolist()))
-            ai = np.array([order.index(a) for a in ids], dtype=np.int64)
-            nb = len(order)
-            blocks.append(
-                (
-                    "uwb_range",
-                    A,
-                    r,
-                    np.hypot(sr, s_dr(tr[m])),
-                    at(tr[m], d),
-                    [at(tr[m], u) for u in U],
-                )
-            )
+    fixes, ranges = _window_rows(ctx, t0, t_hi)
+    if fixes is not None:
+        tq, z, sq = fixes
+        blocks.append(
+            ("qr", z, np.zeros(0), np.hypot(sq, s_dr(tq)), at(tq, d), [at(tq, u) for u in U])
+        )
+    if ranges is not None:
+        tr, A, r, sr, ids = ranges
+        order = sorted(set(ids.tolist()))
+        ai = np.array([order.index(a) for a in ids], dtype=np.int64)
+        nb = len(order)
+        sd_r = np.hypot(sr, s_dr(tr))
+        blocks.append(("uwb_range", A, r, sd_r, at(tr, d), [at(tr, u) for u in U]))
     n_res = sum(2 * b[1].shape[0] if b[0] == "qr" else b[1].shape[0] for b in blocks)
     if n_res < 7:
         return None

@@ -353,6 +353,30 @@ def _f_pattern(n):
 
 
 @njit(cache=True, nogil=True)
+def _propagate(P, F, Q, fcol, fcnt, k, C):
+    """The leading k x k block in place: C = P F^T, P <- F C + Q (symmetrised), over F's
+    structural non-zeros ``fcol[i, :fcnt[i]]`` of columns below k (the skipped terms are exact
+    zeros, so the sums equal the dense products of the block)."""
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for q in range(fcnt[j]):
+                p = fcol[j, q]
+                if p < k:
+                    s += P[i, p] * F[j, p]
+            C[i, j] = s
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for q in range(fcnt[i]):
+                p = fcol[i, q]
+                if p < k:
+                    s += F[i, p] * C[p, j]
+            P[i, j] = s + Q[i, j]
+    sym(P, k)
+
+
+@njit(cache=True, nogil=True)
 def _reset(P, G, n, GP):
     """P[:n, :n] <- G P G^T with G the identity but for its attitude block G[6:9, 6:9]."""
     for i in range(3):
@@ -484,40 +508,9 @@ def run_eskf(
                 F[n0 + i, n0 + i] = ph
                 Q[n0 + i, n0 + i] = gm_sigma[i] ** 2 * -math.expm1(-2.0 * dt / tau)
             if analysis:  # pf <- F_x pf F_x^T + Q_x (the estimated states' blocks)
-                for i in range(n0):
-                    for j in range(n0):
-                        s = 0.0
-                        for q in range(fcnt[j]):
-                            p = fcol[j, q]
-                            if p < n0:
-                                s += pf[i, p] * F[j, p]
-                        Cf[i, j] = s
-                for i in range(n0):
-                    for j in range(n0):
-                        s = 0.0
-                        for q in range(fcnt[i]):
-                            p = fcol[i, q]
-                            if p < n0:
-                                s += F[i, p] * Cf[p, j]
-                        pf[i, j] = s + Q[i, j]
-                sym(pf, n0)
-            # cross = P F^T, P' = F cross + Q over F's structural non-zeros (the skipped terms
-            # are exact zeros, so the sums equal the dense products)
-            for i in range(n):
-                for j in range(n):
-                    s = 0.0
-                    for q in range(fcnt[j]):
-                        p = fcol[j, q]
-                        s += P[i, p] * F[j, p]
-                    C[i, j] = s
-            for i in range(n):
-                for j in range(n):
-                    s = 0.0
-                    for q in range(fcnt[i]):
-                        p = fcol[i, q]
-                        s += F[i, p] * C[p, j]
-                    P[i, j] = s + Q[i, j]
-            sym(P, n)
+                _propagate(pf, F, Q, fcol, fcnt, n0, Cf)
+            # cross = P F^T (in C), P' = F cross + Q
+            _propagate(P, F, Q, fcol, fcnt, n, C)
             for i in range(n):
                 m[i] = mn[i]
                 for j in range(n):
