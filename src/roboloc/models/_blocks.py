@@ -40,6 +40,7 @@ from roboloc.models._spec import (
     MOTION_CONSTANT_TURN_RATE,
     MOTION_CONSTANT_VELOCITY,
     MOTION_INERTIAL,
+    MOTION_INERTIAL3D,
     MOTION_INERTIAL_BIAS,
     MOTION_LINEAR,
     MOTION_RANDOM_WALK,
@@ -63,6 +64,7 @@ __all__ = [
     "motion_f",
     "sensor_H",
     "sensor_h",
+    "so3_log9",
     "wrap_angle",
 ]
 
@@ -148,6 +150,224 @@ def arc_terms(a: float) -> tuple[float, float, float, float]:
 
 
 # --------------------------------------------------------------------------------------------
+# SO(3) on 3x3 matrices held as 9-tuples (row-major): no allocation, so the motion functions
+# stay free of reference counting. The 3-D strapdown motion (MOTION_INERTIAL3D) uses them.
+# --------------------------------------------------------------------------------------------
+
+
+@_inline_nonrt
+def _so3_series(v0: float, v1: float, v2: float, al: float, be: float) -> Any:
+    """``I + al [v]x + be [v]x^2`` as a 9-tuple (``[v]x^2 = v v^T - |v|^2 I``)."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    d = 1.0 - be * t2
+    return (
+        d + be * v0 * v0,
+        -al * v2 + be * v0 * v1,
+        al * v1 + be * v0 * v2,
+        al * v2 + be * v1 * v0,
+        d + be * v1 * v1,
+        -al * v0 + be * v1 * v2,
+        -al * v1 + be * v2 * v0,
+        al * v0 + be * v2 * v1,
+        d + be * v2 * v2,
+    )
+
+
+@_inline_nonrt
+def _so3_exp(v0: float, v1: float, v2: float) -> Any:
+    """Exp(v) (Rodrigues) with ``so3_exp``'s small-angle series below 1e-4 rad."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    if t < 1e-4:
+        return _so3_series(v0, v1, v2, 1.0 - t2 / 6.0, 0.5 - t2 / 24.0)
+    return _so3_series(v0, v1, v2, math.sin(t) / t, (1.0 - math.cos(t)) / t2)
+
+
+@_inline_nonrt
+def _so3_jr(v0: float, v1: float, v2: float) -> Any:
+    """Right Jacobian J_r(v) (``right_jacobian``)."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    if t < 1e-4:
+        return _so3_series(v0, v1, v2, -(0.5 - t2 / 24.0), 1.0 / 6.0 - t2 / 120.0)
+    return _so3_series(v0, v1, v2, -(1.0 - math.cos(t)) / t2, (t - math.sin(t)) / (t2 * t))
+
+
+@_inline_nonrt
+def _so3_jr_inv(v0: float, v1: float, v2: float) -> Any:
+    """Inverse right Jacobian J_r^-1(v) (``right_jacobian_inv``)."""
+    t2 = v0 * v0 + v1 * v1 + v2 * v2
+    t = math.sqrt(t2)
+    if t < 1e-4:
+        c = 1.0 / 12.0 + t2 / 720.0
+    else:
+        c = 1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))
+    return _so3_series(v0, v1, v2, 0.5, c)
+
+
+@_inline_nonrt
+def _m33(A: Any, B: Any) -> Any:
+    """A @ B of two 9-tuples."""
+    return (
+        A[0] * B[0] + A[1] * B[3] + A[2] * B[6],
+        A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
+        A[0] * B[2] + A[1] * B[5] + A[2] * B[8],
+        A[3] * B[0] + A[4] * B[3] + A[5] * B[6],
+        A[3] * B[1] + A[4] * B[4] + A[5] * B[7],
+        A[3] * B[2] + A[4] * B[5] + A[5] * B[8],
+        A[6] * B[0] + A[7] * B[3] + A[8] * B[6],
+        A[6] * B[1] + A[7] * B[4] + A[8] * B[7],
+        A[6] * B[2] + A[7] * B[5] + A[8] * B[8],
+    )
+
+
+@_inline_nonrt
+def _t33(A: Any) -> Any:
+    """A^T of a 9-tuple."""
+    return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
+
+
+@_inline_nonrt
+def _skew33(v0: float, v1: float, v2: float) -> Any:
+    """[v]x as a 9-tuple."""
+    return (0.0, -v2, v1, v2, 0.0, -v0, -v1, v0, 0.0)
+
+
+@_nonrt
+def so3_log9(R: Any) -> tuple[float, float, float]:
+    """Log(R) of a 9-tuple, ``|phi| <= pi``, through the unit quaternion: ``so3_log``'s route
+    (well conditioned at every angle, unlike the arccos of the trace)."""
+    tr = R[0] + R[4] + R[8]
+    m0 = 1.0 + 2.0 * R[0] - tr
+    m1 = 1.0 + 2.0 * R[4] - tr
+    m2 = 1.0 + 2.0 * R[8] - tr
+    m3 = 1.0 + tr
+    ii, mi = 0, m0
+    if m1 > mi:
+        ii, mi = 1, m1
+    if m2 > mi:
+        ii, mi = 2, m2
+    if m3 > mi:
+        ii, mi = 3, m3
+    d = math.sqrt(max(mi, 1e-300))
+    if ii == 3:
+        q0, q1, q2, q3 = (R[7] - R[5]) / d, (R[2] - R[6]) / d, (R[3] - R[1]) / d, d
+    elif ii == 0:
+        q0, q1, q2, q3 = d, (R[1] + R[3]) / d, (R[2] + R[6]) / d, (R[7] - R[5]) / d
+    elif ii == 1:
+        q0, q1, q2, q3 = (R[1] + R[3]) / d, d, (R[5] + R[7]) / d, (R[2] - R[6]) / d
+    else:
+        q0, q1, q2, q3 = (R[2] + R[6]) / d, (R[5] + R[7]) / d, d, (R[3] - R[1]) / d
+    nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    sg = -1.0 if q3 < 0.0 else 1.0
+    q0 = sg * (q0 / nq)
+    q1 = sg * (q1 / nq)
+    q2 = sg * (q2 / nq)
+    q3 = sg * (q3 / nq)
+    sv = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    th = 2.0 * math.atan2(sv, q3)
+    k = 2.0 if sv < 1e-12 else th / sv
+    return k * q0, k * q1, k * q2
+
+
+@_inline_nonrt
+def _ins3_biases(p: np.ndarray, x: np.ndarray) -> Any:
+    """(b_a, b_g) of an Inertial3D state (zeros without bias states, ``p[7] = 0``)."""
+    if p[7] > 0.0:
+        return (x[9], x[10], x[11]), (x[12], x[13], x[14])
+    return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+
+
+@_nonrt
+def _ins3_terms(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> Any:
+    """The pieces of ``Inertial3D.f`` shared by f, F and Q: R = Exp(phi), delta, Exp(delta/2),
+    Exp(delta), the mid-interval attitude Rm, the bias-corrected specific force w, the
+    world-frame acceleration a and phi' = Log(R Exp(delta))."""
+    ba, bg = _ins3_biases(p, x)
+    R = _so3_exp(x[6], x[7], x[8])
+    d0 = (u[3] - bg[0]) * dt
+    d1 = (u[4] - bg[1]) * dt
+    d2 = (u[5] - bg[2]) * dt
+    Eh = _so3_exp(0.5 * d0, 0.5 * d1, 0.5 * d2)
+    Ed = _so3_exp(d0, d1, d2)
+    Rm = _m33(R, Eh)
+    w0, w1, w2 = u[0] - ba[0], u[1] - ba[1], u[2] - ba[2]
+    a0 = Rm[0] * w0 + Rm[1] * w1 + Rm[2] * w2
+    a1 = Rm[3] * w0 + Rm[4] * w1 + Rm[5] * w2
+    a2 = Rm[6] * w0 + Rm[7] * w1 + Rm[8] * w2 - p[6]
+    phi2 = so3_log9(_m33(R, Ed))
+    return R, (d0, d1, d2), Eh, Ed, Rm, (w0, w1, w2), (a0, a1, a2), phi2
+
+
+@_nonrt
+def _ins3_f(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """out[:9] = ``Inertial3D.f`` (error_state=False); the caller copied the other states."""
+    _, _, _, _, _, _, a, phi2 = _ins3_terms(p, x, u, dt)
+    h2 = 0.5 * dt * dt
+    for i in range(3):
+        out[i] = x[i] + x[3 + i] * dt + h2 * a[i]
+        out[3 + i] = x[3 + i] + a[i] * dt
+        out[6 + i] = phi2[i]
+
+
+@_nonrt
+def _ins3_F(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """The base blocks of ``Inertial3D.F`` (error_state=False) into ``out``, which the caller
+    set to the identity."""
+    R, d, Eh, Ed, Rm, w, _, phi2 = _ins3_terms(p, x, u, dt)
+    wm = (
+        Eh[0] * w[0] + Eh[1] * w[1] + Eh[2] * w[2],
+        Eh[3] * w[0] + Eh[4] * w[1] + Eh[5] * w[2],
+        Eh[6] * w[0] + Eh[7] * w[1] + Eh[8] * w[2],
+    )
+    Jphi = _so3_jr(x[6], x[7], x[8])
+    A = _m33(_m33(R, _skew33(wm[0], wm[1], wm[2])), Jphi)  # -(dA / dphi)
+    Jinv2 = _so3_jr_inv(phi2[0], phi2[1], phi2[2])
+    Fpp = _m33(_m33(Jinv2, _t33(Ed)), Jphi)
+    h2 = 0.5 * dt * dt
+    for i in range(3):
+        out[i, 3 + i] = dt
+        for j in range(3):
+            out[i, 6 + j] = h2 * -A[3 * i + j]
+            out[3 + i, 6 + j] = dt * -A[3 * i + j]
+            out[6 + i, 6 + j] = Fpp[3 * i + j]
+    if p[7] > 0.0:
+        Abg = _m33(_m33(Rm, _skew33(w[0], w[1], w[2])), _so3_jr(0.5 * d[0], 0.5 * d[1], 0.5 * d[2]))
+        Fbg = _m33(Jinv2, _so3_jr(d[0], d[1], d[2]))
+        hdt = 0.5 * dt
+        for i in range(3):
+            for j in range(3):
+                out[i, 9 + j] = -h2 * Rm[3 * i + j]
+                out[3 + i, 9 + j] = -dt * Rm[3 * i + j]
+                out[i, 12 + j] = h2 * (hdt * Abg[3 * i + j])
+                out[3 + i, 12 + j] = dt * (hdt * Abg[3 * i + j])
+                out[6 + i, 12 + j] = -dt * Fbg[3 * i + j]
+
+
+@_nonrt
+def _ins3_Q(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
+    """The base blocks of ``Inertial3D.Q`` (error_state=False) into ``out``, which the caller
+    zeroed."""
+    _, d, _, _, _, _, _, phi2 = _ins3_terms(p, x, u, dt)
+    G = _m33(_so3_jr_inv(phi2[0], phi2[1], phi2[2]), _so3_jr(d[0], d[1], d[2]))
+    sa2 = p[2] * p[2]
+    qg = p[3] * p[3] * dt
+    for i in range(3):
+        out[i, i] = sa2 * dt**3 / 3.0
+        out[i, 3 + i] = sa2 * dt**2 / 2.0
+        out[3 + i, i] = sa2 * dt**2 / 2.0
+        out[3 + i, 3 + i] = sa2 * dt
+        for j in range(3):
+            out[6 + i, 6 + j] = qg * (
+                G[3 * i] * G[3 * j] + G[3 * i + 1] * G[3 * j + 1] + G[3 * i + 2] * G[3 * j + 2]
+            )
+    if p[7] > 0.0:
+        for i in range(3):
+            out[9 + i, 9 + i] = p[4] * p[4] * dt
+            out[12 + i, 12 + i] = p[5] * p[5] * dt
+
+
+# --------------------------------------------------------------------------------------------
 # motion kinds
 # --------------------------------------------------------------------------------------------
 
@@ -210,6 +430,8 @@ def motion_f(
         out[2] = x[2] + awx * dt
         out[3] = x[3] + awy * dt
         out[4] = wrap_angle(psi + gz * dt)
+    elif kind == MOTION_INERTIAL3D:
+        _ins3_f(p, x, u, dt, out)
     elif kind == MOTION_LINEAR:
         nb = int(p[0])
         k = int(p[2])
@@ -282,6 +504,8 @@ def motion_F(
             for i in range(5):
                 for j in range(3):
                     out[i, 5 + j] = -dt * g[i][j]
+    elif kind == MOTION_INERTIAL3D:
+        _ins3_F(p, x, u, dt, out)
     elif kind == MOTION_LINEAR:
         nb = int(p[0])
         for i in range(nb):
@@ -379,6 +603,8 @@ def motion_Q(
         if kind == MOTION_INERTIAL_BIAS:
             for a in range(3):
                 out[5 + a, 5 + a] = p[5 + a] * dt
+    elif kind == MOTION_INERTIAL3D:
+        _ins3_Q(p, x, u, dt, out)
     elif kind == MOTION_LINEAR:
         nb = int(p[0])
         q0 = 3 + nb * nb

@@ -25,6 +25,9 @@ so any motion can carry appended random-walk states, see :class:`RangeBiasMotion
     MOTION_INERTIAL_BIAS      6  [sd_ax, sd_ay, sd_gz, w_ax, w_ay, w_gz]  (w = walk^2)
     MOTION_LINEAR             7  [k, F (n_base^2, row-major), Q (n_base^2), B (n_base k)]
                                  f = F x + B u, constant F and Q (a LinearMotion with matrices)
+    MOTION_INERTIAL3D         8  [sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, bias (0 / 1)]
+                                 u = (f_b (3), omega_b (3)); Inertial3D(error_state=False):
+                                 the rotation-vector state, n_base 15 (9 without biases)
 
 Sensor kinds and their ``params``::
 
@@ -62,6 +65,7 @@ __all__ = [
     "MOTION_CONSTANT_TURN_RATE",
     "MOTION_CONSTANT_VELOCITY",
     "MOTION_INERTIAL",
+    "MOTION_INERTIAL3D",
     "MOTION_INERTIAL_BIAS",
     "MOTION_KINDS",
     "MOTION_LINEAR",
@@ -92,6 +96,7 @@ MOTION_CONSTANT_TURN_RATE = 4
 MOTION_INERTIAL = 5
 MOTION_INERTIAL_BIAS = 6
 MOTION_LINEAR = 7
+MOTION_INERTIAL3D = 8
 
 #: kind code -> name, for messages and docs.
 MOTION_KINDS: dict[int, str] = {
@@ -102,6 +107,7 @@ MOTION_KINDS: dict[int, str] = {
     MOTION_INERTIAL: "inertial",
     MOTION_INERTIAL_BIAS: "inertial_bias",
     MOTION_LINEAR: "linear",
+    MOTION_INERTIAL3D: "inertial3d",
 }
 
 SENSOR_RANGE = 1

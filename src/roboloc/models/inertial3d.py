@@ -66,6 +66,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.validate import as_vector
 from roboloc.errors import ConfigError, ModelError, ShapeError
+from roboloc.models import _spec
 from roboloc.models.noise import Gaussian1D
 
 __all__ = [
@@ -413,6 +414,23 @@ class Inertial3D:
         if uu.shape[-1:] != (6,):
             raise ShapeError(f"u: expected [f_b (3), omega_b (3)] of shape (6,), got {uu.shape}")
         return uu
+
+    def compiled_spec(self) -> _spec.MotionSpec | None:
+        """Compiled form, kind ``MOTION_INERTIAL3D`` (params ``[sigma_a, sigma_g, sigma_ba,
+        sigma_bg, gravity, bias]``) for the rotation-vector state; ``None`` for
+        ``error_state=True``, whose mean and covariance updates are the ESKF's (its own
+        backend, :mod:`roboloc.filters.backends.eskf`)."""
+        if self.error_state:
+            return None
+        own = [
+            self.accel_noise,
+            self.gyro_noise,
+            self.accel_bias_walk,
+            self.gyro_bias_walk,
+            self.gravity,
+            1.0 if self.bias else 0.0,
+        ]
+        return _spec.motion_spec(_spec.MOTION_INERTIAL3D, own, self.dim, 6)
 
     # ---- protocol -----------------------------------------------------------------------
     def f(self, x: Array, u: Array | None, dt: float) -> Array:

@@ -58,11 +58,34 @@ from roboloc.models._blocks import (
     sensor_h,
     wrap_angle,
 )
+from roboloc.models._spec import MOTION_INERTIAL3D
 
 __all__: list[str] = []
 
 _nonrt: Any = functools.partial(njit, cache=True, _nrt=False)
 _inline: Any = functools.partial(njit, cache=True, forceinline=True)
+
+
+@njit(cache=True, nogil=True)
+def _unwrap_rotvec(Y, r, ns):
+    """Each propagated sigma point's rotation vector ``Y[q, r:r+3]`` replaced by its
+    equivalent ``phi (1 + 2 pi j / |phi|)``, j in -2..2, nearest ``Y[0, r:r+3]``: the
+    reference UKF's ``unwrap_rotvec`` (one chart about the predicted attitude)."""
+    r0, r1, r2 = Y[0, r], Y[0, r + 1], Y[0, r + 2]
+    for q in range(ns):
+        p0, p1, p2 = Y[q, r], Y[q, r + 1], Y[q, r + 2]
+        t = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+        if not t > 1e-12:
+            continue
+        b0, b1, b2 = p0, p1, p2
+        best = (p0 - r0) ** 2 + (p1 - r1) ** 2 + (p2 - r2) ** 2
+        for j in (-2, -1, 1, 2):
+            f = 1.0 + 2.0 * math.pi * j / t
+            c0, c1, c2 = p0 * f, p1 * f, p2 * f
+            d = (c0 - r0) ** 2 + (c1 - r1) ** 2 + (c2 - r2) ** 2
+            if d < best:
+                b0, b1, b2, best = c0, c1, c2, d
+        Y[q, r], Y[q, r + 1], Y[q, r + 2] = b0, b1, b2
 
 
 @njit(cache=True)
@@ -394,6 +417,8 @@ def run_unscented(
                 motion_f(mkind, mp, xq, u, dt, yq)
                 for j in range(n):
                     Y[q, j] = yq[j]
+            if mkind == MOTION_INERTIAL3D:  # the attitude phi at 6:9 (rotvec_indices)
+                _unwrap_rotvec(Y, 6, ns)
             for j in range(n):
                 s = 0.0
                 for q in range(ns):

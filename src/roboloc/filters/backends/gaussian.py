@@ -14,9 +14,12 @@ as the reference path, to round-off: the same predictions (eq. 25/27 generalised
 form for the UKF), the one measurement update
 (:func:`~roboloc.filters.backends._gaussian_update.kalman_update`: Joseph form for the KF/EKF,
 eq. 18, 23, 24 generalised, P' = P - K S K^T for the UKF), the same gating, Student-t
-updates, per-measurement noise scale (``schedule.upd_rscale``), angle wrapping, traces and RTS
-cross covariances. A numerical failure raises :class:`~roboloc.errors.NumericalError` with the
-reference's text, prefixed with the stream position of the measurement.
+updates, per-measurement noise scale (``schedule.upd_rscale``), angle wrapping, the UKF's
+rotation-vector unwrapping of :class:`~roboloc.models.inertial3d.Inertial3D`'s attitude
+(``unwrap_rotvec``), traces and RTS cross covariances. A 3-D strapdown run without a control
+before its first prediction raises the reference's :class:`~roboloc.errors.ModelError`. A
+numerical failure raises :class:`~roboloc.errors.NumericalError` with the reference's text,
+prefixed with the stream position of the measurement.
 
 :func:`run_blocks`, :func:`finish`, :func:`initial_state` and :func:`update_rscale` are the
 result-assembly glue shared with the error-state backend (:mod:`roboloc.filters.backends.eskf`).
@@ -42,7 +45,7 @@ from roboloc.core.schedule import (
     sensor_traces_inplace,
     update_buffers,
 )
-from roboloc.errors import ConfigError, RobolocError, ShapeError
+from roboloc.errors import ConfigError, ModelError, RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import (
@@ -51,7 +54,8 @@ from roboloc.filters.robust import (
     reacquire_events,
     repair_covariance,
 )
-from roboloc.filters.ukf import UnscentedKalmanFilter
+from roboloc.filters.ukf import UnscentedKalmanFilter, rotvec_indices
+from roboloc.models._spec import MOTION_INERTIAL3D
 
 __all__ = [
     "BLOCK_SECONDS",
@@ -124,6 +128,12 @@ def supports(filt: Any, model: Any, prior: Any) -> str | None:
             filt.weights(int(model.dim))
         except RobolocError as exc:
             return f"UnscentedKalmanFilter: {exc}"
+        rv = rotvec_indices(model.motion)
+        if rv and (rv != (6,) or int(ms.kind) != MOTION_INERTIAL3D):
+            return (
+                f"UnscentedKalmanFilter: motion {type(model.motion).__name__} has rotation-vector "
+                f"states at {list(rv)}, compiled only as Inertial3D's attitude (6:9)"
+            )
     if not isinstance(prior, (Gaussian, tuple)):
         return f"prior {type(prior).__name__} is not a Gaussian"
     try:
@@ -152,6 +162,19 @@ def _controls(ms: Any, sched: Schedule, u0: Array | None) -> tuple[int, Array, A
     if sched.ctrl_u.shape[0]:
         cu[: sched.ctrl_u.shape[0], :k] = sched.ctrl_u[:, :k]
     return k, cu, (np.zeros(0) if u0 is None else np.ascontiguousarray(u0, dtype=np.float64))
+
+
+def _needs_held_control(sched: Schedule, t0: float) -> None:
+    """The reference's error for a 3-D strapdown run (it has no zero control): the first
+    prediction (dt > 0) must come after a control has been taken up."""
+    dts = np.diff(np.concatenate([[t0], sched.t]))
+    first = np.flatnonzero(dts > 0.0)
+    if first.size and not np.any(sched.ctrl_row[: int(first[0])] >= 0):
+        raise ModelError(
+            "u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction over "
+            f"dt={float(dts[first[0]])!r} s; pass u0 to run_filter or start the stream with a "
+            "control"
+        )
 
 
 @dataclass(frozen=True)
@@ -379,6 +402,8 @@ def run(
         if gates and nm in gates:
             gate[i] = float(gates[nm])
     nu, ctrl_u, u0_ = _controls(ms, sched, u0)
+    if int(ms.kind) == MOTION_INERTIAL3D and u0 is None:
+        _needs_held_control(sched, float(t0))
     angle = np.asarray(
         [int(i) for i in getattr(model.motion, "angle_indices", ()) or ()], dtype=np.int64
     )

@@ -13,13 +13,14 @@ filter's semantics:
   ``dt = 0``. The 3-D strapdown motion :class:`~roboloc.models.inertial3d.Inertial3D` with
   ``error_state=False`` (15 states, 9 without biases; alone or with appended random-walk
   states, :class:`~roboloc.models.augment.RangeBiasMotion` or a one-rate
-  :class:`~roboloc.models.augment.BiasWalkMotion`) is recognised by type and gets a
-  particle-local kind (it carries no ``compiled_spec``, so the Gaussian backends do not take
-  it): ``substeps`` sub-intervals ``h = dt / M``, each with its own accelerometer and gyro
-  draw ``u + sigma / sqrt(h) eps`` propagated through ``f`` over h (mid-interval attitude,
-  ``Log(R Exp(delta))`` with ``so3_log``'s branches, its quaternion route near a half turn
-  included) and bias steps ``sigma_b sqrt(h) eps``, as ``Inertial3D.sample``. The
-  error-state form (``error_state=True``) is not sampled here: it is the ESKF's;
+  :class:`~roboloc.models.augment.BiasWalkMotion`) is recognised by type, before its
+  ``compiled_spec`` (kind ``MOTION_INERTIAL3D``, the Gaussian backends' f / F / Q), and
+  gets a particle-local kind: ``substeps`` sub-intervals ``h = dt / M``, each with its own
+  accelerometer and gyro draw ``u + sigma / sqrt(h) eps`` propagated through ``f`` over h
+  (mid-interval attitude, ``Log(R Exp(delta))`` with ``so3_log``'s branches, its quaternion
+  route near a half turn included) and bias steps ``sigma_b sqrt(h) eps``, as
+  ``Inertial3D.sample``. The error-state form (``error_state=True``) is not sampled here: it
+  is the ESKF's;
 * each update (eq. 51) adds ``log p(z | x_i) = sum_c noise_c.logpdf(z_c - h_c(x_i) +
   noise_c.mean)`` (the sensor's ``h`` from :mod:`._blocks`, the family's density from
   :mod:`._noise`: heavy-tailed Student-t, Gamma NLOS and two-component mixtures included) to
@@ -99,7 +100,8 @@ _K_POS = _spec.SENSOR_POSITION
 _K_RANGE = _spec.SENSOR_RANGE
 _N_GAUSS = NOISE_GAUSSIAN
 #: Particle-backend-local motion kind (not a ``_spec`` code: the Gaussian backends must not
-#: see it): :class:`~roboloc.models.inertial3d.Inertial3D` with ``error_state=False``, params
+#: see it; they take the model's own ``MOTION_INERTIAL3D``, which has no sampler):
+#: :class:`~roboloc.models.inertial3d.Inertial3D` with ``error_state=False``, params
 #: ``[n_base, aug_q, sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, substeps, bias (0 / 1)]``.
 _K_INS3 = -3
 
