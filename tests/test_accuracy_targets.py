@@ -57,6 +57,10 @@ REFERENCE = {
     # 2.03 against this limit of 1.699), and motion.error_state = "auto": the EKF on the
     # rotation vector, which takes the bias jumps (the error-state EKF: 1.672 +- 0.185)
     ("paper_lab_two_heights", "ekf"): (1.502, 0.171, 0.908, 0.024),
+    # the 3-D UKF rows of the README, pinned since the compiled Gaussian backend runs the 3-D
+    # strapdown model (a run went from about 16 s on the reference path to 5 s)
+    ("two_floor", "ukf"): (0.666, 0.111, 0.587, 0.065),
+    ("paper_lab_two_heights", "ukf"): (1.510, 0.165, 0.905, 0.028),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;
