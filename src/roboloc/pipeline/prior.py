@@ -274,12 +274,23 @@ def _subset_starts(
         m = np.isin(ka, sub)
         for x0 in [None, *_starts(A[m], d, th)]:
             try:
-                g = multilaterate(A[m], r[m], s[m], dims=d, tag_height=th, bias=b[m], x0=x0)
+                g = multilaterate(
+                    A[m], r[m], s[m], dims=d, tag_height=th, bias=b[m], x0=x0, tol=START_TOL
+                )
             except ObservabilityError:
                 continue
-            if np.all(np.isfinite(g.mean)) and all(np.linalg.norm(g.mean - q) > 0.05 for q in out):
+            if not np.all(np.isfinite(g.mean)):
+                continue
+            if not out or np.min(np.linalg.norm(np.asarray(out) - g.mean, axis=1)) > 0.05:
                 out.append(g.mean)
     return out
+
+
+#: Relative step at which a start's multilateration stops (``multilaterate``'s default is
+#: 1e-13): a start is only where :func:`_fit` begins, and two starts within 0.05 m are one, so
+#: it needs no more digits (on two_floor's eight anchors the ~800 start fits took 30-60
+#: Gauss-Newton evaluations each at 1e-13).
+START_TOL = 1e-8
 
 
 def _resid(x: Array, A: Array, r: Array, s: Array, b: Array, d: int, th: float) -> Array:
