@@ -14,7 +14,6 @@ shipped results of ``roboloc compare examples/paper_campaign.toml`` (written by
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from pathlib import Path
 
@@ -132,11 +131,6 @@ REDONE = [
 ]
 
 
-#: Shipped rows of 3-D inertial EKF runs with range-bias states: measured with the error-state
-#: EKF, which ``motion.error_state = "auto"`` (the default since) no longer picks for them.
-MEASURED_WITH_ESKF = {"paper_lab_two_heights/ekf/imu+uwb_range+qr/3d/1.0"}
-
-
 @pytest.fixture(scope="module")
 def campaign():  # type: ignore[no-untyped-def]
     from roboloc.compare.campaign import load_campaign
@@ -158,12 +152,6 @@ def test_a_redone_run_gives_the_shipped_row(
     assert len(shipped) == 1, f"{label} #{replicate}: run id {spec.run_id} is not shipped"
     want = shipped.iloc[0]
     assert (want["configuration"], int(want["replicate"])) == (label, replicate)
-    if label in MEASURED_WITH_ESKF:
-        # shipped before motion.error_state = "auto" (docs/comparison.md "Since these runs"):
-        # redone with the setting it was measured with, the error-state EKF
-        spec = dataclasses.replace(
-            spec, run_overrides={**spec.run_overrides, "motion.error_state": True}
-        )
     got = run_one(spec)
     assert got["status"] == want["status"] == "ok", got["reason"]
     assert got["backend"] == want["backend"]
