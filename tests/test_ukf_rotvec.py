@@ -171,15 +171,57 @@ def test_inertial3d_ukf_nees_within_chi_square_bounds(nees: np.ndarray) -> None:
     assert np.all((anees > lo) & (anees < hi)), (anees, lo, hi)
 
 
-def test_compiled_gaussian_backend_leaves_rotvec_states_to_the_reference() -> None:
-    """The compiled UKF kernel has no rotation-vector unwrap: a model with an SO(3) block
-    must keep running on the reference UKF (this fails if Inertial3D gains a compiled form
-    without the kernel learning the unwrap)."""
+def test_compiled_ukf_unwraps_like_the_reference_through_the_cut() -> None:
+    """The compiled UKF (Gaussian backend, kind MOTION_INERTIAL3D) equals the reference UKF on
+    a body turning through the cut at yaw = pi twice, ranged from 4 anchors at two heights
+    (without the kernel's unwrap the means part at the first crossing, by up to 5 rad); a model
+    that declares rotation-vector states elsewhere keeps the reference path."""
     from roboloc.core import StateSpaceModel
-    from roboloc.filters.backends import gaussian
+    from roboloc.core.stream import Stream
+    from roboloc.filters.backends import gaussian, select_backend
+    from roboloc.filters.run import run_filter
     from roboloc.models.sensors import UwbRange
 
-    sens = UwbRange((0.0, 0.0, 2.0), state_dim=15, dims=3)
-    model = StateSpaceModel(Inertial3D(), {"r": sens}, controls=frozenset({"imu"}))
-    prior = Gaussian(np.zeros(15), np.eye(15))
-    assert gaussian.supports(UnscentedKalmanFilter(), model, prior) is not None
+    rng = np.random.default_rng(5)
+    mot = Inertial3D(accel_noise=0.02, gyro_noise=0.002, substeps=4)
+    sens = {f"r/{i}": UwbRange(a, state_dim=15, dims=3) for i, a in enumerate(ANCHORS)}
+    model = StateSpaceModel(mot, sens, controls=frozenset({"imu"}))
+    m0 = np.zeros(15)
+    m0[0:3] = (4.0, 3.0, 1.0)
+    m0[3:6] = (0.3, 0.0, 0.0)
+    m0[8] = 2.6
+    sd0 = np.array([0.1] * 3 + [0.05] * 3 + [0.02, 0.02, 0.1] + [0.02] * 3 + [0.002] * 3)
+    u = np.array([0.0, 0.0, GRAVITY, 0.0, 0.0, 1.0])
+    x = m0 + sd0 * rng.standard_normal(15)
+    tz, names, zs = [], [], []
+    for k in range(1, round(T_END / DT) + 1):
+        x = mot.sample(x, u, DT, rng)
+        if k % RANGE_EVERY == 0:
+            for nm, sn in sens.items():
+                tz.append(k * DT)
+                names.append(nm)
+                zs.append(sn.h(x) + SIGMA_R * rng.standard_normal(1))
+    tz_a, z_a = np.asarray(tz), np.asarray(zs).reshape(-1, 1)
+    stream = Stream.merge(
+        {
+            "imu": (np.array([0.0]), u[None, :]),
+            **{nm: (tz_a[np.asarray(names) == nm], z_a[np.asarray(names) == nm]) for nm in sens},
+        }
+    )
+    prior = Gaussian(m0, np.diag(sd0**2))
+    kw = {"t0": 0.0, "u0": u}
+    fast = run_filter(UnscentedKalmanFilter(), model, prior, stream, backend="compiled", **kw)
+    ref = run_filter(UnscentedKalmanFilter(), model, prior, stream, backend="reference", **kw)
+    assert fast.backend == "gaussian"
+    assert np.ptp(np.linalg.norm(ref.mean[:, 6:9], axis=1)) > 0.5  # it did cross the cut
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=1e-10)
+
+    @dataclass(frozen=True)
+    class Elsewhere(Inertial3D):
+        rotvec_indices: tuple[int, ...] = (3,)
+
+    odd = StateSpaceModel(Elsewhere(), sens, controls=frozenset({"imu"}))
+    why = gaussian.supports(UnscentedKalmanFilter(), odd, prior)
+    assert why is not None and "rotation-vector states at [3]" in why
+    assert select_backend(UnscentedKalmanFilter(), odd, prior, "auto").name == "reference"

@@ -45,7 +45,7 @@ from roboloc.filters.backends._gaussian_update import (
     sym,
     update_workspace,
 )
-from roboloc.models._blocks import sensor_H, sensor_h
+from roboloc.models._blocks import sensor_H, sensor_h, so3_log9
 
 __all__: list[str] = []
 
@@ -125,54 +125,12 @@ def _jr(v0: float, v1: float, v2: float, out: np.ndarray) -> None:
 
 @njit(cache=True, nogil=True)
 def _log(R: np.ndarray, out: np.ndarray) -> None:
-    """Log(R), ``|phi| <= pi``, through the unit quaternion: ``so3_log``'s route and order of
-    operations (well conditioned at every angle, unlike the arccos of the trace). Scalars
-    only: it runs at every step, for every particle of the PF."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    m0 = 1.0 + 2.0 * R[0, 0] - tr
-    m1 = 1.0 + 2.0 * R[1, 1] - tr
-    m2 = 1.0 + 2.0 * R[2, 2] - tr
-    m3 = 1.0 + tr
-    ii, mi = 0, m0
-    if m1 > mi:
-        ii, mi = 1, m1
-    if m2 > mi:
-        ii, mi = 2, m2
-    if m3 > mi:
-        ii, mi = 3, m3
-    d = math.sqrt(max(mi, 1e-300))
-    if ii == 3:
-        q0 = (R[2, 1] - R[1, 2]) / d
-        q1 = (R[0, 2] - R[2, 0]) / d
-        q2 = (R[1, 0] - R[0, 1]) / d
-        q3 = d
-    elif ii == 0:
-        q0 = d
-        q1 = (R[0, 1] + R[1, 0]) / d
-        q2 = (R[0, 2] + R[2, 0]) / d
-        q3 = (R[2, 1] - R[1, 2]) / d
-    elif ii == 1:
-        q0 = (R[0, 1] + R[1, 0]) / d
-        q1 = d
-        q2 = (R[1, 2] + R[2, 1]) / d
-        q3 = (R[0, 2] - R[2, 0]) / d
-    else:
-        q0 = (R[0, 2] + R[2, 0]) / d
-        q1 = (R[1, 2] + R[2, 1]) / d
-        q2 = d
-        q3 = (R[1, 0] - R[0, 1]) / d
-    nq = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-    sg = -1.0 if q3 < 0.0 else 1.0
-    q0 = sg * (q0 / nq)
-    q1 = sg * (q1 / nq)
-    q2 = sg * (q2 / nq)
-    q3 = sg * (q3 / nq)
-    sv = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-    th = 2.0 * math.atan2(sv, q3)
-    k = 2.0 if sv < 1e-12 else th / sv
-    out[0] = k * q0
-    out[1] = k * q1
-    out[2] = k * q2
+    """Log(R), ``|phi| <= pi``: :func:`roboloc.models._blocks.so3_log9` (``so3_log``'s
+    quaternion route) on the matrix's entries. Scalars only: it runs at every step, for every
+    particle of the PF."""
+    out[0], out[1], out[2] = so3_log9(
+        (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
+    )
 
 
 @njit(cache=True, nogil=True)
