@@ -5,7 +5,8 @@ finite differences and ``Inertial3D.sample`` in ``tests/test_inertial3d.py``) on
 up to a half turn, and the reference EKF / UKF stepped in Python (``backend="reference"``) on
 the run ``roboloc run`` plans for a simulated two_floor log: the 3-D inertial model with one
 bias state per anchor (``RangeBiasMotion``), Student-t updates, gates, bias jumps and
-re-acquisition, barometer, QR fixes and RSSI.
+re-acquisition, barometer, QR fixes and RSSI; and the Python ``OnlineFilter`` for the compiled
+single steps of a streaming session.
 """
 
 from __future__ import annotations
@@ -137,5 +138,41 @@ def test_missing_control_is_the_reference_error() -> None:
     for backend in ("reference", "compiled"):
         with pytest.raises(ModelError) as exc:
             run_filter(ExtendedKalmanFilter(), model, prior, stream, backend=backend)
+        msgs.append(str(exc.value))
+    assert msgs[0] == msgs[1] and "Inertial3D needs the IMU control" in msgs[0]
+
+
+@pytest.mark.parametrize("filt_cls", [ExtendedKalmanFilter, UnscentedKalmanFilter])
+def test_streamed_steps_equal_the_python_online_filter(filt_cls: type) -> None:
+    """The compiled single steps of a streaming session (roboloc.online) on the 3-D strapdown
+    model equal the Python OnlineFilter, and without a control before the first prediction
+    both raise the reference's ModelError."""
+    from roboloc.filters.online import OnlineFilter
+    from roboloc.online._engine import compiled_engine
+
+    model = _range_model()
+    prior = Gaussian(np.r_[1.0, 1.0, 1.0, np.zeros(12)], np.diag([0.01] * 6 + [1e-4] * 9))
+    rng = np.random.default_rng(2)
+    u = np.r_[0.2, -0.1, GRAVITY, 0.01, 0.02, 0.8]
+    events = [(0.01 * k, "imu", u + 0.05 * rng.normal(size=6)) for k in range(1, 200, 5)]
+    events += [(0.01 * k + 0.003, f"r/{k % 4}", np.array([2.5 + 0.05 * k])) for k in range(200)]
+    events.sort(key=lambda e: e[0])
+    fast = compiled_engine(filt_cls(), model, prior, 0.0, u0=u)
+    assert not isinstance(fast, str), fast
+    ref = OnlineFilter(filt_cls(), model, prior, t0=0.0, u0=u)
+    for t, name, z in events:
+        fast.process(t, name, z)
+        ref.process(t, name, z)
+        np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=1e-12)
+    msgs = []
+    for eng in (
+        compiled_engine(filt_cls(), model, prior, 0.0),
+        OnlineFilter(filt_cls(), model, prior, t0=0.0),
+    ):
+        assert not isinstance(eng, str)
+        with pytest.raises(ModelError) as exc:
+            eng.process(0.05, "r/0", np.array([2.0]))
         msgs.append(str(exc.value))
     assert msgs[0] == msgs[1] and "Inertial3D needs the IMU control" in msgs[0]

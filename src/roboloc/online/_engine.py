@@ -26,6 +26,7 @@ if TYPE_CHECKING:
 from roboloc.errors import (
     ConfigError,
     DataError,
+    ModelError,
     NumericalError,
     ShapeError,
     TimeOrderError,
@@ -34,6 +35,7 @@ from roboloc.errors import (
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import repair_covariance
 from roboloc.filters.ukf import UnscentedKalmanFilter
+from roboloc.models._spec import MOTION_INERTIAL3D
 
 __all__ = ["CONTROL", "GATED", "CompiledGaussian", "compiled_engine"]
 
@@ -121,6 +123,10 @@ class CompiledGaussian:
         self._P = np.ascontiguousarray(P0, dtype=np.float64).copy()
         self._t = float(t0)
         self._u = np.zeros(max(self._nu, 1))
+        # the 3-D strapdown motion has no zero control (the reference raises): NaN = none held
+        self._needs_u = int(tables.args[0]) == MOTION_INERTIAL3D
+        if self._needs_u and u0 is None:
+            self._u = np.full(max(self._nu, 1), np.nan)
         if u0 is not None and self._nu:
             self._u = self._control(np.asarray(u0, dtype=np.float64), "u0")
         self._pending: Array | None = None
@@ -281,6 +287,12 @@ class CompiledGaussian:
     def _step(self, t: float, s: int, z: Array, rscale: float) -> int:
         if t > self._t and self._pending is not None:
             self._u, self._pending = self._pending, None
+        if self._needs_u and t > self._t and not math.isfinite(float(self._u[0])):
+            raise ModelError(
+                "u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
+                f"over dt={t - self._t!r} s; pass u0 to run_filter or start the stream with a "
+                "control"
+            )
         zz = self._z
         zz[: z.shape[0]] = z
         out = self._out
