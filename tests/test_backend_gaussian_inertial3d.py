@@ -103,8 +103,9 @@ def test_planned_two_floor_run_equals_the_reference(two_floor: Log, filt: str) -
     fast = run_filter(plan.filt, plan.model, plan.prior, plan.stream, backend="compiled", **kw)
     ref = run_filter(plan.filt, plan.model, plan.prior, plan.stream, backend="reference", **kw)
     assert fast.backend == "gaussian" and ref.backend == "reference"
-    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=1e-10)
+    # measured: 3.5e-14 (EKF) / 1.3e-13 (UKF) on the means, 1.4e-15 on the covariances
+    np.testing.assert_allclose(fast.mean, ref.mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.cov, ref.cov, rtol=0, atol=1e-12)
     assert fast.n_gated == ref.n_gated and sum(fast.n_gated.values()) >= 5
     for name in ref.traces:
         np.testing.assert_allclose(fast.traces[name].nis, ref.traces[name].nis, atol=1e-6)
