@@ -269,9 +269,10 @@ def test_reasons_for_everything_else() -> None:
     prior = Gaussian(np.zeros(15), np.eye(15))
     c = select_backend(ErrorStateEKF(), model, prior, "auto")
     assert c.name == "eskf" and c.reason == ""
-    # the plain EKF on the error-state model: the Gaussian backend's reason, eskf not asked
+    # the plain EKF on the error-state model (no injection or reset): the Gaussian backend's
+    # local-error blocks, as the reference EKF on that model; the eskf backend is not asked
     c = select_backend(ExtendedKalmanFilter(), model, prior, "auto")
-    assert c.name == "reference" and "Inertial3D has no compiled form" in c.reason
+    assert c.name == "reference" and "sensor 'tdoa/0' (Tdoa3D) has no compiled form" in c.reason
     c = select_backend(ErrorStateEKF(), _model(error_state=False), prior, "auto")
     assert c.name == "reference" and "Inertial3D(error_state=False)" in c.reason
     odd = StateSpaceModel(

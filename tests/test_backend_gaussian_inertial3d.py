@@ -41,12 +41,14 @@ TWO_FLOOR = Path(__file__).resolve().parents[1] / "examples" / "two_floor.toml"
 CLIP_S = 40.0
 
 
+@pytest.mark.parametrize("error_state", [False, True])
 @pytest.mark.parametrize("bias", [True, False])
-def test_blocks_equal_the_numpy_model(bias: bool) -> None:
+def test_blocks_equal_the_numpy_model(bias: bool, error_state: bool) -> None:
     """f, F and Q of the compiled kind equal Inertial3D's on 600 random cases (attitudes from
-    1e-6 rad to near a half turn, with appended random-walk states), to round-off."""
+    1e-6 rad to near a half turn, with appended random-walk states), to round-off, over the
+    rotation vector and over the local attitude error (the PCRLB's 3-D IMU model)."""
     rng = np.random.default_rng(11)
-    base = Inertial3D(0.03, 0.004, 2e-3, 3e-4, bias=bias)
+    base = Inertial3D(0.03, 0.004, 2e-3, 3e-4, bias=bias, error_state=error_state)
     motion = RangeBiasMotion(base, 3, 0.05)
     spec = motion.compiled_spec()
     assert spec is not None and spec.kind == MOTION_INERTIAL3D and spec.dim == base.dim + 3
@@ -67,11 +69,6 @@ def test_blocks_equal_the_numpy_model(bias: bool) -> None:
             fn(spec.kind, spec.params, x, u, dt, out)
             want = ref(x, u, dt)
             np.testing.assert_allclose(out, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
-
-
-def test_error_state_form_stays_the_eskf_s() -> None:
-    assert Inertial3D(error_state=True).compiled_spec() is None
-    assert RangeBiasMotion(Inertial3D(error_state=True), 2, 0.05).compiled_spec() is None
 
 
 def _clip(log: Log, t_max: float) -> Log:

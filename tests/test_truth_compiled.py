@@ -178,3 +178,37 @@ def test_imu_driven_bound_with_bias_states_compiled_equals_reference(tmp_path_fa
     got = true_bound(out, stream, backend="compiled")
     assert not isinstance(got, str) and "planar inertial" in got.label
     _check(out, stream, "uwb_range", n=5)
+
+
+def test_3d_imu_bound_with_bias_states_compiled_equals_reference(tmp_path_factory, tmp_path):
+    """The 3-D strapdown bound (Inertial3D over the local attitude error, kind
+    MOTION_INERTIAL3D) with range bias states, on 15 s of two_floor: one walk rate (the spec
+    carries it) and one rate per anchor (the kernel adds them to Q, ``_walk_rates``)."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "examples" / "two_floor.toml").read_text(
+        encoding="utf-8"
+    )
+    assert "\nduration" not in text
+    d = tmp_path_factory.mktemp("floors")
+    (d / "s.toml").write_text(text.replace("dims = 3\n", "dims = 3\nduration = 15.0\n", 1))
+    out = simulate_to_dir(d / "s.toml", d / "log", seed=1)
+    cfg = RunConfig.from_dict(
+        {
+            "filter": "ekf",
+            "sensors": ["imu", "uwb_range"],
+            "bias": {"uwb_range": False},
+            "prior": {"heading": 0.13, "heading_sigma": 0.1},  # only the stream is used
+        }
+    )
+    stream = localize(out, cfg).stream
+    assert len(set(_rates(out))) > 1  # the upper anchors' NLOS: rates per anchor
+    got = true_bound(out, stream, backend="compiled")
+    assert not isinstance(got, str) and "strapdown" in got.label, got
+    _check(out, stream, "uwb_range", n=9)
+    # one rate for all (two_floor's own fitted rate over the whole run): the spec carries it
+    one = _with_rates(out, tmp_path / "one", [0.0297] * 8)
+    assert len(set(_rates(one))) == 1
+    _check(one, stream, "uwb_range", n=9)
+    mixed = _with_rates(out, tmp_path / "mixed", [0.0, 1e-4, 4e-4, 9e-3, 1e-3, 2e-3, 0.0, 5e-3])
+    _check(mixed, stream, "uwb_range", n=9)

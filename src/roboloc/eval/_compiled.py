@@ -93,6 +93,7 @@ def pcrlb_schedule(
     Qs,
     Qis,
     infos,
+    walk_q,
     out,
     status,
     fail,
@@ -107,6 +108,8 @@ def pcrlb_schedule(
     ``J0`` (n, n) the prior information. ``lin``: the motion is linear and ``Fs``, ``Qs``,
     ``Qis`` (D, n, n) and ``infos`` (D,) hold F, Q, Q^-1 and the form choice per distinct
     epoch interval, ``dt_idx`` (T,) the interval of each epoch (computed once, by the model).
+    ``walk_q`` (n,): variance rates added to Q's diagonal (times dt) on the non-linear path,
+    the per-state walk rates of bias states whose spec carries rate 0 (zeros otherwise).
     """
     T, n = X.shape
     J = J0.copy()
@@ -135,6 +138,8 @@ def pcrlb_schedule(
             else:
                 motion_F(mk, mp, x_prev, u, dt, F)
                 motion_Q(mk, mp, x_prev, u, dt, Q)
+                for i in range(n):
+                    Q[i, i] += walk_q[i] * dt
                 use_info = form == 1
                 if form == 0:
                     sv = np.linalg.svd(Q)[1]

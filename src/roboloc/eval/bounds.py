@@ -245,7 +245,9 @@ def _motion_spec(motion: Any) -> tuple[Any, bool] | None:
     rates has no compiled form of its own (the compiled kinds carry one appended-state rate);
     over a linear base it is still compiled here: its F and Q depend on dt only, so the
     per-interval matrices come from its own ``F`` / ``Q`` (each state its rate) and the kernel
-    never evaluates the spec's motion blocks. None when there is no compiled form.
+    never evaluates the spec's motion blocks. Over a non-linear base with a compiled form (the
+    3-D strapdown model) the spec's appended states walk at rate 0 and the kernel adds each
+    state's rate to Q (:func:`_walk_rates`). None when there is no compiled form.
     """
     fn = getattr(motion, "compiled_spec", None)
     ms = fn() if callable(fn) else None
@@ -253,14 +255,35 @@ def _motion_spec(motion: Any) -> tuple[Any, bool] | None:
         return ms, False
     from roboloc.models.augment import BiasWalkMotion
 
-    if not isinstance(motion, BiasWalkMotion) or getattr(motion, "is_linear", False) is not True:
+    if not isinstance(motion, BiasWalkMotion):
         return None
     fb = getattr(motion.base, "compiled_spec", None)
     base = fb() if callable(fb) else None
-    if base is None or not bool(base.is_linear):
+    if base is None:
         return None
-    aug = base.augmented(motion.n_bias, motion.rates[0])
-    return None if aug is None else (aug, True)
+    if getattr(motion, "is_linear", False) is True and bool(base.is_linear):
+        aug = base.augmented(motion.n_bias, motion.rates[0])
+        return None if aug is None else (aug, True)
+    # a non-linear base: the spec's appended states walk at rate 0 and the kernel adds each
+    # state's own rate (:func:`_walk_rates`)
+    aug = base.augmented(motion.n_bias, 0.0)
+    return None if aug is None else (aug, False)
+
+
+def _walk_rates(motion: Any, n: int, force_linear: bool) -> Array:
+    """Per-state variance rates (n,) the compiled recursion adds to Q's diagonal times dt: the
+    walk rates of a :class:`~roboloc.models.augment.BiasWalkMotion` with unequal rates over a
+    non-linear base (whose spec, :func:`_motion_spec`, carries rate 0), else zeros."""
+    from roboloc.models.augment import BiasWalkMotion
+
+    out = np.zeros(n)
+    if force_linear or not isinstance(motion, BiasWalkMotion):
+        return out
+    fn = getattr(motion, "compiled_spec", None)
+    if (fn() if callable(fn) else None) is not None:  # one rate: the spec carries it
+        return out
+    out[int(motion.base.dim) :] = np.asarray(motion.rates, dtype=np.float64)
+    return out
 
 
 def _specs(model: Any) -> tuple[Any, dict[str, Any]] | None:
@@ -444,6 +467,7 @@ def _pcrlb_compiled(
         Qs,
         Qis,
         infos,
+        _walk_rates(model.motion, n, force_linear),
         out,
         status,
         fail,

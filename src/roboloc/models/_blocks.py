@@ -301,7 +301,8 @@ def _ins3_terms(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float) -> Any:
 
 @_nonrt
 def _ins3_f(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
-    """out[:9] = ``Inertial3D.f`` (error_state=False); the caller copied the other states."""
+    """out[:9] = ``Inertial3D.f`` (either error_state: the nominal state's propagation); the
+    caller copied the other states."""
     _, _, _, _, _, _, a, phi2 = _ins3_terms(p, x, u, dt)
     h2 = 0.5 * dt * dt
     for i in range(3):
@@ -312,18 +313,26 @@ def _ins3_f(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndar
 
 @_nonrt
 def _ins3_F(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
-    """The base blocks of ``Inertial3D.F`` (error_state=False) into ``out``, which the caller
-    set to the identity."""
+    """The base blocks of ``Inertial3D.F`` into ``out``, which the caller set to the identity:
+    over the rotation vector, or (``p[8] > 0``, error_state=True) over the local attitude
+    error (``-R [w_m]x``, ``Exp(delta)^T``, ``-dt J_r(delta)``)."""
     R, d, Eh, Ed, Rm, w, _, phi2 = _ins3_terms(p, x, u, dt)
     wm = (
         Eh[0] * w[0] + Eh[1] * w[1] + Eh[2] * w[2],
         Eh[3] * w[0] + Eh[4] * w[1] + Eh[5] * w[2],
         Eh[6] * w[0] + Eh[7] * w[1] + Eh[8] * w[2],
     )
-    Jphi = _so3_jr(x[6], x[7], x[8])
-    A = _m33(_m33(R, _skew33(wm[0], wm[1], wm[2])), Jphi)  # -(dA / dphi)
-    Jinv2 = _so3_jr_inv(phi2[0], phi2[1], phi2[2])
-    Fpp = _m33(_m33(Jinv2, _t33(Ed)), Jphi)
+    local = p[8] > 0.0
+    RK = _m33(R, _skew33(wm[0], wm[1], wm[2]))
+    if local:
+        A = RK  # -(dA / dtheta)
+        Fpp = _t33(Ed)
+        Jinv2 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    else:
+        Jphi = _so3_jr(x[6], x[7], x[8])
+        A = _m33(RK, Jphi)  # -(dA / dphi)
+        Jinv2 = _so3_jr_inv(phi2[0], phi2[1], phi2[2])
+        Fpp = _m33(_m33(Jinv2, _t33(Ed)), Jphi)
     h2 = 0.5 * dt * dt
     for i in range(3):
         out[i, 3 + i] = dt
@@ -333,7 +342,8 @@ def _ins3_F(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndar
             out[6 + i, 6 + j] = Fpp[3 * i + j]
     if p[7] > 0.0:
         Abg = _m33(_m33(Rm, _skew33(w[0], w[1], w[2])), _so3_jr(0.5 * d[0], 0.5 * d[1], 0.5 * d[2]))
-        Fbg = _m33(Jinv2, _so3_jr(d[0], d[1], d[2]))
+        Jd = _so3_jr(d[0], d[1], d[2])
+        Fbg = Jd if local else _m33(Jinv2, Jd)
         hdt = 0.5 * dt
         for i in range(3):
             for j in range(3):
@@ -346,10 +356,11 @@ def _ins3_F(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndar
 
 @_nonrt
 def _ins3_Q(p: np.ndarray, x: np.ndarray, u: np.ndarray, dt: float, out: np.ndarray) -> None:
-    """The base blocks of ``Inertial3D.Q`` (error_state=False) into ``out``, which the caller
-    zeroed."""
+    """The base blocks of ``Inertial3D.Q`` into ``out``, which the caller zeroed (the gyro
+    noise map ``J_r^-1(phi') J_r(delta)``, or ``J_r(delta)`` with ``p[8] > 0``)."""
     _, d, _, _, _, _, _, phi2 = _ins3_terms(p, x, u, dt)
-    G = _m33(_so3_jr_inv(phi2[0], phi2[1], phi2[2]), _so3_jr(d[0], d[1], d[2]))
+    Jd = _so3_jr(d[0], d[1], d[2])
+    G = Jd if p[8] > 0.0 else _m33(_so3_jr_inv(phi2[0], phi2[1], phi2[2]), Jd)
     sa2 = p[2] * p[2]
     qg = p[3] * p[3] * dt
     for i in range(3):

@@ -25,9 +25,10 @@ so any motion can carry appended random-walk states, see :class:`RangeBiasMotion
     MOTION_INERTIAL_BIAS      6  [sd_ax, sd_ay, sd_gz, w_ax, w_ay, w_gz]  (w = walk^2)
     MOTION_LINEAR             7  [k, F (n_base^2, row-major), Q (n_base^2), B (n_base k)]
                                  f = F x + B u, constant F and Q (a LinearMotion with matrices)
-    MOTION_INERTIAL3D         8  [sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, bias (0 / 1)]
-                                 u = (f_b (3), omega_b (3)); Inertial3D(error_state=False):
-                                 the rotation-vector state, n_base 15 (9 without biases)
+    MOTION_INERTIAL3D         8  [sigma_a, sigma_g, sigma_ba, sigma_bg, gravity, bias (0 / 1),
+                                  error_state (0 / 1)]   u = (f_b (3), omega_b (3)); Inertial3D:
+                                 F and Q over the rotation vector, or (error_state) over the
+                                 local attitude error; n_base 15 (9 without biases)
 
 Sensor kinds and their ``params``::
 

@@ -417,11 +417,10 @@ class Inertial3D:
 
     def compiled_spec(self) -> _spec.MotionSpec | None:
         """Compiled form, kind ``MOTION_INERTIAL3D`` (params ``[sigma_a, sigma_g, sigma_ba,
-        sigma_bg, gravity, bias]``) for the rotation-vector state; ``None`` for
-        ``error_state=True``, whose mean and covariance updates are the ESKF's (its own
-        backend, :mod:`roboloc.filters.backends.eskf`)."""
-        if self.error_state:
-            return None
+        sigma_bg, gravity, bias, error_state]``): f, F and Q as :meth:`f`, :meth:`F`,
+        :meth:`Q`. With ``error_state=True`` they are the blocks the PCRLB recursion and a
+        plain filter would use; the ESKF's mean injection and reset are its own backend's
+        (:mod:`roboloc.filters.backends.eskf`)."""
         own = [
             self.accel_noise,
             self.gyro_noise,
@@ -429,6 +428,7 @@ class Inertial3D:
             self.gyro_bias_walk,
             self.gravity,
             1.0 if self.bias else 0.0,
+            1.0 if self.error_state else 0.0,
         ]
         return _spec.motion_spec(_spec.MOTION_INERTIAL3D, own, self.dim, 6)
 
