@@ -212,3 +212,19 @@ def test_3d_imu_bound_with_bias_states_compiled_equals_reference(tmp_path_factor
     _check(one, stream, "uwb_range", n=9)
     mixed = _with_rates(out, tmp_path / "mixed", [0.0, 1e-4, 4e-4, 9e-3, 1e-3, 2e-3, 0.0, 5e-3])
     _check(mixed, stream, "uwb_range", n=9)
+    # a slow common walk puts cond(Q) between 1e5 and 1e8, where the information form lost
+    # up to 1e-3 of the bound (INFO_FORM_MAX_COND was 1e8): the two recursions agree, and a
+    # change of 1e-10 in one rate moves the bound by no more than round-off allows
+    slow = _with_rates(out, tmp_path / "slow", [3e-3] * 8)
+    _check(slow, stream, "uwb_range", n=9)
+    near = _with_rates(out, tmp_path / "near", [3e-3] * 7 + [3.0000001e-3])
+    a, b = (true_bound(x, stream, backend="compiled") for x in (slow, near))
+    assert not isinstance(a, str) and not isinstance(b, str)
+    scale = np.max(np.abs(a.bound), axis=(1, 2))[:, None, None]
+    assert float(np.max(np.abs(a.bound - b.bound) / scale)) < 1e-6
+
+
+def test_information_form_threshold_is_one_value() -> None:
+    from roboloc.eval import _compiled, bounds
+
+    assert _compiled._MAX_COND == bounds.INFO_FORM_MAX_COND

@@ -15,7 +15,8 @@ epoch k (Tichavsky, Muravchik and Nehorai 1998; see :mod:`roboloc.eval.bounds`):
         covariance form: J <- (F J^-1 F' + Q)^-1
     J <- J + sum over the epoch's updates of H' R^-1 H;   bound_k = J^-1
 
-``form``: 0 = auto (information form when cond(Q) < 1e8), 1 = information, 2 = covariance.
+``form``: 0 = auto (information form when cond(Q) < 1e5, ``bounds.INFO_FORM_MAX_COND``), 1 =
+information, 2 = covariance.
 A matrix that is not positive definite stops the loop with ``status = (code, epoch)`` and the
 matrix in ``fail``: code 1 Q, 2 J before a covariance-form prediction, 3 the predicted bound,
 4 J after the updates. Compiled with ``cache=True``.
@@ -27,6 +28,9 @@ import numpy as np
 from numba import njit
 
 from roboloc.models._blocks import motion_F, motion_f, motion_Q, sensor_H, sensor_h
+
+#: ``roboloc.eval.bounds.INFO_FORM_MAX_COND`` (a test checks they are equal).
+_MAX_COND = 1e5
 
 __all__ = ["inv_spd", "measurement_predictions", "motion_predictions", "pcrlb_schedule"]
 
@@ -143,7 +147,7 @@ def pcrlb_schedule(
                 use_info = form == 1
                 if form == 0:
                     sv = np.linalg.svd(Q)[1]
-                    use_info = sv[n - 1] > 0.0 and sv[0] / sv[n - 1] < 1e8
+                    use_info = sv[n - 1] > 0.0 and sv[0] / sv[n - 1] < _MAX_COND
             if use_info and lin:
                 Qi[:, :] = Qis[dt_idx[k]]
                 D12 = -(F.T @ Qi)

@@ -182,7 +182,8 @@ def pcrlb(
     form : {"auto", "information", "covariance"}
         ``"information"``: the Tichavsky recursion J_{k+1} = D22 - D21 (J_k + D11)^-1 D12 (needs
         Q invertible); ``"covariance"``: J_{k+1}^-1 = F J_k^-1 F' + Q, then + H' R^-1 H (valid
-        for singular Q); ``"auto"`` uses the information form when Q is well conditioned.
+        for singular Q); ``"auto"`` uses the information form when Q is well conditioned (cond(Q) <
+        :data:`INFO_FORM_MAX_COND`).
 
     Returns
     -------
@@ -216,7 +217,7 @@ def pcrlb(
             use_info = form == "information"
             if form == "auto":
                 c = np.linalg.cond(Q)
-                use_info = bool(np.isfinite(c) and c < 1e8)
+                use_info = bool(np.isfinite(c) and c < INFO_FORM_MAX_COND)
             if use_info:
                 Qi = _inv_spd(Q, "Q")
                 D11 = F.T @ Qi @ F
@@ -235,6 +236,16 @@ def pcrlb(
         out[k] = _inv_spd(J, "the information J")
         x_prev = x
     return out
+
+
+#: Largest cond(Q) at which ``form="auto"`` takes the information form; above it the
+#: covariance form. It was 1e8: on a 3-D strapdown bound with every anchor's bias walking at
+#: 3e-3 m^2/s (cond(Q) between 1e5 and 1e8) the information form lost up to 1e-3 of the bound
+#: (relative to each epoch's matrix), the compiled and the Python recursion then disagreed by
+#: that much, and a change of 1e-10 in one walk rate moved the bound by 1.5e-3; at 1e5 both
+#: agree to 2e-12 and the same change moves it by 2e-9 (``tests/test_truth_compiled.py``).
+#: The compiled kernel (:mod:`roboloc.eval._compiled`) uses the same value.
+INFO_FORM_MAX_COND = 1e5
 
 
 def _motion_spec(motion: Any) -> tuple[Any, bool] | None:
@@ -366,7 +377,7 @@ def _linear_steps(
         use_info = form == "information"
         if form == "auto":
             c = np.linalg.cond(Q)
-            use_info = bool(np.isfinite(c) and c < 1e8)
+            use_info = bool(np.isfinite(c) and c < INFO_FORM_MAX_COND)
         Fs[i], Qs[i], infos[i] = F, Q, use_info
         if use_info:
             Qis[i] = _inv_spd(Q, "Q")
