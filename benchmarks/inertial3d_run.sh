@@ -3,7 +3,6 @@
 # Times the command a user types, `roboloc run LOG --out EST` (no flags but the filter), on the
 # two shipped 3-D examples (seed 1), with the default backend (auto: the compiled Gaussian
 # backend) and with --backend reference; the first auto run of a fresh checkout compiles.
-# roboloc run on the two 3-D examples, compiled (default) vs --backend reference, 3 reps each
 EX="$(cd "$(dirname "$0")"/../examples && pwd)"
 for ex in two_floor paper_lab_two_heights; do
   roboloc simulate "$EX/$ex.toml" --out log_$ex --seed 1 >/dev/null 2>&1

@@ -74,6 +74,7 @@ __all__ = [
     "Inertial3D",
     "Tdoa3D",
     "imu_controls",
+    "missing_control_error",
     "quat_to_rotvec",
     "right_jacobian",
     "right_jacobian_inv",
@@ -326,6 +327,15 @@ def imu_controls(
 
 
 # ------------------------------------------------------------------------------ motion model
+def missing_control_error(dt: float) -> ModelError:
+    """The error of a prediction over ``dt`` s without an IMU control (the strapdown model has
+    no zero control); every backend and the streaming session raise this one."""
+    return ModelError(
+        f"u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
+        f"over dt={dt!r} s; pass u0 to run_filter or start the stream with a control"
+    )
+
+
 def _positive(v: float, name: str, allow_zero: bool = True) -> float:
     v = float(v)
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
@@ -406,10 +416,7 @@ class Inertial3D:
     @staticmethod
     def _control(u: Array | None, dt: float) -> Array:
         if u is None:
-            raise ModelError(
-                f"u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
-                f"over dt={dt!r} s; pass u0 to run_filter or start the stream with a control"
-            )
+            raise missing_control_error(dt)
         uu = np.asarray(u, dtype=np.float64)
         if uu.shape[-1:] != (6,):
             raise ShapeError(f"u: expected [f_b (3), omega_b (3)] of shape (6,), got {uu.shape}")

@@ -26,7 +26,6 @@ if TYPE_CHECKING:
 from roboloc.errors import (
     ConfigError,
     DataError,
-    ModelError,
     NumericalError,
     ShapeError,
     TimeOrderError,
@@ -36,6 +35,7 @@ from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import repair_covariance
 from roboloc.filters.ukf import UnscentedKalmanFilter
 from roboloc.models._spec import MOTION_INERTIAL3D
+from roboloc.models.inertial3d import missing_control_error
 
 __all__ = ["CONTROL", "GATED", "CompiledGaussian", "compiled_engine"]
 
@@ -288,11 +288,7 @@ class CompiledGaussian:
         if t > self._t and self._pending is not None:
             self._u, self._pending = self._pending, None
         if self._needs_u and t > self._t and not math.isfinite(float(self._u[0])):
-            raise ModelError(
-                "u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
-                f"over dt={t - self._t!r} s; pass u0 to run_filter or start the stream with a "
-                "control"
-            )
+            raise missing_control_error(t - self._t)
         zz = self._z
         zz[: z.shape[0]] = z
         out = self._out

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import FilterResult
 from roboloc.core.schedule import Schedule
-from roboloc.errors import ModelError, RobolocError, ShapeError
+from roboloc.errors import RobolocError, ShapeError
 from roboloc.filters.backends.gaussian import (
     _Buffers,
     finish,
@@ -63,7 +63,7 @@ from roboloc.filters.backends.gaussian import (
 from roboloc.filters.eskf import ErrorStateEKF
 from roboloc.filters.kalman import _as_gaussian
 from roboloc.models.augment import BiasedTdoa, GaussMarkovBiasMotion
-from roboloc.models.inertial3d import Inertial3D, Tdoa3D
+from roboloc.models.inertial3d import Inertial3D, Tdoa3D, missing_control_error
 
 __all__ = ["handles", "run", "supports"]
 
@@ -298,10 +298,7 @@ def run(
         t_prev = float(t0) if k == 0 else float(sched.t[k - 1])
         dt = float(sched.t[k]) - t_prev
         if code == ek.NO_CONTROL:
-            raise ModelError(
-                f"u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction "
-                f"over dt={dt!r} s; pass u0 to run_filter or start the stream with a control"
-            )
+            raise missing_control_error(dt)
         raise ShapeError(
             f"u: expected [f_b (3), omega_b (3)] of shape (6,), got ({int(buf.status[1])},)"
         )

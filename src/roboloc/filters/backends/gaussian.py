@@ -45,7 +45,7 @@ from roboloc.core.schedule import (
     sensor_traces_inplace,
     update_buffers,
 )
-from roboloc.errors import ConfigError, ModelError, RobolocError, ShapeError
+from roboloc.errors import ConfigError, RobolocError, ShapeError
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import (
@@ -56,6 +56,7 @@ from roboloc.filters.robust import (
 )
 from roboloc.filters.ukf import UnscentedKalmanFilter, rotvec_indices
 from roboloc.models._spec import MOTION_INERTIAL3D
+from roboloc.models.inertial3d import missing_control_error
 
 __all__ = [
     "BLOCK_SECONDS",
@@ -170,11 +171,7 @@ def _needs_held_control(sched: Schedule, t0: float) -> None:
     dts = np.diff(np.concatenate([[t0], sched.t]))
     first = np.flatnonzero(dts > 0.0)
     if first.size and not np.any(sched.ctrl_row[: int(first[0])] >= 0):
-        raise ModelError(
-            "u: Inertial3D needs the IMU control [f_b (3), omega_b (3)] for a prediction over "
-            f"dt={float(dts[first[0]])!r} s; pass u0 to run_filter or start the stream with a "
-            "control"
-        )
+        raise missing_control_error(float(dts[first[0]]))
 
 
 @dataclass(frozen=True)
