@@ -11,9 +11,12 @@ runs of the same filter:
 * ``matched``: the true sigma / family only, with online range-bias states whose prior sd and
   walk are the bound's (``bias_process``): the estimator given the bound's own model.
 
-and one more bound, ``exchangeable``: the bias-state PCRLB with every anchor's / pair's walk
-rate replaced by the mean over the anchors / pairs (the prior sd already is the population
-RMS). The per-link rate tells the bound *which* links will go NLOS, which no estimator that is
+and two more bounds: ``walk``, the former bias-state bound (``true_bound(..., bias="walk")``:
+each link's bias a random walk at its path's maximum-likelihood rate, where the default
+``states`` holds it constant between the path's steps and adds each step at its epoch), and
+``exchangeable``, that walk bound with every anchor's / pair's rate replaced by the mean over
+the anchors / pairs (the prior sd already is the population RMS). The per-link steps / rate
+tell the bound *which* links will go NLOS (and the steps *when*), which no estimator that is
 not told the geometry of the obstacles knows; the exchangeable bound is the yardstick of an
 estimator that treats the anchors alike (docs/accuracy.md).
 
@@ -118,8 +121,13 @@ def one(example: str, filt: str, seed: int, tmp: Path) -> dict[str, Any]:
             e = read_estimate(out)
             assert e.stream is not None
             xlog = exchangeable_log(log, tmp)
-            for b, lg in (("known", log), ("states", log), ("exchangeable", xlog)):
-                tb = true_bound(lg, e.stream, bias="known" if b == "known" else "states")
+            for b, lg, mode in (
+                ("known", log, "known"),
+                ("states", log, "states"),
+                ("walk", log, "walk"),
+                ("exchangeable", xlog, "walk"),
+            ):
+                tb = true_bound(lg, e.stream, bias=mode)
                 if isinstance(tb, str):
                     row[f"pcrlb_{b}"] = float("nan")
                     continue
@@ -137,9 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.disable(logging.WARNING)
     print(
         "| example | seeds | RMSE default | PCRLB biases known | PCRLB bias states | ratio known | "
-        "ratio states | PCRLB exchangeable | ratio exchangeable | RMSE oracle | RMSE matched |"
+        "ratio states | PCRLB walk | PCRLB exchangeable | ratio exchangeable | RMSE oracle | "
+        "RMSE matched |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     nan = float("nan")
     with tempfile.TemporaryDirectory() as td:
         for ex in a.examples:
@@ -157,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"| {ex} | {len(rs)} | {d:.3f} | {r['pcrlb_known']:.4f} | "
                 f"{r['pcrlb_states']:.4f} | "
-                f"{ratio['known']:.2f} | {ratio['states']:.2f} | "
+                f"{ratio['known']:.2f} | {ratio['states']:.2f} | {r['pcrlb_walk']:.4f} | "
                 f"{r['pcrlb_exchangeable']:.4f} | {ratio['exchangeable']:.2f} | "
                 f"{r.get('rmse_oracle', nan):.3f} | {r.get('rmse_matched', nan):.3f} |",
                 flush=True,

@@ -47,11 +47,13 @@ REFERENCE = {
     # every pair: paper_lab EKF 1.732 +- 0.173, 0.929 +- 0.035, UKF 1.75; the old default's
     # seeds 0-2 give EKF 1.721 / UKF 1.707 against these limits of 1.505 / 1.509)
     ("paper_lab", "ukf"): (1.374, 0.117, 0.935, 0.029),
-    ("corridor", "ekf"): (1.988, 0.366, 0.879, 0.065),
+    # the step bound (the bias states constant between the true path's NLOS steps; before
+    # it, the random-walk stand-in: corridor 1.988 +- 0.366, two_floor EKF / UKF 0.667 /
+    # 0.666, PF 1.919, grid 4.180: the same runs, only the bound moved)
+    ("corridor", "ekf"): (2.439, 0.449, 0.879, 0.065),
     # with the IMU since its start heading is fitted from the data (before: 1.716 +- 0.546,
-    # 0.594 +- 0.155, against the bound without the IMU; the ratio is now below 1 because the
-    # bias-state bound's random walk is not a bound for the slab's steps, docs/accuracy.md)
-    ("two_floor", "ekf"): (0.667, 0.112, 0.592, 0.067),
+    # 0.594 +- 0.155, against the bound without the IMU)
+    ("two_floor", "ekf"): (4.070, 0.686, 0.592, 0.067),
     # the 3-D start heading fitted from the data, so the IMU is used (before: the
     # constant-velocity model without it, 2.045 +- 0.047, 0.922 +- 0.010; its seeds 0-2 give
     # 2.03 against this limit of 1.699), and motion.error_state = "auto": the EKF on the
@@ -59,7 +61,7 @@ REFERENCE = {
     ("paper_lab_two_heights", "ekf"): (1.502, 0.171, 0.908, 0.024),
     # the 3-D UKF rows of the README, pinned since the compiled Gaussian backend runs the 3-D
     # strapdown model (a run went from about 16 s on the reference path to 5 s)
-    ("two_floor", "ukf"): (0.666, 0.111, 0.587, 0.065),
+    ("two_floor", "ukf"): (4.066, 0.678, 0.587, 0.065),
     ("paper_lab_two_heights", "ukf"): (1.510, 0.165, 0.905, 0.028),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
@@ -69,13 +71,13 @@ REFERENCE = {
     # 0.343, 0.916 +- 0.035; seeds 0-2 2.961 against this limit of 1.682)
     ("paper_lab", "pf"): (1.532, 0.130, 0.935, 0.023),
     ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
-    ("two_floor", "pf"): (1.919, 0.610, 0.535, 0.181),
+    ("two_floor", "pf"): (6.854, 2.164, 0.529, 0.185),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)
     # the 2-D grid's pair sigma of 0.1 m under its marginalised pair biases (before: 2.685 +-
     # 0.119, 0.949 +- 0.012)
     ("paper_lab", "grid"): (1.968, 0.112, 0.955, 0.010),
-    ("two_floor", "grid"): (4.180, 3.058, 0.768, 0.115),
+    ("two_floor", "grid"): (15.307, 11.197, 0.768, 0.115),
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 

@@ -10,7 +10,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from roboloc.eval.truth import Q_BIAS_STATES, Q_NLOS_FISHER, true_bound
+from roboloc.eval.truth import (
+    Q_BIAS,
+    Q_BIAS_OTHER,
+    Q_BIAS_STATES,
+    Q_BIAS_WALK,
+    Q_NLOS_FISHER,
+    true_bound,
+)
 from roboloc.io import read_log
 from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import simulate_to_dir
@@ -109,13 +116,14 @@ def _rates(out) -> list[float]:
     ]
 
 
-def _check(out, stream, kind: str, n: int = 4) -> None:
+def _check(out, stream, kind: str, n: int = 4, bias: str = "states") -> None:
     # every pair of treatments, the compiled loop against the Python recursion
     for nlos in ("fisher", "los"):
-        ref = true_bound(out, stream, nlos=nlos, backend="reference")
-        got = true_bound(out, stream, nlos=nlos, backend="compiled")
+        ref = true_bound(out, stream, nlos=nlos, bias=bias, backend="reference")
+        got = true_bound(out, stream, nlos=nlos, bias=bias, backend="compiled")
         assert not isinstance(ref, str) and not isinstance(got, str)
-        assert Q_BIAS_STATES in got.label and got.label == ref.label
+        q = Q_BIAS_STATES if bias == "states" else Q_BIAS_WALK
+        assert q in got.label and got.label == ref.label
         np.testing.assert_array_equal(got.t, ref.t)
         assert got.bound.shape == ref.bound.shape == (ref.t.size, n, n)
         # 1e-9 relative to each epoch's matrix (entries that are round-off zeros included)
@@ -125,13 +133,13 @@ def _check(out, stream, kind: str, n: int = 4) -> None:
         dg, dr = (np.diagonal(b.bound, axis1=1, axis2=2) for b in (got, ref))
         np.testing.assert_allclose(dg, dr, rtol=1e-9, atol=0.0)
         # the default picks the compiled loop and reads an already-read log the same
-        dflt = true_bound(out, stream, nlos=nlos, log=read_log(out))
+        dflt = true_bound(out, stream, nlos=nlos, bias=bias, log=read_log(out))
         assert not isinstance(dflt, str)
         np.testing.assert_array_equal(dflt.bound, got.bound)
-    fis = true_bound(out, stream, backend="compiled")
+    fis = true_bound(out, stream, bias=bias, backend="compiled")
     assert not isinstance(fis, str)
     if Q_NLOS_FISHER in fis.label:  # the NLOS slots changed the bound
-        los = true_bound(out, stream, nlos="los", backend="compiled")
+        los = true_bound(out, stream, nlos="los", bias=bias, backend="compiled")
         assert not isinstance(los, str)
         assert np.mean(np.trace(fis.bound[:, :2, :2], axis1=1, axis2=2)) > np.mean(
             np.trace(los.bound[:, :2, :2], axis1=1, axis2=2)
@@ -156,19 +164,21 @@ def test_range_bias_states_compiled_equals_reference(ranges, tmp_path) -> None:
     out, stream = ranges
     assert len(_rates(out)) == 4
     _check(out, stream, "uwb_range")
-    # one walk rate per anchor: no compiled motion of its own (the spec carries one rate);
-    # F and Q from the model's own F / Q per interval
+    _check(out, stream, "uwb_range", bias="walk")
+    # the walk stand-in, one walk rate per anchor: no compiled motion of its own (the spec
+    # carries one rate); F and Q from the model's own F / Q per interval
     walk = _with_rates(out, tmp_path / "walk", [0.0, 1e-4, 4e-4, 9e-3])
     assert len(set(_rates(walk))) == 4
-    fis = true_bound(walk, stream, backend="compiled")
+    fis = true_bound(walk, stream, bias="walk", backend="compiled")
     assert not isinstance(fis, str) and Q_NLOS_FISHER in fis.label  # A2 behind the cabinet
-    _check(walk, stream, "uwb_range")
+    _check(walk, stream, "uwb_range", bias="walk")
 
 
 def test_tdoa_bias_states_compiled_equals_reference(tdoa) -> None:
     out, stream = tdoa
     assert len(_rates(out)) == 3  # one bias state per pair A2-A1, A2-A3, A2-A4
     _check(out, stream, "uwb_tdoa")
+    _check(out, stream, "uwb_tdoa", bias="walk")
 
 
 def test_imu_driven_bound_with_bias_states_compiled_equals_reference(tmp_path_factory) -> None:
@@ -205,23 +215,30 @@ def test_3d_imu_bound_with_bias_states_compiled_equals_reference(tmp_path_factor
     assert len(set(_rates(out))) > 1  # the upper anchors' NLOS: rates per anchor
     got = true_bound(out, stream, backend="compiled")
     assert not isinstance(got, str) and "strapdown" in got.label, got
-    _check(out, stream, "uwb_range", n=9)
-    # one rate for all (two_floor's own fitted rate over the whole run): the spec carries it
+    _check(out, stream, "uwb_range", n=9)  # the slab's steps
+    # the walk stand-in: one rate for all (two_floor's own fitted rate over the whole run):
+    # the spec carries it
     one = _with_rates(out, tmp_path / "one", [0.0297] * 8)
     assert len(set(_rates(one))) == 1
-    _check(one, stream, "uwb_range", n=9)
+    _check(one, stream, "uwb_range", n=9, bias="walk")
     mixed = _with_rates(out, tmp_path / "mixed", [0.0, 1e-4, 4e-4, 9e-3, 1e-3, 2e-3, 0.0, 5e-3])
-    _check(mixed, stream, "uwb_range", n=9)
+    _check(mixed, stream, "uwb_range", n=9, bias="walk")
     # a slow common walk puts cond(Q) between 1e5 and 1e8, where the information form lost
     # up to 1e-3 of the bound (INFO_FORM_MAX_COND was 1e8): the two recursions agree, and a
     # change of 1e-10 in one rate moves the bound by no more than round-off allows
     slow = _with_rates(out, tmp_path / "slow", [3e-3] * 8)
-    _check(slow, stream, "uwb_range", n=9)
+    _check(slow, stream, "uwb_range", n=9, bias="walk")
     near = _with_rates(out, tmp_path / "near", [3e-3] * 7 + [3.0000001e-3])
-    a, b = (true_bound(x, stream, backend="compiled") for x in (slow, near))
+    a, b = (true_bound(x, stream, bias="walk", backend="compiled") for x in (slow, near))
     assert not isinstance(a, str) and not isinstance(b, str)
     scale = np.max(np.abs(a.bound), axis=(1, 2))[:, None, None]
     assert float(np.max(np.abs(a.bound - b.bound) / scale)) < 1e-6
+    # the barometer's simulated offset (0.2 m) has no bias state: the label says it is known
+    assert Q_BIAS_OTHER.format(names="baro") not in got.label
+    cfg = RunConfig.from_dict({"filter": "ekf", "sensors": ["uwb_range", "baro"]})
+    lab = true_bound(out, localize(out, cfg).stream)
+    assert not isinstance(lab, str)
+    assert Q_BIAS_OTHER.format(names="baro") in lab.label and Q_BIAS not in lab.label
 
 
 def test_information_form_threshold_is_one_value() -> None:

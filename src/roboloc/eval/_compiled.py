@@ -10,6 +10,7 @@ model building blocks (:mod:`roboloc.models._blocks`, dispatched on the models'
 epoch k (Tichavsky, Muravchik and Nehorai 1998; see :mod:`roboloc.eval.bounds`)::
 
     if dt_k > 0:
+        Q = Q(dt_k) + diag(jump_var[k])     (a step of a bias path at epoch k; usually 0)
         information form (Q well conditioned): J <- Q^-1 - D21 (J + D11)^-1 D12,
             D11 = F' Q^-1 F, D12 = D21' = -F' Q^-1
         covariance form: J <- (F J^-1 F' + Q)^-1
@@ -98,6 +99,7 @@ def pcrlb_schedule(
     Qis,
     infos,
     walk_q,
+    jump_var,
     out,
     status,
     fail,
@@ -114,6 +116,9 @@ def pcrlb_schedule(
     epoch interval, ``dt_idx`` (T,) the interval of each epoch (computed once, by the model).
     ``walk_q`` (n,): variance rates added to Q's diagonal (times dt) on the non-linear path,
     the per-state walk rates of bias states whose spec carries rate 0 (zeros otherwise).
+    ``jump_var`` (T, n) or (0, n): variances added to Q's diagonal at epoch k only (the step
+    increments of a bias path over the interval ending at epoch k); an epoch with a step
+    chooses its form on its own Q (not the interval's cached one).
     """
     T, n = X.shape
     J = J0.copy()
@@ -131,9 +136,15 @@ def pcrlb_schedule(
         u[i] = u0[i]
     x_prev = x0.copy()
     t_prev = t0
+    has_jump = jump_var.shape[0] > 0
     for k in range(T):
         dt = t[k] - t_prev
         if dt > 0.0:
+            step = False
+            if has_jump:
+                for i in range(n):
+                    if jump_var[k, i] != 0.0:
+                        step = True
             if lin:
                 i_dt = dt_idx[k]
                 F[:, :] = Fs[i_dt]
@@ -144,11 +155,15 @@ def pcrlb_schedule(
                 motion_Q(mk, mp, x_prev, u, dt, Q)
                 for i in range(n):
                     Q[i, i] += walk_q[i] * dt
+            if step:
+                for i in range(n):
+                    Q[i, i] += jump_var[k, i]
+            if step or not lin:
                 use_info = form == 1
                 if form == 0:
                     sv = np.linalg.svd(Q)[1]
                     use_info = sv[n - 1] > 0.0 and sv[0] / sv[n - 1] < _MAX_COND
-            if use_info and lin:
+            if use_info and lin and not step:
                 Qi[:, :] = Qis[dt_idx[k]]
                 D12 = -(F.T @ Qi)
                 A = J + F.T @ Qi @ F

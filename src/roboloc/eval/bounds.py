@@ -161,6 +161,7 @@ def pcrlb(
     *,
     x0: ArrayLike | None = None,
     form: str = "auto",
+    jump_var: ArrayLike | None = None,
 ) -> Array:
     """Recursive posterior Cramer-Rao lower bound on the filtered covariance at each epoch.
 
@@ -184,6 +185,10 @@ def pcrlb(
         Q invertible); ``"covariance"``: J_{k+1}^-1 = F J_k^-1 F' + Q, then + H' R^-1 H (valid
         for singular Q); ``"auto"`` uses the information form when Q is well conditioned (cond(Q) <
         :data:`INFO_FORM_MAX_COND`).
+    jump_var : array_like, shape (T, n), optional
+        Variances added to the diagonal of Q at epoch k only (a prediction with ``dt > 0``):
+        the increment of a step process over the interval ending at epoch k (a bias that jumps
+        when a link goes NLOS, :func:`roboloc.eval.truth.bias_step_variances`). Default none.
 
     Returns
     -------
@@ -205,6 +210,7 @@ def pcrlb(
     if J.shape != (n, n):
         raise ShapeError(f"J0: expected shape ({n}, {n}), got {J.shape}")
     x_prev = X[0] if x0 is None else np.asarray(x0, dtype=np.float64)
+    jv = _jump_var(jump_var, len(schedule), n)
     out = np.empty((len(schedule), n, n))
     for k, ep in enumerate(schedule):
         if isinstance(ep, Epoch):
@@ -214,6 +220,8 @@ def pcrlb(
         if dt > 0.0:
             F = np.asarray(motion.F(x_prev, u, dt), dtype=np.float64)
             Q = np.asarray(motion.Q(x_prev, u, dt), dtype=np.float64)
+            if jv.shape[0] and np.any(jv[k] != 0.0):
+                Q = Q + np.diag(jv[k])
             use_info = form == "information"
             if form == "auto":
                 c = np.linalg.cond(Q)
@@ -295,6 +303,18 @@ def _walk_rates(motion: Any, n: int, force_linear: bool) -> Array:
         return out
     out[int(motion.base.dim) :] = np.asarray(motion.rates, dtype=np.float64)
     return out
+
+
+def _jump_var(jump_var: ArrayLike | None, T: int, n: int) -> Array:
+    """``jump_var`` as a (T, n) array of finite variances >= 0, or (0, n) for none."""
+    if jump_var is None:
+        return np.zeros((0, n))
+    jv = np.ascontiguousarray(jump_var, dtype=np.float64)
+    if jv.shape != (T, n):
+        raise ShapeError(f"jump_var: expected shape ({T}, {n}) (one row per epoch), got {jv.shape}")
+    if not np.all(np.isfinite(jv)) or np.any(jv < 0.0):
+        raise DataError("jump_var: expected finite variances >= 0")
+    return jv
 
 
 def _specs(model: Any) -> tuple[Any, dict[str, Any]] | None:
@@ -398,6 +418,7 @@ def _pcrlb_compiled(
     force_linear: bool = False,
     extra_sensors: Sequence[Any] = (),
     upd_sensor: NDArray[np.int64] | None = None,
+    jump_var: ArrayLike | None = None,
 ) -> Array | None:
     """The recursion of :func:`pcrlb` over ``sched`` in one compiled loop (None: unavailable).
 
@@ -405,7 +426,7 @@ def _pcrlb_compiled(
     motion spec's blocks are not used; :func:`_bound_specs`), None when the motion is not
     linear. ``extra_sensors`` (compiled specs) are sensor slots after the schedule's
     ``sensor_names``, and ``upd_sensor`` (U,) replaces the schedule's slot of each update
-    (e.g. an NLOS update with its own noise).
+    (e.g. an NLOS update with its own noise). ``jump_var``: as :func:`pcrlb`.
     """
     kernel = _kernel()
     if kernel is None:  # pragma: no cover
@@ -479,6 +500,7 @@ def _pcrlb_compiled(
         Qis,
         infos,
         _walk_rates(model.motion, n, force_linear),
+        _jump_var(jump_var, T, n),
         out,
         status,
         fail,

@@ -49,7 +49,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -117,10 +117,18 @@ LABEL_TRUE = "PCRLB of the log's true model"
 LABEL_GIVEN = "PCRLB under the given noise model (not the log's true model)"
 Q_BIAS = "sensor biases treated as known"
 Q_BIAS_STATES = (
-    "range / TDOA biases unknown: one bias state per anchor / pair, a random walk at the "
-    "maximum-likelihood rate of its true bias path (NLOS onsets as a Gaussian walk), prior "
-    "N(0, s^2) moment-matched to the anchors; the PCRLB of this stated Gaussian-equivalent model"
+    "range / TDOA biases unknown: one bias state per anchor / pair, constant between the "
+    "steps of its true bias path (NLOS onsets and ends) and at each step given the step's "
+    "square as variance, prior N(0, s^2) moment-matched to the anchors; the PCRLB of this "
+    "stated Gaussian-equivalent model"
 )
+Q_BIAS_WALK = (
+    "range / TDOA biases unknown: one bias state per anchor / pair, a random walk at the "
+    "maximum-likelihood rate of its true bias path (NLOS onsets as a Gaussian walk, which "
+    "an estimator that tracks the steps can beat), prior N(0, s^2) moment-matched to the "
+    "anchors; the PCRLB of this stated Gaussian-equivalent model"
+)
+Q_BIAS_OTHER = "the offsets of {names} treated as known"
 Q_FISHER = "non-Gaussian noise as the Gaussian of equal Fisher information"
 Q_NLOS = "NLOS links at line-of-sight information (a looser bound)"
 Q_NLOS_FISHER = (
@@ -998,6 +1006,54 @@ def _imu_states(lg: Log) -> tuple[Array, Array]:
     return t, np.column_stack([X, yaw])
 
 
+def _link_excess(truth: Mapping[str, Any], kind: str, te: Array) -> dict[str, Array]:
+    """anchor -> the expected NLOS excess (m) of its link at the epoch times ``te``: over each
+    stored blocked interval its obstacles' mean extra path plus the mean of the random NLOS
+    extra (``sensors.KIND.nlos``), 0 on line of sight; the excess ``_bias_path`` of
+    :mod:`roboloc.sim.truthmodel` wrote the intervals from."""
+    entry = dict(dict(truth.get("sensors", {})).get(kind, {}))
+    nl = entry.get("nlos")
+    mean_nlos = 0.0
+    if nl is not None:
+        mean_nlos = float(noise_from_dict(nl, where=f"{TRUTH_FILE}: {kind}.nlos").mean)
+    tol = 1e-9 * max(1.0, float(np.max(np.abs(te)))) if te.size else 0.0
+    out: dict[str, Array] = {}
+    for a, e in dict(entry.get("per_anchor", {})).items():
+        x = np.zeros(te.size)
+        for iv in e.get("nlos_intervals_s", []):
+            t0, t1 = float(iv[0]), float(iv[1])
+            extra = float(iv[2]) if len(iv) > 2 else 0.0
+            x[(te >= t0 - tol) & (te <= t1 + tol)] = extra + mean_nlos
+        out[str(a)] = x
+    return out
+
+
+def bias_step_variances(truth: Mapping[str, Any], ids: Sequence[str], te: ArrayLike) -> Array:
+    """The squared steps of each bias path between consecutive epochs: shape (T, len(ids)).
+
+    Row k holds (b(t_k) - b(t_{k-1}))^2 of every name in ``ids`` (``uwb_range/A1``: the
+    anchor's NLOS excess; ``uwb_tdoa/A1-A2``: excess(A2) - excess(A1); the noise mean is
+    constant and drops out), with b the expected excess of :func:`_link_excess`; row 0 is
+    zero (the prior holds the start bias). These are the variances the bias-state bound adds
+    at each epoch (``jump_var`` of :func:`~roboloc.eval.bounds.pcrlb`): between steps a true
+    bias is constant, so the bound gives it no walk.
+    """
+    t = np.asarray(te, dtype=np.float64)
+    ex = {k: _link_excess(truth, k, t) for k in ("uwb_range", "uwb_tdoa")}
+    zero = np.zeros(t.size)
+    out = np.zeros((t.size, len(ids)))
+    for i, nm in enumerate(ids):
+        kind, _, ident = nm.partition("/")
+        if kind == "uwb_range":
+            b = ex[kind].get(ident, zero)
+        else:
+            ref, _, other = ident.partition("-")
+            b = ex[kind].get(other, zero) - ex[kind].get(ref, zero)
+        if t.size > 1:
+            out[1:, i] = np.diff(b) ** 2
+    return out
+
+
 def _bias_ids(truth: Mapping[str, Any], sensors: Iterable[str]) -> list[str]:
     """Sensor names (``uwb_range/A1``, ``uwb_tdoa/A1-A2``) with a bias process in the truth."""
     bp = dict(truth.get("bias_process", {}))
@@ -1009,6 +1065,11 @@ def _bias_ids(truth: Mapping[str, Any], sensors: Iterable[str]) -> list[str]:
     return out
 
 
+def _walk_rates(ent: list[Mapping[str, Any]], steps: bool) -> tuple[float, ...]:
+    """The bias states' walk rates: 0 for the step model, else the truth's walk rates."""
+    return tuple(0.0 if steps else float(e["walk_rate_m2_s"]) for e in ent)
+
+
 def _augment_bias(
     truth: Mapping[str, Any],
     motion: Any,
@@ -1017,17 +1078,20 @@ def _augment_bias(
     ids: list[str],
     given: GivenPrior | None = None,
     fixed: list[tuple[int, float, float]] | None = None,
+    steps: bool = True,
 ) -> tuple[Any, list[Epoch], Array]:
     """The schedule, motion and prior information with one bias state per name in ``ids``
     (:class:`~roboloc.models.augment.BiasWalkMotion`, :class:`BiasedRange`,
-    :class:`BiasedTdoa`); every other sensor's state dimension widened."""
+    :class:`BiasedTdoa`); every other sensor's state dimension widened. ``steps``: the bias
+    states do not walk (their steps are :func:`bias_step_variances`), else each walks at its
+    truth's ``walk_rate_m2_s``."""
     from roboloc.models.augment import BiasedRange, BiasedTdoa, BiasWalkMotion
 
     bp = dict(truth["bias_process"])
     ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
     n0 = int(motion.dim)
     n = n0 + len(ids)
-    mot = BiasWalkMotion(motion, tuple(float(e["walk_rate_m2_s"]) for e in ent))
+    mot = BiasWalkMotion(motion, _walk_rates(ent, steps))
     pos = {nm: n0 + i for i, nm in enumerate(ids)}
     cache: dict[int, Any] = {}
 
@@ -1057,6 +1121,7 @@ def _bias_parts(
     ids: list[str],
     given: GivenPrior | None = None,
     fixed: list[tuple[int, float, float]] | None = None,
+    steps: bool = True,
 ) -> tuple[StateSpaceModel, Any, Array]:
     """The bias-state model of :func:`_augment_bias` without a schedule: the augmented
     :class:`~roboloc.core.model.StateSpaceModel`, the ``wrap(name, sensor)`` that augments
@@ -1067,7 +1132,7 @@ def _bias_parts(
     ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
     n0 = int(model.motion.dim)
     n = n0 + len(ids)
-    mot = BiasWalkMotion(model.motion, tuple(float(e["walk_rate_m2_s"]) for e in ent))
+    mot = BiasWalkMotion(model.motion, _walk_rates(ent, steps))
     pos = {nm: n0 + i for i, nm in enumerate(ids)}
 
     def wrap(name: str, s: Any) -> Any:
@@ -1146,11 +1211,13 @@ def _compiled_true_bound(
     where: str,
     given: GivenPrior | None = None,
     fixed: list[tuple[int, float, float]] | None = None,
+    steps: bool = True,
 ) -> tuple[Array, Array] | None:
     """(epoch times (T,), bound (T, n, n)) of the bias-state / NLOS-Fisher bound in one
     compiled loop over the engine's schedule (:func:`~roboloc.eval.bounds._pcrlb_compiled`),
     or None when a model piece has no compiled form. Equal to the reference path of
-    :func:`true_bound` (``_nlos_schedule``, ``_augment_bias``, :func:`pcrlb`) to round-off."""
+    :func:`true_bound` (``_nlos_schedule``, ``_augment_bias``, :func:`pcrlb`) to round-off.
+    ``steps``: the bias states step (:func:`bias_step_variances`), else walk."""
     sched = run_schedule(model, sub)
     te = sched.t
     t_first = float(te[0]) if stored.t0 is None else float(stored.t0)
@@ -1168,8 +1235,11 @@ def _compiled_true_bound(
     def wrap(name: str, s: Any) -> Any:
         return s
 
+    jumps = None
     if ids:
-        bmodel, wrap, J0 = _bias_parts(truth, model, prior_cov, ids, given, fixed)
+        bmodel, wrap, J0 = _bias_parts(truth, model, prior_cov, ids, given, fixed, steps)
+        if steps:
+            jumps = _jump_rows(truth, ids, te, int(model.motion.dim))
     got = _bound_specs(bmodel)
     if got is None:
         return None
@@ -1206,8 +1276,16 @@ def _compiled_true_bound(
         force_linear=force,
         extra_sensors=extra_specs,
         upd_sensor=us,
+        jump_var=jumps,
     )
     return None if B is None else (te, B)
+
+
+def _jump_rows(truth: Mapping[str, Any], ids: list[str], te: Array, n0: int) -> Array:
+    """:func:`bias_step_variances` placed in the bias columns of an (T, n0 + len(ids)) array."""
+    out = np.zeros((te.size, n0 + len(ids)))
+    out[:, n0:] = bias_step_variances(truth, ids, te)
+    return out
 
 
 def _with_qual(label: str, q: str) -> str:
@@ -1215,12 +1293,28 @@ def _with_qual(label: str, q: str) -> str:
     return label[:-1] + f"; {q})" if label.endswith(")") else f"{label} ({q})"
 
 
-def _bias_label(label: str) -> str:
-    """``label`` with the bias qualifier :data:`Q_BIAS_STATES` (replacing :data:`Q_BIAS`)."""
-    quals = label.replace(Q_BIAS, Q_BIAS_STATES) if Q_BIAS in label else None
-    return quals or (
-        label[:-1] + f"; {Q_BIAS_STATES})" if label.endswith(")") else f"{label} ({Q_BIAS_STATES})"
-    )
+def _bias_label(label: str, steps: bool = True, known: Iterable[str] = ()) -> str:
+    """``label`` with the bias qualifier :data:`Q_BIAS_STATES` (``steps``) or
+    :data:`Q_BIAS_WALK` (replacing :data:`Q_BIAS`), and :data:`Q_BIAS_OTHER` for the biased
+    sensors ``known`` that have no bias state."""
+    q = Q_BIAS_STATES if steps else Q_BIAS_WALK
+    names = sorted(set(known))
+    if names:
+        q += "; " + Q_BIAS_OTHER.format(names=", ".join(names))
+    if Q_BIAS in label:
+        return label.replace(Q_BIAS, q)
+    return label[:-1] + f"; {q})" if label.endswith(")") else f"{label} ({q})"
+
+
+def _known_biased(model: StateSpaceModel, ids: Iterable[str]) -> list[str]:
+    """The sensors of ``model`` with a non-zero noise mean and no bias state in ``ids``."""
+    have = set(ids)
+    out = []
+    for nm, s in model.sensors.items():
+        fam = getattr(s, "noise", None)
+        if nm not in have and fam is not None and float(getattr(fam, "mean", 0.0)) != 0.0:
+            out.append(nm)
+    return out
 
 
 def true_bound(
@@ -1247,12 +1341,17 @@ def true_bound(
         NLOS anchor-epochs: ``"fisher"`` gives each the Fisher information of its true error
         (module docstring; reference recursion over the schedule); ``"los"`` keeps the
         line-of-sight information (the fixed model of :func:`bound_model_for`; compiled).
-    bias : {"states", "known"}
+    bias : {"states", "walk", "known"}
         ``"states"``: every UWB range anchor / TDOA pair with a ``bias_process`` in the truth
-        gets a bias state (:data:`Q_BIAS_STATES`; reference recursion): the yardstick of an
-        estimator that does not know the biases; ``"known"``: the biases treated as known
-        (:data:`Q_BIAS`; a lower, looser bound). A truth without ``bias_process`` (written
-        before it existed) falls back to ``"known"``.
+        gets a bias state (:data:`Q_BIAS_STATES`): the yardstick of an estimator that does
+        not know the biases. The state is constant between the steps of the true bias path
+        and takes each step as a variance (:func:`bias_step_variances`): the bound knows when
+        a link goes NLOS, not by how much. ``"walk"``: the former stand-in, each bias state a
+        random walk at its path's maximum-likelihood rate (:data:`Q_BIAS_WALK`; it spreads a
+        step over the whole run, so a filter that holds a bias constant between steps can go
+        below it); ``"known"``: the biases treated as known (:data:`Q_BIAS`; a lower, looser
+        bound). A truth without ``bias_process`` (written before it existed) falls back to
+        ``"known"``.
     backend : {"auto", "reference", "compiled"}
         ``"auto"``: one compiled loop over the engine's schedule whenever the (bias-state)
         motion and every sensor have a compiled form (a bias walk with one rate per state
@@ -1279,8 +1378,9 @@ def true_bound(
     """
     if nlos not in ("fisher", "los"):
         raise ConfigError(f"nlos: expected 'fisher' or 'los', got {nlos!r}")
-    if bias not in ("states", "known"):
-        raise ConfigError(f"bias: expected 'states' or 'known', got {bias!r}")
+    if bias not in ("states", "walk", "known"):
+        raise ConfigError(f"bias: expected 'states', 'walk' or 'known', got {bias!r}")
+    steps = bias == "states"
     if backend not in ("auto", "reference", "compiled"):
         raise ConfigError(f"backend: expected 'auto', 'reference' or 'compiled', got {backend!r}")
     if fixed_prior not in ("lmmse", "population"):
@@ -1322,7 +1422,7 @@ def true_bound(
     motion_for_gaps: Any = model.motion
     if use_imu and dims == 2:
         model, prior_cov, (t_u, u), walk, b_imu = _imu_parts(
-            truth, lg, model, prior_cov, imu_bias=bias == "states", given=given
+            truth, lg, model, prior_cov, imu_bias=bias != "known", given=given
         )
         sub = _with_controls(sub, t_u, u, "imu")
         tt, X = _imu_states(lg)
@@ -1335,7 +1435,7 @@ def true_bound(
         motion_for_gaps = None  # the IMU epochs are the run's epochs: hold between them
     elif use_imu:
         model, prior_cov, (t_u, u), walk, b_imu = _imu3d_parts(
-            truth, lg, model, prior_cov, imu_bias=bias == "states", given=given
+            truth, lg, model, prior_cov, imu_bias=bias != "known", given=given
         )
         sub = _with_controls(sub, t_u, u, "imu")
         tt, X = _imu3d_states(lg)
@@ -1354,7 +1454,7 @@ def true_bound(
         )
         fixed = _imu_fixed(names_state, b_imu, yaw0, truth, given)
     te = np.unique(sub.times)
-    ids = _bias_ids(truth, model.sensors) if bias == "states" else []
+    ids = _bias_ids(truth, model.sensors) if bias != "known" else []
     n_robot = int(model.motion.dim)
     all_names = (*names_state, *(("bax", "bay", "bgz") if dims == 2 else _IMU3D_BIAS_NAMES))
     fixed_names = [
@@ -1381,6 +1481,7 @@ def true_bound(
             str(log_dir),
             given,
             fixed,
+            steps,
         )
         if got is None and backend == "compiled":
             raise ConfigError(
@@ -1393,7 +1494,7 @@ def true_bound(
             if fisher_nlos:
                 label = label.replace(Q_NLOS, Q_NLOS_FISHER)
             if ids:
-                label = _bias_label(label)
+                label = _bias_label(label, steps, _known_biased(model, ids))
             nk = len(names_state) or int(model.motion.dim)
             B = np.ascontiguousarray(B[:, :nk, :nk])
             return TrueBound(
@@ -1418,14 +1519,17 @@ def true_bound(
         J0 = np.linalg.inv(_fixed_prior(prior_cov, fixed))
         J0 = 0.5 * (J0 + J0.T)
         n0 = int(motion.dim)
+        jumps = None
         if ids:
-            motion, eps, J0 = _augment_bias(truth, motion, eps, prior_cov, ids, given, fixed)
+            motion, eps, J0 = _augment_bias(truth, motion, eps, prior_cov, ids, given, fixed, steps)
             pad = np.zeros((Xe.shape[0], len(ids)))  # the bias block is linear: H ignores b
             Xe = np.hstack([Xe, pad])
             x0 = np.concatenate([x0, np.zeros(len(ids))])
-            label = _bias_label(label)
+            label = _bias_label(label, steps, _known_biased(model, ids))
+            if steps:
+                jumps = _jump_rows(truth, ids, te, n0)
         nk = len(names_state) or n0  # the marginal of the robot state (no bias block)
-        B = pcrlb(motion, eps, Xe, J0, x0=x0)[:, :nk, :nk]
+        B = pcrlb(motion, eps, Xe, J0, x0=x0, jump_var=jumps)[:, :nk, :nk]
         return TrueBound(te, B, names_state, label, prior_cov[:nk, :nk], motion_for_gaps, stored.t0)
     B = pcrlb_for_run(model, sub, tt, X, prior_cov, t0=stored.t0)
     nk = len(names_state) or B.shape[1]

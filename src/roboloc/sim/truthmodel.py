@@ -130,11 +130,15 @@ def fit_accel_psd(position: Array, velocity: Array, dt: float) -> tuple[float, .
 
 
 def _intervals(t: Array, blocked: Array, extra: Array) -> list[list[float]]:
-    """[t_first, t_last, mean obstacle extra path (m)] of each run of blocked epochs."""
+    """[t_first, t_last, obstacle extra path (m)] of each run of blocked epochs with one
+    extra path (a run is split where the blocking obstacles' extra path changes, so that the
+    bias path is a step function of the intervals; its mean when it varies within a run)."""
     out: list[list[float]] = []
     b = np.concatenate([[False], blocked, [False]])
-    starts = np.flatnonzero(b[1:-1] & ~b[:-2])
-    ends = np.flatnonzero(b[1:-1] & ~b[2:])
+    change = np.zeros(b.size, dtype=bool)
+    change[2:-1] = blocked[1:] & blocked[:-1] & (extra[1:] != extra[:-1])
+    starts = np.flatnonzero(b[1:-1] & (~b[:-2] | change[1:-1]))
+    ends = np.flatnonzero(b[1:-1] & (~b[2:] | change[2:]))
     for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
         out.append([float(t[s]), float(t[e]), float(np.mean(extra[s : e + 1]))])
     return out
@@ -396,8 +400,10 @@ def truth_model_dict(sc: Scenario, seed: int, tr: Trajectory, tag: Array) -> dic
         "bias_process": {
             "method": "bias b(t) = the sensor's noise mean + the expected NLOS excess of the "
             "link (obstacle delay + mean random extra path; TDOA: extra(b) - extra(ref)); the "
-            "bias-state bound models each as a random walk with the maximum-likelihood rate "
-            "of that path (a Gaussian stand-in for its jumps) and a prior N(0, s^2), s = RMS "
+            "bias-state bound holds each constant between the steps of that path (the "
+            "sensors' nlos_intervals_s) and gives each step its square as variance "
+            "(walk_rate_m2_s, the maximum-likelihood rate of a random walk through the path, "
+            "is kept for the former walk stand-in), with a prior N(0, s^2), s = RMS "
             "over the anchors / pairs of their start bias (moment-matched to the population, "
             f"floor {_BIAS_SD_FLOOR} m)",
             **_bias_process(sc, tr, tag),
