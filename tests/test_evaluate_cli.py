@@ -57,6 +57,10 @@ def test_table_bounds_plots_and_json(sim, tmp_path, capsys):
     # every row printed, and the out-of-bounds summary lists exactly the flagged rows
     for r in m["headline"]:
         assert r["metric"].split()[0] in text and r["value"].split()[0] in text
+    # which bound: the label of metrics.json, on the terminal too (rich wraps it)
+    label = m["details"]["bound"]
+    assert label.startswith("PCRLB of the log's true model")
+    assert " ".join(text.split()).count("bound: " + " ".join(label.split())) == 1
     flagged = [r["metric"] for r in m["headline"] if r["out"]]
     summary = next(line for line in text.splitlines() if line.startswith("out of bounds:"))
     assert (summary == "out of bounds: nothing") is (not flagged)

@@ -150,6 +150,9 @@ def _print(comp: Any, written: dict[str, Path]) -> None:
         table.add_row(escape(row.metric), escape(row.value), escape(row.bound), status)
     con = Console()
     con.print(table)
+    label = ev.details.get("bound")
+    if isinstance(label, str) and label:  # which bound the ratio is against (docs/metrics.md)
+        con.print(label if label.startswith("no bound") else f"bound: {label}", highlight=False)
     for note in comp.notes:
         con.print(f"note: {note}", highlight=False)
     bad = comp.out_of_bounds()
