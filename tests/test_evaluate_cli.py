@@ -127,6 +127,7 @@ def test_plain_trajectories_tum_and_csv(sim, tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "no bound and no NEES: the estimate is a TUM file without covariances" in text
+    assert not any(line.startswith("bound:") for line in text.splitlines())  # a note says why
     m = json.loads(out.read_text())
     assert m["metrics"]["nees_mean"] is None and m["metrics"]["pcrlb_rmse_m"] is None
     assert not (tmp_path / "f" / "nees.png").exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -151,8 +152,9 @@ def _print(comp: Any, written: dict[str, Path]) -> None:
     con = Console()
     con.print(table)
     label = ev.details.get("bound")
-    if isinstance(label, str) and label:  # which bound the ratio is against (docs/metrics.md)
-        con.print(label if label.startswith("no bound") else f"bound: {label}", highlight=False)
+    pcrlb = ev.metrics.get("pcrlb_rmse_m")
+    if isinstance(label, str) and isinstance(pcrlb, float) and math.isfinite(pcrlb):
+        con.print(f"bound: {label}", highlight=False)  # what the ratio is against
     for note in comp.notes:
         con.print(f"note: {note}", highlight=False)
     bad = comp.out_of_bounds()
