@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from roboloc.filters.lsq import multilaterate, multilaterate_tdoa, ranges_and_directions
+from roboloc.filters.lsq import (
+    multilaterate,
+    multilaterate_many,
+    multilaterate_tdoa,
+    ranges_and_directions,
+)
 
 ANCHORS = np.array([[0.0, 0.0, 2.5], [8.7, 0.0, 0.5], [8.7, 5.9, 2.5], [0.0, 5.9, 0.5]])
 
@@ -77,3 +82,66 @@ def test_multilaterate_tdoa_equals_scipy_least_squares() -> None:
     )
     np.testing.assert_allclose(got.mean, ref.x, atol=1e-8)
     np.testing.assert_allclose(got.cov, np.linalg.inv(ref.jac.T @ ref.jac), rtol=1e-5)
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_multilaterate_many_equals_multilaterate_problem_by_problem(dims: int) -> None:
+    """Every subset of >= dims + 1 of eight anchors (some NLOS-biased), from the linear start
+    and from starts on both sides: the vectorised Gauss-Newton lands where one
+    ``multilaterate`` per problem lands (within 1e-5 of the fix's sd; measured <= 3.2e-6 sd,
+    1.7e-7 m, the round-off of a flat cost), and a problem whose normal equations are
+    singular is reported as not ok. Independent answer: the one-problem solver, itself
+    checked against scipy above."""
+    import itertools
+
+    rng = np.random.default_rng(11)
+    A8 = np.array(
+        [
+            [0.0, 0.0, 2.8],
+            [10.0, 0.0, 1.2],
+            [10.0, 6.0, 2.8],
+            [0.0, 6.0, 1.2],
+            [0.0, 0.0, 6.0],
+            [10.0, 0.0, 4.5],
+            [10.0, 6.0, 6.0],
+            [0.0, 6.0, 4.5],
+        ]
+    )
+    p = np.array([3.0, 2.0, 0.3])
+    rows = np.repeat(np.arange(8), 3)  # three ranges per anchor
+    A = A8[rows]
+    dz = 0.3 - A[:, 2] if dims == 2 else np.zeros(A.shape[0])
+    true = np.sqrt(np.sum((p[:dims] - A[:, :dims]) ** 2, axis=1) + dz**2)
+    r = true + 0.05 * rng.standard_normal(A.shape[0]) + np.where(rows >= 4, 1.0, 0.0)
+    s = np.full(A.shape[0], 0.1)
+    b = np.full(A.shape[0], 0.02)
+    masks, starts = [], []
+    for k in range(dims + 1, 9):
+        for sub in itertools.combinations(range(8), k):
+            m = np.isin(rows, sub)
+            for x0 in (None, np.r_[5.0, 3.0, -2.0][:dims], np.r_[5.0, 3.0, 8.0][:dims]):
+                masks.append(m)
+                starts.append(np.full(dims, np.nan) if x0 is None else x0)
+    X, ok = multilaterate_many(
+        A, r, s, np.array(masks), np.array(starts), dims=dims, tag_height=0.3, bias=b
+    )
+    n_ok = 0
+    for q, (m, x0) in enumerate(zip(masks, starts, strict=True)):
+        try:
+            g = multilaterate(
+                A[m], r[m], s[m], dims=dims, tag_height=0.3, bias=b[m],
+                x0=None if np.isnan(x0[0]) else x0,
+            )  # fmt: skip
+        except Exception:
+            continue
+        want_ok = bool(np.all(np.isfinite(g.mean)))
+        assert ok[q] is np.bool_(want_ok) or ok[q] == want_ok, q
+        if want_ok:
+            sd = np.sqrt(np.diag(g.cov))  # round-off on a flat cost moves the stop by < 1e-5 sd
+            assert np.all(np.abs(X[q] - g.mean) <= 1e-5 * sd), (q, X[q] - g.mean, sd)
+            n_ok += 1
+    assert n_ok >= 400  # the rest: layouts multilaterate refuses (anchors_layout_check)
+    # a problem without rows: singular (zero) normal equations, not ok, NaN
+    one = np.zeros((1, A.shape[0]), dtype=bool)
+    X1, ok1 = multilaterate_many(A, r, s, one, np.full((1, dims), 1.0), dims=dims, tag_height=0.3)
+    assert not ok1[0] and np.all(np.isnan(X1[0]))

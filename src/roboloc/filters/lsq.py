@@ -18,7 +18,7 @@ from roboloc.core.belief import Gaussian
 from roboloc.errors import ModelError, ObservabilityError
 from roboloc.models.sensors import anchors_layout_check
 
-__all__ = ["multilaterate", "multilaterate_tdoa", "ranges_and_directions"]
+__all__ = ["multilaterate", "multilaterate_many", "multilaterate_tdoa", "ranges_and_directions"]
 
 Array = NDArray[np.float64]
 
@@ -144,6 +144,118 @@ def multilaterate(
     p, J = _gauss_newton(rj, start, w, max_iter, tol)
     cov = np.linalg.inv(J.T @ (w[:, None] * J))
     return Gaussian(p, 0.5 * (cov + cov.T))
+
+
+def multilaterate_many(
+    anchors: ArrayLike,
+    ranges: ArrayLike,
+    sigma: ArrayLike,
+    masks: ArrayLike,
+    starts: ArrayLike,
+    *,
+    dims: int = 2,
+    tag_height: float = 0.0,
+    bias: ArrayLike = 0.0,
+    max_iter: int = 50,
+    tol: float = 1e-13,
+) -> tuple[Array, NDArray[np.bool_]]:
+    """:func:`multilaterate`'s Gauss-Newton on many problems at once: problem p fits the rows
+    ``masks[p]`` of one set of ranges from ``starts[p]``, the same iteration (step halving,
+    stopping rule, the 1e-12 trace regularisation) vectorised over the problems.
+
+    Parameters
+    ----------
+    anchors, ranges, sigma, bias, dims, tag_height, max_iter, tol :
+        As :func:`multilaterate`, for all K rows.
+    masks : array_like of bool, shape (P, K)
+        The rows of each problem.
+    starts : array_like, shape (P, dims)
+        The start of each problem; a row of NaN: :func:`multilaterate`'s linear start on the
+        problem's rows.
+
+    Returns
+    -------
+    X : ndarray, shape (P, dims)
+        The solutions (NaN where ``ok`` is False).
+    ok : ndarray of bool, shape (P,)
+        False where the problem's normal equations were singular or its solution is not
+        finite (:func:`multilaterate` raises :class:`ObservabilityError` or returns a
+        non-finite mean there). The anchor layout of each problem is the caller's to check
+        (``anchors_layout_check``).
+    """
+    A, dz = _geometry(anchors, dims, tag_height)
+    K = A.shape[0]
+    r = np.asarray(ranges, dtype=np.float64).reshape(K)
+    s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (K,))
+    b = np.broadcast_to(np.asarray(bias, dtype=np.float64), (K,))
+    M = np.asarray(masks, dtype=bool)
+    X = np.array(starts, dtype=np.float64).reshape(M.shape[0], dims)
+    if M.shape != (X.shape[0], K):
+        raise ModelError(f"masks: expected shape ({X.shape[0]}, {K}), got {M.shape}")
+    rg = r - b
+    c = rg**2 - dz**2 - np.sum(A**2, axis=1)
+    for p in np.flatnonzero(np.any(~np.isfinite(X), axis=1)).tolist():
+        m = M[p]
+        Lm = -2.0 * (A[m] - A[m].mean(axis=0))
+        X[p] = np.linalg.lstsq(Lm, c[m] - c[m].mean(), rcond=None)[0]
+    W = M * (1.0 / s**2)[None, :]
+
+    def rj(x: Array) -> tuple[Array, Array]:
+        D = x[:, None, :] - A[None, :, :]
+        dist = np.sqrt(np.sum(D * D, axis=2) + dz[None, :] ** 2)
+        return dist - rg[None, :], D / np.maximum(dist, 1e-12)[:, :, None]
+
+    ok = np.all(np.isfinite(X), axis=1)
+    res, J = rj(X)
+    cost = np.sum(W * res * res, axis=1)
+    live = ok.copy()
+    eye = np.eye(dims)
+    for _ in range(max_iter):
+        idx = np.flatnonzero(live)
+        if idx.size == 0:
+            break
+        Wi, Ji, ri = W[idx], J[idx], res[idx]
+        H = np.einsum("pk,pki,pkj->pij", Wi, Ji, Ji)
+        g = np.einsum("pk,pki,pk->pi", Wi, Ji, ri)
+        H = H + (1e-12 * np.trace(H, axis1=1, axis2=2))[:, None, None] * eye
+        step = np.full((idx.size, dims), np.nan)
+        sing = np.abs(np.linalg.det(H)) <= 0.0
+        good = ~sing
+        if np.any(good):
+            try:
+                step[good] = -np.linalg.solve(H[good], g[good][:, :, None])[:, :, 0]
+            except np.linalg.LinAlgError:  # one of them singular: solve them one by one
+                for q in np.flatnonzero(good).tolist():
+                    try:
+                        step[q] = -np.linalg.solve(H[q], g[q])
+                    except np.linalg.LinAlgError:
+                        good[q] = False
+        ok[idx[~good]] = False
+        live[idx[~good]] = False
+        idx, step, x = idx[good], step[good], X[idx[good]]
+        lam = np.ones(idx.size)
+        xn = x.copy()
+        rn, Jn = res[idx].copy(), J[idx].copy()
+        cn = cost[idx].copy()
+        todo = np.ones(idx.size, dtype=bool)
+        while np.any(todo):
+            t = np.flatnonzero(todo)
+            xt = x[t] + lam[t, None] * step[t]
+            rt, Jt = rj(xt)
+            ct = np.sum(W[idx[t]] * rt * rt, axis=1)
+            take = (ct <= cost[idx[t]]) | (lam[t] < 1e-6)
+            tk = t[take]
+            xn[tk], rn[tk], Jn[tk], cn[tk] = xt[take], rt[take], Jt[take], ct[take]
+            todo[tk] = False
+            lam[t[~take]] *= 0.5
+        done = np.linalg.norm(lam[:, None] * step, axis=1) <= tol * (
+            1.0 + np.linalg.norm(x, axis=1)
+        )
+        X[idx], res[idx], J[idx], cost[idx] = xn, rn, Jn, cn
+        live[idx[done]] = False
+    ok &= np.all(np.isfinite(X), axis=1)
+    X[~ok] = np.nan
+    return X, ok
 
 
 def multilaterate_tdoa(

@@ -22,8 +22,14 @@ from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
 from roboloc.errors import ConfigError, ObservabilityError
-from roboloc.filters.lsq import multilaterate, multilaterate_tdoa, ranges_and_directions
+from roboloc.filters.lsq import (
+    multilaterate,
+    multilaterate_many,
+    multilaterate_tdoa,
+    ranges_and_directions,
+)
 from roboloc.models.inertial3d import GRAVITY, so3_exp, so3_log
+from roboloc.models.sensors import anchors_layout_check
 from roboloc.pipeline.build import BuildContext, lever_arm
 
 __all__ = [
@@ -260,7 +266,9 @@ def _subset_starts(
 ) -> list[Array]:
     """Starts for the truncated fits: a multilateration on every subset of >= dims + 1
     anchors of the window (so a solution that leaves the NLOS anchors out is among them),
-    each from :func:`_starts` and the linear start."""
+    each from :func:`_starts` and the linear start, all in one vectorised Gauss-Newton
+    (:func:`~roboloc.filters.lsq.multilaterate_many`; one :func:`multilaterate` per subset
+    and start took 1.6 s of a two_floor run's 2.0 s prior)."""
     uniq = list(dict.fromkeys(keys))
     ka = np.asarray(keys, dtype=object)
     n = len(uniq)
@@ -269,20 +277,26 @@ def _subset_starts(
     else:
         subsets = [tuple(uniq)]
         subsets += [c for k in (n - 1, n - 2) for c in itertools.combinations(uniq, k)]
-    out: list[Array] = []
+    masks: list[Array] = []
+    x0s: list[Array] = []
     for sub in subsets:
         m = np.isin(ka, sub)
-        for x0 in [None, *_starts(A[m], d, th)]:
-            try:
-                g = multilaterate(
-                    A[m], r[m], s[m], dims=d, tag_height=th, bias=b[m], x0=x0, tol=START_TOL
-                )
-            except ObservabilityError:
-                continue
-            if not np.all(np.isfinite(g.mean)):
-                continue
-            if not out or np.min(np.linalg.norm(np.asarray(out) - g.mean, axis=1)) > 0.05:
-                out.append(g.mean)
+        try:
+            anchors_layout_check(np.unique(A[m][:, :d], axis=0), d, "range")
+        except ObservabilityError:
+            continue
+        for x0 in [np.full(d, np.nan), *_starts(A[m], d, th)]:
+            masks.append(m)
+            x0s.append(x0)
+    out: list[Array] = []
+    if not masks:
+        return out
+    X, ok = multilaterate_many(
+        A, r, s, np.array(masks), np.array(x0s), dims=d, tag_height=th, bias=b, tol=START_TOL
+    )
+    for x in X[ok]:  # in the order of the subsets and their starts, as one by one
+        if not out or np.min(np.linalg.norm(np.asarray(out) - x, axis=1)) > 0.05:
+            out.append(x)
     return out
 
 
