@@ -277,7 +277,7 @@ def _subset_starts(
     else:
         subsets = [tuple(uniq)]
         subsets += [c for k in (n - 1, n - 2) for c in itertools.combinations(uniq, k)]
-    masks: list[Array] = []
+    masks: list[NDArray[np.bool_]] = []
     x0s: list[Array] = []
     for sub in subsets:
         m = np.isin(ka, sub)
