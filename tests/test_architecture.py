@@ -34,10 +34,10 @@ ALLOWED: dict[str, set[str]] = {
 THIRD_PARTY_CLI_ONLY = {"typer", "rich"}
 
 
-def _imports(path: Path) -> list[tuple[int, str]]:
+def _imports(path: Path, src: Path = SRC) -> list[tuple[int, str]]:
     """(line, dotted module) of every import in ``path``, relative imports resolved."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    rel = path.relative_to(SRC.parent).with_suffix("")
+    rel = path.relative_to(src.parent).with_suffix("")
     pkg_parts = list(rel.parts[:-1])  # the package a relative import starts from
     out: list[tuple[int, str]] = []
     for node in ast.walk(tree):
@@ -53,18 +53,19 @@ def _imports(path: Path) -> list[tuple[int, str]]:
     return out
 
 
-def _package_of(path: Path) -> str:
-    rel = path.relative_to(SRC)
+def _package_of(path: Path, src: Path = SRC) -> str:
+    rel = path.relative_to(src)
     return rel.parts[0].removesuffix(".py")
 
 
-def _violations() -> list[str]:
+def _violations(src: Path = SRC) -> list[str]:
+    """The rule violations of every module under ``src`` (a ``roboloc`` package folder)."""
     bad: list[str] = []
-    for path in sorted(SRC.rglob("*.py")):
-        pkg = _package_of(path)
-        for line, mod in _imports(path):
+    for path in sorted(src.rglob("*.py")):
+        pkg = _package_of(path, src)
+        for line, mod in _imports(path, src):
             top = mod.split(".")[0]
-            where = f"{path.relative_to(SRC.parent)}:{line}"
+            where = f"{path.relative_to(src.parent)}:{line}"
             if top in THIRD_PARTY_CLI_ONLY and pkg not in ("cli",):
                 bad.append(f"{where}: {pkg} imports {mod} (only cli may import typer/rich)")
             if top != "roboloc" or pkg not in ALLOWED:
@@ -82,13 +83,15 @@ def test_rules_see_real_imports() -> None:
 
 
 def test_checker_flags_a_forbidden_import(tmp_path: Path) -> None:
-    """A synthetic eval module importing a filter is reported."""
-    fake = SRC / "eval" / "_arch_probe_tmp.py"
+    """A synthetic eval module importing a filter is reported (in a copy of the layout under
+    tmp_path: written into the source tree, it broke the rule check running beside it)."""
+    fake = tmp_path / "roboloc" / "eval" / "_arch_probe_tmp.py"
+    fake.parent.mkdir(parents=True)
     fake.write_text("from roboloc.filters import run_filter\n", encoding="utf-8")
-    try:
-        assert any("_arch_probe_tmp" in v for v in _violations())
-    finally:
-        fake.unlink()
+    ok = tmp_path / "roboloc" / "eval" / "_arch_probe_ok.py"
+    ok.write_text("from roboloc.io import read_log\n", encoding="utf-8")
+    bad = _violations(tmp_path / "roboloc")
+    assert bad == ["roboloc/eval/_arch_probe_tmp.py:1: eval imports roboloc.filters"]
 
 
 @pytest.mark.parametrize("rule", ["layering"])

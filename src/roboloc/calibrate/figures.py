@@ -21,10 +21,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import stats as sps
 
 from roboloc.calibrate.fit import FitReport
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError
+
+sps = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure

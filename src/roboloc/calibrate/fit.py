@@ -29,11 +29,14 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import optimize, special, stats
+from scipy import optimize, special
 
 from roboloc.calibrate.stats import Interval, as_error_sample
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError, DataError
 from roboloc.models.noise import Gaussian1D, GaussianMixture2, NoiseFamily, StudentT
+
+stats = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "FAMILIES",

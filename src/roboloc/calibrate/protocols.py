@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy import stats as sps
 
 from roboloc.calibrate.allan import NoiseParameters, allan_deviation, noise_parameters
 from roboloc.calibrate.fit import FAMILIES, FitReport, fit_families
@@ -57,12 +56,15 @@ from roboloc.calibrate.stats import (
     Interval,
     describe_errors,
 )
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError, DataError
 from roboloc.models.imu import Imu, InertialPlanar, integrate_imu
 from roboloc.rng import SeedLike, as_generator, spawn
 from roboloc.sim.scenario import DEFAULT_REFERENCE_SIGMA
 from roboloc.sim.trajectory import GRAVITY, SpeedProfile, straight_line
 from roboloc.sim.world import PAPER_LAB_SIZE, World
+
+sps = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "PAPER_SPEEDS",

@@ -44,10 +44,12 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 from scipy import special
-from scipy import stats as sps
 
 from roboloc.calibrate.fit import FamilyFit, fit_families
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError, DataError
+
+sps = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "MAX_RANGE_M",

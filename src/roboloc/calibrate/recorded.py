@@ -27,12 +27,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 from roboloc.calibrate.fit import FAMILIES, FitReport, fit_families, flag_outliers
 from roboloc.calibrate.stats import MIN_SAMPLES, ErrorStatistics, describe_errors
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import DataError
 from roboloc.rng import spawn
+
+sps = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "LiasLinkCalibration",

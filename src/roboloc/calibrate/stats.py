@@ -28,10 +28,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import special, stats
+from scipy import special
 
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError, DataError
 from roboloc.rng import SeedLike, as_generator
+
+stats = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "MIN_RELIABLE",

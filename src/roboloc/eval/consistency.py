@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
+from roboloc.core import chisq
 from roboloc.errors import ConfigError, DataError, ShapeError
 
 __all__ = [
@@ -173,7 +173,7 @@ def chi2_bounds(dof: int, n_runs: int = 1, prob: float = 0.95) -> tuple[float, f
         raise ConfigError(f"prob: expected a probability in (0, 1), got {prob}")
     a = 0.5 * (1.0 - prob)
     k = dof * n_runs
-    return float(chi2.ppf(a, k) / n_runs), float(chi2.ppf(1.0 - a, k) / n_runs)
+    return float(chisq.ppf(a, k) / n_runs), float(chisq.ppf(1.0 - a, k) / n_runs)
 
 
 @dataclass(frozen=True)
@@ -394,7 +394,7 @@ def ljung_box(x: ArrayLike, max_lag: int) -> tuple[float, float]:
     r = sample_autocorrelation(v, max_lag)
     lags = np.arange(1, max_lag + 1)
     q = float(n * (n + 2) * np.sum(r**2 / (n - lags)))
-    return q, float(chi2.sf(q, max_lag))
+    return q, float(chisq.sf(q, max_lag))
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,11 +19,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.stats import chi2
 
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError
 from roboloc.eval.consistency import chi2_bounds
 from roboloc.io.atomic import atomic_write_text
+
+_stats = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "plot_error_over_time",
@@ -142,9 +144,11 @@ def plot_nis_histograms(
         dof = int(np.asarray(tr.innovation).shape[1]) if np.ndim(tr.innovation) == 2 else 1
         ax.hist(v, bins=bins, density=True, alpha=0.6)
         x = np.linspace(
-            max(1e-6, 0.0), max(float(np.max(v)) if v.size else 1.0, chi2.ppf(0.995, dof)), 200
+            max(1e-6, 0.0),
+            max(float(np.max(v)) if v.size else 1.0, _stats.chi2.ppf(0.995, dof)),
+            200,
         )
-        ax.plot(x, chi2.pdf(x, dof), "k-", lw=1.0)
+        ax.plot(x, _stats.chi2.pdf(x, dof), "k-", lw=1.0)
         ax.set_title(f"{name} (m={dof}, n={v.size})")
         ax.set_xlabel("NIS")
     fig.tight_layout()

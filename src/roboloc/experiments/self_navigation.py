@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy import stats
 
 from roboloc.core import Gaussian, StateSpaceModel, Stream
+from roboloc.core.lazy import lazy_module
 from roboloc.errors import ConfigError, DataError
 from roboloc.filters import ExtendedKalmanFilter, run_filter
 from roboloc.models.base import LinearSensor
@@ -40,6 +40,8 @@ from roboloc.rng import as_generator
 from roboloc.sim.scenario import Scenario, SensorSpec, TrajectorySpec, load_scenario, parse_scenario
 from roboloc.sim.simulate import simulate
 from roboloc.sim.trajectory import Trajectory
+
+stats = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 __all__ = [
     "ACCEL_COMPONENTS",

@@ -45,7 +45,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import signal
 from scipy.special import logsumexp
 
 from roboloc.core.belief import Gaussian
@@ -617,6 +616,8 @@ def _conv_axis(arr: Array, axis: int, k: Array, g0: int, n_grid: int) -> tuple[A
     [out_lo, out_lo + length) within [0, n_grid). Returns (result, out_lo), or None when
     nothing of it lies on the grid.
     """
+    from scipy import signal  # 0.1 s to import, only for grid runs
+
     n = arr.shape[axis]
     L = k.shape[0]
     out_lo = max(0, g0)
@@ -1224,6 +1225,8 @@ class GridFilter(BayesFilter):
         return kern
 
     def _make_kernel(self, d_cells: Array, Q_cells: Array) -> _Kernel:
+        from scipy import signal  # 0.1 s to import, only for grid runs
+
         nd = d_cells.shape[0]
         sig = np.sqrt(np.maximum(np.diag(Q_cells), 0.0))
         lam_min = float(np.linalg.eigvalsh(Q_cells)[0]) if np.any(Q_cells) else 0.0
@@ -1288,6 +1291,8 @@ class GridFilter(BayesFilter):
         self, belief: GridBelief, motion: Any, u: Array | None, dt: float
     ) -> tuple[Box, Array] | None:
         """Predicted probabilities on their box (unnormalised), or None if all left the grid."""
+        from scipy import signal  # 0.1 s to import, only for grid runs
+
         nd = self.grid.ndim
         res = np.asarray(self.grid.resolution)
         disp = np.asarray(motion.f(np.zeros(nd), u, dt), dtype=np.float64).reshape(nd)

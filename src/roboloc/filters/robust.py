@@ -63,8 +63,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
+from roboloc.core import chisq
 from roboloc.core.belief import Gaussian
 from roboloc.core.result import EVENT_KINDS, RunEvent
 from roboloc.errors import ConfigError, ObservabilityError
@@ -280,7 +280,7 @@ class DivergenceCheck:
         """Chi-square ``nis_prob`` quantiles for summed dimensions 0 .. window * max_dim."""
         d = np.arange(int(self.window) * max(int(max_dim), 1) + 1, dtype=np.float64)
         out = np.full(d.shape, np.inf)
-        out[1:] = chi2.ppf(float(self.nis_prob), d[1:])
+        out[1:] = chisq.ppf(float(self.nis_prob), d[1:])
         return out
 
     def indices(self, n: int) -> Array:

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
+from roboloc.core import chisq
 from roboloc.core.belief import Gaussian, ParticleSet
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.result import FilterResult, RunEvent, SensorTrace
@@ -122,7 +122,7 @@ def gate_thresholds(
             )
         if not 0.0 < float(p) < 1.0:
             raise ConfigError(f"gate_prob[{name!r}]: expected a probability in (0, 1), got {p}")
-        out[name] = float(chi2.ppf(float(p), int(model.sensors[name].dim)))
+        out[name] = float(chisq.ppf(float(p), int(model.sensors[name].dim)))
     return out
 
 

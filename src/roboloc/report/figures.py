@@ -23,7 +23,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
+
+from roboloc.core.lazy import lazy_module
+
+_stats = lazy_module("scipy.stats")  # 0.55 s to import: on first use
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
@@ -82,7 +85,7 @@ def self_navigation_figure(study: Any, magnify: float | None = None) -> Figure:
     if magnify is None:
         worst = max(float(np.max(r.error)) for r in runs)
         magnify = _nice(0.15 / worst) if worst > 0 else 1.0
-    k95 = math.sqrt(float(chi2.ppf(0.95, 2)))
+    k95 = math.sqrt(float(_stats.chi2.ppf(0.95, 2)))
     fig = _figure(11.0, 4.2 * len(runs))
     axes = fig.subplots(len(runs), 2, squeeze=False, gridspec_kw={"width_ratios": [1, 1.6]})
     for (a1, a2), v, r in zip(axes, speeds, runs, strict=True):
@@ -133,8 +136,8 @@ def decision_nees_figure(study: Any) -> Figure:
     fig = _figure(7.0, 3.6)
     ax = fig.add_subplot()
     n_runs = int(study.nees.shape[1])
-    lo = chi2.ppf(0.025, 2 * n_runs) / n_runs
-    hi = chi2.ppf(0.975, 2 * n_runs) / n_runs
+    lo = _stats.chi2.ppf(0.025, 2 * n_runs) / n_runs
+    hi = _stats.chi2.ppf(0.975, 2 * n_runs) / n_runs
     S = study.nees.shape[2]
     for p, v in enumerate(study.speeds):
         ax.plot(np.arange(1, S + 1), study.nees[p].mean(axis=0), "o-", ms=3, label=f"{v:g} m/s")
@@ -154,7 +157,12 @@ def nees_time_figure(series: Mapping[str, tuple[Array, Array]], dof: int = 2) ->
     ax = fig.add_subplot()
     for name, (t, v) in series.items():
         ax.semilogy(t, v, lw=0.7, label=name)
-    ax.axhspan(chi2.ppf(0.025, dof), chi2.ppf(0.975, dof), color="0.85", label="95 % interval")
+    ax.axhspan(
+        _stats.chi2.ppf(0.025, dof),
+        _stats.chi2.ppf(0.975, dof),
+        color="0.85",
+        label="95 % interval",
+    )
     ax.set_xlabel("t (s)")
     ax.set_ylabel(f"NEES ({dof} dof)")
     ax.legend(fontsize=7, ncol=2)
@@ -172,10 +180,10 @@ def nis_figure(traces: Mapping[str, Any], bins: int = 30) -> Figure:
         v = np.asarray(tr.nis, dtype=np.float64)[np.asarray(tr.accepted, dtype=bool)]
         inn = np.asarray(tr.innovation)
         dof = int(inn.shape[1]) if inn.ndim == 2 else 1
-        top = max(float(chi2.ppf(0.995, dof)), float(np.max(v)) if v.size else 1.0)
+        top = max(float(_stats.chi2.ppf(0.995, dof)), float(np.max(v)) if v.size else 1.0)
         h, _, _ = ax.hist(v, bins=bins, range=(0.0, top), density=True, color="0.75")
         x = np.linspace(top / 400, top, 400)
-        ax.plot(x, chi2.pdf(x, dof), "k-", lw=1.0, label=f"chi-square({dof})")
+        ax.plot(x, _stats.chi2.pdf(x, dof), "k-", lw=1.0, label=f"chi-square({dof})")
         ax.set_ylim(0.0, 1.3 * float(np.max(h)) if h.size and np.max(h) > 0 else 1.0)
         ax.set_title(
             f"{name} (n={v.size}, mean {v.mean() if v.size else float('nan'):.2f})", fontsize=8
