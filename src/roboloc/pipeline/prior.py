@@ -820,17 +820,20 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
     return _heading_fit(resid, lambda h: np.array([p_start[0], p_start[1], h, 0.0, 0.0]), 2)
 
 
-def _heading_fit(resid: Any, start: Any, k: int) -> tuple[float, float] | None:
+def _heading_fit(resid: Any, start: Any, k: int, jac: Any = None) -> tuple[float, float] | None:
     """The robust (soft-L1, f_scale 3) least-squares fit of ``resid`` from 36 start headings
     (``start(h)`` -> the parameter vector, the heading at index ``k``), the best kept; the
     heading and its sd = standard error x max(1, robust residual scale 1.4826 median|r|),
     at least :data:`_HEADING_SD_FLOOR`. None when that scale exceeds 3, the information is
-    singular or the sd exceeds 0.5 rad."""
+    singular or the sd exceeds 0.5 rad. ``jac(q)``: the Jacobian of ``resid`` (default:
+    forward differences)."""
     from scipy.optimize import least_squares
 
     best = None
     for h in np.linspace(-math.pi, math.pi, 36, endpoint=False):
-        sol = least_squares(resid, start(h), loss="soft_l1", f_scale=3.0)
+        sol = least_squares(
+            resid, start(h), jac="2-point" if jac is None else jac, loss="soft_l1", f_scale=3.0
+        )
         if best is None or sol.cost < best.cost:
             best = sol
     assert best is not None
@@ -1026,13 +1029,52 @@ def heading_from_imu_3d(ctx: BuildContext, t0: float) -> tuple[float, float] | N
         out.append(np.asarray(q[7:]) / s_bias)
         return np.concatenate(out)
 
+    n_q = 7 + nb
+
+    def jac(q: Array) -> Array:  # d resid / d q, analytic (tests/test_prior_heading_imu3d.py)
+        c, sn = math.cos(q[3]), math.sin(q[3])
+        out = []
+        for k, z, _r, sd, dd, uu in blocks:
+            p = dd - q[4] * uu[0] - q[5] * uu[1] - q[6] * uu[2]
+            dxh, dyh = -sn * p[:, 0] - c * p[:, 1], c * p[:, 0] - sn * p[:, 1]
+            dxb = np.column_stack([-c * u[:, 0] + sn * u[:, 1] for u in uu])
+            dyb = np.column_stack([-sn * u[:, 0] - c * u[:, 1] for u in uu])
+            m = p.shape[0]
+            if k == "qr":
+                Jx, Jy = np.zeros((m, n_q)), np.zeros((m, n_q))
+                Jx[:, 0], Jx[:, 3], Jx[:, 4:7] = 1.0, dxh, dxb
+                Jy[:, 1], Jy[:, 3], Jy[:, 4:7] = 1.0, dyh, dyb
+                out += [Jx / sd[:, None], Jy / sd[:, None]]
+            else:
+                ex = q[0] + c * p[:, 0] - sn * p[:, 1] - z[:, 0]
+                ey = q[1] + sn * p[:, 0] + c * p[:, 1] - z[:, 1]
+                ez = q[2] + p[:, 2] - z[:, 2]
+                rho = np.maximum(np.sqrt(ex * ex + ey * ey + ez * ez), 1e-12)
+                dzb = np.column_stack([-u[:, 2] for u in uu])
+                J = np.zeros((m, n_q))
+                J[:, 0], J[:, 1], J[:, 2] = ex / rho, ey / rho, ez / rho
+                J[:, 3] = (ex * dxh + ey * dyh) / rho
+                J[:, 4:7] = (ex[:, None] * dxb + ey[:, None] * dyb + ez[:, None] * dzb) / rho[
+                    :, None
+                ]
+                J[np.arange(m), 7 + ai] = 1.0
+                out.append(J / sd[:, None])
+        Jb = np.zeros((3, n_q))
+        Jb[:, 4:7] = np.eye(3) / sb
+        Jr = np.zeros((nb, n_q))
+        Jr[:, 7:] = np.eye(nb) / s_bias
+        return np.vstack([*out, Jb, Jr])
+
     xy0 = np.mean(np.stack(list(ctx.anchors.values()))[:, :2], axis=0) if ctx.anchors else [0, 0]
     for k, z, *_ in blocks:
         if k == "qr":
             xy0 = z[0]
     h_tag = ctx.tag_height
     return _heading_fit(
-        resid, lambda h: np.array([xy0[0], xy0[1], h_tag, h, 0.0, 0.0, 0.0] + [0.0] * nb), 3
+        resid,
+        lambda h: np.array([xy0[0], xy0[1], h_tag, h, 0.0, 0.0, 0.0] + [0.0] * nb),
+        3,
+        jac,
     )
 
 
