@@ -815,9 +815,35 @@ def heading_from_imu(ctx: BuildContext, t0: float) -> tuple[float, float] | None
         out.append(np.asarray(q[3:5]) / sb)  # the bias prior N(0, bias.accel_sigma0^2)
         return np.concatenate(out)
 
+    def jac(q: Array) -> Array:  # d resid / d q, analytic (tests/test_prior_heading_imu.py)
+        c, sn = math.cos(q[2]), math.sin(q[2])
+        out = []
+        for k, _tt, z, _r, sd, dx0, dy0, uxx, uxy, uyx, uyy in pre:
+            dx = dx0 - q[3] * uxx - q[4] * uyx
+            dy = dy0 - q[3] * uxy - q[4] * uyy
+            gx = np.column_stack(  # d x / d (x0, y0, h, bx, by)
+                [np.ones_like(dx), np.zeros_like(dx), -sn * dx - c * dy,
+                 -c * uxx + sn * uxy, -c * uyx + sn * uyy]
+            )  # fmt: skip
+            gy = np.column_stack(
+                [np.zeros_like(dx), np.ones_like(dx), c * dx - sn * dy,
+                 -sn * uxx - c * uxy, -sn * uyx - c * uyy]
+            )  # fmt: skip
+            if k == "qr":
+                out += [gx / sd[:, None], gy / sd[:, None]]
+            else:
+                ex = q[0] + c * dx - sn * dy - z[:, 0]
+                ey = q[1] + sn * dx + c * dy - z[:, 1]
+                dz = (th_h - z[:, 2]) if z.shape[1] > 2 else 0.0
+                rho = np.maximum(np.sqrt(ex * ex + ey * ey + dz * dz), 1e-12)
+                out.append((ex[:, None] * gx + ey[:, None] * gy) / (rho * sd)[:, None])
+        Jb = np.zeros((2, 5))
+        Jb[0, 3] = Jb[1, 4] = 1.0 / sb
+        return np.vstack([*out, Jb])
+
     k0, _t0, z0, *_ = pre[0]
     p_start = z0[0] if k0 == "qr" else np.mean(z0[:, :2], axis=0)
-    return _heading_fit(resid, lambda h: np.array([p_start[0], p_start[1], h, 0.0, 0.0]), 2)
+    return _heading_fit(resid, lambda h: np.array([p_start[0], p_start[1], h, 0.0, 0.0]), 2, jac)
 
 
 def _heading_fit(resid: Any, start: Any, k: int, jac: Any = None) -> tuple[float, float] | None:
