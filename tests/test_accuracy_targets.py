@@ -72,6 +72,9 @@ REFERENCE = {
     ("paper_lab", "pf"): (1.532, 0.130, 0.935, 0.023),
     ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
     ("two_floor", "pf"): (6.854, 2.164, 0.529, 0.185),
+    # the corridor's PF and grid rows of the README (the step bound, 18 Dec)
+    ("corridor", "pf"): (2.003, 0.488, 0.913, 0.038),
+    ("corridor", "grid"): (3.267, 0.191, 0.954, 0.012),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)
     # the 2-D grid's pair sigma of 0.1 m under its marginalised pair biases (before: 2.685 +-
