@@ -197,3 +197,49 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             early.add(item.nodeid)
     # stable: file order is kept among the early tests and among the others
     items.sort(key=lambda it: it.nodeid not in early)
+
+
+def check_heading_fit_jacobian(
+    monkeypatch: pytest.MonkeyPatch,
+    fit: Callable[[Any, float], Any],
+    ctx: Any,
+    spread: Callable[[int], list[float]],
+    seed: int,
+) -> None:
+    """The analytic Jacobian an IMU heading fit (``fit(ctx, t0)``: ``pipeline.prior``'s
+    ``heading_from_imu`` / ``heading_from_imu_3d``) hands to ``_heading_fit``, against central
+    differences of its residuals at 5 random parameter vectors (a start heading plus normal
+    offsets of sd ``spread(n)``), and the fit with it against the fit with scipy's forward
+    differences: the same heading to 1e-6 rad, the same sd to 1e-4."""
+    import math
+
+    import numpy as np
+
+    import roboloc.pipeline.prior as pr
+
+    seen: dict[str, Any] = {}
+    orig = pr._heading_fit
+
+    def spy(resid: Any, start: Any, k: int, jac: Any = None) -> Any:
+        seen.update(resid=resid, start=start, jac=jac)
+        return orig(resid, start, k, jac)
+
+    monkeypatch.setattr(pr, "_heading_fit", spy)
+    got = fit(ctx, 0.0)
+    assert got is not None and seen["jac"] is not None
+    resid, jac, start = seen["resid"], seen["jac"], seen["start"]
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        q = start(rng.uniform(-math.pi, math.pi))
+        q = q + rng.normal(0.0, spread(q.size))
+        J = jac(q)
+        h = 1e-6
+        fd = np.column_stack(
+            [(resid(q + h * e) - resid(q - h * e)) / (2 * h) for e in np.eye(q.size)]
+        )
+        np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-5 * float(np.max(np.abs(fd))))
+    monkeypatch.setattr(pr, "_heading_fit", lambda resid, start, k, jac=None: orig(resid, start, k))
+    ref = fit(ctx, 0.0)
+    assert ref is not None
+    dh = math.atan2(math.sin(got[0] - ref[0]), math.cos(got[0] - ref[0]))
+    assert abs(dh) <= 1e-6 and got[1] == pytest.approx(ref[1], rel=1e-4)

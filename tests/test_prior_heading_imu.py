@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import check_heading_fit_jacobian
 from roboloc.io.log import Log, read_log
 from roboloc.pipeline import RunConfig
 from roboloc.pipeline.build import BuildContext
@@ -100,8 +101,6 @@ def test_analytic_jacobian_equals_finite_differences_and_the_fit(
     positions under 3-D anchors) against central differences of its residuals at random
     parameters, and the fit with it against the fit with scipy's forward differences (the
     code path before the Jacobian): the same heading to 1e-6 rad, the same sd to 1e-4."""
-    import roboloc.pipeline.prior as pr
-
     if which == "self_navigation":
         ctx = _ctx(log)
     else:
@@ -112,28 +111,6 @@ def test_analytic_jacobian_equals_finite_differences_and_the_fit(
             cfg, lg, 2, "inertial", sensors, resolve_noise(cfg, lg), {},
             float(lg.meta.get("tag_height", 0.0)),
         )  # fmt: skip
-    seen: dict[str, object] = {}
-    orig = pr._heading_fit
-
-    def spy(resid, start, k, jac=None):  # type: ignore[no-untyped-def]
-        seen.update(resid=resid, start=start, jac=jac)
-        return orig(resid, start, k, jac)
-
-    monkeypatch.setattr(pr, "_heading_fit", spy)
-    got = heading_from_imu(ctx, 0.0)
-    assert got is not None and seen["jac"] is not None
-    resid, jac, start = seen["resid"], seen["jac"], seen["start"]
-    rng = np.random.default_rng(8)
-    for _ in range(5):
-        q = start(rng.uniform(-math.pi, math.pi))  # type: ignore[operator]
-        q = q + rng.normal(0.0, [0.5, 0.5, 0.0, 0.05, 0.05])
-        J = jac(q)  # type: ignore[operator]
-        h = 1e-6
-        fd = np.column_stack(
-            [(resid(q + h * e) - resid(q - h * e)) / (2 * h) for e in np.eye(q.size)]  # type: ignore[operator]
-        )
-        np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-5 * float(np.max(np.abs(fd))))
-    monkeypatch.setattr(pr, "_heading_fit", lambda resid, start, k, jac=None: orig(resid, start, k))
-    ref = heading_from_imu(ctx, 0.0)
-    assert ref is not None
-    assert abs(_wrap(got[0] - ref[0])) <= 1e-6 and got[1] == pytest.approx(ref[1], rel=1e-4)
+    check_heading_fit_jacobian(
+        monkeypatch, heading_from_imu, ctx, lambda n: [0.5, 0.5, 0.0, 0.05, 0.05], 8
+    )

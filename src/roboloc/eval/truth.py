@@ -532,16 +532,33 @@ def _true_states(lg: Log, dims: int) -> tuple[Array, Array]:
     return t, np.hstack([p, v])
 
 
+def _blocked_intervals(
+    truth: Mapping[str, Any], kind: str, te: Array
+) -> dict[str, list[tuple[NDArray[np.bool_], float]]]:
+    """anchor -> (epochs of ``te`` inside it, obstacle extra path m) per stored NLOS interval
+    (``sensors.KIND.per_anchor.*.nlos_intervals_s``; an interval without its extra: 0)."""
+    per = dict(dict(truth.get("sensors", {})).get(kind, {}).get("per_anchor", {}))
+    tol = 1e-9 * max(1.0, float(np.max(np.abs(te)))) if te.size else 0.0
+    return {
+        str(a): [
+            (
+                (te >= float(iv[0]) - tol) & (te <= float(iv[1]) + tol),
+                float(iv[2]) if len(iv) > 2 else 0.0,
+            )
+            for iv in e.get("nlos_intervals_s", [])
+        ]
+        for a, e in per.items()
+    }
+
+
 def _nlos_masks(truth: Mapping[str, Any], kind: str, te: Array) -> dict[str, Array]:
     """anchor -> whether its link is NLOS at each epoch time ``te`` (from the stored intervals)."""
     out: dict[str, Array] = {}
-    per = dict(dict(truth.get("sensors", {})).get(kind, {}).get("per_anchor", {}))
-    tol = 1e-9 * max(1.0, float(np.max(np.abs(te)))) if te.size else 0.0
-    for a, e in per.items():
+    for a, ivs in _blocked_intervals(truth, kind, te).items():
         m = np.zeros(te.size, dtype=bool)
-        for t0, t1, *_ in e.get("nlos_intervals_s", []):
-            m |= (te >= float(t0) - tol) & (te <= float(t1) + tol)
-        out[str(a)] = m
+        for hit, _ in ivs:
+            m |= hit
+        out[a] = m
     return out
 
 
@@ -1011,20 +1028,16 @@ def _link_excess(truth: Mapping[str, Any], kind: str, te: Array) -> dict[str, Ar
     stored blocked interval its obstacles' mean extra path plus the mean of the random NLOS
     extra (``sensors.KIND.nlos``), 0 on line of sight; the excess ``_bias_path`` of
     :mod:`roboloc.sim.truthmodel` wrote the intervals from."""
-    entry = dict(dict(truth.get("sensors", {})).get(kind, {}))
-    nl = entry.get("nlos")
+    nl = dict(dict(truth.get("sensors", {})).get(kind, {})).get("nlos")
     mean_nlos = 0.0
     if nl is not None:
         mean_nlos = float(noise_from_dict(nl, where=f"{TRUTH_FILE}: {kind}.nlos").mean)
-    tol = 1e-9 * max(1.0, float(np.max(np.abs(te)))) if te.size else 0.0
     out: dict[str, Array] = {}
-    for a, e in dict(entry.get("per_anchor", {})).items():
+    for a, ivs in _blocked_intervals(truth, kind, te).items():
         x = np.zeros(te.size)
-        for iv in e.get("nlos_intervals_s", []):
-            t0, t1 = float(iv[0]), float(iv[1])
-            extra = float(iv[2]) if len(iv) > 2 else 0.0
-            x[(te >= t0 - tol) & (te <= t1 + tol)] = extra + mean_nlos
-        out[str(a)] = x
+        for hit, extra in ivs:
+            x[hit] = extra + mean_nlos
+        out[a] = x
     return out
 
 
@@ -1065,7 +1078,7 @@ def _bias_ids(truth: Mapping[str, Any], sensors: Iterable[str]) -> list[str]:
     return out
 
 
-def _walk_rates(ent: list[Mapping[str, Any]], steps: bool) -> tuple[float, ...]:
+def _bias_walk_rates(ent: list[Mapping[str, Any]], steps: bool) -> tuple[float, ...]:
     """The bias states' walk rates: 0 for the step model, else the truth's walk rates."""
     return tuple(0.0 if steps else float(e["walk_rate_m2_s"]) for e in ent)
 
@@ -1081,37 +1094,20 @@ def _augment_bias(
     steps: bool = True,
 ) -> tuple[Any, list[Epoch], Array]:
     """The schedule, motion and prior information with one bias state per name in ``ids``
-    (:class:`~roboloc.models.augment.BiasWalkMotion`, :class:`BiasedRange`,
-    :class:`BiasedTdoa`); every other sensor's state dimension widened. ``steps``: the bias
-    states do not walk (their steps are :func:`bias_step_variances`), else each walks at its
-    truth's ``walk_rate_m2_s``."""
-    from roboloc.models.augment import BiasedRange, BiasedTdoa, BiasWalkMotion
-
-    bp = dict(truth["bias_process"])
-    ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
-    n0 = int(motion.dim)
-    n = n0 + len(ids)
-    mot = BiasWalkMotion(motion, _walk_rates(ent, steps))
-    pos = {nm: n0 + i for i, nm in enumerate(ids)}
+    (the model of :func:`_bias_parts`, every epoch's sensors augmented by its ``wrap``, one
+    object per sensor object)."""
+    bmodel, wrap, J0 = _bias_parts(
+        truth, StateSpaceModel(motion, {}, frozenset()), prior_cov, ids, given, fixed, steps
+    )
     cache: dict[int, Any] = {}
 
-    def wrap(name: str, s: Any) -> Any:
-        key = id(s)
-        if key not in cache:
-            if name in pos:
-                cls = BiasedRange if name.startswith("uwb_range/") else BiasedTdoa
-                cache[key] = cls(s, pos[name], n)
-            else:
-                cache[key] = dataclasses.replace(s, state_dim=n)
-        return cache[key]
+    def once(name: str, s: Any) -> Any:
+        if id(s) not in cache:
+            cache[id(s)] = wrap(name, s)
+        return cache[id(s)]
 
-    out = [Epoch(e.t, e.dt, e.u, [(nm, wrap(nm, s), z) for nm, s, z in e.updates]) for e in eps]
-    P = np.zeros((n, n))
-    P[:n0, :n0] = prior_cov
-    P[n0:, n0:] = np.diag([sd**2 for sd in _bias_prior_sds(truth, ids)])
-    P = _fixed_prior(P, [*(fixed or []), *_range_fixed(truth, ids, n0, given)])
-    J0 = np.linalg.inv(P)
-    return mot, out, 0.5 * (J0 + J0.T)
+    out = [Epoch(e.t, e.dt, e.u, [(nm, once(nm, s), z) for nm, s, z in e.updates]) for e in eps]
+    return bmodel.motion, out, J0
 
 
 def _bias_parts(
@@ -1123,16 +1119,20 @@ def _bias_parts(
     fixed: list[tuple[int, float, float]] | None = None,
     steps: bool = True,
 ) -> tuple[StateSpaceModel, Any, Array]:
-    """The bias-state model of :func:`_augment_bias` without a schedule: the augmented
+    """The bias-state model: one bias state per name in ``ids``
+    (:class:`~roboloc.models.augment.BiasWalkMotion`, :class:`BiasedRange`,
+    :class:`BiasedTdoa`), every other sensor's state dimension widened; the augmented
     :class:`~roboloc.core.model.StateSpaceModel`, the ``wrap(name, sensor)`` that augments
-    any further sensor object (an NLOS variant) the same way, and the prior information."""
+    any further sensor object (an NLOS variant) the same way, and the prior information.
+    ``steps``: the bias states do not walk (their steps are :func:`bias_step_variances`),
+    else each walks at its truth's ``walk_rate_m2_s`` (:func:`_bias_walk_rates`)."""
     from roboloc.models.augment import BiasedRange, BiasedTdoa, BiasWalkMotion
 
     bp = dict(truth["bias_process"])
     ent = [dict(bp[nm.split("/", 1)[0]])[nm.split("/", 1)[1]] for nm in ids]
     n0 = int(model.motion.dim)
     n = n0 + len(ids)
-    mot = BiasWalkMotion(model.motion, _walk_rates(ent, steps))
+    mot = BiasWalkMotion(model.motion, _bias_walk_rates(ent, steps))
     pos = {nm: n0 + i for i, nm in enumerate(ids)}
 
     def wrap(name: str, s: Any) -> Any:

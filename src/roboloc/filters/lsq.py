@@ -36,10 +36,21 @@ def ranges_and_directions(p: Array, anchors: Array, dz: Array) -> tuple[Array, A
     (K,) of 2-D positions below 3-D anchors, and their gradients d distance / d p (K, dims),
     the unit vectors from each anchor (a zero distance gives a zero row). The Jacobian of the
     range model and, differenced, of the TDOA model, for every least-squares fit here and for
-    the prior's gain (:mod:`roboloc.pipeline.prior`)."""
+    the prior's gain (:mod:`roboloc.pipeline.prior`). ``p`` of shape (P, 1, dims): P
+    positions at once, (P, K) distances and (P, K, dims) gradients
+    (:func:`multilaterate_many`)."""
     d = p - anchors
-    dist = np.sqrt(np.sum(d * d, axis=1) + dz**2)
-    return dist, d / np.maximum(dist, 1e-12)[:, None]
+    dist = np.sqrt(np.sum(d * d, axis=-1) + dz**2)
+    return dist, d / np.maximum(dist, 1e-12)[..., None]
+
+
+def _linear_start(A: Array, rg: Array, dz: Array) -> Array:
+    """The linear least-squares position of the differenced squared ranges ``rg`` (bias
+    removed): |p|^2 - 2 a_i.p + |a_i|^2 + dz_i^2 = rg_i^2, differenced against the mean
+    equation, is linear in p (the start of :func:`multilaterate`)."""
+    c = rg**2 - dz**2 - np.sum(A**2, axis=1)
+    M = -2.0 * (A - A.mean(axis=0))
+    return np.asarray(np.linalg.lstsq(M, c - c.mean(), rcond=None)[0], dtype=np.float64)
 
 
 def _gauss_newton(
@@ -129,10 +140,7 @@ def multilaterate(
     anchors_layout_check(uniq, dims, "range")
     rg = r - b
     if x0 is None:
-        # |p|^2 - 2 a_i.p + |a_i|^2 + dz_i^2 = rg_i^2; difference against the mean equation
-        c = rg**2 - dz**2 - np.sum(A**2, axis=1)
-        M = -2.0 * (A - A.mean(axis=0))
-        start = np.linalg.lstsq(M, c - c.mean(), rcond=None)[0]
+        start = _linear_start(A, rg, dz)
     else:
         start = np.asarray(x0, dtype=np.float64).reshape(dims)
 
@@ -193,17 +201,14 @@ def multilaterate_many(
     if M.shape != (X.shape[0], K):
         raise ModelError(f"masks: expected shape ({X.shape[0]}, {K}), got {M.shape}")
     rg = r - b
-    c = rg**2 - dz**2 - np.sum(A**2, axis=1)
     for p in np.flatnonzero(np.any(~np.isfinite(X), axis=1)).tolist():
         m = M[p]
-        Lm = -2.0 * (A[m] - A[m].mean(axis=0))
-        X[p] = np.linalg.lstsq(Lm, c[m] - c[m].mean(), rcond=None)[0]
+        X[p] = _linear_start(A[m], rg[m], dz[m])
     W = M * (1.0 / s**2)[None, :]
 
     def rj(x: Array) -> tuple[Array, Array]:
-        D = x[:, None, :] - A[None, :, :]
-        dist = np.sqrt(np.sum(D * D, axis=2) + dz[None, :] ** 2)
-        return dist - rg[None, :], D / np.maximum(dist, 1e-12)[:, :, None]
+        dist, J = ranges_and_directions(x[:, None, :], A, dz)
+        return dist - rg[None, :], J
 
     ok = np.all(np.isfinite(X), axis=1)
     res, J = rj(X)
