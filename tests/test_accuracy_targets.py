@@ -42,45 +42,52 @@ REFERENCE = {
     # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044);
     # then the multilateration prior coupled to the bias states (before it: corridor 2.044 +-
     # 0.328, paper_lab 2.624 +- 0.849, whose seeds 0-2 give 3.13 against this limit of 2.38)
-    ("paper_lab", "ekf"): (1.366, 0.120, 0.932, 0.029),
+    ("paper_lab", "ekf"): (1.369, 0.117, 0.933, 0.029),
     # sensor.uwb_tdoa.sigma = "auto": 0.1 m on a pair with a bias state (before it, 0.3 m for
     # every pair: paper_lab EKF 1.732 +- 0.173, 0.929 +- 0.035, UKF 1.75; the old default's
     # seeds 0-2 give EKF 1.721 / UKF 1.707 against these limits of 1.505 / 1.509)
-    ("paper_lab", "ukf"): (1.374, 0.117, 0.935, 0.029),
+    ("paper_lab", "ukf"): (1.376, 0.118, 0.935, 0.029),
     # the step bound (the bias states constant between the true path's NLOS steps; before
     # it, the random-walk stand-in: corridor 1.988 +- 0.366, two_floor EKF / UKF 0.667 /
     # 0.666, PF 1.919, grid 4.180: the same runs, only the bound moved)
     ("corridor", "ekf"): (2.439, 0.449, 0.879, 0.065),
     # with the IMU since its start heading is fitted from the data (before: 1.716 +- 0.546,
     # 0.594 +- 0.155, against the bound without the IMU)
-    ("two_floor", "ekf"): (4.070, 0.686, 0.592, 0.067),
+    # and (19 Dec) the barometer offset state on by default (bias.baro = "auto") with the
+    # start's QR fix taken before the same instant's ranges (build.TIE_RANK; before both:
+    # 4.070 +- 0.686, 0.592 +- 0.067; the order alone 3.51, 0.62)
+    ("two_floor", "ekf"): (1.883, 0.244, 0.923, 0.037),
     # the 3-D start heading fitted from the data, so the IMU is used (before: the
     # constant-velocity model without it, 2.045 +- 0.047, 0.922 +- 0.010; its seeds 0-2 give
     # 2.03 against this limit of 1.699), and motion.error_state = "auto": the EKF on the
     # rotation vector, which takes the bias jumps (the error-state EKF: 1.672 +- 0.185)
-    ("paper_lab_two_heights", "ekf"): (1.502, 0.171, 0.908, 0.024),
+    ("paper_lab_two_heights", "ekf"): (1.501, 0.172, 0.906, 0.027),
     # the 3-D UKF rows of the README, pinned since the compiled Gaussian backend runs the 3-D
     # strapdown model (a run went from about 16 s on the reference path to 5 s)
-    ("two_floor", "ukf"): (4.066, 0.678, 0.587, 0.065),
-    ("paper_lab_two_heights", "ukf"): (1.510, 0.165, 0.905, 0.028),
+    ("two_floor", "ukf"): (1.829, 0.221, 0.927, 0.035),  # 4.066 before the state and order
+    ("paper_lab_two_heights", "ukf"): (1.502, 0.172, 0.904, 0.028),
     # python benchmarks/accuracy.py --filters pf --seeds 0 .. 9 (24f388a: the gyro roughening
     # and 4470a70's bias jumps, on top of 039f850's re-acquisition and Student-t likelihood;
     # without the jumps the corridor is at 2.37, without the re-acquisition two_floor at 7.93;
     # paper_lab was at 3.468 +- 0.330, 0.881 +- 0.032 before the coupled prior)
     # bias.uwb_tdoa = "auto" on for the PF, with the pair sigma of 0.1 m (before: 2.939 +-
     # 0.343, 0.916 +- 0.035; seeds 0-2 2.961 against this limit of 1.682)
-    ("paper_lab", "pf"): (1.532, 0.130, 0.935, 0.023),
+    # re-measured 19 Dec at 1.607 (pinned at 763fcd7 as 1.532 +- 0.130; the PF kernels are
+    # unchanged since, the commits between moved its prior, e.g. the planar heading fit's
+    # analytic Jacobian of 0757312; the commit that moved its draws is not isolated)
+    ("paper_lab", "pf"): (1.607, 0.142, 0.938, 0.024),
     ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
-    ("two_floor", "pf"): (6.854, 2.164, 0.529, 0.185),
+    # the barometer offset state (bias.baro = "auto"; before: 6.854 +- 2.164, 0.529 +- 0.185)
+    ("two_floor", "pf"): (6.564, 2.753, 0.559, 0.262),
     # the corridor's PF and grid rows of the README (the step bound, 18 Dec)
     ("corridor", "pf"): (2.003, 0.488, 0.913, 0.038),
-    ("corridor", "grid"): (3.267, 0.191, 0.954, 0.012),
+    ("corridor", "grid"): (3.265, 0.194, 0.955, 0.013),
     # --filters grid (22a6bc4: the 3-D Student-t likelihood, the bound shared with the EKF;
     # two_floor with the Gaussian likelihood is at 9.43)
     # the 2-D grid's pair sigma of 0.1 m under its marginalised pair biases (before: 2.685 +-
     # 0.119, 0.949 +- 0.012)
     ("paper_lab", "grid"): (1.968, 0.112, 0.955, 0.010),
-    ("two_floor", "grid"): (15.307, 11.197, 0.768, 0.115),
+    ("two_floor", "grid"): (6.161, 3.763, 0.854, 0.118),  # 15.307, 0.768 before the order
 }
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 

@@ -78,11 +78,16 @@ def test_compiled_equals_reference_with_the_offset_state(log_dir: Path) -> None:
 
 def test_choice_and_refusals(log_dir: Path) -> None:
     lg = read_log(log_dir)
-    off = plan_run(lg, RunConfig.load(overrides={"sensors": SENS}))
+    off = plan_run(lg, RunConfig.load(overrides={"bias.baro": False, "sensors": SENS}))
     assert "b_baro" not in off.state_names and off.resolved["baro_bias_from"] == "config"
-    auto = plan_run(lg, RunConfig.load(overrides={"bias.baro": "auto", "sensors": SENS}))
+    auto = plan_run(lg, RunConfig.load(overrides={"sensors": SENS}))  # the default: "auto"
     assert auto.state_names[-1] == "b_baro"
     assert auto.resolved["baro_bias_from"] == "auto: no noise file gives the barometer's offset"
+    # "auto" leaves it out where the state cannot go (the grid), and where a noise file
+    # calibrates the barometer
+    grid = plan_run(lg, RunConfig.load(overrides={"filter": "grid", "sensors": SENS}))
+    assert "b_baro" not in grid.state_names
+    assert grid.resolved["baro_bias_from"] == "auto: the grid filter"
     with pytest.raises(ConfigError, match=r"bias\.baro: the grid filter"):
         plan_run(
             lg, RunConfig.load(overrides={"bias.baro": True, "filter": "grid", "sensors": SENS})

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from roboloc.core import Gaussian, StateSpaceModel, Stream
+from roboloc.core.stream import tie_rank
 from roboloc.errors import TimeOrderError, UnknownSensorError
 from roboloc.filters import ExtendedKalmanFilter, KalmanFilter, ParticleFilter, run_filter
 from roboloc.filters.online import OnlineFilter
@@ -208,7 +209,7 @@ def lab(tmp_path_factory):
     return read_log(path), path
 
 
-def _rows(log, tables=("uwb_range", "qr"), t_max=None):
+def _rows(log, tables=("uwb_range", "qr"), t_max=None, offline_order=True):
     rows = []
     for name in tables:
         for r in log.tables[name].to_dict("records"):
@@ -217,7 +218,10 @@ def _rows(log, tables=("uwb_range", "qr"), t_max=None):
             r["table"] = name
             if t_max is None or r["t"] <= t_max:
                 rows.append(r)
-    rows.sort(key=lambda r: r["t"])
+    if offline_order:  # the offline stream's order; else table order within a time stamp
+        rows.sort(key=lambda r: (r["t"], tie_rank(r["table"])))
+    else:
+        rows.sort(key=lambda r: r["t"])
     return rows
 
 
@@ -560,3 +564,28 @@ def test_random_stream_rows_only_raise_roboloc_errors(lab):
     c = s.counts
     handled = c.accepted + c.controls + c.dropped_late + c.malformed + c.implausible
     assert handled + c.numerical <= c.rows
+
+
+@pytest.mark.parametrize("backend", ["auto", "reference"])
+def test_same_time_rows_in_table_order_are_put_in_the_offline_order(lab, backend):
+    """Within its reordering window the session rolls back to put a QR fix before the ranges
+    of its own time stamp that arrived first (core.stream.TIE_RANK), so it still equals the
+    offline run; without a window it takes them as they come. Both engines: the compiled one
+    and the Python steps of OnlineFilter (``backend = "reference"``)."""
+    from roboloc.online import StreamSession
+    from roboloc.pipeline import localize
+
+    log, _ = lab
+    rows = _rows(log, offline_order=False)
+    t_range = {r["t"] for r in rows if r["table"] == "uwb_range"}
+    shared = [r for r in rows if r["table"] == "qr" and r["t"] in t_range]
+    assert len(shared) >= 2  # fixes that share a time stamp with ranges, after them
+    est = localize(log, _cfg(backend="reference"))
+    s = StreamSession(log, _cfg(backend=backend), window_s=0.5, warmup_s=1.0)
+    t, pos = _last_per_time(s.run(rows))
+    assert s.engine == ("compiled" if backend == "auto" else "reference"), s.engine_reason
+    np.testing.assert_array_equal(t, est.t)
+    np.testing.assert_allclose(pos, est.position, rtol=0, atol=1e-9)
+    s0 = StreamSession(log, _cfg(backend=backend), window_s=0.0, warmup_s=1.0)
+    _, pos0 = _last_per_time(s0.run(rows))
+    assert np.max(np.abs(pos0 - est.position)) > 1e-9  # the order matters on this log

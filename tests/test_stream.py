@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO
+from roboloc.core.stream import tie_rank
 from roboloc.errors import DataError
 from roboloc.io import read_log
 from roboloc.online import StreamSession, parse_row
@@ -42,7 +43,7 @@ def _rows(log, tables=TABLES, t_max=None):
             r["table"] = name
             if t_max is None or r["t"] <= t_max:
                 rows.append(r)
-    rows.sort(key=lambda r: r["t"])
+    rows.sort(key=lambda r: (r["t"], tie_rank(r["table"])))  # the offline stream's order
     return rows
 
 

@@ -31,7 +31,25 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.errors import DataError, ShapeError, TimeOrderError
 
-__all__ = ["Measurement", "Stream"]
+__all__ = ["TIE_RANK", "Measurement", "Stream", "tie_rank"]
+
+TIE_RANK: Mapping[str, int] = {"qr": 0, "baro": 1}
+"""The order in which measurement kinds that share a time stamp are processed, lower first;
+every other kind ranks 2 (``pipeline.build.merge_stream``, and the streaming engines, which
+roll back within their reordering window to keep it). The linear direct measurements come
+first: a position fix (``qr``), then the barometer's height. An EKF / UKF takes a linear
+update exactly wherever it linearises, and the nonlinear ones after it (ranges, TDOA, RSSI)
+then linearise at the corrected state and are gated against it. In the other order one
+epoch's ranges could move the state far enough from a 3 mm fix taken at the same instant for
+the gate to reject the fix (two_floor's start: its four upper anchors read 1 m long through
+the slab, and the first QR fix was gated at NIS 22.8). A linear Kalman filter without a gate
+gives the same answer in any order. The particle filter keeps table order
+(``pipeline.build.tie_rank_for``)."""
+
+
+def tie_rank(name: str, ranks: Mapping[str, int] = TIE_RANK) -> int:
+    """The tie rank of a sensor name (``kind`` or ``kind/key``) in ``ranks`` (others: 2)."""
+    return ranks.get(name.split("/", 1)[0], 2)
 
 
 @dataclass(frozen=True, eq=False)

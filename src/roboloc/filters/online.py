@@ -12,6 +12,7 @@ epoch: the same jump process, so the same answer in distribution, not bit for bi
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.schedule import nominal_variance
-from roboloc.core.stream import Measurement
+from roboloc.core.stream import TIE_RANK, Measurement, tie_rank
 from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.run import _jump_bias, gate_thresholds, jump_spec
@@ -96,6 +97,9 @@ class OnlineFilter:
         if not (np.isfinite(window_s) and window_s >= 0.0):
             raise ConfigError(f"window_s: expected a time >= 0 s, got {window_s}")
         self._window = float(window_s)
+        # same-time measurements in the offline stream's order (pipeline.build.tie_rank_for:
+        # the particle filter, the one stochastic filter, keeps arrival order)
+        self._ties: Mapping[str, int] = {} if getattr(filt, "stochastic", False) else TIE_RANK
         # processed events (in processing order) and the state just before each of them
         self._events: list[Measurement] = []
         self._before: list[tuple[float, Any, Array | None, Array | None]] = []
@@ -139,10 +143,11 @@ class OnlineFilter:
         # a failed step (NumericalError ...) leaves the filter as it was before this call:
         # belief, time, held control and the reordering history
         state = (self._t, self._belief, self._u, self._pending_u)
-        history = (list(self._events), list(self._before)) if m.t < self._t else None
+        late = m.t < self._t or self._outranked(m)
+        history = (list(self._events), list(self._before)) if late else None
         n_events = len(self._events)
         try:
-            if m.t < self._t:
+            if late:
                 return self._insert_late(m)
             info = self._apply(m, record=True)
         except Exception:
@@ -202,6 +207,23 @@ class OnlineFilter:
         )
         return infos[0]
 
+    def _rank(self, sensor: str) -> int:
+        """The tie rank of a sensor name (``pipeline.build.TIE_RANK``; none for the PF)."""
+        return tie_rank(sensor, self._ties)
+
+    def _outranked(self, m: Measurement) -> bool:
+        """Whether an event of ``m``'s time with a higher tie rank was already applied, so
+        that ``m`` goes before it (the offline stream's order; needs the reordering window)."""
+        if self._window <= 0.0 or m.t != self._t:
+            return False
+        r = self._rank(m.sensor)
+        for e in reversed(self._events):
+            if e.t != m.t:
+                return False
+            if self._rank(e.sensor) > r:
+                return True
+        return False
+
     def _insert_late(self, m: Measurement) -> UpdateInfo | None:
         oldest = self._before[0][0] if self._before else self._t
         if self._window <= 0.0 or m.t < oldest or m.t < self._t - self._window:
@@ -210,7 +232,12 @@ class OnlineFilter:
                 f"t={self._t:.6f} s by {self._t - m.t:.6f} s, more than the reordering window "
                 f"window_s={self._window} s"
             )
-        i = next(k for k, e in enumerate(self._events) if e.t > m.t)
+        r = self._rank(m.sensor)
+        i = next(
+            k
+            for k, e in enumerate(self._events)
+            if e.t > m.t or (e.t == m.t and self._rank(e.sensor) > r)
+        )
         later = self._events[i:]
         self._t, self._belief, self._u, self._pending_u = self._before[i]
         del self._events[i:], self._before[i:]

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from roboloc.filters.backends._step import StepTables
 
+from roboloc.core.stream import tie_rank
 from roboloc.errors import (
     ConfigError,
     DataError,
@@ -145,6 +146,8 @@ class CompiledGaussian:
         else:
             self._ukf = None
         self._is_kf = isinstance(filt, KalmanFilter)
+        # same-time measurements in the offline stream's order (roboloc.core.stream.TIE_RANK)
+        self._ranks = [tie_rank(str(nm)) for nm in tables.names]
         # processed events (t, kind, z) in processing order, the state just before each
         self._events: list[_Event] = []
         self._before: list[tuple[float, Array, Array, Array, Array | None]] = []
@@ -255,7 +258,7 @@ class CompiledGaussian:
             if sigma == sigma:  # not NaN
                 rscale = self._rscale(s, float(sigma), t)
         ev = (t, s, zz, float(rscale))
-        if t < self._t:
+        if t < self._t or self._outranked(t, s):
             return self._insert_late(ev)
         r = self._apply(ev)
         self._prune()
@@ -317,6 +320,23 @@ class CompiledGaussian:
             return CONTROL
         return _ACCEPTED if out[2] != 0.0 else GATED
 
+    def _rank(self, s: int) -> int:
+        """The tie rank of sensor index ``s`` (controls and predictions: 2)."""
+        return self._ranks[s] if s >= 0 else 2
+
+    def _outranked(self, t: float, s: int) -> bool:
+        """Whether an event of time ``t`` with a higher tie rank was already applied, so that
+        this one goes before it (the offline stream's order; needs the reordering window)."""
+        if self._window <= 0.0 or t != self._t:
+            return False
+        r = self._rank(s)
+        for e in reversed(self._events):
+            if e[0] != t:
+                return False
+            if self._rank(e[1]) > r:
+                return True
+        return False
+
     def _insert_late(self, ev: _Event) -> int:
         t, s = ev[0], ev[1]
         oldest = self._before[0][0] if self._before else self._t
@@ -329,7 +349,12 @@ class CompiledGaussian:
                 f"t={self._t:.6f} s by {self._t - t:.6f} s, more than the reordering window "
                 f"window_s={self._window} s"
             )
-        i = next(k for k, e in enumerate(self._events) if e[0] > t)
+        r = self._rank(s)
+        i = next(
+            k
+            for k, e in enumerate(self._events)
+            if e[0] > t or (e[0] == t and self._rank(e[1]) > r)
+        )
         later = self._events[i:]
         t_b, m_b, P_b, u_b, pend_b = self._before[i]
         saved = (self._t, self._m.copy(), self._P.copy(), self._u, self._pending)

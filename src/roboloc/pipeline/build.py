@@ -30,7 +30,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.stream import Stream
+from roboloc.core.stream import TIE_RANK, Stream, tie_rank
 from roboloc.errors import ConfigError, DataError
 from roboloc.filters import (
     ExtendedKalmanFilter,
@@ -115,6 +115,7 @@ __all__ = [
     "sigma_part",
     "takes_jumps",
     "tdoa_bias_pairs",
+    "tie_rank_for",
 ]
 
 logger = logging.getLogger(__name__)
@@ -926,10 +927,26 @@ def build_sensors(ctx: BuildContext, kind: MotionKind) -> tuple[dict[str, Any], 
     return models, parts
 
 
-def merge_stream(parts: list[StreamPart]) -> Stream:
-    """One time-ordered stream; ties keep table order, then row order (built by columns)."""
+def tie_rank_for(filter_name: str) -> Mapping[str, int]:
+    """The tie order of a run's stream: :data:`roboloc.core.stream.TIE_RANK`, except for the
+    particle filter, which keeps table order (ranges before the fix). It does not linearise,
+    and measured the other way it lost: two_floor PF, 10 seeds, NEES in bounds 0.56 -> 0.33,
+    6.6x -> 7.6x the bound. Why was not isolated: its updates resample as they go, so a 3 mm
+    fix first leaves few distinct survivors for the ranges after it, and a fix rejected after
+    the ranges re-initialises it around the fix (docs/particle.md)."""
+    return {} if filter_name == "pf" else TIE_RANK
+
+
+def merge_stream(parts: list[StreamPart], ties: Mapping[str, int] | None = None) -> Stream:
+    """One time-ordered stream; ties by ``ties`` (default
+    :data:`roboloc.core.stream.TIE_RANK`; kinds not in it rank 2), then table order, then row
+    order (built by columns)."""
+    ranks = TIE_RANK if ties is None else ties
     t_all = np.concatenate([p[0] for p in parts])
-    order = np.argsort(t_all, kind="stable")
+    rank = np.concatenate(
+        [np.full(p[0].shape[0], tie_rank(p[1][0], ranks) if p[1] else 2) for p in parts]
+    )
+    order = np.lexsort((rank, t_all))  # by time, then tie rank; stable within a rank
     names: list[str] = []
     for _, nm, _ in parts:
         names.extend(nm)

@@ -504,11 +504,11 @@ class BiasConfig:
     docs/realdata.md);
     ``tdoa_consider``: ``"analysis"`` (default: the estimate of the filter without them, the
     actual error covariance reported) or ``"schmidt"`` (the Schmidt-Kalman gain)
-    (:class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider_mode``). ``baro``: ``false``
-    (default) = none; ``true`` = one barometer offset state ``b_baro`` (prior N(the configured bias,
-    ``baro_sigma0`` ** 2), the bias states' random walk); ``"auto"`` = that state in a KF /
-    EKF / UKF / PF run with a Gaussian barometer when no noise file gives the barometer's
-    error (not the grid, not the error-state EKF).
+    (:class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider_mode``). ``baro``: ``"auto"``
+    (default) = one barometer offset state ``b_baro`` (prior N(the configured bias,
+    ``baro_sigma0`` ** 2), the bias states' random walk) in a KF / EKF / UKF / PF run with a
+    Gaussian barometer when no noise file gives the barometer's error (not the grid, not the
+    error-state EKF); ``true`` / ``false`` force it.
     """
 
     uwb_range: bool | str
@@ -528,7 +528,7 @@ class BiasConfig:
     tdoa_consider: str = "analysis"
     jump_time: float = 0.0
     jump_walk: float = 0.0
-    baro: bool | str = False
+    baro: bool | str = "auto"
     baro_sigma0: float = 0.5
 
 

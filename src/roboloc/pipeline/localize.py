@@ -53,6 +53,7 @@ from roboloc.pipeline.build import (
     reacquire_choice,
     resolve_motion,
     select_sensors,
+    tie_rank_for,
 )
 from roboloc.pipeline.config import CONTROL_TABLES, MEASUREMENT_TABLES, RunConfig
 from roboloc.pipeline.noise import resolve_noise, robust_likelihood, table_ids
@@ -404,7 +405,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         names = names + [f"b_{a}" for a in bias_ids] + (["b_baro"] if baro_on else [])
     controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
     model = StateSpaceModel(motion, models, controls)
-    stream = merge_stream(parts)
+    stream = merge_stream(parts, tie_rank_for(cfg.filter))
     del parts  # the stream holds the measurements; the per-table parts are a second copy
     t_first = float(stream.times[0])
     pos, prior_kind, prior_t, coupling = position_prior(cfg.prior.kind, ctx, models)
