@@ -74,7 +74,8 @@ REFERENCE = {
     # 0.343, 0.916 +- 0.035; seeds 0-2 2.961 against this limit of 1.682)
     # re-measured 19 Dec at 1.607 (pinned at 763fcd7 as 1.532 +- 0.130; the PF kernels are
     # unchanged since, the commits between moved its prior, e.g. the planar heading fit's
-    # analytic Jacobian of 0757312; the commit that moved its draws is not isolated)
+    # analytic Jacobian of 0757312; the commit that moved its draws is not isolated; a
+    # +-1e-7 rad start heading moves one seed's ratio by up to 0.2, docs/accuracy.md 3b)
     ("paper_lab", "pf"): (1.607, 0.142, 0.938, 0.024),
     ("self_navigation", "pf"): (1.380, 0.200, 0.901, 0.031),
     # the barometer offset state (bias.baro = "auto"; before: 6.854 +- 2.164, 0.529 +- 0.185)

@@ -146,3 +146,59 @@ def test_bad_divergence_settings() -> None:
     with pytest.raises(ConfigError, match="sd_indices"):
         DivergenceCheck(sd_indices=(7,)).indices(4)
     assert math.isinf(DivergenceCheck().max_sd)
+
+
+def _outlier_stream(stream: Stream, every: int, size: float) -> Stream:
+    """Every ``every``-th range of anchor 0 made ``size`` m long (NLOS-like outliers)."""
+    out, j = [], 0
+    for m in stream:
+        z = np.asarray(m.z, dtype=float)
+        if m.sensor == "uwb/0":
+            j += 1
+            if j % every == 0:
+                z = z + size
+        out.append(Measurement(m.t, m.sensor, z))
+    return Stream(out)
+
+
+def test_a_window_of_gated_outliers_is_not_an_inconsistency() -> None:
+    # a consistent run whose anchor 0 reads 2 m long on every 3rd range: the gate rejects
+    # those, the accepted updates stay consistent. The NIS sum over all updates exceeds the
+    # chi-square bound in many windows (computed here by hand), and none of them is reported
+    model, stream, x = _setup(seed=3)
+    prior = Gaussian(np.array([*x[0], 0.4, 0.0]), np.diag([0.01, 0.01, 0.1, 0.1]))
+    bad = _outlier_stream(stream, 3, 2.0)
+    gate = {f"uwb/{i}": 0.999 for i in range(4)}
+    check = DivergenceCheck()
+    for cls in (ExtendedKalmanFilter, UnscentedKalmanFilter):
+        res = run_filter(cls(divergence=check), model, prior, bad, gate_prob=gate)
+        tr = res.traces["uwb/0"]
+        assert (~tr.accepted).sum() >= 60  # the outliers were gated
+        nis = np.stack([res.traces[f"uwb/{i}"].nis for i in range(4)], axis=1).ravel()
+        acc = np.stack([res.traces[f"uwb/{i}"].accepted for i in range(4)], axis=1).ravel()
+        W = check.window
+        sums = np.convolve(nis, np.ones(W), "valid")
+        assert np.count_nonzero(sums > chi2.ppf(check.nis_prob, W)) > 20
+        # the accepted updates of every window within their bound: the run is consistent
+        na = np.convolve(np.where(acc, nis, 0.0), np.ones(W), "valid")
+        da = np.convolve(acc.astype(float), np.ones(W), "valid").astype(int)
+        assert np.all(na <= chi2.ppf(check.nis_prob, np.maximum(da, 1)))
+        assert not res.events_of("inconsistency") and not res.events_of("divergence")
+
+
+def test_an_overconfident_filter_is_still_reported() -> None:
+    # the filter's R is 1/16 of the data's: every update accepted (no gate) with NIS ~16,
+    # below reinit_nis (100): soft hits, reported as inconsistencies
+    model, stream, x = _setup(seed=3)
+    tight = StateSpaceModel(
+        model.motion,
+        {
+            k: UwbRange(A2[i], state_dim=4, noise=Gaussian1D(0.025))
+            for i, k in enumerate(model.sensors)
+        },
+    )
+    prior = Gaussian(np.array([*x[0], 0.4, 0.0]), np.diag([0.01, 0.01, 0.1, 0.1]))
+    for cls in (ExtendedKalmanFilter, UnscentedKalmanFilter):
+        res = run_filter(cls(divergence=DivergenceCheck()), tight, prior, stream)
+        assert all(tr.accepted.all() for tr in res.traces.values())
+        assert res.events_of("inconsistency") and not res.events_of("recovery")

@@ -40,3 +40,44 @@ def test_pf_on_the_strapdown_model_is_flagged(
     flagged = [w for w in s["warnings"] if "3-D strapdown model" in w]
     assert bool(flagged) is warned
     assert s["warnings"] == flagged  # nothing else in this clean run.toml is worth a warning
+
+
+def test_offset_lines_show_the_barometer_and_the_biases_beyond_two_sd() -> None:
+    from roboloc.cli._summary import offset_lines
+
+    assert offset_lines({}) == []
+    assert offset_lines({"A1": (0.05, 0.04)}) == []  # within 2 sd: nothing to report
+    lines = offset_lines(
+        {"baro": (0.2114, 0.0331), "A1": (0.05, 0.04), "A2": (-0.61, 0.05), "A3": (0.9, 0.1)}
+    )
+    assert lines[0] == "barometer offset +0.211 +- 0.033 m (learnt, bias.baro)"
+    assert (
+        lines[1]
+        == "range / TDOA biases at the end, beyond 2 sd (m): A3 +0.90 +- 0.10, A2 -0.61 +- 0.05"
+    )
+    many = {f"P{i}": (1.0 + i, 0.1) for i in range(8)}
+    (line,) = offset_lines(many)
+    assert line.endswith("and 2 more (run.toml)") and line.count(" +- ") == 6
+    assert "P7 +8.00" in line and "P0" not in line  # largest first
+
+
+def test_the_run_summary_reports_the_learnt_barometer_offset(tmp_path: Path) -> None:
+    # two_floor simulates a barometer offset of 0.2 m; the run learns it (bias.baro = "auto")
+    import math
+
+    from roboloc.io.estimate import write_estimate
+    from roboloc.pipeline import RunConfig, localize
+    from roboloc.sim import simulate_to_dir
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "two_floor.toml"
+    log = simulate_to_dir(ex, tmp_path / "log", seed=0)
+    est = localize(log, RunConfig.load(overrides={"filter": "ekf"}))
+    s = read_run_summary(write_estimate(est, tmp_path / "est"))
+    i = list(est.state_names).index("b_baro")
+    b, sd = s["final_offsets"]["baro"]
+    assert b == float(est.mean[-1, i]) and sd == math.sqrt(float(est.cov[-1, i, i]))
+    assert abs(b - 0.2) <= 3.0 * sd, (b, sd)  # the scenario's barometer bias
+    for k, (bk, sdk) in s["final_offsets"].items():
+        if k != "baro":
+            j = list(est.state_names).index(f"b_{k}")
+            assert (bk, sdk) == (float(est.mean[-1, j]), math.sqrt(float(est.cov[-1, j, j])))

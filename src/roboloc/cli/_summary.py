@@ -9,7 +9,7 @@ from typing import Any
 
 from roboloc.cli._common import warn
 
-__all__ = ["print_run_summary", "read_run_summary"]
+__all__ = ["offset_lines", "print_run_summary", "read_run_summary"]
 
 _GATED_WARN = 0.10  # a sensor with more than this fraction gated out is worth a warning
 
@@ -70,11 +70,31 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
         "epochs": int(run.get("n_epochs", 0)),
         "runtime_s": float(run.get("runtime_s", math.nan)),
         "final_position_sd_m": float(run.get("final_position_sd_m", math.nan)),
+        "final_offsets": {k: tuple(v) for k, v in dict(run.get("final_offsets", {})).items()},
         "sensors": per_sensor,
         "events": events,
         "implausible_dropped": dict(plaus.get("dropped", {})),
         "warnings": warnings,
     }
+
+
+def offset_lines(offsets: dict[str, tuple[float, float]]) -> list[str]:
+    """What a run learnt of its sensors' offsets, at its end: the barometer's offset, and the
+    range / TDOA biases that differ from 0 by more than 2 sd (an anchor or pair in NLOS, or
+    one whose position is off), largest first; nothing when there are none."""
+    lines = []
+    if "baro" in offsets:
+        b, sd = offsets["baro"]
+        lines.append(f"barometer offset {b:+.3f} +- {sd:.3f} m (learnt, bias.baro)")
+    big = sorted(
+        ((k, b, sd) for k, (b, sd) in offsets.items() if k != "baro" and abs(b) > 2.0 * sd),
+        key=lambda r: -abs(r[1]),
+    )
+    if big:
+        shown = ", ".join(f"{k} {b:+.2f} +- {sd:.2f}" for k, b, sd in big[:6])
+        more = f" and {len(big) - 6} more (run.toml)" if len(big) > 6 else ""
+        lines.append(f"range / TDOA biases at the end, beyond 2 sd (m): {shown}{more}")
+    return lines
 
 
 def print_run_summary(summary: dict[str, Any]) -> None:
@@ -100,6 +120,8 @@ def print_run_summary(summary: dict[str, Any]) -> None:
     sd = summary["final_position_sd_m"]
     if math.isfinite(sd):
         console.print(f"final position sd {sd:.3f} m")
+    for line in offset_lines(summary["final_offsets"]):
+        console.print(line)
     n_re = int(summary["events"].get("reacquisition", 0))
     if n_re:
         console.print(

@@ -637,9 +637,15 @@ def divergence_hits(
     whether the hit is hard (a re-initialisation is due, see ``reinit_nis``).
 
     The NIS of every update (gated ones included; NaN counts as 0 with 0 dof) in schedule
-    order; after a hit of the NIS test the window restarts. The sd limit fires where it is
-    first exceeded (again only after it fell below); a row with a non-finite mean or
-    covariance always fires.
+    order; after a hit of the NIS test the window restarts. A hit below ``reinit_nis`` (soft,
+    an ``inconsistency``) counts only when the window's accepted updates alone also exceed the
+    quantile for their own degrees of freedom: a window whose excess is all in measurements
+    the gate rejected is outliers rejected (reported as gated counts), not a filter whose
+    covariance is too small for its innovations. On the shipped 3-D examples every soft hit
+    was of that kind (two_floor seed 7: 74 windows, 0 with the accepted updates). A hard hit
+    counts all of them: a lost track gates everything. The sd limit fires where it is first
+    exceeded (again only after it fell below); a row with a non-finite mean or covariance
+    always fires.
     """
     T = int(sched.n_epochs)
     hits: list[tuple[int, int, str, bool]] = []
@@ -651,16 +657,25 @@ def divergence_hits(
         U = us.shape[0]
         cs = np.zeros(U + 1)
         nis = cs[1:]
+        acc = np.zeros(U, dtype=np.bool_)
         for name, tr in res.traces.items():
-            nis[us == sched.sensor_names.index(name)] = tr.nis
+            at = us == sched.sensor_names.index(name)
+            nis[at] = tr.nis
+            acc[at] = tr.accepted
         bad = ~np.isfinite(nis)
         nis[bad] = 0.0
+        acc &= ~bad
+        cs_a = np.zeros(U + 1)  # the accepted updates' running sums
+        np.cumsum(np.where(acc, nis, 0.0), out=cs_a[1:])
         np.cumsum(nis, out=nis)
         cd = np.zeros(U + 1, dtype=np.int32)
         dim = cd[1:]
         np.take(sched.sensor_dims.astype(np.int32), us, out=dim)
         dim[bad] = 0
         del bad
+        cd_a = np.zeros(U + 1, dtype=np.int32)
+        np.cumsum(np.where(acc, dim, 0), out=cd_a[1:])
+        del acc
         np.cumsum(dim, out=dim)
         e = sched.upd_ptr[1:].astype(np.int64)
         ok = e >= W
@@ -668,7 +683,10 @@ def divergence_hits(
         nsum = cs[e] - cs[eW]
         dsum = np.clip(cd[e] - cd[eW], 0, thresholds.shape[0] - 1)
         thr = thresholds[dsum]
-        cand = np.flatnonzero(ok & (nsum > thr))
+        hard = nsum > float(check.reinit_nis) * np.maximum(dsum, 1)
+        da = np.clip(cd_a[e] - cd_a[eW], 0, thresholds.shape[0] - 1)
+        soft = (da > 0) & (cs_a[e] - cs_a[eW] > thresholds[da])
+        cand = np.flatnonzero(ok & (nsum > thr) & (hard | soft))
         start = 0
         for k in cand.tolist():
             if e[k] - start < W:
@@ -679,7 +697,7 @@ def divergence_hits(
                     0,
                     f"NIS of the last {W} updates sums to {nsum[k]:.4g}, above the "
                     f"chi-square {check.nis_prob:g} quantile {thr[k]:.4g} ({int(dsum[k])} dof)",
-                    bool(nsum[k] > float(check.reinit_nis) * max(int(dsum[k]), 1)),
+                    bool(hard[k]),
                 )
             )
             start = int(e[k])

@@ -173,6 +173,20 @@ def _final_position_sd(estimate: Estimate) -> float:
     return float(np.sqrt(max(float(np.trace(last)), 0.0)))
 
 
+def _final_offsets(estimate: Estimate) -> dict[str, list[float]]:
+    """The last epoch's mean and sd of every offset state (``b_<anchor>``, ``b_<a>-<b>``,
+    ``b_baro``), by the sensor key it belongs to: what the run learnt of its sensors'
+    biases ({} for an empty run or one without them)."""
+    if estimate.t.shape[0] == 0:
+        return {}
+    out = {}
+    m, P = estimate.mean[-1], estimate.cov[-1]
+    for i, nm in enumerate(estimate.state_names):
+        if nm.startswith("b_") and math.isfinite(float(m[i])):
+            out[nm[2:]] = [float(m[i]), float(np.sqrt(max(float(P[i, i]), 0.0)))]
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # TUM
 
@@ -423,6 +437,7 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
         "n_gated": {s: int(v) for s, v in estimate.n_gated.items()},
         "n_skipped": {s: int(v) for s, v in estimate.n_skipped.items()},
         "final_position_sd_m": _final_position_sd(estimate),
+        "final_offsets": _final_offsets(estimate),
         "events": _event_counts(estimate.result),
         "event_lines": [
             f"t={e.t:.3f} s {e.kind}: {e.detail}"
