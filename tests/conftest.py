@@ -243,3 +243,26 @@ def check_heading_fit_jacobian(
     assert ref is not None
     dh = math.atan2(math.sin(got[0] - ref[0]), math.cos(got[0] - ref[0]))
     assert abs(dh) <= 1e-6 and got[1] == pytest.approx(ref[1], rel=1e-4)
+
+
+def linear_bias_case(walk: tuple[float, float], n_epochs: int) -> tuple[Any, list[Any], Any, float]:
+    """A linear-Gaussian bias-state model for bound tests (``tests/test_eval_bounds.py``,
+    ``tests/test_bias_steps.py``): constant velocity in 2-D plus two bias states walking at
+    ``walk`` (m^2/s), measured as x + b1, y + b2 at 10 Hz (R = 0.04) with an unbiased fix
+    (R = 0.01) every 25th epoch. Returns ``(motion, schedule, P0, dt)``."""
+    import numpy as np
+
+    from roboloc.models import ConstantVelocity, LinearSensor
+    from roboloc.models.augment import BiasWalkMotion
+
+    motion = BiasWalkMotion(ConstantVelocity(dims=2, accel_psd=0.2), walk)
+    n = motion.dim
+    Hb = np.zeros((2, n))
+    Hb[0, 0] = Hb[0, 4] = 1.0
+    Hb[1, 1] = Hb[1, 5] = 1.0
+    biased = LinearSensor(H_mat=Hb, R_mat=0.04 * np.eye(2))
+    fix = LinearSensor(H_mat=np.eye(2, n), R_mat=0.01 * np.eye(2))
+    P0 = np.diag([1.0, 1.0, 0.1, 0.1, 0.09, 0.09])
+    dt = 0.1
+    sched = [(dt, None, [biased] + ([fix] if k % 25 == 24 else [])) for k in range(n_epochs)]
+    return motion, sched, P0, dt

@@ -23,11 +23,10 @@ import json
 import numpy as np
 import pytest
 
+from conftest import linear_bias_case
 from roboloc.errors import DataError, ShapeError
 from roboloc.eval import pcrlb
 from roboloc.eval.truth import Q_BIAS_STATES, Q_BIAS_WALK, bias_step_variances, true_bound
-from roboloc.models import ConstantVelocity, LinearSensor
-from roboloc.models.augment import BiasWalkMotion
 from roboloc.pipeline import RunConfig, localize
 from roboloc.sim import simulate_to_dir
 
@@ -37,17 +36,8 @@ from roboloc.sim import simulate_to_dir
 
 
 def _linear_case():
-    motion = BiasWalkMotion(ConstantVelocity(dims=2, accel_psd=0.2), (0.0, 0.0))
-    n = motion.dim
-    Hb = np.zeros((2, n))
-    Hb[0, 0] = Hb[0, 4] = 1.0
-    Hb[1, 1] = Hb[1, 5] = 1.0
-    biased = LinearSensor(H_mat=Hb, R_mat=0.04 * np.eye(2))
-    fix = LinearSensor(H_mat=np.eye(2, n), R_mat=0.01 * np.eye(2))
-    P0 = np.diag([1.0, 1.0, 0.1, 0.1, 0.09, 0.09])
-    dt = 0.1
-    sched = [(dt, None, [biased] + ([fix] if k % 25 == 24 else [])) for k in range(120)]
-    jumps = np.zeros((len(sched), n))
+    motion, sched, P0, dt = linear_bias_case((0.0, 0.0), 120)
+    jumps = np.zeros((len(sched), motion.dim))
     jumps[30, 4] = 0.6**2  # bias 1 steps by 0.6 m, later bias 2 by 1.0 m and back
     jumps[55, 5] = 1.0
     jumps[90, 5] = 1.0

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from conftest import linear_bias_case
 from roboloc.core.belief import Gaussian
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.stream import Stream
@@ -378,21 +379,8 @@ def test_compiled_pcrlb_reports_what_is_not_positive_definite():
 
 
 def _bias_case():
-    from roboloc.models.augment import BiasWalkMotion
-
-    base = ConstantVelocity(dims=2, accel_psd=0.2)
-    motion = BiasWalkMotion(base, (0.01, 0.0))  # one walking, one constant bias
-    n = motion.dim
-    # "ranges" linearised: x + b1, y + b2 (biased axes), and a rare unbiased fix
-    Hb = np.zeros((2, n))
-    Hb[0, 0] = Hb[0, 4] = 1.0
-    Hb[1, 1] = Hb[1, 5] = 1.0
-    biased = LinearSensor(H_mat=Hb, R_mat=0.04 * np.eye(2))
-    fix = LinearSensor(H_mat=np.eye(2, n), R_mat=0.01 * np.eye(2))
-    P0 = np.diag([1.0, 1.0, 0.1, 0.1, 0.09, 0.09])
-    dt = 0.1
-    sched = [(dt, None, [biased] + ([fix] if k % 25 == 24 else [])) for k in range(100)]
-    return motion, sched, P0, dt
+    # one walking, one constant bias; "ranges" linearised as x + b1, y + b2, a rare fix
+    return linear_bias_case((0.01, 0.0), 100)
 
 
 def test_bias_state_pcrlb_equals_filterpy_kf_covariance():

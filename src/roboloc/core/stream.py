@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.errors import DataError, ShapeError, TimeOrderError
 
-__all__ = ["TIE_RANK", "Measurement", "Stream", "tie_rank"]
+__all__ = ["TIE_RANK", "Measurement", "Stream", "insertion_index", "outranked", "tie_rank"]
 
 TIE_RANK: Mapping[str, int] = {"qr": 0, "baro": 1}
 """The order in which measurement kinds that share a time stamp are processed, lower first;
@@ -50,6 +50,25 @@ gives the same answer in any order. The particle filter keeps table order
 def tie_rank(name: str, ranks: Mapping[str, int] = TIE_RANK) -> int:
     """The tie rank of a sensor name (``kind`` or ``kind/key``) in ``ranks`` (others: 2)."""
     return ranks.get(name.split("/", 1)[0], 2)
+
+
+def outranked(t: float, rank: int, newest_first: Iterable[tuple[float, int]]) -> bool:
+    """Whether an event of time ``t`` and tie rank ``rank`` belongs before one already
+    applied: among the applied events ``(time, rank)``, newest first, one of time ``t`` ranks
+    higher (the streaming engines' rollback for the offline order)."""
+    for te, re in newest_first:
+        if te != t:
+            return False
+        if re > rank:
+            return True
+    return False
+
+
+def insertion_index(t: float, rank: int, oldest_first: Iterable[tuple[float, int]]) -> int:
+    """The index, among the applied events ``(time, rank)`` oldest first, of the first one an
+    event of time ``t`` and tie rank ``rank`` goes before (later, or as early and ranked
+    higher)."""
+    return next(k for k, (te, re) in enumerate(oldest_first) if te > t or (te == t and re > rank))
 
 
 @dataclass(frozen=True, eq=False)

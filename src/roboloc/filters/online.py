@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.schedule import nominal_variance
-from roboloc.core.stream import TIE_RANK, Measurement, tie_rank
+from roboloc.core.stream import TIE_RANK, Measurement, insertion_index, outranked, tie_rank
 from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.run import _jump_bias, gate_thresholds, jump_spec
@@ -216,13 +216,9 @@ class OnlineFilter:
         that ``m`` goes before it (the offline stream's order; needs the reordering window)."""
         if self._window <= 0.0 or m.t != self._t:
             return False
-        r = self._rank(m.sensor)
-        for e in reversed(self._events):
-            if e.t != m.t:
-                return False
-            if self._rank(e.sensor) > r:
-                return True
-        return False
+        return outranked(
+            m.t, self._rank(m.sensor), ((e.t, self._rank(e.sensor)) for e in reversed(self._events))
+        )
 
     def _insert_late(self, m: Measurement) -> UpdateInfo | None:
         oldest = self._before[0][0] if self._before else self._t
@@ -232,11 +228,8 @@ class OnlineFilter:
                 f"t={self._t:.6f} s by {self._t - m.t:.6f} s, more than the reordering window "
                 f"window_s={self._window} s"
             )
-        r = self._rank(m.sensor)
-        i = next(
-            k
-            for k, e in enumerate(self._events)
-            if e.t > m.t or (e.t == m.t and self._rank(e.sensor) > r)
+        i = insertion_index(
+            m.t, self._rank(m.sensor), ((e.t, self._rank(e.sensor)) for e in self._events)
         )
         later = self._events[i:]
         self._t, self._belief, self._u, self._pending_u = self._before[i]

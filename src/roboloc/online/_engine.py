@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from roboloc.filters.backends._step import StepTables
 
-from roboloc.core.stream import tie_rank
+from roboloc.core.stream import insertion_index, outranked, tie_rank
 from roboloc.errors import (
     ConfigError,
     DataError,
@@ -329,13 +329,9 @@ class CompiledGaussian:
         this one goes before it (the offline stream's order; needs the reordering window)."""
         if self._window <= 0.0 or t != self._t:
             return False
-        r = self._rank(s)
-        for e in reversed(self._events):
-            if e[0] != t:
-                return False
-            if self._rank(e[1]) > r:
-                return True
-        return False
+        return outranked(
+            t, self._rank(s), ((e[0], self._rank(e[1])) for e in reversed(self._events))
+        )
 
     def _insert_late(self, ev: _Event) -> int:
         t, s = ev[0], ev[1]
@@ -349,12 +345,7 @@ class CompiledGaussian:
                 f"t={self._t:.6f} s by {self._t - t:.6f} s, more than the reordering window "
                 f"window_s={self._window} s"
             )
-        r = self._rank(s)
-        i = next(
-            k
-            for k, e in enumerate(self._events)
-            if e[0] > t or (e[0] == t and self._rank(e[1]) > r)
-        )
+        i = insertion_index(t, self._rank(s), ((e[0], self._rank(e[1])) for e in self._events))
         later = self._events[i:]
         t_b, m_b, P_b, u_b, pend_b = self._before[i]
         saved = (self._t, self._m.copy(), self._P.copy(), self._u, self._pending)
