@@ -117,10 +117,16 @@ def test_the_robust_weight_density_is_the_multivariate_t(dim: int, dof: float) -
 # ---- compiled = reference ----------------------------------------------------------------
 
 
+@pytest.mark.parametrize("robust", [False, True])
 @pytest.mark.parametrize("cls", [ExtendedKalmanFilter, UnscentedKalmanFilter])
-def test_compiled_equals_reference_with_jumps(cls: type) -> None:
+def test_compiled_equals_reference_with_jumps(cls: type, robust: bool) -> None:
+    """With and without the Student-t update (the defaults run both: its t densities weigh
+    the two hypotheses)."""
+    from roboloc.filters.robust import StudentT
+
     mdl, st = model(), stream({1: (4.0, 0.35), 3: (7.0, -1.2)})
-    filt = cls(jump=JUMP, reacquire=BiasReacquire(3, 0.09))
+    rob = {"uwb": StudentT(4.0, 10)} if robust else None
+    filt = cls(jump=JUMP, reacquire=BiasReacquire(3, 0.09), robust=rob)
     ref = run_filter(filt, mdl, prior(), st, gate_prob=GATES, backend="reference")
     fast = run_filter(filt, mdl, prior(), st, gate_prob=GATES, backend="compiled")
     assert fast.backend == "gaussian"
