@@ -71,6 +71,38 @@ def test_online_particle_filter_is_bit_identical_to_batch():
     assert np.array_equal(online.mean, batch.mean[-1])
 
 
+def test_online_particle_filter_keeps_arrival_order_of_same_time_fixes():
+    """The particle filter takes same-time measurements as they come (ranges, then a fix of
+    the same instant; ``core.stream.tie_ranks``), as its offline run keeps table order: with a
+    reordering window the session still equals the batch run of the stream in arrival order
+    (oracle), bit for bit, where a Gaussian filter would roll the ranges back for the fix."""
+    from roboloc.core.stream import Measurement
+    from roboloc.models.sensors import PositionFix
+
+    rng = np.random.default_rng(4)
+    anchors = [(0, 0), (5, 0), (5, 5), (0, 5)]
+    sensors: dict[str, object] = {
+        f"a{i}": UwbRange(anchor=a, state_dim=3) for i, a in enumerate(anchors)
+    }
+    sensors["qr"] = PositionFix(state_dim=3, sigma=0.02)
+    model = StateSpaceModel(Unicycle(sigma_v=0.05, sigma_omega=0.05), sensors, controls={"odo"})
+    ms = []
+    for k in range(30):
+        t = round(0.1 * k, 10)
+        ms.append(Measurement(t, "odo", np.array([0.5, 0.1])))
+        ms.append(Measurement(t + 0.05, f"a{k % 4}", rng.normal(3.0, 0.1, size=1)))
+        if k % 5 == 0:  # a fix at the range's instant, after it
+            ms.append(Measurement(t + 0.05, "qr", np.array([2.5, 2.5]) + rng.normal(0, 0.02, 2)))
+    stream = Stream(ms)
+    prior = Gaussian([2.5, 2.5, 0.0], np.diag([0.1, 0.1, 0.05]))
+    pf = ParticleFilter(n_particles=300)
+    batch = run_filter(pf, model, prior, stream, rng=np.random.default_rng(5), backend="reference")
+    online = OnlineFilter(pf, model, prior, t0=0.0, rng=np.random.default_rng(5), window_s=0.5)
+    for m in stream:
+        online.process(m.t, m.sensor, m.z)
+    assert np.array_equal(online.mean, batch.mean[-1])
+
+
 def test_online_rejects_out_of_order_and_unknown():
     model, _ = _linear_case(np.random.default_rng(2))
     of = OnlineFilter(ExtendedKalmanFilter(), model, Gaussian([0.0, 0.0], np.eye(2)), t0=1.0)

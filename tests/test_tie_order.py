@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import roboloc.core.stream as stream_mod
 from roboloc.core.chisq import ppf as chi2_ppf
 from roboloc.io.log import read_log
 from roboloc.pipeline import RunConfig, localize, plan_run
-from roboloc.pipeline import build as build_mod
 from roboloc.pipeline.build import merge_stream
 from roboloc.sim import simulate_to_dir
 
@@ -72,7 +72,7 @@ def test_the_start_fix_is_taken_before_the_same_epochs_ranges(log_dir: Path) -> 
 def test_in_table_order_the_ranges_get_the_start_fix_gated(
     log_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(build_mod, "TIE_RANK", {})
+    monkeypatch.setattr(stream_mod, "TIE_RANK", {})  # what tie_ranks gives an EKF
     nis, ok = _first_fix(log_dir)
     assert not ok and nis > chi2_ppf(0.999, 3), nis
 

@@ -31,7 +31,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.errors import DataError, ShapeError, TimeOrderError
 
-__all__ = ["TIE_RANK", "Measurement", "Stream", "insertion_index", "outranked", "tie_rank"]
+__all__ = [
+    "TIE_RANK",
+    "Measurement",
+    "Stream",
+    "insertion_index",
+    "outranked",
+    "tie_rank",
+    "tie_ranks",
+]
 
 TIE_RANK: Mapping[str, int] = {"qr": 0, "baro": 1}
 """The order in which measurement kinds that share a time stamp are processed, lower first;
@@ -43,8 +51,20 @@ then linearise at the corrected state and are gated against it. In the other ord
 epoch's ranges could move the state far enough from a 3 mm fix taken at the same instant for
 the gate to reject the fix (two_floor's start: its four upper anchors read 1 m long through
 the slab, and the first QR fix was gated at NIS 22.8). A linear Kalman filter without a gate
-gives the same answer in any order. The particle filter keeps table order
-(``pipeline.build.tie_rank_for``)."""
+gives the same answer in any order. The particle filter keeps table order (:func:`tie_ranks`)."""
+
+
+def tie_ranks(stochastic: bool) -> Mapping[str, int]:
+    """The tie order of a filter's stream: :data:`TIE_RANK`, or for a stochastic filter (the
+    particle filter) none, i.e. table order offline and arrival order online (ranges before
+    the fix). The particle filter does not linearise, and measured the other way it lost:
+    two_floor PF, 10 seeds, NEES in bounds 0.56 -> 0.33, 6.6x -> 7.6x the bound. Why was not
+    isolated: its updates resample as they go, so a 3 mm fix first leaves few distinct
+    survivors for the ranges after it, and a fix rejected after the ranges re-initialises it
+    around the fix (docs/particle.md). The one rule for ``pipeline.build.tie_rank_for`` (by
+    filter name, before the filter is built) and ``filters.online.OnlineFilter`` (by the
+    filter's ``stochastic`` flag)."""
+    return {} if stochastic else TIE_RANK
 
 
 def tie_rank(name: str, ranks: Mapping[str, int] = TIE_RANK) -> int:

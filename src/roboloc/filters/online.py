@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from roboloc.core.model import StateSpaceModel
 from roboloc.core.schedule import nominal_variance
-from roboloc.core.stream import TIE_RANK, Measurement, insertion_index, outranked, tie_rank
+from roboloc.core.stream import Measurement, insertion_index, outranked, tie_rank, tie_ranks
 from roboloc.errors import ConfigError, DataError, ShapeError, TimeOrderError, UnknownSensorError
 from roboloc.filters.base import BayesFilter, UpdateInfo
 from roboloc.filters.run import _jump_bias, gate_thresholds, jump_spec
@@ -97,9 +97,9 @@ class OnlineFilter:
         if not (np.isfinite(window_s) and window_s >= 0.0):
             raise ConfigError(f"window_s: expected a time >= 0 s, got {window_s}")
         self._window = float(window_s)
-        # same-time measurements in the offline stream's order (pipeline.build.tie_rank_for:
-        # the particle filter, the one stochastic filter, keeps arrival order)
-        self._ties: Mapping[str, int] = {} if getattr(filt, "stochastic", False) else TIE_RANK
+        # same-time measurements in the offline stream's order (the particle filter keeps
+        # arrival order)
+        self._ties: Mapping[str, int] = tie_ranks(bool(getattr(filt, "stochastic", False)))
         # processed events (in processing order) and the state just before each of them
         self._events: list[Measurement] = []
         self._before: list[tuple[float, Any, Array | None, Array | None]] = []
@@ -208,7 +208,7 @@ class OnlineFilter:
         return infos[0]
 
     def _rank(self, sensor: str) -> int:
-        """The tie rank of a sensor name (``pipeline.build.TIE_RANK``; none for the PF)."""
+        """The tie rank of a sensor name (``roboloc.core.stream.tie_ranks``; none for the PF)."""
         return tie_rank(sensor, self._ties)
 
     def _outranked(self, m: Measurement) -> bool:

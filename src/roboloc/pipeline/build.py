@@ -30,7 +30,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.stream import TIE_RANK, Stream, tie_rank
+from roboloc.core.stream import TIE_RANK, Stream, tie_rank, tie_ranks
 from roboloc.errors import ConfigError, DataError
 from roboloc.filters import (
     ExtendedKalmanFilter,
@@ -928,13 +928,11 @@ def build_sensors(ctx: BuildContext, kind: MotionKind) -> tuple[dict[str, Any], 
 
 
 def tie_rank_for(filter_name: str) -> Mapping[str, int]:
-    """The tie order of a run's stream: :data:`roboloc.core.stream.TIE_RANK`, except for the
-    particle filter, which keeps table order (ranges before the fix). It does not linearise,
-    and measured the other way it lost: two_floor PF, 10 seeds, NEES in bounds 0.56 -> 0.33,
-    6.6x -> 7.6x the bound. Why was not isolated: its updates resample as they go, so a 3 mm
-    fix first leaves few distinct survivors for the ranges after it, and a fix rejected after
-    the ranges re-initialises it around the fix (docs/particle.md)."""
-    return {} if filter_name == "pf" else TIE_RANK
+    """The tie order of a run's stream (:func:`roboloc.core.stream.tie_ranks`): the particle
+    filter, the one stochastic filter of ``filter``, keeps table order."""
+    from roboloc.filters.particle import ParticleFilter
+
+    return tie_ranks(filter_name == "pf" and ParticleFilter.stochastic)
 
 
 def merge_stream(parts: list[StreamPart], ties: Mapping[str, int] | None = None) -> Stream:
