@@ -81,3 +81,30 @@ def test_the_run_summary_reports_the_learnt_barometer_offset(tmp_path: Path) -> 
         if k != "baro":
             j = list(est.state_names).index(f"b_{k}")
             assert (bk, sdk) == (float(est.mean[-1, j]), math.sqrt(float(est.cov[-1, j, j])))
+
+
+def test_a_gated_position_fix_is_reported_with_its_time_and_nis(tmp_path: Path) -> None:
+    """The corridor's seed 3 gates one of its four QR fixes (the partition's step, the filter
+    overconfident there). The warning names when and by how much, read back here from the
+    estimate's own innovations file; sensors with more than five gated updates list none."""
+    import tomllib
+
+    import pandas as pd
+
+    from roboloc.io.estimate import write_estimate
+    from roboloc.pipeline import RunConfig, localize
+    from roboloc.sim import simulate_to_dir
+
+    ex = Path(__file__).resolve().parents[1] / "examples" / "corridor.toml"
+    log = simulate_to_dir(ex, tmp_path / "log", seed=3)
+    out = write_estimate(localize(log, RunConfig.load()), tmp_path / "est")
+    qr = pd.read_csv(out / "innovations_qr.csv")
+    rej = qr[~qr["accepted"].astype(bool)]
+    assert len(rej) == 1, qr
+    (warning,) = [w for w in read_run_summary(out)["warnings"] if w.startswith("qr:")]
+    t, nis = float(rej["t"].iloc[0]), float(rej["nis"].iloc[0])
+    assert f"gated out at t = {t:.2f} s (NIS {nis:.3g})" in warning
+    assert "marker misplaced" in warning
+    run = tomllib.loads((out / "run.toml").read_text(encoding="utf-8"))
+    for name, n in run["n_gated"].items():
+        assert (name in run["gated_at"]) is (0 < n <= 5), name

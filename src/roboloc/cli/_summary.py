@@ -17,7 +17,14 @@ _GATED_WARN = 0.10  # a sensor with more than this fraction gated out is worth a
 def _hint(sensor: str) -> str:
     if sensor.startswith(("uwb_range", "uwb_tdoa")):
         return "NLOS, or a wrong anchor position?"
+    if sensor.split("/", 1)[0] == "qr":
+        return "a marker misplaced in the map, or the filter overconfident where it was read?"
     return "outliers, or a noise model tighter than the data?"
+
+
+def _at(rows: list[list[float]]) -> str:
+    """`` at t = 15.21 s (NIS 49.1), ...`` of ``[time, NIS]`` rows (run.toml ``gated_at``)."""
+    return " at " + ", ".join(f"t = {t:.2f} s (NIS {nis:.3g})" for t, nis in rows) if rows else ""
 
 
 def read_run_summary(est_dir: Path) -> dict[str, Any]:
@@ -36,8 +43,9 @@ def read_run_summary(est_dir: Path) -> dict[str, Any]:
         for s, n in updates.items()
     }
     resolved = run.get("resolved", {})
+    gated_at = {k: list(v) for k, v in dict(run.get("gated_at", {})).items()}
     warnings = [
-        f"{s}: {v['gated']} of {v['updates']} measurements gated out "
+        f"{s}: {v['gated']} of {v['updates']} measurements gated out{_at(gated_at.get(s, []))} "
         f"({100.0 * v['gated'] / v['updates']:.0f} %; {_hint(s)})"
         for s, v in per_sensor.items()
         if v["updates"] and v["gated"] / v["updates"] > _GATED_WARN

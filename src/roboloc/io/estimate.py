@@ -173,6 +173,20 @@ def _final_position_sd(estimate: Estimate) -> float:
     return float(np.sqrt(max(float(np.trace(last)), 0.0)))
 
 
+_MAX_GATED_AT = 5  # a sensor with at most this many gated updates lists their times
+
+
+def _gated_at(estimate: Estimate) -> dict[str, list[list[float]]]:
+    """``[time s, NIS]`` of each gated update of a sensor with 1 to :data:`_MAX_GATED_AT` of
+    them (a sparse position fix: which of its few fixes the run rejected, and by how much)."""
+    out = {}
+    for name, tr in estimate.traces.items():
+        rej = np.flatnonzero(~np.asarray(tr.accepted, dtype=bool))
+        if 0 < rej.size <= _MAX_GATED_AT:
+            out[name] = [[float(tr.t[k]), float(tr.nis[k])] for k in rej]
+    return out
+
+
 def _final_offsets(estimate: Estimate) -> dict[str, list[float]]:
     """The last epoch's mean and sd of every offset state (``b_<anchor>``, ``b_<a>-<b>``,
     ``b_baro``), by the sensor key it belongs to: what the run learnt of its sensors'
@@ -436,6 +450,7 @@ def write_estimate(estimate: Estimate, out_dir: str | Path, overwrite: bool = Fa
         "n_updates": {s: int(tr.t.shape[0]) for s, tr in estimate.traces.items()},
         "n_gated": {s: int(v) for s, v in estimate.n_gated.items()},
         "n_skipped": {s: int(v) for s, v in estimate.n_skipped.items()},
+        "gated_at": _gated_at(estimate),
         "final_position_sd_m": _final_position_sd(estimate),
         "final_offsets": _final_offsets(estimate),
         "events": _event_counts(estimate.result),
