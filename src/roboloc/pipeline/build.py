@@ -930,8 +930,6 @@ def build_sensors(ctx: BuildContext, kind: MotionKind) -> tuple[dict[str, Any], 
 def tie_rank_for(filter_name: str) -> Mapping[str, int]:
     """The tie order of a run's stream (:func:`roboloc.core.stream.tie_ranks`): the particle
     filter, the one stochastic filter of ``filter``, keeps table order."""
-    from roboloc.filters.particle import ParticleFilter
-
     return tie_ranks(filter_name == "pf" and ParticleFilter.stochastic)
 
 
