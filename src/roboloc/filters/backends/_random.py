@@ -30,6 +30,7 @@ from numba import njit, prange
 from numpy.typing import NDArray
 
 from roboloc.filters.backends._fastexp import exp_fast, exp_minus
+from roboloc.filters.backends._runtime import runtime_int
 
 __all__ = [
     "BLOCK",
@@ -398,7 +399,7 @@ def resample(code, x, lw, gmax, xout, anc, s, zx, bounds, cw, off):
         _sorted_targets(x, xout, cw, off, total, last, code, u0, s, zx, bounds, anc)
     elif code == 2:
         total, last = _cumulative(lw, gmax, False, bounds, cw, off)
-        _iid_targets(x, xout, cw, off, total, last, s, bounds, 0, anc)
+        _iid_targets(x, xout, cw, off, total, last, s, bounds, runtime_int(0), anc)
     else:
         total0, _ = _cumulative(lw, gmax, False, bounds, cw, off)
         cnt = np.empty(N, dtype=np.int64)

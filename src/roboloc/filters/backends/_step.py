@@ -60,6 +60,7 @@ from roboloc.filters.backends._gaussian_update import (
     repair_covariance,
     update_workspace,
 )
+from roboloc.filters.backends._runtime import runtime_int
 from roboloc.models._blocks import sensor_H, sensor_h, wrap_angle
 
 __all__ = ["StepTables", "linearized_step", "step_tables", "unscented_step", "warm"]
@@ -138,11 +139,12 @@ def linearized_step(
                 np.zeros(1, dtype=np.bool_), np.zeros(1),
             )  # fmt: skip
             st = np.zeros(3, dtype=np.int64)
+            zero = runtime_int(0)  # int64, as the offline kernels' indices (_runtime)
             _ok, accepted, _w = jump_update(
-                0, 0, s, ms, mw, Pw, y, PHt, Szz, H, (sR, sRinv, rob_dof, rob_it, gate), rscale,
-                True, ws, S, dx, tr, st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb,
-                np.empty((n, n)), np.empty((n, mm)), np.empty((mm, mm)), np.empty((mm, mm)),
-                np.empty(n),
+                zero, zero, s, ms, mw, Pw, y, PHt, Szz, H, (sR, sRinv, rob_dof, rob_it, gate),
+                rscale, True, ws, S, dx, tr, st, np.zeros((mm, mm)), b_, jp_prob[s],
+                jp_var, cb, np.empty((n, n)), np.empty((n, mm)), np.empty((mm, mm)),
+                np.empty((mm, mm)), np.empty(n),
             )  # fmt: skip
             code, nis, ll, jit = st[0], tr[2][0], tr[3][0], tr[5][0]
             dx[:] = 0.0  # jump_update applied its increment to mw
@@ -255,7 +257,7 @@ def unscented_step(
         rob_it,
         gate,
         sbias,  # the bias states, for the bias jumps (no re-acquisition in a step)
-        0,
+        runtime_int(0),  # int64, as the offline call's: one compiled version (_runtime)
         0.0,
         jp_prob,
         jp_var,
@@ -266,8 +268,8 @@ def unscented_step(
         rs,
         crow,
         cu,
-        0,
-        1,
+        runtime_int(0),
+        runtime_int(1),
         mw,
         Pw,
         uw,
@@ -388,7 +390,7 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
     nu = int(ms.n_control)
     args = (
         int(ms.kind),
-        np.array(ms.params, dtype=np.float64),  # a writable copy: the type warm() compiles
+        ms.params,  # read-only, as the offline kernels get it (one compiled type)
         nu,
         angle,
         skind,
@@ -406,6 +408,11 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
     return StepTables(names, {nm: i for i, nm in enumerate(names)}, sdim, args, nu, mm)
 
 
+def _read_only(a: Array) -> Array:
+    a.setflags(write=False)
+    return a
+
+
 def warm(unscented: bool = False) -> None:
     """Load (or compile) :func:`linearized_step` (and :func:`unscented_step`) now, on a
     2-state random walk, so that a session's first measurement does not pay for it."""
@@ -414,7 +421,7 @@ def warm(unscented: bool = False) -> None:
     n = 2
     args = (
         MOTION_RANDOM_WALK,
-        np.array([2.0, 0.0, 2.0, 1.0]),
+        _read_only(np.array([2.0, 0.0, 2.0, 1.0])),  # as step_tables gives it
         0,
         np.zeros(0, dtype=np.int64),
         np.full(1, SENSOR_POSITION, dtype=np.int64),

@@ -1071,7 +1071,7 @@ def run(
             res,
             float(filt.truncate),
             int(spec.kind),
-            np.array(spec.params, dtype=np.float64),
+            spec.params,  # read-only, as every compiled backend gets it (_runtime)
             u,
             np.asarray(schedule.ctrl_row, dtype=np.int64),
             ctrl_u,
