@@ -1,0 +1,233 @@
+"""Prototype, not a feature: a LOS / NLOS mode per link in the reference EKF's range update.
+
+docs/accuracy.md 3e. The shipped EKF updates a measurement on a bias state under two
+hypotheses ("the bias walked", "it also jumped", :class:`~roboloc.filters.robust.BiasJump`)
+with a constant jump prior and one noise variance R. This script replaces that update, on the
+reference EKF only (``backend = "reference"``), by a two-mode jump-Markov model per link:
+
+* mode L (line of sight): z = h(x) + b + v, v ~ N(0, R);
+* mode N (NLOS), by default: z = h(x) + b + v', v' ~ N(0, R + ``--sigma-nlos`` ** 2) (the
+  spread of the NLOS excess; its mean goes into the bias state b at the switch); with
+  ``--skew``: z = h(x) + b + u + v, u ~ Exp(mean ``--sigma-nlos``) >= 0, the skewed excess
+  itself, updated by variational Bayes over (x, u) (the skew-noise filter of Nurminen,
+  Ardeshiri, Piche and Gustafsson, IEEE SPL 22(11), 2015: q(u) a normal truncated at 0, q(x)
+  the Kalman update with z - E[u], the covariance taken with R + Var[u]) and weighed by the
+  exponentially modified Gaussian density of the innovation;
+* each link carries P(N), which a Markov chain with the jump prior p per measurement
+  predicts; at a switch (L -> N or N -> L) the bias takes the jump variance.
+
+Each measurement is updated under the four (previous, new) mode pairs, weighed by their prior
+and predictive density (``--dof`` for the Gaussian ones: inf = Gaussian, else Student t),
+merged by moment matching (GPB1, Bar-Shalom, Li and Kirubarajan 2001, sec. 11.6), and P(N) of
+the link is carried to its next measurement. The gate is the walk-only hypothesis of the
+likelier mode (under ``--skew`` the N mode's innovation less the excess's mean); with
+``--gate-mix W`` a measurement is not gated where the posterior P(N | z) >= W (the N mode
+takes the step). Nothing of it is in the product.
+
+Usage::
+
+    python benchmarks/nlos_modes.py --off --examples corridor two_floor paper_lab_two_heights \
+        paper_lab --seeds 0 1 2 3 4 5 6 7 8 9 --out off.json
+    python benchmarks/nlos_modes.py --skew ... --out skew.json
+    python benchmarks/accuracy.py --paired off.json skew.json
+
+``--off`` runs the same reference EKF without the change (the paired baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from roboloc.core.belief import Gaussian
+from roboloc.core.validate import as_vector
+from roboloc.filters.backends._gaussian_update import predictive_loglik
+from roboloc.filters.ekf import ExtendedKalmanFilter
+from roboloc.filters.kalman import (
+    _innovation_stats,
+    _linearized_update,
+    _residual_fn,
+    _shaped,
+    _sym,
+)
+from roboloc.models.augment import bias_index_of
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from accuracy import run_one, table  # the same logs and metrics as benchmarks/accuracy.py
+
+_ORIGINAL = ExtendedKalmanFilter.update
+
+
+def _emg_update(mean, cov, H, R, y, scale, iters=10):
+    """The NLOS mode with an exponential excess: z = h(x) + u + v, u ~ Exp(mean ``scale``),
+    v ~ N(0, R) (scalar). Variational Bayes over (x, u) (mean field, the skew-noise filter of
+    Nurminen, Ardeshiri, Piche and Gustafsson 2015): q(u) a normal truncated at 0, q(x) the
+    Kalman update with z - E[u]; the covariance with R + Var[u] (so that u's spread is not
+    dropped). Returns (mean, cov, log p(z) under the mode)."""
+    from scipy.special import log_ndtr, ndtr
+
+    r2 = float(R[0, 0])
+    sd = math.sqrt(r2)
+    PHt = cov @ H.T
+    Szz = float((H @ PHt)[0, 0])
+    S = Szz + r2
+    lam = 1.0 / scale
+    yy = float(y[0])
+    ll = (
+        math.log(lam)
+        + 0.5 * lam * lam * S
+        - lam * yy
+        + float(log_ndtr((yy - lam * S) / math.sqrt(S)))
+    )
+    Eu, Vu = scale, 0.0
+    for _ in range(iters):
+        K = PHt[:, 0] / (Szz + r2)
+        dm = K * (yy - Eu)
+        r = yy - float((H @ dm)[0])
+        mu = r - r2 / scale
+        a = -mu / sd
+        tail = max(float(ndtr(-a)), 1e-300)
+        hz = math.exp(-0.5 * a * a) / math.sqrt(2 * math.pi) / tail
+        Eu = mu + sd * hz
+        Vu = r2 * max(1.0 + a * hz - hz * hz, 1e-12)
+    Re = r2 + Vu
+    K = PHt[:, 0] / (Szz + Re)
+    m1 = mean + K * (yy - Eu)
+    P1 = cov - np.outer(K, K) * (Szz + Re)
+    return m1, _sym(P1), ll
+
+
+def install(
+    sigma_nlos: float,
+    dof: float,
+    mu0: float,
+    switch: float | None,
+    skew: bool = False,
+    gate_mix: float = 0.0,
+) -> None:
+    """Replace ExtendedKalmanFilter.update by the two-mode update."""
+    s2 = sigma_nlos**2
+
+    def update(
+        self: ExtendedKalmanFilter,
+        belief: Gaussian,
+        sensor: Any,
+        z: Any,
+        rng: Any = None,
+        gate: float | None = None,
+        *,
+        robust: Any = None,
+    ) -> Any:
+        b = bias_index_of(sensor)
+        if b is None or self.jump is None:
+            return _ORIGINAL(self, belief, sensor, z, rng, gate, robust=robust)
+        modes: dict[int, float] = self.__dict__.setdefault("_nlos_mu", {})
+        p = self.jump.prob if switch is None else switch
+        mu = modes.get(b, mu0)
+        mu_pred = mu * (1.0 - p) + (1.0 - mu) * p
+        m = int(sensor.dim)
+        z_ = as_vector(z, "z", m)
+        zhat = _shaped(sensor.h(belief.mean), "sensor.h(x)", (m,))
+        H = self._sensor_jacobian(sensor, belief.mean, m, zhat)
+        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
+        res = _residual_fn(sensor)
+        y = _shaped(res(z_, zhat), "r", (m,)) if res else z_ - zhat
+        RN = R + s2 * np.eye(m)
+        # gate: the walk-only hypothesis of the likelier mode
+        Rg = RN if mu_pred >= 0.5 else R
+        S = _sym(H @ belief.cov @ H.T + Rg)
+        _, nis_g, ll_g, jit = _innovation_stats(y, S, "z")
+        if skew and mu_pred >= 0.5 and m == 1:  # the NLOS mode's excess has mean sigma_nlos
+            yg = y - sigma_nlos
+            _, nis_g, ll_g, jit = _innovation_stats(yg, S, "z")
+        P1 = np.array(belief.cov, dtype=np.float64, copy=True)
+        P1[b, b] += self.jump.variance
+        hyps = (  # (prior, covariance, noise, new mode is N)
+            ((1.0 - mu) * (1.0 - p), belief.cov, R, False),
+            ((1.0 - mu) * p, P1, RN, True),
+            (mu * (1.0 - p), belief.cov, RN, True),
+            (mu * p, P1, R, False),
+        )
+        posts, logw = [], []
+        for prior, P, Rh, nlos in hyps:
+            if skew and nlos and m == 1:
+                mh, Ph, llh = _emg_update(belief.mean, P, H, R, y, sigma_nlos)
+                posts.append((mh, Ph, nlos))
+                logw.append(math.log(max(prior, 1e-300)) + llh)
+                continue
+            mh, Ph, ih = _linearized_update(belief.mean, P, H, Rh, y, None, "z", robust)
+            posts.append((mh, Ph, nlos))
+            logw.append(
+                math.log(max(prior, 1e-300))
+                + float(predictive_loglik(float(ih.nis), float(ih.loglik), m, dof))
+            )
+        lw = np.array(logw)
+        w = np.exp(lw - lw.max())
+        w /= w.sum()
+        w_nlos = float(sum(wi for wi, ph in zip(w, posts, strict=True) if ph[2]))
+        if gate_mix > 0.0 and skew and w_nlos >= gate_mix:
+            gated = False  # the NLOS mode explains it: its update takes the excess into u
+        else:
+            gated = gate is not None and nis_g > gate
+        if gated:
+            modes[b] = mu_pred
+            from roboloc.filters.base import UpdateInfo
+
+            return belief, UpdateInfo(y, S, nis_g, ll_g, False, jitter=jit)
+        mean = sum(wi * ph[0] for wi, ph in zip(w, posts, strict=True))
+        cov = np.zeros_like(belief.cov)
+        for wi, (mh, Ph, _) in zip(w, posts, strict=True):
+            d = mh - mean
+            cov += wi * (Ph + np.outer(d, d))
+        modes[b] = float(sum(wi for wi, ph in zip(w, posts, strict=True) if ph[2]))
+        from roboloc.filters.base import UpdateInfo
+
+        info = UpdateInfo(y, S, nis_g, ll_g, True, 1.0, jit)
+        return Gaussian.trusted(mean, _sym(cov)), info
+
+    ExtendedKalmanFilter.update = update  # type: ignore[method-assign]
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--sigma-nlos", type=float, default=0.3, help="NLOS mode's extra sd (m)")
+    ap.add_argument("--dof", type=float, default=math.inf, help="weights' dof; inf = Gaussian")
+    ap.add_argument("--mu0", type=float, default=0.1, help="P(NLOS) of a link at its start")
+    ap.add_argument("--switch", type=float, default=None, help="switch prior (default: jump)")
+    ap.add_argument("--off", action="store_true", help="the unchanged reference EKF")
+    ap.add_argument("--skew", action="store_true", help="NLOS mode: exponential excess (VB)")
+    ap.add_argument(
+        "--gate-mix", type=float, default=0.0, help="no gate where P(NLOS | z) >= this (0: off)"
+    )
+    ap.add_argument("--examples", nargs="+", default=["corridor", "two_floor"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=list(range(10)))
+    ap.add_argument("--set", nargs="*", default=[], help="KEY=VALUE overrides (TOML values)")
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    if not a.off:
+        install(a.sigma_nlos, a.dof, a.mu0, a.switch, a.skew, a.gate_mix)
+    from accuracy import parse_set
+
+    over = {"backend": "reference", **parse_set(a.set)}
+    work = Path(tempfile.mkdtemp(prefix="nlos_modes_"))
+    rows: list[dict[str, Any]] = []
+    for ex in a.examples:
+        for seed in a.seeds:
+            r = run_one(ex, "ekf", seed, over, work)
+            rows.append({"example": ex, "filter": "ekf", "seed": seed, **r})
+            print(f"{ex} seed {seed}: RMSE {r['rmse_m']:.4f} m, {r['rmse_over_pcrlb']:.3f}x, "
+                  f"NEES in {r['nees_in_bounds_frac']:.3f}", flush=True)  # fmt: skip
+            if a.out is not None:
+                a.out.write_text(json.dumps({"rows": rows}, indent=1), encoding="utf-8")
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
