@@ -37,6 +37,7 @@ KERNEL_SOURCES: tuple[str, ...] = (
     "filters/backends/_gaussian_update.py",
     "filters/backends/_noise.py",
     "filters/backends/_random.py",
+    "filters/backends/_runtime.py",
     "filters/backends/_step.py",
     "filters/backends/grid.py",
     "filters/backends/particle.py",

@@ -422,7 +422,7 @@ def warm(unscented: bool = False) -> None:
     args = (
         MOTION_RANDOM_WALK,
         _read_only(np.array([2.0, 0.0, 2.0, 1.0])),  # as step_tables gives it
-        0,
+        2,  # the random walk's n_control (its velocity input, zeros here)
         np.zeros(0, dtype=np.int64),
         np.full(1, SENSOR_POSITION, dtype=np.int64),
         np.array([[2.0]]),
@@ -436,7 +436,9 @@ def warm(unscented: bool = False) -> None:
         np.zeros(1),
         0.0,
     )
-    z, u, out = np.zeros(2), np.zeros(1), np.zeros(6)
+    # u as long as the motion reads it (n_control = 2): a 1-entry u made motion_f read past
+    # its end, and the garbage that read could be NaN, which failed the warm-up now and then
+    z, u, out = np.zeros(2), np.zeros(2), np.zeros(6)
     linearized_step(False, *args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), out)
     if unscented:
         w = np.full(2 * n + 1, 1.0 / (2 * n + 1))
