@@ -17,9 +17,6 @@
   their first tests (:func:`_compile_side_by_side`: worker 0 the particle filter's, about
   100 s, worker 1 the EKF's, UKF's and grid's, about 75 s); before, both workers' first tests
   needed the same kernels and one waited on the other's lock (cold suite 10:20 -> 9:47).
-- With as many xdist workers as cores, each worker's parallel numba kernels run on one
-  thread (:func:`_one_kernel_thread_per_worker`): two threads per worker spun at their
-  barriers on the cores the other worker needed.
 - Distribution (``--dist loadgroup`` in ``pyproject.toml``): tests are spread over the workers
   one by one, except that :func:`pytest_collection_modifyitems` puts the tests that share a
   module- or class-scoped fixture instance (a simulated log, a benchmark report, a fitted
@@ -153,31 +150,6 @@ def _serialise_numba_compiles() -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     _serialise_numba_compiles()
-    _one_kernel_thread_per_worker(config)
-
-
-def _one_kernel_thread_per_worker(config: pytest.Config) -> None:
-    """Run each xdist worker's parallel numba kernels on one thread when the workers fill
-    the cores.
-
-    A parallel region whose threads share their cores with another busy process spends its
-    barriers spinning: the paper_lab PF (5000 particles, 2 threads) used 68 s of CPU per
-    15.9 s run beside one busy process, against 16 s on one thread in 15.0 s (same numbers:
-    the particle kernels are bit-identical for any thread count). Those spins took the other
-    worker's core. ``numba.set_num_threads`` lowers the default only: ``NUMBA_NUM_THREADS``
-    (the most a test may ask for) is unchanged, so the thread-count tests still run their
-    parallel case (they ask for two threads explicitly), and subprocesses keep the default.
-    """
-    import os
-
-    workers = getattr(config, "workerinput", {}).get("workercount")
-    workers = workers or os.environ.get("PYTEST_XDIST_WORKER_COUNT")
-    if workers is None:
-        return
-    import numba
-
-    if int(workers) >= (os.cpu_count() or 1):
-        numba.set_num_threads(1)
 
 
 _SHARED_SCOPES = ("module", "class", "package")

@@ -408,11 +408,10 @@ def test_same_seed_same_result_any_thread_count(biased_model, monkeypatch) -> No
     monkeypatch.setattr(backend, "PARALLEL_MIN_PARTICLES", 0)
     model, stream, prior, u = biased_model
     pf = ParticleFilter(n_particles=5000, resampler="stratified", angle_indices=(2,))
+    a = _run(pf, model, prior, stream, 42, "compiled", u0=u)
+    b = _run(pf, model, prior, stream, 42, "compiled", u0=u)
     before = numba.get_num_threads()
-    try:  # two threads where numba has them (the suite's workers default to one)
-        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        a = _run(pf, model, prior, stream, 42, "compiled", u0=u)
-        b = _run(pf, model, prior, stream, 42, "compiled", u0=u)
+    try:
         numba.set_num_threads(1)
         c = _run(pf, model, prior, stream, 42, "compiled", u0=u)
     finally:
