@@ -17,9 +17,7 @@ or a NEES-in-bounds drop of 0.05 and more.
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -95,33 +93,26 @@ REFERENCE = {
 TARGET_RATIO, TARGET_NEES = 1.5, 0.85  # issue 10, for the record in the messages
 
 
-@pytest.fixture(scope="session")
-def logs(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str, int], Path]:
-    """``logs(example, seed)``: the simulated log, made once per process on first use.
-
-    Session-scoped and lazy rather than a module fixture of every log: tests sharing a module
-    fixture are kept on one xdist worker (conftest), and these 18 take about 190 s together;
-    this way both workers take them, each simulating the logs its own tests need."""
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, int], Path]:
     root = tmp_path_factory.mktemp("accuracy")
-
-    @functools.cache
-    def get(example: str, seed: int) -> Path:
-        out = root / f"{example}_{seed}"
-        return simulate_to_dir(ROOT / "examples" / f"{example}.toml", out, seed)
-
-    return get
+    out = {}
+    for ex in sorted({k[0] for k in REFERENCE}):
+        for s in SEEDS:
+            out[ex, s] = simulate_to_dir(ROOT / "examples" / f"{ex}.toml", root / f"{ex}_{s}", s)
+    return out
 
 
 @pytest.mark.parametrize(("example", "filt"), sorted(REFERENCE))
 def test_defaults_hold_their_measured_accuracy(
-    logs: Callable[[str, int], Path], tmp_path: Path, example: str, filt: str
+    logs: dict[tuple[str, int], Path], tmp_path: Path, example: str, filt: str
 ) -> None:
     ratios, fracs = [], []
     for s in SEEDS:
-        est = localize(logs(example, s), RunConfig.load(overrides={"filter": filt}))
+        est = localize(logs[example, s], RunConfig.load(overrides={"filter": filt}))
         assert est.resolved["dims_from"] == "log"
         out = write_estimate(est, tmp_path / f"est_{s}", overwrite=True)
-        m = evaluate_estimate(out, logs(example, s), bound=True).metrics
+        m = evaluate_estimate(out, logs[example, s], bound=True).metrics
         assert math.isfinite(m["pcrlb_rmse_m"]) and m["pcrlb_rmse_m"] > 0
         ratios.append(m["rmse_m"] / m["pcrlb_rmse_m"])
         fracs.append(m["nees_in_bounds_frac"])
