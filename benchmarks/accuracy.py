@@ -103,6 +103,32 @@ def run_one(
     }
 
 
+def run_rows(
+    examples: list[str],
+    filters: list[str],
+    seeds: list[int],
+    overrides: dict[str, Any],
+    out: Path | None,
+    prefix: str,
+) -> list[dict[str, Any]]:
+    """:func:`run_one` over examples x filters x seeds, one line printed per run and the rows
+    written to ``out`` after each (the prototype scripts' loop; ``prefix`` names the work
+    folder)."""
+    work = Path(tempfile.mkdtemp(prefix=prefix))
+    rows: list[dict[str, Any]] = []
+    for ex in examples:
+        for filt in filters:
+            for seed in seeds:
+                r = run_one(ex, filt, seed, overrides, work)
+                rows.append({"example": ex, "filter": filt, "seed": seed, **r})
+                print(f"{ex} {filt} seed {seed}: RMSE {r['rmse_m']:.4f} m, "
+                      f"{r['rmse_over_pcrlb']:.3f}x, NEES in {r['nees_in_bounds_frac']:.3f}",
+                      flush=True)  # fmt: skip
+                if out is not None:
+                    out.write_text(json.dumps({"rows": rows}, indent=1), encoding="utf-8")
+    return rows
+
+
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per-(example, filter, overrides) means over the seeds that ran."""
     keys: list[tuple[str, str]] = []

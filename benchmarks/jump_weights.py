@@ -23,10 +23,8 @@ and prints the table.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +36,7 @@ from roboloc.filters.kalman import _sym
 from roboloc.filters.robust import jump_weight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from accuracy import run_one, table  # the same logs and metrics as benchmarks/accuracy.py
+from accuracy import run_rows, table  # the same logs and metrics as benchmarks/accuracy.py
 
 
 def weigh_with(dof: float) -> None:
@@ -67,18 +65,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     weigh_with(a.dof)
-    work = Path(tempfile.mkdtemp(prefix="jump_weights_"))
-    rows: list[dict[str, Any]] = []
-    for ex in a.examples:
-        for filt in a.filters:
-            for seed in a.seeds:
-                r = run_one(ex, filt, seed, {"backend": "reference"}, work)
-                rows.append({"example": ex, "filter": filt, "seed": seed, **r})
-                print(f"{ex} {filt} seed {seed}: RMSE {r['rmse_m']:.4f} m, "
-                      f"{r['rmse_over_pcrlb']:.3f}x", flush=True)  # fmt: skip
-                if a.out is not None:
-                    a.out.write_text(json.dumps({"rows": rows}, indent=1), encoding="utf-8")
-    print(table(rows))
+    over = {"backend": "reference"}
+    print(table(run_rows(a.examples, a.filters, a.seeds, over, a.out, "jump_weights_")))
 
 
 if __name__ == "__main__":

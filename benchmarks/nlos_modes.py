@@ -37,30 +37,25 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from roboloc.core.belief import Gaussian
-from roboloc.core.validate import as_vector
 from roboloc.filters.backends._gaussian_update import predictive_loglik
 from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import (
     _innovation_stats,
     _linearized_update,
-    _residual_fn,
-    _shaped,
     _sym,
 )
 from roboloc.models.augment import bias_index_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from accuracy import run_one, table  # the same logs and metrics as benchmarks/accuracy.py
+from accuracy import run_rows, table  # the same logs and metrics as benchmarks/accuracy.py
 
 _ORIGINAL = ExtendedKalmanFilter.update
 
@@ -132,13 +127,8 @@ def install(
         p = self.jump.prob if switch is None else switch
         mu = modes.get(b, mu0)
         mu_pred = mu * (1.0 - p) + (1.0 - mu) * p
-        m = int(sensor.dim)
-        z_ = as_vector(z, "z", m)
-        zhat = _shaped(sensor.h(belief.mean), "sensor.h(x)", (m,))
-        H = self._sensor_jacobian(sensor, belief.mean, m, zhat)
-        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
-        res = _residual_fn(sensor)
-        y = _shaped(res(z_, zhat), "r", (m,)) if res else z_ - zhat
+        H, R, y = self._linearized(belief, sensor, z)
+        m = y.shape[0]
         RN = R + s2 * np.eye(m)
         # gate: the walk-only hypothesis of the likelier mode
         Rg = RN if mu_pred >= 0.5 else R
@@ -216,17 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     from accuracy import parse_set
 
     over = {"backend": "reference", **parse_set(a.set)}
-    work = Path(tempfile.mkdtemp(prefix="nlos_modes_"))
-    rows: list[dict[str, Any]] = []
-    for ex in a.examples:
-        for seed in a.seeds:
-            r = run_one(ex, "ekf", seed, over, work)
-            rows.append({"example": ex, "filter": "ekf", "seed": seed, **r})
-            print(f"{ex} seed {seed}: RMSE {r['rmse_m']:.4f} m, {r['rmse_over_pcrlb']:.3f}x, "
-                  f"NEES in {r['nees_in_bounds_frac']:.3f}", flush=True)  # fmt: skip
-            if a.out is not None:
-                a.out.write_text(json.dumps({"rows": rows}, indent=1), encoding="utf-8")
-    print(table(rows))
+    print(table(run_rows(a.examples, ["ekf"], a.seeds, over, a.out, "nlos_modes_")))
 
 
 if __name__ == "__main__":

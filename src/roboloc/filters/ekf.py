@@ -152,6 +152,18 @@ class ExtendedKalmanFilter(_GaussianFilter):
             cov_pred = _sym(F @ cross + Q)
         return Gaussian.trusted(_wrap_entries(mean_pred, idx), cov_pred), cross
 
+    def _linearized(self, belief: Gaussian, sensor: Any, z: Array) -> tuple[Array, Array, Array]:
+        """``(H, R, y)`` of ``sensor`` at the belief's mean: the Jacobian, the noise and the
+        innovation y = residual(z, h(m)) (z - h(m) without a residual)."""
+        m = int(sensor.dim)
+        z_ = as_vector(z, "z", m)
+        zhat = _shaped(sensor.h(belief.mean), "sensor.h(x)", (m,))
+        H = self._sensor_jacobian(sensor, belief.mean, m, zhat)
+        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
+        res = _residual_fn(sensor)
+        y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
+        return H, R, y
+
     def update(
         self,
         belief: Gaussian,
@@ -169,13 +181,7 @@ class ExtendedKalmanFilter(_GaussianFilter):
         With ``robust``, the Student-t (VB) update with R / lambda
         (:mod:`roboloc.filters.robust`).
         """
-        m = int(sensor.dim)
-        z_ = as_vector(z, "z", m)
-        zhat = _shaped(sensor.h(belief.mean), "sensor.h(x)", (m,))
-        H = self._sensor_jacobian(sensor, belief.mean, m, zhat)
-        R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
-        res = _residual_fn(sensor)
-        y = _shaped(res(z_, zhat), "sensor.residual(z, zhat)", (m,)) if res else z_ - zhat
+        H, R, y = self._linearized(belief, sensor, z)
         mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z", robust)
         b = bias_index_of(sensor) if self.jump is not None else None
         if b is not None and info.accepted and self.jump is not None:
