@@ -27,9 +27,11 @@ from roboloc.filters.kalman import (
     _GaussianFilter,
     _jump_merge,
     _linearized_update,
+    _mode_update,
     _residual_fn,
     _shaped,
     _sym,
+    _takes_modes,
     _wrap_entries,
 )
 from roboloc.filters.robust import BiasJump, BiasReacquire, StudentT
@@ -173,15 +175,30 @@ class ExtendedKalmanFilter(_GaussianFilter):
         gate: float | None = None,
         *,
         robust: StudentT | None = None,
+        modes: Array | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
         """Measurement update with ``z (m,)``.
 
         y = residual(z, h(m)), H = dh/dx at m, then the Joseph-form Kalman update (eq. 23, 24
         generalised). With ``gate``, NIS > gate returns the belief unchanged (accepted=False).
         With ``robust``, the Student-t (VB) update with R / lambda
-        (:mod:`roboloc.filters.robust`).
+        (:mod:`roboloc.filters.robust`). ``modes (n,)``: each bias state's link P(NLOS) for a
+        ``jump`` with ``nlos_scale`` > 0 (the LOS / NLOS mode update of a scalar measurement
+        on a bias state, ``modes`` updated in place); without it such a jump takes the two
+        bias hypotheses only.
         """
         H, R, y = self._linearized(belief, sensor, z)
+        b = bias_index_of(sensor) if self.jump is not None else None
+        if b is not None and _takes_modes(self.jump, modes, y):
+            assert modes is not None
+            PHt = belief.cov @ H.T
+            mean, cov, info = _mode_update(
+                belief, PHt, H @ PHt, R, y, b, float(H[0, b]), self.jump, modes, gate,
+                lambda P, _pxz, _szz: _linearized_update(
+                    belief.mean, P, H, R, y, None, "z", robust
+                ),
+            )  # fmt: skip
+            return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info
         mean, cov, info = _linearized_update(belief.mean, belief.cov, H, R, y, gate, "z", robust)
         b = bias_index_of(sensor) if self.jump is not None else None
         if b is not None and info.accepted and self.jump is not None:

@@ -221,6 +221,92 @@ def _jump_merge(
     return m0 - w1 * d, _sym(w0 * P0 + w1 * P1 + (w0 * w1) * np.outer(d, d))
 
 
+def _takes_modes(jump: Any, modes: Array | None, y: Array) -> bool:
+    """Whether an update on a bias state takes the LOS / NLOS mode: a jump with
+    ``nlos_scale`` > 0, the run's ``modes`` given and a scalar innovation."""
+    return bool(
+        jump is not None and modes is not None and jump.nlos_scale > 0.0 and y.shape[0] == 1
+    )
+
+
+def _mode_update(
+    belief: Gaussian,
+    Pxz: Array,
+    Szz: Array,
+    R: Array,
+    y: Array,
+    b: int,
+    cb: float,
+    jump: Any,
+    modes: Array,
+    gate: float | None,
+    lstep: Callable[[Array, Array, Array], tuple[Array, Array, UpdateInfo]],
+) -> tuple[Array, Array, UpdateInfo]:
+    """The LOS / NLOS mode update of a scalar measurement on bias state ``b`` (bias
+    coefficient ``cb``) of :class:`~roboloc.filters.robust.BiasJump` with ``nlos_scale`` > 0,
+    as the compiled :func:`~roboloc.filters.backends._gaussian_update.mode_update`: the four
+    (previous, new) mode pairs L-L, L-N, N-N, N-L, the L ones by ``lstep(P, Pxz, Szz)`` (the
+    filter's own update, ungated), the N ones by the NLOS step in gain form; merged by moment
+    matching. ``modes (n,)``, each bias state's link P(NLOS), is updated in place. Returns
+    ``(mean, cov, info)``; a gated measurement returns the belief's moments."""
+    from roboloc.filters.backends._gaussian_update import nlos_moments
+
+    p, var, scale = float(jump.prob), float(jump.variance), float(jump.nlos_scale)
+    mb = float(modes[b])
+    mp = mb * (1.0 - p) + (1.0 - mb) * p
+    r2, yy = float(R[0, 0]), float(y[0])
+    szz0 = float(Szz[0, 0])
+    szz1 = szz0 + var * cb * cb
+    s0 = szz0 + r2
+    eu1, vu1, ll_ln = nlos_moments(yy, szz1, r2, scale)
+    eu0, vu0, ll_nn = nlos_moments(yy, szz0, r2, scale)
+
+    def gll(v: float, s: float) -> float:
+        return -0.5 * (v * v / s + math.log(s) + _LOG_2PI)
+
+    lw = np.array(
+        [
+            math.log(max((1.0 - mb) * (1.0 - p), 1e-300)) + gll(yy, s0),
+            math.log(max((1.0 - mb) * p, 1e-300)) + ll_ln,
+            math.log(max(mb * (1.0 - p), 1e-300)) + ll_nn,
+            math.log(max(mb * p, 1e-300)) + gll(yy, szz1 + r2),
+        ]
+    )
+    w = np.exp(lw - lw.max())
+    w = w / w.sum()
+    w_nlos = float(w[1] + w[2])
+    yg, sg = (yy - scale, s0 + scale * scale) if mp >= 0.5 else (yy, s0)
+    nis = yg * yg / sg
+    S = np.array([[sg]])
+    beyond = gate is not None and nis > gate
+    if beyond and not (jump.nlos_gate > 0.0 and w_nlos >= jump.nlos_gate):
+        modes[b] = mp
+        return belief.mean, belief.cov, UpdateInfo(y, S, nis, gll(yg, sg), False, jitter=0.0)
+    P1 = np.array(belief.cov, dtype=np.float64, copy=True)
+    P1[b, b] += var
+    Pxz1 = np.array(Pxz, dtype=np.float64, copy=True)
+    Pxz1[b, 0] += var * cb
+
+    def nstep(P: Array, pxz: Array, eu: float, se: float) -> tuple[Array, Array]:
+        K = pxz[:, 0] / se
+        return belief.mean + K * (yy - eu), _sym(P - np.outer(K, pxz[:, 0]))
+
+    m0, P0, i0 = lstep(belief.cov, Pxz, Szz)
+    m3, P3, _ = lstep(P1, Pxz1, np.array([[szz1]]))
+    m1, Pn1 = nstep(P1, Pxz1, eu1, szz1 + r2 + vu1)
+    m2, Pn2 = nstep(belief.cov, Pxz, eu0, s0 + vu0)
+    hyps = ((m0, P0), (m1, Pn1), (m2, Pn2), (m3, P3))
+    mean = sum(float(wi) * mh for wi, (mh, _) in zip(w, hyps, strict=True))
+    cov = np.zeros_like(P0)
+    for wi, (mh, Ph) in zip(w, hyps, strict=True):
+        d = mh - mean
+        cov = cov + float(wi) * (Ph + np.outer(d, d))
+    modes[b] = w_nlos
+    new_mean = np.asarray(mean, dtype=np.float64)
+    _check_posterior(new_mean, cov, "z")
+    return new_mean, _sym(cov), UpdateInfo(y, S, nis, gll(yg, sg), True, i0.weight, i0.jitter)
+
+
 def _gain_update(
     mean: Array,
     cov: Array,
@@ -337,23 +423,28 @@ class _GaussianFilter(BayesFilter):
         updates: Sequence[tuple[str, Any, Array]],
         rng: np.random.Generator,
         gates: Mapping[str, float] | None = None,
+        *,
+        modes: Array | None = None,
     ) -> tuple[Any, Array | None, Any, list[UpdateInfo]]:
         """:meth:`BayesFilter.step` with each sensor's robust spec (:meth:`robust_for`), then
         the motion model's angle states are wrapped to [-pi, pi) in the posterior mean (an
-        update can push a heading across the cut)."""
+        update can push a heading across the cut). ``modes``: the links' P(NLOS) of the LOS /
+        NLOS mode (EKF / UKF, :class:`~roboloc.filters.robust.BiasJump`), updated in place."""
         if dt > 0.0:
             predicted, cross = self.predict(belief, motion, u, dt, rng)
         else:
             predicted, cross = belief, None
         post = predicted
         infos: list[UpdateInfo] = []
+        upd: Any = self.update  # KF / EKF / UKF / ESKF take robust=, EKF / UKF modes=
         for name, sensor, z in updates:
             gate = gates.get(name) if gates else None
             spec = self.robust_for(name) if self.robust else None
-            if spec is None:
+            if modes is not None:
+                post, info = upd(post, sensor, z, rng, gate, robust=spec, modes=modes)
+            elif spec is None:
                 post, info = self.update(post, sensor, z, rng, gate)
             else:
-                upd: Any = self.update  # KF / EKF / UKF / ESKF take robust=
                 post, info = upd(post, sensor, z, rng, gate, robust=spec)
             infos.append(info)
         idx = tuple(getattr(motion, "angle_indices", ()))

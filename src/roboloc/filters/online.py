@@ -91,6 +91,14 @@ class OnlineFilter:
         # the particle filter's bias jumps (the Gaussian filters' are in their update)
         self._jump = jump_spec(filt) if getattr(filt, "stochastic", False) else None
         self._belief = filt.initialize(prior, self._rng)
+        # the Gaussian filters' LOS / NLOS mode: each bias state's link P(NLOS) (replaced,
+        # never written in place, so that the saved states below keep theirs)
+        gj = None if getattr(filt, "stochastic", False) else jump_spec(filt)
+        self._modes: Array | None = (
+            np.full(int(np.asarray(self.mean).shape[0]), gj.nlos_prior)
+            if gj is not None and gj.nlos_scale > 0.0
+            else None
+        )
         self._t = float(t0)
         self._u = None if u0 is None else np.asarray(u0, dtype=np.float64)
         self._pending_u: Array | None = None
@@ -102,7 +110,7 @@ class OnlineFilter:
         self._ties: Mapping[str, int] = tie_ranks(bool(getattr(filt, "stochastic", False)))
         # processed events (in processing order) and the state just before each of them
         self._events: list[Measurement] = []
-        self._before: list[tuple[float, Any, Array | None, Array | None]] = []
+        self._before: list[tuple[float, Any, Array | None, Array | None, Array | None]] = []
 
     # ------------------------------------------------------------------ state
     @property
@@ -142,7 +150,7 @@ class OnlineFilter:
         self._check(m)
         # a failed step (NumericalError ...) leaves the filter as it was before this call:
         # belief, time, held control and the reordering history
-        state = (self._t, self._belief, self._u, self._pending_u)
+        state = (self._t, self._belief, self._u, self._pending_u, self._modes)
         late = m.t < self._t or self._outranked(m)
         history = (list(self._events), list(self._before)) if late else None
         n_events = len(self._events)
@@ -151,7 +159,7 @@ class OnlineFilter:
                 return self._insert_late(m)
             info = self._apply(m, record=True)
         except Exception:
-            self._t, self._belief, self._u, self._pending_u = state
+            self._t, self._belief, self._u, self._pending_u, self._modes = state
             if history is not None:
                 self._events, self._before = history
             else:
@@ -179,7 +187,7 @@ class OnlineFilter:
     def _apply(self, m: Measurement, *, record: bool) -> UpdateInfo | None:
         if record and self._window > 0.0:
             self._events.append(m)
-            self._before.append((self._t, self._belief, self._u, self._pending_u))
+            self._before.append((self._t, self._belief, self._u, self._pending_u, self._modes))
         if m.t > self._t:
             self._advance(m.t)
         if m.sensor == _PREDICT:
@@ -196,6 +204,7 @@ class OnlineFilter:
         if m.sigma == m.sigma:  # a measurement with its own sigma
             k = m.sigma**2 / nominal_variance(s, m.sensor, self.mean.shape[0])
             s = scaled_sensor(s, k)
+        mod = None if self._modes is None else self._modes.copy()
         _, _, self._belief, infos = self._filt.step(
             self._belief,
             self._model.motion,
@@ -204,7 +213,9 @@ class OnlineFilter:
             [(m.sensor, s, m.z)],
             self._rng,
             self._gates,
+            **({} if mod is None else {"modes": mod}),
         )
+        self._modes = mod
         return infos[0]
 
     def _rank(self, sensor: str) -> int:
@@ -232,7 +243,7 @@ class OnlineFilter:
             m.t, self._rank(m.sensor), ((e.t, self._rank(e.sensor)) for e in self._events)
         )
         later = self._events[i:]
-        self._t, self._belief, self._u, self._pending_u = self._before[i]
+        self._t, self._belief, self._u, self._pending_u, self._modes = self._before[i]
         del self._events[i:], self._before[i:]
         info = self._apply(m, record=True)
         for e in later:

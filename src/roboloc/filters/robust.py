@@ -83,6 +83,7 @@ __all__ = [
     "jump_weight",
     "merge_events",
     "multilateration_reinit",
+    "nlos_table",
     "numerical_events",
     "reacquire_events",
     "repair_covariance",
@@ -362,12 +363,42 @@ class BiasJump:
     (Bar-Shalom, Li and Kirubarajan 2001, sec. 11.6; the bias-jump detection of Willsky and
     Jones 1976 in its Bayesian, soft form). A gated measurement stays rejected (the gate is
     the walk-only hypothesis's); a jump the gate rejects is taken by :class:`BiasReacquire`.
+
+    nlos_scale : float
+        0 (default): the two hypotheses above. > 0 (m): each link also carries a LOS / NLOS
+        mode, and the NLOS mode's measurement has a one-sided excess, z = h(x) + b + u + v
+        with u ~ Exp(mean ``nlos_scale``). A link's P(NLOS) is carried from one of its
+        scalar measurements to the next through a Markov chain that switches with ``prob``;
+        each measurement is updated under the four (previous, new) mode pairs, the bias
+        taking ``variance`` at a switch, the NLOS ones by variational Bayes over (x, u) (the
+        skew-noise filter of Nurminen, Ardeshiri, Piche and Gustafsson, IEEE SPL 22(11),
+        2015), weighed by their predictive densities (Gaussian, exponentially modified
+        Gaussian) and merged by moment matching (GPB1). The gate is that of the likelier
+        predicted mode (docs/robust.md "LOS / NLOS mode per link").
+    nlos_gate : float
+        With the mode: a measurement whose posterior P(NLOS) is at least this is taken even
+        beyond the gate (its excess goes into u); 0 = the gate alone decides.
+    nlos_prior : float
+        With the mode: every link's P(NLOS) before its first measurement.
     """
 
     prob: float
     variance: float
+    nlos_scale: float = 0.0
+    nlos_gate: float = 0.99
+    nlos_prior: float = 0.1
 
     def __post_init__(self) -> None:
+        for name, top in (("nlos_gate", "1]"), ("nlos_prior", "1)")):
+            v = getattr(self, name)
+            ok = not isinstance(v, bool) and math.isfinite(float(v)) and float(v) >= 0.0
+            if not ok or float(v) > 1.0 or (top == "1)" and float(v) == 1.0):
+                raise ConfigError(f"bias jump {name}: expected a value in [0, {top}, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        sc = self.nlos_scale
+        if isinstance(sc, bool) or not math.isfinite(float(sc)) or float(sc) < 0.0:
+            raise ConfigError(f"bias jump nlos_scale: expected a value >= 0 (m), got {sc!r}")
+        object.__setattr__(self, "nlos_scale", float(sc))
         p = self.prob
         if isinstance(p, bool) or not math.isfinite(float(p)) or not 0.0 < float(p) < 1.0:
             raise ConfigError(f"bias jump probability: expected a value in (0, 1), got {p!r}")
@@ -376,6 +407,14 @@ class BiasJump:
             raise ConfigError(f"bias jump variance: expected a value > 0 (m^2), got {v!r}")
         object.__setattr__(self, "prob", float(p))
         object.__setattr__(self, "variance", float(v))
+
+
+def nlos_table(jump: BiasJump | None) -> Any:
+    """The compiled kernels' LOS / NLOS mode table of a run's bias jumps: float64
+    ``(nlos_scale, nlos_gate, nlos_prior)``, scale 0 = off."""
+    if jump is None or jump.nlos_scale <= 0.0:
+        return np.zeros(3)
+    return np.array([jump.nlos_scale, jump.nlos_gate, jump.nlos_prior])
 
 
 def _predictive_loglik(nis: float, ll: float, m: int, dof: float) -> float:

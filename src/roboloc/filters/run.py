@@ -519,6 +519,10 @@ def _run_reference(
     )
     cnt = np.zeros(n, dtype=np.int64)
     rq = np.zeros(sched.upd_sensor.shape[0] if spec is not None else 0, dtype=np.bool_)
+    gjump = jump_spec(filt) if gaussian else None
+    # the LOS / NLOS mode of the bias jumps: each bias state's link P(NLOS), carried
+    modes = np.full(n, gjump.nlos_prior) if gjump is not None and gjump.nlos_scale > 0.0 else None
+    kw: dict[str, Any] = {} if modes is None else {"modes": modes}
     if gaussian:  # an indefinite start (a hand-made or round-off prior) is repaired first
         P0, rep[0] = repair_covariance(belief.cov)
         belief = Gaussian.trusted(belief.mean, P0) if rep[0] else belief
@@ -549,7 +553,7 @@ def _run_reference(
         dt = t - t_prev
         try:
             predicted, cr, belief, infos = filt.step(
-                belief, model.motion, u, dt, updates, gen, gates
+                belief, model.motion, u, dt, updates, gen, gates, **kw
             )
         except NumericalError as exc:
             j = None if updates.current < 0 else lo + updates.current

@@ -52,9 +52,11 @@ from roboloc.filters.kalman import (
     _gain_update,
     _GaussianFilter,
     _jump_merge,
+    _mode_update,
     _residual_fn,
     _shaped,
     _sym,
+    _takes_modes,
     _wrap_entries,
 )
 from roboloc.filters.robust import BiasJump, BiasReacquire, StudentT
@@ -244,13 +246,15 @@ class UnscentedKalmanFilter(_GaussianFilter):
         gate: float | None = None,
         *,
         robust: StudentT | None = None,
+        modes: Array | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
         """Measurement update with ``z (m,)`` from sigma points redrawn from ``belief``.
 
         zhat = sum Wm_i Z_i, S = sum Wc_i dZ_i dZ_i^T + R, P_xz = sum Wc_i dX_i dZ_i^T,
         K = P_xz S^-1, m' = m + K y, P' = P - K S K^T. With ``gate``, NIS > gate returns the
         belief unchanged (accepted=False). With ``robust``, the Student-t (VB) update: S and K
-        from R / lambda (:mod:`roboloc.filters.robust`).
+        from R / lambda (:mod:`roboloc.filters.robust`). ``modes``: as
+        :meth:`ExtendedKalmanFilter.update <roboloc.filters.ekf.ExtendedKalmanFilter.update>`.
         """
         n = belief.dim
         m = int(sensor.dim)
@@ -276,8 +280,15 @@ class UnscentedKalmanFilter(_GaussianFilter):
         R = _shaped(sensor.R(belief.mean), "sensor.R(x)", (m, m))
         Szz = dZ.T @ (Wc[:, None] * dZ)
         Pxz = dX.T @ (Wc[:, None] * dZ)
-        mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, Szz, R, y, gate, "z", robust)
         b = bias_index_of(sensor) if self.jump is not None else None
+        if b is not None and _takes_modes(self.jump, modes, y):  # the LOS / NLOS mode
+            assert modes is not None
+            mean, cov, info = _mode_update(
+                belief, Pxz, Szz, R, y, b, 1.0, self.jump, modes, gate,
+                lambda P, pxz, szz: _gain_update(belief.mean, P, pxz, szz, R, y, None, "z", robust),
+            )  # fmt: skip
+            return (belief if not info.accepted else Gaussian.trusted(mean, cov)), info
+        mean, cov, info = _gain_update(belief.mean, belief.cov, Pxz, Szz, R, y, gate, "z", robust)
         if b is not None and info.accepted and self.jump is not None:
             # the bias enters h additively (coefficient 1): the jump's moments in closed form
             v = self.jump.variance

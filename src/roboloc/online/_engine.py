@@ -122,6 +122,8 @@ class CompiledGaussian:
         self._nu = int(tables.n_control)
         self._m = np.array(g.mean, dtype=np.float64)
         self._P = np.ascontiguousarray(P0, dtype=np.float64).copy()
+        # each bias state's link P(NLOS), the LOS / NLOS mode's state (BiasJump.nlos_scale)
+        self._mu = np.full(self._m.shape[0], float(tables.args[15][2]))
         self._t = float(t0)
         self._u = np.zeros(max(self._nu, 1))
         # the 3-D strapdown motion has no zero control (the reference raises): NaN = none held
@@ -150,7 +152,7 @@ class CompiledGaussian:
         self._ranks = [tie_rank(str(nm)) for nm in tables.names]
         # processed events (t, kind, z) in processing order, the state just before each
         self._events: list[_Event] = []
-        self._before: list[tuple[float, Array, Array, Array, Array | None]] = []
+        self._before: list[tuple[float, Array, Array, Array, Array | None, Array]] = []
         self.n_repaired = 0
 
     # ------------------------------------------------------------------ state
@@ -277,7 +279,9 @@ class CompiledGaussian:
         t, s, z, rscale = ev
         if self._window > 0.0:
             self._events.append(ev)
-            self._before.append((self._t, self._m.copy(), self._P.copy(), self._u, self._pending))
+            self._before.append(
+                (self._t, self._m.copy(), self._P.copy(), self._u, self._pending, self._mu.copy())
+            )
         if s in (CONTROL, _PREDICT):
             if t > self._t:
                 self._step(t, -1, self._nul, 1.0)
@@ -297,11 +301,11 @@ class CompiledGaussian:
         out = self._out
         if self._ukf is None:
             self._lin(self._is_kf, *self._args, s, zz, rscale, t, self._t, self._u,
-                            self._m, self._P, out)  # fmt: skip
+                            self._m, self._P, self._mu, out)  # fmt: skip
         else:
             Wm, Wc, c = self._ukf
             self._unsc(*self._args, s, zz, rscale, t, self._t, self._u, self._m, self._P,
-                           Wm, Wc, c, out)  # fmt: skip
+                           self._mu, Wm, Wc, c, out)  # fmt: skip
         if out[0] != 0.0:
             if self._window > 0.0:  # the failed event is not part of the history
                 self._events.pop()
@@ -347,12 +351,13 @@ class CompiledGaussian:
             )
         i = insertion_index(t, self._rank(s), ((e[0], self._rank(e[1])) for e in self._events))
         later = self._events[i:]
-        t_b, m_b, P_b, u_b, pend_b = self._before[i]
-        saved = (self._t, self._m.copy(), self._P.copy(), self._u, self._pending)
+        t_b, m_b, P_b, u_b, pend_b, mu_b = self._before[i]
+        saved = (self._t, self._m.copy(), self._P.copy(), self._u, self._pending, self._mu.copy())
         saved_hist = (list(self._events), list(self._before))
         self._t, self._u, self._pending = t_b, u_b, pend_b
         self._m[:] = m_b
         self._P[:] = P_b
+        self._mu[:] = mu_b
         del self._events[i:], self._before[i:]
         try:
             r = self._apply(ev)
@@ -363,6 +368,7 @@ class CompiledGaussian:
             self._t, self._u, self._pending = saved[0], saved[3], saved[4]
             self._m[:] = saved[1]
             self._P[:] = saved[2]
+            self._mu[:] = saved[5]
             self._events, self._before = saved_hist
             raise
         return r

@@ -1076,9 +1076,17 @@ def jump_choice(
     dt = float(np.median(dts))
     prob = float(-np.expm1(-dt / tau))
     sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
-    return BiasJump(prob, sd * sd), (
+    scale = float(getattr(b, "nlos_scale", 0.0))
+    gate, p0 = float(getattr(b, "nlos_gate", 0.99)), float(getattr(b, "nlos_prior", 0.1))
+    mode = (
+        f"; LOS / NLOS mode per link, NLOS excess exponential with mean {scale:g} m "
+        f"(nlos_gate {gate:g}, nlos_prior {p0:g})"
+        if scale > 0.0
+        else ""
+    )
+    return BiasJump(prob, sd * sd, scale, gate, p0), (
         f"jump probability {prob:.3g} per measurement (median interval {dt:.3g} s, "
-        f"jump_time {tau:g} s), jump sd {sd:g} m"
+        f"jump_time {tau:g} s), jump sd {sd:g} m{mode}"
     )
 
 

@@ -184,6 +184,9 @@ _SCHEMA: dict[str, Any] = {
         "reacquire_sigma": ("float", _NONNEG),
         "jump_time": ("float", _NONNEG),
         "jump_walk": ("float", _NONNEG),
+        "nlos_scale": ("float", _NONNEG),
+        "nlos_gate": ("float", _FRAC),
+        "nlos_prior": ("float", _FRAC),
         "imu": ("boolauto", None),
         "baro": ("boolauto", None),
         "baro_sigma0": ("float", _POS),
@@ -496,7 +499,10 @@ class BiasConfig:
     between measurements of one biased sensor, and merge the two
     (:class:`~roboloc.filters.robust.BiasJump`); 0 = off. Their bias states then walk at
     ``jump_walk`` (between jumps) instead of ``range_walk`` (the walk of the filters without
-    jumps, which stands for the jumps too). ``uwb_tdoa = "consider"`` (error-state EKF of
+    jumps, which stands for the jumps too). ``nlos_scale`` = s > 0 (m): the jumps also
+    carry a LOS / NLOS mode per link, the NLOS mode's excess exponential with mean s
+    (``BiasJump.nlos_scale``; ``nlos_gate``, ``nlos_prior`` as there); 0 = off.
+    ``uwb_tdoa = "consider"`` (error-state EKF of
     the ``inertial3d`` motion): one Schmidt *consider* state per pair, propagated but never
     estimated, a stationary first-order Gauss-Markov bias of time constant ``tdoa_tau`` (s)
     and sd ``tdoa_sigma`` (m; 0 = ``range_sigma0``), per pair ``tdoa_pair_sigma``
@@ -528,6 +534,9 @@ class BiasConfig:
     tdoa_consider: str = "analysis"
     jump_time: float = 0.0
     jump_walk: float = 0.0
+    nlos_scale: float = 0.0
+    nlos_gate: float = 0.99
+    nlos_prior: float = 0.1
     baro: bool | str = "auto"
     baro_sigma0: float = 0.5
 

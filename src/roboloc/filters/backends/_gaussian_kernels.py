@@ -46,6 +46,7 @@ from roboloc.filters.backends._gaussian_update import (
     jump_update,
     linearized_moments,
     linearized_predict,
+    mode_update,
     scheduled_update,
     sym,
     update_workspace,
@@ -132,13 +133,21 @@ def _reacquire(lo, hi, upd_sensor, sbias, var, rq_out, P):
 
 
 @njit(cache=True)
-def _jump_tables(sbias, jp_prob, jp_var, n, mm):
+def _jump_tables(sbias, jp_prob, jp_var, jp_nlos, nl_mu, n, mm):
     """The bias-jump tables and scratch space of :func:`_update`: ``(sbias, jp_prob, jp_var,
-    cb, P1, Pxz1, Szz1, S1, dx1)``."""
-    return (
-        sbias, jp_prob, jp_var, np.ones(mm), np.empty((n, n)), np.empty((n, mm)),
-        np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n),
+    cb, P1, Pxz1, Szz1, S1, dx1, jp_nlos, nl_mu, modes)``, ``modes`` the further scratch of
+    :func:`~roboloc.filters.backends._gaussian_update.mode_update`."""
+    P1 = np.empty((n, n))
+    Pxz1 = np.empty((n, mm))
+    Szz1 = np.empty((mm, mm))
+    S1 = np.empty((mm, mm))
+    dx1 = np.empty(n)
+    nm = n if jp_nlos[0] > 0.0 else 0
+    modes = (
+        P1, np.empty((nm, nm)), np.empty((nm, nm)), Pxz1, Szz1, S1, dx1, np.empty(nm),
+        np.empty(nm), np.empty(nm),
     )  # fmt: skip
+    return (sbias, jp_prob, jp_var, np.ones(mm), P1, Pxz1, Szz1, S1, dx1, jp_nlos, nl_mu, modes)
 
 
 @_inline
@@ -147,14 +156,23 @@ def _update(
     fail_S, jumps, jp_out,
 ):  # fmt: skip
     """Update ``jj`` through :func:`jump_update` when its sensor has a bias state and the run
-    takes bias jumps (its posterior jump probability into ``jp_out[jj]``), else through
+    takes bias jumps (its posterior jump probability into ``jp_out[jj]``; a scalar one
+    through :func:`mode_update` when the jumps carry a LOS / NLOS mode, ``jp_nlos = (scale,
+    gate_mix, prior)`` with scale > 0, the links' P(N) in ``nl_mu``), else through
     :func:`scheduled_update`; ``joseph`` (the EKF): the bias coefficients are the column
     ``H[:, b]``, else (the UKF's sigma-point form) 1. Returns ``(ok, accepted)``."""
-    sbias, jp_prob, jp_var, cb, P1, Pxz1, Szz1, S1, dx1 = jumps
+    sbias, jp_prob, jp_var, cb, P1, Pxz1, Szz1, S1, dx1, jp_nlos, nl_mu, modes = jumps
     b = sbias[s_]
     if jp_var > 0.0 and b >= 0 and jp_prob[s_] > 0.0:
         for i in range(ms):
             cb[i] = H[i, b] if joseph else 1.0
+        if ms == 1 and jp_nlos[0] > 0.0:
+            ok, acc, jp_out[jj] = mode_update(
+                jj, k, s_, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces,
+                status, fail_S, b, jp_prob[s_], jp_var, cb, modes, jp_nlos[0], jp_nlos[1],
+                nl_mu,
+            )  # fmt: skip
+            return ok, acc
         ok, acc, jp_out[jj] = jump_update(
             jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces,
             status, fail_S, b, jp_prob[s_], jp_var, cb, P1, Pxz1, Szz1, S1, dx1,
@@ -186,6 +204,7 @@ def run_linearized(
     rq_var,
     jp_prob,
     jp_var,
+    jp_nlos,
     t,
     upd_ptr,
     upd_sensor,
@@ -200,6 +219,7 @@ def run_linearized(
     u,
     tp,
     rq_cnt,
+    nl_mu,
     mean,
     cov,
     mean_p,
@@ -240,7 +260,7 @@ def run_linearized(
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
     prow = np.empty(sp.shape[1])
-    jumps = _jump_tables(sbias, jp_prob, jp_var, n, mm)
+    jumps = _jump_tables(sbias, jp_prob, jp_var, jp_nlos, nl_mu, n, mm)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):
@@ -341,6 +361,7 @@ def run_unscented(
     rq_var,
     jp_prob,
     jp_var,
+    jp_nlos,
     t,
     upd_ptr,
     upd_sensor,
@@ -355,6 +376,7 @@ def run_unscented(
     u,
     tp,
     rq_cnt,
+    nl_mu,
     Wm,
     Wc,
     c,
@@ -404,7 +426,7 @@ def run_unscented(
     zq = np.empty(mm)
     Szz = np.empty((mm, mm))
     Lp = np.zeros((n, n))
-    jumps = _jump_tables(sbias, jp_prob, jp_var, n, mm)
+    jumps = _jump_tables(sbias, jp_prob, jp_var, jp_nlos, nl_mu, n, mm)
     t_prev = tp[0]
     hits = 0
     for k in range(k_lo, k_hi):

@@ -55,7 +55,10 @@ __all__ = [
     "kalman_update",
     "linearized_moments",
     "linearized_predict",
+    "log_ndtr",
+    "mode_update",
     "needs_repair",
+    "nlos_moments",
     "predictive_loglik",
     "record_update",
     "repair_covariance",
@@ -755,3 +758,240 @@ def jump_update(
         stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
         return False, True, w1
     return True, True, w1
+
+
+_SQRT2 = math.sqrt(2.0)
+
+
+@_nonrt
+def log_ndtr(x: float) -> float:
+    """log Phi(x), the standard normal's log CDF, accurate in the lower tail (erfc down to
+    x = -20, below it the asymptotic series -x^2/2 - log(-x sqrt(2 pi)) + log(1 - 1/x^2 +
+    3/x^4 - 15/x^6))."""
+    if x > -20.0:
+        return math.log(0.5 * math.erfc(-x / _SQRT2))
+    x2 = x * x
+    return (
+        -0.5 * x2
+        - math.log(-x)
+        - 0.5 * LOG_2PI
+        + math.log1p(-1.0 / x2 + 3.0 / (x2 * x2) - 15.0 / (x2 * x2 * x2))
+    )
+
+
+@_nonrt
+def _inv_mills(a: float) -> float:
+    """phi(a) / (1 - Phi(a)), the mean of a standard normal truncated below at ``a`` (the
+    series a + 1/a - 2/a^3 + 10/a^5 above a = 20, where the tail underflows)."""
+    if a < 20.0:
+        return math.exp(-0.5 * a * a - 0.5 * LOG_2PI) / (0.5 * math.erfc(a / _SQRT2))
+    a2 = a * a
+    return a + 1.0 / a - 2.0 / (a * a2) + 10.0 / (a * a2 * a2)
+
+
+#: At most this many variational sweeps in :func:`nlos_moments`, which stops when E[u] moves by
+#: less than 1e-12 of its scale: each sweep contracts by at most szz / (szz + r2), so a
+#: state much less certain than the measurement converges slowly.
+NLOS_VB_ITERS = 200
+
+
+@_nonrt
+def nlos_moments(y: float, szz: float, r2: float, scale: float) -> tuple[float, float, float]:
+    """The NLOS mode of a scalar measurement, z = h(x) + u + v with u ~ Exp(mean ``scale``)
+    >= 0 and v ~ N(0, ``r2``), for an innovation ``y`` whose predicted-measurement variance
+    is ``szz``.
+
+    Returns ``(Eu, Vu, loglik)``: ``loglik`` = log p(y), the exponentially modified Gaussian
+    density log(l) + l^2 S / 2 - l y + log Phi((y - l S) / sqrt(S)) with l = 1 / scale and
+    S = szz + r2; ``Eu``, ``Vu`` the mean and variance of q(u), the normal N(r - r2 / scale,
+    r2) truncated at 0 about the residual r = y - szz / S (y - Eu) of the state's update
+    (the variational-Bayes fixed point over (x, u) of the skew-noise filter of Nurminen,
+    Ardeshiri, Piche and Gustafsson, IEEE SPL 22(11), 2015, iterated from Eu = scale to its
+    fixed point, at most :data:`NLOS_VB_ITERS` sweeps)."""
+    s = szz + r2
+    lam = 1.0 / scale
+    ll = math.log(lam) + 0.5 * lam * lam * s - lam * y + log_ndtr((y - lam * s) / math.sqrt(s))
+    sd = math.sqrt(r2)
+    g = szz / s
+    eu = scale
+    vu = 0.0
+    for _ in range(NLOS_VB_ITERS):
+        mu = y - g * (y - eu) - r2 * lam
+        a = -mu / sd
+        hz = _inv_mills(a)
+        e_new = mu + sd * hz
+        vu = r2 * max(1.0 + a * hz - hz * hz, 1e-12)
+        done = abs(e_new - eu) <= 1e-12 * (scale + abs(eu))
+        eu = e_new
+        if done:
+            break
+    return eu, vu, ll
+
+
+@_nonrt
+def _nlos_gain_update(
+    P: np.ndarray, Pxz: np.ndarray, szz: float, y: float, eu: float, se: float, dx: np.ndarray
+) -> None:
+    """The NLOS mode's Kalman step of a scalar measurement in gain form, in place: K = Pxz /
+    se, ``dx = K (y - eu)``, ``P <- P - K K^T se`` (se = szz + R + Var[u])."""
+    n = P.shape[0]
+    for i in range(n):
+        dx[i] = Pxz[i, 0] / se * (y - eu)
+    for i in range(n):
+        ki = Pxz[i, 0] / se
+        for j in range(n):
+            P[i, j] = P[i, j] - ki * Pxz[j, 0]
+    sym(P, n)
+
+
+@_nonrt
+def _gauss_ll(y: float, s: float) -> float:
+    return -0.5 * (y * y / s + math.log(s) + LOG_2PI)
+
+
+@_nonrt
+def mode_update(
+    jj: int,
+    k: int,
+    s_: int,
+    m: np.ndarray,
+    P: np.ndarray,
+    y: np.ndarray,
+    Pxz: np.ndarray,
+    Szz: np.ndarray,
+    H: np.ndarray,
+    tables: tuple[Any, ...],
+    rscale: float,
+    joseph: bool,
+    ws: UpdateWorkspace,
+    S: np.ndarray,
+    dx: np.ndarray,
+    traces: tuple[Any, ...],
+    status: np.ndarray,
+    fail_S: np.ndarray,
+    b: int,
+    prob: float,
+    var: float,
+    cb: np.ndarray,
+    scratch: tuple[Any, ...],
+    scale: float,
+    gate_mix: float,
+    mu: np.ndarray,
+) -> tuple[bool, bool, float]:
+    """:func:`jump_update` of a scalar measurement on bias state ``b`` under a LOS / NLOS mode
+    per link (:class:`~roboloc.filters.robust.BiasJump` with ``nlos_scale`` > 0): mode L,
+    z = h(x) + b + v; mode N, z = h(x) + b + u + v, u ~ Exp(mean ``scale``) (the NLOS excess,
+    :func:`nlos_moments`). ``mu[b]`` is the link's P(N) after its previous measurement; a
+    Markov chain with switch probability ``prob`` predicts it, and the measurement is updated
+    under the four (previous, new) mode pairs, the bias taking the jump variance ``var`` at a
+    switch: L-L and N-L by :func:`kalman_update` (the sensor's Student-t update where it has
+    one), L-N and N-N by the NLOS step in gain form; weights from the pair's prior and its
+    predictive density (Gaussian for L, exponentially modified Gaussian for N); the four are
+    merged by moment matching (GPB1) and ``mu[b]`` becomes the posterior P(N).
+
+    The gate is the walk-only hypothesis of the likelier predicted mode: NIS of ``y`` on
+    S = Szz + R (L), or of ``y - scale`` on S + scale^2 (N, the excess's mean and variance);
+    with ``gate_mix`` > 0 a measurement whose posterior P(N) is at least ``gate_mix`` is
+    taken even beyond the gate (the N mode explains it). Recorded: ``y``, the gate's S, NIS
+    and log-likelihood. A gated measurement leaves ``m``, ``P`` unchanged and ``mu[b]`` at
+    its prediction. ``scratch = (P1, P2, P3 (n, n), Pxz1 (n, mm), Szz1, S1 (mm, mm), dx1, dx2,
+    dx3, dx4 (n,))``. Returns ``(ok, accepted, w)``, ``w`` the posterior probability of a switch.
+    """
+    n = m.shape[0]
+    sR, sRinv, dof, iters, gate = tables
+    P1, P2, P3, Pxz1, Szz1, S1, dx1, dx2, dx3, dx4 = scratch
+    ms = 1
+    mb = mu[b]
+    mp = mb * (1.0 - prob) + (1.0 - mb) * prob
+    r2 = sR[s_][0, 0] * rscale
+    yy = y[0]
+    szz0 = 0.5 * (Szz[0, 0] + Szz[0, 0])
+    szz1 = szz0 + var * cb[0] * cb[0]
+    s0 = szz0 + r2
+    if not (s0 > 0.0 and math.isfinite(s0) and math.isfinite(yy)):
+        return jump_update(
+            jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces,
+            status, fail_S, b, prob, var, cb, P1, Pxz1, Szz1, S1, dx1,
+        )  # fmt: skip
+    # the four pairs' priors and predictive log densities: L-L, L-N, N-N, N-L
+    eu1, vu1, ll_ln = nlos_moments(yy, szz1, r2, scale)
+    eu0, vu0, ll_nn = nlos_moments(yy, szz0, r2, scale)
+    lw0 = math.log(max((1.0 - mb) * (1.0 - prob), 1e-300)) + _gauss_ll(yy, s0)
+    lw1 = math.log(max((1.0 - mb) * prob, 1e-300)) + ll_ln
+    lw2 = math.log(max(mb * (1.0 - prob), 1e-300)) + ll_nn
+    lw3 = math.log(max(mb * prob, 1e-300)) + _gauss_ll(yy, szz1 + r2)
+    top = max(max(lw0, lw1), max(lw2, lw3))
+    w0 = math.exp(lw0 - top)
+    w1 = math.exp(lw1 - top)
+    w2 = math.exp(lw2 - top)
+    w3 = math.exp(lw3 - top)
+    tot = w0 + w1 + w2 + w3
+    w0, w1, w2, w3 = w0 / tot, w1 / tot, w2 / tot, w3 / tot
+    w_nlos = w1 + w2
+    if mp >= 0.5:
+        sg = s0 + scale * scale
+        yg = yy - scale
+    else:
+        sg = s0
+        yg = yy
+    nis = yg * yg / sg
+    ll = _gauss_ll(yg, sg)
+    innov, S_out, nis_out, ll_out, acc_out, jit_out = traces
+    S[0, 0] = sg
+    acc = not (nis > gate[s_]) or (gate_mix > 0.0 and w_nlos >= gate_mix)
+    if not acc:
+        record_update(jj, y, S, ms, nis, ll, False, 0.0, innov, S_out, nis_out, ll_out,
+                      acc_out, jit_out)  # fmt: skip
+        mu[b] = mp
+        return True, False, 0.0
+    # the jumped moments, and copies of P / P1 for the two NLOS pairs
+    for i in range(n):
+        for j in range(n):
+            P1[i, j] = P[i, j]
+        Pxz1[i, 0] = Pxz[i, 0]
+    Pxz1[b, 0] += var * cb[0]
+    Szz1[0, 0] = szz1
+    P1[b, b] += var
+    for i in range(n):
+        for j in range(n):
+            P2[i, j] = P[i, j]
+            P3[i, j] = P1[i, j]
+    _nlos_gain_update(P2, Pxz, szz0, yy, eu0, s0 + vu0, dx2)
+    _nlos_gain_update(P3, Pxz1, szz1, yy, eu1, szz1 + r2 + vu1, dx3)
+    code, _a0, _n0, _l0, jit = kalman_update(
+        P, y, Pxz, Szz, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf, joseph,
+        ms, ws, S1, dx,
+    )  # fmt: skip
+    if code == 0:
+        code, _a1, _n1, _l1, _j1 = kalman_update(
+            P1, y, Pxz1, Szz1, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf,
+            joseph, ms, ws, S1, dx1,
+        )  # fmt: skip
+    if code != 0:
+        stop_at(code, jj, k, S1, ms, status, fail_S)
+        return False, True, 0.0
+    record_update(jj, y, S, ms, nis, ll, True, jit, innov, S_out, nis_out, ll_out, acc_out,
+                  jit_out)  # fmt: skip
+    # moment matching, in the pairs' order L-L (P, dx), L-N (P3, dx3), N-N (P2, dx2),
+    # N-L (P1, dx1); the merged increment into dx4, then dx
+    for i in range(n):
+        dx4[i] = w0 * dx[i] + w1 * dx3[i] + w2 * dx2[i] + w3 * dx1[i]
+    for i in range(n):
+        a0, a1, a2, a3 = dx[i] - dx4[i], dx3[i] - dx4[i], dx2[i] - dx4[i], dx1[i] - dx4[i]
+        for j in range(n):
+            P[i, j] = (
+                w0 * (P[i, j] + a0 * (dx[j] - dx4[j]))
+                + w1 * (P3[i, j] + a1 * (dx3[j] - dx4[j]))
+                + w2 * (P2[i, j] + a2 * (dx2[j] - dx4[j]))
+                + w3 * (P1[i, j] + a3 * (dx1[j] - dx4[j]))
+            )
+    for i in range(n):
+        dx[i] = dx4[i]
+    sym(P, n)
+    mu[b] = w_nlos
+    for i in range(n):
+        m[i] += dx[i]
+    if not finite_vec(m, n):
+        stop_at(NOT_FINITE, jj, k, S, ms, status, fail_S)
+        return False, True, w1 + w3
+    return True, True, w1 + w3

@@ -25,12 +25,15 @@ Calling convention (float64 C-contiguous arrays; ``m``, ``P`` and ``u`` are the 
 state and are written only when the step succeeds)::
 
     linearized_step(is_kf, mkind, mp, nu, angle, skind, sp, sdim, sR, sRinv, rob_dof, rob_it,
-                    gate, sbias, jp_prob, jp_var, s, z (mm,), rscale, t, t_prev,
-                    u (max(nu, 1),), m (n,), P (n, n), out (6,))
-    unscented_step(mkind, ... the same after is_kf ..., P, Wm, Wc, c, out)
+                    gate, sbias, jp_prob, jp_var, jp_nlos, s, z (mm,), rscale, t, t_prev,
+                    u (max(nu, 1),), m (n,), P (n, n), nl_mu (n,), out (6,))
+    unscented_step(mkind, ... the same after is_kf ..., P, nl_mu, Wm, Wc, c, out)
 
 ``s`` is the sensor index (a row of the tables), ``-1`` for a prediction without an update;
-``rscale`` multiplies the sensor's noise variance (1.0: the configured noise). ``out``
+``rscale`` multiplies the sensor's noise variance (1.0: the configured noise). ``jp_nlos``
+and ``nl_mu`` are the LOS / NLOS mode's table and each bias state's link P(NLOS), the caller's
+state like ``m`` and ``P`` (:func:`~roboloc.filters.backends._gaussian_update.mode_update`).
+``out``
 receives ``[status, nis, accepted, jitter, repaired, loglik]``: status 0 = done,
 1 = the innovation covariance is not positive definite, 2 = a non-finite update.
 
@@ -56,6 +59,7 @@ from roboloc.filters.backends._gaussian_update import (
     kalman_update,
     linearized_moments,
     linearized_predict,
+    mode_update,
     needs_repair,
     repair_covariance,
     update_workspace,
@@ -86,6 +90,7 @@ def linearized_step(
     sbias,
     jp_prob,
     jp_var,
+    jp_nlos,
     s,
     z,
     rscale,
@@ -94,6 +99,7 @@ def linearized_step(
     u,
     m,
     P,
+    nl_mu,
     out,
 ):
     """One KF (``is_kf``) / EKF step: predict to ``t``, update with sensor ``s`` (module
@@ -103,6 +109,7 @@ def linearized_step(
     na = angle.shape[0]
     mw = m.copy()
     Pw = P.copy()
+    muw = nl_mu.copy()
     for i in range(6):
         out[i] = 0.0
     dt = t - t_prev
@@ -140,12 +147,24 @@ def linearized_step(
             )  # fmt: skip
             st = np.zeros(3, dtype=np.int64)
             zero = runtime_int(0)  # int64, as the offline kernels' indices (_runtime)
-            _ok, accepted, _w = jump_update(
-                zero, zero, s, ms, mw, Pw, y, PHt, Szz, H, (sR, sRinv, rob_dof, rob_it, gate),
-                rscale, True, ws, S, dx, tr, st, np.zeros((mm, mm)), b_, jp_prob[s],
-                jp_var, cb, np.empty((n, n)), np.empty((n, mm)), np.empty((mm, mm)),
-                np.empty((mm, mm)), np.empty(n),
-            )  # fmt: skip
+            tabs = (sR, sRinv, rob_dof, rob_it, gate)
+            if ms == 1 and jp_nlos[0] > 0.0:  # with the LOS / NLOS mode per link
+                scr = (
+                    np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, mm)),
+                    np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n), np.empty(n),
+                    np.empty(n), np.empty(n),
+                )  # fmt: skip
+                _ok, accepted, _w = mode_update(
+                    zero, zero, s, mw, Pw, y, PHt, Szz, H, tabs, rscale, True, ws, S, dx, tr,
+                    st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb, scr, jp_nlos[0],
+                    jp_nlos[1], muw,
+                )  # fmt: skip
+            else:
+                _ok, accepted, _w = jump_update(
+                    zero, zero, s, ms, mw, Pw, y, PHt, Szz, H, tabs, rscale, True, ws, S, dx,
+                    tr, st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb, np.empty((n, n)),
+                    np.empty((n, mm)), np.empty((mm, mm)), np.empty((mm, mm)), np.empty(n),
+                )  # fmt: skip
             code, nis, ll, jit = st[0], tr[2][0], tr[3][0], tr[5][0]
             dx[:] = 0.0  # jump_update applied its increment to mw
         else:
@@ -173,6 +192,7 @@ def linearized_step(
         out[4] = 1.0
     for i in range(n):
         m[i] = mw[i]
+        nl_mu[i] = muw[i]
         for j in range(n):
             P[i, j] = Pw[i, j]
 
@@ -194,6 +214,7 @@ def unscented_step(
     sbias,
     jp_prob,
     jp_var,
+    jp_nlos,
     s,
     z,
     rscale,
@@ -202,6 +223,7 @@ def unscented_step(
     u,
     m,
     P,
+    nl_mu,
     Wm,
     Wc,
     c,
@@ -228,6 +250,7 @@ def unscented_step(
     mw = m.copy()
     Pw = P.copy()
     uw = u.copy()
+    muw = nl_mu.copy()
     tp = np.empty(1)
     tp[0] = t_prev
     mean = np.empty((1, n))
@@ -261,6 +284,7 @@ def unscented_step(
         0.0,
         jp_prob,
         jp_var,
+        jp_nlos,
         tt,
         ptr,
         us,
@@ -275,6 +299,7 @@ def unscented_step(
         uw,
         tp,
         np.zeros(n, dtype=np.int64),
+        muw,
         Wm,
         Wc,
         c,
@@ -305,6 +330,7 @@ def unscented_step(
         return
     for i in range(n):
         m[i] = mw[i]
+        nl_mu[i] = muw[i]
         for j in range(n):
             P[i, j] = Pw[i, j]
 
@@ -322,7 +348,7 @@ class StepTables:
     dims : (S,) int, measurement dimension per sensor
     args : tuple
         ``(mkind, mp, nu, angle, skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias,
-        jp_prob, jp_var)``, the
+        jp_prob, jp_var, jp_nlos)``, the
         leading arguments of :func:`linearized_step` / :func:`unscented_step` after ``is_kf``.
     n_control : int
         Length of the control ``u`` (0 when the motion ignores it).
@@ -381,12 +407,14 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
     angle = np.asarray(
         [int(i) for i in getattr(model.motion, "angle_indices", ()) or ()], dtype=np.int64
     )
+    from roboloc.filters.robust import nlos_table
     from roboloc.filters.run import bias_states, jump_spec
 
     sbias = bias_states(model, names)
     jp = jump_spec(filt)
     jp_prob = np.full(S, 0.0 if jp is None else jp.prob)
     jp_var = 0.0 if jp is None else float(jp.variance)
+    jp_nlos = nlos_table(jp)
     nu = int(ms.n_control)
     args = (
         int(ms.kind),
@@ -404,6 +432,7 @@ def step_tables(filt: Any, model: Any, gates: dict[str, float] | None) -> StepTa
         sbias,
         jp_prob,
         jp_var,
+        jp_nlos,
     )
     return StepTables(names, {nm: i for i, nm in enumerate(names)}, sdim, args, nu, mm)
 
@@ -435,11 +464,13 @@ def warm(unscented: bool = False) -> None:
         np.full(1, -1, dtype=np.int64),
         np.zeros(1),
         0.0,
+        np.zeros(3),
     )
     # u as long as the motion reads it (n_control = 2): a 1-entry u made motion_f read past
     # its end, and the garbage that read could be NaN, which failed the warm-up now and then
     z, u, out = np.zeros(2), np.zeros(2), np.zeros(6)
-    linearized_step(False, *args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), out)
+    mu = np.zeros(n)
+    linearized_step(False, *args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), mu, out)
     if unscented:
         w = np.full(2 * n + 1, 1.0 / (2 * n + 1))
-        unscented_step(*args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), w, w, 1.0, out)
+        unscented_step(*args, 0, z, 1.0, 1.0, 0.0, u, np.zeros(n), np.eye(n), mu, w, w, 1.0, out)

@@ -50,6 +50,7 @@ from roboloc.filters.ekf import ExtendedKalmanFilter
 from roboloc.filters.kalman import KalmanFilter, _as_gaussian
 from roboloc.filters.robust import (
     merge_events,
+    nlos_table,
     numerical_events,
     reacquire_events,
     repair_covariance,
@@ -418,11 +419,13 @@ def run(
     jp_spec = jump_spec(filt)
     jp_var = 0.0 if jp_spec is None else jp_spec.variance
     jp_prob = np.full(max(S, 1), 0.0 if jp_spec is None else jp_spec.prob)
+    jp_nlos = nlos_table(jp_spec)
     sensors = (
         skind, sp, sdim, sR, sRinv, rob_dof, rob_it, gate, sbias, rq_after, rq_var, jp_prob,
-        jp_var,
+        jp_var, jp_nlos,
     )  # fmt: skip
     rq_cnt = np.zeros(n, dtype=np.int64)  # consecutive gate rejections per bias state
+    nl_mu = np.full(n, jp_nlos[2])  # each bias state's link P(NLOS) (the LOS / NLOS mode)
     rq_out = np.zeros(sched.upd_sensor.shape[0], dtype=np.bool_)
     jp_out = np.zeros(sched.upd_sensor.shape[0])  # each update's posterior jump probability
     keep_pred = buf.mean_p.shape[0] > 0
@@ -442,7 +445,7 @@ def run(
         def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any, jpo: Any) -> None:
             run_u(
                 int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, rq_cnt, *w, *o[:12], rqo, jpo, *o[12:],
+                k_lo, k_hi, m, P, u, tp, rq_cnt, nl_mu, *w, *o[:12], rqo, jpo, *o[12:],
             )  # fmt: skip
     else:
         is_kf = isinstance(filt, KalmanFilter)
@@ -450,7 +453,7 @@ def run(
         def kernel(d: Any, crow: Any, k_lo: int, k_hi: int, o: Any, rqo: Any, jpo: Any) -> None:
             run_l(
                 is_kf, int(ms.kind), mp, nu, angle, *sensors, *d, crow, ctrl_u,
-                k_lo, k_hi, m, P, u, tp, rq_cnt, *o[:12], rqo, jpo, *o[12:],
+                k_lo, k_hi, m, P, u, tp, rq_cnt, nl_mu, *o[:12], rqo, jpo, *o[12:],
             )  # fmt: skip
 
     if states is None:
