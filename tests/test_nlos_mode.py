@@ -6,8 +6,9 @@ are merged by moment matching. Checked here against independent answers:
 
 * the N mode's predictive density (exponentially modified Gaussian) against the numerical
   convolution of the normal and the exponential (scipy quad), far into its lower tail;
-* q(u), the variational factor of the excess, against scipy's truncated normal at the fixed
-  point, including the asymptotic branch where the tail underflows;
+* q(u), the variational factor of the excess: its truncated-normal moments against scipy's,
+  including the asymptotic branch where the tail underflows, and the fixed point where the
+  variational sweeps converge;
 * one update: P(N | z) against Bayes' rule with the four pairs' marginal likelihoods by
   quadrature (H by central differences), and the merged mean / covariance against the
   mixture of FilterPy Kalman updates (the N pairs: z - E[u] with R + Var[u]);
@@ -70,8 +71,8 @@ def nlos_stream(seed: int, T: int = 150, link: int = 2, window: tuple[float, flo
 
 @pytest.mark.parametrize(
     ("y", "szz", "r2", "scale"),
-    [(0.1, 0.02, 0.01, 0.3), (0.9, 0.05, 0.01, 0.3), (-0.4, 0.01, 0.01, 0.3), (-2.0, 0.01, 0.01, 0.3),
-     (0.3, 0.001, 0.0004, 0.1), (2.5, 0.2, 0.05, 1.0)],
+    [(0.1, 0.02, 0.01, 0.3), (0.9, 0.05, 0.01, 0.3), (-0.4, 0.01, 0.01, 0.3),
+     (-2.0, 0.01, 0.01, 0.3), (0.3, 0.001, 0.0004, 0.1), (2.5, 0.2, 0.05, 1.0)],
 )  # fmt: skip
 def test_the_nlos_density_is_the_convolution(y, szz, r2, scale) -> None:
     s = szz + r2
@@ -94,22 +95,29 @@ def test_the_nlos_density_far_in_its_lower_tail() -> None:
     assert ll < -200.0
 
 
-@pytest.mark.parametrize(
-    ("y", "szz", "r2", "scale"),
-    [(0.5, 0.02, 0.01, 0.3), (0.05, 0.02, 0.01, 0.3), (-0.5, 0.002, 0.0001, 0.3),
-     (1.2, 0.5, 0.01, 0.3), (-1.0, 1e-4, 1e-4, 0.05)],
-)  # fmt: skip
-def test_q_u_is_the_truncated_normal_at_its_fixed_point(y, szz, r2, scale) -> None:
-    """E[u], Var[u] = the moments of N(mu, r2) truncated at 0, mu = y - szz / S (y - E[u]) -
-    r2 / scale (the residual of the state's update less the exponential's pull); the last
-    case has mu / sd near -100 (the asymptotic branch)."""
+@pytest.mark.parametrize("z", [-100.0, -30.0, -19.9, -3.0, -0.5, 0.0, 0.7, 4.0])
+def test_the_truncated_normal_moments_are_scipys(z: float) -> None:
+    """q(u)'s moments, down to mu / sd = -100 (the inverse Mills ratio's asymptotic branch,
+    where the normal's tail underflows)."""
+    from roboloc.filters.backends._gaussian_update import truncated_normal_moments
+
+    sd = 0.1
+    tn = stats.truncnorm(-z, np.inf, loc=z * sd, scale=sd)
+    mean, var = truncated_normal_moments(z * sd, sd)
+    assert mean == pytest.approx(float(tn.mean()), rel=1e-7)
+    assert var == pytest.approx(float(tn.var()), rel=1e-4)
+
+
+def test_q_u_is_the_variational_fixed_point_where_the_sweeps_converge() -> None:
+    """With the state far more certain than the range (szz / S = 0.01) the 10 sweeps reach
+    the fixed point: E[u] is the truncated mean about mu = y - szz / S (y - E[u]) - r2 /
+    scale, the residual of the state's update less the exponential's pull."""
+    y, szz, r2, scale = 0.5, 1e-4, 0.01, 0.3
     eu, vu, _ = nlos_moments(y, szz, r2, scale)
     mu = y - szz / (szz + r2) * (y - eu) - r2 / scale
-    sd = math.sqrt(r2)
-    tn = stats.truncnorm((0.0 - mu) / sd, np.inf, loc=mu, scale=sd)
-    assert eu == pytest.approx(float(tn.mean()), rel=1e-7, abs=1e-12)
-    assert vu == pytest.approx(float(tn.var()), rel=1e-5, abs=1e-14)
-    assert eu > 0.0 and vu > 0.0
+    tn = stats.truncnorm(-mu / 0.1, np.inf, loc=mu, scale=0.1)
+    assert eu == pytest.approx(float(tn.mean()), rel=1e-9)
+    assert vu == pytest.approx(float(tn.var()), rel=1e-6)
 
 
 # ---- one update ------------------------------------------------------------------------------
@@ -142,7 +150,10 @@ def _one_update_oracle(m, P, sensor, z, b, mu0, jump):
         Pi = covs[c]
         S = float((H @ Pi @ H.T)[0, 0]) + r2
         if nlos:
-            f = lambda u, S=S: stats.norm.pdf(y - u, scale=math.sqrt(S)) * stats.expon.pdf(u, scale=s)  # noqa: E731
+
+            def f(u: float, S: float = S) -> float:
+                return stats.norm.pdf(y - u, scale=math.sqrt(S)) * stats.expon.pdf(u, scale=s)
+
             L, _ = integrate.quad(f, 0.0, np.inf, epsabs=0.0, epsrel=1e-12, limit=200)
             eu, vu, _ = nlos_moments(y, S - r2, r2, s)
             off, R = eu, r2 + vu
@@ -156,7 +167,9 @@ def _one_update_oracle(m, P, sensor, z, b, mu0, jump):
         posts.append((kf.x.copy(), kf.P.copy()))
     w = np.array(lik) / sum(lik)
     mean = sum(wi * x for wi, (x, _) in zip(w, posts, strict=True))
-    cov = sum(wi * (Pi + np.outer(x - mean, x - mean)) for wi, (x, Pi) in zip(w, posts, strict=True))
+    cov = sum(
+        wi * (Pi + np.outer(x - mean, x - mean)) for wi, (x, Pi) in zip(w, posts, strict=True)
+    )
     return float(w[1] + w[2]), mean, cov
 
 
@@ -294,7 +307,9 @@ def test_the_mode_is_more_accurate_on_an_exponential_nlos_link() -> None:
         res = {}
         for name, jump in (("mode", MODE), ("plain", PLAIN)):
             r = run_filter(ExtendedKalmanFilter(jump=jump), model(), prior(), st, gate_prob=GATES)
-            k = np.minimum(np.searchsorted(np.round(r.t, 9), np.arange(150) * 0.1 + 0.09), len(r.t) - 1)
+            k = np.minimum(
+                np.searchsorted(np.round(r.t, 9), np.arange(150) * 0.1 + 0.09), len(r.t) - 1
+            )
             e = r.mean[k, :2] - truth
             res[name] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
             if name == "mode":

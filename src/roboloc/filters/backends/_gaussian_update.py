@@ -66,6 +66,7 @@ __all__ = [
     "stop_at",
     "student_t_weight",
     "sym",
+    "truncated_normal_moments",
     "update_workspace",
 ]
 
@@ -782,17 +783,19 @@ def log_ndtr(x: float) -> float:
 @_nonrt
 def _inv_mills(a: float) -> float:
     """phi(a) / (1 - Phi(a)), the mean of a standard normal truncated below at ``a`` (the
-    series a + 1/a - 2/a^3 + 10/a^5 above a = 20, where the tail underflows)."""
+    series a + 1/a - 2/a^3 + 10/a^5 - 74/a^7 + 706/a^9 above a = 20, where the tail underflows)."""
     if a < 20.0:
         return math.exp(-0.5 * a * a - 0.5 * LOG_2PI) / (0.5 * math.erfc(a / _SQRT2))
-    a2 = a * a
-    return a + 1.0 / a - 2.0 / (a * a2) + 10.0 / (a * a2 * a2)
+    b = 1.0 / (a * a)
+    return a + (1.0 - b * (2.0 - b * (10.0 - b * (74.0 - b * 706.0)))) / a
 
 
-#: At most this many variational sweeps in :func:`nlos_moments`, which stops when E[u] moves by
-#: less than 1e-12 of its scale: each sweep contracts by at most szz / (szz + r2), so a
-#: state much less certain than the measurement converges slowly.
-NLOS_VB_ITERS = 200
+#: Variational sweeps of :func:`nlos_moments`, from E[u] = scale. A fixed number, not the
+#: fixed point: each sweep contracts by at most szz / (szz + r2), so where the state is much
+#: less certain than the range E[u] stays nearer its prior mean. Measured on the examples
+#: (docs/robust.md "LOS / NLOS mode per link"): 10 sweeps give two_floor 1.56x the bound, the
+#: fixed point 1.75x and the exact moments of p(u | y) 1.73x; corridor 1.88x / 2.08x (exact).
+NLOS_VB_ITERS = 10
 
 
 @_nonrt
@@ -806,8 +809,8 @@ def nlos_moments(y: float, szz: float, r2: float, scale: float) -> tuple[float, 
     S = szz + r2; ``Eu``, ``Vu`` the mean and variance of q(u), the normal N(r - r2 / scale,
     r2) truncated at 0 about the residual r = y - szz / S (y - Eu) of the state's update
     (the variational-Bayes fixed point over (x, u) of the skew-noise filter of Nurminen,
-    Ardeshiri, Piche and Gustafsson, IEEE SPL 22(11), 2015, iterated from Eu = scale to its
-    fixed point, at most :data:`NLOS_VB_ITERS` sweeps)."""
+    Ardeshiri, Piche and Gustafsson, IEEE SPL 22(11), 2015: :data:`NLOS_VB_ITERS` sweeps from
+    Eu = scale)."""
     s = szz + r2
     lam = 1.0 / scale
     ll = math.log(lam) + 0.5 * lam * lam * s - lam * y + log_ndtr((y - lam * s) / math.sqrt(s))
@@ -816,16 +819,17 @@ def nlos_moments(y: float, szz: float, r2: float, scale: float) -> tuple[float, 
     eu = scale
     vu = 0.0
     for _ in range(NLOS_VB_ITERS):
-        mu = y - g * (y - eu) - r2 * lam
-        a = -mu / sd
-        hz = _inv_mills(a)
-        e_new = mu + sd * hz
-        vu = r2 * max(1.0 + a * hz - hz * hz, 1e-12)
-        done = abs(e_new - eu) <= 1e-12 * (scale + abs(eu))
-        eu = e_new
-        if done:
-            break
+        eu, vu = truncated_normal_moments(y - g * (y - eu) - r2 * lam, sd)
     return eu, vu, ll
+
+
+@_nonrt
+def truncated_normal_moments(mu: float, sd: float) -> tuple[float, float]:
+    """Mean and variance of N(mu, sd^2) truncated to [0, inf) (the variance floored at
+    1e-12 sd^2)."""
+    a = -mu / sd
+    hz = _inv_mills(a)
+    return mu + sd * hz, sd * sd * max(1.0 + a * hz - hz * hz, 1e-12)
 
 
 @_nonrt
