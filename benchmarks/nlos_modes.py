@@ -22,7 +22,9 @@ merged by moment matching (GPB1, Bar-Shalom, Li and Kirubarajan 2001, sec. 11.6)
 the link is carried to its next measurement. The gate is the walk-only hypothesis of the
 likelier mode (under ``--skew`` the N mode's innovation less the excess's mean); with
 ``--gate-mix W`` a measurement is not gated where the posterior P(N | z) >= W (the N mode
-takes the step). Nothing of it is in the product.
+takes the step). The ``--skew --gate-mix 0.99`` variant is now the product's option
+``bias.nlos_scale`` (:func:`roboloc.filters.backends._gaussian_update.mode_update`); this
+script keeps the variants docs/accuracy.md 3e measured.
 
 Usage::
 

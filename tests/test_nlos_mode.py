@@ -260,6 +260,35 @@ def test_the_python_online_filter_equals_the_offline_reference_run() -> None:
     np.testing.assert_allclose(np.array([last[x] for x in t]), ref.mean, rtol=0, atol=1e-10)
 
 
+def test_late_measurements_replay_the_links_modes_in_both_streaming_engines() -> None:
+    """Ranges arriving up to 0.3 s late (window 0.5 s): the compiled engine and the Python
+    OnlineFilter re-run from the state before the late one, P(NLOS) of every link included,
+    and agree after every event; both end where the offline run in time order ends."""
+    from roboloc.filters.online import OnlineFilter
+    from roboloc.filters.run import gate_thresholds
+    from roboloc.online._engine import compiled_engine
+
+    st, _ = nlos_stream(9, T=80)
+    filt, mdl = ExtendedKalmanFilter(jump=MODE), model()
+    rng = np.random.default_rng(1)
+    arrival = np.array([m.t + rng.uniform(0.0, 0.3) for m in st])
+    order = np.argsort(arrival, kind="stable")
+    eng = compiled_engine(filt, mdl, prior(), 0.0, gates=gate_thresholds(GATES, mdl), window_s=0.5)
+    assert not isinstance(eng, str), eng
+    of = OnlineFilter(filt, mdl, prior(), t0=0.0, window_s=0.5, gate_prob=GATES)
+    n_late = 0
+    for i in order:
+        m = st[int(i)]
+        n_late += m.t < of.t
+        eng.process(m.t, m.sensor, m.z)
+        of.process(m.t, m.sensor, m.z)
+        np.testing.assert_allclose(eng.mean, of.mean, rtol=0, atol=1e-9)
+    assert n_late > 50
+    ref = run_filter(filt, mdl, prior(), st, gate_prob=GATES, backend="reference")
+    np.testing.assert_allclose(eng.mean, ref.mean[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(eng.cov, ref.cov[-1], rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("filt", ["ekf", "ukf"])
 def test_the_compiled_stream_equals_the_offline_reference_run(tmp_path, filt: str) -> None:
     """The streaming session (compiled single steps, P(N) carried between them) on the first
@@ -323,12 +352,37 @@ def test_the_mode_is_more_accurate_on_an_exponential_nlos_link() -> None:
 # ---- the pipeline ----------------------------------------------------------------------------
 
 
-def test_the_pipeline_builds_the_mode() -> None:
-    from roboloc.pipeline import RunConfig
+@pytest.fixture(scope="module")
+def corridor_log(tmp_path_factory: pytest.TempPathFactory):
+    from conftest import REPO
+    from roboloc.sim import simulate_to_dir
 
-    cfg = RunConfig.load(overrides={"bias.nlos_scale": 0.25, "bias.nlos_gate": 0.9})
-    assert cfg.bias.nlos_scale == 0.25 and cfg.bias.nlos_gate == 0.9
-    assert RunConfig.load().bias.nlos_scale == 0.0  # off by default
+    out = tmp_path_factory.mktemp("nlos") / "corridor"
+    simulate_to_dir(REPO / "examples" / "corridor.toml", out, 0)
+    return out
+
+
+def test_the_pipeline_builds_the_mode(corridor_log) -> None:
+    """``bias.nlos_*`` reach the EKF / UKF's BiasJump and ``run.toml``'s record; the PF (which
+    samples the jumps) and the default do not take the mode."""
+    from roboloc.io import read_log
+    from roboloc.pipeline import RunConfig
+    from roboloc.pipeline.localize import plan_run
+
+    log = read_log(corridor_log)
+    over = {"sensors": ["uwb_range"], "bias.nlos_scale": 0.25, "bias.nlos_gate": 0.9}
+    for filt in ("ekf", "ukf"):
+        plan = plan_run(log, RunConfig.from_dict(overrides={**over, "filter": filt}))
+        spec = plan.filt.jump
+        assert (spec.nlos_scale, spec.nlos_gate, spec.nlos_prior) == (0.25, 0.9, 0.1)
+        assert (
+            "LOS / NLOS mode per link, NLOS excess exponential with mean 0.25 m"
+            in (plan.resolved["bias_jump"])
+        )
+    pf = plan_run(log, RunConfig.from_dict(overrides={**over, "filter": "pf"}))
+    assert pf.filt.jump.nlos_scale == 0.0 and "NLOS" not in pf.resolved["bias_jump"]
+    plain = plan_run(log, RunConfig.from_dict(overrides={"sensors": ["uwb_range"]}))
+    assert plain.filt.jump.nlos_scale == 0.0  # off by default
 
 
 @pytest.mark.parametrize(

@@ -1076,7 +1076,8 @@ def jump_choice(
     dt = float(np.median(dts))
     prob = float(-np.expm1(-dt / tau))
     sd = float(getattr(b, "reacquire_sigma", 0.0)) or float(b.range_sigma0)
-    scale = float(getattr(b, "nlos_scale", 0.0))
+    # the LOS / NLOS mode is the EKF / UKF update's (the particle filter samples the jumps)
+    scale = float(getattr(b, "nlos_scale", 0.0)) if ctx.cfg.filter in ("ekf", "ukf") else 0.0
     gate, p0 = float(getattr(b, "nlos_gate", 0.99)), float(getattr(b, "nlos_prior", 0.1))
     mode = (
         f"; LOS / NLOS mode per link, NLOS excess exponential with mean {scale:g} m "
