@@ -304,8 +304,10 @@ class ErrorStateEKF(ExtendedKalmanFilter):
         gate: float | None = None,
         *,
         robust: StudentT | None = None,
+        modes: Array | None = None,
     ) -> tuple[Gaussian, UpdateInfo]:
-        """Error-state update (see the class docstring); gated (and robust) like the EKF."""
+        """Error-state update (see the class docstring); gated (and robust) like the EKF.
+        ``modes`` is not read: the error-state EKF takes no bias jumps, so no LOS / NLOS mode."""
         m = int(sensor.dim)
         z_ = as_vector(z, "z", m)
         x = belief.mean
