@@ -58,14 +58,15 @@ COMPILED_BACKENDS: dict[str, str] = {
 
 #: The kernel whose on-disk numba cache stands for each backend's (module, function by
 #: filter family), and the first-use compile time measured on a 2-core machine (AMD EPYC,
-#: a cold ``NUMBA_CACHE_DIR``: PF ~90 s, EKF ~35 s, UKF ~20 s, grid ~15 s, ESKF ~24 s with
-#: its Student-t and consider-analysis paths, ~12 s before them).
+#: a cold ``NUMBA_CACHE_DIR``: PF ~90 s, EKF ~50 s, UKF ~30 s, grid ~15 s, ESKF ~24 s with
+#: its Student-t and consider-analysis paths, ~12 s before them; the EKF / UKF 44 s / 27 s
+#: before the LOS / NLOS mode update, 18 December, ``benchmarks/cold_compile.py``).
 _ENTRY_KERNELS: dict[str, tuple[str, str, str]] = {
     "particle": ("roboloc.filters.backends.particle", "_run", "about 1.5 min"),
     "grid": ("roboloc.filters.backends.grid", "_run", "about 15 s"),
     "eskf": ("roboloc.filters.backends._eskf_kernels", "run_eskf", "about 25 s"),
-    "gaussian": ("roboloc.filters.backends._gaussian_kernels", "run_linearized", "about 35 s"),
-    "gaussian/ukf": ("roboloc.filters.backends._gaussian_kernels", "run_unscented", "about 20 s"),
+    "gaussian": ("roboloc.filters.backends._gaussian_kernels", "run_linearized", "about 50 s"),
+    "gaussian/ukf": ("roboloc.filters.backends._gaussian_kernels", "run_unscented", "about 30 s"),
 }
 
 

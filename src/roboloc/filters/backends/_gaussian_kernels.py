@@ -168,7 +168,8 @@ def _update(
             cb[i] = H[i, b] if joseph else 1.0
         if ms == 1 and jp_nlos[0] > 0.0:
             ok, acc, jp_out[jj] = mode_update(
-                jj, k, s_, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws, S, dx, traces,
+                jj, k, s_, ms, m, P, y, Pxz, Szz, H, tables, rscale, joseph, ws,
+                S, dx, traces,
                 status, fail_S, b, jp_prob[s_], jp_var, cb, modes, jp_nlos[0], jp_nlos[1],
                 nl_mu,
             )  # fmt: skip

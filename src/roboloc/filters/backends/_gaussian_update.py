@@ -858,6 +858,7 @@ def mode_update(
     jj: int,
     k: int,
     s_: int,
+    ms: int,
     m: np.ndarray,
     P: np.ndarray,
     y: np.ndarray,
@@ -882,7 +883,9 @@ def mode_update(
     gate_mix: float,
     mu: np.ndarray,
 ) -> tuple[bool, bool, float]:
-    """:func:`jump_update` of a scalar measurement on bias state ``b`` under a LOS / NLOS mode
+    """:func:`jump_update` of a scalar measurement (``ms`` = 1, passed as the caller's run-time
+    integer so that no literal-1 copies of the shared functions are compiled) on bias state
+    ``b`` under a LOS / NLOS mode
     per link (:class:`~roboloc.filters.robust.BiasJump` with ``nlos_scale`` > 0): mode L,
     z = h(x) + b + v; mode N, z = h(x) + b + u + v, u ~ Exp(mean ``scale``) (the NLOS excess,
     :func:`nlos_moments`). ``mu[b]`` is the link's P(N) after its previous measurement; a
@@ -904,7 +907,6 @@ def mode_update(
     n = m.shape[0]
     sR, sRinv, dof, iters, gate = tables
     P1, P2, P3, Pxz1, Szz1, S1, dx1, dx2, dx3, dx4 = scratch
-    ms = 1
     mb = mu[b]
     mp = mb * (1.0 - prob) + (1.0 - mb) * prob
     r2 = sR[s_][0, 0] * rscale
@@ -944,7 +946,7 @@ def mode_update(
     S[0, 0] = sg
     acc = not (nis > gate[s_]) or (gate_mix > 0.0 and w_nlos >= gate_mix)
     if not acc:
-        record_update(jj, y, S, ms, nis, ll, False, 0.0, innov, S_out, nis_out, ll_out,
+        record_update(jj, y, S, ms, nis, ll, acc, 0.0, innov, S_out, nis_out, ll_out,
                       acc_out, jit_out)  # fmt: skip
         mu[b] = mp
         return True, False, 0.0
@@ -962,19 +964,23 @@ def mode_update(
             P3[i, j] = P1[i, j]
     _nlos_gain_update(P2, Pxz, szz0, yy, eu0, s0 + vu0, dx2)
     _nlos_gain_update(P3, Pxz1, szz1, yy, eu1, szz1 + r2 + vu1, dx3)
-    code, _a0, _n0, _l0, jit = kalman_update(
-        P, y, Pxz, Szz, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf, joseph,
-        ms, ws, S1, dx,
-    )  # fmt: skip
-    if code == 0:
-        code, _a1, _n1, _l1, _j1 = kalman_update(
-            P1, y, Pxz1, Szz1, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf,
-            joseph, ms, ws, S1, dx1,
+    # the L pairs through one call site of the inlined update (one copy of its code)
+    code = 0
+    jit = 0.0
+    for h in range(2):
+        Ph, Pxzh, Szzh, dxh = (P, Pxz, Szz, dx) if h == 0 else (P1, Pxz1, Szz1, dx1)
+        code, _acc, _nis, _ll, jh = kalman_update(
+            Ph, y, Pxzh, Szzh, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], math.inf,
+            joseph, ms, ws, S1, dxh,
         )  # fmt: skip
+        if h == 0:
+            jit = jh
+        if code != 0:
+            break
     if code != 0:
         stop_at(code, jj, k, S1, ms, status, fail_S)
         return False, True, 0.0
-    record_update(jj, y, S, ms, nis, ll, True, jit, innov, S_out, nis_out, ll_out, acc_out,
+    record_update(jj, y, S, ms, nis, ll, acc, jit, innov, S_out, nis_out, ll_out, acc_out,
                   jit_out)  # fmt: skip
     # moment matching, in the pairs' order L-L (P, dx), L-N (P3, dx3), N-N (P2, dx2),
     # N-L (P1, dx1); the merged increment into dx4, then dx

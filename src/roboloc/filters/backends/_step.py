@@ -155,7 +155,8 @@ def linearized_step(
                     np.empty(n), np.empty(n),
                 )  # fmt: skip
                 _ok, accepted, _w = mode_update(
-                    zero, zero, s, mw, Pw, y, PHt, Szz, H, tabs, rscale, True, ws, S, dx, tr,
+                    zero, zero, s, ms, mw, Pw, y, PHt, Szz, H, tabs, rscale, True,
+                    ws, S, dx, tr,
                     st, np.zeros((mm, mm)), b_, jp_prob[s], jp_var, cb, scr, jp_nlos[0],
                     jp_nlos[1], muw,
                 )  # fmt: skip
