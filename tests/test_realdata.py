@@ -440,3 +440,22 @@ def test_tuc_uncalibrated_default_holds_its_figure(tuc_bench: dict[str, Any]) ->
     u = tuc_bench["filters_uncalibrated"]["ukf"]
     assert u["rmse_2d"] <= 0.0792 + 0.0015, u
     assert u["rmse_2d"] <= 0.08, u
+
+
+def test_tuc_nlos_mode_option_holds_its_documented_figures(
+    tuc_bench: dict[str, Any], datasets_dir: Path
+) -> None:
+    """docs/robust.md "LOS / NLOS mode per link": with ``bias.nlos_scale = 0.3`` (through the
+    benchmark's ``overrides``) the calibrated EKF, which has no bias states, is the default's
+    to the bit, and the uncalibrated EKF is 0.0809 m (within 1.5 mm), worse than the default
+    0.0778 m: the reason the option is off by default."""
+    root = _need(datasets_dir, TUC_FOLDER)
+    on = tuc_labyrinth_benchmark(
+        root, filters=("ekf",), seed=0, uncalibrated=("ekf",), overrides={"bias.nlos_scale": 0.3}
+    )
+    assert on["config"]["bias.nlos_scale"] == 0.3
+    cal, cal0 = on["filters"]["ekf"], tuc_bench["filters"]["ekf"]
+    assert cal["rmse_2d"] == cal0["rmse_2d"]
+    r, r0 = on["filters_uncalibrated"]["ekf"], tuc_bench["filters_uncalibrated"]["ekf"]
+    assert abs(r["rmse_2d"] - 0.0809) <= 0.0015, r
+    assert r["rmse_2d"] > r0["rmse_2d"] + 0.001, (r, r0)

@@ -225,6 +225,7 @@ def tuc_labyrinth_benchmark(
     seed: int = 0,
     noise_path: str | os.PathLike[str] | None = None,
     uncalibrated: tuple[str, ...] | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Calibrate on the first part of the TUC run, then localize the whole run with ``localize``.
 
@@ -259,6 +260,9 @@ def tuc_labyrinth_benchmark(
     uncalibrated : tuple of str, optional
         Filters also run with the packaged defaults (no noise file: online per-anchor
         range-bias states), ``filters_uncalibrated``; default every one of ``filters``.
+    overrides : mapping, optional
+        Further dotted run-config keys for every run, calibrated and not (an ablation, e.g.
+        ``{"bias.nlos_scale": 0.3}``; recorded in ``config``).
 
     Returns
     -------
@@ -268,6 +272,7 @@ def tuc_labyrinth_benchmark(
         "rmse_2d_calib", "nees_2d", "n_updates", "n_gated", "runtime_s"}},
         "filters_uncalibrated": {...}}`` (m, s).
     """
+    extra = dict(overrides or {})
     log = load_tuc_labyrinth(root)
     nm, t_cal, summary = calibrate_tuc_ranges(log, calib_fraction, seed=seed)
     if heading_sigma is None:
@@ -293,10 +298,11 @@ def tuc_labyrinth_benchmark(
                 "sensor.uwb_range.gate_prob": float(gate_prob),
                 "particles.n_particles": int(n_particles),
                 **h_over,
+                **extra,
             }
-            overrides = {**base, "noise_file": str(path)}
-            cfg = RunConfig.load(overrides=overrides)
-            config = {k: v for k, v in overrides.items() if k != "filter"}
+            with_noise = {**base, "noise_file": str(path)}
+            cfg = RunConfig.load(overrides=with_noise)
+            config = {k: v for k, v in with_noise.items() if k != "filter"}
             est = localize(log, cfg)
             out[name] = _tuc_figures(log, est, t_cal)
             if name in (filters if uncalibrated is None else uncalibrated):
@@ -856,11 +862,18 @@ def util_flight_benchmark(
 def _main() -> None:  # pragma: no cover - the docs' regeneration command
     import json
     import sys
+    import tomllib
 
-    which = sys.argv[1:] or ["tuc", "util"]
+    # KEY=VALUE arguments (VALUE in TOML syntax) are run-config overrides of the TUC runs
+    over = {
+        a.split("=", 1)[0]: tomllib.loads(f"v = {a.split('=', 1)[1]}")["v"]
+        for a in sys.argv[1:]
+        if "=" in a
+    }
+    which = [a for a in sys.argv[1:] if "=" not in a] or ["tuc", "util"]
     res: dict[str, Any] = {}
     if "tuc" in which:
-        r = tuc_labyrinth_benchmark()
+        r = tuc_labyrinth_benchmark(overrides=over)
         r.pop("noise_model_toml")
         res["tuc"] = r
     if "util" in which:  # calibrated / uncalibrated, consider states / white TDOA model
