@@ -52,6 +52,7 @@ __all__ = [
     "finite_vec",
     "guarded_chol",
     "jump_update",
+    "jumped_moments",
     "kalman_update",
     "linearized_moments",
     "linearized_predict",
@@ -667,6 +668,35 @@ def predictive_loglik(nis: float, ll: float, ms: int, dof: float) -> float:
 
 
 @_nonrt
+def jumped_moments(
+    P: np.ndarray,
+    Pxz: np.ndarray,
+    Szz: np.ndarray,
+    b: int,
+    var: float,
+    cb: np.ndarray,
+    ms: int,
+    P1: np.ndarray,
+    Pxz1: np.ndarray,
+    Szz1: np.ndarray,
+) -> None:
+    """The moments of a measurement's "the bias also jumped" hypothesis, into the scratch
+    ``P1``, ``Pxz1``, ``Szz1``: P + var e_b e_b^T, Pxz + var e_b cb^T, Szz + var cb cb^T
+    (``cb`` (ms,): the measurement's coefficients of bias state ``b``)."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            P1[i, j] = P[i, j]
+        for j in range(ms):
+            Pxz1[i, j] = Pxz[i, j]
+    for j in range(ms):
+        Pxz1[b, j] += var * cb[j]
+        for i in range(ms):
+            Szz1[i, j] = Szz[i, j] + var * cb[i] * cb[j]
+    P1[b, b] += var
+
+
+@_nonrt
 def jump_update(
     jj: int,
     k: int,
@@ -711,16 +741,7 @@ def jump_update(
     Returns ``(ok, accepted, w)``, ``w`` the jump's posterior probability (0 when gated)."""
     n = m.shape[0]
     sR, sRinv, dof, iters, gate = tables
-    for i in range(n):
-        for j in range(n):
-            P1[i, j] = P[i, j]
-        for j in range(ms):
-            Pxz1[i, j] = Pxz[i, j]
-    for j in range(ms):
-        Pxz1[b, j] += var * cb[j]
-        for i in range(ms):
-            Szz1[i, j] = Szz[i, j] + var * cb[i] * cb[j]
-    P1[b, b] += var
+    jumped_moments(P, Pxz, Szz, b, var, cb, ms, P1, Pxz1, Szz1)
     code, acc, nis, ll, jit = kalman_update(
         P, y, Pxz, Szz, H, sR[s_], sRinv[s_], rscale, dof[s_], iters[s_], gate[s_], joseph, ms,
         ws, S, dx,
@@ -911,7 +932,7 @@ def mode_update(
     mp = mb * (1.0 - prob) + (1.0 - mb) * prob
     r2 = sR[s_][0, 0] * rscale
     yy = y[0]
-    szz0 = 0.5 * (Szz[0, 0] + Szz[0, 0])
+    szz0 = Szz[0, 0]
     szz1 = szz0 + var * cb[0] * cb[0]
     s0 = szz0 + r2
     if not (s0 > 0.0 and math.isfinite(s0) and math.isfinite(yy)):
@@ -951,13 +972,7 @@ def mode_update(
         mu[b] = mp
         return True, False, 0.0
     # the jumped moments, and copies of P / P1 for the two NLOS pairs
-    for i in range(n):
-        for j in range(n):
-            P1[i, j] = P[i, j]
-        Pxz1[i, 0] = Pxz[i, 0]
-    Pxz1[b, 0] += var * cb[0]
-    Szz1[0, 0] = szz1
-    P1[b, b] += var
+    jumped_moments(P, Pxz, Szz, b, var, cb, ms, P1, Pxz1, Szz1)
     for i in range(n):
         for j in range(n):
             P2[i, j] = P[i, j]
