@@ -62,38 +62,19 @@ from accuracy import run_rows, table  # the same logs and metrics as benchmarks/
 _ORIGINAL = ExtendedKalmanFilter.update
 
 
-def _emg_update(mean, cov, H, R, y, scale, iters=10):
+def _emg_update(mean, cov, H, R, y, scale):
     """The NLOS mode with an exponential excess: z = h(x) + u + v, u ~ Exp(mean ``scale``),
-    v ~ N(0, R) (scalar). Variational Bayes over (x, u) (mean field, the skew-noise filter of
-    Nurminen, Ardeshiri, Piche and Gustafsson 2015): q(u) a normal truncated at 0, q(x) the
-    Kalman update with z - E[u]; the covariance with R + Var[u] (so that u's spread is not
-    dropped). Returns (mean, cov, log p(z) under the mode)."""
-    from scipy.special import log_ndtr, ndtr
+    v ~ N(0, R) (scalar); E[u], Var[u] and log p(z) from the product's
+    :func:`~roboloc.filters.backends._gaussian_update.nlos_moments` (10 variational sweeps
+    of the skew-noise filter), then the Kalman update with z - E[u] and R + Var[u]. Returns
+    (mean, cov, log p(z) under the mode)."""
+    from roboloc.filters.backends._gaussian_update import nlos_moments
 
     r2 = float(R[0, 0])
-    sd = math.sqrt(r2)
     PHt = cov @ H.T
     Szz = float((H @ PHt)[0, 0])
-    S = Szz + r2
-    lam = 1.0 / scale
     yy = float(y[0])
-    ll = (
-        math.log(lam)
-        + 0.5 * lam * lam * S
-        - lam * yy
-        + float(log_ndtr((yy - lam * S) / math.sqrt(S)))
-    )
-    Eu, Vu = scale, 0.0
-    for _ in range(iters):
-        K = PHt[:, 0] / (Szz + r2)
-        dm = K * (yy - Eu)
-        r = yy - float((H @ dm)[0])
-        mu = r - r2 / scale
-        a = -mu / sd
-        tail = max(float(ndtr(-a)), 1e-300)
-        hz = math.exp(-0.5 * a * a) / math.sqrt(2 * math.pi) / tail
-        Eu = mu + sd * hz
-        Vu = r2 * max(1.0 + a * hz - hz * hz, 1e-12)
+    Eu, Vu, ll = nlos_moments(yy, Szz, r2, scale)
     Re = r2 + Vu
     K = PHt[:, 0] / (Szz + Re)
     m1 = mean + K * (yy - Eu)
