@@ -42,11 +42,13 @@ REFERENCE = {
     # 2bfc23e: the bias jumps (before them the corridor was at 2.706 +- 0.235, 0.885 +- 0.044);
     # then the multilateration prior coupled to the bias states (before it: corridor 2.044 +-
     # 0.328, paper_lab 2.624 +- 0.849, whose seeds 0-2 give 3.13 against this limit of 2.38)
-    ("paper_lab", "ekf"): (1.369, 0.117, 0.933, 0.029),
+    # and (19 Dec) sensor.uwb_tdoa.robust = "none" (with Student-t TDOA: 1.369 +- 0.117,
+    # 0.933 +- 0.029; UKF 1.376 +- 0.118, 0.935 +- 0.029)
+    ("paper_lab", "ekf"): (1.351, 0.112, 0.933, 0.030),
     # sensor.uwb_tdoa.sigma = "auto": 0.1 m on a pair with a bias state (before it, 0.3 m for
     # every pair: paper_lab EKF 1.732 +- 0.173, 0.929 +- 0.035, UKF 1.75; the old default's
     # seeds 0-2 give EKF 1.721 / UKF 1.707 against these limits of 1.505 / 1.509)
-    ("paper_lab", "ukf"): (1.376, 0.118, 0.935, 0.029),
+    ("paper_lab", "ukf"): (1.3553, 0.114, 0.933, 0.029),
     # the step bound (the bias states constant between the true path's NLOS steps; before
     # it, the random-walk stand-in: corridor 1.988 +- 0.366, two_floor EKF / UKF 0.667 /
     # 0.666, PF 1.919, grid 4.180: the same runs, only the bound moved)

@@ -256,7 +256,53 @@ def _check_util(r: dict[str, Any], heldout_max: float = 0.20) -> None:
 
 
 def test_util_flight_eskf_beats_authors_eskf(util_white: dict[str, Any]) -> None:
-    _check_util(util_white["variants"]["eskf"])
+    r = util_white["variants"]["eskf"]
+    _check_util(r)
+    # the README's calibrated figures, 0.179 m whole and held out (0.197 / 0.198 m with the
+    # Student-t TDOA update, the default until 19 Dec: a regression of that size fails here)
+    assert r["rmse_3d"] == pytest.approx(0.1792, abs=0.0015)
+    assert r["rmse_3d_heldout"] == pytest.approx(0.1788, abs=0.0015)
+
+
+@pytest.fixture(scope="module")
+def util_uncalibrated(datasets_dir: Path) -> dict[str, Any]:
+    """The packaged defaults (no noise file), TDOA consider states at 0.3 m, 5 s."""
+    root = _need(datasets_dir, UTIL_FOLDER)
+    return util_flight_benchmark(root, variants=("eskf",), calibrated=False)
+
+
+def test_util_flight_uncalibrated_meets_both_targets(util_uncalibrated: dict[str, Any]) -> None:
+    """Issue 10 on the UTIL flight with no truth-derived parameter: RMSE <= 0.20 m and NEES in
+    its 95 % bounds on >= 70 % of epochs, whole and held out; the README's figures (0.198 /
+    0.167 m, 89 % / 90 %) within 1.5 mm / 2 points."""
+    r = util_uncalibrated["variants"]["eskf"]
+    assert r["config"]["calibrated"] is False and r["config"]["consider"]["mode"] == "analysis"
+    assert r["config"]["run_config"].get("noise_file") in (None, "")
+    _check_util(r)
+    assert r["nees_in_bounds"] >= 0.70 and r["nees_in_bounds_heldout"] >= 0.70
+    assert r["rmse_3d"] == pytest.approx(0.1982, abs=0.0015)
+    assert r["rmse_3d_heldout"] == pytest.approx(0.1667, abs=0.0015)
+    assert r["nees_in_bounds"] == pytest.approx(0.893, abs=0.02)
+    assert r["nees_in_bounds_heldout"] == pytest.approx(0.898, abs=0.02)
+
+
+def test_util_flight_student_t_tdoa_update_loses(
+    datasets_dir: Path, util_white: dict[str, Any]
+) -> None:
+    """Why ``[sensor.uwb_tdoa] robust`` is "none" by default (docs/accuracy.md "TDOA
+    re-measured on its own"): the Student-t update, the same calibrated white-model run
+    otherwise, is worse by more than 1 cm (0.197 against 0.179 m), mostly in height."""
+    st = util_flight_benchmark(
+        _need(datasets_dir, UTIL_FOLDER),
+        variants=("eskf",),
+        consider=False,
+        overrides={"sensor.uwb_tdoa.robust": "student_t"},
+    )["variants"]["eskf"]
+    w = util_white["variants"]["eskf"]
+    assert w["config"]["run_config"]["sensor"]["uwb_tdoa"]["robust"] == "none"
+    assert st["config"]["run_config"]["sensor"]["uwb_tdoa"]["robust"] == "student_t"
+    assert st["rmse_3d"] > w["rmse_3d"] + 0.01
+    assert st["rmse_vertical"] > w["rmse_vertical"] + 0.01
 
 
 def test_util_flight_consider_covariance_is_honest(
@@ -368,10 +414,18 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     assert tdoa and all(isinstance(s, BiasedTdoa) and isinstance(s.base, Tdoa3D) for s in tdoa)
     np.testing.assert_array_equal(tdoa[0].base.lever_arm, log.meta["tag_lever_arm"])
     assert plan.resolved["motion_details"]["control_rate_hz"] == 100.0
-    # the compiled backend runs it: the consider analysis and the packaged Student-t TDOA
-    # update are compiled (the Schmidt-Kalman mode is not)
-    assert plan.filt.robust
+    # the compiled backend runs it: the consider analysis is compiled (the Schmidt-Kalman
+    # mode is not), with the Gaussian TDOA update of the defaults and with the Student t
+    assert not plan.filt.robust  # [sensor.uwb_tdoa] robust = "none" by default since 19 Dec
     assert eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
+    (tmp_path / "util.toml").write_text(dumps(d))
+    st = plan_run(
+        log,
+        RunConfig.load(
+            tmp_path / "util.toml", overrides={**flags, "sensor.uwb_tdoa.robust": "student_t"}
+        ),
+    )
+    assert st.filt.robust and eskf_backend.supports(st.filt, st.model, st.prior) is None
     schmidt = dataclasses.replace(plan.filt, consider_mode="schmidt")
     why = eskf_backend.supports(schmidt, plan.model, plan.prior)
     assert why is not None and "schmidt" in why
@@ -380,7 +434,7 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     (tmp_path / "util.toml").write_text(dumps(d))
     plan = plan_run(log, RunConfig.load(tmp_path / "util.toml", overrides=flags))
     assert isinstance(plan.model.motion, Inertial3D) and plan.filt.consider is None
-    assert plan.filt.robust and eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
+    assert eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
     # consider states need the error-state EKF: one-line ConfigError otherwise
     for bad in ({"filter": "ukf"}, {"motion.error_state": False}):
         d2 = util_flight_config().to_dict()

@@ -701,6 +701,7 @@ def util_flight_benchmark(
     calibrated: bool = True,
     consider: bool = True,
     consider_mode: str = "analysis",
+    overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Calibrate on the early flight, run the 3-D IMU + TDOA filter(s), score against Vicon.
 
@@ -737,6 +738,9 @@ def util_flight_benchmark(
     consider_mode : {"analysis", "schmidt"}
         The consider covariance analysis (default: the white model's estimate, its actual error
         covariance) or the Schmidt-Kalman gain (``bias.tdoa_consider``).
+    overrides : mapping, optional
+        Further dotted run-config keys on top of :func:`util_flight_config` for every run (an
+        ablation, e.g. ``{"sensor.uwb_tdoa.robust": "student_t"}``; in ``config.run_config``).
 
     Returns
     -------
@@ -777,6 +781,8 @@ def util_flight_benchmark(
             tdoa_consider=consider_mode,
             **(cons if use else {}),
         )
+        if overrides:
+            cfg = cfg.with_overrides(dict(overrides))
         start = time.perf_counter()
         est = localize(log, cfg, noise_model=nm if calibrated else None)
         wall = time.perf_counter() - start
@@ -864,7 +870,7 @@ def _main() -> None:  # pragma: no cover - the docs' regeneration command
     import sys
     import tomllib
 
-    # KEY=VALUE arguments (VALUE in TOML syntax) are run-config overrides of the TUC runs
+    # KEY=VALUE arguments (VALUE in TOML syntax) are run-config overrides of every run
     over = {
         a.split("=", 1)[0]: tomllib.loads(f"v = {a.split('=', 1)[1]}")["v"]
         for a in sys.argv[1:]
@@ -879,7 +885,9 @@ def _main() -> None:  # pragma: no cover - the docs' regeneration command
     if "util" in which:  # calibrated / uncalibrated, consider states / white TDOA model
         for cal in (True, False):
             for cons in (True, False):
-                r = util_flight_benchmark(calibrated=cal, consider=cons, variants=("eskf",))
+                r = util_flight_benchmark(
+                    calibrated=cal, consider=cons, variants=("eskf",), overrides=over
+                )
                 r.pop("noise_model_toml")
                 name = ("calibrated" if cal else "uncalibrated") + (
                     "_consider" if cons else "_white"
@@ -887,7 +895,9 @@ def _main() -> None:  # pragma: no cover - the docs' regeneration command
                 res[f"util_{name}"] = r
     if "util-schmidt" in which:  # the Schmidt consider filter instead of the analysis
         for cal in (True, False):
-            r = util_flight_benchmark(calibrated=cal, consider_mode="schmidt", variants=("eskf",))
+            r = util_flight_benchmark(
+                calibrated=cal, consider_mode="schmidt", variants=("eskf",), overrides=over
+            )
             r.pop("noise_model_toml")
             res[f"util_{'calibrated' if cal else 'uncalibrated'}_schmidt"] = r
     print(json.dumps(res, indent=1, default=str))
