@@ -124,3 +124,42 @@ def test_loader_options(
     assert log.meta["session"] == "static_8_14_pos1_deg_0" and log.meta["tag"] == 2
     assert main(["convert", "dataset", "nope", "--out", str(tmp_path / "y")]) == 1
     assert "unknown; known names" in capsys.readouterr().err
+
+
+def test_util_flight_with_no_flags_takes_its_barometer_on_its_own_datum(
+    datasets_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """``roboloc convert dataset util_flight_const3`` then ``roboloc run LOG --out EST``: the
+    Crazyflie's barometer logs height above sea level (~190 m; the anchors stand at 0-3 m).
+    The offset state starts from the data, so every reading is used (all 3,424 were gated
+    before) and the run says so; the IMU is left out with the reason and the fix (the start
+    heading is unknown). Whole-flight RMSE 0.205 m (0.289 m before), NEES in bounds 0.64
+    (0.57), no divergence (819 before)."""
+    import json
+    import tomllib
+
+    root = _need(datasets_dir, "util_flight_const3")
+    log_dir, est = tmp_path / "uf", tmp_path / "est"
+    conv = ["convert", "dataset", "util_flight_const3", "--path", str(root), "--out", str(log_dir)]
+    assert main(conv) == 0
+    capsys.readouterr()
+    with caplog.at_level("WARNING"):
+        assert main(["run", str(log_dir), "--out", str(est)]) == 0
+    err = caplog.text  # the CLI prints these warnings on stderr
+    assert "baro: offset prior 190." in err and "above sea level" in err
+    assert "imu: not used" in err and "prior.heading" in err
+    run = tomllib.loads((est / "run.toml").read_text())
+    res = run["resolved"]
+    assert res["motion"] == "constant_velocity" and res["sensors_unused"] == ["imu"]
+    assert res["motion_details"]["baro_offset_from"].startswith("data: median of the first")
+    assert run["n_gated"]["baro"] == 0 and run["n_updates"]["baro"] == 3424
+    assert not any("divergence" in e for e in run.get("event_lines", []))
+    metrics = tmp_path / "m.json"
+    ev = ["--quiet", "evaluate", str(est), "--truth", str(log_dir), "--out", str(metrics)]
+    assert main(ev) == 0
+    m = json.loads(metrics.read_text())["metrics"]
+    assert m["rmse_m"] == pytest.approx(0.2048, abs=0.002)
+    assert m["nees_in_bounds_frac"] == pytest.approx(0.640, abs=0.02)

@@ -815,9 +815,13 @@ def _auto_kind(cfg: RunConfig, controls: list[str], dims: int, heading_from_data
     for kind in MOTION_KINDS.values():  # the first kind driven by a selected control
         if kind.control is not None and kind.control in controls and dims in kind.dims:
             if kind.needs_heading and unknown_heading and not cfg.sensors:
-                logger.info(
-                    "motion auto: %r needs a known heading (prior.heading_sigma <= %.3g rad, "
-                    "got %.3g); using constant_velocity without the %r table",
+                logger.warning(
+                    "%s: not used. Motion %r needs the start heading (prior.heading_sigma <= "
+                    "%.3g rad, got %.3g), and the data did not give it (a fit needs ranges or "
+                    "position fixes while the %s dead-reckons from rest); running "
+                    "constant_velocity. Set prior.heading and prior.heading_sigma (run config) "
+                    "to use it",
+                    kind.control,
                     kind.name,
                     HEADING_KNOWN,
                     cfg.prior.heading_sigma,

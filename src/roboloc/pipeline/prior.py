@@ -394,10 +394,64 @@ def _fit(
     return Gaussian(x, np.asarray(np.linalg.inv(info), dtype=np.float64)), cost
 
 
+#: m: a barometer whose first readings (less the configured bias) lie further than this
+#: outside the anchors' height span measures height on another datum (above sea level, above
+#: the pressure at power-on); an anchor constellation does not cover a tag that far off it.
+BARO_DATUM_MARGIN = 10.0
+
+
+def _baro_first(ctx: BuildContext, t0: float) -> tuple[float, int] | None:
+    """The median of the barometer's readings in [t0, t0 + ``prior.window``] (at least the
+    first 10 from t0) and their count; None without readings."""
+    df = ctx.log.tables.get("baro")
+    if df is None or df.shape[0] == 0 or "height_m" not in df.columns:
+        return None
+    t = df["t"].to_numpy(np.float64)
+    h = df["height_m"].to_numpy(np.float64)
+    ok = np.isfinite(h) & (t >= t0 - START_TOL)
+    t, h = t[ok], h[ok]
+    if h.size == 0:
+        return None
+    k = max(int(np.count_nonzero(t <= t0 + float(ctx.cfg.prior.window))), min(10, h.size))
+    return float(np.median(h[:k])), k
+
+
+def baro_datum_refuted(ctx: BuildContext) -> str | None:
+    """Why the barometer's datum is not the anchors' frame, or None when it may be.
+
+    Refuted when the median of its first readings (:func:`_baro_first`), less the configured
+    bias, lies more than :data:`BARO_DATUM_MARGIN` outside the height span of the anchors.
+    Such a barometer is left out of the multilateration prior and, with its offset state
+    (``bias.baro``), starts that state from the data (:func:`full_prior`).
+    """
+    if ctx.dims != 3 or "baro" not in ctx.sensors or "baro" not in ctx.noise.family:
+        return None
+    z = [float(a[2]) for a in ctx.anchors.values() if np.asarray(a).size >= 3]
+    if not z:
+        return None
+    df = ctx.log.tables.get("baro")
+    if df is None or df.shape[0] == 0:
+        return None
+    first = _baro_first(ctx, float(df["t"].iloc[0]))
+    if first is None:
+        return None
+    h = first[0] - float(ctx.noise.family["baro"].mean)
+    lo, hi = min(z) - BARO_DATUM_MARGIN, max(z) + BARO_DATUM_MARGIN
+    if lo <= h <= hi:
+        return None
+    return (
+        f"its first readings ({h:.3f} m less the configured bias) lie outside the anchors' "
+        f"heights {min(z):.2f} .. {max(z):.2f} m +- {BARO_DATUM_MARGIN:g} m"
+    )
+
+
 def _baro_height(ctx: BuildContext, t_lo: float, t_hi: float) -> tuple[float, float] | None:
     """Mean barometer height in [t_lo, t_hi] less the configured bias, and the sigma of that
-    mean under the configured noise (None: not 3-D, no barometer or no reading)."""
+    mean under the configured noise (None: not 3-D, no barometer or no reading, or a
+    barometer on another datum, :func:`baro_datum_refuted`)."""
     if ctx.dims != 3 or "baro" not in ctx.sensors:
+        return None
+    if baro_datum_refuted(ctx) is not None:
         return None
     df = ctx.log.tables["baro"]
     tb = df["t"].to_numpy(np.float64)
@@ -1205,7 +1259,61 @@ def full_prior(
         phi0 = attitude_prior(ctx, t0)
         mean[i : i + 3] = phi0
         mean[:3] = mean[:3] - so3_exp(phi0) @ lever_arm(ctx)
+    if "b_baro" in names:
+        _baro_offset_from_data(ctx, t0, names.index("b_baro"), mean, cov)
     return Gaussian(mean, cov)
+
+
+#: A configured barometer offset prior is refuted by the data when the median of the first
+#: readings lies more than this many standard deviations from what it predicts (a Gaussian
+#: gets there once in ~1.7 million).
+BARO_OFFSET_REFUTED = 5.0
+
+
+def _baro_offset_from_data(ctx: BuildContext, t0: float, i: int, mean: Array, cov: Array) -> None:
+    """Start the barometer offset state ``b_baro`` (index ``i``) from the data when its
+    configured prior (``[sensor.baro] bias`` +- ``bias.baro_sigma0``) is refuted by them.
+
+    A barometer reports height above its own datum: above sea level (the Crazyflie's
+    ``asl``), above the pressure at power-on, or above a floor. The configured prior is kept
+    unless the barometer's datum is refuted (:func:`baro_datum_refuted`) or the median ``m``
+    of its first readings (:func:`_baro_first`, k of them) lies more than
+    :data:`BARO_OFFSET_REFUTED` sd from what the prior predicts (sd of one reading: the
+    height's and the offset's prior variances and the noise). Then the offset is ``m - z`` of
+    the position prior: its error is minus the height's error plus the median's, so var(b) =
+    var(z) + (pi / 2) sigma^2 / k and cov(b, x) = -cov(z, x) for every other state (a later
+    height fix corrects both). Recorded in ``ctx.extra["baro_offset_from"]`` and logged; no
+    ground truth is used.
+    """
+    first = _baro_first(ctx, t0)
+    if first is None:
+        return
+    m, k = first
+    sig2 = float(ctx.noise.family["baro"].var)
+    s = math.sqrt(cov[2, 2] + cov[i, i] + 2.0 * cov[2, i] + sig2)
+    r = (m - mean[2] - mean[i]) / s
+    datum = baro_datum_refuted(ctx)
+    if datum is None and abs(r) <= BARO_OFFSET_REFUTED:
+        return
+    old = (float(mean[i]), math.sqrt(float(cov[i, i])))
+    row = -cov[2, :].copy()
+    row[i] = cov[2, 2] + 0.5 * math.pi * sig2 / k
+    cov[i, :] = row
+    cov[:, i] = row
+    mean[i] = m - mean[2]
+    why = (
+        f"data: median of the first {k} readings ({m:.3f} m) minus the prior height "
+        f"({mean[2]:.3f} m); the configured {old[0]:g} +- {old[1]:g} m was {abs(r):.0f} sd "
+        f"from them{'' if datum is None else '; ' + datum} (a barometer on another datum, "
+        "e.g. above sea level)"
+    )
+    ctx.extra["baro_offset_from"] = why
+    logger.warning(
+        "baro: offset prior %.3f +- %.3f m from the %s",
+        mean[i],
+        math.sqrt(row[i]),
+        why.removeprefix("data: "),
+    )
 
 
 def _couple_biases(
