@@ -506,11 +506,23 @@ def test_the_documented_maps_are_valid(tmp_path: Path) -> None:
     for i, block in enumerate(blocks):
         data = tomllib.loads(block)
         if "filter" in data:  # the documented run configuration of a converted dataset
+            from roboloc.experiments.realdata import util_flight_config
             from roboloc.pipeline import RunConfig
 
             run_toml = tmp_path / f"run{i}.toml"
             run_toml.write_text(block, encoding="utf-8")
             assert RunConfig.load(run_toml).to_dict()["motion"]["kind"] == "inertial3d"
+            # it is what util_flight_config() builds, key for key
+            ref = util_flight_config().to_dict()
+
+            def same(doc: dict[str, Any], code: dict[str, Any], at: str) -> None:
+                for k, v in doc.items():
+                    if isinstance(v, dict):
+                        same(v, code[k], f"{at}{k}.")
+                    else:
+                        assert code[k] == v, f"docs/convert.md {at}{k} = {v!r}, code {code[k]!r}"
+
+            same(data, ref, "")
         elif "tables" in data:
             parse_column_map(data, "convert.md")
         else:

@@ -286,6 +286,43 @@ def test_util_flight_uncalibrated_meets_both_targets(util_uncalibrated: dict[str
     assert r["nees_in_bounds_heldout"] == pytest.approx(0.898, abs=0.02)
 
 
+def test_util_flight_through_the_cli_gives_the_benchmark_figures(
+    datasets_dir: Path,
+    tmp_path: Path,
+    util_uncalibrated: dict[str, Any],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """What a user types: ``roboloc convert dataset util_flight_const3``, ``roboloc run LOG
+    --config util.toml`` (``util_flight_config()`` written out; no noise file, no truth) and
+    ``roboloc evaluate EST --truth LOG --window 6.4:60``. evaluate compares the run's antenna
+    q = p + R l with the log's antenna truth (the state is the body origin: 0.241 m before,
+    the 9 cm lever arm counted as error) over the authors' window: the benchmark's 0.198 m
+    and NEES in bounds 0.89."""
+    import json
+
+    from roboloc.cli.main import main
+    from roboloc.experiments.realdata import util_flight_config
+    from roboloc.io.toml_write import dumps
+
+    root = _need(datasets_dir, UTIL_FOLDER)
+    log, est, cfg = tmp_path / "uf", tmp_path / "est", tmp_path / "util.toml"
+    conv = ["convert", "dataset", "util_flight_const3", "--path", str(root), "--out", str(log)]
+    assert main(conv) == 0
+    cfg.write_text(dumps(util_flight_config().to_dict()))
+    assert main(["--quiet", "run", str(log), "--config", str(cfg), "--out", str(est)]) == 0
+    m_file = tmp_path / "m.json"
+    ev = ["evaluate", str(est), "--truth", str(log), "--window", "6.4:60", "--out", str(m_file)]
+    capsys.readouterr()
+    assert main(ev) == 0
+    out = capsys.readouterr().out
+    assert "the antenna q = p + R(phi) l" in " ".join(out.split())
+    m = json.loads(m_file.read_text())["metrics"]
+    b = util_uncalibrated["variants"]["eskf"]
+    assert m["rmse_m"] == pytest.approx(b["rmse_3d"], abs=5e-4)
+    assert m["nees_in_bounds_frac"] == pytest.approx(b["nees_in_bounds"], abs=0.01)
+    assert m["rmse_m"] <= 0.20 and m["nees_in_bounds_frac"] >= 0.70  # issue 10, via the CLI
+
+
 def test_util_flight_student_t_tdoa_update_loses(
     datasets_dir: Path, util_white: dict[str, Any]
 ) -> None:

@@ -64,6 +64,16 @@ def evaluate(
             show_default=False,
         ),
     ] = None,
+    window: Annotated[
+        str | None,
+        typer.Option(
+            "--window",
+            metavar="T0:T1",
+            help="Score only the reference's times in [T0, T1] s (e.g. 6.4:60: a recording's "
+            "flight, or the part a calibration did not use); default: all.",
+            show_default=False,
+        ),
+    ] = None,
     bound: Annotated[
         bool,
         typer.Option(
@@ -105,7 +115,7 @@ def evaluate(
     Example: roboloc evaluate est --truth log --plot figures
     """
     from roboloc.cli._common import emit
-    from roboloc.eval.run import run_evaluate
+    from roboloc.eval.run import parse_window, run_evaluate
 
     comp, written = run_evaluate(
         est,
@@ -119,6 +129,7 @@ def evaluate(
         plot_dir=plot,
         export_tum=export_tum,
         overwrite=overwrite,
+        window=None if window is None else parse_window(window),
     )
     result = comp.to_json_dict()
     result["written"] = {k: str(v) for k, v in written.items()}
@@ -134,9 +145,11 @@ def _print(comp: Any, written: dict[str, Path]) -> None:
 
     ev = comp.evaluation
     inp = ev.details["inputs"]
+    win = ev.details.get("window_s")
+    within = "" if win is None else f" in {win[0]:g}..{win[1]:g} s"
     title = (
         f"{inp['estimate']['path']} vs {inp['reference']['path']} "
-        f"({ev.details['association']['n_pairs']} epochs)"
+        f"({ev.details['association']['n_pairs']} epochs{within})"
     )
     table = Table(title=escape(title))
     for col, just in (

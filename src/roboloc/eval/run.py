@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -99,6 +101,7 @@ def evaluate_estimate(
     t_max_diff: float | None = None,
     estimate: Any = None,
     error_split: bool = True,
+    window: tuple[float, float] | None = None,
 ) -> Evaluation:
     """Evaluate the estimate folder ``est_dir`` against the truth in the log ``log_dir``.
 
@@ -120,17 +123,25 @@ def evaluate_estimate(
         (or an in-memory ``Estimate`` never written; ``est_dir`` then only names it in errors).
     error_split : bool
         Compute the Table I split when the log has ``truth_clean.csv`` (the costliest part).
+    window : (float, float), optional
+        Score only [t0, t1] (s, the truth's clock): the truth outside it is dropped before
+        the association, so the accuracy, NEES, bound and RPE are over the epochs inside it,
+        and the NIS over the updates inside it (:func:`scoring_window`). The error split stays
+        over the whole run.
 
     Raises
     ------
     DataError
-        The log has no truth, or the truth does not overlap the estimate in time; the estimate
-        folder lacks the stored model / stream the bound and the error split need.
+        The log has no truth, or the truth does not overlap the estimate in time (or the
+        window); the estimate folder lacks the stored model / stream the bound and the error
+        split need.
     """
     est = read_estimate(Path(est_dir)) if estimate is None else estimate
-    if estimate is None:
-        est = _position_moments_only(est)
     lg = read_log(Path(log_dir))
+    point_note = None
+    if estimate is None:
+        est, point_note = at_truth_point(est, lg.meta)
+        est = _position_moments_only(est)
     truth = lg.truth
     if truth is None or len(truth) == 0:
         raise DataError(f"{log_dir}: the log has no truth.csv rows; nothing to evaluate against")
@@ -141,6 +152,10 @@ def evaluate_estimate(
     tt = np.asarray(truth["t"], dtype=np.float64)
     tpos = np.asarray(truth[cols[:d]], dtype=np.float64)
     tyaw = np.asarray(truth["yaw"], dtype=np.float64) if "yaw" in truth.columns else None
+    if window is not None:
+        keep = scoring_window(tt, window, f"{log_dir}: truth")
+        tt, tpos = tt[keep], tpos[keep]
+        tyaw = None if tyaw is None else tyaw[keep]
     # The bound comes from the log's true generative model (truth_model.json, written by the
     # simulator), never from the estimator's configuration; a recorded log has none, so its
     # bound is left out with the reason.
@@ -177,8 +192,11 @@ def evaluate_estimate(
         ie, ir = _unique_pairs(*match_nearest(est.t + float(t_offset), tt, float(t_max_diff)))
         t_truth, tpos, method, max_dt = est.t[ie], tpos[ir], "nearest", 0.0
         tyaw = None if tyaw is None else tyaw[ir]
+    result = est.result
+    if window is not None:
+        result = replace(result, traces=_traces_in(result.traces, window, float(t_offset)))
     ev = evaluate(
-        est.result,
+        result,
         t_truth,
         tpos,
         truth_yaw=tyaw if est.yaw_column is not None else None,
@@ -190,11 +208,105 @@ def evaluate_estimate(
         pcrlb=pcrlb,
     )
     ev.details["bound"] = bound_label
+    if point_note is not None:
+        ev.details["truth_point"] = point_note
+    if window is not None:
+        ev.details["window_s"] = [float(window[0]), float(window[1])]
     del pcrlb  # (T, n, n); the evaluation keeps what it needs from it, the split does not use it
     if has_clean:
         assert stored is not None
         ev.details["error_split"] = _table_one(est, clean, pos_cols, stored)
     return ev
+
+
+def at_truth_point(est: Any, meta: Mapping[str, Any]) -> tuple[Any, str | None]:
+    """``est`` with its position moved to the log's truth point, and a note saying so.
+
+    A 3-D inertial run estimates the body origin p and its attitude phi; its antenna, which
+    the ranges and TDOA measure, sits at the lever arm l (``motion_details.lever_arm``) and
+    is q = p + R(phi) l. A log whose truth is that antenna (``meta.toml: truth_point =
+    "antenna"``, the UTIL flight) is compared with q and its covariance J P J^T
+    (:func:`~roboloc.models.inertial3d.antenna_moments`; the position block of ``mean`` and
+    ``cov``, and of the result's, replaced). Any other estimate or log: ``est`` unchanged
+    and None.
+    """
+    details = dict(est.resolved.get("motion_details", {}) or {})
+    lever = details.get("lever_arm")
+    names = list(est.state_names)
+    if (
+        meta.get("truth_point") != "antenna"
+        or lever is None
+        or not np.any(np.asarray(lever, dtype=np.float64))
+        or names[6:9] != ["phix", "phiy", "phiz"]
+        or list(est.position_columns) != [0, 1, 2]
+    ):
+        return est, None
+    from roboloc.models.inertial3d import antenna_moments
+
+    es = bool(details.get("error_state", False))
+    q, Pq = antenna_moments(est.mean, est.cov, lever, error_state=es)
+    mean = np.array(est.mean, dtype=np.float64)
+    cov = np.array(est.cov, dtype=np.float64)
+    mean[:, 0:3] = q
+    cov[:, 0:3, 0:3] = Pq
+    res = replace(est.result, mean=mean, cov=cov)
+    note = (
+        "position: the antenna q = p + R(phi) l, l = "
+        f"({', '.join(f'{float(v):g}' for v in lever)}) m in the body frame (the log's truth "
+        "point; the run's state is the body origin)"
+    )
+    return replace(est, mean=mean, cov=cov, result=res), note
+
+
+def parse_window(text: str) -> tuple[float, float]:
+    """``"T0:T1"`` (s) -> (T0, T1); a one-line ConfigError naming ``--window`` otherwise."""
+    parts = str(text).replace(",", ":").split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        t0, t1 = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ConfigError(
+            f"--window: expected T0:T1 in seconds (e.g. 6.4:60), got {text!r}"
+        ) from None
+    if not (math.isfinite(t0) and math.isfinite(t1) and t0 < t1):
+        raise ConfigError(f"--window: expected finite T0 < T1, got {text!r}")
+    return t0, t1
+
+
+def scoring_window(
+    t: NDArray[np.float64], window: tuple[float, float], what: str
+) -> NDArray[np.bool_]:
+    """The rows of the times ``t`` inside ``window`` = (t0, t1), both ends included; a
+    DataError naming ``what`` when none is."""
+    t0, t1 = float(window[0]), float(window[1])
+    keep = (t >= t0) & (t <= t1)
+    if not np.any(keep):
+        span = f"{float(t[0]):.6g} .. {float(t[-1]):.6g} s" if t.size else "no rows"
+        raise DataError(f"{what}: no row inside --window {t0:g}:{t1:g} s (it spans {span})")
+    return keep
+
+
+def _traces_in(traces: Any, window: tuple[float, float], t_offset: float) -> dict[str, Any]:
+    """Each sensor's updates whose time (plus ``t_offset``, the truth's clock) lies in
+    ``window``; a sensor with none is left out."""
+    out = {}
+    for name, tr in dict(traces or {}).items():
+        tt = np.asarray(tr.t, dtype=np.float64) + t_offset
+        k = (tt >= window[0]) & (tt <= window[1])
+        if not np.any(k):
+            continue
+        out[name] = replace(
+            tr,
+            t=tr.t[k],
+            row=tr.row[k],
+            innovation=tr.innovation[k],
+            S=tr.S[k],
+            nis=tr.nis[k],
+            loglik=tr.loglik[k],
+            accepted=tr.accepted[k],
+        )
+    return out
 
 
 def _position_moments_only(est: Any) -> Any:
@@ -440,6 +552,7 @@ def compare(
     t_offset: float = 0.0,
     t_max_diff: float | None = None,
     delta: Delta | str = "1m",
+    window: tuple[float, float] | None = None,
 ) -> Comparison:
     """Score ``estimate`` against ``reference`` (each a TUM file, a CSV file, a roboloc
     estimate folder or a roboloc log folder).
@@ -458,6 +571,9 @@ def compare(
         reference is matched within :data:`DEFAULT_T_MAX_DIFF`.
     delta : Delta or str
         RPE pair spacing, ``"1m"`` (metres along the reference) or ``"0.5s"``.
+    window : (float, float), optional
+        Score only the reference's times in [t0, t1] (s; ``--window T0:T1``): the reference
+        rows outside it are dropped before the association (see :func:`evaluate_estimate`).
 
     Returns
     -------
@@ -479,6 +595,13 @@ def compare(
     ref_path = Path(reference)
     notes: list[str] = []
     if est.kind == "estimate" and ref_path.is_dir() and (ref_path / "meta.toml").is_file():
+        import tomllib
+
+        meta = tomllib.loads((ref_path / "meta.toml").read_text(encoding="utf-8"))
+        moved, point_note = at_truth_point(est.estimate, meta)
+        if point_note is not None:
+            notes.append(point_note)
+            est = replace(est, position=moved.position, cov=moved.position_cov, estimate=moved)
         # only the position block of the covariance stacks is read from here on: drop the
         # rest before the bound allocates its own (see _position_moments_only)
         est = replace(est, estimate=_position_moments_only(est.estimate))
@@ -490,6 +613,7 @@ def compare(
             t_offset=t_offset,
             t_max_diff=t_max_diff,
             estimate=est.estimate,
+            window=window,
         )
         rows = ev.truth.index
         d = ev.truth.position.shape[1]
@@ -510,7 +634,18 @@ def compare(
             notes.append(label if label.startswith("no bound") else f"no bound: {label}")
     else:
         ref = read_trajectory(reference)
+        if window is not None:
+            k = scoring_window(ref.t, window, f"{reference}")
+            ref = replace(
+                ref,
+                t=ref.t[k],
+                position=ref.position[k],
+                quat=None if ref.quat is None else ref.quat[k],
+                cov=None if ref.cov is None else ref.cov[k],
+            )
         ev, est_a, ref_a = _compare_plain(est, ref, align, t_offset, t_max_diff, notes)
+        if window is not None:
+            ev.details["window_s"] = [float(window[0]), float(window[1])]
     ev.details["inputs"] = {
         "estimate": {"path": str(estimate), "kind": est.kind, "n": len(est)},
         "reference": {"path": str(reference), "kind": ref_a.kind, "n_associated": len(ref_a)},
@@ -626,6 +761,7 @@ def run_evaluate(
     plot_dir: str | os.PathLike[str] | None = None,
     export_tum: str | os.PathLike[str] | None = None,
     overwrite: bool = False,
+    window: tuple[float, float] | None = None,
 ) -> tuple[Comparison, dict[str, Path]]:
     """``roboloc evaluate``: :func:`compare`, then write ``metrics.json`` (``out``), the
     figures (``plot_dir``) and the associated TUM trajectories (``export_tum``).
@@ -657,6 +793,7 @@ def run_evaluate(
         t_offset=t_offset,
         t_max_diff=t_max_diff,
         delta=delta,
+        window=window,
     )
     written: dict[str, Path] = {}
     if outs["metrics"] is not None:

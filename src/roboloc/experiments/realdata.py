@@ -37,11 +37,7 @@ from roboloc.errors import ConfigError, DataError
 from roboloc.eval.consistency import chi2_bounds, nees
 from roboloc.io.datasets import load_tuc_labyrinth, load_util_flight
 from roboloc.io.log import Log
-from roboloc.models.inertial3d import (
-    right_jacobian,
-    skew,
-    so3_exp,
-)
+from roboloc.models.inertial3d import antenna_moments
 from roboloc.models.noise import Gaussian1D
 from roboloc.pipeline import RunConfig, localize
 
@@ -666,25 +662,9 @@ def util_flight_config(
 def antenna_track(
     result: FilterResult, lever_arm: Array, error_state: bool = False
 ) -> tuple[Array, Array]:
-    """Antenna positions q = p + R(phi) l (T, 3) and their covariances J P J^T (T, 3, 3).
-
-    ``J = [I, 0, -R [l]x J_r(phi), 0]`` (``J_r`` dropped for local attitude errors).
-    """
-    T = result.mean.shape[0]
-    q = np.empty((T, 3))
-    P = np.empty((T, 3, 3))
-    L = skew(np.asarray(lever_arm, dtype=np.float64))
-    n = result.mean.shape[1]
-    for k in range(T):
-        x = result.mean[k]
-        R = so3_exp(x[6:9])
-        q[k] = x[0:3] + R @ lever_arm
-        J = np.zeros((3, n))
-        J[:, 0:3] = np.eye(3)
-        dq = -R @ L
-        J[:, 6:9] = dq if error_state else dq @ right_jacobian(x[6:9])
-        P[k] = J @ result.cov[k] @ J.T
-    return q, P
+    """Antenna positions q = p + R(phi) l (T, 3) and their covariances J P J^T (T, 3, 3) of a
+    run (:func:`~roboloc.models.inertial3d.antenna_moments`)."""
+    return antenna_moments(result.mean, result.cov, lever_arm, error_state=error_state)
 
 
 def util_flight_benchmark(

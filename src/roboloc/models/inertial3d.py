@@ -73,6 +73,7 @@ __all__ = [
     "GRAVITY",
     "Inertial3D",
     "Tdoa3D",
+    "antenna_moments",
     "imu_controls",
     "missing_control_error",
     "quat_to_rotvec",
@@ -565,6 +566,31 @@ class Inertial3D:
         out = x + dx
         out[..., 6:9] = so3_log(so3_exp(x[..., 6:9]) @ so3_exp(dx[..., 6:9]))
         return out
+
+
+def antenna_moments(
+    mean: ArrayLike, cov: ArrayLike, lever_arm: ArrayLike, *, error_state: bool = False
+) -> tuple[Array, Array]:
+    """Antenna positions q = p + R(phi) l (T, 3) and their covariances J P J^T (T, 3, 3)
+    from :class:`Inertial3D` moments ``mean`` (T, n) and ``cov`` (T, n, n).
+
+    ``J = [I, 0, -R [l]x J_r(phi), 0]`` (``J_r`` dropped for a local attitude error,
+    ``error_state``); p = states 0-2, phi = states 6-8.
+    """
+    x = np.asarray(mean, dtype=np.float64)
+    P = np.asarray(cov, dtype=np.float64)
+    lev = as_vector(lever_arm, "lever_arm", 3)
+    T, n = x.shape
+    R = so3_exp(x[:, 6:9])
+    q = x[:, 0:3] + np.einsum("kij,j->ki", R, lev)
+    dq = -np.einsum("kij,jl->kil", R, skew(lev))
+    if not error_state:
+        dq = np.stack([dq[k] @ right_jacobian(x[k, 6:9]) for k in range(T)])
+    J = np.zeros((T, 3, n))
+    J[:, :, 0:3] = np.eye(3)
+    J[:, :, 6:9] = dq
+    Pq = np.einsum("kij,kjl,kml->kim", J, P, J)
+    return q, 0.5 * (Pq + np.swapaxes(Pq, 1, 2))
 
 
 # ------------------------------------------------------------------------------ TDOA sensor
