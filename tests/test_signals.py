@@ -134,3 +134,47 @@ def test_an_interrupt_wrapped_by_another_exception_exits_130(
     assert rc == 130, err
     assert "roboloc: interrupted" in err
     assert not (tmp_path / "est").exists()
+
+
+def test_a_ctrl_c_swallowed_by_a_weakref_callback_is_raised_again() -> None:
+    """The flake of test_sigint_during_demo_exits_130 (19 Dec: rc 0, "Exception ignored in:
+    <function WeakKeyDictionary ... remove>, KeyboardInterrupt"): a KeyboardInterrupt inside
+    a weakref callback is dropped by Python. ``keep_swallowed_interrupts`` raises it again in
+    the main thread; without it this loop runs to its end."""
+    import gc
+    import weakref
+
+    from roboloc.cli.main import keep_swallowed_interrupts
+
+    class Obj:
+        pass
+
+    def callback(_ref: object) -> None:
+        raise KeyboardInterrupt
+
+    undo = keep_swallowed_interrupts()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            obj = Obj()
+            ref = weakref.ref(obj, callback)
+            del obj  # the callback raises; Python ignores it (sys.unraisablehook)
+            gc.collect()
+            for _ in range(400):  # up to 2 s of bytecode for the re-raise to land in
+                time.sleep(0.005)
+        assert ref() is None
+    finally:
+        undo()
+    # undone: an unraisable KeyboardInterrupt is only reported again
+    seen: list[object] = []
+    prev, sys.unraisablehook = sys.unraisablehook, seen.append
+    try:
+        undo2 = keep_swallowed_interrupts()
+        undo2()
+        obj = Obj()
+        ref = weakref.ref(obj, callback)
+        del obj
+        gc.collect()
+        time.sleep(0.05)
+        assert len(seen) == 1
+    finally:
+        sys.unraisablehook = prev

@@ -9,6 +9,7 @@ starts fast.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -376,8 +377,56 @@ def _caused_by_interrupt(exc: BaseException) -> bool:
     return False
 
 
+def keep_swallowed_interrupts() -> Callable[[], None]:
+    """Re-raise a Ctrl-C that Python swallowed; returns the function that undoes it.
+
+    A KeyboardInterrupt raised while a ``__del__`` or a weakref callback runs is "ignored"
+    (printed as "Exception ignored in ...") and the command ran on to its end: one Ctrl-C in
+    some hundreds during ``roboloc demo`` was lost that way. ``sys.unraisablehook`` sees it;
+    this hook interrupts the main thread again 10 ms later (``_thread.interrupt_main``), out
+    of the callback, where the command's handlers take it. Other unraisable exceptions go
+    to the previous hook.
+    """
+    import _thread
+    import threading
+
+    prev = sys.unraisablehook
+    active = [True]
+
+    def again() -> None:
+        if active[0]:
+            _thread.interrupt_main()
+
+    def hook(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and active[0]:
+            timer = threading.Timer(0.01, again)
+            timer.daemon = True
+            timer.start()
+            return
+        prev(unraisable)
+
+    sys.unraisablehook = hook
+
+    def undo() -> None:
+        active[0] = False
+        sys.unraisablehook = prev
+
+    return undo
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
+    undo = keep_swallowed_interrupts()
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # one re-raised after the command's own handlers had run
+        typer.echo("roboloc: interrupted", err=True)
+        return 130
+    finally:
+        undo()
+
+
+def _main(argv: list[str] | None) -> int:
     from roboloc.cli._common import STATE
     from roboloc.errors import RobolocError
 
