@@ -43,6 +43,7 @@ from roboloc.models.noise import Gaussian1D
 from roboloc.pipeline.build import (
     HEADING_KNOWN,
     BuildContext,
+    anchor_xyz,
     bias_walk,
     build_filter,
     build_sensors,
@@ -136,6 +137,54 @@ def resolve_dims(cfg: RunConfig, log: Log) -> int:
     if isinstance(d, bool) or not isinstance(d, numbers.Integral) or int(d) not in (2, 3):
         raise ConfigError(f"meta.toml: key 'dims': expected 2 or 3, got {d!r}")
     return int(d)
+
+
+#: Anchors whose heights span less than this fraction of their horizontal extent do not
+#: observe the tag's height: a range to an anchor in the plane changes with the height only
+#: to second order (dz^2 / 2d), and the sign of dz not at all.
+FLAT_ANCHORS = 0.02
+
+#: Measurements that fix nothing but the tag's distances to anchors / beacons.
+_RANGING = frozenset({"uwb_range", "uwb_tdoa", "rssi"})
+
+
+def height_unobservable(
+    cfg: RunConfig, log: Log, dims: int, sensors: list[str]
+) -> tuple[str, float] | None:
+    """Why a 3-D run of ``sensors`` cannot observe the tag's height, and the anchors' mean
+    height; None when it can.
+
+    Only for a dimension taken from the log (``dims`` not configured): every selected table
+    is a ranging one (:data:`_RANGING`: no barometer, position fix or IMU measures height)
+    and the anchors of those tables span in height less than :data:`FLAT_ANCHORS` of their
+    horizontal extent (LIAS: 8 anchors within 4 mm of 1.044 m over 7 m). :func:`plan_run`
+    then runs 2-D at ``tag_height`` (the config's or meta.toml's, else the anchors' mean
+    height), warns and records why.
+    """
+    if cfg.dims is not None or dims != 3 or not sensors or not set(sensors) <= _RANGING:
+        return None
+    ids: set[str] = set()
+    for k in sensors:
+        df = log.tables.get(k)
+        if df is None:
+            continue
+        for col in ("anchor_id", "anchor_a", "anchor_b", "beacon_id"):
+            if col in df.columns:
+                ids |= {str(v) for v in df[col].unique()}
+    xyz = anchor_xyz(log)
+    pts = np.array([xyz[i] for i in sorted(ids) if i in xyz])
+    if pts.shape[0] < 3:
+        return None
+    span = float(np.ptp(pts[:, 2]))
+    d_xy = pts[:, None, :2] - pts[None, :, :2]
+    extent = float(np.sqrt((d_xy**2).sum(-1)).max())
+    if extent <= 0.0 or span >= FLAT_ANCHORS * extent:
+        return None
+    why = (
+        f"the {pts.shape[0]} anchors lie within {span:.3f} m in height over {extent:.1f} m, "
+        f"and no selected sensor measures height ({', '.join(sensors)})"
+    )
+    return why, float(np.mean(pts[:, 2]))
 
 
 def _tag_height(cfg: RunConfig, log: Log) -> float:
@@ -347,6 +396,23 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
             f"{[list(b) for b in cfg.grid.bounds]}"
         )
     sensors = select_sensors(cfg, log)
+    flat_h = height_unobservable(cfg, log, dims, sensors)
+    flat = None if flat_h is None else flat_h[0]
+    if flat_h is not None:
+        th = cfg.tag_height
+        meta_th = log.meta.get("tag_height")
+        if th is None and isinstance(meta_th, numbers.Real) and not isinstance(meta_th, bool):
+            th = float(meta_th)
+        if th is None:
+            th = flat_h[1]
+        logger.warning(
+            "dims: running 2-D at tag height %.3f m, although the log is 3-D: %s. Set "
+            "tag_height to the tag's height, or dims = 3 to force 3-D",
+            th,
+            flat_h[0],
+        )
+        cfg = cfg.with_overrides({"dims": 2, "tag_height": float(th)})
+        dims = 2
     if noise_model is None and cfg.noise_file:
         check_utf8(cfg.noise_file)  # resolve_noise reads text without naming a bad byte
     noise = robust_likelihood(cfg, resolve_noise(cfg, log, noise_model), dims)
@@ -428,7 +494,11 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     resolved: dict[str, Any] = {
         "filter": cfg.filter,
         "dims": dims,
-        "dims_from": "config" if cfg.dims is not None else "log",
+        "dims_from": (
+            f"log (3), run 2-D: {flat}"
+            if flat is not None
+            else ("config" if cfg.dims is not None else "log")
+        ),
         "motion": kind.name,
         "sensors": sensors,
         "sensors_unused": [s for s in present if s not in sensors],
