@@ -95,6 +95,13 @@ def test_cli_convert_dataset_then_run_equals_library(
     lib = localize(load_dataset("tuc_labyrinth", root), RunConfig.load(overrides={"filter": "ekf"}))
     np.testing.assert_allclose(est.mean, lib.mean, rtol=0, atol=1e-9)
     assert np.all(np.isfinite(est.mean))
+    # the README's no-flag figure of the labyrinth: 0.083 m (the gate 0.99 rows: 0.078 m)
+    import json
+
+    m_file = tmp_path / "m.json"
+    ev = ["--quiet", "evaluate", str(est_dir), "--truth", str(log_dir), "--out", str(m_file)]
+    assert main(ev) == 0
+    assert json.loads(m_file.read_text())["metrics"]["rmse_m"] == pytest.approx(0.0830, abs=0.0015)
 
 
 @pytest.mark.parametrize("name", sorted(NOT_CONVERTIBLE))
