@@ -109,3 +109,25 @@ def test_a_refuted_datum_costs_little_accuracy(two_floor: dict[float, Path]) -> 
         tr = np.c_[[np.interp(t, truth["t"], truth[c]) for c in ("x", "y", "z")]].T
         errs.append(float(np.sqrt(np.mean(np.sum((est.result.mean[:, :3] - tr) ** 2, axis=1)))))
     assert errs[1] < errs[0] + 0.005
+
+
+def test_without_an_offset_state_a_refuted_barometer_is_left_out(
+    two_floor: dict[float, Path], caplog: pytest.LogCaptureFixture
+) -> None:
+    """The error-state EKF carries no offset state: a barometer on another datum would be
+    gated throughout (the UTIL flight: 3,424 of 3,424, 819 "divergence" windows). With every
+    table selected it is left out with a warning; asked for by name it is a one-line error."""
+    from roboloc.errors import ConfigError
+
+    over = {"filter": "ekf", "motion.error_state": True, "bias.jump_time": 0.0}
+    with caplog.at_level("WARNING"):
+        plan = plan_run(read_log(two_floor[150.0]), RunConfig.load(overrides=over))
+    assert "baro" not in plan.resolved["sensors"] and "baro" in plan.resolved["sensors_unused"]
+    assert plan.resolved["baro_bias_from"].startswith("left out: its first readings")
+    assert "baro: left out" in caplog.text and "bias.baro = true" in caplog.text
+    kept = plan_run(read_log(two_floor[0.0]), RunConfig.load(overrides=over))
+    assert "baro" in kept.resolved["sensors"]  # on the anchors' datum it is used
+    # (named sensors: the start-heading fit is not tried, so a heading is given)
+    named = {**over, "sensors": ["uwb_range", "imu", "qr", "baro"], "prior.heading_sigma": 0.5}
+    with pytest.raises(ConfigError, match="sensors: 'baro' cannot be used: its first readings"):
+        plan_run(read_log(two_floor[150.0]), RunConfig.load(overrides=named))

@@ -146,6 +146,20 @@ def test_tdoa_jacobian(phi: np.ndarray, error_state: bool) -> None:
     assert s.R()[0, 0] == pytest.approx(0.01)
 
 
+def test_tdoa_on_an_appended_state_depends_on_it_not_at_all() -> None:
+    """With a barometer offset appended (16 states) the TDOA Jacobian is the 15-state one with
+    a zero column, checked by finite differences; fewer than 9 states is a ConfigError."""
+    args = ([0.1, -0.3, 2.5], [3.0, 1.0, 0.4], [-0.0125, 0.0013, 0.0908], Gaussian1D(0.1))
+    s15, s16 = Tdoa3D(*args, state_dim=15), Tdoa3D(*args, state_dim=16)
+    x = np.r_[_state(PHIS[1], RNG), 189.9]
+    Hn = numerical_jacobian(s16.h, x)
+    np.testing.assert_allclose(s16.H(x), Hn, atol=1e-8)
+    np.testing.assert_array_equal(s16.H(x)[:, :15], s15.H(x[:15]))
+    assert s16.H(x)[0, 15] == 0.0 and s16.h(x)[0] == s15.h(x[:15])[0]
+    with pytest.raises(ConfigError, match="state_dim: expected 9 or more"):
+        Tdoa3D(*args, state_dim=8)
+
+
 # ------------------------------------------------------------------ helix integrates back
 W_B = np.array([0.12, -0.07, 0.35])  # constant body rate (rad/s): R(t) = R0 Exp(W_B t)
 PHI0 = np.array([0.05, -0.04, 0.3])

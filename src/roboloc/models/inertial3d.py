@@ -612,7 +612,8 @@ class Tdoa3D:
     noise : noise family
         :mod:`roboloc.models.noise` family of the range-difference error (m).
     state_dim : int
-        Dimension of the :class:`Inertial3D` state (15 or 9).
+        Dimension of the state: the :class:`Inertial3D` state (15 or 9) and any appended
+        states (a barometer offset), which the TDOA does not depend on.
     error_state : bool
         Jacobian with respect to the local attitude error (match the motion model's).
     """
@@ -633,8 +634,11 @@ class Tdoa3D:
         b = as_vector(self.anchor_b, "anchor_b", 3)
         if np.allclose(a, b):
             raise ModelError(f"anchor_b: equals anchor_a {a.tolist()}; need distinct anchors")
-        if int(self.state_dim) not in (9, 15):
-            raise ConfigError(f"state_dim: expected 9 or 15, got {self.state_dim!r}")
+        if int(self.state_dim) < 9:
+            raise ConfigError(
+                f"state_dim: expected 9 or more (the Inertial3D state, 9 or 15, and appended "
+                f"states such as bias.baro's offset), got {self.state_dim!r}"
+            )
         var = float(self.noise.var)
         if not np.isfinite(var) or var <= 0:
             raise ModelError(f"noise: expected a finite positive variance, got {var!r}")

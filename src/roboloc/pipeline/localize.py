@@ -59,7 +59,7 @@ from roboloc.pipeline.build import (
 from roboloc.pipeline.config import CONTROL_TABLES, MEASUREMENT_TABLES, RunConfig
 from roboloc.pipeline.noise import resolve_noise, robust_likelihood, table_ids
 from roboloc.pipeline.plausibility import check_log
-from roboloc.pipeline.prior import full_prior, position_prior
+from roboloc.pipeline.prior import baro_datum_refuted, full_prior, position_prior
 
 __all__ = [
     "PRED_COV_KEPT",
@@ -443,6 +443,19 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
         es, es_why = error_state_choice(cfg, bias_on)
         ctx.extra.update(error_state=es, error_state_from=es_why)
     baro_on, baro_why = _baro_bias_on(cfg, sensors, noise, es)
+    if "baro" in sensors and not baro_on:
+        datum = baro_datum_refuted(ctx)
+        if datum is not None:  # it would be gated throughout, every window a "divergence"
+            fix = (
+                "give its offset ([sensor.baro] bias, m) or let an offset state learn it "
+                "(bias.baro = true; not with the error-state EKF: motion.error_state = false)"
+            )
+            if cfg.sensors:
+                raise ConfigError(f"sensors: 'baro' cannot be used: {datum}; {fix}")
+            logger.warning("baro: left out: %s (%s); %s", datum, baro_why, fix)
+            sensors = [s_ for s_ in sensors if s_ != "baro"]
+            ctx = dataclasses.replace(ctx, sensors=tuple(sensors))
+            baro_why = f"left out: {datum}"
     base, names = kind.build(ctx)
     n0 = int(base.dim)
     bias_ids: list[str] = []
