@@ -114,16 +114,21 @@ def test_a_refuted_datum_costs_little_accuracy(two_floor: dict[float, Path]) -> 
 def test_without_an_offset_state_a_refuted_barometer_is_left_out(
     two_floor: dict[float, Path], caplog: pytest.LogCaptureFixture
 ) -> None:
-    """The error-state EKF carries no offset state: a barometer on another datum would be
-    gated throughout (the UTIL flight: 3,424 of 3,424, 819 "divergence" windows). With every
-    table selected it is left out with a warning; asked for by name it is a one-line error."""
+    """With no offset state (here ``bias.baro = false``; before 19 Dec the error-state EKF
+    had none) a barometer on another datum would be gated throughout (the UTIL flight: 3,424
+    of 3,424, 819 "divergence" windows). With every table selected it is left out with a
+    warning; asked for by name it is a one-line error."""
     from roboloc.errors import ConfigError
 
-    over = {"filter": "ekf", "motion.error_state": True, "bias.jump_time": 0.0}
+    over = {"filter": "ekf", "motion.error_state": True, "bias.jump_time": 0.0, "bias.baro": False}
     with caplog.at_level("WARNING"):
         plan = plan_run(read_log(two_floor[150.0]), RunConfig.load(overrides=over))
     assert "baro" not in plan.resolved["sensors"] and "baro" in plan.resolved["sensors_unused"]
     assert plan.resolved["baro_bias_from"].startswith("left out: its first readings")
+    with_state = plan_run(
+        read_log(two_floor[150.0]), RunConfig.load(overrides={**over, "bias.baro": "auto"})
+    )
+    assert "b_baro" in with_state.state_names  # the error-state EKF takes the offset state
     assert "baro: left out" in caplog.text and "bias.baro = true" in caplog.text
     kept = plan_run(read_log(two_floor[0.0]), RunConfig.load(overrides=over))
     assert "baro" in kept.resolved["sensors"]  # on the anchors' datum it is used

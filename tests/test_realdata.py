@@ -234,16 +234,39 @@ def test_tuc_noise_model_from_calibration(tuc_bench: dict[str, Any]) -> None:
 # ------------------------------------------------------------------ UTIL flight
 @pytest.fixture(scope="module")
 def util_bench(datasets_dir: Path) -> dict[str, Any]:
-    """The default: calibrated, TDOA pair biases as Schmidt consider states."""
+    """Calibrated, TDOA pair biases as consider states, IMU + TDOA (``baro=False``: the
+    compiled backend; the consider mechanism's checks)."""
     root = _need(datasets_dir, UTIL_FOLDER)
-    return util_flight_benchmark(root, variants=("eskf",))
+    return util_flight_benchmark(root, variants=("eskf",), baro=False)
 
 
 @pytest.fixture(scope="module")
 def util_white(datasets_dir: Path) -> dict[str, Any]:
-    """Calibrated, white TDOA model (no consider states): the accuracy reference."""
+    """Calibrated, white TDOA model (no consider states), IMU + TDOA: the accuracy reference
+    of the consider analysis."""
     root = _need(datasets_dir, UTIL_FOLDER)
-    return util_flight_benchmark(root, variants=("eskf",), consider=False)
+    return util_flight_benchmark(root, variants=("eskf",), consider=False, baro=False)
+
+
+@pytest.fixture(scope="module")
+def util_calibrated(datasets_dir: Path) -> dict[str, Any]:
+    """The default configuration, calibrated: consider states and the barometer."""
+    root = _need(datasets_dir, UTIL_FOLDER)
+    return util_flight_benchmark(root, variants=("eskf",))
+
+
+def test_util_flight_calibrated_default_holds_its_figures(
+    util_calibrated: dict[str, Any],
+) -> None:
+    """The README's calibrated row: 0.171 m whole and held out, NEES in bounds 0.96 / 0.98
+    (without the barometer 0.179 m; with the Student-t TDOA update too, 0.197 m)."""
+    r = util_calibrated["variants"]["eskf"]
+    assert "b_baro" in r["config"]["state_names"] and r["config"]["consider"]["mode"] == "analysis"
+    _check_util(r)
+    assert r["nees_in_bounds"] >= 0.70 and r["nees_in_bounds_heldout"] >= 0.70
+    assert r["rmse_3d"] == pytest.approx(0.1708, abs=0.0015)
+    assert r["rmse_3d_heldout"] == pytest.approx(0.1708, abs=0.0015)
+    assert r["nees_in_bounds"] == pytest.approx(0.961, abs=0.02)
 
 
 def _check_util(r: dict[str, Any], heldout_max: float = 0.20) -> None:
@@ -258,32 +281,34 @@ def _check_util(r: dict[str, Any], heldout_max: float = 0.20) -> None:
 def test_util_flight_eskf_beats_authors_eskf(util_white: dict[str, Any]) -> None:
     r = util_white["variants"]["eskf"]
     _check_util(r)
-    # the README's calibrated figures, 0.179 m whole and held out (0.197 / 0.198 m with the
-    # Student-t TDOA update, the default until 19 Dec: a regression of that size fails here)
+    # without the barometer: 0.179 m whole and held out (0.197 / 0.198 m with the Student-t
+    # TDOA update, the default until 19 Dec: a regression of that size fails here)
     assert r["rmse_3d"] == pytest.approx(0.1792, abs=0.0015)
     assert r["rmse_3d_heldout"] == pytest.approx(0.1788, abs=0.0015)
 
 
 @pytest.fixture(scope="module")
 def util_uncalibrated(datasets_dir: Path) -> dict[str, Any]:
-    """The packaged defaults (no noise file), TDOA consider states at 0.3 m, 5 s."""
+    """The packaged defaults (no noise file), TDOA consider states at 0.3 m, 5 s, and the
+    barometer (util_flight_config's default)."""
     root = _need(datasets_dir, UTIL_FOLDER)
     return util_flight_benchmark(root, variants=("eskf",), calibrated=False)
 
 
 def test_util_flight_uncalibrated_meets_both_targets(util_uncalibrated: dict[str, Any]) -> None:
     """Issue 10 on the UTIL flight with no truth-derived parameter: RMSE <= 0.20 m and NEES in
-    its 95 % bounds on >= 70 % of epochs, whole and held out; the README's figures (0.198 /
-    0.167 m, 89 % / 90 %) within 1.5 mm / 2 points."""
+    its 95 % bounds on >= 70 % of epochs, whole and held out; the README's figures (0.154 /
+    0.146 m, 87 % / 87 %; without the barometer 0.198 / 0.167 m) within 1.5 mm / 2 points."""
     r = util_uncalibrated["variants"]["eskf"]
     assert r["config"]["calibrated"] is False and r["config"]["consider"]["mode"] == "analysis"
     assert r["config"]["run_config"].get("noise_file") in (None, "")
     _check_util(r)
     assert r["nees_in_bounds"] >= 0.70 and r["nees_in_bounds_heldout"] >= 0.70
-    assert r["rmse_3d"] == pytest.approx(0.1982, abs=0.0015)
-    assert r["rmse_3d_heldout"] == pytest.approx(0.1667, abs=0.0015)
-    assert r["nees_in_bounds"] == pytest.approx(0.893, abs=0.02)
-    assert r["nees_in_bounds_heldout"] == pytest.approx(0.898, abs=0.02)
+    assert "b_baro" in r["config"]["state_names"]
+    assert r["rmse_3d"] == pytest.approx(0.1540, abs=0.0015)
+    assert r["rmse_3d_heldout"] == pytest.approx(0.1457, abs=0.0015)
+    assert r["nees_in_bounds"] == pytest.approx(0.865, abs=0.02)
+    assert r["nees_in_bounds_heldout"] == pytest.approx(0.871, abs=0.02)
 
 
 def test_util_flight_through_the_cli_gives_the_benchmark_figures(
@@ -295,9 +320,9 @@ def test_util_flight_through_the_cli_gives_the_benchmark_figures(
     """What a user types: ``roboloc convert dataset util_flight_const3``, ``roboloc run LOG
     --config util.toml`` (``util_flight_config()`` written out; no noise file, no truth) and
     ``roboloc evaluate EST --truth LOG --window 6.4:60``. evaluate compares the run's antenna
-    q = p + R l with the log's antenna truth (the state is the body origin: 0.241 m before,
-    the 9 cm lever arm counted as error) over the authors' window: the benchmark's 0.198 m
-    and NEES in bounds 0.89."""
+    q = p + R l with the log's antenna truth (the state is the body origin: the 9 cm lever arm
+    counted as error before) over the authors' window: the benchmark's 0.154 m and NEES in
+    bounds 0.87."""
     import json
 
     from roboloc.cli.main import main
@@ -333,6 +358,7 @@ def test_util_flight_student_t_tdoa_update_loses(
         _need(datasets_dir, UTIL_FOLDER),
         variants=("eskf",),
         consider=False,
+        baro=False,
         overrides={"sensor.uwb_tdoa.robust": "student_t"},
     )["variants"]["eskf"]
     w = util_white["variants"]["eskf"]
@@ -371,7 +397,8 @@ def test_util_flight_consider_covariance_is_honest(
 @pytest.mark.exhaustive
 def test_util_flight_ekf_beats_authors_eskf(datasets_dir: Path, util_white: dict[str, Any]) -> None:
     """The plain EKF on the rotation-vector state (slower: ~20 s) gives the same figures."""
-    r = util_flight_benchmark(_need(datasets_dir, UTIL_FOLDER), variants=("ekf",))["variants"]
+    root = _need(datasets_dir, UTIL_FOLDER)
+    r = util_flight_benchmark(root, variants=("ekf",), baro=False)["variants"]
     _check_util(r["ekf"])
     assert r["ekf"]["rmse_3d"] == pytest.approx(util_white["variants"]["eskf"]["rmse_3d"], abs=0.01)
 
@@ -392,6 +419,26 @@ def test_util_flight_calibration_window(util_bench: dict[str, Any]) -> None:
     assert cfg["accel_noise_density"] == pytest.approx(cal["imu.accel"]["density"])
 
 
+def test_util_flight_default_takes_the_barometer(datasets_dir: Path) -> None:
+    """util_flight_config(): the barometer with its offset state started from the data (it
+    logs ~190 m above sea level), walking at bias.jump_walk; the compiled error-state backend
+    does not take the appended state, so the run says it takes the reference path."""
+    from roboloc.experiments.realdata import util_flight_config
+    from roboloc.filters.backends import eskf as eskf_backend
+    from roboloc.io.datasets import load_util_flight
+    from roboloc.pipeline.localize import plan_run
+
+    log = load_util_flight(_need(datasets_dir, UTIL_FOLDER), truth_point="antenna")
+    plan = plan_run(log, util_flight_config())
+    names = list(plan.state_names)
+    assert names[-1] == "b_baro" and "baro" in plan.resolved["sensors"]
+    assert plan.resolved["motion_details"]["baro_offset_from"].startswith("data: median")
+    assert 189.0 < plan.prior.mean[-1] < 191.0
+    assert plan.model.motion.walk == plan.config.bias.jump_walk
+    why = eskf_backend.supports(plan.filt, plan.model, plan.prior)
+    assert why is not None and "RangeBiasMotion" in why
+
+
 def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_path: Path) -> None:
     """``roboloc run LOG --dims 3 --sensors imu,uwb_tdoa --noise N --config C`` builds the
     15-state inertial model with the error-state EKF and lever-arm TDOA (refused before)."""
@@ -407,7 +454,7 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     from roboloc.pipeline import RunConfig, plan_run
 
     log = load_util_flight(_need(datasets_dir, UTIL_FOLDER), truth_point="antenna")
-    d = util_flight_config().to_dict()
+    d = util_flight_config(baro=False).to_dict()
     for k in ("sensors", "dims", "noise_file"):
         d.pop(k, None)
     (tmp_path / "util.toml").write_text(dumps(d))
@@ -474,7 +521,7 @@ def test_util_flight_plans_from_the_run_command_options(datasets_dir: Path, tmp_
     assert eskf_backend.supports(plan.filt, plan.model, plan.prior) is None
     # consider states need the error-state EKF: one-line ConfigError otherwise
     for bad in ({"filter": "ukf"}, {"motion.error_state": False}):
-        d2 = util_flight_config().to_dict()
+        d2 = util_flight_config(baro=False).to_dict()
         for k in ("sensors", "dims", "noise_file"):
             d2.pop(k, None)
         cfg = RunConfig.load(overrides={**flags, **_flat(d2), **bad})

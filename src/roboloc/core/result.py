@@ -90,6 +90,18 @@ class SensorTrace:
         """Number of measurements rejected by the gate."""
         return int(np.count_nonzero(~self.accepted))
 
+    def select(self, keep: NDArray[np.bool_]) -> SensorTrace:
+        """The updates where ``keep`` (K,) is True, every field alike."""
+        return SensorTrace(
+            t=self.t[keep],
+            row=self.row[keep],
+            innovation=self.innovation[keep],
+            S=self.S[keep],
+            nis=self.nis[keep],
+            loglik=self.loglik[keep],
+            accepted=self.accepted[keep],
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class FilterResult:

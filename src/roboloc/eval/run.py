@@ -296,16 +296,7 @@ def _traces_in(traces: Any, window: tuple[float, float], t_offset: float) -> dic
         k = (tt >= window[0]) & (tt <= window[1])
         if not np.any(k):
             continue
-        out[name] = replace(
-            tr,
-            t=tr.t[k],
-            row=tr.row[k],
-            innovation=tr.innovation[k],
-            S=tr.S[k],
-            nis=tr.nis[k],
-            loglik=tr.loglik[k],
-            accepted=tr.accepted[k],
-        )
+        out[name] = tr.select(k)
     return out
 
 

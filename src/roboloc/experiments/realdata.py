@@ -599,6 +599,7 @@ def util_flight_config(
     tdoa_sigma: float = 0.3,
     tdoa_pair_sigma: Mapping[str, float] | None = None,
     tdoa_consider: str = "analysis",
+    baro: bool = True,
 ) -> RunConfig:
     """The ``roboloc run`` configuration of the UTIL flight (3-D IMU + TDOA).
 
@@ -627,13 +628,19 @@ def util_flight_config(
       ``tdoa_consider``: ``"analysis"`` (default: the mean, gain and gate of the filter without
       the bias states, the actual error covariance reported) or ``"schmidt"`` (the
       Schmidt-Kalman gain) (``bias.tdoa_consider``).
+    * ``baro`` (default True): the barometer too, with its offset state (``bias.baro =
+      "auto"``) started from the data, since it logs height above sea level (docs/robust.md
+      "A barometer on another datum") and walking at ``bias.jump_walk``: uncalibrated 0.198
+      -> 0.154 m, calibrated 0.179 -> 0.171 m (docs/realdata.md). The compiled error-state
+      backend does not take the offset state, so the run takes the reference path (~23 s
+      instead of ~3 s); ``baro=False`` is the IMU + TDOA run of before.
     """
     if tdoa_bias is None:
         tdoa_bias = "consider" if error_state else "auto"
     overrides: dict[str, Any] = {
         "filter": "ekf",
         "dims": 3,
-        "sensors": ["imu", "uwb_tdoa"],
+        "sensors": ["imu", "uwb_tdoa", *(["baro"] if baro else [])],
         "noise_file": noise_file,
         "motion.kind": "inertial3d",
         "motion.error_state": bool(error_state),
@@ -682,6 +689,7 @@ def util_flight_benchmark(
     consider: bool = True,
     consider_mode: str = "analysis",
     overrides: Mapping[str, Any] | None = None,
+    baro: bool = True,
 ) -> dict[str, Any]:
     """Calibrate on the early flight, run the 3-D IMU + TDOA filter(s), score against Vicon.
 
@@ -721,6 +729,8 @@ def util_flight_benchmark(
     overrides : mapping, optional
         Further dotted run-config keys on top of :func:`util_flight_config` for every run (an
         ablation, e.g. ``{"sensor.uwb_tdoa.robust": "student_t"}``; in ``config.run_config``).
+    baro : bool
+        Use the barometer (:func:`util_flight_config`'s ``baro``; default True).
 
     Returns
     -------
@@ -759,6 +769,7 @@ def util_flight_benchmark(
             gate_prob=gate_prob,
             tdoa_bias="consider" if use else "auto",
             tdoa_consider=consider_mode,
+            baro=baro,
             **(cons if use else {}),
         )
         if overrides:

@@ -786,16 +786,7 @@ def _cut(res: FilterResult, k: int, g: Gaussian | None) -> FilterResult:
         mean[k], cov[k] = g.mean, g.cov
     traces = {}
     for name, tr in res.traces.items():
-        sel = tr.row <= k
-        traces[name] = SensorTrace(
-            t=tr.t[sel],
-            row=tr.row[sel],
-            innovation=tr.innovation[sel],
-            S=tr.S[sel],
-            nis=tr.nis[sel],
-            loglik=tr.loglik[sel],
-            accepted=tr.accepted[sel],
-        )
+        traces[name] = tr.select(tr.row <= k)
     return dataclasses.replace(
         res,
         t=res.t[: k + 1],

@@ -512,9 +512,10 @@ class BiasConfig:
     actual error covariance reported) or ``"schmidt"`` (the Schmidt-Kalman gain)
     (:class:`~roboloc.filters.eskf.ErrorStateEKF` ``consider_mode``). ``baro``: ``"auto"``
     (default) = one barometer offset state ``b_baro`` (prior N(the configured bias,
-    ``baro_sigma0`` ** 2), the bias states' random walk) in a KF / EKF / UKF / PF run with a
-    Gaussian barometer when no noise file gives the barometer's error (not the grid, not the
-    error-state EKF); ``true`` / ``false`` force it.
+    ``baro_sigma0`` ** 2, or from the data when the barometer is on another datum; alone it
+    walks at ``jump_walk``, with range-bias states at theirs) in a KF / EKF / UKF / PF /
+    error-state EKF run with a Gaussian barometer when no noise file gives the barometer's
+    error (not the grid); ``true`` / ``false`` force it.
     """
 
     uwb_range: bool | str

@@ -215,14 +215,14 @@ def _range_bias_on(cfg: RunConfig, sensors: list[str], given: frozenset[str]) ->
     return True, "auto: no noise file gives the range biases"
 
 
-def _baro_bias_on(
-    cfg: RunConfig, sensors: list[str], noise: Any, error_state: bool
-) -> tuple[bool, str]:
+def _baro_bias_on(cfg: RunConfig, sensors: list[str], noise: Any) -> tuple[bool, str]:
     """Whether the run carries a barometer offset state ``b_baro``, and why (``bias.baro``).
 
     ``"auto"``: on when the run uses ``baro``, its noise is Gaussian, no noise file gives the
-    barometer's error (``ResolvedNoise.bias_given``) and the filter is a KF / EKF / UKF / PF
-    other than the error-state EKF (``error_state``); ``true`` / ``false`` force it.
+    barometer's error (``ResolvedNoise.bias_given``) and the filter is not the grid (the
+    error-state EKF included since 19 Dec: its update is additive outside the attitude, so an
+    appended offset is estimated like the IMU biases; its compiled backend does not take it,
+    the run then takes the reference path); ``true`` / ``false`` force it.
     """
     mode = cfg.bias.baro
     if mode is True or mode is False:
@@ -235,17 +235,11 @@ def _baro_bias_on(
             )
         if mode and cfg.filter == "grid":
             raise ConfigError("bias.baro: the grid filter carries no offset states")
-        if mode and error_state:
-            raise ConfigError(
-                "bias.baro: not with the error-state EKF; set motion.error_state = false"
-            )
         return bool(mode), "config"
     if "baro" not in sensors:
         return False, "auto: no baro"
     if cfg.filter == "grid":
         return False, "auto: the grid filter"
-    if error_state:
-        return False, "auto: the error-state EKF"
     if "baro" in noise.bias_given:
         return False, "auto: the noise file gives the barometer's error"
     if not isinstance(noise.family.get("baro"), Gaussian1D):
@@ -442,7 +436,7 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     if kind.name == "inertial3d" and cfg.filter == "ekf":
         es, es_why = error_state_choice(cfg, bias_on)
         ctx.extra.update(error_state=es, error_state_from=es_why)
-    baro_on, baro_why = _baro_bias_on(cfg, sensors, noise, es)
+    baro_on, baro_why = _baro_bias_on(cfg, sensors, noise)
     if "baro" in sensors and not baro_on:
         datum = baro_datum_refuted(ctx)
         if datum is not None:  # it would be gated throughout, every window a "divergence"
@@ -480,7 +474,13 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     models, parts = build_sensors(ctx, kind)
     motion: Any = base
     if n_app:
-        motion = RangeBiasMotion(base, n_app, bias_walk(cfg, base))
+        walk = bias_walk(cfg, base)
+        if baro_on and not bias_ids:
+            # the offset alone: a barometer's drift (weather, ventilation, ground effect), not
+            # an NLOS link's, so the walk of the filters with jumps (bias.jump_walk) in every
+            # filter; with range-bias states too, one walk for all (that of those states)
+            walk = float(cfg.bias.jump_walk)
+        motion = RangeBiasMotion(base, n_app, walk)
         names = names + [f"b_{a}" for a in bias_ids] + (["b_baro"] if baro_on else [])
     controls = frozenset(s for s in sensors if s in CONTROL_TABLES and s not in kind.measured)
     model = StateSpaceModel(motion, models, controls)
