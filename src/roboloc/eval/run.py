@@ -40,6 +40,7 @@ from roboloc.eval.truth import given_prior, pcrlb_for_estimate
 from roboloc.io import read_log
 from roboloc.io.atomic import atomic_directory, atomic_write_text
 from roboloc.io.estimate import read_estimate
+from roboloc.io.log import read_meta
 from roboloc.io.modelspec import StoredModel, model_from_dict
 
 __all__ = [
@@ -586,10 +587,7 @@ def compare(
     ref_path = Path(reference)
     notes: list[str] = []
     if est.kind == "estimate" and ref_path.is_dir() and (ref_path / "meta.toml").is_file():
-        import tomllib
-
-        meta = tomllib.loads((ref_path / "meta.toml").read_text(encoding="utf-8"))
-        moved, point_note = at_truth_point(est.estimate, meta)
+        moved, point_note = at_truth_point(est.estimate, read_meta(ref_path))
         if point_note is not None:
             notes.append(point_note)
             est = replace(est, position=moved.position, cov=moved.position_cov, estimate=moved)

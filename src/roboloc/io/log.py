@@ -608,8 +608,10 @@ def _check_time(df: pd.DataFrame, spec: TableSpec, path: Path) -> None:
         )
 
 
-def _read_meta(folder: Path) -> dict[str, Any]:
-    mp = folder / "meta.toml"
+def read_meta(folder: str | Path) -> dict[str, Any]:
+    """``meta.toml`` of the log folder ``folder``, checked as :func:`read_log` checks it (a
+    DataError naming the file: missing, invalid TOML, another format version)."""
+    mp = Path(folder) / "meta.toml"
     if not mp.is_file():
         raise DataError(f"{mp}: missing meta.toml; every log folder needs one (docs/log_format.md)")
     try:
@@ -651,7 +653,7 @@ def read_log(path: str | Path) -> Log:
     folder = Path(path)
     if not folder.is_dir():
         raise DataError(f"{folder}: log folder not found (or not a folder)")
-    meta = _read_meta(folder)
+    meta = read_meta(folder)
     files = _find_tables(folder)
     frames: dict[str, pd.DataFrame] = {}
     for name, p in files.items():

@@ -187,12 +187,19 @@ def height_unobservable(
     return why, float(np.mean(pts[:, 2]))
 
 
-def _tag_height(cfg: RunConfig, log: Log) -> float:
+def _given_tag_height(cfg: RunConfig, log: Log) -> float | None:
+    """The config's ``tag_height``, else meta.toml's, else None."""
     if cfg.tag_height is not None:
         return float(cfg.tag_height)
-    th = log.meta.get("tag_height", 0.0)
-    ok = isinstance(th, numbers.Real) and not isinstance(th, bool)
-    return float(th) if ok else 0.0
+    th = log.meta.get("tag_height")
+    if isinstance(th, numbers.Real) and not isinstance(th, bool):
+        return float(th)
+    return None
+
+
+def _tag_height(cfg: RunConfig, log: Log) -> float:
+    th = _given_tag_height(cfg, log)
+    return 0.0 if th is None else th
 
 
 def _range_bias_on(cfg: RunConfig, sensors: list[str], given: frozenset[str]) -> tuple[bool, str]:
@@ -393,12 +400,8 @@ def plan_run(log: Log, config: RunConfig, *, noise_model: NoiseModel | None = No
     flat_h = height_unobservable(cfg, log, dims, sensors)
     flat = None if flat_h is None else flat_h[0]
     if flat_h is not None:
-        th = cfg.tag_height
-        meta_th = log.meta.get("tag_height")
-        if th is None and isinstance(meta_th, numbers.Real) and not isinstance(meta_th, bool):
-            th = float(meta_th)
-        if th is None:
-            th = flat_h[1]
+        given = _given_tag_height(cfg, log)
+        th = flat_h[1] if given is None else given
         logger.warning(
             "dims: running 2-D at tag height %.3f m, although the log is 3-D: %s. Set "
             "tag_height to the tag's height, or dims = 3 to force 3-D",

@@ -447,11 +447,9 @@ def baro_datum_refuted(ctx: BuildContext) -> str | None:
 
 def _baro_height(ctx: BuildContext, t_lo: float, t_hi: float) -> tuple[float, float] | None:
     """Mean barometer height in [t_lo, t_hi] less the configured bias, and the sigma of that
-    mean under the configured noise (None: not 3-D, no barometer or no reading, or a
-    barometer on another datum, :func:`baro_datum_refuted`)."""
+    mean under the configured noise (None: not 3-D, no barometer or no reading). The caller
+    leaves out a barometer on another datum (:func:`baro_datum_refuted`)."""
     if ctx.dims != 3 or "baro" not in ctx.sensors:
-        return None
-    if baro_datum_refuted(ctx) is not None:
         return None
     df = ctx.log.tables["baro"]
     tb = df["t"].to_numpy(np.float64)
@@ -517,7 +515,8 @@ def range_hypotheses(ctx: BuildContext) -> tuple[Gaussian, float]:
 
     A, r, s, b = rows(m0)
     t0 = float(t[0])
-    hb = _baro_height(ctx, t0, t_end)
+    use_baro = baro_datum_refuted(ctx) is None  # a barometer on another datum is left out
+    hb = _baro_height(ctx, t0, t_end) if use_baro else None
     keys0 = [ids[i] for i in _reduce(m0, ids, rng_all, p.reduce)[0]]
     starts = _subset_starts(A, r, s, b, keys0, d, th)
     cand: list[tuple[Gaussian, float]] = []
@@ -544,7 +543,7 @@ def range_hypotheses(ctx: BuildContext) -> tuple[Gaussian, float]:
         if len(set(np.asarray(ids, dtype=object)[w].tolist())) < need:
             continue
         Aw, rw, sw, bw = rows(w)
-        hw = _baro_height(ctx, hi - 0.5, hi)
+        hw = _baro_height(ctx, hi - 0.5, hi) if use_baro else None
         kw = [ids[i] for i in _reduce(w, ids, rng_all, p.reduce)[0]]
         for i in range(len(fits)):
             f = _fit(Aw, rw, sw, bw, d, th, pos[i], hw, kw)
